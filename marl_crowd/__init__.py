@@ -1,0 +1,34 @@
+"""marl_crowd: a batched crowd simulator in which robots and pedestrians are agents.
+
+Entry points:
+
+* :func:`make_world` -- the batched world (torch), ``reset()`` / ``step(robot_actions)`` on
+  tensors of B worlds;
+* :func:`parallel_env` -- a PettingZoo ``ParallelEnv`` over one world.
+
+Both take the same flat keyword arguments (see :data:`marl_crowd.config.FLAT_FIELDS`), or a
+:class:`WorldConfig` as ``config=``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from marl_crowd.config import FLAT_FIELDS, WorldConfig, world_config
+from marl_crowd.metrics import EpisodeLog, EpisodeRecords, summarize
+from marl_crowd.pettingzoo_env import CrowdParallelEnv, parallel_env
+from marl_crowd.world import CrowdWorld, StepResult
+
+
+def make_world(num_worlds: int, device: str | torch.device = "cpu", seed: int = 0,
+               config: WorldConfig | None = None, **kwargs: Any) -> CrowdWorld:
+    """B = ``num_worlds`` independent crowd worlds on ``device``, seeded with ``seed``."""
+    return CrowdWorld(num_worlds, world_config(config, **kwargs), device=device, seed=seed)
+
+
+__all__ = [
+    "FLAT_FIELDS", "CrowdParallelEnv", "CrowdWorld", "EpisodeLog", "EpisodeRecords", "StepResult", "WorldConfig",
+    "make_world", "parallel_env", "summarize", "world_config",
+]

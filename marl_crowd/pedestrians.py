@@ -1,0 +1,28 @@
+"""Registry of the pedestrian drivers a world can be built with (``pedestrians.policy``).
+
+A factory takes the :class:`~marl_crowd.config.PedestrianConfig` and returns the model, or None
+for ``"external"`` pedestrians, whose velocities come through the env's ``step``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Callable
+
+from policies.pedestrians import PedestrianPolicy, SocialForce
+
+if TYPE_CHECKING:
+    from marl_crowd.config import PedestrianConfig
+
+
+def _social_force(config: "PedestrianConfig") -> PedestrianPolicy:
+    return SocialForce(config.sfm, react_to_robots=config.react_to_robots)
+
+
+PEDESTRIAN_POLICIES: dict[str, Callable[["PedestrianConfig"], PedestrianPolicy | None]] = {
+    "sfm": _social_force,
+    "external": lambda config: None,
+}
+
+
+def make_pedestrian_policy(config: "PedestrianConfig") -> PedestrianPolicy | None:
+    return PEDESTRIAN_POLICIES[config.policy](config)

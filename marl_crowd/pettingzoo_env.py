@@ -1,0 +1,156 @@
+"""PettingZoo ``ParallelEnv`` view of one crowd world (a world batch of size 1).
+
+Agents are the externally driven ones: ``robot_0..`` always, ``pedestrian_0..`` too when
+``pedestrian_policy="external"``. A robot leaves ``agents`` when its episode ends (goal,
+collision: terminated; timeout: truncated); the episode ends for everyone once every robot has
+ended, and external pedestrians are then truncated. Observations are float32 numpy vectors (see
+:mod:`marl_crowd.observations`); actions are a robot's control ([vx, vy] or [v, omega]) or a
+pedestrian's velocity.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from pettingzoo import ParallelEnv
+
+from marl_crowd.config import WorldConfig, world_config
+from marl_crowd.observations import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
+from marl_crowd.world import CrowdWorld
+
+RENDER_MODES = ("rgb_array",)
+
+
+class CrowdParallelEnv(ParallelEnv):
+    metadata = {"name": "marl_crowd_v0", "render_modes": list(RENDER_MODES), "is_parallelizable": True}
+
+    def __init__(self, config: WorldConfig, render_mode: str | None = None, seed: int = 0) -> None:
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.world = CrowdWorld(1, config, device="cpu", seed=seed)
+        R, P = self.world.num_robots, self.world.num_pedestrians
+        self.robots = [f"robot_{i}" for i in range(R)]
+        self.pedestrians = [f"pedestrian_{i}" for i in range(P)] if self.world.external_pedestrians else []
+        self.possible_agents = self.robots + self.pedestrians
+        self.agents: list[str] = []
+        self.metadata = {**self.metadata, "observation_layout": self.world.layout.to_dict()}
+        robot = config.robot
+        high = np.array([robot.v_max, robot.v_max if robot.model == "single_integrator" else robot.omega_max],
+                        dtype=np.float32)
+        self._robot_action_space = gymnasium.spaces.Box(-high, high, dtype=np.float32)
+        self._robot_observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.world.layout.size,), np.float32)
+        ped_speed = np.float32(config.pedestrians.speed_range[1])
+        self._pedestrian_action_space = gymnasium.spaces.Box(-ped_speed, ped_speed, (2,), np.float32)
+        ped_dim = PEDESTRIAN_STATE_DIM + config.observation.pedestrian_neighbors * OBSTACLE_DIM
+        self._pedestrian_observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (ped_dim,), np.float32)
+        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.world.num_agents * 8,), np.float32)
+
+    # spaces are cached: the same object for an agent on every call (seeding relies on it)
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._robot_observation_space if self._kind(agent) == "robot" else self._pedestrian_observation_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._robot_action_space if self._kind(agent) == "robot" else self._pedestrian_action_space
+
+    def _kind(self, agent: str) -> str:
+        if agent not in self.possible_agents:
+            raise KeyError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+        return "robot" if agent.startswith("robot_") else "pedestrian"
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            self.world.seed(seed)
+        robot_obs = self.world.reset()
+        self.agents = list(self.possible_agents)
+        return self._observations(robot_obs), {agent: {} for agent in self.agents}
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        unknown = set(actions) - set(self.agents)
+        if unknown:
+            raise KeyError(f"actions for agents that are not live: {sorted(unknown)}; live agents: {self.agents}")
+        robot_actions = torch.zeros(1, len(self.robots), 2)
+        for i, agent in enumerate(self.robots):
+            if agent in self.agents:
+                robot_actions[0, i] = self._action(agent, actions)
+        pedestrian_actions = None
+        if self.pedestrians:
+            pedestrian_actions = torch.stack([self._action(agent, actions) for agent in self.pedestrians])[None]
+        result = self.world.step(robot_actions, pedestrian_actions)
+
+        observations = self._observations(result.observations, result.pedestrian_observations)
+        rewards, terminations, truncations = {}, {}, {}
+        for i, agent in enumerate(self.robots):
+            if agent in self.agents:
+                rewards[agent] = float(result.rewards[0, i])
+                terminations[agent] = bool(result.terminated[0, i])
+                truncations[agent] = bool(result.truncated[0, i])
+        done = bool(result.world_done[0])
+        for i, agent in enumerate(self.pedestrians):
+            rewards[agent] = float(result.pedestrian_rewards[0, i])
+            terminations[agent] = False
+            truncations[agent] = done
+        infos = {agent: {} for agent in self.agents}
+        for k in range(len(result.episodes)):
+            agent = self.robots[int(result.episodes.robot[k])]
+            infos[agent]["episode"] = {
+                "success": bool(result.episodes.success[k]),
+                "collision": bool(result.episodes.collision[k]),
+                "timeout": bool(result.episodes.timeout[k]),
+                "discounted_return": float(result.episodes.discounted_return[k]),
+                "time": float(result.episodes.time[k]),
+                "min_clearance": float(result.episodes.min_clearance[k]),
+            }
+        observations = {agent: observations[agent] for agent in self.agents}
+        self.agents = [a for a in self.agents if not (terminations[a] or truncations[a])]
+        return observations, rewards, terminations, truncations, infos
+
+    def _action(self, agent: str, actions: dict[str, Any]) -> torch.Tensor:
+        if agent not in actions:
+            raise KeyError(f"missing action for live agent {agent!r}")
+        action = np.asarray(actions[agent], dtype=np.float64)
+        if action.shape != (2,):
+            raise ValueError(f"action of {agent!r} must have shape (2,), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action of {agent!r} must be finite, got {action.tolist()}")
+        return torch.as_tensor(action, dtype=torch.float32)
+
+    def _observations(self, robot_obs: torch.Tensor, pedestrian_obs: torch.Tensor | None = None) -> dict[str, np.ndarray]:
+        out = {agent: robot_obs[0, i].numpy().copy() for i, agent in enumerate(self.robots)}
+        if self.pedestrians:
+            if pedestrian_obs is None:
+                pedestrian_obs = self.world.pedestrian_observations()
+            out.update({agent: pedestrian_obs[0, i].numpy().copy() for i, agent in enumerate(self.pedestrians)})
+        return out
+
+    def state(self) -> np.ndarray:
+        """Global state, float32 (N * 8,): per agent [x, y, vx, vy, goal_x, goal_y, radius, present]."""
+        w = self.world
+        per_agent = torch.cat([w.positions[0], w.velocities[0], w.goals[0], w.radii[0, :, None],
+                               w.present[0, :, None].float()], dim=-1)
+        return per_agent.reshape(-1).numpy().astype(np.float32)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        from marl_crowd.render import render_rgb
+
+        return render_rgb(self.world, 0)
+
+    def close(self) -> None:
+        pass
+
+
+def parallel_env(render_mode: str | None = None, seed: int = 0, config: WorldConfig | None = None,
+                 **kwargs: Any) -> CrowdParallelEnv:
+    """A PettingZoo ParallelEnv over one crowd world; keyword arguments as :data:`FLAT_FIELDS`."""
+    return CrowdParallelEnv(world_config(config, **kwargs), render_mode=render_mode, seed=seed)

@@ -1,0 +1,298 @@
+"""The batched crowd world: B independent worlds of robots and pedestrians, stepped together.
+
+Agents are ordered robots first (``0..R-1``) then pedestrians (``R..N-1``). A robot's episode
+ends when it reaches its goal, collides (its disc touches or overlaps any other present agent's)
+or times out after ``max_steps``; it is then *removed* from its world (no longer an obstacle or
+observed) and its :class:`~marl_crowd.metrics.EpisodeRecords` entry is emitted. A world is done
+when all its robots have ended; the caller resets done worlds with ``reset(mask)`` while the other
+worlds go on, so a batch never waits for its slowest world. Pedestrians never end: each one gets
+a new goal from the scenario when it reaches its current one.
+
+All randomness of a world batch comes from one ``torch.Generator`` seeded with ``seed``: the same
+seed, device and actions give the same run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from marl_crowd.config import PLACEMENT_GAP, WorldConfig
+from marl_crowd.dynamics import perturb_velocities, saturate_speed, single_integrator_step, unicycle_step
+from marl_crowd.metrics import EpisodeRecords
+from marl_crowd.observations import ObservationLayout, pedestrian_observations, robot_observations
+from marl_crowd.pedestrians import make_pedestrian_policy
+from marl_crowd.rewards import pedestrian_reward, robot_reward
+from marl_crowd.scenarios import SCENARIOS, overlaps, overlaps_earlier, place_agents
+from policies.pedestrians import CrowdState
+
+
+@dataclass
+class StepResult:
+    """What one batched step returns.
+
+    Attributes:
+        observations: (B, R, D) robot observations after the step.
+        rewards: (B, R) robot rewards of the step (0 for robots already removed).
+        terminated: (B, R) bool, robots whose episode ended in this step by goal or collision.
+        truncated: (B, R) bool, robots whose episode ended in this step by timeout.
+        world_done: (B,) bool, worlds whose robots have all ended (reset them to go on).
+        episodes: the robot episodes that ended in this step.
+        clearance: (B, R) metres from each robot's disc to the nearest other agent's disc.
+        pedestrian_observations, pedestrian_rewards: (B, P, Dp) and (B, P) for external
+            pedestrians, else None.
+    """
+
+    observations: Tensor
+    rewards: Tensor
+    terminated: Tensor
+    truncated: Tensor
+    world_done: Tensor
+    episodes: EpisodeRecords
+    clearance: Tensor
+    pedestrian_observations: Tensor | None = None
+    pedestrian_rewards: Tensor | None = None
+
+
+class CrowdWorld:
+    """B worlds of ``config.num_robots`` robots and ``config.pedestrians.num`` pedestrians."""
+
+    def __init__(self, num_worlds: int, config: WorldConfig, device: str | torch.device = "cpu", seed: int = 0) -> None:
+        if not (isinstance(num_worlds, int) and num_worlds >= 1):
+            raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
+        self.config = config
+        self.device = torch.device(device)
+        self.num_worlds = num_worlds
+        self.num_robots = config.num_robots
+        self.num_pedestrians = config.pedestrians.num
+        self.num_agents = self.num_robots + self.num_pedestrians
+        self.unicycle = config.robot.model == "unicycle"
+        self.layout = ObservationLayout(config.observation.num_obstacles, config.observation.frame, config.robot.model)
+        self.scenario = SCENARIOS[config.scenario](config, self.device)
+        self.pedestrian_policy = make_pedestrian_policy(config.pedestrians)
+        self.external_pedestrians = self.pedestrian_policy is None
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed)
+
+        B, R, N = num_worlds, self.num_robots, self.num_agents
+        zeros = lambda *shape: torch.zeros(*shape, device=self.device)  # noqa: E731
+        self.positions = zeros(B, N, 2)
+        self.velocities = zeros(B, N, 2)
+        self.headings = zeros(B, N)
+        self.goals = zeros(B, N, 2)
+        self.preferred_speeds = zeros(B, N)
+        self.radii = torch.cat([torch.full((B, R), config.robot.radius, device=self.device),
+                                torch.full((B, N - R), config.pedestrians.radius, device=self.device)], dim=1)
+        self.present = torch.ones(B, N, dtype=torch.bool, device=self.device)
+        self.steps = torch.zeros(B, dtype=torch.long, device=self.device)
+        self.controls = zeros(B, R, 2)  # executed robot controls of the last step
+        self.returns = zeros(B, R)
+        self.discounts = zeros(B, R)
+        self.min_clearance = zeros(B, R)
+        self.reset()
+
+    # ------------------------------------------------------------------ reset
+
+    def seed(self, seed: int) -> None:
+        """Restart the world batch's random stream (the next reset samples from it)."""
+        self.generator.manual_seed(seed)
+
+    def reset(self, mask: Tensor | None = None) -> Tensor:
+        """Reset the worlds in ``mask`` ((B,) bool; None = all). Returns all robot observations (B, R, D)."""
+        if mask is None:
+            mask = torch.ones(self.num_worlds, dtype=torch.bool, device=self.device)
+        elif mask.shape != (self.num_worlds,) or mask.dtype != torch.bool:
+            raise ValueError(f"reset mask must be a bool tensor of shape ({self.num_worlds},), got "
+                             f"{tuple(mask.shape)} {mask.dtype}")
+        worlds = mask.nonzero().squeeze(1)
+        n = worlds.numel()
+        if n == 0:
+            return self.observations()
+        R, cfg = self.num_robots, self.config
+        robot_r, ped_r = self.radii[worlds, :R], self.radii[worlds, R:]
+
+        def robot_pairs(gen: torch.Generator, count: int, agents: int) -> Tensor:
+            return torch.cat(self.scenario.robot_candidates(gen, count, agents), dim=-1)
+
+        def robot_conflicts(pairs: Tensor) -> Tensor:
+            near = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) < cfg.robot.min_start_goal_distance
+            return (near | overlaps_earlier(pairs[..., :2], robot_r, PLACEMENT_GAP)
+                    | overlaps_earlier(pairs[..., 2:], robot_r, PLACEMENT_GAP))
+
+        pairs = place_agents(self.generator, robot_pairs, robot_conflicts, n, R, "robot")
+        robot_start, robot_goal = pairs[..., :2], pairs[..., 2:]
+
+        def pedestrian_conflicts(starts: Tensor) -> Tensor:
+            on_robot = overlaps(starts, ped_r, robot_start, robot_r, PLACEMENT_GAP).any(dim=-1)
+            return on_robot | overlaps_earlier(starts, ped_r, PLACEMENT_GAP)
+
+        ped_start = place_agents(self.generator, self.scenario.pedestrian_candidates, pedestrian_conflicts, n,
+                                 self.num_pedestrians, "pedestrian")
+        ped_goal = self.scenario.pedestrian_goals(self.generator, ped_start, None)
+        low, high = cfg.pedestrians.speed_range
+        speeds = torch.rand(n, self.num_pedestrians, generator=self.generator, device=self.device) * (high - low) + low
+
+        positions = torch.cat([robot_start, ped_start], dim=1)
+        goals = torch.cat([robot_goal, ped_goal], dim=1)
+        to_goal = goals - positions
+        self.positions[worlds] = positions
+        self.goals[worlds] = goals
+        self.headings[worlds] = torch.atan2(to_goal[..., 1], to_goal[..., 0])
+        self.velocities[worlds] = 0.0
+        self.preferred_speeds[worlds] = torch.cat([torch.full_like(robot_r, cfg.robot.v_max), speeds], dim=1)
+        self.present[worlds] = True
+        self.steps[worlds] = 0
+        self.controls[worlds] = 0.0
+        self.returns[worlds] = 0.0
+        self.discounts[worlds] = 1.0
+        self.min_clearance[worlds] = self.robot_clearance()[worlds]
+        if self.pedestrian_policy is not None:
+            self.pedestrian_policy.reset(mask)
+        return self.observations()
+
+    # ------------------------------------------------------------------ queries
+
+    def observations(self) -> Tensor:
+        """(B, R, layout.size) robot observations of the current state."""
+        return robot_observations(self.positions, self.velocities, self.headings, self.radii, self.goals,
+                                  self.present, self.num_robots, self.layout, self.config.observation.sensing_radius)
+
+    def pedestrian_observations(self) -> Tensor:
+        """(B, P, 8 + 6 K_p) pedestrian observations of the current state."""
+        cfg, R = self.config, self.num_robots
+        return pedestrian_observations(self.positions, self.velocities, self.radii, self.present, self.goals[:, R:],
+                                       self.preferred_speeds[:, R:], R, cfg.observation.pedestrian_neighbors,
+                                       cfg.pedestrians.react_to_robots, cfg.observation.sensing_radius)
+
+    def robot_clearance(self) -> Tensor:
+        """(B, R) metres between each robot's disc and the nearest other present agent's disc
+        (inf when there is none); <= 0 is a collision."""
+        return self._clearance(slice(0, self.num_robots))
+
+    def _clearance(self, agents: slice) -> Tensor:
+        own = self.positions[:, agents]
+        gap = torch.cdist(own, self.positions) - self.radii[:, agents].unsqueeze(-1) - self.radii.unsqueeze(1)
+        hidden = ~self.present.unsqueeze(1).expand_as(gap).clone()
+        index = torch.arange(self.num_agents, device=self.device)[agents]
+        hidden[:, torch.arange(index.numel(), device=self.device), index] = True
+        return gap.masked_fill(hidden, float("inf")).amin(dim=-1)
+
+    def crowd_state(self) -> CrowdState:
+        """The snapshot pedestrian models are driven with."""
+        R = self.num_robots
+        return CrowdState(self.positions, self.velocities, self.radii, self.present, self.goals[:, R:],
+                          self.preferred_speeds[:, R:], R, self.config.dt)
+
+    # ------------------------------------------------------------------ step
+
+    def step(self, robot_actions: Tensor, pedestrian_actions: Tensor | None = None) -> StepResult:
+        """Advance all worlds by one ``dt``.
+
+        Args:
+            robot_actions: (B, R, 2) controls, [vx, vy] m/s (single integrator) or [v m/s,
+                omega rad/s] (unicycle); they saturate at the robot's limits.
+            pedestrian_actions: (B, P, 2) velocities m/s when ``pedestrian_policy="external"``
+                (they saturate at each pedestrian's preferred speed), else None.
+        """
+        cfg, R = self.config, self.num_robots
+        robot_actions = self._check_actions("robot_actions", robot_actions, self.num_robots)
+        if self.external_pedestrians:
+            if pedestrian_actions is None:
+                raise ValueError("pedestrian_actions are required when pedestrian_policy='external'")
+            nominal = saturate_speed(self._check_actions("pedestrian_actions", pedestrian_actions, self.num_pedestrians),
+                                     self.preferred_speeds[:, R:])
+        else:
+            if pedestrian_actions is not None:
+                raise ValueError(f"pedestrian_actions must be None: pedestrians are driven by "
+                                 f"{cfg.pedestrians.policy!r}, not 'external'")
+            nominal = self.pedestrian_policy(self.crowd_state())
+        executed = perturb_velocities(nominal, cfg.motion_noise, self.generator)[0] if cfg.motion_noise.enabled \
+            else nominal
+
+        active = self.present[:, :R].clone()
+        robot_pos, goals = self.positions[:, :R], self.goals[:, :R]
+        previous_distance = (robot_pos - goals).norm(dim=-1)
+        controls = robot_actions * active.unsqueeze(-1)
+        if self.unicycle:
+            new_pos, new_heading, robot_vel, controls = unicycle_step(
+                robot_pos, self.headings[:, :R], controls, cfg.robot.v_max, cfg.robot.omega_max, cfg.dt)
+        else:
+            new_pos, robot_vel = single_integrator_step(robot_pos, controls, cfg.robot.v_max, cfg.dt)
+            moving = robot_vel.norm(dim=-1) > 1e-6
+            new_heading = torch.where(moving, torch.atan2(robot_vel[..., 1], robot_vel[..., 0]), self.headings[:, :R])
+            controls = robot_vel
+        ped_pos = self.positions[:, R:] + cfg.dt * executed
+        ped_distance_before = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1)
+
+        self.positions = torch.cat([new_pos, ped_pos], dim=1)
+        self.velocities = torch.cat([robot_vel, executed], dim=1)
+        ped_speed = executed.norm(dim=-1)
+        ped_heading = torch.where(ped_speed > 1e-6, torch.atan2(executed[..., 1], executed[..., 0]),
+                                  self.headings[:, R:])
+        self.headings = torch.cat([new_heading, ped_heading], dim=1)
+        self.controls = controls
+        self.steps += 1
+
+        clearance = self.robot_clearance()
+        distance = (new_pos - goals).norm(dim=-1)
+        collided = active & (clearance <= 0)
+        reached = active & ~collided & (distance < cfg.robot.goal_tolerance)
+        rewards = robot_reward(cfg.reward, reached, collided, previous_distance, distance, clearance, controls,
+                               self.unicycle, cfg.dt) * active
+        self.returns += self.discounts * rewards
+        self.discounts = torch.where(active, self.discounts * cfg.discount, self.discounts)
+        self.min_clearance = torch.where(active, torch.minimum(self.min_clearance, clearance), self.min_clearance)
+        timeout = active & ~collided & ~reached & (self.steps >= cfg.max_steps).unsqueeze(1)
+        ended = collided | reached | timeout
+        episodes = self._records(ended, reached, collided, timeout)
+        self.present[:, :R] &= ~ended
+
+        ped_result = self._pedestrian_goals_and_rewards(ped_distance_before)
+        return StepResult(
+            observations=self.observations(),
+            rewards=rewards,
+            terminated=collided | reached,
+            truncated=timeout,
+            world_done=~self.present[:, :R].any(dim=1),
+            episodes=episodes,
+            clearance=clearance,
+            pedestrian_observations=ped_result[0],
+            pedestrian_rewards=ped_result[1],
+        )
+
+    def _pedestrian_goals_and_rewards(self, distance_before: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        R, cfg = self.num_robots, self.config
+        ped_pos, ped_goals = self.positions[:, R:], self.goals[:, R:]
+        distance = (ped_pos - ped_goals).norm(dim=-1)
+        arrived = distance < cfg.pedestrians.goal_tolerance
+        if self.num_pedestrians and bool(arrived.any()):
+            fresh = self.scenario.pedestrian_goals(self.generator, ped_pos, ped_goals)
+            self.goals[:, R:] = torch.where(arrived.unsqueeze(-1), fresh, ped_goals)
+        if not self.external_pedestrians:
+            return None, None
+        in_contact = self._clearance(slice(R, self.num_agents)) <= 0
+        rewards = pedestrian_reward(cfg.reward, distance_before, distance, arrived, in_contact)
+        return self.pedestrian_observations(), rewards
+
+    def _records(self, ended: Tensor, reached: Tensor, collided: Tensor, timeout: Tensor) -> EpisodeRecords:
+        world, robot = ended.nonzero(as_tuple=True)
+        return EpisodeRecords(
+            world=world, robot=robot, success=reached[world, robot], collision=collided[world, robot],
+            timeout=timeout[world, robot], discounted_return=self.returns[world, robot],
+            time=self.steps[world].to(self.returns.dtype) * self.config.dt, min_clearance=self.min_clearance[world, robot],
+        )
+
+    def _check_actions(self, name: str, actions: Tensor, count: int) -> Tensor:
+        expected = (self.num_worlds, count, 2)
+        if not isinstance(actions, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor of shape {expected}, got {type(actions).__name__}")
+        if tuple(actions.shape) != expected:
+            raise ValueError(f"{name} must have shape (num_worlds, {'num_robots' if name == 'robot_actions' else 'num_pedestrians'}"
+                             f", 2) = {expected}, got {tuple(actions.shape)}")
+        if not actions.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got {actions.dtype}")
+        if not bool(torch.isfinite(actions).all()):
+            raise ValueError(f"{name} must be finite; got NaN or inf at index {tuple(torch.nonzero(~torch.isfinite(actions))[0].tolist())}")
+        return actions.to(device=self.device, dtype=self.positions.dtype)

@@ -1,0 +1,118 @@
+"""Velocity-level Social Force model, batched over worlds (the CrowdNav variant the paper uses).
+
+Each step a pedestrian's velocity relaxes toward its preferred velocity and is pushed away from
+neighbours by an exponential repulsion::
+
+    v' = v + dt * (KI (v_pref_vec - v) + sum_j A exp((r_i + r_j - d_ij) / B) n_ij)
+
+clipped to the pedestrian's preferred speed, where ``n_ij`` is the unit vector from neighbour j
+to pedestrian i. Written by hand because no maintained library offers a batched SFM.
+
+Two implementations of the one formula: a torch one for any device, and a fused numba kernel
+used on the CPU, where the torch version spends its time streaming (B, P, M) temporaries through
+memory (about 8x slower at B = 4096). Tests check that they agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import math
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+from policies.pedestrians.base import CrowdState, PedestrianPolicy
+
+
+@dataclass
+class SocialForceConfig:
+    """Paper defaults (DESIGN.md): KI 3.0 1/s, A 8.0 m/s², B 0.2 m."""
+
+    ki: float = 3.0
+    a: float = 8.0
+    b: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in ("ki", "a", "b"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"SocialForceConfig.{name} must be > 0, got {value}")
+
+
+class SocialForce(PedestrianPolicy):
+    def __init__(self, config: SocialForceConfig | None = None, react_to_robots: bool = False) -> None:
+        self.config = config or SocialForceConfig()
+        self.react_to_robots = react_to_robots
+
+    def __call__(self, state: CrowdState) -> Tensor:
+        needs_grad = torch.is_grad_enabled() and (state.positions.requires_grad or state.velocities.requires_grad)
+        if state.positions.device.type == "cpu" and not needs_grad:
+            return self._numba(state)
+        return self.torch_velocities(state)
+
+    def _numba(self, state: CrowdState) -> Tensor:
+        cfg, first = self.config, self.first_partner(state)
+        as_np = lambda t: np.ascontiguousarray(t.detach().numpy())  # noqa: E731
+        out = np.empty(state.goals.shape, dtype=np.float32)
+        _social_force_kernel(as_np(state.positions.float()), as_np(state.velocities.float()), as_np(state.radii.float()),
+                             as_np(state.present), as_np(state.goals.float()), as_np(state.preferred_speeds.float()),
+                             state.num_robots, first, cfg.ki, cfg.a, cfg.b, state.dt, out)
+        return torch.from_numpy(out).to(state.positions.dtype)
+
+    def torch_velocities(self, state: CrowdState) -> Tensor:
+        """The model in plain torch ops (any device, differentiable)."""
+        cfg = self.config
+        R, P, first = state.num_robots, state.num_pedestrians, self.first_partner(state)
+        own_pos, own_vel = state.pedestrian_positions, state.pedestrian_velocities
+        partners = state.positions[:, first:]
+        # x and y kept apart: elementwise ops on (B, P, M) beat reductions over a trailing dim of 2
+        dx = own_pos[..., 0, None] - partners[:, None, :, 0]  # (B, P, M), from partner to pedestrian
+        dy = own_pos[..., 1, None] - partners[:, None, :, 1]
+        dist = torch.hypot(dx, dy).clamp_min(1e-6)
+        reach = state.radii[:, R:, None] + state.radii[:, None, first:]
+        weight = torch.exp((reach - dist) / cfg.b) / dist
+        # no force from oneself, nor from agents that have left the world
+        own = torch.arange(P, device=dist.device)
+        weight[:, own, R + own - first] = 0.0
+        weight = weight * state.present[:, None, first:]
+        repulsion = cfg.a * torch.stack([(weight * dx).sum(-1), (weight * dy).sum(-1)], dim=-1)
+
+        driving = cfg.ki * (state.preferred_velocities() - own_vel)
+        velocity = own_vel + state.dt * (driving + repulsion)
+        speed = torch.hypot(velocity[..., 0], velocity[..., 1])
+        limit = state.preferred_speeds
+        return velocity * torch.clamp(limit / speed.clamp_min(1e-12), max=1.0).unsqueeze(-1)
+
+
+@numba.njit(parallel=True, cache=True, fastmath=False)
+def _social_force_kernel(positions, velocities, radii, present, goals, speeds, num_robots, first, ki, a, b, dt, out):
+    B, N = radii.shape
+    P = goals.shape[1]
+    for w in numba.prange(B):
+        for p in range(P):
+            i = num_robots + p
+            px, py = positions[w, i, 0], positions[w, i, 1]
+            vx, vy = velocities[w, i, 0], velocities[w, i, 1]
+            gx, gy = goals[w, p, 0] - px, goals[w, p, 1] - py
+            gd = math.sqrt(gx * gx + gy * gy)
+            dvx, dvy = -vx, -vy
+            if gd > 1e-9:
+                dvx += gx / gd * speeds[w, p]
+                dvy += gy / gd * speeds[w, p]
+            fx, fy = ki * dvx, ki * dvy
+            for j in range(first, N):
+                if j == i or not present[w, j]:
+                    continue
+                dx, dy = px - positions[w, j, 0], py - positions[w, j, 1]
+                d = max(math.sqrt(dx * dx + dy * dy), 1e-6)
+                weight = a * math.exp((radii[w, i] + radii[w, j] - d) / b) / d
+                fx += weight * dx
+                fy += weight * dy
+            nx, ny = vx + dt * fx, vy + dt * fy
+            speed = math.sqrt(nx * nx + ny * ny)
+            scale = min(speeds[w, p] / max(speed, 1e-12), 1.0)
+            out[w, p, 0] = nx * scale
+            out[w, p, 1] = ny * scale

@@ -1,0 +1,60 @@
+"""World-steps per second of the batched crowd world, printed as a table.
+
+A world-step is one world advanced by dt, including pedestrian model, motion noise, robot
+dynamics, collisions, rewards, observations and the resets of finished worlds. Robots drive
+straight at their goals (the cost of the controller is not counted).
+
+    python scripts/bench_world.py --batch-sizes 1 64 1024 4096 --num-pedestrians 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+import marl_crowd
+from policies.robots import GoalSeeking
+
+
+def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str, **world_kwargs) -> float:
+    world = marl_crowd.make_world(num_worlds, device=device, seed=0, **world_kwargs)
+    controller = GoalSeeking(world.layout.to_dict())
+    observations = world.reset()
+    actions = controller(observations)
+    for i in range(warmup + steps):
+        if i == warmup:
+            start = time.perf_counter()
+        result = world.step(actions)
+        observations = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
+        actions = controller(observations)
+    if device != "cpu":
+        torch.cuda.synchronize()
+    return steps * num_worlds / (time.perf_counter() - start)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 4096])
+    parser.add_argument("--num-pedestrians", type=int, default=20)
+    parser.add_argument("--pedestrian-policy", default="sfm")
+    parser.add_argument("--robot-model", default="single_integrator")
+    parser.add_argument("--seconds", type=float, default=3.0, help="approximate time per batch size")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}; "
+          f"1 {args.robot_model} robot + {args.num_pedestrians} {args.pedestrian_policy} pedestrians\n")
+    print("| B | world-steps/s | ms per batched step |\n|---:|---:|---:|")
+    kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=args.pedestrian_policy,
+                  robot_model=args.robot_model)
+    for batch in args.batch_sizes:
+        probe = world_steps_per_second(batch, 5, 2, args.device, **kwargs)
+        steps = max(10, int(args.seconds * probe / batch))
+        rate = world_steps_per_second(batch, steps, 5, args.device, **kwargs)
+        print(f"| {batch} | {rate:,.0f} | {1000 * batch / rate:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
