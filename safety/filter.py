@@ -1,0 +1,166 @@
+"""The CVaR-BF-QP safety filter: barrier rows + input set, projected by ``solve_qp``.
+
+    u_safe = argmin_u ½||u - u_nom||²  s.t.  CVaR_beta_i(H_im) >= 0  for every active obstacle i
+                                               and GMM mode m,  u in U,
+
+paper eq. 18 with uniform risk allocation. Differentiable in ``u_nom``, ``beta`` and ``delta_r``
+(implicit gradients of ``solve_qp``); works without autograd (``torch.inference_mode()``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from safety.barrier import (
+    RobotModel,
+    box_input_bounds,
+    cbf_barrier_rows,
+    control_point,
+    cvar_barrier_rows,
+    polygon_input_rows,
+)
+from safety.gmm import GaussianMixture
+from safety.qp import QPInfo, solve_qp
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Settings of ``CVaRBarrierFilter``.
+
+    Attributes:
+        robot_model: ``"single_integrator"`` (``u = [v_x, v_y]``) or ``"unicycle"`` (``u = [v, omega]``,
+            barrier on the look-ahead point).
+        robot_radius: ``R_r`` m.
+        alpha: class-K gain of ``dh/dt >= -alpha h``, 1/s. With ``h = d^2 - R^2`` the allowed closing
+            speed near the boundary is about ``alpha (d - R)``: alpha = 1 lets a 1 m gap close at
+            1 m/s, and ``alpha dt = 0.1`` at the simulator's 0.1 s step keeps the sampled-data
+            error of the continuous-time condition small (paper Assumption 1).
+        v_max: m/s. omega_max: rad/s (unicycle). lookahead: ``l`` m (unicycle).
+        beta_max: bound on ``sum_i beta_i`` over the active obstacles.
+        delta_r_max: bound on ``delta_r`` m; None means ``1.5 (R_r + R_o)`` per obstacle.
+        input_set: the single integrator's ``||u|| <= v_max`` as an inscribed ``"polygon"`` (hard
+            rows, exact speed bound) or the ``"box"`` ``|u_x|, |u_y| <= v_max``. The unicycle always
+            uses the box ``|v| <= v_max, |omega| <= omega_max``.
+        polygon_sides: sides of the polygon.
+        solver: ``solve_qp`` backend, ``"active_set"`` or ``"piqp"``.
+        risk: ``"cvar"`` (the CVaR-BF-QP) or ``"deterministic"`` (the CBF-QP, ``sigma = 0``).
+        deterministic_rows: with ``risk="deterministic"``, ``"mean"`` gives one row per obstacle with
+            the GMM's mixture-mean velocity (the standard CBF-QP), ``"modes"`` one row per obstacle
+            and mode with that mode's mean.
+    """
+
+    robot_model: RobotModel = "single_integrator"
+    robot_radius: float = 0.3
+    alpha: float = 1.0
+    v_max: float = 1.5
+    omega_max: float = 1.5
+    lookahead: float = 0.2
+    beta_max: float = 0.5
+    delta_r_max: float | None = None
+    input_set: Literal["polygon", "box"] = "polygon"
+    polygon_sides: int = 32
+    solver: Literal["active_set", "piqp"] = "active_set"
+    risk: Literal["cvar", "deterministic"] = "cvar"
+    deterministic_rows: Literal["mean", "modes"] = "mean"
+
+    def __post_init__(self) -> None:
+        choices = {
+            "robot_model": ("single_integrator", "unicycle"),
+            "input_set": ("polygon", "box"),
+            "solver": ("active_set", "piqp"),
+            "risk": ("cvar", "deterministic"),
+            "deterministic_rows": ("mean", "modes"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"FilterConfig.{name} must be one of {allowed}; got {getattr(self, name)!r}")
+        for name in ("alpha", "v_max", "omega_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"FilterConfig.{name} must be > 0; got {getattr(self, name)}")
+        if not (self.robot_radius >= 0 and self.lookahead >= 0):
+            raise ValueError("FilterConfig.robot_radius and lookahead must be >= 0")
+        if not 0 < self.beta_max < 1:
+            raise ValueError(f"FilterConfig.beta_max must lie in (0, 1); got {self.beta_max}")
+        if self.delta_r_max is not None and not self.delta_r_max >= 0:
+            raise ValueError(f"FilterConfig.delta_r_max must be >= 0 or None; got {self.delta_r_max}")
+        if self.polygon_sides < 3:
+            raise ValueError(f"FilterConfig.polygon_sides must be >= 3; got {self.polygon_sides}")
+
+
+@dataclass(frozen=True)
+class FilterInfo:
+    """What ``CVaRBarrierFilter`` solved.
+
+    Attributes:
+        qp: the ``solve_qp`` diagnostics (``infeasible (B,)`` etc.).
+        G, h: ``(B, m, 2)``, ``(B, m)`` all rows; the first ``hard_rows`` are the input polygon, the
+            rest the barrier rows (obstacle-major, ``M`` per obstacle; padding for masked ones).
+        lb, ub: ``(B, 2)`` box bounds, or None with the polygon.
+        hard_rows: number of input-set rows at the top of ``G``.
+    """
+
+    qp: QPInfo
+    G: Tensor
+    h: Tensor
+    lb: Tensor | None
+    ub: Tensor | None
+    hard_rows: int
+
+
+class CVaRBarrierFilter:
+    """Batched CVaR-BF-QP (or CBF-QP) safety filter; stateless, configured by ``FilterConfig``."""
+
+    def __init__(self, config: FilterConfig | None = None) -> None:
+        self.config = config or FilterConfig()
+
+    def __call__(
+        self,
+        robot_state: Tensor,
+        obstacle_pos: Tensor,
+        obstacle_radius: Tensor,
+        obstacle_mask: Tensor,
+        gmm: GaussianMixture,
+        u_nom: Tensor,
+        beta: Tensor | None = None,
+        delta_r: Tensor | None = None,
+    ) -> tuple[Tensor, FilterInfo]:
+        """Project ``u_nom`` onto the safe, admissible controls.
+
+        Args:
+            robot_state: ``(B, 3)`` ``[x, y, theta]`` m, m, rad.
+            obstacle_pos: ``(B, K, 2)`` m. obstacle_radius: ``(B, K)`` m.
+            obstacle_mask: ``(B, K)`` bool, True for obstacles to respect.
+            gmm: obstacle-velocity mixture, batch shape ``(B, K)``, m/s.
+            u_nom: ``(B, 2)`` nominal control (``[v_x, v_y]`` m/s or ``[v, omega]`` m/s, rad/s).
+            beta: ``(B, K)`` risk levels in (0, 1), ``sum <= beta_max``; required for ``risk="cvar"``,
+                ignored for ``"deterministic"``.
+            delta_r: ``(B, K)`` m safety-margin offsets in ``[0, delta_r_max]``; zeros when None.
+        Returns:
+            ``u_safe (B, 2)`` in the dtype of ``u_nom``, and a ``FilterInfo``.
+        """
+        cfg = self.config
+        point, g = control_point(robot_state, cfg.robot_model, cfg.lookahead)
+        common = dict(robot_radius=cfg.robot_radius, alpha=cfg.alpha, mask=obstacle_mask, delta_r_max=cfg.delta_r_max)
+        if cfg.risk == "cvar":
+            if beta is None:
+                raise ValueError("risk='cvar' needs beta (B, K)")
+            G, h = cvar_barrier_rows(point, g, obstacle_pos, obstacle_radius, gmm, beta, delta_r, beta_max=cfg.beta_max, **common)
+        else:
+            velocity = gmm.mean() if cfg.deterministic_rows == "mean" else gmm.means
+            G, h = cbf_barrier_rows(point, g, obstacle_pos, obstacle_radius, velocity, delta_r, **common)
+
+        batch, like = u_nom.shape[0], dict(dtype=u_nom.dtype, device=u_nom.device)
+        lb = ub = None
+        hard_rows = 0
+        if cfg.robot_model == "single_integrator" and cfg.input_set == "polygon":
+            G_in, h_in = polygon_input_rows(cfg.v_max, cfg.polygon_sides, batch, **like)
+            G, h = torch.cat((G_in, G), dim=1), torch.cat((h_in, h), dim=1)
+            hard_rows = cfg.polygon_sides
+        else:
+            lb, ub = box_input_bounds(cfg.robot_model, cfg.v_max, cfg.omega_max, batch, **like)
+        u_safe, qp = solve_qp(u_nom, G, h, lb, ub, solver=cfg.solver, return_info=True, hard_rows=hard_rows)
+        return u_safe, FilterInfo(qp=qp, G=G, h=h, lb=lb, ub=ub, hard_rows=hard_rows)
