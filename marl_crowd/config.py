@@ -31,7 +31,8 @@ class RobotConfig:
     """A robot: ``single_integrator`` (u = [vx, vy]) or ``unicycle`` (u = [v, omega]).
 
     ``goal_tolerance`` and ``min_start_goal_distance`` default (None) to the paper's per-model
-    values: 0.3 m / 8 m for the single integrator, 0.6 m / 6 m for the unicycle.
+    values: 0.3 m / 8 m for the single integrator, 0.6 m / 6 m for the unicycle; read the values
+    in force from :attr:`goal_radius` and :attr:`start_goal_distance`.
     """
 
     model: str = "single_integrator"
@@ -48,13 +49,23 @@ class RobotConfig:
         _require(self.v_max > 0, "robot.v_max", "> 0 m/s", self.v_max)
         _require(self.omega_max > 0, "robot.omega_max", "> 0 rad/s", self.omega_max)
         _require(self.lookahead >= 0, "robot.lookahead", ">= 0 metres", self.lookahead)
-        if self.goal_tolerance is None:
-            self.goal_tolerance = 0.3 if self.model == "single_integrator" else 0.6
-        if self.min_start_goal_distance is None:
-            self.min_start_goal_distance = 8.0 if self.model == "single_integrator" else 6.0
-        _require(self.goal_tolerance > 0, "robot.goal_tolerance", "> 0 metres", self.goal_tolerance)
-        _require(self.min_start_goal_distance >= 0, "robot.min_start_goal_distance", ">= 0 metres",
+        _require(self.goal_radius > 0, "robot.goal_tolerance", "> 0 metres", self.goal_tolerance)
+        _require(self.start_goal_distance >= 0, "robot.min_start_goal_distance", ">= 0 metres",
                  self.min_start_goal_distance)
+
+    @property
+    def goal_radius(self) -> float:
+        """Metres from the goal at which the robot has arrived."""
+        if self.goal_tolerance is not None:
+            return self.goal_tolerance
+        return 0.3 if self.model == "single_integrator" else 0.6
+
+    @property
+    def start_goal_distance(self) -> float:
+        """Smallest start-goal distance of a robot at reset (metres)."""
+        if self.min_start_goal_distance is not None:
+            return self.min_start_goal_distance
+        return 8.0 if self.model == "single_integrator" else 6.0
 
 
 @dataclass
@@ -197,8 +208,8 @@ class WorldConfig:
                  self.max_steps)
         _require(0 < self.discount <= 1, "discount", "in (0, 1]", self.discount)
         diagonal = self.arena_size * math.sqrt(2.0)
-        _require(self.robot.min_start_goal_distance < 0.9 * diagonal, "robot.min_start_goal_distance",
-                 f"< 0.9 x the arena diagonal ({0.9 * diagonal:.2f} m)", self.robot.min_start_goal_distance)
+        _require(self.robot.start_goal_distance < 0.9 * diagonal, "robot.min_start_goal_distance",
+                 f"< 0.9 x the arena diagonal ({0.9 * diagonal:.2f} m)", self.robot.start_goal_distance)
         self._check_density()
 
     def _check_density(self) -> None:

@@ -117,7 +117,7 @@ class CrowdWorld:
             return torch.cat(self.scenario.robot_candidates(gen, count, agents), dim=-1)
 
         def robot_conflicts(pairs: Tensor) -> Tensor:
-            near = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) < cfg.robot.min_start_goal_distance
+            near = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) < cfg.robot.start_goal_distance
             return (near | overlaps_earlier(pairs[..., :2], robot_r, PLACEMENT_GAP)
                     | overlaps_earlier(pairs[..., 2:], robot_r, PLACEMENT_GAP))
 
@@ -150,6 +150,30 @@ class CrowdWorld:
         self.min_clearance[worlds] = self.robot_clearance()[worlds]
         if self.pedestrian_policy is not None:
             self.pedestrian_policy.reset(mask)
+        return self.observations()
+
+    def set_state(self, **fields: Tensor) -> Tensor:
+        """Overwrite parts of the state of all worlds, as at the start of an episode.
+
+        Keyword arguments: any of ``positions``, ``velocities``, ``goals`` (B, N, 2),
+        ``headings``, ``preferred_speeds`` (B, N). Step counters and episode records restart, every
+        agent is present. Used to script situations (tests, replays). Returns the observations.
+        """
+        allowed = {"positions", "velocities", "goals", "headings", "preferred_speeds"}
+        unknown = sorted(set(fields) - allowed)
+        if unknown:
+            raise TypeError(f"set_state got unknown field(s) {unknown}; allowed: {sorted(allowed)}")
+        for name, value in fields.items():
+            current = getattr(self, name)
+            value = torch.as_tensor(value, dtype=current.dtype, device=self.device)
+            if value.shape != current.shape:
+                raise ValueError(f"{name} must have shape {tuple(current.shape)}, got {tuple(value.shape)}")
+            current.copy_(value)
+        self.present[:] = True
+        self.steps[:] = 0
+        self.returns[:] = 0.0
+        self.discounts[:] = 1.0
+        self.min_clearance = self.robot_clearance()
         return self.observations()
 
     # ------------------------------------------------------------------ queries
@@ -238,7 +262,7 @@ class CrowdWorld:
         clearance = self.robot_clearance()
         distance = (new_pos - goals).norm(dim=-1)
         collided = active & (clearance <= 0)
-        reached = active & ~collided & (distance < cfg.robot.goal_tolerance)
+        reached = active & ~collided & (distance < cfg.robot.goal_radius)
         rewards = robot_reward(cfg.reward, reached, collided, previous_distance, distance, clearance, controls,
                                self.unicycle, cfg.dt) * active
         self.returns += self.discounts * rewards
