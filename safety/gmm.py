@@ -82,15 +82,19 @@ class GaussianMixture:
         mode = torch.multinomial(self.weights.reshape(B * K, M), n, replacement=True, generator=generator)
         mode = mode.reshape(B, K, n)
         mean = torch.gather(self.means, 2, mode[..., None].expand(B, K, n, 2))
+        eps = torch.randn(B, K, n, 2, generator=generator, dtype=self.means.dtype, device=self.means.device)
+        if self.stds is not None:
+            return mean + torch.gather(self.stds, 2, mode).unsqueeze(-1) * eps
         scale = torch.gather(self.scale_matrix(), 2, mode[..., None, None].expand(B, K, n, 2, 2))
-        eps = torch.randn(B, K, n, 2, 1, generator=generator, dtype=self.means.dtype, device=self.means.device)
-        return mean + (scale @ eps).squeeze(-1)
+        return mean + torch.einsum("bknij,bknj->bkni", scale, eps)
 
     def sample_components(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """Draw ``n`` velocities from every mode separately, ``(B, K, M, n, 2)`` m/s."""
         B, K, M = self.weights.shape
-        eps = torch.randn(B, K, M, n, 2, 1, generator=generator, dtype=self.means.dtype, device=self.means.device)
-        return self.means.unsqueeze(-2) + (self.scale_matrix().unsqueeze(-3) @ eps).squeeze(-1)
+        eps = torch.randn(B, K, M, n, 2, generator=generator, dtype=self.means.dtype, device=self.means.device)
+        if self.stds is not None:
+            return self.means.unsqueeze(-2) + self.stds[..., None, None] * eps
+        return self.means.unsqueeze(-2) + torch.einsum("bkmij,bkmnj->bkmni", self.scale_matrix(), eps)
 
 
 def _validate(gmm: GaussianMixture) -> None:
