@@ -42,6 +42,7 @@ def cvar_coefficient(beta: Tensor) -> Tensor:
 
 def gaussian_cvar(mu: Tensor, sigma: Tensor, beta: Tensor) -> Tensor:
     """Closed-form lower-tail CVaR of ``N(mu, sigma^2)`` (paper eq. 17): ``mu - c(beta) sigma``."""
+    beta = torch.as_tensor(beta, dtype=mu.dtype, device=mu.device)
     return mu - cvar_coefficient(beta) * sigma
 
 

@@ -146,6 +146,27 @@ def test_gradients_match_finite_differences(model):
         assert torch.isfinite(g).all() and g.abs().sum() > 0
 
 
+def test_surrounded_robot_is_flagged_with_finite_gradients():
+    # Eight obstacles closing in from every side: no control satisfies all rows.
+    B, K = 2, 8
+    angle = 2 * math.pi * torch.arange(K, dtype=F64) / K
+    ring = torch.stack((angle.cos(), angle.sin()), -1)
+    scene = dict(
+        robot_state=torch.zeros(B, 3, dtype=F64),
+        obstacle_pos=1.5 * ring.expand(B, K, 2),
+        obstacle_radius=torch.full((B, K), 0.4, dtype=F64),
+        obstacle_mask=torch.ones(B, K, dtype=torch.bool),
+        gmm=constant_velocity_gmm(-1.0 * ring.expand(B, K, 2)),
+        u_nom=torch.tensor([[1.0, 0.0], [0.0, -0.5]], dtype=F64, requires_grad=True),
+        beta=torch.full((B, K), 0.05, dtype=F64, requires_grad=True),
+        delta_r=torch.full((B, K), 0.1, dtype=F64, requires_grad=True),
+    )
+    u, info = CVaRBarrierFilter()(**scene)
+    assert info.qp.infeasible.all() and torch.isfinite(u).all()
+    grads = torch.autograd.grad(u.sum(), (scene["u_nom"], scene["beta"], scene["delta_r"]), allow_unused=True)
+    assert all(g is None or torch.isfinite(g).all() for g in grads)
+
+
 def test_inference_mode_and_float32():
     scene = _approaching_scene("single_integrator", B=8, dtype=torch.float32)
     filt = CVaRBarrierFilter()
