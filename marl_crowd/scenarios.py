@@ -118,7 +118,9 @@ SCENARIOS: dict[str, type[Scenario]] = {
 def overlaps(a: Tensor, a_radius: Tensor, b: Tensor, b_radius: Tensor, gap: float) -> Tensor:
     """(n, A, K) bool: disc i of ``a`` (n, A, 2) comes closer than ``gap`` metres to disc k of ``b``
     (n, K, 2); radii (n, A) and (n, K) metres."""
-    return torch.cdist(a, b) < a_radius[..., None] + b_radius[:, None, :] + gap
+    offset = a.unsqueeze(2) - b.unsqueeze(1)
+    reach = a_radius[..., None] + b_radius[:, None, :] + gap
+    return offset.square().sum(-1) < reach.square()
 
 
 def overlaps_earlier(positions: Tensor, radii: Tensor, gap: float) -> Tensor:

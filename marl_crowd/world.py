@@ -56,6 +56,10 @@ class StepResult:
     pedestrian_rewards: Tensor | None = None
 
 
+#: (start, goal) pairs drawn per robot and placement round.
+PAIR_CANDIDATES = 16
+
+
 class CrowdWorld:
     """B worlds of ``config.num_robots`` robots and ``config.pedestrians.num`` pedestrians."""
 
@@ -114,7 +118,14 @@ class CrowdWorld:
         robot_r, ped_r = self.radii[worlds, :R], self.radii[worlds, R:]
 
         def robot_pairs(gen: torch.Generator, count: int, agents: int) -> Tensor:
-            return torch.cat(self.scenario.robot_candidates(gen, count, agents), dim=-1)
+            # Joint rejection sampling of (start, goal) on the distance, PAIR_CANDIDATES pairs at a
+            # time: far pairs are rare (~20 % at 8 m in 12 m), and one redraw round per miss would
+            # make resets slow. The first far pair of each robot is kept (overlaps are redrawn later).
+            start, goal = self.scenario.robot_candidates(gen, count, agents * PAIR_CANDIDATES)
+            pairs = torch.cat([start, goal], dim=-1).reshape(count, agents, PAIR_CANDIDATES, 4)
+            far = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) >= cfg.robot.start_goal_distance
+            first = far.to(torch.uint8).argmax(dim=-1)
+            return pairs.gather(2, first[..., None, None].expand(count, agents, 1, 4)).squeeze(2)
 
         def robot_conflicts(pairs: Tensor) -> Tensor:
             near = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) < cfg.robot.start_goal_distance
