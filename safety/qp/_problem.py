@@ -1,0 +1,117 @@
+"""Input validation and the float64 numpy form of a batch of QPs that the backends work on."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+SOLVERS = ("active_set", "piqp")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A validated batch ``min ½‖u − u0‖²  s.t.  G u ≤ h,  lb ≤ u ≤ ub`` in float64 on the CPU.
+
+    ``u0 (B, n)``, ``G (B, m, n)``, ``h (B, m)``; ``lb``, ``ub (Bl, n)`` with ``Bl ∈ {1, B}``
+    (``Bl = 1`` broadcasts; ``±inf`` means unbounded). The first ``hard`` rows of ``G`` are hard.
+    """
+
+    u0: np.ndarray
+    G: np.ndarray
+    h: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    hard: int
+
+
+class Solution(NamedTuple):
+    """What a backend returns; rows are numbered as in ``safety.qp._rows``.
+
+    ``x (B, n + 1)``: the solution, last column the shared slack ``t`` (0 where feasible);
+    ``lam (B, m + 2n + 1)``: multipliers of every row; ``relaxed (B,)`` uint8: the relaxed problem
+    was solved; ``hard (B,)`` int64: number of hard rows actually used (0 when the hard rows
+    conflicted with the box); ``iterations (B,)`` int64.
+    """
+
+    x: np.ndarray
+    lam: np.ndarray
+    relaxed: np.ndarray
+    hard: np.ndarray
+    iterations: np.ndarray
+
+
+def _as_float64(t: Tensor) -> np.ndarray:
+    """Zero-copy when ``t`` already is a contiguous float64 CPU tensor."""
+    return t.detach().to(device="cpu", dtype=torch.float64).contiguous().numpy()
+
+
+def validate(
+    u_nom: Tensor,
+    G: Tensor,
+    h: Tensor,
+    lb: Tensor | None,
+    ub: Tensor | None,
+    solver: str,
+    hard_rows: int,
+) -> Problem:
+    """Check the arguments of ``solve_qp`` and convert them; raise ``ValueError``/``TypeError``."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    named = {"u_nom": u_nom, "G": G, "h": h, "lb": lb, "ub": ub}
+    given = {k: v for k, v in named.items() if v is not None}
+    for name, t in given.items():
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if not t.is_floating_point():
+            raise TypeError(f"{name} must have a floating dtype, got {t.dtype}")
+    dtypes = {name: t.dtype for name, t in given.items()}
+    if len(set(dtypes.values())) > 1:
+        raise TypeError(f"all tensors must share one dtype, got {dtypes}")
+    devices = {name: t.device for name, t in given.items()}
+    if len(set(devices.values())) > 1:
+        raise ValueError(f"all tensors must be on one device, got {devices}")
+    if u_nom.ndim != 2:
+        raise ValueError(f"u_nom must have shape (B, n), got {tuple(u_nom.shape)}")
+    B, n = u_nom.shape
+    if n < 1:
+        raise ValueError("u_nom must have n >= 1 columns")
+    if G.ndim != 3 or G.shape[0] != B or G.shape[2] != n:
+        raise ValueError(f"G must have shape (B, m, n) = ({B}, m, {n}), got {tuple(G.shape)}")
+    m = G.shape[1]
+    if tuple(h.shape) != (B, m):
+        raise ValueError(f"h must have shape (B, m) = ({B}, {m}), got {tuple(h.shape)}")
+    for name in ("lb", "ub"):
+        t = named[name]
+        if t is not None and tuple(t.shape) not in ((B, n), (n,)):
+            raise ValueError(f"{name} must have shape (B, n) = ({B}, {n}) or (n,), got {tuple(t.shape)}")
+    if isinstance(hard_rows, bool) or not isinstance(hard_rows, (int, np.integer)) or not 0 <= hard_rows <= m:
+        raise ValueError(f"hard_rows must be an int in [0, m] = [0, {m}], got {hard_rows!r}")
+    for name in ("u_nom", "G", "h"):
+        if not bool(torch.isfinite(named[name]).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+    for name in ("lb", "ub"):
+        if named[name] is not None and bool(torch.isnan(named[name]).any()):
+            raise ValueError(f"{name} contains NaN (use ±inf for an unbounded coordinate)")
+
+    def bound(t: Tensor | None, fill: float) -> np.ndarray:
+        if t is None:
+            return np.full((1, n), fill)
+        return _as_float64(t.reshape(-1, n))
+
+    lo, hi = bound(lb, -np.inf), bound(ub, np.inf)
+    if np.any(lo > hi):
+        raise ValueError("lb must be <= ub elementwise")
+    if np.any(lo == np.inf) or np.any(hi == -np.inf):
+        raise ValueError("lb must not be +inf and ub must not be -inf")
+    return Problem(
+        u0=_as_float64(u_nom),
+        G=_as_float64(G),
+        h=_as_float64(h),
+        lb=lo,
+        ub=hi,
+        hard=int(hard_rows),
+    )
