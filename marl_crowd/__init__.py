@@ -19,16 +19,18 @@ import torch
 from marl_crowd.config import FLAT_FIELDS, WorldConfig, world_config
 from marl_crowd.metrics import EpisodeLog, EpisodeRecords, summarize
 from marl_crowd.pettingzoo_env import CrowdParallelEnv, parallel_env
+from marl_crowd.presets import PRESETS
 from marl_crowd.world import CrowdWorld, StepResult
 
 
 def make_world(num_worlds: int, device: str | torch.device = "cpu", seed: int = 0,
-               config: WorldConfig | None = None, **kwargs: Any) -> CrowdWorld:
-    """B = ``num_worlds`` independent crowd worlds on ``device``, seeded with ``seed``."""
-    return CrowdWorld(num_worlds, world_config(config, **kwargs), device=device, seed=seed)
+               config: WorldConfig | None = None, preset: str | None = None, **kwargs: Any) -> CrowdWorld:
+    """B = ``num_worlds`` independent crowd worlds on ``device``, seeded with ``seed``; ``preset``
+    is one of :data:`marl_crowd.presets.PRESETS`."""
+    return CrowdWorld(num_worlds, world_config(config, preset=preset, **kwargs), device=device, seed=seed)
 
 
 __all__ = [
-    "FLAT_FIELDS", "CrowdParallelEnv", "CrowdWorld", "EpisodeLog", "EpisodeRecords", "StepResult", "WorldConfig",
+    "FLAT_FIELDS", "PRESETS", "CrowdParallelEnv", "CrowdWorld", "EpisodeLog", "EpisodeRecords", "StepResult", "WorldConfig",
     "make_world", "parallel_env", "summarize", "world_config",
 ]

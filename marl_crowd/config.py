@@ -101,28 +101,32 @@ class MotionNoiseConfig:
 class PedestrianConfig:
     """Pedestrians: count, size, speed range and the model that drives them.
 
-    ``policy`` is ``"sfm"`` (Social Force) or ``"external"`` (actions come through the env's
-    ``step``, so a MARL library can learn them).
+    ``policy`` names the driver of every pedestrian: ``"sfm"`` (Social Force), ``"external"``
+    (actions come through the env's ``step``, so a MARL library can learn them), another
+    registered model, a learned-pedestrian checkpoint path, a mixture ``{"sfm": 0.5, "orca":
+    0.5}`` or one name per pedestrian (see :mod:`marl_crowd.drivers`); :attr:`drivers` lists the
+    driver of each pedestrian.
     """
 
     num: int = 20
     radius: float = 0.4
     speed_range: tuple[float, float] = (0.5, 1.5)
-    policy: str = "sfm"
+    policy: str | dict[str, float] | tuple[str, ...] = "sfm"
     react_to_robots: bool = False
     goal_tolerance: float = 0.3
     sfm: SocialForceConfig = field(default_factory=SocialForceConfig)
 
     def __post_init__(self) -> None:
-        from marl_crowd.pedestrians import PEDESTRIAN_POLICIES  # registry lives next to the world
+        from marl_crowd.drivers import assignment  # the driver registry imports this module's users
 
         self.speed_range = tuple(self.speed_range)
         _require(isinstance(self.num, int) and self.num >= 0, "pedestrians.num", "an integer >= 0", self.num)
         _require(self.radius > 0, "pedestrians.radius", "> 0 metres", self.radius)
         lo, hi = self.speed_range
         _require(0 < lo <= hi, "pedestrians.speed_range", "(low, high) m/s with 0 < low <= high", self.speed_range)
-        _require(self.policy in PEDESTRIAN_POLICIES, "pedestrians.policy", f"one of {sorted(PEDESTRIAN_POLICIES)}",
-                 self.policy)
+        if isinstance(self.policy, list):
+            self.policy = tuple(self.policy)
+        self.drivers = assignment(self.policy, self.num)
         _require(self.goal_tolerance > 0, "pedestrians.goal_tolerance", "> 0 metres", self.goal_tolerance)
 
 
@@ -270,8 +274,19 @@ FLAT_FIELDS: dict[str, str] = {
 }
 
 
-def world_config(config: WorldConfig | None = None, **kwargs: Any) -> WorldConfig:
-    """Build a validated :class:`WorldConfig` from an optional base and flat keyword arguments."""
+#: Flat options that can change between episodes without touching the robot's spaces.
+SWAPPABLE = frozenset({"num_pedestrians", "pedestrian_radius", "pedestrian_speed_range", "pedestrian_policy",
+                       "pedestrians_react_to_robots", "motion_noise", "gmm_weights", "gmm_stds", "gmm_lateral_ratio",
+                       "scenario"})
+
+
+def world_config(config: WorldConfig | None = None, preset: str | None = None, **kwargs: Any) -> WorldConfig:
+    """Build a validated :class:`WorldConfig` from an optional base, an optional named preset
+    (:data:`marl_crowd.presets.PRESETS`) and flat keyword arguments (which win over the preset)."""
+    if preset is not None:
+        from marl_crowd.presets import preset_options
+
+        kwargs = {**preset_options(preset), **kwargs}
     unknown = sorted(set(kwargs) - set(FLAT_FIELDS))
     if unknown:
         raise TypeError(f"unknown world option(s) {unknown}; allowed: {sorted(FLAT_FIELDS)}")

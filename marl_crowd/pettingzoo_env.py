@@ -11,6 +11,7 @@ pedestrian's velocity.
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import Any
 
 import gymnasium
@@ -18,7 +19,8 @@ import numpy as np
 import torch
 from pettingzoo import ParallelEnv
 
-from marl_crowd.config import WorldConfig, world_config
+from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
+from marl_crowd.drivers import EXTERNAL
 from marl_crowd.observations import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
 from marl_crowd.world import CrowdWorld
 
@@ -33,9 +35,9 @@ class CrowdParallelEnv(ParallelEnv):
             raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
         self.render_mode = render_mode
         self.world = CrowdWorld(1, config, device="cpu", seed=seed)
-        R, P = self.world.num_robots, self.world.num_pedestrians
+        R = self.world.num_robots
         self.robots = [f"robot_{i}" for i in range(R)]
-        self.pedestrians = [f"pedestrian_{i}" for i in range(P)] if self.world.external_pedestrians else []
+        self.pedestrians = [f"pedestrian_{int(p)}" for p in self.world.external_index]
         self.possible_agents = self.robots + self.pedestrians
         self.agents: list[str] = []
         self.metadata = {**self.metadata, "observation_layout": self.world.layout.to_dict()}
@@ -65,11 +67,28 @@ class CrowdParallelEnv(ParallelEnv):
         return "robot" if agent.startswith("robot_") else "pedestrian"
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode. ``options`` may swap the crowd (any of :data:`SWAPPABLE`, or
+        ``preset``), e.g. ``{"preset": "ood_dense"}``; other keys are ignored with a warning."""
         if seed is not None:
             self.world.seed(seed)
+        swaps = {k: v for k, v in (options or {}).items() if k in SWAPPABLE or k == "preset"}
+        ignored = sorted(set(options or {}) - set(swaps))
+        if ignored:
+            warnings.warn(f"reset options {ignored} are not world options and were ignored; the world takes "
+                          f"{sorted(SWAPPABLE | {'preset'})}", stacklevel=2)
+        if swaps:
+            self._swap(swaps)
         robot_obs = self.world.reset()
         self.agents = list(self.possible_agents)
         return self._observations(robot_obs), {agent: {} for agent in self.agents}
+
+    def _swap(self, swaps: dict[str, Any]) -> None:
+        drivers = world_config(self.world.config, **{k: v for k, v in swaps.items() if k != "preset"},
+                               preset=swaps.get("preset")).pedestrians.drivers
+        if [p for p, name in enumerate(drivers) if name == EXTERNAL] != self.world.external_index.tolist():
+            raise ValueError("reset options cannot change which pedestrians are 'external' in a PettingZoo env "
+                             "(possible_agents are fixed); build a new env with parallel_env(...) instead")
+        self.world.reconfigure(**swaps)
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
@@ -151,6 +170,7 @@ class CrowdParallelEnv(ParallelEnv):
 
 
 def parallel_env(render_mode: str | None = None, seed: int = 0, config: WorldConfig | None = None,
-                 **kwargs: Any) -> CrowdParallelEnv:
-    """A PettingZoo ParallelEnv over one crowd world; keyword arguments as :data:`FLAT_FIELDS`."""
-    return CrowdParallelEnv(world_config(config, **kwargs), render_mode=render_mode, seed=seed)
+                 preset: str | None = None, **kwargs: Any) -> CrowdParallelEnv:
+    """A PettingZoo ParallelEnv over one crowd world; keyword arguments as :data:`FLAT_FIELDS`,
+    ``preset`` one of :data:`marl_crowd.presets.PRESETS`."""
+    return CrowdParallelEnv(world_config(config, preset=preset, **kwargs), render_mode=render_mode, seed=seed)

@@ -15,15 +15,16 @@ seed, device and actions give the same run.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from marl_crowd.config import PLACEMENT_GAP, WorldConfig
+from marl_crowd.config import PLACEMENT_GAP, SWAPPABLE, WorldConfig, world_config
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, single_integrator_step, unicycle_step
 from marl_crowd.metrics import EpisodeRecords
 from marl_crowd.observations import ObservationLayout, pedestrian_observations, robot_observations
-from marl_crowd.pedestrians import make_pedestrian_policy
+from marl_crowd.drivers import build_drivers
 from marl_crowd.rewards import pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, overlaps, overlaps_earlier, place_agents
 from policies.pedestrians import CrowdState
@@ -41,8 +42,8 @@ class StepResult:
         world_done: (B,) bool, worlds whose robots have all ended (reset them to go on).
         episodes: the robot episodes that ended in this step.
         clearance: (B, R) metres from each robot's disc to the nearest other agent's disc.
-        pedestrian_observations, pedestrian_rewards: (B, P, Dp) and (B, P) for external
-            pedestrians, else None.
+        pedestrian_observations, pedestrian_rewards: (B, P_ext, Dp) and (B, P_ext) for the
+            external pedestrians, else None.
     """
 
     observations: Tensor
@@ -66,21 +67,28 @@ class CrowdWorld:
     def __init__(self, num_worlds: int, config: WorldConfig, device: str | torch.device = "cpu", seed: int = 0) -> None:
         if not (isinstance(num_worlds, int) and num_worlds >= 1):
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
-        self.config = config
         self.device = torch.device(device)
         self.num_worlds = num_worlds
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed)
+        self._build(config)
+        self.reset()
+
+    def _build(self, config: WorldConfig) -> None:
+        """Allocate the state of ``config``'s agents and build their drivers."""
+        self.config = config
         self.num_robots = config.num_robots
         self.num_pedestrians = config.pedestrians.num
         self.num_agents = self.num_robots + self.num_pedestrians
         self.unicycle = config.robot.model == "unicycle"
         self.layout = ObservationLayout(config.observation.num_obstacles, config.observation.frame, config.robot.model)
         self.scenario = SCENARIOS[config.scenario](config, self.device)
-        self.pedestrian_policy = make_pedestrian_policy(config.pedestrians)
-        self.external_pedestrians = self.pedestrian_policy is None
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(seed)
+        self.drivers = build_drivers(config.pedestrians.drivers, config.pedestrians, self.device)
+        external = [group.index for group in self.drivers if group.policy is None]
+        self.external_index = external[0] if external else torch.zeros(0, dtype=torch.long, device=self.device)
+        self.external_pedestrians = bool(external)
 
-        B, R, N = num_worlds, self.num_robots, self.num_agents
+        B, R, N = self.num_worlds, self.num_robots, self.num_agents
         zeros = lambda *shape: torch.zeros(*shape, device=self.device)  # noqa: E731
         self.positions = zeros(B, N, 2)
         self.velocities = zeros(B, N, 2)
@@ -95,7 +103,22 @@ class CrowdWorld:
         self.returns = zeros(B, R)
         self.discounts = zeros(B, R)
         self.min_clearance = zeros(B, R)
-        self.reset()
+
+    def reconfigure(self, **kwargs: Any) -> Tensor:
+        """Swap who the pedestrians are, then reset every world. Returns the observations.
+
+        Takes the flat options of :data:`SWAPPABLE` (and ``preset``): pedestrian policy, count,
+        radius, speed range, motion noise, scenario. Robot and observation settings stay, so a
+        robot policy's spaces are untouched (a count above the observation's K only changes the
+        world).
+        """
+        fixed = sorted(set(kwargs) - SWAPPABLE - {"preset"})
+        if fixed:
+            raise ValueError(f"reconfigure cannot change {fixed}: only {sorted(SWAPPABLE)} and 'preset' can be "
+                             "swapped without rebuilding the robot's spaces")
+        preset = kwargs.pop("preset", None)
+        self._build(world_config(self.config, preset=preset, **kwargs))
+        return self.reset()
 
     # ------------------------------------------------------------------ reset
 
@@ -159,8 +182,9 @@ class CrowdWorld:
         self.returns[worlds] = 0.0
         self.discounts[worlds] = 1.0
         self.min_clearance[worlds] = self.robot_clearance()[worlds]
-        if self.pedestrian_policy is not None:
-            self.pedestrian_policy.reset(mask)
+        for group in self.drivers:
+            if group.policy is not None:
+                group.policy.reset(mask)
         return self.observations()
 
     def set_state(self, **fields: Tensor) -> Tensor:
@@ -228,21 +252,13 @@ class CrowdWorld:
         Args:
             robot_actions: (B, R, 2) controls, [vx, vy] m/s (single integrator) or [v m/s,
                 omega rad/s] (unicycle); they saturate at the robot's limits.
-            pedestrian_actions: (B, P, 2) velocities m/s when ``pedestrian_policy="external"``
-                (they saturate at each pedestrian's preferred speed), else None.
+            pedestrian_actions: (B, P_ext, 2) velocities m/s of the externally driven
+                pedestrians (``external_index``, in order; they saturate at each pedestrian's
+                preferred speed), or None when there are none.
         """
         cfg, R = self.config, self.num_robots
         robot_actions = self._check_actions("robot_actions", robot_actions, self.num_robots)
-        if self.external_pedestrians:
-            if pedestrian_actions is None:
-                raise ValueError("pedestrian_actions are required when pedestrian_policy='external'")
-            nominal = saturate_speed(self._check_actions("pedestrian_actions", pedestrian_actions, self.num_pedestrians),
-                                     self.preferred_speeds[:, R:])
-        else:
-            if pedestrian_actions is not None:
-                raise ValueError(f"pedestrian_actions must be None: pedestrians are driven by "
-                                 f"{cfg.pedestrians.policy!r}, not 'external'")
-            nominal = self.pedestrian_policy(self.crowd_state())
+        nominal = self._pedestrian_velocities(pedestrian_actions)
         executed = perturb_velocities(nominal, cfg.motion_noise, self.generator)[0] if cfg.motion_noise.enabled \
             else nominal
 
@@ -297,6 +313,25 @@ class CrowdWorld:
             pedestrian_rewards=ped_result[1],
         )
 
+    def _pedestrian_velocities(self, pedestrian_actions: Tensor | None) -> Tensor:
+        """(B, P, 2) nominal velocities: each driver group's own, external ones from the actions."""
+        if not self.external_pedestrians and pedestrian_actions is not None:
+            raise ValueError("pedestrian_actions must be None: no pedestrian is driven 'external'")
+        if self.external_pedestrians and pedestrian_actions is None:
+            raise ValueError("pedestrian_actions are required: some pedestrians are driven 'external'")
+        state = self.crowd_state()
+        nominal = torch.zeros_like(state.goals)
+        for group in self.drivers:
+            if group.policy is None:
+                actions = self._check_actions("pedestrian_actions", pedestrian_actions, group.index.numel())
+                speeds = self.preferred_speeds[:, self.num_robots + group.index]
+                nominal[:, group.index] = saturate_speed(actions, speeds)
+            elif len(self.drivers) == 1:
+                nominal = group.policy(state)
+            else:
+                nominal[:, group.index] = group.policy(state)[:, group.index]
+        return nominal
+
     def _pedestrian_goals_and_rewards(self, distance_before: Tensor) -> tuple[Tensor | None, Tensor | None]:
         R, cfg = self.num_robots, self.config
         ped_pos, ped_goals = self.positions[:, R:], self.goals[:, R:]
@@ -307,9 +342,10 @@ class CrowdWorld:
             self.goals[:, R:] = torch.where(arrived.unsqueeze(-1), fresh, ped_goals)
         if not self.external_pedestrians:
             return None, None
-        in_contact = self._clearance(slice(R, self.num_agents)) <= 0
-        rewards = pedestrian_reward(cfg.reward, distance_before, distance, arrived, in_contact)
-        return self.pedestrian_observations(), rewards
+        ext = self.external_index
+        in_contact = self._clearance(slice(R, self.num_agents))[:, ext] <= 0
+        rewards = pedestrian_reward(cfg.reward, distance_before[:, ext], distance[:, ext], arrived[:, ext], in_contact)
+        return self.pedestrian_observations()[:, ext], rewards
 
     def _records(self, ended: Tensor, reached: Tensor, collided: Tensor, timeout: Tensor) -> EpisodeRecords:
         world, robot = ended.nonzero(as_tuple=True)

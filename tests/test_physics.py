@@ -75,7 +75,7 @@ def test_sfm_numba_and_torch_agree_on_a_crowd():
     world = marl_crowd.make_world(8, seed=1, num_pedestrians=20, pedestrians_react_to_robots=True)
     for _ in range(5):
         world.step(torch.zeros(8, 1, 2))
-    state, sfm = world.crowd_state(), world.pedestrian_policy
+    state, sfm = world.crowd_state(), world.drivers[0].policy
     torch.testing.assert_close(sfm(state), sfm.torch_velocities(state), atol=1e-5, rtol=1e-5)
 
 

@@ -1,0 +1,93 @@
+"""Which model drives which pedestrian: a single policy, a mixture, or one name per pedestrian.
+
+``pedestrians.policy`` may be
+
+* a name: ``"sfm"``, ``"external"``, any entry of :data:`~marl_crowd.pedestrians.PEDESTRIAN_POLICIES`,
+  or the path of a learned-pedestrian checkpoint (``*.pt``);
+* a mixture ``{"sfm": 0.5, "orca": 0.5}``: fractions of the crowd (summing to 1), assigned to
+  consecutive pedestrians in the order given, rounded so that the counts add up;
+* a sequence of names, one per pedestrian.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
+from policies.pedestrians import LearnedPedestrian, PedestrianPolicy
+
+EXTERNAL = "external"
+
+
+def is_checkpoint(name: str) -> bool:
+    return name.endswith(".pt") or os.sep in name
+
+
+def check_driver_name(name: Any) -> None:
+    if not isinstance(name, str):
+        raise ValueError(f"pedestrians.policy entries must be strings, got {name!r}")
+    if is_checkpoint(name):
+        if not os.path.isfile(name):
+            raise ValueError(f"pedestrians.policy: no learned-pedestrian checkpoint at {name!r}")
+    elif name not in PEDESTRIAN_POLICIES:
+        raise ValueError(f"pedestrians.policy must be one of {sorted(PEDESTRIAN_POLICIES)} or a checkpoint path "
+                         f"(*.pt), got {name!r}")
+
+
+def assignment(policy: str | Mapping[str, float] | Sequence[str], num_pedestrians: int) -> tuple[str, ...]:
+    """The driver name of each of ``num_pedestrians`` pedestrians; validates ``policy``."""
+    if isinstance(policy, str):
+        check_driver_name(policy)
+        return (policy,) * num_pedestrians
+    if isinstance(policy, Mapping):
+        if not policy:
+            raise ValueError("pedestrians.policy mixture must name at least one policy")
+        for name, fraction in policy.items():
+            check_driver_name(name)
+            if not (isinstance(fraction, (int, float)) and 0 <= fraction <= 1):
+                raise ValueError(f"pedestrians.policy fraction of {name!r} must be in [0, 1], got {fraction!r}")
+        if abs(sum(policy.values()) - 1.0) > 1e-6:
+            raise ValueError(f"pedestrians.policy fractions must sum to 1, got {dict(policy)}")
+        names, bounds, cumulative = list(policy), [], 0.0
+        for name in names:
+            cumulative += policy[name]
+            bounds.append(round(cumulative * num_pedestrians))
+        counts = [b - a for a, b in zip([0] + bounds[:-1], bounds)]
+        return tuple(name for name, count in zip(names, counts) for _ in range(count))
+    names = tuple(policy)
+    if len(names) != num_pedestrians:
+        raise ValueError(f"pedestrians.policy lists {len(names)} names for pedestrians.num={num_pedestrians} "
+                         "pedestrians; give one name per pedestrian")
+    for name in names:
+        check_driver_name(name)
+    return names
+
+
+@dataclass
+class DriverGroup:
+    """Pedestrians ``index`` (P_g,) long driven by ``policy`` (None for external ones)."""
+
+    name: str
+    policy: PedestrianPolicy | None
+    index: Tensor
+
+
+def build_drivers(names: tuple[str, ...], pedestrian_config, device: torch.device) -> list[DriverGroup]:
+    """One group per distinct driver name, in order of first appearance."""
+    groups = []
+    for name in dict.fromkeys(names):
+        index = torch.tensor([p for p, n in enumerate(names) if n == name], dtype=torch.long, device=device)
+        if name == EXTERNAL:
+            policy = None
+        elif is_checkpoint(name):
+            policy = LearnedPedestrian.from_checkpoint(name)
+        else:
+            policy = PEDESTRIAN_POLICIES[name](pedestrian_config)
+        groups.append(DriverGroup(name, policy, index))
+    return groups
