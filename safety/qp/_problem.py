@@ -90,28 +90,22 @@ def validate(
             raise ValueError(f"{name} must have shape (B, n) = ({B}, {n}) or (n,), got {tuple(t.shape)}")
     if isinstance(hard_rows, bool) or not isinstance(hard_rows, (int, np.integer)) or not 0 <= hard_rows <= m:
         raise ValueError(f"hard_rows must be an int in [0, m] = [0, {m}], got {hard_rows!r}")
-    for name in ("u_nom", "G", "h"):
-        if not bool(torch.isfinite(named[name]).all()):
+    arrays = {name: _as_float64(named[name]) for name in ("u_nom", "G", "h")}
+    for name, a in arrays.items():
+        if not np.isfinite(a).all():
             raise ValueError(f"{name} contains NaN or inf")
-    for name in ("lb", "ub"):
-        if named[name] is not None and bool(torch.isnan(named[name]).any()):
-            raise ValueError(f"{name} contains NaN (use ±inf for an unbounded coordinate)")
 
-    def bound(t: Tensor | None, fill: float) -> np.ndarray:
-        if t is None:
+    def bound(name: str, fill: float) -> np.ndarray:
+        if named[name] is None:
             return np.full((1, n), fill)
-        return _as_float64(t.reshape(-1, n))
+        a = _as_float64(named[name]).reshape(-1, n)
+        if np.isnan(a).any():
+            raise ValueError(f"{name} contains NaN (use ±inf for an unbounded coordinate)")
+        return a
 
-    lo, hi = bound(lb, -np.inf), bound(ub, np.inf)
+    lo, hi = bound("lb", -np.inf), bound("ub", np.inf)
     if np.any(lo > hi):
         raise ValueError("lb must be <= ub elementwise")
     if np.any(lo == np.inf) or np.any(hi == -np.inf):
         raise ValueError("lb must not be +inf and ub must not be -inf")
-    return Problem(
-        u0=_as_float64(u_nom),
-        G=_as_float64(G),
-        h=_as_float64(h),
-        lb=lo,
-        ub=hi,
-        hard=int(hard_rows),
-    )
+    return Problem(u0=arrays["u_nom"], G=arrays["G"], h=arrays["h"], lb=lo, ub=hi, hard=int(hard_rows))

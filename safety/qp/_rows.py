@@ -120,3 +120,45 @@ def forward_solve_transposed(R, q, rhs, out):
         for j in range(i):
             s -= R[j, i] * out[j]
         out[i] = s / R[i, i]
+
+
+@njit(cache=True)
+def inverse_norms(G, hard, relaxed, out):
+    """``out[k] = 1 / ‖a_k‖`` for the rows of ``G`` (1 for a zero row), computed once per solve."""
+    m, n = G.shape
+    for k in range(m):
+        s = 1.0 if relaxed and k >= hard else 0.0
+        for j in range(n):
+            s += G[k, j] * G[k, j]
+        out[k] = 1.0 / np.sqrt(s) if s > 0.0 else 1.0
+
+
+@njit(cache=True)
+def most_violated(G, h, lb, ub, hard, relaxed, x, inv_norm, skip, tol):
+    """Index of the row with the largest distance ``(a_k·x − b_k)/‖a_k‖ > tol`` outside ``skip``,
+    or −1. The hot loop of the solver, hence written out row kind by row kind."""
+    m, n = G.shape
+    best = -1
+    worst = tol
+    t = x[n] if relaxed else 0.0
+    for k in range(m):
+        if not skip[k]:
+            s = -h[k]
+            for j in range(n):
+                s += G[k, j] * x[j]
+            if relaxed and k >= hard:
+                s -= t
+            s *= inv_norm[k]
+            if s > worst:
+                worst = s
+                best = k
+    for j in range(n):
+        if not skip[m + j] and x[j] - ub[j] > worst:
+            worst = x[j] - ub[j]
+            best = m + j
+        if not skip[m + n + j] and lb[j] - x[j] > worst:
+            worst = lb[j] - x[j]
+            best = m + n + j
+    if relaxed and not skip[m + 2 * n] and -t > worst:
+        best = m + 2 * n
+    return best

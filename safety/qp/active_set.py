@@ -17,11 +17,12 @@ to rounding, so the result is the exact optimum, active set and multipliers incl
 from __future__ import annotations
 
 import numpy as np
-from numba import get_num_threads, njit, prange
+from numba import njit, prange
 
 from ._problem import Problem, Solution
-from ._rows import add_column, back_solve, bounds_of, residual, row, row_count
-from .polish import polish
+from ._rows import add_column, back_solve, bounds_of, inverse_norms, most_violated, row, row_count
+from ._parallel import launch
+from .polish import polish_one
 
 FEAS_TOL = 1e-11  # a row counts as violated beyond this distance × max(1, ‖x‖∞)
 PARALLEL_TOL = 1e-10  # ‖z‖ ≤ this × ‖a_p‖: a_p lies in the span of the active normals
@@ -31,11 +32,11 @@ SOLVED, INFEASIBLE, MAX_ITER = 0, 1, 2
 
 
 @njit(cache=True)
-def _solve_one(u0, G, h, lb, ub, hard, relaxed, weight, x, lam, inset, act, Q, R, V, max_iter):
+def _solve_one(u0, G, h, lb, ub, hard, relaxed, weight, x, lam, inset, inv_norm, act, Q, R, V, max_iter):
     """Solve one (relaxed) QP in place; return ``(status, iterations)``.
 
     ``x (n + 1)`` and ``lam (m + 2n + 1)`` receive the solution and the multipliers; ``inset``,
-    ``act``, ``Q``, ``R``, ``V`` are work buffers.
+    ``inv_norm``, ``act``, ``Q``, ``R``, ``V`` are work buffers.
     """
     m, n = G.shape
     nx = n + relaxed
@@ -48,21 +49,14 @@ def _solve_one(u0, G, h, lb, ub, hard, relaxed, weight, x, lam, inset, act, Q, R
         lam[k] = 0.0
     for k in range(mtot):
         inset[k] = False
+    inverse_norms(G, hard, relaxed, inv_norm)
     q = 0
     it = 0
     while True:
         scale = 1.0
         for j in range(nx):
             scale = max(scale, abs(x[j]))
-        p = -1
-        worst = FEAS_TOL * scale
-        for k in range(mtot):
-            if not inset[k]:
-                res, nrm = residual(k, G, h, lb, ub, hard, relaxed, x)
-                dist = res / nrm if nrm > 0.0 else res
-                if dist > worst:
-                    worst = dist
-                    p = k
+        p = most_violated(G, h, lb, ub, hard, relaxed, x, inv_norm, inset, FEAS_TOL * scale)
         if p < 0:
             return SOLVED, it
         bp = row(p, G, h, lb, ub, hard, relaxed, a)
@@ -134,23 +128,29 @@ def _solve_batch(u0, G, h, lb, ub, hard, weight, x, lam, relaxed, hard_used, ite
     max_iter = 20 * (m + 2 * n + 1) + 50
     for c in prange(chunks):
         inset = np.empty(m + 2 * n + 1, dtype=np.bool_)
+        inv_norm = np.empty(m)
         act = np.empty(n + 1, dtype=np.int64)
         Q = np.empty((n + 1, n + 1))
         R = np.empty((n + 1, n + 2))  # one spare column: R[:, q] holds Qᵀ a_p even when q = n + 1
-        V = np.empty((5, n + 1))
+        V = np.empty((6, n + 1))
+        order = np.empty(m + 2 * n + 1, dtype=np.int64)  # polishing scratch
+        score = np.empty(m + 2 * n + 1)
+        sel = np.empty(n + 1, dtype=np.int64)
         for b in range(c * B // chunks, (c + 1) * B // chunks):
             lbb, ubb = bounds_of(lb, ub, b)
             args = (u0[b], G[b], h[b], lbb, ubb)
-            st, it = _solve_one(*args, hard, 0, weight, x[b], lam[b], inset, act, Q, R, V, max_iter)
+            st, it = _solve_one(*args, hard, 0, weight, x[b], lam[b], inset, inv_norm, act, Q, R, V, max_iter)
             used = hard
             if st == INFEASIBLE:
-                st, it2 = _solve_one(*args, hard, 1, weight, x[b], lam[b], inset, act, Q, R, V, max_iter)
+                st, it2 = _solve_one(*args, hard, 1, weight, x[b], lam[b], inset, inv_norm, act, Q, R, V, max_iter)
                 it += it2
                 if st == INFEASIBLE and hard > 0:  # the hard rows conflict with the box: relax them too
                     used = 0
-                    st, it2 = _solve_one(*args, 0, 1, weight, x[b], lam[b], inset, act, Q, R, V, max_iter)
+                    st, it2 = _solve_one(*args, 0, 1, weight, x[b], lam[b], inset, inv_norm, act, Q, R, V, max_iter)
                     it += it2
                 relaxed[b] = 1
+                # exact vertex: the far-off target (u0, −weight) leaves ~weight·1e-16 of rounding
+                polish_one(*args[:3], lbb, ubb, weight, x[b], lam[b], 1, used, order, score, sel, Q, R, V)
             else:
                 relaxed[b] = 0
             hard_used[b] = used
@@ -168,15 +168,11 @@ def solve(problem: Problem, weight: float) -> Solution:
     iters = np.empty(B, dtype=np.int64)
     status = np.empty(B, dtype=np.int64)
     p = problem
-    chunks = min(B, get_num_threads())
-    _solve_batch(p.u0, p.G, p.h, p.lb, p.ub, p.hard, float(weight), x, lam, relaxed, hard, iters, status, chunks)
+    launch(_solve_batch, B, p.u0, p.G, p.h, p.lb, p.ub, p.hard, float(weight), x, lam, relaxed, hard, iters, status)
     failed = np.flatnonzero(status != SOLVED)
     if failed.size:
         raise RuntimeError(
             f"active_set solver failed (status {status[failed[0]]}: 1 infeasible relaxation, "
             f"2 iteration limit) on batch elements {failed[:10].tolist()}"
         )
-    solution = Solution(x, lam, relaxed, hard, iters)
-    if relaxed.any():  # exact vertices: the target (u0, −weight) leaves ~weight·1e-16 of rounding
-        polish(problem, solution, weight, relaxed.astype(np.bool_))
-    return solution
+    return Solution(x, lam, relaxed, hard, iters)

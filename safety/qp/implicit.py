@@ -19,8 +19,9 @@ elements ``x = (u, t)`` and ``x0 = (u0, −weight)``: the relaxed problem is dif
 from __future__ import annotations
 
 import numpy as np
-from numba import get_num_threads, njit, prange
+from numba import njit, prange
 
+from ._parallel import launch
 from ._problem import Problem, Solution
 from ._rows import add_column, back_solve, bounds_of, residual, row, row_count
 
@@ -57,14 +58,15 @@ def _scales(u0, x, n, rel, weight):
 
 
 @njit(parallel=True, cache=True)
-def _active_batch(u0, G, h, lb, ub, weight, x, lam, relaxed, hard_used, out):
+def _active_batch(u0, G, h, lb, ub, weight, x, lam, relaxed, hard_used, out, chunks):
     B, m, n = G.shape
-    for b in prange(B):
-        lbb, ubb = bounds_of(lb, ub, b)
-        spread, size = _scales(u0[b], x[b], n, relaxed[b], weight)
-        for k in range(out.shape[1]):
-            s = _strength(k, G[b], h[b], lbb, ubb, hard_used[b], relaxed[b], x[b], lam[b, k], spread, size, TIGHT_TOL)
-            out[b, k] = s > 0.0
+    for c in prange(chunks):
+        for b in range(c * B // chunks, (c + 1) * B // chunks):
+            lbb, ubb = bounds_of(lb, ub, b)
+            spread, size = _scales(u0[b], x[b], n, relaxed[b], weight)
+            for k in range(m):
+                s = _strength(k, G[b], h[b], lbb, ubb, hard_used[b], relaxed[b], x[b], lam[b, k], spread, size, TIGHT_TOL)
+                out[b, k] = s > 0.0
 
 
 @njit(cache=True)
@@ -163,9 +165,9 @@ def backward(
     g_u0 = np.empty((B, n))
     g_G = np.zeros((B, m, n))
     g_h = np.zeros((B, m))
-    _backward_batch(
-        np.ascontiguousarray(grad_u), p.u0, p.G, p.h, p.lb, p.ub, float(weight),
-        s.x, s.lam, s.relaxed, s.hard, g_u0, g_G, g_h, min(B, get_num_threads()),
+    launch(
+        _backward_batch, B, np.ascontiguousarray(grad_u), p.u0, p.G, p.h, p.lb, p.ub, float(weight),
+        s.x, s.lam, s.relaxed, s.hard, g_u0, g_G, g_h,
     )
     return g_u0, g_G, g_h
 
@@ -174,5 +176,5 @@ def active_mask(problem: Problem, solution: Solution, weight: float) -> np.ndarr
     """``(B, m)`` bool: rows of ``G`` that are strongly active (the rows the gradient may use)."""
     p, s = problem, solution
     out = np.empty(p.h.shape, dtype=np.bool_)
-    _active_batch(p.u0, p.G, p.h, p.lb, p.ub, float(weight), s.x, s.lam, s.relaxed, s.hard, out)
+    launch(_active_batch, p.h.shape[0], p.u0, p.G, p.h, p.lb, p.ub, float(weight), s.x, s.lam, s.relaxed, s.hard, out)
     return out
