@@ -1,0 +1,199 @@
+"""Training a robot policy with rsl-rl's PPO on the crowd VecEnv: config, runner, checkpoints.
+
+Methods (``TrainConfig.method``):
+
+* ``cvar_bf`` -- the proposed actor, the Gaussian over the CVaR-BF-QP's output and PPO's loss
+  differentiated through the QP (``CVaRBarrierActor``, ``mode="through_layer"``);
+* ``cvar_bf_latent`` -- the same actor with the Gaussian over the layer's inputs (the paper's
+  code; no gradient through the QP);
+* ``ppo`` -- vanilla PPO: an MLP actor whose actions are the robot controls.
+
+A run directory holds rsl-rl's checkpoints (``model_<it>.pt``), TensorBoard logs and
+``config.json``; :func:`export_policy` writes a self-contained ``policy.pt`` that
+:func:`policies.actors.load_policy` turns back into a deterministic controller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from marl_crowd.config import world_config
+from marl_crowd.vec_env import CrowdVecEnv, vec_env
+from policies.actors import export_policy
+
+METHODS = ("cvar_bf", "cvar_bf_latent", "ppo")
+
+
+@dataclass
+class TrainConfig:
+    """PPO on the crowd: paper task by default (single integrator, 20 SFM pedestrians).
+
+    ``world`` holds flat world options (``marl_crowd.FLAT_FIELDS``). ``alpha``, ``beta_max``,
+    ``delta_r_scale``, ``solver``, ``input_set`` configure the safety layer (CVaR-BF methods).
+    """
+
+    method: str = "cvar_bf"
+    num_envs: int = 512
+    iterations: int = 200
+    steps_per_env: int = 32
+    seed: int = 0
+    device: str = "cpu"
+    save_interval: int = 50
+    hidden_dims: tuple[int, ...] = (128, 128)
+    activation: str = "elu"
+    init_std: float = 0.5
+    learning_rate: float = 1e-3
+    entropy_coef: float = 0.005
+    num_learning_epochs: int = 5
+    num_mini_batches: int = 4
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip_param: float = 0.2
+    desired_kl: float = 0.01
+    alpha: float = 1.0
+    beta_max: float = 0.5
+    delta_r_scale: float = 1.5
+    solver: str = "active_set"
+    input_set: str = "polygon"
+    world: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.method in METHODS, "method", f"one of {METHODS}"),
+            (self.num_envs >= 1, "num_envs", ">= 1"),
+            (self.iterations >= 1, "iterations", ">= 1"),
+            (self.steps_per_env >= 1, "steps_per_env", ">= 1"),
+            (self.save_interval >= 1, "save_interval", ">= 1"),
+            (self.init_std > 0, "init_std", "> 0"),
+            (self.learning_rate > 0, "learning_rate", "> 0"),
+            (self.num_mini_batches >= 1 and self.num_envs * self.steps_per_env >= self.num_mini_batches,
+             "num_mini_batches", ">= 1 and at most num_envs * steps_per_env"),
+            (0 < self.gamma <= 1, "gamma", "in (0, 1]"),
+            (0 <= self.lam <= 1, "lam", "in [0, 1]"),
+            (self.alpha > 0, "alpha", "> 0"),
+            (0 < self.beta_max < 1, "beta_max", "in (0, 1)"),
+            (0 <= self.delta_r_scale <= 1.5, "delta_r_scale", "in [0, 1.5] (Delta R_max = scale (R_r + R_o))"),
+        ]
+        for ok, name, allowed in checks:
+            if not ok:
+                raise ValueError(f"TrainConfig.{name} must be {allowed}, got {getattr(self, name)!r}")
+        self.hidden_dims = tuple(self.hidden_dims)
+        world_config(**self.world)  # validate the world options now, with their own messages
+
+    @property
+    def world_config(self):
+        return world_config(discount=self.gamma, **self.world)
+
+
+def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
+    """The train_cfg dict rsl-rl's OnPolicyRunner takes."""
+    world = cfg.world_config
+    mlp = {"hidden_dims": list(cfg.hidden_dims), "activation": cfg.activation, "obs_normalization": True}
+    actor = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std}}
+    if cfg.method == "ppo":
+        actor["class_name"] = "MLPModel"
+    else:
+        actor.update({
+            "class_name": "policies.actors.cvar_barrier:CVaRBarrierActor",
+            "layout": layout,
+            "mode": "through_layer" if cfg.method == "cvar_bf" else "latent",
+            "filter_cfg": {"robot_radius": world.robot.radius, "alpha": cfg.alpha, "v_max": world.robot.v_max,
+                           "omega_max": world.robot.omega_max, "lookahead": world.robot.lookahead,
+                           "beta_max": cfg.beta_max, "solver": cfg.solver, "input_set": cfg.input_set},
+            "gmm_weights": list(world.motion_noise.weights),
+            "gmm_stds": list(world.motion_noise.stds),
+            "gmm_lateral_ratio": world.motion_noise.lateral_ratio,
+            "delta_r_scale": cfg.delta_r_scale,
+        })
+    return {
+        "num_steps_per_env": cfg.steps_per_env,
+        "save_interval": cfg.save_interval,
+        "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
+        "algorithm": {"class_name": "PPO", "num_learning_epochs": cfg.num_learning_epochs,
+                      "num_mini_batches": cfg.num_mini_batches, "clip_param": cfg.clip_param, "gamma": cfg.gamma,
+                      "lam": cfg.lam, "value_loss_coef": 1.0, "entropy_coef": cfg.entropy_coef,
+                      "learning_rate": cfg.learning_rate, "max_grad_norm": 1.0, "schedule": "adaptive",
+                      "desired_kl": cfg.desired_kl},
+        "actor": actor,
+        "critic": {**mlp, "class_name": "MLPModel"},
+        "logger": "tensorboard",
+    }
+
+
+def num_actions(cfg: TrainConfig) -> int:
+    k = cfg.world_config.observation.num_obstacles
+    return 2 + 2 * k if cfg.method == "cvar_bf_latent" else 2
+
+
+def make_runner(cfg: TrainConfig, log_dir: str | None = None):
+    """(OnPolicyRunner, CrowdVecEnv) for ``cfg``; seeds torch's global RNG with ``cfg.seed``."""
+    from rsl_rl.runners import OnPolicyRunner
+
+    torch.manual_seed(cfg.seed)
+    env = vec_env(cfg.num_envs, device=cfg.device, seed=cfg.seed, config=cfg.world_config, num_actions=num_actions(cfg))
+    runner = OnPolicyRunner(env, rsl_rl_config(cfg, env.layout), log_dir=log_dir, device=cfg.device)
+    if cfg.method != "ppo":
+        env.action_to_control = runner.alg.get_policy().controls
+    return runner, env
+
+
+def save_config(cfg: TrainConfig, run_dir: str) -> None:
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(dataclasses.asdict(cfg), f, indent=2)
+
+
+def load_config(run_dir: str) -> TrainConfig:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{run_dir} has no config.json; is it a training run directory?")
+    with open(path) as f:
+        return TrainConfig(**json.load(f))
+
+
+def latest_checkpoint(run_dir: str) -> str:
+    """Path of the ``model_<it>.pt`` with the highest iteration in ``run_dir``."""
+    found = [(int(name[6:-3]), name) for name in os.listdir(run_dir)
+             if name.startswith("model_") and name.endswith(".pt") and name[6:-3].isdigit()]
+    if not found:
+        raise FileNotFoundError(f"no model_<iteration>.pt checkpoint in {run_dir}")
+    return os.path.join(run_dir, max(found)[1])
+
+
+def resume(runner, checkpoint: str) -> int:
+    """Load a checkpoint into ``runner`` and continue after its iteration (nothing is redone or
+    overwritten). Returns the first iteration still to run."""
+    runner.load(checkpoint)
+    runner.current_learning_iteration += 1
+    return runner.current_learning_iteration
+
+
+def export_run_policy(runner, env: CrowdVecEnv, cfg: TrainConfig, path: str, overwrite: bool = False) -> None:
+    """Write the runner's actor as a self-contained policy file (see :mod:`policies.actors.export`)."""
+    export_policy(runner.alg.get_policy(), path, method=cfg.method, layout=env.layout,
+                  actor_cfg=rsl_rl_config(cfg, env.layout)["actor"],
+                  metadata={"train_config": dataclasses.asdict(cfg), "iteration": runner.current_learning_iteration},
+                  overwrite=overwrite)
+
+
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """``--field-name`` options for the scalar and tuple fields of a dataclass (defaults kept)."""
+    defaults = cls()
+    group = parser.add_argument_group(cls.__name__)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        default = getattr(defaults, f.name)
+        option = "--" + f.name.replace("_", "-")
+        if isinstance(default, tuple):
+            group.add_argument(option, dest=f.name, type=type(default[0]), nargs="+", default=default)
+        elif isinstance(default, (int, float, str)) and not isinstance(default, bool):
+            choices = METHODS if f.name == "method" else None
+            group.add_argument(option, dest=f.name, type=type(default), default=default, choices=choices,
+                               help=f"default {default}")
