@@ -146,6 +146,7 @@ class CVaRBarrierActor(MLPModel):
         parts, layer = self._last
         if self.mode == "latent":
             layer = self.heads_to_layer(actions, parts)
+            self._last = (parts, layer)
             executed, infeasible = layer.u_safe, layer.info.qp.infeasible
         else:
             info = layer.info

@@ -18,6 +18,8 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
+from policies.robots.filtered import SafetyPass
+
 FORMAT_NAME = "marl_crowd.robot_policy"
 FORMAT_VERSION = 1
 
@@ -47,10 +49,14 @@ class RobotPolicy:
         return self.actor(obs)
 
     @property
-    def safety_layer(self):
-        """The actor's last safety-layer pass (u_nom, beta, delta_r, info), or None."""
+    def safety_layer(self) -> SafetyPass | None:
+        """What the actor's safety layer did at the last call (None without a layer)."""
         last = getattr(self.actor, "_last", None)
-        return None if last is None else last[1]
+        if last is None or last[1] is None:
+            return None
+        parts, layer = last
+        return SafetyPass(layer.u_nom, layer.beta, layer.delta_r, layer.u_safe, layer.info.qp.infeasible,
+                          parts.obstacle_mask.any(1))
 
 
 def load_policy(path: str) -> RobotPolicy:

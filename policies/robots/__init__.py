@@ -1,5 +1,6 @@
-"""Robot controllers that need no training (the optimisation baselines grow here)."""
+"""Robot controllers that need no training: the crowd-blind reference and the optimisation baselines."""
 
+from policies.robots.filtered import FilteredGoalSeeking, SafetyPass
 from policies.robots.goal_seeking import GoalSeeking
 
-__all__ = ["GoalSeeking"]
+__all__ = ["FilteredGoalSeeking", "GoalSeeking", "SafetyPass"]

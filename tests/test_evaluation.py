@@ -1,0 +1,68 @@
+"""The evaluation protocol: per-run metrics, aggregation, files, built-in baselines."""
+
+import json
+import math
+
+import pytest
+import torch
+
+import marl_crowd
+from marl_crowd.evaluation import evaluate, format_markdown, make_controller, write_results
+from policies.robots import GoalSeeking
+
+
+def test_protocol_matches_a_plain_rollout_per_seed():
+    result = evaluate("goal_seeking", seeds=2, episodes=8, first_seed=5, num_pedestrians=10)
+    for run in result["runs"]:
+        world = marl_crowd.make_world(8, seed=run["seed"], num_pedestrians=10)
+        controller, log, obs = GoalSeeking(world.layout.to_dict()), marl_crowd.EpisodeLog(), world.reset()
+        while world.present[:, 0].any():
+            step = world.step(controller(obs.reshape(-1, obs.shape[-1])).reshape(8, 1, 2))
+            log.add(step.episodes)
+            obs = step.observations
+        expected = marl_crowd.summarize(log.records())
+        assert expected["episodes"] == 8
+        for key in ("success_rate", "collision_rate", "avg_return"):
+            assert run[key] == pytest.approx(expected[key])
+    rates = [run["success_rate"] for run in result["runs"]]
+    assert result["summary"]["success_rate"]["mean"] == pytest.approx(sum(rates) / 2)
+    assert result["summary"]["success_rate"]["std"] == pytest.approx(abs(rates[0] - rates[1]) / 2)
+    assert math.isnan(result["summary"]["infeasible_rate"]["mean"])  # no safety layer
+
+
+def test_safety_baselines_report_layer_statistics():
+    cvar = evaluate("cvar_bf_qp", seeds=1, episodes=8, num_pedestrians=10)["summary"]
+    assert cvar["mean_beta"]["mean"] == pytest.approx(0.1)
+    assert 0 <= cvar["infeasible_rate"]["mean"] <= 1
+    cbf = evaluate("cbf_qp", seeds=1, episodes=8, num_pedestrians=10)["summary"]
+    assert math.isnan(cbf["mean_beta"]["mean"])  # a CBF-QP has no risk level
+
+
+def test_results_files_and_no_overwrite(tmp_path):
+    results = [evaluate("goal_seeking", seeds=2, episodes=4, num_pedestrians=5, preset="ood_large")]
+    paths = write_results(results, str(tmp_path))
+    assert [p.split("/")[-1] for p in paths] == ["metrics.md", "metrics.csv", "metrics.json"]
+    assert json.load(open(paths[2]))[0]["preset"] == "ood_large"
+    assert len(open(paths[1]).read().strip().splitlines()) == 3  # header + one row per run
+    assert "| goal_seeking |" in open(paths[0]).read() and "| goal_seeking |" in format_markdown(results)
+    with pytest.raises(FileExistsError, match="exist"):
+        write_results(results, str(tmp_path))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="controller must be one of"):
+        make_controller("teleport", {"frame": "world", "robot_model": "single_integrator"},
+                        marl_crowd.world_config())
+    with pytest.raises(ValueError, match="seeds and episodes must be >= 1"):
+        evaluate("goal_seeking", seeds=0)
+    with pytest.raises(ValueError, match="multiple of num_robots"):
+        evaluate("goal_seeking", seeds=1, episodes=5, num_robots=2)
+
+
+def test_evaluate_script(tmp_path, load_script, capsys):
+    script = load_script("evaluate")
+    out = str(tmp_path / "eval")
+    script.main(["goal_seeking", "--seeds", "1", "--episodes", "4", "--num-pedestrians", "3", "--out-dir", out])
+    assert "| goal_seeking |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--overwrite"):
+        script.main(["goal_seeking", "--seeds", "1", "--episodes", "4", "--out-dir", out])

@@ -1,0 +1,215 @@
+"""Training through the CVaR-BF-QP layer with rsl-rl: gradients, runs, export, resume, errors."""
+
+import json
+import os
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import marl_crowd
+from marl_crowd.training import TrainConfig, latest_checkpoint, make_runner, resume
+from marl_crowd.vec_env import vec_env
+from policies.actors import load_policy
+
+SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32))
+
+
+def head_rows(actor):
+    """Weights and bias of the last layer's beta and Delta R rows (through_layer) or columns (latent)."""
+    last = actor.mlp[-1]
+    return torch.cat([last.weight[2:].flatten(), last.bias[2:]]).detach().clone()
+
+
+def count_qp_calls(monkeypatch):
+    import policies.actors.cvar_barrier as module
+
+    calls = {"grad": 0, "no_grad": 0}
+    original = module.CVaRBarrierFilter.__call__
+
+    def counting(self, *args, **kwargs):
+        calls["grad" if torch.is_grad_enabled() else "no_grad"] += 1
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(module.CVaRBarrierFilter, "__call__", counting)
+    return calls
+
+
+@pytest.mark.parametrize("method", ["cvar_bf", "cvar_bf_latent", "ppo"])
+def test_each_method_trains_and_changes_its_parameters(method, monkeypatch):
+    calls = count_qp_calls(monkeypatch)
+    runner, env = make_runner(TrainConfig(method=method, **SMALL))
+    actor = runner.alg.get_policy()
+    before = [p.detach().clone() for p in actor.parameters()]
+    heads_before = head_rows(actor)
+    losses = []
+    update = runner.alg.update
+    monkeypatch.setattr(runner.alg, "update", lambda: losses.append(update()) or losses[-1])
+    runner.learn(2)
+    assert len(losses) == 2 and losses[0]["surrogate"] != losses[1]["surrogate"]
+    assert all(torch.isfinite(torch.tensor(list(loss.values()))).all() for loss in losses)
+    after = list(actor.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(before, after))
+    if method == "cvar_bf":
+        assert not torch.equal(head_rows(actor), heads_before)  # beta / Delta R heads learn ...
+        assert calls["grad"] > 0  # ... through the QP inside PPO's loss
+    if method == "cvar_bf_latent":
+        assert calls["grad"] == 0 and calls["no_grad"] > 0  # the QP only maps samples to controls
+    if method == "ppo":
+        assert calls["grad"] == calls["no_grad"] == 0
+
+
+def observations_near_an_obstacle(n=6, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.zeros(n, 14, dtype=torch.float64)
+    obs[:, 2:4] = torch.tensor([5.0, 0.0])  # goal straight ahead
+    obs[:, 6] = 0.0
+    obs[:, 7] = 0.3
+    obs[:, 8:10] = torch.tensor([1.0, 0.0]) + 0.3 * torch.randn(n, 2, generator=gen, dtype=torch.float64)
+    obs[:, 10:12] = torch.tensor([-0.8, 0.0])  # walking toward the robot
+    obs[:, 12] = 0.4
+    obs[:, 13] = 1.0
+    return obs
+
+
+def test_through_layer_log_prob_gradient_flows_into_beta_and_delta_r_heads():
+    runner, _ = make_runner(TrainConfig(method="cvar_bf", **SMALL))
+    actor = runner.alg.get_policy().double()
+    obs = observations_near_an_obstacle()
+    td = TensorDict({"policy": obs}, batch_size=[obs.shape[0]])
+    actions = actor(td, stochastic_output=True).detach()
+    actor.zero_grad()
+    actor(td, stochastic_output=True)
+    actor.get_output_log_prob(actions).sum().backward()
+    grad = actor.mlp[-1].weight.grad
+    assert grad[2:].abs().sum() > 0  # beta and Delta R rows get gradient through the QP
+    # with the obstacle hidden (mask 0) no barrier row is active: those rows get exactly none
+    hidden = obs.clone()
+    hidden[:, 13] = 0.0
+    td = TensorDict({"policy": hidden}, batch_size=[obs.shape[0]])
+    actor.zero_grad()
+    actor(td, stochastic_output=True)
+    actor.get_output_log_prob(actions).sum().backward()
+    assert actor.mlp[-1].weight.grad[2:].abs().sum() == 0
+
+
+@pytest.mark.parametrize("solver", ["active_set", "piqp"])
+def test_gradcheck_through_actor_heads_and_layer(solver):
+    runner, _ = make_runner(TrainConfig(method="cvar_bf", solver=solver, **SMALL))
+    actor = runner.alg.get_policy().double()
+    obs = observations_near_an_obstacle(4, seed=1)
+    parts = actor._parts(TensorDict({"policy": obs}, batch_size=[4]))
+    latent = actor.get_latent(TensorDict({"policy": obs}, batch_size=[4]))
+    hidden = latent
+    for layer in list(actor.mlp)[:-1]:
+        hidden = layer(hidden)
+    hidden = hidden.detach()
+    weight = actor.mlp[-1].weight.detach().clone().requires_grad_(True)
+    bias = actor.mlp[-1].bias.detach().clone().requires_grad_(True)
+
+    def safe_control(w, b):
+        return actor.heads_to_layer(hidden @ w.T + b, parts).u_safe
+
+    active = actor.heads_to_layer(hidden @ weight.T + bias, parts).info.qp.active[:, 32:].any(1)
+    assert active.any(), "the test needs at least one active barrier row"
+    assert torch.autograd.gradcheck(safe_control, (weight, bias), eps=1e-6, atol=1e-5)
+
+
+def test_export_reproduces_actions(tmp_path):
+    from marl_crowd.training import export_run_policy
+
+    for method in ("cvar_bf", "cvar_bf_latent", "ppo"):
+        cfg = TrainConfig(method=method, **SMALL)
+        runner, env = make_runner(cfg)
+        runner.learn(1)
+        path = str(tmp_path / f"{method}.pt")
+        export_run_policy(runner, env, cfg, path)
+        with pytest.raises(FileExistsError):
+            export_run_policy(runner, env, cfg, path)
+        policy = load_policy(path)
+        obs = env.get_observations()
+        actor = runner.alg.get_policy().eval()
+        with torch.inference_mode():
+            expected = actor.deterministic_controls(obs) if method != "ppo" else actor(obs)
+        torch.testing.assert_close(policy(obs["policy"]), expected)
+
+
+def test_same_seed_same_training():
+    def train():
+        runner, _ = make_runner(TrainConfig(method="cvar_bf", seed=3, **SMALL))
+        runner.learn(2)
+        return torch.cat([p.detach().flatten() for p in runner.alg.get_policy().parameters()])
+
+    assert torch.equal(train(), train())
+
+
+def test_vec_env_shapes_resets_and_logs():
+    env = vec_env(6, num_robots=2, max_steps=5, num_pedestrians=4)
+    assert env.num_envs == 6 and env.get_observations()["policy"].shape == (6, 14)
+    for step in range(5):
+        obs, rewards, dones, extras = env.step(torch.zeros(6, 2))
+    assert extras["time_outs"].all() and dones.all()  # every robot timed out at step 5
+    assert (env.world.steps == 0).all()  # ... and every world was reset
+    assert extras["log"]["/episode/timeout_rate"].tolist() == [1.0] * 6
+    with pytest.raises(ValueError, match=r"actions must have shape \(num_envs, num_actions\) = \(6, 2\)"):
+        env.step(torch.zeros(6, 3))
+    with pytest.raises(ValueError, match="multiple of num_robots"):
+        vec_env(5, num_robots=2)
+
+
+def test_train_script_refuses_overwrite_resumes_and_validates(tmp_path, load_script, capsys):
+    script = load_script("train")
+    run_dir = str(tmp_path / "run")
+    common = ["--num-envs", "16", "--steps-per-env", "4", "--num-mini-batches", "1", "--hidden-dims", "16",
+              "--save-interval", "1"]
+    script.main(["--run-dir", run_dir, "--iterations", "2", *common])
+    assert os.path.basename(latest_checkpoint(run_dir)) == "model_1.pt"
+    saved = open(os.path.join(run_dir, "model_1.pt"), "rb").read()
+    with pytest.raises(SystemExit, match="exists; pass --overwrite"):
+        script.main(["--run-dir", run_dir, "--iterations", "1", *common])
+    assert open(os.path.join(run_dir, "model_1.pt"), "rb").read() == saved  # untouched
+
+    script.main(["--resume", run_dir, "--iterations", "2"])
+    assert os.path.basename(latest_checkpoint(run_dir)) == "model_3.pt"
+    assert open(os.path.join(run_dir, "model_1.pt"), "rb").read() == saved  # earlier checkpoints kept
+    assert torch.load(os.path.join(run_dir, "model_3.pt"), weights_only=False)["iter"] == 3
+    assert json.load(open(os.path.join(run_dir, "config.json")))["method"] == "cvar_bf"
+    assert load_policy(os.path.join(run_dir, "policy.pt")).metadata["iteration"] == 3
+
+    with pytest.raises(SystemExit):  # argparse rejects an unknown method
+        script.main(["--run-dir", str(tmp_path / "x"), "--method", "sac"])
+    with pytest.raises(ValueError, match=r"TrainConfig.beta_max must be in \(0, 1\)"):
+        script.main(["--run-dir", str(tmp_path / "y"), "--beta-max", "1.5"])
+    with pytest.raises(ValueError, match="pedestrians.radius must be > 0"):
+        script.main(["--run-dir", str(tmp_path / "z"), "--pedestrian-radius", "-1"])
+
+
+def test_resume_continues_after_the_checkpoint(tmp_path):
+    cfg = TrainConfig(method="ppo", save_interval=1, **SMALL)
+    runner, _ = make_runner(cfg, log_dir=str(tmp_path))
+    runner.learn(2)
+    fresh, _ = make_runner(cfg)
+    assert resume(fresh, latest_checkpoint(str(tmp_path))) == 2
+    for a, b in zip(fresh.alg.get_policy().parameters(), runner.alg.get_policy().parameters()):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.slow
+def test_cvar_bf_training_improves_success_rate():
+    from marl_crowd.evaluation import evaluate, run_protocol
+    from policies.actors.export import RobotPolicy
+
+    cfg = TrainConfig(method="cvar_bf", num_envs=256, steps_per_env=32, seed=0)
+    runner, env = make_runner(cfg)
+
+    def success(actor):
+        worlds = [marl_crowd.CrowdWorld(50, cfg.world_config, seed=s) for s in (100, 101)]
+        policy = RobotPolicy(actor, "cvar_bf", env.layout, {})
+        runs = run_protocol(policy, worlds)
+        actor.train()
+        return sum(r["success_rate"] for r in runs) / len(runs)
+
+    untrained = success(runner.alg.get_policy())
+    runner.learn(60)
+    trained = success(runner.alg.get_policy())
+    assert trained > untrained + 0.15, (untrained, trained)
