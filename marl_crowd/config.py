@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from policies.pedestrians.orca import ORCAConfig
 from policies.pedestrians.sfm import SocialForceConfig
 
 ROBOT_MODELS = ("single_integrator", "unicycle")
@@ -115,6 +116,7 @@ class PedestrianConfig:
     react_to_robots: bool = False
     goal_tolerance: float = 0.3
     sfm: SocialForceConfig = field(default_factory=SocialForceConfig)
+    orca: ORCAConfig = field(default_factory=ORCAConfig)
 
     def __post_init__(self) -> None:
         from marl_crowd.drivers import assignment  # the driver registry imports this module's users
@@ -258,6 +260,11 @@ FLAT_FIELDS: dict[str, str] = {
     "sfm_ki": "pedestrians.sfm.ki",
     "sfm_a": "pedestrians.sfm.a",
     "sfm_b": "pedestrians.sfm.b",
+    "orca_neighbor_dist": "pedestrians.orca.neighbor_dist",
+    "orca_max_neighbors": "pedestrians.orca.max_neighbors",
+    "orca_time_horizon": "pedestrians.orca.time_horizon",
+    "orca_safety_space": "pedestrians.orca.safety_space",
+    "orca_robot_responsibility": "pedestrians.orca.robot_responsibility",
     "motion_noise": "motion_noise.enabled",
     "gmm_weights": "motion_noise.weights",
     "gmm_stds": "motion_noise.stds",

@@ -5,6 +5,10 @@ dynamics, collisions, rewards, observations and the resets of finished worlds. R
 straight at their goals (the cost of the controller is not counted).
 
     python scripts/bench_world.py --batch-sizes 1 64 1024 4096 --num-pedestrians 20
+    python scripts/bench_world.py --pedestrian-policy orca orca_rvo2 --batch-sizes 1 64 1024
+
+Several pedestrian policies give one pair of columns each (``orca_rvo2`` is RVO2 itself, world by
+world, for comparison with the batched ``orca``).
 """
 
 from __future__ import annotations
@@ -38,22 +42,27 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 4096])
     parser.add_argument("--num-pedestrians", type=int, default=20)
-    parser.add_argument("--pedestrian-policy", default="sfm")
+    parser.add_argument("--pedestrian-policy", nargs="+", default=["sfm"], help="one or more pedestrian policies")
     parser.add_argument("--robot-model", default="single_integrator")
-    parser.add_argument("--seconds", type=float, default=3.0, help="approximate time per batch size")
+    parser.add_argument("--seconds", type=float, default=3.0, help="approximate time per batch size and policy")
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
 
+    policies = args.pedestrian_policy
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}; "
-          f"1 {args.robot_model} robot + {args.num_pedestrians} {args.pedestrian_policy} pedestrians\n")
-    print("| B | world-steps/s | ms per batched step |\n|---:|---:|---:|")
-    kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=args.pedestrian_policy,
-                  robot_model=args.robot_model)
+          f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(policies)} pedestrians\n")
+    prefix = (lambda name: f"{name} ") if len(policies) > 1 else (lambda name: "")  # noqa: E731
+    columns = [f"{prefix(name)}{column}" for name in policies for column in ("world-steps/s", "ms per batched step")]
+    print("| B | " + " | ".join(columns) + " |\n|---:|" + "---:|" * len(columns))
     for batch in args.batch_sizes:
-        probe = world_steps_per_second(batch, 5, 2, args.device, **kwargs)
-        steps = max(10, int(args.seconds * probe / batch))
-        rate = world_steps_per_second(batch, steps, 5, args.device, **kwargs)
-        print(f"| {batch} | {rate:,.0f} | {1000 * batch / rate:.2f} |")
+        cells = []
+        for policy in policies:
+            kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=policy, robot_model=args.robot_model)
+            probe = world_steps_per_second(batch, 5, 2, args.device, **kwargs)
+            steps = max(10, int(args.seconds * probe / batch))
+            rate = world_steps_per_second(batch, steps, 5, args.device, **kwargs)
+            cells += [f"{rate:,.0f}", f"{1000 * batch / rate:.2f}"]
+        print(f"| {batch} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
