@@ -8,7 +8,8 @@ straight at their goals (the cost of the controller is not counted).
     python scripts/bench_world.py --pedestrian-policy orca orca_rvo2 --batch-sizes 1 64 1024
 
 Several pedestrian policies give one pair of columns each (``orca_rvo2`` is RVO2 itself, world by
-world, for comparison with the batched ``orca``).
+world, for comparison with the batched ``orca``). ``--model-only`` times the pedestrian model
+alone on a world's crowd state, to separate its cost from the rest of the world step.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import time
 import torch
 
 import marl_crowd
+from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
 from policies.robots import GoalSeeking
 
 
@@ -38,6 +40,21 @@ def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str
     return steps * num_worlds / (time.perf_counter() - start)
 
 
+def model_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str, **world_kwargs) -> float:
+    """World-steps/s of the pedestrian model alone, on the crowd state of worlds that walked ``warmup`` steps."""
+    world = marl_crowd.make_world(num_worlds, device=device, seed=0, **world_kwargs)
+    for _ in range(warmup):
+        world.step(torch.zeros(num_worlds, world.num_robots, 2, device=device))
+    model, state = PEDESTRIAN_POLICIES[world_kwargs["pedestrian_policy"]](world.config.pedestrians), world.crowd_state()
+    model(state)
+    start = time.perf_counter()
+    for _ in range(steps):
+        model(state)
+    if device != "cpu":
+        torch.cuda.synchronize()
+    return steps * num_worlds / (time.perf_counter() - start)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 4096])
@@ -46,11 +63,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--robot-model", default="single_integrator")
     parser.add_argument("--seconds", type=float, default=3.0, help="approximate time per batch size and policy")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--model-only", action="store_true", help="time the pedestrian model alone")
     args = parser.parse_args(argv)
+    measure = model_steps_per_second if args.model_only else world_steps_per_second
 
     policies = args.pedestrian_policy
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}; "
-          f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(policies)} pedestrians\n")
+          f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(policies)} pedestrians"
+          f"{'; pedestrian model only' if args.model_only else ''}\n")
     prefix = (lambda name: f"{name} ") if len(policies) > 1 else (lambda name: "")  # noqa: E731
     columns = [f"{prefix(name)}{column}" for name in policies for column in ("world-steps/s", "ms per batched step")]
     print("| B | " + " | ".join(columns) + " |\n|---:|" + "---:|" * len(columns))
@@ -58,9 +78,9 @@ def main(argv: list[str] | None = None) -> None:
         cells = []
         for policy in policies:
             kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=policy, robot_model=args.robot_model)
-            probe = world_steps_per_second(batch, 5, 2, args.device, **kwargs)
+            probe = measure(batch, 5, 2, args.device, **kwargs)
             steps = max(10, int(args.seconds * probe / batch))
-            rate = world_steps_per_second(batch, steps, 5, args.device, **kwargs)
+            rate = measure(batch, steps, 5, args.device, **kwargs)
             cells += [f"{rate:,.0f}", f"{1000 * batch / rate:.2f}"]
         print(f"| {batch} | " + " | ".join(cells) + " |")
 
