@@ -328,7 +328,7 @@ def add_world_arguments(parser: argparse.ArgumentParser) -> None:
             default = default[part]
         option = "--" + key.replace("_", "-")
         if isinstance(default, bool):
-            group.add_argument(option, dest=key, type=_parse_bool, default=None, metavar="{true,false}",
+            group.add_argument(option, dest=key, type=parse_bool, default=None, metavar="{true,false}",
                                help=f"default {default}")
         elif isinstance(default, tuple):
             group.add_argument(option, dest=key, type=float, nargs=len(default), default=None,
@@ -343,7 +343,7 @@ def world_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return {k: v for k, v in vars(args).items() if k in FLAT_FIELDS and v is not None}
 
 
-def _parse_bool(text: str) -> bool:
+def parse_bool(text: str) -> bool:
     lowered = text.lower()
     if lowered in ("1", "true", "yes", "on"):
         return True

@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from marl_crowd.config import world_config
+from marl_crowd.config import parse_bool, world_config
 from marl_crowd.vec_env import CrowdVecEnv, vec_env
 from policies.actors import export_policy
 
@@ -36,7 +36,8 @@ class TrainConfig:
     """PPO on the crowd: paper task by default (single integrator, 20 SFM pedestrians).
 
     ``world`` holds flat world options (``marl_crowd.FLAT_FIELDS``). ``alpha``, ``beta_max``,
-    ``delta_r_scale``, ``solver``, ``input_set`` configure the safety layer (CVaR-BF methods).
+    ``delta_r_scale``, ``solver``, ``input_set`` configure the safety layer (CVaR-BF methods);
+    ``relative_features`` appends goal and obstacle offsets to the networks' inputs.
     """
 
     method: str = "cvar_bf"
@@ -62,6 +63,7 @@ class TrainConfig:
     delta_r_scale: float = 1.5
     solver: str = "active_set"
     input_set: str = "polygon"
+    relative_features: bool = True
     world: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -95,14 +97,14 @@ class TrainConfig:
 def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
     """The train_cfg dict rsl-rl's OnPolicyRunner takes."""
     world = cfg.world_config
-    mlp = {"hidden_dims": list(cfg.hidden_dims), "activation": cfg.activation, "obs_normalization": True}
+    mlp = {"hidden_dims": list(cfg.hidden_dims), "activation": cfg.activation, "obs_normalization": True,
+           "layout": layout, "relative_features": cfg.relative_features}
     actor = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std}}
     if cfg.method == "ppo":
-        actor["class_name"] = "MLPModel"
+        actor["class_name"] = "policies.actors.features:PolicyMLP"
     else:
         actor.update({
             "class_name": "policies.actors.cvar_barrier:CVaRBarrierActor",
-            "layout": layout,
             "mode": "through_layer" if cfg.method == "cvar_bf" else "latent",
             "filter_cfg": {"robot_radius": world.robot.radius, "alpha": cfg.alpha, "v_max": world.robot.v_max,
                            "omega_max": world.robot.omega_max, "lookahead": world.robot.lookahead,
@@ -122,7 +124,7 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
                       "learning_rate": cfg.learning_rate, "max_grad_norm": 1.0, "schedule": "adaptive",
                       "desired_kl": cfg.desired_kl},
         "actor": actor,
-        "critic": {**mlp, "class_name": "MLPModel"},
+        "critic": {**mlp, "class_name": "policies.actors.features:PolicyMLP"},
         "logger": "tensorboard",
     }
 
@@ -191,9 +193,12 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
             continue
         default = getattr(defaults, f.name)
         option = "--" + f.name.replace("_", "-")
-        if isinstance(default, tuple):
+        if isinstance(default, bool):
+            group.add_argument(option, dest=f.name, type=parse_bool, default=default, metavar="{true,false}",
+                               help=f"default {default}")
+        elif isinstance(default, tuple):
             group.add_argument(option, dest=f.name, type=type(default[0]), nargs="+", default=default)
-        elif isinstance(default, (int, float, str)) and not isinstance(default, bool):
+        elif isinstance(default, (int, float, str)):
             choices = METHODS if f.name == "method" else None
             group.add_argument(option, dest=f.name, type=type(default), default=default, choices=choices,
                                help=f"default {default}")

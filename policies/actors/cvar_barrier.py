@@ -15,7 +15,8 @@ softmax([l_1..l_K, 0])[:K]`` (so ``beta_i >= beta_min`` and ``sum beta_i < beta_
 ``delta_r = delta_r_scale (R_r + R_o) sigmoid(.)``.
 
 The actor is an rsl-rl ``MLPModel`` (constructed by rsl-rl's PPO from a config dict), so the
-runner, storage, logging and checkpoints are rsl-rl's own.
+runner, storage, logging and checkpoints are rsl-rl's own; like the other models it appends
+relative-position features to its input (:mod:`policies.actors.features`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from rsl_rl.modules import MLP
 from tensordict import TensorDict
 from torch import Tensor
 
+from policies.actors.features import RelativeFeatures
 from policies.actors.observation_parts import RobotObservation, split_observation
 from safety import CVaRBarrierFilter, constant_velocity_gmm
 from safety.filter import FilterConfig, FilterInfo
@@ -47,7 +49,7 @@ class LayerOutput:
     info: FilterInfo
 
 
-class CVaRBarrierActor(MLPModel):
+class CVaRBarrierActor(RelativeFeatures, MLPModel):
     """rsl-rl actor with the CVaR-BF-QP inside; ``output_dim`` is 2 (through_layer) or 2 + 2K (latent)."""
 
     def __init__(
@@ -65,6 +67,7 @@ class CVaRBarrierActor(MLPModel):
         beta_min: float = 1e-3,
         delta_r_scale: float = 1.5,
         geometry_group: str = "policy",
+        relative_features: bool = True,
         **mlp_kwargs,
     ) -> None:
         if mode not in MODES:
@@ -72,12 +75,13 @@ class CVaRBarrierActor(MLPModel):
         if layout.get("frame") != "world":
             raise ValueError("CVaRBarrierActor needs world-frame observations (observation_frame='world')")
         k = layout["num_obstacles"]
+        self.layout, self.relative_features = dict(layout), relative_features
         expected = 2 if mode == "through_layer" else 2 + 2 * k
         if output_dim != expected:
             raise ValueError(f"mode={mode!r} with K={k} obstacles needs output_dim={expected} (the env's "
                              f"num_actions), got {output_dim}")
         super().__init__(obs, obs_groups, obs_set, output_dim, **mlp_kwargs)
-        self.mode, self.layout, self.num_obstacles = mode, dict(layout), k
+        self.mode, self.num_obstacles = mode, k
         self.filter = CVaRBarrierFilter(FilterConfig(robot_model=layout["robot_model"], **(filter_cfg or {})))
         cfg = self.filter.config
         if not 0 < beta_min * k < cfg.beta_max:

@@ -30,7 +30,8 @@ def export_policy(actor: torch.nn.Module, path: str, method: str, layout: dict, 
     if os.path.exists(path) and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     torch.save({"format": FORMAT_NAME, "version": FORMAT_VERSION, "method": method, "layout": dict(layout),
-                "actor_cfg": copy.deepcopy(actor_cfg), "obs_dim": int(actor.obs_dim),
+                "actor_cfg": copy.deepcopy(actor_cfg),
+                "obs_dim": layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"],
                 "num_actions": int(actor.distribution.output_dim if actor.distribution is not None else 2),
                 "state_dict": {k: v.cpu() for k, v in actor.state_dict().items()}, "metadata": metadata or {}}, path)
 

@@ -1,0 +1,61 @@
+"""Relative-position features appended to the observation inside the actor and critic networks.
+
+The paper's observation is in world coordinates, so an MLP must learn to subtract the robot's
+position from the goal's and the obstacles' before it can steer -- slow to learn from scratch.
+The networks here append ``goal - p`` and ``p_o - p`` (zero for empty slots) to their input. The
+observation the env emits stays the paper's; this is an architecture choice of the models (an
+option, ``relative_features``), applied the same way to every method so that they compare fairly.
+"""
+
+from __future__ import annotations
+
+import torch
+from rsl_rl.models import MLPModel
+from tensordict import TensorDict
+from torch import Tensor
+
+from policies.actors.observation_parts import split_observation
+
+
+def relative_features(observations: Tensor, layout: dict) -> Tensor:
+    """(N, D) observations -> (N, 2 + 2K): goal - p, then (p_o - p) per obstacle slot (0 if empty)."""
+    parts = split_observation(observations[..., : layout["robot_state_dim"] + layout["num_obstacles"]
+                                           * layout["obstacle_dim"]], layout)
+    position = parts.state[..., :2]
+    to_obstacles = (parts.obstacle_pos - position.unsqueeze(-2)) * parts.obstacle_mask.unsqueeze(-1)
+    return torch.cat([parts.goal - position, to_obstacles.flatten(-2)], dim=-1)
+
+
+class RelativeFeatures:
+    """Mixin for rsl-rl ``MLPModel``s: set ``self.layout`` and ``self.relative_features`` before
+    ``MLPModel.__init__`` runs."""
+
+    layout: dict
+    relative_features: bool
+
+    def _extra_dim(self) -> int:
+        return 2 + 2 * self.layout["num_obstacles"] if self.relative_features else 0
+
+    def _get_obs_dim(self, obs: TensorDict, obs_groups: dict, obs_set: str) -> tuple[list[str], int]:
+        groups, dim = super()._get_obs_dim(obs, obs_groups, obs_set)
+        return groups, dim + self._extra_dim()
+
+    def _network_input(self, obs: TensorDict) -> Tensor:
+        x = torch.cat([obs[group] for group in self.obs_groups], dim=-1)
+        return torch.cat([x, relative_features(x, self.layout)], dim=-1) if self.relative_features else x
+
+    def get_latent(self, obs: TensorDict, masks: Tensor | None = None, hidden_state=None) -> Tensor:
+        return self.obs_normalizer(self._network_input(obs))
+
+    def update_normalization(self, obs: TensorDict) -> None:
+        if self.obs_normalization:
+            self.obs_normalizer.update(self._network_input(obs))
+
+
+class PolicyMLP(RelativeFeatures, MLPModel):
+    """rsl-rl ``MLPModel`` (vanilla PPO actor, critics) with optional relative features."""
+
+    def __init__(self, obs: TensorDict, obs_groups: dict, obs_set: str, output_dim: int, layout: dict,
+                 relative_features: bool = True, **mlp_kwargs) -> None:
+        self.layout, self.relative_features = dict(layout), relative_features
+        super().__init__(obs, obs_groups, obs_set, output_dim, **mlp_kwargs)

@@ -1,0 +1,76 @@
+"""Plot learning curves of training runs from their TensorBoard logs.
+
+    python scripts/plot_training.py runs/cvar_bf_single_integrator_s0 runs/ppo_single_integrator_s0 \
+        --out results/learning_curves.png
+
+One panel per metric (success, collision and timeout rates, discounted return, mean beta and
+Delta R when logged), x axis in environment steps; an existing output file is kept unless
+``--overwrite``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
+
+PANELS = [("/episode/success_rate", "success rate"), ("/episode/collision_rate", "collision rate"),
+          ("/episode/timeout_rate", "timeout rate"), ("/episode/discounted_return", "discounted return"),
+          ("/safety/beta", "mean Σβ"), ("/safety/delta_r", "mean ΔR (m)")]
+
+
+def read_scalars(run_dir: str) -> dict[str, list[tuple[int, float]]]:
+    events = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+def steps_per_iteration(run_dir: str) -> int:
+    with open(os.path.join(run_dir, "config.json")) as f:
+        cfg = json.load(f)
+    return cfg["num_envs"] * cfg["steps_per_env"]
+
+
+def main(argv: list[str] | None = None) -> str:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", help="run directories written by scripts/train.py")
+    parser.add_argument("--out", default="results/learning_curves.png")
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    if os.path.exists(args.out) and not args.overwrite:
+        sys.exit(f"error: {args.out} exists; pass --overwrite to replace it")
+    runs = {run: read_scalars(run) for run in args.runs}
+    panels = [(tag, label) for tag, label in PANELS if any(tag in scalars for scalars in runs.values())]
+    if not panels:
+        sys.exit(f"error: no episode metrics logged in {args.runs}")
+    cols = min(3, len(panels))
+    rows = (len(panels) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows), squeeze=False)
+    for ax, (tag, label) in zip(axes.flat, panels):
+        for run, scalars in runs.items():
+            if tag in scalars:
+                scale = steps_per_iteration(run)
+                x, y = zip(*scalars[tag])
+                ax.plot([i * scale for i in x], y, label=os.path.basename(os.path.normpath(run)))
+        ax.set_title(label)
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    fig.savefig(args.out, dpi=120)
+    print(f"wrote {args.out}")
+    return args.out
+
+
+if __name__ == "__main__":
+    main()
