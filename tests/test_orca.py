@@ -112,9 +112,9 @@ def random_crowd(seed, num_worlds=64, num_robots=1, num_pedestrians=20, spread=6
     present = torch.ones(num_worlds, N, dtype=torch.bool)
     if not present_robots:
         present[::2, :num_robots] = False
+    speeds = torch.rand(num_worlds, num_pedestrians, generator=g) + 0.5
     return CrowdState(rand(num_worlds, N, 2) * spread, rand(num_worlds, N, 2) * 1.5, radii, present,
-                      rand(num_worlds, num_pedestrians, 2) * 6.0, torch.rand(num_worlds, num_pedestrians, generator=g) + 0.5,
-                      num_robots, 0.1)
+                      rand(num_worlds, num_pedestrians, 2) * 6.0, speeds, num_robots, 0.1)
 
 
 SCENES = {
@@ -150,7 +150,8 @@ def circle_scene(num_worlds, num_agents, radius=5.0, seed=0):
     """RVO2's circle: agents on a circle head for the antipodal points; slightly uneven angles and
     preferred speeds U[0.5, 1.5] break the symmetry. One robot, far away, ignored."""
     g = torch.Generator().manual_seed(seed)
-    angle = torch.arange(num_agents) * 2 * math.pi / num_agents + 0.2 * (torch.rand(num_worlds, num_agents, generator=g) - 0.5)
+    jitter = 0.2 * (torch.rand(num_worlds, num_agents, generator=g) - 0.5)
+    angle = torch.arange(num_agents) * 2 * math.pi / num_agents + jitter
     start = radius * torch.stack([angle.cos(), angle.sin()], dim=-1)
     positions = torch.cat([torch.full((num_worlds, 1, 2), 50.0), start], dim=1)
     speeds = 0.5 + torch.rand(num_worlds, num_agents, generator=g)

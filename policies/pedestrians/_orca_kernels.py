@@ -11,6 +11,8 @@ multiplication by its reciprocal, as in RVO2's ``Vector2``). ORCA's LP3 meets ne
 whose intersection lies hundreds of metres away, where float32 and float64 answers differ by
 centimetres per second; matching RVO2's rounding is what makes the two agree to ~1e-6 m/s and
 whole runs coincide. All constants are float32 so that numba keeps every operation in float32.
+The one known difference: neighbours at exactly the same float32 distance are taken in index
+order here and in k-d tree order by RVO2, which changes the LP's rounding (~1e-10 m/s).
 
 One world per ``prange`` iteration: the LP of an agent is sequential, so parallelism comes from
 the batch, and each world gets its own scratch buffers. :func:`orca_kernel_serial` runs the same

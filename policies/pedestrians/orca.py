@@ -26,7 +26,7 @@ from torch import Tensor
 from policies.pedestrians._orca_kernels import orca_kernel, orca_kernel_serial
 from policies.pedestrians.base import CrowdState, PedestrianPolicy
 
-#: Batches of fewer worlds run in the calling thread (one world is ~10 us of work; waking numba's
+#: Batches of fewer worlds run in the calling thread (one world is ~15 us of work; waking numba's
 #: thread pool costs ~50 us on an idle machine and milliseconds on a busy one).
 PARALLEL_MIN_WORLDS = 16
 
