@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from policies.robots.filtered import SafetyPass
+from policies.safety_pass import SafetyPass
 
 FORMAT_NAME = "marl_crowd.robot_policy"
 FORMAT_VERSION = 1

@@ -9,27 +9,14 @@ Like every robot policy they read only the observation (layout as data).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import Tensor
 
 from policies.actors.observation_parts import split_observation
 from policies.robots.goal_seeking import GoalSeeking
+from policies.safety_pass import SafetyPass
 from safety import CVaRBarrierFilter, constant_velocity_gmm
 from safety.filter import FilterConfig
-
-
-@dataclass
-class SafetyPass:
-    """What a safety layer did at the last call (N robots, K slots), for logs and the viewer."""
-
-    u_nom: Tensor
-    beta: Tensor
-    delta_r: Tensor
-    u_safe: Tensor
-    infeasible: Tensor
-    observed: Tensor
 
 
 class FilteredGoalSeeking:
