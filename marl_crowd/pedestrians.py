@@ -1,7 +1,8 @@
 """Registry of the pedestrian drivers a world can be built with (``pedestrians.policy``).
 
 A factory takes the :class:`~marl_crowd.config.PedestrianConfig` and returns the model, or None
-for ``"external"`` pedestrians, whose velocities come through the env's ``step``.
+for ``"external"`` pedestrians, whose velocities come through the env's ``step``. Which pedestrian
+gets which driver (mixtures, checkpoints) is :mod:`marl_crowd.drivers`.
 """
 
 from __future__ import annotations
@@ -34,6 +35,3 @@ PEDESTRIAN_POLICIES: dict[str, Callable[["PedestrianConfig"], PedestrianPolicy |
     "external": lambda config: None,
 }
 
-
-def make_pedestrian_policy(config: "PedestrianConfig") -> PedestrianPolicy | None:
-    return PEDESTRIAN_POLICIES[config.policy](config)
