@@ -47,7 +47,8 @@ class Scenario:
         return self._in_arena(gen, (n, count), self.config.pedestrians.radius)
 
     def pedestrian_goals(self, gen: torch.Generator, positions: Tensor, goals: Tensor | None) -> Tensor:
-        """New goals (n, P, 2) for pedestrians at ``positions``; ``goals`` are the reached ones (None at reset)."""
+        """New goals (..., 2) for pedestrians at ``positions`` (..., 2); ``goals`` are the ones they
+        reached (None at reset)."""
         return self._in_arena(gen, tuple(positions.shape[:-1]), self.config.pedestrians.radius)
 
 

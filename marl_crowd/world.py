@@ -338,8 +338,9 @@ class CrowdWorld:
         distance = (ped_pos - ped_goals).norm(dim=-1)
         arrived = distance < cfg.pedestrians.goal_tolerance
         if self.num_pedestrians and bool(arrived.any()):
-            fresh = self.scenario.pedestrian_goals(self.generator, ped_pos, ped_goals)
-            self.goals[:, R:] = torch.where(arrived.unsqueeze(-1), fresh, ped_goals)
+            world, ped = arrived.nonzero(as_tuple=True)
+            self.goals[world, R + ped] = self.scenario.pedestrian_goals(self.generator, ped_pos[world, ped],
+                                                                        ped_goals[world, ped])
         if not self.external_pedestrians:
             return None, None
         ext = self.external_index
