@@ -42,6 +42,11 @@ class SocialForceConfig:
                 raise ValueError(f"SocialForceConfig.{name} must be > 0, got {value}")
 
 
+# Waking numba's worker threads costs tens of microseconds (milliseconds when the cores are busy),
+# more than a small batch takes: small batches run on the calling thread alone.
+PARALLEL_MIN_WORLDS = 64
+
+
 class SocialForce(PedestrianPolicy):
     def __init__(self, config: SocialForceConfig | None = None, react_to_robots: bool = False) -> None:
         self.config = config or SocialForceConfig()
@@ -57,9 +62,16 @@ class SocialForce(PedestrianPolicy):
         cfg, first = self.config, self.first_partner(state)
         as_np = lambda t: np.ascontiguousarray(t.detach().numpy())  # noqa: E731
         out = np.empty(state.goals.shape, dtype=np.float32)
-        _social_force_kernel(as_np(state.positions.float()), as_np(state.velocities.float()), as_np(state.radii.float()),
-                             as_np(state.present), as_np(state.goals.float()), as_np(state.preferred_speeds.float()),
-                             state.num_robots, first, cfg.ki, cfg.a, cfg.b, state.dt, out)
+        threads = numba.get_num_threads()
+        if state.goals.shape[0] < PARALLEL_MIN_WORLDS:
+            numba.set_num_threads(1)  # thread-local; restored below
+        try:
+            _social_force_kernel(as_np(state.positions.float()), as_np(state.velocities.float()),
+                                 as_np(state.radii.float()), as_np(state.present), as_np(state.goals.float()),
+                                 as_np(state.preferred_speeds.float()), state.num_robots, first, cfg.ki, cfg.a, cfg.b,
+                                 state.dt, out)
+        finally:
+            numba.set_num_threads(threads)
         return torch.from_numpy(out).to(state.positions.dtype)
 
     def torch_velocities(self, state: CrowdState) -> Tensor:
@@ -87,7 +99,7 @@ class SocialForce(PedestrianPolicy):
         return velocity * torch.clamp(limit / speed.clamp_min(1e-12), max=1.0).unsqueeze(-1)
 
 
-@numba.njit(parallel=True, cache=True, fastmath=False)
+@numba.njit(parallel=True, cache=True)
 def _social_force_kernel(positions, velocities, radii, present, goals, speeds, num_robots, first, ki, a, b, dt, out):
     B, N = radii.shape
     P = goals.shape[1]
@@ -116,3 +128,4 @@ def _social_force_kernel(positions, velocities, radii, present, goals, speeds, n
             scale = min(speeds[w, p] / max(speed, 1e-12), 1.0)
             out[w, p, 0] = nx * scale
             out[w, p, 1] = ny * scale
+
