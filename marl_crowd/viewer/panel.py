@@ -1,0 +1,194 @@
+"""The viewer's control panel (viser GUI): every widget's callback calls one :class:`ViewerApp` method.
+
+The panel holds no state of its own beyond its widgets; :meth:`ControlPanel.refresh` rewrites the
+text, the plot and the time slider from the app after every change.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+import viser
+import viser.uplot
+
+from marl_crowd.evaluation import BUILTIN
+from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
+from marl_crowd.presets import PRESETS
+from marl_crowd.viewer.recording import Frame
+from marl_crowd.viewer.scene import OVERLAYS, observed_obstacles
+
+if TYPE_CHECKING:
+    from marl_crowd.viewer.app import ViewerApp
+
+#: Pedestrian drivers the viewer can step by itself (external ones need actions from outside).
+VIEWER_PEDESTRIANS = tuple(name for name in PEDESTRIAN_POLICIES if name != "external")
+STATUS_TEXT = ("running", "reached the goal", "collided", "timed out")
+PANEL_EVERY = 5  # steps between panel updates while playing (each one resends the text and plot series)
+CLEARANCE_CAP = 10.0  # m, plotted in place of inf (nobody else in the world)
+
+
+def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.GuiEvent], None]:
+    """A GUI callback that runs ``action`` and reports an error in the panel instead of raising
+    on viser's worker thread."""
+
+    @functools.wraps(action)
+    def callback(_: viser.GuiEvent) -> None:
+        if app.panel.refreshing:
+            return  # a value written by refresh(), not by the user
+        try:
+            action()
+        except Exception as error:  # noqa: BLE001 - any failure is shown to the user, who can retry
+            app.message = f"{type(error).__name__}: {error}"
+            app.panel.refresh()
+
+    return callback
+
+
+class ControlPanel:
+    """Playback, episode, pedestrian, overlay, safety-layer and recording controls for ``app``."""
+
+    def __init__(self, gui: viser.GuiApi, app: "ViewerApp") -> None:
+        self.app, self.refreshing = app, False
+        self._refreshed_at = -PANEL_EVERY
+        session = app.session
+        on = functools.partial(_reporting, app)
+
+        with gui.add_folder("Playback"):
+            self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+            self.pause = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
+            self.step = gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT)
+            self.speed = gui.add_slider("Speed (x real time)", min=0.25, max=8.0, step=0.25, initial_value=1.0)
+            self.time = gui.add_slider("Replay frame", min=0, max=1, step=1, initial_value=0, disabled=True)
+            self.status = gui.add_markdown("")
+        self.play.on_click(on(app.play))
+        self.pause.on_click(on(app.pause))
+        self.step.on_click(on(app.step))
+        self.speed.on_update(on(lambda: app.set_speed(self.speed.value)))
+        self.time.on_update(on(lambda: app.seek(int(self.time.value))))
+
+        with gui.add_folder("Safety layer"):
+            self.safety = gui.add_markdown("")
+            self.plot = gui.add_uplot(
+                data=(np.zeros(1), np.zeros(1), np.zeros(1)),
+                series=(viser.uplot.Series(label="t (s)"),
+                        viser.uplot.Series(label="clearance (m)", stroke="#1f77b4", width=2),
+                        viser.uplot.Series(label="β", stroke="#d62728", width=2)),
+                scales={"x": viser.uplot.Scale(time=False)},  # seconds of the episode, not dates
+                title="robot 0 of the left world", aspect=1.6)
+
+        with gui.add_folder("Episode"):
+            self.seed = gui.add_number("Seed", initial_value=session.seed, step=1)
+            self.reset = gui.add_button("Reset")
+            self.controller = gui.add_dropdown("Controller", BUILTIN, initial_value=session.controller_name
+                                               if session.controller_name in BUILTIN else BUILTIN[0])
+            self.checkpoint = gui.add_text("Checkpoint (.pt)", initial_value="")
+            self.load_checkpoint = gui.add_button("Use checkpoint")
+        self.reset.on_click(on(lambda: app.reset(int(self.seed.value))))
+        self.controller.on_update(on(lambda: app.set_controller(self.controller.value)))
+        self.load_checkpoint.on_click(on(lambda: app.set_controller(self.checkpoint.value.strip())))
+
+        cfg = session.world.config.pedestrians
+        with gui.add_folder("Pedestrians"):
+            self.preset = gui.add_dropdown("Preset", tuple(PRESETS), initial_value="paper")
+            self.pedestrian_policy = gui.add_dropdown(
+                "Policy", VIEWER_PEDESTRIANS, initial_value=cfg.policy if cfg.policy in VIEWER_PEDESTRIANS else "sfm")
+            self.pedestrian_count = gui.add_number("Count", initial_value=cfg.num, min=0, step=1)
+            self.swap = gui.add_button("Apply")
+        self.preset.on_update(on(self._show_preset))
+        self.swap.on_click(on(lambda: app.swap_pedestrians(self.pedestrian_policy.value,
+                                                           int(self.pedestrian_count.value), self.preset.value)))
+
+        with gui.add_folder("Overlays"):
+            self.overlays = {name: gui.add_checkbox(name.replace("_", " "), initial_value=True) for name in OVERLAYS}
+        for name, box in self.overlays.items():
+            box.on_update(on(functools.partial(lambda n, b: app.set_overlay(n, b.value), name, box)))
+
+        with gui.add_folder("Recording"):
+            self.save_path = gui.add_text("Save to", initial_value="episode.npz")
+            self.overwrite = gui.add_checkbox("Overwrite", initial_value=False)
+            self.save = gui.add_button("Save episode")
+            self.replay_a = gui.add_text("Recording A", initial_value="")
+            self.replay_b = gui.add_text("Recording B", initial_value="")
+            self.replay = gui.add_button("Replay A")
+            self.compare_files = gui.add_button("Compare A | B")
+            self.controller_a = gui.add_text("Controller A", initial_value="cvar_bf_qp")
+            self.controller_b = gui.add_text("Controller B", initial_value="cbf_qp")
+            self.compare_controllers = gui.add_button("Compare controllers")
+            self.live = gui.add_button("Back to live")
+        self.save.on_click(on(lambda: app.save(self.save_path.value.strip(), overwrite=self.overwrite.value)))
+        self.replay.on_click(on(lambda: app.replay(self.replay_a.value.strip())))
+        self.compare_files.on_click(on(lambda: app.replay(self.replay_a.value.strip(), self.replay_b.value.strip())))
+        self.compare_controllers.on_click(on(lambda: app.compare_controllers(self.controller_a.value.strip(),
+                                                                             self.controller_b.value.strip())))
+        self.live.on_click(on(app.go_live))
+
+    def _show_preset(self) -> None:
+        """Fill the policy and count fields with what the chosen preset would set."""
+        options = self.app.session.swap_options(preset=self.preset.value)
+        self.pedestrian_count.value = options["num_pedestrians"]
+        if options["pedestrian_policy"] in VIEWER_PEDESTRIANS:
+            self.pedestrian_policy.value = options["pedestrian_policy"]
+
+    def refresh(self) -> None:
+        """Rewrite the status, safety text, plot and replay slider from the app (while playing,
+        every PANEL_EVERY steps: a panel rewritten at every frame keeps re-rendering in the browser)."""
+        app = self.app
+        position = app.length if app.live else app.time
+        if app.playing and 0 <= position - self._refreshed_at < PANEL_EVERY:
+            return
+        self.refreshing = True
+        try:
+            mode = "live" if app.live else f"replay, frame {app.time} / {app.length - 1}"
+            _assign(self.status, "content", f"**{'playing' if app.playing else 'paused'}** · {mode}"
+                    + (f"\n\n{app.message}" if app.message else ""))
+            _assign(self.time, "disabled", app.live)
+            _assign(self.time, "max", max(app.length - 1, 1))
+            _assign(self.time, "value", 0 if app.live else app.time)
+            shown = app.shown()
+            _assign(self.safety, "content", "\n\n".join(safety_text(frame, meta) for frame, _, meta in shown))
+            self._plot(shown[0])
+            self._refreshed_at = position
+        finally:
+            self.refreshing = False
+
+    def _plot(self, shown: tuple[Frame, np.ndarray, dict[str, Any]]) -> None:
+        frame, trail, meta = shown
+        series = self.app.session.recording() if self.app.live else self.app.recordings[0]
+        t = len(trail)
+        clearance = np.minimum(series.arrays["clearance"][:t, 0], CLEARANCE_CAP)
+        beta = np.array([beta_sum(series.frame(i), 0) for i in range(t)])
+        self.plot.data = (np.arange(t) * meta["dt"], clearance.astype(np.float64), np.nan_to_num(beta))
+
+
+def _assign(handle: Any, name: str, value: Any) -> None:
+    """Set a widget property only when it changes (every assignment is a message to the browser)."""
+    if getattr(handle, name) != value:
+        setattr(handle, name, value)
+
+
+def beta_sum(frame: Frame, robot: int) -> float:
+    """Σβ over robot ``robot``'s observed obstacle slots (NaN without a risk level or obstacle)."""
+    who, *_, slot = observed_obstacles(frame)
+    slots = slot[who == robot]
+    return float(frame.beta[robot, slots].sum()) if len(slots) else float("nan")
+
+
+def safety_text(frame: Frame, meta: dict[str, Any]) -> str:
+    """Markdown: per robot, status, β, ΔR, QP feasibility and u_nom -> u_safe."""
+    lines = [f"**{meta['controller']}** · seed {meta['seed']}"]
+    who, *_, slot = observed_obstacles(frame)
+    for r, status in enumerate(frame.status):
+        slots = slot[who == r]
+        beta, delta_r = beta_sum(frame, r), frame.delta_r[r, slots]
+        delta_text = f"{np.nanmean(delta_r):.2f} m" if len(slots) and not np.isnan(delta_r).all() else "–"
+        qp = "–" if np.isnan(frame.u_safe[r]).all() else ("**INFEASIBLE**" if frame.infeasible[r] else "feasible")
+        lines.append(f"robot {r}: {STATUS_TEXT[int(status)]}, clearance {frame.clearance[r]:.2f} m  \n"
+                     f"β = {'–' if np.isnan(beta) else f'{beta:.3f}'} · ΔR = {delta_text} · QP {qp}  \n"
+                     f"u_nom = {_vector(frame.u_nom[r])} → u_safe = {_vector(frame.u_safe[r])}")
+    return "\n\n".join(lines)
+
+
+def _vector(u: np.ndarray) -> str:
+    return "–" if np.isnan(u).all() else f"({u[0]:+.2f}, {u[1]:+.2f})"

@@ -1,0 +1,116 @@
+"""Episodes as data: one :class:`Frame` per time step, a :class:`Recording` per episode, and its file.
+
+A frame holds the state of one world at step ``t`` together with what the robot controller did
+*from* that state (its action and, for controllers with a safety layer, the layer's pass), so the
+drawn safety radius and GMM predictions belong to the drawn positions.
+
+File format: a ``.npz`` (``numpy.savez_compressed``, no pickles) with ``format`` =
+``"marl_crowd.episode"``, ``version`` = 1, ``meta`` (a JSON string: seed, controller, flat world
+options, dt, arena size, robots, GMM) and one array per :data:`FRAME_FIELDS` entry, stacked over
+the T frames.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+FORMAT_NAME = "marl_crowd.episode"
+FORMAT_VERSION = 1
+
+#: Robot episode status per frame (``Frame.status``).
+RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
+
+
+@dataclass
+class Frame:
+    """World ``t`` of an episode (N agents, robots first; R robots; K observed obstacle slots).
+
+    State: ``positions``, ``velocities`` (N, 2) m, m/s; ``headings`` (N,) rad; ``goals`` (N, 2) m;
+    ``radii`` (N,) m; ``present`` (N,) bool; ``status`` (R,) int8 (RUNNING/SUCCESS/COLLISION/TIMEOUT);
+    ``clearance`` (R,) m to the nearest other disc (inf when alone).
+    Controller: ``observations`` (R, D) robot observations; ``actions`` (R, 2) the controls it
+    returned; its safety layer's ``u_nom``, ``u_safe`` (R, 2), ``beta``, ``delta_r`` (R, K) (NaN
+    where the controller has no such quantity) and ``infeasible`` (R,) bool.
+    """
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    headings: np.ndarray
+    goals: np.ndarray
+    radii: np.ndarray
+    present: np.ndarray
+    status: np.ndarray
+    clearance: np.ndarray
+    observations: np.ndarray
+    actions: np.ndarray
+    u_nom: np.ndarray
+    u_safe: np.ndarray
+    beta: np.ndarray
+    delta_r: np.ndarray
+    infeasible: np.ndarray
+
+
+FRAME_FIELDS = tuple(f.name for f in fields(Frame))
+
+
+@dataclass
+class Recording:
+    """An episode: ``arrays[name]`` is the (T, ...) stack of :class:`Frame` field ``name``;
+    ``meta`` says how it was made (``seed``, ``controller``, ``world`` flat options, ``dt``,
+    ``arena_size``, ``num_robots``, ``gmm`` = weights/stds/lateral_ratio)."""
+
+    arrays: dict[str, np.ndarray]
+    meta: dict[str, Any]
+
+    @classmethod
+    def from_frames(cls, frames: list[Frame], meta: dict[str, Any]) -> "Recording":
+        if not frames:
+            raise ValueError("a recording needs at least one frame")
+        return cls({name: np.stack([getattr(f, name) for f in frames]) for name in FRAME_FIELDS}, dict(meta))
+
+    def __len__(self) -> int:
+        return len(self.arrays["positions"])
+
+    def frame(self, t: int) -> Frame:
+        """Frame ``t`` (0 <= t < len)."""
+        if not 0 <= t < len(self):
+            raise IndexError(f"frame {t} out of range: the recording has {len(self)} frames")
+        return Frame(**{name: self.arrays[name][t] for name in FRAME_FIELDS})
+
+    def trail(self, t: int) -> np.ndarray:
+        """(t + 1, N, 2) positions m of frames 0..t (the trajectories drawn up to ``t``)."""
+        return self.arrays["positions"][: t + 1]
+
+
+def save_recording(recording: Recording, path: str, overwrite: bool = False) -> str:
+    """Write ``recording`` to ``path`` (exactly that name); refuse to replace a file unless ``overwrite``."""
+    if os.path.exists(path) and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) or choose another file")
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    # "x" mode closes the gap between the check above and the write: a file that appears in
+    # between is still not replaced.
+    with open(path, "wb" if overwrite else "xb") as f:
+        np.savez_compressed(f, format=np.array(FORMAT_NAME), version=np.array(FORMAT_VERSION),
+                            meta=np.array(json.dumps(recording.meta)), **recording.arrays)
+    return path
+
+
+def load_recording(path: str) -> Recording:
+    """Read a file written by :func:`save_recording`; errors name what is wrong with it."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no recording at {path}")
+    with np.load(path, allow_pickle=False) as data:
+        if "format" not in data.files or str(data["format"]) != FORMAT_NAME:
+            raise ValueError(f"{path} is not a marl_crowd episode recording (format {FORMAT_NAME!r})")
+        if int(data["version"]) != FORMAT_VERSION:
+            raise ValueError(f"{path} has recording version {int(data['version'])}, this code reads {FORMAT_VERSION}")
+        missing = sorted(set(FRAME_FIELDS) - set(data.files))
+        if missing:
+            raise ValueError(f"{path} lacks the recorded field(s) {missing}")
+        return Recording({name: data[name] for name in FRAME_FIELDS}, json.loads(str(data["meta"])))

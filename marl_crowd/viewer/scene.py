@@ -1,0 +1,199 @@
+"""Drawing one world's :class:`~marl_crowd.viewer.recording.Frame` into a viser scene.
+
+The scene is seen from above (+z up, metres): the arena floor, agents as instanced cylinders (one
+batched mesh), robot goals, trajectories, the robot's safety radius R_r + R_o + ΔR around each
+observed obstacle slot, and the GMM's predicted mode velocities of the observed obstacles as
+arrows (where each mode would carry the obstacle in :data:`PREDICTION_HORIZON` seconds).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+import viser
+
+from marl_crowd.viewer.recording import COLLISION, SUCCESS, TIMEOUT, Frame
+from safety.gmm import constant_velocity_gmm
+
+#: RGB colours, chosen far apart in hue so a screenshot can be checked pixel by pixel.
+COLOURS = {
+    "robot": (20, 90, 255),
+    "pedestrian": (255, 140, 0),
+    "collision": (230, 20, 20),
+    "success": (20, 190, 60),
+    "timeout": (120, 120, 120),
+    "goal": (170, 40, 230),
+    "floor": (250, 250, 250),
+    "border": (60, 60, 60),
+    "robot_trail": (60, 120, 255),
+    "pedestrian_trail": (255, 190, 120),
+    "safety": (0, 170, 170),
+    "safety_infeasible": (230, 20, 20),
+    "modes": ((40, 40, 40), (200, 0, 140), (0, 140, 200)),  # forward, left, right
+}
+OVERLAYS = ("trajectories", "goals", "safety_radius", "predictions")
+STATUS_COLOURS = {SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
+AGENT_HEIGHT = 0.3  # m, cylinder height
+PREDICTION_HORIZON = 1.0  # s
+PEDESTRIAN_TRAIL = 30  # frames of pedestrian trajectory drawn
+RING_SEGMENTS = 48
+
+
+def cylinder_mesh(segments: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """A closed unit cylinder (radius 1, z in [0, 1]): vertices (2S + 2, 3), faces (4S, 3)."""
+    angle = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    ring = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    vertices = np.concatenate([np.c_[ring, np.zeros(segments)], np.c_[ring, np.ones(segments)],
+                               [[0, 0, 0], [0, 0, 1]]]).astype(np.float32)
+    i = np.arange(segments)
+    j = (i + 1) % segments
+    bottom, top = np.full(segments, 2 * segments), np.full(segments, 2 * segments + 1)
+    faces = np.concatenate([np.stack([i, j, segments + j], 1), np.stack([i, segments + j, segments + i], 1),
+                            np.stack([bottom, j, i], 1), np.stack([top, segments + i, segments + j], 1)])
+    return vertices, faces.astype(np.uint32)
+
+
+def ring_segments(centres: np.ndarray, radii: np.ndarray, z: float) -> np.ndarray:
+    """Circles of ``radii`` (C,) m around ``centres`` (C, 2) as line segments (C * RING_SEGMENTS, 2, 3)."""
+    angle = np.linspace(0.0, 2 * np.pi, RING_SEGMENTS + 1)
+    unit = np.stack([np.cos(angle), np.sin(angle)], axis=1)  # (S + 1, 2)
+    points = centres[:, None] + radii[:, None, None] * unit  # (C, S + 1, 2)
+    segments = np.stack([points[:, :-1], points[:, 1:]], axis=2).reshape(-1, 2, 2)
+    return _lift(segments, z)
+
+
+def _lift(points: np.ndarray, z: float) -> np.ndarray:
+    """(..., 2) -> (..., 3) at height ``z``."""
+    return np.concatenate([points, np.full(points.shape[:-1] + (1,), z)], axis=-1).astype(np.float32)
+
+
+def agent_colours(frame: Frame) -> np.ndarray:
+    """(N, 3) uint8: robots by status (running, success, collision, timeout), pedestrians orange."""
+    colours = np.tile(np.array(COLOURS["pedestrian"], np.uint8), (len(frame.radii), 1))
+    for r, status in enumerate(frame.status):
+        colours[r] = COLOURS[STATUS_COLOURS.get(int(status), "robot")]
+    return colours
+
+
+def observed_obstacles(frame: Frame) -> tuple[np.ndarray, ...]:
+    """The S observed obstacle slots of all robots: robot index (S,), position (S, 2) m,
+    velocity (S, 2) m/s, radius (S,) m and slot index (S,), read back from the observation
+    (layout ``[8 robot values] + K x [x, y, vx, vy, R, mask]``)."""
+    obs = frame.observations
+    slots = obs[:, 8:].reshape(obs.shape[0], -1, 6)
+    robot, k = np.nonzero(slots[..., 5] > 0.5)
+    chosen = slots[robot, k]
+    return robot, chosen[:, 0:2], chosen[:, 2:4], chosen[:, 4], k
+
+
+class SceneView:
+    """One world drawn under the scene node ``/{name}``, shifted by ``offset`` (x, y) m."""
+
+    def __init__(self, scene: viser.SceneApi, name: str, arena_size: float, offset: tuple[float, float] = (0.0, 0.0),
+                 title: str | None = None) -> None:
+        self.scene, self.root = scene, f"/{name}"
+        self.arena_size = arena_size
+        self._nodes: dict[str, Any] = {}
+        self._agent_count = -1
+        root = scene.add_frame(self.root, show_axes=False, position=(offset[0], offset[1], 0.0))
+        half = arena_size / 2
+        floor = scene.add_box(f"{self.root}/floor", color=COLOURS["floor"], dimensions=(arena_size, arena_size, 0.02),
+                      position=(0.0, 0.0, -0.02), cast_shadow=False, receive_shadow=False)
+        corners = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+        border = np.stack([corners, np.roll(corners, -1, axis=0)], axis=1)
+        self._static = [floor, scene.add_line_segments(f"{self.root}/border", _lift(border, 0.005), COLOURS["border"],
+                                                       thickness=0.05)]
+        if title:
+            self._static.append(scene.add_label(f"{self.root}/title", title, position=(-half, half + 0.3, 0.0),
+                                                anchor="bottom-left", font_screen_scale=1.2))
+        self._static.append(root)
+
+    def remove(self) -> None:
+        """Take this world out of the scene."""
+        for node in [*self._nodes.values(), *self._static]:
+            node.remove()
+        self._nodes.clear()
+        self._static.clear()
+
+    def draw(self, frame: Frame, trail: np.ndarray, gmm: dict[str, Any], overlays: dict[str, bool],
+             goal_radius: float = 0.3) -> None:
+        """Show ``frame``; ``trail`` (T, N, 2) m are the positions up to it; ``gmm`` the oracle's
+        ``weights``/``stds``/``lateral_ratio``; ``overlays`` which of :data:`OVERLAYS` to show."""
+        self._draw_agents(frame)
+        R = len(frame.status)
+        goals = _lift(frame.goals[:R], 0.0)
+        self._mesh("goals", goals, np.full((R, 3), goal_radius) * [1, 1, 0.03 / goal_radius],
+                   np.tile(np.array(COLOURS["goal"], np.uint8), (R, 1)), overlays["goals"])
+        robot_steps = np.stack([trail[:-1, :R], trail[1:, :R]], axis=2).reshape(-1, 2, 2)
+        recent = trail[-PEDESTRIAN_TRAIL:, R:]
+        ped_steps = np.stack([recent[:-1], recent[1:]], axis=2).reshape(-1, 2, 2)
+        self._segments("robot_trail", _lift(robot_steps, 0.01), COLOURS["robot_trail"], overlays["trajectories"], 0.06)
+        self._segments("pedestrian_trail", _lift(ped_steps, 0.005), COLOURS["pedestrian_trail"],
+                       overlays["trajectories"], 0.03)
+
+        robot, position, velocity, radius, k = observed_obstacles(frame)
+        running = frame.status[robot] == 0
+        robot, position, velocity, radius, k = robot[running], position[running], velocity[running], radius[running], \
+            k[running]
+        delta_r = np.nan_to_num(frame.delta_r[robot, k])
+        safety = frame.radii[robot] + radius + delta_r
+        infeasible = frame.infeasible[robot]
+        centres = frame.positions[robot]
+        for key, chosen in (("safety", ~infeasible), ("safety_infeasible", infeasible)):
+            self._segments(key, ring_segments(centres[chosen], safety[chosen], AGENT_HEIGHT + 0.02), COLOURS[key],
+                           overlays["safety_radius"], 0.04)
+        means = constant_velocity_gmm(torch.as_tensor(velocity, dtype=torch.float32).reshape(1, -1, 2),
+                                      gmm["weights"], gmm["stds"], gmm["lateral_ratio"]).means[0].numpy()  # (S, 3, 2)
+        for m, colour in enumerate(COLOURS["modes"]):
+            arrows = np.stack([position, position + PREDICTION_HORIZON * means[:, m]], axis=1)
+            self._arrows(f"mode_{m}", _lift(arrows, AGENT_HEIGHT + 0.05), colour, overlays["predictions"])
+
+    # ------------------------------------------------------------------ nodes
+
+    def _draw_agents(self, frame: Frame) -> None:
+        n = len(frame.radii)
+        positions = _lift(frame.positions, 0.0)
+        scales = np.stack([frame.radii, frame.radii, np.full(n, AGENT_HEIGHT)], axis=1).astype(np.float32)
+        if n != self._agent_count and "agents" in self._nodes:
+            # a batched mesh's instance count is fixed at creation: a swapped crowd gets a new node
+            self._nodes.pop("agents").remove()
+        self._agent_count = n
+        self._mesh("agents", positions, scales, agent_colours(frame), True)
+
+    def _mesh(self, key: str, positions: np.ndarray, scales: np.ndarray, colours: np.ndarray, visible: bool) -> None:
+        node = self._nodes.get(key)
+        if node is not None and len(node.batched_positions) != len(positions):
+            self._nodes.pop(key).remove()
+            node = None
+        if node is None:
+            vertices, faces = cylinder_mesh()
+            self._nodes[key] = self.scene.add_batched_meshes_simple(
+                f"{self.root}/{key}", vertices, faces, batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(positions), 1)),
+                batched_positions=positions, batched_scales=scales, batched_colors=colours, lod="off",
+                cast_shadow=False, receive_shadow=False, visible=visible)
+            return
+        node.batched_positions, node.batched_scales, node.batched_colors = positions, scales, colours
+        node.visible = visible
+
+    def _segments(self, key: str, points: np.ndarray, colour: tuple[int, int, int], visible: bool,
+                  thickness: float) -> None:
+        self._lines(key, points, colour, visible, lambda name: self.scene.add_line_segments(
+            name, points, colour, thickness=thickness))
+
+    def _arrows(self, key: str, points: np.ndarray, colour: tuple[int, int, int], visible: bool) -> None:
+        self._lines(key, points, colour, visible, lambda name: self.scene.add_arrows(
+            name, points, colour, shaft_radius=0.03, head_radius=0.08, head_length=0.15))
+
+    def _lines(self, key: str, points: np.ndarray, colour: tuple[int, int, int], visible: bool, create) -> None:
+        node = self._nodes.get(key)
+        if len(points) == 0 or not visible:
+            if node is not None:
+                node.visible = False  # viser's line nodes need at least one segment: hide, do not empty
+            return
+        if node is None:
+            self._nodes[key] = create(f"{self.root}/{key}")
+            return
+        node.points = points
+        node.visible = True

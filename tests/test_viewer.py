@@ -1,0 +1,339 @@
+"""The viser viewer: GUI callbacks change the world, recordings round-trip, the page draws the scene.
+
+The browser test needs a Chromium (``.ci/run`` installs Debian's ``chromium``); it is skipped when
+none is found.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import os
+import shutil
+import subprocess
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+
+viser = pytest.importorskip("viser")
+
+import marl_crowd  # noqa: E402
+from marl_crowd.viewer import Session, ViewerApp, load_recording, save_recording  # noqa: E402
+from marl_crowd.viewer.app import CAMERA_FOV  # noqa: E402
+from marl_crowd.viewer.recording import FRAME_FIELDS, SUCCESS  # noqa: E402
+from marl_crowd.viewer.scene import AGENT_HEIGHT  # noqa: E402
+from policies.robots import FilteredGoalSeeking, GoalSeeking  # noqa: E402
+
+BROWSERS = ("chromium", "chromium-browser", "google-chrome")
+
+
+@pytest.fixture
+def server():
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def app(server):
+    return ViewerApp(server, Session("cvar_bf_qp", seed=0, max_steps=60))
+
+
+@pytest.fixture
+def policy_file(tmp_path, load_script):
+    """A tiny trained policy (a few seconds of training, CPU)."""
+    run_dir = str(tmp_path / "run")
+    load_script("train").main(["--run-dir", run_dir, "--num-envs", "16", "--iterations", "1", "--steps-per-env", "4",
+                               "--num-mini-batches", "1", "--hidden-dims", "16"])
+    return os.path.join(run_dir, "policy.pt")
+
+
+def click(button) -> None:
+    button.value = True  # what a click in the browser does: viser runs the button's callbacks
+
+
+def test_playback_buttons_step_the_world(app):
+    panel, world = app.panel, app.session.world
+    click(panel.step)
+    assert world.steps.item() == 1 and len(app.session.frames) == 2
+    click(panel.play)
+    panel.speed.value = 8.0
+    assert app.playing and app.speed == 8.0
+    app.run(max_ticks=3)
+    assert world.steps.item() == 4
+    click(panel.pause)
+    app.run(max_ticks=2)
+    assert not app.playing and world.steps.item() == 4
+
+
+def test_play_stops_at_the_end_of_the_episode(app):
+    click(app.panel.play)
+    app.set_speed(100.0)
+    app.run(max_ticks=app.session.max_steps + 5)
+    assert app.session.done and not app.playing
+    assert app.session.world.steps.item() <= app.session.max_steps
+
+
+def test_reset_with_seed(app):
+    click(app.panel.step)
+    app.panel.seed.value = 5
+    click(app.panel.reset)
+    fresh = marl_crowd.make_world(1, seed=5, max_steps=60)
+    assert app.session.seed == 5 and app.session.world.steps.item() == 0
+    assert torch.equal(app.session.world.positions, fresh.positions)
+
+
+def test_swap_pedestrians_by_preset_and_policy(app):
+    panel = app.panel
+    panel.preset.value = "ood_dense"
+    assert panel.pedestrian_count.value == 30  # the fields show what the preset sets
+    click(panel.swap)
+    assert app.session.world.num_pedestrians == 30
+    panel.preset.value = "paper"
+    panel.pedestrian_policy.value = "orca"
+    panel.pedestrian_count.value = 7
+    click(panel.swap)
+    world = app.session.world
+    assert world.num_pedestrians == 7 and world.config.pedestrians.policy == "orca"
+    assert len(app.views[0]._nodes["agents"].batched_positions) == 8  # the scene follows the count
+    click(panel.step)
+    assert world.steps.item() == 1
+
+
+def test_controller_choice(app, policy_file):
+    panel = app.panel
+    panel.controller.value = "goal_seeking"
+    assert isinstance(app.session.controller, GoalSeeking) and "β = –" in panel.safety.content
+    panel.controller.value = "cbf_qp"
+    assert isinstance(app.session.controller, FilteredGoalSeeking)
+    panel.checkpoint.value = policy_file
+    click(panel.load_checkpoint)
+    assert app.session.controller_name == policy_file and app.session.controller.safety_layer is not None
+    click(panel.step)
+    assert app.session.world.steps.item() == 1
+    panel.checkpoint.value = "/nonexistent/policy.pt"
+    click(panel.load_checkpoint)  # reported in the panel, the controller stays
+    assert app.session.controller_name == policy_file and "no policy file" in panel.status.content
+
+
+def test_overlays_toggle(app):
+    for _ in range(3):
+        click(app.panel.step)
+    nodes = app.views[0]._nodes
+    assert nodes["robot_trail"].visible
+    app.panel.overlays["trajectories"].value = False
+    assert not nodes["robot_trail"].visible and not app.overlays["trajectories"]
+
+
+def test_safety_text_reports_the_layer(app):
+    frame = app.session.frames[-1]
+    text = app.panel.safety.content
+    assert "cvar_bf_qp" in text and "u_nom" in text and "u_safe" in text
+    assert ("feasible" in text) and np.isfinite(frame.u_safe).all()
+
+
+def test_recording_round_trip_and_replay(app, tmp_path):
+    for _ in range(25):
+        app.step()
+    path = str(tmp_path / "episode.npz")
+    app.panel.save_path.value = path
+    click(app.panel.save)
+    recorded = app.session.recording()
+    loaded = load_recording(path)
+    assert loaded.meta == recorded.meta
+    for name in FRAME_FIELDS:
+        assert loaded.arrays[name].dtype == recorded.arrays[name].dtype
+        np.testing.assert_array_equal(loaded.arrays[name], recorded.arrays[name])
+
+    # never overwritten without the flag
+    click(app.panel.step)
+    click(app.panel.save)
+    assert "FileExistsError" in app.panel.status.content and len(load_recording(path)) == 26
+    with pytest.raises(FileExistsError):
+        save_recording(recorded, path)
+    app.panel.overwrite.value = True
+    click(app.panel.save)
+    assert len(load_recording(path)) == 27
+
+    # replay shows the recorded states exactly, frame by frame along the time slider
+    app.panel.replay_a.value = path
+    click(app.panel.replay)
+    assert not app.live and app.length == 27
+    for t in (0, 7, 26):
+        app.panel.time.value = t
+        frame = app.shown()[0][0]
+        np.testing.assert_array_equal(frame.positions, app.session.frames[t].positions)
+        drawn = app.views[0]._nodes["agents"].batched_positions
+        np.testing.assert_array_equal(drawn[:, :2], app.session.frames[t].positions)
+    click(app.panel.live)
+    assert app.live
+
+
+def test_recorded_actions_reproduce_the_states(tmp_path):
+    session = Session("cvar_bf_qp", seed=4, num_pedestrians=8, max_steps=40)
+    session.swap_pedestrians(policy="orca")
+    path = save_recording(session.run_episode(), str(tmp_path / "e.npz"))
+    recording = load_recording(path)
+    world = marl_crowd.make_world(1, seed=recording.meta["seed"], **recording.meta["world"])
+    positions = recording.arrays["positions"]
+    np.testing.assert_array_equal(world.positions[0].numpy(), positions[0])
+    for t in range(1, len(recording)):
+        world.step(torch.as_tensor(recording.arrays["actions"][t - 1]).reshape(1, -1, 2))
+        np.testing.assert_array_equal(world.positions[0].numpy(), positions[t])
+
+
+def test_compare_two_controllers_side_by_side(app, tmp_path):
+    app.panel.controller_a.value, app.panel.controller_b.value = "cvar_bf_qp", "goal_seeking"
+    click(app.panel.compare_controllers)
+    assert len(app.views) == 2 and [r.meta["controller"] for r in app.recordings] == ["cvar_bf_qp", "goal_seeking"]
+    first, second = app.recordings
+    np.testing.assert_array_equal(first.arrays["positions"][0], second.arrays["positions"][0])  # same seed
+    paths = [save_recording(r, str(tmp_path / f"{i}.npz")) for i, r in enumerate(app.recordings)]
+    app.panel.replay_a.value, app.panel.replay_b.value = paths
+    click(app.panel.compare_files)
+    app.seek(app.length - 1)  # the shorter episode stays at its last frame
+    frames = [shown[0] for shown in app.shown()]
+    np.testing.assert_array_equal(frames[0].positions, first.arrays["positions"][-1])
+    np.testing.assert_array_equal(frames[1].positions, second.arrays["positions"][-1])
+
+
+def test_view_script_records_without_overwriting(tmp_path, load_script):
+    main = load_script("view").main
+    path = str(tmp_path / "rec.npz")
+    main(["--record", path, "--controller", "goal_seeking", "--max-steps", "20", "--num-pedestrians", "5"])
+    assert len(load_recording(path)) >= 2
+    with pytest.raises(FileExistsError):
+        main(["--record", path, "--max-steps", "20"])
+    main(["--record", path, "--max-steps", "20", "--overwrite"])
+    assert load_recording(path).meta["controller"] == "cvar_bf_qp"
+
+
+# ---------------------------------------------------------------------------------- browser
+
+def find_browser() -> str | None:
+    return next((path for path in map(shutil.which, BROWSERS) if path), None)
+
+
+class HeadlessBrowser:
+    """A headless Chromium driven over the DevTools protocol, so a test can take screenshots
+    again and again in real time until the page has drawn (``--screenshot`` with a virtual-time
+    budget is one shot, and its duration varies widely with WebGL in software)."""
+
+    def __init__(self, path: str, profile: str, size: tuple[int, int]) -> None:
+        from websockets.sync.client import connect  # a dependency of viser
+
+        self.process = subprocess.Popen(
+            [path, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+             "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
+             "--disable-sync", "--remote-debugging-port=0", f"--user-data-dir={profile}",
+             f"--window-size={size[0]},{size[1]}", "about:blank"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        port_file = os.path.join(profile, "DevToolsActivePort")
+        deadline = time.monotonic() + 30
+        while not os.path.exists(port_file) or len(open(port_file).read().split()) < 2:
+            if time.monotonic() > deadline or self.process.poll() is not None:
+                self.close()
+                raise RuntimeError(f"{path} did not open its DevTools port")
+            time.sleep(0.1)
+        port = open(port_file).read().split()[0]
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list") as response:
+            page = next(t for t in json.load(response) if t["type"] == "page")
+        self.socket = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=30)
+        self._id = 0
+        # the window size includes the browser's frame: fix the page's own size
+        self.call("Emulation.setDeviceMetricsOverride", width=size[0], height=size[1], deviceScaleFactor=1,
+                  mobile=False)
+
+    def call(self, method: str, **params) -> dict:
+        self._id += 1
+        self.socket.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:  # events arrive in between; the reply carries our id
+            message = json.loads(self.socket.recv(timeout=60))
+            if message.get("id") == self._id:
+                if "error" in message:
+                    raise RuntimeError(f"{method}: {message['error']}")
+                return message["result"]
+
+    def screenshot(self, path: str) -> np.ndarray:
+        """The page now, as (H, W, 3) ints; also written to ``path``."""
+        from PIL import Image
+
+        with open(path, "wb") as f:
+            f.write(base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"]))
+        return np.asarray(Image.open(path).convert("RGB")).astype(int)
+
+    def wait_for(self, drawn, path: str, timeout: float = 60.0) -> np.ndarray:
+        """Screenshots until ``drawn(image)``; fails after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while True:
+            image = self.screenshot(path)
+            if drawn(image):
+                return image
+            if time.monotonic() > deadline:
+                pytest.fail(f"after {timeout:.0f} s the page ({path}) does not show the expected scene")
+            time.sleep(0.5)
+
+    def close(self) -> None:
+        if getattr(self, "socket", None) is not None:
+            self.socket.close()
+        self.process.terminate()
+        self.process.wait(timeout=30)
+
+
+def to_pixel(xy: np.ndarray, camera_height: float, size: tuple[int, int]) -> np.ndarray:
+    """Pixel (column, row) of world points at the agents' top, for the app's top-down camera."""
+    scale = size[1] / 2 / ((camera_height - AGENT_HEIGHT) * math.tan(CAMERA_FOV / 2))
+    return np.stack([size[0] / 2 + xy[:, 0] * scale, size[1] / 2 - xy[:, 1] * scale], axis=1).round().astype(int)
+
+
+def looks(colour: np.ndarray, kind: str) -> bool:
+    r, g, b = colour
+    return {"robot": b > r + 60 and b > g + 30,
+            "pedestrian": r > b + 80 and g > b + 30 and r >= g,
+            "success": g > r + 60 and g > b + 30,
+            "floor": max(r, g, b) - min(r, g, b) < 12 and r > 150}[kind]
+
+
+def test_browser_draws_the_scene(server, tmp_path):
+    browser = find_browser()
+    if browser is None:
+        pytest.skip(f"no headless browser found (tried {BROWSERS}); install Debian's chromium to run it")
+    app = ViewerApp(server, Session("cvar_bf_qp", seed=2))
+    frame = app.session.frames[0]
+    size = (1800, 900)  # wide: the arena sits clear of the GUI panel (right) and notices (top left)
+    pixels = to_pixel(frame.positions, server.initial_camera.position[2], size)
+    R = len(frame.status)
+    # agents whose disc centre is clear of the other discs, the goal and the observed obstacle's arrows
+    observed = frame.observations[:, 8:].reshape(R, -1, 6)
+    arrows = observed[observed[..., 5] > 0.5][:, :2]
+    clear = []
+    for i, p in enumerate(frame.positions):
+        others = np.delete(frame.positions, i, axis=0)
+        far = np.linalg.norm(others - p, axis=1).min() > 1.0 and np.linalg.norm(frame.goals[:R] - p, axis=1).min() > 1.0
+        if far and (len(arrows) == 0 or np.linalg.norm(arrows - p, axis=1).min() > 1.5):
+            clear.append(i)
+    assert 0 in clear and len(clear) >= 5, "seed 2 should put the robot and several pedestrians in the clear"
+    corner = to_pixel(np.array([[-5.7, -5.7]]), server.initial_camera.position[2], size)[0]  # arena floor
+    def patch(image: np.ndarray, at: np.ndarray) -> np.ndarray:
+        return np.median(image[at[1] - 2 : at[1] + 3, at[0] - 2 : at[0] + 3].reshape(-1, 3), axis=0)
+
+    def start(image: np.ndarray) -> bool:
+        agents = all(looks(patch(image, pixels[i]), "robot" if i < R else "pedestrian") for i in clear)
+        return agents and looks(patch(image, corner), "floor")
+
+    chromium = HeadlessBrowser(browser, str(tmp_path / "profile"), size)
+    try:
+        chromium.call("Page.navigate", url=f"http://127.0.0.1:{server.get_port()}")
+        chromium.wait_for(start, str(tmp_path / "start.png"))
+        # the browser follows the world: at its goal the robot is drawn green
+        while not app.session.done:
+            app.step()
+        assert app.session.frames[-1].status[0] == SUCCESS
+        goal = to_pixel(app.session.frames[-1].positions[:1], server.initial_camera.position[2], size)[0]
+        chromium.wait_for(lambda image: looks(patch(image, goal), "success"), str(tmp_path / "done.png"))
+    finally:
+        chromium.close()
