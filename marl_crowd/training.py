@@ -37,7 +37,8 @@ class TrainConfig:
 
     ``world`` holds flat world options (``marl_crowd.FLAT_FIELDS``). ``alpha``, ``beta_max``,
     ``delta_r_scale``, ``solver``, ``input_set`` configure the safety layer (CVaR-BF methods);
-    ``relative_features`` appends goal and obstacle offsets to the networks' inputs.
+    ``relative_features`` appends goal and obstacle offsets to the networks' inputs,
+    ``heading_features`` also the goal in the heading frame and cos/sin of the heading.
     """
 
     method: str = "cvar_bf"
@@ -64,6 +65,7 @@ class TrainConfig:
     solver: str = "active_set"
     input_set: str = "polygon"
     relative_features: bool = True
+    heading_features: bool = True
     world: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -98,7 +100,7 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
     """The train_cfg dict rsl-rl's OnPolicyRunner takes."""
     world = cfg.world_config
     mlp = {"hidden_dims": list(cfg.hidden_dims), "activation": cfg.activation, "obs_normalization": True,
-           "layout": layout, "relative_features": cfg.relative_features}
+           "layout": layout, "relative_features": cfg.relative_features, "heading_features": cfg.heading_features}
     actor = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std}}
     if cfg.method == "ppo":
         actor["class_name"] = "policies.actors.features:PolicyMLP"

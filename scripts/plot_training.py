@@ -53,19 +53,20 @@ def main(argv: list[str] | None = None) -> str:
     cols = min(3, len(panels))
     rows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows), squeeze=False)
+    colours = {run: f"C{i}" for i, run in enumerate(runs)}  # one colour per run in every panel
     for ax, (tag, label) in zip(axes.flat, panels):
         for run, scalars in runs.items():
             if tag in scalars:
                 scale = steps_per_iteration(run)
                 x, y = zip(*scalars[tag])
-                ax.plot([i * scale for i in x], y, label=os.path.basename(os.path.normpath(run)))
+                ax.plot([i * scale for i in x], y, color=colours[run], label=os.path.basename(os.path.normpath(run)))
         ax.set_title(label)
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=8)
-    fig.tight_layout()
+    fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="upper center", ncol=min(len(runs), 5), fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     fig.savefig(args.out, dpi=120)
     print(f"wrote {args.out}")

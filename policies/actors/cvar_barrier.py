@@ -68,6 +68,7 @@ class CVaRBarrierActor(RelativeFeatures, MLPModel):
         delta_r_scale: float = 1.5,
         geometry_group: str = "policy",
         relative_features: bool = True,
+        heading_features: bool = False,
         **mlp_kwargs,
     ) -> None:
         if mode not in MODES:
@@ -75,7 +76,7 @@ class CVaRBarrierActor(RelativeFeatures, MLPModel):
         if layout.get("frame") != "world":
             raise ValueError("CVaRBarrierActor needs world-frame observations (observation_frame='world')")
         k = layout["num_obstacles"]
-        self.layout, self.relative_features = dict(layout), relative_features
+        self.layout, self.relative_features, self.heading_features = dict(layout), relative_features, heading_features
         expected = 2 if mode == "through_layer" else 2 + 2 * k
         if output_dim != expected:
             raise ValueError(f"mode={mode!r} with K={k} obstacles needs output_dim={expected} (the env's "

@@ -1,8 +1,10 @@
 """Relative-position features appended to the observation inside the actor and critic networks.
 
 The paper's observation is in world coordinates, so an MLP must learn to subtract the robot's
-position from the goal's and the obstacles' before it can steer -- slow to learn from scratch.
-The networks here append ``goal - p`` and ``p_o - p`` (zero for empty slots) to their input. The
+position from the goal's and the obstacles' before it can steer -- slow to learn from scratch --
+and sees the heading as an angle that jumps at +-pi. The networks here append ``goal - p`` and
+``p_o - p`` (zero for empty slots) to their input, and with ``heading_features`` also the goal
+offset in the robot's heading frame, ``cos theta`` and ``sin theta`` (what a unicycle steers by). The
 observation the env emits stays the paper's; this is an architecture choice of the models (an
 option, ``relative_features``), applied the same way to every method so that they compare fairly.
 """
@@ -17,24 +19,35 @@ from torch import Tensor
 from policies.actors.observation_parts import split_observation
 
 
-def relative_features(observations: Tensor, layout: dict) -> Tensor:
-    """(N, D) observations -> (N, 2 + 2K): goal - p, then (p_o - p) per obstacle slot (0 if empty)."""
+def relative_features(observations: Tensor, layout: dict, heading: bool = False) -> Tensor:
+    """(N, D) observations -> (N, 2 + 2K): goal - p, (p_o - p) per obstacle slot (0 if empty);
+    with ``heading`` (N, 6 + 2K): then goal - p in the heading frame, cos theta, sin theta."""
     parts = split_observation(observations[..., : layout["robot_state_dim"] + layout["num_obstacles"]
                                            * layout["obstacle_dim"]], layout)
     position = parts.state[..., :2]
     to_obstacles = (parts.obstacle_pos - position.unsqueeze(-2)) * parts.obstacle_mask.unsqueeze(-1)
-    return torch.cat([parts.goal - position, to_obstacles.flatten(-2)], dim=-1)
+    to_goal = parts.goal - position
+    features = [to_goal, to_obstacles.flatten(-2)]
+    if heading:
+        cos, sin = torch.cos(parts.state[..., 2]), torch.sin(parts.state[..., 2])
+        ahead = torch.stack([cos * to_goal[..., 0] + sin * to_goal[..., 1],
+                             -sin * to_goal[..., 0] + cos * to_goal[..., 1]], dim=-1)
+        features += [ahead, cos.unsqueeze(-1), sin.unsqueeze(-1)]
+    return torch.cat(features, dim=-1)
 
 
 class RelativeFeatures:
-    """Mixin for rsl-rl ``MLPModel``s: set ``self.layout`` and ``self.relative_features`` before
-    ``MLPModel.__init__`` runs."""
+    """Mixin for rsl-rl ``MLPModel``s: set ``self.layout``, ``self.relative_features`` and
+    ``self.heading_features`` before ``MLPModel.__init__`` runs."""
 
     layout: dict
     relative_features: bool
+    heading_features: bool
 
     def _extra_dim(self) -> int:
-        return 2 + 2 * self.layout["num_obstacles"] if self.relative_features else 0
+        if not self.relative_features:
+            return 0
+        return 2 + 2 * self.layout["num_obstacles"] + (4 if self.heading_features else 0)
 
     def _get_obs_dim(self, obs: TensorDict, obs_groups: dict, obs_set: str) -> tuple[list[str], int]:
         groups, dim = super()._get_obs_dim(obs, obs_groups, obs_set)
@@ -42,7 +55,9 @@ class RelativeFeatures:
 
     def _network_input(self, obs: TensorDict) -> Tensor:
         x = torch.cat([obs[group] for group in self.obs_groups], dim=-1)
-        return torch.cat([x, relative_features(x, self.layout)], dim=-1) if self.relative_features else x
+        if not self.relative_features:
+            return x
+        return torch.cat([x, relative_features(x, self.layout, self.heading_features)], dim=-1)
 
     def get_latent(self, obs: TensorDict, masks: Tensor | None = None, hidden_state=None) -> Tensor:
         return self.obs_normalizer(self._network_input(obs))
@@ -56,6 +71,6 @@ class PolicyMLP(RelativeFeatures, MLPModel):
     """rsl-rl ``MLPModel`` (vanilla PPO actor, critics) with optional relative features."""
 
     def __init__(self, obs: TensorDict, obs_groups: dict, obs_set: str, output_dim: int, layout: dict,
-                 relative_features: bool = True, **mlp_kwargs) -> None:
-        self.layout, self.relative_features = dict(layout), relative_features
+                 relative_features: bool = True, heading_features: bool = False, **mlp_kwargs) -> None:
+        self.layout, self.relative_features, self.heading_features = dict(layout), relative_features, heading_features
         super().__init__(obs, obs_groups, obs_set, output_dim, **mlp_kwargs)
