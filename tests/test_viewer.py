@@ -227,9 +227,9 @@ class HeadlessBrowser:
         from websockets.sync.client import connect  # a dependency of viser
 
         self.process = subprocess.Popen(
-            [path, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-             "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
-             "--disable-sync", "--remote-debugging-port=0", f"--user-data-dir={profile}",
+            [path, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+             "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run", "--disable-background-networking",
+             "--disable-component-update", "--disable-sync", "--remote-debugging-port=0", f"--user-data-dir={profile}",
              f"--window-size={size[0]},{size[1]}", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         port_file = os.path.join(profile, "DevToolsActivePort")
@@ -268,13 +268,17 @@ class HeadlessBrowser:
 
     def wait_for(self, drawn, path: str, timeout: float = 60.0) -> np.ndarray:
         """Screenshots until ``drawn(image)``; fails after ``timeout`` seconds."""
-        deadline = time.monotonic() + timeout
+        deadline, error = time.monotonic() + timeout, None
         while True:
-            image = self.screenshot(path)
-            if drawn(image):
-                return image
+            try:
+                image = self.screenshot(path)
+                if drawn(image):
+                    return image
+            except RuntimeError as failure:  # e.g. no frame to capture yet while the page loads
+                error = failure
             if time.monotonic() > deadline:
-                pytest.fail(f"after {timeout:.0f} s the page ({path}) does not show the expected scene")
+                pytest.fail(f"after {timeout:.0f} s the page ({path}) does not show the expected scene"
+                            + (f" (last browser error: {error})" if error else ""))
             time.sleep(0.5)
 
     def close(self) -> None:

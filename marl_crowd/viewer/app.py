@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from marl_crowd.viewer.panel import ControlPanel
 from marl_crowd.viewer.recording import Frame, Recording, load_recording, save_recording
 from marl_crowd.viewer.scene import OVERLAYS, SceneView
 from marl_crowd.viewer.session import Session
@@ -37,8 +38,6 @@ class ViewerApp:
     """A viser scene of the live ``session``, or of one or two recordings being replayed."""
 
     def __init__(self, server: viser.ViserServer, session: Session) -> None:
-        from marl_crowd.viewer.panel import ControlPanel  # the panel calls back into this class
-
         self.server, self.session = server, session
         self.lock = threading.RLock()
         self.playing = False
@@ -50,8 +49,8 @@ class ViewerApp:
         self.views: list[SceneView] = []
         scene = server.scene
         scene.set_up_direction("+z")
-        # no environment map: its HDRI would be fetched from the internet; flat ambient light
-        # keeps the agents' colours close to their RGB values
+        # no environment map (an HDRI to load; the viewer must work offline): flat ambient light
+        # keeps the agents' colours close to their RGB values, which the browser test relies on
         scene.configure_environment_map(None)
         scene.configure_default_lights(False)
         scene.add_light_ambient("/ambient", intensity=1.6)

@@ -7,6 +7,7 @@ text, the plot and the time slider from the app after every change.
 from __future__ import annotations
 
 import functools
+import threading
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
@@ -35,8 +36,8 @@ def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.
 
     @functools.wraps(action)
     def callback(_: viser.GuiEvent) -> None:
-        if app.panel.refreshing:
-            return  # a value written by refresh(), not by the user
+        if app.panel.refreshing == threading.get_ident():
+            return  # a value written by refresh() on this thread, not by the user
         try:
             action()
         except Exception as error:  # noqa: BLE001 - any failure is shown to the user, who can retry
@@ -50,7 +51,8 @@ class ControlPanel:
     """Playback, episode, pedestrian, overlay, safety-layer and recording controls for ``app``."""
 
     def __init__(self, gui: viser.GuiApi, app: "ViewerApp") -> None:
-        self.app, self.refreshing = app, False
+        self.app = app
+        self.refreshing: int | None = None  # the thread inside refresh(), whose widget writes are no user events
         self._refreshed_at = -PANEL_EVERY
         session = app.session
         on = functools.partial(_reporting, app)
@@ -138,7 +140,7 @@ class ControlPanel:
         position = app.length if app.live else app.time
         if app.playing and 0 <= position - self._refreshed_at < PANEL_EVERY:
             return
-        self.refreshing = True
+        self.refreshing = threading.get_ident()
         try:
             mode = "live" if app.live else f"replay, frame {app.time} / {app.length - 1}"
             _assign(self.status, "content", f"**{'playing' if app.playing else 'paused'}** · {mode}"
@@ -151,7 +153,7 @@ class ControlPanel:
             self._plot(shown[0])
             self._refreshed_at = position
         finally:
-            self.refreshing = False
+            self.refreshing = None
 
     def _plot(self, shown: tuple[Frame, np.ndarray, dict[str, Any]]) -> None:
         frame, trail, meta = shown

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 import viser
 
-from marl_crowd.viewer.recording import COLLISION, SUCCESS, TIMEOUT, Frame
+from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame
 from safety.gmm import constant_velocity_gmm
 
 #: RGB colours, chosen far apart in hue so a screenshot can be checked pixel by pixel.
@@ -96,7 +96,6 @@ class SceneView:
         self.scene, self.root = scene, f"/{name}"
         self.arena_size = arena_size
         self._nodes: dict[str, Any] = {}
-        self._agent_count = -1
         root = scene.add_frame(self.root, show_axes=False, position=(offset[0], offset[1], 0.0))
         half = arena_size / 2
         floor = scene.add_box(f"{self.root}/floor", color=COLOURS["floor"], dimensions=(arena_size, arena_size, 0.02),
@@ -121,10 +120,11 @@ class SceneView:
              goal_radius: float = 0.3) -> None:
         """Show ``frame``; ``trail`` (T, N, 2) m are the positions up to it; ``gmm`` the oracle's
         ``weights``/``stds``/``lateral_ratio``; ``overlays`` which of :data:`OVERLAYS` to show."""
-        self._draw_agents(frame)
         R = len(frame.status)
-        goals = _lift(frame.goals[:R], 0.0)
-        self._mesh("goals", goals, np.full((R, 3), goal_radius) * [1, 1, 0.03 / goal_radius],
+        n = len(frame.radii)
+        scales = np.stack([frame.radii, frame.radii, np.full(n, AGENT_HEIGHT)], axis=1)
+        self._mesh("agents", _lift(frame.positions, 0.0), scales, agent_colours(frame), True)
+        self._mesh("goals", _lift(frame.goals[:R], 0.0), np.tile([goal_radius, goal_radius, 0.03], (R, 1)),
                    np.tile(np.array(COLOURS["goal"], np.uint8), (R, 1)), overlays["goals"])
         robot_steps = np.stack([trail[:-1, :R], trail[1:, :R]], axis=2).reshape(-1, 2, 2)
         recent = trail[-PEDESTRIAN_TRAIL:, R:]
@@ -132,18 +132,18 @@ class SceneView:
         self._segments("robot_trail", _lift(robot_steps, 0.01), COLOURS["robot_trail"], overlays["trajectories"], 0.06)
         self._segments("pedestrian_trail", _lift(ped_steps, 0.005), COLOURS["pedestrian_trail"],
                        overlays["trajectories"], 0.03)
+        self._draw_safety(frame, gmm, overlays)
 
+    def _draw_safety(self, frame: Frame, gmm: dict[str, Any], overlays: dict[str, bool]) -> None:
+        """Safety rings and predicted mode velocities of the running robots' observed obstacles."""
         robot, position, velocity, radius, k = observed_obstacles(frame)
-        running = frame.status[robot] == 0
-        robot, position, velocity, radius, k = robot[running], position[running], velocity[running], radius[running], \
-            k[running]
-        delta_r = np.nan_to_num(frame.delta_r[robot, k])
-        safety = frame.radii[robot] + radius + delta_r
+        running = frame.status[robot] == RUNNING  # ended robots have left the world
+        robot, position, velocity, radius, k = (x[running] for x in (robot, position, velocity, radius, k))
+        safety = frame.radii[robot] + radius + np.nan_to_num(frame.delta_r[robot, k])  # robots are agents 0..R-1
         infeasible = frame.infeasible[robot]
-        centres = frame.positions[robot]
         for key, chosen in (("safety", ~infeasible), ("safety_infeasible", infeasible)):
-            self._segments(key, ring_segments(centres[chosen], safety[chosen], AGENT_HEIGHT + 0.02), COLOURS[key],
-                           overlays["safety_radius"], 0.04)
+            rings = ring_segments(frame.positions[robot][chosen], safety[chosen], AGENT_HEIGHT + 0.02)
+            self._segments(key, rings, COLOURS[key], overlays["safety_radius"], 0.04)
         means = constant_velocity_gmm(torch.as_tensor(velocity, dtype=torch.float32).reshape(1, -1, 2),
                                       gmm["weights"], gmm["stds"], gmm["lateral_ratio"]).means[0].numpy()  # (S, 3, 2)
         for m, colour in enumerate(COLOURS["modes"]):
@@ -152,19 +152,10 @@ class SceneView:
 
     # ------------------------------------------------------------------ nodes
 
-    def _draw_agents(self, frame: Frame) -> None:
-        n = len(frame.radii)
-        positions = _lift(frame.positions, 0.0)
-        scales = np.stack([frame.radii, frame.radii, np.full(n, AGENT_HEIGHT)], axis=1).astype(np.float32)
-        if n != self._agent_count and "agents" in self._nodes:
-            # a batched mesh's instance count is fixed at creation: a swapped crowd gets a new node
-            self._nodes.pop("agents").remove()
-        self._agent_count = n
-        self._mesh("agents", positions, scales, agent_colours(frame), True)
-
     def _mesh(self, key: str, positions: np.ndarray, scales: np.ndarray, colours: np.ndarray, visible: bool) -> None:
         node = self._nodes.get(key)
         if node is not None and len(node.batched_positions) != len(positions):
+            # a batched mesh's instance count is fixed at creation: a swapped crowd gets a new node
             self._nodes.pop(key).remove()
             node = None
         if node is None:
