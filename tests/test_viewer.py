@@ -10,6 +10,7 @@ import base64
 import json
 import math
 import os
+import pathlib
 import shutil
 import subprocess
 import time
@@ -232,14 +233,14 @@ class HeadlessBrowser:
              "--disable-component-update", "--disable-sync", "--remote-debugging-port=0", f"--user-data-dir={profile}",
              f"--window-size={size[0]},{size[1]}", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        port_file = os.path.join(profile, "DevToolsActivePort")
+        port_file = pathlib.Path(profile) / "DevToolsActivePort"  # "<port>\n<path>" once it listens
         deadline = time.monotonic() + 30
-        while not os.path.exists(port_file) or len(open(port_file).read().split()) < 2:
+        while not port_file.exists() or len(port_file.read_text().split()) < 2:
             if time.monotonic() > deadline or self.process.poll() is not None:
                 self.close()
                 raise RuntimeError(f"{path} did not open its DevTools port")
             time.sleep(0.1)
-        port = open(port_file).read().split()[0]
+        port = port_file.read_text().split()[0]
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list") as response:
             page = next(t for t in json.load(response) if t["type"] == "page")
         self.socket = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=30)
