@@ -16,6 +16,7 @@ import os
 from typing import Any, Callable
 
 import torch
+from tqdm import tqdm
 
 from marl_crowd.config import world_config
 from marl_crowd.metrics import EpisodeLog, summarize
@@ -49,9 +50,11 @@ def make_controller(name: str, layout: dict, world_cfg) -> Callable:
     raise ValueError(f"controller must be one of {BUILTIN} or an exported policy file (*.pt), got {name!r}")
 
 
-def run_protocol(controller: Callable, worlds: list[CrowdWorld]) -> list[dict[str, float]]:
+def run_protocol(controller: Callable, worlds: list[CrowdWorld], progress: str | None = None) -> list[dict[str, float]]:
     """Every world batch (one per run) plays one episode per world, all stepped in lockstep so
-    that the controller sees one big batch per step. Returns the metrics of each run."""
+    that the controller sees one big batch per step. Returns the metrics of each run.
+    ``progress``: a label for a progress bar over the steps (None: no bar)."""
+    bar = tqdm(total=worlds[0].config.max_steps, desc=progress, unit="step", disable=progress is None, leave=False)
     logs = [EpisodeLog() for _ in worlds]
     safety = [{"infeasible": 0.0, "steps": 0, "beta": [], "delta_r": []} for _ in worlds]
     observations = [world.reset() for world in worlds]
@@ -74,6 +77,8 @@ def run_protocol(controller: Callable, worlds: list[CrowdWorld]) -> list[dict[st
             logs[i].add(result.episodes)
             observations[i] = result.observations
             offset += n
+        bar.update()
+    bar.close()
     runs = []
     for log, stats in zip(logs, safety):
         metrics = summarize(log.records())
@@ -97,7 +102,8 @@ def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_se
     seed_list = list(range(first_seed, first_seed + seeds))
     worlds = [CrowdWorld(episodes // cfg.num_robots, cfg, device=device, seed=seed) for seed in seed_list]
     controller = make_controller(controller_name, worlds[0].layout.to_dict(), cfg)
-    runs = [{"seed": seed, **metrics} for seed, metrics in zip(seed_list, run_protocol(controller, worlds))]
+    metrics = run_protocol(controller, worlds, progress=f"{controller_name} ({seeds} runs x {episodes} episodes)")
+    runs = [{"seed": seed, **m} for seed, m in zip(seed_list, metrics)]
     summary = {}
     for key in METRICS:
         values = torch.tensor([run[key] for run in runs], dtype=torch.float64)

@@ -66,3 +66,10 @@ def test_evaluate_script(tmp_path, load_script, capsys):
     assert "| goal_seeking |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--overwrite"):
         script.main(["goal_seeking", "--seeds", "1", "--episodes", "4", "--out-dir", out])
+
+
+def test_rollout_script_prints_every_episode(load_script, capsys):
+    metrics = load_script("rollout").main(["--episodes", "6", "--num-pedestrians", "3", "--controller", "cbf_qp"])
+    assert metrics["episodes"] == 6
+    assert metrics["success_rate"] + metrics["collision_rate"] + metrics["timeout_rate"] == pytest.approx(1.0)
+    assert "| SR |" in capsys.readouterr().out
