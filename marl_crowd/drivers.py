@@ -14,13 +14,16 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
 from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
 from policies.pedestrians import LearnedPedestrian, PedestrianPolicy
+
+if TYPE_CHECKING:
+    from marl_crowd.config import PedestrianConfig
 
 EXTERNAL = "external"
 
@@ -78,7 +81,8 @@ class DriverGroup:
     index: Tensor
 
 
-def build_drivers(names: tuple[str, ...], pedestrian_config, device: torch.device) -> list[DriverGroup]:
+def build_drivers(names: tuple[str, ...], pedestrian_config: "PedestrianConfig",
+                  device: torch.device) -> list[DriverGroup]:
     """One group per distinct driver name, in order of first appearance."""
     groups = []
     for name in dict.fromkeys(names):
