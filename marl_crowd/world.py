@@ -27,6 +27,7 @@ from marl_crowd.observations import ObservationLayout, pedestrian_observations, 
 from marl_crowd.drivers import build_drivers
 from marl_crowd.rewards import pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, overlaps, overlaps_earlier, place_agents
+from policies.observation import distances_to_others
 from policies.pedestrians import CrowdState
 
 
@@ -231,12 +232,9 @@ class CrowdWorld:
         return self._clearance(slice(0, self.num_robots))
 
     def _clearance(self, agents: slice) -> Tensor:
-        own = self.positions[:, agents]
-        gap = torch.cdist(own, self.positions) - self.radii[:, agents].unsqueeze(-1) - self.radii.unsqueeze(1)
-        hidden = ~self.present.unsqueeze(1).expand_as(gap).clone()
-        index = torch.arange(self.num_agents, device=self.device)[agents]
-        hidden[:, torch.arange(index.numel(), device=self.device), index] = True
-        return gap.masked_fill(hidden, float("inf")).amin(dim=-1)
+        dist, others = distances_to_others(self.positions, self.present, agents)
+        gap = dist - self.radii[:, agents].unsqueeze(-1) - self.radii.unsqueeze(1)
+        return gap.masked_fill(~others, float("inf")).amin(dim=-1)
 
     def crowd_state(self) -> CrowdState:
         """The snapshot pedestrian models are driven with."""

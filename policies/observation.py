@@ -18,6 +18,16 @@ PEDESTRIAN_STATE_DIM = 8
 NEIGHBOUR_DIM = 6
 
 
+def distances_to_others(positions: Tensor, present: Tensor, agents: slice) -> tuple[Tensor, Tensor]:
+    """Centre distances (B, A, N) metres from each agent of ``agents`` to all N agents, and (B, A, N)
+    bool: the other agent is present and is not the observer itself."""
+    dist = torch.cdist(positions[:, agents], positions)
+    others = present.unsqueeze(1).expand_as(dist).clone()
+    own = torch.arange(positions.shape[1], device=positions.device)[agents]
+    others[:, torch.arange(own.numel(), device=positions.device), own] = False
+    return dist, others
+
+
 def nearest_neighbours(
     positions: Tensor, present: Tensor, agents: slice, k: int, radius: float | None, visible: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
@@ -32,12 +42,7 @@ def nearest_neighbours(
         index (B, A, k) into N and mask (B, A, k) bool (False for empty slots).
     """
     B, N, _ = positions.shape
-    observers = positions[:, agents]
-    dist = torch.cdist(observers, positions)  # (B, A, N)
-    seen = present if visible is None else present & visible
-    seen = seen.unsqueeze(1).expand_as(dist).clone()
-    own = torch.arange(N, device=positions.device)[agents]
-    seen[:, torch.arange(own.numel(), device=positions.device), own] = False
+    dist, seen = distances_to_others(positions, present if visible is None else present & visible, agents)
     if radius is not None:
         seen &= dist <= radius
     dist = dist.masked_fill(~seen, float("inf"))
