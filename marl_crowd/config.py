@@ -1,30 +1,78 @@
-"""Typed configuration of a crowd world, with the paper's defaults (DESIGN.md, paper §V-A).
+"""Typed configuration of a crowd world, with the paper's defaults (docs/design.md, paper §V-A).
 
 A world is configured by one :class:`WorldConfig` tree. ``make_world`` and ``parallel_env`` take
 the same flat keyword arguments (``num_pedestrians=30``, ``robot_model="unicycle"``...), mapped
 onto the tree by :data:`FLAT_FIELDS`; the same table generates the command-line options of the
 scripts, so a knob has one name everywhere. Every value is validated where it is set, and an
-error names the field and what is allowed.
+error (:class:`FieldError`) names the field and what is allowed: by its dotted path when the tree
+is built directly, by the flat option the user typed when it comes through :func:`world_config`.
+
+The registries the config validates against (:mod:`marl_crowd.scenarios`,
+:mod:`marl_crowd.pedestrians`, :mod:`marl_crowd.drivers`) do not import this module.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import math
+import numbers
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from marl_crowd.drivers import assignment
+from marl_crowd.presets import preset_options
+from marl_crowd.scenarios import SCENARIOS, ScenarioConfig
 from policies.pedestrians.orca import ORCAConfig
 from policies.pedestrians.sfm import SocialForceConfig
+from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
 
 ROBOT_MODELS = ("single_integrator", "unicycle")
 OBSERVATION_FRAMES = ("world", "robot")
 
 
-def _require(condition: bool, name: str, allowed: str, value: Any) -> None:
+class FieldError(ValueError):
+    """A bad value of the WorldConfig fields ``paths`` (dotted, e.g. ``"pedestrians.num"``).
+
+    ``describe(*names)`` writes the message with each field called by the name given: its path
+    by default; with ``names`` (path -> flat option), the name the user typed, the paths then
+    following in parentheses.
+    """
+
+    def __init__(self, paths: tuple[str, ...], describe: Callable[..., str],
+                 names: Mapping[str, str] | None = None) -> None:
+        self.paths, self.describe = paths, describe
+        if names is None:
+            message = describe(*paths)
+        else:
+            fields = "field" if len(paths) == 1 else "fields"
+            message = f"{describe(*(names.get(p, p) for p in paths))} (WorldConfig {fields} {', '.join(paths)})"
+        super().__init__(message)
+
+    def named(self, names: Mapping[str, str]) -> FieldError:
+        """The same error, calling each field ``names[path]`` where it has one."""
+        return FieldError(self.paths, self.describe, names)
+
+
+def _require(condition: bool, path: str, allowed: str, value: Any) -> None:
     if not condition:
-        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+        raise FieldError((path,), lambda name: f"{name} must be {allowed}, got {value!r}")
+
+
+# Type checks come first in each condition (``_real(x) and x > 0``), so that a value of the wrong
+# type is refused by name instead of failing inside a comparison.
+def _real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)  # a bool is a flag
+
+
+def _integer(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _reals(value: Any, count: int) -> bool:
+    return isinstance(value, (tuple, list)) and len(value) == count and all(_real(v) for v in value)
 
 
 @dataclass
@@ -45,13 +93,19 @@ class RobotConfig:
     min_start_goal_distance: float | None = None
 
     def __post_init__(self) -> None:
-        _require(self.model in ROBOT_MODELS, "robot.model", f"one of {ROBOT_MODELS}", self.model)
-        _require(self.radius > 0, "robot.radius", "> 0 metres", self.radius)
-        _require(self.v_max > 0, "robot.v_max", "> 0 m/s", self.v_max)
-        _require(self.omega_max > 0, "robot.omega_max", "> 0 rad/s", self.omega_max)
-        _require(self.lookahead >= 0, "robot.lookahead", ">= 0 metres", self.lookahead)
-        _require(self.goal_radius > 0, "robot.goal_tolerance", "> 0 metres", self.goal_tolerance)
-        _require(self.start_goal_distance >= 0, "robot.min_start_goal_distance", ">= 0 metres",
+        _require(isinstance(self.model, str) and self.model in ROBOT_MODELS, "robot.model", f"one of {ROBOT_MODELS}",
+                 self.model)
+        _require(_real(self.radius) and self.radius > 0, "robot.radius", "a number > 0 metres", self.radius)
+        _require(_real(self.v_max) and self.v_max > 0, "robot.v_max", "a number > 0 m/s", self.v_max)
+        _require(_real(self.omega_max) and self.omega_max > 0, "robot.omega_max", "a number > 0 rad/s",
+                 self.omega_max)
+        _require(_real(self.lookahead) and self.lookahead >= 0, "robot.lookahead", "a number >= 0 metres",
+                 self.lookahead)
+        _require(self.goal_tolerance is None or (_real(self.goal_tolerance) and self.goal_tolerance > 0),
+                 "robot.goal_tolerance", "None (the model's default) or a number > 0 metres", self.goal_tolerance)
+        _require(self.min_start_goal_distance is None
+                 or (_real(self.min_start_goal_distance) and self.min_start_goal_distance >= 0),
+                 "robot.min_start_goal_distance", "None (the model's default) or a number >= 0 metres",
                  self.min_start_goal_distance)
 
     @property
@@ -78,18 +132,20 @@ class MotionNoiseConfig:
     """
 
     enabled: bool = True
-    weights: tuple[float, ...] = (0.6, 0.2, 0.2)
-    stds: tuple[float, ...] = (0.1, 0.2, 0.2)
-    lateral_ratio: float = 0.3
+    weights: tuple[float, ...] = PAPER_GMM_WEIGHTS
+    stds: tuple[float, ...] = PAPER_GMM_STDS
+    lateral_ratio: float = PAPER_GMM_LATERAL_RATIO
 
     def __post_init__(self) -> None:
+        _require(isinstance(self.enabled, bool), "motion_noise.enabled", "True or False", self.enabled)
+        _require(_reals(self.weights, 3), "motion_noise.weights", "3 numbers (forward, left, right)", self.weights)
+        _require(_reals(self.stds, 3), "motion_noise.stds", "3 numbers (forward, left, right)", self.stds)
         self.weights, self.stds = tuple(self.weights), tuple(self.stds)
-        _require(len(self.weights) == 3, "motion_noise.weights", "3 values (forward, left, right)", self.weights)
-        _require(len(self.stds) == 3, "motion_noise.stds", "3 values (forward, left, right)", self.stds)
         _require(all(w >= 0 for w in self.weights), "motion_noise.weights", "non-negative", self.weights)
         _require(abs(sum(self.weights) - 1.0) < 1e-6, "motion_noise.weights", "summing to 1", self.weights)
         _require(all(s >= 0 for s in self.stds), "motion_noise.stds", "non-negative m/s", self.stds)
-        _require(self.lateral_ratio >= 0, "motion_noise.lateral_ratio", ">= 0", self.lateral_ratio)
+        _require(_real(self.lateral_ratio) and self.lateral_ratio >= 0, "motion_noise.lateral_ratio", "a number >= 0",
+                 self.lateral_ratio)
 
     @property
     def mode_angles(self) -> tuple[float, float, float]:
@@ -119,17 +175,22 @@ class PedestrianConfig:
     orca: ORCAConfig = field(default_factory=ORCAConfig)
 
     def __post_init__(self) -> None:
-        from marl_crowd.drivers import assignment  # the driver registry imports this module's users
-
+        _require(_integer(self.num) and self.num >= 0, "pedestrians.num", "an integer >= 0", self.num)
+        _require(_real(self.radius) and self.radius > 0, "pedestrians.radius", "a number > 0 metres", self.radius)
+        _require(_reals(self.speed_range, 2) and 0 < self.speed_range[0] <= self.speed_range[1],
+                 "pedestrians.speed_range", "(low, high) m/s with 0 < low <= high", self.speed_range)
         self.speed_range = tuple(self.speed_range)
-        _require(isinstance(self.num, int) and self.num >= 0, "pedestrians.num", "an integer >= 0", self.num)
-        _require(self.radius > 0, "pedestrians.radius", "> 0 metres", self.radius)
-        lo, hi = self.speed_range
-        _require(0 < lo <= hi, "pedestrians.speed_range", "(low, high) m/s with 0 < low <= high", self.speed_range)
+        _require(isinstance(self.react_to_robots, bool), "pedestrians.react_to_robots", "True or False",
+                 self.react_to_robots)
         if isinstance(self.policy, list):
             self.policy = tuple(self.policy)
-        self.drivers = assignment(self.policy, self.num)
-        _require(self.goal_tolerance > 0, "pedestrians.goal_tolerance", "> 0 metres", self.goal_tolerance)
+        try:
+            self.drivers = assignment(self.policy, self.num)
+        except ValueError as error:
+            reason = str(error)  # the name ``error`` is unbound when the except clause ends
+            raise FieldError(("pedestrians.policy",), lambda name: f"{name}: {reason}") from None
+        _require(_real(self.goal_tolerance) and self.goal_tolerance > 0, "pedestrians.goal_tolerance",
+                 "a number > 0 metres", self.goal_tolerance)
 
 
 @dataclass
@@ -156,11 +217,15 @@ class RewardConfig:
     pedestrian_collision: float = -1.0
 
     def __post_init__(self) -> None:
-        _require(self.rotation_weight >= 0, "reward.rotation_weight", ">= 0", self.rotation_weight)
-        _require(self.backward_weight >= 0, "reward.backward_weight", ">= 0", self.backward_weight)
-        _require(self.scale > 0, "reward.scale", "> 0", self.scale)
-        _require(self.discomfort_distance >= 0, "reward.discomfort_distance", ">= 0 metres", self.discomfort_distance)
-        _require(self.discomfort_weight >= 0, "reward.discomfort_weight", ">= 0", self.discomfort_weight)
+        _require(_real(self.rotation_weight) and self.rotation_weight >= 0, "reward.rotation_weight", "a number >= 0",
+                 self.rotation_weight)
+        _require(_real(self.backward_weight) and self.backward_weight >= 0, "reward.backward_weight", "a number >= 0",
+                 self.backward_weight)
+        _require(_real(self.scale) and self.scale > 0, "reward.scale", "a number > 0", self.scale)
+        _require(_real(self.discomfort_distance) and self.discomfort_distance >= 0, "reward.discomfort_distance",
+                 "a number >= 0 metres", self.discomfort_distance)
+        _require(_real(self.discomfort_weight) and self.discomfort_weight >= 0, "reward.discomfort_weight",
+                 "a number >= 0", self.discomfort_weight)
 
 
 @dataclass
@@ -178,11 +243,13 @@ class ObservationConfig:
     pedestrian_neighbors: int = 4
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.num_obstacles, int) and self.num_obstacles >= 1, "observation.num_obstacles",
+        _require(_integer(self.num_obstacles) and self.num_obstacles >= 1, "observation.num_obstacles",
                  "an integer >= 1", self.num_obstacles)
-        _require(self.sensing_radius > 0, "observation.sensing_radius", "> 0 metres", self.sensing_radius)
-        _require(self.frame in OBSERVATION_FRAMES, "observation.frame", f"one of {OBSERVATION_FRAMES}", self.frame)
-        _require(isinstance(self.pedestrian_neighbors, int) and self.pedestrian_neighbors >= 1,
+        _require(_real(self.sensing_radius) and self.sensing_radius > 0, "observation.sensing_radius",
+                 "a number > 0 metres", self.sensing_radius)
+        _require(isinstance(self.frame, str) and self.frame in OBSERVATION_FRAMES, "observation.frame",
+                 f"one of {OBSERVATION_FRAMES}", self.frame)
+        _require(_integer(self.pedestrian_neighbors) and self.pedestrian_neighbors >= 1,
                  "observation.pedestrian_neighbors", "an integer >= 1", self.pedestrian_neighbors)
 
 
@@ -203,35 +270,42 @@ class WorldConfig:
     observation: ObservationConfig = field(default_factory=ObservationConfig)
 
     def __post_init__(self) -> None:
-        from marl_crowd.scenarios import SCENARIOS
-
-        _require(isinstance(self.num_robots, int) and self.num_robots >= 1, "num_robots", "an integer >= 1",
+        _require(_integer(self.num_robots) and self.num_robots >= 1, "num_robots", "an integer >= 1",
                  self.num_robots)
-        _require(self.scenario in SCENARIOS, "scenario", f"one of {sorted(SCENARIOS)}", self.scenario)
-        _require(self.arena_size > 0, "arena_size", "> 0 metres", self.arena_size)
-        _require(self.dt > 0, "dt", "> 0 seconds", self.dt)
-        _require(isinstance(self.max_steps, int) and self.max_steps >= 1, "max_steps", "an integer >= 1",
-                 self.max_steps)
-        _require(0 < self.discount <= 1, "discount", "in (0, 1]", self.discount)
-        diagonal = self.arena_size * math.sqrt(2.0)
-        _require(self.robot.start_goal_distance < 0.9 * diagonal, "robot.min_start_goal_distance",
-                 f"< 0.9 x the arena diagonal ({0.9 * diagonal:.2f} m)", self.robot.start_goal_distance)
+        _require(isinstance(self.scenario, str) and self.scenario in SCENARIOS, "scenario",
+                 f"one of {sorted(SCENARIOS)}", self.scenario)
+        _require(_real(self.arena_size) and self.arena_size > 0, "arena_size", "a number > 0 metres", self.arena_size)
+        _require(_real(self.dt) and self.dt > 0, "dt", "a number > 0 seconds", self.dt)
+        _require(_integer(self.max_steps) and self.max_steps >= 1, "max_steps", "an integer >= 1", self.max_steps)
+        _require(_real(self.discount) and 0 < self.discount <= 1, "discount", "a number in (0, 1]", self.discount)
+        self._check_start_goal_distance()
         self._check_density()
+
+    @property
+    def scenario_config(self) -> ScenarioConfig:
+        """What the scenario of this world reads of it."""
+        return ScenarioConfig(self.arena_size, self.robot.radius, self.pedestrians.radius)
+
+    def _check_start_goal_distance(self) -> None:
+        limit, distance = 0.9 * self.arena_size * math.sqrt(2.0), self.robot.start_goal_distance
+        if distance >= limit:
+            raise FieldError(("robot.min_start_goal_distance", "arena_size"), lambda name, size: (
+                f"{name} must be < 0.9 x the arena diagonal ({limit:.2f} m with {size}={self.arena_size}), "
+                f"got {distance!r}"))
 
     def _check_density(self) -> None:
         # Random sequential placement of discs jams at ~55 % coverage; stay well under it so that
         # placement succeeds in a few draws instead of failing deep inside a reset.
         gap = PLACEMENT_GAP
         disc = lambda r: math.pi * (r + gap / 2) ** 2  # noqa: E731
-        covered = self.pedestrians.num * disc(self.pedestrians.radius) + self.num_robots * disc(self.robot.radius)
+        num, radius = self.pedestrians.num, self.pedestrians.radius
+        covered = num * disc(radius) + self.num_robots * disc(self.robot.radius)
         limit = 0.35 * self.arena_size**2
         if covered > limit:
-            max_peds = int((limit - self.num_robots * disc(self.robot.radius)) / disc(self.pedestrians.radius))
-            raise ValueError(
-                f"pedestrians.num={self.pedestrians.num} with pedestrians.radius={self.pedestrians.radius} does not "
-                f"fit a {self.arena_size} m arena: at most {max(max_peds, 0)} pedestrians of that radius can be placed "
-                f"(agents may cover at most 35 % of the arena)"
-            )
+            max_peds = max(int((limit - self.num_robots * disc(self.robot.radius)) / disc(radius)), 0)
+            raise FieldError(("pedestrians.num", "pedestrians.radius", "arena_size"), lambda n, r, size: (
+                f"{n}={num} with {r}={radius} does not fit the arena ({size}={self.arena_size} m): at most "
+                f"{max_peds} pedestrians of that radius can be placed (agents may cover at most 35 % of the arena)"))
 
 
 #: Free space kept between agents when they are placed at reset (metres).
@@ -287,16 +361,26 @@ SWAPPABLE = frozenset({"num_pedestrians", "pedestrian_radius", "pedestrian_speed
                        "scenario"})
 
 
+#: The flat option of each WorldConfig path, the inverse of :data:`FLAT_FIELDS`: errors name these.
+FLAT_NAMES: dict[str, str] = {path: name for name, path in FLAT_FIELDS.items()}
+
+
 def world_config(config: WorldConfig | None = None, preset: str | None = None, **kwargs: Any) -> WorldConfig:
     """Build a validated :class:`WorldConfig` from an optional base, an optional named preset
-    (:data:`marl_crowd.presets.PRESETS`) and flat keyword arguments (which win over the preset)."""
-    if preset is not None:
-        from marl_crowd.presets import preset_options
+    (:data:`marl_crowd.presets.PRESETS`) and flat keyword arguments (which win over the preset).
 
+    Raises:
+        TypeError for an unknown option; :class:`FieldError` (a ValueError) naming the flat
+        options of the bad values.
+    """
+    if preset is not None:
         kwargs = {**preset_options(preset), **kwargs}
     unknown = sorted(set(kwargs) - set(FLAT_FIELDS))
     if unknown:
-        raise TypeError(f"unknown world option(s) {unknown}; allowed: {sorted(FLAT_FIELDS)}")
+        close = {name: difflib.get_close_matches(name, FLAT_FIELDS, n=1) for name in unknown}
+        hints = [f"{match[0]!r} for {name!r}" for name, match in close.items() if match]
+        hint = f" (did you mean {', '.join(hints)}?)" if hints else ""
+        raise TypeError(f"unknown world option(s) {unknown}{hint}; allowed: {sorted(FLAT_FIELDS)}")
     tree = dataclasses.asdict(config or WorldConfig())
     for key, value in kwargs.items():
         *parents, leaf = FLAT_FIELDS[key].split(".")
@@ -304,18 +388,38 @@ def world_config(config: WorldConfig | None = None, preset: str | None = None, *
         for parent in parents:
             node = node[parent]
         node[leaf] = value
-    return _build(WorldConfig, tree)
+    try:
+        return _build(WorldConfig, tree)
+    except FieldError as error:
+        raise error.named(FLAT_NAMES) from None
 
 
-def _build(cls: type, values: dict) -> Any:
-    # Rebuild nested dataclasses bottom-up so every __post_init__ validates the final values.
+def _build(cls: type, values: dict, prefix: str = "") -> Any:
+    # Rebuild nested dataclasses bottom-up so every __post_init__ validates the final values;
+    # ``prefix`` is the dotted path of ``cls`` in the WorldConfig tree ("pedestrians.sfm.").
     kwargs = {}
     for f in dataclasses.fields(cls):
         value = values[f.name]
         if f.default_factory is not dataclasses.MISSING and dataclasses.is_dataclass(f.default_factory):
-            value = _build(f.default_factory, value)
+            value = _build(f.default_factory, value, f"{prefix}{f.name}.")
         kwargs[f.name] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except FieldError:
+        raise
+    except (ValueError, TypeError) as error:
+        # The model parameter blocks (SocialForceConfig, ORCAConfig, in policies/) check each of
+        # their fields alone and in their own words; building them one field at a time finds the
+        # field to name.
+        for name, given in kwargs.items():
+            try:
+                cls(**{name: given})
+            except ValueError as field_error:
+                reason = str(field_error)
+                raise FieldError((prefix + name,), lambda flat: f"{flat}: {reason}") from error
+            except TypeError:  # they compare numbers: this value is of another type
+                raise FieldError((prefix + name,), lambda flat: f"{flat} must be a number, got {given!r}") from error
+        raise
 
 
 def add_world_arguments(parser: argparse.ArgumentParser) -> None:
@@ -344,6 +448,7 @@ def world_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def parse_bool(text: str) -> bool:
+    """A command-line flag: true/false, yes/no, on/off or 1/0, in any case."""
     lowered = text.lower()
     if lowered in ("1", "true", "yes", "on"):
         return True

@@ -2,11 +2,15 @@
 
 ``pedestrians.policy`` may be
 
-* a name: ``"sfm"``, ``"external"``, any entry of :data:`~marl_crowd.pedestrians.PEDESTRIAN_POLICIES`,
-  or the path of a learned-pedestrian checkpoint (``*.pt``);
+* a name: ``"external"`` (actions come through the env's ``step``), any entry of
+  :data:`~marl_crowd.pedestrians.PEDESTRIAN_POLICIES`, or the path of a learned-pedestrian
+  checkpoint (``*.pt``);
 * a mixture ``{"sfm": 0.5, "orca": 0.5}``: fractions of the crowd (summing to 1), assigned to
   consecutive pedestrians in the order given, rounded so that the counts add up;
 * a sequence of names, one per pedestrian.
+
+The config validates ``pedestrians.policy`` with :func:`assignment`, so this module does not
+import the config: :func:`build_drivers` reads the few fields it needs (:class:`ModelParameters`).
 """
 
 from __future__ import annotations
@@ -14,62 +18,74 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor
 
 from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
-from policies.pedestrians import LearnedPedestrian, PedestrianPolicy
-
-if TYPE_CHECKING:
-    from marl_crowd.config import PedestrianConfig
+from policies.pedestrians import LearnedPedestrian, ORCAConfig, PedestrianPolicy, SocialForceConfig
 
 EXTERNAL = "external"
 
 
 def is_checkpoint(name: str) -> bool:
+    """Whether the driver name ``name`` is the path of a learned-pedestrian checkpoint."""
     return name.endswith(".pt") or os.sep in name
 
 
 def check_driver_name(name: Any) -> None:
+    """Raise ValueError unless ``name`` is a driver: external, registered or an existing checkpoint."""
     if not isinstance(name, str):
-        raise ValueError(f"pedestrians.policy entries must be strings, got {name!r}")
+        raise ValueError(f"policy names must be strings, got {name!r}")
     if is_checkpoint(name):
         if not os.path.isfile(name):
-            raise ValueError(f"pedestrians.policy: no learned-pedestrian checkpoint at {name!r}")
-    elif name not in PEDESTRIAN_POLICIES:
-        raise ValueError(f"pedestrians.policy must be one of {sorted(PEDESTRIAN_POLICIES)} or a checkpoint path "
-                         f"(*.pt), got {name!r}")
+            raise ValueError(f"no learned-pedestrian checkpoint at {name!r}")
+    elif name != EXTERNAL and name not in PEDESTRIAN_POLICIES:
+        raise ValueError(f"unknown policy {name!r}; use one of {sorted([EXTERNAL, *PEDESTRIAN_POLICIES])} or a "
+                         "checkpoint path (*.pt)")
 
 
 def assignment(policy: str | Mapping[str, float] | Sequence[str], num_pedestrians: int) -> tuple[str, ...]:
-    """The driver name of each of ``num_pedestrians`` pedestrians; validates ``policy``."""
+    """The driver name of each of ``num_pedestrians`` pedestrians; validates ``policy``.
+
+    Raises:
+        ValueError, whose message the config prefixes with the name of the field.
+    """
     if isinstance(policy, str):
         check_driver_name(policy)
         return (policy,) * num_pedestrians
     if isinstance(policy, Mapping):
         if not policy:
-            raise ValueError("pedestrians.policy mixture must name at least one policy")
+            raise ValueError("a mixture must name at least one policy")
         for name, fraction in policy.items():
             check_driver_name(name)
-            if not (isinstance(fraction, (int, float)) and 0 <= fraction <= 1):
-                raise ValueError(f"pedestrians.policy fraction of {name!r} must be in [0, 1], got {fraction!r}")
+            if isinstance(fraction, bool) or not (isinstance(fraction, (int, float)) and 0 <= fraction <= 1):
+                raise ValueError(f"the fraction of {name!r} must be in [0, 1], got {fraction!r}")
         if abs(sum(policy.values()) - 1.0) > 1e-6:
-            raise ValueError(f"pedestrians.policy fractions must sum to 1, got {dict(policy)}")
+            raise ValueError(f"mixture fractions must sum to 1, got {dict(policy)}")
         names, bounds, cumulative = list(policy), [], 0.0
         for name in names:
             cumulative += policy[name]
             bounds.append(round(cumulative * num_pedestrians))
         counts = [b - a for a, b in zip([0] + bounds[:-1], bounds)]
         return tuple(name for name, count in zip(names, counts) for _ in range(count))
+    if not isinstance(policy, Sequence):
+        raise ValueError(f"must be a name, a mixture {{name: fraction}} or a sequence of names, got {policy!r}")
     names = tuple(policy)
     if len(names) != num_pedestrians:
-        raise ValueError(f"pedestrians.policy lists {len(names)} names for pedestrians.num={num_pedestrians} "
-                         "pedestrians; give one name per pedestrian")
+        raise ValueError(f"{len(names)} names for {num_pedestrians} pedestrians; give one name per pedestrian")
     for name in names:
         check_driver_name(name)
     return names
+
+
+class ModelParameters(Protocol):
+    """What building the pedestrian models reads of a ``PedestrianConfig``."""
+
+    sfm: SocialForceConfig
+    orca: ORCAConfig
+    react_to_robots: bool
 
 
 @dataclass
@@ -81,9 +97,8 @@ class DriverGroup:
     index: Tensor
 
 
-def build_drivers(names: tuple[str, ...], pedestrian_config: "PedestrianConfig",
-                  device: torch.device) -> list[DriverGroup]:
-    """One group per distinct driver name, in order of first appearance."""
+def build_drivers(names: tuple[str, ...], parameters: ModelParameters, device: torch.device) -> list[DriverGroup]:
+    """One group per distinct driver name of ``names`` (one per pedestrian), in order of first appearance."""
     groups = []
     for name in dict.fromkeys(names):
         index = torch.tensor([p for p, n in enumerate(names) if n == name], dtype=torch.long, device=device)
@@ -92,6 +107,7 @@ def build_drivers(names: tuple[str, ...], pedestrian_config: "PedestrianConfig",
         elif is_checkpoint(name):
             policy = LearnedPedestrian.from_checkpoint(name)
         else:
-            policy = PEDESTRIAN_POLICIES[name](pedestrian_config)
+            model = PEDESTRIAN_POLICIES[name]
+            policy = model.build(getattr(parameters, model.parameters), parameters.react_to_robots)
         groups.append(DriverGroup(name, policy, index))
     return groups

@@ -1,37 +1,39 @@
-"""Registry of the pedestrian drivers a world can be built with (``pedestrians.policy``).
+"""Registry of the scripted pedestrian models a world can be built with (``pedestrians.policy``).
 
-A factory takes the :class:`~marl_crowd.config.PedestrianConfig` and returns the model, or None
-for ``"external"`` pedestrians, whose velocities come through the env's ``step``. Which pedestrian
-gets which driver (mixtures, checkpoints) is :mod:`marl_crowd.drivers`.
+An entry builds its model from one block of model parameters and the ``react_to_robots`` flag,
+nothing else. Which pedestrian gets which driver (``"external"``, mixtures, learned checkpoints)
+is :mod:`marl_crowd.drivers`.
+
+This module is a leaf of the package: the world config validates policy names against
+:data:`PEDESTRIAN_POLICIES`, so nothing here knows the config.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from dataclasses import dataclass
+from typing import Any, Callable
 
 from policies.pedestrians import ORCA, PedestrianPolicy, RVO2Reference, SocialForce
 
-if TYPE_CHECKING:
-    from marl_crowd.config import PedestrianConfig
+
+@dataclass(frozen=True)
+class PedestrianModel:
+    """A registered pedestrian model.
+
+    Attributes:
+        build: ``build(parameters, react_to_robots) -> PedestrianPolicy``.
+        parameters: the block of parameters it is built from: ``"sfm"`` (a ``SocialForceConfig``)
+            or ``"orca"`` (an ``ORCAConfig``); the name of the pedestrian config's field and the
+            prefix of its flat options (``sfm_ki``, ``orca_time_horizon``...).
+    """
+
+    build: Callable[[Any, bool], PedestrianPolicy]
+    parameters: str
 
 
-def _social_force(config: "PedestrianConfig") -> PedestrianPolicy:
-    return SocialForce(config.sfm, react_to_robots=config.react_to_robots)
-
-
-def _orca(config: "PedestrianConfig") -> PedestrianPolicy:
-    return ORCA(config.orca, react_to_robots=config.react_to_robots)
-
-
-def _orca_rvo2(config: "PedestrianConfig") -> PedestrianPolicy:
+PEDESTRIAN_POLICIES: dict[str, PedestrianModel] = {
+    "sfm": PedestrianModel(SocialForce, "sfm"),
+    "orca": PedestrianModel(ORCA, "orca"),
     # RVO2 itself through pyrvo, world by world: slow, for tests and benchmarks
-    return RVO2Reference(config.orca, react_to_robots=config.react_to_robots)
-
-
-PEDESTRIAN_POLICIES: dict[str, Callable[["PedestrianConfig"], PedestrianPolicy | None]] = {
-    "sfm": _social_force,
-    "orca": _orca,
-    "orca_rvo2": _orca_rvo2,
-    "external": lambda config: None,
+    "orca_rvo2": PedestrianModel(RVO2Reference, "orca"),
 }
-

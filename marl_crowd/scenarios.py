@@ -1,22 +1,23 @@
 """Scenarios: where robots and pedestrians start and where they go, batched over worlds.
 
-A scenario is a small class that proposes positions for all agents of the worlds being reset;
-:func:`place_agents` redraws, round after round, every agent that conflicts with an agent before
-it (or with the agents already there) until no conflict is left. Each round is one vectorised
-pass over the worlds and agents, so a reset costs a handful of rounds rather than a loop over
-agents.
+A scenario is a small class, built from a :class:`ScenarioConfig` (the few numbers of the world
+it reads), that proposes positions for all agents of the worlds being reset; :func:`place_agents`
+redraws, round after round, every agent that conflicts with an agent before it (or with the
+agents already there) until no conflict is left. Each round is one vectorised pass over the
+worlds and agents, so a reset costs a handful of rounds rather than a loop over agents.
+
+This module is a leaf of the package: the world config validates ``scenario`` against
+:data:`SCENARIOS` and builds the :class:`ScenarioConfig`, so nothing here knows the config.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Callable
+from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import Tensor
-
-if TYPE_CHECKING:
-    from marl_crowd.config import WorldConfig
 
 #: Redraw rounds before placement gives up.
 MAX_ROUNDS = 500
@@ -26,10 +27,25 @@ def _uniform(gen: torch.Generator, shape: tuple[int, ...], low: float, high: flo
     return torch.rand(shape, generator=gen, device=device) * (high - low) + low
 
 
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """What a scenario reads of its world, in metres.
+
+    Attributes:
+        arena_size: side of the square arena, centred on the origin.
+        robot_radius, pedestrian_radius: radii of the agents, by which uniform positions are
+            inset from the arena's edges.
+    """
+
+    arena_size: float
+    robot_radius: float
+    pedestrian_radius: float
+
+
 class Scenario:
     """Base scenario: uniform positions in the arena (inset by the agent radius)."""
 
-    def __init__(self, config: "WorldConfig", device: torch.device) -> None:
+    def __init__(self, config: ScenarioConfig, device: torch.device) -> None:
         self.config = config
         self.device = device
         self.half = config.arena_size / 2
@@ -39,17 +55,17 @@ class Scenario:
 
     def robot_candidates(self, gen: torch.Generator, n: int, count: int) -> tuple[Tensor, Tensor]:
         """(start, goal) proposals for ``count`` robots of ``n`` worlds, each (n, count, 2) metres."""
-        inset = self.config.robot.radius
+        inset = self.config.robot_radius
         return self._in_arena(gen, (n, count), inset), self._in_arena(gen, (n, count), inset)
 
     def pedestrian_candidates(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         """Start proposals (n, count, 2) metres."""
-        return self._in_arena(gen, (n, count), self.config.pedestrians.radius)
+        return self._in_arena(gen, (n, count), self.config.pedestrian_radius)
 
     def pedestrian_goals(self, gen: torch.Generator, positions: Tensor, goals: Tensor | None) -> Tensor:
         """New goals (..., 2) for pedestrians at ``positions`` (..., 2); ``goals`` are the ones they
         reached (None at reset)."""
-        return self._in_arena(gen, tuple(positions.shape[:-1]), self.config.pedestrians.radius)
+        return self._in_arena(gen, tuple(positions.shape[:-1]), self.config.pedestrian_radius)
 
 
 class RandomScenario(Scenario):

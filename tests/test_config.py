@@ -1,45 +1,142 @@
-"""Every wrong configuration value raises an error that names the field and what is allowed."""
+"""Every wrong configuration value raises an error that names the field and what is allowed: the flat
+option the user typed (``num_pedestrians``), or the dotted path when the typed config is built directly."""
 
 import argparse
+import re
 
 import pytest
 
 import marl_crowd
-from marl_crowd.config import add_world_arguments, world_config, world_kwargs_from_args
+from marl_crowd.config import (
+    FLAT_FIELDS,
+    FieldError,
+    PedestrianConfig,
+    RobotConfig,
+    WorldConfig,
+    add_world_arguments,
+    world_config,
+    world_kwargs_from_args,
+)
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"pedestrian_radius": -0.1}, r"pedestrians.radius must be > 0"),
-    ({"robot_radius": 0.0}, r"robot.radius must be > 0"),
-    ({"gmm_weights": (0.5, 0.2, 0.2)}, r"motion_noise.weights must be summing to 1"),
-    ({"gmm_weights": (1.2, -0.1, -0.1)}, r"motion_noise.weights must be non-negative"),
-    ({"gmm_stds": (0.1, 0.2)}, r"motion_noise.stds must be 3 values"),
-    ({"num_pedestrians": 400}, r"pedestrians.num=400 .* at most \d+ pedestrians"),
-    ({"num_pedestrians": 60, "pedestrian_radius": 0.5}, r"does not fit"),
-    ({"num_pedestrians": -1}, r"pedestrians.num must be an integer >= 0"),
+    ({"pedestrian_radius": -0.1}, r"pedestrian_radius must be a number > 0"),
+    ({"robot_radius": 0.0}, r"robot_radius must be a number > 0"),
+    ({"gmm_weights": (0.5, 0.2, 0.2)}, r"gmm_weights must be summing to 1"),
+    ({"gmm_weights": (1.2, -0.1, -0.1)}, r"gmm_weights must be non-negative"),
+    ({"gmm_stds": (0.1, 0.2)}, r"gmm_stds must be 3 numbers"),
+    ({"num_pedestrians": 400}, r"^num_pedestrians=400 with pedestrian_radius=0.4 does not fit .* at most \d+ "),
+    ({"num_pedestrians": 60, "pedestrian_radius": 0.5}, r"does not fit the arena \(arena_size=12.0 m\)"),
+    ({"num_pedestrians": -1},
+     r"^num_pedestrians must be an integer >= 0, got -1 \(WorldConfig field pedestrians.num\)$"),
     ({"scenario": "maze"}, r"scenario must be one of \['circle_crossing', 'random', 'square_crossing'\]"),
-    ({"pedestrian_policy": "zombie"}, r"pedestrians.policy must be one of .*'external'.*'sfm'"),
-    ({"robot_model": "car"}, r"robot.model must be one of \('single_integrator', 'unicycle'\)"),
+    ({"pedestrian_policy": "zombie"}, r"pedestrian_policy: unknown policy 'zombie'; use one of .*'external'.*'sfm'"),
+    ({"pedestrian_policy": {"sfm": 0.5, "orca": 0.4}}, r"pedestrian_policy: mixture fractions must sum to 1"),
+    ({"pedestrian_policy": {"sfm": 1.5}}, r"pedestrian_policy: the fraction of 'sfm' must be in \[0, 1\]"),
+    ({"pedestrian_policy": ["sfm", "orca"]}, r"pedestrian_policy: 2 names for 20 pedestrians"),
+    ({"pedestrian_policy": "missing/peds.pt"}, r"pedestrian_policy: no learned-pedestrian checkpoint"),
+    ({"robot_model": "car"}, r"robot_model must be one of \('single_integrator', 'unicycle'\)"),
     ({"num_robots": 0}, r"num_robots must be an integer >= 1"),
     ({"max_steps": 0}, r"max_steps must be an integer >= 1"),
-    ({"dt": -0.1}, r"dt must be > 0"),
-    ({"pedestrian_speed_range": (1.5, 0.5)}, r"pedestrians.speed_range must be"),
-    ({"num_obstacles": 0}, r"observation.num_obstacles must be an integer >= 1"),
-    ({"observation_frame": "polar"}, r"observation.frame must be one of"),
-    ({"sfm_b": 0.0}, r"SocialForceConfig.b must be > 0"),
-    ({"min_start_goal_distance": 20.0}, r"robot.min_start_goal_distance must be < 0.9 x the arena diagonal"),
-    ({"discount": 1.5}, r"discount must be in \(0, 1\]"),
+    ({"dt": -0.1}, r"dt must be a number > 0"),
+    ({"pedestrian_speed_range": (1.5, 0.5)}, r"pedestrian_speed_range must be"),
+    ({"num_obstacles": 0}, r"num_obstacles must be an integer >= 1"),
+    ({"sensing_radius": 0}, r"sensing_radius must be a number > 0"),
+    ({"observation_frame": "polar"}, r"observation_frame must be one of"),
+    ({"sfm_b": 0.0}, r"sfm_b: SocialForceConfig.b must be > 0"),
+    ({"min_start_goal_distance": 20.0}, r"min_start_goal_distance must be < 0.9 x the arena diagonal"),
+    ({"arena_size": 5.0}, r"min_start_goal_distance must be < 0.9 x the arena diagonal \(6.36 m with arena_size=5.0\)"),
+    ({"discount": 1.5}, r"discount must be a number in \(0, 1\]"),
 ])
-def test_bad_values_name_the_field(kwargs, message):
+def test_bad_values_name_the_option(kwargs, message):
     with pytest.raises(ValueError, match=message):
         world_config(**kwargs)
     with pytest.raises(ValueError, match=message):
         marl_crowd.parallel_env(**kwargs)
 
 
-def test_unknown_option_lists_the_allowed_ones():
-    with pytest.raises(TypeError, match=r"unknown world option\(s\) \['num_peds'\]; allowed: .*num_pedestrians"):
+#: One bad value per flat option.
+BAD_VALUES = {
+    "num_robots": 0, "scenario": "maze", "arena_size": -1.0, "dt": 0.0, "max_steps": 0, "discount": 0.0,
+    "robot_model": "car", "robot_radius": 0.0, "v_max": -1.0, "omega_max": 0.0, "lookahead": -0.1,
+    "goal_tolerance": 0.0, "min_start_goal_distance": -1.0, "num_pedestrians": -1, "pedestrian_radius": 0.0,
+    "pedestrian_speed_range": (0.0, 1.0), "pedestrian_policy": "zombie", "pedestrians_react_to_robots": "yes",
+    "sfm_ki": 0.0, "sfm_a": -1.0, "sfm_b": 0.0, "orca_neighbor_dist": 0.0, "orca_max_neighbors": 0,
+    "orca_time_horizon": 0.0, "orca_safety_space": -0.1, "orca_robot_responsibility": 1.5, "motion_noise": "on",
+    "gmm_weights": (0.5, 0.5), "gmm_stds": (0.1, -0.2, 0.2), "gmm_lateral_ratio": -0.3, "reward_scale": 0.0,
+    "rotation_weight": -1.0, "backward_weight": -1.0, "discomfort_distance": -1.0, "discomfort_weight": -1.0,
+    "num_obstacles": 0, "sensing_radius": -5.0, "observation_frame": "polar", "pedestrian_neighbors": 0,
+}
+#: Flat options whose values are strings: a number is their wrong type.
+STRING_OPTIONS = {"scenario", "robot_model", "pedestrian_policy", "observation_frame"}
+
+
+def test_every_option_has_a_bad_value():
+    assert set(BAD_VALUES) == set(FLAT_FIELDS)
+
+
+def assert_names_option(error: pytest.ExceptionInfo, name: str) -> None:
+    message = str(error.value)
+    assert re.match(rf"{name}\b", message), message
+    assert re.search(rf"\(WorldConfig fields? [\w., ]*\b{re.escape(FLAT_FIELDS[name])}\b", message), message
+
+
+@pytest.mark.parametrize("name", sorted(FLAT_FIELDS))
+def test_a_bad_value_names_the_option_typed(name):
+    with pytest.raises(ValueError) as error:
+        world_config(**{name: BAD_VALUES[name]})
+    assert_names_option(error, name)
+
+
+@pytest.mark.parametrize("name", sorted(FLAT_FIELDS))
+def test_a_value_of_the_wrong_type_names_the_option(name):
+    value = 3 if name in STRING_OPTIONS else "fast"
+    with pytest.raises(ValueError) as error:  # not a TypeError from a comparison
+        world_config(**{name: value})
+    assert_names_option(error, name)
+    assert repr(value) in str(error.value)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"num_pedestrians": "x"}, r"^num_pedestrians must be an integer >= 0, got 'x'"),
+    ({"num_pedestrians": 2.0}, r"^num_pedestrians must be an integer >= 0, got 2.0"),
+    ({"v_max": "fast"}, r"^v_max must be a number > 0 m/s, got 'fast'"),
+    ({"sfm_ki": "fast"}, r"^sfm_ki must be a number, got 'fast'"),
+    ({"motion_noise": 1}, r"^motion_noise must be True or False, got 1"),
+    ({"pedestrian_speed_range": 1.0}, r"^pedestrian_speed_range must be \(low, high\) m/s"),
+    ({"pedestrian_policy": 3}, r"^pedestrian_policy: must be a name, a mixture"),
+    ({"scenario": ["random"]}, r"^scenario must be one of"),
+])
+def test_wrong_types_are_refused_by_name(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        marl_crowd.make_world(1, **kwargs)
+
+
+def test_the_typed_config_names_the_dotted_path():
+    with pytest.raises(FieldError, match=r"^robot.v_max must be a number > 0 m/s, got -1$") as error:
+        RobotConfig(v_max=-1)
+    assert error.value.paths == ("robot.v_max",)
+    with pytest.raises(ValueError, match=r"^pedestrians.num=400 with pedestrians.radius=0.4 does not fit"):
+        WorldConfig(pedestrians=PedestrianConfig(num=400))
+    with pytest.raises(ValueError, match=r"^robot.min_start_goal_distance must be < 0.9 x the arena diagonal "
+                                         r"\(6.36 m with arena_size=5.0\), got 8.0$"):
+        WorldConfig(arena_size=5.0)
+    with pytest.raises(ValueError, match=r"^pedestrians.policy: unknown policy 'zombie'"):
+        PedestrianConfig(policy="zombie")
+
+
+def test_reset_options_name_the_option():
+    env = marl_crowd.parallel_env()
+    with pytest.raises(ValueError, match=r"^num_pedestrians must be an integer >= 0"):
+        env.reset(seed=0, options={"num_pedestrians": -1})
+
+
+def test_unknown_option_lists_the_allowed_ones_and_suggests_one():
+    with pytest.raises(TypeError, match=r"unknown world option\(s\) \['num_peds'\] \(did you mean 'num_pedestrians' "
+                                        r"for 'num_peds'\?\); allowed: .*num_pedestrians"):
         marl_crowd.make_world(2, num_peds=3)
+    with pytest.raises(TypeError, match=r"unknown world option\(s\) \['zzz'\]; allowed: "):
+        world_config(zzz=3)
 
 
 def test_defaults_are_the_papers():

@@ -19,7 +19,7 @@ def test_mixture_and_per_pedestrian_assignment():
         assignment({"sfm": 0.5, "external": 0.4}, 4)
     with pytest.raises(ValueError, match="one name per pedestrian"):
         assignment(("sfm", "sfm"), 3)
-    with pytest.raises(ValueError, match="pedestrians.policy must be one of .* or a checkpoint path"):
+    with pytest.raises(ValueError, match="unknown policy 'zombie'; use one of .* or a checkpoint path"):
         assignment("zombie", 3)
     with pytest.raises(ValueError, match="no learned-pedestrian checkpoint"):
         assignment("missing/peds.pt", 3)
@@ -49,7 +49,8 @@ def test_mixed_crowd_external_and_scripted():
 def test_each_preset_changes_exactly_what_it_names(preset):
     base, changed = dataclasses.asdict(world_config()), dataclasses.asdict(world_config(preset=preset))
     differing = {key for key in base if base[key] != changed[key]}
-    differing |= {f"pedestrians.{k}" for k in base["pedestrians"] if base["pedestrians"][k] != changed["pedestrians"][k]}
+    differing |= {f"pedestrians.{k}" for k in base["pedestrians"]
+                  if base["pedestrians"][k] != changed["pedestrians"][k]}
     expected = {"pedestrians." + {"pedestrian_policy": "policy", "num_pedestrians": "num",
                                   "pedestrian_radius": "radius", "pedestrian_speed_range": "speed_range"}[k]
                 for k in PRESETS[preset]}
@@ -71,7 +72,8 @@ def test_swaps_at_reset_keep_the_robot_spaces():
     env = marl_crowd.parallel_env()
     space = env.observation_space("robot_0")
     obs, _ = env.reset(seed=0, options={"preset": "ood_dense"})
-    assert env.world.num_pedestrians == 30 and env.observation_space("robot_0") is space and space.contains(obs["robot_0"])
+    assert env.world.num_pedestrians == 30 and env.observation_space("robot_0") is space
+    assert space.contains(obs["robot_0"])
     env.reset(options={"pedestrian_radius": 0.5, "pedestrian_speed_range": (1.0, 2.0)})
     assert env.world.num_pedestrians == 30 and float(env.world.radii[0, 1]) == 0.5
     env.step({"robot_0": space.sample()[:2] * 0})
@@ -87,7 +89,8 @@ def test_swaps_at_reset_keep_the_robot_spaces():
 def test_learned_pedestrian_checkpoint_round_trip(tmp_path, load_script):
     script = load_script("train_pedestrians")
     path = str(tmp_path / "peds.pt")
-    script.main(["--out", path, "--num-worlds", "16", "--steps", "60", "--iterations", "400", "--num-pedestrians", "10"])
+    script.main(["--out", path, "--num-worlds", "16", "--steps", "60", "--iterations", "400",
+                 "--num-pedestrians", "10"])
     with pytest.raises(SystemExit):  # never overwrite silently
         script.main(["--out", path])
 
