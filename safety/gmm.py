@@ -140,11 +140,20 @@ def _describe(x: object) -> str:
     return type(x).__name__
 
 
+#: The paper's pedestrian-motion GMM (§V-A): forward, left and right modes. The single source of
+#: these values: the world's motion noise and every safety oracle default to them.
+PAPER_GMM_WEIGHTS: tuple[float, float, float] = (0.6, 0.2, 0.2)
+#: Isotropic standard deviation of each mode, m/s.
+PAPER_GMM_STDS: tuple[float, float, float] = (0.1, 0.2, 0.2)
+#: Tangent of the lateral modes' rotation from the nominal direction.
+PAPER_GMM_LATERAL_RATIO: float = 0.3
+
+
 def constant_velocity_gmm(
     velocity: Tensor,
-    weights: Sequence[float] = (0.6, 0.2, 0.2),
-    stds: Sequence[float] = (0.1, 0.2, 0.2),
-    lateral_ratio: float = 0.3,
+    weights: Sequence[float] = PAPER_GMM_WEIGHTS,
+    stds: Sequence[float] = PAPER_GMM_STDS,
+    lateral_ratio: float = PAPER_GMM_LATERAL_RATIO,
 ) -> GaussianMixture:
     """The paper's oracle: a forward mode and two lateral-deviation modes around ``velocity``.
 
