@@ -4,9 +4,12 @@ Entry points:
 
 * :func:`make_world` -- the batched world (torch), ``reset()`` / ``step(robot_actions)`` on
   tensors of B worlds;
-* :func:`parallel_env` -- a PettingZoo ``ParallelEnv`` over one world.
+* :func:`parallel_env` -- a PettingZoo ``ParallelEnv`` over one world;
+* :func:`vec_env` -- an rsl-rl ``VecEnv`` over many worlds (needs the ``rl`` extra);
+* :func:`make_controller` -- a robot controller for a world, by name (:data:`CONTROLLERS`), policy
+  file or import path.
 
-Both take the same flat keyword arguments (see :data:`marl_crowd.config.FLAT_FIELDS`), or a
+All take the same flat keyword arguments (see :data:`marl_crowd.config.FLAT_FIELDS`), or a
 :class:`WorldConfig` as ``config=``.
 """
 
@@ -17,6 +20,7 @@ from typing import Any
 import torch
 
 from marl_crowd.config import FLAT_FIELDS, WorldConfig, world_config
+from marl_crowd.controllers import CONTROLLERS, controller_context, make_controller
 from marl_crowd.metrics import EpisodeLog, EpisodeRecords, summarize
 from marl_crowd.pettingzoo_env import CrowdParallelEnv, parallel_env
 from marl_crowd.presets import PRESETS
@@ -30,7 +34,17 @@ def make_world(num_worlds: int, device: str | torch.device = "cpu", seed: int = 
     return CrowdWorld(num_worlds, world_config(config, preset=preset, **kwargs), device=device, seed=seed)
 
 
+def vec_env(num_envs: int, device: str | torch.device = "cpu", seed: int = 0, config: WorldConfig | None = None,
+            **kwargs: Any) -> Any:
+    """An rsl-rl ``VecEnv`` of ``num_envs`` robots (:func:`marl_crowd.rl_env.vec_env`); rsl-rl is
+    imported only here, so the rest of the package works without the ``rl`` extra."""
+    from marl_crowd.rl_env import vec_env as build
+
+    return build(num_envs, device=device, seed=seed, config=config, **kwargs)
+
+
 __all__ = [
-    "FLAT_FIELDS", "PRESETS", "CrowdParallelEnv", "CrowdWorld", "EpisodeLog", "EpisodeRecords", "StepResult", "WorldConfig",
-    "make_world", "parallel_env", "summarize", "world_config",
+    "CONTROLLERS", "FLAT_FIELDS", "PRESETS", "CrowdParallelEnv", "CrowdWorld", "EpisodeLog", "EpisodeRecords",
+    "StepResult", "WorldConfig", "controller_context", "make_controller", "make_world", "parallel_env", "summarize",
+    "vec_env", "world_config",
 ]

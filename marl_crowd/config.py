@@ -25,13 +25,10 @@ from typing import Any
 from marl_crowd.drivers import assignment
 from marl_crowd.presets import preset_options
 from marl_crowd.scenarios import SCENARIOS, ScenarioConfig
+from policies.observation import OBSERVATION_FRAMES, ROBOT_MODELS
 from policies.pedestrians.orca import ORCAConfig
 from policies.pedestrians.sfm import SocialForceConfig
 from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
-
-ROBOT_MODELS = ("single_integrator", "unicycle")
-OBSERVATION_FRAMES = ("world", "robot")
-
 
 class FieldError(ValueError):
     """A bad value of the WorldConfig fields ``paths`` (dotted, e.g. ``"pedestrians.num"``).

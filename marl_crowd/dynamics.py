@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from marl_crowd.config import MotionNoiseConfig
-from marl_crowd.geometry import rotate
+from policies.geometry import rotate
 
 
 def saturate_speed(velocity: Tensor, limit: Tensor | float) -> Tensor:

@@ -5,6 +5,8 @@ robot episode has ended -- so a whole evaluation is a few hundred batched steps.
 and aggregated: SR, CR, timeout rate, Avg. Ret. (discounted), Traj. Time and Min. Dist. (over
 successful episodes), and for controllers with a safety layer the QP infeasibility rate and the
 mean beta (summed over observed obstacles) and Delta R of the steps with an obstacle in view.
+Rates are in percent (:mod:`marl_crowd.metrics`). A metric undefined in some runs (Traj. Time
+without a success) is averaged over the runs that define it, and the summary says how many did.
 """
 
 from __future__ import annotations
@@ -13,55 +15,54 @@ import csv
 import json
 import math
 import os
-from typing import Any, Callable
+import tempfile
+from typing import Any
 
 import torch
 from tqdm import tqdm
 
 from marl_crowd.config import world_config
+from marl_crowd.controllers import make_controller, policy_world_options
 from marl_crowd.metrics import EpisodeLog, summarize
 from marl_crowd.world import CrowdWorld
-from policies.actors import load_policy
-from policies.robots import FilteredGoalSeeking, GoalSeeking
+from policies.robots import RobotController
+from policies.robots.registry import is_policy_file
 
 METRICS = ("success_rate", "collision_rate", "timeout_rate", "avg_return", "traj_time", "min_dist",
            "infeasible_rate", "mean_beta", "mean_delta_r")
+UNITS = {"success_rate": "%", "collision_rate": "%", "timeout_rate": "%", "avg_return": "", "traj_time": "s",
+         "min_dist": "m", "infeasible_rate": "%", "mean_beta": "", "mean_delta_r": "m"}
 LABELS = {"success_rate": "SR", "collision_rate": "CR", "timeout_rate": "TR", "avg_return": "Avg. Ret.",
-          "traj_time": "Traj. Time (s)", "min_dist": "Min. Dist. (m)", "infeasible_rate": "QP infeas.",
-          "mean_beta": "β", "mean_delta_r": "ΔR (m)"}
-BUILTIN = ("goal_seeking", "cbf_qp", "cvar_bf_qp")
+          "traj_time": "Traj. Time", "min_dist": "Min. Dist.", "infeasible_rate": "QP infeas.",
+          "mean_beta": "β", "mean_delta_r": "ΔR"}
+RESULT_FILES = ("metrics.md", "metrics.csv", "metrics.json")
 
 
-def make_controller(name: str, layout: dict, world_cfg) -> Callable:
-    """A built-in controller by name, or a policy file exported by training (``*.pt``)."""
-    robot, noise = world_cfg.robot, world_cfg.motion_noise
-    if name == "goal_seeking":
-        return GoalSeeking(layout, v_max=robot.v_max, omega_max=robot.omega_max)
-    if name in ("cbf_qp", "cvar_bf_qp"):
-        return FilteredGoalSeeking(layout, risk="deterministic" if name == "cbf_qp" else "cvar",
-                                   v_max=robot.v_max, omega_max=robot.omega_max, robot_radius=robot.radius,
-                                   gmm_weights=noise.weights, gmm_stds=noise.stds,
-                                   gmm_lateral_ratio=noise.lateral_ratio)
-    if name.endswith(".pt") or os.path.isfile(name):
-        policy = load_policy(name)
-        if policy.layout != layout:
-            raise ValueError(f"policy {name} was trained on observations {policy.layout}, this world gives {layout}")
-        return policy
-    raise ValueError(f"controller must be one of {BUILTIN} or an exported policy file (*.pt), got {name!r}")
+def label(key: str) -> str:
+    """Column header of metric ``key`` with its unit, e.g. ``SR (%)``."""
+    return f"{LABELS[key]} ({UNITS[key]})" if UNITS[key] else LABELS[key]
 
 
-def run_protocol(controller: Callable, worlds: list[CrowdWorld], progress: str | None = None) -> list[dict[str, float]]:
+def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress: str | None = None,
+                 name: str = "controller") -> list[dict[str, float]]:
     """Every world batch (one per run) plays one episode per world, all stepped in lockstep so
     that the controller sees one big batch per step. Returns the metrics of each run.
-    ``progress``: a label for a progress bar over the steps (None: no bar)."""
+    ``progress``: a label for a progress bar over the steps (None: no bar); ``name`` names the
+    controller in errors."""
     bar = tqdm(total=worlds[0].config.max_steps, desc=progress, unit="step", disable=progress is None, leave=False)
     logs = [EpisodeLog() for _ in worlds]
     safety = [{"infeasible": 0.0, "steps": 0, "beta": [], "delta_r": []} for _ in worlds]
     observations = [world.reset() for world in worlds]
+    total = sum(world.num_worlds * world.num_robots for world in worlds)
+    controller.reset(torch.ones(total, dtype=torch.bool, device=worlds[0].device))
     while not all(bool((~w.present[:, : w.num_robots]).all()) for w in worlds):
         flat = torch.cat([obs.reshape(-1, obs.shape[-1]) for obs in observations])
         controls = controller(flat)
-        layer = getattr(controller, "safety_layer", None)
+        if not (torch.is_tensor(controls) and controls.shape == (total, 2)):
+            shape = tuple(controls.shape) if torch.is_tensor(controls) else type(controls).__name__
+            raise ValueError(f"{name} returned {shape} for {total} observations; a controller returns controls "
+                             f"of shape (N, 2) = ({total}, 2)")
+        layer = controller.safety_pass
         offset = 0
         for i, world in enumerate(worlds):
             n = world.num_worlds * world.num_robots
@@ -82,65 +83,107 @@ def run_protocol(controller: Callable, worlds: list[CrowdWorld], progress: str |
     runs = []
     for log, stats in zip(logs, safety):
         metrics = summarize(log.records())
-        metrics["infeasible_rate"] = stats["infeasible"] / stats["steps"] if stats["steps"] else math.nan
-        for key, name in (("beta", "mean_beta"), ("delta_r", "mean_delta_r")):
+        metrics["infeasible_rate"] = 100.0 * stats["infeasible"] / stats["steps"] if stats["steps"] else math.nan
+        for key, metric in (("beta", "mean_beta"), ("delta_r", "mean_delta_r")):
             values = torch.cat(stats[key]) if stats[key] else torch.zeros(0)
             values = values[~torch.isnan(values)]
-            metrics[name] = values.mean().item() if values.numel() else math.nan
+            metrics[metric] = values.mean().item() if values.numel() else math.nan
         runs.append(metrics)
     return runs
 
 
+def controller_world_options(controller_name: str, world_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The world options to evaluate ``controller_name`` in: a policy file's own robot and
+    observation settings (:func:`~marl_crowd.controllers.policy_world_options`), then ``world_kwargs``."""
+    if is_policy_file(controller_name):
+        return {**policy_world_options(controller_name), **world_kwargs}
+    return dict(world_kwargs)
+
+
 def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_seed: int = 0, device: str = "cpu",
-             preset: str | None = None, **world_kwargs: Any) -> dict[str, Any]:
-    """The protocol: ``seeds`` runs of ``episodes`` episodes each. Returns per-run and summary metrics."""
+             preset: str | None = None, controller_options: dict[str, Any] | None = None,
+             **world_kwargs: Any) -> dict[str, Any]:
+    """The protocol: ``seeds`` runs of ``episodes`` episodes each. Returns per-run and summary
+    metrics; each summary entry has ``mean``, ``std`` and ``runs`` (how many runs define it)."""
     if seeds < 1 or episodes < 1:
         raise ValueError(f"seeds and episodes must be >= 1, got seeds={seeds}, episodes={episodes}")
+    world_kwargs = controller_world_options(controller_name, world_kwargs)
     cfg = world_config(preset=preset, **world_kwargs)
     if episodes % cfg.num_robots:
         raise ValueError(f"episodes ({episodes}) must be a multiple of num_robots ({cfg.num_robots})")
     seed_list = list(range(first_seed, first_seed + seeds))
     worlds = [CrowdWorld(episodes // cfg.num_robots, cfg, device=device, seed=seed) for seed in seed_list]
-    controller = make_controller(controller_name, worlds[0].layout.to_dict(), cfg)
-    metrics = run_protocol(controller, worlds, progress=f"{controller_name} ({seeds} runs x {episodes} episodes)")
+    controller = make_controller(controller_name, worlds[0], **(controller_options or {}))
+    metrics = run_protocol(controller, worlds, progress=f"{controller_name} ({seeds} runs x {episodes} episodes)",
+                           name=controller_name)
     runs = [{"seed": seed, **m} for seed, m in zip(seed_list, metrics)]
+    return {"controller": controller_name, "controller_options": dict(controller_options or {}), "preset": preset,
+            "world": world_kwargs, "seeds": seeds, "episodes": episodes, "runs": runs, "summary": summarize_runs(runs),
+            "units": UNITS}
+
+
+def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Mean and (population) std over the runs that define each metric, and their number."""
     summary = {}
     for key in METRICS:
         values = torch.tensor([run[key] for run in runs], dtype=torch.float64)
         values = values[~torch.isnan(values)]
-        summary[key] = {"mean": values.mean().item() if len(values) else math.nan,
-                        "std": values.std(unbiased=False).item() if len(values) else math.nan}
-    return {"controller": controller_name, "preset": preset, "world": world_kwargs, "seeds": seeds,
-            "episodes": episodes, "runs": runs, "summary": summary}
+        defined = len(values)
+        summary[key] = {"mean": values.mean().item() if defined else math.nan,
+                        "std": values.std(unbiased=False).item() if defined else math.nan, "runs": defined}
+    return summary
 
 
 def format_markdown(results: list[dict[str, Any]]) -> str:
-    """One row per evaluated controller: mean ± std over the runs (rates in %)."""
-    header = "| controller | " + " | ".join(LABELS[k] for k in METRICS) + " |"
+    """One row per evaluated controller: mean ± std over the runs, in the units of the headers;
+    ``(k/n runs)`` where only k of the n runs define a metric."""
+    header = "| controller | " + " | ".join(label(k) for k in METRICS) + " |"
     lines = [header, "|---|" + "---:|" * len(METRICS)]
     for result in results:
         cells = []
         for key in METRICS:
-            m, s = result["summary"][key]["mean"], result["summary"][key]["std"]
-            scale = 100.0 if key.endswith("_rate") else 1.0
-            cells.append("n/a" if math.isnan(m) else f"{scale * m:.2f} ± {scale * s:.2f}")
+            entry = result["summary"][key]
+            runs = entry.get("runs", result["seeds"])
+            cell = "–" if runs == 0 else f"{entry['mean']:.2f} ± {entry['std']:.2f}"
+            if 0 < runs < result["seeds"]:
+                cell += f" ({runs}/{result['seeds']} runs)"
+            cells.append(cell)
         lines.append(f"| {result['controller']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def result_paths(out_dir: str) -> list[str]:
+    """The files :func:`write_results` writes in ``out_dir``."""
+    return [os.path.join(out_dir, name) for name in RESULT_FILES]
+
+
+def check_output(out_dir: str, overwrite: bool = False) -> None:
+    """Raise before any work when :func:`write_results` could not write to ``out_dir``: files
+    that exist (without ``overwrite``), or a directory that cannot be created or written to
+    (tried for real: the directory is created and a scratch file written and removed)."""
+    existing = [p for p in result_paths(out_dir) if os.path.exists(p)]
+    if existing and not overwrite:
+        raise FileExistsError(f"{', '.join(existing)} exist; pass overwrite=True (--overwrite) or choose another "
+                              "directory")
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out_dir):
+            pass
+    except OSError as error:
+        raise PermissionError(f"cannot write results to {out_dir}: {error.strerror or error}") from error
 
 
 def write_results(results: list[dict[str, Any]], out_dir: str, overwrite: bool = False) -> list[str]:
     """Write ``metrics.md``, ``metrics.csv`` (one row per run) and ``metrics.json``; refuse to
     replace existing files unless ``overwrite``."""
-    paths = [os.path.join(out_dir, name) for name in ("metrics.md", "metrics.csv", "metrics.json")]
-    existing = [p for p in paths if os.path.exists(p)]
-    if existing and not overwrite:
-        raise FileExistsError(f"{existing} exist; pass overwrite=True (--overwrite) or choose another directory")
+    check_output(out_dir, overwrite)
+    paths = result_paths(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     with open(paths[0], "w") as f:
         f.write(format_markdown(results))
     with open(paths[1], "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["controller", "seed", *METRICS])
+        writer.writerow(["controller", "seed", *(f"{k} ({UNITS[k]})" if UNITS[k] else k for k in METRICS)])
         for result in results:
             for run in result["runs"]:
                 writer.writerow([result["controller"], run["seed"], *(run[k] for k in METRICS)])

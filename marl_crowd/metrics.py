@@ -1,5 +1,8 @@
 """Per-episode records and the paper's five metrics (§V-A), plus timeout rate.
 
+Units, the same in every table, log and file of the framework: rates in percent (0-100), times in
+seconds, distances in metres, returns unitless.
+
 The world emits, at every step, the records of the robot episodes that ended in that step
 (:class:`EpisodeRecords`, batched tensors); :class:`EpisodeLog` collects them on the CPU and
 :func:`summarize` turns them into SR, CR, timeout rate, average discounted return, trajectory
@@ -61,9 +64,10 @@ class EpisodeLog:
 def summarize(records: EpisodeRecords) -> dict[str, float]:
     """The paper's metrics over a set of episodes.
 
-    Returns a dict with ``episodes``, ``success_rate``, ``collision_rate``, ``timeout_rate``,
-    ``avg_return`` (mean discounted return over all episodes), ``traj_time`` (s) and
-    ``min_dist`` (m), the last two averaged over successful episodes (NaN when none succeeded).
+    Returns a dict with ``episodes``, ``success_rate``, ``collision_rate``, ``timeout_rate`` (in
+    percent, as every rate of the framework), ``avg_return`` (mean discounted return over all
+    episodes), ``traj_time`` (s) and ``min_dist`` (m), the last two averaged over successful
+    episodes (NaN when none succeeded).
     """
     n = len(records)
     if n == 0:
@@ -73,9 +77,9 @@ def summarize(records: EpisodeRecords) -> dict[str, float]:
     mean_over_success = lambda x: float(x[success].double().mean()) if m_s else math.nan  # noqa: E731
     return {
         "episodes": n,
-        "success_rate": m_s / n,
-        "collision_rate": float(records.collision.double().mean()),
-        "timeout_rate": float(records.timeout.double().mean()),
+        "success_rate": 100.0 * m_s / n,
+        "collision_rate": 100.0 * float(records.collision.double().mean()),
+        "timeout_rate": 100.0 * float(records.timeout.double().mean()),
         "avg_return": float(records.discounted_return.double().mean()),
         "traj_time": mean_over_success(records.time),
         "min_dist": mean_over_success(records.min_clearance),

@@ -4,7 +4,7 @@ Agents are the externally driven ones: ``robot_0..`` always, ``pedestrian_0..`` 
 ``pedestrian_policy="external"``. A robot leaves ``agents`` when its episode ends (goal,
 collision: terminated; timeout: truncated); the episode ends for everyone once every robot has
 ended, and external pedestrians are then truncated. Observations are float32 numpy vectors (see
-:mod:`marl_crowd.observations`); actions are a robot's control ([vx, vy] or [v, omega]) or a
+:mod:`policies.observation.robot`); actions are a robot's control ([vx, vy] or [v, omega]) or a
 pedestrian's velocity.
 """
 
@@ -21,7 +21,7 @@ from pettingzoo import ParallelEnv
 
 from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
 from marl_crowd.drivers import EXTERNAL
-from marl_crowd.observations import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
+from policies.observation import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
 from marl_crowd.world import CrowdWorld
 
 RENDER_MODES = ("rgb_array",)

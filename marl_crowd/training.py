@@ -9,26 +9,38 @@ Methods (``TrainConfig.method``):
 * ``ppo`` -- vanilla PPO: an MLP actor whose actions are the robot controls.
 
 A run directory holds rsl-rl's checkpoints (``model_<it>.pt``), TensorBoard logs and
-``config.json``; :func:`export_policy` writes a self-contained ``policy.pt`` that
+``config.json``; :func:`export_run_policy` writes a self-contained ``policy.pt`` that
 :func:`policies.actors.load_policy` turns back into a deterministic controller.
+
+:class:`CrowdRunner` is rsl-rl's ``OnPolicyRunner`` made safe to interrupt and resume: atomic
+checkpoints, the training state of the last finished iteration kept for a Ctrl-C, and
+TensorBoard curves that go on where they stopped.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from rsl_rl.runners import OnPolicyRunner
+from rsl_rl.utils.logger import Logger
 
 from marl_crowd.config import parse_bool, world_config
-from marl_crowd.vec_env import CrowdVecEnv, vec_env
+from marl_crowd.controllers import POLICY_WORLD_OPTIONS, flat_value
+from marl_crowd.rl_env import CrowdVecEnv, vec_env
 from policies.actors import export_policy
+from policies.files import UnreadableFileError, read_torch_file, save_torch_file
+from safety.filter import FilterConfig
 
 METHODS = ("cvar_bf", "cvar_bf_latent", "ppo")
+CHECKPOINT_KEYS = ("actor_state_dict", "critic_state_dict", "optimizer_state_dict", "iter")  # rsl-rl's format
 
 
 @dataclass
@@ -59,8 +71,8 @@ class TrainConfig:
     lam: float = 0.95
     clip_param: float = 0.2
     desired_kl: float = 0.01
-    alpha: float = 1.0
-    beta_max: float = 0.5
+    alpha: float = FilterConfig.alpha
+    beta_max: float = FilterConfig.beta_max
     delta_r_scale: float = 1.5
     solver: str = "active_set"
     input_set: str = "polygon"
@@ -132,28 +144,94 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
 
 
 def num_actions(cfg: TrainConfig) -> int:
+    """Actions of the method's actor: the 2 controls, or (latent) the layer's 2 + 2K inputs."""
     k = cfg.world_config.observation.num_obstacles
     return 2 + 2 * k if cfg.method == "cvar_bf_latent" else 2
 
 
-def make_runner(cfg: TrainConfig, log_dir: str | None = None):
-    """(OnPolicyRunner, CrowdVecEnv) for ``cfg``; seeds torch's global RNG with ``cfg.seed``."""
-    from rsl_rl.runners import OnPolicyRunner
+class RunLogger(Logger):
+    """rsl-rl's logger for runs that are interrupted and resumed.
 
+    * ``on_update(it)`` is called when iteration ``it`` has finished its update, before any of it
+      is logged.
+    * ``tot_time`` (the step of the ``*/time`` curves) is restored on resume, so it covers the
+      run since iteration ``timed_from``, which the ETA divides it by.
+    """
+
+    def __init__(self, on_update: Callable[[int], None], **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.on_update = on_update
+        self.timed_from = 0
+
+    def log(self, **kwargs: Any) -> None:
+        self.on_update(kwargs["it"])
+        super().log(**{**kwargs, "start_it": self.timed_from})
+
+
+class CrowdRunner(OnPolicyRunner):
+    """rsl-rl's ``OnPolicyRunner``, safe to interrupt and resume.
+
+    Checkpoints are written atomically and carry the logger's totals (see :func:`load_checkpoint`);
+    a copy of the training state is kept after each iteration's update, which :meth:`rollback`
+    restores when a Ctrl-C cuts the next iteration off; ``learn`` closes the TensorBoard writer,
+    which rsl-rl leaves holding up to 10 s of unwritten events.
+    """
+
+    def __init__(self, env: CrowdVecEnv, train_cfg: dict, log_dir: str | None = None, device: str = "cpu") -> None:
+        super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+        self.logger = RunLogger(self._keep_state, log_dir=log_dir, cfg=self.cfg, env_cfg=env.cfg,
+                                num_envs=env.num_envs, is_distributed=self.is_distributed,
+                                gpu_world_size=self.gpu_world_size, gpu_global_rank=self.gpu_global_rank,
+                                device=device)
+        self.last_update: tuple[int, dict] | None = None  # (iteration, training state after its update)
+
+    def _keep_state(self, it: int) -> None:
+        self.last_update = (it, copy.deepcopy(self.alg.save()))
+
+    def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+        try:
+            super().learn(num_learning_iterations, init_at_random_ep_len)
+        finally:
+            if self.logger.writer is not None:
+                self.logger.writer.close()
+
+    def rollback(self) -> int | None:
+        """Restore the training state after the last update of ``learn`` (what an interrupted
+        iteration changed is dropped). Returns that iteration, None if no update finished."""
+        if self.last_update is None:
+            return None
+        it, state = self.last_update
+        self.alg.load(state, None, strict=True)
+        self.current_learning_iteration = it
+        return it
+
+    def save(self, path: str, infos: dict | None = None) -> None:
+        """rsl-rl's checkpoint, written atomically, with the logger's totals in ``infos``."""
+        saved = self.alg.save()
+        saved["iter"] = self.current_learning_iteration
+        saved["infos"] = {**(infos or {}), "tot_time": self.logger.tot_time, "tot_timesteps": self.logger.tot_timesteps}
+        save_torch_file(saved, path)
+        self.logger.save_model(path, self.current_learning_iteration)
+
+
+def make_runner(cfg: TrainConfig, log_dir: str | None = None) -> tuple[CrowdRunner, CrowdVecEnv]:
+    """(CrowdRunner, CrowdVecEnv) for ``cfg``; seeds torch's global RNG with ``cfg.seed``."""
     torch.manual_seed(cfg.seed)
     env = vec_env(cfg.num_envs, device=cfg.device, seed=cfg.seed, config=cfg.world_config, num_actions=num_actions(cfg))
-    runner = OnPolicyRunner(env, rsl_rl_config(cfg, env.layout), log_dir=log_dir, device=cfg.device)
+    runner = CrowdRunner(env, rsl_rl_config(cfg, env.layout), log_dir=log_dir, device=cfg.device)
     if cfg.method != "ppo":
         env.action_to_control = runner.alg.get_policy().controls
     return runner, env
 
 
 def save_config(cfg: TrainConfig, run_dir: str) -> None:
+    """Write ``cfg`` to ``run_dir/config.json`` (what ``--resume`` and ``--export`` rebuild the run from)."""
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(cfg), f, indent=2)
 
 
 def load_config(run_dir: str) -> TrainConfig:
+    """The :class:`TrainConfig` of a run directory."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{run_dir} has no config.json; is it a training run directory?")
@@ -161,28 +239,72 @@ def load_config(run_dir: str) -> TrainConfig:
         return TrainConfig(**json.load(f))
 
 
-def latest_checkpoint(run_dir: str) -> str:
-    """Path of the ``model_<it>.pt`` with the highest iteration in ``run_dir``."""
+def checkpoints(run_dir: str) -> list[str]:
+    """Paths of the ``model_<it>.pt`` checkpoints in ``run_dir``, by iteration."""
     found = [(int(name[6:-3]), name) for name in os.listdir(run_dir)
              if name.startswith("model_") and name.endswith(".pt") and name[6:-3].isdigit()]
+    return [os.path.join(run_dir, name) for _, name in sorted(found)]
+
+
+def latest_checkpoint(run_dir: str) -> str:
+    """Path of the ``model_<it>.pt`` with the highest iteration in ``run_dir``."""
+    found = checkpoints(run_dir)
     if not found:
         raise FileNotFoundError(f"no model_<iteration>.pt checkpoint in {run_dir}")
-    return os.path.join(run_dir, max(found)[1])
+    return found[-1]
 
 
-def resume(runner, checkpoint: str) -> int:
+def read_checkpoint(path: str) -> dict:
+    """The checked content of an rsl-rl checkpoint; :class:`UnreadableFileError` names what is wrong."""
+    return read_torch_file(path, "training checkpoint", keys=CHECKPOINT_KEYS, weights_only=False)
+
+
+def latest_readable_checkpoint(run_dir: str) -> tuple[str, list[str]]:
+    """The newest checkpoint of ``run_dir`` that reads, and why each newer one does not (e.g. a
+    file cut off by a crash)."""
+    skipped = []
+    for path in reversed(checkpoints(run_dir)):
+        try:
+            read_checkpoint(path)
+        except UnreadableFileError as error:
+            skipped.append(str(error))
+            continue
+        return path, skipped
+    if not skipped:
+        raise FileNotFoundError(f"no model_<iteration>.pt checkpoint in {run_dir}")
+    raise UnreadableFileError(f"no readable checkpoint in {run_dir}: " + "; ".join(skipped))
+
+
+def load_checkpoint(runner: CrowdRunner, path: str) -> None:
+    """Load a checkpoint into ``runner``: training state, ``current_learning_iteration`` (the
+    checkpoint's) and the logger's totals, so that TensorBoard's ``*/time`` curves go on."""
+    data = read_checkpoint(path)
+    runner.alg.load(data, None, strict=True)
+    runner.current_learning_iteration = data["iter"]
+    infos = data["infos"] or {}
+    if "tot_time" in infos:
+        runner.logger.tot_time, runner.logger.tot_timesteps = infos["tot_time"], infos["tot_timesteps"]
+    else:  # a checkpoint saved by plain rsl-rl: time the run from the next iteration
+        runner.logger.timed_from = data["iter"] + 1
+
+
+def resume(runner: CrowdRunner, checkpoint: str) -> int:
     """Load a checkpoint into ``runner`` and continue after its iteration (nothing is redone or
-    overwritten). Returns the first iteration still to run."""
-    runner.load(checkpoint)
+    overwritten; TensorBoard steps go on at the next iteration). Returns the first iteration
+    still to run."""
+    load_checkpoint(runner, checkpoint)
     runner.current_learning_iteration += 1
     return runner.current_learning_iteration
 
 
-def export_run_policy(runner, env: CrowdVecEnv, cfg: TrainConfig, path: str, overwrite: bool = False) -> None:
+def export_run_policy(runner: CrowdRunner, env: CrowdVecEnv, cfg: TrainConfig, path: str,
+                      overwrite: bool = False) -> None:
     """Write the runner's actor as a self-contained policy file (see :mod:`policies.actors.export`)."""
     export_policy(runner.alg.get_policy(), path, method=cfg.method, layout=env.layout,
                   actor_cfg=rsl_rl_config(cfg, env.layout)["actor"],
-                  metadata={"train_config": dataclasses.asdict(cfg), "iteration": runner.current_learning_iteration},
+                  metadata={"train_config": dataclasses.asdict(cfg), "iteration": runner.current_learning_iteration,
+                            # the settings in force, defaults included, so scripts can rebuild the world
+                            "world_options": {key: flat_value(cfg.world_config, key) for key in POLICY_WORLD_OPTIONS}},
                   overwrite=overwrite)
 
 

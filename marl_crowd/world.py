@@ -23,7 +23,7 @@ from torch import Tensor
 from marl_crowd.config import PLACEMENT_GAP, SWAPPABLE, WorldConfig, world_config
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, single_integrator_step, unicycle_step
 from marl_crowd.metrics import EpisodeRecords
-from marl_crowd.observations import ObservationLayout, pedestrian_observations, robot_observations
+from policies.observation import ObservationLayout, pedestrian_observations, robot_observations
 from marl_crowd.drivers import build_drivers
 from marl_crowd.rewards import pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, overlaps, overlaps_earlier, place_agents
@@ -83,7 +83,7 @@ class CrowdWorld:
         self.num_agents = self.num_robots + self.num_pedestrians
         self.unicycle = config.robot.model == "unicycle"
         self.layout = ObservationLayout(config.observation.num_obstacles, config.observation.frame, config.robot.model)
-        self.scenario = SCENARIOS[config.scenario](config, self.device)
+        self.scenario = SCENARIOS[config.scenario](config.scenario_config, self.device)
         self.drivers = build_drivers(config.pedestrians.drivers, config.pedestrians, self.device)
         external = [group.index for group in self.drivers if group.policy is None]
         self.external_index = external[0] if external else torch.zeros(0, dtype=torch.long, device=self.device)

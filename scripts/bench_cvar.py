@@ -9,7 +9,6 @@ the closed form (paper eq. 17) or with CVaR estimated from N velocity samples pe
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 from safety.barrier import control_point, cvar_barrier_rows  # noqa: E402
 from safety.gmm import constant_velocity_gmm  # noqa: E402
+from marl_crowd.cli import make_parser
 
 OBSTACLE_COUNTS = (1, 5, 10, 20, 35)
 METHODS = {"closed form": None, "sampled N=100": 100, "sampled N=1000": 1000}
@@ -59,7 +59,7 @@ def time_rows(batch: int, k: int, n_samples: int | None, min_time: float) -> flo
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(__doc__, world_options=False)
     parser.add_argument("--batch", type=int, default=256, help="robots per call (default 256)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1, as in the paper)")
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds of timed calls per cell")

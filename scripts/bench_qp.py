@@ -12,7 +12,6 @@ extra) gets the same QP with the box as extra rows; its columns are skipped when
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from collections.abc import Callable
@@ -20,6 +19,7 @@ from collections.abc import Callable
 import torch
 
 from safety.qp import solve_qp
+from marl_crowd.cli import make_parser
 
 V_MAX = 1.5
 BARRIER_ROWS = 3
@@ -93,7 +93,7 @@ def measure(solve: Callable, batch: int, rows: int, repeats: int) -> tuple[float
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(__doc__, world_options=False)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 256, 4096])
     parser.add_argument("--rows", type=int, nargs="+", default=[7, 35])
     parser.add_argument("--repeats", type=int, default=5)

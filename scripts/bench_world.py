@@ -14,19 +14,17 @@ alone on a world's crowd state, to separate its cost from the rest of the world 
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
 import marl_crowd
-from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
-from policies.robots import GoalSeeking
+from marl_crowd.cli import make_parser
 
 
 def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str, **world_kwargs) -> float:
     world = marl_crowd.make_world(num_worlds, device=device, seed=0, **world_kwargs)
-    controller = GoalSeeking(world.layout.to_dict())
+    controller = marl_crowd.make_controller("goal_seeking", world)
     observations = world.reset()
     actions = controller(observations)
     for i in range(warmup + steps):
@@ -45,7 +43,7 @@ def model_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str
     world = marl_crowd.make_world(num_worlds, device=device, seed=0, **world_kwargs)
     for _ in range(warmup):
         world.step(torch.zeros(num_worlds, world.num_robots, 2, device=device))
-    model, state = PEDESTRIAN_POLICIES[world_kwargs["pedestrian_policy"]](world.config.pedestrians), world.crowd_state()
+    model, state = world.drivers[0].policy, world.crowd_state()
     model(state)
     start = time.perf_counter()
     for _ in range(steps):
@@ -56,7 +54,7 @@ def model_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(__doc__, world_options=False)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 4096])
     parser.add_argument("--num-pedestrians", type=int, default=20)
     parser.add_argument("--pedestrian-policy", nargs="+", default=["sfm"], help="one or more pedestrian policies")

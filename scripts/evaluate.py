@@ -2,26 +2,33 @@
 
     python scripts/evaluate.py goal_seeking cvar_bf_qp runs/cvar_bf_single_integrator_s0/policy.pt
     python scripts/evaluate.py runs/x/policy.pt --preset ood_dense --out-dir results/ood_dense
+    python scripts/evaluate.py my_pkg.my_module:MyController
 
-Controllers: built-in ones (goal_seeking, cbf_qp, cvar_bf_qp) or exported policies (*.pt).
-Default protocol: 10 seeds x 50 episodes; results in --out-dir (never overwritten without
---overwrite).
+Controllers: registered names (``marl_crowd.CONTROLLERS``), exported policies (*.pt; each is
+evaluated with the robot and observation settings recorded in its file) or import paths
+``package.module:Class``. Default protocol: 10 seeds x 50 episodes. Results go to --out-dir
+(default results/eval; never overwritten without --overwrite); every controller and the output
+directory are checked before the first episode, and when a controller fails midway the table of
+those that finished is still printed and written.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
-from marl_crowd.config import add_world_arguments, world_kwargs_from_args
-from marl_crowd.evaluation import evaluate, format_markdown, write_results
+from marl_crowd.cli import USER_ERRORS, make_parser, world_options
+from marl_crowd.controllers import make_controller
+from marl_crowd.evaluation import check_output, controller_world_options, evaluate, format_markdown, write_results
 from marl_crowd.presets import PRESETS
+from marl_crowd.world import CrowdWorld
+from marl_crowd.config import world_config
+from policies.robots import describe_controllers
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("controllers", nargs="+", help="built-in controller names or policy files")
+    parser = make_parser(__doc__)
+    parser.add_argument("controllers", nargs="+", help=describe_controllers())
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=50, help="episodes per seed")
     parser.add_argument("--first-seed", type=int, default=1000, help="evaluation seeds start here (default 1000, "
@@ -30,21 +37,47 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--out-dir", default="results/eval")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--device", default="cpu")
-    add_world_arguments(parser)
     args = parser.parse_args(argv)
+    if args.seeds < 1 or args.episodes < 1:
+        parser.error(f"--seeds and --episodes must be >= 1, got {args.seeds} and {args.episodes}")
+
+    # Everything that can fail on the user's input fails here, before the first episode.
+    options = {}
+    try:
+        check_output(args.out_dir, args.overwrite)
+        for name in args.controllers:
+            options[name] = world_options(parser, args, args.preset, base=controller_world_options(name, {}))
+            make_controller(name, CrowdWorld(1, world_config(preset=args.preset, **options[name])))
+    except USER_ERRORS as error:
+        parser.error(str(error))
 
     results, start = [], time.perf_counter()
-    for name in args.controllers:
-        results.append(evaluate(name, seeds=args.seeds, episodes=args.episodes, first_seed=args.first_seed,
-                                device=args.device, preset=args.preset, **world_kwargs_from_args(args)))
+    try:
+        for name in args.controllers:
+            results.append(evaluate(name, seeds=args.seeds, episodes=args.episodes, first_seed=args.first_seed,
+                                    device=args.device, preset=args.preset, **options[name]))
+    except (Exception, KeyboardInterrupt) as error:
+        done = ", ".join(r["controller"] for r in results) or "none"
+        print(f"error: evaluating {name} failed ({type(error).__name__}: {error}); finished controllers: {done}",
+              file=sys.stderr)
+        if not results:
+            raise
+        _report(results, args, start)
+        raise
+    _report(results, args, start)
+    return results
+
+
+def _report(results: list[dict], args, start: float) -> None:
+    print(format_markdown(results))
     try:
         paths = write_results(results, args.out_dir, overwrite=args.overwrite)
-    except FileExistsError as error:
-        sys.exit(f"error: {error}")
-    print(format_markdown(results))
+    except OSError as error:
+        print(f"error: could not write the results to {args.out_dir} ({error}); the table above is all there is",
+              file=sys.stderr)
+        return
     print(f"{args.seeds} seeds x {args.episodes} episodes per controller in {time.perf_counter() - start:.1f} s; "
           f"wrote {', '.join(paths)}")
-    return results
 
 
 if __name__ == "__main__":

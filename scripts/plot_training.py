@@ -10,10 +10,8 @@ Delta R when logged), x axis in environment steps; an existing output file is ke
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import sys
 
 import matplotlib
 
@@ -21,8 +19,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
-PANELS = [("/episode/success_rate", "success rate"), ("/episode/collision_rate", "collision rate"),
-          ("/episode/timeout_rate", "timeout rate"), ("/episode/discounted_return", "discounted return"),
+from marl_crowd.cli import make_parser  # noqa: E402
+
+PANELS = [("/episode/success_rate", "SR (%)"), ("/episode/collision_rate", "CR (%)"),
+          ("/episode/timeout_rate", "timeout rate (%)"), ("/episode/discounted_return", "discounted return"),
           ("/safety/beta", "mean Σβ"), ("/safety/delta_r", "mean ΔR (m)")]
 
 
@@ -39,17 +39,17 @@ def steps_per_iteration(run_dir: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(__doc__, world_options=False)
     parser.add_argument("runs", nargs="+", help="run directories written by scripts/train.py")
     parser.add_argument("--out", default="results/learning_curves.png")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     if os.path.exists(args.out) and not args.overwrite:
-        sys.exit(f"error: {args.out} exists; pass --overwrite to replace it")
+        parser.error(f"{args.out} exists; pass --overwrite to replace it")
     runs = {run: read_scalars(run) for run in args.runs}
     panels = [(tag, label) for tag, label in PANELS if any(tag in scalars for scalars in runs.values())]
     if not panels:
-        sys.exit(f"error: no episode metrics logged in {args.runs}")
+        parser.error(f"no episode metrics logged in {args.runs}")
     cols = min(3, len(panels))
     rows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows), squeeze=False)

@@ -3,12 +3,17 @@
     python scripts/train.py --method cvar_bf --iterations 200                 # the proposed method
     python scripts/train.py --method ppo --robot-model unicycle --run-dir runs/ppo_uni
     python scripts/train.py --resume runs/cvar_bf_single_integrator_s0 --iterations 100   # 100 more
+    python scripts/train.py --export runs/cvar_bf_single_integrator_s0 --checkpoint model_50.pt --output p50.pt
 
 A run directory gets ``config.json``, rsl-rl's ``model_<it>.pt`` checkpoints every
 ``--save-interval`` iterations, TensorBoard logs, and at the end ``policy.pt`` (the exported
 deterministic policy, for ``evaluate.py`` and the viewer). An existing run directory is never
 overwritten unless ``--overwrite`` is given; ``--resume`` continues a run after its latest
-checkpoint, in the same directory.
+readable checkpoint, in the same directory, iterations and TensorBoard steps going on.
+
+Ctrl-C saves the last finished iteration (``model_<it>.pt`` and ``policy.pt``; the iteration in
+progress is lost) and exits with status 130; ``--resume`` continues from there. ``--export``
+turns a checkpoint of a run (default: the latest) into a policy file without training.
 """
 
 from __future__ import annotations
@@ -17,29 +22,82 @@ import argparse
 import dataclasses
 import os
 import shutil
+import signal
 import sys
 import time
+from typing import NoReturn
 
 import marl_crowd.training as training
+from marl_crowd.cli import USER_ERRORS, make_parser
 from marl_crowd.config import add_world_arguments, world_kwargs_from_args
+from policies.files import UnreadableFileError
 
 
-def parse(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run-dir", help="default runs/<method>_<robot_model>_s<seed>")
-    parser.add_argument("--overwrite", action="store_true", help="delete an existing run directory first")
-    parser.add_argument("--resume", metavar="RUN_DIR", help="continue this run after its latest checkpoint")
+def parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
+    parser = make_parser(__doc__, world_options=False)
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--run-dir", help="default runs/<method>_<robot_model>_s<seed>")
+    mode.add_argument("--resume", metavar="RUN_DIR", help="continue this run after its latest checkpoint")
+    mode.add_argument("--export", metavar="RUN_DIR", help="write a policy file from a checkpoint of this run; "
+                                                          "no training")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete an existing run directory first; with --export, replace the output file")
+    parser.add_argument("--checkpoint", metavar="MODEL_PT",
+                        help="with --export: the checkpoint (a name in RUN_DIR or a path; default the latest)")
+    parser.add_argument("--output", metavar="PATH", help="with --export: the policy file (default RUN_DIR/policy.pt)")
     training.add_dataclass_arguments(parser, training.TrainConfig, skip=("world",))
     add_world_arguments(parser)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if not args.export and (args.checkpoint or args.output):
+        parser.error("--checkpoint and --output go with --export")
+    return parser, args
 
 
 def main(argv: list[str] | None = None) -> str:
-    args = parse(argv)
+    parser, args = parse(argv)
+    try:
+        try:  # what the user typed or pointed to is checked here: one line naming it, no traceback
+            if args.export:
+                return export(args)
+            cfg, run_dir, checkpoint = prepare(args)
+        except (*USER_ERRORS, UnreadableFileError) as error:
+            parser.error(str(error))
+        return train(args, cfg, run_dir, checkpoint)
+    except KeyboardInterrupt:  # train() saves what it computed itself; before that there is nothing
+        print("\ninterrupted: nothing saved", file=sys.stderr)
+        sys.exit(130)
+
+
+def export(args: argparse.Namespace) -> str:
+    run_dir = args.export
+    cfg = training.load_config(run_dir)
+    if args.checkpoint:
+        checkpoint = args.checkpoint if os.path.dirname(args.checkpoint) else os.path.join(run_dir, args.checkpoint)
+    else:
+        checkpoint = latest_readable_checkpoint(run_dir)
+    output = args.output or os.path.join(run_dir, "policy.pt")
+    if os.path.exists(output) and not args.overwrite:
+        raise FileExistsError(f"{output} exists; pass --overwrite to replace it, or choose another --output")
+    runner, env = training.make_runner(cfg)  # no log_dir: nothing is written to the run
+    training.load_checkpoint(runner, checkpoint)
+    training.export_run_policy(runner, env, cfg, output, overwrite=args.overwrite)
+    print(f"exported {checkpoint} (iteration {runner.current_learning_iteration}) to {output}")
+    return output
+
+
+def latest_readable_checkpoint(run_dir: str) -> str:
+    checkpoint, skipped = training.latest_readable_checkpoint(run_dir)
+    for reason in skipped:
+        print(f"warning: {reason}; falling back to an earlier checkpoint", file=sys.stderr)
+    return checkpoint
+
+
+def prepare(args: argparse.Namespace) -> tuple[training.TrainConfig, str, str | None]:
+    """The run's config, its directory (created for a new run) and the checkpoint to resume."""
     if args.resume:
         run_dir = args.resume
         cfg = training.load_config(run_dir)
-        checkpoint = training.latest_checkpoint(run_dir)
+        checkpoint = latest_readable_checkpoint(run_dir)
     else:
         fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(training.TrainConfig) if f.name != "world"}
         cfg = training.TrainConfig(**fields, world=world_kwargs_from_args(args))
@@ -47,28 +105,60 @@ def main(argv: list[str] | None = None) -> str:
         run_dir = args.run_dir or os.path.join("runs", f"{cfg.method}_{model}_s{cfg.seed}")
         if os.path.exists(run_dir):
             if not args.overwrite:
-                sys.exit(f"error: run directory {run_dir} exists; pass --overwrite to replace it, --resume {run_dir} "
-                         "to continue it, or choose another --run-dir")
+                raise FileExistsError(f"run directory {run_dir} exists; pass --overwrite to replace it, --resume "
+                                      f"{run_dir} to continue it, or choose another --run-dir")
             shutil.rmtree(run_dir)
         os.makedirs(run_dir)
         training.save_config(cfg, run_dir)
         checkpoint = None
+    return cfg, run_dir, checkpoint
 
+
+def train(args: argparse.Namespace, cfg: training.TrainConfig, run_dir: str, checkpoint: str | None) -> str:
     runner, env = training.make_runner(cfg, log_dir=run_dir)
     first = training.resume(runner, checkpoint) if checkpoint else 0
+    if checkpoint:
+        print(f"resuming from {checkpoint} (iteration {first - 1})")
     iterations = args.iterations
     print(f"training {cfg.method} on {env.num_envs} robots ({cfg.world_config.robot.model}, "
           f"{cfg.world_config.pedestrians.num} pedestrians), iterations {first}..{first + iterations - 1}, "
           f"run directory {run_dir}")
+    policy_path = os.path.join(run_dir, "policy.pt")
     start = time.perf_counter()
-    runner.learn(iterations)
+    try:
+        runner.learn(iterations)
+        training.export_run_policy(runner, env, cfg, policy_path, overwrite=True)  # the run's own latest export
+    except KeyboardInterrupt:
+        save_interrupted(runner, env, cfg, run_dir)
     elapsed = time.perf_counter() - start
     steps = iterations * cfg.steps_per_env * env.num_envs
-    policy_path = os.path.join(run_dir, "policy.pt")
-    training.export_run_policy(runner, env, cfg, policy_path, overwrite=True)  # the run's own latest export
     print(f"done: {steps:,} environment steps in {elapsed:.0f} s ({steps / elapsed:,.0f} steps/s); "
           f"policy exported to {policy_path}")
     return run_dir
+
+
+def save_interrupted(runner: training.CrowdRunner, env: training.CrowdVecEnv, cfg: training.TrainConfig,
+                     run_dir: str) -> NoReturn:
+    """After a Ctrl-C: save the last finished iteration (the one cut off is lost), say what was
+    saved and how to go on, exit 130 (the shell's status for SIGINT)."""
+    it = runner.rollback()
+    if it is None:
+        print(f"\ninterrupted before iteration {runner.current_learning_iteration} finished: nothing new to save in "
+              f"{run_dir}", file=sys.stderr)
+        sys.exit(130)
+    checkpoint, policy = os.path.join(run_dir, f"model_{it}.pt"), os.path.join(run_dir, "policy.pt")
+    saved = []
+    try:
+        runner.save(checkpoint)
+        saved.append(checkpoint)
+        training.export_run_policy(runner, env, cfg, policy, overwrite=True)
+        saved.append(policy)
+    except KeyboardInterrupt:  # a second Ctrl-C: the atomic writes leave the file it cut off as it was
+        pass
+    what = f"saved iteration {it} to {' and '.join(saved)}" if saved else f"iteration {it} not saved (second Ctrl-C)"
+    print(f"\ninterrupted: {what}; continue with: python scripts/train.py --resume {run_dir}", file=sys.stderr)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # all saved: a further Ctrl-C would only cut the exit short
+    sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ drives pedestrians anywhere: ``make_world(..., pedestrian_policy="peds.pt")``.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
@@ -20,6 +19,7 @@ from tqdm import tqdm
 import marl_crowd
 from policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
 from policies.pedestrians.learned import observe
+from marl_crowd.cli import make_parser
 
 
 def collect(teacher: str, num_worlds: int, steps: int, spec: PedestrianObservationSpec, seed: int,
@@ -70,7 +70,7 @@ def goal_progress(policy: str, num_worlds: int, steps: int, seed: int, **world_k
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(__doc__, world_options=False)
     parser.add_argument("--out", required=True, help="checkpoint path (*.pt); refused if it exists")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint")
     parser.add_argument("--teacher", default="sfm", help="pedestrian model to imitate (default sfm)")

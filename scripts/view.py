@@ -12,18 +12,18 @@ GPU and no internet (viser serves its own client). All world options (``--num-pe
 
 from __future__ import annotations
 
-import argparse
 import threading
 
-from marl_crowd.config import add_world_arguments, world_kwargs_from_args
-from marl_crowd.evaluation import BUILTIN
+from marl_crowd.cli import USER_ERRORS, make_parser, world_options
+from marl_crowd.evaluation import controller_world_options
 from marl_crowd.presets import preset_options
 from marl_crowd.viewer import Session, ViewerApp, save_recording
+from policies.robots import describe_controllers
 
 
 def main(argv: list[str] | None = None) -> ViewerApp | None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--controller", default="cvar_bf_qp", help=f"one of {BUILTIN} or an exported policy (*.pt)")
+    parser = make_parser(__doc__)
+    parser.add_argument("--controller", default="cvar_bf_qp", help=f"{describe_controllers()} (default cvar_bf_qp)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", default=None, help="a world preset (marl_crowd.PRESETS), e.g. ood_dense")
     parser.add_argument("--host", default="127.0.0.1")
@@ -33,12 +33,14 @@ def main(argv: list[str] | None = None) -> ViewerApp | None:
     parser.add_argument("--overwrite", action="store_true", help="let --record replace an existing file")
     parser.add_argument("--play", action="store_true", help="start playing at once")
     parser.add_argument("--max-seconds", type=float, default=None, help="stop the server after this long")
-    add_world_arguments(parser)
     args = parser.parse_args(argv)
     if args.replay and len(args.replay) > 2:
         parser.error("--replay takes one or two recordings")
-    options = {**(preset_options(args.preset) if args.preset else {}), **world_kwargs_from_args(args)}
-    session = Session(args.controller, seed=args.seed, **options)
+    try:
+        base = {**(preset_options(args.preset) if args.preset else {}), **controller_world_options(args.controller, {})}
+        session = Session(args.controller, seed=args.seed, **world_options(parser, args, base=base))
+    except USER_ERRORS as error:
+        parser.error(str(error))
 
     if args.record:
         recording = session.run_episode()

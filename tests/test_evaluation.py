@@ -7,15 +7,15 @@ import pytest
 import torch
 
 import marl_crowd
-from marl_crowd.evaluation import evaluate, format_markdown, make_controller, write_results
-from policies.robots import GoalSeeking
+from marl_crowd.evaluation import evaluate, format_markdown, write_results
 
 
 def test_protocol_matches_a_plain_rollout_per_seed():
     result = evaluate("goal_seeking", seeds=2, episodes=8, first_seed=5, num_pedestrians=10)
     for run in result["runs"]:
         world = marl_crowd.make_world(8, seed=run["seed"], num_pedestrians=10)
-        controller, log, obs = GoalSeeking(world.layout.to_dict()), marl_crowd.EpisodeLog(), world.reset()
+        controller, log = marl_crowd.make_controller("goal_seeking", world), marl_crowd.EpisodeLog()
+        obs = world.reset()
         while world.present[:, 0].any():
             step = world.step(controller(obs.reshape(-1, obs.shape[-1])).reshape(8, 1, 2))
             log.add(step.episodes)
@@ -33,7 +33,7 @@ def test_protocol_matches_a_plain_rollout_per_seed():
 def test_safety_baselines_report_layer_statistics():
     cvar = evaluate("cvar_bf_qp", seeds=1, episodes=8, num_pedestrians=10)["summary"]
     assert cvar["mean_beta"]["mean"] == pytest.approx(0.1)
-    assert 0 <= cvar["infeasible_rate"]["mean"] <= 1
+    assert 0 <= cvar["infeasible_rate"]["mean"] <= 100
     cbf = evaluate("cbf_qp", seeds=1, episodes=8, num_pedestrians=10)["summary"]
     assert math.isnan(cbf["mean_beta"]["mean"])  # a CBF-QP has no risk level
 
@@ -51,8 +51,7 @@ def test_results_files_and_no_overwrite(tmp_path):
 
 def test_bad_arguments():
     with pytest.raises(ValueError, match="controller must be one of"):
-        make_controller("teleport", {"frame": "world", "robot_model": "single_integrator"},
-                        marl_crowd.world_config())
+        marl_crowd.make_controller("teleport", marl_crowd.make_world(1))
     with pytest.raises(ValueError, match="seeds and episodes must be >= 1"):
         evaluate("goal_seeking", seeds=0)
     with pytest.raises(ValueError, match="multiple of num_robots"):
@@ -64,12 +63,13 @@ def test_evaluate_script(tmp_path, load_script, capsys):
     out = str(tmp_path / "eval")
     script.main(["goal_seeking", "--seeds", "1", "--episodes", "4", "--num-pedestrians", "3", "--out-dir", out])
     assert "| goal_seeking |" in capsys.readouterr().out
-    with pytest.raises(SystemExit, match="--overwrite"):
+    with pytest.raises(SystemExit) as exit_info:
         script.main(["goal_seeking", "--seeds", "1", "--episodes", "4", "--out-dir", out])
+    assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err  # one error line, before any work
 
 
 def test_rollout_script_prints_every_episode(load_script, capsys):
     metrics = load_script("rollout").main(["--episodes", "6", "--num-pedestrians", "3", "--controller", "cbf_qp"])
     assert metrics["episodes"] == 6
-    assert metrics["success_rate"] + metrics["collision_rate"] + metrics["timeout_rate"] == pytest.approx(1.0)
+    assert metrics["success_rate"] + metrics["collision_rate"] + metrics["timeout_rate"] == pytest.approx(100.0)
     assert "| SR |" in capsys.readouterr().out

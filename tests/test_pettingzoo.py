@@ -6,6 +6,16 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import marl_crowd
 
+# A warning in PettingZoo's checks is a failed check: every UserWarning here is an error (PettingZoo's
+# parallel_api_test reports its findings with warnings.warn, e.g. "Live agent was not given
+# observation"). One warning is the env's own, on purpose: parallel_api_test calls
+# reset(options={"options": 1}) to see that reset takes options, and the env says that it ignored a
+# key that is not a world option. That one stays a warning (it is shown in the summary), not an error.
+pytestmark = pytest.mark.filterwarnings(
+    "error::UserWarning",
+    r"default:reset options \['options'\] are not world options:UserWarning",
+)
+
 CONFIGS = {
     "default": {},
     "external_pedestrians": {"pedestrian_policy": "external", "num_pedestrians": 6},

@@ -169,7 +169,7 @@ def test_metrics_of_scripted_episodes():
     success_return = 0.3 + GAMMA * 0.3 + GAMMA**2 * 10.0
     # world 1: 0.3 m of clearance at the start, -0.15 per step: collision at step 2 (clearance 0)
     collision_return = 0.3 + GAMMA * -20.0
-    assert metrics["episodes"] == 2 and metrics["success_rate"] == 0.5 and metrics["collision_rate"] == 0.5
+    assert metrics["episodes"] == 2 and metrics["success_rate"] == 50.0 and metrics["collision_rate"] == 50.0
     assert metrics["timeout_rate"] == 0.0
     assert metrics["avg_return"] == pytest.approx((success_return + collision_return) / 2, abs=1e-5)
     assert metrics["traj_time"] == pytest.approx(0.3)

@@ -1,15 +1,21 @@
 """Training through the CVaR-BF-QP layer with rsl-rl: gradients, runs, export, resume, errors."""
 
 import json
+import math
 import os
+import re
+import random
+import signal
+import threading
 
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensordict import TensorDict
 
 import marl_crowd
+from marl_crowd import vec_env
 from marl_crowd.training import TrainConfig, latest_checkpoint, make_runner, resume
-from marl_crowd.vec_env import vec_env
 from policies.actors import load_policy
 
 SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32))
@@ -132,6 +138,10 @@ def test_export_reproduces_actions(tmp_path):
         with torch.inference_mode():
             expected = actor.deterministic_controls(obs) if method != "ppo" else actor(obs)
         torch.testing.assert_close(policy(obs["policy"]), expected)
+        assert (policy.safety_pass is None) == (method == "ppo")  # what the safety layer did at that call
+        if method != "ppo":
+            torch.testing.assert_close(policy.safety_pass.u_safe, expected)
+        policy.reset(torch.ones(obs.shape[0], dtype=torch.bool))  # no memory to forget
 
 
 def test_same_seed_same_training():
@@ -150,7 +160,7 @@ def test_vec_env_shapes_resets_and_logs():
         obs, rewards, dones, extras = env.step(torch.zeros(6, 2))
     assert extras["time_outs"].all() and dones.all()  # every robot timed out at step 5
     assert (env.world.steps == 0).all()  # ... and every world was reset
-    assert extras["log"]["/episode/timeout_rate"].tolist() == [1.0] * 6
+    assert extras["log"]["/episode/timeout_rate"].tolist() == [100.0] * 6  # percent
     with pytest.raises(ValueError, match=r"actions must have shape \(num_envs, num_actions\) = \(6, 2\)"):
         env.step(torch.zeros(6, 3))
     with pytest.raises(ValueError, match="multiple of num_robots"):
@@ -165,8 +175,9 @@ def test_train_script_refuses_overwrite_resumes_and_validates(tmp_path, load_scr
     script.main(["--run-dir", run_dir, "--iterations", "2", *common])
     assert os.path.basename(latest_checkpoint(run_dir)) == "model_1.pt"
     saved = open(os.path.join(run_dir, "model_1.pt"), "rb").read()
-    with pytest.raises(SystemExit, match="exists; pass --overwrite"):
+    with pytest.raises(SystemExit) as exit_info:
         script.main(["--run-dir", run_dir, "--iterations", "1", *common])
+    assert exit_info.value.code == 2 and re.search("exists; pass --overwrite", capsys.readouterr().err)
     assert open(os.path.join(run_dir, "model_1.pt"), "rb").read() == saved  # untouched
 
     script.main(["--resume", run_dir, "--iterations", "2"])
@@ -178,10 +189,13 @@ def test_train_script_refuses_overwrite_resumes_and_validates(tmp_path, load_scr
 
     with pytest.raises(SystemExit):  # argparse rejects an unknown method
         script.main(["--run-dir", str(tmp_path / "x"), "--method", "sac"])
-    with pytest.raises(ValueError, match=r"TrainConfig.beta_max must be in \(0, 1\)"):
-        script.main(["--run-dir", str(tmp_path / "y"), "--beta-max", "1.5"])
-    with pytest.raises(ValueError, match="pedestrians.radius must be > 0"):
-        script.main(["--run-dir", str(tmp_path / "z"), "--pedestrian-radius", "-1"])
+    capsys.readouterr()
+    for flags, expected in [(["--beta-max", "1.5"], r"TrainConfig.beta_max must be in \(0, 1\)"),
+                            (["--pedestrian-radius", "-1"], "pedestrian_radius must be a number > 0")]:
+        with pytest.raises(SystemExit) as exit_info:  # one error line, no traceback
+            script.main(["--run-dir", str(tmp_path / "y"), *flags])
+        assert exit_info.value.code == 2 and re.search(expected, capsys.readouterr().err)
+    assert not os.path.exists(tmp_path / "y")  # refused before the run directory was made
 
 
 def test_resume_continues_after_the_checkpoint(tmp_path):
@@ -194,9 +208,48 @@ def test_resume_continues_after_the_checkpoint(tmp_path):
         torch.testing.assert_close(a, b)
 
 
+def test_rollback_after_ctrl_c_restores_the_last_finished_iteration():
+    cfg = TrainConfig(method="ppo", **SMALL)
+    runner, _ = make_runner(cfg)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # Python's own, whatever started pytest
+    ctrl_c = threading.Timer(random.uniform(1.0, 2.0), os.kill, (os.getpid(), signal.SIGINT))
+    ctrl_c.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            runner.learn(10**6)
+    finally:
+        ctrl_c.cancel()
+        signal.signal(signal.SIGINT, previous)
+    it = runner.rollback()
+    assert it is not None and runner.current_learning_iteration == it
+    reference, _ = make_runner(cfg)  # the same training, stopped after iteration it
+    reference.learn(it + 1)
+    got, expected = runner.alg.save(), reference.alg.save()
+    for key in ("actor_state_dict", "critic_state_dict"):
+        torch.testing.assert_close(got[key], expected[key], rtol=0, atol=0)
+    torch.testing.assert_close(got["optimizer_state_dict"]["state"], expected["optimizer_state_dict"]["state"])
+    assert runner.alg.learning_rate == reference.alg.learning_rate
+
+
+@pytest.mark.parametrize("max_steps", [400, 4])
+def test_logs_have_no_nan_when_no_episode_ended(max_steps, tmp_path):
+    cfg = TrainConfig(method="cvar_bf", save_interval=100, world={"max_steps": max_steps}, **SMALL)
+    runner, _ = make_runner(cfg, log_dir=str(tmp_path))
+    runner.learn(1)
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    tags = events.Tags()["scalars"]
+    assert all(math.isfinite(e.value) for tag in tags for e in events.Scalars(tag))
+    if max_steps == 4:  # every episode times out within the 8 steps of the iteration
+        assert [e.value for e in events.Scalars("/episode/timeout_rate")] == [100.0]  # percent
+    else:
+        assert not runner.logger.rewbuffer  # no episode ended: rsl-rl's mean of nothing is NaN
+        assert not [tag for tag in tags if tag.startswith("/episode/")]
+
+
 @pytest.mark.slow
 def test_cvar_bf_training_improves_success_rate():
-    from marl_crowd.evaluation import evaluate, run_protocol
+    from marl_crowd.evaluation import run_protocol
     from policies.actors.export import RobotPolicy
 
     cfg = TrainConfig(method="cvar_bf", num_envs=256, steps_per_env=32, seed=0)

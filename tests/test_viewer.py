@@ -113,12 +113,32 @@ def test_controller_choice(app, policy_file):
     assert isinstance(app.session.controller, FilteredGoalSeeking)
     panel.checkpoint.value = policy_file
     click(panel.load_checkpoint)
-    assert app.session.controller_name == policy_file and app.session.controller.safety_layer is not None
+    assert app.session.controller_name == policy_file and app.session.controller.safety_pass is not None
     click(panel.step)
     assert app.session.world.steps.item() == 1
     panel.checkpoint.value = "/nonexistent/policy.pt"
     click(panel.load_checkpoint)  # reported in the panel, the controller stays
-    assert app.session.controller_name == policy_file and "no policy file" in panel.status.content
+    assert app.session.controller_name == policy_file and "no robot policy at" in panel.status.content
+
+
+def test_controller_by_import_path(app, tmp_path, monkeypatch):
+    (tmp_path / "viewer_user_controllers.py").write_text(
+        "import torch\n"
+        "from policies.robots import Controller\n\n"
+        "class Still(Controller):\n"
+        "    def __init__(self, context):\n"
+        "        pass\n\n"
+        "    def __call__(self, observations):\n"
+        "        return torch.zeros(observations.shape[0], 2)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    panel = app.panel
+    panel.checkpoint.value = "viewer_user_controllers:Still"
+    click(panel.load_checkpoint)
+    assert app.session.controller_name == "viewer_user_controllers:Still"
+    start = app.session.world.positions[0, 0].clone()
+    click(panel.step)
+    assert torch.equal(app.session.world.positions[0, 0], start)  # the user's controller drives the robot
+    assert "β = –" in panel.safety.content  # no safety layer to show
 
 
 def test_overlays_toggle(app):

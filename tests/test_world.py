@@ -7,11 +7,10 @@ import torch
 
 import marl_crowd
 from marl_crowd.config import PLACEMENT_GAP
-from policies.robots import GoalSeeking
 
 
 def run(world, steps):
-    controller = GoalSeeking(world.layout.to_dict())
+    controller = marl_crowd.make_controller("goal_seeking", world)
     obs = world.reset()
     trajectory = []
     for _ in range(steps):
@@ -54,7 +53,7 @@ def test_reset_mask_touches_only_masked_worlds():
 
 def test_finished_worlds_do_not_hold_back_the_others():
     world = marl_crowd.make_world(32, seed=0, max_steps=50)
-    controller = GoalSeeking(world.layout.to_dict())
+    controller = marl_crowd.make_controller("goal_seeking", world)
     obs, episodes = world.reset(), 0
     for _ in range(120):
         result = world.step(controller(obs))

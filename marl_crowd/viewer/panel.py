@@ -14,7 +14,7 @@ import numpy as np
 import viser
 import viser.uplot
 
-from marl_crowd.evaluation import BUILTIN
+from marl_crowd.controllers import CONTROLLERS
 from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
 from marl_crowd.presets import PRESETS
 from marl_crowd.viewer.recording import Frame
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
     from marl_crowd.viewer.app import ViewerApp
 
 #: Pedestrian drivers the viewer can step by itself (external ones need actions from outside).
-VIEWER_PEDESTRIANS = tuple(name for name in PEDESTRIAN_POLICIES if name != "external")
+VIEWER_PEDESTRIANS = tuple(PEDESTRIAN_POLICIES)
 STATUS_TEXT = ("running", "reached the goal", "collided", "timed out")
 PANEL_EVERY = 5  # steps between panel updates while playing (each one resends the text and plot series)
 CLEARANCE_CAP = 10.0  # m, plotted in place of inf (nobody else in the world)
@@ -83,10 +83,11 @@ class ControlPanel:
         with gui.add_folder("Episode"):
             self.seed = gui.add_number("Seed", initial_value=session.seed, step=1)
             self.reset = gui.add_button("Reset")
-            self.controller = gui.add_dropdown("Controller", BUILTIN, initial_value=session.controller_name
-                                               if session.controller_name in BUILTIN else BUILTIN[0])
-            self.checkpoint = gui.add_text("Checkpoint (.pt)", initial_value="")
-            self.load_checkpoint = gui.add_button("Use checkpoint")
+            names = tuple(CONTROLLERS)  # read now: controllers registered before the viewer starts are listed
+            self.controller = gui.add_dropdown("Controller", names, initial_value=session.controller_name
+                                               if session.controller_name in names else names[0])
+            self.checkpoint = gui.add_text("Policy .pt or module:Class", initial_value="")
+            self.load_checkpoint = gui.add_button("Use this controller")
         self.reset.on_click(on(lambda: app.reset(int(self.seed.value))))
         self.controller.on_update(on(lambda: app.set_controller(self.controller.value)))
         self.load_checkpoint.on_click(on(lambda: app.set_controller(self.checkpoint.value.strip())))

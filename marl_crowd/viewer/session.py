@@ -11,22 +11,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_crowd.config import FLAT_FIELDS, SWAPPABLE, world_config
-from marl_crowd.evaluation import make_controller
+from marl_crowd.config import SWAPPABLE, world_config
+from marl_crowd.controllers import flat_value, make_controller
 from marl_crowd.presets import preset_options
 from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame, Recording
 from marl_crowd.world import CrowdWorld, StepResult
 
 
-def _flat_value(config: Any, key: str) -> Any:
-    value = config
-    for part in FLAT_FIELDS[key].split("."):
-        value = getattr(value, part)
-    return list(value) if isinstance(value, tuple) else value
-
-
 class Session:
-    """One crowd world driven by the controller ``controller`` (a built-in name or a ``*.pt`` file).
+    """One crowd world driven by the controller ``controller`` (a registered name, a ``*.pt`` file
+    or an import path ``"package.module:Class"``, see :func:`marl_crowd.make_controller`).
 
     ``world_options`` are flat world options (:data:`marl_crowd.config.FLAT_FIELDS`); the episode
     starts from ``seed``. ``frames`` holds the frames of the current episode, ``frames[-1]`` the
@@ -39,9 +33,9 @@ class Session:
         self.world = CrowdWorld(1, world_config(**self.world_options), seed=seed)
         # the swappable options as first configured: every swap is relative to them, so choosing
         # preset "paper" after "ood_dense" brings the count back
-        self._base_swaps = {key: _flat_value(self.world.config, key) for key in SWAPPABLE}
+        self._base_swaps = {key: flat_value(self.world.config, key) for key in SWAPPABLE}
         self.controller_name = controller
-        self.controller = make_controller(controller, self.world.layout.to_dict(), self.world.config)
+        self.controller = make_controller(controller, self.world)
         self.reset(seed)
 
     # ------------------------------------------------------------------ episode
@@ -104,10 +98,10 @@ class Session:
         return swaps
 
     def set_controller(self, name: str) -> None:
-        """Drive the robots with ``name`` (built-in or ``*.pt``) and restart the episode from the
+        """Drive the robots with ``name`` (any controller name) and restart the episode from the
         current seed, so a recording is always one controller's. Raises (and keeps the old
         controller) when ``name`` cannot be loaded."""
-        self.controller = make_controller(name, self.world.layout.to_dict(), self.world.config)
+        self.controller = make_controller(name, self.world)
         self.controller_name = name
         self.reset()
 
@@ -124,6 +118,7 @@ class Session:
     # ------------------------------------------------------------------ internals
 
     def _start(self) -> None:
+        self.controller.reset(torch.ones(self.world.num_robots, dtype=torch.bool))
         self._status = np.full(self.world.num_robots, RUNNING, dtype=np.int8)
         self.frames: list[Frame] = [self._capture(self.world.observations(), self.world.robot_clearance())]
 
@@ -132,7 +127,7 @@ class Session:
         w, R = self.world, self.world.num_robots
         obs = observations.reshape(R, -1)
         actions = self.controller(obs)
-        layer = getattr(self.controller, "safety_layer", None)
+        layer = self.controller.safety_pass
         k = w.layout.num_obstacles
         nan2, nank = np.full((R, 2), np.nan, np.float32), np.full((R, k), np.nan, np.float32)
 

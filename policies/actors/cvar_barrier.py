@@ -1,6 +1,6 @@
 """The proposed actor: an MLP whose outputs (u_nom, beta_i, Delta R_i) feed the CVaR-BF-QP.
 
-Two ways to put PPO's Gaussian around it (DESIGN.md, "Training through the layer"):
+Two ways to put PPO's Gaussian around it (docs/design.md, "Training through the layer"):
 
 * ``mode="through_layer"`` (default): the MLP heads give ``u_nom``, ``beta`` and ``delta_r``; the
   safety layer turns them into ``u_bar = QP(u_nom, beta, delta_r)``; the Gaussian is over the
@@ -30,9 +30,10 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from policies.actors.features import RelativeFeatures
-from policies.actors.observation_parts import RobotObservation, split_observation
+from policies.observation import RobotObservation, split_observation
 from safety import CVaRBarrierFilter, constant_velocity_gmm
 from safety.filter import FilterConfig, FilterInfo
+from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
 from safety.qp import solve_qp
 
 MODES = ("through_layer", "latent")
@@ -61,9 +62,9 @@ class CVaRBarrierActor(RelativeFeatures, MLPModel):
         layout: dict,
         mode: str = "through_layer",
         filter_cfg: dict | None = None,
-        gmm_weights: tuple[float, ...] = (0.6, 0.2, 0.2),
-        gmm_stds: tuple[float, ...] = (0.1, 0.2, 0.2),
-        gmm_lateral_ratio: float = 0.3,
+        gmm_weights: tuple[float, ...] = PAPER_GMM_WEIGHTS,
+        gmm_stds: tuple[float, ...] = PAPER_GMM_STDS,
+        gmm_lateral_ratio: float = PAPER_GMM_LATERAL_RATIO,
         beta_min: float = 1e-3,
         delta_r_scale: float = 1.5,
         geometry_group: str = "policy",

@@ -14,17 +14,19 @@ pedestrians in any world whatever that world's own observation settings are.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
+from policies.files import read_torch_file, save_torch_file
 from policies.observation import NEIGHBOUR_DIM, PEDESTRIAN_STATE_DIM, pedestrian_observations
 from policies.pedestrians.base import CrowdState, PedestrianPolicy
 
 FORMAT_NAME = "marl_crowd.learned_pedestrian"
 FORMAT_VERSION = 1
+FILE_KEYS = ("hidden_sizes", "activation", "observation", "state_dict", "metadata")
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
 
@@ -66,20 +68,15 @@ class PedestrianNet(nn.Module):
     def save(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None, overwrite: bool = False) -> None:
         if os.path.exists(path) and not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-        torch.save({"format": FORMAT_NAME, "version": FORMAT_VERSION, "hidden_sizes": list(self.hidden_sizes),
-                    "activation": self.activation, "observation": asdict(self.observation),
-                    "state_dict": self.state_dict(), "metadata": metadata or {}}, path)
+        save_torch_file({"format": FORMAT_NAME, "version": FORMAT_VERSION, "hidden_sizes": list(self.hidden_sizes),
+                         "activation": self.activation, "observation": asdict(self.observation),
+                         "state_dict": self.state_dict(), "metadata": metadata or {}}, path)
 
     @staticmethod
     def load(path: str | os.PathLike) -> tuple["PedestrianNet", dict[str, Any]]:
         """Rebuild a saved net. Returns (net, metadata)."""
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"no pedestrian checkpoint at {path}")
-        data = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
-            raise ValueError(f"{path} is not a learned-pedestrian checkpoint (format {FORMAT_NAME!r} expected)")
-        if data.get("version") != FORMAT_VERSION:
-            raise ValueError(f"{path} has checkpoint version {data.get('version')}, this code reads {FORMAT_VERSION}")
+        data = read_torch_file(path, "learned-pedestrian checkpoint", keys=FILE_KEYS, format_name=FORMAT_NAME,
+                               version=FORMAT_VERSION, hint="train one with scripts/train_pedestrians.py")
         net = PedestrianNet(PedestrianObservationSpec(**data["observation"]), tuple(data["hidden_sizes"]),
                             data["activation"])
         net.load_state_dict(data["state_dict"])

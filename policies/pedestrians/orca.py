@@ -33,7 +33,7 @@ PARALLEL_MIN_WORLDS = 16
 
 @dataclass
 class ORCAConfig:
-    """Paper defaults (DESIGN.md, OOD case I).
+    """Paper defaults (docs/design.md, OOD case I).
 
     Attributes:
         neighbor_dist: metres; partners at this distance or farther are ignored.

@@ -4,52 +4,78 @@
   observed obstacles) and safety margin ``delta_r``;
 * ``cbf_qp`` -- the deterministic CBF-QP (sigma = 0, the obstacles' mean velocities).
 
-Like every robot policy they read only the observation (layout as data).
+Like every robot controller they read only the observation. The safety layer's settings are
+:class:`safety.filter.FilterConfig`'s (its defaults are the only defaults): any of its fields
+other than those the robot fixes (model, radius, speed limits, look-ahead) may be passed as an
+option, e.g. ``alpha=2.0`` or ``solver="piqp"``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import Tensor
 
-from policies.actors.observation_parts import split_observation
+from policies.observation import split_observation
+from policies.robots.base import Controller, ControllerContext
 from policies.robots.goal_seeking import GoalSeeking
 from policies.safety_pass import SafetyPass
 from safety import CVaRBarrierFilter, constant_velocity_gmm
 from safety.filter import FilterConfig
 
+#: FilterConfig fields the world's robot decides; the others are options of the controller.
+ROBOT_FIELDS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "risk", "beta_max")
+FILTER_OPTIONS = tuple(f.name for f in dataclasses.fields(FilterConfig) if f.name not in ROBOT_FIELDS)
 
-class FilteredGoalSeeking:
-    """``GoalSeeking`` nominal control projected by a CVaR-BF-QP (``risk="cvar"``) or CBF-QP."""
 
-    def __init__(self, layout: dict, risk: str = "cvar", beta: float = 0.1, delta_r: float = 0.0,
-                 v_max: float = 1.5, omega_max: float = 1.5, robot_radius: float = 0.3, alpha: float = 1.0,
-                 gmm_weights=(0.6, 0.2, 0.2), gmm_stds=(0.1, 0.2, 0.2), gmm_lateral_ratio: float = 0.3) -> None:
+class FilteredGoalSeeking(Controller):
+    """``GoalSeeking`` nominal control projected by a CVaR-BF-QP (``risk="cvar"``) or CBF-QP
+    (``"deterministic"``); ``beta`` in (0, 1) is the total risk level, ``delta_r`` >= 0 m the margin."""
+
+    def __init__(self, context: ControllerContext, risk: str = "cvar", beta: float = 0.1, delta_r: float = 0.0,
+                 heading_gain: float = 2.0, **filter_options: object) -> None:
         if not 0 < beta < 1:
-            raise ValueError(f"beta must be in (0, 1), got {beta}")
-        if delta_r < 0:
-            raise ValueError(f"delta_r must be >= 0 metres, got {delta_r}")
-        self.layout, self.beta, self.delta_r = layout, beta, delta_r
-        self.nominal = GoalSeeking(layout, v_max=v_max, omega_max=omega_max)
-        self.filter = CVaRBarrierFilter(FilterConfig(robot_model=layout["robot_model"], robot_radius=robot_radius,
-                                                     alpha=alpha, v_max=v_max, omega_max=omega_max, beta_max=beta,
-                                                     risk=risk))
-        self.gmm = (tuple(gmm_weights), tuple(gmm_stds), gmm_lateral_ratio)
-        self.safety_layer: SafetyPass | None = None
+            raise ValueError(f"beta must be in (0, 1), got {beta!r}")
+        if not delta_r >= 0:
+            raise ValueError(f"delta_r must be >= 0 metres, got {delta_r!r}")
+        unknown = sorted(set(filter_options) - set(FILTER_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown safety-filter option(s) {unknown}; allowed: beta, delta_r, heading_gain, "
+                             f"{', '.join(FILTER_OPTIONS)}")
+        robot = context.robot
+        self.layout, self.beta, self.delta_r, self.gmm = context.layout, beta, delta_r, context.gmm
+        self.nominal = GoalSeeking(context, heading_gain=heading_gain)
+        self.filter = CVaRBarrierFilter(FilterConfig(
+            robot_model=robot.model, robot_radius=robot.radius, v_max=robot.v_max, omega_max=robot.omega_max,
+            lookahead=robot.lookahead, beta_max=beta, risk=risk, **filter_options))
+        self.safety_pass: SafetyPass | None = None
 
     @torch.inference_mode()
     def __call__(self, observations: Tensor) -> Tensor:
+        """observations (N, D) -> controls (N, 2)."""
         parts = split_observation(observations, self.layout)
         u_nom = self.nominal(observations)
         k = parts.obstacle_mask.shape[1]
         observed = parts.obstacle_mask.sum(1, keepdim=True).clamp_min(1)
         beta = (self.beta / observed).expand(-1, k).to(u_nom.dtype)  # uniform over the observed obstacles
         delta_r = torch.full_like(beta, self.delta_r)
-        gmm = constant_velocity_gmm(parts.obstacle_vel, *self.gmm)
+        gmm = constant_velocity_gmm(parts.obstacle_vel, self.gmm.weights, self.gmm.stds, self.gmm.lateral_ratio)
         u_safe, info = self.filter(parts.state, parts.obstacle_pos, parts.obstacle_radius, parts.obstacle_mask, gmm,
                                    u_nom, beta, delta_r)
         if self.filter.config.risk == "deterministic":  # a CBF-QP has no risk level to report
             beta = torch.full_like(beta, float("nan"))
-        self.safety_layer = SafetyPass(u_nom, beta, delta_r, u_safe, info.qp.infeasible,
-                                       parts.obstacle_mask.any(1))
+        self.safety_pass = SafetyPass(u_nom, beta, delta_r, u_safe, info.qp.infeasible, parts.obstacle_mask.any(1))
         return u_safe
+
+
+def cbf_qp(context: ControllerContext, **options: object) -> FilteredGoalSeeking:
+    """The deterministic CBF-QP over the goal-seeking nominal."""
+    if "beta" in options:
+        raise ValueError("cbf_qp has no risk level: beta is an option of cvar_bf_qp")
+    return FilteredGoalSeeking(context, risk="deterministic", **options)
+
+
+def cvar_bf_qp(context: ControllerContext, **options: object) -> FilteredGoalSeeking:
+    """The CVaR-BF-QP with a fixed risk level over the goal-seeking nominal."""
+    return FilteredGoalSeeking(context, risk="cvar", **options)

@@ -1,20 +1,12 @@
-"""Observations built from the crowd's state: neighbour queries and the pedestrian observation.
-
-They live in ``policies/`` because a learned pedestrian rebuilds its own observation from the
-:class:`~policies.pedestrians.CrowdState` it is driven with; the world (``marl_crowd``) uses the
-same functions, so the two can never drift apart.
-
-Pedestrian observation, ``8 + 6 K_p`` floats, in the pedestrian's own translated frame::
-
-    [x, y, v_x, v_y, x_g - x, y_g - y, v_pref, r]  +  K_p x [dx, dy, v_x, v_y, r, mask]
-"""
+"""Neighbour queries over the agents of a world batch: the k nearest present agents, and gathering
+their values. Shared by the robot and pedestrian observations."""
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
 
-PEDESTRIAN_STATE_DIM = 8
+#: Floats per observed neighbour: ``[x, y, v_x, v_y, r, mask]``.
 NEIGHBOUR_DIM = 6
 
 
@@ -62,33 +54,3 @@ def gather(values: Tensor, index: Tensor) -> Tensor:
     flat = index.reshape(B, A * k)
     gathered = values[torch.arange(B, device=values.device)[:, None], flat]
     return gathered.reshape(B, A, k, *values.shape[2:])
-
-
-def pedestrian_observations(
-    positions: Tensor,
-    velocities: Tensor,
-    radii: Tensor,
-    present: Tensor,
-    goals: Tensor,
-    preferred_speeds: Tensor,
-    num_robots: int,
-    num_neighbors: int,
-    see_robots: bool,
-    sensing_radius: float,
-) -> Tensor:
-    """(B, P, 8 + 6 K_p) observations of the pedestrians (agents ``R..N-1``); goals, preferred
-    speeds are the pedestrians' own (B, P, 2), (B, P)."""
-    pedestrians = slice(num_robots, positions.shape[1])
-    visible = None
-    if not see_robots:
-        visible = torch.ones_like(present)
-        visible[:, :num_robots] = False
-    index, mask = nearest_neighbours(positions, present, pedestrians, num_neighbors, sensing_radius, visible)
-    own_pos, own_vel = positions[:, pedestrians], velocities[:, pedestrians]
-    state = torch.cat([own_pos, own_vel, goals - own_pos, preferred_speeds.unsqueeze(-1),
-                       radii[:, pedestrians].unsqueeze(-1)], dim=-1)
-    rel = gather(positions, index) - own_pos.unsqueeze(2)
-    neighbours = torch.cat([rel, gather(velocities, index), gather(radii, index).unsqueeze(-1),
-                            torch.ones_like(rel[..., :1])], dim=-1) * mask.unsqueeze(-1).to(positions.dtype)
-    B, P = state.shape[:2]
-    return torch.cat([state, neighbours.reshape(B, P, -1)], dim=-1)

@@ -1,4 +1,4 @@
-"""rsl-rl ``VecEnv`` view of a world batch: one env per robot (B worlds x R robots).
+"""rsl-rl ``VecEnv`` view of a world batch (``marl_crowd.vec_env``): one env per robot (B worlds x R robots).
 
 Robots of all worlds share one policy (parameter sharing); env ``b * R + r`` is robot r of world
 b. Finished worlds reset automatically inside ``step``; ``extras["time_outs"]`` flags the
@@ -8,9 +8,11 @@ reported ``done`` with reward 0, until the last robot of its world ends and the 
 Robot actions go through ``action_to_control`` when one is given (e.g. the CVaR-BF actor's
 ``controls``: the safety layer's projection) and are the robot controls otherwise.
 
-``extras["log"]`` (averaged per episode by rsl-rl's logger): success / collision / timeout rates,
-discounted return, minimum clearance of the episodes that ended, and, with a safety layer, the QP
-infeasibility rate and the mean beta and Delta R of the steps.
+``extras["log"]`` (averaged per episode by rsl-rl's logger): success / collision / timeout rates
+(percent), discounted return, minimum clearance of the episodes that ended, and, with a safety
+layer, the QP infeasibility rate (percent) and the mean beta and Delta R of the steps. A key is
+left out of a step that has nothing for it, so an iteration without an ended episode logs no
+``/episode/*`` value rather than NaN.
 """
 
 from __future__ import annotations
@@ -65,25 +67,30 @@ class CrowdVecEnv(VecEnv):
             controls = actions
         else:
             controls, stats = self.action_to_control(actions)
-            log["/safety/infeasible_rate"] = stats["infeasible"].float().mean()
+            log["/safety/infeasible_rate"] = 100.0 * stats["infeasible"].float().mean()
             observing = stats["observed"] > 0  # beta and delta_r only matter with an obstacle in view
-            log["/safety/beta"] = stats["beta"][observing].float()
-            log["/safety/delta_r"] = stats["delta_r"][observing].float()
+            _log_values(log, "/safety/beta", stats["beta"][observing].float())
+            _log_values(log, "/safety/delta_r", stats["delta_r"][observing].float())
         waiting = ~self.world.present[:, : self.num_robots].reshape(-1)
         result = self.world.step(controls.reshape(self.world.num_worlds, self.num_robots, 2))
         dones = (result.terminated | result.truncated).reshape(-1) | waiting
         episodes = result.episodes
-        log.update({
-            "/episode/success_rate": episodes.success.float(),
-            "/episode/collision_rate": episodes.collision.float(),
-            "/episode/timeout_rate": episodes.timeout.float(),
-            "/episode/discounted_return": episodes.discounted_return,
-            "/episode/min_clearance": episodes.min_clearance[torch.isfinite(episodes.min_clearance)],
-        })
+        _log_values(log, "/episode/success_rate", 100.0 * episodes.success.float())
+        _log_values(log, "/episode/collision_rate", 100.0 * episodes.collision.float())
+        _log_values(log, "/episode/timeout_rate", 100.0 * episodes.timeout.float())
+        _log_values(log, "/episode/discounted_return", episodes.discounted_return)
+        _log_values(log, "/episode/min_clearance", episodes.min_clearance[torch.isfinite(episodes.min_clearance)])
         extras = {"time_outs": result.truncated.reshape(-1), "log": log, "episodes": episodes}
         self._observations = (self.world.reset(result.world_done) if bool(result.world_done.any())
                               else result.observations)
         return self.get_observations(), result.rewards.reshape(-1), dones, extras
+
+
+def _log_values(log: dict[str, Tensor], key: str, values: Tensor) -> None:
+    # rsl-rl's logger averages each key over the iteration's steps; a key given only empty tensors
+    # would average to NaN, so a step with nothing to report leaves the key out.
+    if values.numel():
+        log[key] = values
 
 
 def vec_env(num_envs: int, device: str | torch.device = "cpu", seed: int = 0, config: WorldConfig | None = None,

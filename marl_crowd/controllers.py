@@ -1,0 +1,87 @@
+"""Robot controllers for a world: :func:`make_controller` and what a policy file says of its world.
+
+The controllers themselves, their protocol and their registry live in :mod:`policies.robots`;
+this module supplies what they are built from -- a world's observation layout, robot limits and
+GMM (:func:`controller_context`) -- and reads back the world options a trained policy needs
+(:func:`policy_world_options`), so scripts can set them for the user.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from marl_crowd.config import FLAT_FIELDS, WorldConfig
+from policies.robots import CONTROLLERS, ControllerContext, MotionGMM, RobotController, RobotLimits, build_controller
+from policies.robots.registry import is_policy_file
+
+#: World options a trained policy depends on: its observation layout and its robot.
+POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "num_obstacles",
+                        "sensing_radius", "observation_frame")
+#: Flat option of each observation-layout field.
+LAYOUT_OPTIONS = {"robot_model": "robot_model", "num_obstacles": "num_obstacles", "frame": "observation_frame"}
+
+
+def flat_value(config: WorldConfig, key: str) -> Any:
+    """The value of flat option ``key`` in ``config`` (tuples as lists, as JSON keeps them)."""
+    value: Any = config
+    for part in FLAT_FIELDS[key].split("."):
+        value = getattr(value, part)
+    return list(value) if isinstance(value, tuple) else value
+
+
+def controller_context(world: Any) -> ControllerContext:
+    """What a controller reads about ``world``: a ``CrowdWorld``, or a view of one (the PettingZoo
+    env, the VecEnv), which has it as ``.world``."""
+    world = getattr(world, "world", world)
+    cfg: WorldConfig = world.config
+    robot, noise = cfg.robot, cfg.motion_noise
+    return ControllerContext(
+        layout=world.layout,
+        robot=RobotLimits(robot.model, robot.radius, robot.v_max, robot.omega_max, robot.lookahead),
+        gmm=MotionGMM(tuple(noise.weights), tuple(noise.stds), noise.lateral_ratio),
+        dt=cfg.dt,
+    )
+
+
+def make_controller(name: str, world: Any, **options: Any) -> RobotController:
+    """The controller ``name`` for ``world`` (a ``CrowdWorld`` or a view of one).
+
+    ``name``: a registered controller (:data:`CONTROLLERS`), an exported policy file (``*.pt``) or
+    an import path ``"my_pkg.my_module:MyController"``; ``options`` go to its factory (e.g.
+    ``make_controller("cvar_bf_qp", world, beta=0.2)``).
+    """
+    context = controller_context(world)
+    if isinstance(name, str) and is_policy_file(name):
+        _check_policy_layout(name, context)
+    return build_controller(name, context, **options)
+
+
+def policy_world_options(path: str) -> dict[str, Any]:
+    """The flat world options (:data:`POLICY_WORLD_OPTIONS`) the policy file ``path`` was trained
+    with, as far as the file records them."""
+    from policies.actors.export import read_policy_file
+
+    data = read_policy_file(path)
+    metadata = data.get("metadata") or {}
+    options = {LAYOUT_OPTIONS[key]: value for key, value in data["layout"].items() if key in LAYOUT_OPTIONS}
+    trained = {**(metadata.get("train_config") or {}).get("world", {}), **(metadata.get("world_options") or {})}
+    options.update({key: value for key, value in trained.items() if key in POLICY_WORLD_OPTIONS})
+    return options
+
+
+def _check_policy_layout(path: str, context: ControllerContext) -> None:
+    # Name the flags that differ rather than print two layout dicts.
+    from policies.actors.export import read_policy_file
+
+    trained = read_policy_file(path)["layout"]
+    here = context.layout.to_dict()
+    differ = [key for key in LAYOUT_OPTIONS if trained.get(key) != here.get(key)]
+    if differ:
+        wanted = " ".join(f"--{LAYOUT_OPTIONS[k].replace('_', '-')} {trained.get(k)}" for k in differ)
+        found = ", ".join(f"{LAYOUT_OPTIONS[k]}={here.get(k)!r}" for k in differ)
+        raise ValueError(f"policy {path} was trained with {wanted}; this world has {found} (drop the flag that "
+                         "sets it, or pass these)")
+
+
+__all__ = ["CONTROLLERS", "POLICY_WORLD_OPTIONS", "controller_context", "flat_value", "make_controller",
+           "policy_world_options"]

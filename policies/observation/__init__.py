@@ -1,0 +1,21 @@
+"""Observations built from the crowd's state: the robot observation (layout, writer and reader),
+the pedestrian observation, and the neighbour queries both use."""
+
+from policies.observation.neighbours import NEIGHBOUR_DIM, distances_to_others, gather, nearest_neighbours
+from policies.observation.pedestrian import PEDESTRIAN_STATE_DIM, pedestrian_observations
+from policies.observation.robot import (
+    OBSERVATION_FRAMES,
+    OBSTACLE_DIM,
+    ROBOT_MODELS,
+    ROBOT_STATE_DIM,
+    ObservationLayout,
+    RobotObservation,
+    robot_observations,
+    split_observation,
+)
+
+__all__ = [
+    "NEIGHBOUR_DIM", "OBSERVATION_FRAMES", "OBSTACLE_DIM", "PEDESTRIAN_STATE_DIM", "ROBOT_MODELS", "ROBOT_STATE_DIM",
+    "ObservationLayout", "RobotObservation", "distances_to_others", "gather", "nearest_neighbours",
+    "pedestrian_observations", "robot_observations", "split_observation",
+]

@@ -1,0 +1,161 @@
+"""The robot observation (paper §V-A): its layout, its writer and its readers, in one place.
+
+``8 + 6 K`` floats per robot::
+
+    [x, y, x_g, y_g, v_x, v_y, theta, R_r]  +  K x [x_o, y_o, v_ox, v_oy, R_o, mask]
+
+over the K nearest present agents (pedestrians and other robots) whose centre is within the
+sensing radius, nearest first; empty slots are zero with mask 0. In the ``robot`` frame every
+position is taken relative to the robot and every vector is rotated by -theta (so the robot's own
+x, y, theta read 0).
+
+The writer (:func:`robot_observations`, used by the world) and the reader
+(:func:`split_observation`, used by every controller and actor) index the vector through the same
+slices below, so the layout cannot drift between them. An :class:`ObservationLayout` travels as
+data (``to_dict`` / ``from_dict``, e.g. in the env's metadata and in policy files), so ``policies/``
+never imports the world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from policies.geometry import rotate
+from policies.observation.neighbours import NEIGHBOUR_DIM, gather, nearest_neighbours
+
+ROBOT_STATE_DIM = 8
+OBSTACLE_DIM = NEIGHBOUR_DIM
+OBSERVATION_FRAMES = ("world", "robot")
+ROBOT_MODELS = ("single_integrator", "unicycle")
+
+# Where each value sits: in the robot part, and in each obstacle slot.
+POSITION, GOAL, VELOCITY, HEADING, RADIUS = slice(0, 2), slice(2, 4), slice(4, 6), 6, 7
+OBSTACLE_POSITION, OBSTACLE_VELOCITY, OBSTACLE_RADIUS, OBSTACLE_MASK = slice(0, 2), slice(2, 4), 4, 5
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """What a controller must know about the robot observation: ``num_obstacles`` (K) slots,
+    the ``frame`` (``"world"`` or ``"robot"``) and the ``robot_model`` it describes."""
+
+    num_obstacles: int
+    frame: str
+    robot_model: str
+    robot_state_dim: int = ROBOT_STATE_DIM
+    obstacle_dim: int = OBSTACLE_DIM
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.num_obstacles, int) and self.num_obstacles >= 1):
+            raise ValueError(f"num_obstacles must be an integer >= 1, got {self.num_obstacles!r}")
+        if self.frame not in OBSERVATION_FRAMES:
+            raise ValueError(f"frame must be one of {OBSERVATION_FRAMES}, got {self.frame!r}")
+        if self.robot_model not in ROBOT_MODELS:
+            raise ValueError(f"robot_model must be one of {ROBOT_MODELS}, got {self.robot_model!r}")
+        if (self.robot_state_dim, self.obstacle_dim) != (ROBOT_STATE_DIM, OBSTACLE_DIM):
+            raise ValueError(f"this code reads robot observations of {ROBOT_STATE_DIM} + K x {OBSTACLE_DIM} floats, "
+                             f"the layout says {self.robot_state_dim} + K x {self.obstacle_dim}")
+
+    @property
+    def size(self) -> int:
+        """Floats per robot observation."""
+        return self.robot_state_dim + self.num_obstacles * self.obstacle_dim
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, layout: ObservationLayout | dict[str, Any]) -> ObservationLayout:
+        """The layout itself, or one rebuilt from :meth:`to_dict`'s dict."""
+        return layout if isinstance(layout, cls) else cls(**layout)
+
+
+def robot_observations(
+    positions: Tensor,
+    velocities: Tensor,
+    headings: Tensor,
+    radii: Tensor,
+    goals: Tensor,
+    present: Tensor,
+    num_robots: int,
+    layout: ObservationLayout,
+    sensing_radius: float,
+) -> Tensor:
+    """(B, R, layout.size) float observations of the R robots (agents ``0..R-1``).
+
+    Args: positions, velocities (B, N, 2) m, m/s; headings (B, N) rad; radii (B, N) m; goals
+    (B, N, 2) m; present (B, N) bool; sensing_radius m.
+    """
+    robots = slice(0, num_robots)
+    index, mask = nearest_neighbours(positions, present, robots, layout.num_obstacles, sensing_radius)
+    own_pos, own_vel, own_goal = positions[:, robots], velocities[:, robots], goals[:, robots]
+    theta = headings[:, robots]
+    obs_pos, obs_vel = gather(positions, index), gather(velocities, index)
+
+    if layout.frame == "robot":
+        cos, sin = torch.cos(-theta), torch.sin(-theta)
+        obs_pos = rotate(obs_pos - own_pos.unsqueeze(2), cos.unsqueeze(2), sin.unsqueeze(2))
+        obs_vel = rotate(obs_vel, cos.unsqueeze(2), sin.unsqueeze(2))
+        own_goal = rotate(own_goal - own_pos, cos, sin)
+        own_vel = rotate(own_vel, cos, sin)
+        own_pos, theta = torch.zeros_like(own_pos), torch.zeros_like(theta)
+
+    B, R = own_pos.shape[:2]
+    out = positions.new_zeros(B, R, layout.size)
+    out[..., POSITION], out[..., GOAL], out[..., VELOCITY] = own_pos, own_goal, own_vel
+    out[..., HEADING], out[..., RADIUS] = theta, radii[:, robots]
+    slots = out[..., layout.robot_state_dim:].view(B, R, layout.num_obstacles, layout.obstacle_dim)
+    m = mask.to(positions.dtype)
+    slots[..., OBSTACLE_POSITION] = obs_pos * m.unsqueeze(-1)
+    slots[..., OBSTACLE_VELOCITY] = obs_vel * m.unsqueeze(-1)
+    slots[..., OBSTACLE_RADIUS] = gather(radii, index) * m
+    slots[..., OBSTACLE_MASK] = m
+    return out
+
+
+@dataclass
+class RobotObservation:
+    """Parts of a batch of robot observations (N robots, K obstacle slots)."""
+
+    state: Tensor  # (N, 3) [x, y, theta] m, m, rad
+    goal: Tensor  # (N, 2) m
+    velocity: Tensor  # (N, 2) m/s
+    radius: Tensor  # (N,) m
+    obstacle_pos: Tensor  # (N, K, 2) m
+    obstacle_vel: Tensor  # (N, K, 2) m/s
+    obstacle_radius: Tensor  # (N, K) m
+    obstacle_mask: Tensor  # (N, K) bool
+
+    @property
+    def position(self) -> Tensor:
+        """(N, 2) m."""
+        return self.state[..., :2]
+
+    @property
+    def heading(self) -> Tensor:
+        """(N,) rad."""
+        return self.state[..., 2]
+
+
+def split_observation(observations: Tensor, layout: ObservationLayout | dict[str, Any]) -> RobotObservation:
+    """observations (N, D) -> :class:`RobotObservation`; checks D against the layout."""
+    layout = ObservationLayout.from_dict(layout)
+    if observations.shape[-1] != layout.size:
+        raise ValueError(f"observations have {observations.shape[-1]} features, the layout {layout.to_dict()} "
+                         f"needs {layout.size}")
+    robot = observations[..., : layout.robot_state_dim]
+    slots = observations[..., layout.robot_state_dim:].reshape(*observations.shape[:-1], layout.num_obstacles,
+                                                              layout.obstacle_dim)
+    return RobotObservation(
+        state=torch.cat([robot[..., POSITION], robot[..., HEADING, None]], dim=-1),
+        goal=robot[..., GOAL],
+        velocity=robot[..., VELOCITY],
+        radius=robot[..., RADIUS],
+        obstacle_pos=slots[..., OBSTACLE_POSITION],
+        obstacle_vel=slots[..., OBSTACLE_VELOCITY],
+        obstacle_radius=slots[..., OBSTACLE_RADIUS],
+        obstacle_mask=slots[..., OBSTACLE_MASK] > 0.5,
+    )

@@ -1,0 +1,80 @@
+"""What a robot controller is: the protocol every controller follows, and what it is built from.
+
+A controller maps a batch of robot observations (N, D) to controls (N, 2) -- ``[v_x, v_y]`` m/s
+(single integrator) or ``[v, omega]`` m/s, rad/s (unicycle). After each call its ``safety_pass``
+describes what its safety layer did (None for a controller without one); ``reset(mask)`` clears
+the memory of the robots whose episodes restart. A controller is built from a
+:class:`ControllerContext` -- the observation layout, the robot's limits and the pedestrians' GMM
+-- which the world supplies as data (``marl_crowd.make_controller``), so ``policies/`` never
+imports the world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+from torch import Tensor
+
+from policies.observation import ObservationLayout
+from policies.safety_pass import SafetyPass
+from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
+
+
+@dataclass(frozen=True)
+class RobotLimits:
+    """The controlled robot: ``model`` (``"single_integrator"`` or ``"unicycle"``), ``radius`` m,
+    ``v_max`` m/s, ``omega_max`` rad/s and the unicycle's look-ahead distance ``lookahead`` m."""
+
+    model: str = "single_integrator"
+    radius: float = 0.3
+    v_max: float = 1.5
+    omega_max: float = 1.5
+    lookahead: float = 0.2
+
+
+@dataclass(frozen=True)
+class MotionGMM:
+    """The pedestrians' velocity-perturbation GMM a safety layer is given as its oracle: mode
+    weights (forward, left, right), isotropic stds m/s and the lateral modes' ``lateral_ratio``."""
+
+    weights: tuple[float, ...] = PAPER_GMM_WEIGHTS
+    stds: tuple[float, ...] = PAPER_GMM_STDS
+    lateral_ratio: float = PAPER_GMM_LATERAL_RATIO
+
+
+@dataclass(frozen=True)
+class ControllerContext:
+    """Everything a controller may read about the world it drives (a world's time step ``dt`` s)."""
+
+    layout: ObservationLayout
+    robot: RobotLimits = field(default_factory=RobotLimits)
+    gmm: MotionGMM = field(default_factory=MotionGMM)
+    dt: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.layout.robot_model != self.robot.model:
+            raise ValueError(f"the observation layout describes a {self.layout.robot_model} robot, the robot limits "
+                             f"a {self.robot.model}")
+
+
+@runtime_checkable
+class RobotController(Protocol):
+    """``controller(observations (N, D)) -> controls (N, 2)``; see the module docstring."""
+
+    safety_pass: SafetyPass | None
+
+    def __call__(self, observations: Tensor) -> Tensor: ...
+
+    def reset(self, mask: Tensor) -> None:
+        """Forget the memory of the robots ``mask`` (N,) bool, whose episodes restart."""
+
+
+class Controller:
+    """Convenience base of a memoryless controller without a safety layer: subclasses set
+    ``safety_pass`` when they have one and override ``reset`` when they keep memory."""
+
+    safety_pass: SafetyPass | None = None
+
+    def reset(self, mask: Tensor) -> None:
+        """Nothing to forget."""

@@ -1,0 +1,116 @@
+"""Robot controllers by name: the registry, and how a name becomes a controller.
+
+A name is one of
+
+* a registered name (:data:`CONTROLLERS`; add one with :func:`register_controller`);
+* an exported policy file (``*.pt``, written by ``scripts/train.py``);
+* an import path ``"my_pkg.my_module:MyController"`` (the way rsl-rl resolves ``class_name``) of a
+  class or function called as ``factory(context, **options)``.
+
+Every factory takes a :class:`~policies.robots.base.ControllerContext` and keyword options and
+returns a :class:`~policies.robots.base.RobotController`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import os
+from typing import Any, Callable
+
+from policies.robots.base import ControllerContext, RobotController
+from policies.robots.filtered import cbf_qp, cvar_bf_qp
+from policies.robots.goal_seeking import GoalSeeking
+
+ControllerFactory = Callable[..., RobotController]
+
+#: Registered controllers, name -> factory(context, **options).
+CONTROLLERS: dict[str, ControllerFactory] = {
+    "goal_seeking": GoalSeeking,
+    "cbf_qp": cbf_qp,
+    "cvar_bf_qp": cvar_bf_qp,
+}
+
+
+def register_controller(name: str, factory: ControllerFactory, overwrite: bool = False) -> None:
+    """Make ``name`` build controllers with ``factory(context, **options)``."""
+    if not isinstance(name, str) or not name or ":" in name or name.endswith(".pt"):
+        raise ValueError(f"a controller name must be a non-empty string without ':' and not ending in .pt, "
+                         f"got {name!r}")
+    if name in CONTROLLERS and not overwrite:
+        raise ValueError(f"controller {name!r} is already registered; pass overwrite=True to replace it")
+    if not callable(factory):
+        raise TypeError(f"the factory of controller {name!r} must be callable, got {factory!r}")
+    CONTROLLERS[name] = factory
+
+
+def is_policy_file(name: str) -> bool:
+    """True when ``name`` names an exported policy file rather than a registered controller."""
+    return name.endswith(".pt") or (os.path.isfile(name) and ":" not in name)
+
+
+def resolve_import_path(path: str) -> Any:
+    """The object ``"package.module:attribute"`` names; a clear error when it does not exist."""
+    module_name, _, attribute = path.partition(":")
+    if not module_name or not attribute:
+        raise ValueError(f"an import path must look like 'package.module:Name', got {path!r}")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise ValueError(f"controller {path!r}: cannot import module {module_name!r} ({error})") from error
+    try:
+        return getattr(module, attribute)
+    except AttributeError:
+        raise ValueError(f"controller {path!r}: module {module_name!r} has no attribute {attribute!r}") from None
+
+
+def describe_controllers() -> str:
+    """One line naming the forms a controller name may take (for help texts and errors)."""
+    return (f"one of {', '.join(CONTROLLERS)}, an exported policy file (*.pt) or an import path "
+            "'package.module:Class'")
+
+
+def build_controller(name: str, context: ControllerContext, **options: Any) -> RobotController:
+    """The controller ``name`` (see the module docstring) for a world described by ``context``."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
+    if name in CONTROLLERS:
+        factory = CONTROLLERS[name]
+    elif is_policy_file(name):
+        from policies.actors.export import load_policy  # needs rsl-rl: only for learned policies
+
+        if options:
+            raise ValueError(f"policy file {name}: takes no options, got {sorted(options)}")
+        policy = load_policy(name)
+        if policy.layout != context.layout.to_dict():
+            raise ValueError(f"policy {name} was trained on observations {policy.layout}, this world gives "
+                             f"{context.layout.to_dict()}")
+        return policy
+    elif ":" in name:
+        factory = resolve_import_path(name)
+        if not callable(factory):
+            raise ValueError(f"controller {name!r} is not a class or function")
+    else:
+        raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
+    _check_options(name, factory, options)
+    controller = factory(context, **options)
+    missing = [member for member in ("__call__", "reset", "safety_pass") if not hasattr(controller, member)]
+    if missing:
+        raise TypeError(f"controller {name!r} built a {type(controller).__name__} without {', '.join(missing)}; a "
+                        "controller is callable and has reset(mask) and safety_pass (subclass "
+                        "policies.robots.Controller for the defaults)")
+    return controller
+
+
+def _check_options(name: str, factory: ControllerFactory, options: dict[str, Any]) -> None:
+    # A factory that forwards **options checks them itself; otherwise name the allowed ones here.
+    try:
+        parameters = list(inspect.signature(factory).parameters.values())[1:]  # after the context
+    except (TypeError, ValueError):
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+        return
+    allowed = [p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ValueError(f"controller {name!r} has no option(s) {unknown}; its options: {allowed or 'none'}")

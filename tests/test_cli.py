@@ -1,0 +1,51 @@
+"""Command lines: no prefix matching, one error line for a bad option or value, no traceback."""
+
+import pytest
+
+SCRIPTS = ("rollout", "evaluate", "view", "train", "plot_training", "train_pedestrians")
+
+
+def run_failing(load_script, capsys, name, argv):
+    with pytest.raises(SystemExit) as exit_info:
+        load_script(name).main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2, err
+    assert "Traceback" not in err and "usage:" not in err  # one error line, not the whole usage text
+    lines = err.strip().splitlines()
+    assert len(lines) == 2 and ".py: error: " in lines[0] and "--help" in lines[1], err
+    return lines[0]
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_unknown_and_abbreviated_options_are_errors(load_script, capsys, name):
+    positional = {"evaluate": ["goal_seeking"], "plot_training": ["some_run"],
+                  "train_pedestrians": ["--out", "never_written.pt"]}.get(name, [])
+    line = run_failing(load_script, capsys, name, [*positional, "--no-such-option", "1"])
+    assert "--no-such-option" in line
+    line = run_failing(load_script, capsys, name, [*positional, "--overwr"])  # a prefix of --overwrite
+    assert "--overwr" in line
+
+
+@pytest.mark.parametrize("name", ["rollout", "evaluate", "view", "train"])
+def test_bad_world_values_name_the_option(load_script, capsys, name):
+    positional = ["goal_seeking"] if name == "evaluate" else []
+    line = run_failing(load_script, capsys, name, [*positional, "--num-pedestrians", "-1"])
+    assert "num_pedestrians must be an integer >= 0" in line
+    line = run_failing(load_script, capsys, name, [*positional, "--robot-model", "tank"])
+    assert "robot_model must be one of" in line
+
+
+@pytest.mark.parametrize("name", ["rollout", "evaluate", "view"])
+def test_bad_controllers_are_one_line(load_script, capsys, name, tmp_path):
+    argv = ["teleport"] if name == "evaluate" else ["--controller", "teleport"]
+    assert "controller must be one of" in run_failing(load_script, capsys, name, argv)
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    argv = [str(empty)] if name == "evaluate" else ["--controller", str(empty)]
+    assert f"{empty} is not a readable" in run_failing(load_script, capsys, name, argv)
+
+
+def test_evaluate_checks_every_controller_before_the_first_episode(load_script, capsys, tmp_path):
+    line = run_failing(load_script, capsys, "evaluate", ["goal_seeking", "cvar_bf_qp", "nope",
+                                                         "--out-dir", str(tmp_path / "out")])
+    assert "'nope'" in line and not (tmp_path / "out" / "metrics.md").exists()

@@ -1,0 +1,204 @@
+"""Robot controllers as plug-ins: the registry, import paths, the protocol, the observation schema."""
+
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+import marl_crowd
+from marl_crowd.evaluation import run_protocol
+from policies.observation import ObservationLayout, robot_observations, split_observation
+from policies.robots import CONTROLLERS, Controller, FilteredGoalSeeking, GoalSeeking, register_controller
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# A controller defined outside the package: it stands still (so every episode times out) and
+# counts its resets.
+USER_MODULE = textwrap.dedent('''
+    import torch
+
+    class Stand:
+        resets = 0
+
+        def __init__(self, context, speed=0.0):
+            self.layout, self.speed, self.safety_pass = context.layout, speed, None
+
+        def __call__(self, observations):
+            return torch.full((observations.shape[0], 2), self.speed)
+
+        def reset(self, mask):
+            Stand.resets += int(mask.sum())
+''')
+
+
+@pytest.fixture
+def user_module(tmp_path, monkeypatch):
+    (tmp_path / "my_robot_controllers.py").write_text(USER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path
+    sys.modules.pop("my_robot_controllers", None)
+
+
+def test_registered_names_build_for_every_robot_model():
+    assert {"goal_seeking", "cbf_qp", "cvar_bf_qp"} <= set(marl_crowd.CONTROLLERS)
+    for model in ("single_integrator", "unicycle"):
+        world = marl_crowd.make_world(3, seed=0, robot_model=model, num_pedestrians=4)
+        obs = world.reset().reshape(3, -1)
+        for name in marl_crowd.CONTROLLERS:
+            controller = marl_crowd.make_controller(name, world)
+            controller.reset(torch.ones(3, dtype=torch.bool))
+            controls = controller(obs)
+            assert controls.shape == (3, 2) and torch.isfinite(controls).all()
+            assert (controller.safety_pass is None) == (name == "goal_seeking")
+
+
+def test_controller_options_reach_the_filter_and_bad_ones_are_named():
+    world = marl_crowd.make_world(2, num_pedestrians=3)
+    controller = marl_crowd.make_controller("cvar_bf_qp", world, beta=0.2, alpha=2.0, solver="piqp")
+    assert isinstance(controller, FilteredGoalSeeking)
+    assert (controller.beta, controller.filter.config.alpha, controller.filter.config.solver) == (0.2, 2.0, "piqp")
+    with pytest.raises(ValueError, match="alhpa"):
+        marl_crowd.make_controller("cvar_bf_qp", world, alhpa=2.0)
+    with pytest.raises(ValueError, match="no option.*speed.*heading_gain"):
+        marl_crowd.make_controller("goal_seeking", world, speed=1.0)
+    with pytest.raises(ValueError, match="beta is an option of cvar_bf_qp"):
+        marl_crowd.make_controller("cbf_qp", world, beta=0.1)
+    with pytest.raises(ValueError, match=r"beta must be in \(0, 1\)"):
+        marl_crowd.make_controller("cvar_bf_qp", world, beta=1.5)
+
+
+def test_goal_seeking_against_hand_computed_controls():
+    layout = ObservationLayout(1, "world", "single_integrator")
+    world = marl_crowd.make_world(1)
+    controller = marl_crowd.make_controller("goal_seeking", world)
+    obs = torch.zeros(2, layout.size)
+    obs[0, :4] = torch.tensor([1.0, 1.0, 4.0, 5.0])  # goal 3-4-5 away
+    obs[1, :4] = torch.tensor([0.0, 0.0, -2.0, 0.0])
+    expected = torch.tensor([[0.6 * 1.5, 0.8 * 1.5], [-1.5, 0.0]])
+    assert torch.allclose(controller(obs), expected)
+
+    uni = marl_crowd.make_controller("goal_seeking", marl_crowd.make_world(1, robot_model="unicycle"), heading_gain=1.0)
+    obs[:, 6] = torch.tensor([0.0, math.pi / 2])  # heading; errors atan2(4, 3) and pi / 2
+    error = torch.tensor([math.atan2(4, 3), math.pi / 2])
+    expected = torch.stack([1.5 * torch.cos(error).clamp_min(0), error.clamp(-1.5, 1.5)], dim=-1)
+    assert torch.allclose(uni(obs), expected, atol=1e-6)
+
+
+def test_import_path_controller_and_registration(user_module):
+    world = marl_crowd.make_world(4, num_pedestrians=3, max_steps=5)
+    controller = marl_crowd.make_controller("my_robot_controllers:Stand", world, speed=0.0)
+    runs = run_protocol(controller, [world])
+    assert runs[0]["timeout_rate"] == 100.0 and type(controller).resets == 4
+    register_controller("stand", type(controller))
+    try:
+        assert "stand" in marl_crowd.CONTROLLERS
+        assert type(marl_crowd.make_controller("stand", world)).__name__ == "Stand"
+        with pytest.raises(ValueError, match="already registered"):
+            register_controller("stand", type(controller))
+    finally:
+        CONTROLLERS.pop("stand")
+    for bad, message in [("my_robot_controllers:Nope", "has no attribute 'Nope'"),
+                         ("no_such_module_xyz:Thing", "cannot import module 'no_such_module_xyz'"),
+                         ("my_robot_controllers:", "must look like")]:
+        with pytest.raises(ValueError, match=message):
+            marl_crowd.make_controller(bad, world)
+
+
+def test_a_controller_outside_the_package_runs_through_evaluate_script(user_module, tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(user_module), ROOT])}
+    out = tmp_path / "results"
+    done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "evaluate.py"), "my_robot_controllers:Stand",
+                           "goal_seeking", "--seeds", "2", "--episodes", "3", "--num-pedestrians", "2",
+                           "--max-steps", "20", "--out-dir", str(out)], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    table = (out / "metrics.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| my_robot_controllers:Stand |"))
+    assert row.split("|")[4].strip() == "100.00 ± 0.00"  # TR: it never moves
+
+
+def test_protocol_errors_name_what_is_wrong():
+    world = marl_crowd.make_world(2, num_pedestrians=2)
+
+    class NoReset:
+        safety_pass = None
+
+        def __init__(self, context):
+            pass
+
+        def __call__(self, observations):
+            return torch.zeros(observations.shape[0], 2)
+
+    register_controller("no_reset", NoReset)
+    try:
+        with pytest.raises(TypeError, match="without reset"):
+            marl_crowd.make_controller("no_reset", world)
+    finally:
+        CONTROLLERS.pop("no_reset")
+
+    class ThreeControls(Controller):
+        def __call__(self, observations):
+            return torch.zeros(observations.shape[0], 3)
+
+    with pytest.raises(ValueError, match=r"returned \(2, 3\).*shape \(N, 2\)"):
+        run_protocol(ThreeControls(), [world], name="three")
+
+
+def test_controller_takes_a_view_of_a_world():
+    env = marl_crowd.parallel_env(num_pedestrians=3)
+    observations, _ = env.reset(seed=0)
+    controller = marl_crowd.make_controller("cbf_qp", env)
+    action = controller(torch.as_tensor(observations["robot_0"])[None])[0].numpy()
+    assert env.action_space("robot_0").contains(action)
+
+
+def test_observation_writer_and_reader_agree_with_a_brute_force_reference():
+    gen = torch.Generator().manual_seed(0)
+    B, N, R, K = 3, 7, 2, 3
+    positions = torch.rand(B, N, 2, generator=gen) * 8 - 4
+    velocities, goals = torch.randn(B, N, 2, generator=gen), torch.randn(B, N, 2, generator=gen)
+    headings, radii = torch.rand(B, N, generator=gen) * 6 - 3, 0.2 + torch.rand(B, N, generator=gen) * 0.3
+    present = torch.rand(B, N, generator=gen) > 0.2
+    layout = ObservationLayout(K, "world", "unicycle")
+    obs = robot_observations(positions, velocities, headings, radii, goals, present, R, layout, sensing_radius=4.0)
+    assert obs.shape == (B, R, layout.size)
+    parts = split_observation(obs.reshape(B * R, -1), layout)
+    for b in range(B):
+        for r in range(R):
+            i = b * R + r
+            assert torch.equal(parts.position[i], positions[b, r]) and torch.equal(parts.goal[i], goals[b, r])
+            assert torch.equal(parts.velocity[i], velocities[b, r]) and parts.heading[i] == headings[b, r]
+            assert parts.radius[i] == radii[b, r]
+            others = [j for j in range(N) if j != r and present[b, j]
+                      and (positions[b, j] - positions[b, r]).norm() <= 4.0]
+            others.sort(key=lambda j: float((positions[b, j] - positions[b, r]).norm()))
+            nearest = others[:K]
+            assert parts.obstacle_mask[i].tolist() == [True] * len(nearest) + [False] * (K - len(nearest))
+            for slot, j in enumerate(nearest):
+                assert torch.equal(parts.obstacle_pos[i, slot], positions[b, j])
+                assert torch.equal(parts.obstacle_vel[i, slot], velocities[b, j])
+                assert parts.obstacle_radius[i, slot] == radii[b, j]
+            assert (parts.obstacle_pos[i, len(nearest):] == 0).all()
+    with pytest.raises(ValueError, match="needs 26"):
+        split_observation(obs.reshape(B * R, -1)[:, :-1], layout)
+    assert ObservationLayout.from_dict(layout.to_dict()) == layout
+
+
+def test_observation_layout_rejects_what_this_code_cannot_read():
+    with pytest.raises(ValueError, match="num_obstacles"):
+        ObservationLayout(0, "world", "unicycle")
+    with pytest.raises(ValueError, match="frame"):
+        ObservationLayout(1, "body", "unicycle")
+    with pytest.raises(ValueError, match="this code reads"):
+        ObservationLayout.from_dict({"num_obstacles": 1, "frame": "world", "robot_model": "unicycle",
+                                     "robot_state_dim": 9, "obstacle_dim": 6})
+
+
+def test_goal_seeking_refuses_the_robot_frame():
+    with pytest.raises(ValueError, match="observation_frame='world'"):
+        marl_crowd.make_controller("goal_seeking", marl_crowd.make_world(1, observation_frame="robot"))
+    assert isinstance(marl_crowd.make_controller("goal_seeking", marl_crowd.make_world(1)), GoalSeeking)
