@@ -1,5 +1,7 @@
 """What every script's command line shares: the parser, world options, and errors as one line.
 
+* One thread budget: ``--threads N|auto`` (:mod:`marl_crowd.threads`), applied as soon as the
+  command line is parsed, before any world or model exists.
 * No silent prefix matching (``--num-ped`` is not ``--num-pedestrians``): ``allow_abbrev=False``.
 * A bad option or value is one line -- ``prog: error: ...`` and where to read the options --, not
   the whole usage text and never a traceback: world options are validated here, and scripts turn
@@ -12,26 +14,38 @@ import argparse
 from typing import Any, NoReturn
 
 from marl_crowd.config import add_world_arguments, world_config, world_kwargs_from_args
+from marl_crowd.threads import add_threads_argument, apply_threads_argument
 
 #: Errors a user's input raises while a script sets up (as opposed to bugs, which keep their traceback).
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, FileExistsError, PermissionError)
 
 
 class CrowdArgumentParser(argparse.ArgumentParser):
-    """``argparse.ArgumentParser`` with ``allow_abbrev=False`` and one-line errors."""
+    """``argparse.ArgumentParser`` with ``allow_abbrev=False``, one-line errors and, with
+    ``threads``, the ``--threads`` option applied when the command line is parsed."""
 
-    def __init__(self, description: str | None = None, **kwargs: Any) -> None:
+    def __init__(self, description: str | None = None, threads: bool = True, **kwargs: Any) -> None:
         kwargs.setdefault("allow_abbrev", False)
         kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
         super().__init__(description=description, **kwargs)
+        self.threads = threads
+        if threads:
+            add_threads_argument(self)
+
+    def parse_args(self, args: Any = None, namespace: Any = None) -> argparse.Namespace:  # type: ignore[override]
+        parsed = super().parse_args(args, namespace)
+        if self.threads:
+            apply_threads_argument(parsed)
+        return parsed
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n(see {self.prog} --help for the options)\n")
 
 
-def make_parser(description: str | None, world_options: bool = True) -> CrowdArgumentParser:
-    """A script's parser; with ``world_options`` one ``--flat-name`` option per world option."""
-    parser = CrowdArgumentParser(description)
+def make_parser(description: str | None, world_options: bool = True, threads: bool = True) -> CrowdArgumentParser:
+    """A script's parser; with ``world_options`` one ``--flat-name`` option per world option, with
+    ``threads`` the ``--threads`` option."""
+    parser = CrowdArgumentParser(description, threads=threads)
     if world_options:
         add_world_arguments(parser)
     return parser

@@ -20,9 +20,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+from marl_crowd.cli import make_parser
 from safety.barrier import control_point, cvar_barrier_rows  # noqa: E402
 from safety.gmm import constant_velocity_gmm  # noqa: E402
-from marl_crowd.cli import make_parser
 
 OBSTACLE_COUNTS = (1, 5, 10, 20, 35)
 METHODS = {"closed form": None, "sampled N=100": 100, "sampled N=1000": 1000}
@@ -59,7 +59,7 @@ def time_rows(batch: int, k: int, n_samples: int | None, min_time: float) -> flo
 
 
 def main() -> None:
-    parser = make_parser(__doc__, world_options=False)
+    parser = make_parser(__doc__, world_options=False, threads=False)
     parser.add_argument("--batch", type=int, default=256, help="robots per call (default 256)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1, as in the paper)")
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds of timed calls per cell")

@@ -49,3 +49,16 @@ def test_evaluate_checks_every_controller_before_the_first_episode(load_script, 
     line = run_failing(load_script, capsys, "evaluate", ["goal_seeking", "cvar_bf_qp", "nope",
                                                          "--out-dir", str(tmp_path / "out")])
     assert "'nope'" in line and not (tmp_path / "out" / "metrics.md").exists()
+
+
+def test_threads_option_sets_the_budget_before_any_work():
+    import torch
+
+    from marl_crowd.cli import make_parser
+    from marl_crowd.threads import apply_threads
+
+    try:
+        make_parser("x").parse_args(["--threads", "1"])
+        assert torch.get_num_threads() == 1
+    finally:
+        apply_threads(None)  # back to the load-following default

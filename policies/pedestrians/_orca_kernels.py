@@ -26,6 +26,8 @@ import math
 import numba
 import numpy as np
 
+from safety.qp._parallel import numba_threads
+
 #: RVO2's tolerance for (almost) parallel lines.
 EPSILON = np.float32(1e-5)
 _ZERO, _HALF, _ONE, _TINY = np.float32(0.0), np.float32(0.5), np.float32(1.0), np.float32(1e-9)
@@ -199,7 +201,6 @@ def orca_line(rel_px, rel_py, rel_vx, rel_vy, combined_radius, inv_time_horizon,
     line[2], line[3] = vx + share * bx, vy + share * by
 
 
-@numba.njit(parallel=True, cache=True)
 def orca_kernel(positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
                 max_neighbors, time_horizon, robot_share, dt, out):
     """New velocities ``out`` (B, P, 2) m/s of all pedestrians; every array float32 except
@@ -208,7 +209,17 @@ def orca_kernel(positions, velocities, radii, present, goals, speeds, num_robots
     positions, velocities (B, N, 2); radii (B, N) m, safety space included; present (B, N) bool;
     goals (B, P, 2) m; speeds (B, P) m/s preferred speeds, also the speed limits; partners are
     agents ``first..N-1``; ``robot_share`` is a pedestrian's part of the avoidance of a robot.
+
+    Parallel over worlds with at most torch's thread count (the process's thread budget).
     """
+    with numba_threads(radii.shape[0], min_batch=1):
+        _orca_kernel_parallel(positions, velocities, radii, present, goals, speeds, num_robots, first,
+                              neighbor_dist, max_neighbors, time_horizon, robot_share, dt, out)
+
+
+@numba.njit(parallel=True, cache=True)
+def _orca_kernel_parallel(positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
+                          max_neighbors, time_horizon, robot_share, dt, out):
     for w in numba.prange(radii.shape[0]):
         _orca_world(w, positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
                     max_neighbors, time_horizon, robot_share, dt, out)

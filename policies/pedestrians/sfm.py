@@ -15,9 +15,8 @@ memory (about 8x slower at B = 4096). Tests check that they agree.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -25,11 +24,12 @@ import torch
 from torch import Tensor
 
 from policies.pedestrians.base import CrowdState, PedestrianPolicy
+from safety.qp._parallel import numba_threads
 
 
 @dataclass
 class SocialForceConfig:
-    """Paper defaults (DESIGN.md): KI 3.0 1/s, A 8.0 m/s², B 0.2 m."""
+    """Paper defaults (docs/design.md): KI 3.0 1/s, A 8.0 m/s², B 0.2 m."""
 
     ki: float = 3.0
     a: float = 8.0
@@ -62,16 +62,12 @@ class SocialForce(PedestrianPolicy):
         cfg, first = self.config, self.first_partner(state)
         as_np = lambda t: np.ascontiguousarray(t.detach().numpy())  # noqa: E731
         out = np.empty(state.goals.shape, dtype=np.float32)
-        threads = numba.get_num_threads()
-        if state.goals.shape[0] < PARALLEL_MIN_WORLDS:
-            numba.set_num_threads(1)  # thread-local; restored below
-        try:
+        # one thread for small batches, else at most torch's thread count (the process budget)
+        with numba_threads(state.goals.shape[0], PARALLEL_MIN_WORLDS):
             _social_force_kernel(as_np(state.positions.float()), as_np(state.velocities.float()),
                                  as_np(state.radii.float()), as_np(state.present), as_np(state.goals.float()),
                                  as_np(state.preferred_speeds.float()), state.num_robots, first, cfg.ki, cfg.a, cfg.b,
                                  state.dt, out)
-        finally:
-            numba.set_num_threads(threads)
         return torch.from_numpy(out).to(state.positions.dtype)
 
     def torch_velocities(self, state: CrowdState) -> Tensor:
