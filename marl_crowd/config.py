@@ -1,4 +1,8 @@
-"""Typed configuration of a crowd world, with the paper's defaults (docs/design.md, paper §V-A).
+"""Typed configuration of a crowd world, with the defaults of the paper's code (docs/design.md).
+
+The default world is the one the paper's code simulates, the world that produced the paper's
+Table I (:class:`~marl_crowd.scenarios.PaperScenario`; robot limits and sensing of that code). The
+former uniform world stays by name: ``preset="uniform"``.
 
 A world is configured by one :class:`WorldConfig` tree. ``make_world`` and ``parallel_env`` take
 the same flat keyword arguments (``num_pedestrians=30``, ``robot_model="unicycle"``...), mapped
@@ -24,11 +28,12 @@ from typing import Any
 
 from marl_crowd.drivers import assignment
 from marl_crowd.presets import preset_options
-from marl_crowd.scenarios import SCENARIOS, ScenarioConfig
+from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig
 from policies.observation import OBSERVATION_FRAMES, ROBOT_MODELS
 from policies.pedestrians.orca import ORCAConfig
 from policies.pedestrians.sfm import SocialForceConfig
 from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
+
 
 class FieldError(ValueError):
     """A bad value of the WorldConfig fields ``paths`` (dotted, e.g. ``"pedestrians.num"``).
@@ -84,7 +89,7 @@ class RobotConfig:
     model: str = "single_integrator"
     radius: float = 0.3
     v_max: float = 1.5
-    omega_max: float = 1.5
+    omega_max: float = math.pi / 2
     lookahead: float = 0.2
     goal_tolerance: float | None = None
     min_start_goal_distance: float | None = None
@@ -126,12 +131,19 @@ class MotionNoiseConfig:
 
     Mode 0 keeps the nominal direction; modes 1 and 2 rotate it by +/- atan(lateral_ratio),
     keeping the speed; each mode adds isotropic Gaussian noise of its std (m/s).
+
+    ``goal_gate`` (in pedestrian radii: only pedestrians at least that far from their goal are
+    perturbed, the others walk their nominal velocity) and ``clip_to_preferred_speed`` default
+    (None) to the scenario's rule: the paper scenario gates at 2 radii and clips, the others
+    perturb everyone and do not clip.
     """
 
     enabled: bool = True
     weights: tuple[float, ...] = PAPER_GMM_WEIGHTS
     stds: tuple[float, ...] = PAPER_GMM_STDS
     lateral_ratio: float = PAPER_GMM_LATERAL_RATIO
+    goal_gate: float | None = None
+    clip_to_preferred_speed: bool | None = None
 
     def __post_init__(self) -> None:
         _require(isinstance(self.enabled, bool), "motion_noise.enabled", "True or False", self.enabled)
@@ -143,6 +155,11 @@ class MotionNoiseConfig:
         _require(all(s >= 0 for s in self.stds), "motion_noise.stds", "non-negative m/s", self.stds)
         _require(_real(self.lateral_ratio) and self.lateral_ratio >= 0, "motion_noise.lateral_ratio", "a number >= 0",
                  self.lateral_ratio)
+        _require(self.goal_gate is None or (_real(self.goal_gate) and self.goal_gate >= 0), "motion_noise.goal_gate",
+                 "None (the scenario's rule) or a number >= 0 (pedestrian radii)", self.goal_gate)
+        _require(self.clip_to_preferred_speed is None or isinstance(self.clip_to_preferred_speed, bool),
+                 "motion_noise.clip_to_preferred_speed", "None (the scenario's rule), True or False",
+                 self.clip_to_preferred_speed)
 
     @property
     def mode_angles(self) -> tuple[float, float, float]:
@@ -159,7 +176,9 @@ class PedestrianConfig:
     (actions come through the env's ``step``, so a MARL library can learn them), another
     registered model, a learned-pedestrian checkpoint path, a mixture ``{"sfm": 0.5, "orca":
     0.5}`` or one name per pedestrian (see :mod:`marl_crowd.drivers`); :attr:`drivers` lists the
-    driver of each pedestrian.
+    driver of each pedestrian. ``goal_tolerance`` (metres from its goal at which a pedestrian has
+    arrived and gets a new one) defaults (None) to the scenario's rule: r_h + 0.1 m in the paper
+    scenario, 0.3 m in the others.
     """
 
     num: int = 20
@@ -167,7 +186,7 @@ class PedestrianConfig:
     speed_range: tuple[float, float] = (0.5, 1.5)
     policy: str | dict[str, float] | tuple[str, ...] = "sfm"
     react_to_robots: bool = False
-    goal_tolerance: float = 0.3
+    goal_tolerance: float | None = None
     sfm: SocialForceConfig = field(default_factory=SocialForceConfig)
     orca: ORCAConfig = field(default_factory=ORCAConfig)
 
@@ -186,22 +205,34 @@ class PedestrianConfig:
         except ValueError as error:
             reason = str(error)  # the name ``error`` is unbound when the except clause ends
             raise FieldError(("pedestrians.policy",), lambda name: f"{name}: {reason}") from None
-        _require(_real(self.goal_tolerance) and self.goal_tolerance > 0, "pedestrians.goal_tolerance",
-                 "a number > 0 metres", self.goal_tolerance)
+        _require(self.goal_tolerance is None or (_real(self.goal_tolerance) and self.goal_tolerance > 0),
+                 "pedestrians.goal_tolerance", "None (the scenario's rule) or a number > 0 metres",
+                 self.goal_tolerance)
+
+
+#: The robot reward sets (``RewardConfig.set``).
+REWARD_SETS = ("paper_text", "paper_code")
 
 
 @dataclass
 class RewardConfig:
-    """The paper's reward: +10 goal, -20 collision, otherwise 2 (d_{k-1} - d_k).
+    """The robot reward, by ``set``, and the pedestrians' (for learned pedestrians).
 
-    The unicycle adds ``-rotation_weight (omega dt)^2`` and ``-backward_weight |v|`` for v < 0
-    (the paper's alpha_s, alpha_b; their values are not given there). ``scale`` multiplies the
-    whole robot reward (the paper's code uses 0.1); ``discomfort_*`` add the code's penalty
-    ``discomfort_weight * (clearance - discomfort_distance) * dt`` when a pedestrian is closer
-    than ``discomfort_distance`` (off by default). Pedestrian rewards (for learned pedestrians):
-    the same progress term, a bonus at each goal, a penalty per step in contact.
+    ``"paper_text"`` (the default: the method follows the paper's text, §V-A): +10 goal, -20
+    collision, otherwise 2 (d_{k-1} - d_k). The unicycle adds ``-rotation_weight (omega dt)^2``
+    and ``-backward_weight |v|`` for v < 0 (the paper's alpha_s, alpha_b; their values are not
+    given there). ``scale`` multiplies the whole robot reward (the paper's code uses 0.1);
+    ``discomfort_*`` add the code's penalty ``discomfort_weight * (clearance -
+    discomfort_distance) * dt`` when a pedestrian is closer than ``discomfort_distance`` (off by
+    default).
+
+    ``"paper_code"``: the reward of the paper's code, with that code's constants
+    (:func:`marl_crowd.rewards.paper_code_reward`); the robot fields above do not apply to it.
+
+    Pedestrian rewards: the progress term, a bonus at each goal, a penalty per step in contact.
     """
 
+    set: str = "paper_text"
     goal: float = 10.0
     collision: float = -20.0
     progress_weight: float = 2.0
@@ -214,6 +245,7 @@ class RewardConfig:
     pedestrian_collision: float = -1.0
 
     def __post_init__(self) -> None:
+        _require(isinstance(self.set, str) and self.set in REWARD_SETS, "reward.set", f"one of {REWARD_SETS}", self.set)
         _require(_real(self.rotation_weight) and self.rotation_weight >= 0, "reward.rotation_weight", "a number >= 0",
                  self.rotation_weight)
         _require(_real(self.backward_weight) and self.backward_weight >= 0, "reward.backward_weight", "a number >= 0",
@@ -235,7 +267,7 @@ class ObservationConfig:
     """
 
     num_obstacles: int = 1
-    sensing_radius: float = 5.0
+    sensing_radius: float = 20.0
     frame: str = "world"
     pedestrian_neighbors: int = 4
 
@@ -252,14 +284,20 @@ class ObservationConfig:
 
 @dataclass
 class WorldConfig:
-    """A crowd world: ``arena_size`` x ``arena_size`` metres centred on the origin."""
+    """A crowd world: ``arena_size`` x ``arena_size`` metres centred on the origin.
+
+    ``wall_half_extent`` (metres: robot and pedestrian positions are clamped per axis to
+    +/- that after each step; ``math.inf`` for no walls) defaults (None) to the scenario's rule:
+    sqrt(2) arena_size / 2 + 2 m in the paper scenario, no walls in the others.
+    """
 
     num_robots: int = 1
-    scenario: str = "random"
+    scenario: str = "paper"
     arena_size: float = 12.0
     dt: float = 0.1
     max_steps: int = 400
     discount: float = 0.99
+    wall_half_extent: float | None = None
     robot: RobotConfig = field(default_factory=RobotConfig)
     pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
     motion_noise: MotionNoiseConfig = field(default_factory=MotionNoiseConfig)
@@ -275,13 +313,17 @@ class WorldConfig:
         _require(_real(self.dt) and self.dt > 0, "dt", "a number > 0 seconds", self.dt)
         _require(_integer(self.max_steps) and self.max_steps >= 1, "max_steps", "an integer >= 1", self.max_steps)
         _require(_real(self.discount) and 0 < self.discount <= 1, "discount", "a number in (0, 1]", self.discount)
+        _require(self.wall_half_extent is None or (_real(self.wall_half_extent) and self.wall_half_extent > 0),
+                 "wall_half_extent", "None (the scenario's rule) or a number > 0 metres (inf: no walls)",
+                 self.wall_half_extent)
         self._check_start_goal_distance()
         self._check_density()
 
     @property
     def scenario_config(self) -> ScenarioConfig:
         """What the scenario of this world reads of it."""
-        return ScenarioConfig(self.arena_size, self.robot.radius, self.pedestrians.radius)
+        return ScenarioConfig(self.arena_size, self.robot.radius, self.pedestrians.radius, self.robot.model,
+                              self.robot.start_goal_distance)
 
     def _check_start_goal_distance(self) -> None:
         limit, distance = 0.9 * self.arena_size * math.sqrt(2.0), self.robot.start_goal_distance
@@ -305,9 +347,6 @@ class WorldConfig:
                 f"{max_peds} pedestrians of that radius can be placed (agents may cover at most 35 % of the arena)"))
 
 
-#: Free space kept between agents when they are placed at reset (metres).
-PLACEMENT_GAP = 0.1
-
 #: Flat keyword argument -> (path in WorldConfig). Shared by make_world, parallel_env and the CLI.
 FLAT_FIELDS: dict[str, str] = {
     "num_robots": "num_robots",
@@ -316,6 +355,7 @@ FLAT_FIELDS: dict[str, str] = {
     "dt": "dt",
     "max_steps": "max_steps",
     "discount": "discount",
+    "wall_half_extent": "wall_half_extent",
     "robot_model": "robot.model",
     "robot_radius": "robot.radius",
     "v_max": "robot.v_max",
@@ -328,6 +368,7 @@ FLAT_FIELDS: dict[str, str] = {
     "pedestrian_speed_range": "pedestrians.speed_range",
     "pedestrian_policy": "pedestrians.policy",
     "pedestrians_react_to_robots": "pedestrians.react_to_robots",
+    "pedestrian_goal_tolerance": "pedestrians.goal_tolerance",
     "sfm_ki": "pedestrians.sfm.ki",
     "sfm_a": "pedestrians.sfm.a",
     "sfm_b": "pedestrians.sfm.b",
@@ -340,6 +381,9 @@ FLAT_FIELDS: dict[str, str] = {
     "gmm_weights": "motion_noise.weights",
     "gmm_stds": "motion_noise.stds",
     "gmm_lateral_ratio": "motion_noise.lateral_ratio",
+    "gmm_goal_gate": "motion_noise.goal_gate",
+    "gmm_clip_to_preferred_speed": "motion_noise.clip_to_preferred_speed",
+    "reward_set": "reward.set",
     "reward_scale": "reward.scale",
     "rotation_weight": "reward.rotation_weight",
     "backward_weight": "reward.backward_weight",
@@ -354,8 +398,9 @@ FLAT_FIELDS: dict[str, str] = {
 
 #: Flat options that can change between episodes without touching the robot's spaces.
 SWAPPABLE = frozenset({"num_pedestrians", "pedestrian_radius", "pedestrian_speed_range", "pedestrian_policy",
-                       "pedestrians_react_to_robots", "motion_noise", "gmm_weights", "gmm_stds", "gmm_lateral_ratio",
-                       "scenario"})
+                       "pedestrians_react_to_robots", "pedestrian_goal_tolerance", "motion_noise", "gmm_weights",
+                       "gmm_stds", "gmm_lateral_ratio", "gmm_goal_gate", "gmm_clip_to_preferred_speed", "scenario",
+                       "wall_half_extent"})
 
 
 #: The flat option of each WorldConfig path, the inverse of :data:`FLAT_FIELDS`: errors name these.
@@ -428,7 +473,7 @@ def add_world_arguments(parser: argparse.ArgumentParser) -> None:
         for part in path.split("."):
             default = default[part]
         option = "--" + key.replace("_", "-")
-        if isinstance(default, bool):
+        if _annotation(path).startswith("bool"):  # also the flags whose default is None (the scenario's rule)
             group.add_argument(option, dest=key, type=parse_bool, default=None, metavar="{true,false}",
                                help=f"default {default}")
         elif isinstance(default, tuple):
@@ -437,6 +482,17 @@ def add_world_arguments(parser: argparse.ArgumentParser) -> None:
         else:
             kind = type(default) if default is not None else float
             group.add_argument(option, dest=key, type=kind, default=None, help=f"default {default}")
+
+
+def _annotation(path: str) -> str:
+    """The type annotation, as text, of the WorldConfig field at the dotted ``path``."""
+    cls = WorldConfig
+    *parents, leaf = path.split(".")
+    for parent in parents:
+        cls = {f.name: f for f in dataclasses.fields(cls)}[parent].default_factory
+    annotation = {f.name: f for f in dataclasses.fields(cls)}[leaf].type
+    # a string in the modules with postponed annotations (this one), a type in the others
+    return annotation if isinstance(annotation, str) else annotation.__name__
 
 
 def world_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:

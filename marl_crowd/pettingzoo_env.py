@@ -21,8 +21,8 @@ from pettingzoo import ParallelEnv
 
 from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
 from marl_crowd.drivers import EXTERNAL
-from policies.observation import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
 from marl_crowd.world import CrowdWorld
+from policies.observation import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
 
 RENDER_MODES = ("rgb_array",)
 

@@ -1,10 +1,18 @@
-"""Scenarios: where robots and pedestrians start and where they go, batched over worlds.
+"""Scenarios: where robots and pedestrians start, where they go, and the rules of their world.
 
 A scenario is a small class, built from a :class:`ScenarioConfig` (the few numbers of the world
-it reads), that proposes positions for all agents of the worlds being reset; :func:`place_agents`
-redraws, round after round, every agent that conflicts with an agent before it (or with the
-agents already there) until no conflict is left. Each round is one vectorised pass over the
-worlds and agents, so a reset costs a handful of rounds rather than a loop over agents.
+it reads), that places all agents of the worlds being reset (:meth:`Scenario.place`) and gives
+pedestrians new goals when they arrive (:meth:`Scenario.arrival_goals`). Placement proposes
+positions and :func:`place_agents` redraws, round after round, every agent that conflicts with an
+agent before it (or with the agents already there) until no conflict is left. Each round is one
+vectorised pass over the worlds and agents, so a reset costs a handful of rounds rather than a
+loop over agents (the paper scenario's crowded ring is placed one pedestrian after the other
+instead, see :meth:`PaperScenario.place_pedestrians`). A scenario also sets the rules the world
+asks it for: when a pedestrian has arrived, whether walls clamp positions, and how the
+pedestrian motion noise is gated and clipped.
+
+The base class is the uniform world; :class:`PaperScenario` is the world of the paper's code,
+the one that produced the paper's Table I.
 
 This module is a leaf of the package: the world config validates ``scenario`` against
 :data:`SCENARIOS` and builds the :class:`ScenarioConfig`, so nothing here knows the config.
@@ -22,9 +30,20 @@ from torch import Tensor
 #: Redraw rounds before placement gives up.
 MAX_ROUNDS = 500
 
+#: Free space kept between agents when the uniform scenarios place them at reset (metres).
+PLACEMENT_GAP = 0.1
+
+#: (start, goal) pairs drawn per robot and placement round.
+PAIR_CANDIDATES = 16
+
 
 def _uniform(gen: torch.Generator, shape: tuple[int, ...], low: float, high: float, device: torch.device) -> Tensor:
     return torch.rand(shape, generator=gen, device=device) * (high - low) + low
+
+
+def _on_circle(angle: Tensor, radius: float) -> Tensor:
+    """(..., 2) points at ``angle`` (...) rad on the circle of ``radius`` metres around the origin."""
+    return torch.stack([angle.cos(), angle.sin()], dim=-1) * radius
 
 
 @dataclass(frozen=True)
@@ -35,15 +54,60 @@ class ScenarioConfig:
         arena_size: side of the square arena, centred on the origin.
         robot_radius, pedestrian_radius: radii of the agents, by which uniform positions are
             inset from the arena's edges.
+        robot_model: ``"single_integrator"`` or ``"unicycle"``.
+        start_goal_distance: smallest distance between a robot's start and goal.
     """
 
     arena_size: float
     robot_radius: float
     pedestrian_radius: float
+    robot_model: str
+    start_goal_distance: float
+
+
+@dataclass(frozen=True)
+class Arrivals:
+    """Pedestrians that reached their goals, and the state their new goals are checked against.
+
+    Attributes:
+        world, index: (k,) long, the world and the pedestrian index (0..P-1) of each arrival.
+        positions, goals: (B, P, 2) metres, every pedestrian's position and goal (before the
+            arrivals get new ones).
+        radii: (B, P) metres; preferred_speeds: (B, P) m/s.
+        robot_positions, robot_goals: (B, R, 2) metres; robot_radii: (B, R) metres;
+        robot_present: (B, R) bool, robots still in their episode.
+    """
+
+    world: Tensor
+    index: Tensor
+    positions: Tensor
+    goals: Tensor
+    radii: Tensor
+    preferred_speeds: Tensor
+    robot_positions: Tensor
+    robot_goals: Tensor
+    robot_radii: Tensor
+    robot_present: Tensor
 
 
 class Scenario:
-    """Base scenario: uniform positions in the arena (inset by the agent radius)."""
+    """Base scenario, the uniform world: uniform positions in the arena (inset by the agent radius),
+    agents kept :data:`PLACEMENT_GAP` apart, no walls, unclipped noise everywhere.
+
+    Rules read by the world (a world option, when set, wins over them):
+
+    * ``arrival_tolerance(radii)``: metres from its goal at which a pedestrian has arrived;
+    * ``wall_half_extent``: half-side (m) of the box that positions are clamped to after each
+      step, None for no walls;
+    * ``noise_goal_gate``: the motion noise perturbs only pedestrians at least this many radii
+      from their goal (None: all);
+    * ``clip_noise_to_preferred_speed``: whether perturbed velocities are clipped to the
+      pedestrian's preferred speed.
+    """
+
+    wall_half_extent: float | None = None
+    noise_goal_gate: float | None = None
+    clip_noise_to_preferred_speed: bool = False
 
     def __init__(self, config: ScenarioConfig, device: torch.device) -> None:
         self.config = config
@@ -53,23 +117,93 @@ class Scenario:
     def _in_arena(self, gen: torch.Generator, shape: tuple[int, ...], inset: float) -> Tensor:
         return _uniform(gen, (*shape, 2), -self.half + inset, self.half - inset, self.device)
 
+    # ------------------------------------------------------------------ reset
+
+    def place(self, gen: torch.Generator, robot_radii: Tensor, pedestrian_radii: Tensor) -> tuple[Tensor, Tensor]:
+        """Starts and goals, each (n, R + P, 2) metres (robots first), of the n worlds being reset.
+
+        Robots are placed first, as start-goal pairs (:meth:`robot_pairs`, :meth:`robot_conflicts`),
+        then pedestrian starts (:meth:`place_pedestrians`), then pedestrian goals
+        (:meth:`pedestrian_goals`). Radii: (n, R) and (n, P) metres.
+        """
+        n, num_robots = robot_radii.shape
+        pairs = place_agents(gen, self.robot_pairs, lambda p, w: self.robot_conflicts(p, robot_radii[w]), n,
+                             num_robots, "robot")
+        robot_start, robot_goal = pairs[..., :2], pairs[..., 2:]
+        starts = self.place_pedestrians(gen, pedestrian_radii, robot_start, robot_goal, robot_radii)
+        goals = self.pedestrian_goals(gen, starts)
+        return torch.cat([robot_start, starts], dim=1), torch.cat([robot_goal, goals], dim=1)
+
     def robot_candidates(self, gen: torch.Generator, n: int, count: int) -> tuple[Tensor, Tensor]:
         """(start, goal) proposals for ``count`` robots of ``n`` worlds, each (n, count, 2) metres."""
         inset = self.config.robot_radius
         return self._in_arena(gen, (n, count), inset), self._in_arena(gen, (n, count), inset)
 
+    def robot_pairs(self, gen: torch.Generator, n: int, count: int) -> Tensor:
+        """(n, count, 4) [start, goal] proposals, far enough apart where any of their draws is.
+
+        Joint rejection sampling on the start-goal distance, :data:`PAIR_CANDIDATES` pairs at a
+        time: far pairs are rare (~20 % at 8 m in 12 m), and one redraw round per miss would make
+        resets slow. The first far pair of each robot is kept (overlaps are redrawn later).
+        """
+        start, goal = self.robot_candidates(gen, n, count * PAIR_CANDIDATES)
+        pairs = torch.cat([start, goal], dim=-1).reshape(n, count, PAIR_CANDIDATES, 4)
+        far = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) >= self.config.start_goal_distance
+        first = far.to(torch.uint8).argmax(dim=-1)
+        return pairs.gather(2, first[..., None, None].expand(n, count, 1, 4)).squeeze(2)
+
+    def robot_conflicts(self, pairs: Tensor, radii: Tensor) -> Tensor:
+        """(n, R) bool: robots whose [start, goal] pair (n, R, 4) is too short, or whose start or goal
+        overlaps an earlier robot's; radii (n, R) metres."""
+        near = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) < self.config.start_goal_distance
+        return (near | overlaps_earlier(pairs[..., :2], radii, PLACEMENT_GAP)
+                | overlaps_earlier(pairs[..., 2:], radii, PLACEMENT_GAP))
+
     def pedestrian_candidates(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         """Start proposals (n, count, 2) metres."""
         return self._in_arena(gen, (n, count), self.config.pedestrian_radius)
 
-    def pedestrian_goals(self, gen: torch.Generator, positions: Tensor, goals: Tensor | None) -> Tensor:
-        """New goals (..., 2) for pedestrians at ``positions`` (..., 2); ``goals`` are the ones they
-        reached (None at reset)."""
-        return self._in_arena(gen, tuple(positions.shape[:-1]), self.config.pedestrian_radius)
+    def place_pedestrians(self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
+                          robot_radii: Tensor) -> Tensor:
+        """(n, P, 2) metres: pedestrian starts, clear of the robots' starts and goals (n, R, 2), by
+        redraw rounds (:meth:`pedestrian_candidates`, :meth:`pedestrian_conflicts`); radii (n, P),
+        robot_radii (n, R) metres."""
+        return place_agents(gen, self.pedestrian_candidates,
+                            lambda s, w: self.pedestrian_conflicts(s, radii[w], robot_start[w], robot_goal[w],
+                                                                   robot_radii[w]),
+                            radii.shape[0], radii.shape[1], "pedestrian")
+
+    def pedestrian_conflicts(self, starts: Tensor, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
+                             robot_radii: Tensor) -> Tensor:
+        """(n, P) bool: pedestrian starts (n, P, 2) that conflict with the robots' starts (n, R, 2)
+        or with an earlier pedestrian; radii (n, P), robot_radii (n, R) metres."""
+        on_robot = overlaps(starts, radii, robot_start, robot_radii, PLACEMENT_GAP).any(dim=-1)
+        return on_robot | overlaps_earlier(starts, radii, PLACEMENT_GAP)
+
+    def pedestrian_goals(self, gen: torch.Generator, origin: Tensor) -> Tensor:
+        """Goals (..., 2) for pedestrians coming from ``origin`` (..., 2): their starts at reset, the
+        goals they reached afterwards (unless :meth:`arrival_goals` says otherwise)."""
+        return self._in_arena(gen, tuple(origin.shape[:-1]), self.config.pedestrian_radius)
+
+    def initial_headings(self, gen: torch.Generator, starts: Tensor, goals: Tensor, num_robots: int) -> Tensor:
+        """(n, N) rad headings at reset of the agents at ``starts`` heading for ``goals`` (n, N, 2):
+        every agent faces its goal."""
+        to_goal = goals - starts
+        return torch.atan2(to_goal[..., 1], to_goal[..., 0])
+
+    # ------------------------------------------------------------------ episode
+
+    def arrival_goals(self, gen: torch.Generator, arrivals: Arrivals) -> Tensor:
+        """(k, 2) metres: the new goal of each arrived pedestrian."""
+        return self.pedestrian_goals(gen, arrivals.goals[arrivals.world, arrivals.index])
+
+    def arrival_tolerance(self, radii: Tensor) -> Tensor:
+        """Metres (shaped like ``radii``) from its goal at which a pedestrian of ``radii`` has arrived."""
+        return torch.full_like(radii, 0.3)
 
 
 class RandomScenario(Scenario):
-    """The paper's sampling: uniform starts and goals in the arena, robot start-goal >= d_min."""
+    """The uniform world: uniform starts and goals in the arena, robot start-goal >= d_min."""
 
 
 class CircleCrossing(Scenario):
@@ -83,7 +217,7 @@ class CircleCrossing(Scenario):
 
     def _on_circle(self, gen: torch.Generator, shape: tuple[int, ...]) -> Tensor:
         angle = _uniform(gen, shape, -math.pi, math.pi, self.device)
-        return torch.stack([angle.cos(), angle.sin()], dim=-1) * self.radius + self._jitter(gen, shape)
+        return _on_circle(angle, self.radius) + self._jitter(gen, shape)
 
     def _jitter(self, gen: torch.Generator, shape: tuple[int, ...]) -> Tensor:
         return _uniform(gen, (*shape, 2), -self.jitter, self.jitter, self.device)
@@ -95,9 +229,8 @@ class CircleCrossing(Scenario):
     def pedestrian_candidates(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         return self._on_circle(gen, (n, count))
 
-    def pedestrian_goals(self, gen: torch.Generator, positions: Tensor, goals: Tensor | None) -> Tensor:
-        origin = positions if goals is None else goals
-        return -origin + self._jitter(gen, tuple(positions.shape[:-1]))
+    def pedestrian_goals(self, gen: torch.Generator, origin: Tensor) -> Tensor:
+        return -origin + self._jitter(gen, tuple(origin.shape[:-1]))
 
 
 class SquareCrossing(Scenario):
@@ -120,12 +253,173 @@ class SquareCrossing(Scenario):
         start[..., 0] += _uniform(gen, tuple(side.shape), -1.0, 1.0, self.device) * side
         return start
 
-    def pedestrian_goals(self, gen: torch.Generator, positions: Tensor, goals: Tensor | None) -> Tensor:
-        origin = positions if goals is None else goals
+    def pedestrian_goals(self, gen: torch.Generator, origin: Tensor) -> Tensor:
         return self._edge_points(gen, -torch.sign(origin[..., 0]).masked_fill(origin[..., 0] == 0, 1.0))
 
 
+class PaperScenario(Scenario):
+    """The world of the paper's code (``SocialNavVarNum``), which produced the paper's Table I.
+
+    With h = arena_size / 2 (6 m) and the crowd's circle of radius c = h sqrt(2) (8.49 m, through
+    the arena's corners):
+
+    * robot: single integrator, start and goal uniform in [-h, h]^2, heading pi/2 at reset;
+      unicycle, start on the circle of radius h at a uniform angle, goal uniform in [-h, h]^2,
+      heading uniform; start and goal at least ``start_goal_distance`` apart;
+    * pedestrians start on the circle c, plus U(-1, 1) m per axis, and head for the antipodal
+      point. A start closer than r_h + r_other + 0.25 m to a robot's start or goal, or to an earlier
+      pedestrian's start or goal, is redrawn; around a unicycle's start and goal the keep-out is
+      c / 2 instead. Only the start is tested, not its goal (as in the code);
+    * a pedestrian within r_h + 0.1 m of its goal gets a new one (:meth:`arrival_goals`);
+    * the motion noise perturbs only pedestrians at least 2 radii from their goal, and is
+      clipped to their preferred speed;
+    * walls clamp robot and pedestrian positions (not velocities) per axis to c + 2 m.
+
+    The ring holds about 35 pedestrians of 0.4 m (fewer around a unicycle's keep-out); beyond,
+    placement fails (the code would draw forever).
+    """
+
+    discomfort = 0.25  # m: the code's discomfort distance, kept between a new start or goal and the others
+    start_noise = 1.0  # m: half-width of the uniform noise per axis on a pedestrian start
+    goal_tries = 100  # new-goal draws per arrival before the old goal is kept
+    start_candidates = 8  # start draws per pedestrian and world at a time (see place_pedestrians)
+    noise_goal_gate = 2.0
+    clip_noise_to_preferred_speed = True
+
+    @property
+    def ring_radius(self) -> float:
+        """Metres from the origin of the crowd's circle of starts and goals."""
+        return self.half * math.sqrt(2.0)
+
+    @property
+    def wall_half_extent(self) -> float:
+        # the code's circle radius plus its start-noise range (2 m, the full width of the box)
+        return self.ring_radius + 2 * self.start_noise
+
+    @property
+    def _unicycle(self) -> bool:
+        return self.config.robot_model == "unicycle"
+
+    def robot_candidates(self, gen: torch.Generator, n: int, count: int) -> tuple[Tensor, Tensor]:
+        if self._unicycle:
+            start = _on_circle(_uniform(gen, (n, count), 0.0, 2 * math.pi, self.device), self.half)
+        else:
+            start = self._in_arena(gen, (n, count), 0.0)
+        return start, self._in_arena(gen, (n, count), 0.0)
+
+    def pedestrian_candidates(self, gen: torch.Generator, n: int, count: int) -> Tensor:
+        angle = _uniform(gen, (n, count), 0.0, 2 * math.pi, self.device)
+        noise = _uniform(gen, (n, count, 2), -self.start_noise, self.start_noise, self.device)
+        return _on_circle(angle, self.ring_radius) + noise
+
+    def place_pedestrians(self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
+                          robot_radii: Tensor) -> Tensor:
+        """One pedestrian after the other, as the code: a start is kept when it is clear of the robots'
+        starts and goals and of the earlier pedestrians' starts and goals (their antipodes).
+
+        The code draws a start until one is kept; here :attr:`start_candidates` starts per
+        pedestrian and world are drawn at a time and the first kept, which has the same law. The
+        ring is crowded (the last pedestrian is kept at one draw in four, one in five around a
+        unicycle), and redraw rounds over all pedestrians at once (:func:`place_agents`) took two
+        to three times longer on batches of worlds.
+        """
+        n, P = radii.shape
+        K, every_world = self.start_candidates, torch.arange(n, device=self.device)
+        robot_points, robot_radii = torch.cat([robot_start, robot_goal], dim=1), robot_radii.repeat(1, 2)
+        # the code keeps the crowd c / 2 from a unicycle's start and goal, whatever the radii
+        keep_out = self.ring_radius / 2 if self._unicycle else None
+
+        def on_robot(proposals: Tensor, own: Tensor, worlds: slice | Tensor) -> Tensor:
+            # (m, M) bool: proposals (m, M, 2) of radii ``own`` (m, M) in ``worlds`` too close to a robot
+            if keep_out is None:
+                return self._near(proposals, own, robot_points[worlds], robot_radii[worlds])
+            zero = torch.zeros_like(own)
+            return self._near(proposals, zero, robot_points[worlds], torch.zeros_like(robot_radii[worlds]), keep_out)
+
+        # start_0, goal_0, start_1, goal_1...: what the next pedestrians keep clear of
+        taken, taken_radii = radii.new_zeros(n, 2 * P, 2), radii.repeat_interleave(2, dim=1)
+        # every pedestrian's first K draws at once, checked against the robots at once
+        first_draws = self.pedestrian_candidates(gen, n, P * K)
+        first_blocked = on_robot(first_draws, radii.repeat_interleave(K, dim=1), slice(None)).view(n, P, K)
+        for agent in range(P):
+            worlds: slice | Tensor = slice(None)  # a view of every world until some need more draws
+            proposals, blocked = first_draws.view(n, P, K, 2)[:, agent], first_blocked[:, agent]
+            earlier = slice(0, 2 * agent)
+            for _ in range(MAX_ROUNDS):
+                own = radii[worlds, agent, None].expand_as(blocked)
+                fits = ~(blocked | self._near(proposals, own, taken[worlds, earlier], taken_radii[worlds, earlier]))
+                start = proposals[torch.arange(proposals.shape[0], device=self.device), fits.to(torch.uint8).argmax(1)]
+                found = fits.any(dim=1)
+                if bool(found.all()):
+                    taken[worlds, 2 * agent], taken[worlds, 2 * agent + 1] = start, -start
+                    break
+                ids = every_world[worlds]
+                taken[ids[found], 2 * agent], taken[ids[found], 2 * agent + 1] = start[found], -start[found]
+                worlds = ids[~found]
+                # the few worlds left get more draws at a time: they are cheap, and rounds are not
+                proposals = self.pedestrian_candidates(gen, worlds.numel(), 4 * K)
+                blocked = on_robot(proposals, radii[worlds, agent, None].expand(-1, 4 * K), worlds)
+            else:
+                raise RuntimeError(f"could not place pedestrian {agent} in {worlds.numel()} world(s) after "
+                                   f"{MAX_ROUNDS} rounds of draws; lower the number or radius of the pedestrians")
+        return taken[:, 0::2]
+
+    def _near(self, candidates: Tensor, radius: Tensor, points: Tensor, radii: Tensor, gap: float | None = None,
+              counted: Tensor | None = None) -> Tensor:
+        """(m, K) bool: candidates (m, K, 2) of ``radius`` (m, K) closer than ``gap`` (default: the
+        discomfort distance) to one of the (``counted``, (m, M) bool) points (m, M, 2) of ``radii``
+        (m, M); metres."""
+        close = overlaps(candidates, radius, points, radii, self.discomfort if gap is None else gap)
+        return (close if counted is None else close & counted[:, None]).any(dim=-1)
+
+    def pedestrian_goals(self, gen: torch.Generator, origin: Tensor) -> Tensor:
+        """The antipodal point of each start (nothing is drawn)."""
+        return -origin
+
+    def initial_headings(self, gen: torch.Generator, starts: Tensor, goals: Tensor, num_robots: int) -> Tensor:
+        headings = super().initial_headings(gen, starts, goals, num_robots)
+        if self._unicycle:
+            # the code draws in [0, 2 pi) and wraps to [-pi, pi) from the first step: the same law
+            headings[:, :num_robots] = _uniform(gen, (starts.shape[0], num_robots), -math.pi, math.pi, self.device)
+        else:
+            headings[:, :num_robots] = math.pi / 2
+        return headings
+
+    def arrival_goals(self, gen: torch.Generator, arrivals: Arrivals) -> Tensor:
+        """A fresh uniform angle on the circle c plus U(-v/2, v/2) per axis (v: the pedestrian's
+        preferred speed), redrawn when within r_h + r + 0.25 m of a present robot's position or
+        goal, or of another pedestrian's position or goal; after :attr:`goal_tries` draws the old
+        goal is kept.
+
+        The code tries one draw after the other; all draws are made at once here and the first
+        valid one is taken, which has the same law. One difference: pedestrians arriving in the
+        same step are checked against each other's old goals, where the code checks a later one
+        against an earlier one's new goal.
+        """
+        world, index, tries = arrivals.world, arrivals.index, self.goal_tries
+        k = world.numel()
+        speed = arrivals.preferred_speeds[world, index]
+        angle = _uniform(gen, (k, tries), 0.0, 2 * math.pi, self.device)
+        noise = (torch.rand(k, tries, 2, generator=gen, device=self.device) - 0.5) * speed[:, None, None]
+        candidates = _on_circle(angle, self.ring_radius) + noise  # (k, tries, 2)
+        radius = arrivals.radii[world, index][:, None].expand(k, tries)
+        robots = torch.cat([arrivals.robot_positions[world], arrivals.robot_goals[world]], dim=1)
+        present = arrivals.robot_present[world].repeat(1, 2)
+        pedestrians = torch.cat([arrivals.positions[world], arrivals.goals[world]], dim=1)
+        others = torch.arange(arrivals.positions.shape[1], device=self.device) != index[:, None]
+        valid = ~(self._near(candidates, radius, robots, arrivals.robot_radii[world].repeat(1, 2), counted=present)
+                  | self._near(candidates, radius, pedestrians, arrivals.radii[world].repeat(1, 2),
+                               counted=others.repeat(1, 2)))
+        first = valid.to(torch.uint8).argmax(dim=-1)
+        chosen = candidates[torch.arange(k, device=self.device), first]
+        return torch.where(valid.any(dim=-1, keepdim=True), chosen, arrivals.goals[world, index])
+
+    def arrival_tolerance(self, radii: Tensor) -> Tensor:
+        return radii + 0.1
+
+
 SCENARIOS: dict[str, type[Scenario]] = {
+    "paper": PaperScenario,
     "random": RandomScenario,
     "circle_crossing": CircleCrossing,
     "square_crossing": SquareCrossing,
@@ -135,9 +429,11 @@ SCENARIOS: dict[str, type[Scenario]] = {
 def overlaps(a: Tensor, a_radius: Tensor, b: Tensor, b_radius: Tensor, gap: float) -> Tensor:
     """(n, A, K) bool: disc i of ``a`` (n, A, 2) comes closer than ``gap`` metres to disc k of ``b``
     (n, K, 2); radii (n, A) and (n, K) metres."""
-    offset = a.unsqueeze(2) - b.unsqueeze(1)
+    # x and y apart, in place: a sum over a last dimension of 2, and allocations, are slow on CPU
+    dx = a[..., 0, None] - b[:, None, :, 0]
+    dy = a[..., 1, None] - b[:, None, :, 1]
     reach = a_radius[..., None] + b_radius[:, None, :] + gap
-    return offset.square().sum(-1) < reach.square()
+    return dx.square_().add_(dy.square_()) < reach.square_()
 
 
 def overlaps_earlier(positions: Tensor, radii: Tensor, gap: float) -> Tensor:
@@ -150,7 +446,7 @@ def overlaps_earlier(positions: Tensor, radii: Tensor, gap: float) -> Tensor:
 def place_agents(
     gen: torch.Generator,
     propose: Callable[[torch.Generator, int, int], Tensor],
-    conflicts: Callable[[Tensor], Tensor],
+    conflicts: Callable[[Tensor, Tensor], Tensor],
     num_worlds: int,
     num_agents: int,
     what: str,
@@ -160,21 +456,30 @@ def place_agents(
     Args:
         propose: ``propose(gen, n, A) -> (n, A, D)`` proposals (D = 2 for a position, 4 for a
             start-goal pair).
-        conflicts: ``conflicts(proposals) -> (n, A) bool``; agent i may only conflict with
-            agents before it (and fixed ones), so agent 0 settles first, then agent 1, ...
+        conflicts: ``conflicts(proposals, worlds) -> (m, A) bool`` for the proposals (m, A, D) of
+            the worlds ``worlds`` (m,) long (of 0..n-1); agent i may only conflict with agents
+            before it (and fixed ones), so agent 0 settles first, then agent 1, ...
     Returns:
         (n, A, D).
     Raises:
         RuntimeError when a world still has conflicts after :data:`MAX_ROUNDS` rounds.
     """
     positions = propose(gen, num_worlds, num_agents)
+    worlds = torch.arange(num_worlds, device=positions.device)
     for _ in range(MAX_ROUNDS):
-        bad = conflicts(positions)
-        if not bool(bad.any()):
+        # A world without conflicts keeps its agents, so only the unsettled worlds are checked
+        # again; proposals are still drawn for all worlds, so that the random stream does not
+        # depend on which worlds have settled.
+        bad = conflicts(positions[worlds], worlds)
+        unsettled = bad.any(dim=1)
+        if not bool(unsettled.any()):
             return positions
-        positions = torch.where(bad.unsqueeze(-1), propose(gen, num_worlds, num_agents), positions)
-    worlds = int(bad.any(dim=1).sum())
+        worlds, bad = worlds[unsettled], bad[unsettled]
+        proposals = propose(gen, num_worlds, num_agents)[worlds]
+        positions[worlds] = torch.where(bad.unsqueeze(-1), proposals, positions[worlds])
+    worlds = worlds.numel()
     raise RuntimeError(
         f"could not place the {what}s without overlap in {worlds} world(s) after {MAX_ROUNDS} rounds; "
         f"lower the number or radius of the agents"
     )
+

@@ -8,6 +8,10 @@ when all its robots have ended; the caller resets done worlds with ``reset(mask)
 worlds go on, so a batch never waits for its slowest world. Pedestrians never end: each one gets
 a new goal from the scenario when it reaches its current one.
 
+The scenario (:mod:`marl_crowd.scenarios`) places the agents and sets the world's rules: when a
+pedestrian has arrived, the walls, how the pedestrian motion noise is gated and clipped. A world
+option, when set, wins over the scenario's rule (:attr:`CrowdWorld.wall_half_extent`...).
+
 All randomness of a world batch comes from one ``torch.Generator`` seeded with ``seed``: the same
 seed, device and actions give the same run.
 """
@@ -20,14 +24,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from marl_crowd.config import PLACEMENT_GAP, SWAPPABLE, WorldConfig, world_config
+from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
+from marl_crowd.drivers import build_drivers
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, single_integrator_step, unicycle_step
 from marl_crowd.metrics import EpisodeRecords
-from policies.observation import ObservationLayout, pedestrian_observations, robot_observations
-from marl_crowd.drivers import build_drivers
 from marl_crowd.rewards import pedestrian_reward, robot_reward
-from marl_crowd.scenarios import SCENARIOS, overlaps, overlaps_earlier, place_agents
-from policies.observation import distances_to_others
+from marl_crowd.scenarios import SCENARIOS, Arrivals
+from policies.observation import ObservationLayout, distances_to_others, pedestrian_observations, robot_observations
 from policies.pedestrians import CrowdState
 
 
@@ -56,10 +59,6 @@ class StepResult:
     clearance: Tensor
     pedestrian_observations: Tensor | None = None
     pedestrian_rewards: Tensor | None = None
-
-
-#: (start, goal) pairs drawn per robot and placement round.
-PAIR_CANDIDATES = 16
 
 
 class CrowdWorld:
@@ -139,42 +138,14 @@ class CrowdWorld:
         if n == 0:
             return self.observations()
         R, cfg = self.num_robots, self.config
-        robot_r, ped_r = self.radii[worlds, :R], self.radii[worlds, R:]
-
-        def robot_pairs(gen: torch.Generator, count: int, agents: int) -> Tensor:
-            # Joint rejection sampling of (start, goal) on the distance, PAIR_CANDIDATES pairs at a
-            # time: far pairs are rare (~20 % at 8 m in 12 m), and one redraw round per miss would
-            # make resets slow. The first far pair of each robot is kept (overlaps are redrawn later).
-            start, goal = self.scenario.robot_candidates(gen, count, agents * PAIR_CANDIDATES)
-            pairs = torch.cat([start, goal], dim=-1).reshape(count, agents, PAIR_CANDIDATES, 4)
-            far = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) >= cfg.robot.start_goal_distance
-            first = far.to(torch.uint8).argmax(dim=-1)
-            return pairs.gather(2, first[..., None, None].expand(count, agents, 1, 4)).squeeze(2)
-
-        def robot_conflicts(pairs: Tensor) -> Tensor:
-            near = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) < cfg.robot.start_goal_distance
-            return (near | overlaps_earlier(pairs[..., :2], robot_r, PLACEMENT_GAP)
-                    | overlaps_earlier(pairs[..., 2:], robot_r, PLACEMENT_GAP))
-
-        pairs = place_agents(self.generator, robot_pairs, robot_conflicts, n, R, "robot")
-        robot_start, robot_goal = pairs[..., :2], pairs[..., 2:]
-
-        def pedestrian_conflicts(starts: Tensor) -> Tensor:
-            on_robot = overlaps(starts, ped_r, robot_start, robot_r, PLACEMENT_GAP).any(dim=-1)
-            return on_robot | overlaps_earlier(starts, ped_r, PLACEMENT_GAP)
-
-        ped_start = place_agents(self.generator, self.scenario.pedestrian_candidates, pedestrian_conflicts, n,
-                                 self.num_pedestrians, "pedestrian")
-        ped_goal = self.scenario.pedestrian_goals(self.generator, ped_start, None)
+        robot_r = self.radii[worlds, :R]
+        positions, goals = self.scenario.place(self.generator, robot_r, self.radii[worlds, R:])
         low, high = cfg.pedestrians.speed_range
         speeds = torch.rand(n, self.num_pedestrians, generator=self.generator, device=self.device) * (high - low) + low
 
-        positions = torch.cat([robot_start, ped_start], dim=1)
-        goals = torch.cat([robot_goal, ped_goal], dim=1)
-        to_goal = goals - positions
         self.positions[worlds] = positions
         self.goals[worlds] = goals
-        self.headings[worlds] = torch.atan2(to_goal[..., 1], to_goal[..., 0])
+        self.headings[worlds] = self.scenario.initial_headings(self.generator, positions, goals, R)
         self.velocities[worlds] = 0.0
         self.preferred_speeds[worlds] = torch.cat([torch.full_like(robot_r, cfg.robot.v_max), speeds], dim=1)
         self.present[worlds] = True
@@ -242,6 +213,34 @@ class CrowdWorld:
         return CrowdState(self.positions, self.velocities, self.radii, self.present, self.goals[:, R:],
                           self.preferred_speeds[:, R:], R, self.config.dt)
 
+    # ------------------------------------------------------------------ rules
+    # A world option left None follows the scenario's rule. They are resolved when read, never
+    # written into the config, because ``reconfigure`` may swap the scenario.
+
+    @property
+    def pedestrian_goal_tolerance(self) -> Tensor:
+        """(B, P) metres from its goal at which each pedestrian has arrived."""
+        given, radii = self.config.pedestrians.goal_tolerance, self.radii[:, self.num_robots:]
+        return self.scenario.arrival_tolerance(radii) if given is None else torch.full_like(radii, given)
+
+    @property
+    def wall_half_extent(self) -> float | None:
+        """Metres: positions are clamped per axis to +/- this after each step (None: no walls)."""
+        given = self.config.wall_half_extent
+        return self.scenario.wall_half_extent if given is None else given
+
+    @property
+    def noise_goal_gate(self) -> float | None:
+        """Pedestrian radii from its goal below which a pedestrian is not perturbed (None: no gate)."""
+        given = self.config.motion_noise.goal_gate
+        return self.scenario.noise_goal_gate if given is None else given
+
+    @property
+    def clip_noise_to_preferred_speed(self) -> bool:
+        """Whether perturbed pedestrian velocities are clipped to the pedestrian's preferred speed."""
+        given = self.config.motion_noise.clip_to_preferred_speed
+        return self.scenario.clip_noise_to_preferred_speed if given is None else given
+
     # ------------------------------------------------------------------ step
 
     def step(self, robot_actions: Tensor, pedestrian_actions: Tensor | None = None) -> StepResult:
@@ -256,9 +255,7 @@ class CrowdWorld:
         """
         cfg, R = self.config, self.num_robots
         robot_actions = self._check_actions("robot_actions", robot_actions, self.num_robots)
-        nominal = self._pedestrian_velocities(pedestrian_actions)
-        executed = perturb_velocities(nominal, cfg.motion_noise, self.generator)[0] if cfg.motion_noise.enabled \
-            else nominal
+        executed = self._perturbed(self._pedestrian_velocities(pedestrian_actions))
 
         active = self.present[:, :R].clone()
         robot_pos, goals = self.positions[:, :R], self.goals[:, :R]
@@ -276,6 +273,10 @@ class CrowdWorld:
         ped_distance_before = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1)
 
         self.positions = torch.cat([new_pos, ped_pos], dim=1)
+        wall = self.wall_half_extent
+        if wall is not None:
+            self.positions = self.positions.clamp(-wall, wall)  # positions only: velocities stay as executed
+            new_pos = self.positions[:, :R]
         self.velocities = torch.cat([robot_vel, executed], dim=1)
         ped_speed = executed.norm(dim=-1)
         ped_heading = torch.where(ped_speed > 1e-6, torch.atan2(executed[..., 1], executed[..., 0]),
@@ -289,7 +290,7 @@ class CrowdWorld:
         collided = active & (clearance <= 0)
         reached = active & ~collided & (distance < cfg.robot.goal_radius)
         rewards = robot_reward(cfg.reward, reached, collided, previous_distance, distance, clearance, controls,
-                               self.unicycle, cfg.dt) * active
+                               self.unicycle, cfg.dt, cfg.robot.v_max, cfg.robot.omega_max) * active
         self.returns += self.discounts * rewards
         self.discounts = torch.where(active, self.discounts * cfg.discount, self.discounts)
         self.min_clearance = torch.where(active, torch.minimum(self.min_clearance, clearance), self.min_clearance)
@@ -330,15 +331,31 @@ class CrowdWorld:
                 nominal[:, group.index] = group.policy(state)[:, group.index]
         return nominal
 
+    def _perturbed(self, nominal: Tensor) -> Tensor:
+        """(B, P, 2) executed pedestrian velocities: the nominal ones (B, P, 2) m/s through the motion
+        noise, gated near the goals and clipped as the rules say."""
+        noise, R = self.config.motion_noise, self.num_robots
+        if not noise.enabled:
+            return nominal
+        executed = perturb_velocities(nominal, noise, self.generator)[0]
+        gate = self.noise_goal_gate
+        if gate is not None:
+            far = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1) >= gate * self.radii[:, R:]
+            executed = torch.where(far.unsqueeze(-1), executed, nominal)
+        if self.clip_noise_to_preferred_speed:
+            executed = saturate_speed(executed, self.preferred_speeds[:, R:])
+        return executed
+
     def _pedestrian_goals_and_rewards(self, distance_before: Tensor) -> tuple[Tensor | None, Tensor | None]:
         R, cfg = self.num_robots, self.config
         ped_pos, ped_goals = self.positions[:, R:], self.goals[:, R:]
         distance = (ped_pos - ped_goals).norm(dim=-1)
-        arrived = distance < cfg.pedestrians.goal_tolerance
+        arrived = distance < self.pedestrian_goal_tolerance
         if self.num_pedestrians and bool(arrived.any()):
             world, ped = arrived.nonzero(as_tuple=True)
-            self.goals[world, R + ped] = self.scenario.pedestrian_goals(self.generator, ped_pos[world, ped],
-                                                                        ped_goals[world, ped])
+            arrivals = Arrivals(world, ped, ped_pos, ped_goals, self.radii[:, R:], self.preferred_speeds[:, R:],
+                                self.positions[:, :R], self.goals[:, :R], self.radii[:, :R], self.present[:, :R])
+            self.goals[world, R + ped] = self.scenario.arrival_goals(self.generator, arrivals)
         if not self.external_pedestrians:
             return None, None
         ext = self.external_index
@@ -351,7 +368,8 @@ class CrowdWorld:
         return EpisodeRecords(
             world=world, robot=robot, success=reached[world, robot], collision=collided[world, robot],
             timeout=timeout[world, robot], discounted_return=self.returns[world, robot],
-            time=self.steps[world].to(self.returns.dtype) * self.config.dt, min_clearance=self.min_clearance[world, robot],
+            time=self.steps[world].to(self.returns.dtype) * self.config.dt,
+            min_clearance=self.min_clearance[world, robot],
         )
 
     def _check_actions(self, name: str, actions: Tensor, count: int) -> Tensor:
@@ -359,10 +377,12 @@ class CrowdWorld:
         if not isinstance(actions, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor of shape {expected}, got {type(actions).__name__}")
         if tuple(actions.shape) != expected:
-            raise ValueError(f"{name} must have shape (num_worlds, {'num_robots' if name == 'robot_actions' else 'num_pedestrians'}"
-                             f", 2) = {expected}, got {tuple(actions.shape)}")
+            agents = "num_robots" if name == "robot_actions" else "num_pedestrians"
+            raise ValueError(f"{name} must have shape (num_worlds, {agents}, 2) = {expected}, "
+                             f"got {tuple(actions.shape)}")
         if not actions.is_floating_point():
             raise TypeError(f"{name} must be a floating-point tensor, got {actions.dtype}")
         if not bool(torch.isfinite(actions).all()):
-            raise ValueError(f"{name} must be finite; got NaN or inf at index {tuple(torch.nonzero(~torch.isfinite(actions))[0].tolist())}")
+            where = tuple(torch.nonzero(~torch.isfinite(actions))[0].tolist())
+            raise ValueError(f"{name} must be finite; got NaN or inf at index {where}")
         return actions.to(device=self.device, dtype=self.positions.dtype)

@@ -26,6 +26,11 @@ from torch import Tensor
 from safety.cvar import check_beta, cvar_coefficient, sampled_cvar
 from safety.gmm import GaussianMixture
 
+#: Class-K gain alpha (1/s) of ``dh/dt >= -alpha h``: 2, the paper's code's (its text gives none).
+DEFAULT_ALPHA = 2.0
+#: Bound on the total risk level sum_i beta_i (paper: beta_max = 0.5).
+DEFAULT_BETA_MAX = 0.5
+
 RobotModel = Literal["single_integrator", "unicycle"]
 
 
@@ -149,9 +154,9 @@ def cvar_barrier_rows(
     delta_r: Tensor | None = None,
     *,
     robot_radius: float | Tensor = 0.3,
-    alpha: float = 1.0,
+    alpha: float = DEFAULT_ALPHA,
     mask: Tensor | None = None,
-    beta_max: float = 0.5,
+    beta_max: float = DEFAULT_BETA_MAX,
     delta_r_max: Tensor | float | None = None,
     n_samples: int | None = None,
     generator: torch.Generator | None = None,
@@ -199,7 +204,7 @@ def cbf_barrier_rows(
     delta_r: Tensor | None = None,
     *,
     robot_radius: float | Tensor = 0.3,
-    alpha: float = 1.0,
+    alpha: float = DEFAULT_ALPHA,
     mask: Tensor | None = None,
     delta_r_max: Tensor | float | None = None,
 ) -> tuple[Tensor, Tensor]:

@@ -9,6 +9,7 @@ paper eq. 18 with uniform risk allocation. Differentiable in ``u_nom``, ``beta``
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -16,6 +17,8 @@ import torch
 from torch import Tensor
 
 from safety.barrier import (
+    DEFAULT_ALPHA,
+    DEFAULT_BETA_MAX,
     RobotModel,
     box_input_bounds,
     cbf_barrier_rows,
@@ -35,10 +38,11 @@ class FilterConfig:
         robot_model: ``"single_integrator"`` (``u = [v_x, v_y]``) or ``"unicycle"`` (``u = [v, omega]``,
             barrier on the look-ahead point).
         robot_radius: ``R_r`` m.
-        alpha: class-K gain of ``dh/dt >= -alpha h``, 1/s. With ``h = d^2 - R^2`` the allowed closing
-            speed near the boundary is about ``alpha (d - R)``: alpha = 1 lets a 1 m gap close at
-            1 m/s, and ``alpha dt = 0.1`` at the simulator's 0.1 s step keeps the sampled-data
-            error of the continuous-time condition small (paper Assumption 1).
+        alpha: class-K gain of ``dh/dt >= -alpha h``, 1/s; 2 (the paper's code: its learned layer and
+            its CBF-QP baseline; the paper's text gives no value). With ``h = d^2 - R^2`` the allowed
+            closing speed near the boundary is about ``alpha (d - R)``, and ``alpha dt = 0.2`` at
+            the simulator's 0.1 s step keeps the sampled-data error of the continuous-time
+            condition small (paper Assumption 1).
         v_max: m/s. omega_max: rad/s (unicycle). lookahead: ``l`` m (unicycle).
         beta_max: bound on ``sum_i beta_i`` over the active obstacles.
         delta_r_max: bound on ``delta_r`` m; None means ``1.5 (R_r + R_o)`` per obstacle.
@@ -55,11 +59,11 @@ class FilterConfig:
 
     robot_model: RobotModel = "single_integrator"
     robot_radius: float = 0.3
-    alpha: float = 1.0
+    alpha: float = DEFAULT_ALPHA
     v_max: float = 1.5
-    omega_max: float = 1.5
+    omega_max: float = math.pi / 2
     lookahead: float = 0.2
-    beta_max: float = 0.5
+    beta_max: float = DEFAULT_BETA_MAX
     delta_r_max: float | None = None
     input_set: Literal["polygon", "box"] = "polygon"
     polygon_sides: int = 32

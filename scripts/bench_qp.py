@@ -18,8 +18,8 @@ from collections.abc import Callable
 
 import torch
 
-from safety.qp import solve_qp
 from marl_crowd.cli import make_parser
+from safety.qp import solve_qp
 
 V_MAX = 1.5
 BARRIER_ROWS = 3

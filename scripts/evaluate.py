@@ -18,11 +18,11 @@ import sys
 import time
 
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
+from marl_crowd.config import world_config
 from marl_crowd.controllers import make_controller
 from marl_crowd.evaluation import check_output, controller_world_options, evaluate, format_markdown, write_results
 from marl_crowd.presets import PRESETS
 from marl_crowd.world import CrowdWorld
-from marl_crowd.config import world_config
 from policies.robots import describe_controllers
 
 

@@ -17,9 +17,9 @@ import torch
 from tqdm import tqdm
 
 import marl_crowd
+from marl_crowd.cli import make_parser
 from policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
 from policies.pedestrians.learned import observe
-from marl_crowd.cli import make_parser
 
 
 def collect(teacher: str, num_worlds: int, steps: int, spec: PedestrianObservationSpec, seed: int,

@@ -2,6 +2,7 @@
 option the user typed (``num_pedestrians``), or the dotted path when the typed config is built directly."""
 
 import argparse
+import math
 import re
 
 import pytest
@@ -29,7 +30,9 @@ from marl_crowd.config import (
     ({"num_pedestrians": 60, "pedestrian_radius": 0.5}, r"does not fit the arena \(arena_size=12.0 m\)"),
     ({"num_pedestrians": -1},
      r"^num_pedestrians must be an integer >= 0, got -1 \(WorldConfig field pedestrians.num\)$"),
-    ({"scenario": "maze"}, r"scenario must be one of \['circle_crossing', 'random', 'square_crossing'\]"),
+    ({"scenario": "maze"}, r"scenario must be one of \['circle_crossing', 'paper', 'random', 'square_crossing'\]"),
+    ({"reward_set": "paper_book"}, r"reward_set must be one of \('paper_text', 'paper_code'\)"),
+    ({"wall_half_extent": 0.0}, r"wall_half_extent must be None \(the scenario's rule\) or a number > 0 metres"),
     ({"pedestrian_policy": "zombie"}, r"pedestrian_policy: unknown policy 'zombie'; use one of .*'external'.*'sfm'"),
     ({"pedestrian_policy": {"sfm": 0.5, "orca": 0.4}}, r"pedestrian_policy: mixture fractions must sum to 1"),
     ({"pedestrian_policy": {"sfm": 1.5}}, r"pedestrian_policy: the fraction of 'sfm' must be in \[0, 1\]"),
@@ -66,9 +69,11 @@ BAD_VALUES = {
     "gmm_weights": (0.5, 0.5), "gmm_stds": (0.1, -0.2, 0.2), "gmm_lateral_ratio": -0.3, "reward_scale": 0.0,
     "rotation_weight": -1.0, "backward_weight": -1.0, "discomfort_distance": -1.0, "discomfort_weight": -1.0,
     "num_obstacles": 0, "sensing_radius": -5.0, "observation_frame": "polar", "pedestrian_neighbors": 0,
+    "wall_half_extent": -1.0, "pedestrian_goal_tolerance": 0.0, "gmm_goal_gate": -1.0,
+    "gmm_clip_to_preferred_speed": "yes", "reward_set": "paper_book",
 }
 #: Flat options whose values are strings: a number is their wrong type.
-STRING_OPTIONS = {"scenario", "robot_model", "pedestrian_policy", "observation_frame"}
+STRING_OPTIONS = {"scenario", "robot_model", "pedestrian_policy", "observation_frame", "reward_set"}
 
 
 def test_every_option_has_a_bad_value():
@@ -141,13 +146,17 @@ def test_unknown_option_lists_the_allowed_ones_and_suggests_one():
 
 def test_defaults_are_the_papers():
     cfg = world_config()
-    assert (cfg.arena_size, cfg.dt, cfg.max_steps) == (12.0, 0.1, 400)
+    assert (cfg.scenario, cfg.arena_size, cfg.dt, cfg.max_steps) == ("paper", 12.0, 0.1, 400)
+    assert cfg.observation.sensing_radius == 20.0 and cfg.reward.set == "paper_text"
+    # left None: the scenario's rule (tests/test_paper_world.py)
+    assert cfg.wall_half_extent is None and cfg.pedestrians.goal_tolerance is None
+    assert cfg.motion_noise.goal_gate is None and cfg.motion_noise.clip_to_preferred_speed is None
     assert (cfg.pedestrians.num, cfg.pedestrians.radius, cfg.pedestrians.speed_range) == (20, 0.4, (0.5, 1.5))
     assert (cfg.pedestrians.sfm.ki, cfg.pedestrians.sfm.a, cfg.pedestrians.sfm.b) == (3.0, 8.0, 0.2)
     assert (cfg.robot.radius, cfg.robot.v_max, cfg.robot.goal_radius, cfg.robot.start_goal_distance) == (
         0.3, 1.5, 0.3, 8.0)
     unicycle = world_config(robot_model="unicycle").robot
-    assert (unicycle.goal_radius, unicycle.start_goal_distance, unicycle.omega_max) == (0.6, 6.0, 1.5)
+    assert (unicycle.goal_radius, unicycle.start_goal_distance, unicycle.omega_max) == (0.6, 6.0, math.pi / 2)
     assert world_config(robot_model="unicycle", goal_tolerance=0.4).robot.goal_radius == 0.4
     assert cfg.motion_noise.weights == (0.6, 0.2, 0.2) and cfg.motion_noise.stds == (0.1, 0.2, 0.2)
 
@@ -164,3 +173,6 @@ def test_command_line_overrides_use_the_same_names():
     assert cfg.pedestrians.num == 30 and cfg.pedestrians.speed_range == (0.5, 2.0) and not cfg.motion_noise.enabled
     with pytest.raises(SystemExit):
         parser.parse_args(["--motion-noise", "maybe"])
+    # a flag whose default is None (the scenario's rule) still parses as one
+    args = parser.parse_args(["--gmm-clip-to-preferred-speed", "off", "--wall-half-extent", "inf"])
+    assert world_kwargs_from_args(args) == {"gmm_clip_to_preferred_speed": False, "wall_half_extent": math.inf}

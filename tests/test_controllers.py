@@ -84,7 +84,8 @@ def test_goal_seeking_against_hand_computed_controls():
     uni = marl_crowd.make_controller("goal_seeking", marl_crowd.make_world(1, robot_model="unicycle"), heading_gain=1.0)
     obs[:, 6] = torch.tensor([0.0, math.pi / 2])  # heading; errors atan2(4, 3) and pi / 2
     error = torch.tensor([math.atan2(4, 3), math.pi / 2])
-    expected = torch.stack([1.5 * torch.cos(error).clamp_min(0), error.clamp(-1.5, 1.5)], dim=-1)
+    omega_max = uni.robot.omega_max
+    expected = torch.stack([1.5 * torch.cos(error).clamp_min(0), error.clamp(-omega_max, omega_max)], dim=-1)
     assert torch.allclose(uni(obs), expected, atol=1e-6)
 
 

@@ -4,7 +4,6 @@ import json
 import math
 
 import pytest
-import torch
 
 import marl_crowd
 from marl_crowd.evaluation import evaluate, format_markdown, write_results

@@ -1,12 +1,12 @@
 """Who the pedestrians are: mixtures, learned checkpoints, presets and swaps at reset."""
 
-import dataclasses
 
 import pytest
 import torch
 
 import marl_crowd
-from marl_crowd.config import world_config
+from marl_crowd.config import FLAT_FIELDS, world_config
+from marl_crowd.controllers import flat_value
 from marl_crowd.drivers import assignment
 from marl_crowd.presets import PRESETS
 
@@ -47,14 +47,9 @@ def test_mixed_crowd_external_and_scripted():
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_each_preset_changes_exactly_what_it_names(preset):
-    base, changed = dataclasses.asdict(world_config()), dataclasses.asdict(world_config(preset=preset))
-    differing = {key for key in base if base[key] != changed[key]}
-    differing |= {f"pedestrians.{k}" for k in base["pedestrians"]
-                  if base["pedestrians"][k] != changed["pedestrians"][k]}
-    expected = {"pedestrians." + {"pedestrian_policy": "policy", "num_pedestrians": "num",
-                                  "pedestrian_radius": "radius", "pedestrian_speed_range": "speed_range"}[k]
-                for k in PRESETS[preset]}
-    assert differing - {"pedestrians"} == expected
+    base, changed = world_config(), world_config(preset=preset)
+    differing = {name for name in FLAT_FIELDS if flat_value(base, name) != flat_value(changed, name)}
+    assert differing == set(PRESETS[preset])
     # and the world built from it reads the change back
     world = marl_crowd.make_world(16, seed=0, preset=preset)
     R = world.num_robots

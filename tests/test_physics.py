@@ -86,8 +86,8 @@ def test_unicycle_step_by_hand():
     torch.testing.assert_close(world.positions[0, 0], torch.tensor([0.0, 0.1]), atol=1e-6, rtol=0)
     assert world.headings[0, 0].item() == pytest.approx(math.pi / 2 + 0.05, abs=1e-6)
     torch.testing.assert_close(world.velocities[0, 0], torch.tensor([0.0, 1.0]), atol=1e-6, rtol=0)
-    step(world, [3.0, -4.0])  # saturates at v_max = 1.5, omega_max = 1.5
-    torch.testing.assert_close(world.controls[0, 0], torch.tensor([1.5, -1.5]))
+    step(world, [3.0, -4.0])  # saturates at v_max = 1.5, omega_max = pi / 2
+    torch.testing.assert_close(world.controls[0, 0], torch.tensor([1.5, -math.pi / 2]))
     heading = math.pi / 2 + 0.05
     expected = torch.tensor([0.15 * math.cos(heading), 0.1 + 0.15 * math.sin(heading)])
     torch.testing.assert_close(world.positions[0, 0], expected, atol=1e-6, rtol=0)

@@ -1,4 +1,7 @@
-"""The scenario and pedestrian registries: leaf modules, and the worlds they build stay the same."""
+"""The scenario and pedestrian registries: leaf modules, and the worlds they build stay the same.
+
+The pins are of the uniform worlds (``preset="uniform"``, the default world before the world of the
+paper's code); the paper world has its own in tests/test_paper_world.py."""
 
 import ast
 import importlib
@@ -13,7 +16,8 @@ import torch
 import marl_crowd
 from marl_crowd import config
 
-# Sampled with seed 3 before the registries became leaf modules: a refactoring must not move an agent.
+# Sampled with seed 3 before the registries became leaf modules, and kept when the paper world became
+# the default: a refactoring must not move an agent.
 PINNED_RESETS = {
     "random": {
         "robot_start": [[-2.441396, -5.392715], [-4.940238, -2.804886], [1.299061, 3.835137], [1.059901, -2.205479]],
@@ -39,7 +43,7 @@ PINNED_PEDESTRIANS = (1, 2, 20)  # agents of world 1 whose start and goal are pi
 
 @pytest.mark.parametrize("scenario", sorted(PINNED_RESETS))
 def test_same_seed_same_world(scenario):
-    world = marl_crowd.make_world(4, seed=3, scenario=scenario)
+    world = marl_crowd.make_world(4, seed=3, preset="uniform", scenario=scenario)
     pinned, peds = PINNED_RESETS[scenario], list(PINNED_PEDESTRIANS)
     close = lambda actual, expected: torch.testing.assert_close(actual, torch.tensor(expected), atol=1e-5, rtol=0)  # noqa: E731
     close(world.positions[:, 0], pinned["robot_start"])
@@ -50,7 +54,7 @@ def test_same_seed_same_world(scenario):
 
 def test_same_seed_same_crowd_motion():
     # a mixed crowd with non-default parameters: the models get the parameters they got before
-    world = marl_crowd.make_world(4, seed=3, pedestrian_policy={"sfm": 0.5, "orca": 0.5},
+    world = marl_crowd.make_world(4, seed=3, preset="uniform", pedestrian_policy={"sfm": 0.5, "orca": 0.5},
                                   pedestrians_react_to_robots=True, sfm_ki=2.5, orca_time_horizon=3.0)
     for _ in range(10):
         world.step(torch.full((4, 1, 2), 0.5))

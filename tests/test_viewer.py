@@ -23,6 +23,7 @@ import torch
 viser = pytest.importorskip("viser")
 
 import marl_crowd  # noqa: E402
+from marl_crowd.presets import PRESETS  # noqa: E402
 from marl_crowd.viewer import Session, ViewerApp, load_recording, save_recording  # noqa: E402
 from marl_crowd.viewer.app import CAMERA_FOV  # noqa: E402
 from marl_crowd.viewer.recording import FRAME_FIELDS, SUCCESS  # noqa: E402
@@ -327,7 +328,9 @@ def test_browser_draws_the_scene(server, tmp_path):
     browser = find_browser()
     if browser is None:
         pytest.skip(f"no headless browser found (tried {BROWSERS}); install Debian's chromium to run it")
-    app = ViewerApp(server, Session("cvar_bf_qp", seed=2))
+    # the uniform world, whose seed 4 puts the robot and several pedestrians in the clear, and
+    # the robot reaches its goal
+    app = ViewerApp(server, Session("cvar_bf_qp", seed=4, **PRESETS["uniform"]))
     frame = app.session.frames[0]
     size = (1800, 900)  # wide: the arena sits clear of the GUI panel (right) and notices (top left)
     pixels = to_pixel(frame.positions, server.initial_camera.position[2], size)
@@ -341,7 +344,7 @@ def test_browser_draws_the_scene(server, tmp_path):
         far = np.linalg.norm(others - p, axis=1).min() > 1.0 and np.linalg.norm(frame.goals[:R] - p, axis=1).min() > 1.0
         if far and (len(arrows) == 0 or np.linalg.norm(arrows - p, axis=1).min() > 1.5):
             clear.append(i)
-    assert 0 in clear and len(clear) >= 5, "seed 2 should put the robot and several pedestrians in the clear"
+    assert 0 in clear and len(clear) >= 5, "seed 4 should put the robot and several pedestrians in the clear"
     corner = to_pixel(np.array([[-5.7, -5.7]]), server.initial_camera.position[2], size)[0]  # arena floor
     def patch(image: np.ndarray, at: np.ndarray) -> np.ndarray:
         return np.median(image[at[1] - 2 : at[1] + 3, at[0] - 2 : at[0] + 3].reshape(-1, 3), axis=0)

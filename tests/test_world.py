@@ -52,15 +52,15 @@ def test_reset_mask_touches_only_masked_worlds():
 
 
 def test_finished_worlds_do_not_hold_back_the_others():
-    world = marl_crowd.make_world(32, seed=0, max_steps=50)
+    world = marl_crowd.make_world(32, seed=0, max_steps=100)
     controller = marl_crowd.make_controller("goal_seeking", world)
     obs, episodes = world.reset(), 0
-    for _ in range(120):
+    for _ in range(250):
         result = world.step(controller(obs))
         episodes += len(result.episodes)
         obs = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
     assert episodes > 32 * 2  # every world ran several episodes, each at its own pace
-    assert int(world.steps.max()) <= 50
+    assert int(world.steps.max()) <= 100 and len(set(world.steps.tolist())) > 1
 
 
 @pytest.mark.parametrize("bad, error, message", [

@@ -223,9 +223,9 @@ class ViewerApp:
         """One scene view per shown world, side by side along x, and a camera that fits them."""
         for view in self.views:
             view.remove()
-        arena = self.session.world.config.arena_size
-        if self.recordings:
-            arena = max(r.meta["arena_size"] for r in self.recordings)
+        arena = self.session.view_size
+        if self.recordings:  # recordings made before view_size was recorded show their arena
+            arena = max(r.meta.get("view_size", r.meta["arena_size"]) for r in self.recordings)
         spacing = arena + WORLD_GAP
         xs = [(i - (len(titles) - 1) / 2) * spacing for i in range(len(titles))]
         self.views = [SceneView(self.server.scene, f"world_{i}", arena, (x, 0.0), title)

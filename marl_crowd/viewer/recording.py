@@ -62,7 +62,8 @@ FRAME_FIELDS = tuple(f.name for f in fields(Frame))
 class Recording:
     """An episode: ``arrays[name]`` is the (T, ...) stack of :class:`Frame` field ``name``;
     ``meta`` says how it was made (``seed``, ``controller``, ``world`` flat options, ``dt``,
-    ``arena_size``, ``num_robots``, ``gmm`` = weights/stds/lateral_ratio)."""
+    ``arena_size``, ``view_size`` (the drawn square, m), ``num_robots``, ``gmm`` = weights/stds/
+    lateral_ratio)."""
 
     arrays: dict[str, np.ndarray]
     meta: dict[str, Any]

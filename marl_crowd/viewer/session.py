@@ -6,6 +6,7 @@ nothing of viser: it steps, resets and swaps, and keeps the frames of the curren
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -105,11 +106,19 @@ class Session:
         self.controller_name = name
         self.reset()
 
+    @property
+    def view_size(self) -> float:
+        """Metres of the square the viewer draws: the walls' box when the world has walls (the
+        paper's pedestrians start and walk outside the robots' arena), else the arena."""
+        wall = self.world.wall_half_extent
+        return 2.0 * wall if wall is not None and math.isfinite(wall) else self.world.config.arena_size
+
     def recording(self) -> Recording:
         """The current episode so far."""
         noise = self.world.config.motion_noise
         meta = {"seed": self.seed, "controller": self.controller_name, "world": self.world_options,
                 "dt": self.world.config.dt, "arena_size": self.world.config.arena_size,
+                "view_size": self.view_size,
                 "num_robots": self.world.num_robots, "goal_radius": self.world.config.robot.goal_radius,
                 "gmm": {"weights": list(noise.weights), "stds": list(noise.stds),
                         "lateral_ratio": noise.lateral_ratio}}

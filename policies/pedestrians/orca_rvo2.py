@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from policies.pedestrians.base import CrowdState, PedestrianPolicy
 from policies.pedestrians._orca_kernels import preferred_velocities
+from policies.pedestrians.base import CrowdState, PedestrianPolicy
 from policies.pedestrians.orca import ORCAConfig
 
 try:

@@ -11,6 +11,7 @@ imports the world.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -29,7 +30,7 @@ class RobotLimits:
     model: str = "single_integrator"
     radius: float = 0.3
     v_max: float = 1.5
-    omega_max: float = 1.5
+    omega_max: float = math.pi / 2
     lookahead: float = 0.2
 
 

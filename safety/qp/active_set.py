@@ -19,9 +19,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ._parallel import launch
 from ._problem import Problem, Solution
 from ._rows import add_column, back_solve, bounds_of, inverse_norms, most_violated, row, row_count
-from ._parallel import launch
 from .polish import polish_one
 
 FEAS_TOL = 1e-11  # a row counts as violated beyond this distance × max(1, ‖x‖∞)

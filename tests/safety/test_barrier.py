@@ -127,7 +127,7 @@ def test_deterministic_rows_are_sigma_zero():
     G_modes, h_modes = cbf_barrier_rows(point, g, obstacles, radius, gmm.means, delta_r)
     torch.testing.assert_close(G_modes, G_cvar)
     torch.testing.assert_close(h_modes, h_cvar)
-    G_mean, h_mean = cbf_barrier_rows(point, g, obstacles, radius, gmm.mean(), delta_r)
+    G_mean, h_mean = cbf_barrier_rows(point, g, obstacles, radius, gmm.mean(), delta_r, alpha=1.0)
     assert G_mean.shape == (8, 5, 2) and h_mean.shape == (8, 5)
     # Standard CBF: 2 d^T (g u - v) + alpha h >= 0 with v the predicted (mixture-mean) velocity.
     d = point[:, None] - obstacles
