@@ -39,7 +39,9 @@ class EpisodeRecords:
 
     @staticmethod
     def cat(records: list["EpisodeRecords"]) -> "EpisodeRecords":
-        return EpisodeRecords(**{f.name: torch.cat([getattr(r, f.name) for r in records]) for f in fields(EpisodeRecords)})
+        return EpisodeRecords(
+            **{f.name: torch.cat([getattr(r, f.name) for r in records]) for f in fields(EpisodeRecords)}
+        )
 
 
 class EpisodeLog:

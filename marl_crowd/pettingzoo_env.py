@@ -28,6 +28,15 @@ RENDER_MODES = ("rgb_array",)
 
 
 class CrowdParallelEnv(ParallelEnv):
+    """PettingZoo ``ParallelEnv`` over one :class:`CrowdWorld` (a world batch of size 1, on the CPU).
+
+    Agents are ``robot_<i>`` for every robot and ``pedestrian_<p>`` for every external pedestrian
+    p. Actions are (2,) float32: a robot's control, [vx, vy] m/s (single integrator) or
+    [v m/s, omega rad/s] (unicycle), within +-v_max / +-omega_max; a pedestrian's velocity in m/s,
+    within +- the top preferred speed. Observations are float32 vectors, ``(layout.size,)`` for a
+    robot; :meth:`state` is (N * 8,).
+    """
+
     metadata = {"name": "marl_crowd_v0", "render_modes": list(RENDER_MODES), "is_parallelizable": True}
 
     def __init__(self, config: WorldConfig, render_mode: str | None = None, seed: int = 0) -> None:
@@ -142,7 +151,8 @@ class CrowdParallelEnv(ParallelEnv):
             raise ValueError(f"action of {agent!r} must be finite, got {action.tolist()}")
         return torch.as_tensor(action, dtype=torch.float32)
 
-    def _observations(self, robot_obs: torch.Tensor, pedestrian_obs: torch.Tensor | None = None) -> dict[str, np.ndarray]:
+    def _observations(self, robot_obs: torch.Tensor,
+                      pedestrian_obs: torch.Tensor | None = None) -> dict[str, np.ndarray]:
         out = {agent: robot_obs[0, i].numpy().copy() for i, agent in enumerate(self.robots)}
         if self.pedestrians:
             if pedestrian_obs is None:

@@ -32,7 +32,15 @@ ActionToControl = Callable[[Tensor], tuple[Tensor, dict[str, Tensor]]]
 
 
 class CrowdVecEnv(VecEnv):
-    def __init__(self, world: CrowdWorld, num_actions: int = 2, action_to_control: ActionToControl | None = None) -> None:
+    """rsl-rl ``VecEnv`` over a :class:`CrowdWorld` batch: one env per robot, ``num_envs = B * R``.
+
+    Env ``b * R + r`` is robot r of world b. Observations are ``{"policy": (num_envs, D)}``;
+    actions (num_envs, num_actions) are the robot controls, or become (num_envs, 2) controls
+    through ``action_to_control`` when one is given; rewards and dones are (num_envs,).
+    """
+
+    def __init__(self, world: CrowdWorld, num_actions: int = 2,
+                 action_to_control: ActionToControl | None = None) -> None:
         self.world = world
         self.num_robots = world.num_robots
         self.num_envs = world.num_worlds * world.num_robots
@@ -52,7 +60,8 @@ class CrowdVecEnv(VecEnv):
     @episode_length_buf.setter
     def episode_length_buf(self, value: Tensor) -> None:
         # rsl-rl's init_at_random_ep_len would desynchronise robots of one world; refuse loudly
-        raise NotImplementedError("CrowdVecEnv episodes cannot start at random lengths; use init_at_random_ep_len=False")
+        raise NotImplementedError("CrowdVecEnv episodes cannot start at random lengths; "
+                                  "use init_at_random_ep_len=False")
 
     def get_observations(self) -> TensorDict:
         flat = self._observations.reshape(self.num_envs, -1)

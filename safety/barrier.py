@@ -103,7 +103,10 @@ def check_risk_parameters(
     check_beta(torch.where(mask, beta, 0.5), name="beta (of an active obstacle)")
     total = torch.where(mask, beta, 0.0).sum(-1)
     if bool((total > beta_max * (1 + tol)).any()):
-        raise ValueError(f"sum of beta over the active obstacles must be <= beta_max = {beta_max}; got max {total.max().item():.4g}")
+        raise ValueError(
+            f"sum of beta over the active obstacles must be <= beta_max = {beta_max}; "
+            f"got max {total.max().item():.4g}"
+        )
 
 
 def _prepare(
@@ -127,7 +130,9 @@ def _prepare(
     if mask is None:
         mask = torch.ones(shape, dtype=torch.bool, device=point.device)
     elif mask.shape != shape or mask.dtype != torch.bool:
-        raise ValueError(f"mask must be a bool tensor of shape {tuple(shape)} (B, K); got {mask.dtype} {tuple(mask.shape)}")
+        raise ValueError(
+            f"mask must be a bool tensor of shape {tuple(shape)} (B, K); got {mask.dtype} {tuple(mask.shape)}"
+        )
     base = robot_radius + obstacle_radius
     if delta_r is None:
         delta_r = torch.zeros_like(base)
@@ -177,10 +182,14 @@ def cvar_barrier_rows(
     Returns:
         ``G (B, K*M, 2)`` and ``h (B, K*M)``, rows obstacle-major.
     """
-    safe_radius, delta_r, mask, delta_r_max = _prepare(point, obstacle_pos, obstacle_radius, robot_radius, delta_r, mask, delta_r_max)
+    safe_radius, delta_r, mask, delta_r_max = _prepare(
+        point, obstacle_pos, obstacle_radius, robot_radius, delta_r, mask, delta_r_max
+    )
     check_risk_parameters(beta, delta_r, mask, beta_max, delta_r_max, alpha)
     if gmm.weights.shape[:2] != obstacle_pos.shape[:2]:
-        raise ValueError(f"gmm batch shape must be {tuple(obstacle_pos.shape[:2])} (B, K); got {tuple(gmm.weights.shape[:2])}")
+        raise ValueError(
+            f"gmm batch shape must be {tuple(obstacle_pos.shape[:2])} (B, K); got {tuple(gmm.weights.shape[:2])}"
+        )
     # Inactive obstacles may carry beta = 0 (c = inf); a harmless value keeps both passes finite.
     beta = torch.where(mask, beta, 0.5).unsqueeze(-1)  # (B, K, 1)
     grad = barrier_gradient(point, obstacle_pos)
@@ -218,11 +227,15 @@ def cbf_barrier_rows(
     Returns:
         ``G (B, K*M, 2)`` and ``h (B, K*M)`` with ``M = 1`` for a ``(B, K, 2)`` velocity.
     """
-    safe_radius, delta_r, mask, delta_r_max = _prepare(point, obstacle_pos, obstacle_radius, robot_radius, delta_r, mask, delta_r_max)
+    safe_radius, delta_r, mask, delta_r_max = _prepare(
+        point, obstacle_pos, obstacle_radius, robot_radius, delta_r, mask, delta_r_max
+    )
     check_risk_parameters(None, delta_r, mask, 1.0, delta_r_max, alpha)
     velocity = obstacle_velocity.unsqueeze(2) if obstacle_velocity.dim() == 3 else obstacle_velocity
     if velocity.dim() != 4 or velocity.shape[:2] != obstacle_pos.shape[:2] or velocity.shape[-1] != 2:
-        raise ValueError(f"obstacle_velocity must have shape (B, K, 2) or (B, K, M, 2); got {tuple(obstacle_velocity.shape)}")
+        raise ValueError(
+            f"obstacle_velocity must have shape (B, K, 2) or (B, K, M, 2); got {tuple(obstacle_velocity.shape)}"
+        )
     grad = barrier_gradient(point, obstacle_pos)
     decay = alpha * barrier_value(point, obstacle_pos, safe_radius)
     offset = decay.unsqueeze(-1) - (grad.unsqueeze(2) * velocity).sum(-1)
@@ -230,7 +243,11 @@ def cbf_barrier_rows(
 
 
 def polygon_input_rows(
-    v_max: float, n_sides: int, batch_size: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+    v_max: float,
+    n_sides: int,
+    batch_size: int,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The speed limit ``||u|| <= v_max`` as an inscribed regular polygon, ``G (B, n, 2)``, ``h (B, n)``.
 

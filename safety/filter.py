@@ -152,7 +152,9 @@ class CVaRBarrierFilter:
         if cfg.risk == "cvar":
             if beta is None:
                 raise ValueError("risk='cvar' needs beta (B, K)")
-            G, h = cvar_barrier_rows(point, g, obstacle_pos, obstacle_radius, gmm, beta, delta_r, beta_max=cfg.beta_max, **common)
+            G, h = cvar_barrier_rows(
+                point, g, obstacle_pos, obstacle_radius, gmm, beta, delta_r, beta_max=cfg.beta_max, **common
+            )
         else:
             velocity = gmm.mean() if cfg.deterministic_rows == "mean" else gmm.means
             G, h = cbf_barrier_rows(point, g, obstacle_pos, obstacle_radius, velocity, delta_r, **common)

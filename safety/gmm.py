@@ -55,7 +55,9 @@ class GaussianMixture:
         if self.stds is not None:
             var = self.stds.square() * d.square().sum(-1)
         else:
-            var = torch.einsum("bkmi,bkmij,bkmj->bkm", d.expand_as(self.means), self.covariances, d.expand_as(self.means))
+            var = torch.einsum(
+                "bkmi,bkmij,bkmj->bkm", d.expand_as(self.means), self.covariances, d.expand_as(self.means)
+            )
         # sqrt has an infinite derivative at 0 (d = 0 or a zero covariance); the double `where`
         # keeps the backward pass finite there.
         positive = var > 0
@@ -74,7 +76,9 @@ class GaussianMixture:
         t = (cov[..., 0, 0] + cov[..., 1, 1] + 2.0 * s).clamp_min(0.0).sqrt()
         eye = torch.eye(2, dtype=cov.dtype, device=cov.device)
         safe_t = torch.where(t > 0, t, torch.ones_like(t))
-        return torch.where((t > 0)[..., None, None], (cov + s[..., None, None] * eye) / safe_t[..., None, None], 0.0 * cov)
+        return torch.where(
+            (t > 0)[..., None, None], (cov + s[..., None, None] * eye) / safe_t[..., None, None], 0.0 * cov
+        )
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """Draw ``n`` velocities per world and obstacle from the mixture, ``(B, K, n, 2)`` m/s."""
@@ -102,7 +106,10 @@ def _validate(gmm: GaussianMixture) -> None:
     if not (torch.is_tensor(w) and w.dim() == 3 and w.is_floating_point()):
         raise ValueError(f"GaussianMixture.weights must be a floating tensor of shape (B, K, M); got {_describe(w)}")
     if not (torch.is_tensor(mu) and mu.shape == w.shape + (2,) and mu.dtype == w.dtype):
-        raise ValueError(f"GaussianMixture.means must have shape {tuple(w.shape) + (2,)} and dtype {w.dtype}; got {_describe(mu)}")
+        raise ValueError(
+            f"GaussianMixture.means must have shape {tuple(w.shape) + (2,)} and dtype {w.dtype}; "
+            f"got {_describe(mu)}"
+        )
     if (gmm.covariances is None) == (gmm.stds is None):
         raise ValueError("GaussianMixture needs exactly one of covariances (B, K, M, 2, 2) and stds (B, K, M)")
     tol = 1e3 * torch.finfo(w.dtype).eps
@@ -115,13 +122,18 @@ def _validate(gmm: GaussianMixture) -> None:
     if gmm.stds is not None:
         std = gmm.stds
         if not (torch.is_tensor(std) and std.shape == w.shape and std.dtype == w.dtype):
-            raise ValueError(f"GaussianMixture.stds must have shape {tuple(w.shape)} and dtype {w.dtype}; got {_describe(std)}")
+            raise ValueError(
+                f"GaussianMixture.stds must have shape {tuple(w.shape)} and dtype {w.dtype}; got {_describe(std)}"
+            )
         if not bool(torch.isfinite(std).all() and (std >= 0).all()):
             raise ValueError("GaussianMixture.stds must be finite and >= 0")
         return
     cov = gmm.covariances
     if not (torch.is_tensor(cov) and cov.shape == w.shape + (2, 2) and cov.dtype == w.dtype):
-        raise ValueError(f"GaussianMixture.covariances must have shape {tuple(w.shape) + (2, 2)} and dtype {w.dtype}; got {_describe(cov)}")
+        raise ValueError(
+            f"GaussianMixture.covariances must have shape {tuple(w.shape) + (2, 2)} and dtype {w.dtype}; "
+            f"got {_describe(cov)}"
+        )
     if not bool(torch.isfinite(cov).all()):
         raise ValueError("GaussianMixture.covariances must be finite")
     scale = 1.0 + cov.abs().amax(dim=(-1, -2))

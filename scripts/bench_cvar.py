@@ -47,7 +47,10 @@ def time_rows(batch: int, k: int, n_samples: int | None, min_time: float) -> flo
 
     def build() -> None:
         point, g = control_point(s["state"], "single_integrator")
-        cvar_barrier_rows(point, g, s["obstacle_pos"], s["obstacle_radius"], s["gmm"], s["beta"], n_samples=n_samples, generator=generator)
+        cvar_barrier_rows(
+            point, g, s["obstacle_pos"], s["obstacle_radius"], s["gmm"], s["beta"],
+            n_samples=n_samples, generator=generator,
+        )
 
     build()  # warm-up
     times: list[float] = []
@@ -71,7 +74,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     with torch.inference_mode():
-        cost = {name: [1e6 * time_rows(args.batch, k, n, args.min_time) / args.batch for k in OBSTACLE_COUNTS] for name, n in METHODS.items()}
+        cost = {
+            name: [1e6 * time_rows(args.batch, k, n, args.min_time) / args.batch for k in OBSTACLE_COUNTS]
+            for name, n in METHODS.items()
+        }
 
     print(f"us per robot-step to build the rows (batch {args.batch}, {args.threads} thread(s), float32, M = 3 modes)")
     print(f"{'K obstacles':>12}" + "".join(f"{name:>17}" for name in METHODS))
@@ -81,7 +87,10 @@ def main() -> None:
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for name, values in cost.items():
         ax.plot(OBSTACLE_COUNTS, values, marker="o", label=name)
-    ax.set(xlabel="number of obstacles", ylabel="µs per robot-step", yscale="log", title=f"CVaR-BF rows, batch {args.batch}")
+    ax.set(
+        xlabel="number of obstacles", ylabel="µs per robot-step", yscale="log",
+        title=f"CVaR-BF rows, batch {args.batch}",
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()

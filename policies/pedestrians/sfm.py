@@ -48,6 +48,12 @@ PARALLEL_MIN_WORLDS = 64
 
 
 class SocialForce(PedestrianPolicy):
+    """Velocity-level Social Force pedestrians: nominal velocities (B, P, 2) m/s from a :class:`CrowdState`.
+
+    Uses the numba kernel on the CPU and :meth:`torch_velocities` elsewhere or when gradients are
+    needed. With ``react_to_robots`` False the robots exert no force on the pedestrians.
+    """
+
     def __init__(self, config: SocialForceConfig | None = None, react_to_robots: bool = False) -> None:
         self.config = config or SocialForceConfig()
         self.react_to_robots = react_to_robots

@@ -65,7 +65,9 @@ def _active_batch(u0, G, h, lb, ub, weight, x, lam, relaxed, hard_used, out, chu
             lbb, ubb = bounds_of(lb, ub, b)
             spread, size = _scales(u0[b], x[b], n, relaxed[b], weight)
             for k in range(m):
-                s = _strength(k, G[b], h[b], lbb, ubb, hard_used[b], relaxed[b], x[b], lam[b, k], spread, size, TIGHT_TOL)
+                s = _strength(
+                    k, G[b], h[b], lbb, ubb, hard_used[b], relaxed[b], x[b], lam[b, k], spread, size, TIGHT_TOL
+                )
                 out[b, k] = s > 0.0
 
 
@@ -126,7 +128,8 @@ def _backward_batch(gu, u0, G, h, lb, ub, weight, x, lam, relaxed, hard_used, g_
             lbb, ubb = bounds_of(lb, ub, b)
             xb = x[b]
             q = select_active(
-                u0[b], G[b], h[b], lbb, ubb, hard_used[b], rel, weight, xb, lam[b], TIGHT_TOL, Q, R, sel, order, score, w
+                u0[b], G[b], h[b], lbb, ubb, hard_used[b], rel, weight, xb, lam[b], TIGHT_TOL,
+                Q, R, sel, order, score, w,
             )
             for j in range(nx):
                 v[j] = gu[b, j] if j < n else 0.0

@@ -29,7 +29,10 @@ def test_single_integrator_rows_hand_computed():
     # h = 4 - 1 = 3, grad = (-4, 0), L_g h = (-4, 0), -grad^T mu = -4, sigma^H = 0.2 * 4 = 0.8.
     # Row: -4 u_x - 4 + 3 - c(0.1) 0.8 >= 0, i.e. 4 u_x <= -1 - 0.8 c(0.1).
     point, g = control_point(torch.tensor([[0.0, 0.0, 1.0]], dtype=F64), "single_integrator")
-    gmm = GaussianMixture(torch.ones(1, 1, 1, dtype=F64), torch.tensor([[[[-1.0, 0.0]]]], dtype=F64), stds=torch.full((1, 1, 1), 0.2, dtype=F64))
+    gmm = GaussianMixture(
+        torch.ones(1, 1, 1, dtype=F64), torch.tensor([[[[-1.0, 0.0]]]], dtype=F64),
+        stds=torch.full((1, 1, 1), 0.2, dtype=F64),
+    )
     G, h = cvar_barrier_rows(
         point, g, torch.tensor([[[2.0, 0.0]]], dtype=F64), torch.tensor([[0.4]], dtype=F64), gmm,
         beta=torch.tensor([[0.1]], dtype=F64), delta_r=torch.tensor([[0.3]], dtype=F64), robot_radius=0.3, alpha=1.0,
@@ -54,7 +57,9 @@ def test_unicycle_rows_hand_computed():
         beta=torch.tensor([[0.2, 0.1]], dtype=F64), robot_radius=0.3, alpha=2.0,
     )
     torch.testing.assert_close(G, torch.tensor([[[4.0, 0.0], [0.0, -0.4]]], dtype=F64), atol=1e-12, rtol=0)
-    torch.testing.assert_close(h, torch.tensor([[-4.0 + 2.0 * 3.0 - 1.2 * _c(0.2), 0.0]], dtype=F64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        h, torch.tensor([[-4.0 + 2.0 * 3.0 - 1.2 * _c(0.2), 0.0]], dtype=F64), atol=1e-12, rtol=0
+    )
 
 
 def _unicycle_dynamics(state, u):
@@ -161,7 +166,10 @@ def _call(**overrides):
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        (dict(beta=torch.tensor([[0.0, 0.1, 0.1], [0.1, 0.1, 0.1]], dtype=F64)), r"beta \(of an active obstacle\) must lie in the open interval"),
+        (
+            dict(beta=torch.tensor([[0.0, 0.1, 0.1], [0.1, 0.1, 0.1]], dtype=F64)),
+            r"beta \(of an active obstacle\) must lie in the open interval",
+        ),
         (dict(beta=torch.tensor([[0.1, 0.1, 1.0], [0.1, 0.1, 0.1]], dtype=F64)), "open interval"),
         (dict(beta=torch.full((2, 3), 0.2, dtype=F64)), r"sum of beta .* must be <= beta_max = 0.5"),
         (dict(beta=torch.full((2, 3), 0.2, dtype=F64), beta_max=0.3), "beta_max = 0.3"),

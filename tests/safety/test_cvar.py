@@ -70,7 +70,10 @@ def test_mixture_cvar_matches_quantile_integral(seed):
     mu = rng.normal(0, 2, m)
     sigma = rng.uniform(0.1, 1.5, m)
     betas = np.array([0.02, 0.1, 0.3, 0.7])
-    got = mixture_cvar(torch.tensor(w).expand(4, m), torch.tensor(mu).expand(4, m), torch.tensor(sigma).expand(4, m), torch.tensor(betas))
+    got = mixture_cvar(
+        torch.tensor(w).expand(4, m), torch.tensor(mu).expand(4, m), torch.tensor(sigma).expand(4, m),
+        torch.tensor(betas),
+    )
     expected = [_quantile_integral_cvar(w, mu, sigma, b) for b in betas]
     np.testing.assert_allclose(got.numpy(), expected, rtol=0, atol=1e-7)
 
@@ -83,7 +86,9 @@ def test_mixture_cvar_special_cases():
     got = mixture_cvar(w, mu, sigma, torch.tensor([0.2, 0.75], dtype=F64))
     torch.testing.assert_close(got[0], gaussian_cvar(mu[0, 0], sigma[0, 0], torch.tensor(0.2, dtype=F64)))
     torch.testing.assert_close(got[1], torch.tensor(1 / 3, dtype=F64))  # (0.5 * 0 + 0.25 * 1) / 0.75
-    torch.testing.assert_close(mixture_cvar(w[1], mu[1], sigma[1], torch.tensor(0.25, dtype=F64)), torch.tensor(0.0, dtype=F64))
+    torch.testing.assert_close(
+        mixture_cvar(w[1], mu[1], sigma[1], torch.tensor(0.25, dtype=F64)), torch.tensor(0.0, dtype=F64)
+    )
 
 
 def test_mixture_cvar_gradient():

@@ -20,10 +20,16 @@ def _approaching_scene(model, B=48, K=4, seed=0, dtype=F64):
     offset = torch.stack((bearing.cos(), bearing.sin()), -1)
     obstacles = pos[:, None] + dist[..., None] * offset
     heading = -offset + 0.3 * torch.randn(B, K, 2, generator=gen, dtype=dtype)
-    velocity = (0.3 + 0.7 * torch.rand(B, K, 1, generator=gen, dtype=dtype)) * heading / heading.norm(dim=-1, keepdim=True)
+    velocity = (
+        (0.3 + 0.7 * torch.rand(B, K, 1, generator=gen, dtype=dtype)) * heading / heading.norm(dim=-1, keepdim=True)
+    )
     theta = bearing[:, 0]  # the unicycle faces obstacle 0
     state = torch.cat((pos, theta[:, None]), -1)
-    beta = 0.5 * torch.rand(B, K, generator=gen, dtype=dtype).softmax(-1) * (0.2 + 0.8 * torch.rand(B, 1, generator=gen, dtype=dtype))
+    beta = (
+        0.5
+        * torch.rand(B, K, generator=gen, dtype=dtype).softmax(-1)
+        * (0.2 + 0.8 * torch.rand(B, 1, generator=gen, dtype=dtype))
+    )
     delta_r = 0.2 * torch.rand(B, K, generator=gen, dtype=dtype)
     if model == "single_integrator":
         u_nom = 1.5 * offset[:, 0]
@@ -98,7 +104,10 @@ def test_masked_obstacles_are_ignored(model):
     beta[:, 0] = 0.0
     filt = CVaRBarrierFilter(FilterConfig(robot_model=model))
     u, _ = filt(**{**scene, "obstacle_mask": mask, "beta": beta})
-    reduced = {k: v[:, 1:] if k in ("obstacle_pos", "obstacle_radius", "obstacle_mask", "beta", "delta_r") else v for k, v in scene.items()}
+    reduced = {
+        k: v[:, 1:] if k in ("obstacle_pos", "obstacle_radius", "obstacle_mask", "beta", "delta_r") else v
+        for k, v in scene.items()
+    }
     reduced["gmm"] = constant_velocity_gmm(scene["gmm"].means[:, 1:, 0])
     u_reduced, _ = filt(**reduced)
     torch.testing.assert_close(u, u_reduced)
@@ -124,7 +133,9 @@ def test_deterministic_mode_is_the_standard_cbf():
 
 def test_deterministic_per_mode_rows():
     scene = _approaching_scene("unicycle", B=8, K=3)
-    u, info = CVaRBarrierFilter(FilterConfig(robot_model="unicycle", risk="deterministic", deterministic_rows="modes"))(**scene)
+    u, info = CVaRBarrierFilter(
+        FilterConfig(robot_model="unicycle", risk="deterministic", deterministic_rows="modes")
+    )(**scene)
     assert info.G.shape == (8, 9, 2) and info.hard_rows == 0 and info.lb is not None
 
 

@@ -13,7 +13,10 @@ def test_constant_velocity_modes_hand_checked():
     gmm = constant_velocity_gmm(v)
     a = math.atan(0.3)
     # v = (1, 0): the lateral modes are (cos a, +-sin a) = (1, +-0.3) / sqrt(1.09).
-    expected = torch.tensor([[1.0, 0.0], [1.0, 0.3], [1.0, -0.3]], dtype=F64) / torch.tensor([1.0, math.sqrt(1.09), math.sqrt(1.09)], dtype=F64)[:, None]
+    expected = (
+        torch.tensor([[1.0, 0.0], [1.0, 0.3], [1.0, -0.3]], dtype=F64)
+        / torch.tensor([1.0, math.sqrt(1.09), math.sqrt(1.09)], dtype=F64)[:, None]
+    )
     torch.testing.assert_close(gmm.means[0, 0], expected)
     means = gmm.means[0, 1]
     torch.testing.assert_close(means[0], v[0, 1])

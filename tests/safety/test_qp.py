@@ -52,7 +52,9 @@ def min_shared_slack(A_hard, c_hard, A_soft, c_soft, lb, ub) -> float:
     n = A_soft.shape[1]
     A = np.block([[A_soft, -np.ones((len(c_soft), 1))], [A_hard, np.zeros((len(c_hard), 1))]])
     bounds = [(None if not np.isfinite(lo) else lo, None if not np.isfinite(hi) else hi) for lo, hi in zip(lb, ub)]
-    res = linprog(np.r_[np.zeros(n), 1.0], A_ub=A, b_ub=np.r_[c_soft, c_hard], bounds=bounds + [(0, None)], method="highs")
+    res = linprog(
+        np.r_[np.zeros(n), 1.0], A_ub=A, b_ub=np.r_[c_soft, c_hard], bounds=bounds + [(0, None)], method="highs"
+    )
     assert res.status == 0, res.message
     return float(res.x[n])
 
