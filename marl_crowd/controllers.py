@@ -12,7 +12,7 @@ from typing import Any
 
 from marl_crowd.config import FLAT_FIELDS, WorldConfig
 from policies.robots import CONTROLLERS, ControllerContext, MotionGMM, RobotController, RobotLimits, build_controller
-from policies.robots.registry import is_policy_file
+from policies.robots.registry import is_policy_file, unfiltered_name
 
 #: World options a trained policy depends on: its observation layout and its robot.
 POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "num_obstacles",
@@ -47,12 +47,13 @@ def make_controller(name: str, world: Any, **options: Any) -> RobotController:
     """The controller ``name`` for ``world`` (a ``CrowdWorld`` or a view of one).
 
     ``name``: a registered controller (:data:`CONTROLLERS`), an exported policy file (``*.pt``) or
-    an import path ``"my_pkg.my_module:MyController"``; ``options`` go to its factory (e.g.
-    ``make_controller("cvar_bf_qp", world, beta=0.2)``).
+    an import path ``"my_pkg.my_module:MyController"``, optionally with ``+sf`` appended for a
+    post-hoc safety filter; ``options`` go to its factory or to the filter (e.g.
+    ``make_controller("cvar_bf_qp", world, beta=0.2)``, ``make_controller("run/policy.pt+sf", world)``).
     """
     context = controller_context(world)
-    if isinstance(name, str) and is_policy_file(name):
-        _check_policy_layout(name, context)
+    if isinstance(name, str) and is_policy_file(unfiltered_name(name)):
+        _check_policy_layout(unfiltered_name(name), context)
     return build_controller(name, context, **options)
 
 

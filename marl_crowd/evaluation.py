@@ -26,7 +26,7 @@ from marl_crowd.controllers import make_controller, policy_world_options
 from marl_crowd.metrics import EpisodeLog, summarize
 from marl_crowd.world import CrowdWorld
 from policies.robots import RobotController
-from policies.robots.registry import is_policy_file
+from policies.robots.registry import is_policy_file, unfiltered_name
 
 METRICS = ("success_rate", "collision_rate", "timeout_rate", "avg_return", "traj_time", "min_dist",
            "infeasible_rate", "mean_beta", "mean_delta_r")
@@ -95,8 +95,9 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
 def controller_world_options(controller_name: str, world_kwargs: dict[str, Any]) -> dict[str, Any]:
     """The world options to evaluate ``controller_name`` in: a policy file's own robot and
     observation settings (:func:`~marl_crowd.controllers.policy_world_options`), then ``world_kwargs``."""
-    if is_policy_file(controller_name):
-        return {**policy_world_options(controller_name), **world_kwargs}
+    policy = unfiltered_name(controller_name)  # a filtered policy needs its policy's world
+    if is_policy_file(policy):
+        return {**policy_world_options(policy), **world_kwargs}
     return dict(world_kwargs)
 
 

@@ -140,6 +140,10 @@ def test_controller_by_import_path(app, tmp_path, monkeypatch):
     click(panel.step)
     assert torch.equal(app.session.world.positions[0, 0], start)  # the user's controller drives the robot
     assert "β = –" in panel.safety.content  # no safety layer to show
+    panel.checkpoint.value = "viewer_user_controllers:Still+sf"  # the same, with a post-hoc safety filter
+    click(panel.load_checkpoint)
+    click(panel.step)
+    assert app.session.controller.safety_pass is not None and "β = –" not in panel.safety.content
 
 
 def test_overlays_toggle(app):

@@ -1,8 +1,13 @@
-"""The optimisation baselines: a goal-seeking nominal control through a fixed-parameter safety QP.
+"""A post-hoc safety filter around any controller, and the optimisation baselines built with it.
 
-* ``cvar_bf_qp`` -- the CVaR-BF-QP with a fixed risk level (``beta`` split uniformly over the
-  observed obstacles) and safety margin ``delta_r``;
-* ``cbf_qp`` -- the deterministic CBF-QP (sigma = 0, the obstacles' mean velocities).
+:class:`SafetyFiltered` projects another controller's control through a fixed-parameter safety QP
+-- the CVaR-BF-QP (``risk="cvar"``, risk level ``beta`` split uniformly over the observed
+obstacles) or the deterministic CBF-QP (``"deterministic"``, sigma = 0, the obstacles' mean
+velocities) -- with safety margin ``delta_r``. Around a policy it is the "+ SF" rows of the
+paper's Table I (``"<name or policy.pt>+sf"``); around goal seeking it is the baselines
+
+* ``cvar_bf_qp`` -- the CVaR-BF-QP over the goal-seeking nominal control;
+* ``cbf_qp`` -- the CBF-QP over the goal-seeking nominal control.
 
 Like every robot controller they read only the observation. The safety layer's settings are
 :class:`safety.filter.FilterConfig`'s (its defaults are the only defaults): any of its fields
@@ -18,7 +23,7 @@ import torch
 from torch import Tensor
 
 from policies.observation import split_observation
-from policies.robots.base import Controller, ControllerContext
+from policies.robots.base import Controller, ControllerContext, RobotController
 from policies.robots.goal_seeking import GoalSeeking
 from policies.safety_pass import SafetyPass
 from safety import CVaRBarrierFilter, constant_velocity_gmm
@@ -27,25 +32,28 @@ from safety.filter import FilterConfig
 #: FilterConfig fields the world's robot decides; the others are options of the controller.
 ROBOT_FIELDS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "risk", "beta_max")
 FILTER_OPTIONS = tuple(f.name for f in dataclasses.fields(FilterConfig) if f.name not in ROBOT_FIELDS)
+RISKS = ("cvar", "deterministic")
 
 
-class FilteredGoalSeeking(Controller):
-    """``GoalSeeking`` nominal control projected by a CVaR-BF-QP (``risk="cvar"``) or CBF-QP
-    (``"deterministic"``); ``beta`` in (0, 1) is the total risk level, ``delta_r`` >= 0 m the margin."""
+class SafetyFiltered(Controller):
+    """``inner``'s control (the nominal) projected by a CVaR-BF-QP (``risk="cvar"``) or CBF-QP
+    (``"deterministic"``); ``beta`` in (0, 1) is the total risk level, ``delta_r`` >= 0 m the margin.
+    Its ``safety_pass`` describes the filter's work (``u_nom`` is ``inner``'s control)."""
 
-    def __init__(self, context: ControllerContext, risk: str = "cvar", beta: float = 0.1, delta_r: float = 0.0,
-                 heading_gain: float = 2.0, **filter_options: object) -> None:
+    def __init__(self, inner: RobotController, context: ControllerContext, risk: str = "cvar", beta: float = 0.1,
+                 delta_r: float = 0.0, **filter_options: object) -> None:
+        if risk not in RISKS:
+            raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
         if not 0 < beta < 1:
             raise ValueError(f"beta must be in (0, 1), got {beta!r}")
         if not delta_r >= 0:
             raise ValueError(f"delta_r must be >= 0 metres, got {delta_r!r}")
         unknown = sorted(set(filter_options) - set(FILTER_OPTIONS))
         if unknown:
-            raise ValueError(f"unknown safety-filter option(s) {unknown}; allowed: beta, delta_r, heading_gain, "
+            raise ValueError(f"unknown safety-filter option(s) {unknown}; allowed: risk, beta, delta_r, "
                              f"{', '.join(FILTER_OPTIONS)}")
         robot = context.robot
-        self.layout, self.beta, self.delta_r, self.gmm = context.layout, beta, delta_r, context.gmm
-        self.nominal = GoalSeeking(context, heading_gain=heading_gain)
+        self.inner, self.layout, self.beta, self.delta_r, self.gmm = inner, context.layout, beta, delta_r, context.gmm
         self.filter = CVaRBarrierFilter(FilterConfig(
             robot_model=robot.model, robot_radius=robot.radius, v_max=robot.v_max, omega_max=robot.omega_max,
             lookahead=robot.lookahead, beta_max=beta, risk=risk, **filter_options))
@@ -55,7 +63,7 @@ class FilteredGoalSeeking(Controller):
     def __call__(self, observations: Tensor) -> Tensor:
         """observations (N, D) -> controls (N, 2)."""
         parts = split_observation(observations, self.layout)
-        u_nom = self.nominal(observations)
+        u_nom = self.inner(observations).to(observations.dtype)
         k = parts.obstacle_mask.shape[1]
         observed = parts.obstacle_mask.sum(1, keepdim=True).clamp_min(1)
         beta = (self.beta / observed).expand(-1, k).to(u_nom.dtype)  # uniform over the observed obstacles
@@ -67,6 +75,19 @@ class FilteredGoalSeeking(Controller):
             beta = torch.full_like(beta, float("nan"))
         self.safety_pass = SafetyPass(u_nom, beta, delta_r, u_safe, info.qp.infeasible, parts.obstacle_mask.any(1))
         return u_safe
+
+    def reset(self, mask: Tensor) -> None:
+        """The inner controller forgets what it must (the filter has no memory)."""
+        self.inner.reset(mask)
+
+
+class FilteredGoalSeeking(SafetyFiltered):
+    """:class:`SafetyFiltered` over :class:`GoalSeeking` (turning gain ``heading_gain`` 1/s)."""
+
+    def __init__(self, context: ControllerContext, risk: str = "cvar", beta: float = 0.1, delta_r: float = 0.0,
+                 heading_gain: float = 2.0, **filter_options: object) -> None:
+        super().__init__(GoalSeeking(context, heading_gain=heading_gain), context, risk=risk, beta=beta,
+                         delta_r=delta_r, **filter_options)
 
 
 def cbf_qp(context: ControllerContext, **options: object) -> FilteredGoalSeeking:

@@ -5,7 +5,10 @@ A name is one of
 * a registered name (:data:`CONTROLLERS`; add one with :func:`register_controller`);
 * an exported policy file (``*.pt``, written by ``scripts/train.py``);
 * an import path ``"my_pkg.my_module:MyController"`` (the way rsl-rl resolves ``class_name``) of a
-  class or function called as ``factory(context, **options)``.
+  class or function called as ``factory(context, **options)``;
+* any of these followed by ``+sf`` (:data:`SAFETY_FILTER_SUFFIX`): that controller with a post-hoc
+  safety filter (:class:`~policies.robots.filtered.SafetyFiltered`; the options go to the filter,
+  e.g. ``risk="deterministic"`` for a CBF-QP instead of the CVaR-BF-QP).
 
 Every factory takes a :class:`~policies.robots.base.ControllerContext` and keyword options and
 returns a :class:`~policies.robots.base.RobotController`.
@@ -19,10 +22,13 @@ import os
 from typing import Any, Callable
 
 from policies.robots.base import ControllerContext, RobotController
-from policies.robots.filtered import cbf_qp, cvar_bf_qp
+from policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
 from policies.robots.goal_seeking import GoalSeeking
 
 ControllerFactory = Callable[..., RobotController]
+
+#: A controller name ending in this gets a post-hoc safety filter ("+ SF" in the paper's Table I).
+SAFETY_FILTER_SUFFIX = "+sf"
 
 #: Registered controllers, name -> factory(context, **options).
 CONTROLLERS: dict[str, ControllerFactory] = {
@@ -34,14 +40,20 @@ CONTROLLERS: dict[str, ControllerFactory] = {
 
 def register_controller(name: str, factory: ControllerFactory, overwrite: bool = False) -> None:
     """Make ``name`` build controllers with ``factory(context, **options)``."""
-    if not isinstance(name, str) or not name or ":" in name or name.endswith(".pt"):
-        raise ValueError(f"a controller name must be a non-empty string without ':' and not ending in .pt, "
-                         f"got {name!r}")
+    if (not isinstance(name, str) or not name or ":" in name or name.endswith(".pt")
+            or name.endswith(SAFETY_FILTER_SUFFIX)):
+        raise ValueError(f"a controller name must be a non-empty string without ':' and not ending in .pt or "
+                         f"{SAFETY_FILTER_SUFFIX}, got {name!r}")
     if name in CONTROLLERS and not overwrite:
         raise ValueError(f"controller {name!r} is already registered; pass overwrite=True to replace it")
     if not callable(factory):
         raise TypeError(f"the factory of controller {name!r} must be callable, got {factory!r}")
     CONTROLLERS[name] = factory
+
+
+def unfiltered_name(name: str) -> str:
+    """``name`` without the safety-filter suffix (the controller the filter wraps)."""
+    return name[: -len(SAFETY_FILTER_SUFFIX)] if name.endswith(SAFETY_FILTER_SUFFIX) else name
 
 
 def is_policy_file(name: str) -> bool:
@@ -67,13 +79,15 @@ def resolve_import_path(path: str) -> Any:
 def describe_controllers() -> str:
     """One line naming the forms a controller name may take (for help texts and errors)."""
     return (f"one of {', '.join(CONTROLLERS)}, an exported policy file (*.pt) or an import path "
-            "'package.module:Class'")
+            f"'package.module:Class', each optionally with a safety filter ('{SAFETY_FILTER_SUFFIX}' appended)")
 
 
 def build_controller(name: str, context: ControllerContext, **options: Any) -> RobotController:
     """The controller ``name`` (see the module docstring) for a world described by ``context``."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
+    if name.endswith(SAFETY_FILTER_SUFFIX) and len(name) > len(SAFETY_FILTER_SUFFIX):
+        return SafetyFiltered(build_controller(unfiltered_name(name), context), context, **options)
     if name in CONTROLLERS:
         factory = CONTROLLERS[name]
     elif is_policy_file(name):
