@@ -12,7 +12,7 @@ from typing import Any
 
 from marl_crowd.config import FLAT_FIELDS, WorldConfig
 from policies.robots import CONTROLLERS, ControllerContext, MotionGMM, RobotController, RobotLimits, build_controller
-from policies.robots.registry import is_policy_file, unfiltered_name
+from policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
 
 #: World options a trained policy depends on: its observation layout and its robot.
 POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "num_obstacles",
@@ -52,9 +52,23 @@ def make_controller(name: str, world: Any, **options: Any) -> RobotController:
     ``make_controller("cvar_bf_qp", world, beta=0.2)``, ``make_controller("run/policy.pt+sf", world)``).
     """
     context = controller_context(world)
-    if isinstance(name, str) and is_policy_file(unfiltered_name(name)):
-        _check_policy_layout(unfiltered_name(name), context)
+    if isinstance(name, str):
+        wanted = observed_agents(name, getattr(world, "world", world).config)
+        if wanted is not None and wanted != context.layout.num_obstacles:
+            raise ValueError(f"controller {name!r} needs observations of {wanted} agents, this world gives "
+                             f"{context.layout.num_obstacles}; pass --num-obstacles {wanted} (num_obstacles={wanted})")
+        if is_policy_file(unfiltered_name(name)):
+            _check_policy_layout(unfiltered_name(name), context)
     return build_controller(name, context, **options)
+
+
+def observed_agents(name: str, config: WorldConfig) -> int | None:
+    """How many observed agents (``num_obstacles``) the controller ``name`` asks for with its
+    ``obstacles`` option in a world of ``config`` ("all": every other agent), or None."""
+    wanted = required_obstacles(name)
+    if wanted == "all":
+        return max(config.num_robots + config.pedestrians.num - 1, 1)
+    return wanted
 
 
 def policy_world_options(path: str) -> dict[str, Any]:
@@ -85,4 +99,4 @@ def _check_policy_layout(path: str, context: ControllerContext) -> None:
 
 
 __all__ = ["CONTROLLERS", "POLICY_WORLD_OPTIONS", "controller_context", "flat_value", "make_controller",
-           "policy_world_options"]
+           "observed_agents", "policy_world_options"]

@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from marl_crowd.config import world_config
-from marl_crowd.controllers import make_controller, policy_world_options
+from marl_crowd.controllers import make_controller, observed_agents, policy_world_options
 from marl_crowd.metrics import EpisodeLog, summarize
 from marl_crowd.world import CrowdWorld
 from policies.robots import RobotController
@@ -92,13 +92,16 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
     return runs
 
 
-def controller_world_options(controller_name: str, world_kwargs: dict[str, Any]) -> dict[str, Any]:
+def controller_world_options(controller_name: str, world_kwargs: dict[str, Any],
+                             preset: str | None = None) -> dict[str, Any]:
     """The world options to evaluate ``controller_name`` in: a policy file's own robot and
-    observation settings (:func:`~marl_crowd.controllers.policy_world_options`), then ``world_kwargs``."""
+    observation settings (:func:`~marl_crowd.controllers.policy_world_options`), then ``world_kwargs``,
+    then the observed agents the name asks for (``[obstacles=K|all]``, which changes what the robot
+    observes, never the episodes: the same seeds give the same crowds)."""
     policy = unfiltered_name(controller_name)  # a filtered policy needs its policy's world
-    if is_policy_file(policy):
-        return {**policy_world_options(policy), **world_kwargs}
-    return dict(world_kwargs)
+    options = {**policy_world_options(policy), **world_kwargs} if is_policy_file(policy) else dict(world_kwargs)
+    wanted = observed_agents(controller_name, world_config(preset=preset, **options))
+    return options if wanted is None else {**options, "num_obstacles": wanted}
 
 
 def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_seed: int = 0, device: str = "cpu",
@@ -108,7 +111,7 @@ def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_se
     metrics; each summary entry has ``mean``, ``std`` and ``runs`` (how many runs define it)."""
     if seeds < 1 or episodes < 1:
         raise ValueError(f"seeds and episodes must be >= 1, got seeds={seeds}, episodes={episodes}")
-    world_kwargs = controller_world_options(controller_name, world_kwargs)
+    world_kwargs = controller_world_options(controller_name, world_kwargs, preset)
     cfg = world_config(preset=preset, **world_kwargs)
     if episodes % cfg.num_robots:
         raise ValueError(f"episodes ({episodes}) must be a multiple of num_robots ({cfg.num_robots})")

@@ -18,7 +18,7 @@ import sys
 import time
 
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
-from marl_crowd.config import world_config
+from marl_crowd.config import world_config, world_kwargs_from_args
 from marl_crowd.controllers import make_controller
 from marl_crowd.evaluation import check_output, controller_world_options, evaluate, format_markdown, write_results
 from marl_crowd.presets import PRESETS
@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     try:
         check_output(args.out_dir, args.overwrite)
         for name in args.controllers:
-            options[name] = world_options(parser, args, args.preset, base=controller_world_options(name, {}))
+            base = controller_world_options(name, world_kwargs_from_args(args), args.preset)
+            options[name] = world_options(parser, args, args.preset, base=base)
             make_controller(name, CrowdWorld(1, world_config(preset=args.preset, **options[name])))
     except USER_ERRORS as error:
         parser.error(str(error))

@@ -15,6 +15,7 @@ import time
 
 import marl_crowd
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
+from marl_crowd.config import world_kwargs_from_args
 from marl_crowd.evaluation import LABELS, METRICS, UNITS, controller_world_options, run_protocol
 from policies.robots import describe_controllers
 
@@ -29,7 +30,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     try:
-        base = controller_world_options(args.controller, {})
+        base = controller_world_options(args.controller, world_kwargs_from_args(args))
     except USER_ERRORS as error:
         parser.error(str(error))
     options = world_options(parser, args, base=base)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import threading
 
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
+from marl_crowd.config import world_kwargs_from_args
 from marl_crowd.evaluation import controller_world_options
 from marl_crowd.presets import preset_options
 from marl_crowd.viewer import Session, ViewerApp, save_recording
@@ -37,7 +38,8 @@ def main(argv: list[str] | None = None) -> ViewerApp | None:
     if args.replay and len(args.replay) > 2:
         parser.error("--replay takes one or two recordings")
     try:
-        base = {**(preset_options(args.preset) if args.preset else {}), **controller_world_options(args.controller, {})}
+        base = {**(preset_options(args.preset) if args.preset else {}),
+                **controller_world_options(args.controller, world_kwargs_from_args(args), args.preset)}
         session = Session(args.controller, seed=args.seed, **world_options(parser, args, base=base))
     except USER_ERRORS as error:
         parser.error(str(error))

@@ -44,7 +44,7 @@ def user_module(tmp_path, monkeypatch):
 
 
 def test_registered_names_build_for_every_robot_model():
-    assert {"goal_seeking", "cbf_qp", "cvar_bf_qp"} <= set(marl_crowd.CONTROLLERS)
+    assert {"goal_seeking", "p_control", "cbf_qp", "cvar_bf_qp"} <= set(marl_crowd.CONTROLLERS)
     for model in ("single_integrator", "unicycle"):
         world = marl_crowd.make_world(3, seed=0, robot_model=model, num_pedestrians=4)
         obs = world.reset().reshape(3, -1)
@@ -53,7 +53,7 @@ def test_registered_names_build_for_every_robot_model():
             controller.reset(torch.ones(3, dtype=torch.bool))
             controls = controller(obs)
             assert controls.shape == (3, 2) and torch.isfinite(controls).all()
-            assert (controller.safety_pass is None) == (name == "goal_seeking")
+            assert (controller.safety_pass is None) == (name in ("goal_seeking", "p_control"))
 
 
 def test_controller_options_reach_the_filter_and_bad_ones_are_named():
@@ -203,3 +203,53 @@ def test_goal_seeking_refuses_the_robot_frame():
     with pytest.raises(ValueError, match="observation_frame='world'"):
         marl_crowd.make_controller("goal_seeking", marl_crowd.make_world(1, observation_frame="robot"))
     assert isinstance(marl_crowd.make_controller("goal_seeking", marl_crowd.make_world(1)), GoalSeeking)
+
+
+def test_controller_specs_with_options_in_brackets():
+    from policies.robots.registry import required_obstacles, split_spec
+
+    assert split_spec("cvar_bf_qp[beta=0.2, solver=piqp,obstacles=all]") == (
+        "cvar_bf_qp", {"beta": 0.2, "solver": "piqp", "obstacles": "all"})
+    assert split_spec("cbf_qp[obstacles=3]+sf[beta=0.2]") == ("cbf_qp[obstacles=3]+sf", {"beta": 0.2})
+    assert required_obstacles("cbf_qp[obstacles=3]+sf[beta=0.2]") == 3 and required_obstacles("cbf_qp") is None
+    with pytest.raises(ValueError, match="key=value"):
+        split_spec("cbf_qp[alpha]")
+    with pytest.raises(ValueError, match="obstacles must be an integer >= 1 or 'all'"):
+        required_obstacles("cbf_qp[obstacles=0]")
+    world = marl_crowd.make_world(2, num_pedestrians=3)
+    controller = marl_crowd.make_controller("cvar_bf_qp[beta=0.2,alpha=1.5]", world)
+    assert (controller.beta, controller.filter.config.alpha) == (0.2, 1.5)
+
+
+def test_obstacles_option_asks_the_world_and_never_changes_the_episodes():
+    from marl_crowd.evaluation import evaluate
+
+    world = marl_crowd.make_world(2, num_pedestrians=5)
+    with pytest.raises(ValueError, match="needs observations of 5 agents.*--num-obstacles 5"):
+        marl_crowd.make_controller("cbf_qp[obstacles=all]", world)
+    seeing_all = marl_crowd.make_controller("cbf_qp[obstacles=all]", marl_crowd.make_world(2, num_pedestrians=5,
+                                                                                           num_obstacles=5))
+    assert seeing_all.layout.num_obstacles == 5
+    plain = evaluate("goal_seeking", seeds=2, episodes=6, num_pedestrians=5)
+    wide = evaluate("goal_seeking[obstacles=all]", seeds=2, episodes=6, num_pedestrians=5)
+    assert wide["world"]["num_obstacles"] == 5 and "num_obstacles" not in plain["world"]
+    assert [r["success_rate"] for r in wide["runs"]] == [r["success_rate"] for r in plain["runs"]]
+    assert [r["avg_return"] for r in wide["runs"]] == [r["avg_return"] for r in plain["runs"]]
+
+
+def test_p_control_nominal_against_hand_computed_controls():
+    world = marl_crowd.make_world(1)
+    controller = marl_crowd.make_controller("p_control", world)
+    obs = torch.zeros(2, world.layout.size)
+    obs[0, :4] = torch.tensor([0.0, 0.0, 3.0, 4.0])  # far: (2.95, 3.95) saturated at 1.5 m/s
+    obs[1, :4] = torch.tensor([0.0, 0.0, 0.5, 0.03])  # near: (0.45, 0), the y offset inside the dead zone
+    far = torch.tensor([2.95, 3.95]) * 1.5 / math.hypot(2.95, 3.95)
+    assert torch.allclose(controller(obs), torch.stack([far, torch.tensor([0.45, 0.0])]), atol=1e-6)
+    unicycle = marl_crowd.make_world(1, robot_model="unicycle")
+    uni = marl_crowd.make_controller("p_control", unicycle)
+    obs[1, 6] = math.pi / 2  # facing +y: the x velocity turns it, v = 0
+    expected = torch.tensor([[far[0], min(far[1] / 0.2, math.pi / 2)], [0.0, -math.pi / 2]])
+    assert torch.allclose(uni(obs), expected, atol=1e-6)
+    assert isinstance(marl_crowd.make_controller("cbf_qp[nominal=p_control]", world).inner, type(controller))
+    with pytest.raises(ValueError, match="nominal must be one of"):
+        marl_crowd.make_controller("cbf_qp[nominal=pid]", world)

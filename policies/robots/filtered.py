@@ -7,7 +7,10 @@ velocities) -- with safety margin ``delta_r``. Around a policy it is the "+ SF" 
 paper's Table I (``"<name or policy.pt>+sf"``); around goal seeking it is the baselines
 
 * ``cvar_bf_qp`` -- the CVaR-BF-QP over the goal-seeking nominal control;
-* ``cbf_qp`` -- the CBF-QP over the goal-seeking nominal control.
+* ``cbf_qp`` -- the CBF-QP over the goal-seeking nominal control;
+
+both with ``nominal="p_control"`` for the paper code's P-control nominal instead
+(:class:`~policies.robots.p_control.PControl`).
 
 Like every robot controller they read only the observation. The safety layer's settings are
 :class:`safety.filter.FilterConfig`'s (its defaults are the only defaults): any of its fields
@@ -25,6 +28,7 @@ from torch import Tensor
 from policies.observation import split_observation
 from policies.robots.base import Controller, ControllerContext, RobotController
 from policies.robots.goal_seeking import GoalSeeking
+from policies.robots.p_control import PControl
 from policies.safety_pass import SafetyPass
 from safety import CVaRBarrierFilter, constant_velocity_gmm
 from safety.filter import FilterConfig
@@ -90,13 +94,26 @@ class FilteredGoalSeeking(SafetyFiltered):
                          delta_r=delta_r, **filter_options)
 
 
-def cbf_qp(context: ControllerContext, **options: object) -> FilteredGoalSeeking:
-    """The deterministic CBF-QP over the goal-seeking nominal."""
+NOMINALS = ("goal_seeking", "p_control")
+
+
+def _baseline(context: ControllerContext, risk: str, nominal: str, options: dict) -> SafetyFiltered:
+    # The nominal's own options (heading_gain; gain, dead_zone) go to it, the rest to the filter.
+    if nominal == "goal_seeking":
+        return FilteredGoalSeeking(context, risk=risk, **options)
+    if nominal == "p_control":
+        own = {key: options.pop(key) for key in ("gain", "dead_zone") if key in options}
+        return SafetyFiltered(PControl(context, **own), context, risk=risk, **options)
+    raise ValueError(f"nominal must be one of {NOMINALS}, got {nominal!r}")
+
+
+def cbf_qp(context: ControllerContext, nominal: str = "goal_seeking", **options: object) -> SafetyFiltered:
+    """The deterministic CBF-QP over the goal-seeking (or the code's P-control) nominal."""
     if "beta" in options:
         raise ValueError("cbf_qp has no risk level: beta is an option of cvar_bf_qp")
-    return FilteredGoalSeeking(context, risk="deterministic", **options)
+    return _baseline(context, "deterministic", nominal, options)
 
 
-def cvar_bf_qp(context: ControllerContext, **options: object) -> FilteredGoalSeeking:
-    """The CVaR-BF-QP with a fixed risk level over the goal-seeking nominal."""
-    return FilteredGoalSeeking(context, risk="cvar", **options)
+def cvar_bf_qp(context: ControllerContext, nominal: str = "goal_seeking", **options: object) -> SafetyFiltered:
+    """The CVaR-BF-QP with a fixed risk level over the goal-seeking (or P-control) nominal."""
+    return _baseline(context, "cvar", nominal, options)

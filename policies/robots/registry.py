@@ -8,7 +8,12 @@ A name is one of
   class or function called as ``factory(context, **options)``;
 * any of these followed by ``+sf`` (:data:`SAFETY_FILTER_SUFFIX`): that controller with a post-hoc
   safety filter (:class:`~policies.robots.filtered.SafetyFiltered`; the options go to the filter,
-  e.g. ``risk="deterministic"`` for a CBF-QP instead of the CVaR-BF-QP).
+  e.g. ``risk="deterministic"`` for a CBF-QP instead of the CVaR-BF-QP);
+* any of these with options in brackets, ``"cvar_bf_qp[beta=0.2,alpha=1]"`` (:func:`split_spec`),
+  so that a command line, a result table or the viewer can name a configured controller. The
+  option ``obstacles`` (an integer K >= 1 or ``"all"``) belongs to every controller: how many
+  observed agents its observation must hold -- the world supplies them (``num_obstacles``), the
+  controller does not see it.
 
 Every factory takes a :class:`~policies.robots.base.ControllerContext` and keyword options and
 returns a :class:`~policies.robots.base.RobotController`.
@@ -16,6 +21,7 @@ returns a :class:`~policies.robots.base.RobotController`.
 
 from __future__ import annotations
 
+import ast
 import importlib
 import inspect
 import os
@@ -24,6 +30,7 @@ from typing import Any, Callable
 from policies.robots.base import ControllerContext, RobotController
 from policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
 from policies.robots.goal_seeking import GoalSeeking
+from policies.robots.p_control import PControl
 
 ControllerFactory = Callable[..., RobotController]
 
@@ -33,6 +40,7 @@ SAFETY_FILTER_SUFFIX = "+sf"
 #: Registered controllers, name -> factory(context, **options).
 CONTROLLERS: dict[str, ControllerFactory] = {
     "goal_seeking": GoalSeeking,
+    "p_control": PControl,
     "cbf_qp": cbf_qp,
     "cvar_bf_qp": cvar_bf_qp,
 }
@@ -51,8 +59,43 @@ def register_controller(name: str, factory: ControllerFactory, overwrite: bool =
     CONTROLLERS[name] = factory
 
 
+def split_spec(name: str) -> tuple[str, dict[str, Any]]:
+    """``"cvar_bf_qp[beta=0.2,obstacles=all]"`` -> ``("cvar_bf_qp", {"beta": 0.2, "obstacles": "all"})``;
+    values are Python literals where they parse as one, strings otherwise."""
+    if not (isinstance(name, str) and name.endswith("]") and "[" in name):
+        return name, {}
+    base, _, inside = name[:-1].rpartition("[")  # the trailing brackets: "a[x=1]+sf[y=2]" is +sf's
+    options: dict[str, Any] = {}
+    for item in filter(None, (part.strip() for part in inside.split(","))):
+        key, equals, text = item.partition("=")
+        if not equals or not key.strip().isidentifier():
+            raise ValueError(f"controller {name!r}: options in brackets are key=value pairs, got {item!r}")
+        try:
+            options[key.strip()] = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            options[key.strip()] = text.strip()
+    return base, options
+
+
+def required_obstacles(name: str) -> int | str | None:
+    """The ``obstacles`` option of ``name`` or of the controller a ``+sf`` filter wraps (the outer
+    one wins): an integer >= 1, ``"all"``, or None when the name sets none."""
+    while True:
+        base, options = split_spec(name)
+        if "obstacles" in options:
+            value = options["obstacles"]
+            if value != "all" and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ValueError(f"controller {name!r}: obstacles must be an integer >= 1 or 'all', got {value!r}")
+            return value
+        if not base.endswith(SAFETY_FILTER_SUFFIX):
+            return None
+        name = unfiltered_name(base)
+
+
 def unfiltered_name(name: str) -> str:
-    """``name`` without the safety-filter suffix (the controller the filter wraps)."""
+    """``name`` without its bracketed options and the safety-filter suffix (the controller the
+    filter wraps, with its own options)."""
+    name = split_spec(name)[0]
     return name[: -len(SAFETY_FILTER_SUFFIX)] if name.endswith(SAFETY_FILTER_SUFFIX) else name
 
 
@@ -79,13 +122,17 @@ def resolve_import_path(path: str) -> Any:
 def describe_controllers() -> str:
     """One line naming the forms a controller name may take (for help texts and errors)."""
     return (f"one of {', '.join(CONTROLLERS)}, an exported policy file (*.pt) or an import path "
-            f"'package.module:Class', each optionally with a safety filter ('{SAFETY_FILTER_SUFFIX}' appended)")
+            f"'package.module:Class', each optionally with a safety filter ('{SAFETY_FILTER_SUFFIX}' appended) and "
+            "options in brackets ('cvar_bf_qp[beta=0.2,obstacles=all]')")
 
 
 def build_controller(name: str, context: ControllerContext, **options: Any) -> RobotController:
     """The controller ``name`` (see the module docstring) for a world described by ``context``."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
+    required_obstacles(name)  # validated here; the world supplies them (marl_crowd.make_controller checks)
+    name, spec_options = split_spec(name)
+    options = {key: value for key, value in {**spec_options, **options}.items() if key != "obstacles"}
     if name.endswith(SAFETY_FILTER_SUFFIX) and len(name) > len(SAFETY_FILTER_SUFFIX):
         return SafetyFiltered(build_controller(unfiltered_name(name), context), context, **options)
     if name in CONTROLLERS:
