@@ -53,7 +53,7 @@ def test_registered_names_build_for_every_robot_model():
             controller.reset(torch.ones(3, dtype=torch.bool))
             controls = controller(obs)
             assert controls.shape == (3, 2) and torch.isfinite(controls).all()
-            assert (controller.safety_pass is None) == (name in ("goal_seeking", "p_control"))
+            assert (controller.safety_pass is None) == (name in ("goal_seeking", "p_control", "orca"))
 
 
 def test_controller_options_reach_the_filter_and_bad_ones_are_named():

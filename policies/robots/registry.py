@@ -30,6 +30,7 @@ from typing import Any, Callable
 from policies.robots.base import ControllerContext, RobotController
 from policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
 from policies.robots.goal_seeking import GoalSeeking
+from policies.robots.orca_robot import ORCARobot
 from policies.robots.p_control import PControl
 
 ControllerFactory = Callable[..., RobotController]
@@ -43,6 +44,7 @@ CONTROLLERS: dict[str, ControllerFactory] = {
     "p_control": PControl,
     "cbf_qp": cbf_qp,
     "cvar_bf_qp": cvar_bf_qp,
+    "orca": ORCARobot,
 }
 
 
