@@ -53,7 +53,8 @@ def test_registered_names_build_for_every_robot_model():
             controller.reset(torch.ones(3, dtype=torch.bool))
             controls = controller(obs)
             assert controls.shape == (3, 2) and torch.isfinite(controls).all()
-            assert (controller.safety_pass is None) == (name in ("goal_seeking", "p_control", "orca"))
+            blind = ("goal_seeking", "p_control", "orca")  # no safety layer to describe
+            assert (controller.safety_pass is None) == (name in blind)
 
 
 def test_controller_options_reach_the_filter_and_bad_ones_are_named():
@@ -253,3 +254,10 @@ def test_p_control_nominal_against_hand_computed_controls():
     assert isinstance(marl_crowd.make_controller("cbf_qp[nominal=p_control]", world).inner, type(controller))
     with pytest.raises(ValueError, match="nominal must be one of"):
         marl_crowd.make_controller("cbf_qp[nominal=pid]", world)
+
+
+def test_reported_beta_counts_only_observed_slots():
+    from marl_crowd.evaluation import evaluate
+
+    summary = evaluate("cvar_bf_qp", seeds=1, episodes=4, num_pedestrians=1, num_obstacles=3)["summary"]
+    assert summary["mean_beta"]["mean"] == pytest.approx(0.1)  # one pedestrian in three slots: still beta

@@ -68,9 +68,9 @@ class SafetyFiltered(Controller):
         """observations (N, D) -> controls (N, 2)."""
         parts = split_observation(observations, self.layout)
         u_nom = self.inner(observations).to(observations.dtype)
-        k = parts.obstacle_mask.shape[1]
         observed = parts.obstacle_mask.sum(1, keepdim=True).clamp_min(1)
-        beta = (self.beta / observed).expand(-1, k).to(u_nom.dtype)  # uniform over the observed obstacles
+        # uniform over the observed obstacles; empty slots carry none (what the logs sum)
+        beta = torch.where(parts.obstacle_mask, self.beta / observed, 0.0).to(u_nom.dtype)
         delta_r = torch.full_like(beta, self.delta_r)
         gmm = constant_velocity_gmm(parts.obstacle_vel, self.gmm.weights, self.gmm.stds, self.gmm.lateral_ratio)
         u_safe, info = self.filter(parts.state, parts.obstacle_pos, parts.obstacle_radius, parts.obstacle_mask, gmm,

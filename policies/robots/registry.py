@@ -27,6 +27,7 @@ import inspect
 import os
 from typing import Any, Callable
 
+from policies.robots.adaptive_cvar import adaptive_cvar_bf
 from policies.robots.base import ControllerContext, RobotController
 from policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
 from policies.robots.goal_seeking import GoalSeeking
@@ -45,6 +46,7 @@ CONTROLLERS: dict[str, ControllerFactory] = {
     "cbf_qp": cbf_qp,
     "cvar_bf_qp": cvar_bf_qp,
     "orca": ORCARobot,
+    "adaptive_cvar_bf": adaptive_cvar_bf,
 }
 
 
