@@ -159,14 +159,21 @@ class CVaRBarrierFilter:
             velocity = gmm.mean() if cfg.deterministic_rows == "mean" else gmm.means
             G, h = cbf_barrier_rows(point, g, obstacle_pos, obstacle_radius, velocity, delta_r, **common)
 
-        batch, like = u_nom.shape[0], dict(dtype=u_nom.dtype, device=u_nom.device)
-        lb = ub = None
-        hard_rows = 0
-        if cfg.robot_model == "single_integrator" and cfg.input_set == "polygon":
-            G_in, h_in = polygon_input_rows(cfg.v_max, cfg.polygon_sides, batch, **like)
-            G, h = torch.cat((G_in, G), dim=1), torch.cat((h_in, h), dim=1)
-            hard_rows = cfg.polygon_sides
-        else:
-            lb, ub = box_input_bounds(cfg.robot_model, cfg.v_max, cfg.omega_max, batch, **like)
-        u_safe, qp = solve_qp(u_nom, G, h, lb, ub, solver=cfg.solver, return_info=True, hard_rows=hard_rows)
-        return u_safe, FilterInfo(qp=qp, G=G, h=h, lb=lb, ub=ub, hard_rows=hard_rows)
+        return project(cfg, u_nom, G, h)
+
+
+def project(config: FilterConfig, u_nom: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, FilterInfo]:
+    """``u_nom (B, 2)`` projected onto the barrier rows ``G (B, m, 2) u <= h (B, m)`` and the input
+    set of ``config`` (the single integrator's polygon as hard rows on top, or the box bounds).
+    Returns ``u_safe (B, 2)`` and the :class:`FilterInfo` of the solve."""
+    batch, like = u_nom.shape[0], dict(dtype=u_nom.dtype, device=u_nom.device)
+    lb = ub = None
+    hard_rows = 0
+    if config.robot_model == "single_integrator" and config.input_set == "polygon":
+        G_in, h_in = polygon_input_rows(config.v_max, config.polygon_sides, batch, **like)
+        G, h = torch.cat((G_in, G), dim=1), torch.cat((h_in, h), dim=1)
+        hard_rows = config.polygon_sides
+    else:
+        lb, ub = box_input_bounds(config.robot_model, config.v_max, config.omega_max, batch, **like)
+    u_safe, qp = solve_qp(u_nom, G, h, lb, ub, solver=config.solver, return_info=True, hard_rows=hard_rows)
+    return u_safe, FilterInfo(qp=qp, G=G, h=h, lb=lb, ub=ub, hard_rows=hard_rows)

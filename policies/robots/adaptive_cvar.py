@@ -62,15 +62,12 @@ from safety import constant_velocity_gmm
 from safety.barrier import (
     barrier_gradient,
     barrier_value,
-    box_input_bounds,
     control_point,
     lie_derivative,
-    polygon_input_rows,
 )
 from safety.cvar import cvar_coefficient
-from safety.filter import FilterConfig
+from safety.filter import FilterConfig, project
 from safety.gmm import GaussianMixture
-from safety.qp import solve_qp
 
 #: Their risk-level candidates (``controller/cvar_cbf_controller_nlp_beta_dt.py``, ``beta_candidates``).
 DEFAULT_BETA_GRID: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
@@ -214,9 +211,8 @@ class AdaptiveCVaRFiltered(Controller):
         parts = split_observation(observations, self.layout)
         u_nom = self.inner(observations).to(observations.dtype)
         N, K = parts.obstacle_mask.shape
-        like = dict(dtype=u_nom.dtype, device=u_nom.device)
         mask = parts.obstacle_mask
-        grid = torch.tensor(self.beta_grid, **like)
+        grid = torch.tensor(self.beta_grid, dtype=u_nom.dtype, device=u_nom.device)
         observed = mask.sum(1, keepdim=True).clamp_min(1)
         # uniform split, computed as SafetyFiltered does (so each grid entry's rows are cvar_bf_qp's, bit for bit)
         beta = torch.stack([b / observed for b in self.beta_grid], dim=1).expand(N, grid.numel(), K).to(u_nom.dtype)
@@ -231,19 +227,9 @@ class AdaptiveCVaRFiltered(Controller):
         gmm = constant_velocity_gmm(parts.obstacle_vel, self.gmm.weights, self.gmm.stds, self.gmm.lateral_ratio)
         G, h = grid_barrier_rows(lie_derivative(grad, g), value, grad, gmm, beta, mask, cfg.alpha)
         size, m = N * grid.numel(), G.shape[2]
-        G, h = G.reshape(size, m, 2), h.reshape(size, m)
-        lb = ub = None
-        hard_rows = 0
-        if cfg.robot_model == "single_integrator" and cfg.input_set == "polygon":
-            G_in, h_in = polygon_input_rows(cfg.v_max, cfg.polygon_sides, size, **like)
-            G, h = torch.cat((G_in, G), dim=1), torch.cat((h_in, h), dim=1)
-            hard_rows = cfg.polygon_sides
-        else:
-            lb, ub = box_input_bounds(cfg.robot_model, cfg.v_max, cfg.omega_max, size, **like)
-        u_all, info = solve_qp(u_nom.repeat_interleave(grid.numel(), dim=0), G, h, lb, ub, solver=cfg.solver,
-                               return_info=True, hard_rows=hard_rows)
-
-        feasible = (~info.infeasible).to(u_nom.device).view(N, grid.numel())
+        u_all, info = project(cfg, u_nom.repeat_interleave(grid.numel(), dim=0), G.reshape(size, m, 2),
+                              h.reshape(size, m))
+        feasible = (~info.qp.infeasible).to(u_nom.device).view(N, grid.numel())
         any_feasible = feasible.any(1)
         # the first (most conservative) feasible grid value; none feasible: the last, relaxed
         index = torch.where(any_feasible, feasible.to(torch.uint8).argmax(1), grid.numel() - 1)
