@@ -56,6 +56,7 @@ from torch.nn import functional
 
 from policies.observation import split_observation
 from policies.robots.base import Controller, ControllerContext, RobotController
+from policies.robots.filtered import robot_filter_config
 from policies.robots.goal_seeking import GoalSeeking
 from policies.safety_pass import SafetyPass
 from safety import constant_velocity_gmm
@@ -66,7 +67,7 @@ from safety.barrier import (
     lie_derivative,
 )
 from safety.cvar import cvar_coefficient
-from safety.filter import FilterConfig, project
+from safety.filter import project
 from safety.gmm import GaussianMixture
 
 #: Their risk-level candidates (``controller/cvar_cbf_controller_nlp_beta_dt.py``, ``beta_candidates``).
@@ -184,19 +185,12 @@ class AdaptiveCVaRFiltered(Controller):
         self.beta_grid = check_beta_grid(beta_grid)
         if barrier not in BARRIERS:
             raise ValueError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
-        if not delta_r >= 0:
-            raise ValueError(f"delta_r must be >= 0 metres, got {delta_r!r}")
         if not (cone_rate > 0 and cone_speed > 0):
             raise ValueError(f"cone_rate and cone_speed must be > 0, got {cone_rate!r} and {cone_speed!r}")
-        unknown = sorted(set(filter_options) - set(FILTER_OPTIONS))
-        if unknown:
-            raise ValueError(f"unknown adaptive_cvar_bf option(s) {unknown}; allowed: beta_grid, barrier, delta_r, "
-                             f"cone_rate, cone_speed, heading_gain, {', '.join(FILTER_OPTIONS)}")
-        robot = context.robot
-        # FilterConfig validates the shared settings; beta_max bounds the grid's total beta.
-        self.config = FilterConfig(robot_model=robot.model, robot_radius=robot.radius, v_max=robot.v_max,
-                                   omega_max=robot.omega_max, lookahead=robot.lookahead, beta_max=self.beta_grid[-1],
-                                   risk="cvar", **filter_options)
+        # beta_max bounds the grid's total beta
+        self.config = robot_filter_config(
+            context, "adaptive_cvar_bf", ("beta_grid", "barrier", "delta_r", "cone_rate", "cone_speed", "heading_gain"),
+            delta_r, filter_options, allowed=FILTER_OPTIONS, beta_max=self.beta_grid[-1], risk="cvar")
         self.inner, self.layout, self.gmm = inner, context.layout, context.gmm
         self.barrier, self.delta_r, self.cone_rate, self.cone_speed = barrier, float(delta_r), cone_rate, cone_speed
         self.safety_pass: SafetyPass | None = None

@@ -39,6 +39,23 @@ FILTER_OPTIONS = tuple(f.name for f in dataclasses.fields(FilterConfig) if f.nam
 RISKS = ("cvar", "deterministic")
 
 
+def robot_filter_config(context: ControllerContext, owner: str, own_options: tuple[str, ...], delta_r: float,
+                        filter_options: dict[str, object], allowed: tuple[str, ...] = FILTER_OPTIONS,
+                        **fixed: object) -> FilterConfig:
+    """The :class:`FilterConfig` of a controller's safety layer: the robot's limits from
+    ``context``, the controller's ``fixed`` fields (risk, beta_max) and the user's
+    ``filter_options`` (only the FilterConfig fields ``allowed``; errors name ``owner`` and every
+    allowed option, its ``own_options`` first). Checks the margin ``delta_r`` >= 0 m too."""
+    if not delta_r >= 0:
+        raise ValueError(f"delta_r must be >= 0 metres, got {delta_r!r}")
+    unknown = sorted(set(filter_options) - set(allowed))
+    if unknown:
+        raise ValueError(f"unknown {owner} option(s) {unknown}; allowed: {', '.join(own_options + allowed)}")
+    robot = context.robot
+    return FilterConfig(robot_model=robot.model, robot_radius=robot.radius, v_max=robot.v_max,
+                        omega_max=robot.omega_max, lookahead=robot.lookahead, **fixed, **filter_options)
+
+
 class SafetyFiltered(Controller):
     """``inner``'s control (the nominal) projected by a CVaR-BF-QP (``risk="cvar"``) or CBF-QP
     (``"deterministic"``); ``beta`` in (0, 1) is the total risk level, ``delta_r`` >= 0 m the margin.
@@ -50,17 +67,10 @@ class SafetyFiltered(Controller):
             raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
         if not 0 < beta < 1:
             raise ValueError(f"beta must be in (0, 1), got {beta!r}")
-        if not delta_r >= 0:
-            raise ValueError(f"delta_r must be >= 0 metres, got {delta_r!r}")
-        unknown = sorted(set(filter_options) - set(FILTER_OPTIONS))
-        if unknown:
-            raise ValueError(f"unknown safety-filter option(s) {unknown}; allowed: risk, beta, delta_r, "
-                             f"{', '.join(FILTER_OPTIONS)}")
-        robot = context.robot
+        config = robot_filter_config(context, "safety-filter", ("risk", "beta", "delta_r"), delta_r, filter_options,
+                                     beta_max=beta, risk=risk)
         self.inner, self.layout, self.beta, self.delta_r, self.gmm = inner, context.layout, beta, delta_r, context.gmm
-        self.filter = CVaRBarrierFilter(FilterConfig(
-            robot_model=robot.model, robot_radius=robot.radius, v_max=robot.v_max, omega_max=robot.omega_max,
-            lookahead=robot.lookahead, beta_max=beta, risk=risk, **filter_options))
+        self.filter = CVaRBarrierFilter(config)
         self.safety_pass: SafetyPass | None = None
 
     @torch.inference_mode()
