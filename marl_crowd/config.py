@@ -464,19 +464,25 @@ def _build(cls: type, values: dict, prefix: str = "") -> Any:
         raise
 
 
+def flat_value(config: WorldConfig, key: str) -> Any:
+    """The value of flat option ``key`` in ``config`` (tuples as lists, as JSON keeps them)."""
+    value: Any = config
+    for part in FLAT_FIELDS[key].split("."):
+        value = getattr(value, part)
+    return list(value) if isinstance(value, tuple) else value
+
+
 def add_world_arguments(parser: argparse.ArgumentParser) -> None:
     """Add one ``--flat-name`` option per entry of :data:`FLAT_FIELDS` (defaults: the paper's)."""
-    defaults = dataclasses.asdict(WorldConfig())
+    defaults = WorldConfig()
     group = parser.add_argument_group("world")
     for key, path in FLAT_FIELDS.items():
-        default = defaults
-        for part in path.split("."):
-            default = default[part]
+        default = flat_value(defaults, key)
         option = "--" + key.replace("_", "-")
         if _annotation(path).startswith("bool"):  # also the flags whose default is None (the scenario's rule)
             group.add_argument(option, dest=key, type=parse_bool, default=None, metavar="{true,false}",
                                help=f"default {default}")
-        elif isinstance(default, tuple):
+        elif isinstance(default, list):
             group.add_argument(option, dest=key, type=float, nargs=len(default), default=None,
                                help=f"default {' '.join(map(str, default))}")
         else:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from marl_crowd.config import FLAT_FIELDS, WorldConfig
+from marl_crowd.config import WorldConfig
 from policies.robots import CONTROLLERS, ControllerContext, MotionGMM, RobotController, RobotLimits, build_controller
 from policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
 
@@ -19,14 +19,6 @@ POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lo
                         "sensing_radius", "observation_frame")
 #: Flat option of each observation-layout field.
 LAYOUT_OPTIONS = {"robot_model": "robot_model", "num_obstacles": "num_obstacles", "frame": "observation_frame"}
-
-
-def flat_value(config: WorldConfig, key: str) -> Any:
-    """The value of flat option ``key`` in ``config`` (tuples as lists, as JSON keeps them)."""
-    value: Any = config
-    for part in FLAT_FIELDS[key].split("."):
-        value = getattr(value, part)
-    return list(value) if isinstance(value, tuple) else value
 
 
 def controller_context(world: Any) -> ControllerContext:
@@ -98,5 +90,5 @@ def _check_policy_layout(path: str, context: ControllerContext) -> None:
                          "sets it, or pass these)")
 
 
-__all__ = ["CONTROLLERS", "POLICY_WORLD_OPTIONS", "controller_context", "flat_value", "make_controller",
+__all__ = ["CONTROLLERS", "POLICY_WORLD_OPTIONS", "controller_context", "make_controller",
            "observed_agents", "policy_world_options"]

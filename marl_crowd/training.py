@@ -32,8 +32,8 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 from rsl_rl.utils.logger import Logger
 
-from marl_crowd.config import parse_bool, world_config
-from marl_crowd.controllers import POLICY_WORLD_OPTIONS, flat_value
+from marl_crowd.config import flat_value, parse_bool, world_config
+from marl_crowd.controllers import POLICY_WORLD_OPTIONS
 from marl_crowd.rl_env import CrowdVecEnv, vec_env
 from policies.actors import export_policy
 from policies.files import UnreadableFileError, read_torch_file, save_torch_file

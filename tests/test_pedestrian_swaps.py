@@ -5,8 +5,7 @@ import pytest
 import torch
 
 import marl_crowd
-from marl_crowd.config import FLAT_FIELDS, world_config
-from marl_crowd.controllers import flat_value
+from marl_crowd.config import FLAT_FIELDS, flat_value, world_config
 from marl_crowd.drivers import assignment
 from marl_crowd.presets import PRESETS
 

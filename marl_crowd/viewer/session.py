@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_crowd.config import SWAPPABLE, world_config
-from marl_crowd.controllers import flat_value, make_controller
+from marl_crowd.config import SWAPPABLE, flat_value, world_config
+from marl_crowd.controllers import make_controller
 from marl_crowd.presets import preset_options
 from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame, Recording
 from marl_crowd.world import CrowdWorld, StepResult
