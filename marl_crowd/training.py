@@ -1,6 +1,6 @@
 """Training a robot policy with rsl-rl's PPO on the crowd VecEnv: config, runner, checkpoints.
 
-Methods (``TrainConfig.method``):
+Methods (``TrainConfig.method``) are the registry of :mod:`marl_crowd.methods`, among them:
 
 * ``cvar_bf`` -- the proposed actor, the Gaussian over the CVaR-BF-QP's output and PPO's loss
   differentiated through the QP (``CVaRBarrierActor``, ``mode="through_layer"``);
@@ -34,12 +34,12 @@ from rsl_rl.utils.logger import Logger
 
 from marl_crowd.config import flat_value, parse_bool, world_config
 from marl_crowd.controllers import POLICY_WORLD_OPTIONS
+from marl_crowd.methods import METHODS
 from marl_crowd.rl_env import CrowdVecEnv, vec_env
 from policies.actors import export_policy
 from policies.files import UnreadableFileError, read_torch_file, save_torch_file
 from safety.filter import FilterConfig
 
-METHODS = ("cvar_bf", "cvar_bf_latent", "ppo")
 CHECKPOINT_KEYS = ("actor_state_dict", "critic_state_dict", "optimizer_state_dict", "iter")  # rsl-rl's format
 
 
@@ -82,7 +82,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         checks = [
-            (self.method in METHODS, "method", f"one of {METHODS}"),
+            (self.method in METHODS, "method", f"one of {tuple(METHODS)}"),
             (self.num_envs >= 1, "num_envs", ">= 1"),
             (self.iterations >= 1, "iterations", ">= 1"),
             (self.steps_per_env >= 1, "steps_per_env", ">= 1"),
@@ -113,21 +113,8 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
     world = cfg.world_config
     mlp = {"hidden_dims": list(cfg.hidden_dims), "activation": cfg.activation, "obs_normalization": True,
            "layout": layout, "relative_features": cfg.relative_features, "heading_features": cfg.heading_features}
-    actor = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std}}
-    if cfg.method == "ppo":
-        actor["class_name"] = "policies.actors.features:PolicyMLP"
-    else:
-        actor.update({
-            "class_name": "policies.actors.cvar_barrier:CVaRBarrierActor",
-            "mode": "through_layer" if cfg.method == "cvar_bf" else "latent",
-            "filter_cfg": {"robot_radius": world.robot.radius, "alpha": cfg.alpha, "v_max": world.robot.v_max,
-                           "omega_max": world.robot.omega_max, "lookahead": world.robot.lookahead,
-                           "beta_max": cfg.beta_max, "solver": cfg.solver, "input_set": cfg.input_set},
-            "gmm_weights": list(world.motion_noise.weights),
-            "gmm_stds": list(world.motion_noise.stds),
-            "gmm_lateral_ratio": world.motion_noise.lateral_ratio,
-            "delta_r_scale": cfg.delta_r_scale,
-        })
+    actor = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std},
+             **METHODS[cfg.method].actor(cfg, world)}
     return {
         "num_steps_per_env": cfg.steps_per_env,
         "save_interval": cfg.save_interval,
@@ -144,9 +131,8 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
 
 
 def num_actions(cfg: TrainConfig) -> int:
-    """Actions of the method's actor: the 2 controls, or (latent) the layer's 2 + 2K inputs."""
-    k = cfg.world_config.observation.num_obstacles
-    return 2 + 2 * k if cfg.method == "cvar_bf_latent" else 2
+    """Actions of the method's actor, e.g. the 2 controls, or (``cvar_bf_latent``) the layer's 2 + 2K inputs."""
+    return METHODS[cfg.method].num_actions(cfg, cfg.world_config)
 
 
 class RunLogger(Logger):
@@ -219,7 +205,7 @@ def make_runner(cfg: TrainConfig, log_dir: str | None = None) -> tuple[CrowdRunn
     torch.manual_seed(cfg.seed)
     env = vec_env(cfg.num_envs, device=cfg.device, seed=cfg.seed, config=cfg.world_config, num_actions=num_actions(cfg))
     runner = CrowdRunner(env, rsl_rl_config(cfg, env.layout), log_dir=log_dir, device=cfg.device)
-    if cfg.method != "ppo":
+    if METHODS[cfg.method].layer_controls:
         env.action_to_control = runner.alg.get_policy().controls
     return runner, env
 
@@ -323,6 +309,6 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         elif isinstance(default, tuple):
             group.add_argument(option, dest=f.name, type=type(default[0]), nargs="+", default=default)
         elif isinstance(default, (int, float, str)):
-            choices = METHODS if f.name == "method" else None
+            choices = tuple(METHODS) if f.name == "method" else None
             group.add_argument(option, dest=f.name, type=type(default), default=default, choices=choices,
                                help=f"default {default}")

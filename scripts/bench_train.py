@@ -33,8 +33,9 @@ import time
 import torch
 
 from marl_crowd.cli import make_parser
+from marl_crowd.methods import METHODS
 from marl_crowd.threads import add_threads_argument, apply_threads_argument
-from marl_crowd.training import METHODS, TrainConfig, make_runner
+from marl_crowd.training import TrainConfig, make_runner
 
 _TAG = "@@bench "  # protocol lines between worker and parent; anything else on stdout is ignored
 
