@@ -4,11 +4,12 @@ The paper's "computational time" figure: microseconds per robot-step to build th
 ``G u <= h`` of ``B`` robots against ``K`` obstacles with the 3-mode constant-velocity GMM, with
 the closed form (paper eq. 17) or with CVaR estimated from N velocity samples per obstacle-mode.
 
-    python scripts/bench_cvar.py [--batch 256] [--threads 1] [--out results/bench_cvar.png] [--overwrite]
+    python scripts/bench_cvar.py [--batch 256] [--threads 1] [--out results/bench_cvar.png] [--json PATH] [--overwrite]
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -67,10 +68,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1, as in the paper)")
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds of timed calls per cell")
     parser.add_argument("--out", type=Path, default=Path("results/bench_cvar.png"), help="plot path")
+    parser.add_argument("--json", type=Path, help="also write the table here (obstacle counts, us per robot-step)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing plot")
     args = parser.parse_args()
-    if args.out.exists() and not args.overwrite:
-        sys.exit(f"refusing to overwrite {args.out}; pass --overwrite or choose another --out")
+    for path in (args.out, args.json):
+        if path is not None and path.exists() and not args.overwrite:
+            sys.exit(f"refusing to overwrite {path}; pass --overwrite or choose another path")
     torch.set_num_threads(args.threads)
 
     with torch.inference_mode():
@@ -97,6 +100,10 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=150)
     print(f"saved {args.out}")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"batch": args.batch, "threads": args.threads, "obstacles": OBSTACLE_COUNTS,
+                                         "us_per_robot_step": cost, "torch": torch.__version__}, indent=1))
+        print(f"saved {args.json}")
 
 
 if __name__ == "__main__":

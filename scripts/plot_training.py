@@ -10,32 +10,15 @@ Delta R when logged), x axis in environment steps; an existing output file is ke
 
 from __future__ import annotations
 
-import json
 import os
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
 from marl_crowd.cli import make_parser  # noqa: E402
-
-PANELS = [("/episode/success_rate", "SR (%)"), ("/episode/collision_rate", "CR (%)"),
-          ("/episode/timeout_rate", "timeout rate (%)"), ("/episode/discounted_return", "discounted return"),
-          ("/safety/beta", "mean Σβ"), ("/safety/delta_r", "mean ΔR (m)")]
-
-
-def read_scalars(run_dir: str) -> dict[str, list[tuple[int, float]]]:
-    events = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    events.Reload()
-    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
-
-
-def steps_per_iteration(run_dir: str) -> int:
-    with open(os.path.join(run_dir, "config.json")) as f:
-        cfg = json.load(f)
-    return cfg["num_envs"] * cfg["steps_per_env"]
+from marl_crowd.learning_curves import PANELS, read_scalars, steps_per_iteration  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> str:

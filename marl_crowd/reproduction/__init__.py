@@ -1,0 +1,1 @@
+"""The paper's evaluation, reproduced: the grid of cells, running them, the report (scripts/reproduce.py)."""

@@ -1,0 +1,177 @@
+"""The reproduction's grid: rows (methods), cases (worlds), budgets, and the cells they make.
+
+A **train cell** trains one learned method for one robot model and training seed and ships its
+``policy.pt``; an **eval cell** evaluates one row (a controller, or a shipped policy, possibly
+with ``+sf``) in one case with the paper's protocol (10 seeds x 50 episodes). Experiments are
+the sets of eval cells behind each table and figure; the train cells they need come with them.
+Cell ids (``train/cvar_bf_unicycle_s0``, ``eval/ppo+sf_single_integrator_s1_ood_dense``) are
+what ``scripts/reproduce.py --only`` matches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+ROBOT_MODELS = ("single_integrator", "unicycle")
+#: Pedestrian counts of the density figure (the paper's unicycle figure spans 5...35).
+DENSITIES = (5, 10, 15, 20, 25, 30, 35)
+#: The world options of each evaluation case; "default" is the paper's world (20 SFM pedestrians).
+CASES: dict[str, dict[str, Any]] = {
+    "default": {},
+    "ood_orca": {"pedestrian_policy": "orca"},  # Table II case I
+    "ood_dense": {"num_pedestrians": 30},  # case II
+    "ood_large": {"pedestrian_radius": 0.5},  # case III
+    **{f"density_{n}": {"num_pedestrians": n} for n in DENSITIES if n != 20},  # 20 is "default"
+}
+EVAL_FIRST_SEED = 1000  # evaluation seeds 1000..1009: disjoint from every training seed
+
+
+@dataclass(frozen=True)
+class Row:
+    """A row of the tables: ``name`` (its id), ``label`` (as the paper prints it), ``family``
+    (Opt., RL, RL+Opt., or bound), and either a ``controller`` name or a learned ``method``
+    (``scripts/train.py --method``) whose policy is evaluated, ``filtered`` with ``+sf``."""
+
+    name: str
+    label: str
+    family: str
+    controller: str | None = None
+    method: str | None = None
+    filtered: bool = False
+
+    @property
+    def learned(self) -> bool:
+        return self.method is not None
+
+
+ROWS: tuple[Row, ...] = (
+    Row("orca", "ORCA", "Opt.", controller="orca"),
+    Row("cbf_qp", "CBF-QP", "Opt.", controller="cbf_qp"),
+    Row("cvar_bf_qp", "CVaR-BF-QP", "Opt.", controller="cvar_bf_qp"),
+    Row("adaptive_cvar_bf", "Adaptive-CVaR-BF", "Opt.", controller="adaptive_cvar_bf"),
+    Row("ppo", "Vanilla RL", "RL", method="ppo"),
+    Row("crowdnav_cv", "CrowdNav++ (const vel)", "RL", method="crowdnav_cv"),
+    Row("crowdnav_inferred", "CrowdNav++ (inferred)", "RL", method="crowdnav_inferred"),
+    Row("ppo+sf", "Vanilla RL + SF", "RL+Opt.", method="ppo", filtered=True),
+    Row("crowdnav_cv+sf", "CrowdNav++ (const vel) + SF", "RL+Opt.", method="crowdnav_cv", filtered=True),
+    Row("crowdnav_inferred+sf", "CrowdNav++ (inferred) + SF", "RL+Opt.", method="crowdnav_inferred", filtered=True),
+    Row("barriernet", "BarrierNet", "RL+Opt.", method="barriernet"),
+    Row("cvar_bf", "Proposed", "RL+Opt.", method="cvar_bf"),
+    Row("oracle", "Oracle (ours, privileged)", "bound", controller="oracle"),
+)
+ROW_BY_NAME = {row.name: row for row in ROWS}
+TABLE_II_ROWS = ("cvar_bf_qp", "ppo", "ppo+sf", "cvar_bf")
+TABLE_II_CASES = ("ood_orca", "ood_dense", "ood_large")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much each cell gets: training (the same for every learned method of a robot model:
+    ``iterations`` x ``num_envs`` x ``steps_per_env`` environment steps) and the evaluation
+    protocol (``eval_seeds`` runs x ``eval_episodes`` episodes), and how many training seeds."""
+
+    name: str
+    iterations: int
+    num_envs: int
+    steps_per_env: int
+    train_seeds: int
+    eval_seeds: int
+    eval_episodes: int
+    description: str
+
+    @property
+    def env_steps(self) -> int:
+        return self.iterations * self.num_envs * self.steps_per_env
+
+
+BUDGETS: dict[str, Budget] = {
+    "full": Budget("full", 300, 512, 32, 3, 10, 50,
+                   "the reported sweep: 4.9 M environment steps per training run, 3 training seeds, the paper's "
+                   "10 x 50 protocol"),
+    "short": Budget("short", 60, 512, 32, 1, 10, 50,
+                    "tuning trials: 1.0 M steps, one training seed, the full protocol"),
+    "smoke": Budget("smoke", 2, 16, 8, 1, 2, 4, "a check that every cell runs: seconds per cell"),
+}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One unit of work; ``kind`` is ``"train"`` or ``"eval"``. Train cells have ``method``,
+    eval cells ``row`` and ``case``; both have ``robot_model`` and (learned) ``seed``."""
+
+    kind: str
+    robot_model: str
+    method: str | None = None
+    row: str | None = None
+    case: str | None = None
+    seed: int | None = None
+    needs: tuple[str, ...] = field(default=(), compare=False)
+
+    @property
+    def id(self) -> str:
+        seed = "" if self.seed is None else f"_s{self.seed}"
+        if self.kind == "train":
+            return f"train/{self.method}_{self.robot_model}{seed}"
+        return f"eval/{self.row}_{self.robot_model}{seed}_{self.case}"
+
+    @property
+    def policy_name(self) -> str:
+        """File name of the policy a train cell ships (``<method>_<robot_model>_s<seed>.pt``)."""
+        return f"{self.method}_{self.robot_model}_s{self.seed}.pt"
+
+
+def train_cell(method: str, robot_model: str, seed: int) -> Cell:
+    """The train cell of ``method`` for ``robot_model`` and training ``seed``."""
+    return Cell("train", robot_model, method=method, seed=seed)
+
+
+def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Cell]:
+    """The eval cells of ``row`` in ``case``: one, or one per training seed for a learned row."""
+    if not row.learned:
+        return [Cell("eval", robot_model, row=row.name, case=case)]
+    return [Cell("eval", robot_model, row=row.name, case=case, seed=s,
+                 needs=(train_cell(row.method, robot_model, s).id,)) for s in range(budget.train_seeds)]
+
+
+def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
+    """The eval cells of ``experiment`` (``table1``, ``table2``, ``density``)."""
+    cells: list[Cell] = []
+    if experiment == "table1":
+        for model in ROBOT_MODELS:
+            for row in ROWS:
+                cells += eval_cells(row, model, "default", budget)
+    elif experiment == "table2":
+        for case in TABLE_II_CASES:
+            for name in TABLE_II_ROWS:
+                cells += eval_cells(ROW_BY_NAME[name], "single_integrator", case, budget)
+    elif experiment == "density":
+        for model in ROBOT_MODELS:
+            for n in DENSITIES:
+                case = "default" if n == 20 else f"density_{n}"
+                for row in ROWS:
+                    cells += eval_cells(row, model, case, budget)
+    else:
+        raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {experiment!r}")
+    return cells
+
+
+EXPERIMENTS = ("table1", "table2", "density")
+
+
+def all_cells(budget: Budget, experiments: tuple[str, ...] = EXPERIMENTS) -> list[Cell]:
+    """Every cell of ``experiments``, train cells first (in the order the eval cells need
+    them), duplicates (a default-world cell is in Table I and the density figure) once."""
+    evals: dict[str, Cell] = {}
+    for experiment in experiments:
+        for cell in experiment_cells(experiment, budget):
+            evals.setdefault(cell.id, cell)
+    trains: dict[str, Cell] = {}
+    for cell in evals.values():
+        if cell.needs:
+            row = ROW_BY_NAME[cell.row]
+            train = train_cell(row.method, cell.robot_model, cell.seed)
+            trains.setdefault(train.id, train)
+    # seed 0 of every method before seed 1 of any, so a partial sweep fills whole tables first
+    ordered = sorted(trains.values(), key=lambda c: (c.seed, ROBOT_MODELS.index(c.robot_model)))
+    return ordered + list(evals.values())

@@ -1,0 +1,204 @@
+"""The reproduction's report: Tables I and II and the density figure from the finished cells, each
+beside the paper's values, as Markdown, JSON and PNG.
+
+A learned row is aggregated over its training seeds: the mean of the per-seed means, ``±`` the
+evaluation spread (the root-mean-square of the per-seed standard deviations over evaluation
+runs, comparable to the paper's ±), and the spread over training seeds in brackets. Cells not
+run yet are ``–``; the report says how many cells each table holds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any
+
+from marl_crowd.evaluation import label
+from marl_crowd.reproduction.experiment import (
+    DENSITIES,
+    ROBOT_MODELS,
+    ROW_BY_NAME,
+    ROWS,
+    TABLE_II_CASES,
+    TABLE_II_ROWS,
+    Budget,
+)
+from marl_crowd.reproduction.paper import DENSITY_FIGURE_CLAIM, TABLE_I, TABLE_I_METRICS, TABLE_II, TABLE_II_METRICS
+from marl_crowd.reproduction.store import ResultStore
+
+CASE_LABELS = {"ood_orca": "I (ORCA pedestrians)", "ood_dense": "II (30 pedestrians)",
+               "ood_large": "III (radius 0.5 m)"}
+FAMILY_COLOURS = {"Opt.": "tab:green", "RL": "goldenrod", "RL+Opt.": "tab:red", "bound": "black"}
+
+
+def aggregate(results: list[dict[str, Any]], metric: str) -> dict[str, float] | None:
+    """Mean, evaluation std and training-seed std of ``metric`` over the results of one row
+    (one result per training seed; one result for a controller). None without results."""
+    values = [(r["summary"][metric]["mean"], r["summary"][metric]["std"]) for r in results
+              if not math.isnan(r["summary"][metric]["mean"])]
+    if not values:
+        return None
+    means = [m for m, _ in values]
+    mean = sum(means) / len(means)
+    return {"mean": mean, "std": math.sqrt(sum(s * s for _, s in values) / len(values)),
+            "train_std": math.sqrt(sum((m - mean) ** 2 for m in means) / len(means)), "seeds": len(values)}
+
+
+def row_results(store: ResultStore, row: str, robot_model: str, case: str) -> list[dict[str, Any]]:
+    """The saved eval results of one row in one case (one per training seed)."""
+    prefix, suffix = f"eval/{row}_{robot_model}", f"_{case}"
+    return [r for cell, r in store.results("eval").items()
+            if cell.startswith(prefix) and cell.endswith(suffix) and _row_of(cell, robot_model) == row]
+
+
+def _row_of(cell_id: str, robot_model: str) -> str:
+    return cell_id.split("/", 1)[1].split(f"_{robot_model}", 1)[0]
+
+
+def _fmt(entry: dict[str, float] | None, paper: tuple[float, float] | None, digits: int) -> str:
+    ours = "–" if entry is None else f"{entry['mean']:.{digits}f} ± {entry['std']:.{digits}f}"
+    if entry is not None and entry["seeds"] > 1:
+        ours += f" [{entry['train_std']:.{digits}f}, {entry['seeds']} seeds]"
+    return ours if paper is None else f"{ours} ({paper[0]:.{digits}f})"
+
+
+def _digits(metric: str) -> int:
+    return 1 if metric in ("success_rate", "collision_rate") else 2
+
+
+def table_i(store: ResultStore) -> tuple[str, dict[str, Any]]:
+    """Markdown and data of Table I (default world, both robots, every row)."""
+    lines, data = [], {}
+    for model in ROBOT_MODELS:
+        lines += [f"### {model.replace('_', ' ')}", "",
+                  "| family | method | " + " | ".join(label(m) for m in TABLE_I_METRICS) + " |",
+                  "|---|---|" + "---:|" * len(TABLE_I_METRICS)]
+        for row in ROWS:
+            results = row_results(store, row.name, model, "default")
+            paper = TABLE_I[model].get(row.name, {})
+            entries = {m: aggregate(results, m) for m in TABLE_I_METRICS} if results else {}
+            data[f"{model}/{row.name}"] = {"ours": entries, "paper": paper}
+            cells = [_fmt(entries.get(m), paper.get(m), _digits(m)) for m in TABLE_I_METRICS]
+            lines.append(f"| {row.family} | {row.label} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines), data
+
+
+def table_ii(store: ResultStore) -> tuple[str, dict[str, Any]]:
+    """Markdown and data of Table II (single integrator, OOD cases I-III)."""
+    lines = ["| case | method | " + " | ".join(label(m) for m in TABLE_II_METRICS) + " |",
+             "|---|---|" + "---:|" * len(TABLE_II_METRICS)]
+    data = {}
+    for case in TABLE_II_CASES:
+        for name in TABLE_II_ROWS:
+            results = row_results(store, name, "single_integrator", case)
+            paper = TABLE_II[case][name]
+            entries = {m: aggregate(results, m) for m in TABLE_II_METRICS} if results else {}
+            data[f"{case}/{name}"] = {"ours": entries, "paper": paper}
+            cells = [_fmt(entries.get(m), paper.get(m), _digits(m)) for m in TABLE_II_METRICS]
+            lines.append(f"| {CASE_LABELS[case]} | {ROW_BY_NAME[name].label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n", data
+
+
+def density(store: ResultStore) -> dict[str, dict[str, list[float | None]]]:
+    """SR (%) per row for each pedestrian count of :data:`DENSITIES`, per robot model (None where
+    the cell has not run)."""
+    curves: dict[str, dict[str, list[float | None]]] = {}
+    for model in ROBOT_MODELS:
+        curves[model] = {}
+        for row in ROWS:
+            values = []
+            for n in DENSITIES:
+                entry = aggregate(row_results(store, row.name, model, "default" if n == 20 else f"density_{n}"),
+                                  "success_rate")
+                values.append(None if entry is None else entry["mean"])
+            if any(v is not None for v in values):
+                curves[model][row.name] = values
+    return curves
+
+
+def plot_density(curves: dict[str, dict[str, list[float | None]]], path: str) -> None:
+    """SR versus pedestrians, one panel per robot model, coloured by family as the paper's figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(ROBOT_MODELS), figsize=(12, 4.2), sharey=True)
+    styles = ["-", "--", ":", "-."]
+    for ax, model in zip(axes, ROBOT_MODELS):
+        seen: dict[str, int] = {}
+        for name, values in curves[model].items():
+            row = ROW_BY_NAME[name]
+            k = seen.get(row.family, 0)
+            seen[row.family] = k + 1
+            points = [(n, v) for n, v in zip(DENSITIES, values) if v is not None]
+            ax.plot(*zip(*points), marker="o", ms=3, color=FAMILY_COLOURS[row.family], ls=styles[k % len(styles)],
+                    lw=2.2 if name == "cvar_bf" else 1.2, label=row.label)
+        ax.set(title=model.replace("_", " "), xlabel="pedestrians", xticks=DENSITIES)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("SR (%)")
+    handles = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="center right", fontsize=7)
+    fig.tight_layout(rect=(0, 0, 0.8, 1))
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def write_report(store: ResultStore, budget: Budget) -> list[str]:
+    """Write ``README.md`` (both tables and the figure's table), ``results.json`` and
+    ``density.png`` under the store's root; returns the paths."""
+    os.makedirs(store.root, exist_ok=True)
+    t1, d1 = table_i(store)
+    t2, d2 = table_ii(store)
+    curves = density(store)
+    done = store.results("eval")
+    trains = store.results("train")
+    commits = sorted({r["provenance"]["commit"] or "?" for r in [*done.values(), *trains.values()]})
+    density_lines = []
+    for model in ROBOT_MODELS:
+        density_lines += [f"{model.replace('_', ' ')}:", "",
+                          "| method | " + " | ".join(str(n) for n in DENSITIES) + " |",
+                          "|---|" + "---:|" * len(DENSITIES)]
+        for name, values in curves[model].items():
+            density_lines.append(f"| {ROW_BY_NAME[name].label} | "
+                                 + " | ".join("–" if v is None else f"{v:.1f}" for v in values) + " |")
+        density_lines.append("")
+    text = "\n".join([
+        "# Reproduction of the paper's evaluation",
+        "",
+        f"Budget `{budget.name}`: {budget.description} ({budget.env_steps:,} environment steps per training run, "
+        f"{budget.eval_seeds} runs x {budget.eval_episodes} episodes per cell, evaluation seeds from 1000). "
+        f"{len(done)} evaluation and {len(trains)} training cells done. Made by `python scripts/reproduce.py"
+        f"{'' if budget.name == 'full' else ' --budget ' + budget.name}` at commit(s) {', '.join(commits) or '–'}; "
+        "each cell's JSON under `cells/` records its command, commit and date.",
+        "",
+        "Each entry: ours as mean ± std over evaluation runs (learned rows: [std over training seeds, number of "
+        "seeds]), the paper's mean in parentheses. SR, CR in %, Traj. Time in s, Min. Dist. in m.",
+        "",
+        "## Table I: every method, 20 pedestrians",
+        "",
+        t1,
+        "## Table II: out-of-distribution cases, single integrator",
+        "",
+        t2,
+        "## SR versus crowd density",
+        "",
+        f"![SR versus pedestrians](density.png) The paper: {DENSITY_FIGURE_CLAIM}.",
+        "",
+        *density_lines,
+    ])
+    paths = [os.path.join(store.root, name) for name in ("README.md", "results.json", "density.png")]
+    with open(paths[0], "w") as f:
+        f.write(text)
+    with open(paths[1], "w") as f:
+        json.dump({"budget": budget.name, "table_i": d1, "table_ii": d2, "density": curves}, f, indent=1)
+    if any(curves[m] for m in ROBOT_MODELS):
+        plot_density(curves, paths[2])
+    else:
+        paths.pop()
+    return paths

@@ -1,0 +1,247 @@
+"""Running the reproduction's cells: train (through ``scripts/train.py``) and evaluate, skipping
+what is done, with a progress line per cell.
+
+Training runs as a ``scripts/train.py`` subprocess in ``runs/reproduction/<budget>/<cell>``, so
+it keeps that script's guarantees (atomic checkpoints, Ctrl-C saves the last iteration); a cell
+cut off mid-run resumes from its latest checkpoint on the next call. Evaluation runs in this
+process with :func:`marl_crowd.evaluation.evaluate`.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import marl_crowd
+from marl_crowd.reproduction.experiment import CASES, EVAL_FIRST_SEED, ROW_BY_NAME, Budget, Cell
+from marl_crowd.reproduction.store import ResultStore
+
+#: Training options every learned method gets on top of ``TrainConfig``'s defaults (the paper's
+#: task), and per method after the tuning trials (docs/reproduction/tuning.md): the same budget,
+#: only the method's own settings differ.
+COMMON_TRAIN_OPTIONS: dict[str, Any] = {"save_interval": 25}
+METHOD_TRAIN_OPTIONS: dict[str, dict[str, Any]] = {}
+TRAIN_SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+                            "scripts", "train.py")
+
+
+def train_options(cell: Cell, budget: Budget) -> dict[str, Any]:
+    """``scripts/train.py`` options (flag name -> value) of a train cell."""
+    return {"method": cell.method, "robot_model": cell.robot_model, "seed": cell.seed,
+            "iterations": budget.iterations, "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env,
+            **COMMON_TRAIN_OPTIONS, **METHOD_TRAIN_OPTIONS.get(cell.method, {})}
+
+
+def controller_name(cell: Cell, store: ResultStore) -> str:
+    """What an eval cell evaluates: a registered controller, or the shipped policy (``+sf``)."""
+    row = ROW_BY_NAME[cell.row]
+    if not row.learned:
+        return row.controller
+    policy = store.policy_path(_train_cell_of(cell))
+    return policy + ("+sf" if row.filtered else "")
+
+
+def eval_world(cell: Cell) -> dict[str, Any]:
+    """The flat world options of an eval cell: its robot model and its case's options."""
+    return {"robot_model": cell.robot_model, **CASES[cell.case]}
+
+
+def spec(cell: Cell, budget: Budget) -> dict[str, Any]:
+    """What running ``cell`` now would do; a saved result with another spec is stale."""
+    if cell.kind == "train":
+        return {"budget": budget.name, "train": train_options(cell, budget)}
+    return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": budget.eval_seeds,
+            "episodes": budget.eval_episodes, "first_seed": EVAL_FIRST_SEED,
+            **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {})}
+
+
+def _train_cell_of(cell: Cell) -> Cell:
+    return Cell("train", cell.robot_model, method=ROW_BY_NAME[cell.row].method, seed=cell.seed)
+
+
+def available(cell: Cell) -> str | None:
+    """Why ``cell`` cannot run in this checkout (a method or controller not registered), or None."""
+    from marl_crowd.methods import METHODS
+
+    method = cell.method if cell.kind == "train" else ROW_BY_NAME[cell.row].method
+    if method is not None and method not in METHODS:
+        return f"method {method!r} is not registered in marl_crowd.methods"
+    controller = None if cell.kind == "train" else ROW_BY_NAME[cell.row].controller
+    if controller is not None and controller not in marl_crowd.CONTROLLERS:
+        return f"controller {controller!r} is not registered"
+    return None
+
+
+def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
+    """One of ``done``, ``todo``, ``stale`` (a result with another spec), ``blocked`` (a train
+    cell it needs is not done) or ``unavailable`` (see :func:`available`)."""
+    current = store.is_current(cell, spec(cell, budget))
+    if current:
+        return "done"
+    if current is False:
+        return "stale"
+    if available(cell):
+        return "unavailable"
+    for need in cell.needs:
+        train = _train_cell_of(cell)
+        assert need == train.id
+        if not store.is_current(train, spec(train, budget)):
+            return "blocked"
+    return "todo"
+
+
+@dataclass
+class Progress:
+    """Cells done this call, and seconds per cell of each kind so far, for the ETA."""
+
+    total: int
+    done: int = 0
+    seconds: dict[str, list[float]] = field(default_factory=lambda: {"train": [], "eval": []})
+
+    def eta(self, remaining: dict[str, int], budget: Budget) -> float:
+        guess = {"train": budget.env_steps / 12_000, "eval": 0.08 * budget.eval_seeds * budget.eval_episodes}
+        return sum(n * (sum(self.seconds[k]) / len(self.seconds[k]) if self.seconds[k] else guess[k])
+                   for k, n in remaining.items())
+
+
+def run_train(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, threads: int | None) -> dict[str, Any]:
+    """Train (or resume) ``cell``'s run and ship its policy; returns the train cell's result."""
+    from marl_crowd import training
+
+    run_dir = os.path.join(runs_root, cell.id.split("/", 1)[1])
+    options = train_options(cell, budget)
+    command = [sys.executable, TRAIN_SCRIPT]
+    done_iterations = 0
+    if os.path.isdir(run_dir) and training.checkpoints(run_dir):
+        checkpoint, _ = training.latest_readable_checkpoint(run_dir)
+        done_iterations = training.read_checkpoint(checkpoint)["iter"] + 1
+        if training.load_config(run_dir).method != cell.method:
+            raise ValueError(f"{run_dir} holds a {training.load_config(run_dir).method} run, not {cell.method}")
+        command += ["--resume", run_dir]
+    else:
+        if os.path.isdir(run_dir):  # a run killed before its first checkpoint: nothing to keep
+            shutil.rmtree(run_dir)
+        command += ["--run-dir", run_dir]
+        for key, value in options.items():
+            command += ["--" + key.replace("_", "-"), str(value)]
+    remaining = budget.iterations - done_iterations
+    if threads is not None:
+        command += ["--threads", str(threads)]
+    start = time.perf_counter()
+    if remaining > 0:
+        command += ["--iterations", str(remaining)] if "--resume" in command else []
+        _run_logged(command, os.path.join(os.path.dirname(run_dir), os.path.basename(run_dir) + ".log"), cell.id)
+    elapsed = time.perf_counter() - start
+    policy = store.policy_path(cell)
+    os.makedirs(os.path.dirname(policy), exist_ok=True)
+    shutil.copyfile(os.path.join(run_dir, "policy.pt"), policy)
+    from marl_crowd.learning_curves import curve
+
+    curves = {tag: curve(run_dir, tag) for tag in ("/episode/success_rate", "/episode/collision_rate",
+                                                   "/episode/discounted_return", "/safety/beta", "/safety/delta_r")}
+    return {"run_dir": run_dir, "policy": os.path.relpath(policy, store.root), "env_steps": budget.env_steps,
+            "wall_seconds_this_call": elapsed, "resumed_from_iteration": done_iterations,
+            "env_steps_per_second": (remaining * budget.num_envs * budget.steps_per_env / elapsed
+                                     if remaining > 0 and elapsed > 0 else None),
+            "curves": {tag: values for tag, values in curves.items() if values}}
+
+
+def _run_logged(command: list[str], log_path: str, what: str) -> None:
+    """Run ``command`` with its output appended to ``log_path`` (rsl-rl prints a block per
+    iteration); on failure, raise with the end of the log."""
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
+    print(f"{what}: training, log in {log_path}", flush=True)
+    with open(log_path, "a") as log:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            code = process.wait()
+        except KeyboardInterrupt:  # the child got the Ctrl-C too: let it save its last iteration
+            process.wait()
+            raise
+    if code == 130:
+        raise KeyboardInterrupt
+    if code != 0:
+        with open(log_path) as log:
+            tail = "".join(log.readlines()[-15:])
+        raise RuntimeError(f"{what}: {' '.join(command)} failed with status {code}; end of {log_path}:\n{tail}")
+
+
+def run_eval(cell: Cell, budget: Budget, store: ResultStore) -> dict[str, Any]:
+    """Evaluate ``cell`` with the protocol; returns its result (per-run and summary metrics)."""
+    from marl_crowd.evaluation import evaluate
+
+    start = time.perf_counter()
+    result = evaluate(controller_name(cell, store), seeds=budget.eval_seeds, episodes=budget.eval_episodes,
+                      first_seed=EVAL_FIRST_SEED, **eval_world(cell))
+    result["controller"] = os.path.relpath(result["controller"], store.root) if cell.seed is not None \
+        else result["controller"]
+    result["wall_seconds"] = time.perf_counter() - start
+    return result
+
+
+def provenance() -> dict[str, Any]:
+    """The commit (and whether the tree had changes) and versions a result was made with."""
+    import torch
+
+    here = os.path.dirname(os.path.abspath(__file__))
+
+    def git(*args: str) -> str | None:
+        try:
+            return subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return None
+
+    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S"), "torch": torch.__version__, "python": sys.version.split()[0],
+            "command": " ".join([os.path.basename(sys.argv[0]), *sys.argv[1:]])}
+
+
+def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: str, redo: bool = False,
+              stop_after: float | None = None, threads: int | None = None, on_result=None) -> Progress:
+    """Run every cell of ``cells`` that is not done (``redo``: stale ones too), in order,
+    printing a line per cell with the ETA. Stops starting cells after ``stop_after`` seconds.
+    ``on_result()`` is called after each finished cell (e.g. to rewrite the report)."""
+    todo = []
+    for cell in cells:
+        state = status(cell, budget, store)
+        if state == "todo" or (state == "stale" and redo) or (state == "blocked" and any(
+                c.id in cell.needs for c in todo)):
+            todo.append(cell)
+        elif state == "stale":
+            print(f"skip {cell.id}: its saved result was made with other settings (--redo replaces it)")
+    progress, start = Progress(len(todo)), time.perf_counter()
+    for i, cell in enumerate(todo):
+        if stop_after is not None and time.perf_counter() - start > stop_after:
+            print(f"stopping: --stop-after {stop_after:.0f} s reached; {len(todo) - i} cells left")
+            break
+        if status(cell, budget, store) == "blocked":
+            print(f"[{i + 1}/{len(todo)}] skip {cell.id}: needs {', '.join(cell.needs)}, which did not finish")
+            continue
+        t0 = time.perf_counter()
+        result = (run_train(cell, budget, store, runs_root, threads) if cell.kind == "train"
+                  else run_eval(cell, budget, store))
+        elapsed = time.perf_counter() - t0
+        store.write(cell, spec(cell, budget), {**result, "provenance": provenance()}, overwrite=True)
+        progress.done += 1
+        progress.seconds[cell.kind].append(elapsed)
+        left = {kind: sum(c.kind == kind for c in todo[i + 1:]) for kind in ("train", "eval")}
+        summary = ""
+        if cell.kind == "eval":
+            sr = result["summary"]["success_rate"]
+            summary = f": SR {sr['mean']:.1f} ± {sr['std']:.1f} %"
+        print(f"[{i + 1}/{len(todo)}] {cell.id}{summary} ({elapsed:.0f} s); "
+              f"ETA {_duration(progress.eta(left, budget))} for {left['train']} train + {left['eval']} eval cells",
+              flush=True)
+        if on_result is not None:
+            on_result()
+    return progress
+
+
+def _duration(seconds: float) -> str:
+    minutes = int(seconds // 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min {int(seconds % 60):02d} s"

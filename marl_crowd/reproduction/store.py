@@ -1,0 +1,87 @@
+"""Where the reproduction keeps what it made: one JSON per finished cell and the shipped policies.
+
+Layout under a root (``docs/reproduction`` for the ``full`` budget, ``runs/reproduction/<budget>``
+otherwise, so a trial never touches the committed results)::
+
+    cells/train/<method>_<robot_model>_s<seed>.json     what the run was, its wall time and curve
+    cells/eval/<row>_<robot_model>[_s<seed>]_<case>.json  the evaluation's per-run and summary metrics
+    policies/<method>_<robot_model>_s<seed>.pt           the trained policy (train cells)
+
+:class:`ResultStore` is the one writer of these files and their reader. A cell counts as done when
+its JSON exists and records the same ``spec`` (what would be run now); a JSON with another spec is
+*stale* and is never replaced unless the user asks (``redo``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any
+
+from marl_crowd.reproduction.experiment import Cell
+
+STATUSES = ("done", "todo", "stale", "blocked", "unavailable")
+
+
+class ResultStore:
+    """Cell results and shipped policies under ``root``."""
+
+    def __init__(self, root: str) -> None:
+        self.root = root
+
+    def cell_path(self, cell: Cell) -> str:
+        return os.path.join(self.root, "cells", cell.id + ".json")
+
+    def policy_path(self, cell: Cell) -> str:
+        """The shipped policy of a train cell (``policies/<method>_<robot_model>_s<seed>.pt``)."""
+        return os.path.join(self.root, "policies", cell.policy_name)
+
+    def read(self, cell: Cell) -> dict[str, Any] | None:
+        """The saved result of ``cell``, or None if it has none."""
+        path = self.cell_path(cell)
+        if not os.path.isfile(path):
+            return None
+        with open(path) as f:
+            try:
+                return json.load(f)
+            except json.JSONDecodeError as error:
+                raise ValueError(f"{path} is not valid JSON ({error}); delete it to redo the cell") from error
+
+    def is_current(self, cell: Cell, spec: dict[str, Any]) -> bool | None:
+        """True when ``cell``'s result records ``spec``, False when it records another (stale),
+        None when there is no result."""
+        saved = self.read(cell)
+        if saved is None:
+            return None
+        return saved.get("spec") == _jsonable(spec)
+
+    def write(self, cell: Cell, spec: dict[str, Any], result: dict[str, Any], overwrite: bool = False) -> str:
+        """Save ``result`` of ``cell`` with its ``spec``, atomically; an existing file is kept
+        unless ``overwrite``."""
+        path = self.cell_path(cell)
+        if os.path.exists(path) and not overwrite:
+            raise FileExistsError(f"{path} exists; pass --redo to replace it")
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump({"cell": cell.id, "spec": _jsonable(spec), **result}, f, indent=1, allow_nan=True)
+        os.replace(tmp, path)
+        return path
+
+    def results(self, kind: str = "eval") -> dict[str, dict[str, Any]]:
+        """Every saved result of ``kind`` (``"eval"`` or ``"train"``), by cell id."""
+        folder = os.path.join(self.root, "cells", kind)
+        found = {}
+        if os.path.isdir(folder):
+            for name in sorted(os.listdir(folder)):
+                if name.endswith(".json"):
+                    with open(os.path.join(folder, name)) as f:
+                        data = json.load(f)
+                    found[data["cell"]] = data
+        return found
+
+
+def _jsonable(value: Any) -> Any:
+    # what json would give back after a round trip (tuples become lists), so specs compare equal
+    return json.loads(json.dumps(value))

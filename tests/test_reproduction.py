@@ -1,0 +1,135 @@
+"""The reproduction sweep: its grid, the result store's keep-and-skip rules, the report, and
+(slow) a train + evaluate + resume round trip through scripts/train.py."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import pytest
+
+from marl_crowd.reproduction import experiment as ex
+from marl_crowd.reproduction.paper import TABLE_I, TABLE_II
+from marl_crowd.reproduction.report import aggregate, write_report
+from marl_crowd.reproduction.run import run_cells, spec, status
+from marl_crowd.reproduction.store import ResultStore
+
+SMOKE = ex.BUDGETS["smoke"]
+
+
+def test_the_grid_holds_every_row_of_both_tables_and_the_density_figure():
+    cells = ex.all_cells(ex.BUDGETS["full"])
+    ids = [c.id for c in cells]
+    assert len(ids) == len(set(ids))
+    learned = [r for r in ex.ROWS if r.learned]
+    fixed = [r for r in ex.ROWS if not r.learned]
+    # Table I: fixed rows once, learned rows once per training seed, both robots
+    table_i = ex.experiment_cells("table1", ex.BUDGETS["full"])
+    assert len(table_i) == 2 * (len(fixed) + 3 * len(learned))
+    # density: 7 counts, and the 20-pedestrian point is Table I's cell (no duplicate)
+    assert "eval/cvar_bf_unicycle_s2_density_20" not in ids and "eval/cvar_bf_unicycle_s2_default" in ids
+    assert "eval/orca_single_integrator_density_35" in ids
+    # every eval cell's needs come earlier in the list, and there are 5 methods x 2 robots x 3 seeds to train
+    trains = [c for c in cells if c.kind == "train"]
+    assert len(trains) == len({r.method for r in learned}) * 2 * 3
+    position = {c.id: i for i, c in enumerate(cells)}
+    assert all(position[n] < position[c.id] for c in cells for n in c.needs)
+    assert {c.id for c in ex.experiment_cells("table2", ex.BUDGETS["full"])} >= {
+        "eval/ppo+sf_single_integrator_s0_ood_orca", "eval/cvar_bf_qp_single_integrator_ood_large"}
+
+
+def test_the_paper_values_are_the_tables_cells():
+    # spot checks against the paper's LaTeX (Tables I and II)
+    assert TABLE_I["single_integrator"]["cvar_bf"]["success_rate"] == (72.4, 3.1)
+    assert TABLE_I["unicycle"]["crowdnav_cv+sf"]["traj_time"] == (8.84, 0.28)
+    assert TABLE_I["unicycle"]["orca"]["min_dist"] == (0.79, 0.09)
+    assert TABLE_II["ood_dense"]["cvar_bf"] == {"success_rate": (44.2, 4.6), "avg_return": (1.06, 0.20),
+                                                "traj_time": (7.11, 0.15), "min_dist": (0.29, 0.03)}
+    for model in ex.ROBOT_MODELS:
+        assert set(TABLE_I[model]) == {r.name for r in ex.ROWS if r.family != "bound"}
+        for row in TABLE_I[model].values():  # SR + CR never exceeds 100 % (timeouts make up the rest)
+            assert row["success_rate"][0] + row["collision_rate"][0] <= 100.0 + 1e-9
+
+
+def test_aggregate_over_training_seeds_by_hand():
+    def result(mean, std):
+        return {"summary": {"success_rate": {"mean": mean, "std": std}}}
+
+    entry = aggregate([result(60.0, 3.0), result(70.0, 4.0)], "success_rate")
+    assert entry["mean"] == pytest.approx(65.0)
+    assert entry["std"] == pytest.approx(math.sqrt((9 + 16) / 2))
+    assert entry["train_std"] == pytest.approx(5.0)
+    assert entry["seeds"] == 2
+    assert aggregate([result(math.nan, math.nan)], "success_rate") is None
+
+
+def test_the_store_keeps_results_and_flags_stale_ones(tmp_path):
+    store = ResultStore(str(tmp_path))
+    cell = ex.Cell("eval", "single_integrator", row="cbf_qp", case="default")
+    assert store.read(cell) is None and store.is_current(cell, {"a": 1}) is None
+    store.write(cell, {"a": (1, 2)}, {"summary": {}})
+    assert store.is_current(cell, {"a": (1, 2)}) is True  # tuples compare as their JSON lists
+    assert store.is_current(cell, {"a": (1, 3)}) is False
+    with pytest.raises(FileExistsError, match="--redo"):
+        store.write(cell, {"a": 2}, {})
+    assert list(store.results("eval")) == [cell.id]
+    with open(store.cell_path(cell), "w") as f:
+        f.write("{cut off")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        store.read(cell)
+
+
+def test_eval_cells_run_once_and_a_changed_setting_is_kept_as_stale(tmp_path, capsys):
+    store, runs = ResultStore(str(tmp_path / "results")), str(tmp_path / "runs")
+    cell = ex.Cell("eval", "single_integrator", row="cbf_qp", case="density_5")
+    progress = run_cells([cell], SMOKE, store, runs)
+    assert progress.done == 1 and status(cell, SMOKE, store) == "done"
+    saved = store.read(cell)
+    assert saved["spec"] == json.loads(json.dumps(spec(cell, SMOKE)))
+    assert saved["world"]["num_pedestrians"] == 5 and saved["seeds"] == SMOKE.eval_seeds
+    assert saved["provenance"]["command"]
+    assert "SR" in capsys.readouterr().out
+    assert run_cells([cell], SMOKE, store, runs).done == 0  # done: skipped
+
+    other = ex.Budget("smoke", 2, 16, 8, 1, 3, 4, "another protocol")
+    assert status(cell, other, store) == "stale"
+    assert run_cells([cell], other, store, runs).done == 0  # kept, not overwritten
+    assert "--redo" in capsys.readouterr().out
+    assert store.read(cell)["seeds"] == SMOKE.eval_seeds
+    assert run_cells([cell], other, store, runs, redo=True).done == 1
+    assert store.read(cell)["seeds"] == 3
+
+    paths = write_report(store, other)
+    text = open(paths[0]).read()
+    assert "| Opt. | CBF-QP | – (67.0)" in text  # the default-world cell has not run
+    sr = store.read(cell)["summary"]["success_rate"]["mean"]
+    assert f"| CBF-QP | {sr:.1f} | – |" in text  # the density table has the 5-pedestrian point
+    assert os.path.isfile(os.path.join(store.root, "density.png"))
+
+
+def test_cells_of_unregistered_methods_are_unavailable(tmp_path):
+    store = ResultStore(str(tmp_path))
+    cell = ex.Cell("train", "unicycle", method="no_such_method", seed=0)
+    assert status(cell, SMOKE, store) == "unavailable"
+    needing = ex.Cell("eval", "unicycle", row="ppo", case="default", seed=0, needs=("train/ppo_unicycle_s0",))
+    assert status(needing, SMOKE, store) == "blocked"
+
+
+@pytest.mark.slow
+def test_train_evaluate_and_resume_a_learned_row(tmp_path):
+    store, runs = ResultStore(str(tmp_path / "results")), str(tmp_path / "runs")
+    cells = [c for c in ex.all_cells(SMOKE, ("table1",))
+             if c.id in ("train/ppo_single_integrator_s0", "eval/ppo+sf_single_integrator_s0_default")]
+    assert [c.kind for c in cells] == ["train", "eval"]
+    assert status(cells[1], SMOKE, store) == "blocked"
+    assert run_cells(cells, SMOKE, store, runs).done == 2
+    train = store.read(cells[0])
+    assert os.path.isfile(os.path.join(store.root, train["policy"]))
+    assert train["env_steps"] == SMOKE.env_steps and train["resumed_from_iteration"] == 0
+    assert store.read(cells[1])["controller"].endswith("ppo_single_integrator_s0.pt+sf")
+
+    # a cell whose run finished but whose result was lost resumes from the run's checkpoint
+    os.remove(store.cell_path(cells[0]))
+    assert run_cells(cells[:1], SMOKE, store, runs).done == 1
+    assert store.read(cells[0])["resumed_from_iteration"] == SMOKE.iterations
