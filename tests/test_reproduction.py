@@ -133,3 +133,32 @@ def test_train_evaluate_and_resume_a_learned_row(tmp_path):
     os.remove(store.cell_path(cells[0]))
     assert run_cells(cells[:1], SMOKE, store, runs).done == 1
     assert store.read(cells[0])["resumed_from_iteration"] == SMOKE.iterations
+
+    # a tuning trial: a short run with the trial's options, judged on the validation seeds
+    tune = ex.Cell("tune", "single_integrator", method="ppo", seed=0, trial=2)
+    assert run_cells([tune], SMOKE, store, runs).done == 1
+    trial = store.read(tune)
+    assert trial["trial"] == {"entropy_coef": 0.0} and trial["runs"][0]["seed"] == ex.VALIDATION_FIRST_SEED
+    assert "| ppo | 2 | entropy_coef=0.0 |" in open(write_report(store, SMOKE)[0]).read()
+
+
+def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds():
+    cells = ex.experiment_cells("tuning", ex.BUDGETS["full"])
+    per_method = {}
+    for cell in cells:
+        per_method.setdefault((cell.method, cell.robot_model), []).append(cell.trial)
+    counts = {len(t) for t in per_method.values()}
+    assert counts == {len(ex.COMMON_TRIALS) + 2}
+    assert {m for m, _ in per_method} == {r.method for r in ex.ROWS if r.learned}
+    tune = cells[0]
+    assert tune.id == "tune/ppo_single_integrator_t0"
+    options = spec(tune, ex.BUDGETS["full"])
+    assert options["first_seed"] == ex.VALIDATION_FIRST_SEED != ex.EVAL_FIRST_SEED
+    assert options["train"]["iterations"] == ex.BUDGETS["full"].tune_iterations
+
+
+def test_train_options_become_train_py_flags():
+    from marl_crowd.reproduction.run import _flags
+
+    assert _flags({"hidden_dims": (256, 256), "relative_features": False, "learning_rate": 3e-4}) == [
+        "--hidden-dims", "256", "256", "--relative-features", "false", "--learning-rate", "0.0003"]

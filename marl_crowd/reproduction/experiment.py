@@ -6,6 +6,12 @@ with ``+sf``) in one case with the paper's protocol (10 seeds x 50 episodes). Ex
 the sets of eval cells behind each table and figure; the train cells they need come with them.
 Cell ids (``train/cvar_bf_unicycle_s0``, ``eval/ppo+sf_single_integrator_s1_ood_dense``) are
 what ``scripts/reproduce.py --only`` matches.
+
+The ``tuning`` experiment gives every learned method the same number of **tune cells**
+(``tune/<method>_<robot_model>_t<k>``): a short training run with one set of training options
+(:data:`COMMON_TRIALS`, then the method's own :data:`METHOD_TRIALS`), evaluated on validation
+seeds disjoint from the reported ones. The options the full runs use
+(``marl_crowd.reproduction.run.METHOD_TRAIN_OPTIONS``) are chosen from its table.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ CASES: dict[str, dict[str, Any]] = {
     **{f"density_{n}": {"num_pedestrians": n} for n in DENSITIES if n != 20},  # 20 is "default"
 }
 EVAL_FIRST_SEED = 1000  # evaluation seeds 1000..1009: disjoint from every training seed
+VALIDATION_FIRST_SEED = 2000  # tuning is judged on seeds 2000.., never on the reported ones
 
 
 @dataclass(frozen=True)
@@ -79,6 +86,8 @@ class Budget:
     eval_seeds: int
     eval_episodes: int
     description: str
+    tune_iterations: int = 60
+    validation_seeds: int = 5
 
     @property
     def env_steps(self) -> int:
@@ -91,8 +100,27 @@ BUDGETS: dict[str, Budget] = {
                    "10 x 50 protocol"),
     "short": Budget("short", 60, 512, 32, 1, 10, 50,
                     "tuning trials: 1.0 M steps, one training seed, the full protocol"),
-    "smoke": Budget("smoke", 2, 16, 8, 1, 2, 4, "a check that every cell runs: seconds per cell"),
+    "smoke": Budget("smoke", 2, 16, 8, 1, 2, 4, "a check that every cell runs: seconds per cell",
+                    tune_iterations=2, validation_seeds=2),
 }
+
+#: Training options every learned method is tried with (the first: TrainConfig's defaults).
+COMMON_TRIALS: tuple[dict[str, Any], ...] = (
+    {}, {"learning_rate": 3e-4}, {"entropy_coef": 0.0}, {"entropy_coef": 0.01},
+)
+#: Two more trials per method, of its own settings (the same count for every method).
+METHOD_TRIALS: dict[str, tuple[dict[str, Any], ...]] = {
+    "ppo": ({"hidden_dims": (256, 256)}, {"init_std": 1.0}),
+    "cvar_bf": ({"alpha": 1.0}, {"delta_r_scale": 0.75}),
+    "crowdnav_cv": ({"hidden_dims": (256, 256)}, {"init_std": 1.0}),
+    "crowdnav_inferred": ({"hidden_dims": (256, 256)}, {"init_std": 1.0}),
+    "barriernet": ({"hidden_dims": (256, 256)}, {"init_std": 1.0}),
+}
+
+
+def trials(method: str) -> tuple[dict[str, Any], ...]:
+    """The training options of each tuning trial of ``method``."""
+    return COMMON_TRIALS + METHOD_TRIALS.get(method, ())
 
 
 @dataclass(frozen=True)
@@ -106,6 +134,7 @@ class Cell:
     row: str | None = None
     case: str | None = None
     seed: int | None = None
+    trial: int | None = None
     needs: tuple[str, ...] = field(default=(), compare=False)
 
     @property
@@ -113,6 +142,8 @@ class Cell:
         seed = "" if self.seed is None else f"_s{self.seed}"
         if self.kind == "train":
             return f"train/{self.method}_{self.robot_model}{seed}"
+        if self.kind == "tune":
+            return f"tune/{self.method}_{self.robot_model}_t{self.trial}"
         return f"eval/{self.row}_{self.robot_model}{seed}_{self.case}"
 
     @property
@@ -135,8 +166,14 @@ def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Ce
 
 
 def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
-    """The eval cells of ``experiment`` (``table1``, ``table2``, ``density``)."""
+    """The cells of ``experiment`` (``table1``, ``table2``, ``density``: eval cells; ``tuning``:
+    tune cells, trial 0 of every method first)."""
     cells: list[Cell] = []
+    if experiment == "tuning":
+        methods = list(dict.fromkeys(row.method for row in ROWS if row.learned))
+        count = max(len(trials(m)) for m in methods)
+        return [Cell("tune", model, method=m, seed=0, trial=k) for model in ROBOT_MODELS for k in range(count)
+                for m in methods if k < len(trials(m))]
     if experiment == "table1":
         for model in ROBOT_MODELS:
             for row in ROWS:
@@ -156,14 +193,16 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     return cells
 
 
-EXPERIMENTS = ("table1", "table2", "density")
+EXPERIMENTS = ("table1", "table2", "density", "tuning")
 
 
-def all_cells(budget: Budget, experiments: tuple[str, ...] = EXPERIMENTS) -> list[Cell]:
-    """Every cell of ``experiments``, train cells first (in the order the eval cells need
-    them), duplicates (a default-world cell is in Table I and the density figure) once."""
+def all_cells(budget: Budget, experiments: tuple[str, ...] = EXPERIMENTS[:3]) -> list[Cell]:
+    """Every cell of ``experiments`` (by default the tables and the figure; tuning is run on
+    its own, before), train cells first in the order the eval cells need them, duplicates (a
+    default-world cell is in Table I and the density figure) once."""
+    tunes = [c for e in experiments if e == "tuning" for c in experiment_cells(e, budget)]
     evals: dict[str, Cell] = {}
-    for experiment in experiments:
+    for experiment in (e for e in experiments if e != "tuning"):
         for cell in experiment_cells(experiment, budget):
             evals.setdefault(cell.id, cell)
     trains: dict[str, Cell] = {}
@@ -174,4 +213,4 @@ def all_cells(budget: Budget, experiments: tuple[str, ...] = EXPERIMENTS) -> lis
             trains.setdefault(train.id, train)
     # seed 0 of every method before seed 1 of any, so a partial sweep fills whole tables first
     ordered = sorted(trains.values(), key=lambda c: (c.seed, ROBOT_MODELS.index(c.robot_model)))
-    return ordered + list(evals.values())
+    return tunes + ordered + list(evals.values())

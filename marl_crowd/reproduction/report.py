@@ -23,6 +23,8 @@ from marl_crowd.reproduction.experiment import (
     TABLE_II_CASES,
     TABLE_II_ROWS,
     Budget,
+    experiment_cells,
+    trials,
 )
 from marl_crowd.reproduction.paper import DENSITY_FIGURE_CLAIM, TABLE_I, TABLE_I_METRICS, TABLE_II, TABLE_II_METRICS
 from marl_crowd.reproduction.store import ResultStore
@@ -149,6 +151,34 @@ def plot_density(curves: dict[str, dict[str, list[float | None]]], path: str) ->
     plt.close(fig)
 
 
+def tuning_table(store: ResultStore, budget: Budget) -> str:
+    """Markdown of the tuning trials: validation SR and CR per trial, the best of each method in bold."""
+    results = store.results("tune")
+    if not results:
+        return "No tuning trial has run yet.\n"
+    lines = [f"{budget.tune_iterations} iterations x {budget.num_envs} x {budget.steps_per_env} steps per trial, "
+             f"validation seeds 2000..{2000 + budget.validation_seeds - 1} x {budget.eval_episodes} episodes.", ""]
+    for model in ROBOT_MODELS:
+        cells = [c for c in experiment_cells("tuning", budget) if c.robot_model == model and c.id in results]
+        if not cells:
+            continue
+        lines += [f"{model.replace('_', ' ')}:", "", "| method | trial | options | SR (%) | CR (%) | env-steps/s |",
+                  "|---|---:|---|---:|---:|---:|"]
+        for method in dict.fromkeys(c.method for c in cells):
+            mine = [c for c in cells if c.method == method]
+            best = max(mine, key=lambda c: results[c.id]["summary"]["success_rate"]["mean"])
+            for c in sorted(mine, key=lambda c: c.trial):
+                r = results[c.id]
+                sr, cr = r["summary"]["success_rate"], r["summary"]["collision_rate"]
+                speed = r.get("env_steps_per_second")
+                options = ", ".join(f"{k}={v}" for k, v in trials(method)[c.trial].items()) or "defaults"
+                text = f"{sr['mean']:.1f} ± {sr['std']:.1f}"
+                lines.append(f"| {method} | {c.trial} | {options} | {f'**{text}**' if c is best else text} | "
+                             f"{cr['mean']:.1f} | {'–' if speed is None else f'{speed:,.0f}'} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def write_report(store: ResultStore, budget: Budget) -> list[str]:
     """Write ``README.md`` (both tables and the figure's table), ``results.json`` and
     ``density.png`` under the store's root; returns the paths."""
@@ -191,6 +221,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         f"![SR versus pedestrians](density.png) The paper: {DENSITY_FIGURE_CLAIM}.",
         "",
         *density_lines,
+        "## Tuning trials",
+        "",
+        tuning_table(store, budget),
     ])
     paths = [os.path.join(store.root, name) for name in ("README.md", "results.json", "density.png")]
     with open(paths[0], "w") as f:

@@ -18,7 +18,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import marl_crowd
-from marl_crowd.reproduction.experiment import CASES, EVAL_FIRST_SEED, ROW_BY_NAME, Budget, Cell
+from marl_crowd.reproduction.experiment import (
+    CASES,
+    EVAL_FIRST_SEED,
+    ROW_BY_NAME,
+    VALIDATION_FIRST_SEED,
+    Budget,
+    Cell,
+    trials,
+)
 from marl_crowd.reproduction.store import ResultStore
 
 #: Training options every learned method gets on top of ``TrainConfig``'s defaults (the paper's
@@ -26,15 +34,17 @@ from marl_crowd.reproduction.store import ResultStore
 #: only the method's own settings differ.
 COMMON_TRAIN_OPTIONS: dict[str, Any] = {"save_interval": 25}
 METHOD_TRAIN_OPTIONS: dict[str, dict[str, Any]] = {}
-TRAIN_SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-                            "scripts", "train.py")
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+TRAIN_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train.py")
 
 
 def train_options(cell: Cell, budget: Budget) -> dict[str, Any]:
-    """``scripts/train.py`` options (flag name -> value) of a train cell."""
-    return {"method": cell.method, "robot_model": cell.robot_model, "seed": cell.seed,
-            "iterations": budget.iterations, "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env,
-            **COMMON_TRAIN_OPTIONS, **METHOD_TRAIN_OPTIONS.get(cell.method, {})}
+    """``scripts/train.py`` options (flag name -> value) of a train or tune cell."""
+    base = {"method": cell.method, "robot_model": cell.robot_model, "seed": cell.seed,
+            "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env, **COMMON_TRAIN_OPTIONS}
+    if cell.kind == "tune":
+        return {**base, "iterations": budget.tune_iterations, **trials(cell.method)[cell.trial]}
+    return {**base, "iterations": budget.iterations, **METHOD_TRAIN_OPTIONS.get(cell.method, {})}
 
 
 def controller_name(cell: Cell, store: ResultStore) -> str:
@@ -55,6 +65,9 @@ def spec(cell: Cell, budget: Budget) -> dict[str, Any]:
     """What running ``cell`` now would do; a saved result with another spec is stale."""
     if cell.kind == "train":
         return {"budget": budget.name, "train": train_options(cell, budget)}
+    if cell.kind == "tune":
+        return {"budget": budget.name, "train": train_options(cell, budget), "seeds": budget.validation_seeds,
+                "episodes": budget.eval_episodes, "first_seed": VALIDATION_FIRST_SEED}
     return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": budget.eval_seeds,
             "episodes": budget.eval_episodes, "first_seed": EVAL_FIRST_SEED,
             **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {})}
@@ -68,10 +81,10 @@ def available(cell: Cell) -> str | None:
     """Why ``cell`` cannot run in this checkout (a method or controller not registered), or None."""
     from marl_crowd.methods import METHODS
 
-    method = cell.method if cell.kind == "train" else ROW_BY_NAME[cell.row].method
+    method = ROW_BY_NAME[cell.row].method if cell.kind == "eval" else cell.method
     if method is not None and method not in METHODS:
         return f"method {method!r} is not registered in marl_crowd.methods"
-    controller = None if cell.kind == "train" else ROW_BY_NAME[cell.row].controller
+    controller = ROW_BY_NAME[cell.row].controller if cell.kind == "eval" else None
     if controller is not None and controller not in marl_crowd.CONTROLLERS:
         return f"controller {controller!r} is not registered"
     return None
@@ -101,54 +114,82 @@ class Progress:
 
     total: int
     done: int = 0
-    seconds: dict[str, list[float]] = field(default_factory=lambda: {"train": [], "eval": []})
+    seconds: dict[str, list[float]] = field(default_factory=lambda: {"train": [], "eval": [], "tune": []})
 
     def eta(self, remaining: dict[str, int], budget: Budget) -> float:
-        guess = {"train": budget.env_steps / 12_000, "eval": 0.08 * budget.eval_seeds * budget.eval_episodes}
+        guess = {"train": budget.env_steps / 12_000, "eval": 0.08 * budget.eval_seeds * budget.eval_episodes,
+                 "tune": budget.tune_iterations * budget.num_envs * budget.steps_per_env / 12_000
+                 + 0.08 * budget.validation_seeds * budget.eval_episodes}
         return sum(n * (sum(self.seconds[k]) / len(self.seconds[k]) if self.seconds[k] else guess[k])
                    for k, n in remaining.items())
 
 
-def run_train(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, threads: int | None) -> dict[str, Any]:
-    """Train (or resume) ``cell``'s run and ship its policy; returns the train cell's result."""
+def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None) -> dict[str, Any]:
+    """Train (or resume) the run of a train or tune cell in ``runs_root/<cell id>`` through
+    ``scripts/train.py``; returns what the run was (its directory, steps, speed, curves)."""
     from marl_crowd import training
+    from marl_crowd.learning_curves import curve
 
-    run_dir = os.path.join(runs_root, cell.id.split("/", 1)[1])
+    run_dir = os.path.join(runs_root, cell.id)
     options = train_options(cell, budget)
     command = [sys.executable, TRAIN_SCRIPT]
     done_iterations = 0
     if os.path.isdir(run_dir) and training.checkpoints(run_dir):
-        checkpoint, _ = training.latest_readable_checkpoint(run_dir)
-        done_iterations = training.read_checkpoint(checkpoint)["iter"] + 1
         if training.load_config(run_dir).method != cell.method:
             raise ValueError(f"{run_dir} holds a {training.load_config(run_dir).method} run, not {cell.method}")
-        command += ["--resume", run_dir]
+        checkpoint, _ = training.latest_readable_checkpoint(run_dir)
+        done_iterations = training.read_checkpoint(checkpoint)["iter"] + 1
+        command += ["--resume", run_dir, "--iterations", str(options["iterations"] - done_iterations)]
     else:
         if os.path.isdir(run_dir):  # a run killed before its first checkpoint: nothing to keep
             shutil.rmtree(run_dir)
-        command += ["--run-dir", run_dir]
-        for key, value in options.items():
-            command += ["--" + key.replace("_", "-"), str(value)]
-    remaining = budget.iterations - done_iterations
+        command += ["--run-dir", run_dir, *_flags(options)]
     if threads is not None:
         command += ["--threads", str(threads)]
+    remaining = options["iterations"] - done_iterations
     start = time.perf_counter()
     if remaining > 0:
-        command += ["--iterations", str(remaining)] if "--resume" in command else []
-        _run_logged(command, os.path.join(os.path.dirname(run_dir), os.path.basename(run_dir) + ".log"), cell.id)
+        _run_logged(command, run_dir + ".log", cell.id)
     elapsed = time.perf_counter() - start
+    steps = remaining * budget.num_envs * budget.steps_per_env
+    tags = ("/episode/success_rate", "/episode/collision_rate", "/episode/discounted_return", "/safety/beta",
+            "/safety/delta_r")
+    curves = {tag: curve(run_dir, tag) for tag in tags}
+    return {"run_dir": os.path.relpath(run_dir, REPO_ROOT),
+            "env_steps": options["iterations"] * budget.num_envs * budget.steps_per_env,
+            "wall_seconds_this_call": elapsed, "resumed_from_iteration": done_iterations,
+            "env_steps_per_second": steps / elapsed if steps and elapsed > 0 else None,
+            "curves": {tag: values for tag, values in curves.items() if values}}
+
+
+def _flags(options: dict[str, Any]) -> list[str]:
+    flags = []
+    for key, value in options.items():
+        values = value if isinstance(value, (list, tuple)) else [value]
+        flags += ["--" + key.replace("_", "-"), *(str(v).lower() if isinstance(v, bool) else str(v) for v in values)]
+    return flags
+
+
+def run_train(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, threads: int | None) -> dict[str, Any]:
+    """Train (or resume) ``cell``'s run and ship its policy; returns the train cell's result."""
+    result = train_run(cell, budget, runs_root, threads)
     policy = store.policy_path(cell)
     os.makedirs(os.path.dirname(policy), exist_ok=True)
-    shutil.copyfile(os.path.join(run_dir, "policy.pt"), policy)
-    from marl_crowd.learning_curves import curve
+    shutil.copyfile(os.path.join(runs_root, cell.id, "policy.pt"), policy)
+    return {**result, "policy": os.path.relpath(policy, store.root)}
 
-    curves = {tag: curve(run_dir, tag) for tag in ("/episode/success_rate", "/episode/collision_rate",
-                                                   "/episode/discounted_return", "/safety/beta", "/safety/delta_r")}
-    return {"run_dir": run_dir, "policy": os.path.relpath(policy, store.root), "env_steps": budget.env_steps,
-            "wall_seconds_this_call": elapsed, "resumed_from_iteration": done_iterations,
-            "env_steps_per_second": (remaining * budget.num_envs * budget.steps_per_env / elapsed
-                                     if remaining > 0 and elapsed > 0 else None),
-            "curves": {tag: values for tag, values in curves.items() if values}}
+
+def run_tune(cell: Cell, budget: Budget, runs_root: str, threads: int | None) -> dict[str, Any]:
+    """A tuning trial: a short run with the trial's options, evaluated on the validation seeds."""
+    from marl_crowd.evaluation import evaluate
+
+    result = train_run(cell, budget, runs_root, threads)
+    start = time.perf_counter()
+    evaluation = evaluate(os.path.join(runs_root, cell.id, "policy.pt"), seeds=budget.validation_seeds,
+                          episodes=budget.eval_episodes, first_seed=VALIDATION_FIRST_SEED,
+                          robot_model=cell.robot_model)
+    return {**result, "trial": trials(cell.method)[cell.trial], "summary": evaluation["summary"],
+            "runs": evaluation["runs"], "eval_wall_seconds": time.perf_counter() - start}
 
 
 def _run_logged(command: list[str], log_path: str, what: str) -> None:
@@ -223,19 +264,24 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
             print(f"[{i + 1}/{len(todo)}] skip {cell.id}: needs {', '.join(cell.needs)}, which did not finish")
             continue
         t0 = time.perf_counter()
-        result = (run_train(cell, budget, store, runs_root, threads) if cell.kind == "train"
-                  else run_eval(cell, budget, store))
+        if cell.kind == "train":
+            result = run_train(cell, budget, store, runs_root, threads)
+        elif cell.kind == "tune":
+            result = run_tune(cell, budget, runs_root, threads)
+        else:
+            result = run_eval(cell, budget, store)
         elapsed = time.perf_counter() - t0
         store.write(cell, spec(cell, budget), {**result, "provenance": provenance()}, overwrite=True)
         progress.done += 1
         progress.seconds[cell.kind].append(elapsed)
-        left = {kind: sum(c.kind == kind for c in todo[i + 1:]) for kind in ("train", "eval")}
+        left = {kind: sum(c.kind == kind for c in todo[i + 1:]) for kind in ("tune", "train", "eval")}
         summary = ""
-        if cell.kind == "eval":
+        if cell.kind != "train":
             sr = result["summary"]["success_rate"]
             summary = f": SR {sr['mean']:.1f} ± {sr['std']:.1f} %"
         print(f"[{i + 1}/{len(todo)}] {cell.id}{summary} ({elapsed:.0f} s); "
-              f"ETA {_duration(progress.eta(left, budget))} for {left['train']} train + {left['eval']} eval cells",
+              f"ETA {_duration(progress.eta(left, budget))} for "
+              + " + ".join(f"{n} {kind}" for kind, n in left.items() if n) + " cells",
               flush=True)
         if on_result is not None:
             on_result()
