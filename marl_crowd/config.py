@@ -30,6 +30,7 @@ from marl_crowd.drivers import assignment
 from marl_crowd.presets import preset_options
 from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig
 from policies.observation import OBSERVATION_FRAMES, ROBOT_MODELS
+from policies.obstacle_motion import ROBOT_GMM_STDS
 from policies.pedestrians.orca import ORCAConfig
 from policies.pedestrians.sfm import SocialForceConfig
 from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
@@ -125,6 +126,20 @@ class RobotConfig:
         return 8.0 if self.model == "single_integrator" else 6.0
 
 
+def _check_gmm(gmm: Any, path: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Check the ``weights``, ``stds`` and ``lateral_ratio`` of a 3-mode GMM config at ``path``;
+    returns its weights and stds as tuples."""
+    _require(_reals(gmm.weights, 3), f"{path}.weights", "3 numbers (forward, left, right)", gmm.weights)
+    _require(_reals(gmm.stds, 3), f"{path}.stds", "3 numbers (forward, left, right)", gmm.stds)
+    weights, stds = tuple(gmm.weights), tuple(gmm.stds)
+    _require(all(w >= 0 for w in weights), f"{path}.weights", "non-negative", weights)
+    _require(abs(sum(weights) - 1.0) < 1e-6, f"{path}.weights", "summing to 1", weights)
+    _require(all(s >= 0 for s in stds), f"{path}.stds", "non-negative m/s", stds)
+    _require(_real(gmm.lateral_ratio) and gmm.lateral_ratio >= 0, f"{path}.lateral_ratio", "a number >= 0",
+             gmm.lateral_ratio)
+    return weights, stds
+
+
 @dataclass
 class MotionNoiseConfig:
     """The 3-mode GMM that perturbs every executed pedestrian velocity (and the safety oracle).
@@ -147,14 +162,7 @@ class MotionNoiseConfig:
 
     def __post_init__(self) -> None:
         _require(isinstance(self.enabled, bool), "motion_noise.enabled", "True or False", self.enabled)
-        _require(_reals(self.weights, 3), "motion_noise.weights", "3 numbers (forward, left, right)", self.weights)
-        _require(_reals(self.stds, 3), "motion_noise.stds", "3 numbers (forward, left, right)", self.stds)
-        self.weights, self.stds = tuple(self.weights), tuple(self.stds)
-        _require(all(w >= 0 for w in self.weights), "motion_noise.weights", "non-negative", self.weights)
-        _require(abs(sum(self.weights) - 1.0) < 1e-6, "motion_noise.weights", "summing to 1", self.weights)
-        _require(all(s >= 0 for s in self.stds), "motion_noise.stds", "non-negative m/s", self.stds)
-        _require(_real(self.lateral_ratio) and self.lateral_ratio >= 0, "motion_noise.lateral_ratio", "a number >= 0",
-                 self.lateral_ratio)
+        self.weights, self.stds = _check_gmm(self, "motion_noise")
         _require(self.goal_gate is None or (_real(self.goal_gate) and self.goal_gate >= 0), "motion_noise.goal_gate",
                  "None (the scenario's rule) or a number >= 0 (pedestrian radii)", self.goal_gate)
         _require(self.clip_to_preferred_speed is None or isinstance(self.clip_to_preferred_speed, bool),
@@ -166,6 +174,22 @@ class MotionNoiseConfig:
         """Rotation of each mode's mean from the nominal direction (rad)."""
         angle = math.atan(self.lateral_ratio)
         return (0.0, angle, -angle)
+
+
+@dataclass
+class RobotGMMConfig:
+    """The constant-velocity GMM a robot's safety layer predicts *another robot* with (the
+    observation's robot slots, ``observation.num_robot_obstacles``): the modes of
+    :class:`MotionNoiseConfig` (forward, left, right), by default the paper's pedestrian GMM with
+    its stds scaled by :data:`policies.obstacle_motion.ROBOT_GMM_STD_SCALE` (0.5). A model of the
+    safety layer only: robots are not perturbed in the world."""
+
+    weights: tuple[float, ...] = PAPER_GMM_WEIGHTS
+    stds: tuple[float, ...] = ROBOT_GMM_STDS
+    lateral_ratio: float = PAPER_GMM_LATERAL_RATIO
+
+    def __post_init__(self) -> None:
+        self.weights, self.stds = _check_gmm(self, "robot_gmm")
 
 
 @dataclass
@@ -212,6 +236,8 @@ class PedestrianConfig:
 
 #: The robot reward sets (``RewardConfig.set``).
 REWARD_SETS = ("paper_text", "paper_code")
+#: What external pedestrians are rewarded for (``RewardConfig.pedestrian_objective``).
+PEDESTRIAN_OBJECTIVES = ("social", "adversarial")
 
 
 @dataclass
@@ -224,12 +250,19 @@ class RewardConfig:
     given there). ``scale`` multiplies the whole robot reward (the paper's code uses 0.1);
     ``discomfort_*`` add the code's penalty ``discomfort_weight * (clearance -
     discomfort_distance) * dt`` when a pedestrian is closer than ``discomfort_distance`` (off by
-    default).
+    default). ``future_intrusion_steps`` H > 0 adds CrowdNav++'s intrusion penalty on predicted
+    positions (:func:`marl_crowd.rewards.intrusion_penalty`; 0, the default, is off), in either set.
 
     ``"paper_code"``: the reward of the paper's code, with that code's constants
     (:func:`marl_crowd.rewards.paper_code_reward`); the robot fields above do not apply to it.
 
-    Pedestrian rewards: the progress term, a bonus at each goal, a penalty per step in contact.
+    Pedestrian rewards (external pedestrians, :func:`marl_crowd.rewards.pedestrian_reward`), by
+    ``pedestrian_objective``: ``"social"`` -- the progress term, ``pedestrian_goal`` at each goal,
+    ``pedestrian_collision`` per step in contact with anyone and up to ``pedestrian_intrusion`` per
+    step inside ``pedestrian_personal_space`` metres of clearance; ``"adversarial"`` -- the stress
+    test of a robot policy: ``adversary_approach`` per metre of closing on the nearest robot,
+    ``adversary_contact`` per step touching a robot, ``pedestrian_collision`` per step touching
+    another pedestrian (the world bounds the speed at v_pref).
     """
 
     set: str = "paper_text"
@@ -241,8 +274,14 @@ class RewardConfig:
     scale: float = 1.0
     discomfort_distance: float = 0.0
     discomfort_weight: float = 0.0
+    future_intrusion_steps: int = 0
     pedestrian_goal: float = 1.0
     pedestrian_collision: float = -1.0
+    pedestrian_objective: str = "social"
+    pedestrian_personal_space: float = 0.2
+    pedestrian_intrusion: float = -0.1
+    adversary_approach: float = 1.0
+    adversary_contact: float = 5.0
 
     def __post_init__(self) -> None:
         _require(isinstance(self.set, str) and self.set in REWARD_SETS, "reward.set", f"one of {REWARD_SETS}", self.set)
@@ -255,6 +294,18 @@ class RewardConfig:
                  "a number >= 0 metres", self.discomfort_distance)
         _require(_real(self.discomfort_weight) and self.discomfort_weight >= 0, "reward.discomfort_weight",
                  "a number >= 0", self.discomfort_weight)
+        _require(_integer(self.future_intrusion_steps) and self.future_intrusion_steps >= 0,
+                 "reward.future_intrusion_steps", "an integer >= 0 (predicted steps; 0: off)",
+                 self.future_intrusion_steps)
+        _require(isinstance(self.pedestrian_objective, str) and self.pedestrian_objective in PEDESTRIAN_OBJECTIVES,
+                 "reward.pedestrian_objective", f"one of {PEDESTRIAN_OBJECTIVES}", self.pedestrian_objective)
+        _require(_real(self.pedestrian_personal_space) and self.pedestrian_personal_space >= 0,
+                 "reward.pedestrian_personal_space", "a number >= 0 metres of clearance", self.pedestrian_personal_space)
+        _require(_real(self.pedestrian_intrusion) and self.pedestrian_intrusion <= 0, "reward.pedestrian_intrusion",
+                 "a number <= 0 (a penalty)", self.pedestrian_intrusion)
+        for name in ("adversary_approach", "adversary_contact"):
+            _require(_real(getattr(self, name)) and getattr(self, name) >= 0, f"reward.{name}", "a number >= 0",
+                     getattr(self, name))
 
 
 @dataclass
@@ -264,12 +315,18 @@ class ObservationConfig:
     ``frame="robot"`` expresses obstacle positions and velocities relative to the robot, rotated
     by its heading; ``"world"`` (the paper's) keeps world coordinates. Pedestrians (when learned)
     see ``pedestrian_neighbors`` nearest agents in their own frame.
+
+    ``num_robot_obstacles`` (K_r, default 0) reserves the last K_r of the K slots for the nearest
+    other robots, the first K - K_r then holding the nearest pedestrians only, so that a policy and
+    its safety layer know which obstacles are robots; with 0 the K slots hold the nearest agents of
+    either kind (the paper's single-robot layout).
     """
 
     num_obstacles: int = 1
     sensing_radius: float = 20.0
     frame: str = "world"
     pedestrian_neighbors: int = 4
+    num_robot_obstacles: int = 0
 
     def __post_init__(self) -> None:
         _require(_integer(self.num_obstacles) and self.num_obstacles >= 1, "observation.num_obstacles",
@@ -280,6 +337,11 @@ class ObservationConfig:
                  f"one of {OBSERVATION_FRAMES}", self.frame)
         _require(_integer(self.pedestrian_neighbors) and self.pedestrian_neighbors >= 1,
                  "observation.pedestrian_neighbors", "an integer >= 1", self.pedestrian_neighbors)
+        if _integer(self.num_obstacles):
+            _require(_integer(self.num_robot_obstacles) and 0 <= self.num_robot_obstacles < self.num_obstacles,
+                     "observation.num_robot_obstacles",
+                     f"an integer in [0, num_obstacles - 1] = [0, {self.num_obstacles - 1}] (the slots of "
+                     "num_obstacles kept for robots; at least one stays for pedestrians)", self.num_robot_obstacles)
 
 
 @dataclass
@@ -289,6 +351,12 @@ class WorldConfig:
     ``wall_half_extent`` (metres: robot and pedestrian positions are clamped per axis to
     +/- that after each step; ``math.inf`` for no walls) defaults (None) to the scenario's rule:
     sqrt(2) arena_size / 2 + 2 m in the paper scenario, no walls in the others.
+
+    ``respawn_robots``: a robot whose episode ends (goal, collision, timeout) gets a new start and
+    goal from the scenario at once while its world goes on (True), or leaves its world until the
+    world is reset (False, the paper's one episode per robot). None (the default) leaves it to
+    the caller: off in the world and the evaluation protocol, on in the training VecEnv when
+    ``num_robots > 1`` (:func:`marl_crowd.rl_env.vec_env`).
     """
 
     num_robots: int = 1
@@ -298,11 +366,13 @@ class WorldConfig:
     max_steps: int = 400
     discount: float = 0.99
     wall_half_extent: float | None = None
+    respawn_robots: bool | None = None
     robot: RobotConfig = field(default_factory=RobotConfig)
     pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
     motion_noise: MotionNoiseConfig = field(default_factory=MotionNoiseConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
+    robot_gmm: RobotGMMConfig = field(default_factory=RobotGMMConfig)
 
     def __post_init__(self) -> None:
         _require(_integer(self.num_robots) and self.num_robots >= 1, "num_robots", "an integer >= 1",
@@ -316,6 +386,8 @@ class WorldConfig:
         _require(self.wall_half_extent is None or (_real(self.wall_half_extent) and self.wall_half_extent > 0),
                  "wall_half_extent", "None (the scenario's rule) or a number > 0 metres (inf: no walls)",
                  self.wall_half_extent)
+        _require(self.respawn_robots is None or isinstance(self.respawn_robots, bool), "respawn_robots",
+                 "None (the caller's protocol), True or False", self.respawn_robots)
         self._check_start_goal_distance()
         self._check_density()
 
@@ -356,6 +428,7 @@ FLAT_FIELDS: dict[str, str] = {
     "max_steps": "max_steps",
     "discount": "discount",
     "wall_half_extent": "wall_half_extent",
+    "respawn_robots": "respawn_robots",
     "robot_model": "robot.model",
     "robot_radius": "robot.radius",
     "v_max": "robot.v_max",
@@ -389,10 +462,16 @@ FLAT_FIELDS: dict[str, str] = {
     "backward_weight": "reward.backward_weight",
     "discomfort_distance": "reward.discomfort_distance",
     "discomfort_weight": "reward.discomfort_weight",
+    "future_intrusion_steps": "reward.future_intrusion_steps",
+    "pedestrian_objective": "reward.pedestrian_objective",
     "num_obstacles": "observation.num_obstacles",
     "sensing_radius": "observation.sensing_radius",
     "observation_frame": "observation.frame",
     "pedestrian_neighbors": "observation.pedestrian_neighbors",
+    "num_robot_obstacles": "observation.num_robot_obstacles",
+    "robot_gmm_weights": "robot_gmm.weights",
+    "robot_gmm_stds": "robot_gmm.stds",
+    "robot_gmm_lateral_ratio": "robot_gmm.lateral_ratio",
 }
 
 

@@ -16,9 +16,10 @@ from policies.robots.registry import is_policy_file, required_obstacles, unfilte
 
 #: World options a trained policy depends on: its observation layout and its robot.
 POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "num_obstacles",
-                        "sensing_radius", "observation_frame")
+                        "sensing_radius", "observation_frame", "num_robot_obstacles")
 #: Flat option of each observation-layout field.
-LAYOUT_OPTIONS = {"robot_model": "robot_model", "num_obstacles": "num_obstacles", "frame": "observation_frame"}
+LAYOUT_OPTIONS = {"robot_model": "robot_model", "num_obstacles": "num_obstacles", "frame": "observation_frame",
+                  "num_robot_obstacles": "num_robot_obstacles"}
 
 
 def controller_context(world: Any) -> ControllerContext:
@@ -26,12 +27,13 @@ def controller_context(world: Any) -> ControllerContext:
     env, the VecEnv), which has it as ``.world``."""
     world = getattr(world, "world", world)
     cfg: WorldConfig = world.config
-    robot, noise = cfg.robot, cfg.motion_noise
+    robot, noise, robot_gmm = cfg.robot, cfg.motion_noise, cfg.robot_gmm
     return ControllerContext(
         layout=world.layout,
         robot=RobotLimits(robot.model, robot.radius, robot.v_max, robot.omega_max, robot.lookahead),
         gmm=MotionGMM(tuple(noise.weights), tuple(noise.stds), noise.lateral_ratio),
         dt=cfg.dt,
+        robot_gmm=MotionGMM(tuple(robot_gmm.weights), tuple(robot_gmm.stds), robot_gmm.lateral_ratio),
     )
 
 

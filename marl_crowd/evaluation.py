@@ -5,8 +5,12 @@ robot episode has ended -- so a whole evaluation is a few hundred batched steps.
 and aggregated: SR, CR, timeout rate, Avg. Ret. (discounted), Traj. Time and Min. Dist. (over
 successful episodes), and for controllers with a safety layer the QP infeasibility rate and the
 mean beta (summed over observed obstacles) and Delta R of the steps with an obstacle in view.
-Rates are in percent (:mod:`marl_crowd.metrics`). A metric undefined in some runs (Traj. Time
-without a success) is averaged over the runs that define it, and the summary says how many did.
+Rates are in percent (:mod:`marl_crowd.metrics`). With several robots per world it also reports
+the collision rates with robots and with pedestrians apart, the team success rate (every robot of
+a world reached its goal) and the makespan (the time the last robot of a successful team
+arrived); robots never respawn here (``respawn_robots`` must be off). A metric undefined in some
+runs (Traj. Time without a success) is averaged over the runs that define it, and the summary
+says how many did.
 """
 
 from __future__ import annotations
@@ -23,18 +27,23 @@ from tqdm import tqdm
 
 from marl_crowd.config import world_config
 from marl_crowd.controllers import make_controller, observed_agents, policy_world_options
-from marl_crowd.metrics import EpisodeLog, summarize
+from marl_crowd.metrics import EpisodeLog, summarize, team_summary
 from marl_crowd.world import CrowdWorld
 from policies.robots import RobotController
+from policies.robots.base import bind_worlds
 from policies.robots.registry import is_policy_file, unfiltered_name
 
+#: The metrics of worlds of several robots; the markdown table shows them when a result has some.
+TEAM_METRICS = ("collision_robot_rate", "collision_pedestrian_rate", "team_success_rate", "makespan")
 METRICS = ("success_rate", "collision_rate", "timeout_rate", "avg_return", "traj_time", "min_dist",
-           "infeasible_rate", "mean_beta", "mean_delta_r")
+           "infeasible_rate", "mean_beta", "mean_delta_r", *TEAM_METRICS)
 UNITS = {"success_rate": "%", "collision_rate": "%", "timeout_rate": "%", "avg_return": "", "traj_time": "s",
-         "min_dist": "m", "infeasible_rate": "%", "mean_beta": "", "mean_delta_r": "m"}
+         "min_dist": "m", "infeasible_rate": "%", "mean_beta": "", "mean_delta_r": "m", "collision_robot_rate": "%",
+         "collision_pedestrian_rate": "%", "team_success_rate": "%", "makespan": "s"}
 LABELS = {"success_rate": "SR", "collision_rate": "CR", "timeout_rate": "TR", "avg_return": "Avg. Ret.",
           "traj_time": "Traj. Time", "min_dist": "Min. Dist.", "infeasible_rate": "QP infeas.",
-          "mean_beta": "β", "mean_delta_r": "ΔR"}
+          "mean_beta": "β", "mean_delta_r": "ΔR", "collision_robot_rate": "CR robot",
+          "collision_pedestrian_rate": "CR ped.", "team_success_rate": "Team SR", "makespan": "Makespan"}
 RESULT_FILES = ("metrics.md", "metrics.csv", "metrics.json")
 
 
@@ -49,11 +58,15 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
     that the controller sees one big batch per step. Returns the metrics of each run.
     ``progress``: a label for a progress bar over the steps (None: no bar); ``name`` names the
     controller in errors."""
+    if any(world.respawns_robots for world in worlds):
+        raise ValueError("the evaluation protocol plays one episode per robot: build its worlds with "
+                         "respawn_robots off (False or None)")
     bar = tqdm(total=worlds[0].config.max_steps, desc=progress, unit="step", disable=progress is None, leave=False)
     logs = [EpisodeLog() for _ in worlds]
     safety = [{"infeasible": 0.0, "steps": 0, "beta": [], "delta_r": []} for _ in worlds]
     observations = [world.reset() for world in worlds]
     total = sum(world.num_worlds * world.num_robots for world in worlds)
+    bind_worlds(controller, worlds)  # a privileged controller (the oracle) reads the worlds of its rows
     controller.reset(torch.ones(total, dtype=torch.bool, device=worlds[0].device))
     while not all(bool((~w.present[:, : w.num_robots]).all()) for w in worlds):
         flat = torch.cat([obs.reshape(-1, obs.shape[-1]) for obs in observations])
@@ -69,11 +82,12 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
             if layer is not None:
                 active = world.present[:, : world.num_robots].reshape(-1)
                 rows = slice(offset, offset + n)
-                seen = active & layer.observed[rows]
+                slots = layer.observed[rows].to(layer.beta.dtype)  # (n, K): means over observed slots only
+                seen = active & layer.observed[rows].any(-1)
                 safety[i]["infeasible"] += layer.infeasible[rows][active].float().sum().item()
                 safety[i]["steps"] += int(active.sum())
-                safety[i]["beta"].append(layer.beta[rows][seen].sum(-1))
-                safety[i]["delta_r"].append(layer.delta_r[rows][seen].mean(-1))
+                safety[i]["beta"].append((layer.beta[rows] * slots).sum(-1)[seen])
+                safety[i]["delta_r"].append(((layer.delta_r[rows] * slots).sum(-1) / slots.sum(-1))[seen])
             result = world.step(controls[offset : offset + n].reshape(world.num_worlds, world.num_robots, 2))
             logs[i].add(result.episodes)
             observations[i] = result.observations
@@ -81,8 +95,10 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
         bar.update()
     bar.close()
     runs = []
-    for log, stats in zip(logs, safety):
+    for log, stats, world in zip(logs, safety, worlds):
         metrics = summarize(log.records())
+        team = team_summary(log.records(), world.num_robots)
+        metrics.update(team_success_rate=team["team_success_rate"], makespan=team["makespan"])
         metrics["infeasible_rate"] = 100.0 * stats["infeasible"] / stats["steps"] if stats["steps"] else math.nan
         for key, metric in (("beta", "mean_beta"), ("delta_r", "mean_delta_r")):
             values = torch.cat(stats[key]) if stats[key] else torch.zeros(0)
@@ -113,6 +129,8 @@ def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_se
         raise ValueError(f"seeds and episodes must be >= 1, got seeds={seeds}, episodes={episodes}")
     world_kwargs = controller_world_options(controller_name, world_kwargs, preset)
     cfg = world_config(preset=preset, **world_kwargs)
+    if cfg.respawn_robots:
+        raise ValueError("the evaluation protocol plays one episode per robot; respawn_robots must be off")
     if episodes % cfg.num_robots:
         raise ValueError(f"episodes ({episodes}) must be a multiple of num_robots ({cfg.num_robots})")
     seed_list = list(range(first_seed, first_seed + seeds))
@@ -122,8 +140,8 @@ def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_se
                            name=controller_name)
     runs = [{"seed": seed, **m} for seed, m in zip(seed_list, metrics)]
     return {"controller": controller_name, "controller_options": dict(controller_options or {}), "preset": preset,
-            "world": world_kwargs, "seeds": seeds, "episodes": episodes, "runs": runs, "summary": summarize_runs(runs),
-            "units": UNITS}
+            "world": world_kwargs, "num_robots": cfg.num_robots, "seeds": seeds, "episodes": episodes, "runs": runs,
+            "summary": summarize_runs(runs), "units": UNITS}
 
 
 def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
@@ -140,12 +158,15 @@ def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
 
 def format_markdown(results: list[dict[str, Any]]) -> str:
     """One row per evaluated controller: mean ± std over the runs, in the units of the headers;
-    ``(k/n runs)`` where only k of the n runs define a metric."""
-    header = "| controller | " + " | ".join(label(k) for k in METRICS) + " |"
-    lines = [header, "|---|" + "---:|" * len(METRICS)]
+    ``(k/n runs)`` where only k of the n runs define a metric. The :data:`TEAM_METRICS` columns
+    appear when some result has several robots per world."""
+    multi_robot = any(result.get("num_robots", 1) > 1 for result in results)
+    keys = METRICS if multi_robot else tuple(k for k in METRICS if k not in TEAM_METRICS)
+    header = "| controller | " + " | ".join(label(k) for k in keys) + " |"
+    lines = [header, "|---|" + "---:|" * len(keys)]
     for result in results:
         cells = []
-        for key in METRICS:
+        for key in keys:
             entry = result["summary"][key]
             runs = entry.get("runs", result["seeds"])
             cell = "–" if runs == 0 else f"{entry['mean']:.2f} ± {entry['std']:.2f}"
@@ -190,7 +211,7 @@ def write_results(results: list[dict[str, Any]], out_dir: str, overwrite: bool =
         writer.writerow(["controller", "seed", *(f"{k} ({UNITS[k]})" if UNITS[k] else k for k in METRICS)])
         for result in results:
             for run in result["runs"]:
-                writer.writerow([result["controller"], run["seed"], *(run[k] for k in METRICS)])
+                writer.writerow([result["controller"], run["seed"], *(run.get(k, math.nan) for k in METRICS)])
     with open(paths[2], "w") as f:
         json.dump(results, f, indent=2)
     return paths

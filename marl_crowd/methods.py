@@ -25,17 +25,19 @@ ActorEntries = Callable[["TrainConfig", WorldConfig], dict[str, Any]]
 class Method:
     """``actor(cfg, world)`` -> actor config entries (``class_name`` included);
     ``num_actions(cfg, world)`` -> the env's action size; ``layer_controls``: the env executes
-    ``actor.controls(actions)`` rather than the actions themselves."""
+    ``actor.controls(actions)`` rather than the actions themselves; ``critic(cfg, world)`` ->
+    entries over the default critic's (an MLP, ``PolicyMLP``)."""
 
     description: str
     actor: ActorEntries
     num_actions: Callable[["TrainConfig", WorldConfig], int] = lambda cfg, world: 2
     layer_controls: bool = False
+    critic: ActorEntries = lambda cfg, world: {}
 
 
 def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
     """The CVaR-BF-QP settings an actor with the safety layer inside takes: the filter's
-    config and the world's GMM."""
+    config, the world's GMM and the GMM of the other robots (for the robot slots)."""
     return {
         "filter_cfg": {"robot_radius": world.robot.radius, "alpha": cfg.alpha, "v_max": world.robot.v_max,
                        "omega_max": world.robot.omega_max, "lookahead": world.robot.lookahead,
@@ -43,14 +45,47 @@ def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, An
         "gmm_weights": list(world.motion_noise.weights),
         "gmm_stds": list(world.motion_noise.stds),
         "gmm_lateral_ratio": world.motion_noise.lateral_ratio,
+        "robot_gmm": [list(world.robot_gmm.weights), list(world.robot_gmm.stds), world.robot_gmm.lateral_ratio],
     }
 
 
-def _cvar_bf(mode: str) -> ActorEntries:
+def _cvar_bf(mode: str, actor: str = "cvar_barrier:CVaRBarrierActor") -> ActorEntries:
     def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
-        return {"class_name": "policies.actors.cvar_barrier:CVaRBarrierActor", "mode": mode,
+        return {"class_name": f"policies.actors.{actor}", "mode": mode,
                 **safety_layer_entries(cfg, world), "delta_r_scale": cfg.delta_r_scale}
     return entries
+
+
+def _barriernet(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+    # the filter's fixed alpha is replaced by the learned gains, its beta_max unused (no CVaR)
+    return {"class_name": "policies.actors.barriernet:BarrierNetActor", **safety_layer_entries(cfg, world)}
+
+
+def _crowdnav(predictor: ActorEntries) -> ActorEntries:
+    """Entries of the CrowdNav++-style attention model (actor and critic alike), whose
+    ``predictor(cfg, world)`` is a :func:`policies.prediction.build_predictor` config."""
+    def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+        return {"class_name": "policies.actors.crowdnav:CrowdNavModel", "predictor": predictor(cfg, world),
+                "embed_dim": cfg.attention_dim, "num_heads": cfg.attention_heads}
+    return entries
+
+
+def _constant_velocity(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+    return {"kind": "constant_velocity", "horizon": cfg.prediction_horizon, "dt": world.dt}
+
+
+def _learned_predictor(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+    # the checkpoint's content, weights included, so that a policy file needs no other file
+    from policies.prediction import read_predictor_file
+
+    checkpoint = read_predictor_file(cfg.predictor)
+    spec = checkpoint["spec"]
+    if (spec["horizon"], spec["dt"]) != (cfg.prediction_horizon, world.dt):
+        raise ValueError(f"TrainConfig.predictor {cfg.predictor} predicts {spec['horizon']} steps of {spec['dt']} s; "
+                         f"the run needs prediction_horizon={cfg.prediction_horizon} steps of the world's dt "
+                         f"{world.dt} s (train one with scripts/train_predictor.py --horizon "
+                         f"{cfg.prediction_horizon} --dt {world.dt})")
+    return {"kind": "learned", "checkpoint": checkpoint}
 
 
 METHODS: dict[str, Method] = {
@@ -60,6 +95,21 @@ METHODS: dict[str, Method] = {
                              _cvar_bf("latent"),
                              num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
                              layer_controls=True),
+    "cvar_bf_attn": Method("the proposed actor with an attention encoder over the K obstacle slots, PPO's loss "
+                           "through the CVaR-BF-QP", _cvar_bf("through_layer", "attention:CVaRAttentionActor"),
+                           layer_controls=True),
+    "cvar_bf_attn_latent": Method("the proposed actor with the attention encoder, Gaussian over the layer's inputs",
+                                  _cvar_bf("latent", "attention:CVaRAttentionActor"),
+                                  num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
+                                  layer_controls=True),
+    "barriernet": Method("BarrierNet: heads u_nom and a class-K gain per obstacle, PPO's loss through the CBF-QP",
+                         _barriernet, layer_controls=True),
+    "crowdnav_cv": Method("CrowdNav++-style attention actor-critic over the K observed agents and their "
+                          "constant-velocity predictions", _crowdnav(_constant_velocity),
+                          critic=_crowdnav(_constant_velocity)),
+    "crowdnav_inferred": Method("CrowdNav++-style attention actor-critic with the learned predictor "
+                                "(TrainConfig.predictor, scripts/train_predictor.py)", _crowdnav(_learned_predictor),
+                                critic=_crowdnav(_learned_predictor)),
     "ppo": Method("vanilla PPO: an MLP whose actions are the controls",
                   lambda cfg, world: {"class_name": "policies.actors.features:PolicyMLP"}),
 }

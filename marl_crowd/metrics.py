@@ -1,4 +1,4 @@
-"""Per-episode records and the paper's five metrics (§V-A), plus timeout rate.
+"""Per-episode records and the paper's five metrics (§V-A), plus timeout rate and team metrics.
 
 Units, the same in every table, log and file of the framework: rates in percent (0-100), times in
 seconds, distances in metres, returns unitless.
@@ -6,7 +6,10 @@ seconds, distances in metres, returns unitless.
 The world emits, at every step, the records of the robot episodes that ended in that step
 (:class:`EpisodeRecords`, batched tensors); :class:`EpisodeLog` collects them on the CPU and
 :func:`summarize` turns them into SR, CR, timeout rate, average discounted return, trajectory
-time and minimum distance (the last two over successful episodes only, as in the paper).
+time and minimum distance (the last two over successful episodes only, as in the paper), and
+the collision rates with robots and with pedestrians apart. :func:`team_summary` scores the
+robots of each world as a team: team success (every robot of the world reached its goal) and
+makespan (the time its last robot arrived, over successful teams).
 """
 
 from __future__ import annotations
@@ -20,7 +23,12 @@ from torch import Tensor
 
 @dataclass
 class EpisodeRecords:
-    """Episodes that ended in one step; each field (E,) for E ended robot episodes."""
+    """Episodes that ended in one step; each field (E,) for E ended robot episodes.
+
+    ``collision`` is ``collision_robot | collision_pedestrian``: the robot's disc touched another
+    robot's, a pedestrian's (both at once count in both). ``time`` is the robot's own episode
+    length (s), ``discounted_return`` and ``min_clearance`` (m) are over that episode.
+    """
 
     world: Tensor
     robot: Tensor
@@ -30,6 +38,8 @@ class EpisodeRecords:
     discounted_return: Tensor
     time: Tensor
     min_clearance: Tensor
+    collision_robot: Tensor
+    collision_pedestrian: Tensor
 
     def __len__(self) -> int:
         return self.world.numel()
@@ -66,10 +76,10 @@ class EpisodeLog:
 def summarize(records: EpisodeRecords) -> dict[str, float]:
     """The paper's metrics over a set of episodes.
 
-    Returns a dict with ``episodes``, ``success_rate``, ``collision_rate``, ``timeout_rate`` (in
-    percent, as every rate of the framework), ``avg_return`` (mean discounted return over all
-    episodes), ``traj_time`` (s) and ``min_dist`` (m), the last two averaged over successful
-    episodes (NaN when none succeeded).
+    Returns a dict with ``episodes``, ``success_rate``, ``collision_rate``, ``timeout_rate``,
+    ``collision_robot_rate``, ``collision_pedestrian_rate`` (in percent, as every rate of the
+    framework), ``avg_return`` (mean discounted return over all episodes), ``traj_time`` (s) and
+    ``min_dist`` (m), the last two averaged over successful episodes (NaN when none succeeded).
     """
     n = len(records)
     if n == 0:
@@ -82,7 +92,37 @@ def summarize(records: EpisodeRecords) -> dict[str, float]:
         "success_rate": 100.0 * m_s / n,
         "collision_rate": 100.0 * float(records.collision.double().mean()),
         "timeout_rate": 100.0 * float(records.timeout.double().mean()),
+        "collision_robot_rate": 100.0 * float(records.collision_robot.double().mean()),
+        "collision_pedestrian_rate": 100.0 * float(records.collision_pedestrian.double().mean()),
         "avg_return": float(records.discounted_return.double().mean()),
         "traj_time": mean_over_success(records.time),
         "min_dist": mean_over_success(records.min_clearance),
     }
+
+
+def team_summary(records: EpisodeRecords, num_robots: int) -> dict[str, float]:
+    """Team metrics over worlds that played one episode per robot (the evaluation protocol).
+
+    The team of a world is its ``num_robots`` robots. Returns ``teams``, ``team_success_rate``
+    (percent of teams whose every robot succeeded) and ``makespan`` (s: the time the last robot of
+    a team reached its goal, averaged over successful teams; NaN when none succeeded).
+
+    Raises:
+        ValueError when some world has not exactly one episode of each of its robots (a run
+        with respawned robots, or one cut off before every robot ended).
+    """
+    if len(records) == 0:
+        raise ValueError("team_summary needs at least one episode")
+    teams, team = torch.unique(records.world, return_inverse=True)
+    robots = torch.zeros(teams.numel(), num_robots, dtype=torch.long).index_put_(
+        (team, records.robot.long()), torch.ones_like(team), accumulate=True)
+    if not bool((robots == 1).all()):
+        raise ValueError(f"team metrics need exactly one episode of each of the {num_robots} robots of every world "
+                         "(the evaluation protocol, without respawned robots)")
+    n = teams.numel()
+    failures = torch.zeros(n, dtype=torch.long).index_add_(0, team, (~records.success).long())
+    finished = torch.zeros(n, dtype=torch.float64).scatter_reduce_(0, team, records.time.double(), "amax")
+    succeeded = failures == 0
+    m = int(succeeded.sum())
+    return {"teams": n, "team_success_rate": 100.0 * m / n,
+            "makespan": float(finished[succeeded].mean()) if m else math.nan}

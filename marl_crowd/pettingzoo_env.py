@@ -42,6 +42,9 @@ class CrowdParallelEnv(ParallelEnv):
     def __init__(self, config: WorldConfig, render_mode: str | None = None, seed: int = 0) -> None:
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
+        if config.respawn_robots:
+            raise ValueError("respawn_robots is an option of the training VecEnv: the PettingZoo view plays one "
+                             "episode per robot (an ended robot leaves `agents`)")
         self.render_mode = render_mode
         self.world = CrowdWorld(1, config, device="cpu", seed=seed)
         R = self.world.num_robots

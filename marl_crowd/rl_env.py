@@ -2,17 +2,22 @@
 
 Robots of all worlds share one policy (parameter sharing); env ``b * R + r`` is robot r of world
 b. Finished worlds reset automatically inside ``step``; ``extras["time_outs"]`` flags the
-timeouts so PPO bootstraps them. In a world with several robots, a robot that has ended waits,
-reported ``done`` with reward 0, until the last robot of its world ends and the world resets.
+timeouts so PPO bootstraps them. With several robots per world, :func:`vec_env` turns the world
+option ``respawn_robots`` on unless it is set: a robot that ends starts a new episode at once
+(new start and goal) while its world goes on, so no robot is ever idle. With it off, a robot that
+has ended waits, reported ``done`` with reward 0, until the last robot of its world ends and the
+world resets; ``/env/idle_rate`` logs the percent of robot-steps spent so.
 
 Robot actions go through ``action_to_control`` when one is given (e.g. the CVaR-BF actor's
 ``controls``: the safety layer's projection) and are the robot controls otherwise.
 
 ``extras["log"]`` (averaged per episode by rsl-rl's logger): success / collision / timeout rates
-(percent), discounted return, minimum clearance of the episodes that ended, and, with a safety
-layer, the QP infeasibility rate (percent) and the mean beta and Delta R of the steps. A key is
-left out of a step that has nothing for it, so an iteration without an ended episode logs no
-``/episode/*`` value rather than NaN.
+(percent; collisions also apart, with a robot and with a pedestrian), discounted return, minimum
+clearance of the episodes that ended, and, with a safety layer, the QP infeasibility rate
+(percent) and the mean beta and Delta R of the steps (and any other per-robot stat of the
+layer, e.g. BarrierNet's learned gain ``alpha``; NaN values, a parameter the layer does not
+have, are left out). A key is left out of a step that has nothing
+for it, so an iteration without an ended episode logs no ``/episode/*`` value rather than NaN.
 """
 
 from __future__ import annotations
@@ -49,13 +54,16 @@ class CrowdVecEnv(VecEnv):
         self.device = world.device
         self.cfg = dataclasses.asdict(world.config)
         self.action_to_control = action_to_control
+        # (B, P_ext, 2) velocities of a world's external pedestrians for the next step, set by whoever
+        # drives them (joint training, marl_crowd.joint_training); None without external pedestrians
+        self.pedestrian_actions: Tensor | None = None
         self.layout = world.layout.to_dict()
         self._observations = world.reset()
 
     @property
     def episode_length_buf(self) -> Tensor:
-        """(num_envs,) steps of each robot's world in its current episode."""
-        return self.world.steps.repeat_interleave(self.num_robots)
+        """(num_envs,) steps of each robot's current episode."""
+        return self.world.robot_steps.reshape(-1)
 
     @episode_length_buf.setter
     def episode_length_buf(self, value: Tensor) -> None:
@@ -77,19 +85,23 @@ class CrowdVecEnv(VecEnv):
         else:
             controls, stats = self.action_to_control(actions)
             log["/safety/infeasible_rate"] = 100.0 * stats["infeasible"].float().mean()
-            observing = stats["observed"] > 0  # beta and delta_r only matter with an obstacle in view
-            _log_values(log, "/safety/beta", stats["beta"][observing].float())
-            _log_values(log, "/safety/delta_r", stats["delta_r"][observing].float())
+            observing = stats["observed"] > 0  # beta, delta_r, ... only matter with an obstacle in view
+            for key in (key for key in stats if key not in ("infeasible", "observed")):
+                values = stats[key][observing].float()
+                _log_values(log, f"/safety/{key}", values[~values.isnan()])  # NaN: the layer has no such parameter
         waiting = ~self.world.present[:, : self.num_robots].reshape(-1)
-        result = self.world.step(controls.reshape(self.world.num_worlds, self.num_robots, 2))
+        result = self.world.step(controls.reshape(self.world.num_worlds, self.num_robots, 2), self.pedestrian_actions)
         dones = (result.terminated | result.truncated).reshape(-1) | waiting
         episodes = result.episodes
         _log_values(log, "/episode/success_rate", 100.0 * episodes.success.float())
         _log_values(log, "/episode/collision_rate", 100.0 * episodes.collision.float())
+        _log_values(log, "/episode/collision_robot_rate", 100.0 * episodes.collision_robot.float())
+        _log_values(log, "/episode/collision_pedestrian_rate", 100.0 * episodes.collision_pedestrian.float())
         _log_values(log, "/episode/timeout_rate", 100.0 * episodes.timeout.float())
         _log_values(log, "/episode/discounted_return", episodes.discounted_return)
         _log_values(log, "/episode/min_clearance", episodes.min_clearance[torch.isfinite(episodes.min_clearance)])
-        extras = {"time_outs": result.truncated.reshape(-1), "log": log, "episodes": episodes}
+        log["/env/idle_rate"] = 100.0 * waiting.float().mean()
+        extras = {"time_outs": result.truncated.reshape(-1), "log": log, "episodes": episodes, "result": result}
         self._observations = (self.world.reset(result.world_done) if bool(result.world_done.any())
                               else result.observations)
         return self.get_observations(), result.rewards.reshape(-1), dones, extras
@@ -104,8 +116,11 @@ def _log_values(log: dict[str, Tensor], key: str, values: Tensor) -> None:
 
 def vec_env(num_envs: int, device: str | torch.device = "cpu", seed: int = 0, config: WorldConfig | None = None,
             num_actions: int = 2, action_to_control: ActionToControl | None = None, **world_kwargs: Any) -> CrowdVecEnv:
-    """An rsl-rl VecEnv of ``num_envs`` robots: ``num_envs / num_robots`` worlds of ``num_robots``."""
+    """An rsl-rl VecEnv of ``num_envs`` robots: ``num_envs / num_robots`` worlds of ``num_robots``,
+    respawning their robots (``respawn_robots``) unless told otherwise when there are several."""
     cfg = world_config(config, **world_kwargs)
+    if cfg.respawn_robots is None and cfg.num_robots > 1:
+        cfg = world_config(cfg, respawn_robots=True)
     if num_envs % cfg.num_robots:
         raise ValueError(f"num_envs ({num_envs}) must be a multiple of num_robots ({cfg.num_robots})")
     world = CrowdWorld(num_envs // cfg.num_robots, cfg, device=device, seed=seed)

@@ -9,10 +9,13 @@ vectorised pass over the worlds and agents, so a reset costs a handful of rounds
 loop over agents (the paper scenario's crowded ring is placed one pedestrian after the other
 instead, see :meth:`PaperScenario.place_pedestrians`). A scenario also sets the rules the world
 asks it for: when a pedestrian has arrived, whether walls clamp positions, and how the
-pedestrian motion noise is gated and clipped.
+pedestrian motion noise is gated and clipped. A robot whose episode ends while its world goes on
+(the world option ``respawn_robots``) gets a new start and goal by the same rules, redrawn until
+clear of the agents present (:meth:`Scenario.respawn_robots`).
 
 The base class is the uniform world; :class:`PaperScenario` is the world of the paper's code,
-the one that produced the paper's Table I.
+the one that produced the paper's Table I. :class:`CircleSwap` and :class:`SquareSwap` are
+multi-robot worlds: R robots crossing a crowd, their goals swapped.
 
 This module is a leaf of the package: the world config validates ``scenario`` against
 :data:`SCENARIOS` and builds the :class:`ScenarioConfig`, so nothing here knows the config.
@@ -159,6 +162,33 @@ class Scenario:
         return (near | overlaps_earlier(pairs[..., :2], radii, PLACEMENT_GAP)
                 | overlaps_earlier(pairs[..., 2:], radii, PLACEMENT_GAP))
 
+    def respawn_robots(self, gen: torch.Generator, respawning: Tensor, positions: Tensor, robot_goals: Tensor,
+                       radii: Tensor, present: Tensor) -> tuple[Tensor, Tensor]:
+        """New starts and goals, each (n, R, 2) metres, for the robots ``respawning`` (n, R) bool of n
+        worlds whose other agents go on; the other robots keep their position and goal.
+
+        The pairs are the scenario's own (:meth:`robot_pairs`, :meth:`robot_conflicts`), redrawn
+        while a new start comes within :data:`PLACEMENT_GAP` of a present agent (``positions``
+        (n, N, 2), ``radii`` (n, N) metres, ``present`` (n, N) bool, robots first) or a new goal of
+        a present robot's goal (``robot_goals`` (n, R, 2) metres), as at reset.
+        """
+        n, R = respawning.shape
+        kept = torch.cat([positions[:, :R], robot_goals], dim=-1)
+
+        def propose(g: torch.Generator, m: int, count: int) -> Tensor:
+            return torch.where(respawning[..., None], self.robot_pairs(g, m, count), kept)
+
+        def conflicts(pairs: Tensor, w: Tensor) -> Tensor:
+            robot_radii, staying = radii[w, :R], present[w, None, :R]
+            on_agent = (overlaps(pairs[..., :2], robot_radii, positions[w], radii[w], PLACEMENT_GAP)
+                        & present[w, None]).any(dim=-1)
+            on_goal = (overlaps(pairs[..., 2:], robot_radii, robot_goals[w], robot_radii, PLACEMENT_GAP)
+                       & staying).any(dim=-1)
+            return respawning[w] & (self.robot_conflicts(pairs, robot_radii) | on_agent | on_goal)
+
+        pairs = place_agents(gen, propose, conflicts, n, R, "respawned robot")
+        return pairs[..., :2], pairs[..., 2:]
+
     def pedestrian_candidates(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         """Start proposals (n, count, 2) metres."""
         return self._in_arena(gen, (n, count), self.config.pedestrian_radius)
@@ -255,6 +285,39 @@ class SquareCrossing(Scenario):
 
     def pedestrian_goals(self, gen: torch.Generator, origin: Tensor) -> Tensor:
         return self._edge_points(gen, -torch.sign(origin[..., 0]).masked_fill(origin[..., 0] == 0, 1.0))
+
+
+class CircleSwap(CircleCrossing):
+    """R robots crossing a circle-crossing crowd (:class:`CircleCrossing`'s pedestrians): the robots
+    start evenly spaced on the circle, at a uniform rotation per world, and head for the antipodal
+    point, so with an even R each robot's goal is the start of the robot opposite (their goals
+    are swapped; odd R: they meet in the centre all the same). A respawned robot takes its place of
+    a fresh rotation, a uniform point of the circle."""
+
+    def robot_pairs(self, gen: torch.Generator, n: int, count: int) -> Tensor:
+        rotation = _uniform(gen, (n, 1), -math.pi, math.pi, self.device)
+        start = _on_circle(rotation + 2 * math.pi / count * torch.arange(count, device=self.device), self.radius)
+        return torch.cat([start, -start], dim=-1)
+
+
+class SquareSwap(SquareCrossing):
+    """R robots crossing a square-crossing crowd (:class:`SquareCrossing`'s pedestrians, who cross
+    left <-> right): the robots cross bottom <-> top in pairs that swap places. Pair k starts at
+    (x_k, -e) and (x_k, +e), e = 0.4 arena_size (the crowd's edge lines), and each of the two heads
+    for the other's start; the x_k are stratified over the arena less 1 m a side (one per pair,
+    uniform within the middle half of its stratum, so pairs stay apart), the side of a pair's
+    first robot uniform. A respawned robot takes its place of a fresh draw."""
+
+    def robot_pairs(self, gen: torch.Generator, n: int, count: int) -> Tensor:
+        pairs = (count + 1) // 2
+        stratum = (self.config.arena_size - 2.0) / pairs
+        x = -self.half + 1.0 + stratum * (torch.arange(pairs, device=self.device)
+                                          + _uniform(gen, (n, pairs), 0.25, 0.75, self.device))
+        side = self._random_side(gen, (n, pairs)).repeat_interleave(2, dim=1)  # of each pair's first robot
+        y = side * torch.tensor([1.0, -1.0], device=self.device).repeat(pairs) * self.edge * self.config.arena_size
+        start = torch.stack([x.repeat_interleave(2, dim=1), y], dim=-1)[:, :count]
+        goal = torch.stack([start[..., 0], -start[..., 1]], dim=-1)
+        return torch.cat([start, goal], dim=-1)
 
 
 class PaperScenario(Scenario):
@@ -423,6 +486,8 @@ SCENARIOS: dict[str, type[Scenario]] = {
     "random": RandomScenario,
     "circle_crossing": CircleCrossing,
     "square_crossing": SquareCrossing,
+    "circle_swap": CircleSwap,
+    "square_swap": SquareSwap,
 }
 
 

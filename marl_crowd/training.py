@@ -6,7 +6,14 @@ Methods (``TrainConfig.method``) are the registry of :mod:`marl_crowd.methods`, 
   differentiated through the QP (``CVaRBarrierActor``, ``mode="through_layer"``);
 * ``cvar_bf_latent`` -- the same actor with the Gaussian over the layer's inputs (the paper's
   code; no gradient through the QP);
-* ``ppo`` -- vanilla PPO: an MLP actor whose actions are the robot controls.
+* ``cvar_bf_attn``, ``cvar_bf_attn_latent`` -- the same two with an attention encoder over the K
+  obstacle slots and per-pedestrian beta_i, Delta R_i heads (``CVaRAttentionActor``; K is the
+  world option ``num_obstacles``, e.g. ``TrainConfig(world={"num_obstacles": 5})``);
+* ``barriernet`` -- BarrierNet: heads u_nom and a class-K gain per slot through the deterministic
+  CBF-QP, PPO's loss through the QP (``BarrierNetActor``);
+* ``ppo`` -- vanilla PPO: an MLP actor whose actions are the robot controls;
+* ``crowdnav_cv`` / ``crowdnav_inferred`` -- CrowdNav++-style attention actor-critic over the K
+  observed agents and their constant-velocity / learned predictions (``CrowdNavModel``).
 
 A run directory holds rsl-rl's checkpoints (``model_<it>.pt``), TensorBoard logs and
 ``config.json``; :func:`export_run_policy` writes a self-contained ``policy.pt`` that
@@ -14,7 +21,9 @@ A run directory holds rsl-rl's checkpoints (``model_<it>.pt``), TensorBoard logs
 
 :class:`CrowdRunner` is rsl-rl's ``OnPolicyRunner`` made safe to interrupt and resume: atomic
 checkpoints, the training state of the last finished iteration kept for a Ctrl-C, and
-TensorBoard curves that go on where they stopped.
+TensorBoard curves that go on where they stopped. Under ``torchrun`` it runs rsl-rl's distributed
+mode, on CPU ranks (gloo) as well as GPUs (NCCL); :mod:`marl_crowd.distributed` says what each
+rank gets.
 """
 
 from __future__ import annotations
@@ -29,11 +38,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from rsl_rl.runners import OnPolicyRunner
 from rsl_rl.utils.logger import Logger
 
 from marl_crowd.config import flat_value, parse_bool, world_config
 from marl_crowd.controllers import POLICY_WORLD_OPTIONS
+from marl_crowd.distributed import current_launch, rank_device, rank_num_envs, rank_seed
 from marl_crowd.methods import METHODS
 from marl_crowd.rl_env import CrowdVecEnv, vec_env
 from policies.actors import export_policy
@@ -51,6 +62,10 @@ class TrainConfig:
     ``delta_r_scale``, ``solver``, ``input_set`` configure the safety layer (CVaR-BF methods);
     ``relative_features`` appends goal and obstacle offsets to the networks' inputs,
     ``heading_features`` also the goal in the heading frame and cos/sin of the heading.
+    ``predictor`` (the learned predictor checkpoint of ``crowdnav_inferred``),
+    ``prediction_horizon``, ``attention_dim`` and ``attention_heads`` configure the CrowdNav++
+    methods. Every method trains with K > 1 observed agents (``world={"num_obstacles": K}``):
+    observations (N, 8 + 6K), each slot with its mask (:mod:`policies.observation.robot`).
     """
 
     method: str = "cvar_bf"
@@ -74,10 +89,14 @@ class TrainConfig:
     alpha: float = FilterConfig.alpha
     beta_max: float = FilterConfig.beta_max
     delta_r_scale: float = 1.5
-    solver: str = "active_set"
+    solver: str = "auto"
     input_set: str = "polygon"
     relative_features: bool = True
     heading_features: bool = True
+    predictor: str = "runs/predictor.pt"
+    prediction_horizon: int = 5
+    attention_dim: int = 64
+    attention_heads: int = 4
     world: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -96,6 +115,10 @@ class TrainConfig:
             (self.alpha > 0, "alpha", "> 0"),
             (0 < self.beta_max < 1, "beta_max", "in (0, 1)"),
             (0 <= self.delta_r_scale <= 1.5, "delta_r_scale", "in [0, 1.5] (Delta R_max = scale (R_r + R_o))"),
+            (self.prediction_horizon >= 1, "prediction_horizon", ">= 1 (steps)"),
+            (self.attention_heads >= 1, "attention_heads", ">= 1"),
+            (self.attention_dim >= 1 and self.attention_dim % self.attention_heads == 0, "attention_dim",
+             f"a positive multiple of attention_heads ({self.attention_heads})"),
         ]
         for ok, name, allowed in checks:
             if not ok:
@@ -125,7 +148,7 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
                       "learning_rate": cfg.learning_rate, "max_grad_norm": 1.0, "schedule": "adaptive",
                       "desired_kl": cfg.desired_kl},
         "actor": actor,
-        "critic": {**mlp, "class_name": "policies.actors.features:PolicyMLP"},
+        "critic": {**mlp, "class_name": "policies.actors.features:PolicyMLP", **METHODS[cfg.method].critic(cfg, world)},
         "logger": "tensorboard",
     }
 
@@ -171,6 +194,22 @@ class CrowdRunner(OnPolicyRunner):
                                 device=device)
         self.last_update: tuple[int, dict] | None = None  # (iteration, training state after its update)
 
+    def _configure_multi_gpu(self) -> None:
+        # rsl-rl's setup insists on device cuda:LOCAL_RANK and starts NCCL; all it does afterwards
+        # (parameter broadcast, gradient / KL / normaliser all-reduces) works on any backend. So a
+        # CUDA run keeps rsl-rl's setup and a CPU run gets the same configuration on gloo, the CPU
+        # backend. A process group that exists already (a second runner in the process) is reused.
+        launch = current_launch()
+        if not launch.distributed or (torch.device(self.device).type == "cuda" and not dist.is_initialized()):
+            super()._configure_multi_gpu()
+            return
+        self.is_distributed, self.gpu_world_size = True, launch.world_size
+        self.gpu_global_rank, self.gpu_local_rank = launch.rank, launch.local_rank
+        self.cfg["multi_gpu"] = {"global_rank": launch.rank, "local_rank": launch.local_rank,
+                                 "world_size": launch.world_size}
+        if not dist.is_initialized():
+            dist.init_process_group(backend="gloo", rank=launch.rank, world_size=launch.world_size)
+
     def _keep_state(self, it: int) -> None:
         self.last_update = (it, copy.deepcopy(self.alg.save()))
 
@@ -201,10 +240,18 @@ class CrowdRunner(OnPolicyRunner):
 
 
 def make_runner(cfg: TrainConfig, log_dir: str | None = None) -> tuple[CrowdRunner, CrowdVecEnv]:
-    """(CrowdRunner, CrowdVecEnv) for ``cfg``; seeds torch's global RNG with ``cfg.seed``."""
-    torch.manual_seed(cfg.seed)
-    env = vec_env(cfg.num_envs, device=cfg.device, seed=cfg.seed, config=cfg.world_config, num_actions=num_actions(cfg))
-    runner = CrowdRunner(env, rsl_rl_config(cfg, env.layout), log_dir=log_dir, device=cfg.device)
+    """(CrowdRunner, CrowdVecEnv) for ``cfg`` on this process's rank (one process without torchrun):
+    its share of ``cfg.num_envs`` (the total), its device, and worlds and torch's global RNG seeded
+    ``cfg.seed + rank`` (see :mod:`marl_crowd.distributed`)."""
+    launch, world = current_launch(), cfg.world_config
+    num_envs = rank_num_envs(cfg.num_envs, world.num_robots, launch.world_size)
+    if num_envs * cfg.steps_per_env < cfg.num_mini_batches:
+        raise ValueError(f"num_mini_batches ({cfg.num_mini_batches}) must be at most each rank's batch, num_envs / "
+                         f"WORLD_SIZE x steps_per_env = {num_envs} x {cfg.steps_per_env}")
+    seed, device = rank_seed(cfg.seed, launch.rank), rank_device(cfg.device, launch)
+    torch.manual_seed(seed)
+    env = vec_env(num_envs, device=device, seed=seed, config=world, num_actions=num_actions(cfg))
+    runner = CrowdRunner(env, rsl_rl_config(cfg, env.layout), log_dir=log_dir, device=device)
     if METHODS[cfg.method].layer_controls:
         env.action_to_control = runner.alg.get_policy().controls
     return runner, env

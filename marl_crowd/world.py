@@ -1,12 +1,16 @@
 """The batched crowd world: B independent worlds of robots and pedestrians, stepped together.
 
 Agents are ordered robots first (``0..R-1``) then pedestrians (``R..N-1``). A robot's episode
-ends when it reaches its goal, collides (its disc touches or overlaps any other present agent's)
-or times out after ``max_steps``; it is then *removed* from its world (no longer an obstacle or
-observed) and its :class:`~marl_crowd.metrics.EpisodeRecords` entry is emitted. A world is done
-when all its robots have ended; the caller resets done worlds with ``reset(mask)`` while the other
-worlds go on, so a batch never waits for its slowest world. Pedestrians never end: each one gets
-a new goal from the scenario when it reaches its current one.
+ends when it reaches its goal, collides (its disc touches or overlaps any other present agent's;
+a robot's or a pedestrian's, recorded apart) or times out after ``max_steps`` steps of its own
+episode; its :class:`~marl_crowd.metrics.EpisodeRecords` entry is emitted. Then, by default, the
+robot is *removed* from its world (no longer an obstacle or observed); a world is done when all
+its robots have ended, and the caller resets done worlds with ``reset(mask)`` while the other
+worlds go on, so a batch never waits for its slowest world. With ``respawn_robots`` the robot
+instead starts a new episode at once, from a new start to a new goal drawn by the scenario clear
+of the agents present (:meth:`~marl_crowd.scenarios.Scenario.respawn_robots`), with its own step
+counter, return and clearance restarted, and its world never waits. Pedestrians never end: each
+one gets a new goal from the scenario when it reaches its current one.
 
 The scenario (:mod:`marl_crowd.scenarios`) places the agents and sets the world's rules: when a
 pedestrian has arrived, the walls, how the pedestrian motion noise is gated and clipped. A world
@@ -18,6 +22,7 @@ seed, device and actions give the same run.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,7 +33,7 @@ from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
 from marl_crowd.drivers import build_drivers
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, single_integrator_step, unicycle_step
 from marl_crowd.metrics import EpisodeRecords
-from marl_crowd.rewards import pedestrian_reward, robot_reward
+from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, Arrivals
 from policies.observation import ObservationLayout, distances_to_others, pedestrian_observations, robot_observations
 from policies.pedestrians import CrowdState
@@ -43,7 +48,8 @@ class StepResult:
         rewards: (B, R) robot rewards of the step (0 for robots already removed).
         terminated: (B, R) bool, robots whose episode ended in this step by goal or collision.
         truncated: (B, R) bool, robots whose episode ended in this step by timeout.
-        world_done: (B,) bool, worlds whose robots have all ended (reset them to go on).
+        world_done: (B,) bool, worlds whose robots have all ended (reset them to go on; never
+            with ``respawn_robots``, whose robots start again at once).
         episodes: the robot episodes that ended in this step.
         clearance: (B, R) metres from each robot's disc to the nearest other agent's disc.
         pedestrian_observations, pedestrian_rewards: (B, P_ext, Dp) and (B, P_ext) for the
@@ -81,7 +87,9 @@ class CrowdWorld:
         self.num_pedestrians = config.pedestrians.num
         self.num_agents = self.num_robots + self.num_pedestrians
         self.unicycle = config.robot.model == "unicycle"
-        self.layout = ObservationLayout(config.observation.num_obstacles, config.observation.frame, config.robot.model)
+        self.layout = ObservationLayout(config.observation.num_obstacles, config.observation.frame, config.robot.model,
+                                        num_robot_obstacles=config.observation.num_robot_obstacles)
+        self.respawns_robots = bool(config.respawn_robots)  # None (the caller's protocol) is off in the world
         self.scenario = SCENARIOS[config.scenario](config.scenario_config, self.device)
         self.drivers = build_drivers(config.pedestrians.drivers, config.pedestrians, self.device)
         external = [group.index for group in self.drivers if group.policy is None]
@@ -98,7 +106,8 @@ class CrowdWorld:
         self.radii = torch.cat([torch.full((B, R), config.robot.radius, device=self.device),
                                 torch.full((B, N - R), config.pedestrians.radius, device=self.device)], dim=1)
         self.present = torch.ones(B, N, dtype=torch.bool, device=self.device)
-        self.steps = torch.zeros(B, dtype=torch.long, device=self.device)
+        self.steps = torch.zeros(B, dtype=torch.long, device=self.device)  # since the world's reset
+        self.robot_steps = torch.zeros(B, R, dtype=torch.long, device=self.device)  # of each robot's episode
         self.controls = zeros(B, R, 2)  # executed robot controls of the last step
         self.returns = zeros(B, R)
         self.discounts = zeros(B, R)
@@ -150,6 +159,7 @@ class CrowdWorld:
         self.preferred_speeds[worlds] = torch.cat([torch.full_like(robot_r, cfg.robot.v_max), speeds], dim=1)
         self.present[worlds] = True
         self.steps[worlds] = 0
+        self.robot_steps[worlds] = 0
         self.controls[worlds] = 0.0
         self.returns[worlds] = 0.0
         self.discounts[worlds] = 1.0
@@ -178,6 +188,7 @@ class CrowdWorld:
             current.copy_(value)
         self.present[:] = True
         self.steps[:] = 0
+        self.robot_steps[:] = 0
         self.returns[:] = 0.0
         self.discounts[:] = 1.0
         self.min_clearance = self.robot_clearance()
@@ -202,10 +213,21 @@ class CrowdWorld:
         (inf when there is none); <= 0 is a collision."""
         return self._clearance(slice(0, self.num_robots))
 
+    def robot_clearances(self) -> tuple[Tensor, Tensor, Tensor]:
+        """(B, R) metres from each robot's disc to the nearest other present agent's disc, to the
+        nearest other robot's and to the nearest pedestrian's (inf when there is none)."""
+        gap, R = self._gaps(slice(0, self.num_robots)), self.num_robots
+        to_pedestrians = gap[..., R:].amin(dim=-1) if self.num_pedestrians else torch.full_like(gap[..., 0], math.inf)
+        return gap.amin(dim=-1), gap[..., :R].amin(dim=-1), to_pedestrians
+
     def _clearance(self, agents: slice) -> Tensor:
+        return self._gaps(agents).amin(dim=-1)
+
+    def _gaps(self, agents: slice) -> Tensor:
+        """(B, A, N) metres between the discs of ``agents`` and of every other present agent (inf otherwise)."""
         dist, others = distances_to_others(self.positions, self.present, agents)
         gap = dist - self.radii[:, agents].unsqueeze(-1) - self.radii.unsqueeze(1)
-        return gap.masked_fill(~others, float("inf")).amin(dim=-1)
+        return gap.masked_fill(~others, float("inf"))
 
     def crowd_state(self) -> CrowdState:
         """The snapshot pedestrian models are driven with."""
@@ -271,6 +293,7 @@ class CrowdWorld:
             controls = robot_vel
         ped_pos = self.positions[:, R:] + cfg.dt * executed
         ped_distance_before = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1)
+        ped_robot_gap_before = self._external_pedestrian_gaps()[0] if self.external_pedestrians else None
 
         self.positions = torch.cat([new_pos, ped_pos], dim=1)
         wall = self.wall_half_extent
@@ -284,22 +307,29 @@ class CrowdWorld:
         self.headings = torch.cat([new_heading, ped_heading], dim=1)
         self.controls = controls
         self.steps += 1
+        self.robot_steps += 1
 
-        clearance = self.robot_clearance()
+        clearance, to_robots, to_pedestrians = self.robot_clearances()
+        ped_gaps = self._external_pedestrian_gaps() if self.external_pedestrians else None  # before robots leave
         distance = (new_pos - goals).norm(dim=-1)
-        collided = active & (clearance <= 0)
+        hit_robot, hit_pedestrian = active & (to_robots <= 0), active & (to_pedestrians <= 0)
+        collided = hit_robot | hit_pedestrian
         reached = active & ~collided & (distance < cfg.robot.goal_radius)
-        rewards = robot_reward(cfg.reward, reached, collided, previous_distance, distance, clearance, controls,
-                               self.unicycle, cfg.dt, cfg.robot.v_max, cfg.robot.omega_max) * active
+        rewards = (robot_reward(cfg.reward, reached, collided, previous_distance, distance, clearance, controls,
+                                self.unicycle, cfg.dt, cfg.robot.v_max, cfg.robot.omega_max)
+                   + intrusion_penalty(cfg.reward, self.positions, self.velocities, self.radii, self.present, R,
+                                       cfg.dt)) * active
         self.returns += self.discounts * rewards
         self.discounts = torch.where(active, self.discounts * cfg.discount, self.discounts)
         self.min_clearance = torch.where(active, torch.minimum(self.min_clearance, clearance), self.min_clearance)
-        timeout = active & ~collided & ~reached & (self.steps >= cfg.max_steps).unsqueeze(1)
+        timeout = active & ~collided & ~reached & (self.robot_steps >= cfg.max_steps)
         ended = collided | reached | timeout
-        episodes = self._records(ended, reached, collided, timeout)
+        episodes = self._records(ended, reached, hit_robot, hit_pedestrian, timeout)
         self.present[:, :R] &= ~ended
 
-        ped_result = self._pedestrian_goals_and_rewards(ped_distance_before)
+        ped_result = self._pedestrian_goals_and_rewards(ped_distance_before, ped_robot_gap_before, ped_gaps)
+        if self.respawns_robots and bool(ended.any()):
+            self._respawn(ended)
         return StepResult(
             observations=self.observations(),
             rewards=rewards,
@@ -346,12 +376,21 @@ class CrowdWorld:
             executed = saturate_speed(executed, self.preferred_speeds[:, R:])
         return executed
 
-    def _pedestrian_goals_and_rewards(self, distance_before: Tensor) -> tuple[Tensor | None, Tensor | None]:
+    def _external_pedestrian_gaps(self) -> tuple[Tensor, Tensor]:
+        """(B, P_ext) metres from each external pedestrian's disc to the nearest present robot's and
+        to the nearest other pedestrian's (inf when there is none)."""
+        gap, R = self._gaps(slice(self.num_robots, self.num_agents))[:, self.external_index], self.num_robots
+        return gap[..., :R].amin(dim=-1), gap[..., R:].amin(dim=-1)
+
+    def _pedestrian_goals_and_rewards(self, distance_before: Tensor, robot_gap_before: Tensor | None,
+                                      gaps: tuple[Tensor, Tensor] | None) -> tuple[Tensor | None, Tensor | None]:
         R, cfg = self.num_robots, self.config
         ped_pos, ped_goals = self.positions[:, R:], self.goals[:, R:]
         distance = (ped_pos - ped_goals).norm(dim=-1)
         arrived = distance < self.pedestrian_goal_tolerance
-        if self.num_pedestrians and bool(arrived.any()):
+        # The check saves sampling goals for no one; free on the CPU, on an accelerator it would be a
+        # host sync besides nonzero's (new goals for no one draw no random numbers: same results)
+        if self.num_pedestrians and (self.device.type != "cpu" or bool(arrived.any())):
             world, ped = arrived.nonzero(as_tuple=True)
             arrivals = Arrivals(world, ped, ped_pos, ped_goals, self.radii[:, R:], self.preferred_speeds[:, R:],
                                 self.positions[:, :R], self.goals[:, :R], self.radii[:, :R], self.present[:, :R])
@@ -359,17 +398,41 @@ class CrowdWorld:
         if not self.external_pedestrians:
             return None, None
         ext = self.external_index
-        in_contact = self._clearance(slice(R, self.num_agents))[:, ext] <= 0
-        rewards = pedestrian_reward(cfg.reward, distance_before[:, ext], distance[:, ext], arrived[:, ext], in_contact)
+        rewards = pedestrian_reward(cfg.reward, distance_before[:, ext], distance[:, ext], arrived[:, ext],
+                                    robot_gap_before, *gaps)
         return self.pedestrian_observations()[:, ext], rewards
 
-    def _records(self, ended: Tensor, reached: Tensor, collided: Tensor, timeout: Tensor) -> EpisodeRecords:
+    def _respawn(self, ended: Tensor) -> None:
+        """Start a new episode for each robot of ``ended`` (B, R) bool: a new start and goal from the
+        scenario, clear of the agents present; the robot's counters and records restart."""
+        R = self.num_robots
+        worlds = ended.any(dim=1).nonzero().squeeze(1)
+        respawning = ended[worlds]
+        starts, goals = self.scenario.respawn_robots(self.generator, respawning, self.positions[worlds],
+                                                     self.goals[worlds, :R], self.radii[worlds], self.present[worlds])
+        headings = self.scenario.initial_headings(self.generator, starts, goals, R)
+        new = respawning.unsqueeze(-1)
+        self.positions[worlds, :R] = torch.where(new, starts, self.positions[worlds, :R])
+        self.goals[worlds, :R] = torch.where(new, goals, self.goals[worlds, :R])
+        self.headings[worlds, :R] = torch.where(respawning, headings, self.headings[worlds, :R])
+        self.velocities[:, :R] = self.velocities[:, :R].masked_fill(ended.unsqueeze(-1), 0.0)
+        self.controls = self.controls.masked_fill(ended.unsqueeze(-1), 0.0)
+        self.robot_steps.masked_fill_(ended, 0)
+        self.returns.masked_fill_(ended, 0.0)
+        self.discounts.masked_fill_(ended, 1.0)
+        self.present[:, :R] |= ended
+        self.min_clearance = torch.where(ended, self.robot_clearance(), self.min_clearance)
+
+    def _records(self, ended: Tensor, reached: Tensor, hit_robot: Tensor, hit_pedestrian: Tensor,
+                 timeout: Tensor) -> EpisodeRecords:
         world, robot = ended.nonzero(as_tuple=True)
         return EpisodeRecords(
-            world=world, robot=robot, success=reached[world, robot], collision=collided[world, robot],
-            timeout=timeout[world, robot], discounted_return=self.returns[world, robot],
-            time=self.steps[world].to(self.returns.dtype) * self.config.dt,
+            world=world, robot=robot, success=reached[world, robot],
+            collision=hit_robot[world, robot] | hit_pedestrian[world, robot], timeout=timeout[world, robot],
+            discounted_return=self.returns[world, robot],
+            time=self.robot_steps[world, robot].to(self.returns.dtype) * self.config.dt,
             min_clearance=self.min_clearance[world, robot],
+            collision_robot=hit_robot[world, robot], collision_pedestrian=hit_pedestrian[world, robot],
         )
 
     def _check_actions(self, name: str, actions: Tensor, count: int) -> Tensor:

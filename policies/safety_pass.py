@@ -9,7 +9,10 @@ from torch import Tensor
 
 @dataclass
 class SafetyPass:
-    """What a safety layer did at the last call (N robots, K slots), for logs and the viewer."""
+    """What a safety layer did at the last call (N robots, K slots), for logs and the viewer:
+    ``u_nom``, ``u_safe`` (N, 2); ``beta``, ``delta_r`` (N, K) per obstacle slot; ``infeasible``
+    (N,) bool; ``observed`` (N, K) bool, the slots that held an obstacle (what the evaluation
+    averages over)."""
 
     u_nom: Tensor
     beta: Tensor

@@ -81,14 +81,21 @@ def check_risk_parameters(
     mask: Tensor,
     beta_max: float,
     delta_r_max: Tensor,
-    alpha: float,
+    alpha: float | Tensor,
 ) -> None:
     """Raise a ValueError unless the QP parameters are admissible on the active obstacles.
 
     ``beta (B, K)`` in (0, 1) with ``sum_i beta_i <= beta_max`` (skipped when None),
-    ``delta_r (B, K)`` m in ``[0, delta_r_max]``, ``alpha > 0`` 1/s.
+    ``delta_r (B, K)`` m in ``[0, delta_r_max]``, ``alpha > 0`` 1/s: a number, or a ``(B, K)``
+    tensor of one gain per obstacle.
     """
-    if not alpha > 0:
+    if torch.is_tensor(alpha):
+        if alpha.shape != mask.shape:
+            raise ValueError(f"alpha must be a number or have shape {tuple(mask.shape)} (B, K); "
+                             f"got {tuple(alpha.shape)}")
+        if not bool(((alpha > 0) & alpha.isfinite()).all()):
+            raise ValueError(f"alpha must be finite and > 0 for every obstacle; got min {alpha.min().item():.4g}")
+    elif not alpha > 0:
         raise ValueError(f"alpha must be > 0; got {alpha}")
     if delta_r.shape != mask.shape:
         raise ValueError(f"delta_r must have shape {tuple(mask.shape)} (B, K); got {tuple(delta_r.shape)}")
@@ -159,7 +166,7 @@ def cvar_barrier_rows(
     delta_r: Tensor | None = None,
     *,
     robot_radius: float | Tensor = 0.3,
-    alpha: float = DEFAULT_ALPHA,
+    alpha: float | Tensor = DEFAULT_ALPHA,
     mask: Tensor | None = None,
     beta_max: float = DEFAULT_BETA_MAX,
     delta_r_max: Tensor | float | None = None,
@@ -174,7 +181,8 @@ def cvar_barrier_rows(
         gmm: obstacle-velocity mixture with batch shape ``(B, K)`` and ``M`` modes.
         beta: ``(B, K)`` risk level per obstacle, in (0, 1) with ``sum <= beta_max`` (active ones).
         delta_r: ``(B, K)`` m safety-margin offset in ``[0, delta_r_max]``; zeros when None.
-        robot_radius: m. alpha: class-K gain, 1/s. mask: ``(B, K)`` bool, True = active.
+        robot_radius: m. alpha: class-K gain, 1/s: a number, or ``(B, K)`` one per obstacle (a
+            learned gain, e.g. BarrierNet's). mask: ``(B, K)`` bool, True = active.
         delta_r_max: ``(B, K)`` m or scalar; ``1.5 (R_r + R_o)`` per obstacle when None.
         n_samples: None for the closed form (paper eq. 17); an integer N estimates each mode's CVaR
             from N velocity samples instead (``sampled_cvar``; the sampling-based baseline).
@@ -213,7 +221,7 @@ def cbf_barrier_rows(
     delta_r: Tensor | None = None,
     *,
     robot_radius: float | Tensor = 0.3,
-    alpha: float = DEFAULT_ALPHA,
+    alpha: float | Tensor = DEFAULT_ALPHA,
     mask: Tensor | None = None,
     delta_r_max: Tensor | float | None = None,
 ) -> tuple[Tensor, Tensor]:

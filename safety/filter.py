@@ -3,8 +3,9 @@
     u_safe = argmin_u ½||u - u_nom||²  s.t.  CVaR_beta_i(H_im) >= 0  for every active obstacle i
                                                and GMM mode m,  u in U,
 
-paper eq. 18 with uniform risk allocation. Differentiable in ``u_nom``, ``beta`` and ``delta_r``
-(implicit gradients of ``solve_qp``); works without autograd (``torch.inference_mode()``).
+paper eq. 18 with uniform risk allocation. Differentiable in ``u_nom``, ``beta``, ``delta_r`` and
+per-obstacle class-K gains ``alpha`` (implicit gradients of ``solve_qp``); works without autograd
+(``torch.inference_mode()``).
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ class FilterConfig:
             rows, exact speed bound) or the ``"box"`` ``|u_x|, |u_y| <= v_max``. The unicycle always
             uses the box ``|v| <= v_max, |omega| <= omega_max``.
         polygon_sides: sides of the polygon.
-        solver: ``solve_qp`` backend, ``"active_set"`` or ``"piqp"``.
+        solver: ``solve_qp`` backend: ``"auto"`` (``"torch"`` off the CPU, else ``"active_set"``),
+            ``"active_set"``, ``"piqp"`` or ``"torch"``.
         risk: ``"cvar"`` (the CVaR-BF-QP) or ``"deterministic"`` (the CBF-QP, ``sigma = 0``).
         deterministic_rows: with ``risk="deterministic"``, ``"mean"`` gives one row per obstacle with
             the GMM's mixture-mean velocity (the standard CBF-QP), ``"modes"`` one row per obstacle
@@ -67,7 +69,7 @@ class FilterConfig:
     delta_r_max: float | None = None
     input_set: Literal["polygon", "box"] = "polygon"
     polygon_sides: int = 32
-    solver: Literal["active_set", "piqp"] = "active_set"
+    solver: Literal["auto", "active_set", "piqp", "torch"] = "auto"
     risk: Literal["cvar", "deterministic"] = "cvar"
     deterministic_rows: Literal["mean", "modes"] = "mean"
 
@@ -75,7 +77,7 @@ class FilterConfig:
         choices = {
             "robot_model": ("single_integrator", "unicycle"),
             "input_set": ("polygon", "box"),
-            "solver": ("active_set", "piqp"),
+            "solver": ("auto", "active_set", "piqp", "torch"),
             "risk": ("cvar", "deterministic"),
             "deterministic_rows": ("mean", "modes"),
         }
@@ -131,6 +133,7 @@ class CVaRBarrierFilter:
         u_nom: Tensor,
         beta: Tensor | None = None,
         delta_r: Tensor | None = None,
+        alpha: Tensor | None = None,
     ) -> tuple[Tensor, FilterInfo]:
         """Project ``u_nom`` onto the safe, admissible controls.
 
@@ -143,12 +146,15 @@ class CVaRBarrierFilter:
             beta: ``(B, K)`` risk levels in (0, 1), ``sum <= beta_max``; required for ``risk="cvar"``,
                 ignored for ``"deterministic"``.
             delta_r: ``(B, K)`` m safety-margin offsets in ``[0, delta_r_max]``; zeros when None.
+            alpha: ``(B, K)`` 1/s class-K gain per obstacle (> 0), in place of ``config.alpha``
+                (e.g. learned, as in BarrierNet); ``config.alpha`` for every obstacle when None.
         Returns:
             ``u_safe (B, 2)`` in the dtype of ``u_nom``, and a ``FilterInfo``.
         """
         cfg = self.config
         point, g = control_point(robot_state, cfg.robot_model, cfg.lookahead)
-        common = dict(robot_radius=cfg.robot_radius, alpha=cfg.alpha, mask=obstacle_mask, delta_r_max=cfg.delta_r_max)
+        common = dict(robot_radius=cfg.robot_radius, alpha=cfg.alpha if alpha is None else alpha, mask=obstacle_mask,
+                      delta_r_max=cfg.delta_r_max)
         if cfg.risk == "cvar":
             if beta is None:
                 raise ValueError("risk='cvar' needs beta (B, K)")

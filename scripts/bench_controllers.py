@@ -7,6 +7,7 @@ compilation) and the median is reported, per robot.
 
     python scripts/bench_controllers.py
     python scripts/bench_controllers.py --names cbf_qp "cbf_qp[obstacles=all]" --batch 1024
+    python scripts/bench_controllers.py --names oracle     # the privileged oracle alone (its world copy included)
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ import torch
 import marl_crowd
 from marl_crowd.cli import make_parser
 from marl_crowd.controllers import observed_agents
+from policies.robots.base import bind_worlds
 
 DEFAULT_NAMES = ("goal_seeking", "p_control", "cbf_qp", "cvar_bf_qp", "adaptive_cvar_bf", "orca", "goal_seeking+sf",
-                 "cbf_qp[obstacles=all]", "cvar_bf_qp[obstacles=all]", "orca[obstacles=all]")
+                 "cbf_qp[obstacles=all]", "cvar_bf_qp[obstacles=all]", "orca[obstacles=all]", "oracle")
 
 
 def measure(name: str, model: str, batch: int, warmup: int, repeats: int) -> float:
@@ -36,6 +38,7 @@ def measure(name: str, model: str, batch: int, warmup: int, repeats: int) -> flo
         result = world.step(walker(obs.reshape(batch, -1)).reshape(batch, 1, 2))
         obs = world.reset(result.world_done) if result.world_done.any() else result.observations
     controller = marl_crowd.make_controller(name, world)
+    bind_worlds(controller, [world])  # a privileged controller (the oracle) reads the world
     flat = obs.reshape(batch, -1)
     controller(flat)
     times = []

@@ -16,6 +16,7 @@ workers' CPU time), which says when a figure is disturbed by someone else's job.
     python scripts/bench_train.py                       # solo and 2 concurrent, all methods
     python scripts/bench_train.py --concurrent 1        # solo only
     python scripts/bench_train.py --methods ppo cvar_bf --num-envs 1024 --iterations 5 --repeats 2
+    python scripts/bench_train.py --device cuda --methods cvar_bf --num-envs 65536 --concurrent 1
 """
 
 from __future__ import annotations
@@ -41,14 +42,14 @@ _TAG = "@@bench "  # protocol lines between worker and parent; anything else on 
 
 
 def measure(method: str, num_envs: int, steps_per_env: int, iterations: int,
-            ready=None, keep_running=None) -> dict[str, float]:
+            ready=None, keep_running=None, device: str = "cpu") -> dict[str, float]:
     """Env steps/s (incl. PPO update), rollout and update s per iteration of one run in this process.
 
     ``ready()``, if given, is called after the warm-up and should return when timing may start;
     ``keep_running()``, if given, is polled after the timed iterations: the run goes on (untimed)
     while it returns True.
     """
-    cfg = TrainConfig(method=method, num_envs=num_envs, steps_per_env=steps_per_env)
+    cfg = TrainConfig(method=method, num_envs=num_envs, steps_per_env=steps_per_env, device=device)
     with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model architectures
         runner, _ = make_runner(cfg)
         runner.learn(1)
@@ -63,9 +64,12 @@ def measure(method: str, num_envs: int, steps_per_env: int, iterations: int,
     if ready is not None:
         ready()
     runner.alg.update = timed_update
+    synchronize = torch.cuda.synchronize if torch.device(device).type == "cuda" else lambda: None
+    synchronize()
     start, cpu = time.perf_counter(), time.process_time()
     with contextlib.redirect_stdout(io.StringIO()):
         runner.learn(iterations)
+    synchronize()
     total, cpu = time.perf_counter() - start, time.process_time() - cpu
     steps = iterations * steps_per_env * num_envs
     result = {"steps_per_s": steps / total, "collect_s": (total - learn_time[0]) / iterations,
@@ -103,7 +107,7 @@ def _worker(args: argparse.Namespace) -> None:
         readable, _, _ = select.select([sys.stdin], [], [], 0)
         return not readable  # "stop", or end of input when the parent has gone
 
-    measure(args.worker, args.num_envs, args.steps_per_env, args.iterations, ready, keep_running)
+    measure(args.worker, args.num_envs, args.steps_per_env, args.iterations, ready, keep_running, args.device)
 
 
 def _busy_cpu_s() -> float | None:
@@ -137,7 +141,7 @@ def run_processes(args: argparse.Namespace, method: str, processes: int) -> tupl
     number of cores that other processes kept busy meanwhile (None where it cannot be read)."""
     command = [sys.executable, os.path.abspath(__file__), "--worker", method, "--num-envs", str(args.num_envs),
                "--steps-per-env", str(args.steps_per_env), "--iterations", str(args.iterations),
-               "--threads", "auto" if args.threads is None else str(args.threads)]
+               "--threads", "auto" if args.threads is None else str(args.threads), "--device", args.device]
     procs = [subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
              for _ in range(processes)]
     try:
@@ -191,19 +195,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=1,
                         help="run each measurement this many times and keep the best (default 1)")
     add_threads_argument(parser)
+    parser.add_argument("--device", default="cpu", help="torch device of the worlds and the networks (cpu, cuda...)")
     parser.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.concurrent < 1:
         parser.error(f"--concurrent must be >= 1, got {args.concurrent}")
     if args.repeats < 1:
         parser.error(f"--repeats must be >= 1, got {args.repeats}")
+    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: no CUDA device is available")
     if args.worker:
         _worker(args)
         return
 
     n = args.concurrent
     budget = "auto (follows the load)" if args.threads is None else f"{args.threads} thread(s)"
-    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, thread budget {budget}; {args.num_envs} robots x "
+    device = torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda" else "CPU"
+    print(f"torch {torch.__version__}, device {args.device} ({device}), {os.cpu_count()} CPUs, thread budget {budget}; "
+          f"{args.num_envs} robots x "
           f"{args.steps_per_env} steps per iteration, {args.iterations} timed iterations (best of {args.repeats}), "
           f"20 SFM pedestrians, single integrator\n")
     rows = []

@@ -6,10 +6,14 @@ straight at their goals (the cost of the controller is not counted).
 
     python scripts/bench_world.py --batch-sizes 1 64 1024 4096 --num-pedestrians 20
     python scripts/bench_world.py --pedestrian-policy orca orca_rvo2 --batch-sizes 1 64 1024
+    python scripts/bench_world.py --pedestrian-policy orca sfm --pedestrian-backend numba torch
+    python scripts/bench_world.py --device cuda --batch-sizes 4096 65536 262144
 
-Several pedestrian policies give one pair of columns each (``orca_rvo2`` is RVO2 itself, world by
-world, for comparison with the batched ``orca``). ``--model-only`` times the pedestrian model
-alone on a world's crowd state, to separate its cost from the rest of the world step.
+Several pedestrian policies or backends give one pair of columns each (``orca_rvo2`` is RVO2
+itself, world by world, for comparison with the batched ``orca``; ``--pedestrian-backend`` picks the
+numba kernels or the torch versions of ``orca`` and ``sfm``, ``auto`` being numba on the CPU and
+torch elsewhere). ``--model-only`` times the pedestrian model alone on a world's crowd state, to
+separate its cost from the rest of the world step.
 """
 
 from __future__ import annotations
@@ -20,6 +24,21 @@ import torch
 
 import marl_crowd
 from marl_crowd.cli import make_parser
+from marl_crowd.config import PedestrianConfig, WorldConfig
+from policies.pedestrians import ORCAConfig, SocialForceConfig
+from policies.pedestrians.backends import BACKENDS
+
+
+def synchronize(device: str) -> None:
+    """Wait for the device's queued work, so that the clock measures it."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def backend_config(backend: str) -> WorldConfig:
+    """The default world with the scripted pedestrian models (ORCA, SFM) on ``backend``."""
+    return WorldConfig(pedestrians=PedestrianConfig(sfm=SocialForceConfig(backend=backend),
+                                                    orca=ORCAConfig(backend=backend)))
 
 
 def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str, **world_kwargs) -> float:
@@ -29,12 +48,12 @@ def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str
     actions = controller(observations)
     for i in range(warmup + steps):
         if i == warmup:
+            synchronize(device)
             start = time.perf_counter()
         result = world.step(actions)
         observations = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
         actions = controller(observations)
-    if device != "cpu":
-        torch.cuda.synchronize()
+    synchronize(device)
     return steps * num_worlds / (time.perf_counter() - start)
 
 
@@ -45,11 +64,11 @@ def model_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str
         world.step(torch.zeros(num_worlds, world.num_robots, 2, device=device))
     model, state = world.drivers[0].policy, world.crowd_state()
     model(state)
+    synchronize(device)
     start = time.perf_counter()
     for _ in range(steps):
         model(state)
-    if device != "cpu":
-        torch.cuda.synchronize()
+    synchronize(device)
     return steps * num_worlds / (time.perf_counter() - start)
 
 
@@ -60,27 +79,37 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--pedestrian-policy", nargs="+", default=["sfm"], help="one or more pedestrian policies")
     parser.add_argument("--robot-model", default="single_integrator")
     parser.add_argument("--seconds", type=float, default=3.0, help="approximate time per batch size and policy")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--min-steps", type=int, default=10, help="timed steps at least (default 10)")
+    parser.add_argument("--pedestrian-backend", nargs="+", choices=BACKENDS, default=["auto"],
+                        help="implementation of the orca and sfm pedestrians: auto (numba on the CPU, torch "
+                             "elsewhere), numba or torch; several give one pair of columns each")
+    parser.add_argument("--device", default="cpu", help="torch device of the worlds (cpu, cuda, cuda:1...)")
     parser.add_argument("--model-only", action="store_true", help="time the pedestrian model alone")
     args = parser.parse_args(argv)
+    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: no CUDA device is available")
     measure = model_steps_per_second if args.model_only else world_steps_per_second
 
-    policies = args.pedestrian_policy
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}; "
-          f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(policies)} pedestrians"
-          f"{'; pedestrian model only' if args.model_only else ''}\n")
-    prefix = (lambda name: f"{name} ") if len(policies) > 1 else (lambda name: "")  # noqa: E731
-    columns = [f"{prefix(name)}{column}" for name in policies for column in ("world-steps/s", "ms per batched step")]
-    print("| B | " + " | ".join(columns) + " |\n|---:|" + "---:|" * len(columns))
+    runs = [(policy, backend) for policy in args.pedestrian_policy for backend in args.pedestrian_backend]
+    device = torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda" else "CPU"
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device} ({device}); "
+          f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(args.pedestrian_policy)} pedestrians, "
+          f"backend {' / '.join(args.pedestrian_backend)}{'; pedestrian model only' if args.model_only else ''}\n")
+    names = [" ".join(name for name, many in ((policy, len(args.pedestrian_policy) > 1),
+                                             (backend, len(args.pedestrian_backend) > 1)) if many)
+             for policy, backend in runs]
+    columns = [f"{name} {column}".strip() for name in names for column in ("world-steps/s", "ms per batched step")]
+    print("| B | " + " | ".join(columns) + " |\n|---:|" + "---:|" * len(columns), flush=True)
     for batch in args.batch_sizes:
         cells = []
-        for policy in policies:
-            kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=policy, robot_model=args.robot_model)
-            probe = measure(batch, 5, 2, args.device, **kwargs)
-            steps = max(10, int(args.seconds * probe / batch))
-            rate = measure(batch, steps, 5, args.device, **kwargs)
+        for policy, backend in runs:
+            kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=policy, robot_model=args.robot_model,
+                          config=backend_config(backend))
+            probe = measure(batch, 1, 1, args.device, **kwargs)  # also compiles the numba kernels
+            steps = max(args.min_steps, int(args.seconds * probe / batch))
+            rate = measure(batch, steps, 2, args.device, **kwargs)
             cells += [f"{rate:,.0f}", f"{1000 * batch / rate:.2f}"]
-        print(f"| {batch} | " + " | ".join(cells) + " |")
+        print(f"| {batch} | " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":

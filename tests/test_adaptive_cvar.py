@@ -66,7 +66,7 @@ def test_chosen_beta_is_the_most_conservative_feasible_one_by_brute_force(model)
         assert torch.equal(layer.infeasible, ~feasible.any(1))
         assert torch.equal(layer.u_safe, u) and torch.equal(layer.u_nom, singles[0].safety_pass.u_nom)
         # beta per observed slot: the chosen total split uniformly; empty slots 0
-        seen = layer.observed
+        seen = layer.observed.any(-1)
         assert torch.allclose(layer.beta[seen].sum(-1), controller.chosen_beta[seen], rtol=1e-6)
         assert bool((layer.beta[~split_observation(obs, context.layout).obstacle_mask] == 0).all())
         chosen_counts += torch.bincount(expected, minlength=len(DEFAULT_BETA_GRID))

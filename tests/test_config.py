@@ -30,7 +30,8 @@ from marl_crowd.config import (
     ({"num_pedestrians": 60, "pedestrian_radius": 0.5}, r"does not fit the arena \(arena_size=12.0 m\)"),
     ({"num_pedestrians": -1},
      r"^num_pedestrians must be an integer >= 0, got -1 \(WorldConfig field pedestrians.num\)$"),
-    ({"scenario": "maze"}, r"scenario must be one of \['circle_crossing', 'paper', 'random', 'square_crossing'\]"),
+    ({"scenario": "maze"}, r"scenario must be one of \['circle_crossing', 'circle_swap', 'paper', 'random', "
+                           r"'square_crossing', 'square_swap'\]"),
     ({"reward_set": "paper_book"}, r"reward_set must be one of \('paper_text', 'paper_code'\)"),
     ({"wall_half_extent": 0.0}, r"wall_half_extent must be None \(the scenario's rule\) or a number > 0 metres"),
     ({"pedestrian_policy": "zombie"}, r"pedestrian_policy: unknown policy 'zombie'; use one of .*'external'.*'sfm'"),
@@ -68,12 +69,16 @@ BAD_VALUES = {
     "orca_time_horizon": 0.0, "orca_safety_space": -0.1, "orca_robot_responsibility": 1.5, "motion_noise": "on",
     "gmm_weights": (0.5, 0.5), "gmm_stds": (0.1, -0.2, 0.2), "gmm_lateral_ratio": -0.3, "reward_scale": 0.0,
     "rotation_weight": -1.0, "backward_weight": -1.0, "discomfort_distance": -1.0, "discomfort_weight": -1.0,
+    "future_intrusion_steps": -1, "pedestrian_objective": "zombie",
     "num_obstacles": 0, "sensing_radius": -5.0, "observation_frame": "polar", "pedestrian_neighbors": 0,
     "wall_half_extent": -1.0, "pedestrian_goal_tolerance": 0.0, "gmm_goal_gate": -1.0,
-    "gmm_clip_to_preferred_speed": "yes", "reward_set": "paper_book",
+    "gmm_clip_to_preferred_speed": "yes", "reward_set": "paper_book", "respawn_robots": "yes",
+    "num_robot_obstacles": 1, "robot_gmm_weights": (0.5, 0.2, 0.2), "robot_gmm_stds": (0.1, 0.2),
+    "robot_gmm_lateral_ratio": -1.0,
 }
 #: Flat options whose values are strings: a number is their wrong type.
-STRING_OPTIONS = {"scenario", "robot_model", "pedestrian_policy", "observation_frame", "reward_set"}
+STRING_OPTIONS = {"scenario", "robot_model", "pedestrian_policy", "observation_frame", "reward_set",
+                  "pedestrian_objective"}
 
 
 def test_every_option_has_a_bad_value():

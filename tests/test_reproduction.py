@@ -138,8 +138,8 @@ def test_train_evaluate_and_resume_a_learned_row(tmp_path):
     tune = ex.Cell("tune", "single_integrator", method="ppo", seed=0, trial=2)
     assert run_cells([tune], SMOKE, store, runs).done == 1
     trial = store.read(tune)
-    assert trial["trial"] == {"entropy_coef": 0.0} and trial["runs"][0]["seed"] == ex.VALIDATION_FIRST_SEED
-    assert "| ppo | 2 | entropy_coef=0.0 |" in open(write_report(store, SMOKE)[0]).read()
+    assert trial["trial"] == {"hidden_dims": [256, 256]} and trial["runs"][0]["seed"] == ex.VALIDATION_FIRST_SEED
+    assert "| ppo | 2 | hidden_dims=[256, 256] |" in open(write_report(store, SMOKE)[0]).read()
 
 
 def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds():
@@ -148,7 +148,7 @@ def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds
     for cell in cells:
         per_method.setdefault((cell.method, cell.robot_model), []).append(cell.trial)
     counts = {len(t) for t in per_method.values()}
-    assert counts == {len(ex.COMMON_TRIALS) + 2}
+    assert counts == {len(ex.COMMON_TRIALS) + 1}
     assert {m for m, _ in per_method} == {r.method for r in ex.ROWS if r.learned}
     tune = cells[0]
     assert tune.id == "tune/ppo_single_integrator_t0"

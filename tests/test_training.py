@@ -159,7 +159,7 @@ def test_vec_env_shapes_resets_and_logs():
     for step in range(5):
         obs, rewards, dones, extras = env.step(torch.zeros(6, 2))
     assert extras["time_outs"].all() and dones.all()  # every robot timed out at step 5
-    assert (env.world.steps == 0).all()  # ... and every world was reset
+    assert (env.world.robot_steps == 0).all()  # ... and every robot started a new episode (respawn_robots)
     assert extras["log"]["/episode/timeout_rate"].tolist() == [100.0] * 6  # percent
     with pytest.raises(ValueError, match=r"actions must have shape \(num_envs, num_actions\) = \(6, 2\)"):
         env.step(torch.zeros(6, 3))

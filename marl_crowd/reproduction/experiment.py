@@ -95,26 +95,31 @@ class Budget:
 
 
 BUDGETS: dict[str, Budget] = {
-    "full": Budget("full", 300, 512, 32, 3, 10, 50,
-                   "the reported sweep: 4.9 M environment steps per training run, 3 training seeds, the paper's "
-                   "10 x 50 protocol"),
-    "short": Budget("short", 60, 512, 32, 1, 10, 50,
-                    "tuning trials: 1.0 M steps, one training seed, the full protocol"),
+    # The authors trained 20 M steps (their config/trainer/ppo.yaml); half of it keeps a run near
+    # 10 minutes here. Tuning trials get half again.
+    "full": Budget("full", 600, 512, 32, 3, 10, 50,
+                   "the reported sweep: 9.8 M environment steps per training run (tuning trials 4.9 M), 3 training "
+                   "seeds, the paper's 10 x 50 protocol", tune_iterations=300),
+    "short": Budget("short", 120, 512, 32, 1, 10, 50,
+                    "a quick look: 2.0 M steps per run (tuning trials 1.0 M), one training seed, the full protocol",
+                    tune_iterations=60),
     "smoke": Budget("smoke", 2, 16, 8, 1, 2, 4, "a check that every cell runs: seconds per cell",
                     tune_iterations=2, validation_seeds=2),
 }
 
+#: PPO as the authors' code trains it (config/trainer/ppo.yaml: lr 1e-4, entropy 0.01, lambda
+#: 0.98, 8 epochs of 32 minibatches, target KL 0.02).
+AUTHORS_PPO: dict[str, Any] = {"learning_rate": 1e-4, "entropy_coef": 0.01, "lam": 0.98, "num_learning_epochs": 8,
+                               "num_mini_batches": 32, "desired_kl": 0.02}
 #: Training options every learned method is tried with (the first: TrainConfig's defaults).
-COMMON_TRIALS: tuple[dict[str, Any], ...] = (
-    {}, {"learning_rate": 3e-4}, {"entropy_coef": 0.0}, {"entropy_coef": 0.01},
-)
-#: Two more trials per method, of its own settings (the same count for every method).
+COMMON_TRIALS: tuple[dict[str, Any], ...] = ({}, AUTHORS_PPO)
+#: One more trial per method, of its own settings (the same count for every method).
 METHOD_TRIALS: dict[str, tuple[dict[str, Any], ...]] = {
-    "ppo": ({"hidden_dims": (256, 256)}, {"init_std": 1.0}),
-    "cvar_bf": ({"alpha": 1.0}, {"delta_r_scale": 0.75}),
-    "crowdnav_cv": ({"hidden_dims": (256, 256)}, {"init_std": 1.0}),
-    "crowdnav_inferred": ({"hidden_dims": (256, 256)}, {"init_std": 1.0}),
-    "barriernet": ({"hidden_dims": (256, 256)}, {"init_std": 1.0}),
+    "ppo": ({"hidden_dims": (256, 256)},),
+    "cvar_bf": ({"alpha": 1.0},),  # the authors' alpha; 2 matches Table I's optimisation rows here
+    "crowdnav_cv": ({"hidden_dims": (256, 256)},),
+    "crowdnav_inferred": ({"hidden_dims": (256, 256)},),
+    "barriernet": ({"hidden_dims": (256, 256)},),
 }
 
 

@@ -208,7 +208,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         "each cell's JSON under `cells/` records its command, commit and date.",
         "",
         "Each entry: ours as mean ± std over evaluation runs (learned rows: [std over training seeds, number of "
-        "seeds]), the paper's mean in parentheses. SR, CR in %, Traj. Time in s, Min. Dist. in m.",
+        "seeds]), the paper's mean in parentheses. SR, CR in %, Traj. Time in s, Min. Dist. in m; Avg. Ret. is "
+        "the discounted return in the reward scale of the authors' code (`reward_set=paper_code`, as the paper's "
+        "column), whatever reward a policy was trained with.",
         "",
         "## Table I: every method, 20 pedestrians",
         "",

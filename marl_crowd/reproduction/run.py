@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -56,9 +57,15 @@ def controller_name(cell: Cell, store: ResultStore) -> str:
     return policy + ("+sf" if row.filtered else "")
 
 
+#: World options of every evaluation: the paper's Avg. Ret. is in its code's reward scale (all
+#: terms / 10, docs/fidelity.md), so the protocol scores returns with it. Rewards change no
+#: controller's behaviour, and learned policies keep the reward they were trained with.
+EVAL_OPTIONS: dict[str, Any] = {"reward_set": "paper_code"}
+
+
 def eval_world(cell: Cell) -> dict[str, Any]:
-    """The flat world options of an eval cell: its robot model and its case's options."""
-    return {"robot_model": cell.robot_model, **CASES[cell.case]}
+    """The flat world options of an eval cell: its robot model, the protocol's and its case's options."""
+    return {"robot_model": cell.robot_model, **EVAL_OPTIONS, **CASES[cell.case]}
 
 
 def spec(cell: Cell, budget: Budget) -> dict[str, Any]:
@@ -187,7 +194,7 @@ def run_tune(cell: Cell, budget: Budget, runs_root: str, threads: int | None) ->
     start = time.perf_counter()
     evaluation = evaluate(os.path.join(runs_root, cell.id, "policy.pt"), seeds=budget.validation_seeds,
                           episodes=budget.eval_episodes, first_seed=VALIDATION_FIRST_SEED,
-                          robot_model=cell.robot_model)
+                          robot_model=cell.robot_model, **EVAL_OPTIONS)
     return {**result, "trial": trials(cell.method)[cell.trial], "summary": evaluation["summary"],
             "runs": evaluation["runs"], "eval_wall_seconds": time.perf_counter() - start}
 
@@ -198,10 +205,12 @@ def _run_logged(command: list[str], log_path: str, what: str) -> None:
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     print(f"{what}: training, log in {log_path}", flush=True)
     with open(log_path, "a") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+        # its own session: a Ctrl-C (or a SIGINT to this process alone) reaches it once, from here
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         try:
             code = process.wait()
-        except KeyboardInterrupt:  # the child got the Ctrl-C too: let it save its last iteration
+        except KeyboardInterrupt:  # let it save its last finished iteration, then stop
+            process.send_signal(signal.SIGINT)
             process.wait()
             raise
     if code == 130:

@@ -1,9 +1,10 @@
 """Drawing one world's :class:`~marl_crowd.viewer.recording.Frame` into a viser scene.
 
 The scene is seen from above (+z up, metres): the arena floor, agents as instanced cylinders (one
-batched mesh), robot goals, trajectories, the robot's safety radius R_r + R_o + ΔR around each
-observed obstacle slot, and the GMM's predicted mode velocities of the observed obstacles as
-arrows (where each mode would carry the obstacle in :data:`PREDICTION_HORIZON` seconds).
+batched mesh), robot goals, trajectories, every running robot's safety radius R_r + R_o + ΔR
+around it for each of its observed obstacle slots and its risk level Σβ as a label above it, and
+the GMM's predicted mode velocities of the observed obstacles as arrows (where each mode would
+carry the obstacle in :data:`PREDICTION_HORIZON` seconds).
 """
 
 from __future__ import annotations
@@ -88,6 +89,14 @@ def observed_obstacles(frame: Frame) -> tuple[np.ndarray, ...]:
     return robot, chosen[:, 0:2], chosen[:, 2:4], chosen[:, 4], k
 
 
+def robot_betas(frame: Frame) -> np.ndarray:
+    """(R,) Σβ of each robot over its observed obstacle slots (NaN without a risk level or obstacle)."""
+    obs = frame.observations
+    observed = obs[:, 8:].reshape(obs.shape[0], -1, 6)[..., 5] > 0.5
+    total = np.where(observed, frame.beta, 0.0).sum(axis=1)
+    return np.where(observed.any(axis=1), total, np.nan)
+
+
 class SceneView:
     """One world drawn under the scene node ``/{name}``, shifted by ``offset`` (x, y) m."""
 
@@ -144,11 +153,29 @@ class SceneView:
         for key, chosen in (("safety", ~infeasible), ("safety_infeasible", infeasible)):
             rings = ring_segments(frame.positions[robot][chosen], safety[chosen], AGENT_HEIGHT + 0.02)
             self._segments(key, rings, COLOURS[key], overlays["safety_radius"], 0.04)
+        self._draw_betas(frame, overlays["safety_radius"])
         means = constant_velocity_gmm(torch.as_tensor(velocity, dtype=torch.float32).reshape(1, -1, 2),
                                       gmm["weights"], gmm["stds"], gmm["lateral_ratio"]).means[0].numpy()  # (S, 3, 2)
         for m, colour in enumerate(COLOURS["modes"]):
             arrows = np.stack([position, position + PREDICTION_HORIZON * means[:, m]], axis=1)
             self._arrows(f"mode_{m}", _lift(arrows, AGENT_HEIGHT + 0.05), colour, overlays["predictions"])
+
+    def _draw_betas(self, frame: Frame, visible: bool) -> None:
+        """A label ``β = Σβ`` above each running robot with a risk level (its safety layer's)."""
+        betas = robot_betas(frame)
+        for r, beta in enumerate(betas):
+            key, shown = f"beta_{r}", visible and frame.status[r] == RUNNING and not np.isnan(beta)
+            node = self._nodes.get(key)
+            if not shown:
+                if node is not None:
+                    node.visible = False
+                continue
+            text, position = f"β = {beta:.3f}", (*frame.positions[r], AGENT_HEIGHT + 0.1)
+            if node is None:
+                self._nodes[key] = self.scene.add_label(f"{self.root}/{key}", text, position=position,
+                                                        anchor="bottom-center")
+                continue
+            node.text, node.position, node.visible = text, position, True
 
     # ------------------------------------------------------------------ nodes
 

@@ -17,6 +17,7 @@ from marl_crowd.controllers import make_controller
 from marl_crowd.presets import preset_options
 from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame, Recording
 from marl_crowd.world import CrowdWorld, StepResult
+from policies.robots.base import bind_worlds
 
 
 class Session:
@@ -37,6 +38,7 @@ class Session:
         self._base_swaps = {key: flat_value(self.world.config, key) for key in SWAPPABLE}
         self.controller_name = controller
         self.controller = make_controller(controller, self.world)
+        bind_worlds(self.controller, [self.world])
         self.reset(seed)
 
     # ------------------------------------------------------------------ episode
@@ -102,8 +104,9 @@ class Session:
         """Drive the robots with ``name`` (any controller name) and restart the episode from the
         current seed, so a recording is always one controller's. Raises (and keeps the old
         controller) when ``name`` cannot be loaded."""
-        self.controller = make_controller(name, self.world)
-        self.controller_name = name
+        controller = make_controller(name, self.world)
+        bind_worlds(controller, [self.world])
+        self.controller, self.controller_name = controller, name
         self.reset()
 
     @property

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from policies.files import read_torch_file, save_torch_file
+from policies.observation import ObservationLayout
 from policies.safety_pass import SafetyPass
 
 FORMAT_NAME = "marl_crowd.robot_policy"
@@ -67,7 +68,7 @@ class RobotPolicy:
         else:
             parts, layer = last
             self.safety_pass = SafetyPass(layer.u_nom, layer.beta, layer.delta_r, layer.u_safe,
-                                          layer.info.qp.infeasible, parts.obstacle_mask.any(1))
+                                          layer.info.qp.infeasible, parts.obstacle_mask.bool())
         return controls
 
     def reset(self, mask: Tensor) -> None:
@@ -76,11 +77,14 @@ class RobotPolicy:
 
 def read_policy_file(path: str) -> dict:
     """The checked content of a policy file (layout, metadata, ...) without building its actor;
-    needs only torch."""
-    return read_torch_file(path, "robot policy", keys=FILE_KEYS, format_name=FORMAT_NAME, version=FORMAT_VERSION,
+    needs only torch. The layout gets the fields added since the file was written, at their
+    defaults (``num_robot_obstacles`` = 0), so it compares equal to the world's."""
+    data = read_torch_file(path, "robot policy", keys=FILE_KEYS, format_name=FORMAT_NAME, version=FORMAT_VERSION,
                            weights_only=False,
                            hint="export one with scripts/train.py --export RUN_DIR or "
                                 "marl_crowd.training.export_run_policy")
+    data["layout"] = ObservationLayout.from_dict(data["layout"]).to_dict()
+    return data
 
 
 def load_policy(path: str) -> RobotPolicy:

@@ -5,9 +5,12 @@
     [x, y, x_g, y_g, v_x, v_y, theta, R_r]  +  K x [x_o, y_o, v_ox, v_oy, R_o, mask]
 
 over the K nearest present agents (pedestrians and other robots) whose centre is within the
-sensing radius, nearest first; empty slots are zero with mask 0. In the ``robot`` frame every
-position is taken relative to the robot and every vector is rotated by -theta (so the robot's own
-x, y, theta read 0).
+sensing radius, nearest first; empty slots are zero with mask 0. With ``num_robot_obstacles``
+K_r > 0 the slots are split by kind: the first K - K_r hold the nearest pedestrians, the last K_r
+the nearest other robots (:attr:`ObservationLayout.pedestrian_slots`, :attr:`~ObservationLayout.robot_slots`),
+each part nearest first, so that a controller knows which obstacles are robots (e.g. to predict
+them with their own GMM). In the ``robot`` frame every position is taken relative to the robot and
+every vector is rotated by -theta (so the robot's own x, y, theta read 0).
 
 The writer (:func:`robot_observations`, used by the world) and the reader
 (:func:`split_observation`, used by every controller and actor) index the vector through the same
@@ -18,7 +21,7 @@ never imports the world.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
@@ -39,18 +42,24 @@ OBSTACLE_POSITION, OBSTACLE_VELOCITY, OBSTACLE_RADIUS, OBSTACLE_MASK = slice(0, 
 
 @dataclass(frozen=True)
 class ObservationLayout:
-    """What a controller must know about the robot observation: ``num_obstacles`` (K) slots,
-    the ``frame`` (``"world"`` or ``"robot"``) and the ``robot_model`` it describes."""
+    """What a controller must know about the robot observation: ``num_obstacles`` (K) slots, the
+    last ``num_robot_obstacles`` (K_r, 0 <= K_r < K) of them kept for robots, the ``frame``
+    (``"world"`` or ``"robot"``) and the ``robot_model`` it describes. A layout dict without
+    ``num_robot_obstacles`` (policy files written before it existed) means K_r = 0."""
 
     num_obstacles: int
     frame: str
     robot_model: str
     robot_state_dim: int = ROBOT_STATE_DIM
     obstacle_dim: int = OBSTACLE_DIM
+    num_robot_obstacles: int = 0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.num_obstacles, int) and self.num_obstacles >= 1):
             raise ValueError(f"num_obstacles must be an integer >= 1, got {self.num_obstacles!r}")
+        if not (isinstance(self.num_robot_obstacles, int) and 0 <= self.num_robot_obstacles < self.num_obstacles):
+            raise ValueError(f"num_robot_obstacles must be an integer in [0, num_obstacles - 1] = "
+                             f"[0, {self.num_obstacles - 1}], got {self.num_robot_obstacles!r}")
         if self.frame not in OBSERVATION_FRAMES:
             raise ValueError(f"frame must be one of {OBSERVATION_FRAMES}, got {self.frame!r}")
         if self.robot_model not in ROBOT_MODELS:
@@ -63,6 +72,16 @@ class ObservationLayout:
     def size(self) -> int:
         """Floats per robot observation."""
         return self.robot_state_dim + self.num_obstacles * self.obstacle_dim
+
+    @property
+    def robot_slots(self) -> slice:
+        """The obstacle slots kept for other robots (empty when K_r = 0)."""
+        return slice(self.num_obstacles - self.num_robot_obstacles, self.num_obstacles)
+
+    @property
+    def pedestrian_slots(self) -> slice:
+        """The obstacle slots of pedestrians only (K_r > 0) or of agents of either kind (K_r = 0)."""
+        return slice(0, self.num_obstacles - self.num_robot_obstacles)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -90,7 +109,7 @@ def robot_observations(
     (B, N, 2) m; present (B, N) bool; sensing_radius m.
     """
     robots = slice(0, num_robots)
-    index, mask = nearest_neighbours(positions, present, robots, layout.num_obstacles, sensing_radius)
+    index, mask = _observed(positions, present, num_robots, layout, sensing_radius)
     own_pos, own_vel, own_goal = positions[:, robots], velocities[:, robots], goals[:, robots]
     theta = headings[:, robots]
     obs_pos, obs_vel = gather(positions, index), gather(velocities, index)
@@ -116,6 +135,18 @@ def robot_observations(
     return out
 
 
+def _observed(positions: Tensor, present: Tensor, num_robots: int, layout: ObservationLayout,
+              sensing_radius: float) -> tuple[Tensor, Tensor]:
+    """Index (B, R, K) into the N agents and mask (B, R, K) bool of each robot's obstacle slots."""
+    robots = slice(0, num_robots)
+    if layout.num_robot_obstacles == 0:
+        return nearest_neighbours(positions, present, robots, layout.num_obstacles, sensing_radius)
+    is_robot = (torch.arange(positions.shape[1], device=positions.device) < num_robots).expand_as(present)
+    parts = [nearest_neighbours(positions, present, robots, part.stop - part.start, sensing_radius, visible=kind)
+             for part, kind in ((layout.pedestrian_slots, ~is_robot), (layout.robot_slots, is_robot))]
+    return torch.cat([parts[0][0], parts[1][0]], dim=-1), torch.cat([parts[0][1], parts[1][1]], dim=-1)
+
+
 @dataclass
 class RobotObservation:
     """Parts of a batch of robot observations (N robots, K obstacle slots)."""
@@ -128,6 +159,7 @@ class RobotObservation:
     obstacle_vel: Tensor  # (N, K, 2) m/s
     obstacle_radius: Tensor  # (N, K) m
     obstacle_mask: Tensor  # (N, K) bool
+    robot_slots: slice = field(default_factory=lambda: slice(0, 0))  # the slots of K holding other robots
 
     @property
     def position(self) -> Tensor:
@@ -158,4 +190,5 @@ def split_observation(observations: Tensor, layout: ObservationLayout | dict[str
         obstacle_vel=slots[..., OBSTACLE_VELOCITY],
         obstacle_radius=slots[..., OBSTACLE_RADIUS],
         obstacle_mask=slots[..., OBSTACLE_MASK] > 0.5,
+        robot_slots=layout.robot_slots,
     )

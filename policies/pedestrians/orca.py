@@ -7,10 +7,12 @@ when the half-planes conflict it takes the velocity that violates them least. Th
 RVO2's, checked against it through ``pyrvo`` (:mod:`policies.pedestrians.orca_rvo2`).
 
 Written by hand because no maintained library offers a batched ORCA: RVO2 and its bindings run one
-simulator at a time and hold the GIL. The per-agent linear program is sequential, so the work runs
-in a compiled numba kernel parallel over worlds (:mod:`policies.pedestrians._orca_kernels`);
-tensors on another device are copied to the CPU and the result copied back (ORCA is not
-differentiable, so no torch version is kept).
+simulator at a time and hold the GIL. Two implementations of the one algorithm, equal to float32
+rounding (the tests check them step for step): a compiled numba kernel parallel over worlds
+(:mod:`policies.pedestrians._orca_kernels`), the default on the CPU, where the sequential per-agent
+linear program is cheapest; and torch ops vectorised over worlds x pedestrians
+(:mod:`policies.pedestrians._orca_torch`), the default for tensors on any other device, which stay
+there (no host copy, no host synchronisation). ``ORCAConfig.backend`` forces one.
 
 ORCA is stateless: a step uses only the current snapshot, so :meth:`reset` has nothing to forget.
 """
@@ -24,6 +26,8 @@ import torch
 from torch import Tensor
 
 from policies.pedestrians._orca_kernels import orca_kernel, orca_kernel_serial
+from policies.pedestrians._orca_torch import orca_velocities
+from policies.pedestrians.backends import BACKENDS, use_torch
 from policies.pedestrians.base import CrowdState, PedestrianPolicy
 
 #: Batches of fewer worlds run in the calling thread (one world is ~15 us of work; waking numba's
@@ -46,6 +50,10 @@ class ORCAConfig:
             other half, as the safety-filtered robots of this project do, and it is what RVO2 and
             CrowdNav compute when the robot is an agent of the simulation); 1.0 makes pedestrians
             avoid the robot alone. Between pedestrians the split is always 0.5.
+        backend: which implementation runs (:data:`~policies.pedestrians.backends.BACKENDS`):
+            ``"auto"`` (numba on the CPU, torch elsewhere), ``"numba"`` (tensors on another device
+            are copied to the CPU and back) or ``"torch"`` (any device, the CPU included). They
+            agree to float32 rounding.
     """
 
     neighbor_dist: float = 10.0
@@ -53,6 +61,7 @@ class ORCAConfig:
     time_horizon: float = 5.0
     safety_space: float = 0.1
     robot_responsibility: float = 0.5
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         if isinstance(self.max_neighbors, float) and self.max_neighbors.is_integer():
@@ -65,6 +74,7 @@ class ORCAConfig:
             "time_horizon": (self.time_horizon > 0, "> 0 seconds"),
             "safety_space": (self.safety_space >= 0, ">= 0 metres"),
             "robot_responsibility": (0 < self.robot_responsibility <= 1, "in (0, 1]"),
+            "backend": (self.backend in BACKENDS, f"one of {BACKENDS}"),
         }
         for name, (ok, allowed) in checks.items():
             if not ok:
@@ -83,19 +93,38 @@ class ORCA(PedestrianPolicy):
 
     def __call__(self, state: CrowdState) -> Tensor:
         """Nominal velocities (B, P, 2) m/s, on the device and in the dtype of ``state``."""
-        cfg, f32 = self.config, np.float32
+        if use_torch(self.config.backend, state.positions.device):
+            return self._torch(state)
+        return self._numba(state)
+
+    def _arguments(self, state: CrowdState) -> tuple:
+        """The scalar arguments both backends take after the tensors."""
+        cfg = self.config
+        max_neighbors = state.positions.shape[1] if cfg.max_neighbors is None else cfg.max_neighbors
+        return (state.num_robots, self.first_partner(state), cfg.neighbor_dist, max_neighbors, cfg.time_horizon,
+                cfg.robot_responsibility, state.dt)
+
+    def _numba(self, state: CrowdState) -> Tensor:
+        f32 = np.float32
         # numpy, not torch, for the little arithmetic here: small broadcasting torch ops cost
         # milliseconds each when other processes hold the cores
         as_np = lambda t, dtype=torch.float32: np.ascontiguousarray(t.detach().to("cpu", dtype).numpy())  # noqa: E731
-        radii = inflated_radii(as_np(state.radii), cfg.safety_space)
-        max_neighbors = state.positions.shape[1] if cfg.max_neighbors is None else cfg.max_neighbors
+        radii = inflated_radii(as_np(state.radii), self.config.safety_space)
+        num_robots, first, neighbor_dist, max_neighbors, time_horizon, robot_share, dt = self._arguments(state)
         out = np.empty(tuple(state.goals.shape), dtype=np.float32)
         kernel = orca_kernel if state.positions.shape[0] >= PARALLEL_MIN_WORLDS else orca_kernel_serial
         kernel(as_np(state.positions), as_np(state.velocities), radii, as_np(state.present, torch.bool),
-               as_np(state.goals), as_np(state.preferred_speeds), state.num_robots, self.first_partner(state),
-               f32(cfg.neighbor_dist), max_neighbors, f32(cfg.time_horizon), f32(cfg.robot_responsibility),
-               f32(state.dt), out)
+               as_np(state.goals), as_np(state.preferred_speeds), num_robots, first, f32(neighbor_dist),
+               max_neighbors, f32(time_horizon), f32(robot_share), f32(dt), out)
         return torch.from_numpy(out).to(device=state.positions.device, dtype=state.positions.dtype)
+
+    def _torch(self, state: CrowdState) -> Tensor:
+        f32 = lambda t: t.detach().float()  # noqa: E731
+        # rounded once from the float64 sum, as inflated_radii does
+        radii = (state.radii.detach().double() + self.config.safety_space).float()
+        out = orca_velocities(f32(state.positions), f32(state.velocities), radii, state.present, f32(state.goals),
+                              f32(state.preferred_speeds), *self._arguments(state))
+        return out.to(state.positions.dtype)
 
 
 def inflated_radii(radii: np.ndarray, safety_space: float) -> np.ndarray:

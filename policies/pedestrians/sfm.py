@@ -10,7 +10,9 @@ to pedestrian i. Written by hand because no maintained library offers a batched 
 
 Two implementations of the one formula: a torch one for any device, and a fused numba kernel
 used on the CPU, where the torch version spends its time streaming (B, P, M) temporaries through
-memory (about 8x slower at B = 4096). Tests check that they agree.
+memory (about 8x slower at B = 4096). ``SocialForceConfig.backend`` chooses
+(:mod:`policies.pedestrians.backends`: by default numba for CPU tensors, torch on any other device,
+where the tensors then never leave it). Tests check that they agree.
 """
 
 from __future__ import annotations
@@ -23,23 +25,32 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from policies.pedestrians.backends import BACKENDS, use_torch
 from policies.pedestrians.base import CrowdState, PedestrianPolicy
 from safety.qp._parallel import numba_threads
 
 
 @dataclass
 class SocialForceConfig:
-    """Paper defaults (docs/design.md): KI 3.0 1/s, A 8.0 m/s², B 0.2 m."""
+    """Paper defaults (docs/design.md): KI 3.0 1/s, A 8.0 m/s², B 0.2 m.
+
+    ``backend`` (:data:`~policies.pedestrians.backends.BACKENDS`): ``"auto"`` (numba on the CPU,
+    torch elsewhere), ``"numba"`` (other devices' tensors go through the CPU) or ``"torch"``; the
+    torch version also runs whenever gradients are needed.
+    """
 
     ki: float = 3.0
     a: float = 8.0
     b: float = 0.2
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         for name in ("ki", "a", "b"):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"SocialForceConfig.{name} must be > 0, got {value}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"SocialForceConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
 
 
 # Waking numba's worker threads costs tens of microseconds (milliseconds when the cores are busy),
@@ -50,8 +61,9 @@ PARALLEL_MIN_WORLDS = 64
 class SocialForce(PedestrianPolicy):
     """Velocity-level Social Force pedestrians: nominal velocities (B, P, 2) m/s from a :class:`CrowdState`.
 
-    Uses the numba kernel on the CPU and :meth:`torch_velocities` elsewhere or when gradients are
-    needed. With ``react_to_robots`` False the robots exert no force on the pedestrians.
+    Uses the numba kernel or :meth:`torch_velocities` as ``config.backend`` says, the latter always
+    when gradients are needed. With ``react_to_robots`` False the robots exert no force on the
+    pedestrians.
     """
 
     def __init__(self, config: SocialForceConfig | None = None, react_to_robots: bool = False) -> None:
@@ -60,13 +72,13 @@ class SocialForce(PedestrianPolicy):
 
     def __call__(self, state: CrowdState) -> Tensor:
         needs_grad = torch.is_grad_enabled() and (state.positions.requires_grad or state.velocities.requires_grad)
-        if state.positions.device.type == "cpu" and not needs_grad:
-            return self._numba(state)
-        return self.torch_velocities(state)
+        if needs_grad or use_torch(self.config.backend, state.positions.device):
+            return self.torch_velocities(state)
+        return self._numba(state)
 
     def _numba(self, state: CrowdState) -> Tensor:
         cfg, first = self.config, self.first_partner(state)
-        as_np = lambda t: np.ascontiguousarray(t.detach().numpy())  # noqa: E731
+        as_np = lambda t: np.ascontiguousarray(t.detach().cpu().numpy())  # noqa: E731
         out = np.empty(state.goals.shape, dtype=np.float32)
         # one thread for small batches, else at most torch's thread count (the process budget)
         with numba_threads(state.goals.shape[0], PARALLEL_MIN_WORLDS):
@@ -74,7 +86,7 @@ class SocialForce(PedestrianPolicy):
                                  as_np(state.radii.float()), as_np(state.present), as_np(state.goals.float()),
                                  as_np(state.preferred_speeds.float()), state.num_robots, first, cfg.ki, cfg.a, cfg.b,
                                  state.dt, out)
-        return torch.from_numpy(out).to(state.positions.dtype)
+        return torch.from_numpy(out).to(device=state.positions.device, dtype=state.positions.dtype)
 
     def torch_velocities(self, state: CrowdState) -> Tensor:
         """The model in plain torch ops (any device, differentiable)."""

@@ -233,7 +233,7 @@ class AdaptiveCVaRFiltered(Controller):
         self.chosen_beta, self.grid_index, self.grid_feasible = chosen, index, feasible
         beta_slots = torch.where(mask, beta[rows, index], 0.0)
         self.safety_pass = SafetyPass(u_nom, beta_slots, torch.full_like(beta_slots, self.delta_r), u_safe,
-                                      ~any_feasible, mask.any(1))
+                                      ~any_feasible, mask)
         return u_safe
 
     def reset(self, mask: Tensor) -> None:

@@ -7,17 +7,23 @@ the memory of the robots whose episodes restart. A controller is built from a
 :class:`ControllerContext` -- the observation layout, the robot's limits and the pedestrians' GMM
 -- which the world supplies as data (``marl_crowd.make_controller``), so ``policies/`` never
 imports the world.
+
+A *privileged* controller (the oracle) also reads the worlds themselves: it has a
+``bind(worlds)`` method, which whoever steps worlds with it calls through :func:`bind_worlds`
+(the evaluation protocol, the viewer, the benchmark) to say which worlds its observation rows
+come from. Every other controller is untouched by it.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, Sequence, runtime_checkable
 
 from torch import Tensor
 
 from policies.observation import ObservationLayout
+from policies.obstacle_motion import ROBOT_GMM_STDS
 from policies.safety_pass import SafetyPass
 from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
 
@@ -46,12 +52,14 @@ class MotionGMM:
 
 @dataclass(frozen=True)
 class ControllerContext:
-    """Everything a controller may read about the world it drives (a world's time step ``dt`` s)."""
+    """Everything a controller may read about the world it drives (a world's time step ``dt`` s);
+    ``robot_gmm`` is the GMM of the other robots, for the layout's robot slots."""
 
     layout: ObservationLayout
     robot: RobotLimits = field(default_factory=RobotLimits)
     gmm: MotionGMM = field(default_factory=MotionGMM)
     dt: float = 0.1
+    robot_gmm: MotionGMM = field(default_factory=lambda: MotionGMM(stds=ROBOT_GMM_STDS))
 
     def __post_init__(self) -> None:
         if self.layout.robot_model != self.robot.model:
@@ -79,3 +87,12 @@ class Controller:
 
     def reset(self, mask: Tensor) -> None:
         """Nothing to forget."""
+
+
+def bind_worlds(controller: RobotController, worlds: Sequence[Any]) -> None:
+    """Tell a privileged controller (one with a ``bind`` method) that its observation rows are the
+    robots of ``worlds`` (``CrowdWorld`` batches), world batch after world batch, each in ``(B, R)``
+    order; nothing for any other controller."""
+    bind = getattr(controller, "bind", None)
+    if callable(bind):
+        bind(list(worlds))

@@ -26,11 +26,12 @@ import torch
 from torch import Tensor
 
 from policies.observation import split_observation
+from policies.obstacle_motion import obstacle_gmm
 from policies.robots.base import Controller, ControllerContext, RobotController
 from policies.robots.goal_seeking import GoalSeeking
 from policies.robots.p_control import PControl
 from policies.safety_pass import SafetyPass
-from safety import CVaRBarrierFilter, constant_velocity_gmm
+from safety import CVaRBarrierFilter
 from safety.filter import FilterConfig
 
 #: FilterConfig fields the world's robot decides; the others are options of the controller.
@@ -70,6 +71,7 @@ class SafetyFiltered(Controller):
         config = robot_filter_config(context, "safety-filter", ("risk", "beta", "delta_r"), delta_r, filter_options,
                                      beta_max=beta, risk=risk)
         self.inner, self.layout, self.beta, self.delta_r, self.gmm = inner, context.layout, beta, delta_r, context.gmm
+        self.robot_gmm = context.robot_gmm
         self.filter = CVaRBarrierFilter(config)
         self.safety_pass: SafetyPass | None = None
 
@@ -82,12 +84,13 @@ class SafetyFiltered(Controller):
         # uniform over the observed obstacles; empty slots carry none (what the logs sum)
         beta = torch.where(parts.obstacle_mask, self.beta / observed, 0.0).to(u_nom.dtype)
         delta_r = torch.full_like(beta, self.delta_r)
-        gmm = constant_velocity_gmm(parts.obstacle_vel, self.gmm.weights, self.gmm.stds, self.gmm.lateral_ratio)
+        # pedestrians' GMM in the pedestrian slots, the robots' in the robot slots
+        gmm = obstacle_gmm(parts, dataclasses.astuple(self.gmm), dataclasses.astuple(self.robot_gmm))
         u_safe, info = self.filter(parts.state, parts.obstacle_pos, parts.obstacle_radius, parts.obstacle_mask, gmm,
                                    u_nom, beta, delta_r)
         if self.filter.config.risk == "deterministic":  # a CBF-QP has no risk level to report
             beta = torch.full_like(beta, float("nan"))
-        self.safety_pass = SafetyPass(u_nom, beta, delta_r, u_safe, info.qp.infeasible, parts.obstacle_mask.any(1))
+        self.safety_pass = SafetyPass(u_nom, beta, delta_r, u_safe, info.qp.infeasible, parts.obstacle_mask.bool())
         return u_safe
 
     def reset(self, mask: Tensor) -> None:

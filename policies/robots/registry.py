@@ -31,6 +31,7 @@ from policies.robots.adaptive_cvar import adaptive_cvar_bf
 from policies.robots.base import ControllerContext, RobotController
 from policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
 from policies.robots.goal_seeking import GoalSeeking
+from policies.robots.oracle import Oracle
 from policies.robots.orca_robot import ORCARobot
 from policies.robots.p_control import PControl
 
@@ -47,6 +48,7 @@ CONTROLLERS: dict[str, ControllerFactory] = {
     "cvar_bf_qp": cvar_bf_qp,
     "orca": ORCARobot,
     "adaptive_cvar_bf": adaptive_cvar_bf,
+    "oracle": Oracle,  # privileged: needs bind_worlds (policies.robots.base)
 }
 
 

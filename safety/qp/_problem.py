@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-SOLVERS = ("active_set", "piqp")
+SOLVERS = ("auto", "active_set", "piqp", "torch")
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,7 @@ def _as_float64(t: Tensor) -> np.ndarray:
     return t.detach().to(device="cpu", dtype=torch.float64).contiguous().numpy()
 
 
-def validate(
+def check_arguments(
     u_nom: Tensor,
     G: Tensor,
     h: Tensor,
@@ -57,8 +57,9 @@ def validate(
     ub: Tensor | None,
     solver: str,
     hard_rows: int,
-) -> Problem:
-    """Check the arguments of ``solve_qp`` and convert them; raise ``ValueError``/``TypeError``."""
+) -> None:
+    """Check the types, shapes, dtypes, devices, ``solver`` and ``hard_rows`` of ``solve_qp``'s
+    arguments (metadata only: no tensor is read); raise ``ValueError``/``TypeError``."""
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     named = {"u_nom": u_nom, "G": G, "h": h, "lb": lb, "ub": ub}
@@ -90,22 +91,34 @@ def validate(
             raise ValueError(f"{name} must have shape (B, n) = ({B}, {n}) or (n,), got {tuple(t.shape)}")
     if isinstance(hard_rows, bool) or not isinstance(hard_rows, (int, np.integer)) or not 0 <= hard_rows <= m:
         raise ValueError(f"hard_rows must be an int in [0, m] = [0, {m}], got {hard_rows!r}")
-    arrays = {name: _as_float64(named[name]) for name in ("u_nom", "G", "h")}
-    for name, a in arrays.items():
-        if not np.isfinite(a).all():
-            raise ValueError(f"{name} contains NaN or inf")
 
-    def bound(name: str, fill: float) -> np.ndarray:
-        if named[name] is None:
-            return np.full((1, n), fill)
-        a = _as_float64(named[name]).reshape(-1, n)
-        if np.isnan(a).any():
-            raise ValueError(f"{name} contains NaN (use ±inf for an unbounded coordinate)")
-        return a
 
-    lo, hi = bound("lb", -np.inf), bound("ub", np.inf)
-    if np.any(lo > hi):
-        raise ValueError("lb must be <= ub elementwise")
-    if np.any(lo == np.inf) or np.any(hi == -np.inf):
-        raise ValueError("lb must not be +inf and ub must not be -inf")
-    return Problem(u0=arrays["u_nom"], G=arrays["G"], h=arrays["h"], lb=lo, ub=hi, hard=int(hard_rows))
+def check_values(u_nom: Tensor, G: Tensor, h: Tensor, lb: Tensor, ub: Tensor) -> None:
+    """Raise ``ValueError`` on NaN/inf data, NaN bounds, ``lb > ub``, ``lb = +inf`` or ``ub = −inf``
+    (``lb``, ``ub`` already filled with ``±inf``). Reads one flag vector: one host sync on a GPU."""
+    flags = torch.stack([
+        *(~torch.isfinite(t).all() for t in (u_nom, G, h)),
+        lb.isnan().any(), ub.isnan().any(), (lb > ub).any(), (lb == torch.inf).any() | (ub == -torch.inf).any(),
+    ]).tolist()
+    messages = [
+        *(f"{name} contains NaN or inf" for name in ("u_nom", "G", "h")),
+        *(f"{name} contains NaN (use ±inf for an unbounded coordinate)" for name in ("lb", "ub")),
+        "lb must be <= ub elementwise", "lb must not be +inf and ub must not be -inf",
+    ]
+    for bad, message in zip(flags, messages):
+        if bad:
+            raise ValueError(message)
+
+
+def bounds(bound: Tensor | None, fill: float, like: Tensor) -> Tensor:
+    """``(Bl, n)`` box bound from ``bound`` (``(B, n)``, ``(n,)`` or None: ``fill``), ``Bl ∈ {1, B}``."""
+    n = like.shape[1]
+    if bound is None:
+        return torch.full((1, n), fill, dtype=like.dtype, device=like.device)
+    return bound.reshape(-1, n)
+
+
+def to_problem(u_nom: Tensor, G: Tensor, h: Tensor, lb: Tensor, ub: Tensor, hard_rows: int) -> Problem:
+    """The float64 numpy ``Problem`` of checked arguments (``lb``, ``ub`` from ``bounds``)."""
+    arrays = [_as_float64(t) for t in (u_nom, G, h, lb, ub)]
+    return Problem(*arrays, hard=int(hard_rows))

@@ -8,16 +8,29 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import active_set, implicit, piqp_backend
-from ._problem import Problem, Solution, validate
+from . import active_set, implicit, piqp_backend, torch_backend
+from ._problem import Problem, Solution, bounds, check_arguments, check_values, to_problem
 
 RELAX_WEIGHT = 1e6
 _BACKENDS = {"active_set": active_set.solve, "piqp": piqp_backend.solve}
+_checks = {"inputs": True}
+
+
+def set_input_checks(enabled: bool) -> bool:
+    """Turn ``solve_qp``'s data checks (NaN/inf, ``lb ≤ ub``; and the torch backend's convergence
+    check) on or off for every later call; returns the previous setting. On by default. They read
+    the data, hence synchronise a GPU stream once or twice per call: a CUDA step that must not
+    wait for the device turns them off (like ``torch.distributions``' ``validate_args``). The
+    checks of shapes, dtypes, devices and options always run."""
+    previous = _checks["inputs"]
+    _checks["inputs"] = bool(enabled)
+    return previous
 
 
 @dataclass(frozen=True)
 class QPInfo:
-    """Per-element diagnostics of a ``solve_qp`` call (CPU tensors, not differentiable).
+    """Per-element diagnostics of a ``solve_qp`` call (not differentiable; on the CPU for
+    ``active_set`` and ``piqp``, on the inputs' device for ``torch``).
 
     infeasible (B,) bool: the QP was infeasible and the relaxation was solved.
     slack (B,): the shared slack ``t*`` added to every barrier row (0 where feasible).
@@ -26,7 +39,8 @@ class QPInfo:
         those scale with ``relax_weight``).
     violation (B,): max violation of the original constraints ``G u ≤ h``, ``lb ≤ u ≤ ub`` by the
         returned ``u`` (≈ ``slack`` on infeasible elements, ≈ 0 elsewhere).
-    iterations (B,) int64: active-set changes (``active_set``) or interior-point iterations (``piqp``).
+    iterations (B,) int64: active-set changes (``active_set``: of its feasible attempt and the
+        relaxed solve, ``torch``: of its one-shot relaxed solve) or interior-point iterations (``piqp``).
     """
 
     infeasible: Tensor
@@ -65,6 +79,59 @@ class _QPFunction(torch.autograd.Function):
         )
 
 
+class _TorchQPFunction(torch.autograd.Function):
+    """``_QPFunction`` for the torch backend: the implicit gradients stay on the device."""
+
+    @staticmethod
+    def forward(ctx, u_nom, G, h, batch: torch_backend.Batch, solution: torch_backend.TorchSolution, weight: float):  # noqa: ARG004
+        ctx.batch, ctx.solution, ctx.weight = batch, solution, weight
+        return solution.x[:, :u_nom.shape[1]].to(u_nom.dtype)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_u):
+        grads = torch_backend.backward(ctx.batch, ctx.solution, ctx.weight, grad_u)
+        needs = ctx.needs_input_grad
+        return (*(g.to(grad_u.dtype) if need else None for g, need in zip(grads, needs)), None, None, None)
+
+
+def _torch_info(b: torch_backend.Batch, s: torch_backend.TorchSolution, weight: float) -> QPInfo:
+    n, m = b.u0.shape[1], b.G.shape[1]
+    u = s.x[:, :n]
+    viol = torch.maximum(b.lb - u, u - b.ub).amax(1).clamp(min=0.0)
+    if m:
+        viol = torch.maximum(viol, (torch.einsum("bmn,bn->bm", b.G, u) - b.h).amax(1))
+    return QPInfo(
+        infeasible=s.relaxed,
+        slack=s.x[:, n],
+        active=torch_backend.active_mask(b, s, weight),
+        multipliers=s.lam[:, :m],
+        violation=viol,
+        iterations=s.iterations,
+    )
+
+
+def _solve_torch(u_nom, G, h, lb, ub, hard_rows, weight, return_info):
+    """The ``solver="torch"`` path of ``solve_qp`` (arguments checked, bounds ``(Bl, n)``)."""
+    B = u_nom.shape[0]
+    f64 = {"dtype": torch.float64}
+    batch = torch_backend.Batch(
+        *(t.detach().to(**f64) for t in (u_nom, G, h)), *(t.detach().to(**f64).expand(B, -1) for t in (lb, ub)),
+        hard=int(hard_rows),
+    )
+    solution = torch_backend.solve(batch, weight, torch_backend.ITERATIONS)
+    if _checks["inputs"] and not bool(solution.converged.all()):
+        failed = (~solution.converged).nonzero().flatten()[:10].tolist()
+        raise RuntimeError(
+            f"torch solver did not converge in {torch_backend.ITERATIONS} steps on batch elements {failed}"
+        )
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (u_nom, G, h)):
+        u = _TorchQPFunction.apply(u_nom, G, h, batch, solution, weight)
+    else:
+        u = solution.x[:, :u_nom.shape[1]].to(u_nom.dtype)
+    return (u, _torch_info(batch, solution, weight)) if return_info else u
+
+
 def _output(solution: Solution, like: Tensor) -> Tensor:
     """The controls ``u (B, n)`` as a fresh tensor in the dtype and on the device of ``like``."""
     n = like.shape[1]
@@ -95,7 +162,7 @@ def solve_qp(
     h: Tensor,
     lb: Tensor | None = None,
     ub: Tensor | None = None,
-    solver: str = "active_set",
+    solver: str = "auto",
     return_info: bool = False,
     hard_rows: int = 0,
     relax_weight: float = RELAX_WEIGHT,
@@ -109,15 +176,18 @@ def solve_qp(
         G: ``(B, m, n)`` constraint rows; rows with ``G = 0, h > 0`` are padding and never bind.
         h: ``(B, m)`` right-hand sides.
         lb, ub: ``(B, n)`` or ``(n,)`` box bounds, ``±inf`` entries (or ``None``) for unbounded.
-        solver: ``"active_set"`` (exact, compiled, default) or ``"piqp"`` (interior point, reference).
+        solver: ``"auto"`` (default: ``"torch"`` for tensors off the CPU, else ``"active_set"``),
+            ``"active_set"`` (exact dual active set, numba, on the CPU), ``"piqp"`` (interior point,
+            reference, CPU) or ``"torch"`` (the same dual active set as batched torch operations on
+            the tensors' device, no host round trip: ``safety.qp.torch_backend``).
         return_info: also return a ``QPInfo``.
         hard_rows: the first ``hard_rows`` rows of ``G`` are hard (e.g. an input polygon, feasible
             with the box); the others are barrier rows that may be relaxed.
         relax_weight: weight of the slack in the one-shot relaxed problem (see below).
 
     Returns:
-        ``u (B, n)`` in the dtype and on the device of ``u_nom`` (solved in float64 on the CPU),
-        and the ``QPInfo`` when ``return_info``.
+        ``u (B, n)`` in the dtype and on the device of ``u_nom`` (solved in float64: on the CPU by
+        ``active_set`` and ``piqp``, on the device by ``torch``), and the ``QPInfo`` when ``return_info``.
 
     Infeasible elements (flagged in ``info.infeasible``) get the solution of the *shared-slack
     relaxation*: first the smallest ``t* ≥ 0`` such that ``G_soft u ≤ h_soft + t*`` is feasible
@@ -125,8 +195,9 @@ def solve_qp(
     then among those controls the one closest to ``u_nom``. ``piqp`` solves the two phases exactly
     (an LP, then the QP with ``h_soft + t*``); ``active_set`` solves the one-shot problem
     ``min ½‖u − u_nom‖² + ½(t + relax_weight)²`` over ``G_soft u − t ≤ h_soft``, hard rows, box,
-    ``t ≥ 0``, which equals the two-phase solution once ``relax_weight`` exceeds a problem-dependent
-    threshold (exact penalty; the default 1e6 is far above it for controls and rows of order 1).
+    ``t ≥ 0`` (``torch`` too, for every element at once), which equals the two-phase solution once
+    ``relax_weight`` exceeds a problem-dependent threshold (exact penalty; the default 1e6 is far
+    above it for controls and rows of order 1).
     Should the hard rows conflict with the box, they are relaxed as well (the box stays hard).
 
     Gradients (``torch.autograd``) flow to ``u_nom``, ``G`` and ``h`` (``lb``, ``ub`` are
@@ -138,14 +209,25 @@ def solve_qp(
     problem (finite; where its active set is a vertex in ``(u, t)``, ``∂u/∂u_nom = 0``). Works under
     ``torch.no_grad()`` and ``torch.inference_mode()``; forward and backward are free of NaN/inf.
 
+    With ``solver="torch"`` the call reads no tensor on the host but for the data checks, which
+    ``set_input_checks(False)`` turns off (a CUDA step free of synchronisation).
+
     Raises:
         ValueError / TypeError: invalid arguments (shapes, dtypes, NaN/inf, lb > ub, solver name,
             hard_rows). RuntimeError: a genuine solver failure (iteration limit, numerics).
     """
-    problem = validate(u_nom, G, h, lb, ub, solver, hard_rows)
+    check_arguments(u_nom, G, h, lb, ub, solver, hard_rows)
     weight = float(relax_weight)
     if not np.isfinite(weight) or weight <= 0.0:
         raise ValueError(f"relax_weight must be a positive finite float, got {relax_weight!r}")
+    lo, hi = bounds(lb, -np.inf, u_nom), bounds(ub, np.inf, u_nom)
+    if _checks["inputs"]:
+        check_values(u_nom, G, h, lo, hi)
+    if solver == "auto":
+        solver = "active_set" if u_nom.device.type == "cpu" else "torch"
+    if solver == "torch":
+        return _solve_torch(u_nom, G, h, lo, hi, hard_rows, weight, return_info)
+    problem = to_problem(u_nom, G, h, lo, hi, hard_rows)
     solution = _BACKENDS[solver](problem, weight)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (u_nom, G, h))
     if needs_grad:

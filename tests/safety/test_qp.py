@@ -283,7 +283,7 @@ def test_no_grad_inference_mode_and_dtype(solver):
         ({"h": torch.full((2, 3), float("nan"), dtype=torch.float64)}, ValueError, "h contains NaN"),
         ({"u_nom": torch.full((2, 2), float("inf"), dtype=torch.float64)}, ValueError, "u_nom contains NaN or inf"),
         ({"lb": torch.ones(2, dtype=torch.float64)}, ValueError, "lb must be <= ub"),
-        ({"solver": "cvxpy"}, ValueError, r"solver must be one of \('active_set', 'piqp'\)"),
+        ({"solver": "cvxpy"}, ValueError, r"solver must be one of \('auto', 'active_set', 'piqp', 'torch'\)"),
         ({"hard_rows": 4}, ValueError, r"hard_rows must be an int in \[0, m\]"),
         ({"hard_rows": -1}, ValueError, "hard_rows"),
     ],
