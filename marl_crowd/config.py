@@ -300,7 +300,8 @@ class RewardConfig:
         _require(isinstance(self.pedestrian_objective, str) and self.pedestrian_objective in PEDESTRIAN_OBJECTIVES,
                  "reward.pedestrian_objective", f"one of {PEDESTRIAN_OBJECTIVES}", self.pedestrian_objective)
         _require(_real(self.pedestrian_personal_space) and self.pedestrian_personal_space >= 0,
-                 "reward.pedestrian_personal_space", "a number >= 0 metres of clearance", self.pedestrian_personal_space)
+                 "reward.pedestrian_personal_space", "a number >= 0 metres of clearance",
+                 self.pedestrian_personal_space)
         _require(_real(self.pedestrian_intrusion) and self.pedestrian_intrusion <= 0, "reward.pedestrian_intrusion",
                  "a number <= 0 (a penalty)", self.pedestrian_intrusion)
         for name in ("adversary_approach", "adversary_contact"):

@@ -6,6 +6,13 @@ collision: terminated; timeout: truncated); the episode ends for everyone once e
 ended, and external pedestrians are then truncated. Observations are float32 numpy vectors (see
 :mod:`policies.observation.robot`); actions are a robot's control ([vx, vy] or [v, omega]) or a
 pedestrian's velocity.
+
+Robots never respawn here (``respawn_robots=True`` is refused): PettingZoo's agent lifecycle has no
+way back into ``agents`` for an agent that ended, and a robot that teleported to a new start
+without a done signal would hide its episode's end from the learner. Per-robot respawn belongs to
+the training VecEnv (:mod:`marl_crowd.rl_env`). Pedestrians may be external, scripted or learned
+(a checkpoint) in any mixture, with any number of robots; the external ones are agents, rewarded
+by ``reward.pedestrian_objective`` (social or adversarial, :func:`marl_crowd.rewards.pedestrian_reward`).
 """
 
 from __future__ import annotations

@@ -131,6 +131,17 @@ class TrainConfig:
         return world_config(discount=self.gamma, **self.world)
 
 
+def ppo_algorithm_config(cfg: Any) -> dict:
+    """rsl-rl's ``algorithm`` entry from a config's PPO fields (``num_learning_epochs``,
+    ``num_mini_batches``, ``clip_param``, ``gamma``, ``lam``, ``entropy_coef``, ``learning_rate``,
+    ``desired_kl``: robots' :class:`TrainConfig` and the pedestrians' config alike)."""
+    return {"class_name": "PPO", "num_learning_epochs": cfg.num_learning_epochs,
+            "num_mini_batches": cfg.num_mini_batches, "clip_param": cfg.clip_param, "gamma": cfg.gamma,
+            "lam": cfg.lam, "value_loss_coef": 1.0, "entropy_coef": cfg.entropy_coef,
+            "learning_rate": cfg.learning_rate, "max_grad_norm": 1.0, "schedule": "adaptive",
+            "desired_kl": cfg.desired_kl}
+
+
 def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
     """The train_cfg dict rsl-rl's OnPolicyRunner takes."""
     world = cfg.world_config
@@ -142,11 +153,7 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
         "num_steps_per_env": cfg.steps_per_env,
         "save_interval": cfg.save_interval,
         "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
-        "algorithm": {"class_name": "PPO", "num_learning_epochs": cfg.num_learning_epochs,
-                      "num_mini_batches": cfg.num_mini_batches, "clip_param": cfg.clip_param, "gamma": cfg.gamma,
-                      "lam": cfg.lam, "value_loss_coef": 1.0, "entropy_coef": cfg.entropy_coef,
-                      "learning_rate": cfg.learning_rate, "max_grad_norm": 1.0, "schedule": "adaptive",
-                      "desired_kl": cfg.desired_kl},
+        "algorithm": ppo_algorithm_config(cfg),
         "actor": actor,
         "critic": {**mlp, "class_name": "policies.actors.features:PolicyMLP", **METHODS[cfg.method].critic(cfg, world)},
         "logger": "tensorboard",

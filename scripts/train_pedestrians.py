@@ -6,6 +6,9 @@ mean-squared error, and saves it in the learned-pedestrian checkpoint format. Th
 drives pedestrians anywhere: ``make_world(..., pedestrian_policy="peds.pt")``.
 
     python scripts/train_pedestrians.py --out runs/peds_sfm.pt --teacher sfm
+
+Pedestrians that learn with PPO instead (social or adversarial, alone or with learning robots):
+``scripts/train_pedestrians_rl.py``.
 """
 
 from __future__ import annotations

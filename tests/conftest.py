@@ -1,4 +1,5 @@
 import importlib.util
+import math
 import pathlib
 
 import pytest
@@ -17,3 +18,20 @@ def load_script():
         return module
 
     return load
+
+
+@pytest.fixture
+def learn_and_record(monkeypatch):
+    """``learn(runner, iterations=2)``: rsl-rl's ``runner.learn``, returning the losses of each
+    update, after checking that they are finite and that the surrogate changed between the first two."""
+
+    def learn(runner, iterations: int = 2) -> list[dict]:
+        losses = []
+        update = runner.alg.update
+        monkeypatch.setattr(runner.alg, "update", lambda: losses.append(update()) or losses[-1])
+        runner.learn(iterations)
+        assert len(losses) == iterations and losses[0]["surrogate"] != losses[1]["surrogate"]
+        assert all(math.isfinite(v) for loss in losses for v in loss.values())
+        return losses
+
+    return learn

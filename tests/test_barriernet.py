@@ -129,7 +129,7 @@ def observations_near_an_obstacle(n=6, seed=0):
     return obs
 
 
-def test_barriernet_trains_its_control_and_gain_heads_through_the_qp(monkeypatch):
+def test_barriernet_trains_its_control_and_gain_heads_through_the_qp(monkeypatch, learn_and_record):
     calls = {"grad": 0}
     original = CVaRBarrierFilter.__call__
 
@@ -143,12 +143,7 @@ def test_barriernet_trains_its_control_and_gain_heads_through_the_qp(monkeypatch
     assert isinstance(actor, BarrierNetActor) and actor.filter.config.risk == "deterministic"
     before = [p.detach().clone() for p in actor.parameters()]
     gain_rows = torch.cat([actor.mlp[-1].weight[2:].flatten(), actor.mlp[-1].bias[2:]]).detach().clone()
-    losses = []
-    update = runner.alg.update
-    monkeypatch.setattr(runner.alg, "update", lambda: losses.append(update()) or losses[-1])
-    runner.learn(2)
-    assert len(losses) == 2 and losses[0]["surrogate"] != losses[1]["surrogate"]
-    assert all(math.isfinite(v) for loss in losses for v in loss.values())
+    learn_and_record(runner)
     assert any(not torch.equal(a, b) for a, b in zip(before, actor.parameters()))
     assert not torch.equal(torch.cat([actor.mlp[-1].weight[2:].flatten(), actor.mlp[-1].bias[2:]]), gain_rows)
     assert calls["grad"] > 0  # the QP ran inside PPO's loss

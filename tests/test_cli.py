@@ -2,7 +2,8 @@
 
 import pytest
 
-SCRIPTS = ("rollout", "evaluate", "view", "train", "plot_training", "train_pedestrians")
+SCRIPTS = ("rollout", "evaluate", "view", "train", "plot_training", "train_pedestrians", "train_predictor",
+           "train_pedestrians_rl", "reproduce")
 
 
 def run_failing(load_script, capsys, name, argv):
@@ -19,7 +20,8 @@ def run_failing(load_script, capsys, name, argv):
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_unknown_and_abbreviated_options_are_errors(load_script, capsys, name):
     positional = {"evaluate": ["goal_seeking"], "plot_training": ["some_run"],
-                  "train_pedestrians": ["--out", "never_written.pt"]}.get(name, [])
+                  "train_pedestrians": ["--out", "never_written.pt"],
+                  "train_pedestrians_rl": ["--out", "never_written.pt"]}.get(name, [])
     line = run_failing(load_script, capsys, name, [*positional, "--no-such-option", "1"])
     assert "--no-such-option" in line
     line = run_failing(load_script, capsys, name, [*positional, "--overwr"])  # a prefix of --overwrite

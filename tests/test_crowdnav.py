@@ -36,17 +36,12 @@ def config(method, predictor_path="runs/predictor.pt", **world):
 
 
 @pytest.mark.parametrize("method", ["ppo", "cvar_bf", "cvar_bf_latent", "crowdnav_cv", "crowdnav_inferred"])
-def test_each_method_trains_with_k_observed_agents(method, predictor, monkeypatch):
+def test_each_method_trains_with_k_observed_agents(method, predictor, learn_and_record):
     runner, env = make_runner(config(method, predictor))
     assert env.get_observations()["policy"].shape == (32, 8 + 6 * K)
     actor = runner.alg.get_policy()
     before = {name: p.detach().clone() for name, p in actor.named_parameters()}
-    losses = []
-    update = runner.alg.update
-    monkeypatch.setattr(runner.alg, "update", lambda: losses.append(update()) or losses[-1])
-    runner.learn(2)
-    assert len(losses) == 2 and losses[0]["surrogate"] != losses[1]["surrogate"]
-    assert all(torch.isfinite(torch.tensor(list(loss.values()))).all() for loss in losses)
+    learn_and_record(runner)
     after = dict(actor.named_parameters())
     assert any(not torch.equal(before[name], after[name]) for name in before)
     if method.startswith("crowdnav"):

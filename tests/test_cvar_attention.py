@@ -65,18 +65,13 @@ def run(actor, obs):
 
 
 @pytest.mark.parametrize("method", ["cvar_bf_attn", "cvar_bf_attn_latent"])
-def test_each_mode_trains_with_k_pedestrians(method, monkeypatch):
+def test_each_mode_trains_with_k_pedestrians(method, learn_and_record):
     runner, env = make_runner(TrainConfig(method=method, **SMALL))
     actor = runner.alg.get_policy()
     assert isinstance(actor, CVaRAttentionActor) and env.layout["num_obstacles"] == K
     assert env.num_actions == (2 if method == "cvar_bf_attn" else 2 + 2 * K)
     before = {name: p.detach().clone() for name, p in actor.named_parameters()}
-    losses = []
-    update = runner.alg.update
-    monkeypatch.setattr(runner.alg, "update", lambda: losses.append(update()) or losses[-1])
-    runner.learn(2)
-    assert len(losses) == 2 and losses[0]["surrogate"] != losses[1]["surrogate"]
-    assert all(math.isfinite(v) for loss in losses for v in loss.values())
+    learn_and_record(runner)
     changed = {name.split(".")[1] for name, p in actor.named_parameters()
                if name.startswith("mlp.") and not torch.equal(before[name], p)}
     # the per-slot (beta, Delta R) head learns: through the QP (through_layer) or as Gaussian means (latent)

@@ -118,12 +118,17 @@ def test_world_step_waits_for_the_host_only_where_listed(device, policy):
     assert syncs.events, "the recorder sees the known syncs"
 
 
+#: (module, function) of solve_qp's data checks (NaN/inf, lb <= ub, the torch solver's
+#: convergence), on by default and off with safety.qp.set_input_checks(False).
+QP_CHECK_SYNCS = {("safety/qp/layer.py", "_solve_torch"), ("safety/qp/_problem.py", "check_values")}
 #: (module, function) of the actor's remaining host syncs: checks of the safety layer's inputs
-#: (GMM weights, risk levels) that raise on a bad value, which needs the verdict on the host.
+#: (GMM weights, risk levels) that raise on a bad value, which needs the verdict on the host, and
+#: the QP's own data checks.
 ACTOR_SYNCS = {
     ("safety/gmm.py", "_validate"),
     ("safety/barrier.py", "check_risk_parameters"),
     ("safety/cvar.py", "check_beta"),
+    *QP_CHECK_SYNCS,
 }
 
 
@@ -145,9 +150,18 @@ def test_torch_qp_never_waits_for_the_host(device):
                                                                                                  (64, 5)])
     inputs = [t.requires_grad_() for t in (u_nom, G, h)]
     lb = torch.full((2,), -1.5, dtype=torch.float64, device=device)
-    with HostSyncs() as syncs:
-        solve_qp(*inputs, lb, -lb, solver="torch").sum().backward()
+    from safety.qp import set_input_checks
+
+    previous = set_input_checks(False)  # the sync-free mode: its data checks read the device
+    try:
+        with HostSyncs() as syncs:
+            solve_qp(*inputs, lb, -lb, solver="torch").sum().backward()
+    finally:
+        set_input_checks(previous)
     assert syncs.events == []
+    with HostSyncs() as syncs:  # with the checks on (the default), they are the only syncs
+        solve_qp(*inputs, lb, -lb, solver="torch")
+    assert syncs.events and syncs.callers() <= QP_CHECK_SYNCS
 
 
 @pytest.mark.parametrize("device", DEVICES)

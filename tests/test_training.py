@@ -42,18 +42,13 @@ def count_qp_calls(monkeypatch):
 
 
 @pytest.mark.parametrize("method", ["cvar_bf", "cvar_bf_latent", "ppo"])
-def test_each_method_trains_and_changes_its_parameters(method, monkeypatch):
+def test_each_method_trains_and_changes_its_parameters(method, monkeypatch, learn_and_record):
     calls = count_qp_calls(monkeypatch)
     runner, env = make_runner(TrainConfig(method=method, **SMALL))
     actor = runner.alg.get_policy()
     before = [p.detach().clone() for p in actor.parameters()]
     heads_before = head_rows(actor)
-    losses = []
-    update = runner.alg.update
-    monkeypatch.setattr(runner.alg, "update", lambda: losses.append(update()) or losses[-1])
-    runner.learn(2)
-    assert len(losses) == 2 and losses[0]["surrogate"] != losses[1]["surrogate"]
-    assert all(torch.isfinite(torch.tensor(list(loss.values()))).all() for loss in losses)
+    learn_and_record(runner)
     after = list(actor.parameters())
     assert any(not torch.equal(a, b) for a, b in zip(before, after))
     if method == "cvar_bf":

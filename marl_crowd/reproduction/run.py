@@ -37,12 +37,24 @@ COMMON_TRAIN_OPTIONS: dict[str, Any] = {"save_interval": 25}
 METHOD_TRAIN_OPTIONS: dict[str, dict[str, Any]] = {}
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 TRAIN_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train.py")
+PREDICTOR_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train_predictor.py")
+#: Methods whose training needs the learned trajectory predictor (``--predictor``).
+NEEDS_PREDICTOR = ("crowdnav_inferred",)
 
 
-def train_options(cell: Cell, budget: Budget) -> dict[str, Any]:
-    """``scripts/train.py`` options (flag name -> value) of a train or tune cell."""
+def predictor_path(runs_root: str) -> str:
+    """The sweep's learned trajectory predictor (``scripts/train_predictor.py`` with its defaults:
+    the paper's world, seed 0), shared by every run that needs one."""
+    return os.path.join(runs_root, "predictor.pt")
+
+
+def train_options(cell: Cell, budget: Budget, runs_root: str | None = None) -> dict[str, Any]:
+    """``scripts/train.py`` options (flag name -> value) of a train or tune cell; with
+    ``runs_root``, the predictor path of the methods that need one."""
     base = {"method": cell.method, "robot_model": cell.robot_model, "seed": cell.seed,
             "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env, **COMMON_TRAIN_OPTIONS}
+    if runs_root is not None and cell.method in NEEDS_PREDICTOR:
+        base["predictor"] = predictor_path(runs_root)
     if cell.kind == "tune":
         return {**base, "iterations": budget.tune_iterations, **trials(cell.method)[cell.trial]}
     return {**base, "iterations": budget.iterations, **METHOD_TRAIN_OPTIONS.get(cell.method, {})}
@@ -138,7 +150,10 @@ def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None) -
     from marl_crowd.learning_curves import curve
 
     run_dir = os.path.join(runs_root, cell.id)
-    options = train_options(cell, budget)
+    options = train_options(cell, budget, runs_root)
+    if "predictor" in options and not os.path.isfile(options["predictor"]):
+        _run_logged([sys.executable, PREDICTOR_SCRIPT, "--out", options["predictor"]],
+                    options["predictor"][: -len(".pt")] + ".log", "the learned trajectory predictor")
     command = [sys.executable, TRAIN_SCRIPT]
     done_iterations = 0
     if os.path.isdir(run_dir) and training.checkpoints(run_dir):
@@ -203,7 +218,7 @@ def _run_logged(command: list[str], log_path: str, what: str) -> None:
     """Run ``command`` with its output appended to ``log_path`` (rsl-rl prints a block per
     iteration); on failure, raise with the end of the log."""
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
-    print(f"{what}: training, log in {log_path}", flush=True)
+    print(f"training {what}, log in {log_path}", flush=True)
     with open(log_path, "a") as log:
         # its own session: a Ctrl-C (or a SIGINT to this process alone) reaches it once, from here
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -269,18 +284,25 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
         if stop_after is not None and time.perf_counter() - start > stop_after:
             print(f"stopping: --stop-after {stop_after:.0f} s reached; {len(todo) - i} cells left")
             break
-        if status(cell, budget, store) == "blocked":
+        state = status(cell, budget, store)
+        if state == "blocked":
             print(f"[{i + 1}/{len(todo)}] skip {cell.id}: needs {', '.join(cell.needs)}, which did not finish")
             continue
+        if state == "done" or not store.claim(cell):
+            print(f"[{i + 1}/{len(todo)}] skip {cell.id}: done or being run by another sweep")
+            continue
         t0 = time.perf_counter()
-        if cell.kind == "train":
-            result = run_train(cell, budget, store, runs_root, threads)
-        elif cell.kind == "tune":
-            result = run_tune(cell, budget, runs_root, threads)
-        else:
-            result = run_eval(cell, budget, store)
-        elapsed = time.perf_counter() - t0
-        store.write(cell, spec(cell, budget), {**result, "provenance": provenance()}, overwrite=True)
+        try:
+            if cell.kind == "train":
+                result = run_train(cell, budget, store, runs_root, threads)
+            elif cell.kind == "tune":
+                result = run_tune(cell, budget, runs_root, threads)
+            else:
+                result = run_eval(cell, budget, store)
+            elapsed = time.perf_counter() - t0
+            store.write(cell, spec(cell, budget), {**result, "provenance": provenance()}, overwrite=True)
+        finally:
+            store.release(cell)
         progress.done += 1
         progress.seconds[cell.kind].append(elapsed)
         left = {kind: sum(c.kind == kind for c in todo[i + 1:]) for kind in ("tune", "train", "eval")}

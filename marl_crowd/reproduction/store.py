@@ -69,6 +69,31 @@ class ResultStore:
         os.replace(tmp, path)
         return path
 
+    def claim(self, cell: Cell) -> bool:
+        """Mark ``cell`` as being run by this process (``cells/<id>.lock`` holding its pid), so
+        that two sweeps started side by side split the cells; False when a live process holds it.
+        A lock left by a process that died is taken over."""
+        path = self.cell_path(cell)[: -len(".json")] + ".lock"
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                if _alive(path):
+                    return False
+                os.remove(path)  # its process is gone
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            return True
+        return False
+
+    def release(self, cell: Cell) -> None:
+        """Drop this process's claim on ``cell``."""
+        path = self.cell_path(cell)[: -len(".json")] + ".lock"
+        if os.path.isfile(path):
+            os.remove(path)
+
     def results(self, kind: str = "eval") -> dict[str, dict[str, Any]]:
         """Every saved result of ``kind`` (``"eval"`` or ``"train"``), by cell id."""
         folder = os.path.join(self.root, "cells", kind)
@@ -80,6 +105,16 @@ class ResultStore:
                         data = json.load(f)
                     found[data["cell"]] = data
         return found
+
+
+def _alive(lock_path: str) -> bool:
+    try:
+        with open(lock_path) as f:
+            pid = int(f.read().strip() or 0)
+        os.kill(pid, 0)
+    except (OSError, ValueError):
+        return False
+    return pid > 0
 
 
 def _jsonable(value: Any) -> Any:
