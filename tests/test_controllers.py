@@ -13,6 +13,7 @@ import marl_crowd
 from marl_crowd.evaluation import run_protocol
 from policies.observation import ObservationLayout, robot_observations, split_observation
 from policies.robots import CONTROLLERS, Controller, FilteredGoalSeeking, GoalSeeking, register_controller
+from policies.robots.base import bind_worlds
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -50,10 +51,11 @@ def test_registered_names_build_for_every_robot_model():
         obs = world.reset().reshape(3, -1)
         for name in marl_crowd.CONTROLLERS:
             controller = marl_crowd.make_controller(name, world)
+            bind_worlds(controller, [world])  # only the privileged oracle reads it
             controller.reset(torch.ones(3, dtype=torch.bool))
             controls = controller(obs)
             assert controls.shape == (3, 2) and torch.isfinite(controls).all()
-            blind = ("goal_seeking", "p_control", "orca")  # no safety layer to describe
+            blind = ("goal_seeking", "p_control", "orca", "oracle")  # no safety layer to describe
             assert (controller.safety_pass is None) == (name in blind)
 
 
