@@ -169,3 +169,12 @@ def test_rollout_viewer_and_bench_bind_it(load_script):
     session.set_controller("oracle[horizon=5]")  # binds it to the session's world
     assert session.step() and session.step()
     assert load_script("bench_controllers").measure("oracle[horizon=5]", "single_integrator", 4, 2, 1) > 0
+
+
+def test_a_safety_filter_passes_the_worlds_on_to_the_oracle():
+    world = marl_crowd.make_world(2, seed=3, max_steps=20)
+    filtered = bound_oracle(world, "oracle[horizon=6,headings=8,turn_rates=5]+sf")
+    observations = world.reset()
+    controls = filtered(flat(observations))
+    assert controls.shape == (2, 2) and filtered.safety_pass is not None
+    assert torch.equal(filtered.safety_pass.u_nom, filtered.inner(flat(observations)))  # the oracle's plan

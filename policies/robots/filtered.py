@@ -21,13 +21,15 @@ option, e.g. ``alpha=2.0`` or ``solver="piqp"``.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from policies.observation import split_observation
 from policies.obstacle_motion import obstacle_gmm
-from policies.robots.base import Controller, ControllerContext, RobotController
+from policies.robots.base import Controller, ControllerContext, RobotController, bind_worlds
 from policies.robots.goal_seeking import GoalSeeking
 from policies.robots.p_control import PControl
 from policies.safety_pass import SafetyPass
@@ -96,6 +98,10 @@ class SafetyFiltered(Controller):
     def reset(self, mask: Tensor) -> None:
         """The inner controller forgets what it must (the filter has no memory)."""
         self.inner.reset(mask)
+
+    def bind(self, worlds: Sequence[Any]) -> None:
+        """Pass the worlds on to a privileged inner controller (e.g. ``oracle+sf``)."""
+        bind_worlds(self.inner, worlds)
 
 
 class FilteredGoalSeeking(SafetyFiltered):
