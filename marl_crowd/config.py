@@ -345,6 +345,10 @@ class ObservationConfig:
                      "num_obstacles kept for robots; at least one stays for pedestrians)", self.num_robot_obstacles)
 
 
+#: How a world steps (``WorldConfig.step_path``): the fused kernels for small batches, or always / never.
+STEP_PATHS = ("auto", "fused", "batched")
+
+
 @dataclass
 class WorldConfig:
     """A crowd world: ``arena_size`` x ``arena_size`` metres centred on the origin.
@@ -358,6 +362,12 @@ class WorldConfig:
     world is reset (False, the paper's one episode per robot). None (the default) leaves it to
     the caller: off in the world and the evaluation protocol, on in the training VecEnv when
     ``num_robots > 1`` (:func:`marl_crowd.rl_env.vec_env`).
+
+    ``step_path`` (:data:`STEP_PATHS`): ``"auto"`` steps batches of at most
+    :data:`~marl_crowd.fast_step.FUSED_MAX_WORLDS` worlds with the fused kernels of
+    :mod:`marl_crowd.fast_step` where they cover the world, the batched torch step otherwise;
+    ``"fused"`` always the kernels (an error where they cannot), ``"batched"`` always torch. The
+    results are the same bit for bit; only the speed differs.
     """
 
     num_robots: int = 1
@@ -368,6 +378,7 @@ class WorldConfig:
     discount: float = 0.99
     wall_half_extent: float | None = None
     respawn_robots: bool | None = None
+    step_path: str = "auto"
     robot: RobotConfig = field(default_factory=RobotConfig)
     pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
     motion_noise: MotionNoiseConfig = field(default_factory=MotionNoiseConfig)
@@ -389,6 +400,7 @@ class WorldConfig:
                  self.wall_half_extent)
         _require(self.respawn_robots is None or isinstance(self.respawn_robots, bool), "respawn_robots",
                  "None (the caller's protocol), True or False", self.respawn_robots)
+        _require(self.step_path in STEP_PATHS, "step_path", f"one of {STEP_PATHS}", self.step_path)
         self._check_start_goal_distance()
         self._check_density()
 
@@ -430,6 +442,7 @@ FLAT_FIELDS: dict[str, str] = {
     "discount": "discount",
     "wall_half_extent": "wall_half_extent",
     "respawn_robots": "respawn_robots",
+    "step_path": "step_path",
     "robot_model": "robot.model",
     "robot_radius": "robot.radius",
     "v_max": "robot.v_max",

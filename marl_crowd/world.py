@@ -32,6 +32,7 @@ from torch import Tensor
 from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
 from marl_crowd.drivers import build_drivers
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, single_integrator_step, unicycle_step
+from marl_crowd.fast_step import FUSED_MAX_WORLDS, FusedStep, unsupported
 from marl_crowd.metrics import EpisodeRecords
 from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, Arrivals
@@ -95,6 +96,7 @@ class CrowdWorld:
         external = [group.index for group in self.drivers if group.policy is None]
         self.external_index = external[0] if external else torch.zeros(0, dtype=torch.long, device=self.device)
         self.external_pedestrians = bool(external)
+        self._fused: FusedStep | None = None  # built at the first fused step (marl_crowd.fast_step)
 
         B, R, N = self.num_worlds, self.num_robots, self.num_agents
         zeros = lambda *shape: torch.zeros(*shape, device=self.device)  # noqa: E731
@@ -274,7 +276,14 @@ class CrowdWorld:
             pedestrian_actions: (B, P_ext, 2) velocities m/s of the externally driven
                 pedestrians (``external_index``, in order; they saturate at each pedestrian's
                 preferred speed), or None when there are none.
+
+        Small batches of supported worlds take the fused step (:mod:`marl_crowd.fast_step`), equal
+        bit for bit; ``config.step_path`` chooses.
         """
+        if self._fused_path(robot_actions, pedestrian_actions):
+            if self._fused is None:
+                self._fused = FusedStep(self)
+            return self._fused.step(robot_actions)
         cfg, R = self.config, self.num_robots
         robot_actions = self._check_actions("robot_actions", robot_actions, self.num_robots)
         executed = self._perturbed(self._pedestrian_velocities(pedestrian_actions))
@@ -342,6 +351,19 @@ class CrowdWorld:
             pedestrian_rewards=ped_result[1],
         )
 
+    def _fused_path(self, robot_actions: Tensor, pedestrian_actions: Tensor | None) -> bool:
+        """Whether this step takes the fused path: ``config.step_path`` and the world's support decide."""
+        path = self.config.step_path
+        if path == "batched" or pedestrian_actions is not None:
+            return False
+        if isinstance(robot_actions, Tensor) and robot_actions.requires_grad and torch.is_grad_enabled():
+            if path == "fused":
+                raise ValueError("step_path='fused' cannot step controls that need gradients; use 'auto'")
+            return False
+        if path == "fused":
+            return True  # FusedStep raises, naming why, where it cannot
+        return self.num_worlds <= FUSED_MAX_WORLDS and (self._fused is not None or unsupported(self) is None)
+
     def _pedestrian_velocities(self, pedestrian_actions: Tensor | None) -> Tensor:
         """(B, P, 2) nominal velocities: each driver group's own, external ones from the actions."""
         if not self.external_pedestrians and pedestrian_actions is not None:
@@ -391,16 +413,22 @@ class CrowdWorld:
         # The check saves sampling goals for no one; free on the CPU, on an accelerator it would be a
         # host sync besides nonzero's (new goals for no one draw no random numbers: same results)
         if self.num_pedestrians and (self.device.type != "cpu" or bool(arrived.any())):
-            world, ped = arrived.nonzero(as_tuple=True)
-            arrivals = Arrivals(world, ped, ped_pos, ped_goals, self.radii[:, R:], self.preferred_speeds[:, R:],
-                                self.positions[:, :R], self.goals[:, :R], self.radii[:, :R], self.present[:, :R])
-            self.goals[world, R + ped] = self.scenario.arrival_goals(self.generator, arrivals)
+            self._redraw_arrived_goals(arrived)
         if not self.external_pedestrians:
             return None, None
         ext = self.external_index
         rewards = pedestrian_reward(cfg.reward, distance_before[:, ext], distance[:, ext], arrived[:, ext],
                                     robot_gap_before, *gaps)
         return self.pedestrian_observations()[:, ext], rewards
+
+    def _redraw_arrived_goals(self, arrived: Tensor) -> None:
+        """New goals from the scenario for the pedestrians of ``arrived`` (B, P) bool."""
+        R = self.num_robots
+        world, ped = arrived.nonzero(as_tuple=True)
+        arrivals = Arrivals(world, ped, self.positions[:, R:], self.goals[:, R:], self.radii[:, R:],
+                            self.preferred_speeds[:, R:], self.positions[:, :R], self.goals[:, :R],
+                            self.radii[:, :R], self.present[:, :R])
+        self.goals[world, R + ped] = self.scenario.arrival_goals(self.generator, arrivals)
 
     def _respawn(self, ended: Tensor) -> None:
         """Start a new episode for each robot of ``ended`` (B, R) bool: a new start and goal from the

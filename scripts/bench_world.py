@@ -8,12 +8,14 @@ straight at their goals (the cost of the controller is not counted).
     python scripts/bench_world.py --pedestrian-policy orca orca_rvo2 --batch-sizes 1 64 1024
     python scripts/bench_world.py --pedestrian-policy orca sfm --pedestrian-backend numba torch
     python scripts/bench_world.py --device cuda --batch-sizes 4096 65536 262144
+    python scripts/bench_world.py --pedestrian-policy sfm orca --step-path batched fused --batch-sizes 1 2 4 8 16 64
 
 Several pedestrian policies or backends give one pair of columns each (``orca_rvo2`` is RVO2
 itself, world by world, for comparison with the batched ``orca``; ``--pedestrian-backend`` picks the
 numba kernels or the torch versions of ``orca`` and ``sfm``, ``auto`` being numba on the CPU and
 torch elsewhere). ``--model-only`` times the pedestrian model alone on a world's crowd state, to
-separate its cost from the rest of the world step.
+separate its cost from the rest of the world step. ``--step-path`` compares the fused small-batch
+step (:mod:`marl_crowd.fast_step`) with the batched torch step (``auto`` picks by batch size).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import torch
 
 import marl_crowd
 from marl_crowd.cli import make_parser
-from marl_crowd.config import PedestrianConfig, WorldConfig
+from marl_crowd.config import STEP_PATHS, PedestrianConfig, WorldConfig
 from policies.pedestrians import ORCAConfig, SocialForceConfig
 from policies.pedestrians.backends import BACKENDS
 
@@ -83,6 +85,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--pedestrian-backend", nargs="+", choices=BACKENDS, default=["auto"],
                         help="implementation of the orca and sfm pedestrians: auto (numba on the CPU, torch "
                              "elsewhere), numba or torch; several give one pair of columns each")
+    parser.add_argument("--step-path", nargs="+", choices=STEP_PATHS, default=["auto"],
+                        help="how the world steps: auto, fused (small-batch kernels) or batched (torch ops); "
+                             "several give one pair of columns each")
     parser.add_argument("--device", default="cpu", help="torch device of the worlds (cpu, cuda, cuda:1...)")
     parser.add_argument("--model-only", action="store_true", help="time the pedestrian model alone")
     args = parser.parse_args(argv)
@@ -90,21 +95,23 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--device {args.device}: no CUDA device is available")
     measure = model_steps_per_second if args.model_only else world_steps_per_second
 
-    runs = [(policy, backend) for policy in args.pedestrian_policy for backend in args.pedestrian_backend]
+    runs = [(policy, backend, path) for policy in args.pedestrian_policy for backend in args.pedestrian_backend
+            for path in args.step_path]
     device = torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda" else "CPU"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device} ({device}); "
           f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(args.pedestrian_policy)} pedestrians, "
           f"backend {' / '.join(args.pedestrian_backend)}{'; pedestrian model only' if args.model_only else ''}\n")
     names = [" ".join(name for name, many in ((policy, len(args.pedestrian_policy) > 1),
-                                             (backend, len(args.pedestrian_backend) > 1)) if many)
-             for policy, backend in runs]
+                                             (backend, len(args.pedestrian_backend) > 1),
+                                             (path, len(args.step_path) > 1)) if many)
+             for policy, backend, path in runs]
     columns = [f"{name} {column}".strip() for name in names for column in ("world-steps/s", "ms per batched step")]
     print("| B | " + " | ".join(columns) + " |\n|---:|" + "---:|" * len(columns), flush=True)
     for batch in args.batch_sizes:
         cells = []
-        for policy, backend in runs:
+        for policy, backend, path in runs:
             kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=policy, robot_model=args.robot_model,
-                          config=backend_config(backend))
+                          config=backend_config(backend), step_path=path)
             probe = measure(batch, 1, 1, args.device, **kwargs)  # also compiles the numba kernels
             steps = max(args.min_steps, int(args.seconds * probe / batch))
             rate = measure(batch, steps, 2, args.device, **kwargs)

@@ -85,8 +85,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.report:
         try:
-            run_cells(cells, budget, store, runs_root, redo=args.redo, stop_after=args.stop_after,
-                      threads=thread_budget(), on_result=report)
+            progress = run_cells(cells, budget, store, runs_root, redo=args.redo, stop_after=args.stop_after,
+                                 threads=thread_budget(), on_result=report)
         except KeyboardInterrupt:
             print("\ninterrupted: finished cells are saved (a training run keeps its last iteration); run the same "
                   "command to go on", file=sys.stderr)
@@ -96,6 +96,10 @@ def main(argv: list[str] | None = None) -> int:
             runtime(root, budget.name == "smoke")
     paths = write_report(store, budget)
     print(f"wrote {', '.join(paths)}")
+    if not args.report and progress.failed:
+        print(f"{len(progress.failed)} cell(s) failed (recorded; --redo retries them): {', '.join(progress.failed)}",
+              file=sys.stderr)
+        return 1
     return 0
 
 

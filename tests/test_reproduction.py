@@ -162,3 +162,18 @@ def test_train_options_become_train_py_flags():
 
     assert _flags({"hidden_dims": (256, 256), "relative_features": False, "learning_rate": 3e-4}) == [
         "--hidden-dims", "256", "256", "--relative-features", "false", "--learning-rate", "0.0003"]
+
+
+def test_a_cell_that_cannot_run_is_recorded_and_not_retried(tmp_path, monkeypatch, capsys):
+    # 60 pedestrians do not fit on the paper world's ring: the world refuses to place them
+    monkeypatch.setitem(ex.CASES, "crammed", {"num_pedestrians": 60})
+    store, runs = ResultStore(str(tmp_path / "results")), str(tmp_path / "runs")
+    cell = ex.Cell("eval", "single_integrator", row="cbf_qp", case="crammed")
+    fine = ex.Cell("eval", "single_integrator", row="cbf_qp", case="density_5")
+    progress = run_cells([cell, fine], SMOKE, store, runs)
+    assert progress.failed == [cell.id] and progress.done == 1  # the sweep went on
+    assert status(cell, SMOKE, store) == "failed" and "could not place" in store.failure(cell, spec(cell, SMOKE))
+    assert run_cells([cell], SMOKE, store, runs).done == 0  # not retried
+    assert "--redo retries it" in capsys.readouterr().out
+    assert run_cells([cell], SMOKE, store, runs, redo=True).failed == [cell.id]
+    assert f"`{cell.id}`: RuntimeError: could not place" in open(write_report(store, SMOKE)[0]).read()

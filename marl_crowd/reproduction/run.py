@@ -110,13 +110,16 @@ def available(cell: Cell) -> str | None:
 
 
 def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
-    """One of ``done``, ``todo``, ``stale`` (a result with another spec), ``blocked`` (a train
-    cell it needs is not done) or ``unavailable`` (see :func:`available`)."""
+    """One of ``done``, ``todo``, ``stale`` (a result with another spec), ``failed`` (it raised
+    with this spec), ``blocked`` (a train cell it needs is not done) or ``unavailable`` (see
+    :func:`available`)."""
     current = store.is_current(cell, spec(cell, budget))
     if current:
         return "done"
     if current is False:
         return "stale"
+    if store.failure(cell, spec(cell, budget)):
+        return "failed"
     if available(cell):
         return "unavailable"
     for need in cell.needs:
@@ -133,6 +136,7 @@ class Progress:
 
     total: int
     done: int = 0
+    failed: list[str] = field(default_factory=list)
     seconds: dict[str, list[float]] = field(default_factory=lambda: {"train": [], "eval": [], "tune": []})
 
     def eta(self, remaining: dict[str, int], budget: Budget) -> float:
@@ -274,11 +278,13 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
     todo = []
     for cell in cells:
         state = status(cell, budget, store)
-        if state == "todo" or (state == "stale" and redo) or (state == "blocked" and any(
+        if state == "todo" or (state in ("stale", "failed") and redo) or (state == "blocked" and any(
                 c.id in cell.needs for c in todo)):
             todo.append(cell)
         elif state == "stale":
             print(f"skip {cell.id}: its saved result was made with other settings (--redo replaces it)")
+        elif state == "failed":
+            print(f"skip {cell.id}: it failed before ({store.failure(cell, spec(cell, budget))}; --redo retries it)")
     progress, start = Progress(len(todo)), time.perf_counter()
     for i, cell in enumerate(todo):
         if stop_after is not None and time.perf_counter() - start > stop_after:
@@ -288,7 +294,7 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
         if state == "blocked":
             print(f"[{i + 1}/{len(todo)}] skip {cell.id}: needs {', '.join(cell.needs)}, which did not finish")
             continue
-        if state == "done" or not store.claim(cell):
+        if state == "done" or (state == "failed" and not redo) or not store.claim(cell):
             print(f"[{i + 1}/{len(todo)}] skip {cell.id}: done or being run by another sweep")
             continue
         t0 = time.perf_counter()
@@ -301,6 +307,11 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
                 result = run_eval(cell, budget, store)
             elapsed = time.perf_counter() - t0
             store.write(cell, spec(cell, budget), {**result, "provenance": provenance()}, overwrite=True)
+        except (RuntimeError, ValueError) as error:  # this cell cannot run (e.g. agents that cannot be placed)
+            store.write_failure(cell, spec(cell, budget), f"{type(error).__name__}: {error}")
+            progress.failed.append(cell.id)
+            print(f"[{i + 1}/{len(todo)}] {cell.id} FAILED: {error}", flush=True)
+            continue
         finally:
             store.release(cell)
         progress.done += 1

@@ -21,7 +21,7 @@ from typing import Any
 
 from marl_crowd.reproduction.experiment import Cell
 
-STATUSES = ("done", "todo", "stale", "blocked", "unavailable")
+STATUSES = ("done", "todo", "stale", "failed", "blocked", "unavailable")
 
 
 class ResultStore:
@@ -69,6 +69,36 @@ class ResultStore:
         os.replace(tmp, path)
         return path
 
+    def failure_path(self, cell: Cell) -> str:
+        return self.cell_path(cell)[: -len(".json")] + ".failed.json"
+
+    def write_failure(self, cell: Cell, spec: dict[str, Any], error: str) -> None:
+        """Record that ``cell`` failed with ``spec`` (e.g. a world whose agents cannot be placed),
+        so that the sweep does not retry it until its spec changes or the user asks (``redo``)."""
+        os.makedirs(os.path.dirname(self.failure_path(cell)), exist_ok=True)
+        with open(self.failure_path(cell), "w") as f:
+            json.dump({"cell": cell.id, "spec": _jsonable(spec), "error": error}, f, indent=1)
+
+    def failure(self, cell: Cell, spec: dict[str, Any]) -> str | None:
+        """The error ``cell`` failed with under ``spec``, or None."""
+        path = self.failure_path(cell)
+        if not os.path.isfile(path):
+            return None
+        with open(path) as f:
+            saved = json.load(f)
+        return saved["error"] if saved.get("spec") == _jsonable(spec) else None
+
+    def failures(self) -> dict[str, str]:
+        """Every recorded failure: cell id -> error."""
+        found = {}
+        for folder, _, names in os.walk(os.path.join(self.root, "cells")):
+            for name in sorted(names):
+                if name.endswith(".failed.json"):
+                    with open(os.path.join(folder, name)) as f:
+                        data = json.load(f)
+                    found[data["cell"]] = data["error"]
+        return found
+
     def claim(self, cell: Cell) -> bool:
         """Mark ``cell`` as being run by this process (``cells/<id>.lock`` holding its pid), so
         that two sweeps started side by side split the cells; False when a live process holds it.
@@ -100,7 +130,7 @@ class ResultStore:
         found = {}
         if os.path.isdir(folder):
             for name in sorted(os.listdir(folder)):
-                if name.endswith(".json"):
+                if name.endswith(".json") and not name.endswith(".failed.json"):
                     with open(os.path.join(folder, name)) as f:
                         data = json.load(f)
                     found[data["cell"]] = data
