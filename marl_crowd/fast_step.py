@@ -38,6 +38,7 @@ unsupported world is an error), ``"batched"`` never.
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import TYPE_CHECKING
 
@@ -170,6 +171,19 @@ class FusedStep:
             ("world", torch.long), ("robot", torch.long), ("success", torch.bool), ("collision", torch.bool),
             ("timeout", torch.bool), ("discounted_return", torch.float32), ("time", torch.float32),
             ("min_clearance", torch.float32), ("collision_robot", torch.bool), ("collision_pedestrian", torch.bool))}
+
+    def __deepcopy__(self, memo: dict) -> FusedStep:
+        # A numpy view copied by deepcopy is a new array, no longer a view of the copied tensor:
+        # a copied world (the oracle steps one) would write its state into arrays nobody reads.
+        # Copy everything else, and make the views anew on the copy's tensors.
+        clone = object.__new__(FusedStep)
+        memo[id(self)] = clone
+        for key, value in self.__dict__.items():
+            if key not in ("views", "draw_views"):
+                setattr(clone, key, copy.deepcopy(value, memo))
+        clone.views = {}
+        clone.draw_views = tuple(draw.numpy() for draw in clone.draws)
+        return clone
 
     def _nominal(self, positions: np.ndarray, velocities: np.ndarray, present: np.ndarray, ped_goals: np.ndarray,
                  ped_speeds: np.ndarray) -> np.ndarray:

@@ -143,3 +143,23 @@ def test_bad_controls_are_refused_as_on_the_batched_path():
 def test_step_path_is_validated():
     with pytest.raises(ValueError, match="step_path must be one of"):
         marl_crowd.make_world(1, step_path="fast")
+
+
+@pytest.mark.parametrize("policy", ["sfm", "orca"])
+def test_a_copied_world_steps_on_its_own_state(policy):
+    # the oracle plans on deep copies of the worlds: a copy must step like the original, and
+    # stepping it must leave the original alone
+    import copy
+
+    world = marl_crowd.make_world(3, seed=5, pedestrian_policy=policy, step_path="fused")
+    controls = torch.full((3, 1, 2), 0.4)
+    world.step(controls)  # the fused step's views exist now
+    twin = copy.deepcopy(world)
+    before = world.positions.clone()
+    for _ in range(5):
+        twin.step(controls)
+    assert torch.equal(world.positions, before)
+    for _ in range(5):
+        world.step(controls)
+    assert torch.equal(world.positions, twin.positions) and torch.equal(world.velocities, twin.velocities)
+    assert torch.equal(world.observations(), twin.observations())
