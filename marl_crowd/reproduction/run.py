@@ -321,10 +321,9 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
         if cell.kind != "train":
             sr = result["summary"]["success_rate"]
             summary = f": SR {sr['mean']:.1f} ± {sr['std']:.1f} %"
-        print(f"[{i + 1}/{len(todo)}] {cell.id}{summary} ({elapsed:.0f} s); "
-              f"ETA {_duration(progress.eta(left, budget))} for "
-              + " + ".join(f"{n} {kind}" for kind, n in left.items() if n) + " cells",
-              flush=True)
+        rest = " + ".join(f"{n} {kind}" for kind, n in left.items() if n)
+        eta = f"ETA {_duration(progress.eta(left, budget))} for {rest} cells" if rest else "no cells left"
+        print(f"[{i + 1}/{len(todo)}] {cell.id}{summary} ({elapsed:.0f} s); {eta}", flush=True)
         if on_result is not None:
             on_result()
     return progress
