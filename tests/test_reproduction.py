@@ -139,7 +139,7 @@ def test_train_evaluate_and_resume_a_learned_row(tmp_path):
     assert run_cells([tune], SMOKE, store, runs).done == 1
     trial = store.read(tune)
     assert trial["trial"] == {"hidden_dims": [256, 256]} and trial["runs"][0]["seed"] == ex.VALIDATION_FIRST_SEED
-    assert "| ppo | 2 | hidden_dims=[256, 256] |" in open(write_report(store, SMOKE)[0]).read()
+    assert "| ppo | 2 | hidden_dims=(256, 256) |" in open(write_report(store, SMOKE)[0]).read()
 
 
 def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds():
