@@ -177,3 +177,13 @@ def test_a_cell_that_cannot_run_is_recorded_and_not_retried(tmp_path, monkeypatc
     assert "--redo retries it" in capsys.readouterr().out
     assert run_cells([cell], SMOKE, store, runs, redo=True).failed == [cell.id]
     assert f"`{cell.id}`: RuntimeError: could not place" in open(write_report(store, SMOKE)[0]).read()
+
+
+def test_the_report_shows_the_runtime_table_when_it_has_run(tmp_path):
+    store = ResultStore(str(tmp_path))
+    assert "Not run yet" in open(write_report(store, SMOKE)[0]).read()
+    with open(tmp_path / "runtime.json", "w") as f:
+        json.dump({"batch": 8, "threads": 1, "obstacles": [1, 5],
+                   "us_per_robot_step": {"closed form": [1.5, 2.25], "sampled N=100": [10.0, 50.0]}}, f)
+    text = open(write_report(store, SMOKE)[0]).read()
+    assert "| obstacles | closed form | sampled N=100 |" in text and "| 5 | 2.25 | 50.00 |" in text

@@ -26,7 +26,14 @@ from marl_crowd.reproduction.experiment import (
     experiment_cells,
     trials,
 )
-from marl_crowd.reproduction.paper import DENSITY_FIGURE_CLAIM, TABLE_I, TABLE_I_METRICS, TABLE_II, TABLE_II_METRICS
+from marl_crowd.reproduction.paper import (
+    DENSITY_FIGURE_CLAIM,
+    RUNTIME_FIGURE_CLAIM,
+    TABLE_I,
+    TABLE_I_METRICS,
+    TABLE_II,
+    TABLE_II_METRICS,
+)
 from marl_crowd.reproduction.store import ResultStore
 
 CASE_LABELS = {"ood_orca": "I (ORCA pedestrians)", "ood_dense": "II (30 pedestrians)",
@@ -179,6 +186,23 @@ def tuning_table(store: ResultStore, budget: Budget) -> str:
     return "\n".join(lines)
 
 
+def runtime_section(root: str) -> list[str]:
+    """The runtime figure's table (``runtime.json``, written by ``scripts/bench_cvar.py``), or a line
+    saying it has not run."""
+    path = os.path.join(root, "runtime.json")
+    if not os.path.isfile(path):
+        return ["Not run yet (`python scripts/reproduce.py` makes it once).", ""]
+    with open(path) as f:
+        data = json.load(f)
+    methods = list(data["us_per_robot_step"])
+    lines = [f"![CVaR runtime](runtime.png) µs per robot-step to build the CVaR-BF rows, batch {data['batch']}, "
+             f"{data['threads']} thread(s). The paper: {RUNTIME_FIGURE_CLAIM}.", "",
+             "| obstacles | " + " | ".join(methods) + " |", "|---:|" + "---:|" * len(methods)]
+    for i, k in enumerate(data["obstacles"]):
+        lines.append(f"| {k} | " + " | ".join(f"{data['us_per_robot_step'][m][i]:.2f}" for m in methods) + " |")
+    return [*lines, ""]
+
+
 def write_report(store: ResultStore, budget: Budget) -> list[str]:
     """Write ``README.md`` (both tables and the figure's table), ``results.json`` and
     ``density.png`` under the store's root; returns the paths."""
@@ -223,6 +247,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         f"![SR versus pedestrians](density.png) The paper: {DENSITY_FIGURE_CLAIM}.",
         "",
         *density_lines,
+        "## CVaR runtime",
+        "",
+        *runtime_section(store.root),
         "## Cells that could not run",
         "",
         *([f"* `{cell}`: {error}" for cell, error in store.failures().items()] or ["None."]),
