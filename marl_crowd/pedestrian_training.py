@@ -26,7 +26,7 @@ from torch import nn
 
 from marl_crowd.config import PEDESTRIAN_OBJECTIVES, WorldConfig, world_config
 from marl_crowd.pedestrian_env import PedestrianVecEnv, pedestrian_vec_env
-from marl_crowd.training import CrowdRunner, ppo_algorithm_config
+from marl_crowd.training import CrowdRunner, ppo_algorithm_config, ppo_checks, raise_failed_checks
 from policies.pedestrians import PedestrianNet
 from policies.pedestrians.learned import ACTIVATIONS
 
@@ -66,22 +66,14 @@ class PedestrianTrainConfig:
         checks = [
             (self.objective in PEDESTRIAN_OBJECTIVES, "objective", f"one of {PEDESTRIAN_OBJECTIVES}"),
             (self.num_worlds >= 1, "num_worlds", ">= 1"),
-            (self.iterations >= 1, "iterations", ">= 1"),
-            (self.steps_per_env >= 1, "steps_per_env", ">= 1"),
-            (self.save_interval >= 1, "save_interval", ">= 1"),
+            *ppo_checks(self),
             (len(self.hidden_sizes) >= 1 and all(size >= 1 for size in self.hidden_sizes), "hidden_sizes",
              "one or more layer widths >= 1"),
             (self.activation in ACTIVATIONS, "activation", f"one of {sorted(ACTIVATIONS)}"),
-            (self.init_std > 0, "init_std", "> 0"),
-            (self.learning_rate > 0, "learning_rate", "> 0"),
             (self.num_mini_batches >= 1, "num_mini_batches", ">= 1"),
-            (0 < self.gamma <= 1, "gamma", "in (0, 1]"),
-            (0 <= self.lam <= 1, "lam", "in [0, 1]"),
             ("pedestrian_objective" not in self.world, "world", "free of 'pedestrian_objective' (set objective)"),
         ]
-        for ok, name, allowed in checks:
-            if not ok:
-                raise ValueError(f"PedestrianTrainConfig.{name} must be {allowed}, got {getattr(self, name)!r}")
+        raise_failed_checks(self, checks)
         self.hidden_sizes = tuple(self.hidden_sizes)
         self.world_config  # noqa: B018  (validate the world options now, with their own messages)
 

@@ -103,15 +103,9 @@ class TrainConfig:
         checks = [
             (self.method in METHODS, "method", f"one of {tuple(METHODS)}"),
             (self.num_envs >= 1, "num_envs", ">= 1"),
-            (self.iterations >= 1, "iterations", ">= 1"),
-            (self.steps_per_env >= 1, "steps_per_env", ">= 1"),
-            (self.save_interval >= 1, "save_interval", ">= 1"),
-            (self.init_std > 0, "init_std", "> 0"),
-            (self.learning_rate > 0, "learning_rate", "> 0"),
+            *ppo_checks(self),
             (self.num_mini_batches >= 1 and self.num_envs * self.steps_per_env >= self.num_mini_batches,
              "num_mini_batches", ">= 1 and at most num_envs * steps_per_env"),
-            (0 < self.gamma <= 1, "gamma", "in (0, 1]"),
-            (0 <= self.lam <= 1, "lam", "in [0, 1]"),
             (self.alpha > 0, "alpha", "> 0"),
             (0 < self.beta_max < 1, "beta_max", "in (0, 1)"),
             (0 <= self.delta_r_scale <= 1.5, "delta_r_scale", "in [0, 1.5] (Delta R_max = scale (R_r + R_o))"),
@@ -120,15 +114,34 @@ class TrainConfig:
             (self.attention_dim >= 1 and self.attention_dim % self.attention_heads == 0, "attention_dim",
              f"a positive multiple of attention_heads ({self.attention_heads})"),
         ]
-        for ok, name, allowed in checks:
-            if not ok:
-                raise ValueError(f"TrainConfig.{name} must be {allowed}, got {getattr(self, name)!r}")
+        raise_failed_checks(self, checks)
         self.hidden_dims = tuple(self.hidden_dims)
         world_config(**self.world)  # validate the world options now, with their own messages
 
     @property
     def world_config(self):
         return world_config(discount=self.gamma, **self.world)
+
+
+def ppo_checks(cfg: Any) -> list[tuple[bool, str, str]]:
+    """(ok, field, allowed) of the run and PPO fields every training config has (robots'
+    :class:`TrainConfig` and the pedestrians' config alike)."""
+    return [
+        (cfg.iterations >= 1, "iterations", ">= 1"),
+        (cfg.steps_per_env >= 1, "steps_per_env", ">= 1"),
+        (cfg.save_interval >= 1, "save_interval", ">= 1"),
+        (cfg.init_std > 0, "init_std", "> 0"),
+        (cfg.learning_rate > 0, "learning_rate", "> 0"),
+        (0 < cfg.gamma <= 1, "gamma", "in (0, 1]"),
+        (0 <= cfg.lam <= 1, "lam", "in [0, 1]"),
+    ]
+
+
+def raise_failed_checks(cfg: Any, checks: list[tuple[bool, str, str]]) -> None:
+    """Raise on the first failed (ok, field, allowed) check, naming the config class and the field."""
+    for ok, name, allowed in checks:
+        if not ok:
+            raise ValueError(f"{type(cfg).__name__}.{name} must be {allowed}, got {getattr(cfg, name)!r}")
 
 
 def ppo_algorithm_config(cfg: Any) -> dict:
