@@ -35,3 +35,28 @@ def learn_and_record(monkeypatch):
         return losses
 
     return learn
+
+
+@pytest.fixture
+def exported_policy(tmp_path):
+    """``export(cfg)``: train ``cfg`` one iteration, export it to ``tmp_path/policy.pt``, load it back
+    and check it acts as the trained actor does; returns (path, loaded policy, observations,
+    the actor's deterministic controls)."""
+    import torch
+
+    from marl_crowd.training import export_run_policy, make_runner
+    from policies.actors import load_policy
+
+    def export(cfg):
+        runner, env = make_runner(cfg)
+        runner.learn(1)
+        path = str(tmp_path / "policy.pt")
+        export_run_policy(runner, env, cfg, path)
+        policy = load_policy(path)
+        obs = env.get_observations()
+        with torch.inference_mode():
+            expected = runner.alg.get_policy().eval().deterministic_controls(obs)
+        torch.testing.assert_close(policy(obs["policy"]), expected)
+        return path, policy, obs, expected
+
+    return export

@@ -9,8 +9,7 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from marl_crowd.evaluation import evaluate
-from marl_crowd.training import TrainConfig, export_run_policy, make_runner, num_actions, rsl_rl_config
-from policies.actors import load_policy
+from marl_crowd.training import TrainConfig, make_runner, num_actions, rsl_rl_config
 from policies.actors.barriernet import GAIN_MAX, GAIN_MIN, BarrierNetActor
 from policies.observation import ObservationLayout
 from safety import CVaRBarrierFilter
@@ -199,17 +198,9 @@ def test_gains_stay_in_their_range_and_bad_ranges_are_refused():
         build_actor(filter_cfg={"risk": "cvar"})
 
 
-def test_export_load_evaluate_round_trip(tmp_path):
+def test_export_load_evaluate_round_trip(exported_policy):
     cfg = TrainConfig(method="barriernet", **SMALL)
-    runner, env = make_runner(cfg)
-    runner.learn(1)
-    path = str(tmp_path / "policy.pt")
-    export_run_policy(runner, env, cfg, path)
-    policy = load_policy(path)
-    obs = env.get_observations()
-    with torch.inference_mode():
-        expected = runner.alg.get_policy().eval().deterministic_controls(obs)
-    torch.testing.assert_close(policy(obs["policy"]), expected)
+    path, policy, obs, expected = exported_policy(cfg)
     layer = policy.safety_pass
     assert layer.beta.isnan().all() and (layer.delta_r == 0).all()  # no risk level, no margin
     torch.testing.assert_close(layer.u_safe, expected)

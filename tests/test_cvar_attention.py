@@ -9,8 +9,7 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from marl_crowd.evaluation import evaluate
-from marl_crowd.training import TrainConfig, export_run_policy, make_runner, num_actions, rsl_rl_config
-from policies.actors import load_policy
+from marl_crowd.training import TrainConfig, make_runner, num_actions, rsl_rl_config
 from policies.actors.attention import CVaRAttentionActor
 from policies.observation import ObservationLayout
 
@@ -153,17 +152,9 @@ def test_bad_options_are_refused():
 
 
 @pytest.mark.parametrize("method", ["cvar_bf_attn", "cvar_bf_attn_latent"])
-def test_export_load_evaluate_round_trip(method, tmp_path):
+def test_export_load_evaluate_round_trip(method, exported_policy):
     cfg = TrainConfig(method=method, **SMALL)
-    runner, env = make_runner(cfg)
-    runner.learn(1)
-    path = str(tmp_path / "policy.pt")
-    export_run_policy(runner, env, cfg, path)
-    policy = load_policy(path)
-    obs = env.get_observations()
-    with torch.inference_mode():
-        expected = runner.alg.get_policy().eval().deterministic_controls(obs)
-    torch.testing.assert_close(policy(obs["policy"]), expected)
+    path, policy, obs, expected = exported_policy(cfg)
     assert policy.safety_pass.beta.shape == (obs.shape[0], K)
     torch.testing.assert_close(policy.safety_pass.u_safe, expected)
     for name in (path, path + "+sf"):  # the policy file's K = 4 is what the evaluation world observes
