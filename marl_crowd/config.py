@@ -347,6 +347,7 @@ class ObservationConfig:
 
 #: How a world steps (``WorldConfig.step_path``): the fused kernels for small batches, or always / never.
 STEP_PATHS = ("auto", "fused", "batched")
+CROWD_RESETS = ("round", "never")
 
 
 @dataclass
@@ -363,6 +364,15 @@ class WorldConfig:
     the caller: off in the world and the evaluation protocol, on in the training VecEnv when
     ``num_robots > 1`` (:func:`marl_crowd.rl_env.vec_env`).
 
+    ``crowd_reset`` (:data:`CROWD_RESETS`, with ``respawn_robots`` only): ``"round"`` (the default)
+    resets a world as a whole -- a new crowd and a new start for every robot -- once each of its
+    robots has ended an episode since the world's last reset; a robot then on a later
+    (respawned) episode is cut off, reported truncated like a timeout (PPO bootstraps it) and
+    without an episode record. So every robot's first episode of a round starts, like the
+    protocol's, with the whole crowd converging, and no robot idles. ``"never"``: the world goes
+    on for ever, and respawned robots meet a crowd that has spread out -- an easier distribution
+    than the protocol evaluates (docs/multi_robot.md).
+
     ``step_path`` (:data:`STEP_PATHS`): ``"auto"`` steps batches of at most
     :data:`~marl_crowd.fast_step.FUSED_MAX_WORLDS` worlds with the fused kernels of
     :mod:`marl_crowd.fast_step` where they cover the world, the batched torch step otherwise;
@@ -378,6 +388,7 @@ class WorldConfig:
     discount: float = 0.99
     wall_half_extent: float | None = None
     respawn_robots: bool | None = None
+    crowd_reset: str = "round"
     step_path: str = "auto"
     robot: RobotConfig = field(default_factory=RobotConfig)
     pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
@@ -400,6 +411,7 @@ class WorldConfig:
                  self.wall_half_extent)
         _require(self.respawn_robots is None or isinstance(self.respawn_robots, bool), "respawn_robots",
                  "None (the caller's protocol), True or False", self.respawn_robots)
+        _require(self.crowd_reset in CROWD_RESETS, "crowd_reset", f"one of {CROWD_RESETS}", self.crowd_reset)
         _require(self.step_path in STEP_PATHS, "step_path", f"one of {STEP_PATHS}", self.step_path)
         self._check_start_goal_distance()
         self._check_density()
@@ -442,6 +454,7 @@ FLAT_FIELDS: dict[str, str] = {
     "discount": "discount",
     "wall_half_extent": "wall_half_extent",
     "respawn_robots": "respawn_robots",
+    "crowd_reset": "crowd_reset",
     "step_path": "step_path",
     "robot_model": "robot.model",
     "robot_radius": "robot.radius",

@@ -277,7 +277,8 @@ class FusedStep:
             world._redraw_arrived_goals(torch.from_numpy(arrived))
         observations_t, world_done_t = torch.from_numpy(observations), torch.from_numpy(world_done)
         if world.respawns_robots and counts[0]:
-            world._respawn(ended)
+            # the kernel took ended robots out of present, as the batched step does before this
+            timeout = timeout | world._respawn_or_end_round(ended)
             observations_t, world_done_t = world.observations(), ~world.present[:, :R].any(dim=1)
         return StepResult(observations=observations_t, rewards=floats_t[0], terminated=terminated,
                           truncated=timeout, world_done=world_done_t, episodes=episodes, clearance=floats_t[1])

@@ -14,8 +14,9 @@ or an exported policy file), or by a second learner: in joint training
 
 A pedestrian's episode is its world's: when every robot of a world has ended, the world resets and
 the episodes of its pedestrians end, as time-outs (rsl-rl bootstraps them: a pedestrian's task
-has no terminal state). With ``respawn_robots`` the worlds never end and the pedestrians' task is
-a continuing one.
+has no terminal state). With ``respawn_robots`` a world ends when its round does (every robot has
+ended once, ``crowd_reset="round"``), or never (``crowd_reset="never"``: the pedestrians' task is
+a continuing one).
 
 ``extras["log"]``: the outcomes of the robot episodes that ended (percent success, collision,
 collision with a pedestrian), what the crowd does to the robots -- an adversarial crowd's score.

@@ -4,7 +4,9 @@ Robots of all worlds share one policy (parameter sharing); env ``b * R + r`` is 
 b. Finished worlds reset automatically inside ``step``; ``extras["time_outs"]`` flags the
 timeouts so PPO bootstraps them. With several robots per world, :func:`vec_env` turns the world
 option ``respawn_robots`` on unless it is set: a robot that ends starts a new episode at once
-(new start and goal) while its world goes on, so no robot is ever idle. With it off, a robot that
+(new start and goal) while its world goes on, so no robot is ever idle; the world resets with a
+new crowd once each of its robots has ended an episode (``crowd_reset="round"``, the default; the
+respawned episodes it cuts off are time-outs). With it off, a robot that
 has ended waits, reported ``done`` with reward 0, until the last robot of its world ends and the
 world resets; ``/env/idle_rate`` logs the percent of robot-steps spent so.
 

@@ -9,7 +9,9 @@ its robots have ended, and the caller resets done worlds with ``reset(mask)`` wh
 worlds go on, so a batch never waits for its slowest world. With ``respawn_robots`` the robot
 instead starts a new episode at once, from a new start to a new goal drawn by the scenario clear
 of the agents present (:meth:`~marl_crowd.scenarios.Scenario.respawn_robots`), with its own step
-counter, return and clearance restarted, and its world never waits. Pedestrians never end: each
+counter, return and clearance restarted, and its world never waits; the world is done when its
+round is (every robot has ended once since its reset; ``crowd_reset``, in
+:class:`~marl_crowd.config.WorldConfig`), which cuts off respawned episodes. Pedestrians never end: each
 one gets a new goal from the scenario when it reaches its current one.
 
 The scenario (:mod:`marl_crowd.scenarios`) places the agents and sets the world's rules: when a
@@ -110,6 +112,8 @@ class CrowdWorld:
         self.present = torch.ones(B, N, dtype=torch.bool, device=self.device)
         self.steps = torch.zeros(B, dtype=torch.long, device=self.device)  # since the world's reset
         self.robot_steps = torch.zeros(B, R, dtype=torch.long, device=self.device)  # of each robot's episode
+        # (B, R) bool: the robot has ended an episode since its world's last reset (crowd_reset "round")
+        self.ended_in_round = torch.zeros(B, R, dtype=torch.bool, device=self.device)
         self.controls = zeros(B, R, 2)  # executed robot controls of the last step
         self.returns = zeros(B, R)
         self.discounts = zeros(B, R)
@@ -162,6 +166,7 @@ class CrowdWorld:
         self.present[worlds] = True
         self.steps[worlds] = 0
         self.robot_steps[worlds] = 0
+        self.ended_in_round[worlds] = False
         self.controls[worlds] = 0.0
         self.returns[worlds] = 0.0
         self.discounts[worlds] = 1.0
@@ -191,6 +196,7 @@ class CrowdWorld:
         self.present[:] = True
         self.steps[:] = 0
         self.robot_steps[:] = 0
+        self.ended_in_round[:] = False
         self.returns[:] = 0.0
         self.discounts[:] = 1.0
         self.min_clearance = self.robot_clearance()
@@ -338,7 +344,7 @@ class CrowdWorld:
 
         ped_result = self._pedestrian_goals_and_rewards(ped_distance_before, ped_robot_gap_before, ped_gaps)
         if self.respawns_robots and bool(ended.any()):
-            self._respawn(ended)
+            timeout = timeout | self._respawn_or_end_round(ended)
         return StepResult(
             observations=self.observations(),
             rewards=rewards,
@@ -429,6 +435,23 @@ class CrowdWorld:
                             self.preferred_speeds[:, R:], self.positions[:, :R], self.goals[:, :R],
                             self.radii[:, :R], self.present[:, :R])
         self.goals[world, R + ped] = self.scenario.arrival_goals(self.generator, arrivals)
+
+    def _respawn_or_end_round(self, ended: Tensor) -> Tensor:
+        """After the robots of ``ended`` (B, R) bool have ended their episodes (and left
+        ``present``): end the round of every world whose robots have all ended once since its
+        reset (``crowd_reset="round"``) -- its robots leave, so the world is done and resets --
+        and respawn the others' ended robots. Returns the (B, R) bool robots cut off mid-episode."""
+        R = self.num_robots
+        cut = torch.zeros_like(ended)
+        if self.config.crowd_reset == "round":
+            self.ended_in_round |= ended
+            round_over = self.ended_in_round.all(dim=1, keepdim=True)
+            cut = round_over & self.present[:, :R]
+            self.present[:, :R] &= ~round_over
+            ended = ended & ~round_over
+        if bool(ended.any()):
+            self._respawn(ended)
+        return cut
 
     def _respawn(self, ended: Tensor) -> None:
         """Start a new episode for each robot of ``ended`` (B, R) bool: a new start and goal from the

@@ -73,6 +73,7 @@ BAD_VALUES = {
     "num_obstacles": 0, "sensing_radius": -5.0, "observation_frame": "polar", "pedestrian_neighbors": 0,
     "wall_half_extent": -1.0, "pedestrian_goal_tolerance": 0.0, "gmm_goal_gate": -1.0,
     "gmm_clip_to_preferred_speed": "yes", "reward_set": "paper_book", "respawn_robots": "yes", "step_path": "fast",
+    "crowd_reset": "sometimes",
     "num_robot_obstacles": 1, "robot_gmm_weights": (0.5, 0.2, 0.2), "robot_gmm_stds": (0.1, 0.2),
     "robot_gmm_lateral_ratio": -1.0,
 }

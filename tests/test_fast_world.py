@@ -67,6 +67,7 @@ CASES = {
                                                pedestrians_react_to_robots=True, pedestrian_policy="orca"),
     "respawn, gate, clip, short episodes": dict(num_robots=2, respawn_robots=True, max_steps=15, gmm_goal_gate=2.0,
                                                 gmm_clip_to_preferred_speed=True, scenario="random"),
+    "respawn for ever, 3 robots": dict(num_robots=3, respawn_robots=True, crowd_reset="never", max_steps=20),
     "30 agents (cdist by matrix product)": dict(num_pedestrians=29, arena_size=14.0, num_obstacles=3),
 }
 

@@ -37,7 +37,8 @@ def gaps_to_others(world, robots):
 
 
 def test_respawned_robots_never_overlap_present_agents():
-    world = marl_crowd.make_world(32, seed=1, num_robots=4, respawn_robots=True, max_steps=25, num_pedestrians=12)
+    world = marl_crowd.make_world(32, seed=1, num_robots=4, respawn_robots=True, max_steps=25, num_pedestrians=12,
+                                  crowd_reset="never")
     controller = marl_crowd.make_controller("goal_seeking", world)
     obs, respawns = world.reset(), 0
     for _ in range(80):
@@ -56,7 +57,7 @@ def test_respawned_robots_never_overlap_present_agents():
 
 def test_respawn_keeps_per_robot_records_of_a_scripted_episode():
     world = marl_crowd.make_world(1, num_robots=2, scenario="random", respawn_robots=True, max_steps=8,
-                                  **STILL_PEDESTRIAN)
+                                  crowd_reset="never", **STILL_PEDESTRIAN)
     world.set_state(positions=torch.tensor([[[0.0, 0.0], [-4.0, -4.0], [4.0, 4.0]]]),
                     goals=torch.tensor([[[1.0, 0.0], [4.0, -4.0], [4.0, 4.0]]]), velocities=torch.zeros(1, 3, 2))
     # robot 0 drives 0.15 m a step to its goal 1 m away, robot 1 stands still
@@ -84,18 +85,65 @@ def test_respawn_keeps_per_robot_records_of_a_scripted_episode():
     assert records.min_clearance[1].item() == pytest.approx(min(clearance))
 
 
-def test_respawn_is_seeded():
+@pytest.mark.parametrize("crowd_reset", ["round", "never"])
+def test_respawn_is_seeded(crowd_reset):
     def run(seed):
         world = marl_crowd.make_world(8, seed=seed, num_robots=4, scenario="circle_swap", respawn_robots=True,
-                                      max_steps=30, num_pedestrians=8)
+                                      max_steps=30, num_pedestrians=8, crowd_reset=crowd_reset)
         controller, obs, trajectory = marl_crowd.make_controller("goal_seeking", world), world.reset(), []
         for _ in range(70):
-            obs = world.step(controller(obs.reshape(-1, obs.shape[-1])).reshape(8, 4, 2)).observations
+            result = world.step(controller(obs.reshape(-1, obs.shape[-1])).reshape(8, 4, 2))
+            obs = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
             trajectory.append(world.positions.clone())
         return torch.stack(trajectory)
 
     a, b, c = run(3), run(3), run(4)
     assert torch.equal(a, b) and not torch.allclose(a, c)
+
+
+def test_a_round_ends_once_every_robot_has_ended_and_cuts_off_respawned_episodes():
+    world = marl_crowd.make_world(1, num_robots=2, scenario="random", respawn_robots=True, max_steps=8,
+                                  **STILL_PEDESTRIAN)
+    assert world.config.crowd_reset == "round"  # the default under respawn
+    world.set_state(positions=torch.tensor([[[0.0, 0.0], [-4.0, -4.0], [4.0, 4.0]]]),
+                    goals=torch.tensor([[[1.0, 0.0], [4.0, -4.0], [4.0, 4.0]]]), velocities=torch.zeros(1, 3, 2))
+    # robot 0 reaches its goal at step 5 and respawns; robot 1 stands still and times out at step 8
+    log = EpisodeLog()
+    results = scripted(world, torch.tensor([[[1.5, 0.0], [0.0, 0.0]]]), 5, log)
+    assert not results[-1].world_done.any() and world.present.all() and world.robot_steps[0].tolist() == [0, 5]
+    results = scripted(world, torch.zeros(1, 2, 2), 3, log)
+    last = results[-1]
+    # the round is over: robot 1's timeout is recorded, robot 0 (3 steps into its second episode) is cut
+    # off -- truncated, no record -- and the world is done, so it resets with a new crowd
+    assert last.world_done.tolist() == [True] and not world.present[0, :2].any()
+    assert last.truncated.tolist() == [[True, True]] and not last.terminated.any()
+    records = log.records()
+    assert records.robot.tolist() == [0, 1] and records.success.tolist() == [True, False]
+    assert records.timeout.tolist() == [False, True]
+    before = world.positions.clone()
+    world.reset(last.world_done)
+    assert world.present.all() and (world.robot_steps == 0).all() and not world.ended_in_round.any()
+    assert not torch.equal(world.positions[:, 2:], before[:, 2:])  # the crowd is placed anew
+
+
+def test_vec_env_rounds_match_an_independent_count_and_nobody_idles():
+    env = marl_crowd.vec_env(8 * 3, num_robots=3, seed=2, max_steps=30, num_pedestrians=10)
+    controller = marl_crowd.make_controller("goal_seeking", env.world)
+    ended_once, resets = torch.zeros(8, 3, dtype=torch.bool), 0
+    obs = env.get_observations()["policy"]
+    for _ in range(150):
+        obs, _, dones, extras = env.step(controller(obs))
+        obs = obs["policy"]
+        result = extras["result"]
+        ended_once |= (result.terminated | result.truncated)
+        round_over = ended_once.all(dim=1)
+        assert torch.equal(result.world_done, round_over)  # a world resets exactly when its round is over
+        # robots of a world going on are never waiting; a round's end cuts off only robots still driving
+        assert extras["log"]["/env/idle_rate"].item() == 0.0
+        assert (dones.reshape(8, 3)[round_over]).all()
+        ended_once[round_over] = False
+        resets += int(round_over.sum())
+    assert resets >= 8 * 2
 
 
 @pytest.mark.parametrize("robot_model", ["single_integrator", "unicycle"])
