@@ -167,10 +167,17 @@ class FusedStep:
         self.draws = (torch.zeros(B, P), torch.zeros(B, P, 2))
         self.draw_views = tuple(draw.numpy() for draw in self.draws)
         self.views: dict[str, tuple[Tensor, np.ndarray]] = {}
-        self.empty_records = {name: torch.empty(0, dtype=dtype) for name, dtype in (
+        from marl_crowd.world import StepResult
+
+        self.result_type = StepResult
+        self.action_shape = torch.Size((B, R, 2))
+        self.noise, self.unicycle = bool(self.flags[F_NOISE]), bool(self.flags[F_UNICYCLE])
+        self.robot_frame, self.distances_given = bool(self.flags[F_ROBOT_FRAME]), bool(self.flags[F_DIST_GIVEN])
+        # the records of a step in which no episode ended (their tensors are empty: nothing to share by mistake)
+        self.no_episodes = EpisodeRecords(**{name: torch.empty(0, dtype=dtype) for name, dtype in (
             ("world", torch.long), ("robot", torch.long), ("success", torch.bool), ("collision", torch.bool),
             ("timeout", torch.bool), ("discounted_return", torch.float32), ("time", torch.float32),
-            ("min_clearance", torch.float32), ("collision_robot", torch.bool), ("collision_pedestrian", torch.bool))}
+            ("min_clearance", torch.float32), ("collision_robot", torch.bool), ("collision_pedestrian", torch.bool))})
 
     def __deepcopy__(self, memo: dict) -> FusedStep:
         # A numpy view copied by deepcopy is a new array, no longer a view of the copied tensor:
@@ -221,8 +228,9 @@ class FusedStep:
 
     def step(self, robot_actions: Tensor) -> StepResult:
         """The batched step's result and state changes, for ``robot_actions`` (B, R, 2)."""
-        from marl_crowd.world import StepResult
-
+        # At B = 1 the kernels take ~20 us of a ~100 us step; the rest is Python, so this body
+        # avoids what costs microseconds a call: allocations are made in blocks and tensors unbound
+        # in one call (iterating a tensor goes through torch's Python-level __iter__).
         world, view = self.world, self._view
         R, P, B = world.num_robots, world.num_pedestrians, world.num_worlds
         actions = self._actions(robot_actions)
@@ -231,67 +239,70 @@ class FusedStep:
         ped_goals = np.ascontiguousarray(goals[:, R:])
         ped_speeds = np.ascontiguousarray(view("preferred_speeds")[:, R:])
         nominal = self._nominal(positions, velocities, present, ped_goals, ped_speeds) if P else ped_goals * 0
-        if self.flags[F_NOISE]:  # the batched path's draws: rand (B, P), then randn (B, P, 2)
+        if self.noise:  # the batched path's draws: rand (B, P), then randn (B, P, 2)
             torch.rand((B, P), generator=world.generator, out=self.draws[0])
             torch.randn((B, P, 2), generator=world.generator, out=self.draws[1])
         cos = sin = self.unit
-        if world.unicycle:
+        if self.unicycle:
             heading = world.headings[:, :R]
             cos, sin = torch.cos(heading).numpy(), torch.sin(heading).numpy()
-        new_positions, new_velocities = np.empty_like(positions), np.empty_like(velocities)
-        new_headings, controls = np.empty_like(headings), np.empty((B, R, 2), dtype=np.float32)
-        previous_distance = np.empty((B, R), dtype=np.float32)
+        N = positions.shape[1]
+        block = np.empty(B * (5 * N + 3 * R), dtype=np.float32)  # the new state, then the previous distances
+        new_positions = block[:2 * B * N].reshape(B, N, 2)
+        new_velocities = block[2 * B * N:4 * B * N].reshape(B, N, 2)
+        new_headings = block[4 * B * N:5 * B * N].reshape(B, N)
+        controls = block[5 * B * N:5 * B * N + 2 * B * R].reshape(B, R, 2)
+        previous_distance = block[5 * B * N + 2 * B * R:].reshape(B, R)
         if not _advance(positions, velocities, headings, goals, ped_speeds, radii, nominal, *self.draw_views,
                         self.mode_bounds, self.mode_cos, self.mode_sin, self.mode_stds, actions, present, cos, sin,
                         self.params, self.flags, new_positions, new_velocities, new_headings, controls,
                         previous_distance):
             world._check_actions("robot_actions", robot_actions, R)  # raises, naming the non-finite entry
-        for name, array in (("positions", new_positions), ("velocities", new_velocities),
-                            ("headings", new_headings), ("controls", controls)):
-            self._set(name, array)
+        set_state = self._set
+        set_state("positions", new_positions)
+        set_state("velocities", new_velocities)
+        set_state("headings", new_headings)
+        set_state("controls", controls)
 
         distances = self.no_distances
-        if self.flags[F_DIST_GIVEN]:
+        if self.distances_given:
             distances = torch.cdist(world.positions[:, :R], world.positions).numpy()
         cos = sin = self.unit
-        if self.flags[F_ROBOT_FRAME]:
+        if self.robot_frame:
             theta = world.headings[:, :R]
             cos, sin = torch.cos(-theta).numpy(), torch.sin(-theta).numpy()
         floats = np.empty((4, B, R), dtype=np.float32)  # rewards, clearance, discounts, min clearance
-        outcome = np.zeros((6, B, R), dtype=np.bool_)  # hit robot, hit pedestrian, reached, timeout, ended, terminated
-        arrived, world_done = np.zeros((B, P), dtype=np.bool_), np.empty(B, dtype=np.bool_)
+        # hit robot, hit pedestrian, reached, timeout, ended, terminated (B, R) each; arrived (B, P); world done (B,)
+        flags = np.zeros(6 * B * R + B * P + B, dtype=np.bool_)
+        outcome, arrived = flags[:6 * B * R].reshape(6, B, R), flags[6 * B * R:6 * B * R + B * P].reshape(B, P)
+        world_done = flags[6 * B * R + B * P:]
         observations = np.zeros((B, R, world.layout.size), dtype=np.float32)
         counts = _evaluate(new_positions, new_velocities, new_headings, goals, radii, present, controls,
                            previous_distance, view("robot_steps"), view("steps"), view("returns"), view("discounts"),
                            view("min_clearance"), self.arrival_tolerance, distances, cos, sin, self.params,
                            self.flags, floats, outcome, arrived, world_done, observations)
-        floats_t, outcome_t = torch.from_numpy(floats), torch.from_numpy(outcome)
-        self._set("discounts", floats[2])
-        self._set("min_clearance", floats[3])
-        hit_robot, hit_pedestrian, reached, timeout, ended, terminated = outcome_t
-        if counts[0]:
-            episodes = world._records(ended, reached, hit_robot, hit_pedestrian, timeout)
-        else:
-            episodes = EpisodeRecords(**self.empty_records)
+        rewards, clearance, discounts, min_clearance = torch.from_numpy(floats).unbind(0)
+        world.discounts, world.min_clearance = discounts, min_clearance
+        self.views["discounts"], self.views["min_clearance"] = (discounts, floats[2]), (min_clearance, floats[3])
+        hit_robot, hit_pedestrian, reached, timeout, ended, terminated = torch.from_numpy(outcome).unbind(0)
+        episodes = (world._records(ended, reached, hit_robot, hit_pedestrian, timeout) if counts[0]
+                    else self.no_episodes)
         if counts[1]:
             world._redraw_arrived_goals(torch.from_numpy(arrived))
         observations_t, world_done_t = torch.from_numpy(observations), torch.from_numpy(world_done)
-        if world.respawns_robots and counts[0]:
+        if counts[0] and world.respawns_robots:
             # the kernel took ended robots out of present, as the batched step does before this
             timeout = timeout | world._respawn_or_end_round(ended)
             observations_t, world_done_t = world.observations(), ~world.present[:, :R].any(dim=1)
-        return StepResult(observations=observations_t, rewards=floats_t[0], terminated=terminated,
-                          truncated=timeout, world_done=world_done_t, episodes=episodes, clearance=floats_t[1])
+        return self.result_type(observations_t, rewards, terminated, timeout, world_done_t, episodes, clearance)
 
     def _actions(self, robot_actions: Tensor) -> np.ndarray:
         """(B, R, 2) float32 controls (the kernel checks that they are finite); other dtypes, devices or shapes go
         through the batched step's check, which converts or refuses them."""
-        world = self.world
-        if not (isinstance(robot_actions, Tensor) and robot_actions.dtype == torch.float32
-                and robot_actions.device.type == "cpu"
-                and tuple(robot_actions.shape) == (world.num_worlds, world.num_robots, 2)):
-            robot_actions = world._check_actions("robot_actions", robot_actions, world.num_robots)
-        return robot_actions.detach().numpy()
+        if not (type(robot_actions) is Tensor and robot_actions.dtype is torch.float32 and robot_actions.is_cpu
+                and robot_actions.shape == self.action_shape):
+            robot_actions = self.world._check_actions("robot_actions", robot_actions, self.world.num_robots)
+        return robot_actions.detach().numpy() if robot_actions.requires_grad else robot_actions.numpy()
 
 
 @numba.njit(cache=True)

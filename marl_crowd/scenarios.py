@@ -27,6 +27,8 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+import numba
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -38,6 +40,10 @@ PLACEMENT_GAP = 0.1
 
 #: (start, goal) pairs drawn per robot and placement round.
 PAIR_CANDIDATES = 16
+
+#: Whether CPU float32 worlds place the paper scenario's ring with the compiled first round
+#: (:func:`_settle_first_draws`); off, every round runs in torch -- the reference the tests hold it to.
+COMPILED_PLACEMENT = True
 
 
 def _uniform(gen: torch.Generator, shape: tuple[int, ...], low: float, high: float, device: torch.device) -> Tensor:
@@ -402,30 +408,50 @@ class PaperScenario(Scenario):
         # start_0, goal_0, start_1, goal_1...: what the next pedestrians keep clear of
         taken, taken_radii = radii.new_zeros(n, 2 * P, 2), radii.repeat_interleave(2, dim=1)
         # every pedestrian's first K draws at once, checked against the robots at once
-        first_draws = self.pedestrian_candidates(gen, n, P * K)
-        first_blocked = on_robot(first_draws, radii.repeat_interleave(K, dim=1), slice(None)).view(n, P, K)
-        for agent in range(P):
-            worlds: slice | Tensor = slice(None)  # a view of every world until some need more draws
-            proposals, blocked = first_draws.view(n, P, K, 2)[:, agent], first_blocked[:, agent]
+        first_draws = self.pedestrian_candidates(gen, n, P * K).view(n, P, K, 2)
+        first_blocked = on_robot(first_draws.view(n, P * K, 2), radii.repeat_interleave(K, dim=1),
+                                 slice(None)).view(n, P, K)
+
+        def settle(agent: int, worlds: Tensor | slice, proposals: Tensor, blocked: Tensor, rounds: int) -> None:
+            # rounds of draws for ``agent`` in ``worlds`` until each world keeps a start
             earlier = slice(0, 2 * agent)
-            for _ in range(MAX_ROUNDS):
+            for _ in range(rounds):
                 own = radii[worlds, agent, None].expand_as(blocked)
                 fits = ~(blocked | self._near(proposals, own, taken[worlds, earlier], taken_radii[worlds, earlier]))
                 start = proposals[torch.arange(proposals.shape[0], device=self.device), fits.to(torch.uint8).argmax(1)]
                 found = fits.any(dim=1)
                 if bool(found.all()):
                     taken[worlds, 2 * agent], taken[worlds, 2 * agent + 1] = start, -start
-                    break
+                    return
                 ids = every_world[worlds]
                 taken[ids[found], 2 * agent], taken[ids[found], 2 * agent + 1] = start[found], -start[found]
                 worlds = ids[~found]
                 # the few worlds left get more draws at a time: they are cheap, and rounds are not
                 proposals = self.pedestrian_candidates(gen, worlds.numel(), 4 * K)
                 blocked = on_robot(proposals, radii[worlds, agent, None].expand(-1, 4 * K), worlds)
-            else:
-                raise RuntimeError(f"could not place pedestrian {agent} in {worlds.numel()} world(s) after "
-                                   f"{MAX_ROUNDS} rounds of draws; lower the number or radius of the pedestrians")
-        return taken[:, 0::2]
+            raise RuntimeError(f"could not place pedestrian {agent} in {worlds.numel()} world(s) after "
+                               f"{MAX_ROUNDS} rounds of draws; lower the number or radius of the pedestrians")
+
+        if not (COMPILED_PLACEMENT and taken.device.type == "cpu" and taken.dtype == torch.float32):
+            for agent in range(P):
+                settle(agent, slice(None), first_draws[:, agent], first_blocked[:, agent], MAX_ROUNDS)
+            return taken[:, 0::2]
+        # On the CPU the first round of every pedestrian runs compiled: ~10 torch ops per pedestrian
+        # cost ~0.1 ms each at one world, 2 ms of a reset. It keeps the first fitting draw, as the
+        # torch round does, and stops at a pedestrian that some world cannot place from its first
+        # draws, whose further rounds (which draw) run in torch as above: the same random stream.
+        arrays = [t.numpy() for t in (first_draws.contiguous(), first_blocked.contiguous(), radii.contiguous(),
+                                       taken, taken_radii.contiguous())]
+        agent = 0
+        while True:
+            agent, unplaced = _settle_first_draws(*arrays, np.float32(self.discomfort), agent)
+            if agent == P:
+                return taken[:, 0::2]
+            worlds = torch.from_numpy(unplaced).nonzero().squeeze(1)
+            proposals = self.pedestrian_candidates(gen, worlds.numel(), 4 * K)
+            settle(agent, worlds, proposals, on_robot(proposals, radii[worlds, agent, None].expand(-1, 4 * K), worlds),
+                   MAX_ROUNDS - 1)
+            agent += 1
 
     def _near(self, candidates: Tensor, radius: Tensor, points: Tensor, radii: Tensor, gap: float | None = None,
               counted: Tensor | None = None) -> Tensor:
@@ -548,3 +574,39 @@ def place_agents(
         f"lower the number or radius of the agents"
     )
 
+
+
+@numba.njit(cache=True)
+def _settle_first_draws(draws, blocked, radii, taken, taken_radii, gap, agent):
+    """The first placement round of pedestrians ``agent``, ``agent + 1``, ... of the paper scenario,
+    compiled: a world keeps the first of its draws (n, P, K, 2) that is not ``blocked`` (n, P, K)
+    and clears the starts and goals ``taken`` (n, 2P, 2) of the earlier pedestrians by ``gap``
+    (float32, as :func:`overlaps` computes), writing its start and goal (its antipode) into
+    ``taken``. Returns the first pedestrian that some world could not place (P when all were)
+    and (n,) bool, those worlds; the placeable worlds' start of that pedestrian is written."""
+    n, P, K = blocked.shape
+    unplaced = np.zeros(n, dtype=np.bool_)
+    while agent < P:
+        for w in range(n):
+            radius = radii[w, agent]
+            for k in range(K):
+                if blocked[w, agent, k]:
+                    continue
+                x, y = draws[w, agent, k, 0], draws[w, agent, k, 1]
+                clear = True
+                for j in range(2 * agent):
+                    dx, dy = x - taken[w, j, 0], y - taken[w, j, 1]
+                    reach = radius + taken_radii[w, j] + gap
+                    if dx * dx + dy * dy < reach * reach:
+                        clear = False
+                        break
+                if clear:
+                    taken[w, 2 * agent, 0], taken[w, 2 * agent, 1] = x, y
+                    taken[w, 2 * agent + 1, 0], taken[w, 2 * agent + 1, 1] = -x, -y
+                    break
+            else:
+                unplaced[w] = True
+        if unplaced.any():
+            return agent, unplaced
+        agent += 1
+    return agent, unplaced

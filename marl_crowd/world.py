@@ -51,8 +51,8 @@ class StepResult:
         rewards: (B, R) robot rewards of the step (0 for robots already removed).
         terminated: (B, R) bool, robots whose episode ended in this step by goal or collision.
         truncated: (B, R) bool, robots whose episode ended in this step by timeout.
-        world_done: (B,) bool, worlds whose robots have all ended (reset them to go on; never
-            with ``respawn_robots``, whose robots start again at once).
+        world_done: (B,) bool, worlds whose robots have all ended (reset them to go on); with
+            ``respawn_robots``, worlds whose round is over (``crowd_reset``).
         episodes: the robot episodes that ended in this step.
         clearance: (B, R) metres from each robot's disc to the nearest other agent's disc.
         pedestrian_observations, pedestrian_rewards: (B, P_ext, Dp) and (B, P_ext) for the

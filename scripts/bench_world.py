@@ -2,13 +2,15 @@
 
 A world-step is one world advanced by dt, including pedestrian model, motion noise, robot
 dynamics, collisions, rewards, observations and the resets of finished worlds. Robots drive
-straight at their goals (the cost of the controller is not counted).
+straight at their goals (the cost of the controller is not counted). ``--pettingzoo`` adds the
+PettingZoo view's ``env.step`` calls/s on the batched and the fused step paths.
 
     python scripts/bench_world.py --batch-sizes 1 64 1024 4096 --num-pedestrians 20
     python scripts/bench_world.py --pedestrian-policy orca orca_rvo2 --batch-sizes 1 64 1024
     python scripts/bench_world.py --pedestrian-policy orca sfm --pedestrian-backend numba torch
     python scripts/bench_world.py --device cuda --batch-sizes 4096 65536 262144
     python scripts/bench_world.py --pedestrian-policy sfm orca --step-path batched fused --batch-sizes 1 2 4 8 16 64
+    python scripts/bench_world.py --pedestrian-policy sfm orca --step-path batched fused --batch-sizes 1 --pettingzoo
 
 Several pedestrian policies or backends give one pair of columns each (``orca_rvo2`` is RVO2
 itself, world by world, for comparison with the batched ``orca``; ``--pedestrian-backend`` picks the
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import torch
 
 import marl_crowd
@@ -44,19 +47,38 @@ def backend_config(backend: str) -> WorldConfig:
 
 
 def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str, **world_kwargs) -> float:
+    """World-steps/s of ``world.step`` and the resets of finished worlds; the controller's time is
+    not counted (it is the caller's, and at B = 1 costs about as much as the step)."""
     world = marl_crowd.make_world(num_worlds, device=device, seed=0, **world_kwargs)
     controller = marl_crowd.make_controller("goal_seeking", world)
     observations = world.reset()
-    actions = controller(observations)
+    actions, elapsed = controller(observations), 0.0
     for i in range(warmup + steps):
-        if i == warmup:
-            synchronize(device)
-            start = time.perf_counter()
+        synchronize(device)
+        start = time.perf_counter()
         result = world.step(actions)
         observations = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
+        synchronize(device)
+        if i >= warmup:
+            elapsed += time.perf_counter() - start
         actions = controller(observations)
-    synchronize(device)
-    return steps * num_worlds / (time.perf_counter() - start)
+    return steps * num_worlds / elapsed
+
+
+def pettingzoo_steps_per_second(steps: int, warmup: int, **world_kwargs) -> float:
+    """``env.step`` calls per second of the PettingZoo view (one world), resets included; the robots
+    drive a fixed control (0.5, 0.2), so that their episodes end by collision or timeout."""
+    env = marl_crowd.parallel_env(seed=0, **world_kwargs)
+    env.reset(seed=0)
+    action, elapsed = np.array([0.5, 0.2], dtype=np.float32), 0.0
+    for i in range(warmup + steps):
+        start = time.perf_counter()
+        env.step({agent: action for agent in env.agents})
+        if not env.agents:
+            env.reset()
+        if i >= warmup:
+            elapsed += time.perf_counter() - start
+    return steps / elapsed
 
 
 def model_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str, **world_kwargs) -> float:
@@ -90,6 +112,8 @@ def main(argv: list[str] | None = None) -> None:
                              "several give one pair of columns each")
     parser.add_argument("--device", default="cpu", help="torch device of the worlds (cpu, cuda, cuda:1...)")
     parser.add_argument("--model-only", action="store_true", help="time the pedestrian model alone")
+    parser.add_argument("--pettingzoo", action="store_true",
+                        help="also time the PettingZoo view (one world) on each step path and pedestrian policy")
     args = parser.parse_args(argv)
     if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: no CUDA device is available")
@@ -117,6 +141,15 @@ def main(argv: list[str] | None = None) -> None:
             rate = measure(batch, steps, 2, args.device, **kwargs)
             cells += [f"{rate:,.0f}", f"{1000 * batch / rate:.2f}"]
         print(f"| {batch} | " + " | ".join(cells) + " |", flush=True)
+    if args.pettingzoo:
+        print("\n| PettingZoo view (1 world) | step path | env.step calls/s |\n|---|---|---:|", flush=True)
+        for policy in args.pedestrian_policy:
+            for path in ("batched", "fused"):
+                kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=policy,
+                              robot_model=args.robot_model, step_path=path)
+                probe = pettingzoo_steps_per_second(20, 5, **kwargs)
+                rate = pettingzoo_steps_per_second(max(args.min_steps, int(args.seconds * probe)), 20, **kwargs)
+                print(f"| {policy} | {path} | {rate:,.0f} |", flush=True)
 
 
 if __name__ == "__main__":

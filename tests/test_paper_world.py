@@ -374,3 +374,25 @@ def test_paper_code_reward_clips_and_collision_over_success():
     assert reward(controls=(-9.0, 9.0), unicycle=True) == pytest.approx((-spin - 0.1 * 1.5 - 0.025) / 10)
     assert reward(reached=true, collided=true) == pytest.approx((-20 - 0.025) / 10)
     assert reward(reached=true, clearance=0.1) == pytest.approx((20 - 0.025) / 10)  # success over discomfort
+
+
+@pytest.mark.parametrize("robot_model", ["single_integrator", "unicycle"])
+@pytest.mark.parametrize("num_worlds, num_pedestrians", [(1, 20), (7, 20), (64, 30)])
+def test_compiled_ring_placement_equals_the_torch_rounds(monkeypatch, robot_model, num_worlds, num_pedestrians):
+    """The compiled first round places the same crowd, and leaves the random stream where the torch
+    rounds do, also where some pedestrians need further rounds (30 pedestrians crowd the ring)."""
+    from marl_crowd import scenarios
+
+    def placements(compiled):
+        monkeypatch.setattr(scenarios, "COMPILED_PLACEMENT", compiled)
+        world = marl_crowd.make_world(num_worlds, seed=11, robot_model=robot_model, num_pedestrians=num_pedestrians)
+        out = [(world.positions.clone(), world.goals.clone())]
+        for _ in range(4):
+            world.reset()
+            out.append((world.positions.clone(), world.goals.clone()))
+        return out, world.generator.get_state()
+
+    (compiled, compiled_state), (reference, reference_state) = placements(True), placements(False)
+    for (p, g), (p_ref, g_ref) in zip(compiled, reference):
+        assert torch.equal(p, p_ref) and torch.equal(g, g_ref)
+    assert torch.equal(compiled_state, reference_state)
