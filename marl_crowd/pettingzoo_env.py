@@ -115,27 +115,30 @@ class CrowdParallelEnv(ParallelEnv):
         unknown = set(actions) - set(self.agents)
         if unknown:
             raise KeyError(f"actions for agents that are not live: {sorted(unknown)}; live agents: {self.agents}")
-        robot_actions = torch.zeros(1, len(self.robots), 2)
+        # per-agent values are gathered in numpy and read back with one tolist() per tensor: at one
+        # world, each tensor element access costs about as much as a tenth of the world step
+        live = set(self.agents)
+        robot_actions = np.zeros((1, len(self.robots), 2), dtype=np.float32)
         for i, agent in enumerate(self.robots):
-            if agent in self.agents:
+            if agent in live:
                 robot_actions[0, i] = self._action(agent, actions)
         pedestrian_actions = None
         if self.pedestrians:
-            pedestrian_actions = torch.stack([self._action(agent, actions) for agent in self.pedestrians])[None]
-        result = self.world.step(robot_actions, pedestrian_actions)
+            pedestrian_actions = torch.from_numpy(np.stack([self._action(agent, actions)
+                                                            for agent in self.pedestrians])[None])
+        result = self.world.step(torch.from_numpy(robot_actions), pedestrian_actions)
 
         observations = self._observations(result.observations, result.pedestrian_observations)
         rewards, terminations, truncations = {}, {}, {}
+        robot_rewards, terminated, truncated = (result.rewards[0].tolist(), result.terminated[0].tolist(),
+                                                result.truncated[0].tolist())
         for i, agent in enumerate(self.robots):
-            if agent in self.agents:
-                rewards[agent] = float(result.rewards[0, i])
-                terminations[agent] = bool(result.terminated[0, i])
-                truncations[agent] = bool(result.truncated[0, i])
+            if agent in live:
+                rewards[agent], terminations[agent], truncations[agent] = robot_rewards[i], terminated[i], truncated[i]
         done = bool(result.world_done[0])
-        for i, agent in enumerate(self.pedestrians):
-            rewards[agent] = float(result.pedestrian_rewards[0, i])
-            terminations[agent] = False
-            truncations[agent] = done
+        if self.pedestrians:
+            for agent, reward in zip(self.pedestrians, result.pedestrian_rewards[0].tolist()):
+                rewards[agent], terminations[agent], truncations[agent] = reward, False, done
         infos = {agent: {} for agent in self.agents}
         for k in range(len(result.episodes)):
             agent = self.robots[int(result.episodes.robot[k])]
@@ -151,15 +154,15 @@ class CrowdParallelEnv(ParallelEnv):
         self.agents = [a for a in self.agents if not (terminations[a] or truncations[a])]
         return observations, rewards, terminations, truncations, infos
 
-    def _action(self, agent: str, actions: dict[str, Any]) -> torch.Tensor:
+    def _action(self, agent: str, actions: dict[str, Any]) -> np.ndarray:
         if agent not in actions:
             raise KeyError(f"missing action for live agent {agent!r}")
         action = np.asarray(actions[agent], dtype=np.float64)
         if action.shape != (2,):
             raise ValueError(f"action of {agent!r} must have shape (2,), got {action.shape}")
-        if not np.all(np.isfinite(action)):
+        if not np.isfinite(action).all():
             raise ValueError(f"action of {agent!r} must be finite, got {action.tolist()}")
-        return torch.as_tensor(action, dtype=torch.float32)
+        return action.astype(np.float32)
 
     def _observations(self, robot_obs: torch.Tensor,
                       pedestrian_obs: torch.Tensor | None = None) -> dict[str, np.ndarray]:
