@@ -22,9 +22,10 @@ from safety.cvar import cvar_coefficient
 MODELS = ("single_integrator", "unicycle")
 
 
-def crowd_scenes(model, barrier="distance", worlds=96, steps=60, seed=3, pedestrians=30):
+def crowd_scenes(model, barrier="distance", worlds=96, steps=60, seed=3, pedestrians=30, **world_options):
     """Observations of real crowd scenes (K = 3 slots), as the adaptive controller drives through them."""
-    world = marl_crowd.make_world(worlds, seed=seed, robot_model=model, num_obstacles=3, num_pedestrians=pedestrians)
+    world = marl_crowd.make_world(worlds, seed=seed, robot_model=model, num_obstacles=3, num_pedestrians=pedestrians,
+                                  **world_options)
     context = controller_context(world)
     controller = AdaptiveCVaRGoalSeeking(context, barrier=barrier)
     obs = world.reset()
@@ -73,6 +74,19 @@ def test_chosen_beta_is_the_most_conservative_feasible_one_by_brute_force(model)
         none_feasible += int((~feasible.any(1)).sum())
     # the 5760 robot-steps exercise the rule: many grid values chosen, and steps with none feasible
     assert int((chosen_counts > 0).sum()) >= 6 and chosen_counts[1:-1].sum() >= 20 and none_feasible > 0
+
+
+def test_robot_slots_take_the_robots_gmm_as_in_cvar_bf_qp():
+    """With other robots in their own slots (predicted by the tighter robot GMM), the chosen grid value's
+    control is still that single CVaR-BF-QP's, bit for bit -- so both layers model robots alike."""
+    tighter_than_pedestrians = 0
+    for obs, u, controller, context in crowd_scenes("single_integrator", worlds=24, steps=40, num_robots=3,
+                                                    num_robot_obstacles=1, robot_gmm_stds=(0.01, 0.02, 0.02)):
+        singles = [FilteredGoalSeeking(context, beta=b) for b in DEFAULT_BETA_GRID]
+        controls = torch.stack([single(obs) for single in singles], 1)
+        assert torch.equal(u, controls[torch.arange(obs.shape[0]), controller.grid_index])
+        tighter_than_pedestrians += int(context.robot_gmm.stds[0] < context.gmm.stds[0])
+    assert tighter_than_pedestrians == 40
 
 
 @pytest.mark.parametrize("model", MODELS)

@@ -48,6 +48,7 @@ Barriers (``barrier=``), with ``R = R_r + R_o + delta_r`` and ``p`` the robot's 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import torch
@@ -55,11 +56,11 @@ from torch import Tensor
 from torch.nn import functional
 
 from policies.observation import split_observation
+from policies.obstacle_motion import obstacle_gmm
 from policies.robots.base import Controller, ControllerContext, RobotController
 from policies.robots.filtered import robot_filter_config
 from policies.robots.goal_seeking import GoalSeeking
 from policies.safety_pass import SafetyPass
-from safety import constant_velocity_gmm
 from safety.barrier import (
     barrier_gradient,
     barrier_value,
@@ -191,7 +192,7 @@ class AdaptiveCVaRFiltered(Controller):
         self.config = robot_filter_config(
             context, "adaptive_cvar_bf", ("beta_grid", "barrier", "delta_r", "cone_rate", "cone_speed", "heading_gain"),
             delta_r, filter_options, allowed=FILTER_OPTIONS, beta_max=self.beta_grid[-1], risk="cvar")
-        self.inner, self.layout, self.gmm = inner, context.layout, context.gmm
+        self.inner, self.layout, self.gmm, self.robot_gmm = inner, context.layout, context.gmm, context.robot_gmm
         self.barrier, self.delta_r, self.cone_rate, self.cone_speed = barrier, float(delta_r), cone_rate, cone_speed
         self.safety_pass: SafetyPass | None = None
         self.chosen_beta: Tensor | None = None
@@ -218,7 +219,7 @@ class AdaptiveCVaRFiltered(Controller):
         else:
             value, grad = collision_cone_barrier(point, parts.obstacle_pos, safe_radius, parts.velocity,
                                                  parts.obstacle_vel, self.cone_rate, self.cone_speed)
-        gmm = constant_velocity_gmm(parts.obstacle_vel, self.gmm.weights, self.gmm.stds, self.gmm.lateral_ratio)
+        gmm = obstacle_gmm(parts, dataclasses.astuple(self.gmm), dataclasses.astuple(self.robot_gmm))
         G, h = grid_barrier_rows(lie_derivative(grad, g), value, grad, gmm, beta, mask, cfg.alpha)
         size, m = N * grid.numel(), G.shape[2]
         u_all, info = project(cfg, u_nom.repeat_interleave(grid.numel(), dim=0), G.reshape(size, m, 2),
