@@ -26,13 +26,15 @@ class Method:
     """``actor(cfg, world)`` -> actor config entries (``class_name`` included);
     ``num_actions(cfg, world)`` -> the env's action size; ``layer_controls``: the env executes
     ``actor.controls(actions)`` rather than the actions themselves; ``critic(cfg, world)`` ->
-    entries over the default critic's (an MLP, ``PolicyMLP``)."""
+    entries over the default critic's (an MLP, ``PolicyMLP``); ``learns_risk``: the actor has
+    the CVaR layer's beta and Delta R heads (``TrainConfig.learned_parameters`` applies)."""
 
     description: str
     actor: ActorEntries
     num_actions: Callable[["TrainConfig", WorldConfig], int] = lambda cfg, world: 2
     layer_controls: bool = False
     critic: ActorEntries = lambda cfg, world: {}
+    learns_risk: bool = False
 
 
 def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
@@ -41,7 +43,8 @@ def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, An
     return {
         "filter_cfg": {"robot_radius": world.robot.radius, "alpha": cfg.alpha, "v_max": world.robot.v_max,
                        "omega_max": world.robot.omega_max, "lookahead": world.robot.lookahead,
-                       "beta_max": cfg.beta_max, "solver": cfg.solver, "input_set": cfg.input_set},
+                       "beta_max": cfg.beta_max, "solver": cfg.solver, "input_set": cfg.input_set,
+                       "mode_rows": cfg.mode_rows},
         "gmm_weights": list(world.motion_noise.weights),
         "gmm_stds": list(world.motion_noise.stds),
         "gmm_lateral_ratio": world.motion_noise.lateral_ratio,
@@ -51,8 +54,8 @@ def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, An
 
 def _cvar_bf(mode: str, actor: str = "cvar_barrier:CVaRBarrierActor") -> ActorEntries:
     def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
-        return {"class_name": f"policies.actors.{actor}", "mode": mode,
-                **safety_layer_entries(cfg, world), "delta_r_scale": cfg.delta_r_scale}
+        return {"class_name": f"policies.actors.{actor}", "mode": mode, **safety_layer_entries(cfg, world),
+                "delta_r_scale": cfg.delta_r_scale, "learned_parameters": cfg.learned_parameters}
     return entries
 
 
@@ -90,18 +93,18 @@ def _learned_predictor(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]
 
 METHODS: dict[str, Method] = {
     "cvar_bf": Method("the proposed actor, PPO's loss through the CVaR-BF-QP", _cvar_bf("through_layer"),
-                      layer_controls=True),
+                      layer_controls=True, learns_risk=True),
     "cvar_bf_latent": Method("the proposed actor, Gaussian over the layer's inputs (the paper's code)",
                              _cvar_bf("latent"),
                              num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
-                             layer_controls=True),
+                             layer_controls=True, learns_risk=True),
     "cvar_bf_attn": Method("the proposed actor with an attention encoder over the K obstacle slots, PPO's loss "
                            "through the CVaR-BF-QP", _cvar_bf("through_layer", "attention:CVaRAttentionActor"),
-                           layer_controls=True),
+                           layer_controls=True, learns_risk=True),
     "cvar_bf_attn_latent": Method("the proposed actor with the attention encoder, Gaussian over the layer's inputs",
                                   _cvar_bf("latent", "attention:CVaRAttentionActor"),
                                   num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
-                                  layer_controls=True),
+                                  layer_controls=True, learns_risk=True),
     "barriernet": Method("BarrierNet: heads u_nom and a class-K gain per obstacle, PPO's loss through the CBF-QP",
                          _barriernet, layer_controls=True),
     "crowdnav_cv": Method("CrowdNav++-style attention actor-critic over the K observed agents and their "

@@ -48,7 +48,9 @@ from marl_crowd.distributed import current_launch, rank_device, rank_num_envs, r
 from marl_crowd.methods import METHODS
 from marl_crowd.rl_env import CrowdVecEnv, vec_env
 from policies.actors import export_policy
+from policies.actors.cvar_barrier import LEARNED_PARAMETERS
 from policies.files import UnreadableFileError, read_torch_file, save_torch_file
+from safety.barrier import MODE_ROWS
 from safety.filter import FilterConfig
 
 CHECKPOINT_KEYS = ("actor_state_dict", "critic_state_dict", "optimizer_state_dict", "iter")  # rsl-rl's format
@@ -59,7 +61,11 @@ class TrainConfig:
     """PPO on the crowd: paper task by default (single integrator, 20 SFM pedestrians).
 
     ``world`` holds flat world options (``marl_crowd.FLAT_FIELDS``). ``alpha``, ``beta_max``,
-    ``delta_r_scale``, ``solver``, ``input_set`` configure the safety layer (CVaR-BF methods);
+    ``delta_r_scale``, ``solver``, ``input_set``, ``mode_rows`` configure the safety layer (CVaR-BF
+    methods; ``mode_rows``: :data:`safety.barrier.MODE_ROWS`, the paper's one row per GMM mode or
+    its code's smooth max); ``learned_parameters`` (:data:`LEARNED_PARAMETERS`, the methods with
+    beta and Delta R heads) says which of them the policy sets -- the others are the CVaR-BF-QP
+    baseline's fixed beta = 0.1 and Delta R = 0 (the ablations of docs/reproduction);
     ``relative_features`` appends goal and obstacle offsets to the networks' inputs,
     ``heading_features`` also the goal in the heading frame and cos/sin of the heading.
     ``predictor`` (the learned predictor checkpoint of ``crowdnav_inferred``),
@@ -91,6 +97,8 @@ class TrainConfig:
     delta_r_scale: float = 1.5
     solver: str = "auto"
     input_set: str = "polygon"
+    mode_rows: str = "per_mode"
+    learned_parameters: str = "both"
     relative_features: bool = True
     heading_features: bool = True
     predictor: str = "runs/predictor.pt"
@@ -109,6 +117,11 @@ class TrainConfig:
             (self.alpha > 0, "alpha", "> 0"),
             (0 < self.beta_max < 1, "beta_max", "in (0, 1)"),
             (0 <= self.delta_r_scale <= 1.5, "delta_r_scale", "in [0, 1.5] (Delta R_max = scale (R_r + R_o))"),
+            (self.mode_rows in MODE_ROWS, "mode_rows", f"one of {MODE_ROWS}"),
+            (self.learned_parameters in LEARNED_PARAMETERS, "learned_parameters", f"one of {LEARNED_PARAMETERS}"),
+            (self.learned_parameters == "both" or self.method not in METHODS or METHODS[self.method].learns_risk,
+             "learned_parameters", f"'both' for {self.method!r}, whose actor has no beta or Delta R heads (other "
+             f"values go with {tuple(name for name, m in METHODS.items() if m.learns_risk)})"),
             (self.prediction_horizon >= 1, "prediction_horizon", ">= 1 (steps)"),
             (self.attention_heads >= 1, "attention_heads", ">= 1"),
             (self.attention_dim >= 1 and self.attention_dim % self.attention_heads == 0, "attention_dim",

@@ -156,6 +156,12 @@ def _assemble(lie: Tensor, offset: Tensor, mask: Tensor) -> tuple[Tensor, Tensor
     return G.reshape(B, K * M, 2), h.reshape(B, K * M)
 
 
+#: How the GMM modes of an obstacle enter the CVaR-BF-QP (``cvar_barrier_rows``'s ``mode_rows``).
+MODE_ROWS = ("per_mode", "smooth_max")
+#: The paper's code's smooth-max temperature (``model/diff_cvar.py``: tau = 0.1).
+SMOOTH_MAX_TEMPERATURE = 0.1
+
+
 def cvar_barrier_rows(
     point: Tensor,
     g: Tensor,
@@ -172,6 +178,8 @@ def cvar_barrier_rows(
     delta_r_max: Tensor | float | None = None,
     n_samples: int | None = None,
     generator: torch.Generator | None = None,
+    mode_rows: str = "per_mode",
+    temperature: float = SMOOTH_MAX_TEMPERATURE,
 ) -> tuple[Tensor, Tensor]:
     """CVaR-BF-QP rows, one per obstacle and GMM mode: ``CVaR_beta_i(H_im) >= 0`` as ``G u <= h``.
 
@@ -187,9 +195,19 @@ def cvar_barrier_rows(
         n_samples: None for the closed form (paper eq. 17); an integer N estimates each mode's CVaR
             from N velocity samples instead (``sampled_cvar``; the sampling-based baseline).
         generator: randomness for ``n_samples``.
+        mode_rows: ``"per_mode"`` (the paper's text, Lemma 1) or ``"smooth_max"`` (the paper's
+            code): the M rows of an obstacle share ``G`` (the barrier's gradient), so their
+            conjunction is the one row of the smallest offset; the code keeps one row with the
+            smooth minimum ``-temperature * logsumexp(-offset / temperature)`` of the offsets,
+            stricter than the smallest by at most ``temperature * log M``.
+        temperature: of the smooth minimum, in the units of ``h`` per second (m^2/s).
     Returns:
-        ``G (B, K*M, 2)`` and ``h (B, K*M)``, rows obstacle-major.
+        ``G (B, K*M, 2)`` and ``h (B, K*M)``, rows obstacle-major (``M = 1`` with ``"smooth_max"``).
     """
+    if mode_rows not in MODE_ROWS:
+        raise ValueError(f"mode_rows must be one of {MODE_ROWS}, got {mode_rows!r}")
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0 (m^2/s), got {temperature!r}")
     safe_radius, delta_r, mask, delta_r_max = _prepare(
         point, obstacle_pos, obstacle_radius, robot_radius, delta_r, mask, delta_r_max
     )
@@ -209,6 +227,8 @@ def cvar_barrier_rows(
         z = gmm.sample_components(n_samples, generator)  # (B, K, M, N, 2)
         samples = decay[..., None, None] - (grad[:, :, None, None] * z).sum(-1)
         offset = sampled_cvar(samples, beta)
+    if mode_rows == "smooth_max":
+        offset = -temperature * torch.logsumexp(-offset / temperature, dim=-1, keepdim=True)
     return _assemble(lie_derivative(grad, g), offset, mask)
 
 

@@ -20,6 +20,7 @@ from torch import Tensor
 from safety.barrier import (
     DEFAULT_ALPHA,
     DEFAULT_BETA_MAX,
+    MODE_ROWS,
     RobotModel,
     box_input_bounds,
     cbf_barrier_rows,
@@ -57,6 +58,9 @@ class FilterConfig:
         deterministic_rows: with ``risk="deterministic"``, ``"mean"`` gives one row per obstacle with
             the GMM's mixture-mean velocity (the standard CBF-QP), ``"modes"`` one row per obstacle
             and mode with that mode's mean.
+        mode_rows: with ``risk="cvar"``, ``"per_mode"`` (one row per obstacle and GMM mode, the
+            paper's text) or ``"smooth_max"`` (one row per obstacle, the smooth minimum of the
+            modes' offsets, the paper's code; ``safety.barrier.cvar_barrier_rows``).
     """
 
     robot_model: RobotModel = "single_integrator"
@@ -72,6 +76,7 @@ class FilterConfig:
     solver: Literal["auto", "active_set", "piqp", "torch"] = "auto"
     risk: Literal["cvar", "deterministic"] = "cvar"
     deterministic_rows: Literal["mean", "modes"] = "mean"
+    mode_rows: Literal["per_mode", "smooth_max"] = "per_mode"
 
     def __post_init__(self) -> None:
         choices = {
@@ -80,6 +85,7 @@ class FilterConfig:
             "solver": ("auto", "active_set", "piqp", "torch"),
             "risk": ("cvar", "deterministic"),
             "deterministic_rows": ("mean", "modes"),
+            "mode_rows": MODE_ROWS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -159,7 +165,8 @@ class CVaRBarrierFilter:
             if beta is None:
                 raise ValueError("risk='cvar' needs beta (B, K)")
             G, h = cvar_barrier_rows(
-                point, g, obstacle_pos, obstacle_radius, gmm, beta, delta_r, beta_max=cfg.beta_max, **common
+                point, g, obstacle_pos, obstacle_radius, gmm, beta, delta_r, beta_max=cfg.beta_max,
+                mode_rows=cfg.mode_rows, **common
             )
         else:
             velocity = gmm.mean() if cfg.deterministic_rows == "mean" else gmm.means

@@ -44,11 +44,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     # Everything that can fail on the user's input fails here, before the first episode.
     options = {}
     try:
-        check_output(args.out_dir, args.overwrite)
         for name in args.controllers:
             base = controller_world_options(name, world_kwargs_from_args(args), args.preset)
             options[name] = world_options(parser, args, args.preset, base=base)
             make_controller(name, CrowdWorld(1, world_config(preset=args.preset, **options[name])))
+        check_output(args.out_dir, args.overwrite)  # after the options: a typo is named before old files
     except USER_ERRORS as error:
         parser.error(str(error))
 

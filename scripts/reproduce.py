@@ -4,13 +4,17 @@
     python scripts/reproduce.py                               # run what is not done, then write the report
     python scripts/reproduce.py --only "eval/cvar_bf_qp_*" "train/ppo_*_s0"
     python scripts/reproduce.py --experiments table1 --stop-after 3600
+    python scripts/reproduce.py --experiments tuning ablations  # the short runs: tuning trials, ablations
     python scripts/reproduce.py --budget smoke                # every cell in seconds, under runs/reproduction/smoke
     python scripts/reproduce.py --report                      # rewrite the report from the finished cells
 
 The sweep is a grid of cells (``marl_crowd.reproduction.experiment``): every learned method is
 trained per robot model and training seed (``train/...``, shipped as
 ``<root>/policies/<method>_<robot_model>_s<seed>.pt``), then every row of the tables is evaluated
-with the paper's protocol per case (``eval/...``). Finished cells are kept and skipped, so an
+with the paper's protocol per case (``eval/...``). Two experiments of short runs stand apart:
+``tuning`` (``tune/...``, the same number of trials of training options per method, judged on
+validation seeds) and ``ablations`` (``ablate/...``, the proposed method's variants: latent, learned
+beta only, Delta R only, u_nom only, the code's smooth-max rows). Finished cells are kept and skipped, so an
 interrupted sweep goes on where it stopped (a training run resumes from its latest checkpoint);
 a cell whose saved result was made with other settings is reported stale and kept unless
 ``--redo``. The ``full`` budget writes to ``docs/reproduction`` (the committed results), the

@@ -141,6 +141,14 @@ def test_train_evaluate_and_resume_a_learned_row(tmp_path):
     assert trial["trial"] == {"hidden_dims": [256, 256]} and trial["runs"][0]["seed"] == ex.VALIDATION_FIRST_SEED
     assert "| ppo | 2 | hidden_dims=(256, 256) |" in open(write_report(store, SMOKE)[0]).read()
 
+    # an ablation: the same, with its options, judged on the protocol's seeds and reported in its table
+    ablate = ex.Cell("ablate", "single_integrator", method="cvar_bf", seed=0, variant="beta_only")
+    assert run_cells([ablate], SMOKE, store, runs).done == 1
+    result = store.read(ablate)
+    assert result["options"] == {"learned_parameters": "beta"} and result["runs"][0]["seed"] == ex.EVAL_FIRST_SEED
+    assert result["summary"]["mean_delta_r"]["mean"] in (0.0, None)  # Delta R fixed at 0
+    assert "| beta_only | cvar_bf, learned_parameters=beta |" in open(write_report(store, SMOKE)[0]).read()
+
 
 def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds():
     cells = ex.experiment_cells("tuning", ex.BUDGETS["full"])
@@ -155,6 +163,26 @@ def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds
     options = spec(tune, ex.BUDGETS["full"])
     assert options["first_seed"] == ex.VALIDATION_FIRST_SEED != ex.EVAL_FIRST_SEED
     assert options["train"]["iterations"] == ex.BUDGETS["full"].tune_iterations
+
+
+def test_ablations_are_the_proposed_method_in_a_tuning_budget_on_the_reported_seeds(load_script):
+    from marl_crowd.reproduction.run import _flags, train_options
+
+    full = ex.BUDGETS["full"]
+    cells = ex.experiment_cells("ablations", full)
+    assert {c.variant for c in cells} == set(ex.ABLATIONS) and {c.robot_model for c in cells} == set(ex.ROBOT_MODELS)
+    assert cells[0].id == "ablate/through_layer_single_integrator"
+    assert {c.method for c in cells} == {"cvar_bf", "cvar_bf_latent"}
+    parse = load_script("train").parse
+    for cell in cells:
+        options = spec(cell, full)
+        assert options["first_seed"] == ex.EVAL_FIRST_SEED and options["seeds"] == full.eval_seeds
+        assert options["train"]["iterations"] == full.tune_iterations
+        # every option is a train.py flag, and reaches its TrainConfig field
+        _, args = parse(["--run-dir", "unused", *_flags(train_options(cell, full))])
+        for key, value in ex.ABLATIONS[cell.variant][1].items():
+            assert getattr(args, key) == value
+    assert {c.id for c in ex.all_cells(full, ("ablations",))} == {c.id for c in cells}
 
 
 def test_train_options_become_train_py_flags():

@@ -94,6 +94,42 @@ def test_through_layer_log_prob_gradient_flows_into_beta_and_delta_r_heads():
     assert actor.mlp[-1].weight.grad[2:].abs().sum() == 0
 
 
+@pytest.mark.parametrize("learned", ["beta", "delta_r", "none"])
+def test_ablations_fix_the_parameters_the_policy_does_not_learn(learned):
+    """learned_parameters fixes beta at the CVaR-BF-QP baseline's 0.1 and / or Delta R at 0; the fixed
+    heads then get no gradient through the layer, the learned ones do."""
+    runner, _ = make_runner(TrainConfig(method="cvar_bf", learned_parameters=learned, **SMALL))
+    actor = runner.alg.get_policy().double()
+    obs = observations_near_an_obstacle()
+    td = TensorDict({"policy": obs}, batch_size=[obs.shape[0]])
+    actions = actor(td, stochastic_output=True).detach()
+    layer = actor._last[1]  # the LayerOutput of that pass
+    if learned in ("delta_r", "none"):
+        torch.testing.assert_close(layer.beta, torch.full_like(layer.beta, 0.1))
+    else:
+        assert not torch.allclose(layer.beta, torch.full_like(layer.beta, 0.1))
+    if learned in ("beta", "none"):
+        assert bool((layer.delta_r == 0).all())
+    else:
+        assert bool((layer.delta_r > 0).all())
+    actor.zero_grad()
+    actor(td, stochastic_output=True)
+    actor.get_output_log_prob(actions).sum().backward()
+    grad = actor.mlp[-1].weight.grad
+    beta_grad, delta_grad = grad[2].abs().sum(), grad[3].abs().sum()  # K = 1: rows 2 (beta), 3 (Delta R)
+    assert (beta_grad > 0) == (learned == "beta") and (delta_grad > 0) == (learned == "delta_r")
+
+
+def test_mode_rows_reach_the_layer_and_the_exported_policy(tmp_path):
+    runner, env = make_runner(TrainConfig(method="cvar_bf", mode_rows="smooth_max", **SMALL))
+    assert runner.alg.get_policy().filter.config.mode_rows == "smooth_max"
+    from marl_crowd.training import export_run_policy
+
+    path = str(tmp_path / "policy.pt")
+    export_run_policy(runner, env, TrainConfig(method="cvar_bf", mode_rows="smooth_max", **SMALL), path)
+    assert load_policy(path).actor.filter.config.mode_rows == "smooth_max"
+
+
 @pytest.mark.parametrize("solver", ["active_set", "piqp"])
 def test_gradcheck_through_actor_heads_and_layer(solver):
     runner, _ = make_runner(TrainConfig(method="cvar_bf", solver=solver, **SMALL))

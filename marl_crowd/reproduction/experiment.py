@@ -123,6 +123,19 @@ METHOD_TRIALS: dict[str, tuple[dict[str, Any], ...]] = {
 }
 
 
+#: The ablations the paper implies, of the proposed method (``cvar_bf``): variant -> (method,
+#: training options). Each is trained once (seed 0) with a tuning trial's budget and evaluated with
+#: the protocol (the reported seeds), ``through_layer`` being the method itself in the same budget.
+ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
+    "through_layer": ("cvar_bf", {}),
+    "latent": ("cvar_bf_latent", {}),  # the Gaussian over the layer's inputs (the paper's code)
+    "beta_only": ("cvar_bf", {"learned_parameters": "beta"}),  # Delta R = 0
+    "delta_r_only": ("cvar_bf", {"learned_parameters": "delta_r"}),  # beta = 0.1, the CVaR-BF-QP's
+    "u_nom_only": ("cvar_bf", {"learned_parameters": "none"}),  # RL through the fixed CVaR-BF-QP
+    "smooth_max": ("cvar_bf", {"mode_rows": "smooth_max"}),  # the code's one row over the GMM modes
+}
+
+
 def trials(method: str) -> tuple[dict[str, Any], ...]:
     """The training options of each tuning trial of ``method``."""
     return COMMON_TRIALS + METHOD_TRIALS.get(method, ())
@@ -140,6 +153,7 @@ class Cell:
     case: str | None = None
     seed: int | None = None
     trial: int | None = None
+    variant: str | None = None
     needs: tuple[str, ...] = field(default=(), compare=False)
 
     @property
@@ -149,6 +163,8 @@ class Cell:
             return f"train/{self.method}_{self.robot_model}{seed}"
         if self.kind == "tune":
             return f"tune/{self.method}_{self.robot_model}_t{self.trial}"
+        if self.kind == "ablate":
+            return f"ablate/{self.variant}_{self.robot_model}"
         return f"eval/{self.row}_{self.robot_model}{seed}_{self.case}"
 
     @property
@@ -172,8 +188,11 @@ def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Ce
 
 def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     """The cells of ``experiment`` (``table1``, ``table2``, ``density``: eval cells; ``tuning``:
-    tune cells, trial 0 of every method first)."""
+    tune cells, trial 0 of every method first; ``ablations``: ablate cells, single integrator first)."""
     cells: list[Cell] = []
+    if experiment == "ablations":
+        return [Cell("ablate", model, method=method, seed=0, variant=variant) for model in ROBOT_MODELS
+                for variant, (method, _) in ABLATIONS.items()]
     if experiment == "tuning":
         methods = list(dict.fromkeys(row.method for row in ROWS if row.learned))
         count = max(len(trials(m)) for m in methods)
@@ -198,16 +217,18 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     return cells
 
 
-EXPERIMENTS = ("table1", "table2", "density", "tuning")
+EXPERIMENTS = ("table1", "table2", "density", "tuning", "ablations")
+#: Experiments of short runs that stand alone (no eval cells, no shipped policies).
+SHORT_RUN_EXPERIMENTS = ("tuning", "ablations")
 
 
 def all_cells(budget: Budget, experiments: tuple[str, ...] = EXPERIMENTS[:3]) -> list[Cell]:
     """Every cell of ``experiments`` (by default the tables and the figure; tuning is run on
     its own, before), train cells first in the order the eval cells need them, duplicates (a
     default-world cell is in Table I and the density figure) once."""
-    tunes = [c for e in experiments if e == "tuning" for c in experiment_cells(e, budget)]
+    tunes = [c for e in experiments if e in SHORT_RUN_EXPERIMENTS for c in experiment_cells(e, budget)]
     evals: dict[str, Cell] = {}
-    for experiment in (e for e in experiments if e != "tuning"):
+    for experiment in (e for e in experiments if e not in SHORT_RUN_EXPERIMENTS):
         for cell in experiment_cells(experiment, budget):
             evals.setdefault(cell.id, cell)
     trains: dict[str, Cell] = {}

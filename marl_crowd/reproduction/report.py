@@ -16,6 +16,7 @@ from typing import Any
 
 from marl_crowd.evaluation import label
 from marl_crowd.reproduction.experiment import (
+    ABLATIONS,
     DENSITIES,
     ROBOT_MODELS,
     ROW_BY_NAME,
@@ -186,6 +187,37 @@ def tuning_table(store: ResultStore, budget: Budget) -> str:
     return "\n".join(lines)
 
 
+def ablation_table(store: ResultStore, budget: Budget) -> str:
+    """Markdown of the ablations of the proposed method, one short run each, on the protocol's seeds."""
+    results = store.results("ablate")
+    if not results:
+        return "No ablation has run yet (`python scripts/reproduce.py --experiments ablations`).\n"
+    lines = [f"One training run each (seed 0, {budget.tune_iterations} iterations x {budget.num_envs} x "
+             f"{budget.steps_per_env} steps, a tuning trial's budget), evaluated with the protocol "
+             f"({budget.eval_seeds} x {budget.eval_episodes} episodes from seed 1000).", ""]
+    metrics = ("success_rate", "collision_rate", "timeout_rate", "traj_time", "infeasible_rate", "mean_beta",
+               "mean_delta_r")
+    for model in ROBOT_MODELS:
+        cells = [c for c in experiment_cells("ablations", budget) if c.robot_model == model and c.id in results]
+        if not cells:
+            continue
+        lines += [f"{model.replace('_', ' ')}:", "",
+                  "| variant | method, options | SR (%) | CR (%) | TR (%) | Traj. Time (s) | QP infeas. (%) | Σβ | "
+                  "ΔR (m) |", "|---|---|" + "---:|" * len(metrics)]
+        for c in cells:
+            summary = results[c.id]["summary"]
+            method, options = ABLATIONS[c.variant]
+            described = ", ".join([method, *(f"{k}={v}" for k, v in options.items())])
+            values = []
+            for metric in metrics:
+                entry = summary.get(metric)
+                values.append("–" if not entry or entry["mean"] is None else
+                              f"{entry['mean']:.{_digits(metric)}f} ± {entry['std']:.{_digits(metric)}f}")
+            lines.append(f"| {c.variant} | {described} | " + " | ".join(values) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def runtime_section(root: str) -> list[str]:
     """The runtime figure's table (``runtime.json``, written by ``scripts/bench_cvar.py``), or a line
     saying it has not run."""
@@ -257,6 +289,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         "## Tuning trials",
         "",
         tuning_table(store, budget),
+        "## Ablations of the proposed method",
+        "",
+        ablation_table(store, budget),
     ])
     paths = [os.path.join(store.root, name) for name in ("README.md", "results.json", "density.png")]
     with open(paths[0], "w") as f:

@@ -20,6 +20,7 @@ from typing import Any
 
 import marl_crowd
 from marl_crowd.reproduction.experiment import (
+    ABLATIONS,
     CASES,
     EVAL_FIRST_SEED,
     ROW_BY_NAME,
@@ -57,6 +58,8 @@ def train_options(cell: Cell, budget: Budget, runs_root: str | None = None) -> d
         base["predictor"] = predictor_path(runs_root)
     if cell.kind == "tune":
         return {**base, "iterations": budget.tune_iterations, **trials(cell.method)[cell.trial]}
+    if cell.kind == "ablate":
+        return {**base, "iterations": budget.tune_iterations, **ABLATIONS[cell.variant][1]}
     return {**base, "iterations": budget.iterations, **METHOD_TRAIN_OPTIONS.get(cell.method, {})}
 
 
@@ -84,12 +87,21 @@ def spec(cell: Cell, budget: Budget) -> dict[str, Any]:
     """What running ``cell`` now would do; a saved result with another spec is stale."""
     if cell.kind == "train":
         return {"budget": budget.name, "train": train_options(cell, budget)}
-    if cell.kind == "tune":
-        return {"budget": budget.name, "train": train_options(cell, budget), "seeds": budget.validation_seeds,
-                "episodes": budget.eval_episodes, "first_seed": VALIDATION_FIRST_SEED}
+    if cell.kind in ("tune", "ablate"):
+        seeds, first = _short_run_seeds(cell, budget)
+        return {"budget": budget.name, "train": train_options(cell, budget), "seeds": seeds,
+                "episodes": budget.eval_episodes, "first_seed": first}
     return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": budget.eval_seeds,
             "episodes": budget.eval_episodes, "first_seed": EVAL_FIRST_SEED,
             **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {})}
+
+
+def _short_run_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
+    """(number, first) evaluation seeds of a tune cell (validation seeds: the choice of options must
+    not see the reported ones) or an ablate cell (a reported result: the protocol's seeds)."""
+    if cell.kind == "tune":
+        return budget.validation_seeds, VALIDATION_FIRST_SEED
+    return budget.eval_seeds, EVAL_FIRST_SEED
 
 
 def _train_cell_of(cell: Cell) -> Cell:
@@ -130,6 +142,9 @@ def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
     return "todo"
 
 
+CELL_KINDS = ("tune", "ablate", "train", "eval")
+
+
 @dataclass
 class Progress:
     """Cells done this call, and seconds per cell of each kind so far, for the ETA."""
@@ -137,12 +152,13 @@ class Progress:
     total: int
     done: int = 0
     failed: list[str] = field(default_factory=list)
-    seconds: dict[str, list[float]] = field(default_factory=lambda: {"train": [], "eval": [], "tune": []})
+    seconds: dict[str, list[float]] = field(default_factory=lambda: {kind: [] for kind in CELL_KINDS})
 
     def eta(self, remaining: dict[str, int], budget: Budget) -> float:
+        short_run = budget.tune_iterations * budget.num_envs * budget.steps_per_env / 12_000
         guess = {"train": budget.env_steps / 12_000, "eval": 0.08 * budget.eval_seeds * budget.eval_episodes,
-                 "tune": budget.tune_iterations * budget.num_envs * budget.steps_per_env / 12_000
-                 + 0.08 * budget.validation_seeds * budget.eval_episodes}
+                 "tune": short_run + 0.08 * budget.validation_seeds * budget.eval_episodes,
+                 "ablate": short_run + 0.08 * budget.eval_seeds * budget.eval_episodes}
         return sum(n * (sum(self.seconds[k]) / len(self.seconds[k]) if self.seconds[k] else guess[k])
                    for k, n in remaining.items())
 
@@ -205,16 +221,18 @@ def run_train(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, th
     return {**result, "policy": os.path.relpath(policy, store.root)}
 
 
-def run_tune(cell: Cell, budget: Budget, runs_root: str, threads: int | None) -> dict[str, Any]:
-    """A tuning trial: a short run with the trial's options, evaluated on the validation seeds."""
+def run_short(cell: Cell, budget: Budget, runs_root: str, threads: int | None) -> dict[str, Any]:
+    """A tuning trial or an ablation: a short run with its options, evaluated on the validation
+    seeds (tune) or the protocol's (ablate)."""
     from marl_crowd.evaluation import evaluate
 
     result = train_run(cell, budget, runs_root, threads)
+    seeds, first_seed = _short_run_seeds(cell, budget)
     start = time.perf_counter()
-    evaluation = evaluate(os.path.join(runs_root, cell.id, "policy.pt"), seeds=budget.validation_seeds,
-                          episodes=budget.eval_episodes, first_seed=VALIDATION_FIRST_SEED,
-                          robot_model=cell.robot_model, **EVAL_OPTIONS)
-    return {**result, "trial": trials(cell.method)[cell.trial], "summary": evaluation["summary"],
+    evaluation = evaluate(os.path.join(runs_root, cell.id, "policy.pt"), seeds=seeds, episodes=budget.eval_episodes,
+                          first_seed=first_seed, robot_model=cell.robot_model, **EVAL_OPTIONS)
+    options = trials(cell.method)[cell.trial] if cell.kind == "tune" else ABLATIONS[cell.variant][1]
+    return {**result, ("trial" if cell.kind == "tune" else "options"): options, "summary": evaluation["summary"],
             "runs": evaluation["runs"], "eval_wall_seconds": time.perf_counter() - start}
 
 
@@ -301,8 +319,8 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
         try:
             if cell.kind == "train":
                 result = run_train(cell, budget, store, runs_root, threads)
-            elif cell.kind == "tune":
-                result = run_tune(cell, budget, runs_root, threads)
+            elif cell.kind in ("tune", "ablate"):
+                result = run_short(cell, budget, runs_root, threads)
             else:
                 result = run_eval(cell, budget, store)
             elapsed = time.perf_counter() - t0
@@ -316,7 +334,7 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
             store.release(cell)
         progress.done += 1
         progress.seconds[cell.kind].append(elapsed)
-        left = {kind: sum(c.kind == kind for c in todo[i + 1:]) for kind in ("tune", "train", "eval")}
+        left = {kind: sum(c.kind == kind for c in todo[i + 1:]) for kind in CELL_KINDS}
         summary = ""
         if cell.kind != "train":
             sr = result["summary"]["success_rate"]

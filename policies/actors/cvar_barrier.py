@@ -13,7 +13,10 @@ Two ways to put PPO's Gaussian around it (:mod:`policies.actors.safety_layer`, d
 
 Head squashing: ``u_nom = limits * tanh(.)``; ``beta = beta_min + (beta_max - K beta_min) *
 softmax([l_1..l_K, 0])[:K]`` (so ``beta_i >= beta_min`` and ``sum beta_i < beta_max``);
-``delta_r = delta_r_scale (R_r + R_o) sigmoid(.)``. With ``ignore_empty_slots`` (the attention
+``delta_r = delta_r_scale (R_r + R_o) sigmoid(.)``. ``learned_parameters`` (:data:`LEARNED_PARAMETERS`)
+keeps both heads (``"both"``, the method), or fixes one or both at the CVaR-BF-QP baseline's values
+(beta = :data:`FIXED_BETA` split over the observed slots, Delta R = 0): the paper's implied ablations
+"learned beta only", "learned Delta R only" and "u_nom only". With ``ignore_empty_slots`` (the attention
 actor, :mod:`policies.actors.attention`) empty slots are left out of the softmax and get
 ``beta = delta_r = 0``, so what an empty slot holds changes nothing.
 
@@ -33,7 +36,12 @@ from policies.observation import RobotObservation
 from safety import CVaRBarrierFilter
 
 # the names this module had before the shared machinery moved to safety_layer
-__all__ = ["MODES", "CVaRBarrierActor", "CVaRBarrierFilter", "LayerOutput"]
+__all__ = ["FIXED_BETA", "LEARNED_PARAMETERS", "MODES", "CVaRBarrierActor", "CVaRBarrierFilter", "LayerOutput"]
+
+#: Which of the layer's risk parameters the policy sets; the others are fixed.
+LEARNED_PARAMETERS = ("both", "beta", "delta_r", "none")
+#: The fixed total risk level where beta is not learned: the CVaR-BF-QP baseline's (Table I).
+FIXED_BETA = 0.1
 
 
 class CVaRBarrierActor(SafetyLayerActor):
@@ -43,8 +51,12 @@ class CVaRBarrierActor(SafetyLayerActor):
     ignore_empty_slots = False
 
     def __init__(self, obs: TensorDict, obs_groups: dict[str, list[str]], obs_set: str, output_dim: int,
-                 layout: dict, beta_min: float = 1e-3, delta_r_scale: float = 1.5, **kwargs) -> None:
+                 layout: dict, beta_min: float = 1e-3, delta_r_scale: float = 1.5,
+                 learned_parameters: str = "both", **kwargs) -> None:
         super().__init__(obs, obs_groups, obs_set, output_dim, layout, **kwargs)
+        if learned_parameters not in LEARNED_PARAMETERS:
+            raise ValueError(f"learned_parameters must be one of {LEARNED_PARAMETERS}, got {learned_parameters!r}")
+        self.learned_parameters = learned_parameters
         k, beta_max = self.num_obstacles, self.filter.config.beta_max
         if not 0 < beta_min * k < beta_max:
             raise ValueError(f"beta_min must be in (0, beta_max / K) = (0, {beta_max / k}), got {beta_min}")
@@ -67,6 +79,11 @@ class CVaRBarrierActor(SafetyLayerActor):
         beta = self.beta_min + (beta_max - k * self.beta_min) * torch.softmax(logits, dim=1)[:, :k]
         delta_r_max = self.delta_r_scale * (parts.radius.unsqueeze(1) + parts.obstacle_radius)
         delta_r = delta_r_max * torch.sigmoid(delta_logits)
+        if self.learned_parameters in ("delta_r", "none"):  # beta fixed, split over the observed slots
+            observed = parts.obstacle_mask.sum(1, keepdim=True).clamp_min(1)
+            beta = (FIXED_BETA / observed).to(beta.dtype).expand_as(beta)
+        if self.learned_parameters in ("beta", "none"):
+            delta_r = torch.zeros_like(delta_r)
         if self.ignore_empty_slots:
             beta, delta_r = beta.masked_fill(~parts.obstacle_mask, 0.0), delta_r.masked_fill(~parts.obstacle_mask, 0.0)
         # delta_r_max is per obstacle here, so the filter's own global bound is not used

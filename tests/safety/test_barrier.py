@@ -114,6 +114,32 @@ def test_row_slack_is_the_mode_cvar(model):
                 torch.testing.assert_close(slack[b, k * M + m], gaussian_cvar(mu_h, sigma_h, beta[b, k]))
 
 
+@pytest.mark.parametrize("model", ["single_integrator", "unicycle"])
+def test_smooth_max_row_is_the_smooth_minimum_of_the_mode_rows(model):
+    """The code's collapse: one row per obstacle with the modes' G and offset -tau logsumexp(-h_m / tau),
+    between the strictest mode row's offset minus tau log M and that offset."""
+    state, obstacles, radius, gmm, beta, delta_r, _ = _random_scene()
+    point, g = control_point(state, model, 0.2)
+    G, h = cvar_barrier_rows(point, g, obstacles, radius, gmm, beta, delta_r)
+    Gs, hs = cvar_barrier_rows(point, g, obstacles, radius, gmm, beta, delta_r, mode_rows="smooth_max",
+                               temperature=0.1)
+    B, K, M = gmm.weights.shape
+    assert Gs.shape == (B, K, 2) and hs.shape == (B, K)
+    per_mode = h.view(B, K, M)
+    torch.testing.assert_close(Gs, G.view(B, K, M, 2)[:, :, 0])  # the modes' rows are parallel
+    for b in range(B):
+        for k in range(K):
+            low = min(float(x) for x in per_mode[b, k])  # shifted, so that exp does not underflow
+            expected = low - 0.1 * math.log(sum(math.exp(-(float(x) - low) / 0.1) for x in per_mode[b, k]))
+            assert hs[b, k].item() == pytest.approx(expected, rel=1e-9, abs=1e-9)
+    strictest = per_mode.amin(-1)
+    assert bool((hs <= strictest + 1e-12).all()) and bool((hs >= strictest - 0.1 * math.log(M) - 1e-12).all())
+    with pytest.raises(ValueError, match="mode_rows must be one of"):
+        cvar_barrier_rows(point, g, obstacles, radius, gmm, beta, delta_r, mode_rows="max")
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        cvar_barrier_rows(point, g, obstacles, radius, gmm, beta, delta_r, mode_rows="smooth_max", temperature=0.0)
+
+
 def test_sampled_rows_approach_closed_form():
     state, obstacles, radius, gmm, beta, delta_r, gen = _random_scene(B=4, K=3)
     point, g = control_point(state, "single_integrator")
