@@ -369,3 +369,22 @@ def test_browser_draws_the_scene(server, tmp_path):
         chromium.wait_for(lambda image: looks(patch(image, goal), "success"), str(tmp_path / "done.png"))
     finally:
         chromium.close()
+
+
+def test_robot_slots_are_drawn_with_the_robots_gmm():
+    """The predicted-mode arrows use the model the safety layers use: the robot GMM in robot slots."""
+    from marl_crowd.viewer.scene import predicted_mode_velocities
+
+    pedestrian = {"weights": [0.6, 0.2, 0.2], "stds": [0.1, 0.2, 0.2], "lateral_ratio": 0.3}
+    robot = {"weights": [0.6, 0.2, 0.2], "stds": [0.05, 0.1, 0.1], "lateral_ratio": 0.1}
+    velocity, slot = np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([0, 2])
+    means = predicted_mode_velocities(velocity, slot, {"gmm": pedestrian, "robot_gmm": robot, "robot_slots": [2, 3]})
+    # the lateral modes turn the velocity by +-atan(lateral_ratio), keeping its speed
+    for row, ratio in ((0, 0.3), (1, 0.1)):
+        lateral = sorted(means[row, 1:].tolist(), key=lambda v: v[1])
+        angle = math.atan(ratio)
+        np.testing.assert_allclose(lateral, [[math.cos(angle), -math.sin(angle)], [math.cos(angle), math.sin(angle)]],
+                                   atol=1e-6)
+    # a recording made before robot slots were recorded: every slot a pedestrian's
+    old = predicted_mode_velocities(velocity, slot, {"gmm": pedestrian})
+    np.testing.assert_allclose(old[1], old[0])

@@ -208,7 +208,7 @@ class ViewerApp:
     def redraw(self) -> None:
         with self.lock, self.server.atomic():
             for view, (frame, trail, meta) in zip(self.views, self.shown()):
-                view.draw(frame, trail, meta["gmm"], self.overlays, goal_radius=meta["goal_radius"])
+                view.draw(frame, trail, meta, self.overlays, goal_radius=meta["goal_radius"])
             self.panel.refresh()
 
     def _go_live(self, message: str) -> None:

@@ -63,7 +63,9 @@ class Recording:
     """An episode: ``arrays[name]`` is the (T, ...) stack of :class:`Frame` field ``name``;
     ``meta`` says how it was made (``seed``, ``controller``, ``world`` flat options, ``dt``,
     ``arena_size``, ``view_size`` (the drawn square, m), ``num_robots``, ``gmm`` = weights/stds/
-    lateral_ratio)."""
+    lateral_ratio of the pedestrians' motion noise, ``robot_gmm`` the same of the model the safety
+    layers give other robots and ``robot_slots`` = [start, stop) of the observation slots that hold
+    them; recordings made before the last two have no robot slots)."""
 
     arrays: dict[str, np.ndarray]
     meta: dict[str, Any]

@@ -89,6 +89,22 @@ def observed_obstacles(frame: Frame) -> tuple[np.ndarray, ...]:
     return robot, chosen[:, 0:2], chosen[:, 2:4], chosen[:, 4], k
 
 
+def predicted_mode_velocities(velocity: np.ndarray, slot: np.ndarray, meta: dict[str, Any]) -> np.ndarray:
+    """(S, 3, 2) m/s mode means of the observed obstacles' velocities (S, 2) in observation slots
+    ``slot`` (S,): the robots' GMM (``meta["robot_gmm"]``) in the robot slots, the pedestrians'
+    (``meta["gmm"]``) in the others, as the safety layers predict them."""
+    def means(gmm: dict[str, Any], v: np.ndarray) -> np.ndarray:
+        return constant_velocity_gmm(torch.as_tensor(v, dtype=torch.float32).reshape(1, -1, 2), gmm["weights"],
+                                     gmm["stds"], gmm["lateral_ratio"]).means[0].numpy()
+
+    out = means(meta["gmm"], velocity)
+    start, stop = meta.get("robot_slots", (0, 0))
+    robots = (slot >= start) & (slot < stop)
+    if robots.any():
+        out[robots] = means(meta["robot_gmm"], velocity[robots])
+    return out
+
+
 def robot_betas(frame: Frame) -> np.ndarray:
     """(R,) Σβ of each robot over its observed obstacle slots (NaN without a risk level or obstacle)."""
     obs = frame.observations
@@ -125,10 +141,11 @@ class SceneView:
         self._nodes.clear()
         self._static.clear()
 
-    def draw(self, frame: Frame, trail: np.ndarray, gmm: dict[str, Any], overlays: dict[str, bool],
+    def draw(self, frame: Frame, trail: np.ndarray, meta: dict[str, Any], overlays: dict[str, bool],
              goal_radius: float = 0.3) -> None:
-        """Show ``frame``; ``trail`` (T, N, 2) m are the positions up to it; ``gmm`` the oracle's
-        ``weights``/``stds``/``lateral_ratio``; ``overlays`` which of :data:`OVERLAYS` to show."""
+        """Show ``frame``; ``trail`` (T, N, 2) m are the positions up to it; ``meta`` the recording's
+        (its motion models: ``gmm``, ``robot_gmm``, ``robot_slots``); ``overlays`` which of
+        :data:`OVERLAYS` to show."""
         R = len(frame.status)
         n = len(frame.radii)
         scales = np.stack([frame.radii, frame.radii, np.full(n, AGENT_HEIGHT)], axis=1)
@@ -141,9 +158,9 @@ class SceneView:
         self._segments("robot_trail", _lift(robot_steps, 0.01), COLOURS["robot_trail"], overlays["trajectories"], 0.06)
         self._segments("pedestrian_trail", _lift(ped_steps, 0.005), COLOURS["pedestrian_trail"],
                        overlays["trajectories"], 0.03)
-        self._draw_safety(frame, gmm, overlays)
+        self._draw_safety(frame, meta, overlays)
 
-    def _draw_safety(self, frame: Frame, gmm: dict[str, Any], overlays: dict[str, bool]) -> None:
+    def _draw_safety(self, frame: Frame, meta: dict[str, Any], overlays: dict[str, bool]) -> None:
         """Safety rings and predicted mode velocities of the running robots' observed obstacles."""
         robot, position, velocity, radius, k = observed_obstacles(frame)
         running = frame.status[robot] == RUNNING  # ended robots have left the world
@@ -154,8 +171,7 @@ class SceneView:
             rings = ring_segments(frame.positions[robot][chosen], safety[chosen], AGENT_HEIGHT + 0.02)
             self._segments(key, rings, COLOURS[key], overlays["safety_radius"], 0.04)
         self._draw_betas(frame, overlays["safety_radius"])
-        means = constant_velocity_gmm(torch.as_tensor(velocity, dtype=torch.float32).reshape(1, -1, 2),
-                                      gmm["weights"], gmm["stds"], gmm["lateral_ratio"]).means[0].numpy()  # (S, 3, 2)
+        means = predicted_mode_velocities(velocity, k, meta)
         for m, colour in enumerate(COLOURS["modes"]):
             arrows = np.stack([position, position + PREDICTION_HORIZON * means[:, m]], axis=1)
             self._arrows(f"mode_{m}", _lift(arrows, AGENT_HEIGHT + 0.05), colour, overlays["predictions"])

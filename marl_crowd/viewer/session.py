@@ -118,13 +118,17 @@ class Session:
 
     def recording(self) -> Recording:
         """The current episode so far."""
-        noise = self.world.config.motion_noise
+        noise, robot_gmm = self.world.config.motion_noise, self.world.config.robot_gmm
+        slots = self.world.layout.robot_slots
         meta = {"seed": self.seed, "controller": self.controller_name, "world": self.world_options,
                 "dt": self.world.config.dt, "arena_size": self.world.config.arena_size,
                 "view_size": self.view_size,
                 "num_robots": self.world.num_robots, "goal_radius": self.world.config.robot.goal_radius,
                 "gmm": {"weights": list(noise.weights), "stds": list(noise.stds),
-                        "lateral_ratio": noise.lateral_ratio}}
+                        "lateral_ratio": noise.lateral_ratio},
+                "robot_gmm": {"weights": list(robot_gmm.weights), "stds": list(robot_gmm.stds),
+                              "lateral_ratio": robot_gmm.lateral_ratio},
+                "robot_slots": [slots.start, slots.stop]}
         return Recording.from_frames(self.frames, meta)
 
     # ------------------------------------------------------------------ internals
