@@ -12,14 +12,14 @@ import pytest
 from marl_crowd.reproduction import experiment as ex
 from marl_crowd.reproduction.paper import TABLE_I, TABLE_II
 from marl_crowd.reproduction.report import aggregate, write_report
-from marl_crowd.reproduction.run import run_cells, spec, status
+from marl_crowd.reproduction.run import chosen_options, run_cells, spec, status, train_options
 from marl_crowd.reproduction.store import ResultStore
 
 SMOKE = ex.BUDGETS["smoke"]
 
 
 def test_the_grid_holds_every_row_of_both_tables_and_the_density_figure():
-    cells = ex.all_cells(ex.BUDGETS["full"])
+    cells = ex.all_cells(ex.BUDGETS["full"], ex.EXPERIMENTS)
     ids = [c.id for c in cells]
     assert len(ids) == len(set(ids))
     learned = [r for r in ex.ROWS if r.learned]
@@ -30,7 +30,8 @@ def test_the_grid_holds_every_row_of_both_tables_and_the_density_figure():
     # density: 7 counts, and the 20-pedestrian point is Table I's cell (no duplicate)
     assert "eval/cvar_bf_unicycle_s2_density_20" not in ids and "eval/cvar_bf_unicycle_s2_default" in ids
     assert "eval/orca_single_integrator_density_35" in ids
-    # every eval cell's needs come earlier in the list, and there are 5 methods x 2 robots x 3 seeds to train
+    # every cell's needs (an eval cell's training, a train cell's tuning trials) come earlier in the
+    # list, and there are 5 methods x 2 robots x 3 seeds to train
     trains = [c for c in cells if c.kind == "train"]
     assert len(trains) == len({r.method for r in learned}) * 2 * 3
     position = {c.id: i for i, c in enumerate(cells)}
@@ -117,37 +118,60 @@ def test_cells_of_unregistered_methods_are_unavailable(tmp_path):
 
 
 @pytest.mark.slow
-def test_train_evaluate_and_resume_a_learned_row(tmp_path):
+def test_tune_train_evaluate_and_resume_a_learned_row(tmp_path):
     store, runs = ResultStore(str(tmp_path / "results")), str(tmp_path / "runs")
-    cells = [c for c in ex.all_cells(SMOKE, ("table1",))
-             if c.id in ("train/ppo_single_integrator_s0", "eval/ppo+sf_single_integrator_s0_default")]
-    assert [c.kind for c in cells] == ["train", "eval"]
-    assert status(cells[1], SMOKE, store) == "blocked"
-    assert run_cells(cells, SMOKE, store, runs).done == 2
-    train = store.read(cells[0])
+    wanted = ("tune/ppo_single_integrator_t", "train/ppo_single_integrator_s0",
+              "eval/ppo+sf_single_integrator_s0_default")
+    cells = [c for c in ex.all_cells(SMOKE, ("tuning", "table1")) if c.id.startswith(wanted)]
+    assert [c.kind for c in cells] == ["tune"] * 3 + ["train", "eval"]
+    assert status(cells[3], SMOKE, store) == status(cells[4], SMOKE, store) == "blocked"  # the tuning first
+    assert run_cells(cells, SMOKE, store, runs).done == 5
+    # the tuning trials: short runs with their options, judged on the validation seeds; the
+    # training run took the options of the one with the best validation SR
+    trials = [store.read(c) for c in cells[:3]]
+    assert trials[2]["trial"] == {"hidden_dims": [256, 256]}
+    assert trials[2]["runs"][0]["seed"] == ex.VALIDATION_FIRST_SEED
+    best = max(range(3), key=lambda k: trials[k]["summary"]["success_rate"]["mean"])
+    train = store.read(cells[3])
+    assert train["spec"]["train"] == json.loads(json.dumps({**train_options(cells[3], SMOKE, store=store)}))
+    for key, value in ex.trials("ppo")[best].items():
+        assert train["spec"]["train"][key] == json.loads(json.dumps(value))
+    assert "| ppo | 2 | hidden_dims=(256, 256) |" in open(write_report(store, SMOKE)[0]).read()
     assert os.path.isfile(os.path.join(store.root, train["policy"]))
     assert train["env_steps"] == SMOKE.env_steps and train["resumed_from_iteration"] == 0
-    assert store.read(cells[1])["controller"].endswith("ppo_single_integrator_s0.pt+sf")
+    assert store.read(cells[4])["controller"].endswith("ppo_single_integrator_s0.pt+sf")
 
     # a cell whose run finished but whose result was lost resumes from the run's checkpoint
-    os.remove(store.cell_path(cells[0]))
-    assert run_cells(cells[:1], SMOKE, store, runs).done == 1
-    assert store.read(cells[0])["resumed_from_iteration"] == SMOKE.iterations
+    os.remove(store.cell_path(cells[3]))
+    assert run_cells(cells[3:4], SMOKE, store, runs).done == 1
+    assert store.read(cells[3])["resumed_from_iteration"] == SMOKE.iterations
 
-    # a tuning trial: a short run with the trial's options, judged on the validation seeds
-    tune = ex.Cell("tune", "single_integrator", method="ppo", seed=0, trial=2)
-    assert run_cells([tune], SMOKE, store, runs).done == 1
-    trial = store.read(tune)
-    assert trial["trial"] == {"hidden_dims": [256, 256]} and trial["runs"][0]["seed"] == ex.VALIDATION_FIRST_SEED
-    assert "| ppo | 2 | hidden_dims=(256, 256) |" in open(write_report(store, SMOKE)[0]).read()
-
-    # an ablation: the same, with its options, judged on the protocol's seeds and reported in its table
+    # an ablation: a short run with its options, judged on the protocol's seeds and reported in its table
     ablate = ex.Cell("ablate", "single_integrator", method="cvar_bf", seed=0, variant="beta_only")
     assert run_cells([ablate], SMOKE, store, runs).done == 1
     result = store.read(ablate)
     assert result["options"] == {"learned_parameters": "beta"} and result["runs"][0]["seed"] == ex.EVAL_FIRST_SEED
     assert result["summary"]["mean_delta_r"]["mean"] in (0.0, None)  # Delta R fixed at 0
     assert "| beta_only | cvar_bf, learned_parameters=beta |" in open(write_report(store, SMOKE)[0]).read()
+
+
+def test_train_cells_take_the_best_tuning_trial_once_all_have_run(tmp_path):
+    store, full = ResultStore(str(tmp_path)), ex.BUDGETS["full"]
+    train = ex.train_cell("cvar_bf", "single_integrator", 0)
+    tunes = [c for c in ex.experiment_cells("tuning", full) if c.id in train.needs]
+    assert [c.trial for c in tunes] == [0, 1, 2] and status(train, full, store) == "blocked"
+    with pytest.raises(LookupError, match="tune/cvar_bf_single_integrator_t0"):
+        spec(train, full, store)
+    for cell, sr in zip(tunes, (60.0, 70.0, 65.0)):
+        assert chosen_options("cvar_bf", "single_integrator", full, store) is None  # not all trials yet
+        store.write(cell, spec(cell, full), {"summary": {"success_rate": {"mean": sr, "std": 1.0}}})
+    assert chosen_options("cvar_bf", "single_integrator", full, store) == ex.trials("cvar_bf")[1]
+    options = spec(train, full, store)["train"]
+    assert options["iterations"] == full.iterations and options["learning_rate"] == ex.AUTHORS_PPO["learning_rate"]
+    assert status(train, full, store) == "todo"
+    # an eval cell of that method waits for the train cell, not for the tuning any more
+    needing = ex.Cell("eval", "single_integrator", row="cvar_bf", case="default", seed=0, needs=(train.id,))
+    assert status(needing, full, store) == "blocked"
 
 
 def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds():

@@ -10,8 +10,9 @@ what ``scripts/reproduce.py --only`` matches.
 The ``tuning`` experiment gives every learned method the same number of **tune cells**
 (``tune/<method>_<robot_model>_t<k>``): a short training run with one set of training options
 (:data:`COMMON_TRIALS`, then the method's own :data:`METHOD_TRIALS`), evaluated on validation
-seeds disjoint from the reported ones. The options the full runs use
-(``marl_crowd.reproduction.run.METHOD_TRAIN_OPTIONS``) are chosen from its table.
+seeds disjoint from the reported ones. A train cell needs its method's tune cells and trains
+with the options of the one with the highest validation SR
+(``marl_crowd.reproduction.run.chosen_options``).
 """
 
 from __future__ import annotations
@@ -174,8 +175,10 @@ class Cell:
 
 
 def train_cell(method: str, robot_model: str, seed: int) -> Cell:
-    """The train cell of ``method`` for ``robot_model`` and training ``seed``."""
-    return Cell("train", robot_model, method=method, seed=seed)
+    """The train cell of ``method`` for ``robot_model`` and training ``seed``; it needs the
+    method's tuning trials (it trains with the best one's options)."""
+    tunes = tuple(Cell("tune", robot_model, method=method, seed=0, trial=k).id for k in range(len(trials(method))))
+    return Cell("train", robot_model, method=method, seed=seed, needs=tunes)
 
 
 def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Cell]:

@@ -165,7 +165,9 @@ def tuning_table(store: ResultStore, budget: Budget) -> str:
     if not results:
         return "No tuning trial has run yet.\n"
     lines = [f"{budget.tune_iterations} iterations x {budget.num_envs} x {budget.steps_per_env} steps per trial, "
-             f"validation seeds 2000..{2000 + budget.validation_seeds - 1} x {budget.eval_episodes} episodes.", ""]
+             f"validation seeds 2000..{2000 + budget.validation_seeds - 1} x {budget.eval_episodes} episodes. "
+             "In bold the best trial of each method: once all of a method's trials have run, its training "
+             "cells train with that trial's options.", ""]
     for model in ROBOT_MODELS:
         cells = [c for c in experiment_cells("tuning", budget) if c.robot_model == model and c.id in results]
         if not cells:

@@ -27,15 +27,15 @@ from marl_crowd.reproduction.experiment import (
     VALIDATION_FIRST_SEED,
     Budget,
     Cell,
+    experiment_cells,
     trials,
 )
 from marl_crowd.reproduction.store import ResultStore
 
 #: Training options every learned method gets on top of ``TrainConfig``'s defaults (the paper's
-#: task), and per method after the tuning trials (docs/reproduction/tuning.md): the same budget,
-#: only the method's own settings differ.
+#: task); a train cell adds its method's chosen tuning trial (:func:`chosen_options`): the same
+#: budget for all, only the method's own settings differ.
 COMMON_TRAIN_OPTIONS: dict[str, Any] = {"save_interval": 25}
-METHOD_TRAIN_OPTIONS: dict[str, dict[str, Any]] = {}
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 TRAIN_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train.py")
 PREDICTOR_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train_predictor.py")
@@ -49,9 +49,31 @@ def predictor_path(runs_root: str) -> str:
     return os.path.join(runs_root, "predictor.pt")
 
 
-def train_options(cell: Cell, budget: Budget, runs_root: str | None = None) -> dict[str, Any]:
-    """``scripts/train.py`` options (flag name -> value) of a train or tune cell; with
-    ``runs_root``, the predictor path of the methods that need one."""
+def tuning_cells(method: str, robot_model: str, budget: Budget) -> list[Cell]:
+    """The tuning trials of ``method`` for ``robot_model``."""
+    return [c for c in experiment_cells("tuning", budget) if c.method == method and c.robot_model == robot_model]
+
+
+def chosen_options(method: str, robot_model: str, budget: Budget, store: ResultStore) -> dict[str, Any] | None:
+    """The training options of ``method``'s full runs for ``robot_model``: those of its tuning trial
+    with the highest validation SR (the first of equals), once all its trials have run with the
+    current settings; None before. A method without tuning trials trains with the defaults ({})."""
+    cells = tuning_cells(method, robot_model, budget)
+    results = [store.read(c) if store.is_current(c, spec(c, budget)) else None for c in cells]
+    if any(result is None for result in results):
+        return None
+    if not cells:
+        return {}
+    best = max(range(len(cells)), key=lambda i: results[i]["summary"]["success_rate"]["mean"])
+    return dict(trials(method)[cells[best].trial])
+
+
+def train_options(cell: Cell, budget: Budget, runs_root: str | None = None,
+                  store: ResultStore | None = None) -> dict[str, Any]:
+    """``scripts/train.py`` options (flag name -> value) of a train, tune or ablate cell; with
+    ``runs_root``, the predictor path of the methods that need one. A train cell's options include
+    its method's chosen tuning trial, read from ``store`` (:func:`chosen_options`; an error before
+    the tuning has run)."""
     base = {"method": cell.method, "robot_model": cell.robot_model, "seed": cell.seed,
             "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env, **COMMON_TRAIN_OPTIONS}
     if runs_root is not None and cell.method in NEEDS_PREDICTOR:
@@ -60,7 +82,11 @@ def train_options(cell: Cell, budget: Budget, runs_root: str | None = None) -> d
         return {**base, "iterations": budget.tune_iterations, **trials(cell.method)[cell.trial]}
     if cell.kind == "ablate":
         return {**base, "iterations": budget.tune_iterations, **ABLATIONS[cell.variant][1]}
-    return {**base, "iterations": budget.iterations, **METHOD_TRAIN_OPTIONS.get(cell.method, {})}
+    chosen = None if store is None else chosen_options(cell.method, cell.robot_model, budget, store)
+    if chosen is None:
+        raise LookupError(f"{cell.id} trains with its method's best tuning trial: run "
+                          f"{', '.join(c.id for c in tuning_cells(cell.method, cell.robot_model, budget))} first")
+    return {**base, "iterations": budget.iterations, **chosen}
 
 
 def controller_name(cell: Cell, store: ResultStore) -> str:
@@ -83,10 +109,11 @@ def eval_world(cell: Cell) -> dict[str, Any]:
     return {"robot_model": cell.robot_model, **EVAL_OPTIONS, **CASES[cell.case]}
 
 
-def spec(cell: Cell, budget: Budget) -> dict[str, Any]:
-    """What running ``cell`` now would do; a saved result with another spec is stale."""
+def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[str, Any]:
+    """What running ``cell`` now would do; a saved result with another spec is stale. A train
+    cell's spec needs the ``store`` (its options come from the tuning results there)."""
     if cell.kind == "train":
-        return {"budget": budget.name, "train": train_options(cell, budget)}
+        return {"budget": budget.name, "train": train_options(cell, budget, store=store)}
     if cell.kind in ("tune", "ablate"):
         seeds, first = _short_run_seeds(cell, budget)
         return {"budget": budget.name, "train": train_options(cell, budget), "seeds": seeds,
@@ -123,22 +150,22 @@ def available(cell: Cell) -> str | None:
 
 def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
     """One of ``done``, ``todo``, ``stale`` (a result with another spec), ``failed`` (it raised
-    with this spec), ``blocked`` (a train cell it needs is not done) or ``unavailable`` (see
-    :func:`available`)."""
-    current = store.is_current(cell, spec(cell, budget))
+    with this spec), ``blocked`` (a train cell it needs is not done, or a train cell's tuning
+    trials) or ``unavailable`` (see :func:`available`)."""
+    if available(cell):
+        return "unavailable"
+    train = _train_cell_of(cell) if cell.kind == "eval" and cell.needs else cell if cell.kind == "train" else None
+    if train is not None and chosen_options(train.method, train.robot_model, budget, store) is None:
+        return "blocked"
+    current = store.is_current(cell, spec(cell, budget, store))
     if current:
         return "done"
     if current is False:
         return "stale"
-    if store.failure(cell, spec(cell, budget)):
+    if store.failure(cell, spec(cell, budget, store)):
         return "failed"
-    if available(cell):
-        return "unavailable"
-    for need in cell.needs:
-        train = _train_cell_of(cell)
-        assert need == train.id
-        if not store.is_current(train, spec(train, budget)):
-            return "blocked"
+    if train is not cell and train is not None and not store.is_current(train, spec(train, budget, store)):
+        return "blocked"
     return "todo"
 
 
@@ -163,14 +190,15 @@ class Progress:
                    for k, n in remaining.items())
 
 
-def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None) -> dict[str, Any]:
+def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None,
+              store: ResultStore | None = None) -> dict[str, Any]:
     """Train (or resume) the run of a train or tune cell in ``runs_root/<cell id>`` through
     ``scripts/train.py``; returns what the run was (its directory, steps, speed, curves)."""
     from marl_crowd import training
     from marl_crowd.learning_curves import curve
 
     run_dir = os.path.join(runs_root, cell.id)
-    options = train_options(cell, budget, runs_root)
+    options = train_options(cell, budget, runs_root, store)
     if "predictor" in options and not os.path.isfile(options["predictor"]):
         _run_logged([sys.executable, PREDICTOR_SCRIPT, "--out", options["predictor"]],
                     options["predictor"][: -len(".pt")] + ".log", "the learned trajectory predictor")
@@ -214,7 +242,7 @@ def _flags(options: dict[str, Any]) -> list[str]:
 
 def run_train(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, threads: int | None) -> dict[str, Any]:
     """Train (or resume) ``cell``'s run and ship its policy; returns the train cell's result."""
-    result = train_run(cell, budget, runs_root, threads)
+    result = train_run(cell, budget, runs_root, threads, store)
     policy = store.policy_path(cell)
     os.makedirs(os.path.dirname(policy), exist_ok=True)
     shutil.copyfile(os.path.join(runs_root, cell.id, "policy.pt"), policy)
@@ -302,7 +330,8 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
         elif state == "stale":
             print(f"skip {cell.id}: its saved result was made with other settings (--redo replaces it)")
         elif state == "failed":
-            print(f"skip {cell.id}: it failed before ({store.failure(cell, spec(cell, budget))}; --redo retries it)")
+            print(f"skip {cell.id}: it failed before ({store.failure(cell, spec(cell, budget, store))}; "
+                  "--redo retries it)")
     progress, start = Progress(len(todo)), time.perf_counter()
     for i, cell in enumerate(todo):
         if stop_after is not None and time.perf_counter() - start > stop_after:
@@ -324,9 +353,9 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
             else:
                 result = run_eval(cell, budget, store)
             elapsed = time.perf_counter() - t0
-            store.write(cell, spec(cell, budget), {**result, "provenance": provenance()}, overwrite=True)
+            store.write(cell, spec(cell, budget, store), {**result, "provenance": provenance()}, overwrite=True)
         except (RuntimeError, ValueError) as error:  # this cell cannot run (e.g. agents that cannot be placed)
-            store.write_failure(cell, spec(cell, budget), f"{type(error).__name__}: {error}")
+            store.write_failure(cell, spec(cell, budget, store), f"{type(error).__name__}: {error}")
             progress.failed.append(cell.id)
             print(f"[{i + 1}/{len(todo)}] {cell.id} FAILED: {error}", flush=True)
             continue
