@@ -146,9 +146,11 @@ def test_tune_train_evaluate_and_resume_a_learned_row(tmp_path):
     assert run_cells(cells[3:4], SMOKE, store, runs).done == 1
     assert store.read(cells[3])["resumed_from_iteration"] == SMOKE.iterations
 
-    # an ablation: a short run with its options, judged on the protocol's seeds and reported in its table
-    ablate = ex.Cell("ablate", "single_integrator", method="cvar_bf", seed=0, variant="beta_only")
-    assert run_cells([ablate], SMOKE, store, runs).done == 1
+    # an ablation: after the proposed method's tuning, a short run with its options, judged on the
+    # protocol's seeds and reported in its table
+    ablate = next(c for c in ex.experiment_cells("ablations", SMOKE) if c.id == "ablate/beta_only_single_integrator")
+    tunes = [c for c in ex.experiment_cells("tuning", SMOKE) if c.id in ablate.needs]
+    assert run_cells([*tunes, ablate], SMOKE, store, runs).done == 4
     result = store.read(ablate)
     assert result["options"] == {"learned_parameters": "beta"} and result["runs"][0]["seed"] == ex.EVAL_FIRST_SEED
     assert result["summary"]["mean_delta_r"]["mean"] in (0.0, None)  # Delta R fixed at 0
@@ -189,22 +191,27 @@ def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds
     assert options["train"]["iterations"] == ex.BUDGETS["full"].tune_iterations
 
 
-def test_ablations_are_the_proposed_method_in_a_tuning_budget_on_the_reported_seeds(load_script):
-    from marl_crowd.reproduction.run import _flags, train_options
+def test_ablations_are_the_tuned_proposed_method_in_a_tuning_budget_on_the_reported_seeds(load_script, tmp_path):
+    from marl_crowd.reproduction.run import _flags
 
-    full = ex.BUDGETS["full"]
+    full, store = ex.BUDGETS["full"], ResultStore(str(tmp_path))
     cells = ex.experiment_cells("ablations", full)
     assert {c.variant for c in cells} == set(ex.ABLATIONS) and {c.robot_model for c in cells} == set(ex.ROBOT_MODELS)
     assert cells[0].id == "ablate/through_layer_single_integrator"
     assert {c.method for c in cells} == {"cvar_bf", "cvar_bf_latent"}
+    assert all(status(c, full, store) == "blocked" for c in cells)  # the proposed method's tuning first
+    for tune in ex.experiment_cells("tuning", full):
+        if tune.method == ex.ABLATED_METHOD:  # trial 2 (alpha 1) best
+            store.write(tune, spec(tune, full), {"summary": {"success_rate": {"mean": 50.0 + tune.trial, "std": 1}}})
     parse = load_script("train").parse
     for cell in cells:
-        options = spec(cell, full)
+        assert status(cell, full, store) == "todo"
+        options = spec(cell, full, store)
         assert options["first_seed"] == ex.EVAL_FIRST_SEED and options["seeds"] == full.eval_seeds
-        assert options["train"]["iterations"] == full.tune_iterations
+        assert options["train"]["iterations"] == full.tune_iterations and options["train"]["alpha"] == 1.0
         # every option is a train.py flag, and reaches its TrainConfig field
-        _, args = parse(["--run-dir", "unused", *_flags(train_options(cell, full))])
-        for key, value in ex.ABLATIONS[cell.variant][1].items():
+        _, args = parse(["--run-dir", "unused", *_flags(train_options(cell, full, store=store))])
+        for key, value in {**ex.trials(ex.ABLATED_METHOD)[2], **ex.ABLATIONS[cell.variant][1]}.items():
             assert getattr(args, key) == value
     assert {c.id for c in ex.all_cells(full, ("ablations",))} == {c.id for c in cells}
 

@@ -125,8 +125,11 @@ METHOD_TRIALS: dict[str, tuple[dict[str, Any], ...]] = {
 
 
 #: The ablations the paper implies, of the proposed method (``cvar_bf``): variant -> (method,
-#: training options). Each is trained once (seed 0) with a tuning trial's budget and evaluated with
-#: the protocol (the reported seeds), ``through_layer`` being the method itself in the same budget.
+#: training options over the proposed method's chosen tuning trial, so that a variant changes one
+#: thing of the method as the sweep trains it). Each is trained once (seed 0) with a tuning trial's
+#: budget and evaluated with the protocol (the reported seeds), ``through_layer`` being the method
+#: itself in the same budget.
+ABLATED_METHOD = "cvar_bf"
 ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "through_layer": ("cvar_bf", {}),
     "latent": ("cvar_bf_latent", {}),  # the Gaussian over the layer's inputs (the paper's code)
@@ -174,11 +177,15 @@ class Cell:
         return f"{self.method}_{self.robot_model}_s{self.seed}.pt"
 
 
+def tuning_ids(method: str, robot_model: str) -> tuple[str, ...]:
+    """The ids of ``method``'s tuning trials for ``robot_model``."""
+    return tuple(Cell("tune", robot_model, method=method, seed=0, trial=k).id for k in range(len(trials(method))))
+
+
 def train_cell(method: str, robot_model: str, seed: int) -> Cell:
     """The train cell of ``method`` for ``robot_model`` and training ``seed``; it needs the
     method's tuning trials (it trains with the best one's options)."""
-    tunes = tuple(Cell("tune", robot_model, method=method, seed=0, trial=k).id for k in range(len(trials(method))))
-    return Cell("train", robot_model, method=method, seed=seed, needs=tunes)
+    return Cell("train", robot_model, method=method, seed=seed, needs=tuning_ids(method, robot_model))
 
 
 def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Cell]:
@@ -194,7 +201,8 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     tune cells, trial 0 of every method first; ``ablations``: ablate cells, single integrator first)."""
     cells: list[Cell] = []
     if experiment == "ablations":
-        return [Cell("ablate", model, method=method, seed=0, variant=variant) for model in ROBOT_MODELS
+        return [Cell("ablate", model, method=method, seed=0, variant=variant,
+                     needs=tuning_ids(ABLATED_METHOD, model)) for model in ROBOT_MODELS
                 for variant, (method, _) in ABLATIONS.items()]
     if experiment == "tuning":
         methods = list(dict.fromkeys(row.method for row in ROWS if row.learned))

@@ -16,6 +16,7 @@ from typing import Any
 
 from marl_crowd.evaluation import label
 from marl_crowd.reproduction.experiment import (
+    ABLATED_METHOD,
     ABLATIONS,
     DENSITIES,
     ROBOT_MODELS,
@@ -196,7 +197,8 @@ def ablation_table(store: ResultStore, budget: Budget) -> str:
         return "No ablation has run yet (`python scripts/reproduce.py --experiments ablations`).\n"
     lines = [f"One training run each (seed 0, {budget.tune_iterations} iterations x {budget.num_envs} x "
              f"{budget.steps_per_env} steps, a tuning trial's budget), evaluated with the protocol "
-             f"({budget.eval_seeds} x {budget.eval_episodes} episodes from seed 1000).", ""]
+             f"({budget.eval_seeds} x {budget.eval_episodes} episodes from seed 1000). Every variant trains with "
+             f"the options of {ABLATED_METHOD}'s best tuning trial of its robot model, then its own.", ""]
     metrics = ("success_rate", "collision_rate", "timeout_rate", "traj_time", "infeasible_rate", "mean_beta",
                "mean_delta_r")
     for model in ROBOT_MODELS:

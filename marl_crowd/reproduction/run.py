@@ -20,6 +20,7 @@ from typing import Any
 
 import marl_crowd
 from marl_crowd.reproduction.experiment import (
+    ABLATED_METHOD,
     ABLATIONS,
     CASES,
     EVAL_FIRST_SEED,
@@ -72,20 +73,22 @@ def train_options(cell: Cell, budget: Budget, runs_root: str | None = None,
                   store: ResultStore | None = None) -> dict[str, Any]:
     """``scripts/train.py`` options (flag name -> value) of a train, tune or ablate cell; with
     ``runs_root``, the predictor path of the methods that need one. A train cell's options include
-    its method's chosen tuning trial, read from ``store`` (:func:`chosen_options`; an error before
-    the tuning has run)."""
+    its method's chosen tuning trial, an ablate cell's the proposed method's and then its variant's,
+    read from ``store`` (:func:`chosen_options`; an error before the tuning has run)."""
     base = {"method": cell.method, "robot_model": cell.robot_model, "seed": cell.seed,
             "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env, **COMMON_TRAIN_OPTIONS}
     if runs_root is not None and cell.method in NEEDS_PREDICTOR:
         base["predictor"] = predictor_path(runs_root)
     if cell.kind == "tune":
         return {**base, "iterations": budget.tune_iterations, **trials(cell.method)[cell.trial]}
-    if cell.kind == "ablate":
-        return {**base, "iterations": budget.tune_iterations, **ABLATIONS[cell.variant][1]}
-    chosen = None if store is None else chosen_options(cell.method, cell.robot_model, budget, store)
+    # train cells take their method's best tuning trial, ablations the proposed method's
+    tuned = ABLATED_METHOD if cell.kind == "ablate" else cell.method
+    chosen = None if store is None else chosen_options(tuned, cell.robot_model, budget, store)
     if chosen is None:
-        raise LookupError(f"{cell.id} trains with its method's best tuning trial: run "
-                          f"{', '.join(c.id for c in tuning_cells(cell.method, cell.robot_model, budget))} first")
+        raise LookupError(f"{cell.id} trains with {tuned}'s best tuning trial: run "
+                          f"{', '.join(c.id for c in tuning_cells(tuned, cell.robot_model, budget))} first")
+    if cell.kind == "ablate":
+        return {**base, "iterations": budget.tune_iterations, **chosen, **ABLATIONS[cell.variant][1]}
     return {**base, "iterations": budget.iterations, **chosen}
 
 
@@ -116,7 +119,7 @@ def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[s
         return {"budget": budget.name, "train": train_options(cell, budget, store=store)}
     if cell.kind in ("tune", "ablate"):
         seeds, first = _short_run_seeds(cell, budget)
-        return {"budget": budget.name, "train": train_options(cell, budget), "seeds": seeds,
+        return {"budget": budget.name, "train": train_options(cell, budget, store=store), "seeds": seeds,
                 "episodes": budget.eval_episodes, "first_seed": first}
     return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": budget.eval_seeds,
             "episodes": budget.eval_episodes, "first_seed": EVAL_FIRST_SEED,
@@ -156,6 +159,8 @@ def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
         return "unavailable"
     train = _train_cell_of(cell) if cell.kind == "eval" and cell.needs else cell if cell.kind == "train" else None
     if train is not None and chosen_options(train.method, train.robot_model, budget, store) is None:
+        return "blocked"
+    if cell.kind == "ablate" and chosen_options(ABLATED_METHOD, cell.robot_model, budget, store) is None:
         return "blocked"
     current = store.is_current(cell, spec(cell, budget, store))
     if current:
@@ -249,12 +254,12 @@ def run_train(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, th
     return {**result, "policy": os.path.relpath(policy, store.root)}
 
 
-def run_short(cell: Cell, budget: Budget, runs_root: str, threads: int | None) -> dict[str, Any]:
+def run_short(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, threads: int | None) -> dict[str, Any]:
     """A tuning trial or an ablation: a short run with its options, evaluated on the validation
     seeds (tune) or the protocol's (ablate)."""
     from marl_crowd.evaluation import evaluate
 
-    result = train_run(cell, budget, runs_root, threads)
+    result = train_run(cell, budget, runs_root, threads, store)
     seeds, first_seed = _short_run_seeds(cell, budget)
     start = time.perf_counter()
     evaluation = evaluate(os.path.join(runs_root, cell.id, "policy.pt"), seeds=seeds, episodes=budget.eval_episodes,
@@ -349,7 +354,7 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
             if cell.kind == "train":
                 result = run_train(cell, budget, store, runs_root, threads)
             elif cell.kind in ("tune", "ablate"):
-                result = run_short(cell, budget, runs_root, threads)
+                result = run_short(cell, budget, store, runs_root, threads)
             else:
                 result = run_eval(cell, budget, store)
             elapsed = time.perf_counter() - t0
