@@ -117,7 +117,9 @@ COMMON_TRIALS: tuple[dict[str, Any], ...] = ({}, AUTHORS_PPO)
 #: One more trial per method, of its own settings (the same count for every method).
 METHOD_TRIALS: dict[str, tuple[dict[str, Any], ...]] = {
     "ppo": ({"hidden_dims": (256, 256)},),
-    "cvar_bf": ({"alpha": 1.0},),  # the authors' alpha; 2 matches Table I's optimisation rows here
+    # alpha 1: the gain our runs of the authors' simulator used (issue 10); their config/env/env.yaml has 2,
+    # TrainConfig's default, with which our optimisation rows match Table I
+    "cvar_bf": ({"alpha": 1.0},),
     "crowdnav_cv": ({"hidden_dims": (256, 256)},),
     "crowdnav_inferred": ({"hidden_dims": (256, 256)},),
     "barriernet": ({"hidden_dims": (256, 256)},),
