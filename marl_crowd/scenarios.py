@@ -575,7 +575,6 @@ def place_agents(
     )
 
 
-
 @numba.njit(cache=True)
 def _settle_first_draws(draws, blocked, radii, taken, taken_radii, gap, agent):
     """The first placement round of pedestrians ``agent``, ``agent + 1``, ... of the paper scenario,

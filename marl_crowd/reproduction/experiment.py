@@ -179,9 +179,14 @@ class Cell:
         return f"{self.method}_{self.robot_model}_s{self.seed}.pt"
 
 
+def tuning_cells(method: str, robot_model: str) -> list[Cell]:
+    """``method``'s tuning trials for ``robot_model``, trial 0 first."""
+    return [Cell("tune", robot_model, method=method, seed=0, trial=k) for k in range(len(trials(method)))]
+
+
 def tuning_ids(method: str, robot_model: str) -> tuple[str, ...]:
     """The ids of ``method``'s tuning trials for ``robot_model``."""
-    return tuple(Cell("tune", robot_model, method=method, seed=0, trial=k).id for k in range(len(trials(method))))
+    return tuple(cell.id for cell in tuning_cells(method, robot_model))
 
 
 def train_cell(method: str, robot_model: str, seed: int) -> Cell:

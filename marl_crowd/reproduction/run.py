@@ -28,8 +28,9 @@ from marl_crowd.reproduction.experiment import (
     VALIDATION_FIRST_SEED,
     Budget,
     Cell,
-    experiment_cells,
     trials,
+    tuning_cells,
+    tuning_ids,
 )
 from marl_crowd.reproduction.store import ResultStore
 
@@ -50,23 +51,27 @@ def predictor_path(runs_root: str) -> str:
     return os.path.join(runs_root, "predictor.pt")
 
 
-def tuning_cells(method: str, robot_model: str, budget: Budget) -> list[Cell]:
-    """The tuning trials of ``method`` for ``robot_model``."""
-    return [c for c in experiment_cells("tuning", budget) if c.method == method and c.robot_model == robot_model]
-
-
 def chosen_options(method: str, robot_model: str, budget: Budget, store: ResultStore) -> dict[str, Any] | None:
     """The training options of ``method``'s full runs for ``robot_model``: those of its tuning trial
     with the highest validation SR (the first of equals), once all its trials have run with the
-    current settings; None before. A method without tuning trials trains with the defaults ({})."""
-    cells = tuning_cells(method, robot_model, budget)
-    results = [store.read(c) if store.is_current(c, spec(c, budget)) else None for c in cells]
+    current settings; None before."""
+    cells = tuning_cells(method, robot_model)
+    results = [store.current(c, spec(c, budget)) for c in cells]
     if any(result is None for result in results):
         return None
-    if not cells:
-        return {}
     best = max(range(len(cells)), key=lambda i: results[i]["summary"]["success_rate"]["mean"])
     return dict(trials(method)[cells[best].trial])
+
+
+def _tuned_method(cell: Cell) -> str | None:
+    """The method whose chosen tuning trial ``cell`` trains with or evaluates (None: no training)."""
+    if cell.kind == "ablate":
+        return ABLATED_METHOD
+    if cell.kind == "train":
+        return cell.method
+    if cell.kind == "eval" and cell.needs:
+        return ROW_BY_NAME[cell.row].method
+    return None
 
 
 def train_options(cell: Cell, budget: Budget, runs_root: str | None = None,
@@ -82,11 +87,11 @@ def train_options(cell: Cell, budget: Budget, runs_root: str | None = None,
     if cell.kind == "tune":
         return {**base, "iterations": budget.tune_iterations, **trials(cell.method)[cell.trial]}
     # train cells take their method's best tuning trial, ablations the proposed method's
-    tuned = ABLATED_METHOD if cell.kind == "ablate" else cell.method
+    tuned = _tuned_method(cell)
     chosen = None if store is None else chosen_options(tuned, cell.robot_model, budget, store)
     if chosen is None:
         raise LookupError(f"{cell.id} trains with {tuned}'s best tuning trial: run "
-                          f"{', '.join(c.id for c in tuning_cells(tuned, cell.robot_model, budget))} first")
+                          f"{', '.join(tuning_ids(tuned, cell.robot_model))} first")
     if cell.kind == "ablate":
         return {**base, "iterations": budget.tune_iterations, **chosen, **ABLATIONS[cell.variant][1]}
     return {**base, "iterations": budget.iterations, **chosen}
@@ -157,20 +162,21 @@ def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
     trials) or ``unavailable`` (see :func:`available`)."""
     if available(cell):
         return "unavailable"
-    train = _train_cell_of(cell) if cell.kind == "eval" and cell.needs else cell if cell.kind == "train" else None
-    if train is not None and chosen_options(train.method, train.robot_model, budget, store) is None:
+    tuned = _tuned_method(cell)
+    if tuned is not None and chosen_options(tuned, cell.robot_model, budget, store) is None:
         return "blocked"
-    if cell.kind == "ablate" and chosen_options(ABLATED_METHOD, cell.robot_model, budget, store) is None:
-        return "blocked"
-    current = store.is_current(cell, spec(cell, budget, store))
+    wanted = spec(cell, budget, store)
+    current = store.is_current(cell, wanted)
     if current:
         return "done"
     if current is False:
         return "stale"
-    if store.failure(cell, spec(cell, budget, store)):
+    if store.failure(cell, wanted):
         return "failed"
-    if train is not cell and train is not None and not store.is_current(train, spec(train, budget, store)):
-        return "blocked"
+    if cell.kind == "eval" and cell.needs:
+        train = _train_cell_of(cell)
+        if not store.is_current(train, spec(train, budget, store)):
+            return "blocked"
     return "todo"
 
 

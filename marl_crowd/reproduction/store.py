@@ -56,6 +56,11 @@ class ResultStore:
             return None
         return saved.get("spec") == _jsonable(spec)
 
+    def current(self, cell: Cell, spec: dict[str, Any]) -> dict[str, Any] | None:
+        """``cell``'s saved result when it records ``spec``, else None (none, or a stale one)."""
+        saved = self.read(cell)
+        return saved if saved is not None and saved.get("spec") == _jsonable(spec) else None
+
     def write(self, cell: Cell, spec: dict[str, Any], result: dict[str, Any], overwrite: bool = False) -> str:
         """Save ``result`` of ``cell`` with its ``spec``, atomically; an existing file is kept
         unless ``overwrite``."""
