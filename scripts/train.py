@@ -161,6 +161,11 @@ def train(args: argparse.Namespace, cfg: training.TrainConfig, run_dir: str, che
         runner.learn(iterations)
         if launch.is_main:
             training.export_run_policy(runner, env, cfg, policy_path, overwrite=True)  # the run's own latest export
+        if launch.distributed and dist.is_initialized():
+            # Only rank 0 writes the last checkpoint and the policy, after the other ranks have left
+            # rsl-rl's loop: without this wait a rank could return (and, in a caller that trains
+            # again, e.g. resumes) while the run's files are still being written.
+            dist.barrier()
     except KeyboardInterrupt:
         if launch.is_main:  # rank 0 saves and says so
             save_interrupted(runner, env, cfg, run_dir, launch)
