@@ -11,7 +11,7 @@ import pytest
 
 from marl_crowd.reproduction import experiment as ex
 from marl_crowd.reproduction.paper import TABLE_I, TABLE_II
-from marl_crowd.reproduction.report import aggregate, write_report
+from marl_crowd.reproduction.report import aggregate, compute_estimate, compute_section, write_report
 from marl_crowd.reproduction.run import chosen_options, run_cells, spec, status, train_options
 from marl_crowd.reproduction.store import ResultStore
 
@@ -246,3 +246,39 @@ def test_the_report_shows_the_runtime_table_when_it_has_run(tmp_path):
                    "us_per_robot_step": {"closed form": [1.5, 2.25], "sampled N=100": [10.0, 50.0]}}, f)
     text = open(write_report(store, SMOKE)[0]).read()
     assert "| obstacles | closed form | sampled N=100 |" in text and "| 5 | 2.25 | 50.00 |" in text
+
+
+def test_the_compute_estimate_scales_finished_cells_by_hand(tmp_path):
+    store = ResultStore(str(tmp_path))
+    tune = ex.tuning_cells("ppo", "single_integrator")[0]
+    store.write(tune, spec(tune, SMOKE), {"env_steps_per_second": 1000.0, "wall_seconds_this_call": 30.0,
+                                          "eval_wall_seconds": 4.0, "resumed_from_iteration": 0})
+    done_eval = ex.Cell("eval", "single_integrator", row="cbf_qp", case="default")
+    store.write(done_eval, spec(done_eval, SMOKE), {"wall_seconds": 10.0})
+    failed = ex.Cell("eval", "unicycle", row="orca", case="density_35")
+    store.write_failure(failed, spec(failed, SMOKE), "RuntimeError: could not place pedestrian 34")
+    table = compute_estimate(store, SMOKE)
+    cells = ex.all_cells(SMOKE, ex.EXPERIMENTS)
+
+    steps_per_run = SMOKE.iterations * SMOKE.num_envs * SMOKE.steps_per_env  # the same iterations as a trial
+    episode = 4.0 / (SMOKE.validation_seeds * SMOKE.eval_episodes)  # the trial's evaluation, per episode
+    assert table["tune"]["done"] == 1 and table["tune"]["hours_done"] == pytest.approx(34.0 / 3600)
+    ppo_trials_left = len(ex.trials("ppo")) - 1
+    assert table["tune"]["hours_left"] == pytest.approx(
+        ppo_trials_left * (steps_per_run / 1000.0 + episode * SMOKE.validation_seeds * SMOKE.eval_episodes) / 3600)
+    trains = [c for c in cells if c.kind == "train"]
+    assert table["train"]["left"] == len(trains)
+    assert table["train"]["hours_left"] == pytest.approx(steps_per_run / 1000.0 / 3600)  # only PPO's is known
+    assert table["train"]["unknown"] == len(trains) - 1
+
+    evals = [c for c in cells if c.kind == "eval" and c.id not in (done_eval.id, failed.id)]
+    expected = 0.0
+    for c in evals:
+        if c.robot_model == "single_integrator":  # unicycle ones: nothing measured to go by
+            learned_ppo = ex.ROW_BY_NAME[c.row].learned and ex.ROW_BY_NAME[c.row].method == "ppo"
+            expected += episode * SMOKE.eval_seeds * SMOKE.eval_episodes if learned_ppo else 10.0
+    assert table["eval"]["done"] == 1 and table["eval"]["left"] == len(evals)  # the failed cell is neither
+    assert table["eval"]["hours_left"] == pytest.approx(expected / 3600)
+    assert table["eval"]["unknown"] == sum(c.robot_model == "unicycle" for c in evals)
+    text = "\n".join(compute_section(store, SMOKE))
+    assert f"| train | 0 | 0.0 | {len(trains)} | 0.0 (+{len(trains) - 1} not estimable yet) |" in text

@@ -19,12 +19,15 @@ from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
     ABLATIONS,
     DENSITIES,
+    EXPERIMENTS,
     ROBOT_MODELS,
     ROW_BY_NAME,
     ROWS,
     TABLE_II_CASES,
     TABLE_II_ROWS,
     Budget,
+    Cell,
+    all_cells,
     experiment_cells,
     trials,
 )
@@ -239,6 +242,110 @@ def runtime_section(root: str) -> list[str]:
     return [*lines, ""]
 
 
+def cell_seconds(cell: Cell, result: dict[str, Any]) -> float | None:
+    """Wall-clock seconds ``cell`` took, from its saved result: training (when its run was made in
+    one call, not resumed) plus evaluation. None when the result cannot say."""
+    if cell.kind == "eval":
+        return result.get("wall_seconds")
+    if result.get("resumed_from_iteration", 0) != 0 or "wall_seconds_this_call" not in result:
+        return None
+    return result["wall_seconds_this_call"] + result.get("eval_wall_seconds", 0.0)
+
+
+def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, float]]:
+    """Per cell kind: cells done and left (failed cells are neither), hours measured, and hours the
+    cells left would take, estimated from the finished ones: a training run from its method's
+    measured env-steps/s on that robot model (its training runs', else its short runs'; an
+    ablation's variant without one from the proposed method's), an evaluation from the same row's
+    evaluations, else its method's evaluations of short runs (scaled to the protocol's episodes),
+    else the robot model's."""
+    cells = all_cells(budget, EXPERIMENTS)
+    results = {kind: store.results(kind) for kind in ("eval", "train", "tune", "ablate")}
+    failed = store.failures()
+    measured: dict[tuple, list[float]] = {}
+    for cell in cells:
+        result = results[cell.kind].get(cell.id)
+        if result is None:
+            continue
+        if cell.kind == "eval":
+            keys, value = [("eval", cell.row, cell.robot_model), ("eval", cell.robot_model)], result["wall_seconds"]
+        else:
+            keys = [(f"{cell.kind} steps/s", cell.method, cell.robot_model), ("steps/s", cell.method, cell.robot_model)]
+            value = result.get("env_steps_per_second")
+            # a short run's evaluation: validation seeds (tune) or the protocol's (ablate), per episode
+            seeds = budget.validation_seeds if cell.kind == "tune" else budget.eval_seeds
+            measured.setdefault(("eval episode", cell.method, cell.robot_model), []).append(
+                result["eval_wall_seconds"] / (seeds * budget.eval_episodes))
+        for key in keys if value is not None else ():
+            measured.setdefault(key, []).append(value)
+
+    def mean(*keys: tuple) -> float | None:
+        for key in keys:
+            if measured.get(key):
+                return sum(measured[key]) / len(measured[key])
+        return None
+
+    def training(method: str, robot_model: str, iterations: int) -> float | None:
+        # a method's training runs use its chosen trial's options: their speed first, else its short runs'
+        speed = mean(("train steps/s", method, robot_model), ("steps/s", method, robot_model),
+                     ("steps/s", ABLATED_METHOD, robot_model))
+        return None if speed is None else iterations * budget.num_envs * budget.steps_per_env / speed
+
+    def estimate(cell: Cell) -> float | None:
+        if cell.kind == "train":
+            return training(cell.method, cell.robot_model, budget.iterations)
+        if cell.kind in ("tune", "ablate"):
+            seeds = budget.validation_seeds if cell.kind == "tune" else budget.eval_seeds
+            train = training(cell.method, cell.robot_model, budget.tune_iterations)
+            episode = mean(("eval episode", cell.method, cell.robot_model),
+                           ("eval episode", ABLATED_METHOD, cell.robot_model))
+            return None if train is None or episode is None else train + episode * seeds * budget.eval_episodes
+        row = ROW_BY_NAME[cell.row]
+        episode = mean(("eval episode", row.method, cell.robot_model)) if row.learned else None
+        return mean(("eval", cell.row, cell.robot_model)) or (
+            episode * budget.eval_seeds * budget.eval_episodes if episode else None) or mean(
+            ("eval", cell.robot_model))
+
+    table: dict[str, dict[str, float]] = {}
+    for cell in cells:
+        entry = table.setdefault(cell.kind, {"done": 0, "left": 0, "hours_done": 0.0, "hours_left": 0.0,
+                                             "unknown": 0})
+        result = results[cell.kind].get(cell.id)
+        if result is not None:
+            entry["done"] += 1
+            entry["hours_done"] += (cell_seconds(cell, result) or estimate(cell) or 0.0) / 3600
+        elif cell.id not in failed:
+            seconds = estimate(cell)
+            entry["left"] += 1
+            entry["hours_left"] += (seconds or 0.0) / 3600
+            entry["unknown"] += seconds is None
+    return table
+
+
+def compute_section(store: ResultStore, budget: Budget) -> list[str]:
+    """Markdown of :func:`compute_estimate`, and one proposed-method training run's wall-clock."""
+    table = compute_estimate(store, budget)
+    lines = ["Wall-clock on this machine's CPU, each cell on one thread with a second sweep beside it (two "
+             "sweeps use its two cores). Cells left are estimated from the finished ones "
+             "(`report.compute_estimate`).", "",
+             "| cells | done | hours done | left | hours left (estimate) |", "|---|---:|---:|---:|---:|"]
+    for kind, entry in table.items():
+        unknown = f" (+{entry['unknown']} not estimable yet)" if entry["unknown"] else ""
+        lines.append(f"| {kind} | {entry['done']} | {entry['hours_done']:.1f} | {entry['left']} | "
+                     f"{entry['hours_left']:.1f}{unknown} |")
+    done = sum(e["hours_done"] for e in table.values())
+    left = sum(e["hours_left"] for e in table.values())
+    lines += ["", f"The whole sweep: {done + left:.0f} core-hours ({done:.0f} done), about {(done + left) / 2:.0f} "
+              "hours with two sweeps side by side."]
+    proposed = [cell_seconds(c, r) for c in all_cells(budget, EXPERIMENTS) if c.kind == "train" and
+                c.method == ABLATED_METHOD and (r := store.results("train").get(c.id)) is not None]
+    proposed = [s for s in proposed if s is not None]
+    if proposed:
+        lines.append(f"One proposed-method training run ({budget.env_steps / 1e6:.1f} M steps): "
+                     f"{sum(proposed) / len(proposed) / 60:.0f} min (mean of {len(proposed)}).")
+    return [*lines, ""]
+
+
 def write_report(store: ResultStore, budget: Budget) -> list[str]:
     """Write ``README.md`` (both tables and the figure's table), ``results.json`` and
     ``density.png`` under the store's root; returns the paths."""
@@ -296,6 +403,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         "## Ablations of the proposed method",
         "",
         ablation_table(store, budget),
+        "## Compute",
+        "",
+        *compute_section(store, budget),
     ])
     paths = [os.path.join(store.root, name) for name in ("README.md", "results.json", "density.png")]
     with open(paths[0], "w") as f:
