@@ -12,7 +12,7 @@ import pytest
 from marl_crowd.reproduction import experiment as ex
 from marl_crowd.reproduction.paper import TABLE_I, TABLE_II
 from marl_crowd.reproduction.report import aggregate, compute_estimate, compute_section, write_report
-from marl_crowd.reproduction.run import chosen_options, run_cells, spec, status, train_options
+from marl_crowd.reproduction.run import chosen_options, controller_name, run_cells, spec, status, train_options
 from marl_crowd.reproduction.store import ResultStore
 
 SMOKE = ex.BUDGETS["smoke"]
@@ -39,6 +39,21 @@ def test_the_grid_holds_every_row_of_both_tables_and_the_density_figure():
     assert {c.id for c in ex.experiment_cells("table2", ex.BUDGETS["full"])} >= {
         "eval/ppo+sf_single_integrator_s0_ood_orca", "eval/cvar_bf_qp_single_integrator_ood_large"}
 
+
+
+def test_the_held_radius_diagnostic_evaluates_learned_policies_only_with_the_option(tmp_path):
+    full, store = ex.BUDGETS["full"], ResultStore(str(tmp_path))
+    held = [c for c in ex.experiment_cells("table2", full) if c.case == "ood_large_held"]
+    assert {c.row for c in held} == {name for name in ex.TABLE_II_ROWS if ex.ROW_BY_NAME[name].learned}
+    assert len(held) == 3 * len({c.row for c in held})  # every training seed
+    filtered = next(c for c in held if c.row == "ppo+sf" and c.seed == 1)
+    policy = store.policy_path(ex.train_cell("ppo", "single_integrator", 1))
+    assert controller_name(filtered, store) == policy + "[hold_unseen_inputs=True]+sf"  # the option is the policy's
+    assert spec(filtered, full)["policy_options"] == {"hold_unseen_inputs": True}
+    assert spec(filtered, full)["world"] == spec(ex.Cell("eval", "single_integrator", row="ppo+sf", case="ood_large",
+                                                         seed=1), full)["world"]  # the same world as case III
+    plain = ex.Cell("eval", "single_integrator", row="ppo+sf", case="ood_large", seed=1)
+    assert controller_name(plain, store) == policy + "+sf" and "policy_options" not in spec(plain, full)
 
 def test_the_paper_values_are_the_tables_cells():
     # spot checks against the paper's LaTeX (Tables I and II)

@@ -175,6 +175,49 @@ def test_export_reproduces_actions(tmp_path):
         policy.reset(torch.ones(obs.shape[0], dtype=torch.bool))  # no memory to forget
 
 
+
+@pytest.mark.parametrize("method", ["ppo", "cvar_bf"])
+def test_held_unseen_inputs_ignore_what_never_varied_in_training(method, tmp_path):
+    from marl_crowd import make_controller
+    from marl_crowd.training import export_run_policy
+    from policies.observation.robot import OBSTACLE_RADIUS, RADIUS, ROBOT_STATE_DIM
+
+    cfg = TrainConfig(method=method, **SMALL)
+    runner, env = make_runner(cfg)
+    runner.learn(1)
+    path = str(tmp_path / "policy.pt")
+    export_run_policy(runner, env, cfg, path)
+    plain, held = load_policy(path), load_policy(path, hold_unseen=True)
+    std = plain.actor.obs_normalizer._std[0]
+    radius = ROBOT_STATE_DIM + OBSTACLE_RADIUS  # the first slot's pedestrian radius: equal for all in training
+    assert std[radius] == 0 and torch.isinf(held.actor.obs_normalizer._std[0][radius])
+    assert torch.equal(held.actor.obs_normalizer._std[0][std > 0], std[std > 0])  # every other input as trained
+    obs = env.get_observations()["policy"]
+    torch.testing.assert_close(held(obs), plain(obs), rtol=0, atol=1e-5)  # as trained in the training world
+    larger = obs.clone()
+    larger[:, radius] += 0.1  # larger pedestrians: a 10-sigma input to the plain policy
+    assert not torch.allclose(plain(larger), plain(obs), atol=1e-3)
+    if method == "ppo":  # the network alone decides: holding the radius gives the training world's controls
+        torch.testing.assert_close(held(larger), held(obs), rtol=0, atol=1e-5)
+    else:  # the network's outputs are the training world's; the layer (not checked here) reads the true radius
+        passes = []
+        for policy, observations in ((held, larger), (held, obs), (plain, larger)):
+            policy(observations)
+            passes.append(policy.safety_pass)
+        for name in ("u_nom", "beta"):
+            torch.testing.assert_close(getattr(passes[0], name), getattr(passes[1], name), rtol=0, atol=1e-5)
+        # delta_r's bound is 1.5 (R_r + R_o) with the true radii: the same squashed head, a larger bound
+        sums = obs[:, RADIUS] + obs[:, radius]
+        torch.testing.assert_close(passes[0].delta_r[:, 0], passes[1].delta_r[:, 0] * (sums + 0.1) / sums)
+        assert not torch.allclose(passes[2].u_nom, passes[1].u_nom, atol=1e-3)
+    world = marl_crowd.CrowdWorld(2, env.world.config, seed=0)
+    controller = make_controller(f"{path}[hold_unseen_inputs=True]", world)
+    assert torch.isinf(controller.actor.obs_normalizer._std[0][radius])
+    for bad, message in (("[hold_unseen_inputs=1]", "must be True or False"), ("[beta=0.2]", "the only option")):
+        with pytest.raises(ValueError, match=message):
+            make_controller(path + bad, world)
+
+
 def test_same_seed_same_training():
     def train():
         runner, _ = make_runner(TrainConfig(method="cvar_bf", seed=3, **SMALL))

@@ -29,8 +29,15 @@ CASES: dict[str, dict[str, Any]] = {
     "ood_orca": {"pedestrian_policy": "orca"},  # Table II case I
     "ood_dense": {"num_pedestrians": 30},  # case II
     "ood_large": {"pedestrian_radius": 0.5},  # case III
+    "ood_large_held": {"pedestrian_radius": 0.5},  # case III, learned policies' unseen inputs held
     **{f"density_{n}": {"num_pedestrians": n} for n in DENSITIES if n != 20},  # 20 is "default"
 }
+#: Options of the learned policies in a case (policy-file options, ``policies.robots.registry``):
+#: ``ood_large_held`` is a diagnostic of case III — the policy's observation normaliser maps the
+#: pedestrian radius, constant in training, to its training value (``hold_unseen_inputs``), so
+#: the network sees the world change but not a 10-sigma input; the safety layers read the true
+#: radius. Only learned rows are evaluated in it.
+CASE_POLICY_OPTIONS: dict[str, dict[str, Any]] = {"ood_large_held": {"hold_unseen_inputs": True}}
 EVAL_FIRST_SEED = 1000  # evaluation seeds 1000..1009: disjoint from every training seed
 VALIDATION_FIRST_SEED = 2000  # tuning is judged on seeds 2000.., never on the reported ones
 
@@ -70,7 +77,7 @@ ROWS: tuple[Row, ...] = (
 )
 ROW_BY_NAME = {row.name: row for row in ROWS}
 TABLE_II_ROWS = ("cvar_bf_qp", "ppo", "ppo+sf", "cvar_bf")
-TABLE_II_CASES = ("ood_orca", "ood_dense", "ood_large")
+TABLE_II_CASES = ("ood_orca", "ood_dense", "ood_large", "ood_large_held")
 
 
 @dataclass(frozen=True)
@@ -223,7 +230,8 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     elif experiment == "table2":
         for case in TABLE_II_CASES:
             for name in TABLE_II_ROWS:
-                cells += eval_cells(ROW_BY_NAME[name], "single_integrator", case, budget)
+                if ROW_BY_NAME[name].learned or case not in CASE_POLICY_OPTIONS:
+                    cells += eval_cells(ROW_BY_NAME[name], "single_integrator", case, budget)
     elif experiment == "density":
         for model in ROBOT_MODELS:
             for n in DENSITIES:

@@ -18,6 +18,7 @@ from marl_crowd.evaluation import label
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
     ABLATIONS,
+    CASE_POLICY_OPTIONS,
     DENSITIES,
     EXPERIMENTS,
     ROBOT_MODELS,
@@ -42,7 +43,9 @@ from marl_crowd.reproduction.paper import (
 from marl_crowd.reproduction.store import ResultStore
 
 CASE_LABELS = {"ood_orca": "I (ORCA pedestrians)", "ood_dense": "II (30 pedestrians)",
-               "ood_large": "III (radius 0.5 m)"}
+               "ood_large": "III (radius 0.5 m)", "ood_large_held": "III, unseen inputs held*"}
+#: The paper's case a diagnostic case is compared with.
+PAPER_CASE = {"ood_large_held": "ood_large"}
 FAMILY_COLOURS = {"Opt.": "tab:green", "RL": "goldenrod", "RL+Opt.": "tab:red", "bound": "black"}
 
 
@@ -106,13 +109,19 @@ def table_ii(store: ResultStore) -> tuple[str, dict[str, Any]]:
     data = {}
     for case in TABLE_II_CASES:
         for name in TABLE_II_ROWS:
+            if case in CASE_POLICY_OPTIONS and not ROW_BY_NAME[name].learned:
+                continue
             results = row_results(store, name, "single_integrator", case)
-            paper = TABLE_II[case][name]
+            paper = TABLE_II[PAPER_CASE.get(case, case)][name]
             entries = {m: aggregate(results, m) for m in TABLE_II_METRICS} if results else {}
             data[f"{case}/{name}"] = {"ours": entries, "paper": paper}
             cells = [_fmt(entries.get(m), paper.get(m), _digits(m)) for m in TABLE_II_METRICS]
             lines.append(f"| {CASE_LABELS[case]} | {ROW_BY_NAME[name].label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n", data
+    note = ("\n\\* A diagnostic of case III, not a case of the paper (its values repeated): the learned policies' "
+            "observation normaliser holds the pedestrian radius, which never varied in training, at its training "
+            "value (`hold_unseen_inputs`), so the network meets the larger pedestrians without a 10-sigma input "
+            "(rsl-rl divides by std + 0.01); the safety layers and filters read the true radius.\n")
+    return "\n".join(lines) + "\n" + note, data
 
 
 def density(store: ResultStore) -> dict[str, dict[str, list[float | None]]]:
@@ -272,10 +281,10 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
         else:
             keys = [(f"{cell.kind} steps/s", cell.method, cell.robot_model), ("steps/s", cell.method, cell.robot_model)]
             value = result.get("env_steps_per_second")
-            # a short run's evaluation: validation seeds (tune) or the protocol's (ablate), per episode
-            seeds = budget.validation_seeds if cell.kind == "tune" else budget.eval_seeds
-            measured.setdefault(("eval episode", cell.method, cell.robot_model), []).append(
-                result["eval_wall_seconds"] / (seeds * budget.eval_episodes))
+            if cell.kind != "train":  # a short run's evaluation: validation seeds (tune) or the protocol's
+                seeds = budget.validation_seeds if cell.kind == "tune" else budget.eval_seeds
+                measured.setdefault(("eval episode", cell.method, cell.robot_model), []).append(
+                    result["eval_wall_seconds"] / (seeds * budget.eval_episodes))
         for key in keys if value is not None else ():
             measured.setdefault(key, []).append(value)
 

@@ -14,6 +14,7 @@ Only torch is imported at module level (rsl-rl and tensordict where an actor is 
 from __future__ import annotations
 
 import copy
+import math
 import os
 from typing import Any
 
@@ -87,8 +88,29 @@ def read_policy_file(path: str) -> dict:
     return data
 
 
-def load_policy(path: str) -> RobotPolicy:
-    """Rebuild the actor of a policy file as a deterministic controller."""
+def hold_unseen_inputs(actor: torch.nn.Module) -> int:
+    """Make ``actor``'s observation normalisers map every input that never varied in training
+    (its running std is 0, e.g. the pedestrian radius in a world of equal pedestrians) to 0, the
+    value it always had; returns how many inputs that holds.
+
+    Why: rsl-rl's normaliser divides by ``std + eps`` (eps 0.01), so a change the policy never saw
+    (radius 0.4 -> 0.5 m) reaches the network as a 10-sigma input, through first-layer weights that
+    never got a gradient. Holding such inputs asks what the policy does when only the world changes
+    (a safety layer still reads the true observation); the default leaves the policy as trained."""
+    from rsl_rl.modules import EmpiricalNormalization
+
+    held = 0
+    for module in actor.modules():
+        if isinstance(module, EmpiricalNormalization):
+            unseen = module._std == 0
+            module._std[unseen] = math.inf  # (x - mean) / (inf + eps) = 0 for any finite input
+            held += int(unseen.sum())
+    return held
+
+
+def load_policy(path: str, hold_unseen: bool = False) -> RobotPolicy:
+    """Rebuild the actor of a policy file as a deterministic controller; ``hold_unseen``: see
+    :func:`hold_unseen_inputs`."""
     from rsl_rl.utils import resolve_class
     from tensordict import TensorDict
 
@@ -97,4 +119,6 @@ def load_policy(path: str) -> RobotPolicy:
     obs = TensorDict({"policy": torch.zeros(1, data["obs_dim"])}, batch_size=[1])
     actor = actor_class(obs, {"actor": ["policy"]}, "actor", data["num_actions"], **actor_cfg)
     actor.load_state_dict(data["state_dict"])
+    if hold_unseen:
+        hold_unseen_inputs(actor)
     return RobotPolicy(actor, data["method"], data["layout"], data["metadata"])

@@ -3,7 +3,8 @@
 A name is one of
 
 * a registered name (:data:`CONTROLLERS`; add one with :func:`register_controller`);
-* an exported policy file (``*.pt``, written by ``scripts/train.py``);
+* an exported policy file (``*.pt``, written by ``scripts/train.py``; its one option
+  ``hold_unseen_inputs``: :func:`policies.actors.export.hold_unseen_inputs`);
 * an import path ``"my_pkg.my_module:MyController"`` (the way rsl-rl resolves ``class_name``) of a
   class or function called as ``factory(context, **options)``;
 * any of these followed by ``+sf`` (:data:`SAFETY_FILTER_SUFFIX`): that controller with a post-hoc
@@ -146,9 +147,14 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     elif is_policy_file(name):
         from policies.actors.export import load_policy  # needs rsl-rl: only for learned policies
 
-        if options:
-            raise ValueError(f"policy file {name}: takes no options, got {sorted(options)}")
-        policy = load_policy(name)
+        unknown = sorted(set(options) - {"hold_unseen_inputs"})
+        if unknown:
+            raise ValueError(f"policy file {name}: the only option is hold_unseen_inputs (True or False), got "
+                             f"{unknown}")
+        hold = options.get("hold_unseen_inputs", False)
+        if not isinstance(hold, bool):
+            raise ValueError(f"policy file {name}: hold_unseen_inputs must be True or False, got {hold!r}")
+        policy = load_policy(name, hold_unseen=hold)
         if policy.layout != context.layout.to_dict():
             raise ValueError(f"policy {name} was trained on observations {policy.layout}, this world gives "
                              f"{context.layout.to_dict()}")
