@@ -11,7 +11,7 @@ import pytest
 
 from marl_crowd.reproduction import experiment as ex
 from marl_crowd.reproduction.paper import TABLE_I, TABLE_II
-from marl_crowd.reproduction.report import aggregate, compute_estimate, compute_section, write_report
+from marl_crowd.reproduction.report import _fmt, aggregate, compute_estimate, compute_section, write_report
 from marl_crowd.reproduction.run import chosen_options, controller_name, run_cells, spec, status, train_options
 from marl_crowd.reproduction.store import ResultStore
 
@@ -78,6 +78,10 @@ def test_aggregate_over_training_seeds_by_hand():
     assert entry["train_std"] == pytest.approx(5.0)
     assert entry["seeds"] == 2
     assert aggregate([result(math.nan, math.nan)], "success_rate") is None
+    # printed: the training-seed spread from 2 seeds on, a learned row's single seed said as such
+    assert _fmt(entry, (72.4, 1.0), 1) == "65.0 ± 3.5 [5.0, 2 seeds] (72.4)"
+    one = aggregate([result(60.0, 3.0)], "success_rate")
+    assert _fmt(one, None, 1, learned=True) == "60.0 ± 3.0 [1 seed]" and _fmt(one, None, 1) == "60.0 ± 3.0"
 
 
 def test_the_store_keeps_results_and_flags_stale_ones(tmp_path):

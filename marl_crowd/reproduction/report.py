@@ -73,10 +73,12 @@ def _row_of(cell_id: str, robot_model: str) -> str:
     return cell_id.split("/", 1)[1].split(f"_{robot_model}", 1)[0]
 
 
-def _fmt(entry: dict[str, float] | None, paper: tuple[float, float] | None, digits: int) -> str:
+def _fmt(entry: dict[str, float] | None, paper: tuple[float, float] | None, digits: int, learned: bool = False) -> str:
     ours = "–" if entry is None else f"{entry['mean']:.{digits}f} ± {entry['std']:.{digits}f}"
     if entry is not None and entry["seeds"] > 1:
         ours += f" [{entry['train_std']:.{digits}f}, {entry['seeds']} seeds]"
+    elif entry is not None and learned:  # (on its first metric) a learned row with one training seed so far
+        ours += " [1 seed]"
     return ours if paper is None else f"{ours} ({paper[0]:.{digits}f})"
 
 
@@ -96,7 +98,8 @@ def table_i(store: ResultStore) -> tuple[str, dict[str, Any]]:
             paper = TABLE_I[model].get(row.name, {})
             entries = {m: aggregate(results, m) for m in TABLE_I_METRICS} if results else {}
             data[f"{model}/{row.name}"] = {"ours": entries, "paper": paper}
-            cells = [_fmt(entries.get(m), paper.get(m), _digits(m)) for m in TABLE_I_METRICS]
+            cells = [_fmt(entries.get(m), paper.get(m), _digits(m), row.learned and m == TABLE_I_METRICS[0])
+                     for m in TABLE_I_METRICS]
             lines.append(f"| {row.family} | {row.label} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines), data
@@ -115,7 +118,8 @@ def table_ii(store: ResultStore) -> tuple[str, dict[str, Any]]:
             paper = TABLE_II[PAPER_CASE.get(case, case)][name]
             entries = {m: aggregate(results, m) for m in TABLE_II_METRICS} if results else {}
             data[f"{case}/{name}"] = {"ours": entries, "paper": paper}
-            cells = [_fmt(entries.get(m), paper.get(m), _digits(m)) for m in TABLE_II_METRICS]
+            cells = [_fmt(entries.get(m), paper.get(m), _digits(m),
+                          ROW_BY_NAME[name].learned and m == TABLE_II_METRICS[0]) for m in TABLE_II_METRICS]
             lines.append(f"| {CASE_LABELS[case]} | {ROW_BY_NAME[name].label} | " + " | ".join(cells) + " |")
     note = ("\n\\* A diagnostic of case III, not a case of the paper (its values repeated): the learned policies' "
             "observation normaliser holds the pedestrian radius, which never varied in training, at its training "
