@@ -29,15 +29,18 @@ CASES: dict[str, dict[str, Any]] = {
     "ood_orca": {"pedestrian_policy": "orca"},  # Table II case I
     "ood_dense": {"num_pedestrians": 30},  # case II
     "ood_large": {"pedestrian_radius": 0.5},  # case III
-    "ood_large_held": {"pedestrian_radius": 0.5},  # case III, learned policies' unseen inputs held
     **{f"density_{n}": {"num_pedestrians": n} for n in DENSITIES if n != 20},  # 20 is "default"
 }
-#: Options of the learned policies in a case (policy-file options, ``policies.robots.registry``):
-#: ``ood_large_held`` is a diagnostic of case III — the policy's observation normaliser maps the
-#: pedestrian radius, constant in training, to its training value (``hold_unseen_inputs``), so
-#: the network sees the world change but not a 10-sigma input; the safety layers read the true
-#: radius. Only learned rows are evaluated in it.
-CASE_POLICY_OPTIONS: dict[str, dict[str, Any]] = {"ood_large_held": {"hold_unseen_inputs": True}}
+#: Diagnostic cases, not the paper's: name -> (the case whose world and paper values it shares, the
+#: learned policies' options there; policy-file options, ``policies.robots.registry``). Only
+#: learned rows are evaluated in them. ``ood_large_held`` is case III with the policy's observation
+#: normaliser mapping the pedestrian radius, constant in training, to its training value
+#: (``hold_unseen_inputs``): the network sees the world change but not a 10-sigma input; the safety
+#: layers read the true radius.
+DIAGNOSTIC_CASES: dict[str, tuple[str, dict[str, Any]]] = {
+    "ood_large_held": ("ood_large", {"hold_unseen_inputs": True}),
+}
+CASES.update({name: CASES[base] for name, (base, _) in DIAGNOSTIC_CASES.items()})
 EVAL_FIRST_SEED = 1000  # evaluation seeds 1000..1009: disjoint from every training seed
 VALIDATION_FIRST_SEED = 2000  # tuning is judged on seeds 2000.., never on the reported ones
 
@@ -78,6 +81,11 @@ ROWS: tuple[Row, ...] = (
 ROW_BY_NAME = {row.name: row for row in ROWS}
 TABLE_II_ROWS = ("cvar_bf_qp", "ppo", "ppo+sf", "cvar_bf")
 TABLE_II_CASES = ("ood_orca", "ood_dense", "ood_large", "ood_large_held")
+
+
+def table_ii_rows(case: str) -> tuple[str, ...]:
+    """The rows of Table II evaluated in ``case``: all, or the learned ones in a diagnostic case."""
+    return tuple(name for name in TABLE_II_ROWS if case not in DIAGNOSTIC_CASES or ROW_BY_NAME[name].learned)
 
 
 @dataclass(frozen=True)
@@ -229,9 +237,8 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
                 cells += eval_cells(row, model, "default", budget)
     elif experiment == "table2":
         for case in TABLE_II_CASES:
-            for name in TABLE_II_ROWS:
-                if ROW_BY_NAME[name].learned or case not in CASE_POLICY_OPTIONS:
-                    cells += eval_cells(ROW_BY_NAME[name], "single_integrator", case, budget)
+            for name in table_ii_rows(case):
+                cells += eval_cells(ROW_BY_NAME[name], "single_integrator", case, budget)
     elif experiment == "density":
         for model in ROBOT_MODELS:
             for n in DENSITIES:

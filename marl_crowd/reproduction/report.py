@@ -18,18 +18,18 @@ from marl_crowd.evaluation import label
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
     ABLATIONS,
-    CASE_POLICY_OPTIONS,
     DENSITIES,
+    DIAGNOSTIC_CASES,
     EXPERIMENTS,
     ROBOT_MODELS,
     ROW_BY_NAME,
     ROWS,
     TABLE_II_CASES,
-    TABLE_II_ROWS,
     Budget,
     Cell,
     all_cells,
     experiment_cells,
+    table_ii_rows,
     trials,
 )
 from marl_crowd.reproduction.paper import (
@@ -44,8 +44,6 @@ from marl_crowd.reproduction.store import ResultStore
 
 CASE_LABELS = {"ood_orca": "I (ORCA pedestrians)", "ood_dense": "II (30 pedestrians)",
                "ood_large": "III (radius 0.5 m)", "ood_large_held": "III, unseen inputs held*"}
-#: The paper's case a diagnostic case is compared with.
-PAPER_CASE = {"ood_large_held": "ood_large"}
 FAMILY_COLOURS = {"Opt.": "tab:green", "RL": "goldenrod", "RL+Opt.": "tab:red", "bound": "black"}
 
 
@@ -111,11 +109,9 @@ def table_ii(store: ResultStore) -> tuple[str, dict[str, Any]]:
              "|---|---|" + "---:|" * len(TABLE_II_METRICS)]
     data = {}
     for case in TABLE_II_CASES:
-        for name in TABLE_II_ROWS:
-            if case in CASE_POLICY_OPTIONS and not ROW_BY_NAME[name].learned:
-                continue
+        for name in table_ii_rows(case):
             results = row_results(store, name, "single_integrator", case)
-            paper = TABLE_II[PAPER_CASE.get(case, case)][name]
+            paper = TABLE_II[DIAGNOSTIC_CASES.get(case, (case,))[0]][name]
             entries = {m: aggregate(results, m) for m in TABLE_II_METRICS} if results else {}
             data[f"{case}/{name}"] = {"ours": entries, "paper": paper}
             cells = [_fmt(entries.get(m), paper.get(m), _digits(m),
@@ -350,8 +346,9 @@ def compute_section(store: ResultStore, budget: Budget) -> list[str]:
     left = sum(e["hours_left"] for e in table.values())
     lines += ["", f"The whole sweep: {done + left:.0f} core-hours ({done:.0f} done), about {(done + left) / 2:.0f} "
               "hours with two sweeps side by side."]
-    proposed = [cell_seconds(c, r) for c in all_cells(budget, EXPERIMENTS) if c.kind == "train" and
-                c.method == ABLATED_METHOD and (r := store.results("train").get(c.id)) is not None]
+    trains = store.results("train")
+    proposed = [cell_seconds(c, trains[c.id]) for c in all_cells(budget, EXPERIMENTS)
+                if c.kind == "train" and c.method == ABLATED_METHOD and c.id in trains]
     proposed = [s for s in proposed if s is not None]
     if proposed:
         lines.append(f"One proposed-method training run ({budget.env_steps / 1e6:.1f} M steps): "

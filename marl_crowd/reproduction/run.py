@@ -22,8 +22,8 @@ import marl_crowd
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
     ABLATIONS,
-    CASE_POLICY_OPTIONS,
     CASES,
+    DIAGNOSTIC_CASES,
     EVAL_FIRST_SEED,
     ROW_BY_NAME,
     VALIDATION_FIRST_SEED,
@@ -104,8 +104,8 @@ def controller_name(cell: Cell, store: ResultStore) -> str:
     if not row.learned:
         return row.controller
     policy = store.policy_path(_train_cell_of(cell))
-    options = CASE_POLICY_OPTIONS.get(cell.case, {})
-    if options:
+    if cell.case in DIAGNOSTIC_CASES:
+        options = DIAGNOSTIC_CASES[cell.case][1]
         policy += "[" + ",".join(f"{key}={value!r}" for key, value in options.items()) + "]"
     return policy + ("+sf" if row.filtered else "")
 
@@ -133,7 +133,7 @@ def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[s
     return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": budget.eval_seeds,
             "episodes": budget.eval_episodes, "first_seed": EVAL_FIRST_SEED,
             **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {}),
-            **({"policy_options": CASE_POLICY_OPTIONS[cell.case]} if cell.case in CASE_POLICY_OPTIONS else {})}
+            **({"policy_options": DIAGNOSTIC_CASES[cell.case][1]} if cell.case in DIAGNOSTIC_CASES else {})}
 
 
 def _short_run_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
