@@ -35,6 +35,10 @@ from torch import Tensor
 #: Redraw rounds before placement gives up.
 MAX_ROUNDS = 500
 
+#: Fresh crowds drawn for a paper-scenario world whose ring jammed (a pedestrian found no room in
+#: :data:`MAX_ROUNDS` rounds) before placement gives up (:meth:`PaperScenario.place_pedestrians`).
+CROWD_REDRAWS = 5
+
 #: Free space kept between agents when the uniform scenarios place them at reset (metres).
 PLACEMENT_GAP = 0.1
 
@@ -344,8 +348,10 @@ class PaperScenario(Scenario):
       clipped to their preferred speed;
     * walls clamp robot and pedestrian positions (not velocities) per axis to c + 2 m.
 
-    The ring holds about 35 pedestrians of 0.4 m (fewer around a unicycle's keep-out); beyond,
-    placement fails (the code would draw forever).
+    The ring holds about 35 pedestrians of 0.4 m (fewer around a unicycle's keep-out): a crowd
+    can jam, its last pedestrians finding no room, where the code would draw forever. A jammed
+    world's crowd is drawn afresh (up to :data:`CROWD_REDRAWS` times), so crowds are those the code
+    returns from; beyond the ring's capacity, placement fails.
     """
 
     discomfort = 0.25  # m: the code's discomfort distance, kept between a new start or goal and the others
@@ -383,16 +389,41 @@ class PaperScenario(Scenario):
 
     def place_pedestrians(self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
                           robot_radii: Tensor) -> Tensor:
-        """One pedestrian after the other, as the code: a start is kept when it is clear of the robots'
-        starts and goals and of the earlier pedestrians' starts and goals (their antipodes).
+        """One pedestrian after the other, as the code (:meth:`_place_crowd`); a world whose crowd
+        jammed gets a fresh crowd, up to :data:`CROWD_REDRAWS` times.
+
+        The code draws each start until one is kept and so never returns from a jammed ring: what
+        it returns is a crowd that placed, the law the redraws give. A world that never jams draws
+        exactly as it did before redraws existed.
+        """
+        starts, jammed = self._place_crowd(gen, radii, robot_start, robot_goal, robot_radii)
+        for _ in range(CROWD_REDRAWS):
+            if not bool(jammed.any()):
+                return starts
+            worlds = jammed.nonzero().squeeze(1)
+            starts[worlds], jammed[worlds] = self._place_crowd(gen, radii[worlds], robot_start[worlds],
+                                                               robot_goal[worlds], robot_radii[worlds])
+        if not bool(jammed.any()):
+            return starts
+        raise RuntimeError(f"could not place {radii.shape[1]} pedestrians in {int(jammed.sum())} world(s): the ring "
+                           f"jammed (a pedestrian found no room in {MAX_ROUNDS} rounds of draws) in "
+                           f"{CROWD_REDRAWS + 1} crowds in a row; lower the number or radius of the pedestrians")
+
+    def _place_crowd(self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
+                     robot_radii: Tensor) -> tuple[Tensor, Tensor]:
+        """Starts (n, P, 2) metres, placed one pedestrian after the other as the code: a start is kept
+        when it is clear of the robots' starts and goals and of the earlier pedestrians' starts and
+        goals (their antipodes); and (n,) bool, the worlds that jammed (their starts are void).
 
         The code draws a start until one is kept; here :attr:`start_candidates` starts per
         pedestrian and world are drawn at a time and the first kept, which has the same law. The
         ring is crowded (the last pedestrian is kept at one draw in four, one in five around a
         unicycle), and redraw rounds over all pedestrians at once (:func:`place_agents`) took two
-        to three times longer on batches of worlds.
+        to three times longer on batches of worlds. A world in which a pedestrian finds no room in
+        :data:`MAX_ROUNDS` rounds is jammed: its later pedestrians take their first draw unchecked.
         """
         n, P = radii.shape
+        jammed = torch.zeros(n, dtype=torch.bool, device=self.device)
         K, every_world = self.start_candidates, torch.arange(n, device=self.device)
         robot_points, robot_radii = torch.cat([robot_start, robot_goal], dim=1), robot_radii.repeat(1, 2)
         # the code keeps the crowd c / 2 from a unicycle's start and goal, whatever the radii
@@ -418,6 +449,7 @@ class PaperScenario(Scenario):
             for _ in range(rounds):
                 own = radii[worlds, agent, None].expand_as(blocked)
                 fits = ~(blocked | self._near(proposals, own, taken[worlds, earlier], taken_radii[worlds, earlier]))
+                fits |= jammed[worlds, None]
                 start = proposals[torch.arange(proposals.shape[0], device=self.device), fits.to(torch.uint8).argmax(1)]
                 found = fits.any(dim=1)
                 if bool(found.all()):
@@ -429,24 +461,23 @@ class PaperScenario(Scenario):
                 # the few worlds left get more draws at a time: they are cheap, and rounds are not
                 proposals = self.pedestrian_candidates(gen, worlds.numel(), 4 * K)
                 blocked = on_robot(proposals, radii[worlds, agent, None].expand(-1, 4 * K), worlds)
-            raise RuntimeError(f"could not place pedestrian {agent} in {worlds.numel()} world(s) after "
-                               f"{MAX_ROUNDS} rounds of draws; lower the number or radius of the pedestrians")
+            jammed[worlds] = True
 
         if not (COMPILED_PLACEMENT and taken.device.type == "cpu" and taken.dtype == torch.float32):
             for agent in range(P):
                 settle(agent, slice(None), first_draws[:, agent], first_blocked[:, agent], MAX_ROUNDS)
-            return taken[:, 0::2]
+            return taken[:, 0::2], jammed
         # On the CPU the first round of every pedestrian runs compiled: ~10 torch ops per pedestrian
         # cost ~0.1 ms each at one world, 2 ms of a reset. It keeps the first fitting draw, as the
         # torch round does, and stops at a pedestrian that some world cannot place from its first
         # draws, whose further rounds (which draw) run in torch as above: the same random stream.
         arrays = [t.numpy() for t in (first_draws.contiguous(), first_blocked.contiguous(), radii.contiguous(),
-                                       taken, taken_radii.contiguous())]
+                                       taken, taken_radii.contiguous(), jammed)]
         agent = 0
         while True:
             agent, unplaced = _settle_first_draws(*arrays, np.float32(self.discomfort), agent)
             if agent == P:
-                return taken[:, 0::2]
+                return taken[:, 0::2], jammed
             worlds = torch.from_numpy(unplaced).nonzero().squeeze(1)
             proposals = self.pedestrian_candidates(gen, worlds.numel(), 4 * K)
             settle(agent, worlds, proposals, on_robot(proposals, radii[worlds, agent, None].expand(-1, 4 * K), worlds),
@@ -576,24 +607,25 @@ def place_agents(
 
 
 @numba.njit(cache=True)
-def _settle_first_draws(draws, blocked, radii, taken, taken_radii, gap, agent):
+def _settle_first_draws(draws, blocked, radii, taken, taken_radii, jammed, gap, agent):
     """The first placement round of pedestrians ``agent``, ``agent + 1``, ... of the paper scenario,
     compiled: a world keeps the first of its draws (n, P, K, 2) that is not ``blocked`` (n, P, K)
     and clears the starts and goals ``taken`` (n, 2P, 2) of the earlier pedestrians by ``gap``
     (float32, as :func:`overlaps` computes), writing its start and goal (its antipode) into
-    ``taken``. Returns the first pedestrian that some world could not place (P when all were)
-    and (n,) bool, those worlds; the placeable worlds' start of that pedestrian is written."""
+    ``taken``; a ``jammed`` (n,) world keeps its first draw unchecked. Returns the first pedestrian
+    that some world could not place (P when all were) and (n,) bool, those worlds; the placeable
+    worlds' start of that pedestrian is written."""
     n, P, K = blocked.shape
     unplaced = np.zeros(n, dtype=np.bool_)
     while agent < P:
         for w in range(n):
             radius = radii[w, agent]
             for k in range(K):
-                if blocked[w, agent, k]:
+                if blocked[w, agent, k] and not jammed[w]:
                     continue
                 x, y = draws[w, agent, k, 0], draws[w, agent, k, 1]
                 clear = True
-                for j in range(2 * agent):
+                for j in range(0 if jammed[w] else 2 * agent):
                     dx, dy = x - taken[w, j, 0], y - taken[w, j, 1]
                     reach = radius + taken_radii[w, j] + gap
                     if dx * dx + dy * dy < reach * reach:

@@ -112,7 +112,15 @@ def test_pedestrians_start_on_the_ring_and_head_for_the_antipode(robot_model):
 @pytest.mark.parametrize("num_robots", [1, 2])
 def test_pedestrian_starts_keep_their_distances(robot_model, num_robots):
     world = marl_crowd.make_world(128, seed=1, robot_model=robot_model, num_robots=num_robots)
-    R = num_robots
+    goals, robot_points, keep_out = assert_crowd_keeps_its_distances(world, robot_model, num_robots)
+    if robot_model == "unicycle":
+        # only the start is tested: goals (antipodes) do come within the keep-out of the robot
+        assert distances(goals, robot_points).min() < keep_out
+
+
+def assert_crowd_keeps_its_distances(world, robot_model: str, R: int = 1):
+    """Every pedestrian start clear of the robots' starts and goals and of the other pedestrians'
+    starts and goals; returns the goals, the robots' points and the keep-out around them."""
     starts, goals = world.positions[:, R:], world.goals[:, R:]
     robot_points = torch.cat([world.positions[:, :R], world.goals[:, :R]], dim=1)
     to_robots = distances(starts, robot_points)
@@ -123,9 +131,42 @@ def test_pedestrian_starts_keep_their_distances(robot_model, num_robots):
     others = torch.cat([distances(starts, starts), distances(starts, goals)], dim=-1)
     others = others + torch.eye(world.num_pedestrians).repeat(1, 2) * 1e9
     assert others.min() >= 2 * PEDESTRIAN_RADIUS + DISCOMFORT - 1e-5
-    if robot_model == "unicycle":
-        # only the start is tested: goals (antipodes) do come within the keep-out of the robot
-        assert distances(goals, robot_points).min() < keep_out
+    return goals, robot_points, keep_out
+
+
+def test_a_jammed_ring_gets_a_fresh_crowd(monkeypatch):
+    """A few crowds in a thousand of 35 pedestrians around a unicycle jam (no room left for the last
+    one): seed 1000's first reset of 50 worlds has one; that world is placed again, validly, and the
+    compiled first round places the same crowds as the torch rounds."""
+    from marl_crowd import scenarios
+
+    crowds, place_crowd = [], scenarios.PaperScenario._place_crowd
+
+    def spied(self, gen, radii, *rest):
+        starts, jammed = place_crowd(self, gen, radii, *rest)
+        crowds.append((radii.shape[0], int(jammed.sum())))
+        return starts, jammed
+
+    monkeypatch.setattr(scenarios.PaperScenario, "_place_crowd", spied)
+    placed = []
+    for compiled in (True, False):
+        monkeypatch.setattr(scenarios, "COMPILED_PLACEMENT", compiled)
+        crowds.clear()
+        world = marl_crowd.make_world(50, seed=1000, robot_model="unicycle", num_pedestrians=35)
+        world.reset()
+        assert crowds == [(50, 0), (50, 1), (1, 0)]  # one world jammed, its second crowd placed
+        assert_crowd_keeps_its_distances(world, "unicycle")
+        assert torch.equal(world.goals[:, 1:], -world.positions[:, 1:])
+        placed.append(world.positions)
+    assert torch.equal(*placed)
+
+
+def test_a_ring_that_always_jams_fails_naming_the_redraws():
+    from marl_crowd import scenarios
+
+    with pytest.raises(RuntimeError, match=f"could not place 60 pedestrians in 2 world.*jammed.*"
+                                           f"{scenarios.CROWD_REDRAWS + 1} crowds in a row; lower the number"):
+        marl_crowd.make_world(2, seed=0, robot_model="unicycle", num_pedestrians=60)
 
 
 def test_single_integrator_robot_start_goal_and_heading():
