@@ -255,6 +255,9 @@ def test_a_cell_that_cannot_run_is_recorded_and_not_retried(tmp_path, monkeypatc
     assert "--redo retries it" in capsys.readouterr().out
     assert run_cells([cell], SMOKE, store, runs, redo=True).failed == [cell.id]
     assert f"`{cell.id}`: RuntimeError: could not place" in open(write_report(store, SMOKE)[0]).read()
+    # once the cell runs (say, the world learnt to place its crowd), its result supersedes the failure
+    store.write(cell, spec(cell, SMOKE), {"summary": {}}, overwrite=True)
+    assert store.failures() == {} and store.failure(cell, spec(cell, SMOKE)) is None
 
 
 def test_the_report_shows_the_runtime_table_when_it_has_run(tmp_path):

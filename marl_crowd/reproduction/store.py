@@ -63,7 +63,7 @@ class ResultStore:
 
     def write(self, cell: Cell, spec: dict[str, Any], result: dict[str, Any], overwrite: bool = False) -> str:
         """Save ``result`` of ``cell`` with its ``spec``, atomically; an existing file is kept
-        unless ``overwrite``."""
+        unless ``overwrite``. A failure recorded for the cell is removed: the result supersedes it."""
         path = self.cell_path(cell)
         if os.path.exists(path) and not overwrite:
             raise FileExistsError(f"{path} exists; pass --redo to replace it")
@@ -72,6 +72,8 @@ class ResultStore:
         with os.fdopen(fd, "w") as f:
             json.dump({"cell": cell.id, "spec": _jsonable(spec), **result}, f, indent=1, allow_nan=True)
         os.replace(tmp, path)
+        if os.path.exists(self.failure_path(cell)):
+            os.remove(self.failure_path(cell))
         return path
 
     def failure_path(self, cell: Cell) -> str:
