@@ -304,3 +304,30 @@ def test_the_compute_estimate_scales_finished_cells_by_hand(tmp_path):
     assert table["eval"]["unknown"] == sum(c.robot_model == "unicycle" for c in evals)
     text = "\n".join(compute_section(store, SMOKE))
     assert f"| train | 0 | 0.0 | {len(trains)} | 0.0 (+{len(trains) - 1} not estimable yet) |" in text
+
+
+def test_the_budget_section_reads_the_training_curves_by_hand(tmp_path):
+    from marl_crowd.reproduction.report import CURVE_SMOOTHING, budget_section
+
+    store, full = ResultStore(str(tmp_path)), ex.BUDGETS["full"]
+    options = {"method": "ppo", "robot_model": "unicycle", "seed": 0, "learning_rate": 1e-4}
+    tune = ex.tuning_cells("ppo", "unicycle")[1]
+    train = ex.train_cell("ppo", "unicycle", 0)
+    evaluation = ex.Cell("eval", "unicycle", row="ppo", case="default", seed=0)
+    # a run that climbs to 80 % by iteration 100, where its trial stops, and falls to 50 % by 200
+    curve = [[(i + 1) * 1000, 80.0 * min(i, 100) / 100 - 0.3 * max(i - 100, 0)] for i in range(200)]
+    store.write(tune, {"train": {**options, "iterations": 100}},
+                {"curves": {"/episode/success_rate": curve[:100]}, "summary": {"success_rate": {"mean": 77.0}}})
+    store.write(train, {"train": {**options, "iterations": 200}}, {"curves": {"/episode/success_rate": curve}})
+    store.write(evaluation, {}, {"summary": {"success_rate": {"mean": 55.5, "std": 1.0}}})
+    smoothed = lambda end: sum(v for _, v in curve[end - CURVE_SMOOTHING:end]) / CURVE_SMOOTHING  # noqa: E731
+    peak = max(range(CURVE_SMOOTHING, 201), key=smoothed)
+    figure = str(tmp_path / "curves.png")
+    text = "\n".join(budget_section(store, full, figure))
+    assert (f"| train/ppo_unicycle_s0 | 77.0 | {smoothed(100):.1f} | {smoothed(peak):.1f} ({peak / 1000:.1f}) | "
+            f"{smoothed(200):.1f} | 55.5 |") in text
+    assert os.path.isfile(figure)
+    # a curve with a differently tuned run has no trial to compare with
+    store.write(train, {"train": {**options, "iterations": 200, "learning_rate": 3e-4}},
+                {"curves": {"/episode/success_rate": curve}}, overwrite=True)
+    assert "| train/ppo_unicycle_s0 | – | – |" in "\n".join(budget_section(store, full, figure))

@@ -234,6 +234,101 @@ def ablation_table(store: ResultStore, budget: Budget) -> str:
     return "\n".join(lines)
 
 
+#: Iterations the training curves are averaged over in the budget section (a training iteration's
+#: SR counts only the few episodes that ended in it).
+CURVE_SMOOTHING = 25
+
+SUCCESS_CURVE = "/episode/success_rate"
+
+
+def _smoothed(points: list[list[float]]) -> list[tuple[float, float]]:
+    """(M steps, trailing mean over :data:`CURVE_SMOOTHING` iterations) of a curve [[step, value]]."""
+    values = [v for _, v in points]
+    return [(step / 1e6, sum(values[max(0, i + 1 - CURVE_SMOOTHING):i + 1]) / min(i + 1, CURVE_SMOOTHING))
+            for i, (step, _) in enumerate(points)]
+
+
+def _options(train_spec: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in train_spec.items() if k not in ("iterations", "seed")}
+
+
+def budget_runs(store: ResultStore, budget: Budget) -> list[dict[str, Any]]:
+    """Per training cell (grid order): its smoothed training SR curve and, where a tuning trial ran
+    the same options for fewer iterations, that trial's curve and validation SR. With seed 0 the
+    trial is the first part of the same run (the curves are the same to the bit)."""
+    trains, tunes = store.results("train"), store.results("tune")
+    runs = []
+    for cell in (c for c in all_cells(budget, EXPERIMENTS) if c.kind == "train"):
+        result = trains.get(cell.id)
+        if result is None or SUCCESS_CURVE not in (result.get("curves") or {}):
+            continue
+        trial = next((t for t in tunes.values() if t["spec"]["train"]["method"] == cell.method
+                      and t["spec"]["train"]["robot_model"] == cell.robot_model
+                      and _options(t["spec"]["train"]) == _options(result["spec"]["train"])), None)
+        own = [r for r in row_results(store, cell.method, cell.robot_model, "default")
+               if r["cell"] == f"eval/{cell.method}_{cell.robot_model}_s{cell.seed}_default"]
+        runs.append({"cell": cell, "curve": _smoothed(result["curves"][SUCCESS_CURVE]),
+                     "trial": trial and {"cell": trial["cell"], "seed": trial["spec"]["train"]["seed"],
+                                         "curve": _smoothed(trial["curves"][SUCCESS_CURVE]),
+                                         "validation_sr": trial["summary"]["success_rate"]["mean"]},
+                     "sr": own[0]["summary"]["success_rate"]["mean"] if own else None})
+    return runs
+
+
+def budget_section(store: ResultStore, budget: Budget, path: str) -> list[str]:
+    """Markdown (and ``path``, a PNG) of the training SR curves against the tuning trials' budget:
+    whether the table's longer runs end above or below where their tuning trial stopped."""
+    runs = budget_runs(store, budget)
+    if not runs:
+        return ["No training cell has run yet.", ""]
+    lines = [f"![training curves]({os.path.basename(path)}) Training-episode SR (%, the stochastic policy on "
+             f"training crowds, mean over the last {CURVE_SMOOTHING} iterations) of every training cell; dashed, the "
+             "tuning trial with the same options, which for seed 0 is the same run stopped early. A policy is "
+             "the run's last iteration, whichever budget: the curve says what a longer budget bought.", "",
+             "| training cell | trial's validation SR | curve at the trial's end | curve peak (at M steps) | "
+             "curve at the end | SR (protocol) |", "|---|---:|---:|---:|---:|---:|"]
+    for run in runs:
+        curve, trial = run["curve"], run["trial"]
+        peak = max(curve, key=lambda point: point[1])
+        at_trial = "–"
+        if trial is not None:
+            trial_end = trial["curve"][-1][0]
+            at_trial = f"{min(curve, key=lambda point: abs(point[0] - trial_end))[1]:.1f}"
+        lines.append(f"| {run['cell'].id} | {'–' if trial is None else format(trial['validation_sr'], '.1f')} | "
+                     f"{at_trial} | {peak[1]:.1f} ({peak[0]:.1f}) | {curve[-1][1]:.1f} | "
+                     f"{'–' if run['sr'] is None else format(run['sr'], '.1f')} |")
+    plot_budget(runs, path)
+    return [*lines, ""]
+
+
+def plot_budget(runs: list[dict[str, Any]], path: str) -> None:
+    """One panel per (robot model, method) with a training cell: its seeds' curves, the trial dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = list(dict.fromkeys((run["cell"].robot_model, run["cell"].method) for run in runs))
+    columns = min(len(panels), 5)
+    rows = math.ceil(len(panels) / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), sharey=True, squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.axis("off")
+    for ax, (model, method) in zip(axes.flat, panels):
+        for run in (r for r in runs if (r["cell"].robot_model, r["cell"].method) == (model, method)):
+            ax.plot(*zip(*run["curve"]), lw=1.2, label=f"s{run['cell'].seed}")
+            if run["trial"] is not None and run["cell"].seed == run["trial"]["seed"]:
+                ax.plot(*zip(*run["trial"]["curve"]), color="black", ls="--", lw=0.9, label="trial")
+        ax.set(title=f"{method}, {model.replace('_', ' ')}", xlabel="M env steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("training SR (%)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def runtime_section(root: str) -> list[str]:
     """The runtime figure's table (``runtime.json``, written by ``scripts/bench_cvar.py``), or a line
     saying it has not run."""
@@ -357,8 +452,9 @@ def compute_section(store: ResultStore, budget: Budget) -> list[str]:
 
 
 def write_report(store: ResultStore, budget: Budget) -> list[str]:
-    """Write ``README.md`` (both tables and the figure's table), ``results.json`` and
-    ``density.png`` under the store's root; returns the paths."""
+    """Write ``README.md`` (both tables and the figure's table), ``results.json``, ``density.png``
+    and ``training_curves.png`` (once a training cell has run) under the store's root; returns the
+    paths."""
     os.makedirs(store.root, exist_ok=True)
     t1, d1 = table_i(store)
     t2, d2 = table_ii(store)
@@ -410,6 +506,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         "## Tuning trials",
         "",
         tuning_table(store, budget),
+        "## Training budget",
+        "",
+        *budget_section(store, budget, os.path.join(store.root, "training_curves.png")),
         "## Ablations of the proposed method",
         "",
         ablation_table(store, budget),
@@ -426,4 +525,5 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         plot_density(curves, paths[2])
     else:
         paths.pop()
-    return paths
+    training_curves = os.path.join(store.root, "training_curves.png")
+    return paths + [training_curves] * bool(store.results("train"))
