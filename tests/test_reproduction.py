@@ -159,6 +159,12 @@ def test_tune_train_evaluate_and_resume_a_learned_row(tmp_path):
     assert os.path.isfile(os.path.join(store.root, train["policy"]))
     assert train["env_steps"] == SMOKE.env_steps and train["resumed_from_iteration"] == 0
     assert store.read(cells[4])["controller"].endswith("ppo_single_integrator_s0.pt+sf")
+    # the budget experiment scores the same policy on the tuning trials' validation seeds
+    validation = next(c for c in ex.experiment_cells("budget", SMOKE) if c.id.startswith(wanted[1].replace(
+        "train/", "eval/")))
+    assert run_cells([validation], SMOKE, store, runs).done == 1
+    assert [r["seed"] for r in store.read(validation)["runs"]] == list(
+        range(ex.VALIDATION_FIRST_SEED, ex.VALIDATION_FIRST_SEED + SMOKE.validation_seeds))
 
     # a cell whose run finished but whose result was lost resumes from the run's checkpoint
     os.remove(store.cell_path(cells[3]))
@@ -320,14 +326,31 @@ def test_the_budget_section_reads_the_training_curves_by_hand(tmp_path):
                 {"curves": {"/episode/success_rate": curve[:100]}, "summary": {"success_rate": {"mean": 77.0}}})
     store.write(train, {"train": {**options, "iterations": 200}}, {"curves": {"/episode/success_rate": curve}})
     store.write(evaluation, {}, {"summary": {"success_rate": {"mean": 55.5, "std": 1.0}}})
+    validation = ex.Cell("eval", "unicycle", row="ppo", case=ex.VALIDATION_CASE, seed=0)
+    store.write(validation, {}, {"summary": {"success_rate": {"mean": 51.0, "std": 1.0}}})
     smoothed = lambda end: sum(v for _, v in curve[end - CURVE_SMOOTHING:end]) / CURVE_SMOOTHING  # noqa: E731
     peak = max(range(CURVE_SMOOTHING, 201), key=smoothed)
     figure = str(tmp_path / "curves.png")
     text = "\n".join(budget_section(store, full, figure))
-    assert (f"| train/ppo_unicycle_s0 | 77.0 | {smoothed(100):.1f} | {smoothed(peak):.1f} ({peak / 1000:.1f}) | "
+    assert (f"| train/ppo_unicycle_s0 | 77.0 | 51.0 | {smoothed(100):.1f} | {smoothed(peak):.1f} ({peak / 1000:.1f}) | "
             f"{smoothed(200):.1f} | 55.5 |") in text
     assert os.path.isfile(figure)
     # a curve with a differently tuned run has no trial to compare with
     store.write(train, {"train": {**options, "iterations": 200, "learning_rate": 3e-4}},
                 {"curves": {"/episode/success_rate": curve}}, overwrite=True)
-    assert "| train/ppo_unicycle_s0 | – | – |" in "\n".join(budget_section(store, full, figure))
+    assert "| train/ppo_unicycle_s0 | – | 51.0 | – |" in "\n".join(budget_section(store, full, figure))
+
+
+def test_the_budget_experiment_scores_every_learned_policy_on_the_validation_seeds():
+    full = ex.BUDGETS["full"]
+    cells = ex.experiment_cells("budget", full)
+    learned = [row for row in ex.ROWS if row.learned and not row.filtered]
+    assert len(cells) == len(ex.ROBOT_MODELS) * len(learned) * full.train_seeds
+    assert {c.case for c in cells} == {ex.VALIDATION_CASE} and all(c.needs for c in cells)
+    cell = ex.Cell("eval", "unicycle", row="cvar_bf", case=ex.VALIDATION_CASE, seed=1)
+    assert cell.id == "eval/cvar_bf_unicycle_s1_validation" and cell in cells
+    protocol = spec(ex.Cell("eval", "unicycle", row="cvar_bf", case="default", seed=1), full)
+    validation = spec(cell, full)
+    assert (validation["seeds"], validation["first_seed"]) == (full.validation_seeds, ex.VALIDATION_FIRST_SEED)
+    assert (protocol["seeds"], protocol["first_seed"]) == (full.eval_seeds, ex.EVAL_FIRST_SEED)
+    assert validation["world"] == protocol["world"]  # the paper's world, only the seeds differ

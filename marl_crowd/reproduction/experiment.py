@@ -41,6 +41,11 @@ DIAGNOSTIC_CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "ood_large_held": ("ood_large", {"hold_unseen_inputs": True}),
 }
 CASES.update({name: CASES[base] for name, (base, _) in DIAGNOSTIC_CASES.items()})
+#: The paper's world on the tuning trials' validation seeds (the ``budget`` experiment): a training
+#: cell's final policy scored where its tuning trial was, which for seed 0 is the same run stopped
+#: at the tuning budget -- what the longer budget bought, on the same episodes.
+VALIDATION_CASE = "validation"
+CASES[VALIDATION_CASE] = {}
 EVAL_FIRST_SEED = 1000  # evaluation seeds 1000..1009: disjoint from every training seed
 VALIDATION_FIRST_SEED = 2000  # tuning is judged on seeds 2000.., never on the reported ones
 
@@ -219,7 +224,7 @@ def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Ce
 
 
 def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
-    """The cells of ``experiment`` (``table1``, ``table2``, ``density``: eval cells; ``tuning``:
+    """The cells of ``experiment`` (``table1``, ``table2``, ``density``, ``budget``: eval cells; ``tuning``:
     tune cells, trial 0 of every method first; ``ablations``: ablate cells, single integrator first)."""
     cells: list[Cell] = []
     if experiment == "ablations":
@@ -239,6 +244,11 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
         for case in TABLE_II_CASES:
             for name in table_ii_rows(case):
                 cells += eval_cells(ROW_BY_NAME[name], "single_integrator", case, budget)
+    elif experiment == "budget":
+        for model in ROBOT_MODELS:
+            for row in ROWS:
+                if row.learned and not row.filtered:
+                    cells += eval_cells(row, model, VALIDATION_CASE, budget)
     elif experiment == "density":
         for model in ROBOT_MODELS:
             for n in DENSITIES:
@@ -250,7 +260,7 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     return cells
 
 
-EXPERIMENTS = ("table1", "table2", "density", "tuning", "ablations")
+EXPERIMENTS = ("table1", "table2", "density", "budget", "tuning", "ablations")
 #: Experiments of short runs that stand alone (no eval cells, no shipped policies).
 SHORT_RUN_EXPERIMENTS = ("tuning", "ablations")
 

@@ -25,6 +25,7 @@ from marl_crowd.reproduction.experiment import (
     ROW_BY_NAME,
     ROWS,
     TABLE_II_CASES,
+    VALIDATION_CASE,
     Budget,
     Cell,
     all_cells,
@@ -265,13 +266,16 @@ def budget_runs(store: ResultStore, budget: Budget) -> list[dict[str, Any]]:
         trial = next((t for t in tunes.values() if t["spec"]["train"]["method"] == cell.method
                       and t["spec"]["train"]["robot_model"] == cell.robot_model
                       and _options(t["spec"]["train"]) == _options(result["spec"]["train"])), None)
-        own = [r for r in row_results(store, cell.method, cell.robot_model, "default")
-               if r["cell"] == f"eval/{cell.method}_{cell.robot_model}_s{cell.seed}_default"]
+        def own_sr(case: str) -> float | None:
+            own = [r for r in row_results(store, cell.method, cell.robot_model, case)
+                   if r["cell"] == f"eval/{cell.method}_{cell.robot_model}_s{cell.seed}_{case}"]
+            return own[0]["summary"]["success_rate"]["mean"] if own else None
+
         runs.append({"cell": cell, "curve": _smoothed(result["curves"][SUCCESS_CURVE]),
                      "trial": trial and {"cell": trial["cell"], "seed": trial["spec"]["train"]["seed"],
                                          "curve": _smoothed(trial["curves"][SUCCESS_CURVE]),
                                          "validation_sr": trial["summary"]["success_rate"]["mean"]},
-                     "sr": own[0]["summary"]["success_rate"]["mean"] if own else None})
+                     "sr": own_sr("default"), "validation_sr": own_sr(VALIDATION_CASE)})
     return runs
 
 
@@ -284,9 +288,10 @@ def budget_section(store: ResultStore, budget: Budget, path: str) -> list[str]:
     lines = [f"![training curves]({os.path.basename(path)}) Training-episode SR (%, the stochastic policy on "
              f"training crowds, mean over the last {CURVE_SMOOTHING} iterations) of every training cell; dashed, the "
              "tuning trial with the same options, which for seed 0 is the same run stopped early. A policy is "
-             "the run's last iteration, whichever budget: the curve says what a longer budget bought.", "",
-             "| training cell | trial's validation SR | curve at the trial's end | curve peak (at M steps) | "
-             "curve at the end | SR (protocol) |", "|---|---:|---:|---:|---:|---:|"]
+             "the run's last iteration, whichever budget. Validation SR: the tuning trial's policy and the "
+             "cell's final one on the same episodes (the validation seeds); for seed 0, one run at two budgets.",
+             "", "| training cell | trial's validation SR | final policy's validation SR | curve at the trial's end | "
+             "curve peak (at M steps) | curve at the end | SR (protocol) |", "|---|---:|---:|---:|---:|---:|---:|"]
     for run in runs:
         curve, trial = run["curve"], run["trial"]
         peak = max(curve, key=lambda point: point[1])
@@ -294,9 +299,10 @@ def budget_section(store: ResultStore, budget: Budget, path: str) -> list[str]:
         if trial is not None:
             trial_end = trial["curve"][-1][0]
             at_trial = f"{min(curve, key=lambda point: abs(point[0] - trial_end))[1]:.1f}"
-        lines.append(f"| {run['cell'].id} | {'–' if trial is None else format(trial['validation_sr'], '.1f')} | "
-                     f"{at_trial} | {peak[1]:.1f} ({peak[0]:.1f}) | {curve[-1][1]:.1f} | "
-                     f"{'–' if run['sr'] is None else format(run['sr'], '.1f')} |")
+        number = lambda value: "–" if value is None else f"{value:.1f}"  # noqa: E731
+        lines.append(f"| {run['cell'].id} | {number(trial and trial['validation_sr'])} | "
+                     f"{number(run['validation_sr'])} | {at_trial} | {peak[1]:.1f} ({peak[0]:.1f}) | "
+                     f"{curve[-1][1]:.1f} | {number(run['sr'])} |")
     plot_budget(runs, path)
     return [*lines, ""]
 

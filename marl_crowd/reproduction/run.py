@@ -26,6 +26,7 @@ from marl_crowd.reproduction.experiment import (
     DIAGNOSTIC_CASES,
     EVAL_FIRST_SEED,
     ROW_BY_NAME,
+    VALIDATION_CASE,
     VALIDATION_FIRST_SEED,
     Budget,
     Cell,
@@ -130,8 +131,9 @@ def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[s
         seeds, first = _short_run_seeds(cell, budget)
         return {"budget": budget.name, "train": train_options(cell, budget, store=store), "seeds": seeds,
                 "episodes": budget.eval_episodes, "first_seed": first}
-    return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": budget.eval_seeds,
-            "episodes": budget.eval_episodes, "first_seed": EVAL_FIRST_SEED,
+    seeds, first = _eval_seeds(cell, budget)
+    return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": seeds,
+            "episodes": budget.eval_episodes, "first_seed": first,
             **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {}),
             **({"policy_options": DIAGNOSTIC_CASES[cell.case][1]} if cell.case in DIAGNOSTIC_CASES else {})}
 
@@ -140,6 +142,13 @@ def _short_run_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
     """(number, first) evaluation seeds of a tune cell (validation seeds: the choice of options must
     not see the reported ones) or an ablate cell (a reported result: the protocol's seeds)."""
     if cell.kind == "tune":
+        return budget.validation_seeds, VALIDATION_FIRST_SEED
+    return budget.eval_seeds, EVAL_FIRST_SEED
+
+
+def _eval_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
+    """(number, first) evaluation seeds of an eval cell: the protocol's, or the validation seeds."""
+    if cell.case == VALIDATION_CASE:
         return budget.validation_seeds, VALIDATION_FIRST_SEED
     return budget.eval_seeds, EVAL_FIRST_SEED
 
@@ -307,8 +316,9 @@ def run_eval(cell: Cell, budget: Budget, store: ResultStore) -> dict[str, Any]:
     from marl_crowd.evaluation import evaluate
 
     start = time.perf_counter()
-    result = evaluate(controller_name(cell, store), seeds=budget.eval_seeds, episodes=budget.eval_episodes,
-                      first_seed=EVAL_FIRST_SEED, **eval_world(cell))
+    seeds, first_seed = _eval_seeds(cell, budget)
+    result = evaluate(controller_name(cell, store), seeds=seeds, episodes=budget.eval_episodes,
+                      first_seed=first_seed, **eval_world(cell))
     result["controller"] = os.path.relpath(result["controller"], store.root) if cell.seed is not None \
         else result["controller"]
     result["wall_seconds"] = time.perf_counter() - start
