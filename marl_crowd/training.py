@@ -370,8 +370,14 @@ def export_run_policy(runner: CrowdRunner, env: CrowdVecEnv, cfg: TrainConfig, p
                   actor_cfg=rsl_rl_config(cfg, env.layout)["actor"],
                   metadata={"train_config": dataclasses.asdict(cfg), "iteration": runner.current_learning_iteration,
                             # the settings in force, defaults included, so scripts can rebuild the world
-                            "world_options": {key: flat_value(cfg.world_config, key) for key in POLICY_WORLD_OPTIONS}},
+                            "world_options": run_world_options(cfg)},
                   overwrite=overwrite)
+
+
+def run_world_options(cfg: TrainConfig) -> dict[str, Any]:
+    """The world options a run's policy needs (robot and observation settings), defaults included,
+    as its policy file records them."""
+    return {key: flat_value(cfg.world_config, key) for key in POLICY_WORLD_OPTIONS}
 
 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:

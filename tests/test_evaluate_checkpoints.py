@@ -1,0 +1,63 @@
+"""scripts/evaluate_checkpoints.py: which checkpoints it scores, that a score is the protocol's on
+that checkpoint's policy, and its errors."""
+
+import json
+import os
+
+import pytest
+
+from marl_crowd.evaluation import evaluate
+
+TINY = ["--method", "ppo", "--num-envs", "16", "--steps-per-env", "8", "--num-pedestrians", "4", "--hidden-dims",
+        "16", "--num-learning-epochs", "1", "--num-mini-batches", "1", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    import importlib.util
+    import pathlib
+
+    script = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "train.py"
+    spec = importlib.util.spec_from_file_location("scripts_train", script)
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    path = str(tmp_path_factory.mktemp("run") / "ppo")
+    train.main(["--run-dir", path, *TINY, "--iterations", "5", "--save-interval", "2"])
+    return path
+
+
+def test_checkpoints_at_multiples_and_the_last(load_script, run_dir):
+    script = load_script("evaluate_checkpoints")
+    names = sorted(os.listdir(run_dir))
+    assert [n for n in names if n.startswith("model_")] == ["model_0.pt", "model_2.pt", "model_4.pt"]
+    assert [it for it, _ in script.chosen_checkpoints(run_dir, 4)] == [0, 4]
+    assert [it for it, _ in script.chosen_checkpoints(run_dir, 3)] == [0, 4]  # 4: the last
+    assert [it for it, _ in script.chosen_checkpoints(run_dir, 1)] == [0, 2, 4]
+    with pytest.raises(ValueError, match="every must be >= 1"):
+        script.chosen_checkpoints(run_dir, 0)
+
+
+def test_the_last_checkpoint_scores_as_the_runs_policy(load_script, run_dir, tmp_path):
+    script = load_script("evaluate_checkpoints")
+    out = str(tmp_path / "scores")
+    scores = script.main([run_dir, "--every", "4", "--seeds", "2", "--episodes", "4", "--out-dir", out,
+                          "--threads", "1"])
+    assert [s["iteration"] for s in scores] == [0, 4] and scores[-1]["env_steps"] == 5 * 16 * 8
+    # the run's policy.pt is its last iteration: the same policy, the same episodes
+    reference = evaluate(os.path.join(run_dir, "policy.pt"), seeds=2, episodes=4, first_seed=2000)
+    assert scores[-1]["summary"] == reference["summary"]
+    saved = json.load(open(os.path.join(out, "checkpoint_scores.json")))
+    assert saved["first_seed"] == 2000 and saved["scores"] == json.loads(json.dumps(scores))
+    assert os.path.isfile(os.path.join(out, "checkpoint_scores.png"))
+    with pytest.raises(SystemExit):  # the scores of an earlier call are kept
+        script.main([run_dir, "--every", "4", "--seeds", "2", "--episodes", "4", "--out-dir", out])
+
+
+def test_errors_name_the_problem(load_script, run_dir, tmp_path, capsys):
+    script = load_script("evaluate_checkpoints")
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path)])
+    assert f"{tmp_path} has no model_<it>.pt checkpoint" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script.main([run_dir, "--every", "0"])
+    assert "every must be >= 1 iteration, got 0" in capsys.readouterr().err
