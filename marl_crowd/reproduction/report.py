@@ -254,12 +254,15 @@ def _options(train_spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def budget_runs(store: ResultStore, budget: Budget) -> list[dict[str, Any]]:
-    """Per training cell (grid order): its smoothed training SR curve and, where a tuning trial ran
+    """Per training cell (by robot model, method, seed): its smoothed training SR curve and, where a tuning trial ran
     the same options for fewer iterations, that trial's curve and validation SR. With seed 0 the
     trial is the first part of the same run (the curves are the same to the bit)."""
     trains, tunes = store.results("train"), store.results("tune")
     runs = []
-    for cell in (c for c in all_cells(budget, EXPERIMENTS) if c.kind == "train"):
+    methods = [row.method for row in ROWS if row.learned]
+    cells = sorted((c for c in all_cells(budget, EXPERIMENTS) if c.kind == "train"),
+                   key=lambda c: (ROBOT_MODELS.index(c.robot_model), methods.index(c.method), c.seed))
+    for cell in cells:
         result = trains.get(cell.id)
         if result is None or SUCCESS_CURVE not in (result.get("curves") or {}):
             continue
