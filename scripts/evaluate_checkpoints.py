@@ -26,6 +26,8 @@ from marl_crowd.evaluation import evaluate
 
 #: The metrics of the table and the figure, with their headers.
 COLUMNS = {"success_rate": "SR (%)", "collision_rate": "CR (%)", "timeout_rate": "TR (%)"}
+#: Columns the table adds for a policy with a safety layer (the learned risk level and margin).
+LAYER_COLUMNS = {"mean_beta": "Σβ", "mean_delta_r": "ΔR (m)"}
 
 
 def chosen_checkpoints(run_dir: str, every: int) -> list[tuple[int, str]]:
@@ -64,12 +66,16 @@ def score_checkpoints(run_dir: str, every: int = 100, seeds: int = 5, episodes: 
 
 
 def format_table(scores: list[dict[str, Any]]) -> str:
-    """Markdown: one row per checkpoint, mean ± std over the evaluation runs, the best SR in bold."""
+    """Markdown: one row per checkpoint, mean ± std over the evaluation runs, the best SR in bold;
+    a safety layer's mean Σβ and ΔR where the policy has one."""
     best = max(range(len(scores)), key=lambda k: scores[k]["summary"]["success_rate"]["mean"])
-    lines = ["| checkpoint | M env steps | " + " | ".join(COLUMNS.values()) + " |",
-             "|---|---:|" + "---:|" * len(COLUMNS)]
+    layer = {m: h for m, h in LAYER_COLUMNS.items() if all(s["summary"][m]["runs"] for s in scores)}
+    columns = {**COLUMNS, **layer}
+    lines = ["| checkpoint | M env steps | " + " | ".join(columns.values()) + " |",
+             "|---|---:|" + "---:|" * len(columns)]
     for k, score in enumerate(scores):
         cells = [f"{score['summary'][m]['mean']:.1f} ± {score['summary'][m]['std']:.1f}" for m in COLUMNS]
+        cells += [f"{score['summary'][m]['mean']:.3f}" for m in layer]
         if k == best:
             cells[0] = f"**{cells[0]}**"
         lines.append(f"| {score['checkpoint']} | {score['env_steps'] / 1e6:.2f} | " + " | ".join(cells) + " |")

@@ -61,3 +61,20 @@ def test_errors_name_the_problem(load_script, run_dir, tmp_path, capsys):
     with pytest.raises(SystemExit):
         script.main([run_dir, "--every", "0"])
     assert "every must be >= 1 iteration, got 0" in capsys.readouterr().err
+
+
+def test_the_table_bolds_the_best_and_adds_the_layer_columns_where_defined(load_script):
+    script = load_script("evaluate_checkpoints")
+
+    def score(iteration, sr, beta_runs):
+        entry = lambda mean: {"mean": mean, "std": 1.0, "runs": 5}  # noqa: E731
+        summary = {m: entry(sr if m == "success_rate" else 10.0) for m in script.COLUMNS}
+        summary.update(mean_beta={"mean": 0.25, "std": 0.0, "runs": beta_runs},
+                       mean_delta_r={"mean": 0.125, "std": 0.0, "runs": beta_runs})
+        return {"iteration": iteration, "env_steps": 1_000_000 * (iteration + 1), "checkpoint": f"model_{iteration}.pt",
+                "summary": summary}
+
+    table = script.format_table([score(0, 20.0, 5), score(1, 60.0, 5)]).splitlines()
+    assert table[0] == "| checkpoint | M env steps | SR (%) | CR (%) | TR (%) | Σβ | ΔR (m) |"
+    assert table[3] == "| model_1.pt | 2.00 | **60.0 ± 1.0** | 10.0 ± 1.0 | 10.0 ± 1.0 | 0.250 | 0.125 |"
+    assert "Σβ" not in script.format_table([score(0, 20.0, 0)])  # no layer: no layer columns
