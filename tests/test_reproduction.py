@@ -354,3 +354,13 @@ def test_the_budget_experiment_scores_every_learned_policy_on_the_validation_see
     assert (validation["seeds"], validation["first_seed"]) == (full.validation_seeds, ex.VALIDATION_FIRST_SEED)
     assert (protocol["seeds"], protocol["first_seed"]) == (full.eval_seeds, ex.EVAL_FIRST_SEED)
     assert validation["world"] == protocol["world"]  # the paper's world, only the seeds differ
+
+
+def test_recorded_commands_name_paths_from_the_checkout_root(tmp_path):
+    from marl_crowd.reproduction.run import portable_path
+
+    (tmp_path / "repo" / ".git").mkdir(parents=True)
+    inside = str(tmp_path / "repo" / "docs" / "reproduction")
+    assert portable_path(inside) == os.path.join("docs", "reproduction")
+    assert portable_path("train/ppo_*_s0") == "train/ppo_*_s0" and portable_path("--root") == "--root"
+    assert portable_path(str(tmp_path / "elsewhere")) == str(tmp_path / "elsewhere")  # in no checkout: kept

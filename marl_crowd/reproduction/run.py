@@ -339,7 +339,21 @@ def provenance() -> dict[str, Any]:
 
     return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
             "date": time.strftime("%Y-%m-%d %H:%M:%S"), "torch": torch.__version__, "python": sys.version.split()[0],
-            "command": " ".join([os.path.basename(sys.argv[0]), *sys.argv[1:]])}
+            "command": " ".join([os.path.basename(sys.argv[0]), *map(portable_path, sys.argv[1:])])}
+
+
+def portable_path(arg: str) -> str:
+    """``arg``, or, for an absolute path inside a git checkout, that path from the checkout's root
+    (``/home/me/marl_crowd/docs/reproduction`` -> ``docs/reproduction``): a recorded command names
+    no machine's folders."""
+    if not os.path.isabs(arg):
+        return arg
+    folder = os.path.dirname(arg)
+    while folder != os.path.dirname(folder):
+        if os.path.exists(os.path.join(folder, ".git")):
+            return os.path.relpath(arg, folder)
+        folder = os.path.dirname(folder)
+    return arg
 
 
 def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: str, redo: bool = False,
