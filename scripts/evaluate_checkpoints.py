@@ -20,7 +20,7 @@ import tempfile
 import time
 from typing import Any
 
-from marl_crowd import training
+from marl_crowd import learning_curves, training
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.evaluation import evaluate
 
@@ -47,7 +47,7 @@ def score_checkpoints(run_dir: str, every: int = 100, seeds: int = 5, episodes: 
     cfg = training.load_config(run_dir)
     chosen = chosen_checkpoints(run_dir, every)
     runner, env = training.make_runner(cfg)  # no log_dir: nothing is written to the run
-    steps_per_iteration = cfg.num_envs * cfg.steps_per_env
+    steps_per_iteration = learning_curves.steps_per_iteration(run_dir)
     scores, start = [], time.perf_counter()
     with tempfile.TemporaryDirectory() as scratch:
         for k, (iteration, checkpoint) in enumerate(chosen):

@@ -257,7 +257,7 @@ def budget_runs(store: ResultStore, budget: Budget) -> list[dict[str, Any]]:
     """Per training cell (by robot model, method, seed): its smoothed training SR curve and, where a tuning trial ran
     the same options for fewer iterations, that trial's curve and validation SR. With seed 0 the
     trial is the first part of the same run (the curves are the same to the bit)."""
-    trains, tunes = store.results("train"), store.results("tune")
+    trains, tunes, evals = store.results("train"), store.results("tune"), store.results("eval")
     runs = []
     methods = [row.method for row in ROWS if row.learned]
     cells = sorted((c for c in all_cells(budget, EXPERIMENTS) if c.kind == "train"),
@@ -269,16 +269,14 @@ def budget_runs(store: ResultStore, budget: Budget) -> list[dict[str, Any]]:
         trial = next((t for t in tunes.values() if t["spec"]["train"]["method"] == cell.method
                       and t["spec"]["train"]["robot_model"] == cell.robot_model
                       and _options(t["spec"]["train"]) == _options(result["spec"]["train"])), None)
-        def own_sr(case: str) -> float | None:
-            own = [r for r in row_results(store, cell.method, cell.robot_model, case)
-                   if r["cell"] == f"eval/{cell.method}_{cell.robot_model}_s{cell.seed}_{case}"]
-            return own[0]["summary"]["success_rate"]["mean"] if own else None
-
+        own = {case: evals.get(Cell("eval", cell.robot_model, row=cell.method, case=case, seed=cell.seed).id)
+               for case in ("default", VALIDATION_CASE)}
+        sr = {case: r and r["summary"]["success_rate"]["mean"] for case, r in own.items()}
         runs.append({"cell": cell, "curve": _smoothed(result["curves"][SUCCESS_CURVE]),
                      "trial": trial and {"cell": trial["cell"], "seed": trial["spec"]["train"]["seed"],
                                          "curve": _smoothed(trial["curves"][SUCCESS_CURVE]),
                                          "validation_sr": trial["summary"]["success_rate"]["mean"]},
-                     "sr": own_sr("default"), "validation_sr": own_sr(VALIDATION_CASE)})
+                     "sr": sr["default"], "validation_sr": sr[VALIDATION_CASE]})
     return runs
 
 
@@ -295,6 +293,7 @@ def budget_section(store: ResultStore, budget: Budget, path: str) -> list[str]:
              "cell's final one on the same episodes (the validation seeds); for seed 0, one run at two budgets.",
              "", "| training cell | trial's validation SR | final policy's validation SR | curve at the trial's end | "
              "curve peak (at M steps) | curve at the end | SR (protocol) |", "|---|---:|---:|---:|---:|---:|---:|"]
+    number = lambda value: "–" if value is None else f"{value:.1f}"  # noqa: E731
     for run in runs:
         curve, trial = run["curve"], run["trial"]
         peak = max(curve, key=lambda point: point[1])
@@ -302,7 +301,6 @@ def budget_section(store: ResultStore, budget: Budget, path: str) -> list[str]:
         if trial is not None:
             trial_end = trial["curve"][-1][0]
             at_trial = f"{min(curve, key=lambda point: abs(point[0] - trial_end))[1]:.1f}"
-        number = lambda value: "–" if value is None else f"{value:.1f}"  # noqa: E731
         lines.append(f"| {run['cell'].id} | {number(trial and trial['validation_sr'])} | "
                      f"{number(run['validation_sr'])} | {at_trial} | {peak[1]:.1f} ({peak[0]:.1f}) | "
                      f"{curve[-1][1]:.1f} | {number(run['sr'])} |")
@@ -470,6 +468,7 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
     curves = density(store)
     done = store.results("eval")
     trains = store.results("train")
+    training_curves = os.path.join(store.root, "training_curves.png")
     commits = sorted({r["provenance"]["commit"] or "?" for r in [*done.values(), *trains.values()]})
     density_lines = []
     for model in ROBOT_MODELS:
@@ -517,7 +516,7 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         tuning_table(store, budget),
         "## Training budget",
         "",
-        *budget_section(store, budget, os.path.join(store.root, "training_curves.png")),
+        *budget_section(store, budget, training_curves),
         "## Ablations of the proposed method",
         "",
         ablation_table(store, budget),
@@ -534,5 +533,4 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         plot_density(curves, paths[2])
     else:
         paths.pop()
-    training_curves = os.path.join(store.root, "training_curves.png")
-    return paths + [training_curves] * bool(store.results("train"))
+    return paths + [training_curves] * bool(trains)

@@ -128,27 +128,21 @@ def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[s
     if cell.kind == "train":
         return {"budget": budget.name, "train": train_options(cell, budget, store=store)}
     if cell.kind in ("tune", "ablate"):
-        seeds, first = _short_run_seeds(cell, budget)
+        seeds, first = _evaluation_seeds(cell, budget)
         return {"budget": budget.name, "train": train_options(cell, budget, store=store), "seeds": seeds,
                 "episodes": budget.eval_episodes, "first_seed": first}
-    seeds, first = _eval_seeds(cell, budget)
+    seeds, first = _evaluation_seeds(cell, budget)
     return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": seeds,
             "episodes": budget.eval_episodes, "first_seed": first,
             **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {}),
             **({"policy_options": DIAGNOSTIC_CASES[cell.case][1]} if cell.case in DIAGNOSTIC_CASES else {})}
 
 
-def _short_run_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
-    """(number, first) evaluation seeds of a tune cell (validation seeds: the choice of options must
-    not see the reported ones) or an ablate cell (a reported result: the protocol's seeds)."""
-    if cell.kind == "tune":
-        return budget.validation_seeds, VALIDATION_FIRST_SEED
-    return budget.eval_seeds, EVAL_FIRST_SEED
-
-
-def _eval_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
-    """(number, first) evaluation seeds of an eval cell: the protocol's, or the validation seeds."""
-    if cell.case == VALIDATION_CASE:
+def _evaluation_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
+    """(number, first) evaluation seeds of a cell: validation seeds for a tune cell (the choice of
+    options must not see the reported ones) and the validation case; the protocol's otherwise
+    (ablate cells and every other eval cell are reported results)."""
+    if cell.kind == "tune" or cell.case == VALIDATION_CASE:
         return budget.validation_seeds, VALIDATION_FIRST_SEED
     return budget.eval_seeds, EVAL_FIRST_SEED
 
@@ -280,7 +274,7 @@ def run_short(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, th
     from marl_crowd.evaluation import evaluate
 
     result = train_run(cell, budget, runs_root, threads, store)
-    seeds, first_seed = _short_run_seeds(cell, budget)
+    seeds, first_seed = _evaluation_seeds(cell, budget)
     start = time.perf_counter()
     evaluation = evaluate(os.path.join(runs_root, cell.id, "policy.pt"), seeds=seeds, episodes=budget.eval_episodes,
                           first_seed=first_seed, robot_model=cell.robot_model, **EVAL_OPTIONS)
@@ -316,7 +310,7 @@ def run_eval(cell: Cell, budget: Budget, store: ResultStore) -> dict[str, Any]:
     from marl_crowd.evaluation import evaluate
 
     start = time.perf_counter()
-    seeds, first_seed = _eval_seeds(cell, budget)
+    seeds, first_seed = _evaluation_seeds(cell, budget)
     result = evaluate(controller_name(cell, store), seeds=seeds, episodes=budget.eval_episodes,
                       first_seed=first_seed, **eval_world(cell))
     result["controller"] = os.path.relpath(result["controller"], store.root) if cell.seed is not None \
