@@ -364,3 +364,27 @@ def test_recorded_commands_name_paths_from_the_checkout_root(tmp_path):
     assert portable_path(inside) == os.path.join("docs", "reproduction")
     assert portable_path("train/ppo_*_s0") == "train/ppo_*_s0" and portable_path("--root") == "--root"
     assert portable_path(str(tmp_path / "elsewhere")) == str(tmp_path / "elsewhere")  # in no checkout: kept
+
+
+def test_a_shipped_policy_names_its_training_paths_from_the_checkout_root(tmp_path):
+    import torch
+
+    from marl_crowd.reproduction.run import ship_policy
+    from policies.actors.export import FORMAT_NAME
+    from policies.files import read_torch_file, save_torch_file
+
+    (tmp_path / "scratch" / ".git").mkdir(parents=True)
+    predictor = str(tmp_path / "scratch" / "runs" / "predictor.pt")
+    weights = {"layer.weight": torch.randn(3, 2)}
+    save_torch_file({"format": FORMAT_NAME, "version": 1, "state_dict": weights, "metadata": {
+        "train_config": {"predictor": predictor, "activation": "elu", "seed": 2}, "iteration": 7}},
+        tmp_path / "policy.pt")
+    ship_policy(str(tmp_path / "policy.pt"), str(tmp_path / "shipped.pt"))
+    shipped = read_torch_file(tmp_path / "shipped.pt", "robot policy", weights_only=False)
+    assert shipped["metadata"]["train_config"] == {"predictor": os.path.join("runs", "predictor.pt"),
+                                                   "activation": "elu", "seed": 2}
+    assert shipped["metadata"]["iteration"] == 7 and shipped["format"] == FORMAT_NAME
+    torch.testing.assert_close(shipped["state_dict"], weights, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="not a robot policy"):  # another kind of file is not shipped
+        save_torch_file({"format": "something else"}, tmp_path / "other.pt")
+        ship_policy(str(tmp_path / "other.pt"), str(tmp_path / "shipped_other.pt"))

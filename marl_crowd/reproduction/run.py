@@ -35,6 +35,8 @@ from marl_crowd.reproduction.experiment import (
     tuning_ids,
 )
 from marl_crowd.reproduction.store import ResultStore
+from policies.actors.export import FORMAT_NAME as POLICY_FORMAT
+from policies.files import read_torch_file, save_torch_file
 
 #: Training options every learned method gets on top of ``TrainConfig``'s defaults (the paper's
 #: task); a train cell adds its method's chosen tuning trial (:func:`chosen_options`): the same
@@ -264,8 +266,21 @@ def run_train(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, th
     result = train_run(cell, budget, runs_root, threads, store)
     policy = store.policy_path(cell)
     os.makedirs(os.path.dirname(policy), exist_ok=True)
-    shutil.copyfile(os.path.join(runs_root, cell.id, "policy.pt"), policy)
+    ship_policy(os.path.join(runs_root, cell.id, "policy.pt"), policy)
     return {**result, "policy": os.path.relpath(policy, store.root)}
+
+
+def ship_policy(source: str, destination: str) -> None:
+    """Copy the policy file ``source`` to ``destination`` with the paths its training recorded
+    (``metadata.train_config``, e.g. the predictor's) made relative to their checkout
+    (:func:`portable_path`): a shipped policy names no machine's folders. Weights, layout and every
+    other entry are copied as they are."""
+    data = read_torch_file(source, "robot policy", format_name=POLICY_FORMAT, weights_only=False)
+    config = data.get("metadata", {}).get("train_config", {})
+    for key, value in config.items():
+        if isinstance(value, str):
+            config[key] = portable_path(value)
+    save_torch_file(data, destination)
 
 
 def run_short(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, threads: int | None) -> dict[str, Any]:
