@@ -385,6 +385,7 @@ def test_a_shipped_policy_names_its_training_paths_from_the_checkout_root(tmp_pa
                                                    "activation": "elu", "seed": 2}
     assert shipped["metadata"]["iteration"] == 7 and shipped["format"] == FORMAT_NAME
     torch.testing.assert_close(shipped["state_dict"], weights, rtol=0, atol=0)
+    save_torch_file({"format": "something else"}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a robot policy"):  # another kind of file is not shipped
-        save_torch_file({"format": "something else"}, tmp_path / "other.pt")
         ship_policy(str(tmp_path / "other.pt"), str(tmp_path / "shipped_other.pt"))
+    assert not (tmp_path / "shipped_other.pt").exists()
