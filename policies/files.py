@@ -8,8 +8,12 @@ so an interrupted write leaves the previous file, never a truncated one.
 
 from __future__ import annotations
 
+import errno
+import json
+import math
 import os
 import zipfile
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -67,15 +71,89 @@ def _why_unreadable(path: str, error: Exception) -> str:
 
 
 def save_torch_file(data: Any, path: str | os.PathLike) -> None:
-    """``torch.save(data, path)`` atomically: written to a temporary file in the same directory
-    (so that ``os.replace`` is a rename on one file system) and then renamed over ``path``. An
-    interrupted write (a second Ctrl-C) leaves ``path`` as it was."""
+    """``torch.save(data, path)`` atomically (see :func:`write_atomically`)."""
+    write_atomically(path, lambda temporary: torch.save(data, temporary))
+
+
+def write_text_file(text: str, path: str | os.PathLike) -> None:
+    """Write ``text`` to ``path`` (UTF-8) atomically (see :func:`write_atomically`)."""
+
+    def write(temporary: str) -> None:
+        with open(temporary, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+
+    write_atomically(path, write)
+
+
+def write_json_file(data: Any, path: str | os.PathLike, indent: int | None = 2) -> None:
+    """``data`` as strict JSON (NaN and ±inf become ``null``, which every JSON reader takes), atomically."""
+    write_text_file(json.dumps(strict_json(data), indent=indent, allow_nan=False) + "\n", path)
+
+
+def strict_json(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None, containers rebuilt (tuples as lists)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: strict_json(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(item) for item in value]
+    return value
+
+
+def temporary_path(path: str | os.PathLike) -> str:
+    """The temporary file :func:`write_atomically` writes ``path`` through: ``<path>.tmp<pid>``."""
+    return f"{os.fspath(path)}.tmp{os.getpid()}"
+
+
+def write_atomically(path: str | os.PathLike, write: Callable[[str], None]) -> None:
+    """``write(temporary)`` then rename the temporary over ``path``: the temporary lies in the same
+    directory (so that ``os.replace`` is a rename on one file system), and an interrupted or failed
+    write (a second Ctrl-C, a full disk) leaves ``path`` as it was and no temporary behind.
+
+    A write that fails on the OS's side (full or read-only disk, no permission) raises
+    :class:`OSError` whose message names ``path`` and the OS's reason."""
     path = os.fspath(path)
-    temporary = f"{path}.tmp{os.getpid()}"
+    temporary = temporary_path(path)
     try:
-        torch.save(data, temporary)
+        write(temporary)
         os.replace(temporary, path)
-    except BaseException:  # KeyboardInterrupt included: leave no half-written temporary behind
+    except BaseException as error:  # KeyboardInterrupt included: leave no half-written temporary behind
         if os.path.exists(temporary):
             os.remove(temporary)
+        if isinstance(error, OSError) and error.errno:
+            raise _write_error(path, os.strerror(error.errno), error.errno) from error
+        if isinstance(error, RuntimeError) and _is_write_failure(error):
+            raise _write_error(path, *_disk_reason(os.path.dirname(path) or ".")) from error
         raise
+
+
+def _write_error(path: str, reason: str, number: int | None) -> OSError:
+    """An OSError whose message is one line (no ``[Errno N]`` prefix) and whose ``errno`` is the OS's."""
+    error = OSError(f"could not write {path}: {reason}")
+    error.errno = number
+    return error
+
+
+def _is_write_failure(error: BaseException | None) -> bool:
+    """torch.save's C++ writer reports a full or read-only disk as a RuntimeError
+    (``basic_ios::clear: iostream error``, ``PytorchStreamWriter failed writing file``)."""
+    while error is not None:  # the first failure may hide behind the zip writer's own on closing
+        if any(sign in str(error) for sign in ("iostream error", "failed writing", "file write failed")):
+            return True
+        error = error.__context__
+    return False
+
+
+def _disk_reason(folder: str) -> tuple[str, int | None]:
+    """The OS's reason (message, errno) a write into ``folder`` fails, as far as it can be told after the fact."""
+    if not os.path.isdir(folder):
+        return os.strerror(errno.ENOENT), errno.ENOENT
+    stats = os.statvfs(folder)
+    if stats.f_flag & os.ST_RDONLY:
+        return os.strerror(errno.EROFS), errno.EROFS
+    if not os.access(folder, os.W_OK):
+        return os.strerror(errno.EACCES), errno.EACCES
+    if stats.f_bavail * stats.f_frsize < 1 << 20:
+        return os.strerror(errno.ENOSPC), errno.ENOSPC
+    return "the write failed (is the disk full or read-only?)", None
