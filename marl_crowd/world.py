@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
+from marl_crowd.devices import check_device
 from marl_crowd.drivers import build_drivers
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, single_integrator_step, unicycle_step
 from marl_crowd.fast_step import FUSED_MAX_WORLDS, FusedStep, unsupported
@@ -76,7 +77,7 @@ class CrowdWorld:
     def __init__(self, num_worlds: int, config: WorldConfig, device: str | torch.device = "cpu", seed: int = 0) -> None:
         if not (isinstance(num_worlds, int) and num_worlds >= 1):
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
-        self.device = torch.device(device)
+        self.device = check_device(device)
         self.num_worlds = num_worlds
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed)
