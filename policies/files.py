@@ -13,7 +13,7 @@ import json
 import math
 import os
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
@@ -77,17 +77,49 @@ def save_torch_file(data: Any, path: str | os.PathLike) -> None:
 
 def write_text_file(text: str, path: str | os.PathLike) -> None:
     """Write ``text`` to ``path`` (UTF-8) atomically (see :func:`write_atomically`)."""
+    write_atomically(path, lambda temporary: _write_text(text, temporary))
 
-    def write(temporary: str) -> None:
-        with open(temporary, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
 
-    write_atomically(path, write)
+def _write_text(text: str, path: str) -> None:
+    with open(path, "w", encoding="utf-8", newline="") as f:
+        f.write(text)
+
+
+def write_text_files(texts: Mapping[str | os.PathLike, str]) -> None:
+    """Write every ``path: text`` of ``texts`` (UTF-8), all or none (a set of result files that
+    belong together): every temporary is written before the first rename, and a failure (a full
+    disk, a Ctrl-C) removes the temporaries and the files this call already put in place. Errors
+    as :func:`write_atomically`'s, naming the file that could not be written."""
+    staged: list[tuple[str, str]] = []
+    placed: list[str] = []
+    try:
+        for path, text in texts.items():
+            staged.append((temporary_path(path), os.fspath(path)))
+            try:
+                _write_text(text, staged[-1][0])
+            except BaseException as error:
+                failure = _write_failure(staged[-1][1], error)
+                if failure is error:
+                    raise
+                raise failure from error
+        for temporary, path in staged:
+            os.replace(temporary, path)
+            placed.append(path)
+    except BaseException:
+        for path in [temporary for temporary, _ in staged] + placed:
+            if os.path.exists(path):
+                os.remove(path)
+        raise
+
+
+def json_text(data: Any, indent: int | None = 2) -> str:
+    """``data`` as strict JSON text (NaN and ±inf as ``null``, which every JSON reader takes), newline-terminated."""
+    return json.dumps(strict_json(data), indent=indent, allow_nan=False) + "\n"
 
 
 def write_json_file(data: Any, path: str | os.PathLike, indent: int | None = 2) -> None:
-    """``data`` as strict JSON (NaN and ±inf become ``null``, which every JSON reader takes), atomically."""
-    write_text_file(json.dumps(strict_json(data), indent=indent, allow_nan=False) + "\n", path)
+    """``data`` as strict JSON (:func:`json_text`), atomically."""
+    write_text_file(json_text(data, indent), path)
 
 
 def strict_json(value: Any) -> Any:
@@ -121,11 +153,20 @@ def write_atomically(path: str | os.PathLike, write: Callable[[str], None]) -> N
     except BaseException as error:  # KeyboardInterrupt included: leave no half-written temporary behind
         if os.path.exists(temporary):
             os.remove(temporary)
-        if isinstance(error, OSError) and error.errno:
-            raise _write_error(path, os.strerror(error.errno), error.errno) from error
-        if isinstance(error, RuntimeError) and _is_write_failure(error):
-            raise _write_error(path, *_disk_reason(os.path.dirname(path) or ".")) from error
-        raise
+        failure = _write_failure(path, error)
+        if failure is error:
+            raise
+        raise failure from error
+
+
+def _write_failure(path: str, error: BaseException) -> BaseException:
+    """The one-line OSError naming ``path`` that a failed write of it raises, or ``error`` itself
+    when it is not the OS refusing the write (a Ctrl-C, a bug)."""
+    if isinstance(error, OSError) and error.errno:
+        return _write_error(path, os.strerror(error.errno), error.errno)
+    if isinstance(error, RuntimeError) and _is_write_failure(error):
+        return _write_error(path, *_disk_reason(os.path.dirname(path) or "."))
+    return error
 
 
 def _write_error(path: str, reason: str, number: int | None) -> OSError:
