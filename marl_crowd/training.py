@@ -49,11 +49,13 @@ from marl_crowd.methods import METHODS
 from marl_crowd.rl_env import CrowdVecEnv, vec_env
 from policies.actors import export_policy
 from policies.actors.cvar_barrier import LEARNED_PARAMETERS
-from policies.files import UnreadableFileError, read_torch_file, save_torch_file
+from policies.files import STATE_DICT, UnreadableFileError, UnsafeFileError, read_torch_file, save_torch_file
 from safety.barrier import MODE_ROWS
 from safety.filter import FilterConfig
 
-CHECKPOINT_KEYS = ("actor_state_dict", "critic_state_dict", "optimizer_state_dict", "iter")  # rsl-rl's format
+#: rsl-rl's checkpoint format, and the type of each entry
+CHECKPOINT_KEYS = {"actor_state_dict": STATE_DICT, "critic_state_dict": STATE_DICT, "optimizer_state_dict": dict,
+                   "iter": int}
 
 
 @dataclass
@@ -322,7 +324,11 @@ def latest_checkpoint(run_dir: str) -> str:
 
 def read_checkpoint(path: str) -> dict:
     """The checked content of an rsl-rl checkpoint; :class:`UnreadableFileError` names what is wrong."""
-    return read_torch_file(path, "training checkpoint", keys=CHECKPOINT_KEYS, weights_only=False)
+    data = read_torch_file(path, "training checkpoint", keys=CHECKPOINT_KEYS)
+    if not isinstance(data.get("infos"), (dict, type(None))) or data["iter"] < 0:
+        raise UnreadableFileError(f"{path} is not a readable training checkpoint: its 'iter' must be >= 0 and its "
+                                  f"'infos' a dict, got {data['iter']!r} and a {type(data.get('infos')).__name__}")
+    return data
 
 
 def latest_readable_checkpoint(run_dir: str) -> tuple[str, list[str]]:
@@ -332,6 +338,8 @@ def latest_readable_checkpoint(run_dir: str) -> tuple[str, list[str]]:
     for path in reversed(checkpoints(run_dir)):
         try:
             read_checkpoint(path)
+        except UnsafeFileError:  # not a crash's leftover: the user must look at it, not train over it
+            raise
         except UnreadableFileError as error:
             skipped.append(str(error))
             continue

@@ -12,6 +12,9 @@ import errno
 import json
 import math
 import os
+import pickle
+import re
+import warnings
 import zipfile
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -25,12 +28,28 @@ class UnreadableFileError(ValueError):
     """A file that exists but is not a readable file of the expected kind."""
 
 
-def read_torch_file(path: str | os.PathLike, what: str, keys: tuple[str, ...] = (), format_name: str | None = None,
-                    version: int | None = None, weights_only: bool = True, hint: str = "") -> Any:
-    """``torch.load(path)`` on the CPU, checked: ``what`` names the kind of file in messages (e.g.
-    ``"robot policy"``). With ``keys``, ``format_name`` or ``version`` the content must be a dict
-    with those keys and its ``"format"`` / ``"version"`` entries equal to them. ``hint`` (how to
-    make a good file) ends every error message.
+class UnsafeFileError(UnreadableFileError):
+    """A file holding objects other than tensors and plain containers: not written by this code
+    (which saves nothing else), and unpickling those objects could run code. Unlike a file cut
+    off by a crash, nothing should quietly fall back past it."""
+
+
+#: A ``keys`` type of :func:`read_torch_file`: a dict of parameter names to finite tensors.
+STATE_DICT = "state dict"
+
+
+def read_torch_file(path: str | os.PathLike, what: str, keys: tuple[str, ...] | Mapping[str, Any] = (),
+                    format_name: str | None = None, version: int | None = None, hint: str = "") -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU, checked: ``what`` names the kind of file
+    in messages (e.g. ``"robot policy"``). With ``keys``, ``format_name`` or ``version`` the
+    content must be a dict with those keys and its ``"format"`` / ``"version"`` entries equal to
+    them; ``keys`` as a mapping also gives each key's type (a type or a tuple of types, or
+    :data:`STATE_DICT`: a dict of names to tensors, all finite). ``hint`` (how to make a good
+    file) ends every error message.
+
+    Only tensors and plain containers are ever unpickled (never ``weights_only=False``): a pickle
+    can call any function while it loads, so a file holding other objects is refused before one
+    of them is built.
 
     Raises FileNotFoundError without a file, :class:`UnreadableFileError` for a bad one.
     """
@@ -39,9 +58,13 @@ def read_torch_file(path: str | os.PathLike, what: str, keys: tuple[str, ...] = 
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no {what} at {path}")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=weights_only)
+        with warnings.catch_warnings():  # e.g. a plain pickle's "Detected pickle protocol 4": the error says it all
+            warnings.simplefilter("ignore")
+            data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch.load fails with EOFError, RuntimeError, UnpicklingError, OSError, ...
-        raise UnreadableFileError(f"{path} is not a readable {what}: {_why_unreadable(path, error)}{suffix}") from error
+        why, unsafe = _why_unreadable(path, error)
+        kind = UnsafeFileError if unsafe else UnreadableFileError
+        raise kind(f"{path} is not a readable {what}: {why}{suffix}") from error
     if not (keys or format_name or version is not None):
         return data
     if not isinstance(data, dict):
@@ -55,19 +78,67 @@ def read_torch_file(path: str | os.PathLike, what: str, keys: tuple[str, ...] = 
     missing = [key for key in keys if key not in data]
     if missing:
         raise UnreadableFileError(f"{path} is not a readable {what}: it lacks {', '.join(map(repr, missing))}{suffix}")
+    if isinstance(keys, Mapping):
+        for key, kind in keys.items():
+            problem = (state_dict_problem(data[key]) if kind == STATE_DICT
+                       else None if isinstance(data[key], kind) else f"is a {type(data[key]).__name__}")
+            if problem:
+                raise UnreadableFileError(f"{path} is not a readable {what}: its {key!r} {problem}{suffix}")
     return data
 
 
-def _why_unreadable(path: str, error: Exception) -> str:
+def state_dict_problem(value: Any) -> str | None:
+    """Why ``value`` is not a state dict of finite tensors (``"holds NaN or inf in 'mlp.0.weight'"``),
+    or None: a NaN weight would make every control NaN, found only mid-run."""
+    if not isinstance(value, Mapping):
+        return f"is a {type(value).__name__}, not a dict of tensors"
+    for name, tensor in value.items():
+        if not isinstance(tensor, torch.Tensor):
+            return f"holds a {type(tensor).__name__} as {name!r}, not a tensor"
+        if not bool(torch.isfinite(tensor).all()):
+            return f"holds NaN or inf in {name!r}"
+    return None
+
+
+def load_weights(module: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], path: str | os.PathLike,
+                 what: str) -> None:
+    """``module.load_state_dict(state_dict)``; weights that do not fit ``module`` (the architecture the
+    file's own config builds) give one :class:`UnreadableFileError` naming the file and the first
+    differences, instead of torch's many-line list."""
+    expected = module.state_dict()
+    missing = [name for name in expected if name not in state_dict]
+    unexpected = [name for name in state_dict if name not in expected]
+    shapes = [f"{name} {tuple(state_dict[name].shape)} (the architecture has {tuple(tensor.shape)})"
+              for name, tensor in expected.items() if name in state_dict and state_dict[name].shape != tensor.shape]
+    problems = [f"{label} {_first(names)}" for label, names in
+                (("missing", missing), ("unexpected", unexpected), ("wrong shape:", shapes)) if names]
+    if problems:
+        raise UnreadableFileError(f"{os.fspath(path)} is not a readable {what}: its weights do not fit the "
+                                  f"architecture its config describes ({'; '.join(problems)})")
+    module.load_state_dict(state_dict)
+
+
+def _first(names: list[str], shown: int = 3) -> str:
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return ", ".join(names[:shown]) + more
+
+
+def _why_unreadable(path: str, error: Exception) -> tuple[str, bool]:
+    """What is wrong with the file ``torch.load`` failed on, and whether it holds foreign objects."""
     if os.path.getsize(path) == 0:
-        return "the file is empty"
+        return "the file is empty", False
     with open(path, "rb") as f:
         head = f.read(len(ZIP_MAGIC))
     if head == ZIP_MAGIC and not zipfile.is_zipfile(path):
-        return "the file is truncated (cut off while it was written?)"
-    if head != ZIP_MAGIC:
-        return "it is not a file written by torch.save"
-    return f"torch.load failed ({type(error).__name__}: {error})"
+        return "the file is truncated (cut off while it was written?)", False
+    refused = isinstance(error, pickle.UnpicklingError) and "weights only" in str(error).lower()
+    found = re.search(r"GLOBAL ([\w.]+)", str(error)) if refused else None
+    if head != ZIP_MAGIC and not found:
+        return "it is not a file written by torch.save", False
+    if refused:  # the safe unpickler stopped at something that is no tensor or plain container
+        return ("it holds objects other than tensors and plain containers"
+                f"{f' ({found.group(1)})' if found else ''}, which could run code when loaded, so it is not read"), True
+    return f"torch.load failed ({type(error).__name__}: {error})", False
 
 
 def save_torch_file(data: Any, path: str | os.PathLike) -> None:

@@ -46,7 +46,7 @@ def write_case(case: str, kind: str, good: str, path: str) -> str:
             f.write(content)
         return {"empty": "the file is empty", "truncated": "the file is truncated",
                 "text": "it is not a file written by torch.save"}[case]
-    data = torch.load(good, weights_only=False)
+    data = torch.load(good, weights_only=True)
     if case == "other dict":
         torch.save({"weights": torch.zeros(3)}, path)
         return "it lacks 'actor_state_dict'" if kind == "checkpoint" else "its format is None"

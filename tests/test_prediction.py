@@ -104,7 +104,7 @@ def test_checkpoint_round_trip_and_bad_files(trained, tmp_path):
     bad_spec = {**checkpoint(net), "spec": {**data["spec"], "horizon": 0}}
     with pytest.raises(ValueError, match="PredictorSpec.horizon must be an integer >= 1"):
         net_from_checkpoint(bad_spec)
-    with pytest.raises(RuntimeError, match="size mismatch"):  # weights of another shape
+    with pytest.raises(UnreadableFileError, match="weights do not fit"):  # weights of another shape
         net_from_checkpoint({**checkpoint(net), "spec": {**data["spec"], "hidden_sizes": [8]}})
 
 

@@ -376,11 +376,12 @@ def test_a_shipped_policy_names_its_training_paths_from_the_checkout_root(tmp_pa
     (tmp_path / "scratch" / ".git").mkdir(parents=True)
     predictor = str(tmp_path / "scratch" / "runs" / "predictor.pt")
     weights = {"layer.weight": torch.randn(3, 2)}
-    save_torch_file({"format": FORMAT_NAME, "version": 1, "state_dict": weights, "metadata": {
+    save_torch_file({"format": FORMAT_NAME, "version": 1, "method": "ppo", "layout": {}, "actor_cfg": {},
+                     "obs_dim": 2, "num_actions": 2, "state_dict": weights, "metadata": {
         "train_config": {"predictor": predictor, "activation": "elu", "seed": 2}, "iteration": 7}},
         tmp_path / "policy.pt")
     ship_policy(str(tmp_path / "policy.pt"), str(tmp_path / "shipped.pt"))
-    shipped = read_torch_file(tmp_path / "shipped.pt", "robot policy", weights_only=False)
+    shipped = read_torch_file(tmp_path / "shipped.pt", "robot policy")
     assert shipped["metadata"]["train_config"] == {"predictor": os.path.join("runs", "predictor.pt"),
                                                    "activation": "elu", "seed": 2}
     assert shipped["metadata"]["iteration"] == 7 and shipped["format"] == FORMAT_NAME

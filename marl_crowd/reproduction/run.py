@@ -35,8 +35,8 @@ from marl_crowd.reproduction.experiment import (
     tuning_ids,
 )
 from marl_crowd.reproduction.store import ResultStore
-from policies.actors.export import FORMAT_NAME as POLICY_FORMAT
-from policies.files import read_torch_file, save_torch_file
+from policies.actors.export import read_policy_content
+from policies.files import save_torch_file
 
 #: Training options every learned method gets on top of ``TrainConfig``'s defaults (the paper's
 #: task); a train cell adds its method's chosen tuning trial (:func:`chosen_options`): the same
@@ -275,7 +275,7 @@ def ship_policy(source: str, destination: str) -> None:
     (``metadata.train_config``, e.g. the predictor's) made relative to their checkout
     (:func:`portable_path`): a shipped policy names no machine's folders. Weights, layout and every
     other entry are copied as they are."""
-    data = read_torch_file(source, "robot policy", format_name=POLICY_FORMAT, weights_only=False)
+    data = read_policy_content(source)
     config = data.get("metadata", {}).get("train_config", {})
     for key, value in config.items():
         if isinstance(value, str):

@@ -16,18 +16,23 @@ from __future__ import annotations
 import copy
 import math
 import os
+import sys
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from policies.files import read_torch_file, save_torch_file
+from policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
 from policies.observation import ObservationLayout
 from policies.safety_pass import SafetyPass
 
 FORMAT_NAME = "marl_crowd.robot_policy"
 FORMAT_VERSION = 1
-FILE_KEYS = ("method", "layout", "actor_cfg", "obs_dim", "num_actions", "state_dict", "metadata")
+FILE_KEYS = {"method": str, "layout": dict, "actor_cfg": dict, "obs_dim": int, "num_actions": int,
+             "state_dict": STATE_DICT, "metadata": dict}
+#: Packages whose model classes a policy file may name (``class_name``) though nothing imported them yet.
+MODEL_PACKAGES = ("policies", "rsl_rl")
+HINT = "export one with scripts/train.py --export RUN_DIR or marl_crowd.training.export_run_policy"
 
 
 def export_policy(actor: torch.nn.Module, path: str, method: str, layout: dict, actor_cfg: dict,
@@ -76,16 +81,61 @@ class RobotPolicy:
         """Nothing to forget: the exported actors have no memory."""
 
 
+def read_policy_content(path: str) -> dict:
+    """The content of a policy file as saved, checked: only tensors and plain containers (see
+    :func:`~policies.files.read_torch_file`), every entry of its type, finite weights.
+    UnreadableFileError names what is wrong."""
+    return read_torch_file(path, "robot policy", keys=FILE_KEYS, format_name=FORMAT_NAME, version=FORMAT_VERSION,
+                           hint=HINT)
+
+
 def read_policy_file(path: str) -> dict:
     """The checked content of a policy file (layout, metadata, ...) without building its actor;
     needs only torch. The layout gets the fields added since the file was written, at their
     defaults (``num_robot_obstacles`` = 0), so it compares equal to the world's."""
-    data = read_torch_file(path, "robot policy", keys=FILE_KEYS, format_name=FORMAT_NAME, version=FORMAT_VERSION,
-                           weights_only=False,
-                           hint="export one with scripts/train.py --export RUN_DIR or "
-                                "marl_crowd.training.export_run_policy")
-    data["layout"] = ObservationLayout.from_dict(data["layout"]).to_dict()
+    data = read_policy_content(path)
+    try:
+        data["layout"] = ObservationLayout.from_dict(data["layout"]).to_dict()
+    except (TypeError, ValueError, KeyError) as error:
+        raise UnreadableFileError(f"{path} is not a readable robot policy: its layout {data['layout']!r} is not an "
+                                  f"observation layout ({error}); {HINT}") from error
     return data
+
+
+def check_model_classes(cfg: Any, path: str) -> None:
+    """Refuse a config whose ``class_name`` entries (rsl-rl builds each model from one) name anything
+    but a ``torch.nn.Module`` subclass, or a module outside :data:`MODEL_PACKAGES` that nothing has
+    imported: building the actor calls that class, and importing a module runs it."""
+    if isinstance(cfg, (list, tuple)):
+        for item in cfg:
+            check_model_classes(item, path)
+    if not isinstance(cfg, dict):
+        return
+    for key, value in cfg.items():
+        if key == "class_name":
+            _check_model_class(value, path)
+        else:
+            check_model_classes(value, path)
+
+
+def _check_model_class(name: Any, path: str) -> None:
+    def refuse(why: str) -> UnreadableFileError:
+        return UnreadableFileError(f"{path} is not a readable robot policy: its model class {name!r} {why}")
+
+    if not isinstance(name, str) or not name:
+        raise refuse("is not an import path")
+    module_name = name.rpartition(":")[0] if ":" in name else name.rpartition(".")[0]
+    if module_name and module_name.split(".")[0] not in MODEL_PACKAGES and module_name not in sys.modules:
+        raise refuse(f"lies outside the packages {', '.join(MODEL_PACKAGES)} and nothing imported its module; "
+                     "import it before loading the file")
+    from rsl_rl.utils import resolve_callable
+
+    try:
+        found = resolve_callable(name)
+    except (ImportError, AttributeError, ValueError) as error:
+        raise refuse(f"does not resolve ({error})") from error
+    if not (isinstance(found, type) and issubclass(found, torch.nn.Module)):
+        raise refuse("is not a torch.nn.Module class")
 
 
 def hold_unseen_inputs(actor: torch.nn.Module) -> int:
@@ -115,10 +165,19 @@ def load_policy(path: str, hold_unseen: bool = False) -> RobotPolicy:
     from tensordict import TensorDict
 
     data = read_policy_file(path)
+    if "class_name" not in data["actor_cfg"]:
+        raise UnreadableFileError(f"{path} is not a readable robot policy: its actor config names no class_name; "
+                                  f"{HINT}")
+    check_model_classes(data["actor_cfg"], path)
     actor_class, actor_cfg = resolve_class(data["actor_cfg"])
-    obs = TensorDict({"policy": torch.zeros(1, data["obs_dim"])}, batch_size=[1])
-    actor = actor_class(obs, {"actor": ["policy"]}, "actor", data["num_actions"], **actor_cfg)
-    actor.load_state_dict(data["state_dict"])
+    try:
+        obs = TensorDict({"policy": torch.zeros(1, data["obs_dim"])}, batch_size=[1])
+        actor = actor_class(obs, {"actor": ["policy"]}, "actor", data["num_actions"], **actor_cfg)
+    except (TypeError, ValueError, KeyError, RuntimeError) as error:  # what a config the class cannot take raises
+        raise UnreadableFileError(f"{path} is not a readable robot policy: its actor config does not build a "
+                                  f"{data['actor_cfg']['class_name']} ({type(error).__name__}: "
+                                  f"{str(error).splitlines()[0] if str(error) else ''}); {HINT}") from error
+    load_weights(actor, data["state_dict"], path, "robot policy")
     if hold_unseen:
         hold_unseen_inputs(actor)
     return RobotPolicy(actor, data["method"], data["layout"], data["metadata"])

@@ -20,13 +20,14 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from policies.files import read_torch_file, save_torch_file
+from policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
 from policies.observation import NEIGHBOUR_DIM, PEDESTRIAN_STATE_DIM, pedestrian_observations
 from policies.pedestrians.base import CrowdState, PedestrianPolicy
 
 FORMAT_NAME = "marl_crowd.learned_pedestrian"
 FORMAT_VERSION = 1
-FILE_KEYS = ("hidden_sizes", "activation", "observation", "state_dict", "metadata")
+FILE_KEYS = {"hidden_sizes": (list, tuple), "activation": str, "observation": dict, "state_dict": STATE_DICT,
+             "metadata": dict}
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
 
@@ -77,9 +78,14 @@ class PedestrianNet(nn.Module):
         """Rebuild a saved net. Returns (net, metadata)."""
         data = read_torch_file(path, "learned-pedestrian checkpoint", keys=FILE_KEYS, format_name=FORMAT_NAME,
                                version=FORMAT_VERSION, hint="train one with scripts/train_pedestrians.py")
-        net = PedestrianNet(PedestrianObservationSpec(**data["observation"]), tuple(data["hidden_sizes"]),
-                            data["activation"])
-        net.load_state_dict(data["state_dict"])
+        what = "learned-pedestrian checkpoint"
+        try:
+            net = PedestrianNet(PedestrianObservationSpec(**data["observation"]), tuple(data["hidden_sizes"]),
+                                data["activation"])
+        except (TypeError, ValueError, RuntimeError) as error:  # RuntimeError: nn.Linear of a bad size
+            raise UnreadableFileError(f"{os.fspath(path)} is not a readable {what}: its hidden_sizes, activation and "
+                                      f"observation do not build a network ({error})") from error
+        load_weights(net, data["state_dict"], path, what)
         return net.eval(), data["metadata"]
 
 

@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from policies.files import read_torch_file, save_torch_file
+from policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
 from policies.geometry import rotate
 from policies.observation import RobotObservation
 from policies.prediction.constant_velocity import constant_velocity
@@ -40,7 +40,7 @@ from policies.prediction.inputs import NEIGHBOUR_DIM, inputs_from_observation
 
 FORMAT_NAME = "marl_crowd.trajectory_predictor"
 FORMAT_VERSION = 1
-FILE_KEYS = ("spec", "state_dict", "metadata")
+FILE_KEYS = {"spec": dict, "state_dict": STATE_DICT, "metadata": dict}
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 HEADING_FEATURES = 4  # own [x, y] in the heading frame, speed, radius
 MIN_SPEED = 1e-3  # m/s below which an agent has no heading: its frame is the world's
@@ -152,14 +152,23 @@ def read_predictor_file(path: str | os.PathLike) -> dict[str, Any]:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no trajectory-predictor checkpoint at {os.fspath(path)}; train one with "
                                 f"scripts/train_predictor.py --out {os.fspath(path)}")
-    return read_torch_file(path, "trajectory-predictor checkpoint", keys=FILE_KEYS, format_name=FORMAT_NAME,
+    data = read_torch_file(path, "trajectory-predictor checkpoint", keys=FILE_KEYS, format_name=FORMAT_NAME,
                            version=FORMAT_VERSION, hint="train one with scripts/train_predictor.py")
+    net_from_checkpoint(data, path)  # the spec and the weights must build a network, here rather than mid-run
+    return data
 
 
-def net_from_checkpoint(data: dict[str, Any]) -> PredictorNet:
-    """Rebuild the network of a checkpoint dict (:func:`read_predictor_file`, :func:`checkpoint`)."""
-    net = PredictorNet(PredictorSpec(**data["spec"]))
-    net.load_state_dict(data["state_dict"])
+def net_from_checkpoint(data: dict[str, Any], path: str | os.PathLike = "the predictor checkpoint in its config"
+                        ) -> PredictorNet:
+    """Rebuild the network of a checkpoint dict (:func:`read_predictor_file`, :func:`checkpoint`);
+    ``path`` (where the dict came from) names it in the UnreadableFileError of a spec or weights
+    that do not build one."""
+    try:
+        net = PredictorNet(PredictorSpec(**data["spec"]))
+    except (TypeError, ValueError) as error:
+        raise UnreadableFileError(f"{os.fspath(path)} is not a readable trajectory-predictor checkpoint: its spec "
+                                  f"{data['spec']!r} is not a predictor's ({error})") from error
+    load_weights(net, data["state_dict"], path, "trajectory-predictor checkpoint")
     return net.eval()
 
 
