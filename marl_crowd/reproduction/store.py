@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from typing import Any
 
+from marl_crowd.locks import FileLock
 from marl_crowd.reproduction.experiment import Cell
+from policies.files import write_json_file, write_text_file
 
 STATUSES = ("done", "todo", "stale", "failed", "blocked", "unavailable")
 
@@ -29,6 +30,7 @@ class ResultStore:
 
     def __init__(self, root: str) -> None:
         self.root = root
+        self._claims: dict[str, FileLock] = {}  # cell id -> the lock this process holds on it
 
     def cell_path(self, cell: Cell) -> str:
         return os.path.join(self.root, "cells", cell.id + ".json")
@@ -68,10 +70,10 @@ class ResultStore:
         if os.path.exists(path) and not overwrite:
             raise FileExistsError(f"{path} exists; pass --redo to replace it")
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump({"cell": cell.id, "spec": _jsonable(spec), **result}, f, indent=1, allow_nan=True)
-        os.replace(tmp, path)
+        # NaN stays a bare token here (unlike metrics.json): the committed cells hold it, and their
+        # readers (report.aggregate, the re-evaluation test) take an undefined metric as a float NaN
+        write_text_file(json.dumps({"cell": cell.id, "spec": _jsonable(spec), **result}, indent=1, allow_nan=True),
+                        path)
         if os.path.exists(self.failure_path(cell)):
             os.remove(self.failure_path(cell))
         return path
@@ -83,8 +85,7 @@ class ResultStore:
         """Record that ``cell`` failed with ``spec`` (e.g. a world whose agents cannot be placed),
         so that the sweep does not retry it until its spec changes or the user asks (``redo``)."""
         os.makedirs(os.path.dirname(self.failure_path(cell)), exist_ok=True)
-        with open(self.failure_path(cell), "w") as f:
-            json.dump({"cell": cell.id, "spec": _jsonable(spec), "error": error}, f, indent=1)
+        write_json_file({"cell": cell.id, "spec": _jsonable(spec), "error": error}, self.failure_path(cell), indent=1)
 
     def failure(self, cell: Cell, spec: dict[str, Any]) -> str | None:
         """The error ``cell`` failed with under ``spec``, or None."""
@@ -107,29 +108,22 @@ class ResultStore:
         return found
 
     def claim(self, cell: Cell) -> bool:
-        """Mark ``cell`` as being run by this process (``cells/<id>.lock`` holding its pid), so
-        that two sweeps started side by side split the cells; False when a live process holds it.
-        A lock left by a process that died is taken over."""
+        """Mark ``cell`` as being run by this process (``cells/<id>.lock``, a :class:`FileLock`
+        holding its pid), so that two sweeps started side by side split the cells; False when a
+        live process holds it. A lock left by a process that died is taken over."""
         path = self.cell_path(cell)[: -len(".json")] + ".lock"
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        for _ in range(2):
-            try:
-                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            except FileExistsError:
-                if _alive(path):
-                    return False
-                os.remove(path)  # its process is gone
-                continue
-            with os.fdopen(fd, "w") as f:
-                f.write(str(os.getpid()))
-            return True
-        return False
+        lock = FileLock(path)
+        if lock.acquire() is not None:
+            return False
+        self._claims[cell.id] = lock
+        return True
 
     def release(self, cell: Cell) -> None:
         """Drop this process's claim on ``cell``."""
-        path = self.cell_path(cell)[: -len(".json")] + ".lock"
-        if os.path.isfile(path):
-            os.remove(path)
+        lock = self._claims.pop(cell.id, None)
+        if lock is not None:
+            lock.release()
 
     def results(self, kind: str = "eval") -> dict[str, dict[str, Any]]:
         """Every saved result of ``kind`` (``"eval"`` or ``"train"``), by cell id."""
@@ -142,16 +136,6 @@ class ResultStore:
                         data = json.load(f)
                     found[data["cell"]] = data
         return found
-
-
-def _alive(lock_path: str) -> bool:
-    try:
-        with open(lock_path) as f:
-            pid = int(f.read().strip() or 0)
-        os.kill(pid, 0)
-    except (OSError, ValueError):
-        return False
-    return pid > 0
 
 
 def _jsonable(value: Any) -> Any:
