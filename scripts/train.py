@@ -119,16 +119,24 @@ def latest_readable_checkpoint(run_dir: str, warn: bool = True) -> str:
     return checkpoint
 
 
+def read_method_inputs(cfg: training.TrainConfig) -> None:
+    """Build the method's actor entries, which read the files it needs (``--predictor``): a missing
+    or bad one is a user's error here, before a run directory is made, not a traceback in training."""
+    training.METHODS[cfg.method].actor(cfg, cfg.world_config)
+
+
 def prepare(args: argparse.Namespace, launch: Launch) -> tuple[training.TrainConfig, str, str | None]:
     """The run's config, its directory (created for a new run, by rank 0) and the checkpoint to
     resume (every rank reads the run before any rank trains, so all find the same one)."""
     if args.resume:
         run_dir = args.resume
         cfg = training.load_config(run_dir)
+        read_method_inputs(cfg)
         checkpoint = latest_readable_checkpoint(run_dir, warn=launch.is_main)
     else:
         fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(training.TrainConfig) if f.name != "world"}
         cfg = training.TrainConfig(**fields, world=world_kwargs_from_args(args))
+        read_method_inputs(cfg)
         model = cfg.world_config.robot.model
         run_dir = args.run_dir or os.path.join("runs", f"{cfg.method}_{model}_s{cfg.seed}")
         checkpoint = None
