@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     out_dir = args.out_dir or os.path.join(args.run_dir, "checkpoint_scores")
     outputs = [os.path.join(out_dir, name) for name in ("checkpoint_scores.json", "checkpoint_scores.png")]
     try:
-        chosen_checkpoints(args.run_dir, args.every)
+        for _, checkpoint in chosen_checkpoints(args.run_dir, args.every):
+            training.read_checkpoint(checkpoint)  # a bad one is one line now, not a traceback after hours of scores
         world = world_options(parser, args, base=training.run_world_options(training.load_config(args.run_dir)))
     except (*USER_ERRORS, FileNotFoundError) as error:
         parser.error(str(error))
