@@ -16,19 +16,21 @@ says how many did.
 from __future__ import annotations
 
 import csv
-import json
+import io
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from typing import Any
 
 import torch
 from tqdm import tqdm
 
-from marl_crowd.config import world_config
+from marl_crowd.config import WorldConfig, world_config
 from marl_crowd.controllers import make_controller, observed_agents, policy_world_options
 from marl_crowd.metrics import EpisodeLog, summarize, team_summary
 from marl_crowd.world import CrowdWorld
+from policies.files import json_text, write_text_files
 from policies.robots import RobotController
 from policies.robots.base import bind_worlds
 from policies.robots.registry import is_policy_file, unfiltered_name
@@ -50,6 +52,14 @@ RESULT_FILES = ("metrics.md", "metrics.csv", "metrics.json")
 def label(key: str) -> str:
     """Column header of metric ``key`` with its unit, e.g. ``SR (%)``."""
     return f"{LABELS[key]} ({UNITS[key]})" if UNITS[key] else LABELS[key]
+
+
+def reward_name(cfg: WorldConfig) -> str:
+    """The reward an Avg. Ret. is in: the reward set, and its scale where the set takes one
+    (``paper_text``, ``paper_text x0.1``, ``paper_code``) -- the text's and the code's returns
+    differ by about a factor of ten."""
+    reward = cfg.reward
+    return reward.set if reward.set == "paper_code" or reward.scale == 1 else f"{reward.set} x{reward.scale:g}"
 
 
 def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress: str | None = None,
@@ -140,8 +150,8 @@ def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_se
                            name=controller_name)
     runs = [{"seed": seed, **m} for seed, m in zip(seed_list, metrics)]
     return {"controller": controller_name, "controller_options": dict(controller_options or {}), "preset": preset,
-            "world": world_kwargs, "num_robots": cfg.num_robots, "seeds": seeds, "episodes": episodes, "runs": runs,
-            "summary": summarize_runs(runs), "units": UNITS}
+            "world": world_kwargs, "num_robots": cfg.num_robots, "seeds": seeds, "episodes": episodes,
+            "reward": reward_name(cfg), "runs": runs, "summary": summarize_runs(runs), "units": UNITS}
 
 
 def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
@@ -156,14 +166,20 @@ def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
     return summary
 
 
-def format_markdown(results: list[dict[str, Any]]) -> str:
+def format_markdown(results: list[dict[str, Any]], unfinished: Sequence[str] = (), reason: str = "") -> str:
     """One row per evaluated controller: mean ± std over the runs, in the units of the headers;
     ``(k/n runs)`` where only k of the n runs define a metric. The :data:`TEAM_METRICS` columns
-    appear when some result has several robots per world."""
+    appear when some result has several robots per world. The Avg. Ret. header names the reward
+    it is in (:func:`reward_name`; each cell does when the rows differ). With ``unfinished``
+    controllers (the evaluation stopped, for ``reason``) a first line says the table is partial."""
     multi_robot = any(result.get("num_robots", 1) > 1 for result in results)
     keys = METRICS if multi_robot else tuple(k for k in METRICS if k not in TEAM_METRICS)
-    header = "| controller | " + " | ".join(label(k) for k in keys) + " |"
-    lines = [header, "|---|" + "---:|" * len(keys)]
+    rewards = {result.get("reward") for result in results}
+    one_reward = len(rewards) == 1
+    reward_header = f"reward {next(iter(rewards))}" if one_reward else "reward per row"
+    headers = [f"{label(k)} ({reward_header})" if k == "avg_return" and rewards != {None} else label(k) for k in keys]
+    lines = [f"{partial_note(unfinished, reason)}\n"] if unfinished else []
+    lines += ["| controller | " + " | ".join(headers) + " |", "|---|" + "---:|" * len(keys)]
     for result in results:
         cells = []
         for key in keys:
@@ -172,9 +188,17 @@ def format_markdown(results: list[dict[str, Any]]) -> str:
             cell = "–" if runs == 0 else f"{entry['mean']:.2f} ± {entry['std']:.2f}"
             if 0 < runs < result["seeds"]:
                 cell += f" ({runs}/{result['seeds']} runs)"
+            if key == "avg_return" and not one_reward:
+                cell += f" [{result.get('reward')}]"
             cells.append(cell)
         lines.append(f"| {result['controller']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def partial_note(unfinished: Sequence[str], reason: str = "") -> str:
+    """The line that marks results as partial: which controllers did not finish, and why."""
+    why = f" ({reason})" if reason else ""
+    return f"PARTIAL RESULTS: {', '.join(unfinished)} did not finish{why}; only the controllers listed are complete"
 
 
 def result_paths(out_dir: str) -> list[str]:
@@ -185,33 +209,67 @@ def result_paths(out_dir: str) -> list[str]:
 def check_output(out_dir: str, overwrite: bool = False) -> None:
     """Raise before any work when :func:`write_results` could not write to ``out_dir``: files
     that exist (without ``overwrite``), or a directory that cannot be created or written to
-    (tried for real: the directory is created and a scratch file written and removed)."""
+    (tried for real: the directory is created, a scratch file written and removed, and the
+    directories it created removed again, so that a run that fails later leaves no empty folder)."""
     existing = [p for p in result_paths(out_dir) if os.path.exists(p)]
     if existing and not overwrite:
         raise FileExistsError(f"{', '.join(existing)} exist; pass overwrite=True (--overwrite) or choose another "
                               "directory")
+    created = _missing_folders(out_dir)
     try:
         os.makedirs(out_dir, exist_ok=True)
         with tempfile.TemporaryFile(dir=out_dir):
             pass
     except OSError as error:
         raise PermissionError(f"cannot write results to {out_dir}: {error.strerror or error}") from error
+    finally:
+        _remove_folders(created)
 
 
-def write_results(results: list[dict[str, Any]], out_dir: str, overwrite: bool = False) -> list[str]:
-    """Write ``metrics.md``, ``metrics.csv`` (one row per run) and ``metrics.json``; refuse to
-    replace existing files unless ``overwrite``."""
+def _missing_folders(path: str) -> list[str]:
+    """``path`` and those of its parents that do not exist yet, deepest first."""
+    missing = []
+    path = os.path.abspath(path)
+    while not os.path.exists(path):
+        missing.append(path)
+        path = os.path.dirname(path)
+    return missing
+
+
+def _remove_folders(folders: list[str]) -> None:
+    """Remove ``folders`` (deepest first) that :func:`_missing_folders` found missing, if still empty."""
+    for folder in folders:
+        if os.path.isdir(folder) and not os.listdir(folder):
+            os.rmdir(folder)
+
+
+def write_results(results: list[dict[str, Any]], out_dir: str, overwrite: bool = False,
+                  unfinished: Sequence[str] = (), reason: str = "") -> list[str]:
+    """Write ``metrics.md``, ``metrics.csv`` (one row per run) and ``metrics.json`` (strict JSON:
+    an undefined metric is ``null``), all three or none (a full disk leaves no file behind);
+    refuse to replace existing files unless ``overwrite``. With ``unfinished`` controllers (an
+    evaluation stopped for ``reason``) every file says it is partial: the Markdown's first line,
+    the CSV's first line (a ``#`` comment) and the JSON's ``partial``, ``unfinished`` and
+    ``reason``."""
     check_output(out_dir, overwrite)
     paths = result_paths(out_dir)
+    table = io.StringIO(newline="")
+    if unfinished:
+        table.write(f"# {partial_note(unfinished, reason)}\r\n")  # csv.writer ends its rows with \r\n too
+    writer = csv.writer(table)
+    writer.writerow(["controller", "seed", *(f"{k} ({UNITS[k]})" if UNITS[k] else k for k in METRICS), "reward"])
+    for result in results:
+        for run in result["runs"]:
+            writer.writerow([result["controller"], run["seed"], *(run.get(k, math.nan) for k in METRICS),
+                             result.get("reward", "")])
+    saved = {"partial": bool(unfinished), "unfinished": list(unfinished), "reason": reason or None,
+             "results": results}
+    created = _missing_folders(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    with open(paths[0], "w") as f:
-        f.write(format_markdown(results))
-    with open(paths[1], "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["controller", "seed", *(f"{k} ({UNITS[k]})" if UNITS[k] else k for k in METRICS)])
-        for result in results:
-            for run in result["runs"]:
-                writer.writerow([result["controller"], run["seed"], *(run.get(k, math.nan) for k in METRICS)])
-    with open(paths[2], "w") as f:
-        json.dump(results, f, indent=2)
+    try:
+        write_text_files({paths[0]: format_markdown(results, unfinished, reason), paths[1]: table.getvalue(),
+                          paths[2]: json_text(saved)})
+    except BaseException:
+        _remove_folders(created)
+        raise
     return paths

@@ -7,19 +7,25 @@
 Controllers: registered names (``marl_crowd.CONTROLLERS``), exported policies (*.pt; each is
 evaluated with the robot and observation settings recorded in its file) or import paths
 ``package.module:Class``. Default protocol: 10 seeds x 50 episodes. Results go to --out-dir
-(default results/eval; never overwritten without --overwrite); every controller and the output
-directory are checked before the first episode, and when a controller fails midway the table of
-those that finished is still printed and written.
+(default results/eval; never overwritten without --overwrite); every controller, the device and
+the output directory are checked before the first episode. The three files are written together
+or not at all: a disk that cannot take them is one error line, exit status 1, and no file. When a
+controller fails midway or Ctrl-C stops the evaluation, the table of those that finished is still
+printed and written, and each file says that it is partial (exit status 130 after Ctrl-C).
+Avg. Ret. is in the world's reward (``--reward-set``, named in the table's header).
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
+from collections.abc import Sequence
 
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.config import world_config, world_kwargs_from_args
 from marl_crowd.controllers import make_controller
+from marl_crowd.devices import check_device
 from marl_crowd.evaluation import check_output, controller_world_options, evaluate, format_markdown, write_results
 from marl_crowd.presets import PRESETS
 from marl_crowd.world import CrowdWorld
@@ -44,6 +50,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     # Everything that can fail on the user's input fails here, before the first episode.
     options = {}
     try:
+        check_device(args.device)
         for name in args.controllers:
             base = controller_world_options(name, world_kwargs_from_args(args), args.preset)
             options[name] = world_options(parser, args, args.preset, base=base)
@@ -58,27 +65,31 @@ def main(argv: list[str] | None = None) -> list[dict]:
             results.append(evaluate(name, seeds=args.seeds, episodes=args.episodes, first_seed=args.first_seed,
                                     device=args.device, preset=args.preset, **options[name]))
     except (Exception, KeyboardInterrupt) as error:
+        interrupted = isinstance(error, KeyboardInterrupt)
+        reason = "interrupted by Ctrl-C" if interrupted else f"{name} failed: {type(error).__name__}: {error}"
         done = ", ".join(r["controller"] for r in results) or "none"
-        print(f"error: evaluating {name} failed ({type(error).__name__}: {error}); finished controllers: {done}",
-              file=sys.stderr)
-        if not results:
-            raise
-        _report(results, args, start)
+        print(f"{parser.prog}: error: evaluation stopped, {reason}; finished controllers: {done}", file=sys.stderr)
+        if results:
+            _report(parser, results, args, start, args.controllers[len(results):], reason)
+        if interrupted:
+            raise SystemExit(130) from None  # the shell's status for a Ctrl-C, without a traceback
         raise
-    _report(results, args, start)
+    _report(parser, results, args, start)
     return results
 
 
-def _report(results: list[dict], args, start: float) -> None:
-    print(format_markdown(results))
+def _report(parser: argparse.ArgumentParser, results: list[dict], args: argparse.Namespace, start: float,
+            unfinished: Sequence[str] = (), reason: str = "") -> None:
+    """Print the table and write the files; a disk that cannot take them ends the run with one
+    error line and status 1 (the files are written all or none, so a rerun finds none of them)."""
+    print(format_markdown(results, unfinished, reason))
     try:
-        paths = write_results(results, args.out_dir, overwrite=args.overwrite)
+        paths = write_results(results, args.out_dir, overwrite=args.overwrite, unfinished=unfinished, reason=reason)
     except OSError as error:
-        print(f"error: could not write the results to {args.out_dir} ({error}); the table above is all there is",
-              file=sys.stderr)
-        return
+        raise SystemExit(f"{parser.prog}: error: {error}; nothing was written to {args.out_dir}, the table above is "
+                         "all there is") from None
     print(f"{args.seeds} seeds x {args.episodes} episodes per controller in {time.perf_counter() - start:.1f} s; "
-          f"wrote {', '.join(paths)}")
+          f"wrote {', '.join(paths)}{' (partial)' if unfinished else ''}")
 
 
 if __name__ == "__main__":

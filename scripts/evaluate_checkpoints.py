@@ -8,12 +8,12 @@ file by ``evaluate.py`` (its robot and observation settings from the run). The d
 tuning trials' validation seeds (2000.., 5 x 50 episodes), never the reported ones: a choice of
 checkpoint made on the reported seeds would flatter the run. Writes a table (Markdown, printed),
 ``checkpoint_scores.json`` and ``checkpoint_scores.png`` (SR and CR against environment steps) to
-``--out-dir`` (default ``RUN_DIR/checkpoint_scores``; kept unless ``--overwrite``).
+``--out-dir`` (default ``RUN_DIR/checkpoint_scores``; kept unless ``--overwrite``), each atomically;
+the JSON is strict (an undefined metric is ``null``).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import tempfile
@@ -23,6 +23,7 @@ from typing import Any
 from marl_crowd import learning_curves, training
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.evaluation import evaluate
+from policies.files import write_atomically, write_json_file
 
 #: The metrics of the table and the figure, with their headers.
 COLUMNS = {"success_rate": "SR (%)", "collision_rate": "CR (%)", "timeout_rate": "TR (%)"}
@@ -98,7 +99,7 @@ def plot_scores(scores: list[dict[str, Any]], title: str, path: str) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_atomically(path, lambda temporary: fig.savefig(temporary, dpi=120, format="png"))
     plt.close(fig)
 
 
@@ -127,12 +128,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         parser.error(f"{out_dir} holds the scores of an earlier call; pass --overwrite to replace them, or --out-dir")
     scores = score_checkpoints(args.run_dir, args.every, args.seeds, args.episodes, args.first_seed, world)
     print(format_table(scores))
-    os.makedirs(out_dir, exist_ok=True)
     run = os.path.basename(os.path.normpath(args.run_dir))
-    with open(outputs[0], "w") as f:
-        json.dump({"run": run, "seeds": args.seeds, "episodes": args.episodes, "first_seed": args.first_seed,
-                   "world": world, "scores": scores}, f, indent=1)
-    plot_scores(scores, run, outputs[1])
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        write_json_file({"run": run, "seeds": args.seeds, "episodes": args.episodes, "first_seed": args.first_seed,
+                         "world": world, "scores": scores}, outputs[0], indent=1)
+        plot_scores(scores, run, outputs[1])
+    except OSError as error:  # a full or read-only disk: one line, the table above is printed
+        raise SystemExit(f"{parser.prog}: error: {error}") from None
     print(f"wrote {', '.join(outputs)}", file=sys.stderr)
     return scores
 

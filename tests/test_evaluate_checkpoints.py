@@ -7,9 +7,14 @@ import os
 import pytest
 
 from marl_crowd.evaluation import evaluate
+from policies.files import strict_json
 
 TINY = ["--method", "ppo", "--num-envs", "16", "--steps-per-env", "8", "--num-pedestrians", "4", "--hidden-dims",
         "16", "--num-learning-epochs", "1", "--num-mini-batches", "1", "--threads", "1"]
+
+
+def refuse_constant(token):
+    raise ValueError(f"not strict JSON: {token}")
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +51,10 @@ def test_the_last_checkpoint_scores_as_the_runs_policy(load_script, run_dir, tmp
     # the run's policy.pt is its last iteration: the same policy, the same episodes
     reference = evaluate(os.path.join(run_dir, "policy.pt"), seeds=2, episodes=4, first_seed=2000)
     assert scores[-1]["summary"] == reference["summary"]
-    saved = json.load(open(os.path.join(out, "checkpoint_scores.json")))
-    assert saved["first_seed"] == 2000 and saved["scores"] == json.loads(json.dumps(scores))
+    # strict JSON: a PPO policy's undefined layer metrics are null, not bare NaN tokens
+    saved = json.loads(open(os.path.join(out, "checkpoint_scores.json")).read(), parse_constant=refuse_constant)
+    assert saved["first_seed"] == 2000 and saved["scores"] == strict_json(scores)
+    assert saved["scores"][0]["summary"]["mean_beta"]["mean"] is None
     assert os.path.isfile(os.path.join(out, "checkpoint_scores.png"))
     with pytest.raises(SystemExit):  # the scores of an earlier call are kept
         script.main([run_dir, "--every", "4", "--seeds", "2", "--episodes", "4", "--out-dir", out])

@@ -42,6 +42,7 @@ from marl_crowd.reproduction.paper import (
     TABLE_II_METRICS,
 )
 from marl_crowd.reproduction.store import ResultStore
+from policies.files import write_json_file, write_text_file
 
 CASE_LABELS = {"ood_orca": "I (ORCA pedestrians)", "ood_dense": "II (30 pedestrians)",
                "ood_large": "III (radius 0.5 m)", "ood_large_held": "III, unseen inputs held*"}
@@ -525,10 +526,8 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         *compute_section(store, budget),
     ])
     paths = [os.path.join(store.root, name) for name in ("README.md", "results.json", "density.png")]
-    with open(paths[0], "w") as f:
-        f.write(text)
-    with open(paths[1], "w") as f:
-        json.dump({"budget": budget.name, "table_i": d1, "table_ii": d2, "density": curves}, f, indent=1)
+    write_text_file(text, paths[0])
+    write_json_file({"budget": budget.name, "table_i": d1, "table_ii": d2, "density": curves}, paths[1], indent=1)
     if any(curves[m] for m in ROBOT_MODELS):
         plot_density(curves, paths[2])
     else:
