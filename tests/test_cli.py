@@ -64,3 +64,42 @@ def test_threads_option_sets_the_budget_before_any_work():
         assert torch.get_num_threads() == 1
     finally:
         apply_threads(None)  # back to the load-following default
+
+
+def shipped_policy_with(tmp_path, name, change):
+    """A copy of a shipped policy whose state dict ``change`` altered, saved as ``tmp_path/name``."""
+    import pathlib
+
+    import torch
+
+    shipped = pathlib.Path(__file__).resolve().parents[1] / "docs/reproduction/policies/ppo_single_integrator_s0.pt"
+    data = torch.load(shipped, weights_only=True)
+    change(data["state_dict"])
+    torch.save(data, tmp_path / name)
+    return str(tmp_path / name)
+
+
+def _misfit(state):
+    state["mlp.0.weight"] = state["mlp.0.weight"][:, :-1].clone()  # one input too few
+
+
+def _nan_weight(state):
+    state["mlp.2.weight"][0, 0] = float("nan")
+
+
+@pytest.mark.parametrize("case", ["device", "v_max", "misfit", "nan_weights"])
+def test_evaluate_setup_errors_are_one_line_and_leave_no_out_dir(load_script, capsys, tmp_path, case):
+    import torch
+
+    if case == "device" and torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    out = tmp_path / "new" / "eval"
+    argv = {"device": ["goal_seeking", "--device", "cuda"], "v_max": ["goal_seeking", "--v-max", "inf"],
+            "misfit": [shipped_policy_with(tmp_path, "misfit.pt", _misfit)],
+            "nan_weights": [shipped_policy_with(tmp_path, "nan.pt", _nan_weight)]}[case]
+    line = run_failing(load_script, capsys, "evaluate", [*argv, "--seeds", "1", "--episodes", "4", "--out-dir",
+                                                         str(out)])
+    expected = {"device": ["device 'cuda' is not available"], "v_max": ["v_max", "inf"],
+                "misfit": ["misfit.pt is not a readable robot policy"], "nan_weights": ["nan.pt", "NaN"]}[case]
+    assert all(text in line for text in expected), line
+    assert not (tmp_path / "new").exists()  # checked before any folder was made
