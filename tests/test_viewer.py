@@ -7,6 +7,7 @@ none is found.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import math
 import os
@@ -25,6 +26,7 @@ viser = pytest.importorskip("viser")
 import marl_crowd  # noqa: E402
 from marl_crowd.presets import PRESETS  # noqa: E402
 from marl_crowd.viewer import Session, ViewerApp, load_recording, save_recording  # noqa: E402
+from marl_crowd.viewer.access import ViewerAccess  # noqa: E402
 from marl_crowd.viewer.app import CAMERA_FOV  # noqa: E402
 from marl_crowd.viewer.recording import FRAME_FIELDS, SUCCESS  # noqa: E402
 from marl_crowd.viewer.scene import AGENT_HEIGHT  # noqa: E402
@@ -41,8 +43,9 @@ def server():
 
 
 @pytest.fixture
-def app(server):
-    return ViewerApp(server, Session("cvar_bf_qp", seed=0, max_steps=60))
+def app(server, tmp_path):
+    return ViewerApp(server, Session("cvar_bf_qp", seed=0, max_steps=60),
+                     ViewerAccess.build("cvar_bf_qp", out_dir=str(tmp_path / "recordings")))
 
 
 @pytest.fixture
@@ -106,23 +109,63 @@ def test_swap_pedestrians_by_preset_and_policy(app):
     assert world.steps.item() == 1
 
 
-def test_controller_choice(app, policy_file):
+def test_controller_choice(server, policy_file):
+    gone = os.path.join(os.path.dirname(policy_file), "deleted_since.pt")
+    access = ViewerAccess.build("cvar_bf_qp", offer=[policy_file, gone])
+    app = ViewerApp(server, Session("cvar_bf_qp", seed=0, max_steps=60), access)
     panel = app.panel
+    assert set(panel.controller.options) == {*marl_crowd.CONTROLLERS, policy_file, gone}
     panel.controller.value = "goal_seeking"
     assert isinstance(app.session.controller, GoalSeeking) and "β = –" in panel.safety.content
     panel.controller.value = "cbf_qp"
     assert isinstance(app.session.controller, FilteredGoalSeeking)
-    panel.checkpoint.value = policy_file
-    click(panel.load_checkpoint)
+    panel.controller.value = policy_file
     assert app.session.controller_name == policy_file and app.session.controller.safety_pass is not None
     click(panel.step)
     assert app.session.world.steps.item() == 1
-    panel.checkpoint.value = "/nonexistent/policy.pt"
-    click(panel.load_checkpoint)  # reported in the panel, the controller stays
+    panel.controller.value = gone  # offered, but unreadable: reported, the controller stays and so does the box
     assert app.session.controller_name == policy_file and "no robot policy at" in panel.status.content
+    assert panel.controller.value == policy_file
 
 
-def test_controller_by_import_path(app, tmp_path, monkeypatch):
+def test_controller_box_shows_the_policy_in_use(server, policy_file):
+    app = ViewerApp(server, Session(policy_file, seed=0, max_steps=20), ViewerAccess.build(policy_file))
+    assert app.panel.controller.value == policy_file  # not the first registered name
+    assert policy_file in app.panel.controller_a.options
+
+
+def test_long_names_are_cut_and_can_wrap(server, tmp_path):
+    """A controller's name in the panel's text is at most NAME_WIDTH characters, and a path in a
+    message can break after each '/' (a zero-width space) instead of running past the panel."""
+    from marl_crowd.viewer.panel import NAME_WIDTH, display_name, wrappable
+
+    long = "/very/long/folder/name/of/a/training/run/that/goes/on/and/on/policy.pt"
+    assert display_name(long).endswith("on/policy.pt") and len(display_name(long)) == NAME_WIDTH
+    assert display_name("cvar_bf_qp") == "cvar_bf_qp"
+    assert wrappable(long).replace("\u200b", "") == long and wrappable(long).count("\u200b") == long.count("/")
+    app = ViewerApp(server, Session("goal_seeking", seed=0, max_steps=5),
+                    ViewerAccess.build("goal_seeking", out_dir=str(tmp_path / ("x" * 60))))
+    app.save("episode")
+    longest_word = max(app.panel.status.content.replace("\u200b", " ").split(), key=len)
+    assert len(longest_word) < 70  # the saved path's folders can wrap
+    recording = app.session.recording()
+    recording.meta["controller"] = long  # as a recording of a policy deep in a run folder
+    app.show_recordings([recording])
+    header = app.panel.safety.content.split("\n")[0].replace("\u200b", "")
+    assert header == f"**{display_name(long)}** · seed 0"
+    assert display_name(long) in app.message
+
+
+def test_plot_title_names_the_left_world_only_beside_another(app):
+    assert app.panel.plot.title == "robot 0"
+    app.compare_controllers("cvar_bf_qp", "goal_seeking")
+    assert app.panel.plot.title == "robot 0 of the left world"
+    app.go_live()
+    assert app.panel.plot.title == "robot 0"
+
+
+def test_controller_by_import_path(server, tmp_path, monkeypatch):
+    """An import path the command line offers (the only way to one) drives the robots."""
     (tmp_path / "viewer_user_controllers.py").write_text(
         "import torch\n"
         "from policies.robots import Controller\n\n"
@@ -132,16 +175,16 @@ def test_controller_by_import_path(app, tmp_path, monkeypatch):
         "    def __call__(self, observations):\n"
         "        return torch.zeros(observations.shape[0], 2)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
+    offer = ["viewer_user_controllers:Still", "viewer_user_controllers:Still+sf"]
+    app = ViewerApp(server, Session("cvar_bf_qp", seed=0, max_steps=60), ViewerAccess.build("cvar_bf_qp", offer=offer))
     panel = app.panel
-    panel.checkpoint.value = "viewer_user_controllers:Still"
-    click(panel.load_checkpoint)
+    panel.controller.value = offer[0]
     assert app.session.controller_name == "viewer_user_controllers:Still"
     start = app.session.world.positions[0, 0].clone()
     click(panel.step)
     assert torch.equal(app.session.world.positions[0, 0], start)  # the user's controller drives the robot
     assert "β = –" in panel.safety.content  # no safety layer to show
-    panel.checkpoint.value = "viewer_user_controllers:Still+sf"  # the same, with a post-hoc safety filter
-    click(panel.load_checkpoint)
+    panel.controller.value = offer[1]  # the same, with a post-hoc safety filter
     click(panel.step)
     assert app.session.controller.safety_pass is not None and "β = –" not in panel.safety.content
 
@@ -165,9 +208,10 @@ def test_safety_text_reports_the_layer(app):
 def test_recording_round_trip_and_replay(app, tmp_path):
     for _ in range(25):
         app.step()
-    path = str(tmp_path / "episode.npz")
-    app.panel.save_path.value = path
+    path = str(tmp_path / "recordings" / "episode.npz")
+    app.panel.save_name.value = "episode"  # saved into the viewer's folder, .npz appended
     click(app.panel.save)
+    assert app.message == f"saved 26 frames to {path}"
     recorded = app.session.recording()
     loaded = load_recording(path)
     assert loaded.meta == recorded.meta
@@ -175,7 +219,7 @@ def test_recording_round_trip_and_replay(app, tmp_path):
         assert loaded.arrays[name].dtype == recorded.arrays[name].dtype
         np.testing.assert_array_equal(loaded.arrays[name], recorded.arrays[name])
 
-    # never overwritten without the flag
+    # never overwritten without the flag, and the panel's box only works with --overwrite
     click(app.panel.step)
     click(app.panel.save)
     assert "FileExistsError" in app.panel.status.content and len(load_recording(path)) == 26
@@ -183,10 +227,15 @@ def test_recording_round_trip_and_replay(app, tmp_path):
         save_recording(recorded, path)
     app.panel.overwrite.value = True
     click(app.panel.save)
+    assert "refused" in app.panel.status.content and len(load_recording(path)) == 26
+    app.access = dataclasses.replace(app.access, overwrite=True)  # as view.py --overwrite
+    click(app.panel.save)
     assert len(load_recording(path)) == 27
+    assert os.listdir(tmp_path / "recordings") == ["episode.npz"]  # no temporary left beside it
 
     # replay shows the recorded states exactly, frame by frame along the time slider
-    app.panel.replay_a.value = path
+    assert app.panel.replay_a.options == ("episode.npz",)
+    app.panel.replay_a.value = "episode.npz"
     click(app.panel.replay)
     assert not app.live and app.length == 27
     for t in (0, 7, 26):
@@ -218,8 +267,11 @@ def test_compare_two_controllers_side_by_side(app, tmp_path):
     assert len(app.views) == 2 and [r.meta["controller"] for r in app.recordings] == ["cvar_bf_qp", "goal_seeking"]
     first, second = app.recordings
     np.testing.assert_array_equal(first.arrays["positions"][0], second.arrays["positions"][0])  # same seed
-    paths = [save_recording(r, str(tmp_path / f"{i}.npz")) for i, r in enumerate(app.recordings)]
-    app.panel.replay_a.value, app.panel.replay_b.value = paths
+    for i, recording in enumerate(app.recordings):
+        save_recording(recording, os.path.join(app.access.out_dir, f"{i}.npz"))
+    app.panel.refresh()
+    assert app.panel.replay_b.options == ("0.npz", "1.npz")
+    app.panel.replay_a.value, app.panel.replay_b.value = "0.npz", "1.npz"
     click(app.panel.compare_files)
     app.seek(app.length - 1)  # the shorter episode stays at its last frame
     frames = [shown[0] for shown in app.shown()]
@@ -227,13 +279,16 @@ def test_compare_two_controllers_side_by_side(app, tmp_path):
     np.testing.assert_array_equal(frames[1].positions, second.arrays["positions"][-1])
 
 
-def test_view_script_records_without_overwriting(tmp_path, load_script):
+def test_view_script_records_without_overwriting(tmp_path, load_script, capsys):
     main = load_script("view").main
     path = str(tmp_path / "rec.npz")
     main(["--record", path, "--controller", "goal_seeking", "--max-steps", "20", "--num-pedestrians", "5"])
     assert len(load_recording(path)) >= 2
-    with pytest.raises(FileExistsError):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
         main(["--record", path, "--max-steps", "20"])
+    assert stop.value.code == 2 and f"error: {path} exists" in capsys.readouterr().err
+    assert load_recording(path).meta["controller"] == "goal_seeking"
     main(["--record", path, "--max-steps", "20", "--overwrite"])
     assert load_recording(path).meta["controller"] == "cvar_bf_qp"
 

@@ -4,6 +4,10 @@
 ``pause()``, ``step()``, ``reset(seed)``, ``swap_pedestrians(...)``, ``set_controller(...)``,
 ``seek(t)``, ...), and so can tests, without a browser. Every method takes the app's lock, since
 viser runs callbacks on its own threads while :meth:`run` ticks on the caller's.
+
+Every choice a method takes from the panel (a controller, a pedestrian policy, a recording to save
+or replay) is checked against the app's :class:`~marl_crowd.viewer.access.ViewerAccess` first: the
+browser only picks among what the command line allowed, whatever a client sends.
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ from typing import Any
 import numpy as np
 import viser
 
-from marl_crowd.viewer.panel import ControlPanel
+from marl_crowd.presets import PRESETS
+from marl_crowd.viewer.access import MAX_PEDESTRIANS, Refused, ViewerAccess
+from marl_crowd.viewer.panel import ControlPanel, display_name
 from marl_crowd.viewer.recording import Frame, Recording, load_recording, save_recording
 from marl_crowd.viewer.scene import OVERLAYS, SceneView
 from marl_crowd.viewer.session import Session
@@ -35,10 +41,14 @@ def top_down_camera(width: float, height: float) -> tuple[np.ndarray, np.ndarray
 
 
 class ViewerApp:
-    """A viser scene of the live ``session``, or of one or two recordings being replayed."""
+    """A viser scene of the live ``session``, or of one or two recordings being replayed; the panel
+    chooses from ``access`` (default: the registered controllers and ``session``'s, recordings in
+    :data:`~marl_crowd.viewer.access.DEFAULT_OUT_DIR`)."""
 
-    def __init__(self, server: viser.ViserServer, session: Session) -> None:
+    def __init__(self, server: viser.ViserServer, session: Session, access: ViewerAccess | None = None) -> None:
         self.server, self.session = server, session
+        self.access = access or ViewerAccess.build(session.controller_name, session.world.config.pedestrians.policy)
+        self.access.controller(session.controller_name)  # the live controller must be one the panel can show
         self.lock = threading.RLock()
         self.playing = False
         self.speed = 1.0  # x real time
@@ -103,8 +113,8 @@ class ViewerApp:
             return moved
 
     def set_speed(self, speed: float) -> None:
-        if not speed > 0:
-            raise ValueError(f"speed must be > 0 (x real time), got {speed}")
+        if not 0 < speed < math.inf:
+            raise ValueError(f"speed must be a finite number > 0 (x real time), got {speed}")
         with self.lock:
             self.speed = float(speed)
 
@@ -144,23 +154,25 @@ class ViewerApp:
             self._go_live(f"reset, seed {self.session.seed}")
 
     def swap_pedestrians(self, policy: str | None = None, num: int | None = None, preset: str | None = None) -> None:
-        """Back to live with a swapped crowd (see :meth:`Session.swap_pedestrians`)."""
+        """Back to live with a swapped crowd (see :meth:`Session.swap_pedestrians`): ``policy`` one
+        the access offers, ``num`` in 0..MAX_PEDESTRIANS, ``preset`` a registered one."""
+        if policy is not None:
+            self.access.pedestrian_policy(policy)
+        if num is not None and not 0 <= num <= MAX_PEDESTRIANS:
+            raise ValueError(f"pedestrian count must be in 0..{MAX_PEDESTRIANS} in the viewer, got {num}")
+        if preset is not None and preset not in PRESETS:
+            raise Refused(f"{preset!r} is not a preset: {', '.join(PRESETS)}")
         with self.lock:
             self.session.swap_pedestrians(policy=policy, num=num, preset=preset)
             cfg = self.session.world.config.pedestrians
             self._go_live(f"{cfg.num} {cfg.policy} pedestrians")
 
     def set_controller(self, name: str) -> None:
-        """Back to live with the robots driven by ``name``; on a bad name the old controller stays
-        and the error is reported (and raised)."""
+        """Back to live with the robots driven by ``name`` (one the access offers); on a bad name the
+        old controller stays (and the panel reports the error)."""
         with self.lock:
-            try:
-                self.session.set_controller(name)
-            except (ValueError, FileNotFoundError, OSError) as error:
-                self.message = f"controller not changed: {error}"
-                self.panel.refresh()
-                raise
-            self._go_live(f"controller {name}")
+            self.session.set_controller(self.access.controller(name))
+            self._go_live(f"controller {display_name(name)}")
 
     def set_overlay(self, name: str, visible: bool) -> None:
         if name not in OVERLAYS:
@@ -171,21 +183,28 @@ class ViewerApp:
 
     # ------------------------------------------------------------------ recordings
 
-    def save(self, path: str, overwrite: bool = False) -> str:
-        """Write the live episode so far to ``path``; an existing file is kept unless ``overwrite``."""
+    def save(self, name: str, overwrite: bool = False) -> str:
+        """Write the live episode so far to the file ``name`` in the access's folder (``.npz``
+        appended if missing) and return its path; an existing file is kept unless ``overwrite``,
+        which the access must allow."""
+        path = self.access.save_path(name)
+        if overwrite and not self.access.overwrite:
+            raise Refused("replacing a recording needs --overwrite on the viewer's command line")
         with self.lock:
             save_recording(self.session.recording(), path, overwrite=overwrite)
             self.message = f"saved {len(self.session.frames)} frames to {path}"
             self.panel.refresh()
             return path
 
-    def replay(self, *paths: str) -> None:
-        """Replay one recording, or two side by side."""
-        self.show_recordings([load_recording(path) for path in paths])
+    def replay(self, *names: str) -> None:
+        """Replay one recording, or two side by side: names the access offers (its folder's file
+        names, the command line's paths)."""
+        self.show_recordings([load_recording(self.access.replay_path(name)) for name in names])
 
     def compare_controllers(self, first: str, second: str) -> None:
-        """Play one episode of each controller on the live world's crowd and seed, then replay both
-        side by side."""
+        """Play one episode of each controller (ones the access offers) on the live world's crowd
+        and seed, then replay both side by side."""
+        first, second = self.access.controller(first), self.access.controller(second)
         with self.lock:
             options, seed = self.session.world_options, self.session.seed
             self.show_recordings([Session(name, seed=seed, **options).run_episode() for name in (first, second)])
@@ -195,9 +214,9 @@ class ViewerApp:
             raise ValueError(f"replay shows one or two recordings, got {len(recordings)}")
         with self.lock:
             self.recordings, self.time, self.playing = list(recordings), 0, False
-            self.message = "replay: " + " | ".join(f"{r.meta['controller']} (seed {r.meta['seed']}, {len(r)} frames)"
-                                                   for r in recordings)
-            self._layout([f"{r.meta['controller']} · seed {r.meta['seed']}" for r in recordings])
+            self.message = "replay: " + " | ".join(
+                f"{display_name(r.meta['controller'])} (seed {r.meta['seed']}, {len(r)} frames)" for r in recordings)
+            self._layout([f"{display_name(r.meta['controller'])} · seed {r.meta['seed']}" for r in recordings])
 
     def go_live(self) -> None:
         with self.lock:

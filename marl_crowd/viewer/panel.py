@@ -1,7 +1,9 @@
 """The viewer's control panel (viser GUI): every widget's callback calls one :class:`ViewerApp` method.
 
 The panel holds no state of its own beyond its widgets; :meth:`ControlPanel.refresh` rewrites the
-text, the plot and the time slider from the app after every change.
+text, the plot, the time slider and the lists to choose from after every change. Every choice from
+a list is a dropdown of what the app's access offers (no free text but the recording's name), and
+the app checks each value again: a client need not be a browser showing these widgets.
 """
 
 from __future__ import annotations
@@ -14,20 +16,30 @@ import numpy as np
 import viser
 import viser.uplot
 
-from marl_crowd.controllers import CONTROLLERS
-from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
 from marl_crowd.presets import PRESETS
+from marl_crowd.viewer.access import Refused
 from marl_crowd.viewer.recording import Frame
 from marl_crowd.viewer.scene import OVERLAYS, observed_obstacles
 
 if TYPE_CHECKING:
     from marl_crowd.viewer.app import ViewerApp
 
-#: Pedestrian drivers the viewer can step by itself (external ones need actions from outside).
-VIEWER_PEDESTRIANS = tuple(PEDESTRIAN_POLICIES)
 STATUS_TEXT = ("running", "reached the goal", "collided", "timed out")
 PANEL_EVERY = 5  # steps between panel updates while playing (each one resends the text and plot series)
 CLEARANCE_CAP = 10.0  # m, plotted in place of inf (nobody else in the world)
+NAME_WIDTH = 40  # characters of a controller's name shown in the panel's text (the panel is ~45 wide)
+NO_RECORDING = "(no recording yet)"  # a dropdown needs an option
+
+
+def display_name(name: str, width: int = NAME_WIDTH) -> str:
+    """``name`` cut to its last ``width`` characters (a policy path's file and folder), marked "…"."""
+    return name if len(name) <= width else "…" + name[-(width - 1):]
+
+
+def wrappable(text: str) -> str:
+    """``text`` with a zero-width space after each "/", so the browser can break a long path
+    instead of running it past the panel."""
+    return text.replace("/", "/\u200b")
 
 
 def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.GuiEvent], None]:
@@ -41,7 +53,7 @@ def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.
         try:
             action()
         except Exception as error:  # noqa: BLE001 - any failure is shown to the user, who can retry
-            app.message = f"{type(error).__name__}: {error}"
+            app.message = str(error) if isinstance(error, Refused) else f"{type(error).__name__}: {error}"
             app.panel.refresh()
 
     return callback
@@ -54,7 +66,7 @@ class ControlPanel:
         self.app = app
         self.refreshing: int | None = None  # the thread inside refresh(), whose widget writes are no user events
         self._refreshed_at = -PANEL_EVERY
-        session = app.session
+        session, access = app.session, app.access
         on = functools.partial(_reporting, app)
 
         with gui.add_folder("Playback"):
@@ -78,25 +90,21 @@ class ControlPanel:
                         viser.uplot.Series(label="clearance (m)", stroke="#1f77b4", width=2),
                         viser.uplot.Series(label="β", stroke="#d62728", width=2)),
                 scales={"x": viser.uplot.Scale(time=False)},  # seconds of the episode, not dates
-                title="robot 0 of the left world", aspect=1.6)
+                title=self._plot_title(), aspect=1.6)
 
         with gui.add_folder("Episode"):
             self.seed = gui.add_number("Seed", initial_value=session.seed, step=1)
             self.reset = gui.add_button("Reset")
-            names = tuple(CONTROLLERS)  # read now: controllers registered before the viewer starts are listed
-            self.controller = gui.add_dropdown("Controller", names, initial_value=session.controller_name
-                                               if session.controller_name in names else names[0])
-            self.checkpoint = gui.add_text("Policy .pt or module:Class", initial_value="")
-            self.load_checkpoint = gui.add_button("Use this controller")
+            self.controller = gui.add_dropdown("Controller", access.controllers, initial_value=session.controller_name)
         self.reset.on_click(on(lambda: app.reset(int(self.seed.value))))
         self.controller.on_update(on(lambda: app.set_controller(self.controller.value)))
-        self.load_checkpoint.on_click(on(lambda: app.set_controller(self.checkpoint.value.strip())))
 
         cfg = session.world.config.pedestrians
         with gui.add_folder("Pedestrians"):
             self.preset = gui.add_dropdown("Preset", tuple(PRESETS), initial_value="paper")
             self.pedestrian_policy = gui.add_dropdown(
-                "Policy", VIEWER_PEDESTRIANS, initial_value=cfg.policy if cfg.policy in VIEWER_PEDESTRIANS else "sfm")
+                "Policy", access.pedestrian_policies,
+                initial_value=cfg.policy if cfg.policy in access.pedestrian_policies else "sfm")
             self.pedestrian_count = gui.add_number("Count", initial_value=cfg.num, min=0, step=1)
             self.swap = gui.add_button("Apply")
         self.preset.on_update(on(self._show_preset))
@@ -109,29 +117,35 @@ class ControlPanel:
             box.on_update(on(functools.partial(lambda n, b: app.set_overlay(n, b.value), name, box)))
 
         with gui.add_folder("Recording"):
-            self.save_path = gui.add_text("Save to", initial_value="episode.npz")
-            self.overwrite = gui.add_checkbox("Overwrite", initial_value=False)
+            gui.add_markdown(wrappable(f"Saved into `{access.out_dir}`"))
+            self.save_name = gui.add_text("Save as", initial_value="episode.npz")
+            self.overwrite = gui.add_checkbox("Overwrite" if access.overwrite else "Overwrite (needs --overwrite)",
+                                              initial_value=False, disabled=not access.overwrite)
             self.save = gui.add_button("Save episode")
-            self.replay_a = gui.add_text("Recording A", initial_value="")
-            self.replay_b = gui.add_text("Recording B", initial_value="")
+            recordings = tuple(access.recordings()) or (NO_RECORDING,)
+            self.replay_a = gui.add_dropdown("Recording A", recordings)
+            self.replay_b = gui.add_dropdown("Recording B", recordings)
             self.replay = gui.add_button("Replay A")
             self.compare_files = gui.add_button("Compare A | B")
-            self.controller_a = gui.add_text("Controller A", initial_value="cvar_bf_qp")
-            self.controller_b = gui.add_text("Controller B", initial_value="cbf_qp")
+            pick = [name for name in ("cvar_bf_qp", "cbf_qp") if name in access.controllers] or [access.controllers[0]]
+            self.controller_a = gui.add_dropdown("Controller A", access.controllers, initial_value=pick[0])
+            self.controller_b = gui.add_dropdown("Controller B", access.controllers, initial_value=pick[-1])
             self.compare_controllers = gui.add_button("Compare controllers")
             self.live = gui.add_button("Back to live")
-        self.save.on_click(on(lambda: app.save(self.save_path.value.strip(), overwrite=self.overwrite.value)))
-        self.replay.on_click(on(lambda: app.replay(self.replay_a.value.strip())))
-        self.compare_files.on_click(on(lambda: app.replay(self.replay_a.value.strip(), self.replay_b.value.strip())))
-        self.compare_controllers.on_click(on(lambda: app.compare_controllers(self.controller_a.value.strip(),
-                                                                             self.controller_b.value.strip())))
+        self.save.on_click(on(lambda: app.save(self.save_name.value, overwrite=self.overwrite.value)))
+        self.replay.on_click(on(lambda: app.replay(self.replay_a.value)))
+        self.compare_files.on_click(on(lambda: app.replay(self.replay_a.value, self.replay_b.value)))
+        self.compare_controllers.on_click(on(lambda: app.compare_controllers(self.controller_a.value,
+                                                                             self.controller_b.value)))
         self.live.on_click(on(app.go_live))
 
     def _show_preset(self) -> None:
         """Fill the policy and count fields with what the chosen preset would set."""
+        if self.preset.value not in PRESETS:
+            raise Refused(f"{self.preset.value!r} is not a preset: {', '.join(PRESETS)}")
         options = self.app.session.swap_options(preset=self.preset.value)
         self.pedestrian_count.value = options["num_pedestrians"]
-        if options["pedestrian_policy"] in VIEWER_PEDESTRIANS:
+        if options["pedestrian_policy"] in self.app.access.pedestrian_policies:
             self.pedestrian_policy.value = options["pedestrian_policy"]
 
     def refresh(self) -> None:
@@ -145,7 +159,13 @@ class ControlPanel:
         try:
             mode = "live" if app.live else f"replay, frame {app.time} / {app.length - 1}"
             _assign(self.status, "content", f"**{'playing' if app.playing else 'paused'}** · {mode}"
-                    + (f"\n\n{app.message}" if app.message else ""))
+                    + (f"\n\n{wrappable(app.message)}" if app.message else ""))
+            # a value the client sent but the app refused goes back to what is in use
+            _assign(self.controller, "value", app.session.controller_name)
+            recordings = tuple(app.access.recordings()) or (NO_RECORDING,)
+            _assign(self.replay_a, "options", recordings)
+            _assign(self.replay_b, "options", recordings)
+            _assign(self.plot, "title", self._plot_title())
             _assign(self.time, "disabled", app.live)
             _assign(self.time, "max", max(app.length - 1, 1))
             _assign(self.time, "value", 0 if app.live else app.time)
@@ -155,6 +175,9 @@ class ControlPanel:
             self._refreshed_at = position
         finally:
             self.refreshing = None
+
+    def _plot_title(self) -> str:
+        return "robot 0" if len(self.app.views) < 2 else "robot 0 of the left world"
 
     def _plot(self, shown: tuple[Frame, np.ndarray, dict[str, Any]]) -> None:
         frame, trail, meta = shown
@@ -180,7 +203,7 @@ def beta_sum(frame: Frame, robot: int) -> float:
 
 def safety_text(frame: Frame, meta: dict[str, Any]) -> str:
     """Markdown: per robot, status, β, ΔR, QP feasibility and u_nom -> u_safe."""
-    lines = [f"**{meta['controller']}** · seed {meta['seed']}"]
+    lines = [f"**{wrappable(display_name(meta['controller']))}** · seed {meta['seed']}"]
     who, *_, slot = observed_obstacles(frame)
     for r, status in enumerate(frame.status):
         slots = slot[who == r]

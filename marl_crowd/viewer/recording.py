@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
+
+from policies.files import temporary_path
 
 FORMAT_NAME = "marl_crowd.episode"
 FORMAT_VERSION = 1
@@ -90,30 +93,78 @@ class Recording:
         return self.arrays["positions"][: t + 1]
 
 
-def save_recording(recording: Recording, path: str, overwrite: bool = False) -> str:
-    """Write ``recording`` to ``path`` (exactly that name); refuse to replace a file unless ``overwrite``."""
-    if os.path.exists(path) and not overwrite:
+def check_destination(path: str, overwrite: bool = False) -> None:
+    """Raise now, before an episode is played for it, when ``path`` cannot take a recording: it
+    exists (unless ``overwrite``) or is a folder, a parent is a file, or the folder is not writable
+    (a probe file is created and removed; missing folders are made)."""
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"{path} is a folder, not a recording file")
+    if os.path.lexists(path) and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) or choose another file")
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    # "x" mode closes the gap between the check above and the write: a file that appears in
-    # between is still not replaced.
-    with open(path, "wb" if overwrite else "xb") as f:
-        np.savez_compressed(f, format=np.array(FORMAT_NAME), version=np.array(FORMAT_VERSION),
-                            meta=np.array(json.dumps(recording.meta)), **recording.arrays)
+    folder = os.path.dirname(os.path.abspath(path))
+    blocking = folder
+    while not os.path.exists(blocking):
+        blocking = os.path.dirname(blocking)
+    if not os.path.isdir(blocking):
+        raise NotADirectoryError(f"cannot write {path}: {blocking} is a file, not a folder")
+    probe = temporary_path(path)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        open(probe, "wb").close()
+        os.remove(probe)
+    except OSError as error:
+        raise OSError(f"could not write {path}: {os.strerror(error.errno) if error.errno else error}") from None
+
+
+def save_recording(recording: Recording, path: str, overwrite: bool = False) -> str:
+    """Write ``recording`` to ``path`` (exactly that name); refuse to replace a file unless ``overwrite``.
+
+    The file appears whole or not at all: it is written to a temporary beside it, then renamed over
+    ``path`` (``overwrite``; a symlink at ``path`` is replaced, not followed) or hard-linked to it
+    (otherwise: the link fails if a file appeared meanwhile, so nothing is ever replaced)."""
+    check_destination(path, overwrite)
+    temporary = temporary_path(path)
+    try:
+        with open(temporary, "wb") as f:
+            np.savez_compressed(f, format=np.array(FORMAT_NAME), version=np.array(FORMAT_VERSION),
+                                meta=np.array(json.dumps(recording.meta)), **recording.arrays)
+        (os.replace if overwrite else os.link)(temporary, path)
+    except FileExistsError:
+        raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) or choose another file") from None
+    except OSError as error:
+        raise OSError(f"could not write {path}: {os.strerror(error.errno) if error.errno else error}") from None
+    finally:
+        if os.path.exists(temporary):
+            os.remove(temporary)
     return path
 
 
 def load_recording(path: str) -> Recording:
-    """Read a file written by :func:`save_recording`; errors name what is wrong with it."""
+    """Read a file written by :func:`save_recording`; errors (ValueError) name what is wrong with it.
+    Only the recorded fields are read, never a pickle."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no recording at {path}")
-    with np.load(path, allow_pickle=False) as data:
-        if "format" not in data.files or str(data["format"]) != FORMAT_NAME:
-            raise ValueError(f"{path} is not a marl_crowd episode recording (format {FORMAT_NAME!r})")
-        if int(data["version"]) != FORMAT_VERSION:
-            raise ValueError(f"{path} has recording version {int(data['version'])}, this code reads {FORMAT_VERSION}")
-        missing = sorted(set(FRAME_FIELDS) - set(data.files))
-        if missing:
-            raise ValueError(f"{path} lacks the recorded field(s) {missing}")
-        return Recording({name: data[name] for name in FRAME_FIELDS}, json.loads(str(data["meta"])))
+    not_one = f"{path} is not a marl_crowd episode recording"
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        raise ValueError(f"{not_one} (not a .npz archive)") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise ValueError(f"{not_one} (a .npy array, not a .npz archive)")
+    with data:  # read only what a recording holds (a foreign archive's other arrays may be huge)
+        try:
+            stored = {name: data[name] for name in ("format", "version", "meta", *FRAME_FIELDS) if name in data.files}
+            meta = json.loads(str(stored["meta"])) if "meta" in stored else None
+        except (OSError, EOFError, zipfile.BadZipFile, ValueError) as error:  # a truncated or tampered archive
+            raise ValueError(f"{path} is a damaged recording ({type(error).__name__}: {error})") from None
+    if "format" not in stored or str(stored["format"]) != FORMAT_NAME:
+        raise ValueError(f"{not_one} (its format is not {FORMAT_NAME!r})")
+    version = stored.get("version")
+    if version is None or version.shape != () or version.dtype.kind not in "iu" or int(version) != FORMAT_VERSION:
+        raise ValueError(f"{path} has recording version {version}, this code reads {FORMAT_VERSION}")
+    missing = sorted({*FRAME_FIELDS, "meta"} - set(stored))
+    if missing:
+        raise ValueError(f"{path} lacks the recorded field(s) {missing}")
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path} is a damaged recording (its meta is not a JSON object)")
+    return Recording({name: stored[name] for name in FRAME_FIELDS}, meta)
