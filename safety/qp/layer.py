@@ -39,8 +39,8 @@ class QPInfo:
         those scale with ``relax_weight``).
     violation (B,): max violation of the original constraints ``G u ≤ h``, ``lb ≤ u ≤ ub`` by the
         returned ``u`` (≈ ``slack`` on infeasible elements, ≈ 0 elsewhere).
-    iterations (B,) int64: active-set changes (``active_set``: of its feasible attempt and the
-        relaxed solve, ``torch``: of its one-shot relaxed solve) or interior-point iterations (``piqp``).
+    iterations (B,) int64: active-set changes of the feasible attempt and, where infeasible, the
+        relaxed solve (``active_set``, ``torch``) or interior-point iterations (``piqp``).
     """
 
     infeasible: Tensor
@@ -197,7 +197,9 @@ def solve_qp(
     ``min ½‖u − u_nom‖² + ½(t + relax_weight)²`` over ``G_soft u − t ≤ h_soft``, hard rows, box,
     ``t ≥ 0`` (``torch`` too, for every element at once), which equals the two-phase solution once
     ``relax_weight`` exceeds a problem-dependent threshold (exact penalty; the default 1e6 is far
-    above it for controls and rows of order 1).
+    above it for controls and rows of order 1). Whether an element is infeasible is decided by the
+    QP itself, without the weight (every backend), so a feasible QP gets its exact solution at any
+    scale (``u_nom`` of 1e8, rows of norm 1e8 and 1e-8, zero rows).
     Should the hard rows conflict with the box, they are relaxed as well (the box stays hard).
 
     Gradients (``torch.autograd``) flow to ``u_nom``, ``G`` and ``h`` (``lb``, ``ub`` are

@@ -8,11 +8,15 @@ value. Every element runs the same ``ITERATIONS`` steps; one that has converged 
 
 Differences to the numba solver, none of which changes the solution:
 
-* Every element solves the one-shot relaxed problem ``min ½‖u − u0‖² + ½(t + weight)²`` over
-  ``(u, t)`` at once. Its first step adds ``t ≥ 0`` (``t = 0`` exactly, the slack row then keeps a
-  multiplier ≈ ``weight``): a feasible QP is then solved in the plane ``t = 0`` and ends with the
-  slack row active — the feasible QP's solution and multipliers —, an infeasible one drops it (the
-  relaxation). One solve replaces numba's feasible attempt followed by the relaxed one.
+* Numba's two solves in turn — the feasible attempt (rows without slack, ``t = 0``), then, where
+  it proves the QP infeasible, the one-shot relaxed problem ``min ½‖u − u0‖² + ½(t + weight)²``
+  over ``(u, t)`` from scratch — run side by side, as elements ``b`` and ``B + b`` of one loop over
+  ``2B``; the attempt's result is kept where it solves the QP, else the relaxation's. Twice the
+  data per step instead of twice the steps: ``ITERATIONS`` covers the longer of the two, not their
+  sum (which reaches 26 on the bench instances with ``m = 35``). The one-shot problem alone is not
+  enough: it equals a feasible QP only while the multipliers of the barrier rows sum to less than
+  ``weight`` (exact penalty), and ``u_nom = (1e8, −1e8)`` against ``u_0 ≤ 0.5``, or rows of norm
+  1e-8, need more than 1e6: it then relaxes a feasible QP (``u_0 = 4.95e7``).
 * When the relaxed problem itself is infeasible (the hard rows conflict with the box) the element
   restarts in place with every row soft, as numba's third solve does.
 * The factorisation of the (at most ``n + 1``) active rows is rebuilt each step by Gram–Schmidt
@@ -36,7 +40,7 @@ compared across candidates in float64 (``½ weight² · 1e-16 ≈ 5e-5``). The a
 relaxation, degenerate rows and any ``n`` with the same steps, and matches numba's results
 (same algorithm and tolerances).
 
-Steps needed, measured on the bench instances (``B = 65,536``, ``m = 7`` / ``35``: at most 13 / 17,
+Steps needed by either twin, measured on the bench instances (``B = 65,536``, ``m = 7`` / ``35``: at most 13 / 17,
 halving about every 2 steps in the tail), random feasible and infeasible batches (at most 12 and 15)
 and hard rows conflicting with the box (restart: at most 20). ``ITERATIONS = 32`` puts the
 estimated chance of running out below 1e-8 per QP; an element that runs out is reported
@@ -44,7 +48,9 @@ estimated chance of running out below 1e-8 per QP; an element that runs out is r
 
 Cost: about 200 small tensor operations per step, so a call costs ~6,000 operations whatever the
 batch size: launch-bound on a GPU, and on the CPU far slower than the numba kernel (see
-``scripts/bench_qp.py``). The loop has fixed shapes and no host synchronisation, so it can be
+``scripts/bench_qp.py``). The twins double the data, not the operations: on this 2-core CPU under
+load (3–6) a call at ``B = 4096`` took about ×1.4 as long as the one-shot solve alone, at
+``B = 256`` the same within the noise. The loop has fixed shapes and no host synchronisation, so it can be
 captured whole in a CUDA graph or compiled (``torch.compile``); that is the next step for speed.
 """
 
@@ -77,8 +83,9 @@ class Batch(NamedTuple):
 class TorchSolution(NamedTuple):
     """As ``safety.qp._problem.Solution``, as tensors on the batch's device: ``x (B, n + 1)``,
     ``lam (B, m + 2n + 1)``, ``relaxed (B,)`` bool, ``hard (B,)`` int64 (hard rows used),
-    ``iterations (B,)`` int64, and ``converged (B,)`` bool (False: the step budget ran out, or the
-    relaxation was infeasible, which a valid box and finite data exclude)."""
+    ``iterations (B,)`` int64, and ``converged (B,)`` bool (False: the step budget ran out — in the
+    feasible attempt, or in the relaxation of an infeasible QP —, or the relaxation was infeasible,
+    which a valid box and finite data exclude)."""
 
     x: Tensor
     lam: Tensor
@@ -168,32 +175,39 @@ def _set(t: Tensor, idx: Tensor, value: Tensor, where: Tensor) -> Tensor:
 
 @torch.no_grad()
 def solve(p: Batch, weight: float, iterations: int = ITERATIONS) -> TorchSolution:
-    """Solve every QP of ``p`` (relaxing where infeasible) in ``iterations`` dual active-set steps."""
+    """Solve every QP of ``p`` (relaxing where infeasible) in ``iterations`` dual active-set steps.
+
+    Elements ``b`` and ``B + b`` of the loop are the feasible attempt and the one-shot relaxation of
+    QP ``b`` (stage 0 and 1; stage 2: the relaxation restarted with every row soft)."""
     B, m, n = p.G.shape
     nx, T = n + 1, m + 2 * n + 1
     dev = p.G.device
-    A_u, b = _rows(p)
-    A_cols = A_u.permute(2, 0, 1).contiguous()  # (n, B, T): one contiguous plane per coordinate
+    twins = Batch(*(torch.cat((t, t)) for t in p[:5]), hard=p.hard)
+    A_u, b = _rows(twins)
+    A_cols = A_u.permute(2, 0, 1).contiguous()  # (n, 2B, T): one contiguous plane per coordinate
     norm2_u = A_u.square().sum(-1)
-    # the rows' t-parts and inverse norms with the given hard rows and, after a restart, none
-    t_cols = [_slack_column(m, T, torch.full((B,), hard, device=dev)) for hard in (p.hard, 0)]
-    inv_norms = [1.0 / torch.where(norm2_u - t > 0, norm2_u - t, 1.0).sqrt() for t in t_cols]
-    x0 = torch.cat((p.u0, p.u0.new_full((B, 1), -weight)), 1)
-    x, lam = x0.clone(), p.G.new_zeros(B, T)
-    all_soft = torch.zeros(B, dtype=torch.bool, device=dev)  # restarted with every row soft
-    inset = torch.zeros(B, T, dtype=torch.bool, device=dev)
-    act = torch.zeros(B, nx, dtype=torch.long, device=dev)  # active rows act[:, :q], in order
-    q = torch.zeros(B, dtype=torch.long, device=dev)
-    row = torch.full((B,), -1, dtype=torch.long, device=dev)  # the row being added, −1 between rows
-    lam_row = p.G.new_zeros(B)
-    done = torch.zeros(B, dtype=torch.bool, device=dev)
-    failed = torch.zeros(B, dtype=torch.bool, device=dev)
-    steps = torch.zeros(B, dtype=torch.long, device=dev)
+    # the rows' t-parts per stage: no soft row, the given hard rows, none hard
+    t_table = torch.stack([_slack_column(m, T, torch.full((1,), hard, device=dev))[0] for hard in (m, p.hard, 0)])
+    inv_table = 1.0 / torch.where(norm2_u + t_table.square().unsqueeze(1) > 0,
+                                  norm2_u + t_table.square().unsqueeze(1), 1.0).sqrt()  # (3, 2B, T)
+    stage = torch.cat((torch.zeros(B, dtype=torch.long, device=dev), torch.ones(B, dtype=torch.long, device=dev)))
+    B2 = 2 * B
+    x0 = torch.cat((twins.u0, twins.u0.new_full((B2, 1), -weight)), 1)
+    x0[:B, n] = 0.0  # the feasible attempt stays in the plane t = 0
+    x, lam = x0.clone(), p.G.new_zeros(B2, T)
+    inset = torch.zeros(B2, T, dtype=torch.bool, device=dev)
+    act = torch.zeros(B2, nx, dtype=torch.long, device=dev)  # active rows act[:, :q], in order
+    q = torch.zeros(B2, dtype=torch.long, device=dev)
+    row = torch.full((B2,), -1, dtype=torch.long, device=dev)  # the row being added, −1 between rows
+    lam_row = p.G.new_zeros(B2)
+    done = torch.zeros(B2, dtype=torch.bool, device=dev)
+    failed = torch.zeros(B2, dtype=torch.bool, device=dev)
+    steps = torch.zeros(B2, dtype=torch.long, device=dev)
     slot = torch.arange(nx, device=dev).unsqueeze(0)
     inf = torch.tensor(torch.inf, dtype=torch.float64, device=dev)
     for _ in range(iterations):
-        t_col = torch.where(all_soft.unsqueeze(1), t_cols[1], t_cols[0])
-        inv_norm = torch.where(all_soft.unsqueeze(1), inv_norms[1], inv_norms[0])
+        t_col = t_table[stage]
+        inv_norm = inv_table.gather(0, stage.view(1, B2, 1).expand(1, B2, T)).squeeze(0)
         # pick the most violated row (by distance) where no row is being added
         res = t_col * x[:, n:] - b
         for j in range(n):
@@ -207,10 +221,10 @@ def solve(p: Batch, weight: float, iterations: int = ITERATIONS) -> TorchSolutio
         moving = ~done
         # one step towards satisfying `row`: its normal a, the active normals N = Q R
         idx = row.clamp(min=0).unsqueeze(1)
-        a = torch.cat((A_u.gather(1, idx.unsqueeze(2).expand(B, 1, n)).squeeze(1), t_col.gather(1, idx)), 1)
+        a = torch.cat((A_u.gather(1, idx.unsqueeze(2).expand(B2, 1, n)).squeeze(1), t_col.gather(1, idx)), 1)
         res_row = res.gather(1, idx).squeeze(1)
         a_norm = 1.0 / inv_norm.gather(1, idx).squeeze(1)
-        N = torch.cat((A_u.gather(1, act.unsqueeze(2).expand(B, nx, n)), t_col.gather(1, act).unsqueeze(2)), 2)
+        N = torch.cat((A_u.gather(1, act.unsqueeze(2).expand(B2, nx, n)), t_col.gather(1, act).unsqueeze(2)), 2)
         valid = slot < q.unsqueeze(1)
         Q, R = _orthonormalise(N, valid)
         z, coef = _project_out(a, Q)
@@ -241,22 +255,31 @@ def solve(p: Batch, weight: float, iterations: int = ITERATIONS) -> TorchSolutio
         q = q + add.long() - dropping.long()
         row = torch.where(add, -1, row)
         lam_row = torch.where(add, 0.0, lam_row)
-        # the relaxation is infeasible: restart with every row soft (hard rows vs. box), or give up
-        restart = stuck & ~all_soft & (p.hard > 0)
+        # stuck: the feasible attempt proves the QP infeasible (its twin relaxes it); the relaxation is
+        # infeasible: restart with every row soft (hard rows vs. box), or give up
+        restart = stuck & (stage == 1) & (p.hard > 0)
         failed = failed | (stuck & ~restart)
         done = done | failed
-        all_soft = all_soft | restart
+        stage = stage + restart.long()
         x = torch.where(restart.unsqueeze(1), x0, x)
         lam = torch.where(restart.unsqueeze(1), 0.0, lam)
         inset = inset & ~restart.unsqueeze(1)
         q = torch.where(restart, 0, q)
-    relaxed = ~inset[:, T - 1]
-    t_col = torch.where(all_soft.unsqueeze(1), t_cols[1], t_cols[0])
-    x, lam = _polish(x0, x, lam, act, q, A_u, t_col, b, relaxed)
+    feasible = done[:B] & ~failed[:B]
+    relaxed = ~feasible
+
+    def chosen(t: Tensor) -> Tensor:
+        """Per QP: the feasible attempt's ``t`` where it solved the QP, else the relaxation's."""
+        return torch.where(relaxed.view(B, *[1] * (t.dim() - 1)), t[B:], t[:B])
+
+    converged = feasible | (failed[:B] & done[B:] & ~failed[B:])
+    steps = steps[:B] + torch.where(relaxed, steps[B:], 0)  # as numba: the feasible attempt, then the relaxation
+    x, lam, act, q, stage = (chosen(t) for t in (x, lam, act, q, stage))
+    x, lam = _polish(x0[B:], x, lam, act, q, A_u[:B], t_table[stage], b[:B], relaxed)
     x = torch.cat((x[:, :n], torch.where(relaxed, x[:, n], 0.0).unsqueeze(1)), 1)
     lam = torch.cat((lam[:, :T - 1], torch.where(relaxed, lam[:, T - 1], 0.0).unsqueeze(1)), 1)
-    hard = torch.where(all_soft, 0, torch.full_like(q, p.hard))
-    return TorchSolution(x, lam, relaxed, hard, steps, done & ~failed)
+    hard = torch.where(stage == 2, 0, torch.full_like(q, p.hard))
+    return TorchSolution(x, lam, relaxed, hard, steps, converged)
 
 
 def _polish(x0, x, lam, act, q, A_u, t_col, b, todo) -> tuple[Tensor, Tensor]:

@@ -89,6 +89,91 @@ def test_hard_rows_conflicting_with_box():
     assert results["torch"][1].infeasible.all()
 
 
+# Badly scaled QPs (zero rows with h = 1 pad each to three rows): name: (u_nom, rows G, h, the box
+# |u_i| <= bound, the solution u, infeasible, slack). PIQP needs the box to converge on most of them.
+SCALED = {
+    "u_nom_1e8": ((1e8, -1e8), [(1.0, 0.0)], [0.5], np.inf, (0.5, -1e8), False, 0.0),
+    "rows_1e8_and_1e-8_both_active": ((1.0, 1.0), [(1e8, 0.0), (0.0, 1e-8)], [0.5e8, 0.5e-8], 10.0, (0.5, 0.5),
+                                      False, 0.0),
+    "rows_1e8_and_1e-8_one_active": ((1.0, 2.0), [(1e8, 1e8), (1e-8, -1e-8)], [1e8, 0.0], 10.0, (0.0, 1.0),
+                                     False, 0.0),
+    "zero_row_h_0": ((1.0, -2.0), [(0.0, 0.0), (1.0, 1.0)], [0.0, 3.0], 10.0, (1.0, -2.0), False, 0.0),
+    "zero_row_h_negative": ((1.0, -2.0), [(0.0, 0.0)], [-1.0], 10.0, (1.0, -2.0), True, 1.0),
+}
+# PIQP's interior point does not converge on rows of norms 1e8 and 1e-8 that are both active (it raises)
+PIQP_FAILS = {"rows_1e8_and_1e-8_both_active"}
+
+
+def scaled_batch(names) -> tuple[torch.Tensor, ...]:
+    """``u_nom``, ``G``, ``h``, ``lb``, ``ub`` of the ``SCALED`` cases ``names``, one batch element each."""
+    u0, G, h, box = [], [], [], []
+    for name in names:
+        u, rows, rhs, bound = SCALED[name][:4]
+        pad = 3 - len(rows)
+        u0.append(u)
+        G.append([*rows, *[(0.0, 0.0)] * pad])
+        h.append([*rhs, *[1.0] * pad])
+        box.append((bound, bound))
+    return _t(u0), _t(G), _t(h), -_t(box), _t(box)
+
+
+@pytest.mark.parametrize("name", SCALED)
+def test_badly_scaled_matches_the_solution_active_set_and_piqp(name):
+    args = scaled_batch([name])
+    solvers = ("torch", "active_set") if name in PIQP_FAILS else ("torch", "active_set", "piqp")
+    results = solve_all(args, solvers=solvers)
+    u, info = results["torch"]
+    solution, infeasible, slack = SCALED[name][4:]
+    np.testing.assert_allclose(u.numpy()[0], solution, rtol=1e-12, atol=1e-12)
+    assert bool(info.infeasible[0]) is infeasible
+    np.testing.assert_allclose(float(info.slack[0]), slack, rtol=1e-12, atol=0)
+    for other in solvers[1:]:
+        u_o, info_o = results[other]
+        np.testing.assert_allclose(u.numpy(), u_o.numpy(), rtol=1e-12, atol=1e-12, err_msg=other)
+        assert torch.equal(info.infeasible, info_o.infeasible), other
+        np.testing.assert_allclose(info.slack.numpy(), info_o.slack.numpy(), rtol=1e-9, atol=1e-12, err_msg=other)
+
+
+def test_badly_scaled_elements_leave_normal_ones_alone():
+    rng = np.random.default_rng(21)
+    normal = [_t(a) for a in random_feasible(rng, 40, 3)] + [LB.expand(40, 2), UB.expand(40, 2)]
+    batch = [torch.cat(pair) for pair in zip(normal, scaled_batch(SCALED))]
+    u, info = solve_qp(*batch, solver="torch", return_info=True)
+    np.testing.assert_allclose(u[:40].numpy(), solve_qp(*normal, solver="torch").numpy(), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(u[40:].numpy(), [case[4] for case in SCALED.values()], rtol=1e-12, atol=1e-12)
+    assert info.infeasible[40:].tolist() == [case[5] for case in SCALED.values()]
+
+
+def _jacobians(args: tuple[torch.Tensor, ...], solver: str) -> list[torch.Tensor]:
+    """``∂u_j/∂x`` for each control ``j`` of one QP and ``x`` in ``u_nom``, ``G``, ``h``: one
+    ``(n, *x.shape)`` tensor each."""
+    leaves = [t.clone().requires_grad_() for t in args[:3]]
+    u = solve_qp(*leaves, *args[3:], solver=solver)
+    rows = [torch.autograd.grad(u[0, j], leaves, retain_graph=True) for j in range(u.shape[1])]
+    return [torch.stack(per_input) for per_input in zip(*rows)]
+
+
+@pytest.mark.parametrize("name", [name for name, case in SCALED.items() if not case[5]])
+def test_badly_scaled_gradients_match_active_set_and_finite_differences(name):
+    args = scaled_batch([name])
+    jac = _jacobians(args, "torch")
+    for j_t, j_a in zip(jac, _jacobians(args, "active_set")):
+        torch.testing.assert_close(j_t, j_a, rtol=1e-9, atol=1e-12)
+    # central differences with a step relative to each entry: no uniform step suits both 1e8 and 1e-8
+    scale = max(1.0, float(args[0].abs().max()))  # the iterates' size, hence their rounding
+    for k, j_k in enumerate(jac):
+        for i in map(tuple, torch.nonzero(args[k]).tolist()):
+            step = 1e-4 * abs(float(args[k][i]))
+            moved = []
+            for sign in (1.0, -1.0):
+                xs = [t.clone() for t in args]
+                xs[k][i] += sign * step
+                moved.append(solve_qp(*xs, solver="torch")[0])
+            fd = (moved[0] - moved[1]) / (2 * step)
+            noise = 1e-15 * scale / step
+            assert torch.all((j_k[(slice(None), *i)] - fd).abs() <= 1e-5 * fd.abs().max() + noise), (k, i, j_k, fd)
+
+
 def _random_weights(B):
     return torch.as_tensor(np.random.default_rng(14).normal(size=(B, 2)))
 
