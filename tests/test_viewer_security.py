@@ -191,6 +191,19 @@ def test_a_raw_client_cannot_replay_or_probe_outside_the_folder(viewer, tmp_path
     assert len(set(answers.values())) == 1  # the same answer whether the file exists or not: nothing to probe
 
 
+def test_a_raw_client_can_set_only_values(viewer):
+    """viser would apply any attribute a client names: an emptied callback list would leave the
+    panel dead for everyone."""
+    app, client = viewer
+    client.send({"type": "GuiUpdateMessage", "uuid": app.panel.controller._impl.uuid,
+                 "updates": {"update_cb": [], "value": "goal_seeking"}})
+    client.send({"type": "GuiUpdateMessage", "uuid": app.panel.step._impl.uuid, "updates": {"update_cb": []}})
+    client.set(app.panel.controller, "cbf_qp")
+    wait_until(lambda: app.session.controller_name == "cbf_qp", "the controller to change")
+    client.set(app.panel.step, True)
+    wait_until(lambda: app.session.world.steps.item() == 1, "a step")
+
+
 def test_a_raw_client_cannot_allocate_a_huge_crowd(viewer):
     app, client = viewer
     world = app.session.world

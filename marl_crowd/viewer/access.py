@@ -27,9 +27,11 @@ import os
 import re
 import socket
 from collections.abc import Iterable
+from typing import Any
 
 from marl_crowd.controllers import CONTROLLERS
 from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
+from marl_crowd.presets import PRESETS
 
 DEFAULT_OUT_DIR = os.path.join("results", "viewer")
 RECORDING_SUFFIX = ".npz"
@@ -100,6 +102,12 @@ class ViewerAccess:
                           f"{', '.join(self.pedestrian_policies)}")
         return str(name)
 
+    @staticmethod
+    def preset(name: object) -> str:
+        if name not in PRESETS:
+            raise Refused(f"{_quoted(name)} is not a preset: {', '.join(PRESETS)}")
+        return str(name)
+
     def save_path(self, name: str) -> str:
         """Where the recording ``name`` is saved: ``out_dir/name`` (``.npz`` appended if missing)."""
         name = name.strip()
@@ -135,6 +143,31 @@ class ViewerAccess:
 def _quoted(value: object) -> str:
     text = repr(value)
     return text if len(text) <= 160 else f"{text[:157]}..."  # a huge value from a client stays one line
+
+
+def accept_values_only(server: Any) -> bool:
+    """Make ``server`` (a ``viser.ViserServer``) drop a client's widget update that sets anything but
+    the widget's value, as its browser client only does: viser applies any attribute a client names,
+    so one message could empty a widget's callback list (silencing the panel for everyone) or break
+    it. Returns False, changing nothing, where this viser's internals differ (the app's checks of
+    every value still hold) or when already done."""
+    from viser._messages import GuiUpdateMessage
+
+    gui = server.gui
+    interface, apply = getattr(gui, "_websock_interface", None), getattr(gui, "_handle_gui_updates", None)
+    if interface is None or apply is None:
+        return False
+    try:
+        interface.unregister_handler(GuiUpdateMessage, apply)
+    except (AssertionError, ValueError):  # not registered as in viser 1.x, or replaced by an earlier call
+        return False
+
+    async def values_only(client_id: int, message: GuiUpdateMessage) -> None:
+        if set(message.updates) == {"value"}:
+            await apply(client_id, message)
+
+    interface.register_handler(GuiUpdateMessage, values_only)
+    return True
 
 
 def check_address(host: str, port: int, allow_remote: bool = False) -> bool:

@@ -20,8 +20,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from marl_crowd.presets import PRESETS
-from marl_crowd.viewer.access import MAX_PEDESTRIANS, Refused, ViewerAccess
+from marl_crowd.viewer.access import MAX_PEDESTRIANS, Refused, ViewerAccess, accept_values_only
 from marl_crowd.viewer.panel import ControlPanel, display_name
 from marl_crowd.viewer.recording import Frame, Recording, load_recording, save_recording
 from marl_crowd.viewer.scene import OVERLAYS, SceneView
@@ -49,6 +48,7 @@ class ViewerApp:
         self.server, self.session = server, session
         self.access = access or ViewerAccess.build(session.controller_name, session.world.config.pedestrians.policy)
         self.access.controller(session.controller_name)  # the live controller must be one the panel can show
+        accept_values_only(server)
         self.lock = threading.RLock()
         self.playing = False
         self.speed = 1.0  # x real time
@@ -160,8 +160,8 @@ class ViewerApp:
             self.access.pedestrian_policy(policy)
         if num is not None and not 0 <= num <= MAX_PEDESTRIANS:
             raise ValueError(f"pedestrian count must be in 0..{MAX_PEDESTRIANS} in the viewer, got {num}")
-        if preset is not None and preset not in PRESETS:
-            raise Refused(f"{preset!r} is not a preset: {', '.join(PRESETS)}")
+        if preset is not None:
+            self.access.preset(preset)
         with self.lock:
             self.session.swap_pedestrians(policy=policy, num=num, preset=preset)
             cfg = self.session.world.config.pedestrians

@@ -141,9 +141,7 @@ class ControlPanel:
 
     def _show_preset(self) -> None:
         """Fill the policy and count fields with what the chosen preset would set."""
-        if self.preset.value not in PRESETS:
-            raise Refused(f"{self.preset.value!r} is not a preset: {', '.join(PRESETS)}")
-        options = self.app.session.swap_options(preset=self.preset.value)
+        options = self.app.session.swap_options(preset=self.app.access.preset(self.preset.value))
         self.pedestrian_count.value = options["num_pedestrians"]
         if options["pedestrian_policy"] in self.app.access.pedestrian_policies:
             self.pedestrian_policy.value = options["pedestrian_policy"]
