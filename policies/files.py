@@ -108,14 +108,18 @@ def load_weights(module: torch.nn.Module, state_dict: Mapping[str, torch.Tensor]
     expected = module.state_dict()
     missing = [name for name in expected if name not in state_dict]
     unexpected = [name for name in state_dict if name not in expected]
-    shapes = [f"{name} {tuple(state_dict[name].shape)} (the architecture has {tuple(tensor.shape)})"
+    shapes = [f"{name} {_shape(state_dict[name])} where the architecture has {_shape(tensor)}"
               for name, tensor in expected.items() if name in state_dict and state_dict[name].shape != tensor.shape]
     problems = [f"{label} {_first(names)}" for label, names in
-                (("missing", missing), ("unexpected", unexpected), ("wrong shape:", shapes)) if names]
+                (("missing", missing), ("unexpected", unexpected), ("of another shape:", shapes)) if names]
     if problems:
         raise UnreadableFileError(f"{os.fspath(path)} is not a readable {what}: its weights do not fit the "
                                   f"architecture its config describes ({'; '.join(problems)})")
     module.load_state_dict(state_dict)
+
+
+def _shape(tensor: torch.Tensor) -> str:
+    return "x".join(map(str, tensor.shape)) or "scalar"
 
 
 def _first(names: list[str], shown: int = 3) -> str:
