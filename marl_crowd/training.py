@@ -15,28 +15,35 @@ Methods (``TrainConfig.method``) are the registry of :mod:`marl_crowd.methods`, 
 * ``crowdnav_cv`` / ``crowdnav_inferred`` -- CrowdNav++-style attention actor-critic over the K
   observed agents and their constant-velocity / learned predictions (``CrowdNavModel``).
 
-A run directory holds rsl-rl's checkpoints (``model_<it>.pt``), TensorBoard logs and
-``config.json``; :func:`export_run_policy` writes a self-contained ``policy.pt`` that
-:func:`policies.actors.load_policy` turns back into a deterministic controller.
+A run directory holds rsl-rl's checkpoints (``model_<it>.pt``), the rolling ``last.pt`` (the
+last finished iteration, rewritten after each), TensorBoard logs and ``config.json``;
+:func:`export_run_policy` writes a self-contained ``policy.pt`` that
+:func:`policies.actors.load_policy` turns back into a deterministic controller. While a process
+trains in it, ``train.lock`` holds its pid (:func:`lock_run_dir`).
 
 :class:`CrowdRunner` is rsl-rl's ``OnPolicyRunner`` made safe to interrupt and resume: atomic
-checkpoints, the training state of the last finished iteration kept for a Ctrl-C, and
-TensorBoard curves that go on where they stopped. Under ``torchrun`` it runs rsl-rl's distributed
-mode, on CPU ranks (gloo) as well as GPUs (NCCL); :mod:`marl_crowd.distributed` says what each
-rank gets.
+checkpoints, the training state of the last finished iteration kept for a Ctrl-C and on disk for a
+``kill -9``, TensorBoard curves that go on where they stopped, and the time numba spends
+compiling kernels (a first run's first iteration) kept out of the rates and the ETA. Under
+``torchrun`` it runs rsl-rl's distributed mode, on CPU ranks (gloo) as well as GPUs (NCCL);
+:mod:`marl_crowd.distributed` says what each rank gets.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
+import io
 import json
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba.core.event
 import torch
 import torch.distributed as dist
 from rsl_rl.runners import OnPolicyRunner
@@ -45,17 +52,30 @@ from rsl_rl.utils.logger import Logger
 from marl_crowd.config import flat_value, parse_bool, world_config
 from marl_crowd.controllers import POLICY_WORLD_OPTIONS
 from marl_crowd.distributed import current_launch, rank_device, rank_num_envs, rank_seed
+from marl_crowd.locks import FileLock, LockedError
 from marl_crowd.methods import METHODS
 from marl_crowd.rl_env import CrowdVecEnv, vec_env
 from policies.actors import export_policy
 from policies.actors.cvar_barrier import LEARNED_PARAMETERS
-from policies.files import STATE_DICT, UnreadableFileError, UnsafeFileError, read_torch_file, save_torch_file
+from policies.files import (
+    STATE_DICT,
+    UnreadableFileError,
+    UnsafeFileError,
+    read_torch_file,
+    save_torch_file,
+    write_json_file,
+)
 from safety.barrier import MODE_ROWS
 from safety.filter import FilterConfig
 
 #: rsl-rl's checkpoint format, and the type of each entry
 CHECKPOINT_KEYS = {"actor_state_dict": STATE_DICT, "critic_state_dict": STATE_DICT, "optimizer_state_dict": dict,
                    "iter": int}
+LAST_CHECKPOINT = "last.pt"  # the rolling checkpoint of the last finished iteration
+RUN_LOCK = "train.lock"
+#: rsl-rl's activation names (``rsl_rl.utils.resolve_nn_activation``).
+ACTIVATIONS = ("elu", "selu", "relu", "crelu", "lrelu", "tanh", "sigmoid", "softplus", "gelu", "swish", "mish",
+               "identity")
 
 
 @dataclass
@@ -110,10 +130,14 @@ class TrainConfig:
     world: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.hidden_dims = tuple(self.hidden_dims)
         checks = [
             (self.method in METHODS, "method", f"one of {tuple(METHODS)}"),
             (self.num_envs >= 1, "num_envs", ">= 1"),
             *ppo_checks(self),
+            (len(self.hidden_dims) >= 1 and all(isinstance(d, int) and d >= 1 for d in self.hidden_dims),
+             "hidden_dims", "one or more layer widths >= 1 (e.g. 128 128)"),
+            (self.activation in ACTIVATIONS, "activation", f"one of {ACTIVATIONS}"),
             (self.num_mini_batches >= 1 and self.num_envs * self.steps_per_env >= self.num_mini_batches,
              "num_mini_batches", ">= 1 and at most num_envs * steps_per_env"),
             (self.alpha > 0, "alpha", "> 0"),
@@ -130,7 +154,6 @@ class TrainConfig:
              f"a positive multiple of attention_heads ({self.attention_heads})"),
         ]
         raise_failed_checks(self, checks)
-        self.hidden_dims = tuple(self.hidden_dims)
         world_config(**self.world)  # validate the world options now, with their own messages
 
     @property
@@ -193,23 +216,84 @@ def num_actions(cfg: TrainConfig) -> int:
     return METHODS[cfg.method].num_actions(cfg, cfg.world_config)
 
 
+class KernelCompiles(numba.core.event.Listener):
+    """numba's kernel compilations in this process, as wall-clock intervals (``time.time()``, the
+    clock of rsl-rl's iteration times). numba reports only real compilations: a kernel it cached
+    on disk on an earlier run loads without one. The first compilation says so on stdout, since
+    the first run after a clone or an edit stalls 10-20 s in its first iteration."""
+
+    def __init__(self, announce: bool) -> None:
+        self.intervals: list[tuple[float, float]] = []
+        self.announce = announce
+        self._depth = 0  # a kernel compiles the kernels it calls inside its own compilation
+        self._start = 0.0
+
+    def on_start(self, event: numba.core.event.Event) -> None:
+        if self._depth == 0:
+            if self.announce:
+                print("compiling kernels (first run only: numba caches them) ...", flush=True)
+                self.announce = False
+            self._start = time.time()
+        self._depth += 1
+
+    def on_end(self, event: numba.core.event.Event) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            self.intervals.append((self._start, time.time()))
+
+    def seconds(self, start: float, end: float) -> float:
+        """Seconds spent compiling between ``start`` and ``end``."""
+        return sum(max(0.0, min(b, end) - max(a, start)) for a, b in self.intervals)
+
+
+_compiles: KernelCompiles | None = None
+
+
+def kernel_compiles() -> KernelCompiles:
+    """The process's one :class:`KernelCompiles`, registered with numba on the first call (only
+    rank 0 announces)."""
+    global _compiles
+    if _compiles is None:
+        _compiles = KernelCompiles(announce=current_launch().is_main)
+        numba.core.event.register("numba:compile", _compiles)
+    return _compiles
+
+
 class RunLogger(Logger):
     """rsl-rl's logger for runs that are interrupted and resumed.
 
     * ``on_update(it)`` is called when iteration ``it`` has finished its update, before any of it
-      is logged.
+      is logged; ``on_logged(it)`` when it is logged, before rsl-rl's report of it is printed
+      (so that an iteration reported is one kept).
     * ``tot_time`` (the step of the ``*/time`` curves) is restored on resume, so it covers the
       run since iteration ``timed_from``, which the ETA divides it by.
+    * The seconds numba spent compiling kernels (:class:`KernelCompiles`) are taken out of the
+      iteration's collection and learning times, hence out of its steps per second, ``tot_time``
+      and the ETA, and reported on a line of their own.
     """
 
-    def __init__(self, on_update: Callable[[int], None], **kwargs: Any) -> None:
+    def __init__(self, on_update: Callable[[int], None], on_logged: Callable[[int], None], **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        self.on_update = on_update
+        self.on_update, self.on_logged = on_update, on_logged
         self.timed_from = 0
 
     def log(self, **kwargs: Any) -> None:
-        self.on_update(kwargs["it"])
-        super().log(**{**kwargs, "start_it": self.timed_from})
+        it, end = kwargs["it"], time.time()
+        self.on_update(it)
+        learn_start = end - kwargs["learn_time"]
+        collect_start = learn_start - kwargs["collect_time"]
+        compiles = kernel_compiles()
+        compiling = compiles.seconds(collect_start, learn_start), compiles.seconds(learn_start, end)
+        times = {"collect_time": max(kwargs["collect_time"] - compiling[0], 1e-6),
+                 "learn_time": max(kwargs["learn_time"] - compiling[1], 1e-6)}
+        report = io.StringIO()
+        with contextlib.redirect_stdout(report):
+            super().log(**{**kwargs, **times, "start_it": self.timed_from})
+        self.on_logged(it)
+        if self.writer is not None and sum(compiling) > 0:
+            print(f"compiled kernels for {sum(compiling):.1f} s in iteration {it} (not counted in its times, the "
+                  "steps per second or the ETA)")
+        print(report.getvalue(), end="")
 
 
 class CrowdRunner(OnPolicyRunner):
@@ -217,13 +301,19 @@ class CrowdRunner(OnPolicyRunner):
 
     Checkpoints are written atomically and carry the logger's totals (see :func:`load_checkpoint`);
     a copy of the training state is kept after each iteration's update, which :meth:`rollback`
-    restores when a Ctrl-C cuts the next iteration off; ``learn`` closes the TensorBoard writer,
-    which rsl-rl leaves holding up to 10 s of unwritten events.
+    restores when a Ctrl-C cuts the next iteration off, and written to the run's rolling
+    ``last.pt`` once the iteration is logged, which ``--resume`` takes when a ``kill -9`` (or a
+    crash) left no later ``model_<it>.pt``; ``learn`` closes the TensorBoard writer, which rsl-rl
+    leaves holding up to 10 s of unwritten events.
+
+    ``last.pt`` costs one small atomic ``torch.save`` per iteration (the state is the copy kept
+    for a Ctrl-C): at the default config (cvar_bf, 512 robots x 32 steps, 128 x 128) a 0.5 MB
+    file in 16 ms (median of 50) against 39 s per iteration on 2 busy CPU cores, 0.04 %.
     """
 
     def __init__(self, env: CrowdVecEnv, train_cfg: dict, log_dir: str | None = None, device: str = "cpu") -> None:
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
-        self.logger = RunLogger(self._keep_state, log_dir=log_dir, cfg=self.cfg, env_cfg=env.cfg,
+        self.logger = RunLogger(self._keep_state, self._save_last, log_dir=log_dir, cfg=self.cfg, env_cfg=env.cfg,
                                 num_envs=env.num_envs, is_distributed=self.is_distributed,
                                 gpu_world_size=self.gpu_world_size, gpu_global_rank=self.gpu_global_rank,
                                 device=device)
@@ -248,6 +338,10 @@ class CrowdRunner(OnPolicyRunner):
     def _keep_state(self, it: int) -> None:
         self.last_update = (it, copy.deepcopy(self.alg.save()))
 
+    def _save_last(self, it: int) -> None:
+        if self.logger.writer is not None:  # the process that writes the run's files
+            save_torch_file(self._checkpoint(self.last_update[1]), os.path.join(self.logger.log_dir, LAST_CHECKPOINT))
+
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
         try:
             super().learn(num_learning_iterations, init_at_random_ep_len)
@@ -267,17 +361,21 @@ class CrowdRunner(OnPolicyRunner):
 
     def save(self, path: str, infos: dict | None = None) -> None:
         """rsl-rl's checkpoint, written atomically, with the logger's totals in ``infos``."""
-        saved = self.alg.save()
-        saved["iter"] = self.current_learning_iteration
-        saved["infos"] = {**(infos or {}), "tot_time": self.logger.tot_time, "tot_timesteps": self.logger.tot_timesteps}
-        save_torch_file(saved, path)
+        save_torch_file(self._checkpoint(self.alg.save(), infos), path)
         self.logger.save_model(path, self.current_learning_iteration)
 
+    def _checkpoint(self, state: dict, infos: dict | None = None) -> dict:
+        """rsl-rl's checkpoint of the training ``state`` (``alg.save()``) at the current iteration."""
+        totals = {"tot_time": self.logger.tot_time, "tot_timesteps": self.logger.tot_timesteps}
+        return {**state, "iter": self.current_learning_iteration, "infos": {**(infos or {}), **totals}}
 
-def make_runner(cfg: TrainConfig, log_dir: str | None = None) -> tuple[CrowdRunner, CrowdVecEnv]:
+
+def make_runner(cfg: TrainConfig, log_dir: str | None = None, quiet: bool = False) -> tuple[CrowdRunner, CrowdVecEnv]:
     """(CrowdRunner, CrowdVecEnv) for ``cfg`` on this process's rank (one process without torchrun):
     its share of ``cfg.num_envs`` (the total), its device, and worlds and torch's global RNG seeded
-    ``cfg.seed + rank`` (see :mod:`marl_crowd.distributed`)."""
+    ``cfg.seed + rank`` (see :mod:`marl_crowd.distributed`). ``quiet`` drops what rsl-rl prints
+    while it builds the models (their architecture)."""
+    kernel_compiles()
     launch, world = current_launch(), cfg.world_config
     num_envs = rank_num_envs(cfg.num_envs, world.num_robots, launch.world_size)
     if num_envs * cfg.steps_per_env < cfg.num_mini_batches:
@@ -286,25 +384,45 @@ def make_runner(cfg: TrainConfig, log_dir: str | None = None) -> tuple[CrowdRunn
     seed, device = rank_seed(cfg.seed, launch.rank), rank_device(cfg.device, launch)
     torch.manual_seed(seed)
     env = vec_env(num_envs, device=device, seed=seed, config=world, num_actions=num_actions(cfg))
-    runner = CrowdRunner(env, rsl_rl_config(cfg, env.layout), log_dir=log_dir, device=device)
+    with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
+        runner = CrowdRunner(env, rsl_rl_config(cfg, env.layout), log_dir=log_dir, device=device)
     if METHODS[cfg.method].layer_controls:
         env.action_to_control = runner.alg.get_policy().controls
     return runner, env
 
 
 def save_config(cfg: TrainConfig, run_dir: str) -> None:
-    """Write ``cfg`` to ``run_dir/config.json`` (what ``--resume`` and ``--export`` rebuild the run from)."""
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(dataclasses.asdict(cfg), f, indent=2)
+    """Write ``cfg`` to ``run_dir/config.json`` (what ``--resume`` and ``--export`` rebuild the run
+    from), atomically."""
+    write_json_file(dataclasses.asdict(cfg), os.path.join(run_dir, "config.json"))
 
 
 def load_config(run_dir: str) -> TrainConfig:
-    """The :class:`TrainConfig` of a run directory."""
+    """The :class:`TrainConfig` of a run directory; :class:`UnreadableFileError` naming its
+    ``config.json`` when that is not a valid config."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{run_dir} has no config.json; is it a training run directory?")
-    with open(path) as f:
-        return TrainConfig(**json.load(f))
+    try:
+        with open(path, encoding="utf-8") as f:
+            fields = json.load(f)
+        if not isinstance(fields, dict):
+            raise ValueError(f"it holds a {type(fields).__name__}, not an object of TrainConfig fields")
+        return TrainConfig(**fields)
+    except (ValueError, TypeError) as error:  # bad JSON (a ValueError), unknown fields, invalid values
+        raise UnreadableFileError(f"{path} is not a readable run config: {error}") from error
+
+
+def lock_run_dir(run_dir: str) -> FileLock:
+    """Lock ``run_dir`` for this process to train in (``train.lock``, holding its pid; released
+    by :meth:`FileLock.release`, or by the kernel when the process dies). Raises
+    :class:`LockedError` naming the holder when another live process trains in it."""
+    lock = FileLock(os.path.join(run_dir, RUN_LOCK))
+    holder = lock.acquire()
+    if holder is not None:
+        who = f"process {holder}" if holder else "another process"
+        raise LockedError(f"{who} is training in {run_dir} (lock {lock.path}); wait for it to end or stop it", holder)
+    return lock
 
 
 def checkpoints(run_dir: str) -> list[str]:
@@ -332,20 +450,30 @@ def read_checkpoint(path: str) -> dict:
 
 
 def latest_readable_checkpoint(run_dir: str) -> tuple[str, list[str]]:
-    """The newest checkpoint of ``run_dir`` that reads, and why each newer one does not (e.g. a
-    file cut off by a crash)."""
+    """The newest checkpoint of ``run_dir`` that reads -- its latest readable ``model_<it>.pt``, or
+    the rolling ``last.pt`` when that is further on (a run killed between two saves) --, and why
+    each checkpoint passed over does not read (e.g. a file cut off by a crash)."""
     skipped = []
-    for path in reversed(checkpoints(run_dir)):
+
+    def readable(path: str) -> dict | None:
         try:
-            read_checkpoint(path)
+            return read_checkpoint(path)
         except UnsafeFileError:  # not a crash's leftover: the user must look at it, not train over it
             raise
         except UnreadableFileError as error:
             skipped.append(str(error))
-            continue
-        return path, skipped
+            return None
+
+    last_path = os.path.join(run_dir, LAST_CHECKPOINT)
+    last = readable(last_path) if os.path.isfile(last_path) else None
+    for path in reversed(checkpoints(run_dir)):
+        data = readable(path)
+        if data is not None:
+            return (last_path if last is not None and last["iter"] > data["iter"] else path), skipped
+    if last is not None:
+        return last_path, skipped
     if not skipped:
-        raise FileNotFoundError(f"no model_<iteration>.pt checkpoint in {run_dir}")
+        raise FileNotFoundError(f"no model_<iteration>.pt or {LAST_CHECKPOINT} checkpoint in {run_dir}")
     raise UnreadableFileError(f"no readable checkpoint in {run_dir}: " + "; ".join(skipped))
 
 
@@ -403,6 +531,6 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         elif isinstance(default, tuple):
             group.add_argument(option, dest=f.name, type=type(default[0]), nargs="+", default=default)
         elif isinstance(default, (int, float, str)):
-            choices = tuple(METHODS) if f.name == "method" else None
+            choices = {"method": tuple(METHODS), "activation": ACTIVATIONS}.get(f.name)
             group.add_argument(option, dest=f.name, type=type(default), default=default, choices=choices,
                                help=f"default {default}")

@@ -83,17 +83,20 @@ def test_resume_falls_back_when_the_latest_checkpoint_is_unreadable(tmp_path, lo
     run_dir = str(tmp_path / "run")
     script = load_script("train")
     script.main(["--run-dir", run_dir, *TINY, "--iterations", "3", "--save-interval", "1"])
-    latest = os.path.join(run_dir, "model_2.pt")
-    with open(latest, "r+b") as f:
-        f.truncate(os.path.getsize(latest) // 3)  # cut off, as by a crash while it was written
+    latest, last = os.path.join(run_dir, "model_2.pt"), os.path.join(run_dir, "last.pt")
+    assert read_checkpoint(last)["iter"] == 2
+    for path in (latest, last):  # both of iteration 2 cut off, as by a disk failing while they were written
+        with open(path, "r+b") as f:
+            f.truncate(os.path.getsize(path) // 3)
     capsys.readouterr()
     script.main(["--resume", run_dir, "--iterations", "1"])
     out, err = capsys.readouterr()
-    assert f"warning: {latest} is not a readable training checkpoint: the file is truncated" in err
+    for path in (latest, last):
+        assert f"warning: {path} is not a readable training checkpoint: the file is truncated" in err
     assert f"resuming from {run_dir}/model_1.pt (iteration 1)" in out
-    assert read_checkpoint(latest)["iter"] == 2  # iteration 2 redone and the cut-off file replaced
+    assert read_checkpoint(latest)["iter"] == read_checkpoint(last)["iter"] == 2  # redone, the cut-off files replaced
 
-    for path in checkpoints(run_dir):
+    for path in [*checkpoints(run_dir), last]:
         open(path, "wb").close()
     with pytest.raises(SystemExit) as exit_info:
         script.main(["--resume", run_dir, "--iterations", "1"])
@@ -118,7 +121,7 @@ def test_export_any_checkpoint_without_training(tmp_path, load_script, capsys):
     run_files = sorted(os.listdir(run_dir))
     capsys.readouterr()
     assert script.main(["--export", run_dir, "--checkpoint", "model_0.pt", "--output", output]) == output
-    assert capsys.readouterr().out.splitlines()[-1] == f"exported {run_dir}/model_0.pt (iteration 0) to {output}"
+    assert capsys.readouterr().out == f"exported {run_dir}/model_0.pt (iteration 0) to {output}\n"  # that alone
     policy = load_policy(output)
     assert policy.metadata["iteration"] == 0
     actor = read_checkpoint(os.path.join(run_dir, "model_0.pt"))["actor_state_dict"]
