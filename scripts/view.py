@@ -21,6 +21,7 @@ from there or from ``--replay``. Listening on anything but loopback needs ``--al
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 
@@ -64,6 +65,8 @@ def start(argv: list[str] | None = None) -> tuple[ViewerApp | None, float | None
     args = parser.parse_args(argv)
     if args.replay and len(args.replay) > 2:
         parser.error("--replay takes one or two recordings")
+    if args.max_seconds is not None and not 0 <= args.max_seconds < math.inf:
+        parser.error(f"--max-seconds must be a finite number >= 0, got {args.max_seconds}")
     try:  # every file and address the command line names is checked before an episode is played
         if args.record:
             check_destination(args.record, overwrite=args.overwrite)

@@ -247,7 +247,7 @@ def view_errors(load_script, capsys, monkeypatch):
     def run(argv: list[str]) -> str:
         capsys.readouterr()
         with pytest.raises(SystemExit) as stop:
-            main([*argv, "--max-steps", "10", "--max-seconds", "0"])
+            main(["--max-steps", "10", "--max-seconds", "0", *argv])
         err = capsys.readouterr().err
         lines = err.splitlines()
         assert stop.value.code == 2 and len(lines) == 2 and ": error: " in lines[0] and "--help" in lines[1], err
@@ -276,6 +276,7 @@ def test_view_command_line_mistakes_are_one_line(tmp_path, view_errors):
         ("--out-dir", str(tmp_path / "file")): "--out-dir",
         ("--policy-dir", str(tmp_path / "nowhere")): "--policy-dir",
         ("--offer", "no_such_module_here:Thing"): "cannot import module",
+        ("--max-seconds", "nan"): "--max-seconds must be a finite number >= 0",
     }
     for argv, expected in cases.items():
         assert expected in view_errors(list(argv)), argv
