@@ -66,7 +66,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                     device=args.device, preset=args.preset, **options[name]))
     except (Exception, KeyboardInterrupt) as error:
         interrupted = isinstance(error, KeyboardInterrupt)
-        reason = "interrupted by Ctrl-C" if interrupted else f"{name} failed: {type(error).__name__}: {error}"
+        # one line: it heads each file as well
+        reason = "interrupted by Ctrl-C" if interrupted else f"{name} failed: {type(error).__name__}: " + " ".join(
+            str(error).split())
         done = ", ".join(r["controller"] for r in results) or "none"
         print(f"{parser.prog}: error: evaluation stopped, {reason}; finished controllers: {done}", file=sys.stderr)
         if results:

@@ -133,3 +133,26 @@ def test_the_table_names_the_reward_of_avg_return(load_script, tmp_path, capsys)
     assert "Avg. Ret. (reward paper_code)" in (tmp_path / "code" / "metrics.md").read_text()
     assert "Avg. Ret. (reward per row)" in format_markdown([*text, *code])
     assert (tmp_path / "code" / "metrics.csv").read_text().splitlines()[1].endswith(",paper_code")
+
+
+def test_a_controller_failing_midway_leaves_the_finished_ones_marked_partial(load_script, tmp_path, capsys):
+    script = load_script("evaluate")
+    real = script.evaluate
+
+    def evaluate(name, **kwargs):
+        if name == "cbf_qp":
+            raise RuntimeError("solver gave up\non step 3")  # a message of two lines
+        return real(name, **kwargs)
+
+    script.evaluate = evaluate
+    out = tmp_path / "eval"
+    with pytest.raises(RuntimeError, match="solver gave up"):  # a bug keeps its traceback
+        script.main(["goal_seeking", "cbf_qp", *SMALL, "--out-dir", str(out)])
+    saved = read_strict_json(out / "metrics.json")
+    assert saved["partial"] is True and saved["unfinished"] == ["cbf_qp"]
+    assert saved["reason"] == "cbf_qp failed: RuntimeError: solver gave up on step 3"
+    first = (out / "metrics.md").read_text().splitlines()[0]
+    assert first == "PARTIAL RESULTS: cbf_qp did not finish (cbf_qp failed: RuntimeError: solver gave up on step 3); " \
+                    "only the controllers listed are complete"
+    assert (out / "metrics.csv").read_text().splitlines()[0] == f"# {first}"
+    assert "evaluation stopped, cbf_qp failed" in capsys.readouterr().err
