@@ -26,6 +26,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
+
 from marl_crowd.drivers import assignment
 from marl_crowd.presets import preset_options
 from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig
@@ -74,8 +76,14 @@ def _integer(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+def _finite(value: Any) -> bool:
+    # inf passes every comparison with a bound (inf > 0), so each number is checked finite by name
+    return _real(value) and math.isfinite(value)
+
+
 def _reals(value: Any, count: int) -> bool:
-    return isinstance(value, (tuple, list)) and len(value) == count and all(_real(v) for v in value)
+    """``count`` finite numbers."""
+    return isinstance(value, (tuple, list)) and len(value) == count and all(_finite(v) for v in value)
 
 
 @dataclass
@@ -98,17 +106,19 @@ class RobotConfig:
     def __post_init__(self) -> None:
         _require(isinstance(self.model, str) and self.model in ROBOT_MODELS, "robot.model", f"one of {ROBOT_MODELS}",
                  self.model)
-        _require(_real(self.radius) and self.radius > 0, "robot.radius", "a number > 0 metres", self.radius)
-        _require(_real(self.v_max) and self.v_max > 0, "robot.v_max", "a number > 0 m/s", self.v_max)
-        _require(_real(self.omega_max) and self.omega_max > 0, "robot.omega_max", "a number > 0 rad/s",
+        _require(_finite(self.radius) and self.radius > 0, "robot.radius", "a number > 0 metres (finite)",
+                 self.radius)
+        _require(_finite(self.v_max) and self.v_max > 0, "robot.v_max", "a number > 0 m/s (finite)", self.v_max)
+        _require(_finite(self.omega_max) and self.omega_max > 0, "robot.omega_max", "a number > 0 rad/s (finite)",
                  self.omega_max)
-        _require(_real(self.lookahead) and self.lookahead >= 0, "robot.lookahead", "a number >= 0 metres",
-                 self.lookahead)
-        _require(self.goal_tolerance is None or (_real(self.goal_tolerance) and self.goal_tolerance > 0),
-                 "robot.goal_tolerance", "None (the model's default) or a number > 0 metres", self.goal_tolerance)
+        _require(_finite(self.lookahead) and self.lookahead >= 0, "robot.lookahead",
+                 "a number >= 0 metres (finite)", self.lookahead)
+        _require(self.goal_tolerance is None or (_finite(self.goal_tolerance) and self.goal_tolerance > 0),
+                 "robot.goal_tolerance", "None (the model's default) or a number > 0 metres (finite)",
+                 self.goal_tolerance)
         _require(self.min_start_goal_distance is None
-                 or (_real(self.min_start_goal_distance) and self.min_start_goal_distance >= 0),
-                 "robot.min_start_goal_distance", "None (the model's default) or a number >= 0 metres",
+                 or (_finite(self.min_start_goal_distance) and self.min_start_goal_distance >= 0),
+                 "robot.min_start_goal_distance", "None (the model's default) or a number >= 0 metres (finite)",
                  self.min_start_goal_distance)
 
     @property
@@ -129,14 +139,14 @@ class RobotConfig:
 def _check_gmm(gmm: Any, path: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Check the ``weights``, ``stds`` and ``lateral_ratio`` of a 3-mode GMM config at ``path``;
     returns its weights and stds as tuples."""
-    _require(_reals(gmm.weights, 3), f"{path}.weights", "3 numbers (forward, left, right)", gmm.weights)
-    _require(_reals(gmm.stds, 3), f"{path}.stds", "3 numbers (forward, left, right)", gmm.stds)
+    _require(_reals(gmm.weights, 3), f"{path}.weights", "3 finite numbers (forward, left, right)", gmm.weights)
+    _require(_reals(gmm.stds, 3), f"{path}.stds", "3 finite numbers (forward, left, right)", gmm.stds)
     weights, stds = tuple(gmm.weights), tuple(gmm.stds)
     _require(all(w >= 0 for w in weights), f"{path}.weights", "non-negative", weights)
     _require(abs(sum(weights) - 1.0) < 1e-6, f"{path}.weights", "summing to 1", weights)
     _require(all(s >= 0 for s in stds), f"{path}.stds", "non-negative m/s", stds)
-    _require(_real(gmm.lateral_ratio) and gmm.lateral_ratio >= 0, f"{path}.lateral_ratio", "a number >= 0",
-             gmm.lateral_ratio)
+    _require(_finite(gmm.lateral_ratio) and gmm.lateral_ratio >= 0, f"{path}.lateral_ratio",
+             "a number >= 0 (finite)", gmm.lateral_ratio)
     return weights, stds
 
 
@@ -163,8 +173,9 @@ class MotionNoiseConfig:
     def __post_init__(self) -> None:
         _require(isinstance(self.enabled, bool), "motion_noise.enabled", "True or False", self.enabled)
         self.weights, self.stds = _check_gmm(self, "motion_noise")
-        _require(self.goal_gate is None or (_real(self.goal_gate) and self.goal_gate >= 0), "motion_noise.goal_gate",
-                 "None (the scenario's rule) or a number >= 0 (pedestrian radii)", self.goal_gate)
+        _require(self.goal_gate is None or (_finite(self.goal_gate) and self.goal_gate >= 0),
+                 "motion_noise.goal_gate", "None (the scenario's rule) or a number >= 0 (pedestrian radii, finite)",
+                 self.goal_gate)
         _require(self.clip_to_preferred_speed is None or isinstance(self.clip_to_preferred_speed, bool),
                  "motion_noise.clip_to_preferred_speed", "None (the scenario's rule), True or False",
                  self.clip_to_preferred_speed)
@@ -216,9 +227,10 @@ class PedestrianConfig:
 
     def __post_init__(self) -> None:
         _require(_integer(self.num) and self.num >= 0, "pedestrians.num", "an integer >= 0", self.num)
-        _require(_real(self.radius) and self.radius > 0, "pedestrians.radius", "a number > 0 metres", self.radius)
+        _require(_finite(self.radius) and self.radius > 0, "pedestrians.radius", "a number > 0 metres (finite)",
+                 self.radius)
         _require(_reals(self.speed_range, 2) and 0 < self.speed_range[0] <= self.speed_range[1],
-                 "pedestrians.speed_range", "(low, high) m/s with 0 < low <= high", self.speed_range)
+                 "pedestrians.speed_range", "(low, high) m/s with 0 < low <= high (finite)", self.speed_range)
         self.speed_range = tuple(self.speed_range)
         _require(isinstance(self.react_to_robots, bool), "pedestrians.react_to_robots", "True or False",
                  self.react_to_robots)
@@ -229,9 +241,16 @@ class PedestrianConfig:
         except ValueError as error:
             reason = str(error)  # the name ``error`` is unbound when the except clause ends
             raise FieldError(("pedestrians.policy",), lambda name: f"{name}: {reason}") from None
-        _require(self.goal_tolerance is None or (_real(self.goal_tolerance) and self.goal_tolerance > 0),
-                 "pedestrians.goal_tolerance", "None (the scenario's rule) or a number > 0 metres",
+        _require(self.goal_tolerance is None or (_finite(self.goal_tolerance) and self.goal_tolerance > 0),
+                 "pedestrians.goal_tolerance", "None (the scenario's rule) or a number > 0 metres (finite)",
                  self.goal_tolerance)
+        # The model blocks check their ranges themselves, and inf passes them; only ORCA's neighbour
+        # distance means something at inf (every agent is a neighbour).
+        for block, model in (("sfm", self.sfm), ("orca", self.orca)):
+            for f in dataclasses.fields(model):
+                value = getattr(model, f.name)
+                if f.type == "float" and (block, f.name) != ("orca", "neighbor_dist"):
+                    _require(_finite(value), f"pedestrians.{block}.{f.name}", "finite", value)
 
 
 #: The robot reward sets (``RewardConfig.set``).
@@ -307,6 +326,9 @@ class RewardConfig:
         for name in ("adversary_approach", "adversary_contact"):
             _require(_real(getattr(self, name)) and getattr(self, name) >= 0, f"reward.{name}", "a number >= 0",
                      getattr(self, name))
+        for f in dataclasses.fields(self):  # every weight, the signed ones (goal, collision...) too
+            if f.type == "float":
+                _require(_finite(getattr(self, f.name)), f"reward.{f.name}", "a finite number", getattr(self, f.name))
 
 
 @dataclass
@@ -356,7 +378,12 @@ class WorldConfig:
 
     ``wall_half_extent`` (metres: robot and pedestrian positions are clamped per axis to
     +/- that after each step; ``math.inf`` for no walls) defaults (None) to the scenario's rule:
-    sqrt(2) arena_size / 2 + 2 m in the paper scenario, no walls in the others.
+    sqrt(2) arena_size / 2 + 2 m in the paper scenario, no walls in the others. Walls must hold
+    every start and goal the scenario places (:attr:`~marl_crowd.scenarios.Scenario.placement_extent`).
+
+    ``dt`` is at most the time in which the fastest agent relative to its size moves its own
+    diameter (2 radius / top speed; 0.4 s at the defaults): beyond it, agents could pass through
+    each other between two collision checks.
 
     ``respawn_robots``: a robot whose episode ends (goal, collision, timeout) gets a new start and
     goal from the scenario at once while its world goes on (True), or leaves its world until the
@@ -402,8 +429,9 @@ class WorldConfig:
                  self.num_robots)
         _require(isinstance(self.scenario, str) and self.scenario in SCENARIOS, "scenario",
                  f"one of {sorted(SCENARIOS)}", self.scenario)
-        _require(_real(self.arena_size) and self.arena_size > 0, "arena_size", "a number > 0 metres", self.arena_size)
-        _require(_real(self.dt) and self.dt > 0, "dt", "a number > 0 seconds", self.dt)
+        _require(_finite(self.arena_size) and self.arena_size > 0, "arena_size", "a number > 0 metres (finite)",
+                 self.arena_size)
+        _require(_finite(self.dt) and self.dt > 0, "dt", "a number > 0 seconds (finite)", self.dt)
         _require(_integer(self.max_steps) and self.max_steps >= 1, "max_steps", "an integer >= 1", self.max_steps)
         _require(_real(self.discount) and 0 < self.discount <= 1, "discount", "a number in (0, 1]", self.discount)
         _require(self.wall_half_extent is None or (_real(self.wall_half_extent) and self.wall_half_extent > 0),
@@ -415,6 +443,8 @@ class WorldConfig:
         _require(self.step_path in STEP_PATHS, "step_path", f"one of {STEP_PATHS}", self.step_path)
         self._check_start_goal_distance()
         self._check_density()
+        self._check_step_length()
+        self._check_walls()
 
     @property
     def scenario_config(self) -> ScenarioConfig:
@@ -428,6 +458,38 @@ class WorldConfig:
             raise FieldError(("robot.min_start_goal_distance", "arena_size"), lambda name, size: (
                 f"{name} must be < 0.9 x the arena diagonal ({limit:.2f} m with {size}={self.arena_size}), "
                 f"got {distance!r}"))
+
+    def _check_step_length(self) -> None:
+        # Contacts are checked at the end of each step only: two discs closing at v_a + v_b m/s
+        # overlap while they close 2 (r_a + r_b) metres, and a step that closes them by more can
+        # carry them through each other unseen (no collision, no clearance below zero). A step in
+        # which no agent moves more than its own diameter, v dt <= 2 r, closes no pair by more than
+        # that, so every contact is seen: this bounds dt (0.4 s at the defaults, where the paper's code
+        # steps 0.1 s and CrowdNav 0.25 s) and, with it, v_max and the pedestrians' speeds.
+        limits = [(2 * self.robot.radius / self.robot.v_max, "robot.v_max", self.robot.v_max, "robot.radius",
+                   self.robot.radius)]
+        if self.pedestrians.num:
+            top = self.pedestrians.speed_range[1]
+            limits.append((2 * self.pedestrians.radius / top, "pedestrians.speed_range", top, "pedestrians.radius",
+                           self.pedestrians.radius))
+        limit, speed_path, speed, radius_path, radius = min(limits)
+        if self.dt > limit * (1 + 1e-9):  # 2 x 0.3 / 1.5 is 0.39999999999999997
+            top_of = "the top of " if speed_path == "pedestrians.speed_range" else ""
+            raise FieldError(("dt", radius_path, speed_path), lambda dt, r, v: (
+                f"{dt} must be <= 2 {r} / {top_of}{v} = 2 x {radius} / {speed} = {limit:.3g} s: in a longer step an "
+                f"agent moves more than its diameter, and agents can pass through each other between two collision "
+                f"checks; got {self.dt!r}"))
+
+    def _check_walls(self) -> None:
+        wall = self.wall_half_extent
+        if wall is None:
+            return  # the scenario's own walls hold what it places
+        extent = SCENARIOS[self.scenario](self.scenario_config, torch.device("cpu")).placement_extent
+        if wall < extent - 1e-9:  # a wall at the extent itself clamps no start or goal
+            raise FieldError(("wall_half_extent", "scenario", "arena_size"), lambda name, scenario, size: (
+                f"{name} must be >= {extent:.3f} m: {scenario} {self.scenario!r} places starts and goals up to "
+                f"{extent:.3f} m from the centre per axis with {size}={self.arena_size} (walls closer in would "
+                f"move agents onto them; None: the scenario's rule, inf: no walls), got {wall!r}"))
 
     def _check_density(self) -> None:
         # Random sequential placement of discs jams at ~55 % coverage; stay well under it so that

@@ -2,7 +2,8 @@
 
 Controls beyond a robot's limits saturate, as its actuators would: the single integrator's speed
 at ``v_max`` (the norm, keeping the direction), the unicycle's ``|v| <= v_max``,
-``|omega| <= omega_max``. Non-finite controls never get here: the world rejects them.
+``|omega| <= omega_max``; a finite control of any size (1e20, 3e38) saturates, in its direction.
+Non-finite controls never get here: the world rejects them.
 """
 
 from __future__ import annotations
@@ -16,8 +17,20 @@ from marl_crowd.config import MotionNoiseConfig
 from policies.geometry import rotate
 
 
+def safe_speed(dtype: torch.dtype) -> float:
+    """The power of two below which a (..., 2) velocity of ``dtype`` has a finite norm: 2^63 m/s in float32."""
+    return 2.0 ** (math.frexp(torch.finfo(dtype).max)[1] // 2 - 1)
+
+
 def saturate_speed(velocity: Tensor, limit: Tensor | float) -> Tensor:
-    """Scale (..., 2) velocities down to at most ``limit`` (broadcast against (...)) m/s."""
+    """Scale (..., 2) velocities down to at most ``limit`` (broadcast against (...)) m/s, keeping
+    their direction, however large they are."""
+    # The norm of a finite float32 velocity overflows to inf beyond ~1.8e19 m/s, and limit / inf
+    # would stop the agent instead of saturating it: a velocity whose largest component exceeds
+    # ``safe`` (a power of two, so these scalings are exact) is first divided down to it, keeping
+    # its direction; every other one is divided by exactly 1, so its result keeps its bits.
+    safe = safe_speed(velocity.dtype)
+    velocity = velocity / (velocity.abs().amax(dim=-1, keepdim=True).clamp_min(safe) / safe)
     speed = velocity.norm(dim=-1)
     scale = torch.clamp(torch.as_tensor(limit, dtype=velocity.dtype, device=velocity.device) / speed.clamp_min(1e-12),
                         max=1.0)

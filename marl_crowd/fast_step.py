@@ -49,6 +49,7 @@ from numba.core import types
 from numba.core.extending import intrinsic
 from torch import Tensor
 
+from marl_crowd.dynamics import safe_speed
 from marl_crowd.metrics import EpisodeRecords
 from policies.pedestrians import ORCA, SocialForce
 from policies.pedestrians import orca as orca_module
@@ -71,6 +72,7 @@ CDIST_DIRECT_MAX = 25
 
 _F = np.float32
 _EPS_SPEED, _MOVING, _INF = _F(1e-12), _F(1e-6), _F(np.inf)
+_SAFE_SPEED = _F(safe_speed(torch.float32))  # saturate_speed's rescaling threshold
 
 # Indices into the float32 parameter vector of the kernels.
 (P_DT, P_VMAX, P_WMAX, P_WALL, P_GATE, P_GOAL_RADIUS, P_SENSING, P_DISCOUNT, P_GOAL, P_COLLISION, P_PROGRESS,
@@ -307,7 +309,12 @@ class FusedStep:
 
 @numba.njit(cache=True)
 def _saturated(x, y, limit):
-    """saturate_speed: (x, y) scaled down to at most ``limit`` m/s, float32 as torch computes it."""
+    """saturate_speed: (x, y) scaled down to at most ``limit`` m/s, float32 as torch computes it (a
+    velocity beyond ``_SAFE_SPEED`` first scaled down to it, where its norm would overflow)."""
+    largest = max(abs(x), abs(y))
+    if largest > _SAFE_SPEED:
+        excess = largest / _SAFE_SPEED
+        x, y = x / excess, y / excess
     scale = min(limit / max(_norm(x, y), _EPS_SPEED), _F(1.0))
     return x * scale, y * scale
 

@@ -32,6 +32,7 @@ from marl_crowd.world import CrowdWorld
 from policies.observation import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
 
 RENDER_MODES = ("rgb_array",)
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class CrowdParallelEnv(ParallelEnv):
@@ -40,8 +41,9 @@ class CrowdParallelEnv(ParallelEnv):
     Agents are ``robot_<i>`` for every robot and ``pedestrian_<p>`` for every external pedestrian
     p. Actions are (2,) float32: a robot's control, [vx, vy] m/s (single integrator) or
     [v m/s, omega rad/s] (unicycle), within +-v_max / +-omega_max; a pedestrian's velocity in m/s,
-    within +- the top preferred speed. Observations are float32 vectors, ``(layout.size,)`` for a
-    robot; :meth:`state` is (N * 8,).
+    within +- the top preferred speed. Any finite action beyond those saturates as in the world (a
+    velocity at its limit in its direction, [v, omega] clamped apart); NaN or inf is an error.
+    Observations are float32 vectors, ``(layout.size,)`` for a robot; :meth:`state` is (N * 8,).
     """
 
     metadata = {"name": "marl_crowd_v0", "render_modes": list(RENDER_MODES), "is_parallelizable": True}
@@ -162,6 +164,14 @@ class CrowdParallelEnv(ParallelEnv):
             raise ValueError(f"action of {agent!r} must have shape (2,), got {action.shape}")
         if not np.isfinite(action).all():
             raise ValueError(f"action of {agent!r} must be finite, got {action.tolist()}")
+        largest = np.abs(action).max()
+        if largest > _FLOAT32_MAX:
+            # the float32 cast would make it inf: bring it into range as the world saturates it, per
+            # component for a unicycle's [v, omega] (clamped apart), keeping a velocity's direction
+            if self.world.unicycle and self._kind(agent) == "robot":
+                action = np.clip(action, -_FLOAT32_MAX, _FLOAT32_MAX)
+            else:
+                action = action * (_FLOAT32_MAX / largest)
         return action.astype(np.float32)
 
     def _observations(self, robot_obs: torch.Tensor,

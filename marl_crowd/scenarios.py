@@ -127,6 +127,12 @@ class Scenario:
         self.device = device
         self.half = config.arena_size / 2
 
+    @property
+    def placement_extent(self) -> float:
+        """Metres: the largest |x| or |y| of a start or goal placed at reset or respawn (walls closer in
+        would move agents onto them: :class:`~marl_crowd.config.WorldConfig` refuses them)."""
+        return self.half - min(self.config.robot_radius, self.config.pedestrian_radius)
+
     def _in_arena(self, gen: torch.Generator, shape: tuple[int, ...], inset: float) -> Tensor:
         return _uniform(gen, (*shape, 2), -self.half + inset, self.half - inset, self.device)
 
@@ -255,6 +261,11 @@ class CircleCrossing(Scenario):
     def radius(self) -> float:
         return 0.4 * self.config.arena_size
 
+    @property
+    def placement_extent(self) -> float:
+        # a start is jittered off the circle, its goal off the start's antipode
+        return self.radius + 2 * self.jitter
+
     def _on_circle(self, gen: torch.Generator, shape: tuple[int, ...]) -> Tensor:
         angle = _uniform(gen, shape, -math.pi, math.pi, self.device)
         return _on_circle(angle, self.radius) + self._jitter(gen, shape)
@@ -277,10 +288,20 @@ class SquareCrossing(Scenario):
     """Pedestrians start near the left or right edge and cross to the opposite one."""
 
     edge = 0.4  # fraction of the arena size from the centre to a start/goal line
+    margin = 1.0  # metres between an edge line's ends and the arena's sides
+    spread = 1.0  # metres by which a pedestrian start may lie off its edge line, either way
+
+    @property
+    def placement_extent(self) -> float:
+        return max(self.half - self.config.robot_radius, self._pedestrian_extent)
+
+    @property
+    def _pedestrian_extent(self) -> float:
+        return max(self.edge * self.config.arena_size + self.spread, self.half - self.margin)
 
     def _edge_points(self, gen: torch.Generator, side: Tensor) -> Tensor:
         x = side * self.edge * self.config.arena_size
-        y = _uniform(gen, tuple(side.shape), -self.half + 1.0, self.half - 1.0, self.device)
+        y = _uniform(gen, tuple(side.shape), -self.half + self.margin, self.half - self.margin, self.device)
         return torch.stack([x, y], dim=-1)
 
     def _random_side(self, gen: torch.Generator, shape: tuple[int, ...]) -> Tensor:
@@ -290,7 +311,7 @@ class SquareCrossing(Scenario):
         side = self._random_side(gen, (n, count))
         start = self._edge_points(gen, side)
         # spread starts over the half-arena so that a full crowd fits
-        start[..., 0] += _uniform(gen, tuple(side.shape), -1.0, 1.0, self.device) * side
+        start[..., 0] += _uniform(gen, tuple(side.shape), -self.spread, self.spread, self.device) * side
         return start
 
     def pedestrian_goals(self, gen: torch.Generator, origin: Tensor) -> Tensor:
@@ -317,6 +338,10 @@ class SquareSwap(SquareCrossing):
     for the other's start; the x_k are stratified over the arena less 1 m a side (one per pair,
     uniform within the middle half of its stratum, so pairs stay apart), the side of a pair's
     first robot uniform. A respawned robot takes its place of a fresh draw."""
+
+    @property
+    def placement_extent(self) -> float:
+        return max(self.edge * self.config.arena_size, self.half - self.margin, self._pedestrian_extent)
 
     def robot_pairs(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         pairs = (count + 1) // 2
@@ -370,6 +395,11 @@ class PaperScenario(Scenario):
     def wall_half_extent(self) -> float:
         # the code's circle radius plus its start-noise range (2 m, the full width of the box)
         return self.ring_radius + 2 * self.start_noise
+
+    @property
+    def placement_extent(self) -> float:
+        # robots within [-h, h]^2 (a unicycle's start on the circle of radius h), the crowd on its ring
+        return max(self.half, self.ring_radius + self.start_noise)
 
     @property
     def _unicycle(self) -> bool:

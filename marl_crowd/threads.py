@@ -18,6 +18,11 @@ least one) and comes back when they are idle again. A fixed budget turns this of
 * ``MARL_CROWD_THREADS=N`` (or ``auto``, the default), read when :mod:`marl_crowd` is imported;
 * ``--threads N`` in the scripts (:func:`add_threads_argument`, :func:`apply_threads_argument`).
 
+A bad ``MARL_CROWD_THREADS`` does not fail the import (a script could not then say so in one
+line): the budget stays the default until one is set, and the error -- the variable and its
+allowed values -- is raised by :func:`check_environment`, which building a world calls, and by a
+script's command line that does not give ``--threads``.
+
 Numba kernels never use more threads than torch (:mod:`safety.qp._parallel` caps them at
 ``torch.get_num_threads()``), so calling ``torch.set_num_threads`` directly also bounds them, and
 turns the load-following default off.
@@ -58,7 +63,9 @@ def set_thread_budget(threads: int) -> None:
     """Use ``threads`` CPU threads: torch's intra-op count and the cap of every numba kernel
     (numba's count on the calling thread too, at most its pool size ``NUMBA_NUM_THREADS``).
     Turns the load-following default off."""
+    global _environment_error
     threads = _validated(threads)
+    _environment_error = None  # a budget set here overrides the environment's
     _follower.stop()
     _parallel.ensure_pool()
     torch.set_num_threads(threads)
@@ -68,6 +75,8 @@ def set_thread_budget(threads: int) -> None:
 def follow_load() -> None:
     """The default budget: torch's default thread count (at most the CPUs this process may use),
     less the cores other processes keep busy; the calling thread is the one whose kernels follow."""
+    global _environment_error
+    _environment_error = None  # a budget set here overrides the environment's
     _parallel.ensure_pool()
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # capped at torch's count when launched
     _follower.start(_DEFAULT_THREADS)
@@ -80,16 +89,17 @@ def thread_budget() -> int | None:
 
 def parse_threads(value: str | int, name: str = "threads") -> int | None:
     """``auto`` (or an empty string) -> None, else the validated thread count."""
-    if isinstance(value, str):
-        text = value.strip().lower()
-        if text in ("", AUTO):
-            return None
-        try:
+    given = value
+    try:
+        if isinstance(value, str):
+            text = value.strip().lower()
+            if text in ("", AUTO):
+                return None
             value = int(text)
-        except ValueError:
-            raise ValueError(f"{name} must be an integer from 1 to {_max_threads()} (the CPU count) "
-                             f"or '{AUTO}', got {value!r}") from None
-    return _validated(value, name)
+        return _validated(value, name)
+    except ValueError:
+        raise ValueError(f"{name} must be an integer from 1 to {_max_threads()} (the CPU count) or '{AUTO}', "
+                         f"got {given!r}") from None
 
 
 def apply_threads(threads: int | None) -> None:
@@ -101,8 +111,23 @@ def apply_threads(threads: int | None) -> None:
 
 
 def apply_environment() -> None:
-    """Apply ``MARL_CROWD_THREADS`` (a thread count or ``auto``; unset: ``auto``)."""
-    apply_threads(parse_threads(os.environ.get(ENV_VAR, AUTO), ENV_VAR))
+    """Apply ``MARL_CROWD_THREADS`` (a thread count or ``auto``; unset: ``auto``). A bad value keeps
+    the default budget and is kept for :func:`check_environment`."""
+    global _environment_error
+    try:
+        threads = parse_threads(os.environ.get(ENV_VAR, AUTO), ENV_VAR)
+    except ValueError as error:
+        follow_load()
+        _environment_error = str(error)
+        return
+    apply_threads(threads)
+
+
+def check_environment() -> None:
+    """Raise ValueError, naming ``MARL_CROWD_THREADS`` and its allowed values, when it was bad at
+    import and no budget has been set since."""
+    if _environment_error is not None:
+        raise ValueError(_environment_error)
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
@@ -110,14 +135,19 @@ def add_threads_argument(parser: argparse.ArgumentParser) -> None:
 
     def threads_type(text: str) -> int | None:
         try:
-            return parse_threads(text, "--threads")
+            return parse_threads(text, ENV_VAR if isinstance(text, _FromEnvironment) else "--threads")
         except ValueError as error:
             raise argparse.ArgumentTypeError(str(error)) from None
 
-    default = os.environ.get(ENV_VAR, AUTO)
+    # argparse converts a text default with ``type`` when the option is not given: its error then names the variable
+    default = _FromEnvironment(os.environ.get(ENV_VAR, AUTO))
     parser.add_argument("--threads", type=threads_type, default=default, metavar="N|auto",
                         help=f"CPU threads for torch and numba together, 1 to {_max_threads()}, or '{AUTO}': "
                              f"the cores other processes leave free (default: ${ENV_VAR}, else '{AUTO}')")
+
+
+class _FromEnvironment(str):
+    """The text of ``MARL_CROWD_THREADS``, as the default of ``--threads``."""
 
 
 def apply_threads_argument(args: argparse.Namespace) -> None:
@@ -219,6 +249,7 @@ except (AttributeError, ValueError, OSError):
     _CLOCK_TICKS = 100
 
 _follower = _LoadFollower()
+_environment_error: str | None = None  # what was wrong with MARL_CROWD_THREADS (check_environment)
 _parallel.ensure_pool()
 # torch's default (OMP_NUM_THREADS, else the core count), kept from the numba pool's reset
 _DEFAULT_THREADS = torch.get_num_threads()

@@ -25,6 +25,7 @@ seed, device and actions give the same run.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,8 +40,12 @@ from marl_crowd.fast_step import FUSED_MAX_WORLDS, FusedStep, unsupported
 from marl_crowd.metrics import EpisodeRecords
 from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, Arrivals
+from marl_crowd.threads import check_environment
 from policies.observation import ObservationLayout, distances_to_others, pedestrian_observations, robot_observations
 from policies.pedestrians import CrowdState
+
+#: The largest world seed: torch's generators hold 64 bits (larger seeds overflow, negative ones alias).
+MAX_SEED = 2**64 - 1
 
 
 @dataclass
@@ -77,10 +82,11 @@ class CrowdWorld:
     def __init__(self, num_worlds: int, config: WorldConfig, device: str | torch.device = "cpu", seed: int = 0) -> None:
         if not (isinstance(num_worlds, int) and num_worlds >= 1):
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
+        check_environment()  # a bad MARL_CROWD_THREADS is refused here, by name, not ignored
         self.device = check_device(device)
         self.num_worlds = num_worlds
         self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(seed)
+        self.seed(seed)
         self._build(config)
         self.reset()
 
@@ -139,8 +145,11 @@ class CrowdWorld:
     # ------------------------------------------------------------------ reset
 
     def seed(self, seed: int) -> None:
-        """Restart the world batch's random stream (the next reset samples from it)."""
-        self.generator.manual_seed(seed)
+        """Restart the world batch's random stream (the next reset samples from it); ``seed`` is an
+        integer from 0 to 2**64 - 1, what a torch generator holds."""
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed <= MAX_SEED:
+            raise ValueError(f"seed must be an integer from 0 to 2**64 - 1 = {MAX_SEED}, got {seed!r}")
+        self.generator.manual_seed(int(seed))
 
     def reset(self, mask: Tensor | None = None) -> Tensor:
         """Reset the worlds in ``mask`` ((B,) bool; None = all). Returns all robot observations (B, R, D)."""
@@ -279,7 +288,9 @@ class CrowdWorld:
 
         Args:
             robot_actions: (B, R, 2) controls, [vx, vy] m/s (single integrator) or [v m/s,
-                omega rad/s] (unicycle); they saturate at the robot's limits.
+                omega rad/s] (unicycle); they saturate at the robot's limits, however large (a
+                velocity at v_max in its direction). NaN or inf is a ValueError naming its index,
+                and no agent moves.
             pedestrian_actions: (B, P_ext, 2) velocities m/s of the externally driven
                 pedestrians (``external_index``, in order; they saturate at each pedestrian's
                 preferred speed), or None when there are none.

@@ -35,8 +35,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         parser.error(str(error))
     options = world_options(parser, args, base=base)
     # one episode per world, all stepped together: every episode counts, long ones as much as short ones
-    world = marl_crowd.make_world(args.episodes, device=args.device, seed=args.seed, **options)
-    try:
+    try:  # the seed and the device are checked by the world
+        world = marl_crowd.make_world(args.episodes, device=args.device, seed=args.seed, **options)
         controller = marl_crowd.make_controller(args.controller, world)
     except USER_ERRORS as error:
         parser.error(str(error))

@@ -6,6 +6,7 @@ import math
 import re
 
 import pytest
+import torch
 
 import marl_crowd
 from marl_crowd.config import (
@@ -14,10 +15,13 @@ from marl_crowd.config import (
     PedestrianConfig,
     RobotConfig,
     WorldConfig,
+    _annotation,
     add_world_arguments,
+    flat_value,
     world_config,
     world_kwargs_from_args,
 )
+from marl_crowd.scenarios import SCENARIOS
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -25,7 +29,7 @@ from marl_crowd.config import (
     ({"robot_radius": 0.0}, r"robot_radius must be a number > 0"),
     ({"gmm_weights": (0.5, 0.2, 0.2)}, r"gmm_weights must be summing to 1"),
     ({"gmm_weights": (1.2, -0.1, -0.1)}, r"gmm_weights must be non-negative"),
-    ({"gmm_stds": (0.1, 0.2)}, r"gmm_stds must be 3 numbers"),
+    ({"gmm_stds": (0.1, 0.2)}, r"gmm_stds must be 3 finite numbers"),
     ({"num_pedestrians": 400}, r"^num_pedestrians=400 with pedestrian_radius=0.4 does not fit .* at most \d+ "),
     ({"num_pedestrians": 60, "pedestrian_radius": 0.5}, r"does not fit the arena \(arena_size=12.0 m\)"),
     ({"num_pedestrians": -1},
@@ -111,7 +115,7 @@ def test_a_value_of_the_wrong_type_names_the_option(name):
 @pytest.mark.parametrize("kwargs, message", [
     ({"num_pedestrians": "x"}, r"^num_pedestrians must be an integer >= 0, got 'x'"),
     ({"num_pedestrians": 2.0}, r"^num_pedestrians must be an integer >= 0, got 2.0"),
-    ({"v_max": "fast"}, r"^v_max must be a number > 0 m/s, got 'fast'"),
+    ({"v_max": "fast"}, r"^v_max must be a number > 0 m/s \(finite\), got 'fast'"),
     ({"sfm_ki": "fast"}, r"^sfm_ki must be a number, got 'fast'"),
     ({"motion_noise": 1}, r"^motion_noise must be True or False, got 1"),
     ({"pedestrian_speed_range": 1.0}, r"^pedestrian_speed_range must be \(low, high\) m/s"),
@@ -124,7 +128,7 @@ def test_wrong_types_are_refused_by_name(kwargs, message):
 
 
 def test_the_typed_config_names_the_dotted_path():
-    with pytest.raises(FieldError, match=r"^robot.v_max must be a number > 0 m/s, got -1$") as error:
+    with pytest.raises(FieldError, match=r"^robot.v_max must be a number > 0 m/s \(finite\), got -1$") as error:
         RobotConfig(v_max=-1)
     assert error.value.paths == ("robot.v_max",)
     with pytest.raises(ValueError, match=r"^pedestrians.num=400 with pedestrians.radius=0.4 does not fit"):
@@ -182,3 +186,97 @@ def test_command_line_overrides_use_the_same_names():
     # a flag whose default is None (the scenario's rule) still parses as one
     args = parser.parse_args(["--gmm-clip-to-preferred-speed", "off", "--wall-half-extent", "inf"])
     assert world_kwargs_from_args(args) == {"gmm_clip_to_preferred_speed": False, "wall_half_extent": math.inf}
+
+
+# ---------------------------------------------------------------------------- impossible worlds
+
+#: Flat options that take inf on purpose: no walls, an unlimited sensing radius, every agent an ORCA neighbour.
+INF_MEANS_SOMETHING = {"wall_half_extent", "sensing_radius", "orca_neighbor_dist"}
+
+
+def _numeric_options() -> list[str]:
+    defaults = WorldConfig()
+    numeric = []
+    for name in FLAT_FIELDS:
+        value = flat_value(defaults, name)
+        annotation = _annotation(FLAT_FIELDS[name])
+        if isinstance(value, list) or "float" in annotation:
+            numeric.append(name)
+    return numeric
+
+
+@pytest.mark.parametrize("bad", [math.inf, -math.inf, math.nan])
+@pytest.mark.parametrize("name", sorted(set(_numeric_options()) - INF_MEANS_SOMETHING))
+def test_non_finite_numbers_are_refused_by_name(name, bad):
+    default = flat_value(WorldConfig(), name)
+    value = [bad] * len(default) if isinstance(default, list) else bad
+    with pytest.raises(ValueError) as error:
+        world_config(**{name: value})
+    assert_names_option(error, name)
+
+
+@pytest.mark.parametrize("name", sorted(INF_MEANS_SOMETHING))
+def test_inf_is_accepted_where_it_means_something(name):
+    assert flat_value(world_config(**{name: math.inf}), name) == math.inf
+    with pytest.raises(ValueError) as error:
+        world_config(**{name: math.nan})
+    assert_names_option(error, name)
+
+
+def test_v_max_inf_is_refused_before_it_teleports_the_robot():
+    with pytest.raises(FieldError, match=r"^v_max must be a number > 0 m/s \(finite\), got inf") as error:
+        marl_crowd.make_world(1, v_max=math.inf)
+    assert error.value.paths == ("robot.v_max",)
+
+
+def test_dt_is_bounded_by_the_diameter_an_agent_may_move_in_a_step():
+    # 2 r / v: robot 2 x 0.3 / 1.5 = 0.4 s, pedestrians 2 x 0.4 / 1.5 = 0.533 s
+    world_config(dt=0.4)
+    for dt in (0.41, 1e6):
+        with pytest.raises(FieldError, match=r"^dt must be <= 2 robot_radius / v_max = 2 x 0.3 / 1.5 = 0.4 s") as error:
+            world_config(dt=dt)
+        assert error.value.paths == ("dt", "robot.radius", "robot.v_max") and f"got {dt!r}" in str(error.value)
+    # a slower robot leaves the pedestrians as the bound, which goes with them
+    with pytest.raises(FieldError, match=r"^dt must be <= 2 pedestrian_radius / the top of pedestrian_speed_range "
+                                         r"= 2 x 0.4 / 1.5 = 0.533 s") as error:
+        world_config(dt=0.55, v_max=1.0)
+    assert error.value.paths == ("dt", "pedestrians.radius", "pedestrians.speed_range")
+    world_config(dt=0.55, v_max=1.0, num_pedestrians=0)
+    with pytest.raises(FieldError, match=r"^dt must be <= 2 robot_radius / v_max = 2 x 0.3 / 1.5 = 0.4 s"):
+        world_config(dt=1e6, num_pedestrians=0)
+    with pytest.raises(FieldError, match=r"^dt must be <= 2 robot_radius / v_max = 2 x 0.3 / 1000.0 = 0.0006 s"):
+        world_config(v_max=1000.0)  # an absurd speed is bounded with the step
+
+
+def test_the_step_bound_stops_agents_passing_through_each_other():
+    # at the bound a robot and a pedestrian closing head-on at full speed cannot skip their contact
+    world = marl_crowd.make_world(1, dt=0.4, num_pedestrians=1, pedestrian_policy="external", motion_noise=False)
+    for gap in torch.linspace(0.0, 1.5, 61).tolist():  # every phase of the approach
+        positions = torch.tensor([[[0.0, 0.0], [0.7 + gap, 0.0]]])
+        world.set_state(positions=positions, goals=torch.tensor([[[9.0, 0.0], [-9.0, 0.0]]]),
+                        preferred_speeds=torch.tensor([[1.5, 1.5]]))
+        hit = False
+        for _ in range(6):
+            result = world.step(torch.tensor([[[1.5, 0.0]]]), torch.tensor([[[-1.5, 0.0]]]))
+            hit |= bool(result.episodes.collision.any())
+            if not bool(world.present[0, 0]):
+                break
+        assert hit, gap
+
+
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+@pytest.mark.parametrize("robot_model", ["single_integrator", "unicycle"])
+def test_walls_must_hold_what_the_scenario_places(scenario, robot_model):
+    config = world_config(scenario=scenario, robot_model=robot_model)
+    extent = SCENARIOS[scenario](config.scenario_config, torch.device("cpu")).placement_extent
+    # the extent bounds the starts and goals of many resets, and is reached by them
+    world = marl_crowd.make_world(64, scenario=scenario, robot_model=robot_model, num_robots=2, num_pedestrians=12,
+                                  seed=1)
+    reach = max(float(world.positions.abs().max()), float(world.goals.abs().max()))
+    assert reach <= extent + 1e-5 and reach > extent - 0.5, (reach, extent)
+    world_config(scenario=scenario, robot_model=robot_model, wall_half_extent=extent)
+    with pytest.raises(FieldError, match=rf"^wall_half_extent must be >= {extent:.3f} m: scenario {scenario!r} "
+                                         rf"places starts and goals up to {extent:.3f} m from the centre per axis "
+                                         r"with arena_size=12.0 .*, got 1.0") as error:
+        world_config(scenario=scenario, robot_model=robot_model, wall_half_extent=1.0)
+    assert error.value.paths == ("wall_half_extent", "scenario", "arena_size")

@@ -58,8 +58,8 @@ CASES = {
     "circle_crossing orca": dict(scenario="circle_crossing", pedestrian_policy="orca", num_pedestrians=10),
     "square_crossing sfm unicycle robot frame": dict(scenario="square_crossing", robot_model="unicycle",
                                                      observation_frame="robot", num_obstacles=4),
-    "circle_swap orca walls": dict(scenario="circle_swap", pedestrian_policy="orca", wall_half_extent=4.0,
-                                   num_pedestrians=8),
+    # walls at the scenario's placement extent (closer ones are refused): a few agents are pushed onto them
+    "random orca walls": dict(scenario="random", pedestrian_policy="orca", wall_half_extent=5.7, num_pedestrians=8),
     "square_swap sfm no noise": dict(scenario="square_swap", motion_noise=False, num_pedestrians=8),
     "paper_code reward unicycle": dict(reward_set="paper_code", robot_model="unicycle", future_intrusion_steps=4),
     "discomfort, intrusion, robot slots": dict(num_robots=3, discomfort_distance=0.3, discomfort_weight=2.0,

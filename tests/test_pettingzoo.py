@@ -102,3 +102,24 @@ def test_render_rgb_array_shows_agents():
     assert orange.sum() > 500  # 20 pedestrian discs are drawn
     with pytest.raises(ValueError, match="render_mode"):
         marl_crowd.parallel_env(render_mode="human")
+
+
+@pytest.mark.parametrize("action", [[1e20, 0.0], [3e38, -3e38], [-1e300, 1e299], [2e19, 1.5e19]])
+def test_huge_finite_actions_move_a_robot_at_v_max_in_their_direction(action):
+    env = marl_crowd.parallel_env(num_pedestrians=2, pedestrian_policy="external", motion_noise=False)
+    env.reset(seed=0)
+    before = env.world.positions[0, 0].numpy().copy()
+    env.step({"robot_0": np.array(action), "pedestrian_0": [1e300, 0.0], "pedestrian_1": [0.0, -3e38]})
+    shrunk = np.array(action) / np.abs(action).max()  # its norm would overflow even in float64
+    direction = shrunk / np.hypot(*shrunk)
+    np.testing.assert_allclose(env.world.velocities[0, 0].numpy(), 1.5 * direction, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(env.world.positions[0, 0].numpy(), before + 0.15 * direction, rtol=1e-6, atol=1e-6)
+    speeds = env.world.preferred_speeds[0, 1:].numpy()
+    np.testing.assert_allclose(env.world.velocities[0, 1:].numpy(), [[speeds[0], 0.0], [0.0, -speeds[1]]], rtol=1e-6)
+
+
+def test_huge_unicycle_actions_clamp_each_component():
+    env = marl_crowd.parallel_env(robot_model="unicycle", num_pedestrians=2)
+    env.reset(seed=0)
+    env.step({"robot_0": [1e300, -3e38]})
+    np.testing.assert_allclose(env.world.controls[0, 0].numpy(), [1.5, -np.pi / 2], rtol=1e-6)

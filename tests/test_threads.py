@@ -177,7 +177,31 @@ def test_importing_marl_crowd_applies_the_environment_variable():
 
 
 @pytest.mark.parametrize("value", ["0", "many", str(CPUS + 1)])
-def test_bad_environment_variable_raises(value):
-    result = _run("import marl_crowd.threads", value)
-    assert result.returncode != 0
-    assert "ValueError" in result.stderr and threads.ENV_VAR in result.stderr
+def test_bad_environment_variable_is_refused_by_name_when_a_world_is_built(value):
+    # the import goes through (a script can still report it in one line); building a world refuses it,
+    # until a budget is set in code
+    code = ("import marl_crowd\n"
+            "try:\n    marl_crowd.make_world(1, num_pedestrians=2)\nexcept ValueError as error:\n    print(error)\n"
+            "marl_crowd.threads.set_thread_budget(1)\nmarl_crowd.make_world(1, num_pedestrians=2)\nprint('built')")
+    result = _run(code, value)
+    assert result.returncode == 0, result.stderr
+    refused, built = result.stdout.splitlines()
+    assert refused == (f"{threads.ENV_VAR} must be an integer from 1 to {CPUS} (the CPU count) or 'auto', "
+                       f"got {value!r}")
+    assert built == "built"
+
+
+def test_bad_environment_variable_is_one_error_line_of_a_script(monkeypatch):
+    env = {**os.environ, threads.ENV_VAR: "abc"}
+    script = os.path.join(os.path.dirname(__file__), "..", "scripts", "rollout.py")
+    result = subprocess.run([sys.executable, script, "--episodes", "1"], env=env, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 2 and result.stdout == ""
+    error, hint = result.stderr.splitlines()
+    assert error.startswith("rollout.py: error: ") and f"{threads.ENV_VAR} must be an integer from 1" in error
+    assert "or 'auto', got 'abc'" in error and hint.startswith("(see rollout.py --help")
+    # --threads on the command line overrides the variable
+    monkeypatch.setenv(threads.ENV_VAR, "abc")
+    parser = argparse.ArgumentParser()
+    threads.add_threads_argument(parser)
+    assert parser.parse_args(["--threads", "1"]).threads == 1

@@ -1,7 +1,12 @@
 """The batched world: shapes, independent resets, multi-robot worlds, observations, scenarios."""
 
 import math
+import re
+import subprocess
+import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -176,3 +181,90 @@ def test_set_state_validates():
         world.set_state(radii=torch.zeros(1, 21))
     with pytest.raises(ValueError, match=r"positions must have shape \(1, 21, 2\)"):
         world.set_state(positions=torch.zeros(21, 2))
+
+
+# ---------------------------------------------------------------------------- huge and non-finite actions
+
+@pytest.mark.parametrize("path", ["fused", "batched"])
+def test_huge_finite_actions_move_at_v_max_in_their_direction(path):
+    # 1e20: its float32 norm overflows (1e19 does not); 3e38: near float32's largest
+    commands = torch.tensor([[[1e20, 0.0]], [[3e38, -3e38]], [[-1e30, 2e29]], [[1e19, 1e19]], [[3.0, 4.0]]])
+    world = marl_crowd.make_world(len(commands), num_pedestrians=4, seed=2, step_path=path)
+    before = world.positions[:, 0].clone()
+    world.step(commands)
+    direction = commands[:, 0].double() / commands[:, 0].double().norm(dim=-1, keepdim=True)
+    expected = 1.5 * direction.float()
+    torch.testing.assert_close(world.velocities[:, 0], expected)
+    torch.testing.assert_close(world.controls[:, 0], expected)
+    torch.testing.assert_close(world.positions[:, 0], before + 0.1 * expected)
+    assert (world._fused is not None) is (path == "fused")
+
+
+def test_huge_actions_step_alike_on_both_paths():
+    runs = []
+    for path in ("fused", "batched"):
+        world = marl_crowd.make_world(3, num_pedestrians=6, seed=5, step_path=path)
+        scale = torch.Generator().manual_seed(0)
+        for _ in range(20):
+            world.step((torch.rand(3, 1, 2, generator=scale) - 0.5) * 10.0 ** torch.randint(0, 39, (3, 1, 1),
+                                                                                           generator=scale))
+        runs.append((world.positions.clone(), world.velocities.clone(), world.returns.clone()))
+    for fused, batched in zip(*runs):
+        assert torch.equal(fused, batched)
+
+
+def test_huge_unicycle_actions_clamp_as_before():
+    world = marl_crowd.make_world(2, robot_model="unicycle", num_pedestrians=4, seed=2, step_path="batched")
+    twin = marl_crowd.make_world(2, robot_model="unicycle", num_pedestrians=4, seed=2, step_path="batched")
+    world.step(torch.tensor([[[3e38, -1e20]], [[-1e20, 3e38]]]))
+    twin.step(torch.tensor([[[3.0, -4.0]], [[-3.0, 4.0]]]))  # beyond the limits too
+    assert torch.equal(world.positions, twin.positions) and torch.equal(world.controls, twin.controls)
+    torch.testing.assert_close(world.controls[:, 0], torch.tensor([[1.5, -math.pi / 2], [-1.5, math.pi / 2]]))
+
+
+@pytest.mark.parametrize("path", ["fused", "batched"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_actions_are_an_error_and_nothing_moves(path, bad):
+    world = marl_crowd.make_world(2, num_pedestrians=4, seed=2, step_path=path)
+    before = world.positions.clone()
+    actions = torch.zeros(2, 1, 2)
+    actions[1, 0, 1] = bad
+    with pytest.raises(ValueError, match=r"^robot_actions must be finite; got NaN or inf at index \(1, 0, 1\)$"):
+        world.step(actions)
+    assert torch.equal(world.positions, before) and int(world.steps.max()) == 0
+
+
+# ---------------------------------------------------------------------------- seeds
+
+def test_seeds_are_64_bit():
+    top = marl_crowd.make_world(1, num_pedestrians=2, seed=2**64 - 1)
+    assert top.generator.initial_seed() == 2**64 - 1
+    marl_crowd.make_world(1, num_pedestrians=2, seed=np.int64(7))
+    for bad in (2**64, 2**70, -1, True, 1.5, "3"):
+        with pytest.raises(ValueError, match=r"^seed must be an integer from 0 to 2\*\*64 - 1 = 18446744073709551615, "
+                                             rf"got {re.escape(repr(bad))}$"):
+            marl_crowd.make_world(1, num_pedestrians=2, seed=bad)
+    with pytest.raises(ValueError, match=r"^seed must be an integer from 0 to 2\*\*64 - 1"):
+        top.seed(2**64)
+
+
+# ---------------------------------------------------------------------------- the command line
+
+ROLLOUT = Path(__file__).resolve().parent.parent / "scripts" / "rollout.py"
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--seed", str(2**70)], r"seed must be an integer from 0 to 2\*\*64 - 1 = 18446744073709551615, got "
+                             r"1180591620717411303424"),
+    (["--seed", "2**70"], r"argument --seed: invalid int value: '2\*\*70'"),
+    (["--wall-half-extent", "1"], r"wall_half_extent must be >= 9.485 m: scenario 'paper' places starts and goals"),
+    (["--v-max", "inf"], r"v_max must be a number > 0 m/s \(finite\), got inf"),
+    (["--dt", "1e6"], r"dt must be <= 2 robot_radius / v_max = 2 x 0.3 / 1.5 = 0.4 s"),
+])
+def test_rollout_refuses_impossible_settings_in_one_line(arguments, message):
+    result = subprocess.run([sys.executable, str(ROLLOUT), "--episodes", "2", "--num-pedestrians", "2", *arguments],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and result.stdout == ""
+    error, hint = result.stderr.splitlines()
+    assert re.match(rf"rollout.py: error: {message}", error), error
+    assert hint == "(see rollout.py --help for the options)"
