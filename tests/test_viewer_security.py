@@ -100,6 +100,8 @@ def attack(app, client, steps) -> str:
         client.set_and_wait(handle, value)
     client.set(*steps[-1])
     wait_until(lambda: app.message != "", "the panel's answer")
+    with app.lock:  # the callback that answered has finished (its refresh puts refused values back)
+        pass
     assert app.message in app.panel.status.content.replace("\u200b", "")
     return app.message
 

@@ -44,17 +44,19 @@ def wrappable(text: str) -> str:
 
 def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.GuiEvent], None]:
     """A GUI callback that runs ``action`` and reports an error in the panel instead of raising
-    on viser's worker thread."""
+    on viser's worker thread; under the app's lock, so that an action and its report are one step
+    for every other thread."""
 
     @functools.wraps(action)
     def callback(_: viser.GuiEvent) -> None:
         if app.panel.refreshing == threading.get_ident():
             return  # a value written by refresh() on this thread, not by the user
-        try:
-            action()
-        except Exception as error:  # noqa: BLE001 - any failure is shown to the user, who can retry
-            app.message = str(error) if isinstance(error, Refused) else f"{type(error).__name__}: {error}"
-            app.panel.refresh()
+        with app.lock:
+            try:
+                action()
+            except Exception as error:  # noqa: BLE001 - any failure is shown to the user, who can retry
+                app.message = str(error) if isinstance(error, Refused) else f"{type(error).__name__}: {error}"
+                app.panel.refresh()
 
     return callback
 
