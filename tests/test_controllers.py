@@ -2,6 +2,7 @@
 
 import math
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -271,3 +272,56 @@ def test_controller_benchmark_runs(load_script, capsys):
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| cbf_qp |")
             or line.startswith("| orca[obstacles=all] |")]
     assert len(rows) == 2 and all(float(cell) > 0 for row in rows for cell in row.strip("|").split("|")[1:])
+
+
+def test_an_import_path_finds_a_module_in_the_current_folder(tmp_path, monkeypatch):
+    (tmp_path / "cwd_robot_controllers.py").write_text(USER_MODULE)
+    monkeypatch.chdir(tmp_path)
+    path_before = list(sys.path)
+    try:
+        world = marl_crowd.make_world(2, num_pedestrians=2, max_steps=3)
+        controller = marl_crowd.make_controller("cwd_robot_controllers:Stand", world)
+        assert type(controller).__module__ == "cwd_robot_controllers"
+        assert sys.path == path_before  # the folder was importable only while the module was imported
+    finally:
+        sys.modules.pop("cwd_robot_controllers", None)
+    # a script, whose own folder heads sys.path, finds it there too: no PYTHONPATH for the user's module
+    (tmp_path / "cwd_script_controllers.py").write_text(USER_MODULE)
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "rollout.py"), "--controller",
+                           "cwd_script_controllers:Stand", "--episodes", "2", "--num-pedestrians", "2",
+                           "--max-steps", "5"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "| TR | 100.00 % |" in done.stdout.splitlines(), done.stdout  # it stood still
+
+
+@pytest.mark.parametrize("spec, option", [
+    ("cvar_bf_qp[beta=abc]", "beta"), ("cvar_bf_qp[alpha=x]", "alpha"),
+    ("cvar_bf_qp[polygon_sides=x]", "polygon_sides"),
+    ("cbf_qp[delta_r=x]", "delta_r"), ("goal_seeking[heading_gain=x]", "heading_gain"),
+    ("p_control[dead_zone=x]", "dead_zone"), ("adaptive_cvar_bf[cone_rate=x]", "cone_rate"),
+    ("goal_seeking+sf[beta=x]", "beta"), ("cvar_bf_qp[solver=piqp,beta=x]", "beta"),
+])
+def test_text_where_a_number_is_needed_names_the_option(spec, option):
+    world = marl_crowd.make_world(1, num_pedestrians=2)
+    base, _, inside = spec.rpartition("[")
+    value = dict(item.split("=") for item in inside[:-1].split(","))[option]
+    with pytest.raises(ValueError, match=rf"^controller '{re.escape(base)}': option {option} must be a number, "
+                                         rf"got '{value}'$"):
+        marl_crowd.make_controller(spec, world)
+
+
+def test_the_baselines_refuse_a_risk_of_their_own():
+    world = marl_crowd.make_world(1, num_pedestrians=2)
+    for name in ("cvar_bf_qp[risk=deterministic]", "cbf_qp[risk=cvar]"):
+        with pytest.raises(ValueError, match=r"^risk is not an option of cvar_bf_qp or cbf_qp"):
+            marl_crowd.make_controller(name, world)
+
+
+def test_a_bad_controller_option_is_one_error_line_of_a_script():
+    done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "rollout.py"), "--controller",
+                           "cvar_bf_qp[beta=abc]", "--episodes", "2", "--num-pedestrians", "2"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.splitlines() == ["rollout.py: error: controller 'cvar_bf_qp': option beta must be a number, "
+                                        "got 'abc'", "(see rollout.py --help for the options)"]

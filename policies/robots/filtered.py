@@ -118,6 +118,8 @@ NOMINALS = ("goal_seeking", "p_control")
 
 def _baseline(context: ControllerContext, risk: str, nominal: str, options: dict) -> SafetyFiltered:
     # The nominal's own options (heading_gain; gain, dead_zone) go to it, the rest to the filter.
+    if "risk" in options:
+        raise ValueError("risk is not an option of cvar_bf_qp or cbf_qp: each has its own ('cvar', 'deterministic')")
     if nominal == "goal_seeking":
         return FilteredGoalSeeking(context, risk=risk, **options)
     if nominal == "p_control":

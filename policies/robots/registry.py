@@ -26,6 +26,7 @@ import ast
 import importlib
 import inspect
 import os
+import sys
 from typing import Any, Callable
 
 from policies.robots.adaptive_cvar import adaptive_cvar_bf
@@ -112,14 +113,26 @@ def is_policy_file(name: str) -> bool:
 
 
 def resolve_import_path(path: str) -> Any:
-    """The object ``"package.module:attribute"`` names; a clear error when it does not exist."""
+    """The object ``"package.module:attribute"`` names; a clear error when it does not exist.
+
+    The current folder is importable while the module is imported, as under ``python -m``: a
+    script's own folder, not the one it runs in, heads ``sys.path``, so ``my_module.py`` beside the
+    user would otherwise need ``PYTHONPATH``."""
     module_name, _, attribute = path.partition(":")
     if not module_name or not attribute:
         raise ValueError(f"an import path must look like 'package.module:Name', got {path!r}")
+    folder = os.getcwd()
+    added = folder not in sys.path
+    if added:
+        sys.path.insert(0, folder)
     try:
+        importlib.invalidate_caches()  # a module written since the interpreter started is found too
         module = importlib.import_module(module_name)
     except ImportError as error:
         raise ValueError(f"controller {path!r}: cannot import module {module_name!r} ({error})") from error
+    finally:
+        if added:
+            sys.path.remove(folder)
     try:
         return getattr(module, attribute)
     except AttributeError:
@@ -141,7 +154,8 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     name, spec_options = split_spec(name)
     options = {key: value for key, value in {**spec_options, **options}.items() if key != "obstacles"}
     if name.endswith(SAFETY_FILTER_SUFFIX) and len(name) > len(SAFETY_FILTER_SUFFIX):
-        return SafetyFiltered(build_controller(unfiltered_name(name), context), context, **options)
+        inner = build_controller(unfiltered_name(name), context)
+        return _built(name, lambda **given: SafetyFiltered(inner, context, **given), options)
     if name in CONTROLLERS:
         factory = CONTROLLERS[name]
     elif is_policy_file(name):
@@ -166,13 +180,35 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     else:
         raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
     _check_options(name, factory, options)
-    controller = factory(context, **options)
+    controller = _built(name, lambda **given: factory(context, **given), options)
     missing = [member for member in ("__call__", "reset", "safety_pass") if not hasattr(controller, member)]
     if missing:
         raise TypeError(f"controller {name!r} built a {type(controller).__name__} without {', '.join(missing)}; a "
                         "controller is callable and has reset(mask) and safety_pass (subclass "
                         "policies.robots.Controller for the defaults)")
     return controller
+
+
+def _built(name: str, make: Callable[..., Any], options: dict[str, Any]) -> Any:
+    """``make(**options)``, a TypeError of its options (text where a number is compared) named: the
+    option is found by building with it alone."""
+    try:
+        return make(**options)
+    except TypeError as error:
+        for key, value in options.items():
+            try:
+                make(**{key: value})
+            except TypeError as alone:
+                if not _is_number(value) and "not supported between instances" in str(alone):
+                    raise ValueError(f"controller {name!r}: option {key} must be a number, got {value!r}") from error
+                raise ValueError(f"controller {name!r}: option {key}={value!r} was refused: {alone}") from error
+            except ValueError:
+                continue  # a bad value of its own, reported once the TypeError's option is found
+        raise
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _check_options(name: str, factory: ControllerFactory, options: dict[str, Any]) -> None:
