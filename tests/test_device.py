@@ -14,6 +14,8 @@ noise, dynamics, rewards, observations), of the actor or its QP adds one.
 
 from __future__ import annotations
 
+import functools
+import os
 import traceback
 
 import pytest
@@ -22,6 +24,8 @@ from test_orca_torch import backend_config, world_run
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import marl_crowd
+import policies
+import safety
 from marl_crowd.scenarios import SCENARIOS, Arrivals
 from safety.filter import FilterConfig
 from safety.qp import solve_qp
@@ -44,7 +48,20 @@ _DATA_SIZED = {aten.nonzero.default, aten.masked_select.default, aten._unique2.d
                aten.unique_consecutive.default, aten._local_scalar_dense.default, aten.is_nonzero.default,
                aten.item.default}
 _INDEXING = {aten.index.Tensor, aten.index_put.default, aten.index_put_.default, aten._index_put_impl_.default}
-_OURS = ("marl_crowd/", "policies/", "safety/")
+#: The folder of each of this project's packages (the imported ones, wherever the checkout lies) -> its name.
+_OURS = {os.path.realpath(os.path.dirname(package.__file__)): package.__name__
+         for package in (marl_crowd, policies, safety)}
+
+
+@functools.lru_cache(maxsize=None)
+def _project_module(filename: str) -> str | None:
+    """``"marl_crowd/world.py"`` for a file of one of this project's packages, else None (tests,
+    torch, a folder that only happens to be called marl_crowd)."""
+    path = os.path.realpath(filename)
+    for root, package in _OURS.items():
+        if path.startswith(root + os.sep):
+            return f"{package}/{os.path.relpath(path, root).replace(os.sep, '/')}"
+    return None
 
 
 class HostSyncs(TorchDispatchMode):
@@ -76,10 +93,9 @@ class HostSyncs(TorchDispatchMode):
     @staticmethod
     def _caller() -> tuple[str, str]:
         for frame in reversed(traceback.extract_stack()):
-            path = frame.filename.replace("\\", "/")
-            for root in _OURS:
-                if f"/{root}" in path:
-                    return root + path.rsplit(f"/{root}", 1)[1], frame.name
+            module = _project_module(frame.filename)
+            if module is not None:
+                return module, frame.name
         return "?", "?"
 
     def callers(self) -> set[tuple[str, str]]:
