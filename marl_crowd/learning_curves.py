@@ -6,9 +6,6 @@ logged once per iteration; :func:`steps_per_iteration` turns iterations into env
 
 from __future__ import annotations
 
-import json
-import os
-
 #: (TensorBoard tag, axis label) of the curves worth plotting, in panel order.
 PANELS = [("/episode/success_rate", "SR (%)"), ("/episode/collision_rate", "CR (%)"),
           ("/episode/timeout_rate", "timeout rate (%)"), ("/episode/discounted_return", "discounted return"),
@@ -25,10 +22,12 @@ def read_scalars(run_dir: str) -> dict[str, list[tuple[int, float]]]:
 
 
 def steps_per_iteration(run_dir: str) -> int:
-    """Environment steps of one iteration of the run (num_envs x steps_per_env of its config)."""
-    with open(os.path.join(run_dir, "config.json")) as f:
-        cfg = json.load(f)
-    return cfg["num_envs"] * cfg["steps_per_env"]
+    """Environment steps of one iteration of the run (num_envs x steps_per_env of its config);
+    FileNotFoundError or ValueError naming what is missing or wrong."""
+    from marl_crowd.training import load_config
+
+    cfg = load_config(run_dir)
+    return cfg.num_envs * cfg.steps_per_env
 
 
 def curve(run_dir: str, tag: str) -> list[tuple[int, float]]:

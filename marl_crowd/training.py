@@ -401,6 +401,8 @@ def load_config(run_dir: str) -> TrainConfig:
     """The :class:`TrainConfig` of a run directory; :class:`UnreadableFileError` naming its
     ``config.json`` when that is not a valid config."""
     path = os.path.join(run_dir, "config.json")
+    if not os.path.isdir(run_dir):
+        raise FileNotFoundError(f"no run directory {run_dir}")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{run_dir} has no config.json; is it a training run directory?")
     try:

@@ -228,7 +228,8 @@ def train(args: argparse.Namespace, cfg: training.TrainConfig, run_dir: str, che
     first = training.resume(runner, checkpoint) if checkpoint else 0
     iterations = cfg.iterations - first
     if checkpoint:
-        how = (f"for {iterations} more iterations; the run's total is now {cfg.iterations}" if args.iterations else
+        more = f"{iterations} more iteration{'s' if iterations > 1 else ''}"
+        how = (f"for {more}; the run's total is now {cfg.iterations}" if args.iterations else
                f"on to the run's total of {cfg.iterations} iterations (--iterations N trains N more instead)")
         say(f"resuming from {checkpoint} (iteration {first - 1}) {how}")
     ranks = f" in {launch.world_size} ranks" if launch.distributed else ""
