@@ -106,7 +106,7 @@ def test_only_rank_zero_writes_and_resume_goes_on(two_ranks):
     run_dir = str(out / "run")
     events = sorted(glob.glob(f"{run_dir}/events.out.tfevents.*"))
     others = set(os.listdir(run_dir)) - {os.path.basename(path) for path in events}
-    assert others == {"config.json", "git", "policy.pt", *(f"model_{i}.pt" for i in range(5))}
+    assert others == {"config.json", "git", "policy.pt", "last.pt", *(f"model_{i}.pt" for i in range(5))}
     assert len(events) == 2 and all(f".{rank0['pid']}." in path for path in events)  # one per session, rank 0's
     assert stdout.count("training ppo on 32 robots in 2 ranks") == 2  # printed by rank 0 only
     assert stdout.count(f"resuming from {run_dir}/model_2.pt (iteration 2)") == 1
