@@ -78,15 +78,12 @@ def files(tmp_path_factory):
     return paths
 
 
-def test_the_payload_is_real(files, tmp_path):
+def test_the_payload_is_real(tmp_path):
     # what every test below guards against: an unguarded load creates the marker
-    marker = tmp_path / "MARKER"
-    path = tmp_path / "p.pt"
-    torch.save({"metadata": RunsCommand(f"touch {marker}")}, path)
-    done = subprocess.run([sys.executable, "-c", f"import torch; torch.load({str(path)!r}, weights_only=False)"],
-                          capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stderr
-    assert marker.exists()
+    for payload in (RunsCommand(f"touch {tmp_path / 'ran'}"), OpensFile(str(tmp_path / "opened"))):
+        torch.save({"metadata": payload}, tmp_path / "p.pt")
+        torch.load(tmp_path / "p.pt", weights_only=False)
+    assert (tmp_path / "ran").exists() and (tmp_path / "opened").exists()
 
 
 def in_process_loaders(files):
@@ -116,10 +113,24 @@ def test_no_loader_runs_a_pickled_call(files, name):
     assert "(posix.system)" in str(caught.value) or "(io.open)" in str(caught.value)  # what it would have called
 
 
-def run_script(script, *args, cwd=None):
-    env = {**os.environ, "MARL_CROWD_THREADS": "1"}
-    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", f"{script}.py"), *args], env=env,
-                          cwd=cwd, capture_output=True, text=True, timeout=120)
+@pytest.fixture
+def run_script(load_script, capsys, monkeypatch, tmp_path):
+    """``run(script, argv, own_process)`` in ``tmp_path`` -> (exit status, stderr): in a process of
+    its own, or the script's main() in this one (quicker, and a payload would run there just the same)."""
+
+    def run(script, argv, own_process):
+        if own_process:
+            env = {**os.environ, "MARL_CROWD_THREADS": "1"}
+            done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", f"{script}.py"), *argv], env=env,
+                                  cwd=tmp_path, capture_output=True, text=True, timeout=120)
+            return done.returncode, done.stderr
+        monkeypatch.chdir(tmp_path)
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exit_info:
+            load_script(script).main(argv)
+        return exit_info.value.code, capsys.readouterr().err
+
+    return run
 
 
 def assert_one_error_line(code, stderr, prog, *expected):
@@ -132,8 +143,7 @@ def assert_one_error_line(code, stderr, prog, *expected):
     assert all(text in lines[0] for text in expected), lines[0]
 
 
-# (script, malicious file, its arguments, in a process of its own): the others run the script's
-# main() in this process, which is quicker and would run a payload just the same
+# (script, malicious file, its arguments, in a process of its own)
 SCRIPT_CASES = [
     ("evaluate", "hidden", lambda path, out: [path, "--episodes", "1", "--seeds", "1", "--out-dir", out], True),
     ("evaluate", "bare", lambda path, out: [path, "--episodes", "1", "--seeds", "1", "--out-dir", out], False),
@@ -150,19 +160,11 @@ SCRIPT_CASES = [
 
 @pytest.mark.parametrize("script, name, argv, own_process", SCRIPT_CASES,
                          ids=[f"{s}-{n}" for s, n, _, _ in SCRIPT_CASES])
-def test_scripts_refuse_a_malicious_file_in_one_line(files, tmp_path, load_script, capsys, monkeypatch,
-                                                     script, name, argv, own_process):
+def test_scripts_refuse_a_malicious_file_in_one_line(files, tmp_path, run_script, script, name, argv, own_process):
     out = str(tmp_path / "out")
     with open(files["checkpoint"], "rb") as f:
         checkpoint = f.read()
-    if own_process:
-        done = run_script(script, *argv(files[name], out), cwd=tmp_path)
-        code, stderr = done.returncode, done.stderr
-    else:
-        monkeypatch.chdir(tmp_path)
-        with pytest.raises(SystemExit) as exit_info:
-            load_script(script).main(argv(files[name], out))
-        code, stderr = exit_info.value.code, capsys.readouterr().err
+    code, stderr = run_script(script, argv(files[name], out), own_process)
     refused = files["checkpoint"] if name == "run" else files[name]
     assert_one_error_line(code, stderr, f"{script}.py" if own_process else None, f"{refused} is not a readable",
                           REFUSED)
@@ -240,15 +242,16 @@ def test_a_policy_whose_weights_do_not_fit_its_architecture_is_one_error(tmp_pat
         load_policy(extra)
 
 
-@pytest.mark.parametrize("name, change, expected", [
-    ("nan", set_nan, "holds NaN or inf in 'mlp.2.weight'"),
-    ("narrow", narrow, "its weights do not fit the architecture"),
+@pytest.mark.parametrize("name, change, expected, own_process", [
+    ("nan", set_nan, "holds NaN or inf in 'mlp.2.weight'", True),
+    ("narrow", narrow, "its weights do not fit the architecture", False),
 ])
-def test_evaluate_refuses_bad_weights_in_one_line_and_writes_nothing(tmp_path, name, change, expected):
+def test_evaluate_refuses_bad_weights_in_one_line_and_writes_nothing(tmp_path, run_script, name, change, expected,
+                                                                     own_process):
     path = policy_variant(tmp_path, name, change)
     out = str(tmp_path / "out")
-    done = run_script("evaluate", path, "--episodes", "1", "--seeds", "1", "--out-dir", out)
-    assert_one_error_line(done.returncode, done.stderr, "evaluate.py", path, expected)
+    code, stderr = run_script("evaluate", [path, "--episodes", "1", "--seeds", "1", "--out-dir", out], own_process)
+    assert_one_error_line(code, stderr, "evaluate.py" if own_process else None, path, expected)
     assert not os.path.exists(out)
 
 
