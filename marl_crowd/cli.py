@@ -11,9 +11,11 @@
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any, NoReturn
 
 from marl_crowd.config import add_world_arguments, world_config, world_kwargs_from_args
+from marl_crowd.devices import check_device
 from marl_crowd.threads import add_threads_argument, apply_threads_argument
 
 #: Errors a user's input raises while a script sets up (as opposed to bugs, which keep their traceback).
@@ -61,3 +63,34 @@ def world_options(parser: argparse.ArgumentParser, args: argparse.Namespace, pre
     except USER_ERRORS as error:
         parser.error(str(error))
     return options
+
+
+def positive_int(text: str) -> int:
+    """argparse ``type`` of a size or a count: an integer >= 1, else the option's one-line error."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse ``type`` of a duration: a finite number > 0, else the option's one-line error."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def available_device(text: str) -> str:
+    """argparse ``type`` of ``--device``: the name as given, once this machine is known to have it."""
+    try:
+        check_device(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return text

@@ -12,18 +12,40 @@ compilation) and the median is reported, per robot.
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 
 import torch
 
 import marl_crowd
-from marl_crowd.cli import make_parser
+from marl_crowd.cli import USER_ERRORS, make_parser, positive_int
 from marl_crowd.controllers import observed_agents
+from policies.robots import CONTROLLERS, describe_controllers
 from policies.robots.base import bind_worlds
+from policies.robots.registry import is_policy_file, required_obstacles, resolve_import_path, unfiltered_name
 
 DEFAULT_NAMES = ("goal_seeking", "p_control", "cbf_qp", "cvar_bf_qp", "adaptive_cvar_bf", "orca", "goal_seeking+sf",
                  "cbf_qp[obstacles=all]", "cvar_bf_qp[obstacles=all]", "orca[obstacles=all]", "oracle")
+
+
+def check_name(name: str) -> None:
+    """A ValueError when ``name`` names no controller (a typo, a missing policy file, a bad import
+    path or ``obstacles`` option), found without building a world: option values are checked when
+    the controller is built."""
+    required_obstacles(name)
+    base, inner = name, unfiltered_name(name)
+    while inner != base:  # "cbf_qp[obstacles=all]+sf" -> "cbf_qp[obstacles=all]" -> "cbf_qp"
+        base, inner = inner, unfiltered_name(inner)
+    if base in CONTROLLERS:
+        return
+    if is_policy_file(base):
+        if not os.path.isfile(base):
+            raise FileNotFoundError(f"controller {name!r}: policy file {base} does not exist")
+    elif ":" in base:
+        resolve_import_path(base)
+    else:
+        raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
 
 
 def measure(name: str, model: str, batch: int, warmup: int, repeats: int) -> float:
@@ -51,19 +73,28 @@ def measure(name: str, model: str, batch: int, warmup: int, repeats: int) -> flo
 
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__, world_options=False)
-    parser.add_argument("--names", nargs="+", default=list(DEFAULT_NAMES), help="controller names")
-    parser.add_argument("--batch", type=int, default=4096)
+    parser.add_argument("--names", nargs="+", default=list(DEFAULT_NAMES),
+                        help=f"controllers, each {describe_controllers()}")
+    parser.add_argument("--batch", type=positive_int, default=4096)
     parser.add_argument("--warmup", type=int, default=30, help="goal-seeking steps before timing")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=positive_int, default=5)
     args = parser.parse_args(argv)
-    if args.batch < 1 or args.repeats < 1 or args.warmup < 0:
-        parser.error("--batch and --repeats must be >= 1, --warmup >= 0")
+    if args.warmup < 0:
+        parser.error(f"--warmup must be an integer >= 0, got {args.warmup}")
+    try:
+        for name in args.names:
+            check_name(name)
+    except USER_ERRORS as error:
+        parser.error(f"--names: {error}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {args.batch}, median of "
           f"{args.repeats}, paper world, 20 SFM pedestrians\n")
     print("| controller | single integrator µs/robot-step | unicycle µs/robot-step |\n|---|---:|---:|")
     for name in args.names:
-        cells = [measure(name, model, args.batch, args.warmup, args.repeats)
-                 for model in ("single_integrator", "unicycle")]
+        try:  # an option's value, such as cvar_bf_qp[beta=abc], is refused when the controller is built
+            cells = [measure(name, model, args.batch, args.warmup, args.repeats)
+                     for model in ("single_integrator", "unicycle")]
+        except USER_ERRORS as error:
+            parser.error(f"--names {name}: {error}")
         print(f"| {name} | {cells[0]:.2f} | {cells[1]:.2f} |", flush=True)
 
 

@@ -21,7 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
-from marl_crowd.cli import make_parser
+from marl_crowd.cli import make_parser, positive_float, positive_int  # noqa: E402
 from safety.barrier import control_point, cvar_barrier_rows  # noqa: E402
 from safety.gmm import constant_velocity_gmm  # noqa: E402
 
@@ -64,16 +64,17 @@ def time_rows(batch: int, k: int, n_samples: int | None, min_time: float) -> flo
 
 def main() -> None:
     parser = make_parser(__doc__, world_options=False, threads=False)
-    parser.add_argument("--batch", type=int, default=256, help="robots per call (default 256)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1, as in the paper)")
-    parser.add_argument("--min-time", type=float, default=0.3, help="seconds of timed calls per cell")
+    parser.add_argument("--batch", type=positive_int, default=256, help="robots per call (default 256)")
+    parser.add_argument("--threads", type=positive_int, default=1,
+                        help="torch CPU threads (default 1, as in the paper)")
+    parser.add_argument("--min-time", type=positive_float, default=0.3, help="seconds of timed calls per cell")
     parser.add_argument("--out", type=Path, default=Path("results/bench_cvar.png"), help="plot path")
     parser.add_argument("--json", type=Path, help="also write the table here (obstacle counts, us per robot-step)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing plot")
     args = parser.parse_args()
     for path in (args.out, args.json):
         if path is not None and path.exists() and not args.overwrite:
-            sys.exit(f"refusing to overwrite {path}; pass --overwrite or choose another path")
+            parser.error(f"refusing to overwrite {path}; pass --overwrite or choose another path")
     torch.set_num_threads(args.threads)
 
     with torch.inference_mode():

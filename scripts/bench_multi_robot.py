@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from marl_crowd.cli import make_parser
+from marl_crowd.cli import make_parser, positive_int
 from marl_crowd.methods import METHODS
 from marl_crowd.training import TrainConfig, make_runner
 
@@ -48,15 +48,17 @@ def measure(method: str, robots: int, respawn: bool, num_envs: int, steps_per_en
 
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__, world_options=False)  # --threads, applied when parsed
-    parser.add_argument("--robots", type=int, nargs="+", default=[1, 4, 8], help="robots per world (default 1 4 8)")
+    parser.add_argument("--robots", type=positive_int, nargs="+", default=[1, 4, 8],
+                        help="robots per world (default 1 4 8)")
     parser.add_argument("--method", choices=METHODS, default="ppo")
-    parser.add_argument("--num-envs", type=int, default=512, help="robots in all worlds (a multiple of each R)")
-    parser.add_argument("--steps-per-env", type=int, default=32)
-    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--num-envs", type=positive_int, default=512,
+                        help="robots in all worlds (a multiple of each R)")
+    parser.add_argument("--steps-per-env", type=positive_int, default=32)
+    parser.add_argument("--iterations", type=positive_int, default=3)
     args = parser.parse_args(argv)
-    bad = [r for r in args.robots if r < 1 or args.num_envs % r]
+    bad = [r for r in args.robots if args.num_envs % r]
     if bad:
-        parser.error(f"--robots must be >= 1 and divide --num-envs ({args.num_envs}); got {bad}")
+        parser.error(f"--robots must divide --num-envs ({args.num_envs}); got {bad}")
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); method {args.method}, {args.num_envs} "
           f"robots x {args.steps_per_env} steps per iteration, {args.iterations} timed iterations, 20 SFM pedestrians "

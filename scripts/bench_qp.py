@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import torch
 
-from marl_crowd.cli import make_parser
+from marl_crowd.cli import available_device, make_parser, positive_int
 from safety.qp import solve_qp
 
 V_MAX = 1.5
@@ -101,10 +101,10 @@ def measure(solve: Callable, batch: int, rows: int, repeats: int, device: str) -
 
 def main() -> None:
     parser = make_parser(__doc__, world_options=False)
-    parser.add_argument("--device", default="cpu", help="where the data live (e.g. cuda)")
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 256, 4096, 65536])
+    parser.add_argument("--device", type=available_device, default="cpu", help="where the data live (e.g. cuda)")
+    parser.add_argument("--batch-sizes", type=positive_int, nargs="+", default=[1, 256, 4096, 65536])
     parser.add_argument("--rows", type=int, nargs="+", default=[7, 35])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=positive_int, default=5)
     args = parser.parse_args()
     if min(args.rows) <= BARRIER_ROWS + 2:
         parser.error(f"--rows must exceed {BARRIER_ROWS + 2} (a polygon of ≥ 3 sides plus {BARRIER_ROWS} barrier rows)")

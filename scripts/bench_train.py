@@ -33,7 +33,7 @@ import time
 
 import torch
 
-from marl_crowd.cli import make_parser
+from marl_crowd.cli import available_device, make_parser, positive_int
 from marl_crowd.methods import METHODS
 from marl_crowd.threads import add_threads_argument, apply_threads_argument
 from marl_crowd.training import TrainConfig, make_runner
@@ -187,23 +187,18 @@ def best_of(args: argparse.Namespace, method: str, processes: int) -> tuple[list
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__, world_options=False, threads=False)  # workers apply --threads themselves
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    parser.add_argument("--num-envs", type=int, default=512)
-    parser.add_argument("--steps-per-env", type=int, default=32)
-    parser.add_argument("--iterations", type=int, default=3)
-    parser.add_argument("--concurrent", type=int, default=2, metavar="N",
+    parser.add_argument("--num-envs", type=positive_int, default=512)
+    parser.add_argument("--steps-per-env", type=positive_int, default=32)
+    parser.add_argument("--iterations", type=positive_int, default=3)
+    parser.add_argument("--concurrent", type=positive_int, default=2, metavar="N",
                         help="also measure N processes at once (default 2; 1: solo only)")
-    parser.add_argument("--repeats", type=int, default=1,
+    parser.add_argument("--repeats", type=positive_int, default=1,
                         help="run each measurement this many times and keep the best (default 1)")
     add_threads_argument(parser)
-    parser.add_argument("--device", default="cpu", help="torch device of the worlds and the networks (cpu, cuda...)")
+    parser.add_argument("--device", type=available_device, default="cpu",
+                        help="torch device of the worlds and the networks (cpu, cuda...)")
     parser.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.concurrent < 1:
-        parser.error(f"--concurrent must be >= 1, got {args.concurrent}")
-    if args.repeats < 1:
-        parser.error(f"--repeats must be >= 1, got {args.repeats}")
-    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: no CUDA device is available")
     if args.worker:
         _worker(args)
         return

@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 import marl_crowd
-from marl_crowd.cli import make_parser
-from marl_crowd.config import STEP_PATHS, PedestrianConfig, WorldConfig
+from marl_crowd.cli import USER_ERRORS, available_device, make_parser, positive_float, positive_int
+from marl_crowd.config import STEP_PATHS, PedestrianConfig, WorldConfig, world_config
 from policies.pedestrians import ORCAConfig, SocialForceConfig
 from policies.pedestrians.backends import BACKENDS
 
@@ -98,29 +98,35 @@ def model_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str
 
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__, world_options=False)
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 4096])
+    parser.add_argument("--batch-sizes", type=positive_int, nargs="+", default=[1, 64, 1024, 4096])
     parser.add_argument("--num-pedestrians", type=int, default=20)
     parser.add_argument("--pedestrian-policy", nargs="+", default=["sfm"], help="one or more pedestrian policies")
     parser.add_argument("--robot-model", default="single_integrator")
-    parser.add_argument("--seconds", type=float, default=3.0, help="approximate time per batch size and policy")
-    parser.add_argument("--min-steps", type=int, default=10, help="timed steps at least (default 10)")
+    parser.add_argument("--seconds", type=positive_float, default=3.0,
+                        help="approximate time per batch size and policy")
+    parser.add_argument("--min-steps", type=positive_int, default=10, help="timed steps at least (default 10)")
     parser.add_argument("--pedestrian-backend", nargs="+", choices=BACKENDS, default=["auto"],
                         help="implementation of the orca and sfm pedestrians: auto (numba on the CPU, torch "
                              "elsewhere), numba or torch; several give one pair of columns each")
     parser.add_argument("--step-path", nargs="+", choices=STEP_PATHS, default=["auto"],
                         help="how the world steps: auto, fused (small-batch kernels) or batched (torch ops); "
                              "several give one pair of columns each")
-    parser.add_argument("--device", default="cpu", help="torch device of the worlds (cpu, cuda, cuda:1...)")
+    parser.add_argument("--device", type=available_device, default="cpu",
+                        help="torch device of the worlds (cpu, cuda, cuda:1...)")
     parser.add_argument("--model-only", action="store_true", help="time the pedestrian model alone")
     parser.add_argument("--pettingzoo", action="store_true",
                         help="also time the PettingZoo view (one world) on each step path and pedestrian policy")
     args = parser.parse_args(argv)
-    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: no CUDA device is available")
     measure = model_steps_per_second if args.model_only else world_steps_per_second
 
     runs = [(policy, backend, path) for policy in args.pedestrian_policy for backend in args.pedestrian_backend
             for path in args.step_path]
+    try:  # a world option's value (an unknown pedestrian policy or robot model) is named before any world exists
+        for policy, backend, path in runs:
+            world_config(backend_config(backend), num_pedestrians=args.num_pedestrians, pedestrian_policy=policy,
+                         robot_model=args.robot_model, step_path=path)
+    except USER_ERRORS as error:
+        parser.error(str(error))
     device = torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda" else "CPU"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device} ({device}); "
           f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(args.pedestrian_policy)} pedestrians, "
