@@ -22,15 +22,22 @@ def safe_speed(dtype: torch.dtype) -> float:
     return 2.0 ** (math.frexp(torch.finfo(dtype).max)[1] // 2 - 1)
 
 
-def saturate_speed(velocity: Tensor, limit: Tensor | float) -> Tensor:
-    """Scale (..., 2) velocities down to at most ``limit`` (broadcast against (...)) m/s, keeping
-    their direction, however large they are."""
-    # The norm of a finite float32 velocity overflows to inf beyond ~1.8e19 m/s, and limit / inf
-    # would stop the agent instead of saturating it: a velocity whose largest component exceeds
-    # ``safe`` (a power of two, so these scalings are exact) is first divided down to it, keeping
-    # its direction; every other one is divided by exactly 1, so its result keeps its bits.
+def shrink_huge(velocity: Tensor) -> Tensor:
+    """(..., 2) commanded velocities whose norm :func:`saturate_speed` can take, directions kept.
+
+    The norm of a finite float32 velocity overflows to inf beyond ~1.8e19 m/s, and limit / inf
+    would stop the agent instead of saturating it: a velocity whose largest component exceeds
+    :func:`safe_speed` (a power of two, so these scalings are exact) is divided down to it; every
+    other one is divided by exactly 1, so that its result keeps its bits. For what a user commands
+    (robot controls, external pedestrians' actions); the models' velocities never come near.
+    """
     safe = safe_speed(velocity.dtype)
-    velocity = velocity / (velocity.abs().amax(dim=-1, keepdim=True).clamp_min(safe) / safe)
+    return velocity / (velocity.abs().amax(dim=-1, keepdim=True).clamp_min(safe) / safe)
+
+
+def saturate_speed(velocity: Tensor, limit: Tensor | float) -> Tensor:
+    """Scale (..., 2) velocities (of finite norm: :func:`shrink_huge`) down to at most ``limit``
+    (broadcast against (...)) m/s."""
     speed = velocity.norm(dim=-1)
     scale = torch.clamp(torch.as_tensor(limit, dtype=velocity.dtype, device=velocity.device) / speed.clamp_min(1e-12),
                         max=1.0)
@@ -39,7 +46,7 @@ def saturate_speed(velocity: Tensor, limit: Tensor | float) -> Tensor:
 
 def single_integrator_step(position: Tensor, control: Tensor, v_max: float, dt: float) -> tuple[Tensor, Tensor]:
     """p' = p + dt u with ||u|| <= v_max. Returns (new position, executed velocity), (..., 2) each."""
-    velocity = saturate_speed(control, v_max)
+    velocity = saturate_speed(shrink_huge(control), v_max)
     return position + dt * velocity, velocity
 
 

@@ -72,7 +72,7 @@ CDIST_DIRECT_MAX = 25
 
 _F = np.float32
 _EPS_SPEED, _MOVING, _INF = _F(1e-12), _F(1e-6), _F(np.inf)
-_SAFE_SPEED = _F(safe_speed(torch.float32))  # saturate_speed's rescaling threshold
+_SAFE_SPEED = _F(safe_speed(torch.float32))  # shrink_huge's threshold
 
 # Indices into the float32 parameter vector of the kernels.
 (P_DT, P_VMAX, P_WMAX, P_WALL, P_GATE, P_GOAL_RADIUS, P_SENSING, P_DISCOUNT, P_GOAL, P_COLLISION, P_PROGRESS,
@@ -308,13 +308,18 @@ class FusedStep:
 
 
 @numba.njit(cache=True)
-def _saturated(x, y, limit):
-    """saturate_speed: (x, y) scaled down to at most ``limit`` m/s, float32 as torch computes it (a
-    velocity beyond ``_SAFE_SPEED`` first scaled down to it, where its norm would overflow)."""
+def _shrunk(x, y):
+    """shrink_huge: (x, y) divided down to ``_SAFE_SPEED`` where its norm would overflow, as torch computes it."""
     largest = max(abs(x), abs(y))
     if largest > _SAFE_SPEED:
         excess = largest / _SAFE_SPEED
-        x, y = x / excess, y / excess
+        return x / excess, y / excess
+    return x, y
+
+
+@numba.njit(cache=True)
+def _saturated(x, y, limit):
+    """saturate_speed: (x, y) scaled down to at most ``limit`` m/s, float32 as torch computes it."""
     scale = min(limit / max(_norm(x, y), _EPS_SPEED), _F(1.0))
     return x * scale, y * scale
 
@@ -347,7 +352,7 @@ def _advance(positions, velocities, headings, goals, ped_speeds, radii, nominal,
                 new_headings[w, i] = wrapped - params[P_PI]
                 controls[w, i, 0], controls[w, i, 1] = v, omega
             else:
-                vx, vy = _saturated(ux, uy, v_max)
+                vx, vy = _saturated(*_shrunk(ux, uy), v_max)
                 moving = _norm(vx, vy) > _MOVING
                 new_headings[w, i] = math.atan2(vy, vx) if moving else headings[w, i]
                 controls[w, i, 0], controls[w, i, 1] = vx, vy

@@ -35,7 +35,7 @@ from torch import Tensor
 from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
 from marl_crowd.devices import check_device
 from marl_crowd.drivers import build_drivers
-from marl_crowd.dynamics import perturb_velocities, saturate_speed, single_integrator_step, unicycle_step
+from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge, single_integrator_step, unicycle_step
 from marl_crowd.fast_step import FUSED_MAX_WORLDS, FusedStep, unsupported
 from marl_crowd.metrics import EpisodeRecords
 from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
@@ -394,7 +394,7 @@ class CrowdWorld:
             if group.policy is None:
                 actions = self._check_actions("pedestrian_actions", pedestrian_actions, group.index.numel())
                 speeds = self.preferred_speeds[:, self.num_robots + group.index]
-                nominal[:, group.index] = saturate_speed(actions, speeds)
+                nominal[:, group.index] = saturate_speed(shrink_huge(actions), speeds)
             elif len(self.drivers) == 1:
                 nominal = group.policy(state)
             else:

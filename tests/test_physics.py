@@ -8,8 +8,8 @@ import torch
 
 import marl_crowd
 from marl_crowd.config import MotionNoiseConfig
-from marl_crowd.dynamics import perturb_velocities, saturate_speed
-from marl_crowd.fast_step import _saturated
+from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge
+from marl_crowd.fast_step import _saturated, _shrunk
 from policies.pedestrians import CrowdState, SocialForce, SocialForceConfig
 
 GAMMA = 0.99
@@ -200,7 +200,7 @@ def test_gmm_perturbation_histogram():
 
 
 def test_saturation_keeps_its_bits_below_the_overflow_and_its_direction_beyond():
-    # what saturate_speed computed before huge commands were handled: the plain formula, the kernel twin's too
+    # what saturate_speed computed before huge commands were shrunk: the plain formula, the kernel twin's too
     def plain(velocity, limit):
         speed = velocity.norm(dim=-1)
         limit = torch.as_tensor(limit, dtype=velocity.dtype)
@@ -211,13 +211,13 @@ def test_saturation_keeps_its_bits_below_the_overflow_and_its_direction_beyond()
     for dtype in (torch.float32, torch.float64):
         velocity = (torch.randn(50_000, 2, generator=gen, dtype=torch.float64) * magnitudes).to(dtype)
         velocity.requires_grad_(True)
-        ours, reference = saturate_speed(velocity, 1.5), plain(velocity, 1.5)
+        ours, reference = saturate_speed(shrink_huge(velocity), 1.5), plain(velocity, 1.5)
         assert torch.equal(ours, reference)
         weights = torch.randn(50_000, 2, generator=gen, dtype=dtype)
         assert torch.equal(torch.autograd.grad((ours * weights).sum(), velocity)[0],
                            torch.autograd.grad((reference * weights).sum(), velocity)[0])
     huge = torch.tensor([[1e20, 0.0], [3e38, -3e38], [-3.4e38, 1.0], [2e19, 1.5e19]])
-    saturated = saturate_speed(huge, 1.5)
+    saturated = saturate_speed(shrink_huge(huge), 1.5)
     torch.testing.assert_close(saturated, 1.5 * (huge.double() / huge.double().norm(dim=-1, keepdim=True)).float())
-    kernel = [_saturated(np.float32(x), np.float32(y), np.float32(1.5)) for x, y in huge.tolist()]
+    kernel = [_saturated(*_shrunk(np.float32(x), np.float32(y)), np.float32(1.5)) for x, y in huge.tolist()]
     assert torch.equal(torch.tensor(kernel, dtype=torch.float32), saturated)
