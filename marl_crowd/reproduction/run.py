@@ -348,7 +348,23 @@ def provenance() -> dict[str, Any]:
 
     return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
             "date": time.strftime("%Y-%m-%d %H:%M:%S"), "torch": torch.__version__, "python": sys.version.split()[0],
+            "cpu": cpu_numerics(),
             "command": " ".join([os.path.basename(sys.argv[0]), *map(portable_path, sys.argv[1:])])}
+
+
+def cpu_numerics() -> str:
+    """The CPU's vendor and the vector instructions torch's kernels use on it (``"AuthenticAMD AVX2"``).
+
+    Why it is recorded: a learned policy's matmuls run in MKL, whose kernels differ between CPUs and
+    round differently; over a 50-episode run a 1e-6 difference in a control can turn an episode's
+    outcome, so a learned cell re-makes itself bit for bit only on a CPU of the same kind."""
+    import torch
+
+    vendor = "unknown"
+    if os.path.isfile("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            vendor = next((line.split(":", 1)[1].strip() for line in f if line.startswith("vendor_id")), vendor)
+    return f"{vendor} {torch.backends.cpu.get_cpu_capability()}"
 
 
 def portable_path(arg: str) -> str:
