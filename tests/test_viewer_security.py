@@ -285,6 +285,14 @@ def test_view_command_line_mistakes_are_one_line(tmp_path, view_errors):
     assert open(existing, "rb").read() == b"mine"
 
 
+def test_a_refused_record_command_makes_no_folder(tmp_path, view_errors):
+    (tmp_path / "bad.pt").write_text("not a policy")
+    destination = tmp_path / "new" / "deeper" / "x.npz"
+    assert "is not a readable robot policy" in view_errors(["--controller", str(tmp_path / "bad.pt"),
+                                                            "--record", str(destination)])
+    assert not (tmp_path / "new").exists()
+
+
 def test_view_record_where_it_cannot_write(tmp_path, view_errors):
     folder = tmp_path / "read_only"
     folder.mkdir()

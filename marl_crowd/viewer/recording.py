@@ -96,7 +96,8 @@ class Recording:
 def check_destination(path: str, overwrite: bool = False) -> None:
     """Raise now, before an episode is played for it, when ``path`` cannot take a recording: it
     exists (unless ``overwrite``) or is a folder, a parent is a file, or the folder is not writable
-    (a probe file is created and removed; missing folders are made)."""
+    (a probe file is created and removed in it, or in the nearest folder that exists: the missing
+    ones are made only when the recording is saved, so a command refused later leaves none)."""
     if os.path.isdir(path):
         raise IsADirectoryError(f"{path} is a folder, not a recording file")
     if os.path.lexists(path) and not overwrite:
@@ -107,9 +108,8 @@ def check_destination(path: str, overwrite: bool = False) -> None:
         blocking = os.path.dirname(blocking)
     if not os.path.isdir(blocking):
         raise NotADirectoryError(f"cannot write {path}: {blocking} is a file, not a folder")
-    probe = temporary_path(path)
+    probe = os.path.join(blocking, os.path.basename(temporary_path(path)))
     try:
-        os.makedirs(folder, exist_ok=True)
         open(probe, "wb").close()
         os.remove(probe)
     except OSError as error:
@@ -125,6 +125,7 @@ def save_recording(recording: Recording, path: str, overwrite: bool = False) -> 
     check_destination(path, overwrite)
     temporary = temporary_path(path)
     try:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         with open(temporary, "wb") as f:
             np.savez_compressed(f, format=np.array(FORMAT_NAME), version=np.array(FORMAT_VERSION),
                                 meta=np.array(json.dumps(recording.meta)), **recording.arrays)
