@@ -20,6 +20,7 @@ import io
 import math
 import os
 import tempfile
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -28,6 +29,7 @@ from tqdm import tqdm
 
 from marl_crowd.config import WorldConfig, world_config
 from marl_crowd.controllers import make_controller, observed_agents, policy_world_options
+from marl_crowd.kernel_compiles import kernel_compiles
 from marl_crowd.metrics import EpisodeLog, summarize, team_summary
 from marl_crowd.world import CrowdWorld
 from policies.files import json_text, write_text_files
@@ -72,6 +74,7 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
         raise ValueError("the evaluation protocol plays one episode per robot: build its worlds with "
                          "respawn_robots off (False or None)")
     bar = tqdm(total=worlds[0].config.max_steps, desc=progress, unit="step", disable=progress is None, leave=False)
+    compiles, checked = kernel_compiles(), time.time()
     logs = [EpisodeLog() for _ in worlds]
     safety = [{"infeasible": 0.0, "steps": 0, "beta": [], "delta_r": []} for _ in worlds]
     observations = [world.reset() for world in worlds]
@@ -102,6 +105,11 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
             logs[i].add(result.episodes)
             observations[i] = result.observations
             offset += n
+        now = time.time()
+        compiling, checked = compiles.seconds(checked, now), now
+        if compiling and not bar.disable:  # a first run's kernel compilation stays out of the bar's rate and ETA
+            bar.start_t += compiling
+            bar.last_print_t += compiling
         bar.update()
     bar.close()
     runs = []

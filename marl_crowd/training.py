@@ -43,7 +43,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numba.core.event
 import torch
 import torch.distributed as dist
 from rsl_rl.runners import OnPolicyRunner
@@ -52,6 +51,7 @@ from rsl_rl.utils.logger import Logger
 from marl_crowd.config import flat_value, parse_bool, world_config
 from marl_crowd.controllers import POLICY_WORLD_OPTIONS
 from marl_crowd.distributed import current_launch, rank_device, rank_num_envs, rank_seed
+from marl_crowd.kernel_compiles import kernel_compiles
 from marl_crowd.locks import FileLock, LockedError
 from marl_crowd.methods import METHODS
 from marl_crowd.rl_env import CrowdVecEnv, vec_env
@@ -214,49 +214,6 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
 def num_actions(cfg: TrainConfig) -> int:
     """Actions of the method's actor, e.g. the 2 controls, or (``cvar_bf_latent``) the layer's 2 + 2K inputs."""
     return METHODS[cfg.method].num_actions(cfg, cfg.world_config)
-
-
-class KernelCompiles(numba.core.event.Listener):
-    """numba's kernel compilations in this process, as wall-clock intervals (``time.time()``, the
-    clock of rsl-rl's iteration times). numba reports only real compilations: a kernel it cached
-    on disk on an earlier run loads without one. The first compilation says so on stdout, since
-    the first run after a clone or an edit stalls 10-20 s in its first iteration."""
-
-    def __init__(self, announce: bool) -> None:
-        self.intervals: list[tuple[float, float]] = []
-        self.announce = announce
-        self._depth = 0  # a kernel compiles the kernels it calls inside its own compilation
-        self._start = 0.0
-
-    def on_start(self, event: numba.core.event.Event) -> None:
-        if self._depth == 0:
-            if self.announce:
-                print("compiling kernels (first run only: numba caches them) ...", flush=True)
-                self.announce = False
-            self._start = time.time()
-        self._depth += 1
-
-    def on_end(self, event: numba.core.event.Event) -> None:
-        self._depth -= 1
-        if self._depth == 0:
-            self.intervals.append((self._start, time.time()))
-
-    def seconds(self, start: float, end: float) -> float:
-        """Seconds spent compiling between ``start`` and ``end``."""
-        return sum(max(0.0, min(b, end) - max(a, start)) for a, b in self.intervals)
-
-
-_compiles: KernelCompiles | None = None
-
-
-def kernel_compiles() -> KernelCompiles:
-    """The process's one :class:`KernelCompiles`, registered with numba on the first call (only
-    rank 0 announces)."""
-    global _compiles
-    if _compiles is None:
-        _compiles = KernelCompiles(announce=current_launch().is_main)
-        numba.core.event.register("numba:compile", _compiles)
-    return _compiles
 
 
 class RunLogger(Logger):

@@ -17,6 +17,7 @@ import marl_crowd
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.config import world_kwargs_from_args
 from marl_crowd.evaluation import LABELS, METRICS, UNITS, controller_world_options, run_protocol
+from marl_crowd.kernel_compiles import kernel_compiles
 from policies.robots import describe_controllers
 
 
@@ -43,16 +44,19 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     cfg = world.config
     print(f"{args.controller} robot ({cfg.robot.model}), {cfg.pedestrians.num} {cfg.pedestrians.policy} pedestrians, "
           f"scenario {cfg.scenario}: {args.episodes} episodes, seed {args.seed} ...")
-    start = time.perf_counter()
+    start = time.time()
     metrics = run_protocol(controller, [world], name=args.controller)[0]
-    elapsed = time.perf_counter() - start
+    end = time.time()
+    compiling = kernel_compiles().seconds(start, end)
+    elapsed = end - start - compiling
     print("| metric | value |\n|---|---:|")
     for key in METRICS:
         value, unit = metrics[key], f" {UNITS[key]}" if UNITS[key] else ""
         print(f"| {LABELS[key]} | {'–' if value != value else f'{value:.2f}{unit}'} |")
     steps = int(world.steps.max())
+    compiled = f"; {compiling:.1f} s compiling kernels not counted" if compiling >= 0.05 else ""
     print(f"\n{steps} batched steps of {args.episodes} worlds in {elapsed:.1f} s "
-          f"({steps * args.episodes / elapsed:,.0f} world-steps/s with the controller)")
+          f"({steps * args.episodes / elapsed:,.0f} world-steps/s with the controller{compiled})")
     return metrics
 
 

@@ -72,3 +72,42 @@ def test_rollout_script_prints_every_episode(load_script, capsys):
     assert metrics["episodes"] == 6
     assert metrics["success_rate"] + metrics["collision_rate"] + metrics["timeout_rate"] == pytest.approx(100.0)
     assert "| SR |" in capsys.readouterr().out
+
+
+def test_the_progress_bar_leaves_kernel_compilation_out(monkeypatch):
+    """A first run compiles numba's kernels inside its first steps (10-20 s): the bar's elapsed
+    time, and so its rate and ETA, must not count that. The compilation here is announced through
+    numba's own event API, as numba's compiler does, around a 1 s stall."""
+    import time
+
+    import numba.core.event
+
+    from marl_crowd import evaluation
+
+    bars, real_tqdm = [], evaluation.tqdm
+    monkeypatch.setattr(evaluation, "tqdm", lambda *a, **k: bars.append(real_tqdm(*a, **k)) or bars[-1])
+    world = marl_crowd.make_world(4, num_pedestrians=2, seed=0)
+    inner = marl_crowd.make_controller("goal_seeking", world)
+
+    class CompilesOnFirstCall:
+        safety_pass = None
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def reset(self, mask):
+            inner.reset(mask)
+
+        def __call__(self, observations):
+            self.calls += 1
+            if self.calls == 1:
+                numba.core.event.start_event("numba:compile")
+                time.sleep(1.0)
+                numba.core.event.end_event("numba:compile")
+            return inner(observations)
+
+    start = time.time()
+    evaluation.run_protocol(CompilesOnFirstCall(), [world], progress="test")
+    wall = time.time() - start
+    elapsed = bars[0].format_dict["elapsed"]
+    assert bars[0].n > 1 and 0 < elapsed <= wall - 0.95, (elapsed, wall)

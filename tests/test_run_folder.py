@@ -19,13 +19,13 @@ import pytest
 import torch
 from rsl_rl.utils import resolve_nn_activation
 
+from marl_crowd.kernel_compiles import kernel_compiles
 from marl_crowd.locks import FileLock
 from marl_crowd.training import (
     ACTIVATIONS,
     LAST_CHECKPOINT,
     RUN_LOCK,
     TrainConfig,
-    kernel_compiles,
     latest_readable_checkpoint,
     make_runner,
     read_checkpoint,
