@@ -270,7 +270,7 @@ class CrowdRunner(OnPolicyRunner):
 
     def __init__(self, env: CrowdVecEnv, train_cfg: dict, log_dir: str | None = None, device: str = "cpu") -> None:
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
-        self.logger = RunLogger(self._keep_state, self._save_last, log_dir=log_dir, cfg=self.cfg, env_cfg=env.cfg,
+        self.logger = RunLogger(self._keep_state, self.save_last, log_dir=log_dir, cfg=self.cfg, env_cfg=env.cfg,
                                 num_envs=env.num_envs, is_distributed=self.is_distributed,
                                 gpu_world_size=self.gpu_world_size, gpu_global_rank=self.gpu_global_rank,
                                 device=device)
@@ -295,8 +295,10 @@ class CrowdRunner(OnPolicyRunner):
     def _keep_state(self, it: int) -> None:
         self.last_update = (it, copy.deepcopy(self.alg.save()))
 
-    def _save_last(self, it: int) -> None:
-        if self.logger.writer is not None:  # the process that writes the run's files
+    def save_last(self, it: int | None = None) -> None:
+        """Write the rolling ``last.pt`` (the state after the last finished update), atomically; the
+        logger calls it after every iteration ``it``. Only the process that writes the run's files does."""
+        if self.logger.writer is not None and self.last_update is not None:  # the process that writes the run's files
             save_torch_file(self._checkpoint(self.last_update[1]), os.path.join(self.logger.log_dir, LAST_CHECKPOINT))
 
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:

@@ -27,8 +27,10 @@ import io
 import json
 import os
 import select
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 import torch
@@ -50,8 +52,17 @@ def measure(method: str, num_envs: int, steps_per_env: int, iterations: int,
     while it returns True.
     """
     cfg = TrainConfig(method=method, num_envs=num_envs, steps_per_env=steps_per_env, device=device)
+    # a run folder, so that the timed iterations write what a real run writes (TensorBoard, last.pt)
+    run_dir = tempfile.mkdtemp(prefix="bench_train_")
+    try:
+        return _measure(cfg, run_dir, iterations, ready, keep_running)
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _measure(cfg: TrainConfig, run_dir: str, iterations: int, ready, keep_running) -> dict[str, float]:
     with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model architectures
-        runner, _ = make_runner(cfg)
+        runner, _ = make_runner(cfg, log_dir=run_dir)
         runner.learn(1)
     update, learn_time = runner.alg.update, [0.0]
 
@@ -64,17 +75,22 @@ def measure(method: str, num_envs: int, steps_per_env: int, iterations: int,
     if ready is not None:
         ready()
     runner.alg.update = timed_update
-    synchronize = torch.cuda.synchronize if torch.device(device).type == "cuda" else lambda: None
+    synchronize = torch.cuda.synchronize if torch.device(cfg.device).type == "cuda" else lambda: None
     synchronize()
     start, cpu = time.perf_counter(), time.process_time()
     with contextlib.redirect_stdout(io.StringIO()):
         runner.learn(iterations)
     synchronize()
     total, cpu = time.perf_counter() - start, time.process_time() - cpu
-    steps = iterations * steps_per_env * num_envs
+    steps = iterations * cfg.steps_per_env * cfg.num_envs
+    saves = []
+    for _ in range(5):  # the rolling last.pt that every iteration writes (included in the times above)
+        start = time.perf_counter()
+        runner.save_last()
+        saves.append(time.perf_counter() - start)
     result = {"steps_per_s": steps / total, "collect_s": (total - learn_time[0]) / iterations,
               "learn_s": learn_time[0] / iterations, "wall_s": total, "cpu_s": cpu,
-              "threads": torch.get_num_threads()}
+              "threads": torch.get_num_threads(), "last_save_ms": 1e3 * sorted(saves)[len(saves) // 2]}
     if keep_running is not None:
         runner.alg.update = update
         with contextlib.redirect_stdout(io.StringIO()):
@@ -221,12 +237,12 @@ def main(argv: list[str] | None = None) -> None:
 
     load = lambda x: "?" if x is None else f"{x:.2f}"  # noqa: E731
     if n == 1:
-        print("| method | env steps/s (incl. PPO update) | rollout s/it | update s/it | threads | "
-              "other load (cores) |\n|---|---:|---:|---:|---:|---:|")
+        print("| method | env steps/s (incl. PPO update) | rollout s/it | update s/it | last.pt ms | threads | "
+              "other load (cores) |\n|---|---:|---:|---:|---:|---:|---:|")
         for row in rows:
             r = row["solo"]
             print(f"| {row['method']} | {r['steps_per_s']:,.0f} | {r['collect_s']:.2f} | {r['learn_s']:.2f} | "
-                  f"{r['threads']} | {load(row['solo_others'])} |")
+                  f"{r['last_save_ms']:.1f} | {r['threads']} | {load(row['solo_others'])} |")
         return
     print(f"| method | solo env steps/s | {n} concurrent: env steps/s per process | per process / solo | "
           f"rollout s/it solo, concurrent | update s/it solo, concurrent | threads at end | "
