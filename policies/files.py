@@ -47,7 +47,7 @@ def read_torch_file(path: str | os.PathLike, what: str, keys: tuple[str, ...] | 
     :data:`STATE_DICT`: a dict of names to tensors, all finite). ``hint`` (how to make a good
     file) ends every error message.
 
-    Only tensors and plain containers are ever unpickled (never ``weights_only=False``): a pickle
+    Only tensors and plain containers are ever unpickled (``weights_only`` is never turned off): a pickle
     can call any function while it loads, so a file holding other objects is refused before one
     of them is built.
 
