@@ -264,8 +264,9 @@ class CrowdRunner(OnPolicyRunner):
     leaves holding up to 10 s of unwritten events.
 
     ``last.pt`` costs one small atomic ``torch.save`` per iteration (the state is the copy kept
-    for a Ctrl-C): at the default config (cvar_bf, 512 robots x 32 steps, 128 x 128) a 0.5 MB
-    file in 16 ms (median of 50) against 39 s per iteration on 2 busy CPU cores, 0.04 %.
+    for a Ctrl-C): at the default size (512 robots x 32 steps, 128 x 128) 4.3 ms a save against
+    1.53 s an iteration for ppo, 7.0 ms against 2.47 s for cvar_bf, about 0.3 % (one CPU thread;
+    ``scripts/bench_train.py --concurrent 1`` prints it as ``last.pt ms``).
     """
 
     def __init__(self, env: CrowdVecEnv, train_cfg: dict, log_dir: str | None = None, device: str = "cpu") -> None:
