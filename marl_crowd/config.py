@@ -86,6 +86,10 @@ def _reals(value: Any, count: int) -> bool:
     return isinstance(value, (tuple, list)) and len(value) == count and all(_finite(v) for v in value)
 
 
+#: What a single-integrator robot reports as its heading θ (``RobotConfig.heading``, docs/fidelity.md).
+ROBOT_HEADINGS = ("velocity", "code")
+
+
 @dataclass
 class RobotConfig:
     """A robot: ``single_integrator`` (u = [vx, vy]) or ``unicycle`` (u = [v, omega]).
@@ -93,6 +97,15 @@ class RobotConfig:
     ``goal_tolerance`` and ``min_start_goal_distance`` default (None) to the paper's per-model
     values: 0.3 m / 8 m for the single integrator, 0.6 m / 6 m for the unicycle; read the values
     in force from :attr:`goal_radius` and :attr:`start_goal_distance`.
+
+    ``heading`` (:data:`ROBOT_HEADINGS`): the heading θ a single integrator has, and shows in its
+    observation. ``"velocity"`` (the default for now): the direction of the executed velocity,
+    kept while the robot stands still, from the scenario's heading at reset. ``"code"``: what the
+    authors' simulator reports (``crowd_sim/env/social_nav.py``, ``_update_robot_state``), π/2 at
+    reset and 0.0 after every step. θ moves nothing (a single integrator's dynamics ignore it); it
+    changes the observation only (and, with ``observation_frame="robot"``, the frame). The
+    unicycle integrates its heading either way. The default becomes ``"code"`` once the learned
+    single-integrator results are re-made with it (issue 25; docs/fidelity.md).
     """
 
     model: str = "single_integrator"
@@ -102,10 +115,14 @@ class RobotConfig:
     lookahead: float = 0.2
     goal_tolerance: float | None = None
     min_start_goal_distance: float | None = None
+    heading: str = "velocity"
 
     def __post_init__(self) -> None:
         _require(isinstance(self.model, str) and self.model in ROBOT_MODELS, "robot.model", f"one of {ROBOT_MODELS}",
                  self.model)
+        _require(isinstance(self.heading, str) and self.heading in ROBOT_HEADINGS, "robot.heading",
+                 f"one of {ROBOT_HEADINGS} (the single integrator's theta: the velocity's direction, or the authors' "
+                 "code's pi/2 at reset and 0 after each step)", self.heading)
         _require(_finite(self.radius) and self.radius > 0, "robot.radius", "a number > 0 metres (finite)",
                  self.radius)
         _require(_finite(self.v_max) and self.v_max > 0, "robot.v_max", "a number > 0 m/s (finite)", self.v_max)
@@ -525,6 +542,7 @@ FLAT_FIELDS: dict[str, str] = {
     "lookahead": "robot.lookahead",
     "goal_tolerance": "robot.goal_tolerance",
     "min_start_goal_distance": "robot.min_start_goal_distance",
+    "robot_heading": "robot.heading",
     "num_pedestrians": "pedestrians.num",
     "pedestrian_radius": "pedestrians.radius",
     "pedestrian_speed_range": "pedestrians.speed_range",

@@ -15,8 +15,11 @@ from policies.robots import CONTROLLERS, ControllerContext, MotionGMM, RobotCont
 from policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
 
 #: World options a trained policy depends on: its observation layout and its robot.
-POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "num_obstacles",
-                        "sensing_radius", "observation_frame", "num_robot_obstacles")
+POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "robot_heading",
+                        "num_obstacles", "sensing_radius", "observation_frame", "num_robot_obstacles")
+#: The options a policy file made before they existed was trained with (what the world did then),
+#: whatever the default has become since: ``robot_heading`` (issue 25) was the velocity's.
+LEGACY_POLICY_OPTIONS = {"robot_heading": "velocity"}
 #: Flat option of each observation-layout field.
 LAYOUT_OPTIONS = {"robot_model": "robot_model", "num_obstacles": "num_obstacles", "frame": "observation_frame",
                   "num_robot_obstacles": "num_robot_obstacles"}
@@ -67,7 +70,8 @@ def observed_agents(name: str, config: WorldConfig) -> int | None:
 
 def policy_world_options(path: str) -> dict[str, Any]:
     """The flat world options (:data:`POLICY_WORLD_OPTIONS`) the policy file ``path`` was trained
-    with, as far as the file records them."""
+    with, as far as the file records them; an option the file predates is what the world did before
+    it existed (:data:`LEGACY_POLICY_OPTIONS`), not today's default."""
     from policies.actors.export import read_policy_file
 
     data = read_policy_file(path)
@@ -75,7 +79,7 @@ def policy_world_options(path: str) -> dict[str, Any]:
     options = {LAYOUT_OPTIONS[key]: value for key, value in data["layout"].items() if key in LAYOUT_OPTIONS}
     trained = {**(metadata.get("train_config") or {}).get("world", {}), **(metadata.get("world_options") or {})}
     options.update({key: value for key, value in trained.items() if key in POLICY_WORLD_OPTIONS})
-    return options
+    return {**LEGACY_POLICY_OPTIONS, **options}
 
 
 def _check_policy_layout(path: str, context: ControllerContext) -> None:

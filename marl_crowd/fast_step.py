@@ -80,7 +80,7 @@ _SAFE_SPEED = _F(safe_speed(torch.float32))  # shrink_huge's threshold
  P_TWO_PI) = range(22)
 # Indices into the int64 flags vector.
 (F_UNICYCLE, F_NOISE, F_GATE, F_CLIP, F_CODE_REWARD, F_DISCOMFORT, F_HORIZON, F_MAX_STEPS, F_K, F_K_ROBOTS,
- F_ROBOT_FRAME, F_DIST_GIVEN) = range(12)
+ F_ROBOT_FRAME, F_DIST_GIVEN, F_CODE_HEADING) = range(13)
 
 
 @intrinsic
@@ -149,7 +149,8 @@ class FusedStep:
         discomfort = code or (reward.discomfort_weight > 0 and reward.discomfort_distance > 0)
         self.flags = np.array([world.unicycle, noise.enabled, gate is not None, world.clip_noise_to_preferred_speed,
                                code, discomfort, reward.future_intrusion_steps, cfg.max_steps, obs.num_obstacles,
-                               obs.num_robot_obstacles, obs.frame == "robot", world.num_agents > CDIST_DIRECT_MAX],
+                               obs.num_robot_obstacles, obs.frame == "robot", world.num_agents > CDIST_DIRECT_MAX,
+                               world.code_heading],
                               dtype=np.int64)
         # The GMM's mode table as the batched path computes it: float32 cumsum bounds, torch's cos / sin.
         weights = torch.tensor(noise.weights, dtype=torch.float32)
@@ -354,7 +355,10 @@ def _advance(positions, velocities, headings, goals, ped_speeds, radii, nominal,
             else:
                 vx, vy = _saturated(*_shrunk(ux, uy), v_max)
                 moving = _norm(vx, vy) > _MOVING
-                new_headings[w, i] = math.atan2(vy, vx) if moving else headings[w, i]
+                if flags[F_CODE_HEADING]:  # the authors' code's theta (RobotConfig.heading)
+                    new_headings[w, i] = _F(0.0)
+                else:
+                    new_headings[w, i] = math.atan2(vy, vx) if moving else headings[w, i]
                 controls[w, i, 0], controls[w, i, 1] = vx, vy
             new_velocities[w, i, 0], new_velocities[w, i, 1] = vx, vy
             new_positions[w, i, 0] = min(max(positions[w, i, 0] + dt * vx, -wall), wall)

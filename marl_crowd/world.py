@@ -97,6 +97,8 @@ class CrowdWorld:
         self.num_pedestrians = config.pedestrians.num
         self.num_agents = self.num_robots + self.num_pedestrians
         self.unicycle = config.robot.model == "unicycle"
+        # a single integrator reporting the authors' code's θ: pi/2 at reset, 0 after each step
+        self.code_heading = not self.unicycle and config.robot.heading == "code"
         self.layout = ObservationLayout(config.observation.num_obstacles, config.observation.frame, config.robot.model,
                                         num_robot_obstacles=config.observation.num_robot_obstacles)
         self.respawns_robots = bool(config.respawn_robots)  # None (the caller's protocol) is off in the world
@@ -170,7 +172,7 @@ class CrowdWorld:
 
         self.positions[worlds] = positions
         self.goals[worlds] = goals
-        self.headings[worlds] = self.scenario.initial_headings(self.generator, positions, goals, R)
+        self.headings[worlds] = self._initial_headings(positions, goals)
         self.velocities[worlds] = 0.0
         self.preferred_speeds[worlds] = torch.cat([torch.full_like(robot_r, cfg.robot.v_max), speeds], dim=1)
         self.present[worlds] = True
@@ -185,6 +187,14 @@ class CrowdWorld:
             if group.policy is not None:
                 group.policy.reset(mask)
         return self.observations()
+
+    def _initial_headings(self, starts: Tensor, goals: Tensor) -> Tensor:
+        """(n, N) rad headings at reset of agents at ``starts`` (n, N, 2) heading for ``goals``: the
+        scenario's, the robots' pi/2 where the single integrator reports the code's θ."""
+        headings = self.scenario.initial_headings(self.generator, starts, goals, self.num_robots)
+        if self.code_heading:
+            headings[:, :self.num_robots] = math.pi / 2
+        return headings
 
     def set_state(self, **fields: Tensor) -> Tensor:
         """Overwrite parts of the state of all worlds, as at the start of an episode.
@@ -315,8 +325,12 @@ class CrowdWorld:
                 robot_pos, self.headings[:, :R], controls, cfg.robot.v_max, cfg.robot.omega_max, cfg.dt)
         else:
             new_pos, robot_vel = single_integrator_step(robot_pos, controls, cfg.robot.v_max, cfg.dt)
-            moving = robot_vel.norm(dim=-1) > 1e-6
-            new_heading = torch.where(moving, torch.atan2(robot_vel[..., 1], robot_vel[..., 0]), self.headings[:, :R])
+            if self.code_heading:  # the authors' simulator: θ = 0 after every step (RobotConfig.heading)
+                new_heading = torch.zeros_like(self.headings[:, :R])
+            else:
+                moving = robot_vel.norm(dim=-1) > 1e-6
+                new_heading = torch.where(moving, torch.atan2(robot_vel[..., 1], robot_vel[..., 0]),
+                                          self.headings[:, :R])
             controls = robot_vel
         ped_pos = self.positions[:, R:] + cfg.dt * executed
         ped_distance_before = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1)
@@ -473,7 +487,7 @@ class CrowdWorld:
         respawning = ended[worlds]
         starts, goals = self.scenario.respawn_robots(self.generator, respawning, self.positions[worlds],
                                                      self.goals[worlds, :R], self.radii[worlds], self.present[worlds])
-        headings = self.scenario.initial_headings(self.generator, starts, goals, R)
+        headings = self._initial_headings(starts, goals)
         new = respawning.unsqueeze(-1)
         self.positions[worlds, :R] = torch.where(new, starts, self.positions[worlds, :R])
         self.goals[worlds, :R] = torch.where(new, goals, self.goals[worlds, :R])

@@ -3,6 +3,7 @@ option the user typed (``num_pedestrians``), or the dotted path when the typed c
 
 import argparse
 import math
+import os
 import re
 
 import pytest
@@ -55,6 +56,8 @@ from marl_crowd.scenarios import SCENARIOS
     ({"min_start_goal_distance": 20.0}, r"min_start_goal_distance must be < 0.9 x the arena diagonal"),
     ({"arena_size": 5.0}, r"min_start_goal_distance must be < 0.9 x the arena diagonal \(6.36 m with arena_size=5.0\)"),
     ({"discount": 1.5}, r"discount must be a number in \(0, 1\]"),
+    ({"robot_heading": "compass"}, r"^robot_heading must be one of \('velocity', 'code'\) .*got 'compass' "
+                                   r"\(WorldConfig field robot.heading\)$"),
 ])
 def test_bad_values_name_the_option(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -67,7 +70,8 @@ def test_bad_values_name_the_option(kwargs, message):
 BAD_VALUES = {
     "num_robots": 0, "scenario": "maze", "arena_size": -1.0, "dt": 0.0, "max_steps": 0, "discount": 0.0,
     "robot_model": "car", "robot_radius": 0.0, "v_max": -1.0, "omega_max": 0.0, "lookahead": -0.1,
-    "goal_tolerance": 0.0, "min_start_goal_distance": -1.0, "num_pedestrians": -1, "pedestrian_radius": 0.0,
+    "goal_tolerance": 0.0, "min_start_goal_distance": -1.0, "robot_heading": "north", "num_pedestrians": -1,
+    "pedestrian_radius": 0.0,
     "pedestrian_speed_range": (0.0, 1.0), "pedestrian_policy": "zombie", "pedestrians_react_to_robots": "yes",
     "sfm_ki": 0.0, "sfm_a": -1.0, "sfm_b": 0.0, "orca_neighbor_dist": 0.0, "orca_max_neighbors": 0,
     "orca_time_horizon": 0.0, "orca_safety_space": -0.1, "orca_robot_responsibility": 1.5, "motion_noise": "on",
@@ -83,7 +87,7 @@ BAD_VALUES = {
 }
 #: Flat options whose values are strings: a number is their wrong type.
 STRING_OPTIONS = {"scenario", "robot_model", "pedestrian_policy", "observation_frame", "reward_set",
-                  "pedestrian_objective"}
+                  "pedestrian_objective", "robot_heading"}
 
 
 def test_every_option_has_a_bad_value():
@@ -138,6 +142,9 @@ def test_the_typed_config_names_the_dotted_path():
         WorldConfig(arena_size=5.0)
     with pytest.raises(ValueError, match=r"^pedestrians.policy: unknown policy 'zombie'"):
         PedestrianConfig(policy="zombie")
+    with pytest.raises(FieldError, match=r"^robot.heading must be one of \('velocity', 'code'\)") as error:
+        RobotConfig(heading="code ")
+    assert error.value.paths == ("robot.heading",)
 
 
 def test_reset_options_name_the_option():
@@ -186,6 +193,34 @@ def test_command_line_overrides_use_the_same_names():
     # a flag whose default is None (the scenario's rule) still parses as one
     args = parser.parse_args(["--gmm-clip-to-preferred-speed", "off", "--wall-half-extent", "inf"])
     assert world_kwargs_from_args(args) == {"gmm_clip_to_preferred_speed": False, "wall_half_extent": math.inf}
+    args = parser.parse_args(["--robot-heading", "code"])
+    assert world_config(**world_kwargs_from_args(args)).robot.heading == "code"
+
+
+def test_policy_files_record_the_robot_heading_and_older_ones_read_as_velocity(tmp_path):
+    """A policy trained with robot_heading="code" is evaluated with it; a file made before the option
+    existed was trained on the velocity's heading, whatever the default is now (docs/fidelity.md)."""
+    from marl_crowd.controllers import POLICY_WORLD_OPTIONS, policy_world_options
+    from marl_crowd.evaluation import controller_world_options
+    from marl_crowd.training import TrainConfig, run_world_options
+    from policies.actors.export import read_policy_file
+    from policies.files import save_torch_file
+
+    assert "robot_heading" in POLICY_WORLD_OPTIONS
+    assert run_world_options(TrainConfig(world={"robot_heading": "code"}))["robot_heading"] == "code"
+    assert run_world_options(TrainConfig())["robot_heading"] == "velocity"
+    shipped = os.path.join(os.path.dirname(__file__), "..", "docs", "reproduction", "policies",
+                           "ppo_single_integrator_s0.pt")
+    data = read_policy_file(shipped)
+    assert "robot_heading" not in data["metadata"]["world_options"]  # made before the option
+    assert policy_world_options(shipped)["robot_heading"] == "velocity"
+    data["metadata"]["world_options"]["robot_heading"] = "code"
+    trained = str(tmp_path / "code_heading.pt")
+    save_torch_file(data, trained)
+    assert policy_world_options(trained)["robot_heading"] == "code"
+    assert controller_world_options(trained, {})["robot_heading"] == "code"
+    flagged = controller_world_options(trained, {"robot_heading": "velocity"})  # a flag the user gives wins
+    assert flagged["robot_heading"] == "velocity"
 
 
 # ---------------------------------------------------------------------------- impossible worlds

@@ -69,6 +69,9 @@ CASES = {
                                                 gmm_clip_to_preferred_speed=True, scenario="random"),
     "respawn for ever, 3 robots": dict(num_robots=3, respawn_robots=True, crowd_reset="never", max_steps=20),
     "30 agents (cdist by matrix product)": dict(num_pedestrians=29, arena_size=14.0, num_obstacles=3),
+    "code heading, robot frame, respawn": dict(robot_heading="code", observation_frame="robot", num_obstacles=3,
+                                               num_robots=2, respawn_robots=True, max_steps=15, scenario="random"),
+    "code heading unicycle": dict(robot_heading="code", robot_model="unicycle", reward_set="paper_code"),
 }
 
 

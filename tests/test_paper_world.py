@@ -437,3 +437,68 @@ def test_compiled_ring_placement_equals_the_torch_rounds(monkeypatch, robot_mode
     for (p, g), (p_ref, g_ref) in zip(compiled, reference):
         assert torch.equal(p, p_ref) and torch.equal(g, g_ref)
     assert torch.equal(compiled_state, reference_state)
+
+
+# ---------------------------------------------------------------------------- the robot's heading θ
+
+THETA = 6  # the robot state's heading slot: [x, y, x_g, y_g, v_x, v_y, θ, R_r]
+
+
+def heading_runs(steps: int = 12, **options) -> tuple[list, list]:
+    """The same episodes with robot_heading "velocity" and "code": world 0's robot moves (turning), world 1's
+    stands still; per step the observations, rewards, done flags and the state."""
+    runs = []
+    for heading in ("velocity", "code"):
+        world = marl_crowd.make_world(2, seed=5, robot_heading=heading, **options)
+        trace = [(world.reset(), None, None, world.positions.clone(), world.velocities.clone(), world.headings.clone())]
+        for k in range(steps):
+            actions = torch.zeros(2, world.num_robots, 2)
+            actions[0] = torch.tensor([math.cos(0.3 * k), math.sin(0.3 * k)])
+            result = world.step(actions)
+            trace.append((result.observations, result.rewards, result.terminated | result.truncated,
+                          world.positions.clone(), world.velocities.clone(), world.headings.clone()))
+        runs.append(trace)
+    return runs[0], runs[1]
+
+
+@pytest.mark.parametrize("step_path", ["fused", "batched"])
+@pytest.mark.parametrize("scenario", ["paper", "random"])
+def test_code_heading_is_half_pi_at_reset_then_zero_and_changes_only_the_observed_theta(scenario, step_path):
+    velocity, code = heading_runs(scenario=scenario, step_path=step_path)
+    half_pi = torch.tensor(math.pi / 2)
+    assert torch.all(code[0][0][..., THETA] == half_pi)  # the authors' reset, whatever the scenario's
+    for step, (v, c) in enumerate(zip(velocity, code)):
+        if step:
+            assert torch.equal(c[0][..., THETA], torch.zeros(2, 1))  # exactly 0.0, moving or standing
+            assert torch.equal(c[5][:, 0], torch.zeros(2))
+            assert torch.equal(v[1], c[1]) and torch.equal(v[2], c[2])  # rewards, done flags
+        others = [i for i in range(v[0].shape[-1]) if i != THETA]
+        assert torch.equal(v[0][..., others], c[0][..., others]), step  # every other observed value
+        assert torch.equal(v[3], c[3]) and torch.equal(v[4], c[4])  # positions, velocities
+        assert torch.equal(v[5][:, 1:], c[5][:, 1:])  # the pedestrians' headings
+    # "velocity" (the default): the executed velocity's direction, kept while standing still
+    last = velocity[-1]
+    torch.testing.assert_close(last[0][0, 0, THETA], torch.atan2(last[4][0, 0, 1], last[4][0, 0, 0]), rtol=0, atol=0)
+    if scenario == "paper":
+        assert last[0][1, 0, THETA] == half_pi
+    assert marl_crowd.make_world(1).config.robot.heading == "velocity"
+
+
+@pytest.mark.parametrize("step_path", ["fused", "batched"])
+def test_code_heading_is_half_pi_again_when_a_robot_respawns(step_path):
+    world = marl_crowd.make_world(2, seed=1, robot_heading="code", scenario="random", num_robots=2,
+                                  respawn_robots=True, crowd_reset="never", max_steps=4, step_path=step_path)
+    world.reset()
+    for _ in range(3):
+        assert torch.all(world.step(torch.ones(2, 2, 2)).observations[..., THETA] == 0.0)
+    result = world.step(torch.ones(2, 2, 2))  # every robot times out (or collides) and starts anew
+    assert torch.all(result.truncated | result.terminated)
+    assert torch.all(result.observations[..., THETA] == torch.tensor(math.pi / 2))
+
+
+def test_the_unicycle_integrates_its_heading_whatever_robot_heading_says():
+    velocity, code = heading_runs(robot_model="unicycle")
+    for v, c in zip(velocity, code):
+        for x, y in zip(v, c):
+            assert (x is None and y is None) or torch.equal(x, y)
+    assert velocity[-1][5][0, 0] != velocity[1][5][0, 0]  # it turned
