@@ -120,9 +120,9 @@ def test_golden_transition(i, path, monkeypatch):
     close("obs pedestrian velocities", slots[:, 2:4], recorded_slots[:, 2:4], VEL_ATOL)
     close("obs pedestrian radii and masks", slots[:, 4:6], recorded_slots[:, 4:6], 0)
     if unicycle:
-        # KNOWN DIFFERENCE #2 (docs/fidelity.md, "Golden transitions"): their unicycle reports
-        # v (cos, sin)(theta after the step), though it moved along the heading before the step; ours
-        # reports the velocity it moved with. The positions agree (below); only obs[4:6] differs.
+        # KNOWN DIFFERENCE (docs/fidelity.md, "Golden transitions", the unicycle's reported velocity):
+        # theirs reports v (cos, sin)(theta after the step), though it moved along the heading before
+        # the step; ours reports the velocity it moved with. The positions agree (below); only obs[4:6] differs.
         v = float(d["post_robot_u"][0])
         theta_before, theta_after = float(d["pre_theta"]), float(d["post_theta"])
         close("ours: unicycle velocity along the pre-step heading", ours[4:6],
@@ -151,10 +151,10 @@ def test_golden_transition(i, path, monkeypatch):
         assert collision == bool(d["collision"]), "collision"
         assert truncated == bool(d["timeout"]), "timeout"
         return
-    # KNOWN DIFFERENCE #3 (docs/fidelity.md, "Golden transitions"): at step 400 their timeout is checked
-    # first -- the outcome is a timeout and the reward has no terminal or shaping term (the unicycle's
-    # control penalties and the -0.0025 step penalty stay) even if the robot collides or arrives;
-    # ours lets a collision or an arrival win, and the step keeps its terms.
+    # KNOWN DIFFERENCE (docs/fidelity.md, "Golden transitions", the timeout at step 400): their timeout
+    # is checked first -- the outcome is a timeout and the reward has no terminal or shaping term (the
+    # unicycle's control penalties and the -0.0025 step penalty stay) even if the robot collides or
+    # arrives; ours lets a collision or an arrival win, and the step keeps its terms.
     assert bool(d["done"]) and bool(d["timeout"]) and not d["success"] and not d["collision"], "their timeout rule"
     if collision:
         assert terminated and not truncated, "ours: a collision at the timeout step is a collision"
