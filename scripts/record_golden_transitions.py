@@ -8,8 +8,8 @@ fixture was made from commit ``15e2af3e638ad6dcc2334fb9cb07bcaa78e3e16a``). The 
 simulator, so run it with a Python that has their dependencies, not the project's. Their pinned
 versions, isolated from the system packages (the committed fixture was recorded with this one):
 
-    python -m venv /tmp/peer/venv_pinned
-    /tmp/peer/venv_pinned/bin/pip install "numpy==1.26.4" "gymnasium==0.29.1" "hydra-core==1.3.2" \\
+    python -m venv ../peer-venv
+    ../peer-venv/bin/pip install "numpy==1.26.4" "gymnasium==0.29.1" "hydra-core==1.3.2" \\
         "omegaconf==2.3.0" "matplotlib<3.10"
 
 (numpy 2 works too — ``python -m venv --system-site-packages`` and
