@@ -9,6 +9,7 @@ process with :func:`marl_crowd.evaluation.evaluate`.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import signal
@@ -42,6 +43,11 @@ from policies.files import save_torch_file
 #: task); a train cell adds its method's chosen tuning trial (:func:`chosen_options`): the same
 #: budget for all, only the method's own settings differ.
 COMMON_TRAIN_OPTIONS: dict[str, Any] = {"save_interval": 25}
+#: World options a learned method trains with, per robot model, where the sweep's world differs from
+#: the world's defaults: the single integrator's observed heading as the authors' code reports it
+#: (issue 25, docs/fidelity.md), which the paper's policies were trained on. Part of every train,
+#: tune and ablate cell's spec, so cells trained with the velocity's heading read as stale.
+TRAIN_WORLD_OPTIONS: dict[str, dict[str, Any]] = {"single_integrator": {"robot_heading": "code"}, "unicycle": {}}
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 TRAIN_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train.py")
 PREDICTOR_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train_predictor.py")
@@ -85,7 +91,8 @@ def train_options(cell: Cell, budget: Budget, runs_root: str | None = None,
     its method's chosen tuning trial, an ablate cell's the proposed method's and then its variant's,
     read from ``store`` (:func:`chosen_options`; an error before the tuning has run)."""
     base = {"method": cell.method, "robot_model": cell.robot_model, "seed": cell.seed,
-            "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env, **COMMON_TRAIN_OPTIONS}
+            "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env, **COMMON_TRAIN_OPTIONS,
+            **TRAIN_WORLD_OPTIONS[cell.robot_model]}
     if runs_root is not None and cell.method in NEEDS_PREDICTOR:
         base["predictor"] = predictor_path(runs_root)
     if cell.kind == "tune":
@@ -126,7 +133,9 @@ def eval_world(cell: Cell) -> dict[str, Any]:
 
 def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[str, Any]:
     """What running ``cell`` now would do; a saved result with another spec is stale. A train
-    cell's spec needs the ``store`` (its options come from the tuning results there)."""
+    cell's spec needs the ``store`` (its options come from the tuning results there); with the
+    store, a learned eval cell's spec names the policy file it evaluates by its digest
+    (:func:`policy_digest`), so that re-training a policy makes its evaluations stale."""
     if cell.kind == "train":
         return {"budget": budget.name, "train": train_options(cell, budget, store=store)}
     if cell.kind in ("tune", "ablate"):
@@ -137,7 +146,17 @@ def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[s
     return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": seeds,
             "episodes": budget.eval_episodes, "first_seed": first,
             **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {}),
+            **({"policy_sha256": policy_digest(cell, store)} if cell.seed is not None and store is not None else {}),
             **({"policy_options": DIAGNOSTIC_CASES[cell.case][1]} if cell.case in DIAGNOSTIC_CASES else {})}
+
+
+def policy_digest(cell: Cell, store: ResultStore) -> str | None:
+    """The SHA-256 of the shipped policy a learned eval cell evaluates (None before it is trained)."""
+    path = store.policy_path(_train_cell_of(cell))
+    if not os.path.isfile(path):
+        return None
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def _evaluation_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
@@ -172,6 +191,8 @@ def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
     trials) or ``unavailable`` (see :func:`available`)."""
     if available(cell):
         return "unavailable"
+    if cell.kind == "eval" and store.is_current(cell, spec(cell, budget, store)):
+        return "done"  # it names the policy it evaluated: done whatever the state of that policy's training
     tuned = _tuned_method(cell)
     if tuned is not None and chosen_options(tuned, cell.robot_model, budget, store) is None:
         return "blocked"
