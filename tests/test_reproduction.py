@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -390,3 +391,71 @@ def test_a_shipped_policy_names_its_training_paths_from_the_checkout_root(tmp_pa
     with pytest.raises(ValueError, match="not a robot policy"):  # another kind of file is not shipped
         ship_policy(str(tmp_path / "other.pt"), str(tmp_path / "shipped_other.pt"))
     assert not (tmp_path / "shipped_other.pt").exists()
+
+
+def test_single_integrator_cells_train_with_the_codes_heading_and_unicycle_cells_as_before():
+    full = ex.BUDGETS["full"]
+    for model, heading in (("single_integrator", "code"), ("unicycle", None)):
+        tune = ex.tuning_cells("ppo", model)[0]
+        assert spec(tune, full)["train"].get("robot_heading") == heading
+    # a tuning result recorded before the option was part of the spec is stale
+    tune = ex.tuning_cells("ppo", "single_integrator")[0]
+    old = {k: v for k, v in spec(tune, full)["train"].items() if k != "robot_heading"}
+    assert old != spec(tune, full)["train"]
+
+
+def test_retraining_a_policy_makes_its_evaluations_stale_and_nothing_else(tmp_path):
+    from marl_crowd.reproduction.run import policy_digest
+
+    store, full = ResultStore(str(tmp_path)), ex.BUDGETS["full"]
+    train = ex.train_cell("ppo", "single_integrator", 0)
+    cell = ex.Cell("eval", "single_integrator", row="ppo", case="default", seed=0, needs=(train.id,))
+    assert policy_digest(cell, store) is None and spec(cell, full, store)["policy_sha256"] is None
+    os.makedirs(os.path.dirname(store.policy_path(train)))
+    with open(store.policy_path(train), "wb") as f:
+        f.write(b"first policy")
+    store.write(cell, spec(cell, full, store), {"summary": {}})
+    # done by its digest even though the policy's train cell has no current result (its tuning has not run)
+    assert status(train, full, store) == "blocked" and status(cell, full, store) == "done"
+    assert spec(cell, full, store)["policy_sha256"] == hashlib.sha256(b"first policy").hexdigest()
+    for tune in ex.tuning_cells("ppo", "single_integrator"):
+        store.write(tune, spec(tune, full), {"summary": {"success_rate": {"mean": 50.0, "std": 1.0}}})
+    with open(store.policy_path(train), "wb") as f:
+        f.write(b"re-trained policy")
+    assert status(cell, full, store) == "stale" and status(train, full, store) == "todo"
+    other = ex.Cell("eval", "single_integrator", row="cbf_qp", case="default")  # a controller row: no digest
+    assert "policy_sha256" not in spec(other, full, store)
+
+
+def test_a_run_made_with_other_settings_is_not_resumed_into_a_cell(tmp_path):
+    import dataclasses
+
+    from marl_crowd.reproduction.run import check_resumable
+    from marl_crowd.training import TrainConfig
+
+    cell = ex.tuning_cells("ppo", "single_integrator")[0]
+    options = train_options(cell, SMOKE)
+    config = TrainConfig(method="ppo", num_envs=options["num_envs"], steps_per_env=options["steps_per_env"],
+                         iterations=options["iterations"], seed=0, save_interval=options["save_interval"],
+                         world={"robot_model": "single_integrator", "robot_heading": "code"})
+    (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(config)))
+    check_resumable(str(tmp_path), {**options, "iterations": 999})  # the total may differ: it is the cell's
+    with pytest.raises(ValueError, match="learning_rate 0.001 there, 0.0001 here"):
+        check_resumable(str(tmp_path), {**options, "learning_rate": 1e-4})
+    config.world.pop("robot_heading")  # made before the sweep set it: whatever the default was that day
+    (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(config)))
+    with pytest.raises(ValueError, match="robot_heading not given there, 'code' here"):
+        check_resumable(str(tmp_path), options)
+
+
+def test_the_report_lists_training_results_made_with_other_settings(tmp_path):
+    from marl_crowd.reproduction.report import not_current_section
+
+    store, full = ResultStore(str(tmp_path)), ex.BUDGETS["full"]
+    tune = ex.tuning_cells("cvar_bf", "single_integrator")[0]
+    stale = dict(spec(tune, full))
+    stale["train"] = {k: v for k, v in stale["train"].items() if k != "robot_heading"}
+    store.write(tune, stale, {"summary": {}})
+    assert f"* `{tune.id}` (stale)" in not_current_section(store, full)
+    store.write(tune, spec(tune, full), {"summary": {}}, overwrite=True)
+    assert not_current_section(store, full)[0].startswith("None")

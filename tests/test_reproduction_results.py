@@ -74,3 +74,20 @@ def test_there_are_committed_cells_to_check():
     cells = committed_default_cells()
     assert len(cells) >= 8, cells  # the optimisation rows of Table I for both robots, at least
     assert all(json.load(open(os.path.join(ROOT, "cells", f"{c}.json")))["cell"] == c for c in cells)
+
+
+def test_every_committed_learned_evaluation_names_the_policy_shipped_now():
+    # a policy re-trained without its evaluations re-made would leave tables of another policy
+    from marl_crowd.reproduction.experiment import Cell
+    from marl_crowd.reproduction.run import policy_digest
+
+    store = ResultStore(ROOT)
+    learned = {cell: result for cell, result in store.results("eval").items() if "trained_by" in result["spec"]}
+    assert len(learned) > 100
+    for cell, result in learned.items():
+        spec = result["spec"]
+        train = spec["trained_by"].split("/", 1)[1]
+        model = result["world"]["robot_model"]
+        seed = int(train.rsplit("_s", 1)[1])
+        probe = Cell("eval", model, row=spec["row"], case="default", seed=seed)
+        assert spec["policy_sha256"] == policy_digest(probe, store), cell

@@ -459,6 +459,26 @@ def compute_section(store: ResultStore, budget: Budget) -> list[str]:
     return [*lines, ""]
 
 
+def not_current_section(store: ResultStore, budget: Budget) -> list[str]:
+    """Lines listing the train, tune and ablate cells whose saved result is not what the sweep would
+    run now (stale, or blocked on tuning trials being re-made): the tables hold their policies'
+    evaluations, made with the settings those cells record."""
+    from marl_crowd.reproduction.experiment import EXPERIMENTS, all_cells
+    from marl_crowd.reproduction.run import status
+
+    lines = []
+    for cell in all_cells(budget, EXPERIMENTS):
+        if cell.kind != "eval" and store.read(cell) is not None:
+            state = status(cell, budget, store)
+            if state != "done":
+                lines.append(f"* `{cell.id}` ({state})")
+    if not lines:
+        return ["None: every training, tuning and ablation result is what the sweep runs now.", ""]
+    return ["These results were made with settings the sweep no longer uses (`python scripts/reproduce.py --list` "
+            "says why; `--redo` re-makes them). The tables evaluate the policies they shipped, so a learned row "
+            "may mix policies made with old and new settings until they are re-made:", "", *lines, ""]
+
+
 def write_report(store: ResultStore, budget: Budget) -> list[str]:
     """Write ``README.md`` (both tables and the figure's table), ``results.json``, ``density.png``
     and ``training_curves.png`` (once a training cell has run) under the store's root; returns the
@@ -508,6 +528,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
         "## CVaR runtime",
         "",
         *runtime_section(store.root),
+        "## Cells made with other settings",
+        "",
+        *not_current_section(store, budget),
         "## Cells that could not run",
         "",
         *([f"* `{cell}`: {error}" for cell, error in store.failures().items()] or ["None."]),

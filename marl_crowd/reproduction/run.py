@@ -10,6 +10,7 @@ process with :func:`marl_crowd.evaluation.evaluate`.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 import signal
@@ -247,8 +248,7 @@ def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None,
     command = [sys.executable, TRAIN_SCRIPT]
     done_iterations = 0
     if os.path.isdir(run_dir) and training.checkpoints(run_dir):
-        if training.load_config(run_dir).method != cell.method:
-            raise ValueError(f"{run_dir} holds a {training.load_config(run_dir).method} run, not {cell.method}")
+        check_resumable(run_dir, options)
         checkpoint, _ = training.latest_readable_checkpoint(run_dir)
         done_iterations = training.read_checkpoint(checkpoint)["iter"] + 1
         command += ["--resume", run_dir, "--iterations", str(options["iterations"] - done_iterations)]
@@ -272,6 +272,33 @@ def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None,
             "wall_seconds_this_call": elapsed, "resumed_from_iteration": done_iterations,
             "env_steps_per_second": steps / elapsed if steps and elapsed > 0 else None,
             "curves": {tag: values for tag, values in curves.items() if values}}
+
+
+#: Options a resumed run may differ in: the total is the cell's, the predictor's path the checkout's.
+RESUME_IGNORED_OPTIONS = ("iterations", "predictor")
+
+
+def check_resumable(run_dir: str, options: dict[str, Any]) -> None:
+    """Raise ValueError naming each training option in which the run in ``run_dir`` differs from
+    ``options`` (e.g. a run made before the sweep set ``robot_heading``): resuming it would ship a
+    policy trained with other settings under this cell's name."""
+    from marl_crowd import training
+
+    saved = training.load_config(run_dir)
+    missing = object()
+    differ = []
+    for key, value in options.items():
+        # a world option the run's command line did not give was that day's default, which may not be today's
+        there = getattr(saved, key) if hasattr(saved, key) else saved.world.get(key, missing)
+        if key not in RESUME_IGNORED_OPTIONS and (there is missing or _as_json(there) != _as_json(value)):
+            differ.append(f"{key} {'not given' if there is missing else repr(there)} there, {value!r} here")
+    if differ:
+        raise ValueError(f"{run_dir} holds a run with other settings ({'; '.join(differ)}); move it away to "
+                         "train this cell afresh")
+
+
+def _as_json(value: Any) -> Any:
+    return json.loads(json.dumps(value))
 
 
 def _flags(options: dict[str, Any]) -> list[str]:
