@@ -38,14 +38,11 @@ gymnasium versions. ``tests/test_golden_transitions.py`` reads only the file, ne
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
-import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from peer_sim import PeerSimulator  # scripts/peer_sim.py, beside this script
 
 SEEDS = (100, 200, 300, 400, 500)
 MAX_STEPS = 400
@@ -66,16 +63,9 @@ class Recorder:
     """Steps the authors' env, with taps on its internals, and collects one row per transition."""
 
     def __init__(self, repo: Path) -> None:
-        sys.path.insert(0, str(repo))
-        os.environ.setdefault("MPLCONFIGDIR", tempfile.mkdtemp())  # social_nav.py imports matplotlib
-        import hydra
+        self.peer = PeerSimulator(repo)
         from crowd_sim.env.robot.obstacle import SingleIntegrator as HumanIntegrator
-        from crowd_sim.utils import build_env, resolve_env_name
-        from omegaconf import OmegaConf
 
-        self.repo, self.hydra, self.build_env, self.resolve_env_name = repo, hydra, build_env, resolve_env_name
-        # their config.yaml uses a ${math:...} resolver that their entry points register
-        OmegaConf.register_new_resolver("math", lambda expr: eval(str(expr)), replace=True)
         self.tap: dict[str, np.ndarray] = {}
         self.rows: dict[str, list[np.ndarray]] = {}
         # The GMM is reached as a class attribute from social_nav.py, so patching the class taps it
@@ -93,10 +83,7 @@ class Recorder:
 
     def make_env(self, robot: str, gmm: bool) -> Any:
         """Their env, composed through hydra as their ``scripts/test_env.py`` does, with its taps."""
-        with self.hydra.initialize_config_dir(version_base=None, config_dir=str(self.repo / "config")):
-            cfg = self.hydra.compose(config_name="config",
-                                     overrides=[f"robot={robot}", f"env.humans.use_gmm={str(gmm).lower()}"])
-        env = self.build_env(self.resolve_env_name(cfg), render_mode=None, config=cfg)
+        env = self.peer.make_env(robot, (f"env.humans.use_gmm={str(gmm).lower()}",))
         social_force = env.sf_helper.action_for_humans
 
         def sf_tap(*a, **k):
@@ -293,10 +280,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("tests/data/golden_transitions.npz"))
     parser.add_argument("--all", action="store_true", help="keep every transition (large), not the fixture's subsample")
     args = parser.parse_args(argv)
-    repo = args.peer_repo.resolve()
-    commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
-                            check=True).stdout.strip()
-    recorder = Recorder(repo)
+    recorder = Recorder(args.peer_repo)
+    commit = recorder.peer.commit
     import gymnasium
 
     d = record_all(recorder)
