@@ -172,6 +172,20 @@ def test_unicycle_orca_velocity_matches_rvo2_and_is_tracked():
     torch.testing.assert_close(uni(obs), expected, atol=ATOL, rtol=0)
 
 
+@needs_pyrvo
+def test_standing_neighbours_are_rvo2_with_their_velocities_zeroed():
+    obs = random_observations(6, spread=2.0)
+    layout = ObservationLayout(8, "world", "single_integrator")
+    still = obs.clone()
+    still[:, 8:].view(len(obs), 8, 6)[..., 2:4] = 0.0  # the neighbours' observed velocities
+    ours = ORCARobot(context(), responsibility=0.5, neighbor_velocity="zero")(obs)
+    torch.testing.assert_close(ours, rvo2_velocities(still, layout, responsibility=0.5), atol=ATOL, rtol=0)
+    moving = ORCARobot(context(), responsibility=0.5)(obs)
+    assert (ours - moving).abs().amax() > 0.1  # the option changes what moving neighbours do
+    with pytest.raises(ValueError, match="neighbor_velocity must be 'observed' or 'zero', got 'none'"):
+        ORCARobot(context(), neighbor_velocity="none")
+
+
 def test_full_responsibility_avoids_more_than_reciprocal():
     # robot at the origin heading +x at 1.5 m/s toward (10, 0), a still agent 2 m ahead slightly left
     layout = ObservationLayout(1, "world", "single_integrator")

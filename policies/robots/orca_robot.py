@@ -15,8 +15,9 @@ One step, for every robot, from its observation alone:
   default 0 does not slow down);
 * neighbours: the observed agents strictly within ``neighbor_dist`` of the robot, the
   ``max_neighbors`` nearest of them (None: all), nearest first -- RVO2's selection;
-* one ORCA half-plane per neighbour from the current positions, the observed velocities and the
-  radii plus ``safety_space`` each (time horizon ``time_horizon``; overlapping agents separate
+* one ORCA half-plane per neighbour from the current positions, the observed velocities (with
+  ``neighbor_velocity="zero"``: none, every neighbour taken as standing) and the radii plus
+  ``safety_space`` each (time horizon ``time_horizon``; overlapping agents separate
   within the world's step ``dt``), then RVO2's linear program 2 over the disc of radius ``v_max``,
   and its linear program 3 (least violation) when the half-planes conflict; a result faster than
   ``v_max`` (float32 rounding in LP3, up to ~0.2 m/s in dense overlapping scenes, RVO2's as
@@ -63,6 +64,8 @@ from policies.robots.base import Controller, ControllerContext
 from safety.qp._parallel import launch
 
 _ZERO, _ONE, _TINY = np.float32(0.0), np.float32(1.0), np.float32(1e-9)
+#: What the robot takes as its neighbours' velocities (``ORCARobot``'s ``neighbor_velocity``).
+NEIGHBOR_VELOCITIES = ("observed", "zero")
 #: Below this ORCA speed (m/s) a unicycle has no direction to track and stands.
 STAND_SPEED = 1e-6
 
@@ -82,12 +85,17 @@ class ORCARobot(Controller):
             at the goal.
         heading_gain: 1/s (4.0), the unicycle's heading gain k_omega.
         allow_reverse: whether the unicycle may drive backwards (default False).
+        neighbor_velocity: "observed" (default) or "zero": the neighbours' velocities in the
+            half-planes are taken as zero, as if every observed agent stood still -- the one change
+            found to bring the authors' ORCA near Table I's 50.2 % (docs/baselines.md); nothing in
+            their code does it.
     """
 
     def __init__(self, context: ControllerContext, neighbor_dist: float = ORCAConfig.neighbor_dist,
                  max_neighbors: int | None = ORCAConfig.max_neighbors, time_horizon: float = ORCAConfig.time_horizon,
                  safety_space: float = ORCAConfig.safety_space, responsibility: float = 1.0,
-                 slowdown_distance: float = 0.0, heading_gain: float = 4.0, allow_reverse: bool = False) -> None:
+                 slowdown_distance: float = 0.0, heading_gain: float = 4.0, allow_reverse: bool = False,
+                 neighbor_velocity: str = "observed") -> None:
         layout, robot = context.layout, context.robot
         if layout.frame != "world" and robot.model == "single_integrator":
             raise ValueError("the ORCA robot with a single integrator needs observation_frame='world' (its controls "
@@ -105,6 +113,8 @@ class ORCARobot(Controller):
                                   ">= 0 metres"),
             "heading_gain": (heading_gain, _real(heading_gain) and heading_gain > 0, "> 0 1/s"),
             "allow_reverse": (allow_reverse, isinstance(allow_reverse, bool), "True or False"),
+            "neighbor_velocity": (neighbor_velocity, neighbor_velocity in NEIGHBOR_VELOCITIES,
+                                  " or ".join(map(repr, NEIGHBOR_VELOCITIES))),
         }
         for name, (value, ok, allowed) in checks.items():
             if not ok:
@@ -114,7 +124,7 @@ class ORCARobot(Controller):
         self.layout, self.robot, self.dt = layout, robot, context.dt
         self.neighbor_dist, self.max_neighbors, self.time_horizon = neighbor_dist, max_neighbors, time_horizon
         self.safety_space, self.responsibility, self.slowdown_distance = safety_space, responsibility, slowdown_distance
-        self.heading_gain, self.allow_reverse = heading_gain, allow_reverse
+        self.heading_gain, self.allow_reverse, self.neighbor_velocity = heading_gain, allow_reverse, neighbor_velocity
 
     @torch.inference_mode()
     def __call__(self, observations: Tensor) -> Tensor:
@@ -139,8 +149,11 @@ class ORCARobot(Controller):
         if n == 0:
             return torch.from_numpy(out)
         max_neighbors = k if self.max_neighbors is None else min(self.max_neighbors, k)
+        obstacle_vel = as_np(parts.obstacle_vel)
+        if self.neighbor_velocity == "zero":
+            obstacle_vel = np.zeros_like(obstacle_vel)
         launch(_orca_robots, n, position, as_np(parts.velocity), inflated_radii(as_np(parts.radius), self.safety_space),
-               as_np(parts.obstacle_pos), as_np(parts.obstacle_vel),
+               as_np(parts.obstacle_pos), obstacle_vel,
                inflated_radii(as_np(parts.obstacle_radius), self.safety_space), as_np(parts.obstacle_mask, torch.bool),
                preferred_velocities(position, goal, self.robot.v_max, self.slowdown_distance),
                f32(self.neighbor_dist), max_neighbors, f32(self.time_horizon), f32(self.responsibility), f32(self.dt),
