@@ -29,13 +29,13 @@ from typing import Any
 import torch
 
 from marl_crowd.drivers import assignment
+from marl_crowd.policies.observation import OBSERVATION_FRAMES, ROBOT_MODELS
+from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS
+from marl_crowd.policies.pedestrians.orca import ORCAConfig
+from marl_crowd.policies.pedestrians.sfm import SocialForceConfig
 from marl_crowd.presets import preset_options
+from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
 from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig
-from policies.observation import OBSERVATION_FRAMES, ROBOT_MODELS
-from policies.obstacle_motion import ROBOT_GMM_STDS
-from policies.pedestrians.orca import ORCAConfig
-from policies.pedestrians.sfm import SocialForceConfig
-from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
 
 
 class FieldError(ValueError):
@@ -209,7 +209,7 @@ class RobotGMMConfig:
     """The constant-velocity GMM a robot's safety layer predicts *another robot* with (the
     observation's robot slots, ``observation.num_robot_obstacles``): the modes of
     :class:`MotionNoiseConfig` (forward, left, right), by default the paper's pedestrian GMM with
-    its stds scaled by :data:`policies.obstacle_motion.ROBOT_GMM_STD_SCALE` (0.5). A model of the
+    its stds scaled by :data:`marl_crowd.policies.obstacle_motion.ROBOT_GMM_STD_SCALE` (0.5). A model of the
     safety layer only: robots are not perturbed in the world."""
 
     weights: tuple[float, ...] = PAPER_GMM_WEIGHTS

@@ -1,6 +1,6 @@
 """Robot controllers for a world: :func:`make_controller` and what a policy file says of its world.
 
-The controllers themselves, their protocol and their registry live in :mod:`policies.robots`;
+The controllers themselves, their protocol and their registry live in :mod:`marl_crowd.policies.robots`;
 this module supplies what they are built from -- a world's observation layout, robot limits and
 GMM (:func:`controller_context`) -- and reads back the world options a trained policy needs
 (:func:`policy_world_options`), so scripts can set them for the user.
@@ -11,8 +11,15 @@ from __future__ import annotations
 from typing import Any
 
 from marl_crowd.config import WorldConfig
-from policies.robots import CONTROLLERS, ControllerContext, MotionGMM, RobotController, RobotLimits, build_controller
-from policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
+from marl_crowd.policies.robots import (
+    CONTROLLERS,
+    ControllerContext,
+    MotionGMM,
+    RobotController,
+    RobotLimits,
+    build_controller,
+)
+from marl_crowd.policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
 
 #: World options a trained policy depends on: its observation layout and its robot.
 POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "robot_heading",
@@ -72,7 +79,7 @@ def policy_world_options(path: str) -> dict[str, Any]:
     """The flat world options (:data:`POLICY_WORLD_OPTIONS`) the policy file ``path`` was trained
     with, as far as the file records them; an option the file predates is what the world did before
     it existed (:data:`LEGACY_POLICY_OPTIONS`), not today's default."""
-    from policies.actors.export import read_policy_file
+    from marl_crowd.policies.actors.export import read_policy_file
 
     data = read_policy_file(path)
     metadata = data.get("metadata") or {}
@@ -84,7 +91,7 @@ def policy_world_options(path: str) -> dict[str, Any]:
 
 def _check_policy_layout(path: str, context: ControllerContext) -> None:
     # Name the flags that differ rather than print two layout dicts.
-    from policies.actors.export import read_policy_file
+    from marl_crowd.policies.actors.export import read_policy_file
 
     trained = read_policy_file(path)["layout"]
     here = context.layout.to_dict()

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
-from policies.pedestrians import LearnedPedestrian, ORCAConfig, PedestrianPolicy, SocialForceConfig
+from marl_crowd.policies.pedestrians import LearnedPedestrian, ORCAConfig, PedestrianPolicy, SocialForceConfig
 
 EXTERNAL = "external"
 

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from marl_crowd.config import MotionNoiseConfig
-from policies.geometry import rotate
+from marl_crowd.policies.geometry import rotate
 
 
 def safe_speed(dtype: torch.dtype) -> float:

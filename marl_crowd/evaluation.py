@@ -31,11 +31,11 @@ from marl_crowd.config import WorldConfig, world_config
 from marl_crowd.controllers import make_controller, observed_agents, policy_world_options
 from marl_crowd.kernel_compiles import kernel_compiles
 from marl_crowd.metrics import EpisodeLog, summarize, team_summary
+from marl_crowd.policies.files import json_text, write_text_files
+from marl_crowd.policies.robots import RobotController
+from marl_crowd.policies.robots.base import bind_worlds
+from marl_crowd.policies.robots.registry import is_policy_file, unfiltered_name
 from marl_crowd.world import CrowdWorld
-from policies.files import json_text, write_text_files
-from policies.robots import RobotController
-from policies.robots.base import bind_worlds
-from policies.robots.registry import is_policy_file, unfiltered_name
 
 #: The metrics of worlds of several robots; the markdown table shows them when a result has some.
 TEAM_METRICS = ("collision_robot_rate", "collision_pedestrian_rate", "team_success_rate", "makespan")

@@ -51,10 +51,10 @@ from torch import Tensor
 
 from marl_crowd.dynamics import safe_speed
 from marl_crowd.metrics import EpisodeRecords
-from policies.pedestrians import ORCA, SocialForce
-from policies.pedestrians import orca as orca_module
-from policies.pedestrians import sfm as sfm_module
-from policies.pedestrians.backends import use_torch
+from marl_crowd.policies.pedestrians import ORCA, SocialForce
+from marl_crowd.policies.pedestrians import orca as orca_module
+from marl_crowd.policies.pedestrians import sfm as sfm_module
+from marl_crowd.policies.pedestrians.backends import use_torch
 
 if TYPE_CHECKING:
     from marl_crowd.world import CrowdWorld, StepResult

@@ -86,7 +86,7 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-_TEMPORARY = re.compile(r"\.tmp(\d+)$")  # policies.files.temporary_path: <file>.tmp<pid>
+_TEMPORARY = re.compile(r"\.tmp(\d+)$")  # marl_crowd.policies.files.temporary_path: <file>.tmp<pid>
 
 
 def remove_stale_temporaries(folder: str) -> list[str]:

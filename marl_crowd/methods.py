@@ -54,21 +54,21 @@ def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, An
 
 def _cvar_bf(mode: str, actor: str = "cvar_barrier:CVaRBarrierActor") -> ActorEntries:
     def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
-        return {"class_name": f"policies.actors.{actor}", "mode": mode, **safety_layer_entries(cfg, world),
+        return {"class_name": f"marl_crowd.policies.actors.{actor}", "mode": mode, **safety_layer_entries(cfg, world),
                 "delta_r_scale": cfg.delta_r_scale, "learned_parameters": cfg.learned_parameters}
     return entries
 
 
 def _barriernet(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
     # the filter's fixed alpha is replaced by the learned gains, its beta_max unused (no CVaR)
-    return {"class_name": "policies.actors.barriernet:BarrierNetActor", **safety_layer_entries(cfg, world)}
+    return {"class_name": "marl_crowd.policies.actors.barriernet:BarrierNetActor", **safety_layer_entries(cfg, world)}
 
 
 def _crowdnav(predictor: ActorEntries) -> ActorEntries:
     """Entries of the CrowdNav++-style attention model (actor and critic alike), whose
-    ``predictor(cfg, world)`` is a :func:`policies.prediction.build_predictor` config."""
+    ``predictor(cfg, world)`` is a :func:`marl_crowd.policies.prediction.build_predictor` config."""
     def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
-        return {"class_name": "policies.actors.crowdnav:CrowdNavModel", "predictor": predictor(cfg, world),
+        return {"class_name": "marl_crowd.policies.actors.crowdnav:CrowdNavModel", "predictor": predictor(cfg, world),
                 "embed_dim": cfg.attention_dim, "num_heads": cfg.attention_heads}
     return entries
 
@@ -79,7 +79,7 @@ def _constant_velocity(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]
 
 def _learned_predictor(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
     # the checkpoint's content, weights included, so that a policy file needs no other file
-    from policies.prediction import read_predictor_file
+    from marl_crowd.policies.prediction import read_predictor_file
 
     checkpoint = read_predictor_file(cfg.predictor)
     spec = checkpoint["spec"]
@@ -114,7 +114,7 @@ METHODS: dict[str, Method] = {
                                 "(TrainConfig.predictor, scripts/train_predictor.py)", _crowdnav(_learned_predictor),
                                 critic=_crowdnav(_learned_predictor)),
     "ppo": Method("vanilla PPO: an MLP whose actions are the controls",
-                  lambda cfg, world: {"class_name": "policies.actors.features:PolicyMLP"}),
+                  lambda cfg, world: {"class_name": "marl_crowd.policies.actors.features:PolicyMLP"}),
 }
 
 

@@ -2,7 +2,7 @@
 
 One env per external pedestrian: env ``b * P + p`` is external pedestrian p of world b (B worlds x
 P external pedestrians), all sharing one policy (parameter sharing). Observations are
-``{"policy": (num_envs, 8 + 6 K_p)}`` (:mod:`policies.observation.pedestrian`); actions
+``{"policy": (num_envs, 8 + 6 K_p)}`` (:mod:`marl_crowd.policies.observation.pedestrian`); actions
 (num_envs, 2) are velocities in m/s, which the world saturates at each pedestrian's preferred
 speed v_pref; rewards are the world's pedestrian rewards, social or adversarial by
 ``reward.pedestrian_objective`` (:func:`marl_crowd.rewards.pedestrian_reward`).
@@ -35,10 +35,10 @@ from torch import Tensor
 from marl_crowd.config import WorldConfig, world_config
 from marl_crowd.controllers import make_controller
 from marl_crowd.evaluation import controller_world_options
+from marl_crowd.policies.pedestrians import PedestrianObservationSpec
+from marl_crowd.policies.robots import RobotController
+from marl_crowd.policies.robots.base import bind_worlds
 from marl_crowd.world import CrowdWorld, StepResult
-from policies.pedestrians import PedestrianObservationSpec
-from policies.robots import RobotController
-from policies.robots.base import bind_worlds
 
 
 class PedestrianVecEnv(VecEnv):

@@ -3,7 +3,7 @@
 The pedestrians of a world batch are the agents of a :class:`~marl_crowd.pedestrian_env.PedestrianVecEnv`
 (the robots driven by a fixed controller); :func:`make_pedestrian_runner` puts rsl-rl's PPO over it
 (:class:`~marl_crowd.training.CrowdRunner`: atomic checkpoints, TensorBoard logs). The actor is an
-MLP of the shape of :class:`~policies.pedestrians.PedestrianNet` -- the net of the learned-pedestrian
+MLP of the shape of :class:`~marl_crowd.policies.pedestrians.PedestrianNet` -- the net of the learned-pedestrian
 checkpoint -- so :func:`save_pedestrian_policy` writes a file that ``pedestrian_policy="x.pt"``
 loads anywhere; the actor's observation normaliser is folded into the first layer, and the
 Gaussian's mean is the velocity the checkpoint commands.
@@ -26,9 +26,9 @@ from torch import nn
 
 from marl_crowd.config import PEDESTRIAN_OBJECTIVES, WorldConfig, world_config
 from marl_crowd.pedestrian_env import PedestrianVecEnv, pedestrian_vec_env
+from marl_crowd.policies.pedestrians import PedestrianNet
+from marl_crowd.policies.pedestrians.learned import ACTIVATIONS
 from marl_crowd.training import CrowdRunner, ppo_algorithm_config, ppo_checks, raise_failed_checks
-from policies.pedestrians import PedestrianNet
-from policies.pedestrians.learned import ACTIVATIONS
 
 
 @dataclass
@@ -36,7 +36,7 @@ class PedestrianTrainConfig:
     """PPO for pedestrians against robots driven by ``robot_controller`` (a controller name or a
     policy file). ``world`` holds flat world options (``marl_crowd.FLAT_FIELDS``) over
     :attr:`world_options`'s defaults; ``hidden_sizes`` and ``activation`` (one of tanh, relu, elu)
-    shape the actor, a :class:`~policies.pedestrians.PedestrianNet`. The rewards of both objectives
+    shape the actor, a :class:`~marl_crowd.policies.pedestrians.PedestrianNet`. The rewards of both objectives
     are dense (progress, closing on a robot), so a short horizon (gamma 0.9, about 1 s) learns
     fastest (measured: 20 iterations of an adversary against ``goal_seeking`` raised the robot's
     collision rate with gamma 0.9, not with 0.99)."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from policies.pedestrians import ORCA, PedestrianPolicy, RVO2Reference, SocialForce
+from marl_crowd.policies.pedestrians import ORCA, PedestrianPolicy, RVO2Reference, SocialForce
 
 
 @dataclass(frozen=True)

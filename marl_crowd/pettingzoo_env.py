@@ -4,7 +4,7 @@ Agents are the externally driven ones: ``robot_0..`` always, ``pedestrian_0..`` 
 ``pedestrian_policy="external"``. A robot leaves ``agents`` when its episode ends (goal,
 collision: terminated; timeout: truncated); the episode ends for everyone once every robot has
 ended, and external pedestrians are then truncated. Observations are float32 numpy vectors (see
-:mod:`policies.observation.robot`); actions are a robot's control ([vx, vy] or [v, omega]) or a
+:mod:`marl_crowd.policies.observation.robot`); actions are a robot's control ([vx, vy] or [v, omega]) or a
 pedestrian's velocity.
 
 Robots never respawn here (``respawn_robots=True`` is refused): PettingZoo's agent lifecycle has no
@@ -28,8 +28,8 @@ from pettingzoo import ParallelEnv
 
 from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
 from marl_crowd.drivers import EXTERNAL
+from marl_crowd.policies.observation import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
 from marl_crowd.world import CrowdWorld
-from policies.observation import OBSTACLE_DIM, PEDESTRIAN_STATE_DIM
 
 RENDER_MODES = ("rgb_array",)
 _FLOAT32_MAX = float(np.finfo(np.float32).max)

@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from marl_crowd.config import RewardConfig
-from policies.observation import distances_to_others
+from marl_crowd.policies.observation import distances_to_others
 
 # The constants of the paper code's reward (its social_nav_var_num.yaml and config/robot/*.yaml).
 CODE_SUCCESS = 20.0

@@ -11,7 +11,7 @@ runs keep ~70 % of the solo speed, but a run alone then loses its second core (~
 
 So the default budget follows the load: it starts at torch's default thread count and, sampling
 ``/proc/stat`` at most every :data:`SAMPLE_INTERVAL_S` seconds when a numba kernel is launched
-(:func:`safety.qp._parallel.numba_threads`), drops to the cores other processes leave free (at
+(:func:`marl_crowd.safety.qp._parallel.numba_threads`), drops to the cores other processes leave free (at
 least one) and comes back when they are idle again. A fixed budget turns this off:
 
 * :func:`set_thread_budget` in code;
@@ -23,7 +23,7 @@ line): the budget stays the default until one is set, and the error -- the varia
 allowed values -- is raised by :func:`check_environment`, which building a world calls, and by a
 script's command line that does not give ``--threads``.
 
-Numba kernels never use more threads than torch (:mod:`safety.qp._parallel` caps them at
+Numba kernels never use more threads than torch (:mod:`marl_crowd.safety.qp._parallel` caps them at
 ``torch.get_num_threads()``), so calling ``torch.set_num_threads`` directly also bounds them, and
 turns the load-following default off.
 """
@@ -40,7 +40,7 @@ import time
 import numba
 import torch
 
-from safety.qp import _parallel
+from marl_crowd.safety.qp import _parallel
 
 ENV_VAR = "MARL_CROWD_THREADS"
 AUTO = "auto"

@@ -18,7 +18,7 @@ Methods (``TrainConfig.method``) are the registry of :mod:`marl_crowd.methods`, 
 A run directory holds rsl-rl's checkpoints (``model_<it>.pt``), the rolling ``last.pt`` (the
 last finished iteration, rewritten after each), TensorBoard logs and ``config.json``;
 :func:`export_run_policy` writes a self-contained ``policy.pt`` that
-:func:`policies.actors.load_policy` turns back into a deterministic controller. While a process
+:func:`marl_crowd.policies.actors.load_policy` turns back into a deterministic controller. While a process
 trains in it, ``train.lock`` holds its pid (:func:`lock_run_dir`).
 
 :class:`CrowdRunner` is rsl-rl's ``OnPolicyRunner`` made safe to interrupt and resume: atomic
@@ -54,10 +54,9 @@ from marl_crowd.distributed import current_launch, rank_device, rank_num_envs, r
 from marl_crowd.kernel_compiles import kernel_compiles
 from marl_crowd.locks import FileLock, LockedError
 from marl_crowd.methods import METHODS
-from marl_crowd.rl_env import CrowdVecEnv, vec_env
-from policies.actors import export_policy
-from policies.actors.cvar_barrier import LEARNED_PARAMETERS
-from policies.files import (
+from marl_crowd.policies.actors import export_policy
+from marl_crowd.policies.actors.cvar_barrier import LEARNED_PARAMETERS
+from marl_crowd.policies.files import (
     STATE_DICT,
     UnreadableFileError,
     UnsafeFileError,
@@ -65,8 +64,9 @@ from policies.files import (
     save_torch_file,
     write_json_file,
 )
-from safety.barrier import MODE_ROWS
-from safety.filter import FilterConfig
+from marl_crowd.rl_env import CrowdVecEnv, vec_env
+from marl_crowd.safety.barrier import MODE_ROWS
+from marl_crowd.safety.filter import FilterConfig
 
 #: rsl-rl's checkpoint format, and the type of each entry
 CHECKPOINT_KEYS = {"actor_state_dict": STATE_DICT, "critic_state_dict": STATE_DICT, "optimizer_state_dict": dict,
@@ -84,7 +84,7 @@ class TrainConfig:
 
     ``world`` holds flat world options (``marl_crowd.FLAT_FIELDS``). ``alpha``, ``beta_max``,
     ``delta_r_scale``, ``solver``, ``input_set``, ``mode_rows`` configure the safety layer (CVaR-BF
-    methods; ``mode_rows``: :data:`safety.barrier.MODE_ROWS`, the paper's one row per GMM mode or
+    methods; ``mode_rows``: :data:`marl_crowd.safety.barrier.MODE_ROWS`, the paper's one row per GMM mode or
     its code's smooth max); ``learned_parameters`` (:data:`LEARNED_PARAMETERS`, the methods with
     beta and Delta R heads) says which of them the policy sets -- the others are the CVaR-BF-QP
     baseline's fixed beta = 0.1 and Delta R = 0 (the ablations of docs/reproduction);
@@ -93,7 +93,7 @@ class TrainConfig:
     ``predictor`` (the learned predictor checkpoint of ``crowdnav_inferred``),
     ``prediction_horizon``, ``attention_dim`` and ``attention_heads`` configure the CrowdNav++
     methods. Every method trains with K > 1 observed agents (``world={"num_obstacles": K}``):
-    observations (N, 8 + 6K), each slot with its mask (:mod:`policies.observation.robot`).
+    observations (N, 8 + 6K), each slot with its mask (:mod:`marl_crowd.policies.observation.robot`).
     """
 
     method: str = "cvar_bf"
@@ -206,7 +206,8 @@ def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
         "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
         "algorithm": ppo_algorithm_config(cfg),
         "actor": actor,
-        "critic": {**mlp, "class_name": "policies.actors.features:PolicyMLP", **METHODS[cfg.method].critic(cfg, world)},
+        "critic": {**mlp, "class_name": "marl_crowd.policies.actors.features:PolicyMLP",
+                   **METHODS[cfg.method].critic(cfg, world)},
         "logger": "tensorboard",
     }
 
@@ -463,7 +464,7 @@ def resume(runner: CrowdRunner, checkpoint: str) -> int:
 
 def export_run_policy(runner: CrowdRunner, env: CrowdVecEnv, cfg: TrainConfig, path: str,
                       overwrite: bool = False) -> None:
-    """Write the runner's actor as a self-contained policy file (see :mod:`policies.actors.export`)."""
+    """Write the runner's actor as a self-contained policy file (see :mod:`marl_crowd.policies.actors.export`)."""
     export_policy(runner.alg.get_policy(), path, method=cfg.method, layout=env.layout,
                   actor_cfg=rsl_rl_config(cfg, env.layout)["actor"],
                   metadata={"train_config": dataclasses.asdict(cfg), "iteration": runner.current_learning_iteration,

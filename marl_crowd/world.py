@@ -38,11 +38,16 @@ from marl_crowd.drivers import build_drivers
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge, single_integrator_step, unicycle_step
 from marl_crowd.fast_step import FUSED_MAX_WORLDS, FusedStep, unsupported
 from marl_crowd.metrics import EpisodeRecords
+from marl_crowd.policies.observation import (
+    ObservationLayout,
+    distances_to_others,
+    pedestrian_observations,
+    robot_observations,
+)
+from marl_crowd.policies.pedestrians import CrowdState
 from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, Arrivals
 from marl_crowd.threads import check_environment
-from policies.observation import ObservationLayout, distances_to_others, pedestrian_observations, robot_observations
-from policies.pedestrians import CrowdState
 
 #: The largest world seed: torch's generators hold 64 bits (larger seeds overflow, negative ones alias).
 MAX_SEED = 2**64 - 1

@@ -1,6 +1,6 @@
 """The safety layer's motion model of each observed obstacle: the constant-velocity GMM
-(:func:`safety.gmm.constant_velocity_gmm`), a pedestrian's or another robot's by the kind of the
-observation slot the obstacle sits in (:attr:`~policies.observation.RobotObservation.robot_slots`)."""
+(:func:`marl_crowd.safety.gmm.constant_velocity_gmm`), a pedestrian's or another robot's by the kind of the
+observation slot the obstacle sits in (:attr:`~marl_crowd.policies.observation.RobotObservation.robot_slots`)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from collections.abc import Sequence
 
 import torch
 
-from policies.observation import RobotObservation
-from safety.gmm import PAPER_GMM_STDS, GaussianMixture, constant_velocity_gmm
+from marl_crowd.policies.observation import RobotObservation
+from marl_crowd.safety.gmm import PAPER_GMM_STDS, GaussianMixture, constant_velocity_gmm
 
 #: A 3-mode constant-velocity GMM: (weights, isotropic stds m/s, lateral_ratio).
 GMMParameters = tuple[Sequence[float], Sequence[float], float]

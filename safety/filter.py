@@ -17,7 +17,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from safety.barrier import (
+from marl_crowd.safety.barrier import (
     DEFAULT_ALPHA,
     DEFAULT_BETA_MAX,
     MODE_ROWS,
@@ -28,8 +28,8 @@ from safety.barrier import (
     cvar_barrier_rows,
     polygon_input_rows,
 )
-from safety.gmm import GaussianMixture
-from safety.qp import QPInfo, solve_qp
+from marl_crowd.safety.gmm import GaussianMixture
+from marl_crowd.safety.qp import QPInfo, solve_qp
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class FilterConfig:
             and mode with that mode's mean.
         mode_rows: with ``risk="cvar"``, ``"per_mode"`` (one row per obstacle and GMM mode, the
             paper's text) or ``"smooth_max"`` (one row per obstacle, the smooth minimum of the
-            modes' offsets, the paper's code; ``safety.barrier.cvar_barrier_rows``).
+            modes' offsets, the paper's code; ``marl_crowd.safety.barrier.cvar_barrier_rows``).
     """
 
     robot_model: RobotModel = "single_integrator"

@@ -21,9 +21,9 @@ import torch
 import marl_crowd
 from marl_crowd.cli import USER_ERRORS, make_parser, positive_int
 from marl_crowd.controllers import observed_agents
-from policies.robots import CONTROLLERS, describe_controllers
-from policies.robots.base import bind_worlds
-from policies.robots.registry import is_policy_file, required_obstacles, resolve_import_path, unfiltered_name
+from marl_crowd.policies.robots import CONTROLLERS, describe_controllers
+from marl_crowd.policies.robots.base import bind_worlds
+from marl_crowd.policies.robots.registry import is_policy_file, required_obstacles, resolve_import_path, unfiltered_name
 
 DEFAULT_NAMES = ("goal_seeking", "p_control", "cbf_qp", "cvar_bf_qp", "adaptive_cvar_bf", "orca", "goal_seeking+sf",
                  "cbf_qp[obstacles=all]", "cvar_bf_qp[obstacles=all]", "orca[obstacles=all]", "oracle")

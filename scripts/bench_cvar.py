@@ -10,7 +10,6 @@ the closed form (paper eq. 17) or with CVaR estimated from N velocity samples pe
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -20,10 +19,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 from marl_crowd.cli import make_parser, positive_float, positive_int  # noqa: E402
-from safety.barrier import control_point, cvar_barrier_rows  # noqa: E402
-from safety.gmm import constant_velocity_gmm  # noqa: E402
+from marl_crowd.safety.barrier import control_point, cvar_barrier_rows  # noqa: E402
+from marl_crowd.safety.gmm import constant_velocity_gmm  # noqa: E402
 
 OBSTACLE_COUNTS = (1, 5, 10, 20, 35)
 METHODS = {"closed form": None, "sampled N=100": 100, "sampled N=1000": 1000}

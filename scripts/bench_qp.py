@@ -1,4 +1,4 @@
-"""Benchmark safety.qp.solve_qp: µs per QP, forward and forward+backward, its three backends and qpth.
+"""Benchmark marl_crowd.safety.qp.solve_qp: µs per QP, forward and forward+backward, its three backends and qpth.
 
 Instances are the project's problem class (n = 2): a regular polygon inscribed in the speed disc
 |u| ≤ 1.5 as hard rows (4-gon for m = 7, 32-gon for m = 35), three random barrier rows (some
@@ -21,7 +21,7 @@ from collections.abc import Callable
 import torch
 
 from marl_crowd.cli import available_device, make_parser, positive_int
-from safety.qp import solve_qp
+from marl_crowd.safety.qp import solve_qp
 
 V_MAX = 1.5
 BARRIER_ROWS = 3

@@ -30,8 +30,8 @@ import torch
 import marl_crowd
 from marl_crowd.cli import USER_ERRORS, available_device, make_parser, positive_float, positive_int
 from marl_crowd.config import STEP_PATHS, PedestrianConfig, WorldConfig, world_config
-from policies.pedestrians import ORCAConfig, SocialForceConfig
-from policies.pedestrians.backends import BACKENDS
+from marl_crowd.policies.pedestrians import ORCAConfig, SocialForceConfig
+from marl_crowd.policies.pedestrians.backends import BACKENDS
 
 
 def synchronize(device: str) -> None:

@@ -43,9 +43,9 @@ from marl_crowd.cli import make_parser, positive_int
 from marl_crowd.config import world_config
 from marl_crowd.controllers import make_controller
 from marl_crowd.evaluation import controller_world_options, evaluate
+from marl_crowd.policies.files import write_json_file, write_text_file
 from marl_crowd.threads import apply_threads_argument
 from marl_crowd.world import CrowdWorld
-from policies.files import write_json_file, write_text_file
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: The optimisation rows of Table I (the oracle is privileged: it reads our world, not an observation).

@@ -27,9 +27,9 @@ from marl_crowd.config import world_config, world_kwargs_from_args
 from marl_crowd.controllers import make_controller
 from marl_crowd.devices import check_device
 from marl_crowd.evaluation import check_output, controller_world_options, evaluate, format_markdown, write_results
+from marl_crowd.policies.robots import describe_controllers
 from marl_crowd.presets import PRESETS
 from marl_crowd.world import CrowdWorld
-from policies.robots import describe_controllers
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

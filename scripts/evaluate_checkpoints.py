@@ -23,7 +23,7 @@ from typing import Any
 from marl_crowd import learning_curves, training
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.evaluation import evaluate
-from policies.files import write_atomically, write_json_file
+from marl_crowd.policies.files import write_atomically, write_json_file
 
 #: The metrics of the table and the figure, with their headers.
 COLUMNS = {"success_rate": "SR (%)", "collision_rate": "CR (%)", "timeout_rate": "TR (%)"}

@@ -18,7 +18,7 @@ from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.config import world_kwargs_from_args
 from marl_crowd.evaluation import LABELS, METRICS, UNITS, controller_world_options, run_protocol
 from marl_crowd.kernel_compiles import kernel_compiles
-from policies.robots import describe_controllers
+from marl_crowd.policies.robots import describe_controllers
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

@@ -56,8 +56,8 @@ from marl_crowd.cli import USER_ERRORS, make_parser
 from marl_crowd.config import add_world_arguments, world_kwargs_from_args
 from marl_crowd.distributed import Launch, current_launch, end_distributed, rank_threads
 from marl_crowd.locks import FileLock, remove_stale_temporaries
+from marl_crowd.policies.files import UnreadableFileError
 from marl_crowd.threads import set_thread_budget
-from policies.files import UnreadableFileError
 
 
 def parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:

@@ -21,8 +21,8 @@ from tqdm import tqdm
 
 import marl_crowd
 from marl_crowd.cli import make_parser
-from policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
-from policies.pedestrians.learned import observe
+from marl_crowd.policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
+from marl_crowd.policies.pedestrians.learned import observe
 
 
 def collect(teacher: str, num_worlds: int, steps: int, spec: PedestrianObservationSpec, seed: int,

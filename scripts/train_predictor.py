@@ -3,7 +3,7 @@
 Rolls out batched worlds (by default the paper's: SFM crowd, the paper's GMM motion noise; the
 robots stand still, which the pedestrians ignore unless told to react to robots), records the
 states, cuts them into samples -- a pedestrian's state and nearest neighbours at t, its positions
-at t + 1..t + H --, fits the predictor (:mod:`policies.prediction.learned`) by mean-squared
+at t + 1..t + H --, fits the predictor (:mod:`marl_crowd.policies.prediction.learned`) by mean-squared
 position error and saves it in the predictor checkpoint format. Held-out worlds (another seed)
 then measure the average displacement error of the learned and the constant-velocity predictor,
 on all pedestrians and on the turning ones (nominal velocity turning more than
@@ -24,8 +24,14 @@ from tqdm import tqdm
 
 import marl_crowd
 from marl_crowd.cli import make_parser, world_options
-from policies.prediction import PredictorNet, PredictorSamples, PredictorSpec, Trajectories, constant_velocity
-from policies.prediction.trajectories import displacement_error
+from marl_crowd.policies.prediction import (
+    PredictorNet,
+    PredictorSamples,
+    PredictorSpec,
+    Trajectories,
+    constant_velocity,
+)
+from marl_crowd.policies.prediction.trajectories import displacement_error
 
 
 def collect(num_worlds: int, steps: int, seed: int, **world_kwargs) -> Trajectories:

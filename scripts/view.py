@@ -29,11 +29,11 @@ from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.config import world_kwargs_from_args
 from marl_crowd.controllers import make_controller
 from marl_crowd.evaluation import controller_world_options
+from marl_crowd.policies.robots import describe_controllers
 from marl_crowd.presets import preset_options
 from marl_crowd.viewer import Session, ViewerApp, load_recording, save_recording
 from marl_crowd.viewer.access import DEFAULT_OUT_DIR, ViewerAccess, check_address
 from marl_crowd.viewer.recording import check_destination
-from policies.robots import describe_controllers
 
 ERRORS = (*USER_ERRORS, OSError)  # a file or address the command line names that cannot be used
 

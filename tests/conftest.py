@@ -44,8 +44,8 @@ def exported_policy(tmp_path):
     the actor's deterministic controls)."""
     import torch
 
+    from marl_crowd.policies.actors import load_policy
     from marl_crowd.training import export_run_policy, make_runner
-    from policies.actors import load_policy
 
     def export(cfg):
         runner, env = make_runner(cfg)

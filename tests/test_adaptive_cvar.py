@@ -8,16 +8,16 @@ import torch
 import marl_crowd
 from marl_crowd.controllers import controller_context
 from marl_crowd.evaluation import run_protocol
-from policies.observation import split_observation
-from policies.robots import CONTROLLERS, FilteredGoalSeeking, register_controller
-from policies.robots.adaptive_cvar import (
+from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.robots import CONTROLLERS, FilteredGoalSeeking, register_controller
+from marl_crowd.policies.robots.adaptive_cvar import (
     DEFAULT_BETA_GRID,
     AdaptiveCVaRGoalSeeking,
     adaptive_cvar_bf,
     collision_cone_barrier,
     distance_barrier,
 )
-from safety.cvar import cvar_coefficient
+from marl_crowd.safety.cvar import cvar_coefficient
 
 MODELS = ("single_integrator", "unicycle")
 

@@ -9,13 +9,13 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from marl_crowd.evaluation import evaluate
+from marl_crowd.policies.actors.barriernet import GAIN_MAX, GAIN_MIN, BarrierNetActor
+from marl_crowd.policies.observation import ObservationLayout
+from marl_crowd.safety import CVaRBarrierFilter
+from marl_crowd.safety.barrier import DEFAULT_ALPHA, cbf_barrier_rows, control_point, cvar_barrier_rows
+from marl_crowd.safety.filter import FilterConfig
+from marl_crowd.safety.gmm import constant_velocity_gmm
 from marl_crowd.training import TrainConfig, make_runner, num_actions, rsl_rl_config
-from policies.actors.barriernet import GAIN_MAX, GAIN_MIN, BarrierNetActor
-from policies.observation import ObservationLayout
-from safety import CVaRBarrierFilter
-from safety.barrier import DEFAULT_ALPHA, cbf_barrier_rows, control_point, cvar_barrier_rows
-from safety.filter import FilterConfig
-from safety.gmm import constant_velocity_gmm
 
 SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32))
 F64 = torch.float64

@@ -202,9 +202,9 @@ def test_policy_files_record_the_robot_heading_and_older_ones_read_as_velocity(t
     existed was trained on the velocity's heading, whatever the default is now (docs/fidelity.md)."""
     from marl_crowd.controllers import POLICY_WORLD_OPTIONS, policy_world_options
     from marl_crowd.evaluation import controller_world_options
+    from marl_crowd.policies.actors.export import read_policy_file
+    from marl_crowd.policies.files import save_torch_file
     from marl_crowd.training import TrainConfig, run_world_options
-    from policies.actors.export import read_policy_file
-    from policies.files import save_torch_file
 
     assert "robot_heading" in POLICY_WORLD_OPTIONS
     assert run_world_options(TrainConfig(world={"robot_heading": "code"}))["robot_heading"] == "code"

@@ -12,9 +12,9 @@ import torch
 
 import marl_crowd
 from marl_crowd.evaluation import run_protocol
-from policies.observation import ObservationLayout, robot_observations, split_observation
-from policies.robots import CONTROLLERS, Controller, FilteredGoalSeeking, GoalSeeking, register_controller
-from policies.robots.base import bind_worlds
+from marl_crowd.policies.observation import ObservationLayout, robot_observations, split_observation
+from marl_crowd.policies.robots import CONTROLLERS, Controller, FilteredGoalSeeking, GoalSeeking, register_controller
+from marl_crowd.policies.robots.base import bind_worlds
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -210,7 +210,7 @@ def test_goal_seeking_refuses_the_robot_frame():
 
 
 def test_controller_specs_with_options_in_brackets():
-    from policies.robots.registry import required_obstacles, split_spec
+    from marl_crowd.policies.robots.registry import required_obstacles, split_spec
 
     assert split_spec("cvar_bf_qp[beta=0.2, solver=piqp,obstacles=all]") == (
         "cvar_bf_qp", {"beta": 0.2, "solver": "piqp", "obstacles": "all"})

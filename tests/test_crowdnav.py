@@ -9,11 +9,11 @@ from tensordict import TensorDict
 
 import marl_crowd
 from marl_crowd.evaluation import evaluate
+from marl_crowd.policies.actors import load_policy
+from marl_crowd.policies.actors.crowdnav import CrowdNavModel
+from marl_crowd.policies.prediction import PredictorNet, PredictorSpec
 from marl_crowd.rewards import intrusion_penalty
 from marl_crowd.training import TrainConfig, export_run_policy, make_runner, rsl_rl_config
-from policies.actors import load_policy
-from policies.actors.crowdnav import CrowdNavModel
-from policies.prediction import PredictorNet, PredictorSpec
 
 K = 3
 SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32),

@@ -9,9 +9,9 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from marl_crowd.evaluation import evaluate
+from marl_crowd.policies.actors.attention import CVaRAttentionActor
+from marl_crowd.policies.observation import ObservationLayout
 from marl_crowd.training import TrainConfig, make_runner, num_actions, rsl_rl_config
-from policies.actors.attention import CVaRAttentionActor
-from policies.observation import ObservationLayout
 
 K = 4
 SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32),

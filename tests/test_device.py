@@ -24,11 +24,11 @@ from test_orca_torch import backend_config, world_run
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import marl_crowd
-import policies
-import safety
+import marl_crowd.policies
+import marl_crowd.safety
+from marl_crowd.safety.filter import FilterConfig
+from marl_crowd.safety.qp import solve_qp
 from marl_crowd.scenarios import SCENARIOS, Arrivals
-from safety.filter import FilterConfig
-from safety.qp import solve_qp
 
 aten = torch.ops.aten
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
@@ -48,9 +48,12 @@ _DATA_SIZED = {aten.nonzero.default, aten.masked_select.default, aten._unique2.d
                aten.unique_consecutive.default, aten._local_scalar_dense.default, aten.is_nonzero.default,
                aten.item.default}
 _INDEXING = {aten.index.Tensor, aten.index_put.default, aten.index_put_.default, aten._index_put_impl_.default}
-#: The folder of each of this project's packages (the imported ones, wherever the checkout lies) -> its name.
-_OURS = {os.path.realpath(os.path.dirname(package.__file__)): package.__name__
-         for package in (marl_crowd, policies, safety)}
+#: The folder of each of this project's packages (the imported ones, wherever the checkout lies) -> the
+#: repository folder it is (``safety`` for marl_crowd.safety), innermost first: an installed wheel nests them.
+_OURS = dict(sorted(((folder, os.path.basename(folder)) for folder in
+                     (os.path.realpath(os.path.dirname(package.__file__))
+                      for package in (marl_crowd, marl_crowd.policies, marl_crowd.safety))),
+                    key=lambda item: -len(item[0])))
 
 
 @functools.lru_cache(maxsize=None)
@@ -135,7 +138,7 @@ def test_world_step_waits_for_the_host_only_where_listed(device, policy):
 
 
 #: (module, function) of solve_qp's data checks (NaN/inf, lb <= ub, the torch solver's
-#: convergence), on by default and off with safety.qp.set_input_checks(False).
+#: convergence), on by default and off with marl_crowd.safety.qp.set_input_checks(False).
 QP_CHECK_SYNCS = {("safety/qp/layer.py", "_solve_torch"), ("safety/qp/_problem.py", "check_values")}
 #: (module, function) of the actor's remaining host syncs: checks of the safety layer's inputs
 #: (GMM weights, risk levels) that raise on a bad value, which needs the verdict on the host, and
@@ -149,7 +152,7 @@ ACTOR_SYNCS = {
 
 
 def skip_without_torch_qp(filter_too: bool = False) -> None:
-    """Skip unless safety.qp (and, with ``filter_too``, the safety filter) takes ``solver="torch"``."""
+    """Skip unless marl_crowd.safety.qp (and, with ``filter_too``, the safety filter) takes ``solver="torch"``."""
     try:
         solve_qp(torch.zeros(1, 2), torch.zeros(1, 1, 2), torch.ones(1, 1), solver="torch")
         if filter_too:
@@ -166,7 +169,7 @@ def test_torch_qp_never_waits_for_the_host(device):
                                                                                                  (64, 5)])
     inputs = [t.requires_grad_() for t in (u_nom, G, h)]
     lb = torch.full((2,), -1.5, dtype=torch.float64, device=device)
-    from safety.qp import set_input_checks
+    from marl_crowd.safety.qp import set_input_checks
 
     previous = set_input_checks(False)  # the sync-free mode: its data checks read the device
     try:

@@ -7,7 +7,7 @@ import os
 import pytest
 
 from marl_crowd.evaluation import evaluate
-from policies.files import strict_json
+from marl_crowd.policies.files import strict_json
 
 TINY = ["--method", "ppo", "--num-envs", "16", "--steps-per-env", "8", "--num-pedestrians", "4", "--hidden-dims",
         "16", "--num-learning-epochs", "1", "--num-mini-batches", "1", "--threads", "1"]

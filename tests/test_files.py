@@ -8,11 +8,11 @@ import sys
 import pytest
 import torch
 
+from marl_crowd.policies.actors import load_policy
+from marl_crowd.policies.actors.export import read_policy_file
+from marl_crowd.policies.files import UnreadableFileError, read_torch_file, save_torch_file
+from marl_crowd.policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
 from marl_crowd.training import TrainConfig, export_run_policy, make_runner, read_checkpoint, resume
-from policies.actors import load_policy
-from policies.actors.export import read_policy_file
-from policies.files import UnreadableFileError, read_torch_file, save_torch_file
-from policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
 
 TINY = dict(method="ppo", num_envs=8, steps_per_env=4, num_mini_batches=1, num_learning_epochs=1, hidden_dims=(8,),
             world={"num_pedestrians": 2})
@@ -96,7 +96,7 @@ def test_resume_from_a_bad_checkpoint_names_it(good_files, tmp_path):
 def test_read_policy_file_needs_only_torch(good_files):
     # tensordict and rsl_rl made unimportable: a script that only reads a policy's layout still works
     code = ("import sys; sys.modules['tensordict'] = sys.modules['rsl_rl'] = None\n"
-            "from policies.actors.export import read_policy_file\n"
+            "from marl_crowd.policies.actors.export import read_policy_file\n"
             f"print(read_policy_file({good_files['policy']!r})['layout']['robot_model'])")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr

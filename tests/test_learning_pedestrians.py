@@ -20,9 +20,9 @@ from marl_crowd.pedestrian_training import (
     pedestrian_net,
     save_pedestrian_policy,
 )
+from marl_crowd.policies.pedestrians import LearnedPedestrian
 from marl_crowd.rewards import pedestrian_reward
 from marl_crowd.training import TrainConfig
-from policies.pedestrians import LearnedPedestrian
 
 INF = math.inf
 SMALL = {"num_pedestrians": 3, "max_steps": 30}
@@ -133,7 +133,7 @@ def test_checkpoint_commands_the_actors_mean_and_drives_any_world(tmp_path):
 
 
 def _observations_as_trained(world, env):
-    from policies.pedestrians.learned import observe
+    from marl_crowd.policies.pedestrians.learned import observe
 
     return observe(world.crowd_state(), env.observation_spec).reshape(-1, env.observation_spec.size)
 

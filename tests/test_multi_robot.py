@@ -10,9 +10,9 @@ import marl_crowd
 from marl_crowd.config import PLACEMENT_GAP
 from marl_crowd.evaluation import evaluate, format_markdown, run_protocol
 from marl_crowd.metrics import EpisodeLog, summarize, team_summary
-from policies.observation import ObservationLayout, split_observation
-from policies.obstacle_motion import ROBOT_GMM_STDS, obstacle_gmm
-from safety.gmm import PAPER_GMM_STDS
+from marl_crowd.policies.observation import ObservationLayout, split_observation
+from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS, obstacle_gmm
+from marl_crowd.safety.gmm import PAPER_GMM_STDS
 
 GAMMA = 0.99
 STILL_PEDESTRIAN = dict(num_pedestrians=1, pedestrian_policy="external", motion_noise=False)
@@ -282,8 +282,8 @@ def test_vec_env_respawns_robots_so_none_idles():
 
 
 def test_training_with_robot_slots_and_an_old_policy_file(tmp_path):
+    from marl_crowd.policies.files import save_torch_file
     from marl_crowd.training import TrainConfig, export_run_policy, make_runner
-    from policies.files import save_torch_file
 
     world = {"num_robots": 2, "num_pedestrians": 3, "num_obstacles": 2, "num_robot_obstacles": 1,
              "robot_gmm_stds": (0.02, 0.05, 0.05)}

@@ -10,7 +10,7 @@ import torch
 
 import marl_crowd
 from marl_crowd.evaluation import run_protocol
-from policies.robots.base import bind_worlds
+from marl_crowd.policies.robots.base import bind_worlds
 
 MODELS = ("single_integrator", "unicycle")
 

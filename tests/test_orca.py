@@ -15,8 +15,8 @@ from pettingzoo.test import parallel_api_test
 
 import marl_crowd
 from marl_crowd.config import world_config
-from policies.pedestrians import ORCA, CrowdState, ORCAConfig, RVO2Reference, orca_rvo2
-from policies.pedestrians import _orca_kernels as kernels
+from marl_crowd.policies.pedestrians import ORCA, CrowdState, ORCAConfig, RVO2Reference, orca_rvo2
+from marl_crowd.policies.pedestrians import _orca_kernels as kernels
 
 ATOL = 1e-5  # m/s
 needs_pyrvo = pytest.mark.skipif(orca_rvo2.pyrvo is None, reason=f"pyrvo not importable: {orca_rvo2.PYRVO_ERROR}")

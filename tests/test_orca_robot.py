@@ -1,4 +1,4 @@
-"""The ORCA robot baseline (policies.robots.orca_robot): agreement with RVO2 (pyrvo), invariants,
+"""The ORCA robot baseline (marl_crowd.policies.robots.orca_robot): agreement with RVO2 (pyrvo), invariants,
 the unicycle's tracking law, runs in a world for both robot models, determinism.
 
 RVO2 as the reference. The robot is an RVO2 agent whose neighbours are the agents it observes; one
@@ -31,10 +31,10 @@ import torch
 import marl_crowd
 from marl_crowd.controllers import controller_context
 from marl_crowd.evaluation import run_protocol
-from policies.observation import ObservationLayout, split_observation
-from policies.pedestrians import orca_rvo2
-from policies.robots import CONTROLLERS, ControllerContext, GoalSeeking, RobotLimits, register_controller
-from policies.robots.orca_robot import ORCARobot, preferred_velocities, saturate, track_velocity
+from marl_crowd.policies.observation import ObservationLayout, split_observation
+from marl_crowd.policies.pedestrians import orca_rvo2
+from marl_crowd.policies.robots import CONTROLLERS, ControllerContext, GoalSeeking, RobotLimits, register_controller
+from marl_crowd.policies.robots.orca_robot import ORCARobot, preferred_velocities, saturate, track_velocity
 
 ATOL = 1e-5  # m/s
 LOOSE_ATOL = 1e-4  # m/s

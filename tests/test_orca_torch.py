@@ -11,9 +11,9 @@ from test_orca import SCENES, circle_scene, random_crowd, run_scene
 
 import marl_crowd
 from marl_crowd.config import PedestrianConfig, WorldConfig
-from policies.pedestrians import ORCA, CrowdState, ORCAConfig, SocialForceConfig
-from policies.pedestrians import _orca_torch as orca_torch
-from policies.pedestrians.backends import use_torch
+from marl_crowd.policies.pedestrians import ORCA, CrowdState, ORCAConfig, SocialForceConfig
+from marl_crowd.policies.pedestrians import _orca_torch as orca_torch
+from marl_crowd.policies.pedestrians.backends import use_torch
 
 ATOL = 1e-6
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

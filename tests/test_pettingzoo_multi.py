@@ -10,7 +10,7 @@ import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import marl_crowd
-from policies.pedestrians import PedestrianNet, PedestrianObservationSpec
+from marl_crowd.policies.pedestrians import PedestrianNet, PedestrianObservationSpec
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

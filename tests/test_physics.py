@@ -10,7 +10,7 @@ import marl_crowd
 from marl_crowd.config import MotionNoiseConfig
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge
 from marl_crowd.fast_step import _saturated, _shrunk
-from policies.pedestrians import CrowdState, SocialForce, SocialForceConfig
+from marl_crowd.policies.pedestrians import CrowdState, SocialForce, SocialForceConfig
 
 GAMMA = 0.99
 

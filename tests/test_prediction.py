@@ -7,9 +7,9 @@ import pytest
 import torch
 
 import marl_crowd
-from policies.files import UnreadableFileError
-from policies.observation import split_observation
-from policies.prediction import (
+from marl_crowd.policies.files import UnreadableFileError
+from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.prediction import (
     ConstantVelocityPredictor,
     LearnedPredictor,
     PredictorNet,
@@ -19,8 +19,8 @@ from policies.prediction import (
     displacement_error,
     read_predictor_file,
 )
-from policies.prediction.inputs import inputs_from_observation, inputs_from_state
-from policies.prediction.learned import checkpoint, net_from_checkpoint
+from marl_crowd.policies.prediction.inputs import inputs_from_observation, inputs_from_state
+from marl_crowd.policies.prediction.learned import checkpoint, net_from_checkpoint
 
 TRAIN = ["--num-worlds", "24", "--steps", "120", "--iterations", "500", "--batch-size", "512"]
 

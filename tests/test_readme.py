@@ -12,7 +12,7 @@ import re
 
 import pytest
 
-from policies.robots import CONTROLLERS
+from marl_crowd.policies.robots import CONTROLLERS
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"

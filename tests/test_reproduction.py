@@ -370,9 +370,9 @@ def test_recorded_commands_name_paths_from_the_checkout_root(tmp_path):
 def test_a_shipped_policy_names_its_training_paths_from_the_checkout_root(tmp_path):
     import torch
 
+    from marl_crowd.policies.actors.export import FORMAT_NAME
+    from marl_crowd.policies.files import read_torch_file, save_torch_file
     from marl_crowd.reproduction.run import ship_policy
-    from policies.actors.export import FORMAT_NAME
-    from policies.files import read_torch_file, save_torch_file
 
     (tmp_path / "scratch" / ".git").mkdir(parents=True)
     predictor = str(tmp_path / "scratch" / "runs" / "predictor.pt")

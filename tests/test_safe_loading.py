@@ -13,12 +13,12 @@ import torch
 
 from marl_crowd import make_world
 from marl_crowd.controllers import make_controller
+from marl_crowd.policies.actors.export import load_policy, read_policy_file
+from marl_crowd.policies.files import UnreadableFileError, UnsafeFileError, read_torch_file
+from marl_crowd.policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
+from marl_crowd.policies.prediction import read_predictor_file
 from marl_crowd.reproduction.run import ship_policy
 from marl_crowd.training import TrainConfig, make_runner, read_checkpoint, save_config
-from policies.actors.export import load_policy, read_policy_file
-from policies.files import UnreadableFileError, UnsafeFileError, read_torch_file
-from policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
-from policies.prediction import read_predictor_file
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHIPPED = os.path.join(ROOT, "docs", "reproduction", "policies", "ppo_single_integrator_s0.pt")
@@ -267,8 +267,37 @@ def test_a_policy_names_only_model_classes(tmp_path, class_name, why):
     assert "never_imported_module" not in sys.modules
 
 
+def test_a_legacy_class_name_loads_as_todays_class(tmp_path):
+    # files written while the packages were top-level (the shipped ones) name policies.X
+    from marl_crowd.policies.actors.features import PolicyMLP
+
+    assert torch.load(SHIPPED, weights_only=True)["actor_cfg"]["class_name"] == "policies.actors.features:PolicyMLP"
+    assert read_policy_file(SHIPPED)["actor_cfg"]["class_name"] == "marl_crowd.policies.actors.features:PolicyMLP"
+    renamed = policy_variant(tmp_path, "renamed", lambda data: data["actor_cfg"].update(
+        class_name="marl_crowd.policies.actors.features:PolicyMLP"))
+    legacy, current = load_policy(SHIPPED), load_policy(renamed)
+    assert type(legacy.actor) is type(current.actor) is PolicyMLP
+    observations = torch.randn(5, read_policy_file(SHIPPED)["obs_dim"], generator=torch.Generator().manual_seed(0))
+    assert torch.equal(legacy(observations), current(observations))
+
+
+def test_a_legacy_class_name_never_imports_a_top_level_module(tmp_path, monkeypatch):
+    # a top-level "policies" may now be anyone's package: the old name maps into marl_crowd, never to it
+    marker = tmp_path / "IMPORTED"
+    package = tmp_path / "site" / "policies"
+    package.mkdir(parents=True)
+    (package / "__init__.py").write_text("")
+    (package / "evil.py").write_text(f"open({str(marker)!r}, 'w').close()\nimport torch\n\n\n"
+                                     "class Actor(torch.nn.Module):\n    pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path / "site"))
+    path = policy_variant(tmp_path, "evil", lambda data: data["actor_cfg"].update(class_name="policies.evil:Actor"))
+    with pytest.raises(UnreadableFileError, match="its model class 'marl_crowd.policies.evil:Actor' does not resolve"):
+        load_policy(path)
+    assert not marker.exists() and "policies.evil" not in sys.modules
+
+
 def test_predictor_and_pedestrian_weights_are_checked(tmp_path):
-    from policies.prediction import PredictorNet, PredictorSpec
+    from marl_crowd.policies.prediction import PredictorNet, PredictorSpec
 
     net = PredictorNet(PredictorSpec(hidden_sizes=(8,)))
     net.mlp[0].weight.data[0, 0] = float("nan")

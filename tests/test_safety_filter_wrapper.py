@@ -7,9 +7,9 @@ import torch
 
 import marl_crowd
 from marl_crowd.evaluation import evaluate
-from policies.observation import split_observation
-from policies.robots import Controller, SafetyFiltered, register_controller
-from safety import constant_velocity_gmm
+from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.robots import Controller, SafetyFiltered, register_controller
+from marl_crowd.safety import constant_velocity_gmm
 
 
 class RandomControls(Controller):

@@ -1,4 +1,4 @@
-"""The process thread budget (marl_crowd.threads) and the numba launch cap (safety.qp._parallel)."""
+"""The process thread budget (marl_crowd.threads) and the numba launch cap (marl_crowd.safety.qp._parallel)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from marl_crowd import threads
-from safety.qp import _parallel
+from marl_crowd.safety.qp import _parallel
 
 CPUS = os.cpu_count() or 1
 
@@ -77,7 +77,7 @@ def test_small_batches_run_on_the_calling_thread():
 
 def test_pedestrian_kernels_follow_the_budget(monkeypatch):
     """SFM and ORCA launch their parallel kernels under the same cap."""
-    from policies.pedestrians import _orca_kernels, sfm
+    from marl_crowd.policies.pedestrians import _orca_kernels, sfm
 
     used = []
     real = _parallel.numba_threads

@@ -13,8 +13,8 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from marl_crowd.policies.actors import load_policy
 from marl_crowd.training import checkpoints, read_checkpoint
-from policies.actors import load_policy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--method", "ppo", "--num-envs", "16", "--steps-per-env", "8", "--num-pedestrians", "4", "--hidden-dims", "32",

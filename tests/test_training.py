@@ -15,8 +15,8 @@ from tensordict import TensorDict
 
 import marl_crowd
 from marl_crowd import vec_env
+from marl_crowd.policies.actors import load_policy
 from marl_crowd.training import TrainConfig, latest_checkpoint, make_runner, resume
-from policies.actors import load_policy
 
 SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32))
 
@@ -28,7 +28,7 @@ def head_rows(actor):
 
 
 def count_qp_calls(monkeypatch):
-    import policies.actors.cvar_barrier as module
+    import marl_crowd.policies.actors.cvar_barrier as module
 
     calls = {"grad": 0, "no_grad": 0}
     original = module.CVaRBarrierFilter.__call__
@@ -179,8 +179,8 @@ def test_export_reproduces_actions(tmp_path):
 @pytest.mark.parametrize("method", ["ppo", "cvar_bf"])
 def test_held_unseen_inputs_ignore_what_never_varied_in_training(method, tmp_path):
     from marl_crowd import make_controller
+    from marl_crowd.policies.observation.robot import OBSTACLE_RADIUS, RADIUS, ROBOT_STATE_DIM
     from marl_crowd.training import export_run_policy
-    from policies.observation.robot import OBSTACLE_RADIUS, RADIUS, ROBOT_STATE_DIM
 
     cfg = TrainConfig(method=method, **SMALL)
     runner, env = make_runner(cfg)
@@ -324,7 +324,7 @@ def test_logs_have_no_nan_when_no_episode_ended(max_steps, tmp_path):
 @pytest.mark.slow
 def test_cvar_bf_training_improves_success_rate():
     from marl_crowd.evaluation import run_protocol
-    from policies.actors.export import RobotPolicy
+    from marl_crowd.policies.actors.export import RobotPolicy
 
     cfg = TrainConfig(method="cvar_bf", num_envs=256, steps_per_env=32, seed=0)
     runner, env = make_runner(cfg)

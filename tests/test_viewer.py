@@ -24,13 +24,13 @@ import torch
 viser = pytest.importorskip("viser")
 
 import marl_crowd  # noqa: E402
+from marl_crowd.policies.robots import FilteredGoalSeeking, GoalSeeking  # noqa: E402
 from marl_crowd.presets import PRESETS  # noqa: E402
 from marl_crowd.viewer import Session, ViewerApp, load_recording, save_recording  # noqa: E402
 from marl_crowd.viewer.access import ViewerAccess  # noqa: E402
 from marl_crowd.viewer.app import CAMERA_FOV  # noqa: E402
 from marl_crowd.viewer.recording import FRAME_FIELDS, SUCCESS  # noqa: E402
 from marl_crowd.viewer.scene import AGENT_HEIGHT  # noqa: E402
-from policies.robots import FilteredGoalSeeking, GoalSeeking  # noqa: E402
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome")
 
@@ -168,7 +168,7 @@ def test_controller_by_import_path(server, tmp_path, monkeypatch):
     """An import path the command line offers (the only way to one) drives the robots."""
     (tmp_path / "viewer_user_controllers.py").write_text(
         "import torch\n"
-        "from policies.robots import Controller\n\n"
+        "from marl_crowd.policies.robots import Controller\n\n"
         "class Still(Controller):\n"
         "    def __init__(self, context):\n"
         "        pass\n\n"

@@ -32,7 +32,7 @@ CASES: dict[str, dict[str, Any]] = {
     **{f"density_{n}": {"num_pedestrians": n} for n in DENSITIES if n != 20},  # 20 is "default"
 }
 #: Diagnostic cases, not the paper's: name -> (the case whose world and paper values it shares, the
-#: learned policies' options there; policy-file options, ``policies.robots.registry``). Only
+#: learned policies' options there; policy-file options, ``marl_crowd.policies.robots.registry``). Only
 #: learned rows are evaluated in them. ``ood_large_held`` is case III with the policy's observation
 #: normaliser mapping the pedestrian radius, constant in training, to its training value
 #: (``hold_unseen_inputs``): the network sees the world change but not a 10-sigma input; the safety

@@ -15,6 +15,7 @@ import os
 from typing import Any
 
 from marl_crowd.evaluation import label
+from marl_crowd.policies.files import write_json_file, write_text_file
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
     ABLATIONS,
@@ -42,7 +43,6 @@ from marl_crowd.reproduction.paper import (
     TABLE_II_METRICS,
 )
 from marl_crowd.reproduction.store import ResultStore
-from policies.files import write_json_file, write_text_file
 
 CASE_LABELS = {"ood_orca": "I (ORCA pedestrians)", "ood_dense": "II (30 pedestrians)",
                "ood_large": "III (radius 0.5 m)", "ood_large_held": "III, unseen inputs held*"}

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import marl_crowd
+from marl_crowd.policies.actors.export import read_policy_content
+from marl_crowd.policies.files import save_torch_file
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
     ABLATIONS,
@@ -37,8 +39,6 @@ from marl_crowd.reproduction.experiment import (
     tuning_ids,
 )
 from marl_crowd.reproduction.store import ResultStore
-from policies.actors.export import read_policy_content
-from policies.files import save_torch_file
 
 #: Training options every learned method gets on top of ``TrainConfig``'s defaults (the paper's
 #: task); a train cell adds its method's chosen tuning trial (:func:`chosen_options`): the same

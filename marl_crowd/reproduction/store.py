@@ -19,8 +19,8 @@ import os
 from typing import Any
 
 from marl_crowd.locks import FileLock
+from marl_crowd.policies.files import write_json_file, write_text_file
 from marl_crowd.reproduction.experiment import Cell
-from policies.files import write_json_file, write_text_file
 
 STATUSES = ("done", "todo", "stale", "failed", "blocked", "unavailable")
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from policies.files import temporary_path
+from marl_crowd.policies.files import temporary_path
 
 FORMAT_NAME = "marl_crowd.episode"
 FORMAT_VERSION = 1

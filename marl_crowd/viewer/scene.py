@@ -15,8 +15,8 @@ import numpy as np
 import torch
 import viser
 
+from marl_crowd.safety.gmm import constant_velocity_gmm
 from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame
-from safety.gmm import constant_velocity_gmm
 
 #: RGB colours, chosen far apart in hue so a screenshot can be checked pixel by pixel.
 COLOURS = {

@@ -14,10 +14,10 @@ import torch
 
 from marl_crowd.config import SWAPPABLE, flat_value, world_config
 from marl_crowd.controllers import make_controller
+from marl_crowd.policies.robots.base import bind_worlds
 from marl_crowd.presets import preset_options
 from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame, Recording
 from marl_crowd.world import CrowdWorld, StepResult
-from policies.robots.base import bind_worlds
 
 
 class Session:

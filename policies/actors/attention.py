@@ -19,7 +19,7 @@ attention, Liu et al. 2023, much smaller):
 So the actor is permutation-equivariant over the slots (permuting the slots permutes beta_i and
 Delta R_i, leaves u_nom unchanged) and blind to what an empty slot holds: empty slots take no part
 in the attention, the normaliser (statistics of the observed slots only, shared by all slots) or
-the risk budget (:class:`~policies.actors.cvar_barrier.CVaRBarrierActor` with
+the risk budget (:class:`~marl_crowd.policies.actors.cvar_barrier.CVaRBarrierActor` with
 ``ignore_empty_slots``: ``beta_i`` softmax over the observed slots, sum beta_i <= beta_max, and
 ``beta = Delta R = 0`` for empty ones). Both modes of the layer work as for the MLP actor; in
 ``latent`` mode PPO's Gaussian has one learned std per slot, the only part that is not shared.
@@ -34,9 +34,9 @@ from rsl_rl.modules import MLP, EmpiricalNormalization
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-from policies.actors.cvar_barrier import CVaRBarrierActor
-from policies.geometry import rotate
-from policies.observation import RobotObservation, split_observation
+from marl_crowd.policies.actors.cvar_barrier import CVaRBarrierActor
+from marl_crowd.policies.geometry import rotate
+from marl_crowd.policies.observation import RobotObservation, split_observation
 
 
 def robot_features(parts: RobotObservation, relative: bool, heading: bool) -> Tensor:

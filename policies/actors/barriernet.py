@@ -7,16 +7,16 @@ The heads are ``u_nom`` and one gain logit ``l_i`` per obstacle slot; the gains 
 
 (their code: ``4 sigmoid(.)``, in (0, 4); here floored at ``gain_min`` = 0.1 /s so a gain never
 underflows to 0, and ``sigmoid(0)`` gives about the fixed layer's alpha = 2). The QP is the
-CBF-QP of :mod:`safety` (``risk="deterministic"``: ``sigma = 0``, one row per obstacle with the
+CBF-QP of :mod:`marl_crowd.safety` (``risk="deterministic"``: ``sigma = 0``, one row per obstacle with the
 GMM's mixture-mean velocity, margin ``Delta R = 0``) with ``alpha_i`` in place of the fixed gain:
 
     u_bar = argmin ½||u - u_nom||²  s.t.  L_g h_i u - grad_i^T v_i + alpha_i h_i >= 0,  u in U.
 
 It is the proposed actor without CVaR and without Delta R, so it shares that actor's machinery
-(:class:`~policies.actors.safety_layer.SafetyLayerActor`): PPO's Gaussian over ``u_bar``
+(:class:`~marl_crowd.policies.actors.safety_layer.SafetyLayerActor`): PPO's Gaussian over ``u_bar``
 (``through_layer``), its loss differentiated through the QP (implicit gradients) into both heads.
 
-What it reports (:class:`~policies.safety_pass.SafetyPass`, the evaluation's columns): ``beta`` is
+What it reports (:class:`~marl_crowd.policies.safety_pass.SafetyPass`, the evaluation's columns): ``beta`` is
 NaN (a CBF-QP has no risk level, as for the ``cbf_qp`` baseline; the mean-beta column reads nan),
 ``delta_r`` is 0 m (its margin), the infeasibility rate is the CBF-QP's. The learned gains are in
 :attr:`LayerOutput.alpha` and in the training logs (``/safety/alpha``, mean over observed slots).
@@ -28,8 +28,8 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from policies.actors.safety_layer import LayerOutput, SafetyLayerActor
-from policies.observation import RobotObservation
+from marl_crowd.policies.actors.safety_layer import LayerOutput, SafetyLayerActor
+from marl_crowd.policies.observation import RobotObservation
 
 #: Range (1/s) of the learned class-K gains: BarrierNet's code's 4 sigmoid(.), floored at 0.1.
 GAIN_MIN, GAIN_MAX = 0.1, 4.0

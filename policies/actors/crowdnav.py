@@ -6,7 +6,7 @@ From the robot observation (N, 8 + 6K) the model builds
   goal in the heading frame, ``cos theta``, ``sin theta`` (N, 9);
 * K **human tokens** (N, K, 2 (H + 1) + 3): each observed agent's current and H predicted
   positions relative to the robot (their ``spatial_edges``), its velocity and radius. The
-  predictions come from the model's predictor (:mod:`policies.prediction`): constant velocity
+  predictions come from the model's predictor (:mod:`marl_crowd.policies.prediction`): constant velocity
   (``crowdnav_cv``) or the learned one (``crowdnav_inferred``, frozen weights inside the model).
 
 and encodes them as theirs does: an MLP embedding of each human token, **human-human**
@@ -17,7 +17,7 @@ input of rsl-rl's MLP head. Empty slots (mask 0) are masked out of both attentio
 never reach the output -- and with no agent in view the human part is zero.
 
 Their GRU (``EndRNN``) is left out: the predictor needs no history (the slots are re-sorted by
-distance each step, see :mod:`policies.prediction.learned`) and the observation holds every
+distance each step, see :mod:`marl_crowd.policies.prediction.learned`) and the observation holds every
 velocity, so the model is feed-forward and the exported policy has no memory to reset. Their sizes
 (attention 512, 8 heads, embeddings 64-256) are scaled down to ``embed_dim`` (default 64) and
 ``num_heads`` (4) for CPU batches of thousands of robots.
@@ -37,8 +37,8 @@ from rsl_rl.modules import EmpiricalNormalization
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-from policies.observation import ObservationLayout, RobotObservation, split_observation
-from policies.prediction import build_predictor
+from marl_crowd.policies.observation import ObservationLayout, RobotObservation, split_observation
+from marl_crowd.policies.prediction import build_predictor
 
 ROBOT_TOKEN_DIM, HEADING_TOKEN_DIM = 5, 4
 
@@ -46,7 +46,7 @@ ROBOT_TOKEN_DIM, HEADING_TOKEN_DIM = 5, 4
 class CrowdNavModel(MLPModel):
     """rsl-rl model (actor with ``distribution_cfg``, or critic) over robot and human tokens.
 
-    ``predictor``: a :func:`policies.prediction.build_predictor` config; ``embed_dim``: width of
+    ``predictor``: a :func:`marl_crowd.policies.prediction.build_predictor` config; ``embed_dim``: width of
     the embeddings and attentions; ``num_heads``: heads of the human-human attention.
     """
 

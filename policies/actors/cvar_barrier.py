@@ -1,6 +1,6 @@
 """The proposed actor: an MLP whose outputs (u_nom, beta_i, Delta R_i) feed the CVaR-BF-QP.
 
-Two ways to put PPO's Gaussian around it (:mod:`policies.actors.safety_layer`, docs/design.md,
+Two ways to put PPO's Gaussian around it (:mod:`marl_crowd.policies.actors.safety_layer`, docs/design.md,
 "Training through the layer"):
 
 * ``mode="through_layer"`` (default): the MLP heads give ``u_nom``, ``beta`` and ``delta_r``; the
@@ -17,12 +17,12 @@ softmax([l_1..l_K, 0])[:K]`` (so ``beta_i >= beta_min`` and ``sum beta_i < beta_
 keeps both heads (``"both"``, the method), or fixes one or both at the CVaR-BF-QP baseline's values
 (beta = :data:`FIXED_BETA` split over the observed slots, Delta R = 0): the paper's implied ablations
 "learned beta only", "learned Delta R only" and "u_nom only". With ``ignore_empty_slots`` (the attention
-actor, :mod:`policies.actors.attention`) empty slots are left out of the softmax and get
+actor, :mod:`marl_crowd.policies.actors.attention`) empty slots are left out of the softmax and get
 ``beta = delta_r = 0``, so what an empty slot holds changes nothing.
 
 The actor is an rsl-rl ``MLPModel`` (constructed by rsl-rl's PPO from a config dict), so the
 runner, storage, logging and checkpoints are rsl-rl's own; like the other models it appends
-relative-position features to its input (:mod:`policies.actors.features`).
+relative-position features to its input (:mod:`marl_crowd.policies.actors.features`).
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from policies.actors.safety_layer import MODES, LayerOutput, SafetyLayerActor
-from policies.observation import RobotObservation
-from safety import CVaRBarrierFilter
+from marl_crowd.policies.actors.safety_layer import MODES, LayerOutput, SafetyLayerActor
+from marl_crowd.policies.observation import RobotObservation
+from marl_crowd.safety import CVaRBarrierFilter
 
 # the names this module had before the shared machinery moved to safety_layer
 __all__ = ["FIXED_BETA", "LEARNED_PARAMETERS", "MODES", "CVaRBarrierActor", "CVaRBarrierFilter", "LayerOutput"]

@@ -22,16 +22,19 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
-from policies.observation import ObservationLayout
-from policies.safety_pass import SafetyPass
+from marl_crowd.policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
+from marl_crowd.policies.observation import ObservationLayout
+from marl_crowd.policies.safety_pass import SafetyPass
 
 FORMAT_NAME = "marl_crowd.robot_policy"
 FORMAT_VERSION = 1
 FILE_KEYS = {"method": str, "layout": dict, "actor_cfg": dict, "obs_dim": int, "num_actions": int,
              "state_dict": STATE_DICT, "metadata": dict}
 #: Packages whose model classes a policy file may name (``class_name``) though nothing imported them yet.
-MODEL_PACKAGES = ("policies", "rsl_rl")
+MODEL_PACKAGES = ("marl_crowd.policies", "rsl_rl")
+#: Top-level packages of earlier releases, now ``marl_crowd.<name>``: the files they wrote (the shipped
+#: policies among them) name their classes ``policies.actors...``, which :func:`current_class_name` maps.
+LEGACY_PACKAGES = ("policies", "safety")
 HINT = "export one with scripts/train.py --export RUN_DIR or marl_crowd.training.export_run_policy"
 
 
@@ -51,7 +54,7 @@ def export_policy(actor: torch.nn.Module, path: str, method: str, layout: dict, 
 class RobotPolicy:
     """A loaded policy: ``policy(observations (N, D)) -> controls (N, 2)``, deterministic.
 
-    A robot controller (``policies.robots.base.RobotController``): after each call
+    A robot controller (``marl_crowd.policies.robots.base.RobotController``): after each call
     ``safety_pass`` is what the actor's safety layer did (None for an actor without one).
     """
 
@@ -83,7 +86,7 @@ class RobotPolicy:
 
 def read_policy_content(path: str) -> dict:
     """The content of a policy file as saved, checked: only tensors and plain containers (see
-    :func:`~policies.files.read_torch_file`), every entry of its type, finite weights.
+    :func:`~marl_crowd.policies.files.read_torch_file`), every entry of its type, finite weights.
     UnreadableFileError names what is wrong."""
     return read_torch_file(path, "robot policy", keys=FILE_KEYS, format_name=FORMAT_NAME, version=FORMAT_VERSION,
                            hint=HINT)
@@ -92,14 +95,36 @@ def read_policy_content(path: str) -> dict:
 def read_policy_file(path: str) -> dict:
     """The checked content of a policy file (layout, metadata, ...) without building its actor;
     needs only torch. The layout gets the fields added since the file was written, at their
-    defaults (``num_robot_obstacles`` = 0), so it compares equal to the world's."""
+    defaults (``num_robot_obstacles`` = 0), so it compares equal to the world's, and the actor
+    config's class names are today's (:func:`current_class_names`)."""
     data = read_policy_content(path)
+    data["actor_cfg"] = current_class_names(data["actor_cfg"])
     try:
         data["layout"] = ObservationLayout.from_dict(data["layout"]).to_dict()
     except (TypeError, ValueError, KeyError) as error:
         raise UnreadableFileError(f"{path} is not a readable robot policy: its layout {data['layout']!r} is not an "
                                   f"observation layout ({error}); {HINT}") from error
     return data
+
+
+def current_class_name(name: Any) -> Any:
+    """``policies.X`` -> ``marl_crowd.policies.X`` (and ``safety.X``), the path of the same class
+    since the packages moved under ``marl_crowd``; any other value as it is. Never the legacy
+    top-level module: that name now belongs to whatever else is installed as ``policies``."""
+    if isinstance(name, str) and name.partition(":")[0].split(".")[0] in LEGACY_PACKAGES:
+        return f"marl_crowd.{name}"
+    return name
+
+
+def current_class_names(cfg: Any) -> Any:
+    """``cfg`` (a model config: dicts and lists) with every ``class_name`` entry through
+    :func:`current_class_name`; a new object, ``cfg`` is left as it is."""
+    if isinstance(cfg, dict):
+        return {key: current_class_name(value) if key == "class_name" else current_class_names(value)
+                for key, value in cfg.items()}
+    if isinstance(cfg, (list, tuple)):
+        return type(cfg)(current_class_names(item) for item in cfg)
+    return cfg
 
 
 def check_model_classes(cfg: Any, path: str) -> None:
@@ -125,7 +150,8 @@ def _check_model_class(name: Any, path: str) -> None:
     if not isinstance(name, str) or not name:
         raise refuse("is not an import path")
     module_name = name.rpartition(":")[0] if ":" in name else name.rpartition(".")[0]
-    if module_name and module_name.split(".")[0] not in MODEL_PACKAGES and module_name not in sys.modules:
+    allowed = any(module_name == package or module_name.startswith(f"{package}.") for package in MODEL_PACKAGES)
+    if module_name and not allowed and module_name not in sys.modules:
         raise refuse(f"lies outside the packages {', '.join(MODEL_PACKAGES)} and nothing imported its module; "
                      "import it before loading the file")
     from rsl_rl.utils import resolve_callable

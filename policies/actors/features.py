@@ -16,7 +16,7 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 from torch import Tensor
 
-from policies.observation import split_observation
+from marl_crowd.policies.observation import split_observation
 
 
 def relative_features(observations: Tensor, layout: dict, heading: bool = False) -> Tensor:

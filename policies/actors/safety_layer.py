@@ -2,7 +2,7 @@
 
 An actor here is an rsl-rl ``MLPModel`` whose network emits raw *heads* -- the nominal control
 plus the QP's per-obstacle parameters, ``(N, head_dim(K))`` -- which a subclass squashes and
-passes through the safety filter of :mod:`safety` (:meth:`SafetyLayerActor.heads_to_layer`).
+passes through the safety filter of :mod:`marl_crowd.safety` (:meth:`SafetyLayerActor.heads_to_layer`).
 Two ways to put PPO's Gaussian around it (docs/design.md, "Training through the layer"):
 
 * ``mode="through_layer"``: the Gaussian is over the control, centred on the QP's output
@@ -12,8 +12,8 @@ Two ways to put PPO's Gaussian around it (docs/design.md, "Training through the 
 * ``mode="latent"``: the Gaussian is over the raw heads; the QP maps a sample to the executed
   control, outside autograd.
 
-Subclasses: :class:`~policies.actors.cvar_barrier.CVaRBarrierActor` (the proposed actor, CVaR-BF-QP),
-:class:`~policies.actors.barriernet.BarrierNetActor` (deterministic CBF-QP with learned gains).
+Subclasses: :class:`~marl_crowd.policies.actors.cvar_barrier.CVaRBarrierActor` (the proposed actor, CVaR-BF-QP),
+:class:`~marl_crowd.policies.actors.barriernet.BarrierNetActor` (deterministic CBF-QP with learned gains).
 """
 
 from __future__ import annotations
@@ -26,13 +26,13 @@ from rsl_rl.modules import MLP
 from tensordict import TensorDict
 from torch import Tensor
 
-from policies.actors.features import RelativeFeatures
-from policies.observation import RobotObservation, split_observation
-from policies.obstacle_motion import ROBOT_GMM_STDS, obstacle_gmm
-from safety import CVaRBarrierFilter
-from safety.filter import FilterConfig, FilterInfo
-from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
-from safety.qp import solve_qp
+from marl_crowd.policies.actors.features import RelativeFeatures
+from marl_crowd.policies.observation import RobotObservation, split_observation
+from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS, obstacle_gmm
+from marl_crowd.safety import CVaRBarrierFilter
+from marl_crowd.safety.filter import FilterConfig, FilterInfo
+from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
+from marl_crowd.safety.qp import solve_qp
 
 MODES = ("through_layer", "latent")
 
@@ -52,7 +52,7 @@ class LayerOutput:
 class SafetyLayerActor(RelativeFeatures, MLPModel):
     """rsl-rl actor with a safety QP inside; ``output_dim`` is 2 (through_layer) or ``head_dim(K)`` (latent).
 
-    Subclasses set ``risk`` (the filter's :class:`~safety.filter.FilterConfig` risk, which the actor
+    Subclasses set ``risk`` (the filter's :class:`~marl_crowd.safety.filter.FilterConfig` risk, which the actor
     fixes) and implement :meth:`head_dim` and :meth:`heads_to_layer`.
     """
 

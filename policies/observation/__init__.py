@@ -1,9 +1,9 @@
 """Observations built from the crowd's state: the robot observation (layout, writer and reader),
 the pedestrian observation, and the neighbour queries both use."""
 
-from policies.observation.neighbours import NEIGHBOUR_DIM, distances_to_others, gather, nearest_neighbours
-from policies.observation.pedestrian import PEDESTRIAN_STATE_DIM, pedestrian_observations
-from policies.observation.robot import (
+from marl_crowd.policies.observation.neighbours import NEIGHBOUR_DIM, distances_to_others, gather, nearest_neighbours
+from marl_crowd.policies.observation.pedestrian import PEDESTRIAN_STATE_DIM, pedestrian_observations
+from marl_crowd.policies.observation.robot import (
     OBSERVATION_FRAMES,
     OBSTACLE_DIM,
     ROBOT_MODELS,

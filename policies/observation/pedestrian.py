@@ -1,6 +1,6 @@
 """The pedestrian observation, for learned pedestrians.
 
-A learned pedestrian rebuilds its own observation from the :class:`~policies.pedestrians.CrowdState`
+A learned pedestrian rebuilds its own observation from the :class:`~marl_crowd.policies.pedestrians.CrowdState`
 it is driven with, and the world uses the same function, so the two can never drift apart.
 
 Pedestrian observation, ``8 + 6 K_p`` floats, in the pedestrian's own translated frame::
@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from policies.observation.neighbours import gather, nearest_neighbours
+from marl_crowd.policies.observation.neighbours import gather, nearest_neighbours
 
 PEDESTRIAN_STATE_DIM = 8
 

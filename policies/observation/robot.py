@@ -27,8 +27,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from policies.geometry import rotate
-from policies.observation.neighbours import NEIGHBOUR_DIM, gather, nearest_neighbours
+from marl_crowd.policies.geometry import rotate
+from marl_crowd.policies.observation.neighbours import NEIGHBOUR_DIM, gather, nearest_neighbours
 
 ROBOT_STATE_DIM = 8
 OBSTACLE_DIM = NEIGHBOUR_DIM

@@ -26,7 +26,7 @@ import math
 import numba
 import numpy as np
 
-from safety.qp._parallel import numba_threads
+from marl_crowd.safety.qp._parallel import numba_threads
 
 #: RVO2's tolerance for (almost) parallel lines.
 EPSILON = np.float32(1e-5)

@@ -1,7 +1,7 @@
 """ORCA (van den Berg et al. 2011) in torch ops for tensors on any device, vectorised over worlds x pedestrians.
 
 The same neighbour selection, half-planes and linear programs as the numba kernel
-(:mod:`policies.pedestrians._orca_kernels`, RVO2's semantics), in float32 in the kernel's order of
+(:mod:`marl_crowd.policies.pedestrians._orca_kernels`, RVO2's semantics), in float32 in the kernel's order of
 operations, so that the two agree to float32 rounding (bit for bit on the runs the tests check). Each
 pedestrian's linear program is one *problem*; the problems of a chunk of worlds are solved together:
 

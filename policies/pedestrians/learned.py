@@ -20,9 +20,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
-from policies.observation import NEIGHBOUR_DIM, PEDESTRIAN_STATE_DIM, pedestrian_observations
-from policies.pedestrians.base import CrowdState, PedestrianPolicy
+from marl_crowd.policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
+from marl_crowd.policies.observation import NEIGHBOUR_DIM, PEDESTRIAN_STATE_DIM, pedestrian_observations
+from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
 
 FORMAT_NAME = "marl_crowd.learned_pedestrian"
 FORMAT_VERSION = 1
@@ -33,7 +33,7 @@ ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
 @dataclass
 class PedestrianObservationSpec:
-    """How the pedestrian observation is built (see :mod:`policies.observation`)."""
+    """How the pedestrian observation is built (see :mod:`marl_crowd.policies.observation`)."""
 
     num_neighbors: int = 4
     sensing_radius: float = 5.0

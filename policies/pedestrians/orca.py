@@ -4,14 +4,14 @@ Each step a pedestrian builds one half-plane of permitted velocities per neighbo
 current positions and velocities, and takes the velocity closest to its preferred one (toward
 the goal at its preferred speed) inside all half-planes and the disc of its preferred speed;
 when the half-planes conflict it takes the velocity that violates them least. The semantics are
-RVO2's, checked against it through ``pyrvo`` (:mod:`policies.pedestrians.orca_rvo2`).
+RVO2's, checked against it through ``pyrvo`` (:mod:`marl_crowd.policies.pedestrians.orca_rvo2`).
 
 Written by hand because no maintained library offers a batched ORCA: RVO2 and its bindings run one
 simulator at a time and hold the GIL. Two implementations of the one algorithm, equal to float32
 rounding (the tests check them step for step): a compiled numba kernel parallel over worlds
-(:mod:`policies.pedestrians._orca_kernels`), the default on the CPU, where the sequential per-agent
+(:mod:`marl_crowd.policies.pedestrians._orca_kernels`), the default on the CPU, where the sequential per-agent
 linear program is cheapest; and torch ops vectorised over worlds x pedestrians
-(:mod:`policies.pedestrians._orca_torch`), the default for tensors on any other device, which stay
+(:mod:`marl_crowd.policies.pedestrians._orca_torch`), the default for tensors on any other device, which stay
 there (no host copy, no host synchronisation). ``ORCAConfig.backend`` forces one.
 
 ORCA is stateless: a step uses only the current snapshot, so :meth:`reset` has nothing to forget.
@@ -25,10 +25,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from policies.pedestrians._orca_kernels import orca_kernel, orca_kernel_serial
-from policies.pedestrians._orca_torch import orca_velocities
-from policies.pedestrians.backends import BACKENDS, use_torch
-from policies.pedestrians.base import CrowdState, PedestrianPolicy
+from marl_crowd.policies.pedestrians._orca_kernels import orca_kernel, orca_kernel_serial
+from marl_crowd.policies.pedestrians._orca_torch import orca_velocities
+from marl_crowd.policies.pedestrians.backends import BACKENDS, use_torch
+from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
 
 #: Batches of fewer worlds run in the calling thread (one world is ~15 us of work; waking numba's
 #: thread pool costs ~50 us on an idle machine and milliseconds on a busy one).
@@ -50,7 +50,7 @@ class ORCAConfig:
             other half, as the safety-filtered robots of this project do, and it is what RVO2 and
             CrowdNav compute when the robot is an agent of the simulation); 1.0 makes pedestrians
             avoid the robot alone. Between pedestrians the split is always 0.5.
-        backend: which implementation runs (:data:`~policies.pedestrians.backends.BACKENDS`):
+        backend: which implementation runs (:data:`~marl_crowd.policies.pedestrians.backends.BACKENDS`):
             ``"auto"`` (numba on the CPU, torch elsewhere), ``"numba"`` (tensors on another device
             are copied to the CPU and back) or ``"torch"`` (any device, the CPU included). They
             agree to float32 rounding.

@@ -6,7 +6,7 @@ its new pedestrian velocities are kept: the world, not RVO2, integrates position
 simulator per step is also the only exact way to drop a robot that left its world (RVO2 cannot
 remove agents, and pyrvo's ``clear_agents`` leaves its k-d tree pointing at deleted agents).
 
-Same parameters as :class:`~policies.pedestrians.orca.ORCA`; used to test it and to benchmark it.
+Same parameters as :class:`~marl_crowd.policies.pedestrians.orca.ORCA`; used to test it and to benchmark it.
 Install with ``pip install marl_crowd[rvo2]``.
 """
 
@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from policies.pedestrians._orca_kernels import preferred_velocities
-from policies.pedestrians.base import CrowdState, PedestrianPolicy
-from policies.pedestrians.orca import ORCAConfig
+from marl_crowd.policies.pedestrians._orca_kernels import preferred_velocities
+from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
+from marl_crowd.policies.pedestrians.orca import ORCAConfig
 
 try:
     import pyrvo

@@ -11,7 +11,7 @@ to pedestrian i. Written by hand because no maintained library offers a batched 
 Two implementations of the one formula: a torch one for any device, and a fused numba kernel
 used on the CPU, where the torch version spends its time streaming (B, P, M) temporaries through
 memory (about 8x slower at B = 4096). ``SocialForceConfig.backend`` chooses
-(:mod:`policies.pedestrians.backends`: by default numba for CPU tensors, torch on any other device,
+(:mod:`marl_crowd.policies.pedestrians.backends`: by default numba for CPU tensors, torch on any other device,
 where the tensors then never leave it). Tests check that they agree.
 """
 
@@ -25,16 +25,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from policies.pedestrians.backends import BACKENDS, use_torch
-from policies.pedestrians.base import CrowdState, PedestrianPolicy
-from safety.qp._parallel import numba_threads
+from marl_crowd.policies.pedestrians.backends import BACKENDS, use_torch
+from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
+from marl_crowd.safety.qp._parallel import numba_threads
 
 
 @dataclass
 class SocialForceConfig:
     """Paper defaults (docs/design.md): KI 3.0 1/s, A 8.0 m/s², B 0.2 m.
 
-    ``backend`` (:data:`~policies.pedestrians.backends.BACKENDS`): ``"auto"`` (numba on the CPU,
+    ``backend`` (:data:`~marl_crowd.policies.pedestrians.backends.BACKENDS`): ``"auto"`` (numba on the CPU,
     torch elsewhere), ``"numba"`` (other devices' tensors go through the CPU) or ``"torch"``; the
     torch version also runs whenever gradients are needed.
     """

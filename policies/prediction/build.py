@@ -15,8 +15,8 @@ from typing import Any
 
 from torch import nn
 
-from policies.prediction.constant_velocity import ConstantVelocityPredictor
-from policies.prediction.learned import LearnedPredictor
+from marl_crowd.policies.prediction.constant_velocity import ConstantVelocityPredictor
+from marl_crowd.policies.prediction.learned import LearnedPredictor
 
 PREDICTORS = ("constant_velocity", "learned")
 

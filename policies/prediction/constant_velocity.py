@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from policies.observation import RobotObservation
+from marl_crowd.policies.observation import RobotObservation
 
 
 def constant_velocity(positions: Tensor, velocities: Tensor, horizon: int, dt: float) -> Tensor:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from policies.observation import RobotObservation
+from marl_crowd.policies.observation import RobotObservation
 
 OWN_DIM = 5
 NEIGHBOUR_DIM = 6

@@ -1,7 +1,7 @@
 """The "inferred" predictor: a small MLP from an agent's state and neighbours to its next H positions.
 
 Input: the agent's current position, velocity and radius and its M nearest neighbours
-(:mod:`policies.prediction.inputs`); output: its positions at t + dt, ..., t + H dt. No history:
+(:mod:`marl_crowd.policies.prediction.inputs`); output: its positions at t + dt, ..., t + H dt. No history:
 the robot observation's slots are re-sorted by distance every step, so a slot is not the same
 agent from one step to the next and a history would need a tracker the observation does not carry;
 and the simulated pedestrians are Markov in what the network sees -- the velocity-level SFM relaxes
@@ -32,11 +32,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
-from policies.geometry import rotate
-from policies.observation import RobotObservation
-from policies.prediction.constant_velocity import constant_velocity
-from policies.prediction.inputs import NEIGHBOUR_DIM, inputs_from_observation
+from marl_crowd.policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
+from marl_crowd.policies.geometry import rotate
+from marl_crowd.policies.observation import RobotObservation
+from marl_crowd.policies.prediction.constant_velocity import constant_velocity
+from marl_crowd.policies.prediction.inputs import NEIGHBOUR_DIM, inputs_from_observation
 
 FORMAT_NAME = "marl_crowd.trajectory_predictor"
 FORMAT_VERSION = 1
@@ -148,7 +148,7 @@ def checkpoint(net: PredictorNet, metadata: dict[str, Any] | None = None) -> dic
 
 def read_predictor_file(path: str | os.PathLike) -> dict[str, Any]:
     """The checked content of a predictor checkpoint; FileNotFoundError without a file,
-    :class:`~policies.files.UnreadableFileError` naming what is wrong with a bad one."""
+    :class:`~marl_crowd.policies.files.UnreadableFileError` naming what is wrong with a bad one."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no trajectory-predictor checkpoint at {os.fspath(path)}; train one with "
                                 f"scripts/train_predictor.py --out {os.fspath(path)}")

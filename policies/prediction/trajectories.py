@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from policies.prediction.inputs import inputs_from_state
-from policies.prediction.learned import PredictorSpec
+from marl_crowd.policies.prediction.inputs import inputs_from_state
+from marl_crowd.policies.prediction.learned import PredictorSpec
 
 
 @dataclass

@@ -5,23 +5,23 @@ Each step, for every robot, the most conservative risk level of a grid (default 
 ``beta in {0.05, 0.10, ..., 0.50}``) whose CVaR-BF-QP is feasible is used; when none is, the least
 conservative one (the grid's last) with the QP's min-violation relaxation, flagged infeasible.
 
-"Most conservative" is the *smallest* beta: :mod:`safety.cvar`'s CVaR is the lower-tail
+"Most conservative" is the *smallest* beta: :mod:`marl_crowd.safety.cvar`'s CVaR is the lower-tail
 ``CVaR_beta(H) = E[H | H <= VaR_beta(H)]``, the mean of the worst ``beta`` fraction of the barrier
 condition ``H``; the row ``CVaR_beta(H) >= 0`` reads ``mu^H - c(beta) sigma^H >= 0`` with ``c``
-decreasing in beta (``safety.cvar.cvar_coefficient``), so a smaller beta is a stricter constraint
+decreasing in beta (``marl_crowd.safety.cvar.cvar_coefficient``), so a smaller beta is a stricter constraint
 (its feasible set is contained in a larger beta's). Their code has the same convention: beta is
 the tail fraction weighted by ``1/beta`` in the Rockafellar-Uryasev form, and the candidates are
 tried from 0.05 upwards until the first solve succeeds.
 
 The grid is one batched solve: the barrier rows of every grid value are stacked along the QP
 batch, ``(N |grid|, m, 2)``, and each robot takes the first feasible entry of its ``|grid|`` solves.
-As in :class:`~policies.robots.filtered.FilteredGoalSeeking` the nominal control is goal seeking
+As in :class:`~marl_crowd.policies.robots.filtered.FilteredGoalSeeking` the nominal control is goal seeking
 and the total beta is split uniformly over the observed obstacles, ``beta_i = beta / n_observed``.
 
 Barriers (``barrier=``), with ``R = R_r + R_o + delta_r`` and ``p`` the robot's control point
 (position, or the unicycle's look-ahead point):
 
-* ``"distance"`` -- ``h = ||p - p_o||^2 - R^2``, :mod:`safety.barrier`'s rows exactly (the rows
+* ``"distance"`` -- ``h = ||p - p_o||^2 - R^2``, :mod:`marl_crowd.safety.barrier`'s rows exactly (the rows
   of ``CVaRBarrierFilter``, so each grid entry is the CVaR-BF-QP of ``cvar_bf_qp``);
 * ``"collision_cone"`` -- their dynamic collision-cone barrier
   (``environment/robot/double_int.py::h_dist_cone``)::
@@ -35,7 +35,7 @@ Barriers (``barrier=``), with ``R = R_r + R_o + delta_r`` and ``p`` the robot's 
   velocities ``v_o`` (the observed mean) and ``v_r`` (the robot's observed velocity) are measured
   state held over the step, as the obstacle's predicted velocity is; only positions move, so
   ``dh/dt = grad_p h . (p_dot - z)`` for obstacle velocity ``z`` and the CVaR row is
-  :mod:`safety.barrier`'s with the gradient
+  :mod:`marl_crowd.safety.barrier`'s with the gradient
 
       grad_p h = 2 (p - p_o) - R^2 w sigmoid(-cone_rate c) (v_hat - c p_hat) / ||p_rel||,
 
@@ -55,21 +55,21 @@ import torch
 from torch import Tensor
 from torch.nn import functional
 
-from policies.observation import split_observation
-from policies.obstacle_motion import obstacle_gmm
-from policies.robots.base import Controller, ControllerContext, RobotController
-from policies.robots.filtered import robot_filter_config
-from policies.robots.goal_seeking import GoalSeeking
-from policies.safety_pass import SafetyPass
-from safety.barrier import (
+from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.obstacle_motion import obstacle_gmm
+from marl_crowd.policies.robots.base import Controller, ControllerContext, RobotController
+from marl_crowd.policies.robots.filtered import robot_filter_config
+from marl_crowd.policies.robots.goal_seeking import GoalSeeking
+from marl_crowd.policies.safety_pass import SafetyPass
+from marl_crowd.safety.barrier import (
     barrier_gradient,
     barrier_value,
     control_point,
     lie_derivative,
 )
-from safety.cvar import cvar_coefficient
-from safety.filter import project
-from safety.gmm import GaussianMixture
+from marl_crowd.safety.cvar import cvar_coefficient
+from marl_crowd.safety.filter import project
+from marl_crowd.safety.gmm import GaussianMixture
 
 #: Their risk-level candidates (``controller/cvar_cbf_controller_nlp_beta_dt.py``, ``beta_candidates``).
 DEFAULT_BETA_GRID: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
@@ -100,7 +100,7 @@ def check_beta_grid(beta_grid: object) -> tuple[float, ...]:
 
 
 def distance_barrier(point: Tensor, obstacle_pos: Tensor, safe_radius: Tensor) -> tuple[Tensor, Tensor]:
-    """``h = ||p - p_o||^2 - R^2`` (B, K) m^2 and ``grad_p h`` (B, K, 2) m: :mod:`safety.barrier`'s."""
+    """``h = ||p - p_o||^2 - R^2`` (B, K) m^2 and ``grad_p h`` (B, K, 2) m: :mod:`marl_crowd.safety.barrier`'s."""
     return barrier_value(point, obstacle_pos, safe_radius), barrier_gradient(point, obstacle_pos)
 
 
@@ -143,14 +143,14 @@ def grid_barrier_rows(
     lie: Tensor, value: Tensor, grad: Tensor, gmm: GaussianMixture, beta: Tensor, mask: Tensor, alpha: float
 ) -> tuple[Tensor, Tensor]:
     """CVaR rows ``-L_g h u <= alpha h - grad^T mu_m - c(beta_i) ||Sigma_m^1/2 grad||`` for every
-    grid value at once (the arithmetic of ``safety.barrier.cvar_barrier_rows``, term for term).
+    grid value at once (the arithmetic of ``marl_crowd.safety.barrier.cvar_barrier_rows``, term for term).
 
     Args:
         lie: ``(B, K, 2)`` ``L_g h``. value: ``(B, K)`` ``h``. grad: ``(B, K, 2)`` ``grad_p h``.
         gmm: batch ``(B, K)``, ``M`` modes. beta: ``(B, G, K)`` per-obstacle risk levels.
         mask: ``(B, K)`` bool, active obstacles (others give padding rows ``0 u <= 1``).
     Returns:
-        ``G (B, G, K M, 2)`` and ``h (B, G, K M)``, rows obstacle-major as in ``safety.barrier``.
+        ``G (B, G, K M, 2)`` and ``h (B, G, K M)``, rows obstacle-major as in ``marl_crowd.safety.barrier``.
     """
     B, K, M = gmm.weights.shape
     grid = beta.shape[1]
@@ -171,7 +171,7 @@ class AdaptiveCVaRFiltered(Controller):
     Options: ``beta_grid`` (increasing, in (0, 1); total beta, split over the observed obstacles),
     ``barrier`` (``"distance"`` or ``"collision_cone"``), ``delta_r`` >= 0 m margin added to
     ``R_r + R_o``, ``cone_rate`` and ``cone_speed`` (m/s) of the collision cone, and the
-    :class:`~safety.filter.FilterConfig` fields ``alpha``, ``input_set``, ``polygon_sides``, ``solver``.
+    :class:`~marl_crowd.safety.filter.FilterConfig` fields ``alpha``, ``input_set``, ``polygon_sides``, ``solver``.
 
     After a call: ``safety_pass`` (``beta (N, K)`` the chosen beta of each observed obstacle slot,
     0 on empty slots; ``infeasible`` where no grid value was feasible), ``chosen_beta (N,)`` the

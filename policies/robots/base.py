@@ -22,10 +22,10 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 
 from torch import Tensor
 
-from policies.observation import ObservationLayout
-from policies.obstacle_motion import ROBOT_GMM_STDS
-from policies.safety_pass import SafetyPass
-from safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
+from marl_crowd.policies.observation import ObservationLayout
+from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS
+from marl_crowd.policies.safety_pass import SafetyPass
+from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
 
 
 @dataclass(frozen=True)

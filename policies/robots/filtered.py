@@ -10,10 +10,10 @@ paper's Table I (``"<name or policy.pt>+sf"``); around goal seeking it is the ba
 * ``cbf_qp`` -- the CBF-QP over the goal-seeking nominal control;
 
 both with ``nominal="p_control"`` for the paper code's P-control nominal instead
-(:class:`~policies.robots.p_control.PControl`).
+(:class:`~marl_crowd.policies.robots.p_control.PControl`).
 
 Like every robot controller they read only the observation. The safety layer's settings are
-:class:`safety.filter.FilterConfig`'s (its defaults are the only defaults): any of its fields
+:class:`marl_crowd.safety.filter.FilterConfig`'s (its defaults are the only defaults): any of its fields
 other than those the robot fixes (model, radius, speed limits, look-ahead) may be passed as an
 option, e.g. ``alpha=2.0`` or ``solver="piqp"``.
 """
@@ -27,14 +27,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from policies.observation import split_observation
-from policies.obstacle_motion import obstacle_gmm
-from policies.robots.base import Controller, ControllerContext, RobotController, bind_worlds
-from policies.robots.goal_seeking import GoalSeeking
-from policies.robots.p_control import PControl
-from policies.safety_pass import SafetyPass
-from safety import CVaRBarrierFilter
-from safety.filter import FilterConfig
+from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.obstacle_motion import obstacle_gmm
+from marl_crowd.policies.robots.base import Controller, ControllerContext, RobotController, bind_worlds
+from marl_crowd.policies.robots.goal_seeking import GoalSeeking
+from marl_crowd.policies.robots.p_control import PControl
+from marl_crowd.policies.safety_pass import SafetyPass
+from marl_crowd.safety import CVaRBarrierFilter
+from marl_crowd.safety.filter import FilterConfig
 
 #: FilterConfig fields the world's robot decides; the others are options of the controller.
 ROBOT_FIELDS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "risk", "beta_max")

@@ -1,6 +1,6 @@
 """Drive straight at the goal at full speed, ignoring everyone: the crowd-blind reference robot.
 
-It reads only the observation (through :func:`~policies.observation.split_observation`), like
+It reads only the observation (through :func:`~marl_crowd.policies.observation.split_observation`), like
 every robot controller, so it runs unchanged on the batched world, the PettingZoo view or a
 recording.
 """
@@ -12,8 +12,8 @@ import math
 import torch
 from torch import Tensor
 
-from policies.observation import split_observation
-from policies.robots.base import Controller, ControllerContext
+from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.robots.base import Controller, ControllerContext
 
 
 class GoalSeeking(Controller):

@@ -2,7 +2,7 @@
 
 Not a method (no published one has it) but a yardstick: every table can say how far a controller
 is from the best a controller could do. It is *privileged*: it reads the worlds its observation
-rows come from, which it is told with ``bind(worlds)`` (:func:`~policies.robots.base.bind_worlds`,
+rows come from, which it is told with ``bind(worlds)`` (:func:`~marl_crowd.policies.robots.base.bind_worlds`,
 called by the evaluation protocol, ``scripts/rollout.py``, the viewer and the benchmark); called
 unbound -- on raw observations, a PettingZoo view, a recording, inside a ``+sf`` filter -- it
 raises. A bound world is a ``marl_crowd.CrowdWorld`` (read duck-typed: ``policies/`` never
@@ -56,8 +56,8 @@ from typing import Any, Sequence
 import torch
 from torch import Tensor
 
-from policies.observation import split_observation
-from policies.robots.base import Controller, ControllerContext
+from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.robots.base import Controller, ControllerContext
 
 #: Elements of one chunk's (robots, candidates, steps, agents) distance tensor: bounds the memory.
 CHUNK_ELEMENTS = 4_000_000
@@ -161,9 +161,9 @@ class Oracle(Controller):
         """observations (rows, D) of the bound worlds' robots -> controls (rows, 2)."""
         if self.worlds is None or self.plans is None:
             raise RuntimeError("the oracle is a privileged controller: it must be bound to the worlds its "
-                               "observations come from (policies.robots.base.bind_worlds(controller, worlds)), as "
-                               "evaluate.py, rollout.py, the viewer and bench_controllers do; it cannot run on raw "
-                               "observations (a PettingZoo view, a recording, a +sf filter)")
+                               "observations come from (marl_crowd.policies.robots.base.bind_worlds(controller, "
+                               "worlds)), as evaluate.py, rollout.py, the viewer and bench_controllers do; it cannot "
+                               "run on raw observations (a PettingZoo view, a recording, a +sf filter)")
         rows = self.plans.shape[0]
         if observations.ndim != 2 or observations.shape != (rows, self.context.layout.size):
             raise ValueError(f"oracle: observations must have shape (rows, D) = ({rows}, {self.context.layout.size}) "

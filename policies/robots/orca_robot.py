@@ -23,7 +23,7 @@ One step, for every robot, from its observation alone:
   well) is scaled back to ``v_max``.
 
 The half-plane and the linear programs are the compiled ones of the ORCA pedestrians
-(:mod:`policies.pedestrians._orca_kernels`, float32 in RVO2's order of operations), run here in
+(:mod:`marl_crowd.policies.pedestrians._orca_kernels`, float32 in RVO2's order of operations), run here in
 one numba kernel parallel over robots; tensors on another device go through the CPU.
 
 Controls:
@@ -56,11 +56,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from policies.observation import RobotObservation, split_observation
-from policies.pedestrians._orca_kernels import linear_program2, linear_program3, orca_line
-from policies.pedestrians.orca import ORCAConfig, inflated_radii
-from policies.robots.base import Controller, ControllerContext
-from safety.qp._parallel import launch
+from marl_crowd.policies.observation import RobotObservation, split_observation
+from marl_crowd.policies.pedestrians._orca_kernels import linear_program2, linear_program3, orca_line
+from marl_crowd.policies.pedestrians.orca import ORCAConfig, inflated_radii
+from marl_crowd.policies.robots.base import Controller, ControllerContext
+from marl_crowd.safety.qp._parallel import launch
 
 _ZERO, _ONE, _TINY = np.float32(0.0), np.float32(1.0), np.float32(1e-9)
 #: Below this ORCA speed (m/s) a unicycle has no direction to track and stands.
@@ -70,7 +70,7 @@ STAND_SPEED = 1e-6
 class ORCARobot(Controller):
     """The ORCA robot baseline; see the module docstring.
 
-    Options (defaults of the pedestrians' :class:`~policies.pedestrians.orca.ORCAConfig` where
+    Options (defaults of the pedestrians' :class:`~marl_crowd.policies.pedestrians.orca.ORCAConfig` where
     they share a meaning):
         neighbor_dist: metres (10); observed agents at this distance or farther are ignored.
         max_neighbors: how many of the nearest observed agents are avoided (None: all K slots).
@@ -130,7 +130,7 @@ class ORCARobot(Controller):
 
     def orca_velocities(self, parts: RobotObservation) -> Tensor:
         """The ORCA velocities v* (N, 2) float32 on the CPU m/s of the robots ``parts`` (a
-        :class:`~policies.observation.RobotObservation`), in the observation's frame."""
+        :class:`~marl_crowd.policies.observation.RobotObservation`), in the observation's frame."""
         as_np = lambda t, dtype=torch.float32: np.ascontiguousarray(t.detach().to("cpu", dtype).numpy())  # noqa: E731
         f32 = np.float32
         position, goal = as_np(parts.position), as_np(parts.goal)

@@ -13,8 +13,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from policies.observation import split_observation
-from policies.robots.base import Controller, ControllerContext
+from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.robots.base import Controller, ControllerContext
 
 
 class PControl(Controller):

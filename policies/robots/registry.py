@@ -4,11 +4,11 @@ A name is one of
 
 * a registered name (:data:`CONTROLLERS`; add one with :func:`register_controller`);
 * an exported policy file (``*.pt``, written by ``scripts/train.py``; its one option
-  ``hold_unseen_inputs``: :func:`policies.actors.export.hold_unseen_inputs`);
+  ``hold_unseen_inputs``: :func:`marl_crowd.policies.actors.export.hold_unseen_inputs`);
 * an import path ``"my_pkg.my_module:MyController"`` (the way rsl-rl resolves ``class_name``) of a
   class or function called as ``factory(context, **options)``;
 * any of these followed by ``+sf`` (:data:`SAFETY_FILTER_SUFFIX`): that controller with a post-hoc
-  safety filter (:class:`~policies.robots.filtered.SafetyFiltered`; the options go to the filter,
+  safety filter (:class:`~marl_crowd.policies.robots.filtered.SafetyFiltered`; the options go to the filter,
   e.g. ``risk="deterministic"`` for a CBF-QP instead of the CVaR-BF-QP);
 * any of these with options in brackets, ``"cvar_bf_qp[beta=0.2,alpha=1]"`` (:func:`split_spec`),
   so that a command line, a result table or the viewer can name a configured controller. The
@@ -16,8 +16,8 @@ A name is one of
   observed agents its observation must hold -- the world supplies them (``num_obstacles``), the
   controller does not see it.
 
-Every factory takes a :class:`~policies.robots.base.ControllerContext` and keyword options and
-returns a :class:`~policies.robots.base.RobotController`.
+Every factory takes a :class:`~marl_crowd.policies.robots.base.ControllerContext` and keyword options and
+returns a :class:`~marl_crowd.policies.robots.base.RobotController`.
 """
 
 from __future__ import annotations
@@ -29,13 +29,13 @@ import os
 import sys
 from typing import Any, Callable
 
-from policies.robots.adaptive_cvar import adaptive_cvar_bf
-from policies.robots.base import ControllerContext, RobotController
-from policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
-from policies.robots.goal_seeking import GoalSeeking
-from policies.robots.oracle import Oracle
-from policies.robots.orca_robot import ORCARobot
-from policies.robots.p_control import PControl
+from marl_crowd.policies.robots.adaptive_cvar import adaptive_cvar_bf
+from marl_crowd.policies.robots.base import ControllerContext, RobotController
+from marl_crowd.policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
+from marl_crowd.policies.robots.goal_seeking import GoalSeeking
+from marl_crowd.policies.robots.oracle import Oracle
+from marl_crowd.policies.robots.orca_robot import ORCARobot
+from marl_crowd.policies.robots.p_control import PControl
 
 ControllerFactory = Callable[..., RobotController]
 
@@ -50,7 +50,7 @@ CONTROLLERS: dict[str, ControllerFactory] = {
     "cvar_bf_qp": cvar_bf_qp,
     "orca": ORCARobot,
     "adaptive_cvar_bf": adaptive_cvar_bf,
-    "oracle": Oracle,  # privileged: needs bind_worlds (policies.robots.base)
+    "oracle": Oracle,  # privileged: needs bind_worlds (marl_crowd.policies.robots.base)
 }
 
 
@@ -159,7 +159,7 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     if name in CONTROLLERS:
         factory = CONTROLLERS[name]
     elif is_policy_file(name):
-        from policies.actors.export import load_policy  # needs rsl-rl: only for learned policies
+        from marl_crowd.policies.actors.export import load_policy  # needs rsl-rl: only for learned policies
 
         unknown = sorted(set(options) - {"hold_unseen_inputs"})
         if unknown:
@@ -185,7 +185,7 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     if missing:
         raise TypeError(f"controller {name!r} built a {type(controller).__name__} without {', '.join(missing)}; a "
                         "controller is callable and has reset(mask) and safety_pass (subclass "
-                        "policies.robots.Controller for the defaults)")
+                        "marl_crowd.policies.robots.Controller for the defaults)")
     return controller
 
 

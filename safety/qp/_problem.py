@@ -29,7 +29,7 @@ class Problem:
 
 
 class Solution(NamedTuple):
-    """What a backend returns; rows are numbered as in ``safety.qp._rows``.
+    """What a backend returns; rows are numbered as in ``marl_crowd.safety.qp._rows``.
 
     ``x (B, n + 1)``: the solution, last column the shared slack ``t`` (0 where feasible);
     ``lam (B, m + 2n + 1)``: multipliers of every row; ``relaxed (B,)`` uint8: the relaxed problem

@@ -11,7 +11,7 @@ The variable is ``x = u (n)`` for the QP and ``x = (u, t) (n + 1)`` for the rela
 
 The relaxed problem is ``min ½‖u − u0‖² + ½(t + weight)²`` over these rows: for a large enough
 ``weight`` its solution is the smallest shared slack ``t*`` and, among the controls that need no
-more, the one closest to ``u0`` (see ``safety.qp.layer``).
+more, the one closest to ``u0`` (see ``marl_crowd.safety.qp.layer``).
 """
 
 from __future__ import annotations

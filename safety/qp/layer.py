@@ -179,7 +179,7 @@ def solve_qp(
         solver: ``"auto"`` (default: ``"torch"`` for tensors off the CPU, else ``"active_set"``),
             ``"active_set"`` (exact dual active set, numba, on the CPU), ``"piqp"`` (interior point,
             reference, CPU) or ``"torch"`` (the same dual active set as batched torch operations on
-            the tensors' device, no host round trip: ``safety.qp.torch_backend``).
+            the tensors' device, no host round trip: ``marl_crowd.safety.qp.torch_backend``).
         return_info: also return a ``QPInfo``.
         hard_rows: the first ``hard_rows`` rows of ``G`` are hard (e.g. an input polygon, feasible
             with the box); the others are barrier rows that may be relaxed.
@@ -204,7 +204,7 @@ def solve_qp(
 
     Gradients (``torch.autograd``) flow to ``u_nom``, ``G`` and ``h`` (``lb``, ``ub`` are
     constants) by implicit differentiation of the KKT conditions on the active set, per batch
-    element: see ``safety.qp.implicit`` for the formulas and the degenerate cases — weakly active
+    element: see ``marl_crowd.safety.qp.implicit`` for the formulas and the degenerate cases — weakly active
     rows count as inactive, active box bounds fix their coordinate, and of more than ``n``
     (linearly dependent) active rows a linearly independent subset of those with the largest
     positive multipliers is used. Infeasible elements are differentiated as the one-shot relaxed

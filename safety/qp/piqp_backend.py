@@ -1,11 +1,11 @@
 """PIQP backend: the general reference solver, one dense PIQP solve per batch element.
 
 The feasible QP is solved as is. An infeasible one is relaxed in two exact phases (the same
-relaxation the active-set backend solves in one big-weight projection, see ``safety.qp.layer``):
+relaxation the active-set backend solves in one big-weight projection, see ``marl_crowd.safety.qp.layer``):
 the LP ``min t  s.t.  G_soft u − t ≤ h_soft, G_hard u ≤ h_hard, lb ≤ u ≤ ub, t ≥ 0`` gives the
 smallest shared slack ``t*``, then the QP with ``h_soft + t*`` gives the control. Their multipliers
-are combined into those of the one-shot relaxed problem so that ``safety.qp.implicit`` treats both
-backends alike. Every solution is then polished on its active set (``safety.qp.polish``).
+are combined into those of the one-shot relaxed problem so that ``marl_crowd.safety.qp.implicit`` treats both
+backends alike. Every solution is then polished on its active set (``marl_crowd.safety.qp.polish``).
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ RELAX_TOL = 1e-9  # t* up to this × max(1, ‖h‖∞) counts as feasible (as t
 
 
 def _multipliers(res, m: int, n: int) -> np.ndarray:
-    """Copy of PIQP's multipliers in the row order of ``safety.qp._rows`` (slack row last)."""
+    """Copy of PIQP's multipliers in the row order of ``marl_crowd.safety.qp._rows`` (slack row last)."""
     out = np.zeros(m + 2 * n + 1)
     if m:
         out[:m] = res.z_u

@@ -2,7 +2,7 @@
 
 An interior-point solution is only accurate to its tolerance, and much less on ill-conditioned
 vertices or on the relaxed problem, whose feasible set is often a single point. From its
-strongly active rows (``safety.qp.implicit.select_active``) the equality-constrained projection
+strongly active rows (``marl_crowd.safety.qp.implicit.select_active``) the equality-constrained projection
 ``x = argmin ½‖x − x0‖²  s.t.  a_k·x = b_k (k ∈ S)`` is solved exactly; it replaces the
 interior-point solution only if it passes the KKT test — every row satisfied, every multiplier
 non-negative — which proves it optimal. At a vertex of the relaxed problem it also removes the

@@ -1,7 +1,7 @@
 """Device-native torch backend of ``solve_qp``: a batched, fixed-iteration dual active-set solver.
 
-The algorithm of ``safety.qp.active_set`` (Goldfarb–Idnani, same tolerances, same row numbering
-``safety.qp._rows``) written as whole-batch tensor operations, so that it runs where the tensors
+The algorithm of ``marl_crowd.safety.qp.active_set`` (Goldfarb–Idnani, same tolerances, same row numbering
+``marl_crowd.safety.qp._rows``) written as whole-batch tensor operations, so that it runs where the tensors
 live (CUDA included) without a host round trip: no ``.item()``, no ``.cpu()``, no branch on a tensor
 value. Every element runs the same ``ITERATIONS`` steps; one that has converged makes no-op steps
 (masks, ``torch.where``). Everything is float64, whatever the input dtype.
@@ -81,7 +81,7 @@ class Batch(NamedTuple):
 
 
 class TorchSolution(NamedTuple):
-    """As ``safety.qp._problem.Solution``, as tensors on the batch's device: ``x (B, n + 1)``,
+    """As ``marl_crowd.safety.qp._problem.Solution``, as tensors on the batch's device: ``x (B, n + 1)``,
     ``lam (B, m + 2n + 1)``, ``relaxed (B,)`` bool, ``hard (B,)`` int64 (hard rows used),
     ``iterations (B,)`` int64, and ``converged (B,)`` bool (False: the step budget ran out — in the
     feasible attempt, or in the relaxation of an infeasible QP —, or the relaxation was infeasible,
@@ -97,7 +97,7 @@ class TorchSolution(NamedTuple):
 
 def _rows(p: Batch) -> tuple[Tensor, Tensor]:
     """The ``u``-part of the normals ``A_u (B, T, n)`` and the bounds ``b (B, T)`` of every row of
-    ``safety.qp._rows``, ``T = m + 2n + 1`` (the ``t``-part is ``_slack_column``)."""
+    ``marl_crowd.safety.qp._rows``, ``T = m + 2n + 1`` (the ``t``-part is ``_slack_column``)."""
     B, m, n = p.G.shape
     eye = torch.eye(n, dtype=p.G.dtype, device=p.G.device).expand(B, n, n)
     A_u = torch.cat((p.G, eye, -eye, p.G.new_zeros(B, 1, n)), 1)
@@ -284,7 +284,7 @@ def solve(p: Batch, weight: float, iterations: int = ITERATIONS) -> TorchSolutio
 
 def _polish(x0, x, lam, act, q, A_u, t_col, b, todo) -> tuple[Tensor, Tensor]:
     """``x (B, nx)``, ``lam (B, T)`` recomputed exactly from the active rows ``act[:, :q]`` where
-    ``todo (B,)`` and the result passes the KKT test of ``safety.qp.polish`` (rows satisfied,
+    ``todo (B,)`` and the result passes the KKT test of ``marl_crowd.safety.qp.polish`` (rows satisfied,
     multipliers non-negative), as ``polish_one`` with the solver's own active set."""
     B, nx = x.shape
     n = nx - 1
@@ -308,7 +308,7 @@ def _polish(x0, x, lam, act, q, A_u, t_col, b, todo) -> tuple[Tensor, Tensor]:
 
 def _strength(p: Batch, s: TorchSolution, weight: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``λ_k ‖a_k‖`` of the strongly active rows (0 elsewhere), ``(B, T)``, as
-    ``safety.qp.implicit._strength``, with the rows ``A (B, T, n + 1)`` of each element's solved
+    ``marl_crowd.safety.qp.implicit._strength``, with the rows ``A (B, T, n + 1)`` of each element's solved
     problem (2-D for a feasible element: no ``t``-part), the target ``x0 (B, n + 1)`` and ``x``."""
     B, m, n = p.G.shape
     T = m + 2 * n + 1
@@ -334,7 +334,7 @@ def active_mask(p: Batch, s: TorchSolution, weight: float) -> Tensor:
 @torch.no_grad()
 def backward(p: Batch, s: TorchSolution, weight: float, grad_u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Gradients ``(∂L/∂u_nom (B, n), ∂L/∂G (B, m, n), ∂L/∂h (B, m))`` for ``grad_u = ∂L/∂u (B, n)``
-    by the formulas of ``safety.qp.implicit`` on the same rows: strongly active rows by decreasing
+    by the formulas of ``marl_crowd.safety.qp.implicit`` on the same rows: strongly active rows by decreasing
     ``λ_k ‖a_k‖``, each kept when linearly independent of those kept before (at most ``n + 1``)."""
     B, m, n = p.G.shape
     nx, T = n + 1, m + 2 * n + 1

@@ -4,7 +4,7 @@ import pytest
 import torch
 from scipy import stats
 
-from safety.barrier import (
+from marl_crowd.safety.barrier import (
     barrier_gradient,
     barrier_value,
     box_input_bounds,
@@ -14,8 +14,8 @@ from safety.barrier import (
     lie_derivative,
     polygon_input_rows,
 )
-from safety.cvar import gaussian_cvar
-from safety.gmm import GaussianMixture, constant_velocity_gmm
+from marl_crowd.safety.cvar import gaussian_cvar
+from marl_crowd.safety.gmm import GaussianMixture, constant_velocity_gmm
 
 F64 = torch.float64
 

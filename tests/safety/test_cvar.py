@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy import integrate, optimize, stats
 
-from safety.cvar import cvar_coefficient, gaussian_cvar, mixture_cvar, sampled_cvar
+from marl_crowd.safety.cvar import cvar_coefficient, gaussian_cvar, mixture_cvar, sampled_cvar
 
 F64 = torch.float64
 

@@ -3,8 +3,8 @@ import math
 import pytest
 import torch
 
-from safety.filter import CVaRBarrierFilter, FilterConfig
-from safety.gmm import constant_velocity_gmm
+from marl_crowd.safety.filter import CVaRBarrierFilter, FilterConfig
+from marl_crowd.safety.gmm import constant_velocity_gmm
 
 F64 = torch.float64
 MODELS = ["single_integrator", "unicycle"]
@@ -48,7 +48,7 @@ def _approaching_scene(model, B=48, K=4, seed=0, dtype=F64):
 
 
 def _control_point_velocity(model, state, u, lookahead):
-    """Point and its velocity from the dynamics, written out independently of safety.barrier."""
+    """Point and its velocity from the dynamics, written out independently of marl_crowd.safety.barrier."""
     x, y, th = state.unbind(-1)
     if model == "single_integrator":
         return state[:, :2], u

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from safety.gmm import GaussianMixture, constant_velocity_gmm
+from marl_crowd.safety.gmm import GaussianMixture, constant_velocity_gmm
 
 F64 = torch.float64
 

@@ -1,4 +1,4 @@
-"""Tests of safety.qp.solve_qp: both backends against brute-force references (active-set enumeration
+"""Tests of marl_crowd.safety.qp.solve_qp: both backends against brute-force references (active-set enumeration
 for n = 2, scipy's LP for the relaxation), gradients, relaxation, validation and inference mode."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.optimize import linprog
 
-from safety.qp import QPInfo, solve_qp
+from marl_crowd.safety.qp import QPInfo, solve_qp
 
 
 def all_rows(G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Tests of the torch backend of safety.qp.solve_qp against the numba active set and PIQP: values,
+"""Tests of the torch backend of marl_crowd.safety.qp.solve_qp against the numba active set and PIQP: values,
 infeasibility flags and slacks, multipliers, gradients (numba's and finite differences), dtypes,
 errors, backend selection, and that a solve never reads a tensor on the host."""
 
@@ -10,7 +10,7 @@ import torch
 from test_qp import BOX, _gradcheck_instances, _infeasible_instances, _t, random_feasible
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from safety.qp import set_input_checks, solve_qp, torch_backend
+from marl_crowd.safety.qp import set_input_checks, solve_qp, torch_backend
 
 LB, UB = _t(np.full(2, -BOX)), _t(np.full(2, BOX))
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
