@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from marl_crowd import threads  # noqa: F401  (applies $MARL_CROWD_THREADS: the process's CPU thread budget)
+from marl_crowd import threads  # noqa: F401  (marl_crowd.threads.set_thread_budget; importing it applies nothing)
 from marl_crowd.config import FLAT_FIELDS, WorldConfig, world_config
 from marl_crowd.controllers import CONTROLLERS, controller_context, make_controller
 from marl_crowd.metrics import EpisodeLog, EpisodeRecords, summarize

@@ -9,19 +9,19 @@ libgomp's thread count to ``NUMBA_NUM_THREADS``, undoing ``OMP_NUM_THREADS=1``, 
 did not help while ``NUMBA_NUM_THREADS=1`` (one thread for both) did. With one thread each, two
 runs keep ~70 % of the solo speed, but a run alone then loses its second core (~30 %).
 
-So the default budget follows the load: it starts at torch's default thread count and, sampling
-``/proc/stat`` at most every :data:`SAMPLE_INTERVAL_S` seconds when a numba kernel is launched
-(:func:`marl_crowd.safety.qp._parallel.numba_threads`), drops to the cores other processes leave free (at
-least one) and comes back when they are idle again. A fixed budget turns this off:
+So the commands' default budget follows the load: it starts at torch's default thread count and,
+sampling ``/proc/stat`` at most every :data:`SAMPLE_INTERVAL_S` seconds when a numba kernel is
+launched (:func:`marl_crowd.safety.qp._parallel.numba_threads`), drops to the cores other processes
+leave free (at least one) and comes back when they are idle again. A fixed budget turns this off.
 
-* :func:`set_thread_budget` in code;
-* ``MARL_CROWD_THREADS=N`` (or ``auto``, the default), read when :mod:`marl_crowd` is imported;
-* ``--threads N`` in the scripts (:func:`add_threads_argument`, :func:`apply_threads_argument`).
+A budget applies only where it is asked for, never on import: importing :mod:`marl_crowd` leaves
+torch's thread count as it was and starts no thread (no numba pool, no load follower), so a program
+that uses the package as a library keeps its own settings. It is asked for by
 
-A bad ``MARL_CROWD_THREADS`` does not fail the import (a script could not then say so in one
-line): the budget stays the default until one is set, and the error -- the variable and its
-allowed values -- is raised by :func:`check_environment`, which building a world calls, and by a
-script's command line that does not give ``--threads``.
+* ``--threads N|auto`` in the scripts (:func:`add_threads_argument`, :func:`apply_threads_argument`),
+  whose default is ``MARL_CROWD_THREADS`` (``N`` or ``auto``; unset: ``auto``);
+* :func:`apply_environment`: that variable, for a command without ``--threads``;
+* :func:`set_thread_budget` and :func:`follow_load` in code.
 
 Numba kernels never use more threads than torch (:mod:`marl_crowd.safety.qp._parallel` caps them at
 ``torch.get_num_threads()``), so calling ``torch.set_num_threads`` directly also bounds them, and
@@ -63,9 +63,7 @@ def set_thread_budget(threads: int) -> None:
     """Use ``threads`` CPU threads: torch's intra-op count and the cap of every numba kernel
     (numba's count on the calling thread too, at most its pool size ``NUMBA_NUM_THREADS``).
     Turns the load-following default off."""
-    global _environment_error
     threads = _validated(threads)
-    _environment_error = None  # a budget set here overrides the environment's
     _follower.stop()
     _parallel.ensure_pool()
     torch.set_num_threads(threads)
@@ -75,8 +73,6 @@ def set_thread_budget(threads: int) -> None:
 def follow_load() -> None:
     """The default budget: torch's default thread count (at most the CPUs this process may use),
     less the cores other processes keep busy; the calling thread is the one whose kernels follow."""
-    global _environment_error
-    _environment_error = None  # a budget set here overrides the environment's
     _parallel.ensure_pool()
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # capped at torch's count when launched
     _follower.start(_DEFAULT_THREADS)
@@ -111,23 +107,10 @@ def apply_threads(threads: int | None) -> None:
 
 
 def apply_environment() -> None:
-    """Apply ``MARL_CROWD_THREADS`` (a thread count or ``auto``; unset: ``auto``). A bad value keeps
-    the default budget and is kept for :func:`check_environment`."""
-    global _environment_error
-    try:
-        threads = parse_threads(os.environ.get(ENV_VAR, AUTO), ENV_VAR)
-    except ValueError as error:
-        follow_load()
-        _environment_error = str(error)
-        return
-    apply_threads(threads)
-
-
-def check_environment() -> None:
-    """Raise ValueError, naming ``MARL_CROWD_THREADS`` and its allowed values, when it was bad at
-    import and no budget has been set since."""
-    if _environment_error is not None:
-        raise ValueError(_environment_error)
+    """Apply ``MARL_CROWD_THREADS`` (a thread count or ``auto``; unset: ``auto``), as a command
+    without ``--threads`` does; a bad value raises ValueError naming the variable and its allowed
+    values, and changes nothing."""
+    apply_threads(parse_threads(os.environ.get(ENV_VAR, AUTO), ENV_VAR))
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
@@ -249,8 +232,6 @@ except (AttributeError, ValueError, OSError):
     _CLOCK_TICKS = 100
 
 _follower = _LoadFollower()
-_environment_error: str | None = None  # what was wrong with MARL_CROWD_THREADS (check_environment)
-_parallel.ensure_pool()
-# torch's default (OMP_NUM_THREADS, else the core count), kept from the numba pool's reset
+# torch's thread count when this module is first imported (its default: OMP_NUM_THREADS, else the core
+# count, unless the program set one before), the ceiling of the load-following budget; only read here
 _DEFAULT_THREADS = torch.get_num_threads()
-apply_environment()

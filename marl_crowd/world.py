@@ -47,7 +47,6 @@ from marl_crowd.policies.observation import (
 from marl_crowd.policies.pedestrians import CrowdState
 from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, Arrivals
-from marl_crowd.threads import check_environment
 
 #: The largest world seed: torch's generators hold 64 bits (larger seeds overflow, negative ones alias).
 MAX_SEED = 2**64 - 1
@@ -87,7 +86,6 @@ class CrowdWorld:
     def __init__(self, num_worlds: int, config: WorldConfig, device: str | torch.device = "cpu", seed: int = 0) -> None:
         if not (isinstance(num_worlds, int) and num_worlds >= 1):
             raise ValueError(f"num_worlds must be an integer >= 1, got {num_worlds!r}")
-        check_environment()  # a bad MARL_CROWD_THREADS is refused here, by name, not ignored
         self.device = check_device(device)
         self.num_worlds = num_worlds
         self.generator = torch.Generator(device=self.device)

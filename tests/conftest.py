@@ -4,7 +4,15 @@ import pathlib
 
 import pytest
 
+from marl_crowd import threads
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def pytest_configure(config):
+    # the test run is a command: MARL_CROWD_THREADS (unset: auto) is its thread budget, as it is the
+    # scripts' --threads default (importing marl_crowd applies none)
+    threads.apply_environment()
 
 
 @pytest.fixture

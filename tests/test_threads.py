@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -159,8 +160,8 @@ def _run(code: str, value: str | None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
 
 
-def test_environment_variable_sets_the_budget():
-    code = ("import marl_crowd, numba, torch; from marl_crowd import threads; "
+def test_environment_variable_sets_the_budget_when_applied():
+    code = ("import marl_crowd, numba, torch; from marl_crowd import threads; threads.apply_environment(); "
             "print(torch.get_num_threads(), threads.thread_budget(), numba.get_num_threads())")
     result = _run(code, "1")
     assert result.returncode == 0, result.stderr
@@ -170,25 +171,33 @@ def test_environment_variable_sets_the_budget():
     assert result.stdout.split()[1] == ("None" if CPUS > 1 else "1")
 
 
-def test_importing_marl_crowd_applies_the_environment_variable():
-    result = _run("import marl_crowd, torch; print(torch.get_num_threads())", "1")
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ["1"]
+def test_importing_marl_crowd_has_no_side_effects():
+    # a library import leaves the program's thread count, starts no thread (numba's pool, torch's, a
+    # load follower) and ignores MARL_CROWD_THREADS, which only commands read
+    code = ("import json, os, threading, torch\n"
+            "torch.set_num_threads(1)\n"
+            "tasks = lambda: len(os.listdir('/proc/self/task')) if os.path.isdir('/proc/self/task') else None\n"
+            "before = tasks()\n"
+            "import marl_crowd, marl_crowd.cli, marl_crowd.policies, marl_crowd.safety, marl_crowd.threads\n"
+            "print(json.dumps([torch.get_num_threads(), [t.name for t in threading.enumerate()], before, tasks()]))\n")
+    for value in (None, "2", "auto", "bad"):
+        result = _run(code, value)
+        assert result.returncode == 0, result.stderr
+        torch_threads, python_threads, tasks_before, tasks_after = json.loads(result.stdout)
+        assert torch_threads == 1 and python_threads == ["MainThread"] and tasks_after == tasks_before, value
 
 
-@pytest.mark.parametrize("value", ["0", "many", str(CPUS + 1)])
-def test_bad_environment_variable_is_refused_by_name_when_a_world_is_built(value):
-    # the import goes through (a script can still report it in one line); building a world refuses it,
-    # until a budget is set in code
-    code = ("import marl_crowd\n"
-            "try:\n    marl_crowd.make_world(1, num_pedestrians=2)\nexcept ValueError as error:\n    print(error)\n"
-            "marl_crowd.threads.set_thread_budget(1)\nmarl_crowd.make_world(1, num_pedestrians=2)\nprint('built')")
-    result = _run(code, value)
-    assert result.returncode == 0, result.stderr
-    refused, built = result.stdout.splitlines()
-    assert refused == (f"{threads.ENV_VAR} must be an integer from 1 to {CPUS} (the CPU count) or 'auto', "
-                       f"got {value!r}")
-    assert built == "built"
+def test_bad_environment_variable_is_refused_by_name_when_applied():
+    # the import and a world ignore the variable; applying it (as a command does) names it
+    code = ("import marl_crowd\nmarl_crowd.make_world(1, num_pedestrians=2)\nprint('built')\n"
+            "try:\n    marl_crowd.threads.apply_environment()\nexcept ValueError as error:\n    print(error)\n")
+    for value in ("0", "many", str(CPUS + 1)):
+        result = _run(code, value)
+        assert result.returncode == 0, result.stderr
+        built, refused = result.stdout.splitlines()
+        assert built == "built"
+        assert refused == (f"{threads.ENV_VAR} must be an integer from 1 to {CPUS} (the CPU count) or 'auto', "
+                           f"got {value!r}")
 
 
 def test_bad_environment_variable_is_one_error_line_of_a_script(monkeypatch):
