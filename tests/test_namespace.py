@@ -29,6 +29,8 @@ LEGACY_PATH = re.compile(r"(policies|safety)(\.\w+)+(:\w+)?")
 #: Files that name the legacy paths on purpose: the tests of how old files load.
 LEGACY_NAMES_TESTED = {"tests/test_safe_loading.py"}
 SOURCE_FOLDERS = ("marl_crowd", "policies", "safety", "scripts", "tests", "examples")
+#: The imports rule (docs/design.md): a folder -> the packages of marl_crowd its modules may import.
+LAYERS = {"safety": ("marl_crowd.safety",), "policies": ("marl_crowd.policies", "marl_crowd.safety")}
 
 
 def setuptools_config() -> dict:
@@ -134,3 +136,21 @@ def test_new_files_record_todays_class_names(method, tmp_path):
     train_cfg = rsl_rl_config(cfg, layout)
     assert "marl_crowd.policies." in train_cfg["actor"]["class_name"]
     assert current_class_names(train_cfg) == train_cfg  # nothing legacy to map
+
+
+def test_imports_run_one_way():
+    # one namespace makes "from marl_crowd.world import ..." as easy to write in policies/ as in marl_crowd/
+    found = []
+    for folder, allowed in LAYERS.items():
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+                if isinstance(node, ast.Import):
+                    names = [alias.name for alias in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                    names = [node.module]
+                else:
+                    continue
+                found += [f"{path.relative_to(ROOT)}:{node.lineno}: {name}" for name in names
+                          if name.split(".")[0] == "marl_crowd"
+                          and not any(name == package or name.startswith(f"{package}.") for package in allowed)]
+    assert found == []
