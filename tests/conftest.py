@@ -4,7 +4,15 @@ import pathlib
 
 import pytest
 
+from marl_crowd import threads
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def pytest_configure(config):
+    # the test run is a command: MARL_CROWD_THREADS (unset: auto) is its thread budget, as it is the
+    # scripts' --threads default (importing marl_crowd applies none)
+    threads.apply_environment()
 
 
 @pytest.fixture
@@ -44,8 +52,8 @@ def exported_policy(tmp_path):
     the actor's deterministic controls)."""
     import torch
 
+    from marl_crowd.policies.actors import load_policy
     from marl_crowd.training import export_run_policy, make_runner
-    from policies.actors import load_policy
 
     def export(cfg):
         runner, env = make_runner(cfg)
