@@ -74,8 +74,25 @@ def controller_for_peer(name: str, robot_model: str) -> tuple[Any, int]:
     return make_controller(name, world), layout.robot_state_dim + layout.num_obstacles * layout.obstacle_dim
 
 
-def run_in_peer(peer: PeerSimulator, name: str, robot_model: str, seeds: int, episodes: int) -> dict[str, Any]:
-    """Success, collision and timeout rates (%), mean return and steps of ``name`` in their evaluation loop."""
+def with_our_conventions(obs: np.ndarray, previous_theta: float | None) -> np.ndarray:
+    """Their unicycle observation as our world reports the same state (docs/fidelity.md, golden
+    transitions): the heading wrapped into [-pi, pi) (theirs is drawn in [0, 2 pi) at reset) and the
+    velocity along the heading the robot moved with, ``previous_theta`` (theirs is along the heading
+    after the step); None at a reset, where the velocity is zero."""
+    obs = np.array(obs, dtype=np.float64)
+    theta = obs[6]
+    if previous_theta is not None:
+        speed = obs[4] * np.cos(theta) + obs[5] * np.sin(theta)  # signed: the unicycle may reverse
+        obs[4:6] = speed * np.cos(previous_theta), speed * np.sin(previous_theta)
+    obs[6] = (theta + np.pi) % (2 * np.pi) - np.pi
+    return obs.astype(np.float32)
+
+
+def run_in_peer(peer: PeerSimulator, name: str, robot_model: str, seeds: int, episodes: int,
+                our_conventions: bool = False) -> dict[str, Any]:
+    """Success, collision and timeout rates (%), mean return and steps of ``name`` in their evaluation
+    loop; with ``our_conventions`` a unicycle sees their observation as our world reports it
+    (:func:`with_our_conventions`)."""
     controller, width = controller_for_peer(name, robot_model)
     env = peer.make_env(robot_model)
     outcomes = {"success": 0, "collision": 0, "timeout": 0}
@@ -86,10 +103,13 @@ def run_in_peer(peer: PeerSimulator, name: str, robot_model: str, seeds: int, ep
             for k in range(episodes):
                 obs, _ = env.reset(seed=seed + k)
                 controller.reset(torch.ones(1, dtype=torch.bool))
-                done, ret, steps, info = False, 0.0, 0, {}
+                done, ret, steps, info, previous_theta = False, 0.0, 0, {}, None
                 while not done:
+                    seen = np.asarray(obs[:width], np.float32)
+                    if our_conventions and robot_model == "unicycle":
+                        seen, previous_theta = with_our_conventions(seen, previous_theta), float(obs[6])
                     with torch.no_grad():
-                        control = controller(torch.as_tensor(np.asarray(obs[:width], np.float32))[None])
+                        control = controller(torch.as_tensor(seen)[None])
                     obs, reward, terminated, truncated, info = env.step(control[0].numpy().astype(np.float32))
                     done, ret, steps = bool(terminated or truncated), ret + float(reward), steps + 1
                 for outcome in outcomes:
@@ -117,8 +137,8 @@ def run_in_ours(name: str, robot_model: str, seeds: int, episodes: int) -> dict[
             "world": result["world"], "wall_seconds": time.perf_counter() - start}
 
 
-def entry_key(name: str, robot_model: str, seeds: int, episodes: int) -> str:
-    return f"{name} | {robot_model} | {seeds}x{episodes}"
+def entry_key(name: str, robot_model: str, seeds: int, episodes: int, our_conventions: bool = False) -> str:
+    return f"{name} | {robot_model} | {seeds}x{episodes}" + (" | our conventions" if our_conventions else "")
 
 
 def table(entries: dict[str, dict[str, Any]]) -> str:
@@ -128,6 +148,8 @@ def table(entries: dict[str, dict[str, Any]]) -> str:
     for entry in entries.values():
         ours, theirs = entry["ours"], entry["theirs"]
         name = os.path.basename(entry["controller"]).removesuffix(".pt")
+        if entry.get("our_conventions"):
+            name += " (theirs seen with our conventions)"
         # the standard error of a difference of two success rates over independent episodes, in points
         n = entry["seeds"] * entry["episodes"]
         p, q = ours["success_rate"] / 100, theirs["success_rate"] / 100
@@ -153,6 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=os.path.join("results", "cross_check.json"),
                         help="results file: entries in it are kept and not re-run")
     parser.add_argument("--table", help="also write the markdown table here")
+    parser.add_argument("--our-conventions", action="store_true",
+                        help="a diagnostic: in their simulator, hand a unicycle controller their observation with our "
+                             "world's conventions (heading wrapped into [-pi, pi), velocity along the heading it moved "
+                             "with), to measure what their two conventions cost a policy trained in ours")
     args = parser.parse_args(argv)
     if args.seeds > len(PEER_EVAL_SEEDS):
         parser.error(f"--seeds must be at most {len(PEER_EVAL_SEEDS)} (their evaluation seeds), got {args.seeds}")
@@ -175,19 +201,19 @@ def main(argv: list[str] | None = None) -> int:
 
     todo = [(name, model) for model in args.robot_models for name in (args.controllers or default_controllers(model))]
     for i, (name, model) in enumerate(todo):
-        key = entry_key(name, model, args.seeds, args.episodes)
+        key = entry_key(name, model, args.seeds, args.episodes, args.our_conventions)
         if key in entries:
             print(f"[{i + 1}/{len(todo)}] {key}: kept from {args.out}")
             continue
         print(f"[{i + 1}/{len(todo)}] {key}", flush=True)
         try:
-            theirs = run_in_peer(peer, name, model, args.seeds, args.episodes)
+            theirs = run_in_peer(peer, name, model, args.seeds, args.episodes, args.our_conventions)
         except ValueError as error:
             print(f"  skipped: {error}", file=sys.stderr)
             continue
         ours = run_in_ours(name, model, args.seeds, args.episodes)
         entries[key] = {"controller": name, "robot_model": model, "seeds": args.seeds, "episodes": args.episodes,
-                        "ours": ours, "theirs": theirs}
+                        "our_conventions": args.our_conventions, "ours": ours, "theirs": theirs}
         print(f"  SR ours {ours['success_rate']:.1f} %, theirs {theirs['success_rate']:.1f} %", flush=True)
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         write_json_file({"peer_repository": PEER_REPOSITORY,

@@ -77,3 +77,19 @@ def test_a_short_run_in_both_simulators_is_kept_and_not_repeated(cross_check, tm
     capsys.readouterr()
     assert cross_check.main(argv) == 0
     assert "kept from" in capsys.readouterr().out
+
+
+def test_our_conventions_rewrap_the_heading_and_report_the_velocity_it_moved_with(cross_check):
+    import numpy as np
+
+    reset = np.zeros(14, np.float32)
+    reset[6] = 4.0  # theirs: drawn in [0, 2 pi) at reset
+    seen = cross_check.with_our_conventions(reset, None)
+    assert seen[6] == pytest.approx(4.0 - 2 * np.pi) and (seen[4:6] == 0).all()
+    step = np.zeros(14, np.float32)
+    step[6], step[8:14] = 0.5, [1.0, 2.0, 0.1, 0.2, 0.4, 1.0]
+    step[4:6] = -1.0 * np.cos(0.5), -1.0 * np.sin(0.5)  # reversing at 1 m/s, along the heading after the step
+    seen = cross_check.with_our_conventions(step, 0.2)
+    np.testing.assert_allclose(seen[4:6], [-np.cos(0.2), -np.sin(0.2)], atol=1e-6)
+    np.testing.assert_array_equal(seen[[0, 1, 2, 3, 6, 7]], step[[0, 1, 2, 3, 6, 7]])
+    np.testing.assert_array_equal(seen[8:], step[8:])
