@@ -59,7 +59,12 @@ class BarrierNetActor(SafetyLayerActor):
 
     def heads_to_layer(self, heads: Tensor, parts: RobotObservation) -> LayerOutput:
         """Squash raw heads (N, 2 + K) into (u_nom, alpha) and solve the CBF-QP."""
-        u_nom, alpha = self.nominal_control(heads), self.gains(heads)
+        u_nom, no_risk_level, delta_r, alpha = self.layer_parameters(heads, parts)
         u_safe, info = self.solve_layer(parts, u_nom, alpha=alpha)
-        no_risk_level = torch.full_like(alpha, float("nan"))
-        return LayerOutput(u_nom, no_risk_level, torch.zeros_like(alpha), u_safe, info, alpha=alpha)
+        return LayerOutput(u_nom, no_risk_level, delta_r, u_safe, info, alpha=alpha)
+
+    def layer_parameters(self, heads: Tensor, parts: RobotObservation) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The QP's inputs from raw heads (N, 2 + K): ``u_nom (N, 2)``, ``beta (N, K)`` NaN (no risk
+        level), ``delta_r (N, K)`` 0 m and the gains ``alpha (N, K)`` 1/s; what an ONNX export emits."""
+        alpha = self.gains(heads)
+        return self.nominal_control(heads), torch.full_like(alpha, float("nan")), torch.zeros_like(alpha), alpha

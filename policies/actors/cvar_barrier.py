@@ -70,6 +70,14 @@ class CVaRBarrierActor(SafetyLayerActor):
 
     def heads_to_layer(self, heads: Tensor, parts: RobotObservation) -> LayerOutput:
         """Squash raw heads (N, 2 + 2K) into (u_nom, beta, delta_r) and solve the CVaR-BF-QP."""
+        u_nom, beta, delta_r, _ = self.layer_parameters(heads, parts)
+        # delta_r_max is per obstacle here, so the filter's own global bound is not used
+        u_safe, info = self.solve_layer(parts, u_nom, beta, delta_r)
+        return LayerOutput(u_nom, beta, delta_r, u_safe, info)
+
+    def layer_parameters(self, heads: Tensor, parts: RobotObservation) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The QP's inputs from raw heads (N, 2 + 2K): ``u_nom (N, 2)``, ``beta (N, K)``, ``delta_r
+        (N, K)`` m and ``alpha (N, K)`` 1/s (the filter's fixed gain); what an ONNX export emits."""
         k, beta_max = self.num_obstacles, self.filter.config.beta_max
         u_nom = self.nominal_control(heads)
         logits, delta_logits = heads[:, 2 : 2 + k], heads[:, 2 + k :]
@@ -86,6 +94,4 @@ class CVaRBarrierActor(SafetyLayerActor):
             delta_r = torch.zeros_like(delta_r)
         if self.ignore_empty_slots:
             beta, delta_r = beta.masked_fill(~parts.obstacle_mask, 0.0), delta_r.masked_fill(~parts.obstacle_mask, 0.0)
-        # delta_r_max is per obstacle here, so the filter's own global bound is not used
-        u_safe, info = self.solve_layer(parts, u_nom, beta, delta_r)
-        return LayerOutput(u_nom, beta, delta_r, u_safe, info)
+        return u_nom, beta, delta_r, torch.full_like(beta, self.filter.config.alpha)

@@ -79,7 +79,7 @@ def inputs_from_observation(parts: RobotObservation, count: int, sensing_radius:
     """
     own = torch.cat([parts.obstacle_pos, parts.obstacle_vel, parts.obstacle_radius.unsqueeze(-1)], dim=-1)
     N, K, _ = own.shape
-    eye = torch.eye(K, dtype=torch.bool, device=own.device)
+    eye = torch.eye(K, dtype=own.dtype, device=own.device) > 0  # a float eye: onnxruntime has no boolean EyeLike
     valid = parts.obstacle_mask.unsqueeze(1) & ~eye  # (N, K, K): candidate i of slot j
     candidates = own.unsqueeze(1).expand(N, K, K, OWN_DIM)
     if see_robots:
