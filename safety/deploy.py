@@ -155,23 +155,22 @@ def _project(u_nom: np.ndarray, G: np.ndarray, h: np.ndarray) -> tuple[np.ndarra
     """``argmin ½||u - u_nom||² s.t. G u <= h`` for 2 variables by enumerating active sets: the
     optimum is u_nom, the projection onto one row's line or the crossing of two rows -- whichever
     feasible candidate is nearest. Returns ``u (N, 2)`` and ``feasible (N,)`` bool."""
-    norm2 = (G**2).sum(-1)  # (N, m); zero rows (padding) give no candidate
+    norm2 = (G**2).sum(-1)  # (N, m)
+    row = norm2 > 0  # zero rows (padding) have no line
     excess = np.einsum("nmi,ni->nm", G, u_nom) - h
-    on_line = u_nom[:, None] - np.where(norm2 > 0, excess / np.where(norm2 > 0, norm2, 1.0), np.inf)[..., None] * G
+    on_line = u_nom[:, None] - (excess / np.where(row, norm2, 1.0))[..., None] * G
     i, j = np.triu_indices(G.shape[1], k=1)
     a, b = G[:, i], G[:, j]  # (N, P, 2)
     det = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    scale = np.sqrt(norm2[:, i] * norm2[:, j])
-    ok = np.abs(det) > 1e-12 * scale
-    safe = np.where(ok, det, 1.0)
+    crossed = np.abs(det) > 1e-12 * np.sqrt(norm2[:, i] * norm2[:, j])  # not parallel (nor zero)
+    safe = np.where(crossed, det, 1.0)
     hi, hj = h[:, i], h[:, j]
     crossing = np.stack(((hi * b[..., 1] - hj * a[..., 1]) / safe, (a[..., 0] * hj - b[..., 0] * hi) / safe), -1)
-    crossing = np.where(ok[..., None], crossing, np.inf)
     candidates = np.concatenate([u_nom[:, None], on_line, crossing], axis=1)  # (N, C, 2)
-    finite = np.isfinite(candidates).all(-1)
-    candidates = np.where(finite[..., None], candidates, 0.0)
+    valid = np.concatenate([np.ones_like(row[:, :1]), row, crossed], axis=1)
+    candidates = np.where(valid[..., None], candidates, 0.0)
     residual = np.einsum("nmi,nci->ncm", G, candidates) - h[:, None]
-    feasible = finite & (residual <= _tolerance(G, h, candidates)).all(-1)
+    feasible = valid & (residual <= _tolerance(G, h, candidates)).all(-1)
     distance = np.where(feasible, ((candidates - u_nom[:, None]) ** 2).sum(-1), np.inf)
     best = distance.argmin(1)
     return candidates[np.arange(len(best)), best], feasible.any(1)
@@ -258,7 +257,7 @@ class DeployedPolicy:
             self.infeasible = None
             return out["controls"]
         parts = split_observation(observations, self.layout["num_obstacles"])
-        G, h = barrier_rows(parts, layer, obstacle_gmm(parts, self.settings), out.get("beta"), out.get("delta_r"),
+        G, h = barrier_rows(parts, layer, obstacle_gmm(parts, self.settings), out["beta"], out["delta_r"],
                             out["alpha"])
         G_in, h_in = input_set_rows(layer, G.shape[0])
         u, self.infeasible = solve_qp(out["u_nom"], G, h, G_in, h_in)

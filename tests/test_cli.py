@@ -3,7 +3,7 @@
 import pytest
 
 SCRIPTS = ("rollout", "evaluate", "view", "train", "plot_training", "train_pedestrians", "train_predictor",
-           "train_pedestrians_rl", "reproduce")
+           "train_pedestrians_rl", "reproduce", "export_onnx")
 
 
 def run_failing(load_script, capsys, name, argv):
@@ -21,7 +21,7 @@ def run_failing(load_script, capsys, name, argv):
 def test_unknown_and_abbreviated_options_are_errors(load_script, capsys, name):
     positional = {"evaluate": ["goal_seeking"], "plot_training": ["some_run"],
                   "train_pedestrians": ["--out", "never_written.pt"],
-                  "train_pedestrians_rl": ["--out", "never_written.pt"]}.get(name, [])
+                  "train_pedestrians_rl": ["--out", "never_written.pt"], "export_onnx": ["policy.pt"]}.get(name, [])
     line = run_failing(load_script, capsys, name, [*positional, "--no-such-option", "1"])
     assert "--no-such-option" in line
     line = run_failing(load_script, capsys, name, [*positional, "--overwr"])  # a prefix of --overwrite

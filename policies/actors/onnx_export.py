@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import warnings
 
 import torch
 from torch import Tensor, nn
 
-from marl_crowd.policies.actors.export import load_policy, read_policy_file
+from marl_crowd.policies.actors.export import RobotPolicy, load_policy
 from marl_crowd.safety.deploy import METADATA_KEY
 
 #: ONNX opset of the export (onnxruntime >= 1.16 runs it).
@@ -83,12 +85,11 @@ def _check_exportable(actor: nn.Module, method: str) -> None:
         raise ExportError(f"method {method!r}: the safety layer needs world-frame observations")
 
 
-def runtime_settings(policy_file: str) -> dict:
+def runtime_settings(policy: RobotPolicy, policy_file: str) -> dict:
     """What :class:`~marl_crowd.safety.deploy.DeployedPolicy` needs besides the graph: method,
-    layout, and for a layered actor its ``FilterConfig`` (as a dict) and GMMs."""
-    policy = load_policy(policy_file)
-    actor, data = policy.actor, read_policy_file(policy_file)
-    settings = {"method": data["method"], "layout": data["layout"], "policy_file": policy_file}
+    layout, and for a layered actor its ``FilterConfig`` (as a dict) and GMMs; JSON types."""
+    actor = policy.actor
+    settings = {"method": policy.method, "layout": policy.layout, "policy_file": os.path.basename(policy_file)}
     if hasattr(actor, "layer_parameters"):
         settings["filter"] = dataclasses.asdict(actor.filter.config)
         settings["gmm"], settings["robot_gmm"] = actor.gmm_params, actor.robot_gmm_params
@@ -105,8 +106,8 @@ def export_onnx(policy_file: str, out_path: str, dtype: str = "float32") -> dict
     float32's; docs/deploy.md, "Parity").
 
     Raises :class:`ExportError` (naming the method) for an actor the export does not cover:
-    one whose graph does not trace to ONNX (e.g. an attention or learned-prediction model whose
-    operators the exporter rejects), a latent-mode actor, or several observation groups."""
+    one whose network does not trace to ONNX (the error names the exporter's complaint, e.g. an
+    operator it lacks), a latent-mode actor, or several observation groups."""
     import onnx
 
     if dtype not in DTYPES:
@@ -119,19 +120,26 @@ def export_onnx(policy_file: str, out_path: str, dtype: str = "float32") -> dict
         _spell_out_elu(network)
     layered = network.layered
     outputs = ["u_nom", "beta", "delta_r", "alpha"] if layered else ["controls"]
-    example = torch.zeros(2, read_policy_file(policy_file)["obs_dim"], dtype=DTYPES[dtype])
+    layout = policy.layout
+    example = torch.zeros(2, layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"],
+                          dtype=DTYPES[dtype])
     axes = {"observations": {0: "batch"}, **{name: {0: "batch"} for name in outputs}}
     try:
         # traced with autograd on: under no_grad, nn.MultiheadAttention (CrowdNav++) takes its fused
-        # fast path, an operator ONNX does not have; with gradients it runs the plain one
-        with torch.enable_grad():
+        # fast path, an operator the TorchScript exporter lacks; with gradients it runs the plain one.
+        # The TorchScript exporter (deprecated in torch 2.9) writes one self-contained file; the
+        # torch.export one splits the weights off and converts the opset (docs/deploy.md, "What exports").
+        with torch.enable_grad(), warnings.catch_warnings():
+            # its TracerWarnings flag Python branches on the layout's fixed sizes, not on data
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
             torch.onnx.export(network, (example,), out_path, input_names=["observations"], output_names=outputs,
                               dynamic_axes=axes, opset_version=OPSET, dynamo=False)
     except Exception as error:  # the exporter raises many kinds; what matters is which method failed
         raise ExportError(f"method {method!r} ({type(policy.actor).__name__}): its network does not export to "
                           f"ONNX ({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})"
                           ) from error
-    settings = runtime_settings(policy_file)
+    settings = runtime_settings(policy, policy_file)
     model = onnx.load(out_path)
     entry = model.metadata_props.add()
     entry.key, entry.value = METADATA_KEY, json.dumps(settings)
