@@ -75,7 +75,7 @@ def test_normal_quantile_and_cvar_coefficient():
                                rtol=1e-12)
 
 
-def observations(seed: int, robot_model: str, n: int = 64, k: int = 3) -> np.ndarray:
+def observations(seed: int, n: int = 64, k: int = 3) -> np.ndarray:
     """Random world-frame observations (n, 8 + 6K), obstacles near the robot, some slots empty."""
     rng = np.random.default_rng(seed)
     robot = np.concatenate([rng.uniform(-5, 5, (n, 4)), rng.uniform(-1, 1, (n, 2)), rng.uniform(-3, 3, (n, 1)),
@@ -101,7 +101,7 @@ def test_barrier_rows_match_torch(robot_model, rows):
                           **({"mode_rows": kind} if risk == "cvar" else {"deterministic_rows": kind})).__dict__
     layout = {"num_obstacles": 3, "frame": "world", "robot_model": robot_model, "robot_state_dim": 8,
               "obstacle_dim": 6, "num_robot_obstacles": 1}
-    obs = observations(seed=1, robot_model=robot_model)
+    obs = observations(seed=1)
     rng = np.random.default_rng(2)
     beta, delta_r, alpha = rng.uniform(0.01, 0.15, (64, 3)), rng.uniform(0, 0.5, (64, 3)), rng.uniform(0.5, 3, (64, 3))
     parts = deploy.split_observation(obs, 3)
@@ -276,3 +276,22 @@ def test_export_script(tmp_path):
     assert done.returncode == 0, done.stderr
     assert os.path.exists(tmp_path / "ppo_single_integrator_s0.onnx")
     assert "ppo" in done.stdout
+
+
+@pytest.mark.parametrize("method", ["cvar_bf_attn", "cvar_bf_attn_latent"])
+def test_attention_actor_exports_latent_refused(exported, exported_policy, method, tmp_path):
+    """The K > 1 attention actor (per-slot heads, empty slots masked out) exports like the MLP
+    actors; its latent mode is refused with the method's name, not run into a mismatch."""
+    from marl_crowd.policies.actors.onnx_export import ExportError, export_onnx
+    from marl_crowd.training import TrainConfig
+
+    cfg = TrainConfig(method=method, num_envs=16, steps_per_env=4, num_mini_batches=2, num_learning_epochs=1,
+                      hidden_dims=(32, 32), world={"num_obstacles": 4, "num_pedestrians": 8})
+    path, _, obs, expected = exported_policy(cfg)
+    if method.endswith("latent"):
+        with pytest.raises(ExportError, match=f"method '{method}'"):
+            export_onnx(path, str(tmp_path / "policy.onnx"))
+        return
+    export_onnx(path, str(tmp_path / "policy.onnx"))
+    controls = deploy.DeployedPolicy(str(tmp_path / "policy.onnx"))(obs["policy"].numpy())
+    assert np.all(np.abs(controls - expected.double().numpy()) <= TOLERANCE * np.maximum(1.0, np.abs(expected.numpy())))
