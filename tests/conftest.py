@@ -16,8 +16,16 @@ def pytest_configure(config):
 
 
 @pytest.fixture
+def command():
+    """``command(name)``: the module of ``marl-crowd <name>`` (``python scripts/<name>.py``),
+    ``marl_crowd.commands.<name>``."""
+    return lambda name: importlib.import_module(f"marl_crowd.commands.{name}")
+
+
+@pytest.fixture
 def load_script():
-    """Import ``scripts/<name>.py`` as a module (scripts are entry points, not a package)."""
+    """Import ``scripts/<name>.py`` as a module: the development tools that stay scripts (they need
+    a clone of another repository), such as ``cross_check.py``."""
 
     def load(name: str):
         spec = importlib.util.spec_from_file_location(f"scripts_{name}", ROOT / "scripts" / f"{name}.py")

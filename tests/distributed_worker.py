@@ -2,14 +2,13 @@
 
     torchrun --standalone --nproc_per_node 2 tests/distributed_worker.py OUT_DIR TRAIN_FLAGS...
 
-In order: ``scripts/train.py TRAIN_FLAGS`` makes a run of 3 iterations in ``OUT_DIR/run`` and
+In order: ``marl-crowd train TRAIN_FLAGS`` makes a run of 3 iterations in ``OUT_DIR/run`` and
 resumes it for 2 more; ``make_runner`` trains the run's config for 3 iterations as the run did
 (worlds seeded ``seed + rank``), then with every rank seeded ``seed`` (the same worlds and noise
 on each rank). ``OUT_DIR/rank<r>.pt`` holds the state after each of these.
 """
 
 import contextlib
-import importlib.util
 import io
 import os
 import sys
@@ -17,9 +16,8 @@ import sys
 import torch
 
 import marl_crowd.training as training
+from marl_crowd.commands import train as script
 from marl_crowd.distributed import current_launch
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def state(runner: training.CrowdRunner, env: training.CrowdVecEnv) -> dict:
@@ -29,9 +27,6 @@ def state(runner: training.CrowdRunner, env: training.CrowdVecEnv) -> dict:
 
 def main() -> None:
     out_dir, flags = sys.argv[1], sys.argv[2:]
-    spec = importlib.util.spec_from_file_location("train_script", os.path.join(ROOT, "scripts", "train.py"))
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
     made = []
     make_runner = training.make_runner
 

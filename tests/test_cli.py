@@ -6,9 +6,9 @@ SCRIPTS = ("rollout", "evaluate", "view", "train", "plot_training", "train_pedes
            "train_pedestrians_rl", "reproduce")
 
 
-def run_failing(load_script, capsys, name, argv):
+def run_failing(command, capsys, name, argv):
     with pytest.raises(SystemExit) as exit_info:
-        load_script(name).main(argv)
+        command(name).main(argv)
     err = capsys.readouterr().err
     assert exit_info.value.code == 2, err
     assert "Traceback" not in err and "usage:" not in err  # one error line, not the whole usage text
@@ -18,37 +18,37 @@ def run_failing(load_script, capsys, name, argv):
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
-def test_unknown_and_abbreviated_options_are_errors(load_script, capsys, name):
+def test_unknown_and_abbreviated_options_are_errors(command, capsys, name):
     positional = {"evaluate": ["goal_seeking"], "plot_training": ["some_run"],
                   "train_pedestrians": ["--out", "never_written.pt"],
                   "train_pedestrians_rl": ["--out", "never_written.pt"]}.get(name, [])
-    line = run_failing(load_script, capsys, name, [*positional, "--no-such-option", "1"])
+    line = run_failing(command, capsys, name, [*positional, "--no-such-option", "1"])
     assert "--no-such-option" in line
-    line = run_failing(load_script, capsys, name, [*positional, "--overwr"])  # a prefix of --overwrite
+    line = run_failing(command, capsys, name, [*positional, "--overwr"])  # a prefix of --overwrite
     assert "--overwr" in line
 
 
 @pytest.mark.parametrize("name", ["rollout", "evaluate", "view", "train"])
-def test_bad_world_values_name_the_option(load_script, capsys, name):
+def test_bad_world_values_name_the_option(command, capsys, name):
     positional = ["goal_seeking"] if name == "evaluate" else []
-    line = run_failing(load_script, capsys, name, [*positional, "--num-pedestrians", "-1"])
+    line = run_failing(command, capsys, name, [*positional, "--num-pedestrians", "-1"])
     assert "num_pedestrians must be an integer >= 0" in line
-    line = run_failing(load_script, capsys, name, [*positional, "--robot-model", "tank"])
+    line = run_failing(command, capsys, name, [*positional, "--robot-model", "tank"])
     assert "robot_model must be one of" in line
 
 
 @pytest.mark.parametrize("name", ["rollout", "evaluate", "view"])
-def test_bad_controllers_are_one_line(load_script, capsys, name, tmp_path):
+def test_bad_controllers_are_one_line(command, capsys, name, tmp_path):
     argv = ["teleport"] if name == "evaluate" else ["--controller", "teleport"]
-    assert "controller must be one of" in run_failing(load_script, capsys, name, argv)
+    assert "controller must be one of" in run_failing(command, capsys, name, argv)
     empty = tmp_path / "empty.pt"
     empty.write_bytes(b"")
     argv = [str(empty)] if name == "evaluate" else ["--controller", str(empty)]
-    assert f"{empty} is not a readable" in run_failing(load_script, capsys, name, argv)
+    assert f"{empty} is not a readable" in run_failing(command, capsys, name, argv)
 
 
-def test_evaluate_checks_every_controller_before_the_first_episode(load_script, capsys, tmp_path):
-    line = run_failing(load_script, capsys, "evaluate", ["goal_seeking", "cvar_bf_qp", "nope",
+def test_evaluate_checks_every_controller_before_the_first_episode(command, capsys, tmp_path):
+    line = run_failing(command, capsys, "evaluate", ["goal_seeking", "cvar_bf_qp", "nope",
                                                          "--out-dir", str(tmp_path / "out")])
     assert "'nope'" in line and not (tmp_path / "out" / "metrics.md").exists()
 
@@ -88,7 +88,7 @@ def _nan_weight(state):
 
 
 @pytest.mark.parametrize("case", ["device", "v_max", "misfit", "nan_weights"])
-def test_evaluate_setup_errors_are_one_line_and_leave_no_out_dir(load_script, capsys, tmp_path, case):
+def test_evaluate_setup_errors_are_one_line_and_leave_no_out_dir(command, capsys, tmp_path, case):
     import torch
 
     if case == "device" and torch.cuda.is_available():
@@ -97,7 +97,7 @@ def test_evaluate_setup_errors_are_one_line_and_leave_no_out_dir(load_script, ca
     argv = {"device": ["goal_seeking", "--device", "cuda"], "v_max": ["goal_seeking", "--v-max", "inf"],
             "misfit": [shipped_policy_with(tmp_path, "misfit.pt", _misfit)],
             "nan_weights": [shipped_policy_with(tmp_path, "nan.pt", _nan_weight)]}[case]
-    line = run_failing(load_script, capsys, "evaluate", [*argv, "--seeds", "1", "--episodes", "4", "--out-dir",
+    line = run_failing(command, capsys, "evaluate", [*argv, "--seeds", "1", "--episodes", "4", "--out-dir",
                                                          str(out)])
     expected = {"device": ["device 'cuda' is not available"], "v_max": ["v_max", "inf"],
                 "misfit": ["misfit.pt is not a readable robot policy"], "nan_weights": ["nan.pt", "NaN"]}[case]

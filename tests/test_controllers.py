@@ -266,8 +266,8 @@ def test_reported_beta_counts_only_observed_slots():
     assert summary["mean_beta"]["mean"] == pytest.approx(0.1)  # one pedestrian in three slots: still beta
 
 
-def test_controller_benchmark_runs(load_script, capsys):
-    load_script("bench_controllers").main(["--names", "cbf_qp", "orca[obstacles=all]", "--batch", "8",
+def test_controller_benchmark_runs(command, capsys):
+    command("bench_controllers").main(["--names", "cbf_qp", "orca[obstacles=all]", "--batch", "8",
                                            "--repeats", "1", "--warmup", "1"])
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| cbf_qp |")
             or line.startswith("| orca[obstacles=all] |")]

@@ -196,8 +196,8 @@ def test_make_runner_refuses_a_batch_the_ranks_cannot_share(monkeypatch):
         training.make_runner(training.TrainConfig(method="ppo", num_envs=2, steps_per_env=2, num_mini_batches=4))
 
 
-def test_train_script_under_torchrun_checks_input_on_rank_zero_only(monkeypatch, tmp_path, load_script, capsys):
-    script = load_script("train")
+def test_train_script_under_torchrun_checks_input_on_rank_zero_only(monkeypatch, tmp_path, command, capsys):
+    script = command("train")
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("LOCAL_RANK", "0")
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "1")  # one rank per machine: the thread budget stays as it is

@@ -108,9 +108,9 @@ def test_ctrl_c_mid_run_writes_files_that_say_they_are_partial(tmp_path):
     assert "(partial)" in stdout.decode()
 
 
-def test_metrics_json_is_strict_and_reads_back_without_pedestrians(load_script, tmp_path, capsys):
+def test_metrics_json_is_strict_and_reads_back_without_pedestrians(command, tmp_path, capsys):
     out = tmp_path / "eval"
-    results = load_script("evaluate").main(["goal_seeking", "cbf_qp", *SMALL, "--num-pedestrians", "0",
+    results = command("evaluate").main(["goal_seeking", "cbf_qp", *SMALL, "--num-pedestrians", "0",
                                             "--out-dir", str(out)])
     assert results[0]["summary"]["min_dist"]["runs"] == 0  # undefined without pedestrians
     saved = read_strict_json(out / "metrics.json")  # no bare NaN token
@@ -121,8 +121,8 @@ def test_metrics_json_is_strict_and_reads_back_without_pedestrians(load_script, 
     assert format_markdown(saved["results"]) == format_markdown(results) == (out / "metrics.md").read_text()
 
 
-def test_the_table_names_the_reward_of_avg_return(load_script, tmp_path, capsys):
-    script = load_script("evaluate")
+def test_the_table_names_the_reward_of_avg_return(command, tmp_path, capsys):
+    script = command("evaluate")
     text = script.main(["goal_seeking", *SMALL, "--out-dir", str(tmp_path / "text")])
     code = script.main(["goal_seeking", *SMALL, "--reward-set", "paper_code", "--out-dir", str(tmp_path / "code")])
     assert text[0]["reward"] == "paper_text" and code[0]["reward"] == "paper_code"
@@ -135,8 +135,9 @@ def test_the_table_names_the_reward_of_avg_return(load_script, tmp_path, capsys)
     assert (tmp_path / "code" / "metrics.csv").read_text().splitlines()[1].endswith(",paper_code")
 
 
-def test_a_controller_failing_midway_leaves_the_finished_ones_marked_partial(load_script, tmp_path, capsys):
-    script = load_script("evaluate")
+def test_a_controller_failing_midway_leaves_the_finished_ones_marked_partial(command, tmp_path, capsys,
+                                                                              monkeypatch):
+    script = command("evaluate")
     real = script.evaluate
 
     def evaluate(name, **kwargs):
@@ -144,7 +145,7 @@ def test_a_controller_failing_midway_leaves_the_finished_ones_marked_partial(loa
             raise RuntimeError("solver gave up\non step 3")  # a message of two lines
         return real(name, **kwargs)
 
-    script.evaluate = evaluate
+    monkeypatch.setattr(script, "evaluate", evaluate)
     out = tmp_path / "eval"
     with pytest.raises(RuntimeError, match="solver gave up"):  # a bug keeps its traceback
         script.main(["goal_seeking", "cbf_qp", *SMALL, "--out-dir", str(out)])

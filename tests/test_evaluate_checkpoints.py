@@ -19,20 +19,15 @@ def refuse_constant(token):
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    import importlib.util
-    import pathlib
+    from marl_crowd.commands import train
 
-    script = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "train.py"
-    spec = importlib.util.spec_from_file_location("scripts_train", script)
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
     path = str(tmp_path_factory.mktemp("run") / "ppo")
     train.main(["--run-dir", path, *TINY, "--iterations", "5", "--save-interval", "2"])
     return path
 
 
-def test_checkpoints_at_multiples_and_the_last(load_script, run_dir):
-    script = load_script("evaluate_checkpoints")
+def test_checkpoints_at_multiples_and_the_last(command, run_dir):
+    script = command("evaluate_checkpoints")
     names = sorted(os.listdir(run_dir))
     assert [n for n in names if n.startswith("model_")] == ["model_0.pt", "model_2.pt", "model_4.pt"]
     assert [it for it, _ in script.chosen_checkpoints(run_dir, 4)] == [0, 4]
@@ -42,8 +37,8 @@ def test_checkpoints_at_multiples_and_the_last(load_script, run_dir):
         script.chosen_checkpoints(run_dir, 0)
 
 
-def test_the_last_checkpoint_scores_as_the_runs_policy(load_script, run_dir, tmp_path):
-    script = load_script("evaluate_checkpoints")
+def test_the_last_checkpoint_scores_as_the_runs_policy(command, run_dir, tmp_path):
+    script = command("evaluate_checkpoints")
     out = str(tmp_path / "scores")
     scores = script.main([run_dir, "--every", "4", "--seeds", "2", "--episodes", "4", "--out-dir", out,
                           "--threads", "1"])
@@ -60,8 +55,8 @@ def test_the_last_checkpoint_scores_as_the_runs_policy(load_script, run_dir, tmp
         script.main([run_dir, "--every", "4", "--seeds", "2", "--episodes", "4", "--out-dir", out])
 
 
-def test_errors_name_the_problem(load_script, run_dir, tmp_path, capsys):
-    script = load_script("evaluate_checkpoints")
+def test_errors_name_the_problem(command, run_dir, tmp_path, capsys):
+    script = command("evaluate_checkpoints")
     with pytest.raises(SystemExit):
         script.main([str(tmp_path)])
     assert f"{tmp_path} has no model_<it>.pt checkpoint" in capsys.readouterr().err
@@ -70,8 +65,8 @@ def test_errors_name_the_problem(load_script, run_dir, tmp_path, capsys):
     assert "every must be >= 1 iteration, got 0" in capsys.readouterr().err
 
 
-def test_the_table_bolds_the_best_and_adds_the_layer_columns_where_defined(load_script):
-    script = load_script("evaluate_checkpoints")
+def test_the_table_bolds_the_best_and_adds_the_layer_columns_where_defined(command):
+    script = command("evaluate_checkpoints")
 
     def score(iteration, sr, beta_runs):
         entry = lambda mean: {"mean": mean, "std": 1.0, "runs": 5}  # noqa: E731

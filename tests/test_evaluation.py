@@ -57,8 +57,8 @@ def test_bad_arguments():
         evaluate("goal_seeking", seeds=1, episodes=5, num_robots=2)
 
 
-def test_evaluate_script(tmp_path, load_script, capsys):
-    script = load_script("evaluate")
+def test_evaluate_script(tmp_path, command, capsys):
+    script = command("evaluate")
     out = str(tmp_path / "eval")
     script.main(["goal_seeking", "--seeds", "1", "--episodes", "4", "--num-pedestrians", "3", "--out-dir", out])
     assert "| goal_seeking |" in capsys.readouterr().out
@@ -67,8 +67,8 @@ def test_evaluate_script(tmp_path, load_script, capsys):
     assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err  # one error line, before any work
 
 
-def test_rollout_script_prints_every_episode(load_script, capsys):
-    metrics = load_script("rollout").main(["--episodes", "6", "--num-pedestrians", "3", "--controller", "cbf_qp"])
+def test_rollout_script_prints_every_episode(command, capsys):
+    metrics = command("rollout").main(["--episodes", "6", "--num-pedestrians", "3", "--controller", "cbf_qp"])
     assert metrics["episodes"] == 6
     assert metrics["success_rate"] + metrics["collision_rate"] + metrics["timeout_rate"] == pytest.approx(100.0)
     assert "| SR |" in capsys.readouterr().out

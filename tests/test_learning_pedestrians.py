@@ -187,8 +187,8 @@ def test_joint_trainer_checks_its_schedule_and_rollouts():
         JointTrainer(TrainConfig(steps_per_env=8), PedestrianTrainConfig(steps_per_env=16))
 
 
-def test_script_trains_alone_and_jointly(load_script, tmp_path):
-    script = load_script("train_pedestrians_rl")
+def test_script_trains_alone_and_jointly(command, tmp_path):
+    script = command("train_pedestrians_rl")
     tiny = ["--iterations", "1", "--num-worlds", "4", "--steps-per-env", "4", "--num-mini-batches", "1",
             "--num-pedestrians", "2", "--max-steps", "20"]
     alone = script.main(["--out", str(tmp_path / "adv.pt"), "--objective", "adversarial", *tiny])

@@ -159,8 +159,8 @@ def test_several_world_batches_in_lockstep_are_planned_each_with_its_own_crowd(m
         assert all(a[key] == b[key] or (math.isnan(a[key]) and math.isnan(b[key])) for key in a)
 
 
-def test_rollout_viewer_and_bench_bind_it(load_script):
-    metrics = load_script("rollout").main(["--controller", "oracle[horizon=5]", "--episodes", "2",
+def test_rollout_viewer_and_bench_bind_it(command):
+    metrics = command("rollout").main(["--controller", "oracle[horizon=5]", "--episodes", "2",
                                            "--robot-model", "unicycle"])
     assert metrics["episodes"] == 2
     from marl_crowd.viewer.session import Session
@@ -168,7 +168,7 @@ def test_rollout_viewer_and_bench_bind_it(load_script):
     session = Session("goal_seeking", seed=0)
     session.set_controller("oracle[horizon=5]")  # binds it to the session's world
     assert session.step() and session.step()
-    assert load_script("bench_controllers").measure("oracle[horizon=5]", "single_integrator", 4, 2, 1) > 0
+    assert command("bench_controllers").measure("oracle[horizon=5]", "single_integrator", 4, 2, 1) > 0
 
 
 def test_a_safety_filter_passes_the_worlds_on_to_the_oracle():

@@ -80,8 +80,8 @@ def test_swaps_at_reset_keep_the_robot_spaces():
     assert world.positions.shape == (3, 6, 2) and world.step(torch.zeros(3, 1, 2)).observations.shape == (3, 1, 14)
 
 
-def test_learned_pedestrian_checkpoint_round_trip(tmp_path, load_script):
-    script = load_script("train_pedestrians")
+def test_learned_pedestrian_checkpoint_round_trip(tmp_path, command):
+    script = command("train_pedestrians")
     path = str(tmp_path / "peds.pt")
     script.main(["--out", path, "--num-worlds", "16", "--steps", "60", "--iterations", "400",
                  "--num-pedestrians", "10"])

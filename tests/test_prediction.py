@@ -27,14 +27,9 @@ TRAIN = ["--num-worlds", "24", "--steps", "120", "--iterations", "500", "--batch
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A predictor trained by scripts/train_predictor.py on the paper world (small data set)."""
-    import importlib.util
-    import pathlib
+    """A predictor trained by marl-crowd train_predictor on the paper world (small data set)."""
+    from marl_crowd.commands import train_predictor as script
 
-    root = pathlib.Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("scripts_train_predictor", root / "scripts" / "train_predictor.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
     path = str(tmp_path_factory.mktemp("predictor") / "predictor.pt")
     script.main(["--out", path, *TRAIN])
     return script, path

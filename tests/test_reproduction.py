@@ -217,7 +217,7 @@ def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds
     assert options["train"]["iterations"] == ex.BUDGETS["full"].tune_iterations
 
 
-def test_ablations_are_the_tuned_proposed_method_in_a_tuning_budget_on_the_reported_seeds(load_script, tmp_path):
+def test_ablations_are_the_tuned_proposed_method_in_a_tuning_budget_on_the_reported_seeds(command, tmp_path):
     from marl_crowd.reproduction.run import _flags
 
     full, store = ex.BUDGETS["full"], ResultStore(str(tmp_path))
@@ -229,7 +229,7 @@ def test_ablations_are_the_tuned_proposed_method_in_a_tuning_budget_on_the_repor
     for tune in ex.experiment_cells("tuning", full):
         if tune.method == ex.ABLATED_METHOD:  # trial 2 (alpha 1) best
             store.write(tune, spec(tune, full), {"summary": {"success_rate": {"mean": 50.0 + tune.trial, "std": 1}}})
-    parse = load_script("train").parse
+    parse = command("train").parse
     for cell in cells:
         assert status(cell, full, store) == "todo"
         options = spec(cell, full, store)

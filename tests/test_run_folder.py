@@ -61,14 +61,14 @@ def error_lines(err: str) -> list[str]:
     return [line.split("error: ", 1)[1] for line in err.splitlines() if "error:" in line]
 
 
-def test_a_second_process_is_refused_while_one_trains_in_the_run_folder(tmp_path, load_script, capsys):
+def test_a_second_process_is_refused_while_one_trains_in_the_run_folder(tmp_path, command, capsys):
     run_dir = str(tmp_path / "run")
     first = start_training(run_dir, "--iterations", "100000", "--save-interval", "100000")
     try:
         read_until_iteration(first, 1)
         assert open(os.path.join(run_dir, RUN_LOCK)).read() == str(first.pid)
         files = {name: os.path.getmtime(os.path.join(run_dir, name)) for name in ("config.json", "model_0.pt")}
-        script = load_script("train")
+        script = command("train")
         for argv in (["--resume", run_dir, "--iterations", "1"], ["--run-dir", run_dir, *TINY, "--overwrite"]):
             with pytest.raises(SystemExit) as exit_info:
                 script.main(argv)
@@ -83,7 +83,7 @@ def test_a_second_process_is_refused_while_one_trains_in_the_run_folder(tmp_path
         first.communicate()
 
 
-def test_kill_9_at_a_random_moment_loses_at_most_the_iteration_in_progress(tmp_path, load_script, capsys):
+def test_kill_9_at_a_random_moment_loses_at_most_the_iteration_in_progress(tmp_path, command, capsys):
     run_dir = str(tmp_path / "run")
     train = start_training(run_dir, "--iterations", "100000", "--save-interval", "100000")
     try:
@@ -108,7 +108,7 @@ def test_kill_9_at_a_random_moment_loses_at_most_the_iteration_in_progress(tmp_p
 
     # the same run, not killed, after that iteration: last.pt is its state exactly
     reference = str(tmp_path / "reference")
-    script = load_script("train")
+    script = command("train")
     script.main(["--run-dir", reference, *TINY, "--iterations", str(kept["iter"] + 1), "--save-interval", "100000"])
     expected = read_checkpoint(os.path.join(reference, f"model_{kept['iter']}.pt"))
     for key in ("actor_state_dict", "critic_state_dict"):
@@ -155,9 +155,9 @@ def test_a_full_disk_stops_training_with_one_line(small_disk):
             read_checkpoint(os.path.join(run_dir, name))  # what was written reads
 
 
-def test_resume_goes_on_to_the_runs_own_total_unless_told(tmp_path, load_script, capsys):
+def test_resume_goes_on_to_the_runs_own_total_unless_told(tmp_path, command, capsys):
     run_dir = str(tmp_path / "run")
-    script = load_script("train")
+    script = command("train")
     script.main(["--run-dir", run_dir, *TINY, "--iterations", "4", "--save-interval", "1"])
     for name in ("model_3.pt", "model_2.pt", LAST_CHECKPOINT):  # as if stopped after iteration 1
         os.remove(os.path.join(run_dir, name))
@@ -176,7 +176,7 @@ def test_resume_goes_on_to_the_runs_own_total_unless_told(tmp_path, load_script,
 
 @pytest.mark.parametrize("case", ["activation", "hidden_dims", "run_dir_under_a_file", "output_a_folder",
                                   "corrupt_config", "foreign_config", "resume_missing"])
-def test_each_command_line_mistake_is_one_error_line(case, tmp_path, load_script, capsys):
+def test_each_command_line_mistake_is_one_error_line(case, tmp_path, command, capsys):
     a_file, bad_run, run_dir = tmp_path / "a_file", tmp_path / "bad_run", str(tmp_path / "run")
     a_file.write_text("not a folder")
     bad_run.mkdir()
@@ -197,10 +197,10 @@ def test_each_command_line_mistake_is_one_error_line(case, tmp_path, load_script
     }[case]
     (bad_run / "config.json").write_text('{"methods": "ppo"}' if case == "foreign_config" else '{"method": "ppo", ')
     if case == "output_a_folder":  # a real run, so that only --output is wrong
-        load_script("train").main(["--run-dir", str(tmp_path / "real"), *TINY, "--iterations", "1"])
+        command("train").main(["--run-dir", str(tmp_path / "real"), *TINY, "--iterations", "1"])
     capsys.readouterr()
     with pytest.raises(SystemExit) as exit_info:
-        load_script("train").main([*argv, "--threads", "1"])
+        command("train").main([*argv, "--threads", "1"])
     out, err = capsys.readouterr()
     lines = error_lines(err)
     assert exit_info.value.code == 2 and len(lines) == 1 and re.match(expected, lines[0]), lines
@@ -208,9 +208,9 @@ def test_each_command_line_mistake_is_one_error_line(case, tmp_path, load_script
     assert not os.path.exists(run_dir) and not os.path.exists(tmp_path / "policy.pt")
 
 
-def test_plot_training_on_a_missing_run_is_one_line(tmp_path, load_script, capsys):
+def test_plot_training_on_a_missing_run_is_one_line(tmp_path, command, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        load_script("plot_training").main([str(tmp_path / "nowhere"), "--out", str(tmp_path / "curves.png")])
+        command("plot_training").main([str(tmp_path / "nowhere"), "--out", str(tmp_path / "curves.png")])
     assert exit_info.value.code == 2
     assert error_lines(capsys.readouterr().err) == [f"no run directory {tmp_path}/nowhere"]
     assert not os.path.exists(tmp_path / "curves.png")

@@ -114,7 +114,7 @@ def test_no_loader_runs_a_pickled_call(files, name):
 
 
 @pytest.fixture
-def run_script(load_script, capsys, monkeypatch, tmp_path):
+def run_script(command, capsys, monkeypatch, tmp_path):
     """``run(script, argv, own_process)`` in ``tmp_path`` -> (exit status, stderr): in a process of
     its own, or the script's main() in this one (quicker, and a payload would run there just the same)."""
 
@@ -127,7 +127,7 @@ def run_script(load_script, capsys, monkeypatch, tmp_path):
         monkeypatch.chdir(tmp_path)
         capsys.readouterr()
         with pytest.raises(SystemExit) as exit_info:
-            load_script(script).main(argv)
+            command(script).main(argv)
         return exit_info.value.code, capsys.readouterr().err
 
     return run

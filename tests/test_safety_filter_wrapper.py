@@ -78,9 +78,9 @@ def test_goal_seeking_with_a_filter_is_the_cbf_qp():
         register_controller("mine+sf", RandomControls)
 
 
-def test_a_trained_policy_with_a_filter(tmp_path, load_script):
+def test_a_trained_policy_with_a_filter(tmp_path, command):
     run_dir = str(tmp_path / "run")
-    load_script("train").main(["--run-dir", run_dir, "--method", "ppo", "--num-envs", "16", "--iterations", "1",
+    command("train").main(["--run-dir", run_dir, "--method", "ppo", "--num-envs", "16", "--iterations", "1",
                                "--steps-per-env", "4", "--num-mini-batches", "1", "--hidden-dims", "16"])
     path = os.path.join(run_dir, "policy.pt")
     world = marl_crowd.make_world(8, seed=0, num_pedestrians=5)

@@ -37,7 +37,7 @@ def all_scalars_finite(run_dir: str) -> bool:
     return all(math.isfinite(e.value) for tag in events.Tags()["scalars"] for e in events.Scalars(tag))
 
 
-def test_ctrl_c_saves_the_last_iteration_and_resume_goes_on(tmp_path, load_script, capsys):
+def test_ctrl_c_saves_the_last_iteration_and_resume_goes_on(tmp_path, command, capsys):
     run_dir = str(tmp_path / "run")
     wait_for = random.randint(2, 5)
     command = [sys.executable, os.path.join(ROOT, "scripts", "train.py"), "--run-dir", run_dir, *TINY,
@@ -70,7 +70,7 @@ def test_ctrl_c_saves_the_last_iteration_and_resume_goes_on(tmp_path, load_scrip
         f"continue with: python scripts/train.py --resume {run_dir}")
 
     capsys.readouterr()
-    load_script("train").main(["--resume", run_dir, "--iterations", "2"])
+    command("train").main(["--resume", run_dir, "--iterations", "2"])
     assert f"resuming from {run_dir}/model_{last}.pt (iteration {last})" in capsys.readouterr().out
     assert read_checkpoint(checkpoints(run_dir)[-1])["iter"] == last + 2
     first, resumed = event_steps(run_dir, "Loss/learning_rate")
@@ -79,9 +79,9 @@ def test_ctrl_c_saves_the_last_iteration_and_resume_goes_on(tmp_path, load_scrip
     assert all_scalars_finite(run_dir)
 
 
-def test_resume_falls_back_when_the_latest_checkpoint_is_unreadable(tmp_path, load_script, capsys):
+def test_resume_falls_back_when_the_latest_checkpoint_is_unreadable(tmp_path, command, capsys):
     run_dir = str(tmp_path / "run")
-    script = load_script("train")
+    script = command("train")
     script.main(["--run-dir", run_dir, *TINY, "--iterations", "3", "--save-interval", "1"])
     latest, last = os.path.join(run_dir, "model_2.pt"), os.path.join(run_dir, "last.pt")
     assert read_checkpoint(last)["iter"] == 2
@@ -105,9 +105,9 @@ def test_resume_falls_back_when_the_latest_checkpoint_is_unreadable(tmp_path, lo
     assert exit_info.value.code == 2 and re.search(expected, capsys.readouterr().err)
 
 
-def test_export_any_checkpoint_without_training(tmp_path, load_script, capsys):
+def test_export_any_checkpoint_without_training(tmp_path, command, capsys):
     run_dir = str(tmp_path / "run")
-    script = load_script("train")
+    script = command("train")
     script.main(["--run-dir", run_dir, *TINY, "--iterations", "2", "--save-interval", "1"])
     default = os.path.join(run_dir, "policy.pt")
     trained = open(default, "rb").read()

@@ -241,8 +241,8 @@ def test_vec_env_shapes_resets_and_logs():
         vec_env(5, num_robots=2)
 
 
-def test_train_script_refuses_overwrite_resumes_and_validates(tmp_path, load_script, capsys):
-    script = load_script("train")
+def test_train_script_refuses_overwrite_resumes_and_validates(tmp_path, command, capsys):
+    script = command("train")
     run_dir = str(tmp_path / "run")
     common = ["--num-envs", "16", "--steps-per-env", "4", "--num-mini-batches", "1", "--hidden-dims", "16",
               "--save-interval", "1"]

@@ -49,10 +49,10 @@ def app(server, tmp_path):
 
 
 @pytest.fixture
-def policy_file(tmp_path, load_script):
+def policy_file(tmp_path, command):
     """A tiny trained policy (a few seconds of training, CPU)."""
     run_dir = str(tmp_path / "run")
-    load_script("train").main(["--run-dir", run_dir, "--num-envs", "16", "--iterations", "1", "--steps-per-env", "4",
+    command("train").main(["--run-dir", run_dir, "--num-envs", "16", "--iterations", "1", "--steps-per-env", "4",
                                "--num-mini-batches", "1", "--hidden-dims", "16"])
     return os.path.join(run_dir, "policy.pt")
 
@@ -279,8 +279,8 @@ def test_compare_two_controllers_side_by_side(app, tmp_path):
     np.testing.assert_array_equal(frames[1].positions, second.arrays["positions"][-1])
 
 
-def test_view_script_records_without_overwriting(tmp_path, load_script, capsys):
-    main = load_script("view").main
+def test_view_script_records_without_overwriting(tmp_path, command, capsys):
+    main = command("view").main
     path = str(tmp_path / "rec.npz")
     main(["--record", path, "--controller", "goal_seeking", "--max-steps", "20", "--num-pedestrians", "5"])
     assert len(load_recording(path)) >= 2

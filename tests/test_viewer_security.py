@@ -81,9 +81,9 @@ def files_under(folder) -> set[str]:
 
 
 @pytest.fixture
-def viewer(tmp_path, load_script):
+def viewer(tmp_path, command):
     """A viewer started by view.py's own command line, and a raw client connected to it."""
-    app, _ = load_script("view").start(["--controller", "cvar_bf_qp", "--max-steps", "30", "--num-pedestrians", "4",
+    app, _ = command("view").start(["--controller", "cvar_bf_qp", "--max-steps", "30", "--num-pedestrians", "4",
                                         "--out-dir", str(tmp_path / "recordings")])
     client = RawClient(app.server.get_port())
     yield app, client
@@ -236,10 +236,10 @@ def test_policy_dir_offers_its_policies_not_checkpoints(tmp_path):
 # ---------------------------------------------------------------------------------- command line
 
 @pytest.fixture
-def view_errors(load_script, capsys, monkeypatch):
+def view_errors(command, capsys, monkeypatch):
     """``run(argv)`` -> the error line of view.py's main (asserting exit 2, one line and a hint,
     and that no episode was played first)."""
-    main = load_script("view").main
+    main = command("view").main
 
     def played(self):
         raise AssertionError("an episode was played before the command line was checked")
@@ -321,19 +321,19 @@ def test_view_impossible_port_does_not_hang():
     assert "Traceback" not in run.stderr
 
 
-def test_remote_host_needs_the_flag_and_warns(load_script, capsys, tmp_path):
+def test_remote_host_needs_the_flag_and_warns(command, capsys, tmp_path):
     assert check_address("localhost", 0) is False
     with pytest.raises(ValueError, match="--allow-remote"):
         check_address("0.0.0.0", 0)
-    app = load_script("view").main(["--host", "0.0.0.0", "--allow-remote", "--max-seconds", "0.1", "--max-steps", "5",
+    app = command("view").main(["--host", "0.0.0.0", "--allow-remote", "--max-seconds", "0.1", "--max-steps", "5",
                                     "--out-dir", str(tmp_path)])
     err = capsys.readouterr().err
     assert app is not None and err.startswith("warning:") and "anyone who opens it" in err
 
 
-def test_replay_from_the_command_line(tmp_path, load_script):
+def test_replay_from_the_command_line(tmp_path, command):
     path = save_recording(Session("goal_seeking", max_steps=4).run_episode(), str(tmp_path / "mine.npz"))
-    app, _ = load_script("view").start(["--replay", path, "--max-steps", "4", "--out-dir", str(tmp_path / "out")])
+    app, _ = command("view").start(["--replay", path, "--max-steps", "4", "--out-dir", str(tmp_path / "out")])
     try:
         assert not app.live and len(app.recordings[0]) == len(load_recording(path))
         assert app.panel.replay_a.options == (path,)

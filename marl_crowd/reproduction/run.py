@@ -1,10 +1,10 @@
-"""Running the reproduction's cells: train (through ``scripts/train.py``) and evaluate, skipping
+"""Running the reproduction's cells: train (through ``marl-crowd train``) and evaluate, skipping
 what is done, with a progress line per cell.
 
-Training runs as a ``scripts/train.py`` subprocess in ``runs/reproduction/<budget>/<cell>``, so
-it keeps that script's guarantees (atomic checkpoints, Ctrl-C saves the last iteration); a cell
-cut off mid-run resumes from its latest checkpoint on the next call. Evaluation runs in this
-process with :func:`marl_crowd.evaluation.evaluate`.
+Training runs as a ``marl-crowd train`` subprocess (``python -m marl_crowd train``) in
+``runs/reproduction/<budget>/<cell>``, so it keeps that command's guarantees (atomic checkpoints,
+Ctrl-C saves the last iteration); a cell cut off mid-run resumes from its latest checkpoint on the
+next call. Evaluation runs in this process with :func:`marl_crowd.evaluation.evaluate`.
 """
 
 from __future__ import annotations
@@ -49,15 +49,24 @@ COMMON_TRAIN_OPTIONS: dict[str, Any] = {"save_interval": 25}
 #: (issue 25, docs/fidelity.md), which the paper's policies were trained on. Part of every train,
 #: tune and ablate cell's spec, so cells trained with the velocity's heading read as stale.
 TRAIN_WORLD_OPTIONS: dict[str, dict[str, Any]] = {"single_integrator": {"robot_heading": "code"}, "unicycle": {}}
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-TRAIN_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train.py")
-PREDICTOR_SCRIPT = os.path.join(REPO_ROOT, "scripts", "train_predictor.py")
+#: The commands a cell runs, through the package (``python -m marl_crowd``, the ``marl-crowd`` console
+#: command) so that an installed wheel reproduces as a checkout does.
+TRAIN_COMMAND = [sys.executable, "-m", "marl_crowd", "train"]
+PREDICTOR_COMMAND = [sys.executable, "-m", "marl_crowd", "train_predictor"]
 #: Methods whose training needs the learned trajectory predictor (``--predictor``).
 NEEDS_PREDICTOR = ("crowdnav_inferred",)
 
 
+def work_root() -> str:
+    """The folder the sweep's default folders (``docs/reproduction``, ``runs/reproduction``) and the
+    recorded run folders are relative to: the checkout this package runs from (an editable install,
+    ``scripts/``), else, for an installed wheel, the current directory."""
+    parent = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    return parent if os.path.isfile(os.path.join(parent, "pyproject.toml")) else os.getcwd()
+
+
 def predictor_path(runs_root: str) -> str:
-    """The sweep's learned trajectory predictor (``scripts/train_predictor.py`` with its defaults:
+    """The sweep's learned trajectory predictor (``marl-crowd train_predictor`` with its defaults:
     the paper's world, seed 0), shared by every run that needs one."""
     return os.path.join(runs_root, "predictor.pt")
 
@@ -236,16 +245,16 @@ class Progress:
 def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None,
               store: ResultStore | None = None) -> dict[str, Any]:
     """Train (or resume) the run of a train or tune cell in ``runs_root/<cell id>`` through
-    ``scripts/train.py``; returns what the run was (its directory, steps, speed, curves)."""
+    ``marl-crowd train``; returns what the run was (its directory, steps, speed, curves)."""
     from marl_crowd import training
     from marl_crowd.learning_curves import curve
 
     run_dir = os.path.join(runs_root, cell.id)
     options = train_options(cell, budget, runs_root, store)
     if "predictor" in options and not os.path.isfile(options["predictor"]):
-        _run_logged([sys.executable, PREDICTOR_SCRIPT, "--out", options["predictor"]],
+        _run_logged([*PREDICTOR_COMMAND, "--out", options["predictor"]],
                     options["predictor"][: -len(".pt")] + ".log", "the learned trajectory predictor")
-    command = [sys.executable, TRAIN_SCRIPT]
+    command = list(TRAIN_COMMAND)
     done_iterations = 0
     if os.path.isdir(run_dir) and training.checkpoints(run_dir):
         check_resumable(run_dir, options)
@@ -267,7 +276,7 @@ def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None,
     tags = ("/episode/success_rate", "/episode/collision_rate", "/episode/discounted_return", "/safety/beta",
             "/safety/delta_r")
     curves = {tag: curve(run_dir, tag) for tag in tags}
-    return {"run_dir": os.path.relpath(run_dir, REPO_ROOT),
+    return {"run_dir": os.path.relpath(run_dir, work_root()),
             "env_steps": options["iterations"] * budget.num_envs * budget.steps_per_env,
             "wall_seconds_this_call": elapsed, "resumed_from_iteration": done_iterations,
             "env_steps_per_second": steps / elapsed if steps and elapsed > 0 else None,
