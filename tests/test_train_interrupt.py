@@ -40,10 +40,10 @@ def all_scalars_finite(run_dir: str) -> bool:
 def test_ctrl_c_saves_the_last_iteration_and_resume_goes_on(tmp_path, command, capsys):
     run_dir = str(tmp_path / "run")
     wait_for = random.randint(2, 5)
-    command = [sys.executable, os.path.join(ROOT, "scripts", "train.py"), "--run-dir", run_dir, *TINY,
-               "--iterations", "1000", "--save-interval", "1000"]
+    argv = [sys.executable, os.path.join(ROOT, "scripts", "train.py"), "--run-dir", run_dir, *TINY,
+            "--iterations", "1000", "--save-interval", "1000"]
     # a terminal's foreground process gets SIGINT with its default action, whatever started pytest
-    train = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    train = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"},
                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
