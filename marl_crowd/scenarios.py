@@ -636,6 +636,9 @@ def place_agents(
     )
 
 
+# numba finds this file's cached kernels by its path, mtime and size, not by the package it is imported
+# as: a cache written before policies/ and safety/ moved under marl_crowd (issue 26) names the old
+# top-level modules, so this file changed with the move, which invalidates such a cache.
 @numba.njit(cache=True)
 def _settle_first_draws(draws, blocked, radii, taken, taken_radii, jammed, gap, agent):
     """The first placement round of pedestrians ``agent``, ``agent + 1``, ... of the paper scenario,

@@ -31,6 +31,9 @@ DUAL_TOL = 1e-13  # an active row blocks the step only when its dual direction i
 SOLVED, INFEASIBLE, MAX_ITER = 0, 1, 2
 
 
+# numba finds this file's cached kernels by its path, mtime and size, not by the package it is imported
+# as: a cache written before policies/ and safety/ moved under marl_crowd (issue 26) names the old
+# top-level modules, so this file changed with the move, which invalidates such a cache.
 @njit(cache=True)
 def _solve_one(u0, G, h, lb, ub, hard, relaxed, weight, x, lam, inset, inv_norm, act, Q, R, V, max_iter):
     """Solve one (relaxed) QP in place; return ``(status, iterations)``.

@@ -30,6 +30,9 @@ TIGHT_TOL = 1e-7  # |a_k·x − b_k| / ‖a_k‖ ≤ this × max(1, ‖x‖∞):
 INDEP_TOL = 1e-9  # a row within this relative distance of the span of the kept rows is dependent
 
 
+# numba finds this file's cached kernels by its path, mtime and size, not by the package it is imported
+# as: a cache written before policies/ and safety/ moved under marl_crowd (issue 26) names the old
+# top-level modules, so this file changed with the move, which invalidates such a cache.
 @njit(cache=True)
 def _strength(k, G, h, lb, ub, hard, relaxed, x, lam_k, spread, size, tight_tol):
     """``λ_k ‖a_k‖`` if row ``k`` is strongly active (tight, multiplier clearly positive), else 0.
