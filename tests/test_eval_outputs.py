@@ -80,9 +80,12 @@ def test_ctrl_c_mid_run_writes_files_that_say_they_are_partial(tmp_path):
     out = tmp_path / "eval"
     env = {**os.environ, "MARL_CROWD_THREADS": "1"}
     # long enough that cbf_qp is still running when it gets the SIGINT; goal_seeking finishes first
+    # a terminal's foreground process gets SIGINT with its default action, whatever started pytest (a
+    # background job of a shell ignores it, and the child would inherit that)
     process = subprocess.Popen([*EVALUATE, "goal_seeking", "cbf_qp", "cvar_bf_qp", "--seeds", "10", "--episodes",
                                 "50", "--threads", "1", "--out-dir", str(out)], cwd=tmp_path, env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     seen, deadline = b"", time.monotonic() + 120
     while b"cbf_qp (10 runs" not in seen:  # its progress bar: goal_seeking is done, cbf_qp has begun
         chunk = os.read(process.stderr.fileno(), 4096)
