@@ -286,8 +286,17 @@ def test_rollback_after_ctrl_c_restores_the_last_finished_iteration():
     cfg = TrainConfig(method="ppo", **SMALL)
     runner, _ = make_runner(cfg)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # Python's own, whatever started pytest
-    ctrl_c = threading.Timer(random.uniform(1.0, 2.0), os.kill, (os.getpid(), signal.SIGINT))
-    ctrl_c.start()
+    # the Ctrl-C lands at a random point of a later iteration, timed from the end of the first update (on
+    # a loaded machine the first iteration alone can outlast a timer started with learn)
+    ctrl_c = threading.Timer(random.uniform(0.0, 1.0), os.kill, (os.getpid(), signal.SIGINT))
+    keep_state = runner.logger.on_update  # the runner's: it keeps the state after each update
+
+    def keep_state_then_arm(it):
+        keep_state(it)
+        if ctrl_c.ident is None:  # not started yet
+            ctrl_c.start()
+
+    runner.logger.on_update = keep_state_then_arm
     try:
         with pytest.raises(KeyboardInterrupt):
             runner.learn(10**6)
