@@ -10,7 +10,6 @@ next call. Evaluation runs in this process with :func:`marl_crowd.evaluation.eva
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import shutil
 import signal
@@ -38,7 +37,7 @@ from marl_crowd.reproduction.experiment import (
     tuning_cells,
     tuning_ids,
 )
-from marl_crowd.reproduction.store import ResultStore
+from marl_crowd.reproduction.store import ResultStore, jsonable
 
 #: Training options every learned method gets on top of ``TrainConfig``'s defaults (the paper's
 #: task); a train cell adds its method's chosen tuning trial (:func:`chosen_options`): the same
@@ -299,15 +298,11 @@ def check_resumable(run_dir: str, options: dict[str, Any]) -> None:
     for key, value in options.items():
         # a world option the run's command line did not give was that day's default, which may not be today's
         there = getattr(saved, key) if hasattr(saved, key) else saved.world.get(key, missing)
-        if key not in RESUME_IGNORED_OPTIONS and (there is missing or _as_json(there) != _as_json(value)):
+        if key not in RESUME_IGNORED_OPTIONS and (there is missing or jsonable(there) != jsonable(value)):
             differ.append(f"{key} {'not given' if there is missing else repr(there)} there, {value!r} here")
     if differ:
         raise ValueError(f"{run_dir} holds a run with other settings ({'; '.join(differ)}); move it away to "
                          "train this cell afresh")
-
-
-def _as_json(value: Any) -> Any:
-    return json.loads(json.dumps(value))
 
 
 def _flags(options: dict[str, Any]) -> list[str]:

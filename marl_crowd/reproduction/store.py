@@ -56,12 +56,12 @@ class ResultStore:
         saved = self.read(cell)
         if saved is None:
             return None
-        return saved.get("spec") == _jsonable(spec)
+        return saved.get("spec") == jsonable(spec)
 
     def current(self, cell: Cell, spec: dict[str, Any]) -> dict[str, Any] | None:
         """``cell``'s saved result when it records ``spec``, else None (none, or a stale one)."""
         saved = self.read(cell)
-        return saved if saved is not None and saved.get("spec") == _jsonable(spec) else None
+        return saved if saved is not None and saved.get("spec") == jsonable(spec) else None
 
     def write(self, cell: Cell, spec: dict[str, Any], result: dict[str, Any], overwrite: bool = False) -> str:
         """Save ``result`` of ``cell`` with its ``spec``, atomically; an existing file is kept
@@ -72,7 +72,7 @@ class ResultStore:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         # NaN stays a bare token here (unlike metrics.json): the committed cells hold it, and their
         # readers (report.aggregate, the re-evaluation test) take an undefined metric as a float NaN
-        write_text_file(json.dumps({"cell": cell.id, "spec": _jsonable(spec), **result}, indent=1, allow_nan=True),
+        write_text_file(json.dumps({"cell": cell.id, "spec": jsonable(spec), **result}, indent=1, allow_nan=True),
                         path)
         if os.path.exists(self.failure_path(cell)):
             os.remove(self.failure_path(cell))
@@ -85,7 +85,7 @@ class ResultStore:
         """Record that ``cell`` failed with ``spec`` (e.g. a world whose agents cannot be placed),
         so that the sweep does not retry it until its spec changes or the user asks (``redo``)."""
         os.makedirs(os.path.dirname(self.failure_path(cell)), exist_ok=True)
-        write_json_file({"cell": cell.id, "spec": _jsonable(spec), "error": error}, self.failure_path(cell), indent=1)
+        write_json_file({"cell": cell.id, "spec": jsonable(spec), "error": error}, self.failure_path(cell), indent=1)
 
     def failure(self, cell: Cell, spec: dict[str, Any]) -> str | None:
         """The error ``cell`` failed with under ``spec``, or None."""
@@ -94,7 +94,7 @@ class ResultStore:
             return None
         with open(path) as f:
             saved = json.load(f)
-        return saved["error"] if saved.get("spec") == _jsonable(spec) else None
+        return saved["error"] if saved.get("spec") == jsonable(spec) else None
 
     def failures(self) -> dict[str, str]:
         """Every recorded failure: cell id -> error."""
@@ -138,6 +138,6 @@ class ResultStore:
         return found
 
 
-def _jsonable(value: Any) -> Any:
-    # what json would give back after a round trip (tuples become lists), so specs compare equal
+def jsonable(value: Any) -> Any:
+    """``value`` as a JSON round trip gives it back (tuples become lists), so that settings compare equal."""
     return json.loads(json.dumps(value))
