@@ -211,9 +211,15 @@ def test_policy_files_record_the_robot_heading_and_older_ones_read_as_velocity(t
     assert run_world_options(TrainConfig())["robot_heading"] == "velocity"
     shipped = os.path.join(os.path.dirname(__file__), "..", "docs", "reproduction", "policies",
                            "ppo_single_integrator_s0.pt")
-    data = read_policy_file(shipped)
-    assert "robot_heading" not in data["metadata"]["world_options"]  # made before the option
-    assert policy_world_options(shipped)["robot_heading"] == "velocity"
+    data = read_policy_file(shipped)  # re-made with the code's heading (issue 25)
+    assert data["metadata"]["world_options"]["robot_heading"] == "code"
+    assert policy_world_options(shipped)["robot_heading"] == "code"
+    for recorded in (data["metadata"]["world_options"], data["metadata"]["train_config"]["world"]):
+        del recorded["robot_heading"]  # what a file made before the option holds
+    older = str(tmp_path / "older.pt")
+    save_torch_file(data, older)
+    assert policy_world_options(older)["robot_heading"] == "velocity"
+    assert controller_world_options(older, {})["robot_heading"] == "velocity"
     data["metadata"]["world_options"]["robot_heading"] = "code"
     trained = str(tmp_path / "code_heading.pt")
     save_torch_file(data, trained)
