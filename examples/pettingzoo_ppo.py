@@ -27,8 +27,9 @@ class ActorCritic(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64) -> None:
         super().__init__()
-        self.actor = nn.Sequential(nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
-                                   nn.Linear(hidden, act_dim))
+        self.actor = nn.Sequential(
+            nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, act_dim)
+        )
         self.critic = nn.Sequential(nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, 1))
         self.log_std = nn.Parameter(torch.full((act_dim,), -0.5))
 
@@ -112,14 +113,19 @@ def main(argv: list[str] | None = None) -> dict[str, ActorCritic]:
     args = parser.parse_args(argv)
 
     torch.manual_seed(args.seed)
-    env = marl_crowd.parallel_env(num_robots=args.num_robots, num_pedestrians=args.num_pedestrians,
-                                  pedestrian_policy={"external": 0.5, "sfm": 0.5}, pedestrians_react_to_robots=True,
-                                  max_steps=200)
+    env = marl_crowd.parallel_env(
+        num_robots=args.num_robots,
+        num_pedestrians=args.num_pedestrians,
+        pedestrian_policy={"external": 0.5, "sfm": 0.5},
+        pedestrians_react_to_robots=True,
+        max_steps=200,
+    )
     obs, _ = env.reset(seed=args.seed)
     seed = args.seed + 1
     examples = {kind(a): a for a in env.possible_agents}
-    policies = {k: ActorCritic(env.observation_space(a).shape[0], env.action_space(a).shape[0])
-                for k, a in examples.items()}
+    policies = {
+        k: ActorCritic(env.observation_space(a).shape[0], env.action_space(a).shape[0]) for k, a in examples.items()
+    }
     optimizers = {k: torch.optim.Adam(p.parameters(), lr=3e-4) for k, p in policies.items()}
     for step in range(args.updates):
         trajectories, obs, seed = collect(env, policies, obs, args.steps, seed)
@@ -127,9 +133,13 @@ def main(argv: list[str] | None = None) -> dict[str, ActorCritic]:
         for name, policy in policies.items():
             mine = [(t, last) for k, t, last in trajectories if k == name]
             parts = [advantages(t, last, 0.99, 0.95) for t, last in mine]
-            batch = (torch.stack([x[0] for t, _ in mine for x in t]), torch.stack([x[1] for t, _ in mine for x in t]),
-                     torch.stack([x[2] for t, _ in mine for x in t]), torch.cat([p[0] for p in parts]),
-                     torch.cat([p[1] for p in parts]))
+            batch = (
+                torch.stack([x[0] for t, _ in mine for x in t]),
+                torch.stack([x[1] for t, _ in mine for x in t]),
+                torch.stack([x[2] for t, _ in mine for x in t]),
+                torch.cat([p[0] for p in parts]),
+                torch.cat([p[1] for p in parts]),
+            )
             loss = update(policy, optimizers[name], batch)
             reward = np.mean([x[4] for t, _ in mine for x in t])
             report.append(f"{name}: {len(batch[0])} samples, mean reward {reward:+.3f}, loss {loss:.3f}")

@@ -28,15 +28,22 @@ from marl_crowd.presets import PRESETS
 from marl_crowd.world import CrowdWorld, StepResult
 
 
-def make_world(num_worlds: int, device: str | torch.device = "cpu", seed: int = 0,
-               config: WorldConfig | None = None, preset: str | None = None, **kwargs: Any) -> CrowdWorld:
+def make_world(
+    num_worlds: int,
+    device: str | torch.device = "cpu",
+    seed: int = 0,
+    config: WorldConfig | None = None,
+    preset: str | None = None,
+    **kwargs: Any,
+) -> CrowdWorld:
     """B = ``num_worlds`` independent crowd worlds on ``device``, seeded with ``seed``; ``preset``
     is one of :data:`marl_crowd.presets.PRESETS`."""
     return CrowdWorld(num_worlds, world_config(config, preset=preset, **kwargs), device=device, seed=seed)
 
 
-def vec_env(num_envs: int, device: str | torch.device = "cpu", seed: int = 0, config: WorldConfig | None = None,
-            **kwargs: Any) -> Any:
+def vec_env(
+    num_envs: int, device: str | torch.device = "cpu", seed: int = 0, config: WorldConfig | None = None, **kwargs: Any
+) -> Any:
     """An rsl-rl ``VecEnv`` of ``num_envs`` robots (:func:`marl_crowd.rl_env.vec_env`); rsl-rl is
     imported only here, so the rest of the package works without the ``rl`` extra."""
     from marl_crowd.rl_env import vec_env as build
@@ -45,7 +52,20 @@ def vec_env(num_envs: int, device: str | torch.device = "cpu", seed: int = 0, co
 
 
 __all__ = [
-    "CONTROLLERS", "FLAT_FIELDS", "PRESETS", "CrowdParallelEnv", "CrowdWorld", "EpisodeLog", "EpisodeRecords",
-    "StepResult", "WorldConfig", "controller_context", "make_controller", "make_world", "parallel_env", "summarize",
-    "vec_env", "world_config",
+    "CONTROLLERS",
+    "FLAT_FIELDS",
+    "PRESETS",
+    "CrowdParallelEnv",
+    "CrowdWorld",
+    "EpisodeLog",
+    "EpisodeRecords",
+    "StepResult",
+    "WorldConfig",
+    "controller_context",
+    "make_controller",
+    "make_world",
+    "parallel_env",
+    "summarize",
+    "vec_env",
+    "world_config",
 ]

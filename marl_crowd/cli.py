@@ -53,8 +53,12 @@ def make_parser(description: str | None, world_options: bool = True, threads: bo
     return parser
 
 
-def world_options(parser: argparse.ArgumentParser, args: argparse.Namespace, preset: str | None = None,
-                  base: dict[str, Any] | None = None) -> dict[str, Any]:
+def world_options(
+    parser: argparse.ArgumentParser,
+    args: argparse.Namespace,
+    preset: str | None = None,
+    base: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """The flat world options set on the command line over ``base`` (e.g. what a policy file
     needs), checked now: a bad value is a parser error naming the option."""
     options = {**(base or {}), **world_kwargs_from_args(args)}

@@ -46,8 +46,9 @@ class FieldError(ValueError):
     following in parentheses.
     """
 
-    def __init__(self, paths: tuple[str, ...], describe: Callable[..., str],
-                 names: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self, paths: tuple[str, ...], describe: Callable[..., str], names: Mapping[str, str] | None = None
+    ) -> None:
         self.paths, self.describe = paths, describe
         if names is None:
             message = describe(*paths)
@@ -118,25 +119,46 @@ class RobotConfig:
     heading: str = "velocity"
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.model, str) and self.model in ROBOT_MODELS, "robot.model", f"one of {ROBOT_MODELS}",
-                 self.model)
-        _require(isinstance(self.heading, str) and self.heading in ROBOT_HEADINGS, "robot.heading",
-                 f"one of {ROBOT_HEADINGS} (the single integrator's theta: the velocity's direction, or the authors' "
-                 "code's pi/2 at reset and 0 after each step)", self.heading)
-        _require(_finite(self.radius) and self.radius > 0, "robot.radius", "a number > 0 metres (finite)",
-                 self.radius)
+        _require(
+            isinstance(self.model, str) and self.model in ROBOT_MODELS,
+            "robot.model",
+            f"one of {ROBOT_MODELS}",
+            self.model,
+        )
+        _require(
+            isinstance(self.heading, str) and self.heading in ROBOT_HEADINGS,
+            "robot.heading",
+            f"one of {ROBOT_HEADINGS} (the single integrator's theta: the velocity's direction, or the authors' "
+            "code's pi/2 at reset and 0 after each step)",
+            self.heading,
+        )
+        _require(_finite(self.radius) and self.radius > 0, "robot.radius", "a number > 0 metres (finite)", self.radius)
         _require(_finite(self.v_max) and self.v_max > 0, "robot.v_max", "a number > 0 m/s (finite)", self.v_max)
-        _require(_finite(self.omega_max) and self.omega_max > 0, "robot.omega_max", "a number > 0 rad/s (finite)",
-                 self.omega_max)
-        _require(_finite(self.lookahead) and self.lookahead >= 0, "robot.lookahead",
-                 "a number >= 0 metres (finite)", self.lookahead)
-        _require(self.goal_tolerance is None or (_finite(self.goal_tolerance) and self.goal_tolerance > 0),
-                 "robot.goal_tolerance", "None (the model's default) or a number > 0 metres (finite)",
-                 self.goal_tolerance)
-        _require(self.min_start_goal_distance is None
-                 or (_finite(self.min_start_goal_distance) and self.min_start_goal_distance >= 0),
-                 "robot.min_start_goal_distance", "None (the model's default) or a number >= 0 metres (finite)",
-                 self.min_start_goal_distance)
+        _require(
+            _finite(self.omega_max) and self.omega_max > 0,
+            "robot.omega_max",
+            "a number > 0 rad/s (finite)",
+            self.omega_max,
+        )
+        _require(
+            _finite(self.lookahead) and self.lookahead >= 0,
+            "robot.lookahead",
+            "a number >= 0 metres (finite)",
+            self.lookahead,
+        )
+        _require(
+            self.goal_tolerance is None or (_finite(self.goal_tolerance) and self.goal_tolerance > 0),
+            "robot.goal_tolerance",
+            "None (the model's default) or a number > 0 metres (finite)",
+            self.goal_tolerance,
+        )
+        _require(
+            self.min_start_goal_distance is None
+            or (_finite(self.min_start_goal_distance) and self.min_start_goal_distance >= 0),
+            "robot.min_start_goal_distance",
+            "None (the model's default) or a number >= 0 metres (finite)",
+            self.min_start_goal_distance,
+        )
 
     @property
     def goal_radius(self) -> float:
@@ -162,8 +184,12 @@ def _check_gmm(gmm: Any, path: str) -> tuple[tuple[float, ...], tuple[float, ...
     _require(all(w >= 0 for w in weights), f"{path}.weights", "non-negative", weights)
     _require(abs(sum(weights) - 1.0) < 1e-6, f"{path}.weights", "summing to 1", weights)
     _require(all(s >= 0 for s in stds), f"{path}.stds", "non-negative m/s", stds)
-    _require(_finite(gmm.lateral_ratio) and gmm.lateral_ratio >= 0, f"{path}.lateral_ratio",
-             "a number >= 0 (finite)", gmm.lateral_ratio)
+    _require(
+        _finite(gmm.lateral_ratio) and gmm.lateral_ratio >= 0,
+        f"{path}.lateral_ratio",
+        "a number >= 0 (finite)",
+        gmm.lateral_ratio,
+    )
     return weights, stds
 
 
@@ -190,12 +216,18 @@ class MotionNoiseConfig:
     def __post_init__(self) -> None:
         _require(isinstance(self.enabled, bool), "motion_noise.enabled", "True or False", self.enabled)
         self.weights, self.stds = _check_gmm(self, "motion_noise")
-        _require(self.goal_gate is None or (_finite(self.goal_gate) and self.goal_gate >= 0),
-                 "motion_noise.goal_gate", "None (the scenario's rule) or a number >= 0 (pedestrian radii, finite)",
-                 self.goal_gate)
-        _require(self.clip_to_preferred_speed is None or isinstance(self.clip_to_preferred_speed, bool),
-                 "motion_noise.clip_to_preferred_speed", "None (the scenario's rule), True or False",
-                 self.clip_to_preferred_speed)
+        _require(
+            self.goal_gate is None or (_finite(self.goal_gate) and self.goal_gate >= 0),
+            "motion_noise.goal_gate",
+            "None (the scenario's rule) or a number >= 0 (pedestrian radii, finite)",
+            self.goal_gate,
+        )
+        _require(
+            self.clip_to_preferred_speed is None or isinstance(self.clip_to_preferred_speed, bool),
+            "motion_noise.clip_to_preferred_speed",
+            "None (the scenario's rule), True or False",
+            self.clip_to_preferred_speed,
+        )
 
     @property
     def mode_angles(self) -> tuple[float, float, float]:
@@ -244,13 +276,19 @@ class PedestrianConfig:
 
     def __post_init__(self) -> None:
         _require(_integer(self.num) and self.num >= 0, "pedestrians.num", "an integer >= 0", self.num)
-        _require(_finite(self.radius) and self.radius > 0, "pedestrians.radius", "a number > 0 metres (finite)",
-                 self.radius)
-        _require(_reals(self.speed_range, 2) and 0 < self.speed_range[0] <= self.speed_range[1],
-                 "pedestrians.speed_range", "(low, high) m/s with 0 < low <= high (finite)", self.speed_range)
+        _require(
+            _finite(self.radius) and self.radius > 0, "pedestrians.radius", "a number > 0 metres (finite)", self.radius
+        )
+        _require(
+            _reals(self.speed_range, 2) and 0 < self.speed_range[0] <= self.speed_range[1],
+            "pedestrians.speed_range",
+            "(low, high) m/s with 0 < low <= high (finite)",
+            self.speed_range,
+        )
         self.speed_range = tuple(self.speed_range)
-        _require(isinstance(self.react_to_robots, bool), "pedestrians.react_to_robots", "True or False",
-                 self.react_to_robots)
+        _require(
+            isinstance(self.react_to_robots, bool), "pedestrians.react_to_robots", "True or False", self.react_to_robots
+        )
         if isinstance(self.policy, list):
             self.policy = tuple(self.policy)
         try:
@@ -258,9 +296,12 @@ class PedestrianConfig:
         except ValueError as error:
             reason = str(error)  # the name ``error`` is unbound when the except clause ends
             raise FieldError(("pedestrians.policy",), lambda name: f"{name}: {reason}") from None
-        _require(self.goal_tolerance is None or (_finite(self.goal_tolerance) and self.goal_tolerance > 0),
-                 "pedestrians.goal_tolerance", "None (the scenario's rule) or a number > 0 metres (finite)",
-                 self.goal_tolerance)
+        _require(
+            self.goal_tolerance is None or (_finite(self.goal_tolerance) and self.goal_tolerance > 0),
+            "pedestrians.goal_tolerance",
+            "None (the scenario's rule) or a number > 0 metres (finite)",
+            self.goal_tolerance,
+        )
         # The model blocks check their ranges themselves, and inf passes them; only ORCA's neighbour
         # distance means something at inf (every agent is a neighbour).
         for block, model in (("sfm", self.sfm), ("orca", self.orca)):
@@ -321,28 +362,62 @@ class RewardConfig:
 
     def __post_init__(self) -> None:
         _require(isinstance(self.set, str) and self.set in REWARD_SETS, "reward.set", f"one of {REWARD_SETS}", self.set)
-        _require(_real(self.rotation_weight) and self.rotation_weight >= 0, "reward.rotation_weight", "a number >= 0",
-                 self.rotation_weight)
-        _require(_real(self.backward_weight) and self.backward_weight >= 0, "reward.backward_weight", "a number >= 0",
-                 self.backward_weight)
+        _require(
+            _real(self.rotation_weight) and self.rotation_weight >= 0,
+            "reward.rotation_weight",
+            "a number >= 0",
+            self.rotation_weight,
+        )
+        _require(
+            _real(self.backward_weight) and self.backward_weight >= 0,
+            "reward.backward_weight",
+            "a number >= 0",
+            self.backward_weight,
+        )
         _require(_real(self.scale) and self.scale > 0, "reward.scale", "a number > 0", self.scale)
-        _require(_real(self.discomfort_distance) and self.discomfort_distance >= 0, "reward.discomfort_distance",
-                 "a number >= 0 metres", self.discomfort_distance)
-        _require(_real(self.discomfort_weight) and self.discomfort_weight >= 0, "reward.discomfort_weight",
-                 "a number >= 0", self.discomfort_weight)
-        _require(_integer(self.future_intrusion_steps) and self.future_intrusion_steps >= 0,
-                 "reward.future_intrusion_steps", "an integer >= 0 (predicted steps; 0: off)",
-                 self.future_intrusion_steps)
-        _require(isinstance(self.pedestrian_objective, str) and self.pedestrian_objective in PEDESTRIAN_OBJECTIVES,
-                 "reward.pedestrian_objective", f"one of {PEDESTRIAN_OBJECTIVES}", self.pedestrian_objective)
-        _require(_real(self.pedestrian_personal_space) and self.pedestrian_personal_space >= 0,
-                 "reward.pedestrian_personal_space", "a number >= 0 metres of clearance",
-                 self.pedestrian_personal_space)
-        _require(_real(self.pedestrian_intrusion) and self.pedestrian_intrusion <= 0, "reward.pedestrian_intrusion",
-                 "a number <= 0 (a penalty)", self.pedestrian_intrusion)
+        _require(
+            _real(self.discomfort_distance) and self.discomfort_distance >= 0,
+            "reward.discomfort_distance",
+            "a number >= 0 metres",
+            self.discomfort_distance,
+        )
+        _require(
+            _real(self.discomfort_weight) and self.discomfort_weight >= 0,
+            "reward.discomfort_weight",
+            "a number >= 0",
+            self.discomfort_weight,
+        )
+        _require(
+            _integer(self.future_intrusion_steps) and self.future_intrusion_steps >= 0,
+            "reward.future_intrusion_steps",
+            "an integer >= 0 (predicted steps; 0: off)",
+            self.future_intrusion_steps,
+        )
+        _require(
+            isinstance(self.pedestrian_objective, str) and self.pedestrian_objective in PEDESTRIAN_OBJECTIVES,
+            "reward.pedestrian_objective",
+            f"one of {PEDESTRIAN_OBJECTIVES}",
+            self.pedestrian_objective,
+        )
+        _require(
+            _real(self.pedestrian_personal_space) and self.pedestrian_personal_space >= 0,
+            "reward.pedestrian_personal_space",
+            "a number >= 0 metres of clearance",
+            self.pedestrian_personal_space,
+        )
+        _require(
+            _real(self.pedestrian_intrusion) and self.pedestrian_intrusion <= 0,
+            "reward.pedestrian_intrusion",
+            "a number <= 0 (a penalty)",
+            self.pedestrian_intrusion,
+        )
         for name in ("adversary_approach", "adversary_contact"):
-            _require(_real(getattr(self, name)) and getattr(self, name) >= 0, f"reward.{name}", "a number >= 0",
-                     getattr(self, name))
+            _require(
+                _real(getattr(self, name)) and getattr(self, name) >= 0,
+                f"reward.{name}",
+                "a number >= 0",
+                getattr(self, name),
+            )
         for f in dataclasses.fields(self):  # every weight, the signed ones (goal, collision...) too
             if f.type == "float":
                 _require(_finite(getattr(self, f.name)), f"reward.{f.name}", "a finite number", getattr(self, f.name))
@@ -369,19 +444,38 @@ class ObservationConfig:
     num_robot_obstacles: int = 0
 
     def __post_init__(self) -> None:
-        _require(_integer(self.num_obstacles) and self.num_obstacles >= 1, "observation.num_obstacles",
-                 "an integer >= 1", self.num_obstacles)
-        _require(_real(self.sensing_radius) and self.sensing_radius > 0, "observation.sensing_radius",
-                 "a number > 0 metres", self.sensing_radius)
-        _require(isinstance(self.frame, str) and self.frame in OBSERVATION_FRAMES, "observation.frame",
-                 f"one of {OBSERVATION_FRAMES}", self.frame)
-        _require(_integer(self.pedestrian_neighbors) and self.pedestrian_neighbors >= 1,
-                 "observation.pedestrian_neighbors", "an integer >= 1", self.pedestrian_neighbors)
+        _require(
+            _integer(self.num_obstacles) and self.num_obstacles >= 1,
+            "observation.num_obstacles",
+            "an integer >= 1",
+            self.num_obstacles,
+        )
+        _require(
+            _real(self.sensing_radius) and self.sensing_radius > 0,
+            "observation.sensing_radius",
+            "a number > 0 metres",
+            self.sensing_radius,
+        )
+        _require(
+            isinstance(self.frame, str) and self.frame in OBSERVATION_FRAMES,
+            "observation.frame",
+            f"one of {OBSERVATION_FRAMES}",
+            self.frame,
+        )
+        _require(
+            _integer(self.pedestrian_neighbors) and self.pedestrian_neighbors >= 1,
+            "observation.pedestrian_neighbors",
+            "an integer >= 1",
+            self.pedestrian_neighbors,
+        )
         if _integer(self.num_obstacles):
-            _require(_integer(self.num_robot_obstacles) and 0 <= self.num_robot_obstacles < self.num_obstacles,
-                     "observation.num_robot_obstacles",
-                     f"an integer in [0, num_obstacles - 1] = [0, {self.num_obstacles - 1}] (the slots of "
-                     "num_obstacles kept for robots; at least one stays for pedestrians)", self.num_robot_obstacles)
+            _require(
+                _integer(self.num_robot_obstacles) and 0 <= self.num_robot_obstacles < self.num_obstacles,
+                "observation.num_robot_obstacles",
+                f"an integer in [0, num_obstacles - 1] = [0, {self.num_obstacles - 1}] (the slots of "
+                "num_obstacles kept for robots; at least one stays for pedestrians)",
+                self.num_robot_obstacles,
+            )
 
 
 #: How a world steps (``WorldConfig.step_path``): the fused kernels for small batches, or always / never.
@@ -442,20 +536,34 @@ class WorldConfig:
     robot_gmm: RobotGMMConfig = field(default_factory=RobotGMMConfig)
 
     def __post_init__(self) -> None:
-        _require(_integer(self.num_robots) and self.num_robots >= 1, "num_robots", "an integer >= 1",
-                 self.num_robots)
-        _require(isinstance(self.scenario, str) and self.scenario in SCENARIOS, "scenario",
-                 f"one of {sorted(SCENARIOS)}", self.scenario)
-        _require(_finite(self.arena_size) and self.arena_size > 0, "arena_size", "a number > 0 metres (finite)",
-                 self.arena_size)
+        _require(_integer(self.num_robots) and self.num_robots >= 1, "num_robots", "an integer >= 1", self.num_robots)
+        _require(
+            isinstance(self.scenario, str) and self.scenario in SCENARIOS,
+            "scenario",
+            f"one of {sorted(SCENARIOS)}",
+            self.scenario,
+        )
+        _require(
+            _finite(self.arena_size) and self.arena_size > 0,
+            "arena_size",
+            "a number > 0 metres (finite)",
+            self.arena_size,
+        )
         _require(_finite(self.dt) and self.dt > 0, "dt", "a number > 0 seconds (finite)", self.dt)
         _require(_integer(self.max_steps) and self.max_steps >= 1, "max_steps", "an integer >= 1", self.max_steps)
         _require(_real(self.discount) and 0 < self.discount <= 1, "discount", "a number in (0, 1]", self.discount)
-        _require(self.wall_half_extent is None or (_real(self.wall_half_extent) and self.wall_half_extent > 0),
-                 "wall_half_extent", "None (the scenario's rule) or a number > 0 metres (inf: no walls)",
-                 self.wall_half_extent)
-        _require(self.respawn_robots is None or isinstance(self.respawn_robots, bool), "respawn_robots",
-                 "None (the caller's protocol), True or False", self.respawn_robots)
+        _require(
+            self.wall_half_extent is None or (_real(self.wall_half_extent) and self.wall_half_extent > 0),
+            "wall_half_extent",
+            "None (the scenario's rule) or a number > 0 metres (inf: no walls)",
+            self.wall_half_extent,
+        )
+        _require(
+            self.respawn_robots is None or isinstance(self.respawn_robots, bool),
+            "respawn_robots",
+            "None (the caller's protocol), True or False",
+            self.respawn_robots,
+        )
         _require(self.crowd_reset in CROWD_RESETS, "crowd_reset", f"one of {CROWD_RESETS}", self.crowd_reset)
         _require(self.step_path in STEP_PATHS, "step_path", f"one of {STEP_PATHS}", self.step_path)
         self._check_start_goal_distance()
@@ -466,15 +574,24 @@ class WorldConfig:
     @property
     def scenario_config(self) -> ScenarioConfig:
         """What the scenario of this world reads of it."""
-        return ScenarioConfig(self.arena_size, self.robot.radius, self.pedestrians.radius, self.robot.model,
-                              self.robot.start_goal_distance)
+        return ScenarioConfig(
+            self.arena_size,
+            self.robot.radius,
+            self.pedestrians.radius,
+            self.robot.model,
+            self.robot.start_goal_distance,
+        )
 
     def _check_start_goal_distance(self) -> None:
         limit, distance = 0.9 * self.arena_size * math.sqrt(2.0), self.robot.start_goal_distance
         if distance >= limit:
-            raise FieldError(("robot.min_start_goal_distance", "arena_size"), lambda name, size: (
-                f"{name} must be < 0.9 x the arena diagonal ({limit:.2f} m with {size}={self.arena_size}), "
-                f"got {distance!r}"))
+            raise FieldError(
+                ("robot.min_start_goal_distance", "arena_size"),
+                lambda name, size: (
+                    f"{name} must be < 0.9 x the arena diagonal ({limit:.2f} m with {size}={self.arena_size}), "
+                    f"got {distance!r}"
+                ),
+            )
 
     def _check_step_length(self) -> None:
         # Contacts are checked at the end of each step only: two discs closing at v_a + v_b m/s
@@ -483,19 +600,37 @@ class WorldConfig:
         # which no agent moves more than its own diameter, v dt <= 2 r, closes no pair by more than
         # that, so every contact is seen: this bounds dt (0.4 s at the defaults, where the paper's code
         # steps 0.1 s and CrowdNav 0.25 s) and, with it, v_max and the pedestrians' speeds.
-        limits = [(2 * self.robot.radius / self.robot.v_max, "robot.v_max", self.robot.v_max, "robot.radius",
-                   self.robot.radius)]
+        limits = [
+            (
+                2 * self.robot.radius / self.robot.v_max,
+                "robot.v_max",
+                self.robot.v_max,
+                "robot.radius",
+                self.robot.radius,
+            )
+        ]
         if self.pedestrians.num:
             top = self.pedestrians.speed_range[1]
-            limits.append((2 * self.pedestrians.radius / top, "pedestrians.speed_range", top, "pedestrians.radius",
-                           self.pedestrians.radius))
+            limits.append(
+                (
+                    2 * self.pedestrians.radius / top,
+                    "pedestrians.speed_range",
+                    top,
+                    "pedestrians.radius",
+                    self.pedestrians.radius,
+                )
+            )
         limit, speed_path, speed, radius_path, radius = min(limits)
         if self.dt > limit * (1 + 1e-9):  # 2 x 0.3 / 1.5 is 0.39999999999999997
             top_of = "the top of " if speed_path == "pedestrians.speed_range" else ""
-            raise FieldError(("dt", radius_path, speed_path), lambda dt, r, v: (
-                f"{dt} must be <= 2 {r} / {top_of}{v} = 2 x {radius} / {speed} = {limit:.3g} s: in a longer step an "
-                f"agent moves more than its diameter, and agents can pass through each other between two collision "
-                f"checks; got {self.dt!r}"))
+            raise FieldError(
+                ("dt", radius_path, speed_path),
+                lambda dt, r, v: (
+                    f"{dt} must be <= 2 {r} / {top_of}{v} = 2 x {radius} / {speed} = {limit:.3g} s: in a longer "
+                    f"step an agent moves more than its diameter, and agents can pass through each other between two "
+                    f"collision checks; got {self.dt!r}"
+                ),
+            )
 
     def _check_walls(self) -> None:
         wall = self.wall_half_extent
@@ -503,10 +638,14 @@ class WorldConfig:
             return  # the scenario's own walls hold what it places
         extent = SCENARIOS[self.scenario](self.scenario_config, torch.device("cpu")).placement_extent
         if wall < extent - 1e-9:  # a wall at the extent itself clamps no start or goal
-            raise FieldError(("wall_half_extent", "scenario", "arena_size"), lambda name, scenario, size: (
-                f"{name} must be >= {extent:.3f} m: {scenario} {self.scenario!r} places starts and goals up to "
-                f"{extent:.3f} m from the centre per axis with {size}={self.arena_size} (walls closer in would "
-                f"move agents onto them; None: the scenario's rule, inf: no walls), got {wall!r}"))
+            raise FieldError(
+                ("wall_half_extent", "scenario", "arena_size"),
+                lambda name, scenario, size: (
+                    f"{name} must be >= {extent:.3f} m: {scenario} {self.scenario!r} places starts and goals up to "
+                    f"{extent:.3f} m from the centre per axis with {size}={self.arena_size} (walls closer in would "
+                    f"move agents onto them; None: the scenario's rule, inf: no walls), got {wall!r}"
+                ),
+            )
 
     def _check_density(self) -> None:
         # Random sequential placement of discs jams at ~55 % coverage; stay well under it so that
@@ -518,9 +657,13 @@ class WorldConfig:
         limit = 0.35 * self.arena_size**2
         if covered > limit:
             max_peds = max(int((limit - self.num_robots * disc(self.robot.radius)) / disc(radius)), 0)
-            raise FieldError(("pedestrians.num", "pedestrians.radius", "arena_size"), lambda n, r, size: (
-                f"{n}={num} with {r}={radius} does not fit the arena ({size}={self.arena_size} m): at most "
-                f"{max_peds} pedestrians of that radius can be placed (agents may cover at most 35 % of the arena)"))
+            raise FieldError(
+                ("pedestrians.num", "pedestrians.radius", "arena_size"),
+                lambda n, r, size: (
+                    f"{n}={num} with {r}={radius} does not fit the arena ({size}={self.arena_size} m): at most "
+                    f"{max_peds} pedestrians of that radius can be placed (agents may cover at most 35 % of the arena)"
+                ),
+            )
 
 
 #: Flat keyword argument -> (path in WorldConfig). Shared by make_world, parallel_env and the CLI.
@@ -583,10 +726,24 @@ FLAT_FIELDS: dict[str, str] = {
 
 
 #: Flat options that can change between episodes without touching the robot's spaces.
-SWAPPABLE = frozenset({"num_pedestrians", "pedestrian_radius", "pedestrian_speed_range", "pedestrian_policy",
-                       "pedestrians_react_to_robots", "pedestrian_goal_tolerance", "motion_noise", "gmm_weights",
-                       "gmm_stds", "gmm_lateral_ratio", "gmm_goal_gate", "gmm_clip_to_preferred_speed", "scenario",
-                       "wall_half_extent"})
+SWAPPABLE = frozenset(
+    {
+        "num_pedestrians",
+        "pedestrian_radius",
+        "pedestrian_speed_range",
+        "pedestrian_policy",
+        "pedestrians_react_to_robots",
+        "pedestrian_goal_tolerance",
+        "motion_noise",
+        "gmm_weights",
+        "gmm_stds",
+        "gmm_lateral_ratio",
+        "gmm_goal_gate",
+        "gmm_clip_to_preferred_speed",
+        "scenario",
+        "wall_half_extent",
+    }
+)
 
 
 #: The flat option of each WorldConfig path, the inverse of :data:`FLAT_FIELDS`: errors name these.
@@ -666,11 +823,18 @@ def add_world_arguments(parser: argparse.ArgumentParser) -> None:
         default = flat_value(defaults, key)
         option = "--" + key.replace("_", "-")
         if _annotation(path).startswith("bool"):  # also the flags whose default is None (the scenario's rule)
-            group.add_argument(option, dest=key, type=parse_bool, default=None, metavar="{true,false}",
-                               help=f"default {default}")
+            group.add_argument(
+                option, dest=key, type=parse_bool, default=None, metavar="{true,false}", help=f"default {default}"
+            )
         elif isinstance(default, list):
-            group.add_argument(option, dest=key, type=float, nargs=len(default), default=None,
-                               help=f"default {' '.join(map(str, default))}")
+            group.add_argument(
+                option,
+                dest=key,
+                type=float,
+                nargs=len(default),
+                default=None,
+                help=f"default {' '.join(map(str, default))}",
+            )
         else:
             kind = type(default) if default is not None else float
             group.add_argument(option, dest=key, type=kind, default=None, help=f"default {default}")

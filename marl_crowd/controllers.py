@@ -22,14 +22,28 @@ from marl_crowd.policies.robots import (
 from marl_crowd.policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
 
 #: World options a trained policy depends on: its observation layout and its robot.
-POLICY_WORLD_OPTIONS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "robot_heading",
-                        "num_obstacles", "sensing_radius", "observation_frame", "num_robot_obstacles")
+POLICY_WORLD_OPTIONS = (
+    "robot_model",
+    "robot_radius",
+    "v_max",
+    "omega_max",
+    "lookahead",
+    "robot_heading",
+    "num_obstacles",
+    "sensing_radius",
+    "observation_frame",
+    "num_robot_obstacles",
+)
 #: The options a policy file made before they existed was trained with (what the world did then),
 #: whatever the default has become since: ``robot_heading`` (issue 25) was the velocity's.
 LEGACY_POLICY_OPTIONS = {"robot_heading": "velocity"}
 #: Flat option of each observation-layout field.
-LAYOUT_OPTIONS = {"robot_model": "robot_model", "num_obstacles": "num_obstacles", "frame": "observation_frame",
-                  "num_robot_obstacles": "num_robot_obstacles"}
+LAYOUT_OPTIONS = {
+    "robot_model": "robot_model",
+    "num_obstacles": "num_obstacles",
+    "frame": "observation_frame",
+    "num_robot_obstacles": "num_robot_obstacles",
+}
 
 
 def controller_context(world: Any) -> ControllerContext:
@@ -59,8 +73,10 @@ def make_controller(name: str, world: Any, **options: Any) -> RobotController:
     if isinstance(name, str):
         wanted = observed_agents(name, getattr(world, "world", world).config)
         if wanted is not None and wanted != context.layout.num_obstacles:
-            raise ValueError(f"controller {name!r} needs observations of {wanted} agents, this world gives "
-                             f"{context.layout.num_obstacles}; pass --num-obstacles {wanted} (num_obstacles={wanted})")
+            raise ValueError(
+                f"controller {name!r} needs observations of {wanted} agents, this world gives "
+                f"{context.layout.num_obstacles}; pass --num-obstacles {wanted} (num_obstacles={wanted})"
+            )
         if is_policy_file(unfiltered_name(name)):
             _check_policy_layout(unfiltered_name(name), context)
     return build_controller(name, context, **options)
@@ -99,9 +115,17 @@ def _check_policy_layout(path: str, context: ControllerContext) -> None:
     if differ:
         wanted = " ".join(f"--{LAYOUT_OPTIONS[k].replace('_', '-')} {trained.get(k)}" for k in differ)
         found = ", ".join(f"{LAYOUT_OPTIONS[k]}={here.get(k)!r}" for k in differ)
-        raise ValueError(f"policy {path} was trained with {wanted}; this world has {found} (drop the flag that "
-                         "sets it, or pass these)")
+        raise ValueError(
+            f"policy {path} was trained with {wanted}; this world has {found} (drop the flag that "
+            "sets it, or pass these)"
+        )
 
 
-__all__ = ["CONTROLLERS", "POLICY_WORLD_OPTIONS", "controller_context", "make_controller",
-           "observed_agents", "policy_world_options"]
+__all__ = [
+    "CONTROLLERS",
+    "POLICY_WORLD_OPTIONS",
+    "controller_context",
+    "make_controller",
+    "observed_agents",
+    "policy_world_options",
+]

@@ -17,6 +17,8 @@ def check_device(device: str | torch.device) -> torch.device:
         have = ", ".join(name for name, ok in available.items() if ok)
         raise ValueError(f"device {str(resolved)!r} is not available on this machine (available: {have})")
     if resolved.type == "cuda" and resolved.index is not None and resolved.index >= torch.cuda.device_count():
-        raise ValueError(f"device {str(resolved)!r} does not exist: this machine has {torch.cuda.device_count()} "
-                         f"CUDA device(s), cuda:0 to cuda:{torch.cuda.device_count() - 1}")
+        raise ValueError(
+            f"device {str(resolved)!r} does not exist: this machine has {torch.cuda.device_count()} "
+            f"CUDA device(s), cuda:0 to cuda:{torch.cuda.device_count() - 1}"
+        )
     return resolved

@@ -60,9 +60,11 @@ def current_launch() -> Launch:
     world_size, rank, local_rank = values["WORLD_SIZE"], values["RANK"], values["LOCAL_RANK"]
     local_world_size = values["LOCAL_WORLD_SIZE"] or world_size
     if world_size < 1 or not 0 <= rank < world_size or not 0 <= local_rank < local_world_size <= world_size:
-        raise ValueError(f"inconsistent torchrun environment: WORLD_SIZE={world_size}, RANK={rank}, "
-                         f"LOCAL_RANK={local_rank}, LOCAL_WORLD_SIZE={local_world_size} (need 0 <= RANK < "
-                         f"WORLD_SIZE and 0 <= LOCAL_RANK < LOCAL_WORLD_SIZE <= WORLD_SIZE)")
+        raise ValueError(
+            f"inconsistent torchrun environment: WORLD_SIZE={world_size}, RANK={rank}, "
+            f"LOCAL_RANK={local_rank}, LOCAL_WORLD_SIZE={local_world_size} (need 0 <= RANK < "
+            f"WORLD_SIZE and 0 <= LOCAL_RANK < LOCAL_WORLD_SIZE <= WORLD_SIZE)"
+        )
     return Launch(world_size, rank, local_rank, local_world_size)
 
 
@@ -75,8 +77,10 @@ def rank_num_envs(num_envs: int, num_robots: int, world_size: int) -> int:
     """Each rank's robots when ``num_envs`` robots (the run's total) are split over ``world_size``
     ranks in whole worlds of ``num_robots``."""
     if num_envs % (world_size * num_robots):
-        raise ValueError(f"num_envs ({num_envs}, the total over the ranks) must be a multiple of WORLD_SIZE x "
-                         f"num_robots = {world_size} x {num_robots}, so that each rank gets whole worlds")
+        raise ValueError(
+            f"num_envs ({num_envs}, the total over the ranks) must be a multiple of WORLD_SIZE x "
+            f"num_robots = {world_size} x {num_robots}, so that each rank gets whole worlds"
+        )
     return num_envs // world_size
 
 

@@ -42,8 +42,10 @@ def check_driver_name(name: Any) -> None:
         if not os.path.isfile(name):
             raise ValueError(f"no learned-pedestrian checkpoint at {name!r}")
     elif name != EXTERNAL and name not in PEDESTRIAN_POLICIES:
-        raise ValueError(f"unknown policy {name!r}; use one of {sorted([EXTERNAL, *PEDESTRIAN_POLICIES])} or a "
-                         "checkpoint path (*.pt)")
+        raise ValueError(
+            f"unknown policy {name!r}; use one of {sorted([EXTERNAL, *PEDESTRIAN_POLICIES])} or a "
+            "checkpoint path (*.pt)"
+        )
 
 
 def assignment(policy: str | Mapping[str, float] | Sequence[str], num_pedestrians: int) -> tuple[str, ...]:

@@ -39,8 +39,9 @@ def saturate_speed(velocity: Tensor, limit: Tensor | float) -> Tensor:
     """Scale (..., 2) velocities (of finite norm: :func:`shrink_huge`) down to at most ``limit``
     (broadcast against (...)) m/s."""
     speed = velocity.norm(dim=-1)
-    scale = torch.clamp(torch.as_tensor(limit, dtype=velocity.dtype, device=velocity.device) / speed.clamp_min(1e-12),
-                        max=1.0)
+    scale = torch.clamp(
+        torch.as_tensor(limit, dtype=velocity.dtype, device=velocity.device) / speed.clamp_min(1e-12), max=1.0
+    )
     return velocity * scale.unsqueeze(-1)
 
 

@@ -39,15 +39,48 @@ from marl_crowd.world import CrowdWorld
 
 #: The metrics of worlds of several robots; the markdown table shows them when a result has some.
 TEAM_METRICS = ("collision_robot_rate", "collision_pedestrian_rate", "team_success_rate", "makespan")
-METRICS = ("success_rate", "collision_rate", "timeout_rate", "avg_return", "traj_time", "min_dist",
-           "infeasible_rate", "mean_beta", "mean_delta_r", *TEAM_METRICS)
-UNITS = {"success_rate": "%", "collision_rate": "%", "timeout_rate": "%", "avg_return": "", "traj_time": "s",
-         "min_dist": "m", "infeasible_rate": "%", "mean_beta": "", "mean_delta_r": "m", "collision_robot_rate": "%",
-         "collision_pedestrian_rate": "%", "team_success_rate": "%", "makespan": "s"}
-LABELS = {"success_rate": "SR", "collision_rate": "CR", "timeout_rate": "TR", "avg_return": "Avg. Ret.",
-          "traj_time": "Traj. Time", "min_dist": "Min. Dist.", "infeasible_rate": "QP infeas.",
-          "mean_beta": "β", "mean_delta_r": "ΔR", "collision_robot_rate": "CR robot",
-          "collision_pedestrian_rate": "CR ped.", "team_success_rate": "Team SR", "makespan": "Makespan"}
+METRICS = (
+    "success_rate",
+    "collision_rate",
+    "timeout_rate",
+    "avg_return",
+    "traj_time",
+    "min_dist",
+    "infeasible_rate",
+    "mean_beta",
+    "mean_delta_r",
+    *TEAM_METRICS,
+)
+UNITS = {
+    "success_rate": "%",
+    "collision_rate": "%",
+    "timeout_rate": "%",
+    "avg_return": "",
+    "traj_time": "s",
+    "min_dist": "m",
+    "infeasible_rate": "%",
+    "mean_beta": "",
+    "mean_delta_r": "m",
+    "collision_robot_rate": "%",
+    "collision_pedestrian_rate": "%",
+    "team_success_rate": "%",
+    "makespan": "s",
+}
+LABELS = {
+    "success_rate": "SR",
+    "collision_rate": "CR",
+    "timeout_rate": "TR",
+    "avg_return": "Avg. Ret.",
+    "traj_time": "Traj. Time",
+    "min_dist": "Min. Dist.",
+    "infeasible_rate": "QP infeas.",
+    "mean_beta": "β",
+    "mean_delta_r": "ΔR",
+    "collision_robot_rate": "CR robot",
+    "collision_pedestrian_rate": "CR ped.",
+    "team_success_rate": "Team SR",
+    "makespan": "Makespan",
+}
 RESULT_FILES = ("metrics.md", "metrics.csv", "metrics.json")
 
 
@@ -64,15 +97,18 @@ def reward_name(cfg: WorldConfig) -> str:
     return reward.set if reward.set == "paper_code" or reward.scale == 1 else f"{reward.set} x{reward.scale:g}"
 
 
-def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress: str | None = None,
-                 name: str = "controller") -> list[dict[str, float]]:
+def run_protocol(
+    controller: RobotController, worlds: list[CrowdWorld], progress: str | None = None, name: str = "controller"
+) -> list[dict[str, float]]:
     """Every world batch (one per run) plays one episode per world, all stepped in lockstep so
     that the controller sees one big batch per step. Returns the metrics of each run.
     ``progress``: a label for a progress bar over the steps (None: no bar); ``name`` names the
     controller in errors."""
     if any(world.respawns_robots for world in worlds):
-        raise ValueError("the evaluation protocol plays one episode per robot: build its worlds with "
-                         "respawn_robots off (False or None)")
+        raise ValueError(
+            "the evaluation protocol plays one episode per robot: build its worlds with "
+            "respawn_robots off (False or None)"
+        )
     bar = tqdm(total=worlds[0].config.max_steps, desc=progress, unit="step", disable=progress is None, leave=False)
     compiles, checked = kernel_compiles(), time.time()
     logs = [EpisodeLog() for _ in worlds]
@@ -86,8 +122,10 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
         controls = controller(flat)
         if not (torch.is_tensor(controls) and controls.shape == (total, 2)):
             shape = tuple(controls.shape) if torch.is_tensor(controls) else type(controls).__name__
-            raise ValueError(f"{name} returned {shape} for {total} observations; a controller returns controls "
-                             f"of shape (N, 2) = ({total}, 2)")
+            raise ValueError(
+                f"{name} returned {shape} for {total} observations; a controller returns controls "
+                f"of shape (N, 2) = ({total}, 2)"
+            )
         layer = controller.safety_pass
         offset = 0
         for i, world in enumerate(worlds):
@@ -126,8 +164,9 @@ def run_protocol(controller: RobotController, worlds: list[CrowdWorld], progress
     return runs
 
 
-def controller_world_options(controller_name: str, world_kwargs: dict[str, Any],
-                             preset: str | None = None) -> dict[str, Any]:
+def controller_world_options(
+    controller_name: str, world_kwargs: dict[str, Any], preset: str | None = None
+) -> dict[str, Any]:
     """The world options to evaluate ``controller_name`` in: a policy file's own robot and
     observation settings (:func:`~marl_crowd.controllers.policy_world_options`), then ``world_kwargs``,
     then the observed agents the name asks for (``[obstacles=K|all]``, which changes what the robot
@@ -138,9 +177,16 @@ def controller_world_options(controller_name: str, world_kwargs: dict[str, Any],
     return options if wanted is None else {**options, "num_obstacles": wanted}
 
 
-def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_seed: int = 0, device: str = "cpu",
-             preset: str | None = None, controller_options: dict[str, Any] | None = None,
-             **world_kwargs: Any) -> dict[str, Any]:
+def evaluate(
+    controller_name: str,
+    seeds: int = 10,
+    episodes: int = 50,
+    first_seed: int = 0,
+    device: str = "cpu",
+    preset: str | None = None,
+    controller_options: dict[str, Any] | None = None,
+    **world_kwargs: Any,
+) -> dict[str, Any]:
     """The protocol: ``seeds`` runs of ``episodes`` episodes each. Returns per-run and summary
     metrics; each summary entry has ``mean``, ``std`` and ``runs`` (how many runs define it)."""
     if seeds < 1 or episodes < 1:
@@ -154,12 +200,23 @@ def evaluate(controller_name: str, seeds: int = 10, episodes: int = 50, first_se
     seed_list = list(range(first_seed, first_seed + seeds))
     worlds = [CrowdWorld(episodes // cfg.num_robots, cfg, device=device, seed=seed) for seed in seed_list]
     controller = make_controller(controller_name, worlds[0], **(controller_options or {}))
-    metrics = run_protocol(controller, worlds, progress=f"{controller_name} ({seeds} runs x {episodes} episodes)",
-                           name=controller_name)
+    metrics = run_protocol(
+        controller, worlds, progress=f"{controller_name} ({seeds} runs x {episodes} episodes)", name=controller_name
+    )
     runs = [{"seed": seed, **m} for seed, m in zip(seed_list, metrics)]
-    return {"controller": controller_name, "controller_options": dict(controller_options or {}), "preset": preset,
-            "world": world_kwargs, "num_robots": cfg.num_robots, "seeds": seeds, "episodes": episodes,
-            "reward": reward_name(cfg), "runs": runs, "summary": summarize_runs(runs), "units": UNITS}
+    return {
+        "controller": controller_name,
+        "controller_options": dict(controller_options or {}),
+        "preset": preset,
+        "world": world_kwargs,
+        "num_robots": cfg.num_robots,
+        "seeds": seeds,
+        "episodes": episodes,
+        "reward": reward_name(cfg),
+        "runs": runs,
+        "summary": summarize_runs(runs),
+        "units": UNITS,
+    }
 
 
 def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
@@ -169,8 +226,11 @@ def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
         values = torch.tensor([run[key] for run in runs], dtype=torch.float64)
         values = values[~torch.isnan(values)]
         defined = len(values)
-        summary[key] = {"mean": values.mean().item() if defined else math.nan,
-                        "std": values.std(unbiased=False).item() if defined else math.nan, "runs": defined}
+        summary[key] = {
+            "mean": values.mean().item() if defined else math.nan,
+            "std": values.std(unbiased=False).item() if defined else math.nan,
+            "runs": defined,
+        }
     return summary
 
 
@@ -221,8 +281,9 @@ def check_output(out_dir: str, overwrite: bool = False) -> None:
     directories it created removed again, so that a run that fails later leaves no empty folder)."""
     existing = [p for p in result_paths(out_dir) if os.path.exists(p)]
     if existing and not overwrite:
-        raise FileExistsError(f"{', '.join(existing)} exist; pass overwrite=True (--overwrite) or choose another "
-                              "directory")
+        raise FileExistsError(
+            f"{', '.join(existing)} exist; pass overwrite=True (--overwrite) or choose another directory"
+        )
     created = _missing_folders(out_dir)
     try:
         os.makedirs(out_dir, exist_ok=True)
@@ -251,8 +312,13 @@ def _remove_folders(folders: list[str]) -> None:
             os.rmdir(folder)
 
 
-def write_results(results: list[dict[str, Any]], out_dir: str, overwrite: bool = False,
-                  unfinished: Sequence[str] = (), reason: str = "") -> list[str]:
+def write_results(
+    results: list[dict[str, Any]],
+    out_dir: str,
+    overwrite: bool = False,
+    unfinished: Sequence[str] = (),
+    reason: str = "",
+) -> list[str]:
     """Write ``metrics.md``, ``metrics.csv`` (one row per run) and ``metrics.json`` (strict JSON:
     an undefined metric is ``null``), all three or none (a full disk leaves no file behind);
     refuse to replace existing files unless ``overwrite``. With ``unfinished`` controllers (an
@@ -268,15 +334,20 @@ def write_results(results: list[dict[str, Any]], out_dir: str, overwrite: bool =
     writer.writerow(["controller", "seed", *(f"{k} ({UNITS[k]})" if UNITS[k] else k for k in METRICS), "reward"])
     for result in results:
         for run in result["runs"]:
-            writer.writerow([result["controller"], run["seed"], *(run.get(k, math.nan) for k in METRICS),
-                             result.get("reward", "")])
-    saved = {"partial": bool(unfinished), "unfinished": list(unfinished), "reason": reason or None,
-             "results": results}
+            writer.writerow(
+                [result["controller"], run["seed"], *(run.get(k, math.nan) for k in METRICS), result.get("reward", "")]
+            )
+    saved = {"partial": bool(unfinished), "unfinished": list(unfinished), "reason": reason or None, "results": results}
     created = _missing_folders(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     try:
-        write_text_files({paths[0]: format_markdown(results, unfinished, reason), paths[1]: table.getvalue(),
-                          paths[2]: json_text(saved)})
+        write_text_files(
+            {
+                paths[0]: format_markdown(results, unfinished, reason),
+                paths[1]: table.getvalue(),
+                paths[2]: json_text(saved),
+            }
+        )
     except BaseException:
         _remove_folders(created)
         raise

@@ -75,12 +75,46 @@ _EPS_SPEED, _MOVING, _INF = _F(1e-12), _F(1e-6), _F(np.inf)
 _SAFE_SPEED = _F(safe_speed(torch.float32))  # shrink_huge's threshold
 
 # Indices into the float32 parameter vector of the kernels.
-(P_DT, P_VMAX, P_WMAX, P_WALL, P_GATE, P_GOAL_RADIUS, P_SENSING, P_DISCOUNT, P_GOAL, P_COLLISION, P_PROGRESS,
- P_ROT, P_BACK, P_DISC_DIST, P_DISC_W, P_SCALE, P_BOUND, P_STEP_PENALTY, P_DIVISOR, P_INTRUSION, P_PI,
- P_TWO_PI) = range(22)
+(
+    P_DT,
+    P_VMAX,
+    P_WMAX,
+    P_WALL,
+    P_GATE,
+    P_GOAL_RADIUS,
+    P_SENSING,
+    P_DISCOUNT,
+    P_GOAL,
+    P_COLLISION,
+    P_PROGRESS,
+    P_ROT,
+    P_BACK,
+    P_DISC_DIST,
+    P_DISC_W,
+    P_SCALE,
+    P_BOUND,
+    P_STEP_PENALTY,
+    P_DIVISOR,
+    P_INTRUSION,
+    P_PI,
+    P_TWO_PI,
+) = range(22)
 # Indices into the int64 flags vector.
-(F_UNICYCLE, F_NOISE, F_GATE, F_CLIP, F_CODE_REWARD, F_DISCOMFORT, F_HORIZON, F_MAX_STEPS, F_K, F_K_ROBOTS,
- F_ROBOT_FRAME, F_DIST_GIVEN, F_CODE_HEADING) = range(13)
+(
+    F_UNICYCLE,
+    F_NOISE,
+    F_GATE,
+    F_CLIP,
+    F_CODE_REWARD,
+    F_DISCOMFORT,
+    F_HORIZON,
+    F_MAX_STEPS,
+    F_K,
+    F_K_ROBOTS,
+    F_ROBOT_FRAME,
+    F_DIST_GIVEN,
+    F_CODE_HEADING,
+) = range(13)
 
 
 @intrinsic
@@ -137,21 +171,57 @@ class FusedStep:
         collision = CODE_COLLISION / CODE_DIVISOR if code else reward.collision * reward.scale
         params = np.zeros(22, dtype=np.float32)
         params[[P_DT, P_VMAX, P_WMAX, P_WALL, P_GATE, P_GOAL_RADIUS, P_SENSING, P_DISCOUNT]] = [
-            cfg.dt, cfg.robot.v_max, cfg.robot.omega_max, math.inf if wall is None else wall, gate or 0.0,
-            cfg.robot.goal_radius, obs.sensing_radius, cfg.discount]
+            cfg.dt,
+            cfg.robot.v_max,
+            cfg.robot.omega_max,
+            math.inf if wall is None else wall,
+            gate or 0.0,
+            cfg.robot.goal_radius,
+            obs.sensing_radius,
+            cfg.discount,
+        ]
         params[[P_GOAL, P_COLLISION, P_PROGRESS, P_ROT, P_BACK, P_DISC_DIST, P_DISC_W, P_SCALE]] = (
-            [20.0, -20.0, k_p, 4.5, 0.1, 0.25, 10.0, 1.0] if code else
-            [reward.goal, reward.collision, reward.progress_weight, reward.rotation_weight, reward.backward_weight,
-             reward.discomfort_distance, reward.discomfort_weight, reward.scale])
+            [20.0, -20.0, k_p, 4.5, 0.1, 0.25, 10.0, 1.0]
+            if code
+            else [
+                reward.goal,
+                reward.collision,
+                reward.progress_weight,
+                reward.rotation_weight,
+                reward.backward_weight,
+                reward.discomfort_distance,
+                reward.discomfort_weight,
+                reward.scale,
+            ]
+        )
         params[[P_BOUND, P_STEP_PENALTY, P_DIVISOR, P_INTRUSION, P_PI, P_TWO_PI]] = [
-            cfg.dt * cfg.robot.v_max * k_p, CODE_STEP_PENALTY, CODE_DIVISOR, collision, math.pi, 2 * math.pi]
+            cfg.dt * cfg.robot.v_max * k_p,
+            CODE_STEP_PENALTY,
+            CODE_DIVISOR,
+            collision,
+            math.pi,
+            2 * math.pi,
+        ]
         self.params = params
         discomfort = code or (reward.discomfort_weight > 0 and reward.discomfort_distance > 0)
-        self.flags = np.array([world.unicycle, noise.enabled, gate is not None, world.clip_noise_to_preferred_speed,
-                               code, discomfort, reward.future_intrusion_steps, cfg.max_steps, obs.num_obstacles,
-                               obs.num_robot_obstacles, obs.frame == "robot", world.num_agents > CDIST_DIRECT_MAX,
-                               world.code_heading],
-                              dtype=np.int64)
+        self.flags = np.array(
+            [
+                world.unicycle,
+                noise.enabled,
+                gate is not None,
+                world.clip_noise_to_preferred_speed,
+                code,
+                discomfort,
+                reward.future_intrusion_steps,
+                cfg.max_steps,
+                obs.num_obstacles,
+                obs.num_robot_obstacles,
+                obs.frame == "robot",
+                world.num_agents > CDIST_DIRECT_MAX,
+                world.code_heading,
+            ],
+            dtype=np.int64,
+        )
         # The GMM's mode table as the batched path computes it: float32 cumsum bounds, torch's cos / sin.
         weights = torch.tensor(noise.weights, dtype=torch.float32)
         angles = torch.tensor(noise.mode_angles, dtype=torch.float32)
@@ -177,10 +247,23 @@ class FusedStep:
         self.noise, self.unicycle = bool(self.flags[F_NOISE]), bool(self.flags[F_UNICYCLE])
         self.robot_frame, self.distances_given = bool(self.flags[F_ROBOT_FRAME]), bool(self.flags[F_DIST_GIVEN])
         # the records of a step in which no episode ended (their tensors are empty: nothing to share by mistake)
-        self.no_episodes = EpisodeRecords(**{name: torch.empty(0, dtype=dtype) for name, dtype in (
-            ("world", torch.long), ("robot", torch.long), ("success", torch.bool), ("collision", torch.bool),
-            ("timeout", torch.bool), ("discounted_return", torch.float32), ("time", torch.float32),
-            ("min_clearance", torch.float32), ("collision_robot", torch.bool), ("collision_pedestrian", torch.bool))})
+        self.no_episodes = EpisodeRecords(
+            **{
+                name: torch.empty(0, dtype=dtype)
+                for name, dtype in (
+                    ("world", torch.long),
+                    ("robot", torch.long),
+                    ("success", torch.bool),
+                    ("collision", torch.bool),
+                    ("timeout", torch.bool),
+                    ("discounted_return", torch.float32),
+                    ("time", torch.float32),
+                    ("min_clearance", torch.float32),
+                    ("collision_robot", torch.bool),
+                    ("collision_pedestrian", torch.bool),
+                )
+            }
+        )
 
     def __deepcopy__(self, memo: dict) -> FusedStep:
         # A numpy view copied by deepcopy is a new array, no longer a view of the copied tensor:
@@ -195,8 +278,14 @@ class FusedStep:
         clone.draw_views = tuple(draw.numpy() for draw in clone.draws)
         return clone
 
-    def _nominal(self, positions: np.ndarray, velocities: np.ndarray, present: np.ndarray, ped_goals: np.ndarray,
-                 ped_speeds: np.ndarray) -> np.ndarray:
+    def _nominal(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        present: np.ndarray,
+        ped_goals: np.ndarray,
+        ped_speeds: np.ndarray,
+    ) -> np.ndarray:
         """(B, P, 2) nominal pedestrian velocities from the model's own kernel, called as the model calls it."""
         world, policy = self.world, self.policy
         B, R, dt = world.num_worlds, world.num_robots, world.config.dt
@@ -204,13 +293,25 @@ class FusedStep:
         if isinstance(policy, SocialForce):
             c = policy.config
             if B < sfm_module.PARALLEL_MIN_WORLDS:
-                _social_force_serial(positions, velocities, world.radii.numpy(), present, ped_goals, ped_speeds, R,
-                                     self.first, c.ki, c.a, c.b, dt, out)
+                _social_force_serial(
+                    positions,
+                    velocities,
+                    world.radii.numpy(),
+                    present,
+                    ped_goals,
+                    ped_speeds,
+                    R,
+                    self.first,
+                    c.ki,
+                    c.a,
+                    c.b,
+                    dt,
+                    out,
+                )
             else:
                 return policy._numba(world.crowd_state()).numpy()
         else:
-            kernel = (orca_module.orca_kernel if B >= orca_module.PARALLEL_MIN_WORLDS
-                      else orca_module.orca_kernel_serial)
+            kernel = orca_module.orca_kernel if B >= orca_module.PARALLEL_MIN_WORLDS else orca_module.orca_kernel_serial
             kernel(positions, velocities, self.orca_radii, present, ped_goals, ped_speeds, *self.orca_arguments, out)
         return out
 
@@ -251,15 +352,36 @@ class FusedStep:
             cos, sin = torch.cos(heading).numpy(), torch.sin(heading).numpy()
         N = positions.shape[1]
         block = np.empty(B * (5 * N + 3 * R), dtype=np.float32)  # the new state, then the previous distances
-        new_positions = block[:2 * B * N].reshape(B, N, 2)
-        new_velocities = block[2 * B * N:4 * B * N].reshape(B, N, 2)
-        new_headings = block[4 * B * N:5 * B * N].reshape(B, N)
-        controls = block[5 * B * N:5 * B * N + 2 * B * R].reshape(B, R, 2)
-        previous_distance = block[5 * B * N + 2 * B * R:].reshape(B, R)
-        if not _advance(positions, velocities, headings, goals, ped_speeds, radii, nominal, *self.draw_views,
-                        self.mode_bounds, self.mode_cos, self.mode_sin, self.mode_stds, actions, present, cos, sin,
-                        self.params, self.flags, new_positions, new_velocities, new_headings, controls,
-                        previous_distance):
+        new_positions = block[: 2 * B * N].reshape(B, N, 2)
+        new_velocities = block[2 * B * N : 4 * B * N].reshape(B, N, 2)
+        new_headings = block[4 * B * N : 5 * B * N].reshape(B, N)
+        controls = block[5 * B * N : 5 * B * N + 2 * B * R].reshape(B, R, 2)
+        previous_distance = block[5 * B * N + 2 * B * R :].reshape(B, R)
+        if not _advance(
+            positions,
+            velocities,
+            headings,
+            goals,
+            ped_speeds,
+            radii,
+            nominal,
+            *self.draw_views,
+            self.mode_bounds,
+            self.mode_cos,
+            self.mode_sin,
+            self.mode_stds,
+            actions,
+            present,
+            cos,
+            sin,
+            self.params,
+            self.flags,
+            new_positions,
+            new_velocities,
+            new_headings,
+            controls,
+            previous_distance,
+        ):
             world._check_actions("robot_actions", robot_actions, R)  # raises, naming the non-finite entry
         set_state = self._set
         set_state("positions", new_positions)
@@ -277,19 +399,40 @@ class FusedStep:
         floats = np.empty((4, B, R), dtype=np.float32)  # rewards, clearance, discounts, min clearance
         # hit robot, hit pedestrian, reached, timeout, ended, terminated (B, R) each; arrived (B, P); world done (B,)
         flags = np.zeros(6 * B * R + B * P + B, dtype=np.bool_)
-        outcome, arrived = flags[:6 * B * R].reshape(6, B, R), flags[6 * B * R:6 * B * R + B * P].reshape(B, P)
-        world_done = flags[6 * B * R + B * P:]
+        outcome, arrived = flags[: 6 * B * R].reshape(6, B, R), flags[6 * B * R : 6 * B * R + B * P].reshape(B, P)
+        world_done = flags[6 * B * R + B * P :]
         observations = np.zeros((B, R, world.layout.size), dtype=np.float32)
-        counts = _evaluate(new_positions, new_velocities, new_headings, goals, radii, present, controls,
-                           previous_distance, view("robot_steps"), view("steps"), view("returns"), view("discounts"),
-                           view("min_clearance"), self.arrival_tolerance, distances, cos, sin, self.params,
-                           self.flags, floats, outcome, arrived, world_done, observations)
+        counts = _evaluate(
+            new_positions,
+            new_velocities,
+            new_headings,
+            goals,
+            radii,
+            present,
+            controls,
+            previous_distance,
+            view("robot_steps"),
+            view("steps"),
+            view("returns"),
+            view("discounts"),
+            view("min_clearance"),
+            self.arrival_tolerance,
+            distances,
+            cos,
+            sin,
+            self.params,
+            self.flags,
+            floats,
+            outcome,
+            arrived,
+            world_done,
+            observations,
+        )
         rewards, clearance, discounts, min_clearance = torch.from_numpy(floats).unbind(0)
         world.discounts, world.min_clearance = discounts, min_clearance
         self.views["discounts"], self.views["min_clearance"] = (discounts, floats[2]), (min_clearance, floats[3])
         hit_robot, hit_pedestrian, reached, timeout, ended, terminated = torch.from_numpy(outcome).unbind(0)
-        episodes = (world._records(ended, reached, hit_robot, hit_pedestrian, timeout) if counts[0]
-                    else self.no_episodes)
+        episodes = world._records(ended, reached, hit_robot, hit_pedestrian, timeout) if counts[0] else self.no_episodes
         if counts[1]:
             world._redraw_arrived_goals(torch.from_numpy(arrived))
         observations_t, world_done_t = torch.from_numpy(observations), torch.from_numpy(world_done)
@@ -302,8 +445,12 @@ class FusedStep:
     def _actions(self, robot_actions: Tensor) -> np.ndarray:
         """(B, R, 2) float32 controls (the kernel checks that they are finite); other dtypes, devices or shapes go
         through the batched step's check, which converts or refuses them."""
-        if not (type(robot_actions) is Tensor and robot_actions.dtype is torch.float32 and robot_actions.is_cpu
-                and robot_actions.shape == self.action_shape):
+        if not (
+            type(robot_actions) is Tensor
+            and robot_actions.dtype is torch.float32
+            and robot_actions.is_cpu
+            and robot_actions.shape == self.action_shape
+        ):
             robot_actions = self.world._check_actions("robot_actions", robot_actions, self.world.num_robots)
         return robot_actions.detach().numpy() if robot_actions.requires_grad else robot_actions.numpy()
 
@@ -326,9 +473,32 @@ def _saturated(x, y, limit):
 
 
 @numba.njit(cache=True)
-def _advance(positions, velocities, headings, goals, ped_speeds, radii, nominal, draw, gaussian, bounds, mode_cos,
-             mode_sin, mode_stds, actions, present, cos, sin, params, flags, new_positions, new_velocities,
-             new_headings, controls, previous_distance):
+def _advance(
+    positions,
+    velocities,
+    headings,
+    goals,
+    ped_speeds,
+    radii,
+    nominal,
+    draw,
+    gaussian,
+    bounds,
+    mode_cos,
+    mode_sin,
+    mode_stds,
+    actions,
+    present,
+    cos,
+    sin,
+    params,
+    flags,
+    new_positions,
+    new_velocities,
+    new_headings,
+    controls,
+    previous_distance,
+):
     """Motion noise, robot dynamics, integration, walls and headings of one step (world.py's formulas).
     Returns False, having done nothing, when a control is not finite."""
     B, N = headings.shape
@@ -376,8 +546,10 @@ def _advance(positions, velocities, headings, goals, ped_speeds, radii, nominal,
                 ex = c * nx - s * ny + std * gaussian[w, p, 0]
                 ey = s * nx + c * ny + std * gaussian[w, p, 1]
                 if flags[F_GATE]:
-                    far = (_norm(positions[w, i, 0] - goals[w, i, 0], positions[w, i, 1] - goals[w, i, 1])
-                           >= params[P_GATE] * radii[w, i])
+                    far = (
+                        _norm(positions[w, i, 0] - goals[w, i, 0], positions[w, i, 1] - goals[w, i, 1])
+                        >= params[P_GATE] * radii[w, i]
+                    )
                     if not far:
                         ex, ey = nx, ny
                 if flags[F_CLIP]:
@@ -465,9 +637,32 @@ def _nearest(positions, present, distances, params, w, i, lo, hi, k, index, foun
 
 
 @numba.njit(cache=True)
-def _evaluate(positions, velocities, headings, goals, radii, present, controls, previous_distance, robot_steps, steps,
-              returns, old_discounts, old_min_clearance, arrival_tolerance, distances, cos, sin, params, flags, floats,
-              outcome, arrived, world_done, observations):
+def _evaluate(
+    positions,
+    velocities,
+    headings,
+    goals,
+    radii,
+    present,
+    controls,
+    previous_distance,
+    robot_steps,
+    steps,
+    returns,
+    old_discounts,
+    old_min_clearance,
+    arrival_tolerance,
+    distances,
+    cos,
+    sin,
+    params,
+    flags,
+    floats,
+    outcome,
+    arrived,
+    world_done,
+    observations,
+):
     """Clearances, collisions, rewards, returns, timeouts, arrivals and observations after the move.
 
     Writes ``floats`` (rewards, clearance, discounts, min clearance) (4, B, R), ``outcome`` (hit robot, hit
@@ -500,8 +695,18 @@ def _evaluate(positions, velocities, headings, goals, radii, present, controls, 
             hit_robot, hit_pedestrian = active and to_robots <= 0, active and to_pedestrians <= 0
             collided = hit_robot or hit_pedestrian
             reached = active and not collided and distance < params[P_GOAL_RADIUS]
-            reward = _robot_reward(params, flags, unicycle, reached, collided, previous_distance[w, i], distance,
-                                   clear, controls[w, i, 0], controls[w, i, 1])
+            reward = _robot_reward(
+                params,
+                flags,
+                unicycle,
+                reached,
+                collided,
+                previous_distance[w, i],
+                distance,
+                clear,
+                controls[w, i, 0],
+                controls[w, i, 1],
+            )
             penalty = _intrusion(positions, velocities, radii, present, params, flags[F_HORIZON], w, i)
             reward = (reward + penalty) * (_F(1.0) if active else _F(0.0))
             rewards[w, i], clearance[w, i] = reward, clear
@@ -525,14 +730,50 @@ def _evaluate(positions, velocities, headings, goals, radii, present, controls, 
                 arrived[w, p] = True
                 arrived_count += 1
         for i in range(R):
-            _observe(positions, velocities, headings, goals, radii, present, distances, cos, sin, params, flags, w, i,
-                     K, K_robots, index, found, observations[w, i])
+            _observe(
+                positions,
+                velocities,
+                headings,
+                goals,
+                radii,
+                present,
+                distances,
+                cos,
+                sin,
+                params,
+                flags,
+                w,
+                i,
+                K,
+                K_robots,
+                index,
+                found,
+                observations[w, i],
+            )
     return ended_count, arrived_count
 
 
 @numba.njit(cache=True)
-def _observe(positions, velocities, headings, goals, radii, present, distances, cos, sin, params, flags, w, i, K,
-             K_robots, index, found, out):
+def _observe(
+    positions,
+    velocities,
+    headings,
+    goals,
+    radii,
+    present,
+    distances,
+    cos,
+    sin,
+    params,
+    flags,
+    w,
+    i,
+    K,
+    K_robots,
+    index,
+    found,
+    out,
+):
     """robot_observations of robot i of world w into ``out`` (8 + 6 K,) zeros."""
     R = cos.shape[1]
     N = headings.shape[1]
@@ -549,18 +790,73 @@ def _observe(positions, velocities, headings, goals, radii, present, distances, 
         out[0], out[1], out[6] = px, py, headings[w, i]
     out[2], out[3], out[4], out[5], out[7] = gx, gy, vx, vy, radii[w, i]
     if K_robots == 0:
-        _fill_slots(positions, velocities, radii, present, distances, params, w, i, 0, N, K, 0, frame, c, s, index,
-                    found, out)
+        _fill_slots(
+            positions, velocities, radii, present, distances, params, w, i, 0, N, K, 0, frame, c, s, index, found, out
+        )
     else:  # pedestrians first, then the slots kept for robots
-        _fill_slots(positions, velocities, radii, present, distances, params, w, i, R, N, K - K_robots, 0, frame, c,
-                    s, index, found, out)
-        _fill_slots(positions, velocities, radii, present, distances, params, w, i, 0, R, K_robots, K - K_robots,
-                    frame, c, s, index, found, out)
+        _fill_slots(
+            positions,
+            velocities,
+            radii,
+            present,
+            distances,
+            params,
+            w,
+            i,
+            R,
+            N,
+            K - K_robots,
+            0,
+            frame,
+            c,
+            s,
+            index,
+            found,
+            out,
+        )
+        _fill_slots(
+            positions,
+            velocities,
+            radii,
+            present,
+            distances,
+            params,
+            w,
+            i,
+            0,
+            R,
+            K_robots,
+            K - K_robots,
+            frame,
+            c,
+            s,
+            index,
+            found,
+            out,
+        )
 
 
 @numba.njit(cache=True)
-def _fill_slots(positions, velocities, radii, present, distances, params, w, i, lo, hi, k, first_slot, frame, c, s,
-                index, found, out):
+def _fill_slots(
+    positions,
+    velocities,
+    radii,
+    present,
+    distances,
+    params,
+    w,
+    i,
+    lo,
+    hi,
+    k,
+    first_slot,
+    frame,
+    c,
+    s,
+    index,
+    found,
+    out,
+):
     """Obstacle slots first_slot.. of robot i: its k nearest agents of [lo, hi), as robot_observations writes them."""
     px, py = positions[w, i, 0], positions[w, i, 1]
     count = _nearest(positions, present, distances, params, w, i, lo, hi, k, index, found)

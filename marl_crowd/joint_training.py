@@ -39,21 +39,29 @@ class JointTrainer:
     PPO settings; its ``robot_controller``, ``num_worlds`` and ``world`` are unused -- the world is
     the robots' with every pedestrian external) learning in one world batch."""
 
-    def __init__(self, robots: TrainConfig, pedestrians: PedestrianTrainConfig, schedule: str = "simultaneous",
-                 log_dir: str | None = None) -> None:
+    def __init__(
+        self,
+        robots: TrainConfig,
+        pedestrians: PedestrianTrainConfig,
+        schedule: str = "simultaneous",
+        log_dir: str | None = None,
+    ) -> None:
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         if robots.steps_per_env != pedestrians.steps_per_env:
-            raise ValueError(f"both learners collect the same rollout: steps_per_env must agree, got robots "
-                             f"{robots.steps_per_env}, pedestrians {pedestrians.steps_per_env}")
+            raise ValueError(
+                f"both learners collect the same rollout: steps_per_env must agree, got robots "
+                f"{robots.steps_per_env}, pedestrians {pedestrians.steps_per_env}"
+            )
         crowd = {key: value for key, value in pedestrians.world_options.items() if key != "discount"}
         self.robot_config = dataclasses.replace(robots, world={**robots.world, **crowd})
         self.pedestrian_config = pedestrians
         self.schedule = schedule
         self.robots, self.robot_env = make_runner(self.robot_config, _subdir(log_dir, "robots"))
         self.pedestrian_env = PedestrianVecEnv(self.robot_env.world)
-        self.pedestrians, _ = make_pedestrian_runner(pedestrians, _subdir(log_dir, "pedestrians"),
-                                                     env=self.pedestrian_env)
+        self.pedestrians, _ = make_pedestrian_runner(
+            pedestrians, _subdir(log_dir, "pedestrians"), env=self.pedestrian_env
+        )
         self.current_learning_iteration = 0
 
     def learns(self, it: int) -> tuple[bool, bool]:
@@ -80,7 +88,8 @@ class JointTrainer:
                         pedestrian_actions = self.pedestrians.alg.act(pedestrian_obs)
                         robot_actions = self.robots.alg.act(robot_obs)
                         robot_env.pedestrian_actions = pedestrian_actions.reshape(
-                            world.num_worlds, pedestrian_env.num_pedestrians, 2)
+                            world.num_worlds, pedestrian_env.num_pedestrians, 2
+                        )
                         robot_obs, rewards, dones, extras = robot_env.step(robot_actions)
                         self.robots.alg.process_env_step(robot_obs, rewards, dones, extras)
                         self.robots.logger.process_env_step(rewards, dones, extras)
@@ -98,10 +107,17 @@ class JointTrainer:
                         runner.alg.storage.clear()
                         losses = {}
                     runner.current_learning_iteration = it
-                    runner.logger.log(it=it, start_it=start, total_it=start + iterations, collect_time=collect_time,
-                                      learn_time=time.time() - began, loss_dict=losses,
-                                      learning_rate=runner.alg.learning_rate,
-                                      action_std=runner.alg.get_policy().output_std, rnd_weight=None)
+                    runner.logger.log(
+                        it=it,
+                        start_it=start,
+                        total_it=start + iterations,
+                        collect_time=collect_time,
+                        learn_time=time.time() - began,
+                        loss_dict=losses,
+                        learning_rate=runner.alg.learning_rate,
+                        action_std=runner.alg.get_policy().output_std,
+                        rnd_weight=None,
+                    )
                     if runner.logger.writer is not None and it % runner.cfg["save_interval"] == 0:
                         runner.save(os.path.join(runner.logger.log_dir, f"model_{it}.pt"))
                 self.current_learning_iteration = it + 1
@@ -117,9 +133,14 @@ class JointTrainer:
         """Write the robots' policy file (:func:`~marl_crowd.training.export_run_policy`) and the
         pedestrians' learned-pedestrian checkpoint."""
         export_run_policy(self.robots, self.robot_env, self.robot_config, robot_policy, overwrite=overwrite)
-        save_pedestrian_policy(self.pedestrians, self.pedestrian_env, self.pedestrian_config, pedestrian_policy,
-                               overwrite=overwrite, metadata={"joint_with": self.robot_config.method,
-                                                              "schedule": self.schedule})
+        save_pedestrian_policy(
+            self.pedestrians,
+            self.pedestrian_env,
+            self.pedestrian_config,
+            pedestrian_policy,
+            overwrite=overwrite,
+            metadata={"joint_with": self.robot_config.method, "schedule": self.schedule},
+        )
 
 
 def _subdir(log_dir: str | None, name: str) -> str | None:

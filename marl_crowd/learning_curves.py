@@ -7,9 +7,14 @@ logged once per iteration; :func:`steps_per_iteration` turns iterations into env
 from __future__ import annotations
 
 #: (TensorBoard tag, axis label) of the curves worth plotting, in panel order.
-PANELS = [("/episode/success_rate", "SR (%)"), ("/episode/collision_rate", "CR (%)"),
-          ("/episode/timeout_rate", "timeout rate (%)"), ("/episode/discounted_return", "discounted return"),
-          ("/safety/beta", "mean Σβ"), ("/safety/delta_r", "mean ΔR (m)")]
+PANELS = [
+    ("/episode/success_rate", "SR (%)"),
+    ("/episode/collision_rate", "CR (%)"),
+    ("/episode/timeout_rate", "timeout rate (%)"),
+    ("/episode/discounted_return", "discounted return"),
+    ("/safety/beta", "mean Σβ"),
+    ("/safety/delta_r", "mean ΔR (m)"),
+]
 
 
 def read_scalars(run_dir: str) -> dict[str, list[tuple[int, float]]]:

@@ -41,10 +41,17 @@ def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, An
     """The CVaR-BF-QP settings an actor with the safety layer inside takes: the filter's
     config, the world's GMM and the GMM of the other robots (for the robot slots)."""
     return {
-        "filter_cfg": {"robot_radius": world.robot.radius, "alpha": cfg.alpha, "v_max": world.robot.v_max,
-                       "omega_max": world.robot.omega_max, "lookahead": world.robot.lookahead,
-                       "beta_max": cfg.beta_max, "solver": cfg.solver, "input_set": cfg.input_set,
-                       "mode_rows": cfg.mode_rows},
+        "filter_cfg": {
+            "robot_radius": world.robot.radius,
+            "alpha": cfg.alpha,
+            "v_max": world.robot.v_max,
+            "omega_max": world.robot.omega_max,
+            "lookahead": world.robot.lookahead,
+            "beta_max": cfg.beta_max,
+            "solver": cfg.solver,
+            "input_set": cfg.input_set,
+            "mode_rows": cfg.mode_rows,
+        },
         "gmm_weights": list(world.motion_noise.weights),
         "gmm_stds": list(world.motion_noise.stds),
         "gmm_lateral_ratio": world.motion_noise.lateral_ratio,
@@ -54,8 +61,14 @@ def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, An
 
 def _cvar_bf(mode: str, actor: str = "cvar_barrier:CVaRBarrierActor") -> ActorEntries:
     def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
-        return {"class_name": f"marl_crowd.policies.actors.{actor}", "mode": mode, **safety_layer_entries(cfg, world),
-                "delta_r_scale": cfg.delta_r_scale, "learned_parameters": cfg.learned_parameters}
+        return {
+            "class_name": f"marl_crowd.policies.actors.{actor}",
+            "mode": mode,
+            **safety_layer_entries(cfg, world),
+            "delta_r_scale": cfg.delta_r_scale,
+            "learned_parameters": cfg.learned_parameters,
+        }
+
     return entries
 
 
@@ -67,9 +80,15 @@ def _barriernet(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
 def _crowdnav(predictor: ActorEntries) -> ActorEntries:
     """Entries of the CrowdNav++-style attention model (actor and critic alike), whose
     ``predictor(cfg, world)`` is a :func:`marl_crowd.policies.prediction.build_predictor` config."""
+
     def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
-        return {"class_name": "marl_crowd.policies.actors.crowdnav:CrowdNavModel", "predictor": predictor(cfg, world),
-                "embed_dim": cfg.attention_dim, "num_heads": cfg.attention_heads}
+        return {
+            "class_name": "marl_crowd.policies.actors.crowdnav:CrowdNavModel",
+            "predictor": predictor(cfg, world),
+            "embed_dim": cfg.attention_dim,
+            "num_heads": cfg.attention_heads,
+        }
+
     return entries
 
 
@@ -84,37 +103,62 @@ def _learned_predictor(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]
     checkpoint = read_predictor_file(cfg.predictor)
     spec = checkpoint["spec"]
     if (spec["horizon"], spec["dt"]) != (cfg.prediction_horizon, world.dt):
-        raise ValueError(f"TrainConfig.predictor {cfg.predictor} predicts {spec['horizon']} steps of {spec['dt']} s; "
-                         f"the run needs prediction_horizon={cfg.prediction_horizon} steps of the world's dt "
-                         f"{world.dt} s (train one with scripts/train_predictor.py --horizon "
-                         f"{cfg.prediction_horizon} --dt {world.dt})")
+        raise ValueError(
+            f"TrainConfig.predictor {cfg.predictor} predicts {spec['horizon']} steps of {spec['dt']} s; "
+            f"the run needs prediction_horizon={cfg.prediction_horizon} steps of the world's dt "
+            f"{world.dt} s (train one with scripts/train_predictor.py --horizon "
+            f"{cfg.prediction_horizon} --dt {world.dt})"
+        )
     return {"kind": "learned", "checkpoint": checkpoint}
 
 
 METHODS: dict[str, Method] = {
-    "cvar_bf": Method("the proposed actor, PPO's loss through the CVaR-BF-QP", _cvar_bf("through_layer"),
-                      layer_controls=True, learns_risk=True),
-    "cvar_bf_latent": Method("the proposed actor, Gaussian over the layer's inputs (the paper's code)",
-                             _cvar_bf("latent"),
-                             num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
-                             layer_controls=True, learns_risk=True),
-    "cvar_bf_attn": Method("the proposed actor with an attention encoder over the K obstacle slots, PPO's loss "
-                           "through the CVaR-BF-QP", _cvar_bf("through_layer", "attention:CVaRAttentionActor"),
-                           layer_controls=True, learns_risk=True),
-    "cvar_bf_attn_latent": Method("the proposed actor with the attention encoder, Gaussian over the layer's inputs",
-                                  _cvar_bf("latent", "attention:CVaRAttentionActor"),
-                                  num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
-                                  layer_controls=True, learns_risk=True),
-    "barriernet": Method("BarrierNet: heads u_nom and a class-K gain per obstacle, PPO's loss through the CBF-QP",
-                         _barriernet, layer_controls=True),
-    "crowdnav_cv": Method("CrowdNav++-style attention actor-critic over the K observed agents and their "
-                          "constant-velocity predictions", _crowdnav(_constant_velocity),
-                          critic=_crowdnav(_constant_velocity)),
-    "crowdnav_inferred": Method("CrowdNav++-style attention actor-critic with the learned predictor "
-                                "(TrainConfig.predictor, scripts/train_predictor.py)", _crowdnav(_learned_predictor),
-                                critic=_crowdnav(_learned_predictor)),
-    "ppo": Method("vanilla PPO: an MLP whose actions are the controls",
-                  lambda cfg, world: {"class_name": "marl_crowd.policies.actors.features:PolicyMLP"}),
+    "cvar_bf": Method(
+        "the proposed actor, PPO's loss through the CVaR-BF-QP",
+        _cvar_bf("through_layer"),
+        layer_controls=True,
+        learns_risk=True,
+    ),
+    "cvar_bf_latent": Method(
+        "the proposed actor, Gaussian over the layer's inputs (the paper's code)",
+        _cvar_bf("latent"),
+        num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
+        layer_controls=True,
+        learns_risk=True,
+    ),
+    "cvar_bf_attn": Method(
+        "the proposed actor with an attention encoder over the K obstacle slots, PPO's loss through the CVaR-BF-QP",
+        _cvar_bf("through_layer", "attention:CVaRAttentionActor"),
+        layer_controls=True,
+        learns_risk=True,
+    ),
+    "cvar_bf_attn_latent": Method(
+        "the proposed actor with the attention encoder, Gaussian over the layer's inputs",
+        _cvar_bf("latent", "attention:CVaRAttentionActor"),
+        num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
+        layer_controls=True,
+        learns_risk=True,
+    ),
+    "barriernet": Method(
+        "BarrierNet: heads u_nom and a class-K gain per obstacle, PPO's loss through the CBF-QP",
+        _barriernet,
+        layer_controls=True,
+    ),
+    "crowdnav_cv": Method(
+        "CrowdNav++-style attention actor-critic over the K observed agents and their constant-velocity predictions",
+        _crowdnav(_constant_velocity),
+        critic=_crowdnav(_constant_velocity),
+    ),
+    "crowdnav_inferred": Method(
+        "CrowdNav++-style attention actor-critic with the learned predictor "
+        "(TrainConfig.predictor, scripts/train_predictor.py)",
+        _crowdnav(_learned_predictor),
+        critic=_crowdnav(_learned_predictor),
+    ),
+    "ppo": Method(
+        "vanilla PPO: an MLP whose actions are the controls",
+        lambda cfg, world: {"class_name": "marl_crowd.policies.actors.features:PolicyMLP"},
+    ),
 }
 
 

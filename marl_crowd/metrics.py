@@ -115,14 +115,20 @@ def team_summary(records: EpisodeRecords, num_robots: int) -> dict[str, float]:
         raise ValueError("team_summary needs at least one episode")
     teams, team = torch.unique(records.world, return_inverse=True)
     robots = torch.zeros(teams.numel(), num_robots, dtype=torch.long).index_put_(
-        (team, records.robot.long()), torch.ones_like(team), accumulate=True)
+        (team, records.robot.long()), torch.ones_like(team), accumulate=True
+    )
     if not bool((robots == 1).all()):
-        raise ValueError(f"team metrics need exactly one episode of each of the {num_robots} robots of every world "
-                         "(the evaluation protocol, without respawned robots)")
+        raise ValueError(
+            f"team metrics need exactly one episode of each of the {num_robots} robots of every world "
+            "(the evaluation protocol, without respawned robots)"
+        )
     n = teams.numel()
     failures = torch.zeros(n, dtype=torch.long).index_add_(0, team, (~records.success).long())
     finished = torch.zeros(n, dtype=torch.float64).scatter_reduce_(0, team, records.time.double(), "amax")
     succeeded = failures == 0
     m = int(succeeded.sum())
-    return {"teams": n, "team_success_rate": 100.0 * m / n,
-            "makespan": float(finished[succeeded].mean()) if m else math.nan}
+    return {
+        "teams": n,
+        "team_success_rate": 100.0 * m / n,
+        "makespan": float(finished[succeeded].mean()) if m else math.nan,
+    }

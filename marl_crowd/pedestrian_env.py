@@ -48,8 +48,10 @@ class PedestrianVecEnv(VecEnv):
 
     def __init__(self, world: CrowdWorld, robot_controller: RobotController | None = None) -> None:
         if not world.external_pedestrians:
-            raise ValueError("a PedestrianVecEnv needs external pedestrians: build its world with "
-                             "pedestrian_policy='external' (or a mixture or list naming 'external')")
+            raise ValueError(
+                "a PedestrianVecEnv needs external pedestrians: build its world with "
+                "pedestrian_policy='external' (or a mixture or list naming 'external')"
+            )
         cfg = world.config
         self.world = world
         self.num_pedestrians = world.external_index.numel()
@@ -60,14 +62,16 @@ class PedestrianVecEnv(VecEnv):
         self.cfg = dataclasses.asdict(cfg)
         #: How the world builds these pedestrians' observations: a trained policy's checkpoint keeps it.
         observation = cfg.observation
-        self.observation_spec = PedestrianObservationSpec(observation.pedestrian_neighbors, observation.sensing_radius,
-                                                          cfg.pedestrians.react_to_robots)
+        self.observation_spec = PedestrianObservationSpec(
+            observation.pedestrian_neighbors, observation.sensing_radius, cfg.pedestrians.react_to_robots
+        )
         self.robot_controller = robot_controller
         self._robot_observations = world.observations()
         if robot_controller is not None:
             bind_worlds(robot_controller, [world])
-            robot_controller.reset(torch.ones(world.num_worlds * world.num_robots, dtype=torch.bool,
-                                              device=self.device))
+            robot_controller.reset(
+                torch.ones(world.num_worlds * world.num_robots, dtype=torch.bool, device=self.device)
+            )
         self._observations = self._pedestrian_observations()
 
     @property
@@ -77,19 +81,23 @@ class PedestrianVecEnv(VecEnv):
 
     @episode_length_buf.setter
     def episode_length_buf(self, value: Tensor) -> None:
-        raise NotImplementedError("PedestrianVecEnv episodes cannot start at random lengths; "
-                                  "use init_at_random_ep_len=False")
+        raise NotImplementedError(
+            "PedestrianVecEnv episodes cannot start at random lengths; use init_at_random_ep_len=False"
+        )
 
     def get_observations(self) -> TensorDict:
         return TensorDict({"policy": self._observations}, batch_size=[self.num_envs], device=self.device)
 
     def step(self, actions: Tensor) -> tuple[TensorDict, Tensor, Tensor, dict[str, Any]]:
         if self.robot_controller is None:
-            raise RuntimeError("this PedestrianVecEnv has no robot controller: its world is stepped by the robots' "
-                               "learner, which hands each step to observe()")
+            raise RuntimeError(
+                "this PedestrianVecEnv has no robot controller: its world is stepped by the robots' "
+                "learner, which hands each step to observe()"
+            )
         if actions.shape != (self.num_envs, self.num_actions):
-            raise ValueError(f"actions must have shape (num_envs, 2) = {(self.num_envs, 2)}, "
-                             f"got {tuple(actions.shape)}")
+            raise ValueError(
+                f"actions must have shape (num_envs, 2) = {(self.num_envs, 2)}, got {tuple(actions.shape)}"
+            )
         world, B, R = self.world, self.world.num_worlds, self.world.num_robots
         controls = self.robot_controller(self._robot_observations.reshape(B * R, -1)).reshape(B, R, 2)
         result = world.step(controls, actions.reshape(B, self.num_pedestrians, 2))
@@ -116,9 +124,15 @@ class PedestrianVecEnv(VecEnv):
         return self.world.pedestrian_observations()[:, self.world.external_index].reshape(self.num_envs, -1)
 
 
-def pedestrian_vec_env(num_worlds: int, robot_controller: str | None = "goal_seeking",
-                       device: str | torch.device = "cpu", seed: int = 0, config: WorldConfig | None = None,
-                       controller_options: dict[str, Any] | None = None, **world_kwargs: Any) -> PedestrianVecEnv:
+def pedestrian_vec_env(
+    num_worlds: int,
+    robot_controller: str | None = "goal_seeking",
+    device: str | torch.device = "cpu",
+    seed: int = 0,
+    config: WorldConfig | None = None,
+    controller_options: dict[str, Any] | None = None,
+    **world_kwargs: Any,
+) -> PedestrianVecEnv:
     """A :class:`PedestrianVecEnv` of ``num_worlds`` worlds whose robots ``robot_controller`` drives
     (a controller name or policy file, whose own robot and observation settings the world then
     takes; None: another learner). Every pedestrian is external unless ``pedestrian_policy`` says
@@ -129,6 +143,7 @@ def pedestrian_vec_env(num_worlds: int, robot_controller: str | None = "goal_see
     if robot_controller is not None:
         options = controller_world_options(robot_controller, options)
     world = CrowdWorld(num_worlds, world_config(config, **options), device=device, seed=seed)
-    controller = None if robot_controller is None else make_controller(robot_controller, world,
-                                                                        **(controller_options or {}))
+    controller = (
+        None if robot_controller is None else make_controller(robot_controller, world, **(controller_options or {}))
+    )
     return PedestrianVecEnv(world, controller)

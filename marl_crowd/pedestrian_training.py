@@ -67,8 +67,11 @@ class PedestrianTrainConfig:
             (self.objective in PEDESTRIAN_OBJECTIVES, "objective", f"one of {PEDESTRIAN_OBJECTIVES}"),
             (self.num_worlds >= 1, "num_worlds", ">= 1"),
             *ppo_checks(self),
-            (len(self.hidden_sizes) >= 1 and all(size >= 1 for size in self.hidden_sizes), "hidden_sizes",
-             "one or more layer widths >= 1"),
+            (
+                len(self.hidden_sizes) >= 1 and all(size >= 1 for size in self.hidden_sizes),
+                "hidden_sizes",
+                "one or more layer widths >= 1",
+            ),
             (self.activation in ACTIVATIONS, "activation", f"one of {sorted(ACTIVATIONS)}"),
             (self.num_mini_batches >= 1, "num_mini_batches", ">= 1"),
             ("pedestrian_objective" not in self.world, "world", "free of 'pedestrian_objective' (set objective)"),
@@ -81,8 +84,13 @@ class PedestrianTrainConfig:
     def world_options(self) -> dict[str, Any]:
         """The flat world options of the training world: every pedestrian external and seeing the
         robots, the objective's reward, the discount of PPO, then ``world``."""
-        return {"pedestrian_policy": "external", "pedestrians_react_to_robots": True, "discount": self.gamma,
-                **self.world, "pedestrian_objective": self.objective}
+        return {
+            "pedestrian_policy": "external",
+            "pedestrians_react_to_robots": True,
+            "discount": self.gamma,
+            **self.world,
+            "pedestrian_objective": self.objective,
+        }
 
     @property
     def world_config(self) -> WorldConfig:
@@ -92,8 +100,12 @@ class PedestrianTrainConfig:
 def pedestrian_rsl_rl_config(cfg: PedestrianTrainConfig) -> dict:
     """The train_cfg dict rsl-rl's OnPolicyRunner takes: MLP actor and critic over the
     pedestrian observation, the actor's Gaussian over the commanded velocity."""
-    mlp = {"class_name": "rsl_rl.models:MLPModel", "hidden_dims": list(cfg.hidden_sizes), "activation": cfg.activation,
-           "obs_normalization": True}
+    mlp = {
+        "class_name": "rsl_rl.models:MLPModel",
+        "hidden_dims": list(cfg.hidden_sizes),
+        "activation": cfg.activation,
+        "obs_normalization": True,
+    }
     return {
         "num_steps_per_env": cfg.steps_per_env,
         "save_interval": cfg.save_interval,
@@ -105,17 +117,21 @@ def pedestrian_rsl_rl_config(cfg: PedestrianTrainConfig) -> dict:
     }
 
 
-def make_pedestrian_runner(cfg: PedestrianTrainConfig, log_dir: str | None = None,
-                           env: PedestrianVecEnv | None = None) -> tuple[CrowdRunner, PedestrianVecEnv]:
+def make_pedestrian_runner(
+    cfg: PedestrianTrainConfig, log_dir: str | None = None, env: PedestrianVecEnv | None = None
+) -> tuple[CrowdRunner, PedestrianVecEnv]:
     """(CrowdRunner, PedestrianVecEnv) for ``cfg``; torch's global RNG and the worlds seeded
     ``cfg.seed``. ``env``: an existing view to learn over (joint training passes its own)."""
     torch.manual_seed(cfg.seed)
     if env is None:
-        env = pedestrian_vec_env(cfg.num_worlds, cfg.robot_controller, device=cfg.device, seed=cfg.seed,
-                                 **cfg.world_options)
+        env = pedestrian_vec_env(
+            cfg.num_worlds, cfg.robot_controller, device=cfg.device, seed=cfg.seed, **cfg.world_options
+        )
     if env.num_envs * cfg.steps_per_env < cfg.num_mini_batches:
-        raise ValueError(f"num_mini_batches ({cfg.num_mini_batches}) must be at most num_envs x steps_per_env = "
-                         f"{env.num_envs} x {cfg.steps_per_env}")
+        raise ValueError(
+            f"num_mini_batches ({cfg.num_mini_batches}) must be at most num_envs x steps_per_env = "
+            f"{env.num_envs} x {cfg.steps_per_env}"
+        )
     return CrowdRunner(env, pedestrian_rsl_rl_config(cfg), log_dir=log_dir, device=cfg.device), env
 
 
@@ -137,10 +153,24 @@ def pedestrian_net(actor: MLPModel, env: PedestrianVecEnv, cfg: PedestrianTrainC
     return net.eval()
 
 
-def save_pedestrian_policy(runner: CrowdRunner, env: PedestrianVecEnv, cfg: PedestrianTrainConfig, path: str,
-                           overwrite: bool = False, metadata: dict[str, Any] | None = None) -> PedestrianNet:
+def save_pedestrian_policy(
+    runner: CrowdRunner,
+    env: PedestrianVecEnv,
+    cfg: PedestrianTrainConfig,
+    path: str,
+    overwrite: bool = False,
+    metadata: dict[str, Any] | None = None,
+) -> PedestrianNet:
     """Write the runner's actor as a learned-pedestrian checkpoint (``pedestrian_policy=path``)."""
     net = pedestrian_net(runner.alg.get_policy(), env, cfg)
-    net.save(path, metadata={"trained": "ppo", "train_config": dataclasses.asdict(cfg),
-                             "iteration": runner.current_learning_iteration, **(metadata or {})}, overwrite=overwrite)
+    net.save(
+        path,
+        metadata={
+            "trained": "ppo",
+            "train_config": dataclasses.asdict(cfg),
+            "iteration": runner.current_learning_iteration,
+            **(metadata or {}),
+        },
+        overwrite=overwrite,
+    )
     return net

@@ -52,8 +52,10 @@ class CrowdParallelEnv(ParallelEnv):
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
         if config.respawn_robots:
-            raise ValueError("respawn_robots is an option of the training VecEnv: the PettingZoo view plays one "
-                             "episode per robot (an ended robot leaves `agents`)")
+            raise ValueError(
+                "respawn_robots is an option of the training VecEnv: the PettingZoo view plays one "
+                "episode per robot (an ended robot leaves `agents`)"
+            )
         self.render_mode = render_mode
         self.world = CrowdWorld(1, config, device="cpu", seed=seed)
         R = self.world.num_robots
@@ -63,8 +65,9 @@ class CrowdParallelEnv(ParallelEnv):
         self.agents: list[str] = []
         self.metadata = {**self.metadata, "observation_layout": self.world.layout.to_dict()}
         robot = config.robot
-        high = np.array([robot.v_max, robot.v_max if robot.model == "single_integrator" else robot.omega_max],
-                        dtype=np.float32)
+        high = np.array(
+            [robot.v_max, robot.v_max if robot.model == "single_integrator" else robot.omega_max], dtype=np.float32
+        )
         self._robot_action_space = gymnasium.spaces.Box(-high, high, dtype=np.float32)
         self._robot_observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.world.layout.size,), np.float32)
         ped_speed = np.float32(config.pedestrians.speed_range[1])
@@ -95,8 +98,11 @@ class CrowdParallelEnv(ParallelEnv):
         swaps = {k: v for k, v in (options or {}).items() if k in SWAPPABLE or k == "preset"}
         ignored = sorted(set(options or {}) - set(swaps))
         if ignored:
-            warnings.warn(f"reset options {ignored} are not world options and were ignored; the world takes "
-                          f"{sorted(SWAPPABLE | {'preset'})}", stacklevel=2)
+            warnings.warn(
+                f"reset options {ignored} are not world options and were ignored; the world takes "
+                f"{sorted(SWAPPABLE | {'preset'})}",
+                stacklevel=2,
+            )
         if swaps:
             self._swap(swaps)
         robot_obs = self.world.reset()
@@ -104,11 +110,14 @@ class CrowdParallelEnv(ParallelEnv):
         return self._observations(robot_obs), {agent: {} for agent in self.agents}
 
     def _swap(self, swaps: dict[str, Any]) -> None:
-        drivers = world_config(self.world.config, **{k: v for k, v in swaps.items() if k != "preset"},
-                               preset=swaps.get("preset")).pedestrians.drivers
+        drivers = world_config(
+            self.world.config, **{k: v for k, v in swaps.items() if k != "preset"}, preset=swaps.get("preset")
+        ).pedestrians.drivers
         if [p for p, name in enumerate(drivers) if name == EXTERNAL] != self.world.external_index.tolist():
-            raise ValueError("reset options cannot change which pedestrians are 'external' in a PettingZoo env "
-                             "(possible_agents are fixed); build a new env with parallel_env(...) instead")
+            raise ValueError(
+                "reset options cannot change which pedestrians are 'external' in a PettingZoo env "
+                "(possible_agents are fixed); build a new env with parallel_env(...) instead"
+            )
         self.world.reconfigure(**swaps)
 
     def step(self, actions: dict[str, Any]):
@@ -126,14 +135,18 @@ class CrowdParallelEnv(ParallelEnv):
                 robot_actions[0, i] = self._action(agent, actions)
         pedestrian_actions = None
         if self.pedestrians:
-            pedestrian_actions = torch.from_numpy(np.stack([self._action(agent, actions)
-                                                            for agent in self.pedestrians])[None])
+            pedestrian_actions = torch.from_numpy(
+                np.stack([self._action(agent, actions) for agent in self.pedestrians])[None]
+            )
         result = self.world.step(torch.from_numpy(robot_actions), pedestrian_actions)
 
         observations = self._observations(result.observations, result.pedestrian_observations)
         rewards, terminations, truncations = {}, {}, {}
-        robot_rewards, terminated, truncated = (result.rewards[0].tolist(), result.terminated[0].tolist(),
-                                                result.truncated[0].tolist())
+        robot_rewards, terminated, truncated = (
+            result.rewards[0].tolist(),
+            result.terminated[0].tolist(),
+            result.truncated[0].tolist(),
+        )
         for i, agent in enumerate(self.robots):
             if agent in live:
                 rewards[agent], terminations[agent], truncations[agent] = robot_rewards[i], terminated[i], truncated[i]
@@ -174,8 +187,9 @@ class CrowdParallelEnv(ParallelEnv):
                 action = action * (_FLOAT32_MAX / largest)
         return action.astype(np.float32)
 
-    def _observations(self, robot_obs: torch.Tensor,
-                      pedestrian_obs: torch.Tensor | None = None) -> dict[str, np.ndarray]:
+    def _observations(
+        self, robot_obs: torch.Tensor, pedestrian_obs: torch.Tensor | None = None
+    ) -> dict[str, np.ndarray]:
         out = {agent: robot_obs[0, i].numpy().copy() for i, agent in enumerate(self.robots)}
         if self.pedestrians:
             if pedestrian_obs is None:
@@ -186,8 +200,9 @@ class CrowdParallelEnv(ParallelEnv):
     def state(self) -> np.ndarray:
         """Global state, float32 (N * 8,): per agent [x, y, vx, vy, goal_x, goal_y, radius, present]."""
         w = self.world
-        per_agent = torch.cat([w.positions[0], w.velocities[0], w.goals[0], w.radii[0, :, None],
-                               w.present[0, :, None].float()], dim=-1)
+        per_agent = torch.cat(
+            [w.positions[0], w.velocities[0], w.goals[0], w.radii[0, :, None], w.present[0, :, None].float()], dim=-1
+        )
         return per_agent.reshape(-1).numpy().astype(np.float32)
 
     def render(self) -> np.ndarray | None:
@@ -202,8 +217,13 @@ class CrowdParallelEnv(ParallelEnv):
         pass
 
 
-def parallel_env(render_mode: str | None = None, seed: int = 0, config: WorldConfig | None = None,
-                 preset: str | None = None, **kwargs: Any) -> CrowdParallelEnv:
+def parallel_env(
+    render_mode: str | None = None,
+    seed: int = 0,
+    config: WorldConfig | None = None,
+    preset: str | None = None,
+    **kwargs: Any,
+) -> CrowdParallelEnv:
     """A PettingZoo ParallelEnv over one crowd world; keyword arguments as :data:`FLAT_FIELDS`,
     ``preset`` one of :data:`marl_crowd.presets.PRESETS`."""
     return CrowdParallelEnv(world_config(config, preset=preset, **kwargs), render_mode=render_mode, seed=seed)

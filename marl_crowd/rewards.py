@@ -43,8 +43,9 @@ def robot_reward(
         the robot's limits.
     """
     if config.set == "paper_code":
-        return paper_code_reward(reached, collided, previous_distance, distance, clearance, controls, unicycle, dt,
-                                 v_max, omega_max)
+        return paper_code_reward(
+            reached, collided, previous_distance, distance, clearance, controls, unicycle, dt, v_max, omega_max
+        )
     return paper_text_reward(config, reached, collided, previous_distance, distance, clearance, controls, unicycle, dt)
 
 
@@ -105,14 +106,22 @@ def paper_code_reward(
     shaping = torch.where(clearance < CODE_DISCOMFORT_DISTANCE, discomfort, progress)
     reward = _terminal_or(reached, collided, CODE_SUCCESS, CODE_COLLISION, shaping)
     if unicycle:
-        limited = torch.stack([controls[..., 0].clamp(-v_max, v_max), controls[..., 1].clamp(-omega_max, omega_max)],
-                              dim=-1)
+        limited = torch.stack(
+            [controls[..., 0].clamp(-v_max, v_max), controls[..., 1].clamp(-omega_max, omega_max)], dim=-1
+        )
         reward = _minus_unicycle_penalties(reward, limited, dt, CODE_SPIN_WEIGHT, CODE_BACKWARD_WEIGHT)
     return (reward + CODE_STEP_PENALTY) / CODE_DIVISOR
 
 
-def intrusion_penalty(config: RewardConfig, positions: Tensor, velocities: Tensor, radii: Tensor, present: Tensor,
-                      num_robots: int, dt: float) -> Tensor:
+def intrusion_penalty(
+    config: RewardConfig,
+    positions: Tensor,
+    velocities: Tensor,
+    radii: Tensor,
+    present: Tensor,
+    num_robots: int,
+    dt: float,
+) -> Tensor:
     """CrowdNav++'s penalty (their ``CrowdSimPred.calc_reward``) on predicted positions, (B, R).
 
     Every other present agent moves on at its current velocity for H =
@@ -143,12 +152,16 @@ def intrusion_penalty(config: RewardConfig, positions: Tensor, velocities: Tenso
 
 def _terminal_or(reached: Tensor, collided: Tensor, goal: float, collision: float, otherwise: Tensor) -> Tensor:
     """``collision`` where collided, else ``goal`` where reached, else ``otherwise`` (B, R)."""
-    return torch.where(collided, torch.full_like(otherwise, collision),
-                       torch.where(reached, torch.full_like(otherwise, goal), otherwise))
+    return torch.where(
+        collided,
+        torch.full_like(otherwise, collision),
+        torch.where(reached, torch.full_like(otherwise, goal), otherwise),
+    )
 
 
-def _minus_unicycle_penalties(reward: Tensor, controls: Tensor, dt: float, rotation_weight: float,
-                              backward_weight: float) -> Tensor:
+def _minus_unicycle_penalties(
+    reward: Tensor, controls: Tensor, dt: float, rotation_weight: float, backward_weight: float
+) -> Tensor:
     """``reward`` (B, R) minus ``rotation_weight (omega dt)^2`` and ``backward_weight |v|`` (for
     v < 0) of the executed [v, omega] controls (B, R, 2)."""
     v, omega = controls[..., 0], controls[..., 1]
@@ -189,8 +202,11 @@ def pedestrian_reward(
     if config.pedestrian_objective == "adversarial":
         closing = previous_robot_gap.clamp_min(0) - robot_gap.clamp_min(0)
         closing = torch.where(torch.isfinite(closing), closing, torch.zeros_like(closing))  # a robot came or left
-        return (config.adversary_approach * closing + config.adversary_contact * touching_robot.to(closing.dtype)
-                + config.pedestrian_collision * touching_pedestrian.to(closing.dtype))
+        return (
+            config.adversary_approach * closing
+            + config.adversary_contact * touching_robot.to(closing.dtype)
+            + config.pedestrian_collision * touching_pedestrian.to(closing.dtype)
+        )
     reward = config.progress_weight * (previous_distance - distance)
     reward = reward + config.pedestrian_goal * reached.to(reward.dtype)
     reward = reward + config.pedestrian_collision * (touching_robot | touching_pedestrian).to(reward.dtype)
@@ -198,6 +214,7 @@ def pedestrian_reward(
     if space > 0:
         clearance = torch.minimum(robot_gap, pedestrian_gap)
         inside = (clearance > 0) & (clearance < space)
-        reward = reward + torch.where(inside, config.pedestrian_intrusion * (1 - clearance / space),
-                                      torch.zeros_like(reward))
+        reward = reward + torch.where(
+            inside, config.pedestrian_intrusion * (1 - clearance / space), torch.zeros_like(reward)
+        )
     return reward

@@ -46,8 +46,9 @@ class CrowdVecEnv(VecEnv):
     through ``action_to_control`` when one is given; rewards and dones are (num_envs,).
     """
 
-    def __init__(self, world: CrowdWorld, num_actions: int = 2,
-                 action_to_control: ActionToControl | None = None) -> None:
+    def __init__(
+        self, world: CrowdWorld, num_actions: int = 2, action_to_control: ActionToControl | None = None
+    ) -> None:
         self.world = world
         self.num_robots = world.num_robots
         self.num_envs = world.num_worlds * world.num_robots
@@ -70,8 +71,9 @@ class CrowdVecEnv(VecEnv):
     @episode_length_buf.setter
     def episode_length_buf(self, value: Tensor) -> None:
         # rsl-rl's init_at_random_ep_len would desynchronise robots of one world; refuse loudly
-        raise NotImplementedError("CrowdVecEnv episodes cannot start at random lengths; "
-                                  "use init_at_random_ep_len=False")
+        raise NotImplementedError(
+            "CrowdVecEnv episodes cannot start at random lengths; use init_at_random_ep_len=False"
+        )
 
     def get_observations(self) -> TensorDict:
         flat = self._observations.reshape(self.num_envs, -1)
@@ -79,8 +81,10 @@ class CrowdVecEnv(VecEnv):
 
     def step(self, actions: Tensor) -> tuple[TensorDict, Tensor, Tensor, dict[str, Any]]:
         if actions.shape != (self.num_envs, self.num_actions):
-            raise ValueError(f"actions must have shape (num_envs, num_actions) = {(self.num_envs, self.num_actions)}, "
-                             f"got {tuple(actions.shape)}")
+            raise ValueError(
+                f"actions must have shape (num_envs, num_actions) = {(self.num_envs, self.num_actions)}, "
+                f"got {tuple(actions.shape)}"
+            )
         log: dict[str, Tensor] = {}
         if self.action_to_control is None:
             controls = actions
@@ -104,8 +108,9 @@ class CrowdVecEnv(VecEnv):
         _log_values(log, "/episode/min_clearance", episodes.min_clearance[torch.isfinite(episodes.min_clearance)])
         log["/env/idle_rate"] = 100.0 * waiting.float().mean()
         extras = {"time_outs": result.truncated.reshape(-1), "log": log, "episodes": episodes, "result": result}
-        self._observations = (self.world.reset(result.world_done) if bool(result.world_done.any())
-                              else result.observations)
+        self._observations = (
+            self.world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
+        )
         return self.get_observations(), result.rewards.reshape(-1), dones, extras
 
 
@@ -116,8 +121,15 @@ def _log_values(log: dict[str, Tensor], key: str, values: Tensor) -> None:
         log[key] = values
 
 
-def vec_env(num_envs: int, device: str | torch.device = "cpu", seed: int = 0, config: WorldConfig | None = None,
-            num_actions: int = 2, action_to_control: ActionToControl | None = None, **world_kwargs: Any) -> CrowdVecEnv:
+def vec_env(
+    num_envs: int,
+    device: str | torch.device = "cpu",
+    seed: int = 0,
+    config: WorldConfig | None = None,
+    num_actions: int = 2,
+    action_to_control: ActionToControl | None = None,
+    **world_kwargs: Any,
+) -> CrowdVecEnv:
     """An rsl-rl VecEnv of ``num_envs`` robots: ``num_envs / num_robots`` worlds of ``num_robots``,
     respawning their robots (``respawn_robots``) unless told otherwise when there are several."""
     cfg = world_config(config, **world_kwargs)

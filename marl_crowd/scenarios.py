@@ -146,8 +146,9 @@ class Scenario:
         (:meth:`pedestrian_goals`). Radii: (n, R) and (n, P) metres.
         """
         n, num_robots = robot_radii.shape
-        pairs = place_agents(gen, self.robot_pairs, lambda p, w: self.robot_conflicts(p, robot_radii[w]), n,
-                             num_robots, "robot")
+        pairs = place_agents(
+            gen, self.robot_pairs, lambda p, w: self.robot_conflicts(p, robot_radii[w]), n, num_robots, "robot"
+        )
         robot_start, robot_goal = pairs[..., :2], pairs[..., 2:]
         starts = self.place_pedestrians(gen, pedestrian_radii, robot_start, robot_goal, robot_radii)
         goals = self.pedestrian_goals(gen, starts)
@@ -175,11 +176,21 @@ class Scenario:
         """(n, R) bool: robots whose [start, goal] pair (n, R, 4) is too short, or whose start or goal
         overlaps an earlier robot's; radii (n, R) metres."""
         near = (pairs[..., :2] - pairs[..., 2:]).norm(dim=-1) < self.config.start_goal_distance
-        return (near | overlaps_earlier(pairs[..., :2], radii, PLACEMENT_GAP)
-                | overlaps_earlier(pairs[..., 2:], radii, PLACEMENT_GAP))
+        return (
+            near
+            | overlaps_earlier(pairs[..., :2], radii, PLACEMENT_GAP)
+            | overlaps_earlier(pairs[..., 2:], radii, PLACEMENT_GAP)
+        )
 
-    def respawn_robots(self, gen: torch.Generator, respawning: Tensor, positions: Tensor, robot_goals: Tensor,
-                       radii: Tensor, present: Tensor) -> tuple[Tensor, Tensor]:
+    def respawn_robots(
+        self,
+        gen: torch.Generator,
+        respawning: Tensor,
+        positions: Tensor,
+        robot_goals: Tensor,
+        radii: Tensor,
+        present: Tensor,
+    ) -> tuple[Tensor, Tensor]:
         """New starts and goals, each (n, R, 2) metres, for the robots ``respawning`` (n, R) bool of n
         worlds whose other agents go on; the other robots keep their position and goal.
 
@@ -196,10 +207,12 @@ class Scenario:
 
         def conflicts(pairs: Tensor, w: Tensor) -> Tensor:
             robot_radii, staying = radii[w, :R], present[w, None, :R]
-            on_agent = (overlaps(pairs[..., :2], robot_radii, positions[w], radii[w], PLACEMENT_GAP)
-                        & present[w, None]).any(dim=-1)
-            on_goal = (overlaps(pairs[..., 2:], robot_radii, robot_goals[w], robot_radii, PLACEMENT_GAP)
-                       & staying).any(dim=-1)
+            on_agent = (
+                overlaps(pairs[..., :2], robot_radii, positions[w], radii[w], PLACEMENT_GAP) & present[w, None]
+            ).any(dim=-1)
+            on_goal = (overlaps(pairs[..., 2:], robot_radii, robot_goals[w], robot_radii, PLACEMENT_GAP) & staying).any(
+                dim=-1
+            )
             return respawning[w] & (self.robot_conflicts(pairs, robot_radii) | on_agent | on_goal)
 
         pairs = place_agents(gen, propose, conflicts, n, R, "respawned robot")
@@ -209,18 +222,24 @@ class Scenario:
         """Start proposals (n, count, 2) metres."""
         return self._in_arena(gen, (n, count), self.config.pedestrian_radius)
 
-    def place_pedestrians(self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
-                          robot_radii: Tensor) -> Tensor:
+    def place_pedestrians(
+        self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor, robot_radii: Tensor
+    ) -> Tensor:
         """(n, P, 2) metres: pedestrian starts, clear of the robots' starts and goals (n, R, 2), by
         redraw rounds (:meth:`pedestrian_candidates`, :meth:`pedestrian_conflicts`); radii (n, P),
         robot_radii (n, R) metres."""
-        return place_agents(gen, self.pedestrian_candidates,
-                            lambda s, w: self.pedestrian_conflicts(s, radii[w], robot_start[w], robot_goal[w],
-                                                                   robot_radii[w]),
-                            radii.shape[0], radii.shape[1], "pedestrian")
+        return place_agents(
+            gen,
+            self.pedestrian_candidates,
+            lambda s, w: self.pedestrian_conflicts(s, radii[w], robot_start[w], robot_goal[w], robot_radii[w]),
+            radii.shape[0],
+            radii.shape[1],
+            "pedestrian",
+        )
 
-    def pedestrian_conflicts(self, starts: Tensor, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
-                             robot_radii: Tensor) -> Tensor:
+    def pedestrian_conflicts(
+        self, starts: Tensor, radii: Tensor, robot_start: Tensor, robot_goal: Tensor, robot_radii: Tensor
+    ) -> Tensor:
         """(n, P) bool: pedestrian starts (n, P, 2) that conflict with the robots' starts (n, R, 2)
         or with an earlier pedestrian; radii (n, P), robot_radii (n, R) metres."""
         on_robot = overlaps(starts, radii, robot_start, robot_radii, PLACEMENT_GAP).any(dim=-1)
@@ -346,8 +365,11 @@ class SquareSwap(SquareCrossing):
     def robot_pairs(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         pairs = (count + 1) // 2
         stratum = (self.config.arena_size - 2.0) / pairs
-        x = -self.half + 1.0 + stratum * (torch.arange(pairs, device=self.device)
-                                          + _uniform(gen, (n, pairs), 0.25, 0.75, self.device))
+        x = (
+            -self.half
+            + 1.0
+            + stratum * (torch.arange(pairs, device=self.device) + _uniform(gen, (n, pairs), 0.25, 0.75, self.device))
+        )
         side = self._random_side(gen, (n, pairs)).repeat_interleave(2, dim=1)  # of each pair's first robot
         y = side * torch.tensor([1.0, -1.0], device=self.device).repeat(pairs) * self.edge * self.config.arena_size
         start = torch.stack([x.repeat_interleave(2, dim=1), y], dim=-1)[:, :count]
@@ -417,8 +439,9 @@ class PaperScenario(Scenario):
         noise = _uniform(gen, (n, count, 2), -self.start_noise, self.start_noise, self.device)
         return _on_circle(angle, self.ring_radius) + noise
 
-    def place_pedestrians(self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
-                          robot_radii: Tensor) -> Tensor:
+    def place_pedestrians(
+        self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor, robot_radii: Tensor
+    ) -> Tensor:
         """One pedestrian after the other, as the code (:meth:`_place_crowd`); a world whose crowd
         jammed gets a fresh crowd, up to :data:`CROWD_REDRAWS` times.
 
@@ -431,16 +454,20 @@ class PaperScenario(Scenario):
             if not bool(jammed.any()):
                 return starts
             worlds = jammed.nonzero().squeeze(1)
-            starts[worlds], jammed[worlds] = self._place_crowd(gen, radii[worlds], robot_start[worlds],
-                                                               robot_goal[worlds], robot_radii[worlds])
+            starts[worlds], jammed[worlds] = self._place_crowd(
+                gen, radii[worlds], robot_start[worlds], robot_goal[worlds], robot_radii[worlds]
+            )
         if not bool(jammed.any()):
             return starts
-        raise RuntimeError(f"could not place {radii.shape[1]} pedestrians in {int(jammed.sum())} world(s): the ring "
-                           f"jammed (a pedestrian found no room in {MAX_ROUNDS} rounds of draws) in "
-                           f"{CROWD_REDRAWS + 1} crowds in a row; lower the number or radius of the pedestrians")
+        raise RuntimeError(
+            f"could not place {radii.shape[1]} pedestrians in {int(jammed.sum())} world(s): the ring "
+            f"jammed (a pedestrian found no room in {MAX_ROUNDS} rounds of draws) in "
+            f"{CROWD_REDRAWS + 1} crowds in a row; lower the number or radius of the pedestrians"
+        )
 
-    def _place_crowd(self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor,
-                     robot_radii: Tensor) -> tuple[Tensor, Tensor]:
+    def _place_crowd(
+        self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor, robot_radii: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """Starts (n, P, 2) metres, placed one pedestrian after the other as the code: a start is kept
         when it is clear of the robots' starts and goals and of the earlier pedestrians' starts and
         goals (their antipodes); and (n,) bool, the worlds that jammed (their starts are void).
@@ -470,8 +497,9 @@ class PaperScenario(Scenario):
         taken, taken_radii = radii.new_zeros(n, 2 * P, 2), radii.repeat_interleave(2, dim=1)
         # every pedestrian's first K draws at once, checked against the robots at once
         first_draws = self.pedestrian_candidates(gen, n, P * K).view(n, P, K, 2)
-        first_blocked = on_robot(first_draws.view(n, P * K, 2), radii.repeat_interleave(K, dim=1),
-                                 slice(None)).view(n, P, K)
+        first_blocked = on_robot(first_draws.view(n, P * K, 2), radii.repeat_interleave(K, dim=1), slice(None)).view(
+            n, P, K
+        )
 
         def settle(agent: int, worlds: Tensor | slice, proposals: Tensor, blocked: Tensor, rounds: int) -> None:
             # rounds of draws for ``agent`` in ``worlds`` until each world keeps a start
@@ -501,8 +529,17 @@ class PaperScenario(Scenario):
         # cost ~0.1 ms each at one world, 2 ms of a reset. It keeps the first fitting draw, as the
         # torch round does, and stops at a pedestrian that some world cannot place from its first
         # draws, whose further rounds (which draw) run in torch as above: the same random stream.
-        arrays = [t.numpy() for t in (first_draws.contiguous(), first_blocked.contiguous(), radii.contiguous(),
-                                       taken, taken_radii.contiguous(), jammed)]
+        arrays = [
+            t.numpy()
+            for t in (
+                first_draws.contiguous(),
+                first_blocked.contiguous(),
+                radii.contiguous(),
+                taken,
+                taken_radii.contiguous(),
+                jammed,
+            )
+        ]
         agent = 0
         while True:
             agent, unplaced = _settle_first_draws(*arrays, np.float32(self.discomfort), agent)
@@ -510,12 +547,24 @@ class PaperScenario(Scenario):
                 return taken[:, 0::2], jammed
             worlds = torch.from_numpy(unplaced).nonzero().squeeze(1)
             proposals = self.pedestrian_candidates(gen, worlds.numel(), 4 * K)
-            settle(agent, worlds, proposals, on_robot(proposals, radii[worlds, agent, None].expand(-1, 4 * K), worlds),
-                   MAX_ROUNDS - 1)
+            settle(
+                agent,
+                worlds,
+                proposals,
+                on_robot(proposals, radii[worlds, agent, None].expand(-1, 4 * K), worlds),
+                MAX_ROUNDS - 1,
+            )
             agent += 1
 
-    def _near(self, candidates: Tensor, radius: Tensor, points: Tensor, radii: Tensor, gap: float | None = None,
-              counted: Tensor | None = None) -> Tensor:
+    def _near(
+        self,
+        candidates: Tensor,
+        radius: Tensor,
+        points: Tensor,
+        radii: Tensor,
+        gap: float | None = None,
+        counted: Tensor | None = None,
+    ) -> Tensor:
         """(m, K) bool: candidates (m, K, 2) of ``radius`` (m, K) closer than ``gap`` (default: the
         discomfort distance) to one of the (``counted``, (m, M) bool) points (m, M, 2) of ``radii``
         (m, M); metres."""
@@ -557,9 +606,12 @@ class PaperScenario(Scenario):
         present = arrivals.robot_present[world].repeat(1, 2)
         pedestrians = torch.cat([arrivals.positions[world], arrivals.goals[world]], dim=1)
         others = torch.arange(arrivals.positions.shape[1], device=self.device) != index[:, None]
-        valid = ~(self._near(candidates, radius, robots, arrivals.robot_radii[world].repeat(1, 2), counted=present)
-                  | self._near(candidates, radius, pedestrians, arrivals.radii[world].repeat(1, 2),
-                               counted=others.repeat(1, 2)))
+        valid = ~(
+            self._near(candidates, radius, robots, arrivals.robot_radii[world].repeat(1, 2), counted=present)
+            | self._near(
+                candidates, radius, pedestrians, arrivals.radii[world].repeat(1, 2), counted=others.repeat(1, 2)
+            )
+        )
         first = valid.to(torch.uint8).argmax(dim=-1)
         chosen = candidates[torch.arange(k, device=self.device), first]
         return torch.where(valid.any(dim=-1, keepdim=True), chosen, arrivals.goals[world, index])

@@ -94,8 +94,9 @@ def parse_threads(value: str | int, name: str = "threads") -> int | None:
             value = int(text)
         return _validated(value, name)
     except ValueError:
-        raise ValueError(f"{name} must be an integer from 1 to {_max_threads()} (the CPU count) or '{AUTO}', "
-                         f"got {given!r}") from None
+        raise ValueError(
+            f"{name} must be an integer from 1 to {_max_threads()} (the CPU count) or '{AUTO}', got {given!r}"
+        ) from None
 
 
 def apply_threads(threads: int | None) -> None:
@@ -124,9 +125,14 @@ def add_threads_argument(parser: argparse.ArgumentParser) -> None:
 
     # argparse converts a text default with ``type`` when the option is not given: its error then names the variable
     default = _FromEnvironment(os.environ.get(ENV_VAR, AUTO))
-    parser.add_argument("--threads", type=threads_type, default=default, metavar="N|auto",
-                        help=f"CPU threads for torch and numba together, 1 to {_max_threads()}, or '{AUTO}': "
-                             f"the cores other processes leave free (default: ${ENV_VAR}, else '{AUTO}')")
+    parser.add_argument(
+        "--threads",
+        type=threads_type,
+        default=default,
+        metavar="N|auto",
+        help=f"CPU threads for torch and numba together, 1 to {_max_threads()}, or '{AUTO}': "
+        f"the cores other processes leave free (default: ${ENV_VAR}, else '{AUTO}')",
+    )
 
 
 class _FromEnvironment(str):

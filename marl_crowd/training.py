@@ -69,13 +69,29 @@ from marl_crowd.safety.barrier import MODE_ROWS
 from marl_crowd.safety.filter import FilterConfig
 
 #: rsl-rl's checkpoint format, and the type of each entry
-CHECKPOINT_KEYS = {"actor_state_dict": STATE_DICT, "critic_state_dict": STATE_DICT, "optimizer_state_dict": dict,
-                   "iter": int}
+CHECKPOINT_KEYS = {
+    "actor_state_dict": STATE_DICT,
+    "critic_state_dict": STATE_DICT,
+    "optimizer_state_dict": dict,
+    "iter": int,
+}
 LAST_CHECKPOINT = "last.pt"  # the rolling checkpoint of the last finished iteration
 RUN_LOCK = "train.lock"
 #: rsl-rl's activation names (``rsl_rl.utils.resolve_nn_activation``).
-ACTIVATIONS = ("elu", "selu", "relu", "crelu", "lrelu", "tanh", "sigmoid", "softplus", "gelu", "swish", "mish",
-               "identity")
+ACTIVATIONS = (
+    "elu",
+    "selu",
+    "relu",
+    "crelu",
+    "lrelu",
+    "tanh",
+    "sigmoid",
+    "softplus",
+    "gelu",
+    "swish",
+    "mish",
+    "identity",
+)
 
 
 @dataclass
@@ -135,23 +151,35 @@ class TrainConfig:
             (self.method in METHODS, "method", f"one of {tuple(METHODS)}"),
             (self.num_envs >= 1, "num_envs", ">= 1"),
             *ppo_checks(self),
-            (len(self.hidden_dims) >= 1 and all(isinstance(d, int) and d >= 1 for d in self.hidden_dims),
-             "hidden_dims", "one or more layer widths >= 1 (e.g. 128 128)"),
+            (
+                len(self.hidden_dims) >= 1 and all(isinstance(d, int) and d >= 1 for d in self.hidden_dims),
+                "hidden_dims",
+                "one or more layer widths >= 1 (e.g. 128 128)",
+            ),
             (self.activation in ACTIVATIONS, "activation", f"one of {ACTIVATIONS}"),
-            (self.num_mini_batches >= 1 and self.num_envs * self.steps_per_env >= self.num_mini_batches,
-             "num_mini_batches", ">= 1 and at most num_envs * steps_per_env"),
+            (
+                self.num_mini_batches >= 1 and self.num_envs * self.steps_per_env >= self.num_mini_batches,
+                "num_mini_batches",
+                ">= 1 and at most num_envs * steps_per_env",
+            ),
             (self.alpha > 0, "alpha", "> 0"),
             (0 < self.beta_max < 1, "beta_max", "in (0, 1)"),
             (0 <= self.delta_r_scale <= 1.5, "delta_r_scale", "in [0, 1.5] (Delta R_max = scale (R_r + R_o))"),
             (self.mode_rows in MODE_ROWS, "mode_rows", f"one of {MODE_ROWS}"),
             (self.learned_parameters in LEARNED_PARAMETERS, "learned_parameters", f"one of {LEARNED_PARAMETERS}"),
-            (self.learned_parameters == "both" or self.method not in METHODS or METHODS[self.method].learns_risk,
-             "learned_parameters", f"'both' for {self.method!r}, whose actor has no beta or Delta R heads (other "
-             f"values go with {tuple(name for name, m in METHODS.items() if m.learns_risk)})"),
+            (
+                self.learned_parameters == "both" or self.method not in METHODS or METHODS[self.method].learns_risk,
+                "learned_parameters",
+                f"'both' for {self.method!r}, whose actor has no beta or Delta R heads (other "
+                f"values go with {tuple(name for name, m in METHODS.items() if m.learns_risk)})",
+            ),
             (self.prediction_horizon >= 1, "prediction_horizon", ">= 1 (steps)"),
             (self.attention_heads >= 1, "attention_heads", ">= 1"),
-            (self.attention_dim >= 1 and self.attention_dim % self.attention_heads == 0, "attention_dim",
-             f"a positive multiple of attention_heads ({self.attention_heads})"),
+            (
+                self.attention_dim >= 1 and self.attention_dim % self.attention_heads == 0,
+                "attention_dim",
+                f"a positive multiple of attention_heads ({self.attention_heads})",
+            ),
         ]
         raise_failed_checks(self, checks)
         world_config(**self.world)  # validate the world options now, with their own messages
@@ -186,28 +214,49 @@ def ppo_algorithm_config(cfg: Any) -> dict:
     """rsl-rl's ``algorithm`` entry from a config's PPO fields (``num_learning_epochs``,
     ``num_mini_batches``, ``clip_param``, ``gamma``, ``lam``, ``entropy_coef``, ``learning_rate``,
     ``desired_kl``: robots' :class:`TrainConfig` and the pedestrians' config alike)."""
-    return {"class_name": "PPO", "num_learning_epochs": cfg.num_learning_epochs,
-            "num_mini_batches": cfg.num_mini_batches, "clip_param": cfg.clip_param, "gamma": cfg.gamma,
-            "lam": cfg.lam, "value_loss_coef": 1.0, "entropy_coef": cfg.entropy_coef,
-            "learning_rate": cfg.learning_rate, "max_grad_norm": 1.0, "schedule": "adaptive",
-            "desired_kl": cfg.desired_kl}
+    return {
+        "class_name": "PPO",
+        "num_learning_epochs": cfg.num_learning_epochs,
+        "num_mini_batches": cfg.num_mini_batches,
+        "clip_param": cfg.clip_param,
+        "gamma": cfg.gamma,
+        "lam": cfg.lam,
+        "value_loss_coef": 1.0,
+        "entropy_coef": cfg.entropy_coef,
+        "learning_rate": cfg.learning_rate,
+        "max_grad_norm": 1.0,
+        "schedule": "adaptive",
+        "desired_kl": cfg.desired_kl,
+    }
 
 
 def rsl_rl_config(cfg: TrainConfig, layout: dict) -> dict:
     """The train_cfg dict rsl-rl's OnPolicyRunner takes."""
     world = cfg.world_config
-    mlp = {"hidden_dims": list(cfg.hidden_dims), "activation": cfg.activation, "obs_normalization": True,
-           "layout": layout, "relative_features": cfg.relative_features, "heading_features": cfg.heading_features}
-    actor = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std},
-             **METHODS[cfg.method].actor(cfg, world)}
+    mlp = {
+        "hidden_dims": list(cfg.hidden_dims),
+        "activation": cfg.activation,
+        "obs_normalization": True,
+        "layout": layout,
+        "relative_features": cfg.relative_features,
+        "heading_features": cfg.heading_features,
+    }
+    actor = {
+        **mlp,
+        "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std},
+        **METHODS[cfg.method].actor(cfg, world),
+    }
     return {
         "num_steps_per_env": cfg.steps_per_env,
         "save_interval": cfg.save_interval,
         "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
         "algorithm": ppo_algorithm_config(cfg),
         "actor": actor,
-        "critic": {**mlp, "class_name": "marl_crowd.policies.actors.features:PolicyMLP",
-                   **METHODS[cfg.method].critic(cfg, world)},
+        "critic": {
+            **mlp,
+            "class_name": "marl_crowd.policies.actors.features:PolicyMLP",
+            **METHODS[cfg.method].critic(cfg, world),
+        },
         "logger": "tensorboard",
     }
 
@@ -242,15 +291,19 @@ class RunLogger(Logger):
         collect_start = learn_start - kwargs["collect_time"]
         compiles = kernel_compiles()
         compiling = compiles.seconds(collect_start, learn_start), compiles.seconds(learn_start, end)
-        times = {"collect_time": max(kwargs["collect_time"] - compiling[0], 1e-6),
-                 "learn_time": max(kwargs["learn_time"] - compiling[1], 1e-6)}
+        times = {
+            "collect_time": max(kwargs["collect_time"] - compiling[0], 1e-6),
+            "learn_time": max(kwargs["learn_time"] - compiling[1], 1e-6),
+        }
         report = io.StringIO()
         with contextlib.redirect_stdout(report):
             super().log(**{**kwargs, **times, "start_it": self.timed_from})
         self.on_logged(it)
         if self.writer is not None and sum(compiling) > 0:
-            print(f"compiled kernels for {sum(compiling):.1f} s in iteration {it} (not counted in its times, the "
-                  "steps per second or the ETA)")
+            print(
+                f"compiled kernels for {sum(compiling):.1f} s in iteration {it} (not counted in its times, the "
+                "steps per second or the ETA)"
+            )
         print(report.getvalue(), end="")
 
 
@@ -272,10 +325,18 @@ class CrowdRunner(OnPolicyRunner):
 
     def __init__(self, env: CrowdVecEnv, train_cfg: dict, log_dir: str | None = None, device: str = "cpu") -> None:
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
-        self.logger = RunLogger(self._keep_state, self.save_last, log_dir=log_dir, cfg=self.cfg, env_cfg=env.cfg,
-                                num_envs=env.num_envs, is_distributed=self.is_distributed,
-                                gpu_world_size=self.gpu_world_size, gpu_global_rank=self.gpu_global_rank,
-                                device=device)
+        self.logger = RunLogger(
+            self._keep_state,
+            self.save_last,
+            log_dir=log_dir,
+            cfg=self.cfg,
+            env_cfg=env.cfg,
+            num_envs=env.num_envs,
+            is_distributed=self.is_distributed,
+            gpu_world_size=self.gpu_world_size,
+            gpu_global_rank=self.gpu_global_rank,
+            device=device,
+        )
         self.last_update: tuple[int, dict] | None = None  # (iteration, training state after its update)
 
     def _configure_multi_gpu(self) -> None:
@@ -289,8 +350,11 @@ class CrowdRunner(OnPolicyRunner):
             return
         self.is_distributed, self.gpu_world_size = True, launch.world_size
         self.gpu_global_rank, self.gpu_local_rank = launch.rank, launch.local_rank
-        self.cfg["multi_gpu"] = {"global_rank": launch.rank, "local_rank": launch.local_rank,
-                                 "world_size": launch.world_size}
+        self.cfg["multi_gpu"] = {
+            "global_rank": launch.rank,
+            "local_rank": launch.local_rank,
+            "world_size": launch.world_size,
+        }
         if not dist.is_initialized():
             dist.init_process_group(backend="gloo", rank=launch.rank, world_size=launch.world_size)
 
@@ -340,8 +404,10 @@ def make_runner(cfg: TrainConfig, log_dir: str | None = None, quiet: bool = Fals
     launch, world = current_launch(), cfg.world_config
     num_envs = rank_num_envs(cfg.num_envs, world.num_robots, launch.world_size)
     if num_envs * cfg.steps_per_env < cfg.num_mini_batches:
-        raise ValueError(f"num_mini_batches ({cfg.num_mini_batches}) must be at most each rank's batch, num_envs / "
-                         f"WORLD_SIZE x steps_per_env = {num_envs} x {cfg.steps_per_env}")
+        raise ValueError(
+            f"num_mini_batches ({cfg.num_mini_batches}) must be at most each rank's batch, num_envs / "
+            f"WORLD_SIZE x steps_per_env = {num_envs} x {cfg.steps_per_env}"
+        )
     seed, device = rank_seed(cfg.seed, launch.rank), rank_device(cfg.device, launch)
     torch.manual_seed(seed)
     env = vec_env(num_envs, device=device, seed=seed, config=world, num_actions=num_actions(cfg))
@@ -390,8 +456,11 @@ def lock_run_dir(run_dir: str) -> FileLock:
 
 def checkpoints(run_dir: str) -> list[str]:
     """Paths of the ``model_<it>.pt`` checkpoints in ``run_dir``, by iteration."""
-    found = [(int(name[6:-3]), name) for name in os.listdir(run_dir)
-             if name.startswith("model_") and name.endswith(".pt") and name[6:-3].isdigit()]
+    found = [
+        (int(name[6:-3]), name)
+        for name in os.listdir(run_dir)
+        if name.startswith("model_") and name.endswith(".pt") and name[6:-3].isdigit()
+    ]
     return [os.path.join(run_dir, name) for _, name in sorted(found)]
 
 
@@ -407,8 +476,10 @@ def read_checkpoint(path: str) -> dict:
     """The checked content of an rsl-rl checkpoint; :class:`UnreadableFileError` names what is wrong."""
     data = read_torch_file(path, "training checkpoint", keys=CHECKPOINT_KEYS)
     if not isinstance(data.get("infos"), (dict, type(None))) or data["iter"] < 0:
-        raise UnreadableFileError(f"{path} is not a readable training checkpoint: its 'iter' must be >= 0 and its "
-                                  f"'infos' a dict, got {data['iter']!r} and a {type(data.get('infos')).__name__}")
+        raise UnreadableFileError(
+            f"{path} is not a readable training checkpoint: its 'iter' must be >= 0 and its "
+            f"'infos' a dict, got {data['iter']!r} and a {type(data.get('infos')).__name__}"
+        )
     return data
 
 
@@ -462,15 +533,24 @@ def resume(runner: CrowdRunner, checkpoint: str) -> int:
     return runner.current_learning_iteration
 
 
-def export_run_policy(runner: CrowdRunner, env: CrowdVecEnv, cfg: TrainConfig, path: str,
-                      overwrite: bool = False) -> None:
+def export_run_policy(
+    runner: CrowdRunner, env: CrowdVecEnv, cfg: TrainConfig, path: str, overwrite: bool = False
+) -> None:
     """Write the runner's actor as a self-contained policy file (see :mod:`marl_crowd.policies.actors.export`)."""
-    export_policy(runner.alg.get_policy(), path, method=cfg.method, layout=env.layout,
-                  actor_cfg=rsl_rl_config(cfg, env.layout)["actor"],
-                  metadata={"train_config": dataclasses.asdict(cfg), "iteration": runner.current_learning_iteration,
-                            # the settings in force, defaults included, so scripts can rebuild the world
-                            "world_options": run_world_options(cfg)},
-                  overwrite=overwrite)
+    export_policy(
+        runner.alg.get_policy(),
+        path,
+        method=cfg.method,
+        layout=env.layout,
+        actor_cfg=rsl_rl_config(cfg, env.layout)["actor"],
+        metadata={
+            "train_config": dataclasses.asdict(cfg),
+            "iteration": runner.current_learning_iteration,
+            # the settings in force, defaults included, so scripts can rebuild the world
+            "world_options": run_world_options(cfg),
+        },
+        overwrite=overwrite,
+    )
 
 
 def run_world_options(cfg: TrainConfig) -> dict[str, Any]:
@@ -489,11 +569,13 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: tu
         default = getattr(defaults, f.name)
         option = "--" + f.name.replace("_", "-")
         if isinstance(default, bool):
-            group.add_argument(option, dest=f.name, type=parse_bool, default=default, metavar="{true,false}",
-                               help=f"default {default}")
+            group.add_argument(
+                option, dest=f.name, type=parse_bool, default=default, metavar="{true,false}", help=f"default {default}"
+            )
         elif isinstance(default, tuple):
             group.add_argument(option, dest=f.name, type=type(default[0]), nargs="+", default=default)
         elif isinstance(default, (int, float, str)):
             choices = {"method": tuple(METHODS), "activation": ACTIVATIONS}.get(f.name)
-            group.add_argument(option, dest=f.name, type=type(default), default=default, choices=choices,
-                               help=f"default {default}")
+            group.add_argument(
+                option, dest=f.name, type=type(default), default=default, choices=choices, help=f"default {default}"
+            )

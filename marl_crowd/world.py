@@ -102,8 +102,12 @@ class CrowdWorld:
         self.unicycle = config.robot.model == "unicycle"
         # a single integrator reporting the authors' code's θ: pi/2 at reset, 0 after each step
         self.code_heading = not self.unicycle and config.robot.heading == "code"
-        self.layout = ObservationLayout(config.observation.num_obstacles, config.observation.frame, config.robot.model,
-                                        num_robot_obstacles=config.observation.num_robot_obstacles)
+        self.layout = ObservationLayout(
+            config.observation.num_obstacles,
+            config.observation.frame,
+            config.robot.model,
+            num_robot_obstacles=config.observation.num_robot_obstacles,
+        )
         self.respawns_robots = bool(config.respawn_robots)  # None (the caller's protocol) is off in the world
         self.scenario = SCENARIOS[config.scenario](config.scenario_config, self.device)
         self.drivers = build_drivers(config.pedestrians.drivers, config.pedestrians, self.device)
@@ -119,8 +123,13 @@ class CrowdWorld:
         self.headings = zeros(B, N)
         self.goals = zeros(B, N, 2)
         self.preferred_speeds = zeros(B, N)
-        self.radii = torch.cat([torch.full((B, R), config.robot.radius, device=self.device),
-                                torch.full((B, N - R), config.pedestrians.radius, device=self.device)], dim=1)
+        self.radii = torch.cat(
+            [
+                torch.full((B, R), config.robot.radius, device=self.device),
+                torch.full((B, N - R), config.pedestrians.radius, device=self.device),
+            ],
+            dim=1,
+        )
         self.present = torch.ones(B, N, dtype=torch.bool, device=self.device)
         self.steps = torch.zeros(B, dtype=torch.long, device=self.device)  # since the world's reset
         self.robot_steps = torch.zeros(B, R, dtype=torch.long, device=self.device)  # of each robot's episode
@@ -141,8 +150,10 @@ class CrowdWorld:
         """
         fixed = sorted(set(kwargs) - SWAPPABLE - {"preset"})
         if fixed:
-            raise ValueError(f"reconfigure cannot change {fixed}: only {sorted(SWAPPABLE)} and 'preset' can be "
-                             "swapped without rebuilding the robot's spaces")
+            raise ValueError(
+                f"reconfigure cannot change {fixed}: only {sorted(SWAPPABLE)} and 'preset' can be "
+                "swapped without rebuilding the robot's spaces"
+            )
         preset = kwargs.pop("preset", None)
         self._build(world_config(self.config, preset=preset, **kwargs))
         return self.reset()
@@ -161,8 +172,9 @@ class CrowdWorld:
         if mask is None:
             mask = torch.ones(self.num_worlds, dtype=torch.bool, device=self.device)
         elif mask.shape != (self.num_worlds,) or mask.dtype != torch.bool:
-            raise ValueError(f"reset mask must be a bool tensor of shape ({self.num_worlds},), got "
-                             f"{tuple(mask.shape)} {mask.dtype}")
+            raise ValueError(
+                f"reset mask must be a bool tensor of shape ({self.num_worlds},), got {tuple(mask.shape)} {mask.dtype}"
+            )
         worlds = mask.nonzero().squeeze(1)
         n = worlds.numel()
         if n == 0:
@@ -196,7 +208,7 @@ class CrowdWorld:
         scenario's, the robots' pi/2 where the single integrator reports the code's θ."""
         headings = self.scenario.initial_headings(self.generator, starts, goals, self.num_robots)
         if self.code_heading:
-            headings[:, :self.num_robots] = math.pi / 2
+            headings[:, : self.num_robots] = math.pi / 2
         return headings
 
     def set_state(self, **fields: Tensor) -> Tensor:
@@ -229,15 +241,33 @@ class CrowdWorld:
 
     def observations(self) -> Tensor:
         """(B, R, layout.size) robot observations of the current state."""
-        return robot_observations(self.positions, self.velocities, self.headings, self.radii, self.goals,
-                                  self.present, self.num_robots, self.layout, self.config.observation.sensing_radius)
+        return robot_observations(
+            self.positions,
+            self.velocities,
+            self.headings,
+            self.radii,
+            self.goals,
+            self.present,
+            self.num_robots,
+            self.layout,
+            self.config.observation.sensing_radius,
+        )
 
     def pedestrian_observations(self) -> Tensor:
         """(B, P, 8 + 6 K_p) pedestrian observations of the current state."""
         cfg, R = self.config, self.num_robots
-        return pedestrian_observations(self.positions, self.velocities, self.radii, self.present, self.goals[:, R:],
-                                       self.preferred_speeds[:, R:], R, cfg.observation.pedestrian_neighbors,
-                                       cfg.pedestrians.react_to_robots, cfg.observation.sensing_radius)
+        return pedestrian_observations(
+            self.positions,
+            self.velocities,
+            self.radii,
+            self.present,
+            self.goals[:, R:],
+            self.preferred_speeds[:, R:],
+            R,
+            cfg.observation.pedestrian_neighbors,
+            cfg.pedestrians.react_to_robots,
+            cfg.observation.sensing_radius,
+        )
 
     def robot_clearance(self) -> Tensor:
         """(B, R) metres between each robot's disc and the nearest other present agent's disc
@@ -263,8 +293,16 @@ class CrowdWorld:
     def crowd_state(self) -> CrowdState:
         """The snapshot pedestrian models are driven with."""
         R = self.num_robots
-        return CrowdState(self.positions, self.velocities, self.radii, self.present, self.goals[:, R:],
-                          self.preferred_speeds[:, R:], R, self.config.dt)
+        return CrowdState(
+            self.positions,
+            self.velocities,
+            self.radii,
+            self.present,
+            self.goals[:, R:],
+            self.preferred_speeds[:, R:],
+            R,
+            self.config.dt,
+        )
 
     # ------------------------------------------------------------------ rules
     # A world option left None follows the scenario's rule. They are resolved when read, never
@@ -273,7 +311,7 @@ class CrowdWorld:
     @property
     def pedestrian_goal_tolerance(self) -> Tensor:
         """(B, P) metres from its goal at which each pedestrian has arrived."""
-        given, radii = self.config.pedestrians.goal_tolerance, self.radii[:, self.num_robots:]
+        given, radii = self.config.pedestrians.goal_tolerance, self.radii[:, self.num_robots :]
         return self.scenario.arrival_tolerance(radii) if given is None else torch.full_like(radii, given)
 
     @property
@@ -325,15 +363,17 @@ class CrowdWorld:
         controls = robot_actions * active.unsqueeze(-1)
         if self.unicycle:
             new_pos, new_heading, robot_vel, controls = unicycle_step(
-                robot_pos, self.headings[:, :R], controls, cfg.robot.v_max, cfg.robot.omega_max, cfg.dt)
+                robot_pos, self.headings[:, :R], controls, cfg.robot.v_max, cfg.robot.omega_max, cfg.dt
+            )
         else:
             new_pos, robot_vel = single_integrator_step(robot_pos, controls, cfg.robot.v_max, cfg.dt)
             if self.code_heading:  # the authors' simulator: θ = 0 after every step (RobotConfig.heading)
                 new_heading = torch.zeros_like(self.headings[:, :R])
             else:
                 moving = robot_vel.norm(dim=-1) > 1e-6
-                new_heading = torch.where(moving, torch.atan2(robot_vel[..., 1], robot_vel[..., 0]),
-                                          self.headings[:, :R])
+                new_heading = torch.where(
+                    moving, torch.atan2(robot_vel[..., 1], robot_vel[..., 0]), self.headings[:, :R]
+                )
             controls = robot_vel
         ped_pos = self.positions[:, R:] + cfg.dt * executed
         ped_distance_before = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1)
@@ -346,8 +386,9 @@ class CrowdWorld:
             new_pos = self.positions[:, :R]
         self.velocities = torch.cat([robot_vel, executed], dim=1)
         ped_speed = executed.norm(dim=-1)
-        ped_heading = torch.where(ped_speed > 1e-6, torch.atan2(executed[..., 1], executed[..., 0]),
-                                  self.headings[:, R:])
+        ped_heading = torch.where(
+            ped_speed > 1e-6, torch.atan2(executed[..., 1], executed[..., 0]), self.headings[:, R:]
+        )
         self.headings = torch.cat([new_heading, ped_heading], dim=1)
         self.controls = controls
         self.steps += 1
@@ -359,10 +400,22 @@ class CrowdWorld:
         hit_robot, hit_pedestrian = active & (to_robots <= 0), active & (to_pedestrians <= 0)
         collided = hit_robot | hit_pedestrian
         reached = active & ~collided & (distance < cfg.robot.goal_radius)
-        rewards = (robot_reward(cfg.reward, reached, collided, previous_distance, distance, clearance, controls,
-                                self.unicycle, cfg.dt, cfg.robot.v_max, cfg.robot.omega_max)
-                   + intrusion_penalty(cfg.reward, self.positions, self.velocities, self.radii, self.present, R,
-                                       cfg.dt)) * active
+        rewards = (
+            robot_reward(
+                cfg.reward,
+                reached,
+                collided,
+                previous_distance,
+                distance,
+                clearance,
+                controls,
+                self.unicycle,
+                cfg.dt,
+                cfg.robot.v_max,
+                cfg.robot.omega_max,
+            )
+            + intrusion_penalty(cfg.reward, self.positions, self.velocities, self.radii, self.present, R, cfg.dt)
+        ) * active
         self.returns += self.discounts * rewards
         self.discounts = torch.where(active, self.discounts * cfg.discount, self.discounts)
         self.min_clearance = torch.where(active, torch.minimum(self.min_clearance, clearance), self.min_clearance)
@@ -439,8 +492,9 @@ class CrowdWorld:
         gap, R = self._gaps(slice(self.num_robots, self.num_agents))[:, self.external_index], self.num_robots
         return gap[..., :R].amin(dim=-1), gap[..., R:].amin(dim=-1)
 
-    def _pedestrian_goals_and_rewards(self, distance_before: Tensor, robot_gap_before: Tensor | None,
-                                      gaps: tuple[Tensor, Tensor] | None) -> tuple[Tensor | None, Tensor | None]:
+    def _pedestrian_goals_and_rewards(
+        self, distance_before: Tensor, robot_gap_before: Tensor | None, gaps: tuple[Tensor, Tensor] | None
+    ) -> tuple[Tensor | None, Tensor | None]:
         R, cfg = self.num_robots, self.config
         ped_pos, ped_goals = self.positions[:, R:], self.goals[:, R:]
         distance = (ped_pos - ped_goals).norm(dim=-1)
@@ -452,17 +506,27 @@ class CrowdWorld:
         if not self.external_pedestrians:
             return None, None
         ext = self.external_index
-        rewards = pedestrian_reward(cfg.reward, distance_before[:, ext], distance[:, ext], arrived[:, ext],
-                                    robot_gap_before, *gaps)
+        rewards = pedestrian_reward(
+            cfg.reward, distance_before[:, ext], distance[:, ext], arrived[:, ext], robot_gap_before, *gaps
+        )
         return self.pedestrian_observations()[:, ext], rewards
 
     def _redraw_arrived_goals(self, arrived: Tensor) -> None:
         """New goals from the scenario for the pedestrians of ``arrived`` (B, P) bool."""
         R = self.num_robots
         world, ped = arrived.nonzero(as_tuple=True)
-        arrivals = Arrivals(world, ped, self.positions[:, R:], self.goals[:, R:], self.radii[:, R:],
-                            self.preferred_speeds[:, R:], self.positions[:, :R], self.goals[:, :R],
-                            self.radii[:, :R], self.present[:, :R])
+        arrivals = Arrivals(
+            world,
+            ped,
+            self.positions[:, R:],
+            self.goals[:, R:],
+            self.radii[:, R:],
+            self.preferred_speeds[:, R:],
+            self.positions[:, :R],
+            self.goals[:, :R],
+            self.radii[:, :R],
+            self.present[:, :R],
+        )
         self.goals[world, R + ped] = self.scenario.arrival_goals(self.generator, arrivals)
 
     def _respawn_or_end_round(self, ended: Tensor) -> Tensor:
@@ -488,8 +552,14 @@ class CrowdWorld:
         R = self.num_robots
         worlds = ended.any(dim=1).nonzero().squeeze(1)
         respawning = ended[worlds]
-        starts, goals = self.scenario.respawn_robots(self.generator, respawning, self.positions[worlds],
-                                                     self.goals[worlds, :R], self.radii[worlds], self.present[worlds])
+        starts, goals = self.scenario.respawn_robots(
+            self.generator,
+            respawning,
+            self.positions[worlds],
+            self.goals[worlds, :R],
+            self.radii[worlds],
+            self.present[worlds],
+        )
         headings = self._initial_headings(starts, goals)
         new = respawning.unsqueeze(-1)
         self.positions[worlds, :R] = torch.where(new, starts, self.positions[worlds, :R])
@@ -503,16 +573,21 @@ class CrowdWorld:
         self.present[:, :R] |= ended
         self.min_clearance = torch.where(ended, self.robot_clearance(), self.min_clearance)
 
-    def _records(self, ended: Tensor, reached: Tensor, hit_robot: Tensor, hit_pedestrian: Tensor,
-                 timeout: Tensor) -> EpisodeRecords:
+    def _records(
+        self, ended: Tensor, reached: Tensor, hit_robot: Tensor, hit_pedestrian: Tensor, timeout: Tensor
+    ) -> EpisodeRecords:
         world, robot = ended.nonzero(as_tuple=True)
         return EpisodeRecords(
-            world=world, robot=robot, success=reached[world, robot],
-            collision=hit_robot[world, robot] | hit_pedestrian[world, robot], timeout=timeout[world, robot],
+            world=world,
+            robot=robot,
+            success=reached[world, robot],
+            collision=hit_robot[world, robot] | hit_pedestrian[world, robot],
+            timeout=timeout[world, robot],
             discounted_return=self.returns[world, robot],
             time=self.robot_steps[world, robot].to(self.returns.dtype) * self.config.dt,
             min_clearance=self.min_clearance[world, robot],
-            collision_robot=hit_robot[world, robot], collision_pedestrian=hit_pedestrian[world, robot],
+            collision_robot=hit_robot[world, robot],
+            collision_pedestrian=hit_pedestrian[world, robot],
         )
 
     def _check_actions(self, name: str, actions: Tensor, count: int) -> Tensor:
@@ -521,8 +596,9 @@ class CrowdWorld:
             raise TypeError(f"{name} must be a torch.Tensor of shape {expected}, got {type(actions).__name__}")
         if tuple(actions.shape) != expected:
             agents = "num_robots" if name == "robot_actions" else "num_pedestrians"
-            raise ValueError(f"{name} must have shape (num_worlds, {agents}, 2) = {expected}, "
-                             f"got {tuple(actions.shape)}")
+            raise ValueError(
+                f"{name} must have shape (num_worlds, {agents}, 2) = {expected}, got {tuple(actions.shape)}"
+            )
         if not actions.is_floating_point():
             raise TypeError(f"{name} must be a floating-point tensor, got {actions.dtype}")
         if not bool(torch.isfinite(actions).all()):

@@ -38,8 +38,14 @@ class UnsafeFileError(UnreadableFileError):
 STATE_DICT = "state dict"
 
 
-def read_torch_file(path: str | os.PathLike, what: str, keys: tuple[str, ...] | Mapping[str, Any] = (),
-                    format_name: str | None = None, version: int | None = None, hint: str = "") -> Any:
+def read_torch_file(
+    path: str | os.PathLike,
+    what: str,
+    keys: tuple[str, ...] | Mapping[str, Any] = (),
+    format_name: str | None = None,
+    version: int | None = None,
+    hint: str = "",
+) -> Any:
     """``torch.load(path, weights_only=True)`` on the CPU, checked: ``what`` names the kind of file
     in messages (e.g. ``"robot policy"``). With ``keys``, ``format_name`` or ``version`` the
     content must be a dict with those keys and its ``"format"`` / ``"version"`` entries equal to
@@ -70,18 +76,25 @@ def read_torch_file(path: str | os.PathLike, what: str, keys: tuple[str, ...] | 
     if not isinstance(data, dict):
         raise UnreadableFileError(f"{path} is not a {what}: it holds a {type(data).__name__}, not a dict{suffix}")
     if format_name is not None and data.get("format") != format_name:
-        raise UnreadableFileError(f"{path} is not a {what}: its format is {data.get('format')!r}, "
-                                  f"not {format_name!r}{suffix}")
+        raise UnreadableFileError(
+            f"{path} is not a {what}: its format is {data.get('format')!r}, not {format_name!r}{suffix}"
+        )
     if version is not None and data.get("version") != version:
-        raise UnreadableFileError(f"{path} is a {what} of format version {data.get('version')!r}; this code reads "
-                                  f"version {version}{suffix}")
+        raise UnreadableFileError(
+            f"{path} is a {what} of format version {data.get('version')!r}; this code reads version {version}{suffix}"
+        )
     missing = [key for key in keys if key not in data]
     if missing:
         raise UnreadableFileError(f"{path} is not a readable {what}: it lacks {', '.join(map(repr, missing))}{suffix}")
     if isinstance(keys, Mapping):
         for key, kind in keys.items():
-            problem = (state_dict_problem(data[key]) if kind == STATE_DICT
-                       else None if isinstance(data[key], kind) else f"is a {type(data[key]).__name__}")
+            problem = (
+                state_dict_problem(data[key])
+                if kind == STATE_DICT
+                else None
+                if isinstance(data[key], kind)
+                else f"is a {type(data[key]).__name__}"
+            )
             if problem:
                 raise UnreadableFileError(f"{path} is not a readable {what}: its {key!r} {problem}{suffix}")
     return data
@@ -100,21 +113,30 @@ def state_dict_problem(value: Any) -> str | None:
     return None
 
 
-def load_weights(module: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], path: str | os.PathLike,
-                 what: str) -> None:
+def load_weights(
+    module: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], path: str | os.PathLike, what: str
+) -> None:
     """``module.load_state_dict(state_dict)``; weights that do not fit ``module`` (the architecture the
     file's own config builds) give one :class:`UnreadableFileError` naming the file and the first
     differences, instead of torch's many-line list."""
     expected = module.state_dict()
     missing = [name for name in expected if name not in state_dict]
     unexpected = [name for name in state_dict if name not in expected]
-    shapes = [f"{name} {_shape(state_dict[name])} where the architecture has {_shape(tensor)}"
-              for name, tensor in expected.items() if name in state_dict and state_dict[name].shape != tensor.shape]
-    problems = [f"{label} {_first(names)}" for label, names in
-                (("missing", missing), ("unexpected", unexpected), ("of another shape:", shapes)) if names]
+    shapes = [
+        f"{name} {_shape(state_dict[name])} where the architecture has {_shape(tensor)}"
+        for name, tensor in expected.items()
+        if name in state_dict and state_dict[name].shape != tensor.shape
+    ]
+    problems = [
+        f"{label} {_first(names)}"
+        for label, names in (("missing", missing), ("unexpected", unexpected), ("of another shape:", shapes))
+        if names
+    ]
     if problems:
-        raise UnreadableFileError(f"{os.fspath(path)} is not a readable {what}: its weights do not fit the "
-                                  f"architecture its config describes ({'; '.join(problems)})")
+        raise UnreadableFileError(
+            f"{os.fspath(path)} is not a readable {what}: its weights do not fit the "
+            f"architecture its config describes ({'; '.join(problems)})"
+        )
     module.load_state_dict(state_dict)
 
 
@@ -140,8 +162,10 @@ def _why_unreadable(path: str, error: Exception) -> tuple[str, bool]:
     if head != ZIP_MAGIC and not found:
         return "it is not a file written by torch.save", False
     if refused:  # the safe unpickler stopped at something that is no tensor or plain container
-        return ("it holds objects other than tensors and plain containers"
-                f"{f' ({found.group(1)})' if found else ''}, which could run code when loaded, so it is not read"), True
+        return (
+            "it holds objects other than tensors and plain containers"
+            f"{f' ({found.group(1)})' if found else ''}, which could run code when loaded, so it is not read"
+        ), True
     return f"torch.load failed ({type(error).__name__}: {error})", False
 
 

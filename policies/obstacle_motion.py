@@ -30,5 +30,9 @@ def obstacle_gmm(parts: RobotObservation, pedestrian: GMMParameters, robot: GMMP
         return constant_velocity_gmm(parts.obstacle_vel, *pedestrian)
     people = constant_velocity_gmm(parts.obstacle_vel[:, : slots.start], *pedestrian)
     robots = constant_velocity_gmm(parts.obstacle_vel[:, slots], *robot)
-    return GaussianMixture(**{name: torch.cat([getattr(people, name), getattr(robots, name)], dim=1)
-                              for name in ("weights", "means", "stds")})
+    return GaussianMixture(
+        **{
+            name: torch.cat([getattr(people, name), getattr(robots, name)], dim=1)
+            for name in ("weights", "means", "stds")
+        }
+    )

@@ -91,8 +91,9 @@ def check_risk_parameters(
     """
     if torch.is_tensor(alpha):
         if alpha.shape != mask.shape:
-            raise ValueError(f"alpha must be a number or have shape {tuple(mask.shape)} (B, K); "
-                             f"got {tuple(alpha.shape)}")
+            raise ValueError(
+                f"alpha must be a number or have shape {tuple(mask.shape)} (B, K); got {tuple(alpha.shape)}"
+            )
         if not bool(((alpha > 0) & alpha.isfinite()).all()):
             raise ValueError(f"alpha must be finite and > 0 for every obstacle; got min {alpha.min().item():.4g}")
     elif not alpha > 0:
@@ -111,8 +112,7 @@ def check_risk_parameters(
     total = torch.where(mask, beta, 0.0).sum(-1)
     if bool((total > beta_max * (1 + tol)).any()):
         raise ValueError(
-            f"sum of beta over the active obstacles must be <= beta_max = {beta_max}; "
-            f"got max {total.max().item():.4g}"
+            f"sum of beta over the active obstacles must be <= beta_max = {beta_max}; got max {total.max().item():.4g}"
         )
 
 

@@ -20,8 +20,7 @@ def check_beta(beta: Tensor | float, name: str = "beta") -> None:
     b = torch.as_tensor(beta)
     if not bool(((b > 0) & (b < 1)).all()):
         raise ValueError(
-            f"{name} must lie in the open interval (0, 1); got values in "
-            f"[{b.min().item():.4g}, {b.max().item():.4g}]"
+            f"{name} must lie in the open interval (0, 1); got values in [{b.min().item():.4g}, {b.max().item():.4g}]"
         )
 
 

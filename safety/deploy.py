@@ -37,12 +37,15 @@ def split_observation(observations: np.ndarray, num_obstacles: int) -> dict[str,
     (N, K)`` bool (twin of ``split_observation``)."""
     obs = np.asarray(observations, dtype=np.float64)
     if obs.ndim != 2 or obs.shape[1] != _STATE_DIM + _SLOT_DIM * num_obstacles:
-        raise ValueError(f"observations must have shape (N, {_STATE_DIM + _SLOT_DIM * num_obstacles}), got "
-                         f"{obs.shape}")
+        raise ValueError(f"observations must have shape (N, {_STATE_DIM + _SLOT_DIM * num_obstacles}), got {obs.shape}")
     slots = obs[:, _STATE_DIM:].reshape(obs.shape[0], num_obstacles, _SLOT_DIM)
-    return {"state": np.concatenate([obs[:, _POSITION], obs[:, _HEADING, None]], axis=1),
-            "obstacle_pos": slots[..., 0:2], "obstacle_vel": slots[..., 2:4], "obstacle_radius": slots[..., 4],
-            "obstacle_mask": slots[..., 5] > 0.5}
+    return {
+        "state": np.concatenate([obs[:, _POSITION], obs[:, _HEADING, None]], axis=1),
+        "obstacle_pos": slots[..., 0:2],
+        "obstacle_vel": slots[..., 2:4],
+        "obstacle_radius": slots[..., 4],
+        "obstacle_mask": slots[..., 5] > 0.5,
+    }
 
 
 def constant_velocity_gmm(velocity: np.ndarray, weights, stds, lateral_ratio: float) -> tuple[np.ndarray, ...]:
@@ -55,8 +58,11 @@ def constant_velocity_gmm(velocity: np.ndarray, weights, stds, lateral_ratio: fl
     left = np.stack((cos * vx - sin * vy, sin * vx + cos * vy), axis=-1)
     right = np.stack((cos * vx + sin * vy, -sin * vx + cos * vy), axis=-1)
     shape = velocity.shape[:2] + (3,)
-    return (np.broadcast_to(np.asarray(weights, float), shape), np.stack((velocity, left, right), axis=-2),
-            np.broadcast_to(np.asarray(stds, float), shape))
+    return (
+        np.broadcast_to(np.asarray(weights, float), shape),
+        np.stack((velocity, left, right), axis=-2),
+        np.broadcast_to(np.asarray(stds, float), shape),
+    )
 
 
 def obstacle_gmm(parts: dict[str, np.ndarray], settings: dict) -> tuple[np.ndarray, ...]:
@@ -98,8 +104,14 @@ def control_point(state: np.ndarray, robot_model: str, lookahead: float) -> tupl
     return point, g
 
 
-def barrier_rows(parts: dict[str, np.ndarray], config: dict, gmm: tuple[np.ndarray, ...], beta: np.ndarray | None,
-                 delta_r: np.ndarray | None, alpha: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+def barrier_rows(
+    parts: dict[str, np.ndarray],
+    config: dict,
+    gmm: tuple[np.ndarray, ...],
+    beta: np.ndarray | None,
+    delta_r: np.ndarray | None,
+    alpha: np.ndarray | float,
+) -> tuple[np.ndarray, np.ndarray]:
     """Barrier rows ``G (N, K*M, 2)``, ``h (N, K*M)``, obstacle-major, padding ``G = 0, h = 1`` on
     empty slots: the CVaR rows (``config["risk"] == "cvar"``, twin of ``cvar_barrier_rows``) or the
     deterministic CBF rows (twin of ``cbf_barrier_rows`` on the filter's ``deterministic_rows``).
@@ -145,6 +157,7 @@ def input_set_rows(config: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 # -- the QP ----------------------------------------------------------------------------------------
 
+
 def _tolerance(G: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Feasibility slack of candidates ``u (N, C, 2)`` on rows ``G (N, m, 2)``, ``h (N, m)``:
     relative to the rows' scale, so rows of norm 1e-8 and 1e8 are judged alike."""
@@ -181,9 +194,14 @@ def _min_shared_slack(G_soft: np.ndarray, h_soft: np.ndarray, G_hard: np.ndarray
     ``(u, t)`` whose optimum is a vertex, found by enumerating every 3 of its constraint planes
     (the hard rows bound ``u``, ``t >= 0`` bounds ``t``)."""
     n = G_soft.shape[0]
-    A = np.concatenate([np.concatenate([G_soft, -np.ones(G_soft.shape[:2] + (1,))], -1),
-                        np.concatenate([G_hard, np.zeros(G_hard.shape[:2] + (1,))], -1),
-                        np.broadcast_to([[[0.0, 0.0, -1.0]]], (n, 1, 3))], axis=1)  # (N, c, 3)
+    A = np.concatenate(
+        [
+            np.concatenate([G_soft, -np.ones(G_soft.shape[:2] + (1,))], -1),
+            np.concatenate([G_hard, np.zeros(G_hard.shape[:2] + (1,))], -1),
+            np.broadcast_to([[[0.0, 0.0, -1.0]]], (n, 1, 3)),
+        ],
+        axis=1,
+    )  # (N, c, 3)
     b = np.concatenate([h_soft, h_hard, np.zeros((n, 1))], axis=1)
     triples = np.array(list(itertools.combinations(range(A.shape[1]), 3)))
     M, rhs = A[:, triples], b[:, triples]  # (N, T, 3, 3), (N, T, 3)
@@ -194,8 +212,9 @@ def _min_shared_slack(G_soft: np.ndarray, h_soft: np.ndarray, G_hard: np.ndarray
     return np.where(feasible, x[..., 2], np.inf).min(1)
 
 
-def solve_qp(u_nom: np.ndarray, G_soft: np.ndarray, h_soft: np.ndarray, G_hard: np.ndarray,
-             h_hard: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def solve_qp(
+    u_nom: np.ndarray, G_soft: np.ndarray, h_soft: np.ndarray, G_hard: np.ndarray, h_hard: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``min ½||u - u_nom||² s.t. G_soft u <= h_soft, G_hard u <= h_hard`` for ``u (N, 2)``, exact.
 
     Where the rows conflict, the solution of the shared-slack relaxation, as
@@ -207,20 +226,25 @@ def solve_qp(u_nom: np.ndarray, G_soft: np.ndarray, h_soft: np.ndarray, G_hard: 
     Args: ``u_nom (N, 2)``, ``G_soft (N, m, 2)``, ``h_soft (N, m)``, ``G_hard (N, r, 2)``, ``h_hard (N, r)``.
     Returns: ``u (N, 2)`` and ``infeasible (N,)`` bool (the relaxation was solved).
     """
-    u_nom, G_soft, h_soft, G_hard, h_hard = (np.asarray(x, dtype=np.float64) for x in
-                                             (u_nom, G_soft, h_soft, G_hard, h_hard))
+    u_nom, G_soft, h_soft, G_hard, h_hard = (
+        np.asarray(x, dtype=np.float64) for x in (u_nom, G_soft, h_soft, G_hard, h_hard)
+    )
     u, feasible = _project(u_nom, np.concatenate([G_hard, G_soft], 1), np.concatenate([h_hard, h_soft], 1))
     infeasible = ~feasible
     if infeasible.any():
         idx = np.flatnonzero(infeasible)
         slack = _min_shared_slack(G_soft[idx], h_soft[idx], G_hard[idx], h_hard[idx])
-        relaxed, _ = _project(u_nom[idx], np.concatenate([G_hard[idx], G_soft[idx]], 1),
-                              np.concatenate([h_hard[idx], h_soft[idx] + slack[:, None]], 1))
+        relaxed, _ = _project(
+            u_nom[idx],
+            np.concatenate([G_hard[idx], G_soft[idx]], 1),
+            np.concatenate([h_hard[idx], h_soft[idx] + slack[:, None]], 1),
+        )
         u[idx] = relaxed
     return u, infeasible
 
 
 # -- the deployed policy ---------------------------------------------------------------------------
+
 
 class DeployedPolicy:
     """An exported policy: ``policy(observations (N, D)) -> controls (N, 2)``, deterministic.
@@ -257,8 +281,7 @@ class DeployedPolicy:
             self.infeasible = None
             return out["controls"]
         parts = split_observation(observations, self.layout["num_obstacles"])
-        G, h = barrier_rows(parts, layer, obstacle_gmm(parts, self.settings), out["beta"], out["delta_r"],
-                            out["alpha"])
+        G, h = barrier_rows(parts, layer, obstacle_gmm(parts, self.settings), out["beta"], out["delta_r"], out["alpha"])
         G_in, h_in = input_set_rows(layer, G.shape[0])
         u, self.infeasible = solve_qp(out["u_nom"], G, h, G_in, h_in)
         return u

@@ -159,14 +159,26 @@ class CVaRBarrierFilter:
         """
         cfg = self.config
         point, g = control_point(robot_state, cfg.robot_model, cfg.lookahead)
-        common = dict(robot_radius=cfg.robot_radius, alpha=cfg.alpha if alpha is None else alpha, mask=obstacle_mask,
-                      delta_r_max=cfg.delta_r_max)
+        common = dict(
+            robot_radius=cfg.robot_radius,
+            alpha=cfg.alpha if alpha is None else alpha,
+            mask=obstacle_mask,
+            delta_r_max=cfg.delta_r_max,
+        )
         if cfg.risk == "cvar":
             if beta is None:
                 raise ValueError("risk='cvar' needs beta (B, K)")
             G, h = cvar_barrier_rows(
-                point, g, obstacle_pos, obstacle_radius, gmm, beta, delta_r, beta_max=cfg.beta_max,
-                mode_rows=cfg.mode_rows, **common
+                point,
+                g,
+                obstacle_pos,
+                obstacle_radius,
+                gmm,
+                beta,
+                delta_r,
+                beta_max=cfg.beta_max,
+                mode_rows=cfg.mode_rows,
+                **common,
             )
         else:
             velocity = gmm.mean() if cfg.deterministic_rows == "mean" else gmm.means

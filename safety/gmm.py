@@ -107,8 +107,7 @@ def _validate(gmm: GaussianMixture) -> None:
         raise ValueError(f"GaussianMixture.weights must be a floating tensor of shape (B, K, M); got {_describe(w)}")
     if not (torch.is_tensor(mu) and mu.shape == w.shape + (2,) and mu.dtype == w.dtype):
         raise ValueError(
-            f"GaussianMixture.means must have shape {tuple(w.shape) + (2,)} and dtype {w.dtype}; "
-            f"got {_describe(mu)}"
+            f"GaussianMixture.means must have shape {tuple(w.shape) + (2,)} and dtype {w.dtype}; got {_describe(mu)}"
         )
     if (gmm.covariances is None) == (gmm.stds is None):
         raise ValueError("GaussianMixture needs exactly one of covariances (B, K, M, 2, 2) and stds (B, K, M)")

@@ -69,8 +69,10 @@ def controller_for_peer(name: str, robot_model: str) -> tuple[Any, int]:
     world = CrowdWorld(1, world_config(**options), seed=0)
     layout = world.layout
     if layout.frame != "world" or layout.num_robot_obstacles:
-        raise ValueError(f"{name} observes in the {layout.frame!r} frame with {layout.num_robot_obstacles} robot "
-                         "slots; their env gives world-frame observations of pedestrians only")
+        raise ValueError(
+            f"{name} observes in the {layout.frame!r} frame with {layout.num_robot_obstacles} robot "
+            "slots; their env gives world-frame observations of pedestrians only"
+        )
     return make_controller(name, world), layout.robot_state_dim + layout.num_obstacles * layout.obstacle_dim
 
 
@@ -88,8 +90,9 @@ def with_our_conventions(obs: np.ndarray, previous_theta: float | None) -> np.nd
     return obs.astype(np.float32)
 
 
-def run_in_peer(peer: PeerSimulator, name: str, robot_model: str, seeds: int, episodes: int,
-                our_conventions: bool = False) -> dict[str, Any]:
+def run_in_peer(
+    peer: PeerSimulator, name: str, robot_model: str, seeds: int, episodes: int, our_conventions: bool = False
+) -> dict[str, Any]:
     """Success, collision and timeout rates (%), mean return and steps of ``name`` in their evaluation
     loop; with ``our_conventions`` a unicycle sees their observation as our world reports it
     (:func:`with_our_conventions`)."""
@@ -118,23 +121,36 @@ def run_in_peer(peer: PeerSimulator, name: str, robot_model: str, seeds: int, ep
                 lengths.append(steps)
             done_episodes = (i + 1) * episodes
             rate = done_episodes / (time.perf_counter() - start)
-            print(f"  theirs: {done_episodes}/{total} episodes, {rate:.1f} episodes/s, "
-                  f"ETA {(total - done_episodes) / rate:.0f} s", flush=True)
+            print(
+                f"  theirs: {done_episodes}/{total} episodes, {rate:.1f} episodes/s, "
+                f"ETA {(total - done_episodes) / rate:.0f} s",
+                flush=True,
+            )
     finally:
         env.close()
-    return {**{f"{k}_rate": 100.0 * v / total for k, v in outcomes.items()}, "avg_return": float(np.mean(returns)),
-            "episode_steps": float(np.mean(lengths)), "episodes": total, "wall_seconds": time.perf_counter() - start}
+    return {
+        **{f"{k}_rate": 100.0 * v / total for k, v in outcomes.items()},
+        "avg_return": float(np.mean(returns)),
+        "episode_steps": float(np.mean(lengths)),
+        "episodes": total,
+        "wall_seconds": time.perf_counter() - start,
+    }
 
 
 def run_in_ours(name: str, robot_model: str, seeds: int, episodes: int) -> dict[str, Any]:
     """The same rates in our world with our protocol (seeds from 1000)."""
     start = time.perf_counter()
-    result = evaluate(name, seeds=seeds, episodes=episodes, first_seed=OUR_FIRST_SEED, robot_model=robot_model,
-                      **OUR_WORLD)
+    result = evaluate(
+        name, seeds=seeds, episodes=episodes, first_seed=OUR_FIRST_SEED, robot_model=robot_model, **OUR_WORLD
+    )
     summary = result["summary"]
-    return {**{key: summary[key]["mean"] for key in ("success_rate", "collision_rate", "timeout_rate")},
-            "avg_return": summary["avg_return"]["mean"], "episodes": seeds * episodes,
-            "world": result["world"], "wall_seconds": time.perf_counter() - start}
+    return {
+        **{key: summary[key]["mean"] for key in ("success_rate", "collision_rate", "timeout_rate")},
+        "avg_return": summary["avg_return"]["mean"],
+        "episodes": seeds * episodes,
+        "world": result["world"],
+        "wall_seconds": time.perf_counter() - start,
+    }
 
 
 def entry_key(name: str, robot_model: str, seeds: int, episodes: int, our_conventions: bool = False) -> str:
@@ -143,8 +159,10 @@ def entry_key(name: str, robot_model: str, seeds: int, episodes: int, our_conven
 
 def table(entries: dict[str, dict[str, Any]]) -> str:
     """Markdown: SR (%) of each entry in our world and theirs, and theirs minus ours."""
-    lines = ["| controller | robot | ours SR | theirs SR | theirs − ours ± SE | ours CR | theirs CR | episodes |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| controller | robot | ours SR | theirs SR | theirs − ours ± SE | ours CR | theirs CR | episodes |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for entry in entries.values():
         ours, theirs = entry["ours"], entry["theirs"]
         name = os.path.basename(entry["controller"]).removesuffix(".pt")
@@ -154,31 +172,47 @@ def table(entries: dict[str, dict[str, Any]]) -> str:
         n = entry["seeds"] * entry["episodes"]
         p, q = ours["success_rate"] / 100, theirs["success_rate"] / 100
         se = 100 * ((p * (1 - p) + q * (1 - q)) / n) ** 0.5
-        lines.append(f"| {name} | {entry['robot_model']} | {ours['success_rate']:.1f} | {theirs['success_rate']:.1f} "
-                     f"| {theirs['success_rate'] - ours['success_rate']:+.1f} ± {se:.1f} | "
-                     f"{ours['collision_rate']:.1f} | {theirs['collision_rate']:.1f} | {entry['seeds']} x "
-                     f"{entry['episodes']} |")
+        lines.append(
+            f"| {name} | {entry['robot_model']} | {ours['success_rate']:.1f} | {theirs['success_rate']:.1f} "
+            f"| {theirs['success_rate'] - ours['success_rate']:+.1f} ± {se:.1f} | "
+            f"{ours['collision_rate']:.1f} | {theirs['collision_rate']:.1f} | {entry['seeds']} x "
+            f"{entry['episodes']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser(__doc__, world_options=False)
     parser.add_argument("--peer-repo", required=True, help="a clone of the authors' repository")
-    parser.add_argument("--controllers", nargs="+", metavar="NAME",
-                        help="controllers or policy files (default: the optimisation rows of Table I and every "
-                             f"shipped policy under {SHIPPED_POLICIES} of each robot model)")
+    parser.add_argument(
+        "--controllers",
+        nargs="+",
+        metavar="NAME",
+        help="controllers or policy files (default: the optimisation rows of Table I and every "
+        f"shipped policy under {SHIPPED_POLICIES} of each robot model)",
+    )
     parser.add_argument("--robot-models", nargs="+", choices=PEER_ROBOT_MODELS, default=list(PEER_ROBOT_MODELS))
-    parser.add_argument("--seeds", type=positive_int, default=len(PEER_EVAL_SEEDS),
-                        help=f"evaluation seeds in each simulator, at most {len(PEER_EVAL_SEEDS)} (theirs: 100, 200, "
-                             "...; ours: 1000, 1001, ...)")
+    parser.add_argument(
+        "--seeds",
+        type=positive_int,
+        default=len(PEER_EVAL_SEEDS),
+        help=f"evaluation seeds in each simulator, at most {len(PEER_EVAL_SEEDS)} (theirs: 100, 200, "
+        "...; ours: 1000, 1001, ...)",
+    )
     parser.add_argument("--episodes", type=positive_int, default=50, help="episodes per seed")
-    parser.add_argument("--out", default=os.path.join("results", "cross_check.json"),
-                        help="results file: entries in it are kept and not re-run")
+    parser.add_argument(
+        "--out",
+        default=os.path.join("results", "cross_check.json"),
+        help="results file: entries in it are kept and not re-run",
+    )
     parser.add_argument("--table", help="also write the markdown table here")
-    parser.add_argument("--our-conventions", action="store_true",
-                        help="a diagnostic: in their simulator, hand a unicycle controller their observation with our "
-                             "world's conventions (heading wrapped into [-pi, pi), velocity along the heading it moved "
-                             "with), to measure what their two conventions cost a policy trained in ours")
+    parser.add_argument(
+        "--our-conventions",
+        action="store_true",
+        help="a diagnostic: in their simulator, hand a unicycle controller their observation with our "
+        "world's conventions (heading wrapped into [-pi, pi), velocity along the heading it moved "
+        "with), to measure what their two conventions cost a policy trained in ours",
+    )
     args = parser.parse_args(argv)
     if args.seeds > len(PEER_EVAL_SEEDS):
         parser.error(f"--seeds must be at most {len(PEER_EVAL_SEEDS)} (their evaluation seeds), got {args.seeds}")
@@ -196,8 +230,10 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, KeyError, TypeError) as error:
             parser.error(f"--out {args.out} is not a cross-check results file ({error}); name another file")
         if saved.get("peer_commit") != peer.commit:
-            parser.error(f"--out {args.out} holds results of peer commit {saved.get('peer_commit')}, the clone is at "
-                         f"{peer.commit}; name another file")
+            parser.error(
+                f"--out {args.out} holds results of peer commit {saved.get('peer_commit')}, the clone is at "
+                f"{peer.commit}; name another file"
+            )
 
     todo = [(name, model) for model in args.robot_models for name in (args.controllers or default_controllers(model))]
     for i, (name, model) in enumerate(todo):
@@ -212,12 +248,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  skipped: {error}", file=sys.stderr)
             continue
         ours = run_in_ours(name, model, args.seeds, args.episodes)
-        entries[key] = {"controller": name, "robot_model": model, "seeds": args.seeds, "episodes": args.episodes,
-                        "our_conventions": args.our_conventions, "ours": ours, "theirs": theirs}
+        entries[key] = {
+            "controller": name,
+            "robot_model": model,
+            "seeds": args.seeds,
+            "episodes": args.episodes,
+            "our_conventions": args.our_conventions,
+            "ours": ours,
+            "theirs": theirs,
+        }
         print(f"  SR ours {ours['success_rate']:.1f} %, theirs {theirs['success_rate']:.1f} %", flush=True)
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        write_json_file({"peer_repository": PEER_REPOSITORY,
-                         "peer_commit": peer.commit, "entries": entries}, args.out, indent=1)
+        write_json_file(
+            {"peer_repository": PEER_REPOSITORY, "peer_commit": peer.commit, "entries": entries}, args.out, indent=1
+        )
     text = table(entries)
     print(text)
     if args.table:

@@ -31,16 +31,19 @@ def check_peer_repo(repo: str | Path) -> Path:
     """``repo`` resolved, or ValueError naming it when it is not a clone of the authors' repository."""
     path = Path(repo).expanduser().resolve()
     if not (path / "crowd_sim" / "env" / "social_nav_var_num.py").is_file() or not (path / "config").is_dir():
-        raise ValueError(f"--peer-repo {repo} is not a clone of {PEER_REPOSITORY}: it has no "
-                         "crowd_sim/env/social_nav_var_num.py and config/")
+        raise ValueError(
+            f"--peer-repo {repo} is not a clone of {PEER_REPOSITORY}: it has no "
+            "crowd_sim/env/social_nav_var_num.py and config/"
+        )
     return path
 
 
 def peer_commit(repo: Path) -> str | None:
     """The clone's commit (None when it is not a git checkout)."""
     try:
-        return subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return None
 
@@ -59,8 +62,10 @@ class PeerSimulator:
             from crowd_sim.utils import build_env, resolve_env_name
             from omegaconf import OmegaConf
         except ImportError as error:
-            raise ImportError(f"the authors' simulator needs {error.name}: run this with a Python that has their "
-                              f"dependencies (pip install {PEER_DEPENDENCIES})") from error
+            raise ImportError(
+                f"the authors' simulator needs {error.name}: run this with a Python that has their "
+                f"dependencies (pip install {PEER_DEPENDENCIES})"
+            ) from error
         self._hydra, self._build_env, self._resolve_env_name = hydra, build_env, resolve_env_name
         # their config.yaml uses a ${math:...} resolver that their entry points register (it evaluates the
         # expressions of their own config files, which the user chose to run by naming the clone)

@@ -47,8 +47,17 @@ from peer_sim import PeerSimulator  # scripts/peer_sim.py, beside this script
 SEEDS = (100, 200, 300, 400, 500)
 MAX_STEPS = 400
 ACTION_KINDS = ("goal", "saturate", "random", "stay")
-CRAFTED_CASES = ("success", "collision", "discomfort", "timeout", "timeout_collision", "robot_wall", "human_wall",
-                 "human_near_goal", "heading_wrap")
+CRAFTED_CASES = (
+    "success",
+    "collision",
+    "discomfort",
+    "timeout",
+    "timeout_collision",
+    "robot_wall",
+    "human_wall",
+    "human_near_goal",
+    "heading_wrap",
+)
 #: The per-axis wall of their env, 6 sqrt(2) + 2 (``social_nav.py``), less a margin for float32 rounding.
 WALL = 10.485
 
@@ -105,8 +114,17 @@ class Recorder:
         return env
 
     @staticmethod
-    def set_env_state(env: Any, robot_pos=None, theta=None, goal=None, human_pos=None, human_vel=None,
-                      human_goals=None, human_vmax=None, step: int | None = None) -> None:
+    def set_env_state(
+        env: Any,
+        robot_pos=None,
+        theta=None,
+        goal=None,
+        human_pos=None,
+        human_vel=None,
+        human_goals=None,
+        human_vmax=None,
+        step: int | None = None,
+    ) -> None:
         """Write a float32-representable state into their env, laid out as their own step leaves it
         (``None`` keeps the current value, rounded to float32)."""
         rp = f32(env.robot_pos if robot_pos is None else robot_pos)
@@ -133,11 +151,16 @@ class Recorder:
         """Step once and store the row; returns their ``terminated``."""
         action = np.asarray(action, np.float32)
         # np.array copies: robot_pos aliases the robot's state, which the step changes in place
-        pre = dict(robot_pos=np.array(env.robot_pos, np.float32), robot_vel=np.array(env.robot_vel, np.float32),
-                   theta=np.float32(env.robot_theta), goal=np.array(env.goal_pos, np.float32),
-                   human_pos=np.array(env.human_positions, np.float32),
-                   human_vel=np.array(env.human_vels, np.float32),
-                   human_vmax=np.array(env.human_vmaxs, np.float32), step=np.int16(env.current_step))
+        pre = dict(
+            robot_pos=np.array(env.robot_pos, np.float32),
+            robot_vel=np.array(env.robot_vel, np.float32),
+            theta=np.float32(env.robot_theta),
+            goal=np.array(env.goal_pos, np.float32),
+            human_pos=np.array(env.human_positions, np.float32),
+            human_vel=np.array(env.human_vels, np.float32),
+            human_vmax=np.array(env.human_vmaxs, np.float32),
+            step=np.int16(env.current_step),
+        )
         self.tap.clear()
         obs, reward, terminated, _, info = env.step(action)
         for key, value in pre.items():
@@ -207,8 +230,10 @@ def crafted(env: Any, robot: str, case: str, rng: np.random.Generator) -> tuple[
     if case == "timeout":  # standing, then moving at the timeout step (its progress reward differs, #3)
         return dict(step=398), [np.zeros(2), action_for(env, robot, "goal", rng)]
     if case == "robot_wall":
-        return (dict(robot_pos=[10.42, 0.0], theta=0.3) if uni else dict(robot_pos=[10.42, 10.42]),
-                [np.array([1.5, 0.0]) if uni else np.array([30.0, 30.0])] * 2)
+        return (
+            dict(robot_pos=[10.42, 0.0], theta=0.3) if uni else dict(robot_pos=[10.42, 10.42]),
+            [np.array([1.5, 0.0]) if uni else np.array([30.0, 30.0])] * 2,
+        )
     if case == "human_wall":
         hp[0], hp[1] = [10.45, 0.0], [10.15, 0.0]
         hg[0], hg[1] = [-8.0, 0.5], [-8.0, -0.5]
@@ -253,8 +278,9 @@ def record_all(recorder: Recorder, seeds: tuple[int, ...] = SEEDS) -> dict[str, 
                 overrides, actions = crafted(env, robot, case, rng)
                 recorder.set_env_state(env, **overrides)
                 for t, action in enumerate(actions):
-                    if recorder.record(env, action, meta(seed=np.int16(seed), t=np.int16(t), kind="crafted",
-                                                         case=case)):
+                    if recorder.record(
+                        env, action, meta(seed=np.int16(seed), t=np.int16(t), kind="crafted", case=case)
+                    ):
                         break
             env.close()
     return {key: np.stack(values) for key, values in recorder.rows.items()}
@@ -287,12 +313,17 @@ def main(argv: list[str] | None = None) -> None:
     d = record_all(recorder)
     keep = np.ones(len(d["reward"]), bool) if args.all else select_rows(d)
     out = {key: value[keep] for key, value in d.items()}
-    out.update(commit=np.array(commit), numpy_version=np.array(np.__version__),
-               gymnasium_version=np.array(gymnasium.__version__))
+    out.update(
+        commit=np.array(commit),
+        numpy_version=np.array(np.__version__),
+        gymnasium_version=np.array(gymnasium.__version__),
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(args.out, **out)
-    print(f"{keep.sum()} of {keep.size} transitions, peer commit {commit}, numpy {np.__version__}, "
-          f"gymnasium {gymnasium.__version__} -> {args.out} ({args.out.stat().st_size} bytes)")
+    print(
+        f"{keep.sum()} of {keep.size} transitions, peer commit {commit}, numpy {np.__version__}, "
+        f"gymnasium {gymnasium.__version__} -> {args.out} ({args.out.stat().st_size} bytes)"
+    )
 
 
 if __name__ == "__main__":

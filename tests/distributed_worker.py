@@ -21,8 +21,13 @@ from marl_crowd.distributed import current_launch
 
 
 def state(runner: training.CrowdRunner, env: training.CrowdVecEnv) -> dict:
-    return {**runner.alg.save(), "learning_rate": runner.alg.learning_rate, "iter": runner.current_learning_iteration,
-            "num_envs": env.num_envs, "threads": torch.get_num_threads()}
+    return {
+        **runner.alg.save(),
+        "learning_rate": runner.alg.learning_rate,
+        "iter": runner.current_learning_iteration,
+        "num_envs": env.num_envs,
+        "threads": torch.get_num_threads(),
+    }
 
 
 def main() -> None:

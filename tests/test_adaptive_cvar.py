@@ -24,8 +24,9 @@ MODELS = ("single_integrator", "unicycle")
 
 def crowd_scenes(model, barrier="distance", worlds=96, steps=60, seed=3, pedestrians=30, **world_options):
     """Observations of real crowd scenes (K = 3 slots), as the adaptive controller drives through them."""
-    world = marl_crowd.make_world(worlds, seed=seed, robot_model=model, num_obstacles=3, num_pedestrians=pedestrians,
-                                  **world_options)
+    world = marl_crowd.make_world(
+        worlds, seed=seed, robot_model=model, num_obstacles=3, num_pedestrians=pedestrians, **world_options
+    )
     context = controller_context(world)
     controller = AdaptiveCVaRGoalSeeking(context, barrier=barrier)
     obs = world.reset()
@@ -80,8 +81,9 @@ def test_robot_slots_take_the_robots_gmm_as_in_cvar_bf_qp():
     """With other robots in their own slots (predicted by the tighter robot GMM), the chosen grid value's
     control is still that single CVaR-BF-QP's, bit for bit -- so both layers model robots alike."""
     tighter_than_pedestrians = 0
-    for obs, u, controller, context in crowd_scenes("single_integrator", worlds=24, steps=40, num_robots=3,
-                                                    num_robot_obstacles=1, robot_gmm_stds=(0.01, 0.02, 0.02)):
+    for obs, u, controller, context in crowd_scenes(
+        "single_integrator", worlds=24, steps=40, num_robots=3, num_robot_obstacles=1, robot_gmm_stds=(0.01, 0.02, 0.02)
+    ):
         singles = [FilteredGoalSeeking(context, beta=b) for b in DEFAULT_BETA_GRID]
         controls = torch.stack([single(obs) for single in singles], 1)
         assert torch.equal(u, controls[torch.arange(obs.shape[0]), controller.grid_index])
@@ -95,8 +97,9 @@ def test_collision_cone_grid_matches_one_solve_per_beta(model):
     singles = None
     for obs, u, controller, context in crowd_scenes(model, barrier="collision_cone", worlds=64, steps=50, seed=5):
         if singles is None:
-            singles = [AdaptiveCVaRGoalSeeking(context, barrier="collision_cone", beta_grid=(b,))
-                       for b in DEFAULT_BETA_GRID]
+            singles = [
+                AdaptiveCVaRGoalSeeking(context, barrier="collision_cone", beta_grid=(b,)) for b in DEFAULT_BETA_GRID
+            ]
         controls = torch.stack([single(obs) for single in singles], 1)
         feasible = torch.stack([~single.safety_pass.infeasible for single in singles], 1)
         expected = first_feasible(feasible)
@@ -129,17 +132,27 @@ def test_collision_cone_barrier_value_and_gradient():
     value, grad = collision_cone_barrier(point, obstacles, radius, v_r, v_o, rate=10.0, speed=1.3)
     for b in range(B):
         for k in range(K):
-            expected = their_h_dist_cone(point[b].tolist(), obstacles[b, k].tolist(), v_r[b].tolist(),
-                                         v_o[b, k].tolist(), radius[b, k].item(), v_obs_est=1.3)
+            expected = their_h_dist_cone(
+                point[b].tolist(),
+                obstacles[b, k].tolist(),
+                v_r[b].tolist(),
+                v_o[b, k].tolist(),
+                radius[b, k].item(),
+                v_obs_est=1.3,
+            )
             assert value[b, k].item() == pytest.approx(expected, rel=1e-12, abs=1e-12)
     # the gradient in p (velocities held): autograd of the value
     p = point.clone().requires_grad_(True)
     auto = torch.autograd.grad(collision_cone_barrier(p, obstacles, radius, v_r, v_o, 10.0, 1.3)[0].sum(), p)[0]
     ok = torch.ones(B, K, dtype=torch.bool)
     ok[0, 0] = False  # at the clamp the gradient of the cosine is 0 by definition
-    per_obstacle = torch.stack([torch.autograd.grad(collision_cone_barrier(p, obstacles, radius, v_r, v_o, 10.0,
-                                                                           1.3)[0][:, k].sum(), p)[0]
-                                for k in range(K)], 1)
+    per_obstacle = torch.stack(
+        [
+            torch.autograd.grad(collision_cone_barrier(p, obstacles, radius, v_r, v_o, 10.0, 1.3)[0][:, k].sum(), p)[0]
+            for k in range(K)
+        ],
+        1,
+    )
     assert torch.allclose(grad[ok], per_obstacle[ok], atol=1e-10)
     assert torch.allclose(auto, per_obstacle.sum(1))
     # a standing obstacle is the distance barrier

@@ -47,10 +47,14 @@ def test_per_obstacle_gains_equal_to_alpha_give_the_scalar_rows_bit_for_bit(dtyp
     beta = torch.full(mask.shape, 0.1, dtype=dtype)
     gains = torch.full(mask.shape, DEFAULT_ALPHA, dtype=dtype)
     for scalar, tensor in [
-        (cbf_barrier_rows(point, g, pos, radius, vel, mask=mask),
-         cbf_barrier_rows(point, g, pos, radius, vel, mask=mask, alpha=gains)),
-        (cvar_barrier_rows(point, g, pos, radius, gmm, beta, mask=mask),
-         cvar_barrier_rows(point, g, pos, radius, gmm, beta, mask=mask, alpha=gains)),
+        (
+            cbf_barrier_rows(point, g, pos, radius, vel, mask=mask),
+            cbf_barrier_rows(point, g, pos, radius, vel, mask=mask, alpha=gains),
+        ),
+        (
+            cvar_barrier_rows(point, g, pos, radius, gmm, beta, mask=mask),
+            cvar_barrier_rows(point, g, pos, radius, gmm, beta, mask=mask, alpha=gains),
+        ),
     ]:
         assert all(torch.equal(a, b) for a, b in zip(scalar, tensor))
 
@@ -63,8 +67,9 @@ def test_each_row_takes_its_own_obstacles_gain():
     G, h = cbf_barrier_rows(point, g, pos, radius, vel, mask=mask, alpha=gains)
     for i in range(3):
         one = slice(i, i + 1)
-        G_i, h_i = cbf_barrier_rows(point, g, pos[:, one], radius[:, one], vel[:, one], mask=mask[:, one],
-                                    alpha=float(gains[0, i]))
+        G_i, h_i = cbf_barrier_rows(
+            point, g, pos[:, one], radius[:, one], vel[:, one], mask=mask[:, one], alpha=float(gains[0, i])
+        )
         torch.testing.assert_close(G[:, one], G_i, rtol=0, atol=0)
         torch.testing.assert_close(h[:, one], h_i, rtol=1e-15, atol=1e-15)
 
@@ -72,9 +77,11 @@ def test_each_row_takes_its_own_obstacles_gain():
 def test_bad_gains_are_refused():
     state, pos, vel, radius, mask = scene(k=2)
     point, g = control_point(state, "single_integrator")
-    for bad, match in [(torch.ones(5, 3, dtype=F64), r"alpha must be a number or have shape \(5, 2\)"),
-                       (torch.tensor([[1.0, 0.0]], dtype=F64).expand(5, 2), "alpha must be finite and > 0"),
-                       (torch.tensor([[1.0, math.nan]], dtype=F64).expand(5, 2), "alpha must be finite and > 0")]:
+    for bad, match in [
+        (torch.ones(5, 3, dtype=F64), r"alpha must be a number or have shape \(5, 2\)"),
+        (torch.tensor([[1.0, 0.0]], dtype=F64).expand(5, 2), "alpha must be finite and > 0"),
+        (torch.tensor([[1.0, math.nan]], dtype=F64).expand(5, 2), "alpha must be finite and > 0"),
+    ]:
         with pytest.raises(ValueError, match=match):
             cbf_barrier_rows(point, g, pos, radius, vel, mask=mask, alpha=bad)
 

@@ -36,8 +36,14 @@ def test_bad_input_is_one_error_line_before_any_work(tmp_path, script, args, nam
     cache = tmp_path / "numba_cache"
     cache.mkdir()
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "MARL_CROWD_THREADS": "1"}
-    proc = subprocess.run([sys.executable, str(SCRIPTS / f"{script}.py"), *args], capture_output=True, text=True,
-                          env=env, cwd=tmp_path, timeout=120)  # a hang guard, not a timing
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPTS / f"{script}.py"), *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+    )  # a hang guard, not a timing
     assert proc.returncode == 2, proc.stderr
     errors = [line for line in proc.stderr.splitlines() if "error:" in line]
     assert len(errors) == 1 and "Traceback" not in proc.stderr, proc.stderr

@@ -2,8 +2,18 @@
 
 import pytest
 
-SCRIPTS = ("rollout", "evaluate", "view", "train", "plot_training", "train_pedestrians", "train_predictor",
-           "train_pedestrians_rl", "reproduce", "export_onnx")
+SCRIPTS = (
+    "rollout",
+    "evaluate",
+    "view",
+    "train",
+    "plot_training",
+    "train_pedestrians",
+    "train_predictor",
+    "train_pedestrians_rl",
+    "reproduce",
+    "export_onnx",
+)
 
 
 def run_failing(command, capsys, name, argv):
@@ -19,9 +29,13 @@ def run_failing(command, capsys, name, argv):
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_unknown_and_abbreviated_options_are_errors(command, capsys, name):
-    positional = {"evaluate": ["goal_seeking"], "plot_training": ["some_run"],
-                  "train_pedestrians": ["--out", "never_written.pt"],
-                  "train_pedestrians_rl": ["--out", "never_written.pt"], "export_onnx": ["policy.pt"]}.get(name, [])
+    positional = {
+        "evaluate": ["goal_seeking"],
+        "plot_training": ["some_run"],
+        "train_pedestrians": ["--out", "never_written.pt"],
+        "train_pedestrians_rl": ["--out", "never_written.pt"],
+        "export_onnx": ["policy.pt"],
+    }.get(name, [])
     line = run_failing(command, capsys, name, [*positional, "--no-such-option", "1"])
     assert "--no-such-option" in line
     line = run_failing(command, capsys, name, [*positional, "--overwr"])  # a prefix of --overwrite
@@ -48,8 +62,9 @@ def test_bad_controllers_are_one_line(command, capsys, name, tmp_path):
 
 
 def test_evaluate_checks_every_controller_before_the_first_episode(command, capsys, tmp_path):
-    line = run_failing(command, capsys, "evaluate", ["goal_seeking", "cvar_bf_qp", "nope",
-                                                         "--out-dir", str(tmp_path / "out")])
+    line = run_failing(
+        command, capsys, "evaluate", ["goal_seeking", "cvar_bf_qp", "nope", "--out-dir", str(tmp_path / "out")]
+    )
     assert "'nope'" in line and not (tmp_path / "out" / "metrics.md").exists()
 
 
@@ -94,12 +109,18 @@ def test_evaluate_setup_errors_are_one_line_and_leave_no_out_dir(command, capsys
     if case == "device" and torch.cuda.is_available():
         pytest.skip("this machine has a CUDA device")
     out = tmp_path / "new" / "eval"
-    argv = {"device": ["goal_seeking", "--device", "cuda"], "v_max": ["goal_seeking", "--v-max", "inf"],
-            "misfit": [shipped_policy_with(tmp_path, "misfit.pt", _misfit)],
-            "nan_weights": [shipped_policy_with(tmp_path, "nan.pt", _nan_weight)]}[case]
-    line = run_failing(command, capsys, "evaluate", [*argv, "--seeds", "1", "--episodes", "4", "--out-dir",
-                                                         str(out)])
-    expected = {"device": ["device 'cuda' is not available"], "v_max": ["v_max", "inf"],
-                "misfit": ["misfit.pt is not a readable robot policy"], "nan_weights": ["nan.pt", "NaN"]}[case]
+    argv = {
+        "device": ["goal_seeking", "--device", "cuda"],
+        "v_max": ["goal_seeking", "--v-max", "inf"],
+        "misfit": [shipped_policy_with(tmp_path, "misfit.pt", _misfit)],
+        "nan_weights": [shipped_policy_with(tmp_path, "nan.pt", _nan_weight)],
+    }[case]
+    line = run_failing(command, capsys, "evaluate", [*argv, "--seeds", "1", "--episodes", "4", "--out-dir", str(out)])
+    expected = {
+        "device": ["device 'cuda' is not available"],
+        "v_max": ["v_max", "inf"],
+        "misfit": ["misfit.pt is not a readable robot policy"],
+        "nan_weights": ["nan.pt", "NaN"],
+    }[case]
     assert all(text in line for text in expected), line
     assert not (tmp_path / "new").exists()  # checked before any folder was made

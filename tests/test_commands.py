@@ -20,10 +20,20 @@ def metrics_table(out: str) -> list[str]:
 
 
 def test_the_script_and_the_command_print_the_same_metrics():
-    script = subprocess.run([sys.executable, str(ROOT / "scripts" / "rollout.py"), *ROLLOUT], capture_output=True,
-                            text=True, timeout=300, check=True)
-    command = subprocess.run([sys.executable, "-m", "marl_crowd", "rollout", *ROLLOUT], capture_output=True,
-                             text=True, timeout=300, check=True)
+    script = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "rollout.py"), *ROLLOUT],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    command = subprocess.run(
+        [sys.executable, "-m", "marl_crowd", "rollout", *ROLLOUT],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
     assert len(metrics_table(script.stdout)) > 2
     assert metrics_table(script.stdout) == metrics_table(command.stdout)
     assert script.stdout.splitlines()[0] == command.stdout.splitlines()[0]  # what ran, seed 3
@@ -44,8 +54,9 @@ def test_every_command_has_a_script_and_a_line_in_the_help(capsys):
         assert (ROOT / "marl_crowd" / "commands" / f"{module}.py").is_file()
 
 
-@pytest.mark.parametrize("argv, allowed", [(["nope"], commands.COMMANDS), (["bench", "nope"], commands.BENCHES),
-                                           ([], commands.COMMANDS)])
+@pytest.mark.parametrize(
+    "argv, allowed", [(["nope"], commands.COMMANDS), (["bench", "nope"], commands.BENCHES), ([], commands.COMMANDS)]
+)
 def test_an_unknown_or_missing_command_is_one_line_naming_the_allowed_ones(capsys, argv, allowed):
     with pytest.raises(SystemExit) as exit_:
         commands.main(argv)

@@ -25,40 +25,57 @@ from marl_crowd.config import (
 from marl_crowd.scenarios import SCENARIOS
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"pedestrian_radius": -0.1}, r"pedestrian_radius must be a number > 0"),
-    ({"robot_radius": 0.0}, r"robot_radius must be a number > 0"),
-    ({"gmm_weights": (0.5, 0.2, 0.2)}, r"gmm_weights must be summing to 1"),
-    ({"gmm_weights": (1.2, -0.1, -0.1)}, r"gmm_weights must be non-negative"),
-    ({"gmm_stds": (0.1, 0.2)}, r"gmm_stds must be 3 finite numbers"),
-    ({"num_pedestrians": 400}, r"^num_pedestrians=400 with pedestrian_radius=0.4 does not fit .* at most \d+ "),
-    ({"num_pedestrians": 60, "pedestrian_radius": 0.5}, r"does not fit the arena \(arena_size=12.0 m\)"),
-    ({"num_pedestrians": -1},
-     r"^num_pedestrians must be an integer >= 0, got -1 \(WorldConfig field pedestrians.num\)$"),
-    ({"scenario": "maze"}, r"scenario must be one of \['circle_crossing', 'circle_swap', 'paper', 'random', "
-                           r"'square_crossing', 'square_swap'\]"),
-    ({"reward_set": "paper_book"}, r"reward_set must be one of \('paper_text', 'paper_code'\)"),
-    ({"wall_half_extent": 0.0}, r"wall_half_extent must be None \(the scenario's rule\) or a number > 0 metres"),
-    ({"pedestrian_policy": "zombie"}, r"pedestrian_policy: unknown policy 'zombie'; use one of .*'external'.*'sfm'"),
-    ({"pedestrian_policy": {"sfm": 0.5, "orca": 0.4}}, r"pedestrian_policy: mixture fractions must sum to 1"),
-    ({"pedestrian_policy": {"sfm": 1.5}}, r"pedestrian_policy: the fraction of 'sfm' must be in \[0, 1\]"),
-    ({"pedestrian_policy": ["sfm", "orca"]}, r"pedestrian_policy: 2 names for 20 pedestrians"),
-    ({"pedestrian_policy": "missing/peds.pt"}, r"pedestrian_policy: no learned-pedestrian checkpoint"),
-    ({"robot_model": "car"}, r"robot_model must be one of \('single_integrator', 'unicycle'\)"),
-    ({"num_robots": 0}, r"num_robots must be an integer >= 1"),
-    ({"max_steps": 0}, r"max_steps must be an integer >= 1"),
-    ({"dt": -0.1}, r"dt must be a number > 0"),
-    ({"pedestrian_speed_range": (1.5, 0.5)}, r"pedestrian_speed_range must be"),
-    ({"num_obstacles": 0}, r"num_obstacles must be an integer >= 1"),
-    ({"sensing_radius": 0}, r"sensing_radius must be a number > 0"),
-    ({"observation_frame": "polar"}, r"observation_frame must be one of"),
-    ({"sfm_b": 0.0}, r"sfm_b: SocialForceConfig.b must be > 0"),
-    ({"min_start_goal_distance": 20.0}, r"min_start_goal_distance must be < 0.9 x the arena diagonal"),
-    ({"arena_size": 5.0}, r"min_start_goal_distance must be < 0.9 x the arena diagonal \(6.36 m with arena_size=5.0\)"),
-    ({"discount": 1.5}, r"discount must be a number in \(0, 1\]"),
-    ({"robot_heading": "compass"}, r"^robot_heading must be one of \('velocity', 'code'\) .*got 'compass' "
-                                   r"\(WorldConfig field robot.heading\)$"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"pedestrian_radius": -0.1}, r"pedestrian_radius must be a number > 0"),
+        ({"robot_radius": 0.0}, r"robot_radius must be a number > 0"),
+        ({"gmm_weights": (0.5, 0.2, 0.2)}, r"gmm_weights must be summing to 1"),
+        ({"gmm_weights": (1.2, -0.1, -0.1)}, r"gmm_weights must be non-negative"),
+        ({"gmm_stds": (0.1, 0.2)}, r"gmm_stds must be 3 finite numbers"),
+        ({"num_pedestrians": 400}, r"^num_pedestrians=400 with pedestrian_radius=0.4 does not fit .* at most \d+ "),
+        ({"num_pedestrians": 60, "pedestrian_radius": 0.5}, r"does not fit the arena \(arena_size=12.0 m\)"),
+        (
+            {"num_pedestrians": -1},
+            r"^num_pedestrians must be an integer >= 0, got -1 \(WorldConfig field pedestrians.num\)$",
+        ),
+        (
+            {"scenario": "maze"},
+            r"scenario must be one of \['circle_crossing', 'circle_swap', 'paper', 'random', "
+            r"'square_crossing', 'square_swap'\]",
+        ),
+        ({"reward_set": "paper_book"}, r"reward_set must be one of \('paper_text', 'paper_code'\)"),
+        ({"wall_half_extent": 0.0}, r"wall_half_extent must be None \(the scenario's rule\) or a number > 0 metres"),
+        (
+            {"pedestrian_policy": "zombie"},
+            r"pedestrian_policy: unknown policy 'zombie'; use one of .*'external'.*'sfm'",
+        ),
+        ({"pedestrian_policy": {"sfm": 0.5, "orca": 0.4}}, r"pedestrian_policy: mixture fractions must sum to 1"),
+        ({"pedestrian_policy": {"sfm": 1.5}}, r"pedestrian_policy: the fraction of 'sfm' must be in \[0, 1\]"),
+        ({"pedestrian_policy": ["sfm", "orca"]}, r"pedestrian_policy: 2 names for 20 pedestrians"),
+        ({"pedestrian_policy": "missing/peds.pt"}, r"pedestrian_policy: no learned-pedestrian checkpoint"),
+        ({"robot_model": "car"}, r"robot_model must be one of \('single_integrator', 'unicycle'\)"),
+        ({"num_robots": 0}, r"num_robots must be an integer >= 1"),
+        ({"max_steps": 0}, r"max_steps must be an integer >= 1"),
+        ({"dt": -0.1}, r"dt must be a number > 0"),
+        ({"pedestrian_speed_range": (1.5, 0.5)}, r"pedestrian_speed_range must be"),
+        ({"num_obstacles": 0}, r"num_obstacles must be an integer >= 1"),
+        ({"sensing_radius": 0}, r"sensing_radius must be a number > 0"),
+        ({"observation_frame": "polar"}, r"observation_frame must be one of"),
+        ({"sfm_b": 0.0}, r"sfm_b: SocialForceConfig.b must be > 0"),
+        ({"min_start_goal_distance": 20.0}, r"min_start_goal_distance must be < 0.9 x the arena diagonal"),
+        (
+            {"arena_size": 5.0},
+            r"min_start_goal_distance must be < 0.9 x the arena diagonal \(6.36 m with arena_size=5.0\)",
+        ),
+        ({"discount": 1.5}, r"discount must be a number in \(0, 1\]"),
+        (
+            {"robot_heading": "compass"},
+            r"^robot_heading must be one of \('velocity', 'code'\) .*got 'compass' "
+            r"\(WorldConfig field robot.heading\)$",
+        ),
+    ],
+)
 def test_bad_values_name_the_option(kwargs, message):
     with pytest.raises(ValueError, match=message):
         world_config(**kwargs)
@@ -68,26 +85,71 @@ def test_bad_values_name_the_option(kwargs, message):
 
 #: One bad value per flat option.
 BAD_VALUES = {
-    "num_robots": 0, "scenario": "maze", "arena_size": -1.0, "dt": 0.0, "max_steps": 0, "discount": 0.0,
-    "robot_model": "car", "robot_radius": 0.0, "v_max": -1.0, "omega_max": 0.0, "lookahead": -0.1,
-    "goal_tolerance": 0.0, "min_start_goal_distance": -1.0, "robot_heading": "north", "num_pedestrians": -1,
+    "num_robots": 0,
+    "scenario": "maze",
+    "arena_size": -1.0,
+    "dt": 0.0,
+    "max_steps": 0,
+    "discount": 0.0,
+    "robot_model": "car",
+    "robot_radius": 0.0,
+    "v_max": -1.0,
+    "omega_max": 0.0,
+    "lookahead": -0.1,
+    "goal_tolerance": 0.0,
+    "min_start_goal_distance": -1.0,
+    "robot_heading": "north",
+    "num_pedestrians": -1,
     "pedestrian_radius": 0.0,
-    "pedestrian_speed_range": (0.0, 1.0), "pedestrian_policy": "zombie", "pedestrians_react_to_robots": "yes",
-    "sfm_ki": 0.0, "sfm_a": -1.0, "sfm_b": 0.0, "orca_neighbor_dist": 0.0, "orca_max_neighbors": 0,
-    "orca_time_horizon": 0.0, "orca_safety_space": -0.1, "orca_robot_responsibility": 1.5, "motion_noise": "on",
-    "gmm_weights": (0.5, 0.5), "gmm_stds": (0.1, -0.2, 0.2), "gmm_lateral_ratio": -0.3, "reward_scale": 0.0,
-    "rotation_weight": -1.0, "backward_weight": -1.0, "discomfort_distance": -1.0, "discomfort_weight": -1.0,
-    "future_intrusion_steps": -1, "pedestrian_objective": "zombie",
-    "num_obstacles": 0, "sensing_radius": -5.0, "observation_frame": "polar", "pedestrian_neighbors": 0,
-    "wall_half_extent": -1.0, "pedestrian_goal_tolerance": 0.0, "gmm_goal_gate": -1.0,
-    "gmm_clip_to_preferred_speed": "yes", "reward_set": "paper_book", "respawn_robots": "yes", "step_path": "fast",
+    "pedestrian_speed_range": (0.0, 1.0),
+    "pedestrian_policy": "zombie",
+    "pedestrians_react_to_robots": "yes",
+    "sfm_ki": 0.0,
+    "sfm_a": -1.0,
+    "sfm_b": 0.0,
+    "orca_neighbor_dist": 0.0,
+    "orca_max_neighbors": 0,
+    "orca_time_horizon": 0.0,
+    "orca_safety_space": -0.1,
+    "orca_robot_responsibility": 1.5,
+    "motion_noise": "on",
+    "gmm_weights": (0.5, 0.5),
+    "gmm_stds": (0.1, -0.2, 0.2),
+    "gmm_lateral_ratio": -0.3,
+    "reward_scale": 0.0,
+    "rotation_weight": -1.0,
+    "backward_weight": -1.0,
+    "discomfort_distance": -1.0,
+    "discomfort_weight": -1.0,
+    "future_intrusion_steps": -1,
+    "pedestrian_objective": "zombie",
+    "num_obstacles": 0,
+    "sensing_radius": -5.0,
+    "observation_frame": "polar",
+    "pedestrian_neighbors": 0,
+    "wall_half_extent": -1.0,
+    "pedestrian_goal_tolerance": 0.0,
+    "gmm_goal_gate": -1.0,
+    "gmm_clip_to_preferred_speed": "yes",
+    "reward_set": "paper_book",
+    "respawn_robots": "yes",
+    "step_path": "fast",
     "crowd_reset": "sometimes",
-    "num_robot_obstacles": 1, "robot_gmm_weights": (0.5, 0.2, 0.2), "robot_gmm_stds": (0.1, 0.2),
+    "num_robot_obstacles": 1,
+    "robot_gmm_weights": (0.5, 0.2, 0.2),
+    "robot_gmm_stds": (0.1, 0.2),
     "robot_gmm_lateral_ratio": -1.0,
 }
 #: Flat options whose values are strings: a number is their wrong type.
-STRING_OPTIONS = {"scenario", "robot_model", "pedestrian_policy", "observation_frame", "reward_set",
-                  "pedestrian_objective", "robot_heading"}
+STRING_OPTIONS = {
+    "scenario",
+    "robot_model",
+    "pedestrian_policy",
+    "observation_frame",
+    "reward_set",
+    "pedestrian_objective",
+    "robot_heading",
+}
 
 
 def test_every_option_has_a_bad_value():
@@ -116,16 +178,19 @@ def test_a_value_of_the_wrong_type_names_the_option(name):
     assert repr(value) in str(error.value)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"num_pedestrians": "x"}, r"^num_pedestrians must be an integer >= 0, got 'x'"),
-    ({"num_pedestrians": 2.0}, r"^num_pedestrians must be an integer >= 0, got 2.0"),
-    ({"v_max": "fast"}, r"^v_max must be a number > 0 m/s \(finite\), got 'fast'"),
-    ({"sfm_ki": "fast"}, r"^sfm_ki must be a number, got 'fast'"),
-    ({"motion_noise": 1}, r"^motion_noise must be True or False, got 1"),
-    ({"pedestrian_speed_range": 1.0}, r"^pedestrian_speed_range must be \(low, high\) m/s"),
-    ({"pedestrian_policy": 3}, r"^pedestrian_policy: must be a name, a mixture"),
-    ({"scenario": ["random"]}, r"^scenario must be one of"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_pedestrians": "x"}, r"^num_pedestrians must be an integer >= 0, got 'x'"),
+        ({"num_pedestrians": 2.0}, r"^num_pedestrians must be an integer >= 0, got 2.0"),
+        ({"v_max": "fast"}, r"^v_max must be a number > 0 m/s \(finite\), got 'fast'"),
+        ({"sfm_ki": "fast"}, r"^sfm_ki must be a number, got 'fast'"),
+        ({"motion_noise": 1}, r"^motion_noise must be True or False, got 1"),
+        ({"pedestrian_speed_range": 1.0}, r"^pedestrian_speed_range must be \(low, high\) m/s"),
+        ({"pedestrian_policy": 3}, r"^pedestrian_policy: must be a name, a mixture"),
+        ({"scenario": ["random"]}, r"^scenario must be one of"),
+    ],
+)
 def test_wrong_types_are_refused_by_name(kwargs, message):
     with pytest.raises(ValueError, match=message):
         marl_crowd.make_world(1, **kwargs)
@@ -137,8 +202,11 @@ def test_the_typed_config_names_the_dotted_path():
     assert error.value.paths == ("robot.v_max",)
     with pytest.raises(ValueError, match=r"^pedestrians.num=400 with pedestrians.radius=0.4 does not fit"):
         WorldConfig(pedestrians=PedestrianConfig(num=400))
-    with pytest.raises(ValueError, match=r"^robot.min_start_goal_distance must be < 0.9 x the arena diagonal "
-                                         r"\(6.36 m with arena_size=5.0\), got 8.0$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^robot.min_start_goal_distance must be < 0.9 x the arena diagonal "
+        r"\(6.36 m with arena_size=5.0\), got 8.0$",
+    ):
         WorldConfig(arena_size=5.0)
     with pytest.raises(ValueError, match=r"^pedestrians.policy: unknown policy 'zombie'"):
         PedestrianConfig(policy="zombie")
@@ -154,8 +222,11 @@ def test_reset_options_name_the_option():
 
 
 def test_unknown_option_lists_the_allowed_ones_and_suggests_one():
-    with pytest.raises(TypeError, match=r"unknown world option\(s\) \['num_peds'\] \(did you mean 'num_pedestrians' "
-                                        r"for 'num_peds'\?\); allowed: .*num_pedestrians"):
+    with pytest.raises(
+        TypeError,
+        match=r"unknown world option\(s\) \['num_peds'\] \(did you mean 'num_pedestrians' "
+        r"for 'num_peds'\?\); allowed: .*num_pedestrians",
+    ):
         marl_crowd.make_world(2, num_peds=3)
     with pytest.raises(TypeError, match=r"unknown world option\(s\) \['zzz'\]; allowed: "):
         world_config(zzz=3)
@@ -171,7 +242,11 @@ def test_defaults_are_the_papers():
     assert (cfg.pedestrians.num, cfg.pedestrians.radius, cfg.pedestrians.speed_range) == (20, 0.4, (0.5, 1.5))
     assert (cfg.pedestrians.sfm.ki, cfg.pedestrians.sfm.a, cfg.pedestrians.sfm.b) == (3.0, 8.0, 0.2)
     assert (cfg.robot.radius, cfg.robot.v_max, cfg.robot.goal_radius, cfg.robot.start_goal_distance) == (
-        0.3, 1.5, 0.3, 8.0)
+        0.3,
+        1.5,
+        0.3,
+        8.0,
+    )
     unicycle = world_config(robot_model="unicycle").robot
     assert (unicycle.goal_radius, unicycle.start_goal_distance, unicycle.omega_max) == (0.6, 6.0, math.pi / 2)
     assert world_config(robot_model="unicycle", goal_tolerance=0.4).robot.goal_radius == 0.4
@@ -181,11 +256,26 @@ def test_defaults_are_the_papers():
 def test_command_line_overrides_use_the_same_names():
     parser = argparse.ArgumentParser()
     add_world_arguments(parser)
-    args = parser.parse_args(["--num-pedestrians", "30", "--robot-model", "unicycle", "--motion-noise", "false",
-                              "--pedestrian-speed-range", "0.5", "2.0"])
+    args = parser.parse_args(
+        [
+            "--num-pedestrians",
+            "30",
+            "--robot-model",
+            "unicycle",
+            "--motion-noise",
+            "false",
+            "--pedestrian-speed-range",
+            "0.5",
+            "2.0",
+        ]
+    )
     kwargs = world_kwargs_from_args(args)
-    assert kwargs == {"num_pedestrians": 30, "robot_model": "unicycle", "motion_noise": False,
-                      "pedestrian_speed_range": [0.5, 2.0]}
+    assert kwargs == {
+        "num_pedestrians": 30,
+        "robot_model": "unicycle",
+        "motion_noise": False,
+        "pedestrian_speed_range": [0.5, 2.0],
+    }
     cfg = world_config(**kwargs)
     assert cfg.pedestrians.num == 30 and cfg.pedestrians.speed_range == (0.5, 2.0) and not cfg.motion_noise.enabled
     with pytest.raises(SystemExit):
@@ -209,8 +299,9 @@ def test_policy_files_record_the_robot_heading_and_older_ones_read_as_velocity(t
     assert "robot_heading" in POLICY_WORLD_OPTIONS
     assert run_world_options(TrainConfig(world={"robot_heading": "code"}))["robot_heading"] == "code"
     assert run_world_options(TrainConfig())["robot_heading"] == "velocity"
-    shipped = os.path.join(os.path.dirname(__file__), "..", "docs", "reproduction", "policies",
-                           "ppo_single_integrator_s0.pt")
+    shipped = os.path.join(
+        os.path.dirname(__file__), "..", "docs", "reproduction", "policies", "ppo_single_integrator_s0.pt"
+    )
     data = read_policy_file(shipped)  # re-made with the code's heading (issue 25)
     assert data["metadata"]["world_options"]["robot_heading"] == "code"
     assert policy_world_options(shipped)["robot_heading"] == "code"
@@ -278,8 +369,11 @@ def test_dt_is_bounded_by_the_diameter_an_agent_may_move_in_a_step():
             world_config(dt=dt)
         assert error.value.paths == ("dt", "robot.radius", "robot.v_max") and f"got {dt!r}" in str(error.value)
     # a slower robot leaves the pedestrians as the bound, which goes with them
-    with pytest.raises(FieldError, match=r"^dt must be <= 2 pedestrian_radius / the top of pedestrian_speed_range "
-                                         r"= 2 x 0.4 / 1.5 = 0.533 s") as error:
+    with pytest.raises(
+        FieldError,
+        match=r"^dt must be <= 2 pedestrian_radius / the top of pedestrian_speed_range "
+        r"= 2 x 0.4 / 1.5 = 0.533 s",
+    ) as error:
         world_config(dt=0.55, v_max=1.0)
     assert error.value.paths == ("dt", "pedestrians.radius", "pedestrians.speed_range")
     world_config(dt=0.55, v_max=1.0, num_pedestrians=0)
@@ -294,8 +388,11 @@ def test_the_step_bound_stops_agents_passing_through_each_other():
     world = marl_crowd.make_world(1, dt=0.4, num_pedestrians=1, pedestrian_policy="external", motion_noise=False)
     for gap in torch.linspace(0.0, 1.5, 61).tolist():  # every phase of the approach
         positions = torch.tensor([[[0.0, 0.0], [0.7 + gap, 0.0]]])
-        world.set_state(positions=positions, goals=torch.tensor([[[9.0, 0.0], [-9.0, 0.0]]]),
-                        preferred_speeds=torch.tensor([[1.5, 1.5]]))
+        world.set_state(
+            positions=positions,
+            goals=torch.tensor([[[9.0, 0.0], [-9.0, 0.0]]]),
+            preferred_speeds=torch.tensor([[1.5, 1.5]]),
+        )
         hit = False
         for _ in range(6):
             result = world.step(torch.tensor([[[1.5, 0.0]]]), torch.tensor([[[-1.5, 0.0]]]))
@@ -311,13 +408,17 @@ def test_walls_must_hold_what_the_scenario_places(scenario, robot_model):
     config = world_config(scenario=scenario, robot_model=robot_model)
     extent = SCENARIOS[scenario](config.scenario_config, torch.device("cpu")).placement_extent
     # the extent bounds the starts and goals of many resets, and is reached by them
-    world = marl_crowd.make_world(64, scenario=scenario, robot_model=robot_model, num_robots=2, num_pedestrians=12,
-                                  seed=1)
+    world = marl_crowd.make_world(
+        64, scenario=scenario, robot_model=robot_model, num_robots=2, num_pedestrians=12, seed=1
+    )
     reach = max(float(world.positions.abs().max()), float(world.goals.abs().max()))
     assert reach <= extent + 1e-5 and reach > extent - 0.5, (reach, extent)
     world_config(scenario=scenario, robot_model=robot_model, wall_half_extent=extent)
-    with pytest.raises(FieldError, match=rf"^wall_half_extent must be >= {extent:.3f} m: scenario {scenario!r} "
-                                         rf"places starts and goals up to {extent:.3f} m from the centre per axis "
-                                         r"with arena_size=12.0 .*, got 1.0") as error:
+    with pytest.raises(
+        FieldError,
+        match=rf"^wall_half_extent must be >= {extent:.3f} m: scenario {scenario!r} "
+        rf"places starts and goals up to {extent:.3f} m from the centre per axis "
+        r"with arena_size=12.0 .*, got 1.0",
+    ) as error:
         world_config(scenario=scenario, robot_model=robot_model, wall_half_extent=1.0)
     assert error.value.paths == ("wall_half_extent", "scenario", "arena_size")

@@ -20,7 +20,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # A controller defined outside the package: it stands still (so every episode times out) and
 # counts its resets.
-USER_MODULE = textwrap.dedent('''
+USER_MODULE = textwrap.dedent("""
     import torch
 
     class Stand:
@@ -34,7 +34,7 @@ USER_MODULE = textwrap.dedent('''
 
         def reset(self, mask):
             Stand.resets += int(mask.sum())
-''')
+""")
 
 
 @pytest.fixture
@@ -106,9 +106,11 @@ def test_import_path_controller_and_registration(user_module):
             register_controller("stand", type(controller))
     finally:
         CONTROLLERS.pop("stand")
-    for bad, message in [("my_robot_controllers:Nope", "has no attribute 'Nope'"),
-                         ("no_such_module_xyz:Thing", "cannot import module 'no_such_module_xyz'"),
-                         ("my_robot_controllers:", "must look like")]:
+    for bad, message in [
+        ("my_robot_controllers:Nope", "has no attribute 'Nope'"),
+        ("no_such_module_xyz:Thing", "cannot import module 'no_such_module_xyz'"),
+        ("my_robot_controllers:", "must look like"),
+    ]:
         with pytest.raises(ValueError, match=message):
             marl_crowd.make_controller(bad, world)
 
@@ -116,10 +118,28 @@ def test_import_path_controller_and_registration(user_module):
 def test_a_controller_outside_the_package_runs_through_evaluate_script(user_module, tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(user_module), ROOT])}
     out = tmp_path / "results"
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "evaluate.py"), "my_robot_controllers:Stand",
-                           "goal_seeking", "--seeds", "2", "--episodes", "3", "--num-pedestrians", "2",
-                           "--max-steps", "20", "--out-dir", str(out)], env=env, capture_output=True, text=True,
-                          timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "scripts", "evaluate.py"),
+            "my_robot_controllers:Stand",
+            "goal_seeking",
+            "--seeds",
+            "2",
+            "--episodes",
+            "3",
+            "--num-pedestrians",
+            "2",
+            "--max-steps",
+            "20",
+            "--out-dir",
+            str(out),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     table = (out / "metrics.md").read_text()
     row = next(line for line in table.splitlines() if line.startswith("| my_robot_controllers:Stand |"))
@@ -178,8 +198,9 @@ def test_observation_writer_and_reader_agree_with_a_brute_force_reference():
             assert torch.equal(parts.position[i], positions[b, r]) and torch.equal(parts.goal[i], goals[b, r])
             assert torch.equal(parts.velocity[i], velocities[b, r]) and parts.heading[i] == headings[b, r]
             assert parts.radius[i] == radii[b, r]
-            others = [j for j in range(N) if j != r and present[b, j]
-                      and (positions[b, j] - positions[b, r]).norm() <= 4.0]
+            others = [
+                j for j in range(N) if j != r and present[b, j] and (positions[b, j] - positions[b, r]).norm() <= 4.0
+            ]
             others.sort(key=lambda j: float((positions[b, j] - positions[b, r]).norm()))
             nearest = others[:K]
             assert parts.obstacle_mask[i].tolist() == [True] * len(nearest) + [False] * (K - len(nearest))
@@ -187,7 +208,7 @@ def test_observation_writer_and_reader_agree_with_a_brute_force_reference():
                 assert torch.equal(parts.obstacle_pos[i, slot], positions[b, j])
                 assert torch.equal(parts.obstacle_vel[i, slot], velocities[b, j])
                 assert parts.obstacle_radius[i, slot] == radii[b, j]
-            assert (parts.obstacle_pos[i, len(nearest):] == 0).all()
+            assert (parts.obstacle_pos[i, len(nearest) :] == 0).all()
     with pytest.raises(ValueError, match="needs 26"):
         split_observation(obs.reshape(B * R, -1)[:, :-1], layout)
     assert ObservationLayout.from_dict(layout.to_dict()) == layout
@@ -199,8 +220,9 @@ def test_observation_layout_rejects_what_this_code_cannot_read():
     with pytest.raises(ValueError, match="frame"):
         ObservationLayout(1, "body", "unicycle")
     with pytest.raises(ValueError, match="this code reads"):
-        ObservationLayout.from_dict({"num_obstacles": 1, "frame": "world", "robot_model": "unicycle",
-                                     "robot_state_dim": 9, "obstacle_dim": 6})
+        ObservationLayout.from_dict(
+            {"num_obstacles": 1, "frame": "world", "robot_model": "unicycle", "robot_state_dim": 9, "obstacle_dim": 6}
+        )
 
 
 def test_goal_seeking_refuses_the_robot_frame():
@@ -213,7 +235,9 @@ def test_controller_specs_with_options_in_brackets():
     from marl_crowd.policies.robots.registry import required_obstacles, split_spec
 
     assert split_spec("cvar_bf_qp[beta=0.2, solver=piqp,obstacles=all]") == (
-        "cvar_bf_qp", {"beta": 0.2, "solver": "piqp", "obstacles": "all"})
+        "cvar_bf_qp",
+        {"beta": 0.2, "solver": "piqp", "obstacles": "all"},
+    )
     assert split_spec("cbf_qp[obstacles=3]+sf[beta=0.2]") == ("cbf_qp[obstacles=3]+sf", {"beta": 0.2})
     assert required_obstacles("cbf_qp[obstacles=3]+sf[beta=0.2]") == 3 and required_obstacles("cbf_qp") is None
     with pytest.raises(ValueError, match="key=value"):
@@ -231,8 +255,9 @@ def test_obstacles_option_asks_the_world_and_never_changes_the_episodes():
     world = marl_crowd.make_world(2, num_pedestrians=5)
     with pytest.raises(ValueError, match="needs observations of 5 agents.*--num-obstacles 5"):
         marl_crowd.make_controller("cbf_qp[obstacles=all]", world)
-    seeing_all = marl_crowd.make_controller("cbf_qp[obstacles=all]", marl_crowd.make_world(2, num_pedestrians=5,
-                                                                                           num_obstacles=5))
+    seeing_all = marl_crowd.make_controller(
+        "cbf_qp[obstacles=all]", marl_crowd.make_world(2, num_pedestrians=5, num_obstacles=5)
+    )
     assert seeing_all.layout.num_obstacles == 5
     plain = evaluate("goal_seeking", seeds=2, episodes=6, num_pedestrians=5)
     wide = evaluate("goal_seeking[obstacles=all]", seeds=2, episodes=6, num_pedestrians=5)
@@ -267,10 +292,14 @@ def test_reported_beta_counts_only_observed_slots():
 
 
 def test_controller_benchmark_runs(command, capsys):
-    command("bench_controllers").main(["--names", "cbf_qp", "orca[obstacles=all]", "--batch", "8",
-                                           "--repeats", "1", "--warmup", "1"])
-    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| cbf_qp |")
-            or line.startswith("| orca[obstacles=all] |")]
+    command("bench_controllers").main(
+        ["--names", "cbf_qp", "orca[obstacles=all]", "--batch", "8", "--repeats", "1", "--warmup", "1"]
+    )
+    rows = [
+        line
+        for line in capsys.readouterr().out.splitlines()
+        if line.startswith("| cbf_qp |") or line.startswith("| orca[obstacles=all] |")
+    ]
     assert len(rows) == 2 and all(float(cell) > 0 for row in rows for cell in row.strip("|").split("|")[1:])
 
 
@@ -288,26 +317,52 @@ def test_an_import_path_finds_a_module_in_the_current_folder(tmp_path, monkeypat
     # a script, whose own folder heads sys.path, finds it there too: no PYTHONPATH for the user's module
     (tmp_path / "cwd_script_controllers.py").write_text(USER_MODULE)
     env = {**os.environ, "PYTHONPATH": ROOT}
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "rollout.py"), "--controller",
-                           "cwd_script_controllers:Stand", "--episodes", "2", "--num-pedestrians", "2",
-                           "--max-steps", "5"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "scripts", "rollout.py"),
+            "--controller",
+            "cwd_script_controllers:Stand",
+            "--episodes",
+            "2",
+            "--num-pedestrians",
+            "2",
+            "--max-steps",
+            "5",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     assert "| TR | 100.00 % |" in done.stdout.splitlines(), done.stdout  # it stood still
 
 
-@pytest.mark.parametrize("spec, option", [
-    ("cvar_bf_qp[beta=abc]", "beta"), ("cvar_bf_qp[alpha=x]", "alpha"),
-    ("cvar_bf_qp[polygon_sides=x]", "polygon_sides"),
-    ("cbf_qp[delta_r=x]", "delta_r"), ("goal_seeking[heading_gain=x]", "heading_gain"),
-    ("p_control[dead_zone=x]", "dead_zone"), ("adaptive_cvar_bf[cone_rate=x]", "cone_rate"),
-    ("goal_seeking+sf[beta=x]", "beta"), ("cvar_bf_qp[solver=piqp,beta=x]", "beta"),
-])
+@pytest.mark.parametrize(
+    "spec, option",
+    [
+        ("cvar_bf_qp[beta=abc]", "beta"),
+        ("cvar_bf_qp[alpha=x]", "alpha"),
+        ("cvar_bf_qp[polygon_sides=x]", "polygon_sides"),
+        ("cbf_qp[delta_r=x]", "delta_r"),
+        ("goal_seeking[heading_gain=x]", "heading_gain"),
+        ("p_control[dead_zone=x]", "dead_zone"),
+        ("adaptive_cvar_bf[cone_rate=x]", "cone_rate"),
+        ("goal_seeking+sf[beta=x]", "beta"),
+        ("cvar_bf_qp[solver=piqp,beta=x]", "beta"),
+    ],
+)
 def test_text_where_a_number_is_needed_names_the_option(spec, option):
     world = marl_crowd.make_world(1, num_pedestrians=2)
     base, _, inside = spec.rpartition("[")
     value = dict(item.split("=") for item in inside[:-1].split(","))[option]
-    with pytest.raises(ValueError, match=rf"^controller '{re.escape(base)}': option {option} must be a number, "
-                                         rf"got '{value}'$"):
+    with pytest.raises(
+        ValueError,
+        match=rf"^controller '{re.escape(base)}': option {option} must be a number, "
+        rf"got '{value}'$",
+    ):
         marl_crowd.make_controller(spec, world)
 
 
@@ -319,9 +374,23 @@ def test_the_baselines_refuse_a_risk_of_their_own():
 
 
 def test_a_bad_controller_option_is_one_error_line_of_a_script():
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "rollout.py"), "--controller",
-                           "cvar_bf_qp[beta=abc]", "--episodes", "2", "--num-pedestrians", "2"],
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "scripts", "rollout.py"),
+            "--controller",
+            "cvar_bf_qp[beta=abc]",
+            "--episodes",
+            "2",
+            "--num-pedestrians",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 2 and done.stdout == ""
-    assert done.stderr.splitlines() == ["rollout.py: error: controller 'cvar_bf_qp': option beta must be a number, "
-                                        "got 'abc'", "(see rollout.py --help for the options)"]
+    assert done.stderr.splitlines() == [
+        "rollout.py: error: controller 'cvar_bf_qp': option beta must be a number, got 'abc'",
+        "(see rollout.py --help for the options)",
+    ]

@@ -53,21 +53,40 @@ def test_the_defaults_are_the_optimisation_rows_and_the_shipped_policies_of_the_
 
 
 def test_the_table_by_hand(cross_check):
-    entry = {"controller": "docs/reproduction/policies/ppo_unicycle_s0.pt", "robot_model": "unicycle", "seeds": 10,
-             "episodes": 50, "ours": {"success_rate": 68.4, "collision_rate": 30.0},
-             "theirs": {"success_rate": 64.0, "collision_rate": 35.0}}
+    entry = {
+        "controller": "docs/reproduction/policies/ppo_unicycle_s0.pt",
+        "robot_model": "unicycle",
+        "seeds": 10,
+        "episodes": 50,
+        "ours": {"success_rate": 68.4, "collision_rate": 30.0},
+        "theirs": {"success_rate": 64.0, "collision_rate": 35.0},
+    }
     # the difference's standard error: sqrt(p1 q1 / n1 + p2 q2 / n2) over 500 episodes each, in points
     se = 100 * ((0.684 * 0.316 + 0.64 * 0.36) / 500) ** 0.5
-    assert f"| ppo_unicycle_s0 | unicycle | 68.4 | 64.0 | -4.4 ± {se:.1f} | 30.0 | 35.0 | 10 x 50 |" in \
-        cross_check.table({"k": entry})
+    assert (
+        f"| ppo_unicycle_s0 | unicycle | 68.4 | 64.0 | -4.4 ± {se:.1f} | 30.0 | 35.0 | 10 x 50 |"
+        in cross_check.table({"k": entry})
+    )
 
 
 @pytest.mark.skipif(not PEER_REPO, reason="MARL_CROWD_PEER_REPO names no clone of the authors' repository")
 @pytest.mark.skipif(importlib.util.find_spec("hydra") is None, reason="their dependencies are not installed")
 def test_a_short_run_in_both_simulators_is_kept_and_not_repeated(cross_check, tmp_path, capsys):
     out = tmp_path / "cross.json"
-    argv = ["--peer-repo", PEER_REPO, "--controllers", "goal_seeking", "--robot-models", "single_integrator",
-            "--seeds", "1", "--episodes", "3", "--out", str(out)]
+    argv = [
+        "--peer-repo",
+        PEER_REPO,
+        "--controllers",
+        "goal_seeking",
+        "--robot-models",
+        "single_integrator",
+        "--seeds",
+        "1",
+        "--episodes",
+        "3",
+        "--out",
+        str(out),
+    ]
     assert cross_check.main(argv) == 0
     saved = json.loads(out.read_text())
     entry = saved["entries"]["goal_seeking | single_integrator | 1x3"]

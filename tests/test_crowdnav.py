@@ -16,8 +16,15 @@ from marl_crowd.rewards import intrusion_penalty
 from marl_crowd.training import TrainConfig, export_run_policy, make_runner, rsl_rl_config
 
 K = 3
-SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32),
-             attention_dim=16, attention_heads=2)
+SMALL = dict(
+    num_envs=32,
+    steps_per_env=8,
+    num_mini_batches=2,
+    num_learning_epochs=2,
+    hidden_dims=(32, 32),
+    attention_dim=16,
+    attention_heads=2,
+)
 
 
 @pytest.fixture
@@ -55,8 +62,9 @@ def test_each_method_trains_with_k_observed_agents(method, predictor, learn_and_
 
 def test_same_seed_same_crowdnav_training(predictor):
     def train():
-        runner, _ = make_runner(TrainConfig(method="crowdnav_inferred", predictor=predictor, seed=3,
-                                            world={"num_obstacles": K}, **SMALL))
+        runner, _ = make_runner(
+            TrainConfig(method="crowdnav_inferred", predictor=predictor, seed=3, world={"num_obstacles": K}, **SMALL)
+        )
         runner.learn(2)
         return torch.cat([p.detach().flatten() for p in runner.alg.get_policy().parameters()])
 
@@ -164,11 +172,13 @@ def test_intrusion_penalty_by_hand():
 
 def test_intrusion_penalty_enters_the_world_reward():
     def rewards(steps):
-        world = marl_crowd.make_world(1, seed=0, num_pedestrians=1, motion_noise=False,
-                                      future_intrusion_steps=steps)
-        world.set_state(positions=torch.tensor([[[0.0, 0.0], [1.25, 0.0]]]),
-                        velocities=torch.tensor([[[0.0, 0.0], [-1.0, 0.0]]]),
-                        goals=torch.tensor([[[0.0, 5.0], [-5.0, 0.0]]]), preferred_speeds=torch.tensor([[1.5, 1.0]]))
+        world = marl_crowd.make_world(1, seed=0, num_pedestrians=1, motion_noise=False, future_intrusion_steps=steps)
+        world.set_state(
+            positions=torch.tensor([[[0.0, 0.0], [1.25, 0.0]]]),
+            velocities=torch.tensor([[[0.0, 0.0], [-1.0, 0.0]]]),
+            goals=torch.tensor([[[0.0, 5.0], [-5.0, 0.0]]]),
+            preferred_speeds=torch.tensor([[1.5, 1.0]]),
+        )
         return world.step(torch.zeros(1, 1, 2)).rewards.item()
 
     # after the step the pedestrian stands about 1.15 m away, walking in at about 1 m/s: contact

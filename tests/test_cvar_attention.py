@@ -14,8 +14,14 @@ from marl_crowd.policies.observation import ObservationLayout
 from marl_crowd.training import TrainConfig, make_runner, num_actions, rsl_rl_config
 
 K = 4
-SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32),
-             world={"num_obstacles": K, "num_pedestrians": 8})
+SMALL = dict(
+    num_envs=32,
+    steps_per_env=8,
+    num_mini_batches=2,
+    num_learning_epochs=2,
+    hidden_dims=(32, 32),
+    world={"num_obstacles": K, "num_pedestrians": 8},
+)
 F64 = torch.float64
 
 
@@ -71,8 +77,11 @@ def test_each_mode_trains_with_k_pedestrians(method, learn_and_record):
     assert env.num_actions == (2 if method == "cvar_bf_attn" else 2 + 2 * K)
     before = {name: p.detach().clone() for name, p in actor.named_parameters()}
     learn_and_record(runner)
-    changed = {name.split(".")[1] for name, p in actor.named_parameters()
-               if name.startswith("mlp.") and not torch.equal(before[name], p)}
+    changed = {
+        name.split(".")[1]
+        for name, p in actor.named_parameters()
+        if name.startswith("mlp.") and not torch.equal(before[name], p)
+    }
     # the per-slot (beta, Delta R) head learns: through the QP (through_layer) or as Gaussian means (latent)
     assert {"slot_head", "slot_embed", "key", "control_head"} <= changed
     assert actor.mlp.slot_norm.count > 0  # normalised over the observed slots

@@ -41,14 +41,25 @@ def random_qps(seed: int, n: int = 300, rows: int = 3):
 @pytest.mark.parametrize("solver", ["active_set", "piqp"])
 def test_numpy_qp_matches_solve_qp(input_set, solver):
     u_nom, G, h = random_qps(seed=3)
-    config = {"robot_model": "single_integrator" if input_set == "polygon" else "unicycle", "input_set": input_set,
-              "v_max": 1.5, "omega_max": math.pi / 2, "polygon_sides": 32}
+    config = {
+        "robot_model": "single_integrator" if input_set == "polygon" else "unicycle",
+        "input_set": input_set,
+        "v_max": 1.5,
+        "omega_max": math.pi / 2,
+        "polygon_sides": 32,
+    }
     G_in, h_in = deploy.input_set_rows(config, len(u_nom))
     u, infeasible = deploy.solve_qp(u_nom, G, h, G_in, h_in)
     t = lambda x: torch.from_numpy(np.ascontiguousarray(x))  # noqa: E731
     if input_set == "polygon":
-        ref, info = solve_qp(t(u_nom), t(np.concatenate([G_in, G], 1)), t(np.concatenate([h_in, h], 1)),
-                             solver=solver, return_info=True, hard_rows=G_in.shape[1])
+        ref, info = solve_qp(
+            t(u_nom),
+            t(np.concatenate([G_in, G], 1)),
+            t(np.concatenate([h_in, h], 1)),
+            solver=solver,
+            return_info=True,
+            hard_rows=G_in.shape[1],
+        )
     else:
         bound = t(np.array([1.5, math.pi / 2]))
         ref, info = solve_qp(t(u_nom), t(G), t(h), -bound, bound, solver=solver, return_info=True)
@@ -69,19 +80,29 @@ def test_numpy_qp_feasible_is_the_projection():
 
 def test_normal_quantile_and_cvar_coefficient():
     beta = np.array([1e-6, 1e-3, 0.01, 0.1, 0.3, 0.5, 0.7, 0.999])
-    np.testing.assert_allclose(deploy.normal_quantile(beta), torch.special.ndtri(torch.from_numpy(beta)).numpy(),
-                               rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(deploy.cvar_coefficient(beta), cvar_coefficient(torch.from_numpy(beta)).numpy(),
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        deploy.normal_quantile(beta), torch.special.ndtri(torch.from_numpy(beta)).numpy(), rtol=1e-12, atol=1e-12
+    )
+    np.testing.assert_allclose(
+        deploy.cvar_coefficient(beta), cvar_coefficient(torch.from_numpy(beta)).numpy(), rtol=1e-12
+    )
 
 
 def observations(seed: int, n: int = 64, k: int = 3) -> np.ndarray:
     """Random world-frame observations (n, 8 + 6K), obstacles near the robot, some slots empty."""
     rng = np.random.default_rng(seed)
-    robot = np.concatenate([rng.uniform(-5, 5, (n, 4)), rng.uniform(-1, 1, (n, 2)), rng.uniform(-3, 3, (n, 1)),
-                            np.full((n, 1), 0.3)], 1)
-    slots = np.concatenate([robot[:, None, :2] + rng.uniform(-2, 2, (n, k, 2)), rng.uniform(-1.5, 1.5, (n, k, 2)),
-                            rng.choice([0.4, 0.5], (n, k, 1)), (rng.random((n, k, 1)) < 0.8).astype(float)], -1)
+    robot = np.concatenate(
+        [rng.uniform(-5, 5, (n, 4)), rng.uniform(-1, 1, (n, 2)), rng.uniform(-3, 3, (n, 1)), np.full((n, 1), 0.3)], 1
+    )
+    slots = np.concatenate(
+        [
+            robot[:, None, :2] + rng.uniform(-2, 2, (n, k, 2)),
+            rng.uniform(-1.5, 1.5, (n, k, 2)),
+            rng.choice([0.4, 0.5], (n, k, 1)),
+            (rng.random((n, k, 1)) < 0.8).astype(float),
+        ],
+        -1,
+    )
     return np.concatenate([robot, slots.reshape(n, -1)], 1)
 
 
@@ -90,17 +111,28 @@ ROBOT_GMM = ((0.6, 0.2, 0.2), (0.05, 0.1, 0.1), 0.3)
 
 
 @pytest.mark.parametrize("robot_model", ["single_integrator", "unicycle"])
-@pytest.mark.parametrize("rows", [("cvar", "per_mode"), ("cvar", "smooth_max"), ("deterministic", "mean"),
-                                  ("deterministic", "modes")])
+@pytest.mark.parametrize(
+    "rows", [("cvar", "per_mode"), ("cvar", "smooth_max"), ("deterministic", "mean"), ("deterministic", "modes")]
+)
 def test_barrier_rows_match_torch(robot_model, rows):
     from marl_crowd.policies.observation import split_observation
     from marl_crowd.policies.obstacle_motion import obstacle_gmm
 
     risk, kind = rows
-    config = FilterConfig(robot_model=robot_model, risk=risk, alpha=1.5,
-                          **({"mode_rows": kind} if risk == "cvar" else {"deterministic_rows": kind})).__dict__
-    layout = {"num_obstacles": 3, "frame": "world", "robot_model": robot_model, "robot_state_dim": 8,
-              "obstacle_dim": 6, "num_robot_obstacles": 1}
+    config = FilterConfig(
+        robot_model=robot_model,
+        risk=risk,
+        alpha=1.5,
+        **({"mode_rows": kind} if risk == "cvar" else {"deterministic_rows": kind}),
+    ).__dict__
+    layout = {
+        "num_obstacles": 3,
+        "frame": "world",
+        "robot_model": robot_model,
+        "robot_state_dim": 8,
+        "obstacle_dim": 6,
+        "num_robot_obstacles": 1,
+    }
     obs = observations(seed=1)
     rng = np.random.default_rng(2)
     beta, delta_r, alpha = rng.uniform(0.01, 0.15, (64, 3)), rng.uniform(0, 0.5, (64, 3)), rng.uniform(0.5, 3, (64, 3))
@@ -118,8 +150,9 @@ def test_barrier_rows_match_torch(robot_model, rows):
     common = dict(robot_radius=0.3, alpha=torch.from_numpy(alpha), mask=torch_parts.obstacle_mask)
     args = (point, g, torch_parts.obstacle_pos, torch_parts.obstacle_radius)
     if risk == "cvar":
-        G_ref, h_ref = cvar_barrier_rows(*args, torch_gmm, torch.from_numpy(beta), torch.from_numpy(delta_r),
-                                         mode_rows=kind, beta_max=1.0, **common)
+        G_ref, h_ref = cvar_barrier_rows(
+            *args, torch_gmm, torch.from_numpy(beta), torch.from_numpy(delta_r), mode_rows=kind, beta_max=1.0, **common
+        )
     else:
         velocity = torch_gmm.mean() if kind == "mean" else torch_gmm.means
         G_ref, h_ref = cbf_barrier_rows(*args, velocity, torch.from_numpy(delta_r), **common)
@@ -128,8 +161,9 @@ def test_barrier_rows_match_torch(robot_model, rows):
 
 
 def test_polygon_rows_match_torch():
-    G, h = deploy.input_set_rows({"robot_model": "single_integrator", "input_set": "polygon", "v_max": 1.5,
-                                  "polygon_sides": 32}, 3)
+    G, h = deploy.input_set_rows(
+        {"robot_model": "single_integrator", "input_set": "polygon", "v_max": 1.5, "polygon_sides": 32}, 3
+    )
     G_ref, h_ref = polygon_input_rows(1.5, 32, 3, dtype=torch.float64)
     np.testing.assert_allclose(G, G_ref.numpy(), atol=1e-15)
     np.testing.assert_allclose(h, h_ref.numpy(), atol=1e-15)
@@ -213,7 +247,7 @@ def test_float64_export_reproduces_the_torch_actor(exported, name, tmp_path):
     np.testing.assert_allclose(deploy.DeployedPolicy(str(tmp_path / "net64.onnx"))(obs), expected, atol=1e-9)
 
 
-STANDALONE = textwrap.dedent('''
+STANDALONE = textwrap.dedent("""
     import importlib.abc, importlib.util, sys
     import numpy as np
 
@@ -228,7 +262,7 @@ STANDALONE = textwrap.dedent('''
     spec.loader.exec_module(deploy)
     controls = deploy.DeployedPolicy({onnx!r})(np.load({obs!r}))
     np.save({out!r}, controls)
-''')
+""")
 
 
 def test_runtime_runs_without_torch(exported, tmp_path):
@@ -237,8 +271,12 @@ def test_runtime_runs_without_torch(exported, tmp_path):
     onnx_path = exported(name)
     obs, expected = rollout_observations(os.path.join(POLICIES, f"{name}.pt"), batch=4, steps=10)
     np.save(tmp_path / "obs.npy", obs)
-    code = STANDALONE.format(module=os.path.join(ROOT, "safety", "deploy.py"), onnx=onnx_path,
-                             obs=str(tmp_path / "obs.npy"), out=str(tmp_path / "u.npy"))
+    code = STANDALONE.format(
+        module=os.path.join(ROOT, "safety", "deploy.py"),
+        onnx=onnx_path,
+        obs=str(tmp_path / "obs.npy"),
+        out=str(tmp_path / "u.npy"),
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     np.testing.assert_allclose(np.load(tmp_path / "u.npy"), expected, atol=TOLERANCE)
@@ -270,9 +308,19 @@ def test_export_refuses_latent_actor_naming_the_method():
 def test_export_script(tmp_path):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "export_onnx.py"),
-                           os.path.join(POLICIES, "ppo_single_integrator_s0.pt"), "--out-dir", str(tmp_path)],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    done = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "scripts", "export_onnx.py"),
+            os.path.join(POLICIES, "ppo_single_integrator_s0.pt"),
+            "--out-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert done.returncode == 0, done.stderr
     assert os.path.exists(tmp_path / "ppo_single_integrator_s0.onnx")
     assert "ppo" in done.stdout
@@ -285,8 +333,15 @@ def test_attention_actor_exports_latent_refused(exported, exported_policy, metho
     from marl_crowd.policies.actors.onnx_export import ExportError, export_onnx
     from marl_crowd.training import TrainConfig
 
-    cfg = TrainConfig(method=method, num_envs=16, steps_per_env=4, num_mini_batches=2, num_learning_epochs=1,
-                      hidden_dims=(32, 32), world={"num_obstacles": 4, "num_pedestrians": 8})
+    cfg = TrainConfig(
+        method=method,
+        num_envs=16,
+        steps_per_env=4,
+        num_mini_batches=2,
+        num_learning_epochs=1,
+        hidden_dims=(32, 32),
+        world={"num_obstacles": 4, "num_pedestrians": 8},
+    )
     path, _, obs, expected = exported_policy(cfg)
     if method.endswith("latent"):
         with pytest.raises(ExportError, match=f"method '{method}'"):

@@ -31,8 +31,10 @@ from marl_crowd.safety.qp import solve_qp
 from marl_crowd.scenarios import SCENARIOS, Arrivals
 
 aten = torch.ops.aten
-DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
-                                                                   reason="needs a CUDA device"))]
+DEVICES = [
+    "cpu",
+    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")),
+]
 
 #: (module, function) of the world step's remaining host syncs.
 WORLD_STEP_SYNCS = {
@@ -44,16 +46,31 @@ WORLD_STEP_SYNCS = {
     # any() that skips the sampling when no one arrived)
     ("marl_crowd/world.py", "_pedestrian_goals_and_rewards"),
 }
-_DATA_SIZED = {aten.nonzero.default, aten.masked_select.default, aten._unique2.default, aten.unique_dim.default,
-               aten.unique_consecutive.default, aten._local_scalar_dense.default, aten.is_nonzero.default,
-               aten.item.default}
+_DATA_SIZED = {
+    aten.nonzero.default,
+    aten.masked_select.default,
+    aten._unique2.default,
+    aten.unique_dim.default,
+    aten.unique_consecutive.default,
+    aten._local_scalar_dense.default,
+    aten.is_nonzero.default,
+    aten.item.default,
+}
 _INDEXING = {aten.index.Tensor, aten.index_put.default, aten.index_put_.default, aten._index_put_impl_.default}
 #: The folder of each of this project's packages (the imported ones, wherever the checkout lies) -> the
 #: repository folder it is (``safety`` for marl_crowd.safety), innermost first: an installed wheel nests them.
-_OURS = dict(sorted(((folder, os.path.basename(folder)) for folder in
-                     (os.path.realpath(os.path.dirname(package.__file__))
-                      for package in (marl_crowd, marl_crowd.policies, marl_crowd.safety))),
-                    key=lambda item: -len(item[0])))
+_OURS = dict(
+    sorted(
+        (
+            (folder, os.path.basename(folder))
+            for folder in (
+                os.path.realpath(os.path.dirname(package.__file__))
+                for package in (marl_crowd, marl_crowd.policies, marl_crowd.safety)
+            )
+        ),
+        key=lambda item: -len(item[0]),
+    )
+)
 
 
 @functools.lru_cache(maxsize=None)
@@ -106,8 +123,9 @@ class HostSyncs(TorchDispatchMode):
 
 
 def walked_world(device: str, policy: str, backend: str = "torch", num_worlds: int = 8, steps: int = 20):
-    world = marl_crowd.make_world(num_worlds, device=device, seed=0, config=backend_config(backend),
-                                  pedestrian_policy=policy)
+    world = marl_crowd.make_world(
+        num_worlds, device=device, seed=0, config=backend_config(backend), pedestrian_policy=policy
+    )
     for _ in range(steps):
         world.step(torch.zeros(num_worlds, world.num_robots, 2, device=device))
     return world
@@ -165,8 +183,9 @@ def skip_without_torch_qp(filter_too: bool = False) -> None:
 def test_torch_qp_never_waits_for_the_host(device):
     skip_without_torch_qp()
     g = torch.Generator().manual_seed(0)
-    u_nom, G, h = (torch.randn(*shape, generator=g, dtype=torch.float64).to(device) for shape in [(64, 2), (64, 5, 2),
-                                                                                                 (64, 5)])
+    u_nom, G, h = (
+        torch.randn(*shape, generator=g, dtype=torch.float64).to(device) for shape in [(64, 2), (64, 5, 2), (64, 5)]
+    )
     inputs = [t.requires_grad_() for t in (u_nom, G, h)]
     lb = torch.full((2,), -1.5, dtype=torch.float64, device=device)
     from marl_crowd.safety.qp import set_input_checks
@@ -192,8 +211,9 @@ def test_cvar_bf_actor_with_the_torch_qp_waits_for_the_host_only_where_listed(de
     from marl_crowd.training import TrainConfig, make_runner
 
     with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model
-        runner, env = make_runner(TrainConfig(method="cvar_bf", num_envs=8, steps_per_env=4, solver="torch",
-                                              device=device))
+        runner, env = make_runner(
+            TrainConfig(method="cvar_bf", num_envs=8, steps_per_env=4, solver="torch", device=device)
+        )
     actor, observations = runner.alg.get_policy(), env.get_observations()
     with HostSyncs() as syncs:
         actions = actor(observations, stochastic_output=True)
@@ -209,9 +229,18 @@ def test_no_arrival_draws_no_random_numbers(name):
     world = marl_crowd.make_world(2, seed=0, scenario=name)
     R, generator = world.num_robots, world.generator
     none = torch.zeros(0, dtype=torch.long)
-    arrivals = Arrivals(none, none, world.positions[:, R:], world.goals[:, R:], world.radii[:, R:],
-                        world.preferred_speeds[:, R:], world.positions[:, :R], world.goals[:, :R], world.radii[:, :R],
-                        world.present[:, :R])
+    arrivals = Arrivals(
+        none,
+        none,
+        world.positions[:, R:],
+        world.goals[:, R:],
+        world.radii[:, R:],
+        world.preferred_speeds[:, R:],
+        world.positions[:, :R],
+        world.goals[:, :R],
+        world.radii[:, :R],
+        world.present[:, :R],
+    )
     before = generator.get_state()
     assert world.scenario.arrival_goals(generator, arrivals).shape == (0, 2)
     assert torch.equal(generator.get_state(), before)
@@ -220,8 +249,12 @@ def test_no_arrival_draws_no_random_numbers(name):
 def test_torch_social_force_runs_like_the_kernel():
     # exp() rounds differently in the two (~1e-7 m/s a step); whole runs integrate their own velocities,
     # so the gap grows slowly (about 4e-6 after 100 steps here)
-    torch.testing.assert_close(world_run("torch", 100, pedestrian_policy="sfm"),
-                               world_run("numba", 100, pedestrian_policy="sfm"), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        world_run("torch", 100, pedestrian_policy="sfm"),
+        world_run("numba", 100, pedestrian_policy="sfm"),
+        atol=1e-4,
+        rtol=0,
+    )
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -231,8 +264,9 @@ def test_cuda_world_runs_like_the_cpu_world(policy):
     # devices, so the noise is off
     runs = []
     for device in ("cpu", "cuda"):
-        world = marl_crowd.make_world(4, device=device, seed=3, pedestrian_policy=policy, motion_noise=False,
-                                      max_steps=100_000)
+        world = marl_crowd.make_world(
+            4, device=device, seed=3, pedestrian_policy=policy, motion_noise=False, max_steps=100_000
+        )
         history = []
         for _ in range(50):
             world.step(torch.zeros(4, world.num_robots, 2, device=device))

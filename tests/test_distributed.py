@@ -33,8 +33,22 @@ from marl_crowd.distributed import Launch, current_launch, rank_device, rank_num
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
-TINY = ["--method", "ppo", "--num-envs", "32", "--steps-per-env", "8", "--num-pedestrians", "4", "--hidden-dims", "16",
-        "--num-learning-epochs", "2", "--num-mini-batches", "1"]
+TINY = [
+    "--method",
+    "ppo",
+    "--num-envs",
+    "32",
+    "--steps-per-env",
+    "8",
+    "--num-pedestrians",
+    "4",
+    "--hidden-dims",
+    "16",
+    "--num-learning-epochs",
+    "2",
+    "--num-mini-batches",
+    "1",
+]
 ENV = {**os.environ, "PYTHONPATH": ROOT, "PYTHONUNBUFFERED": "1", "MARL_CROWD_THREADS": "auto"}
 NETWORKS = ("actor_state_dict", "critic_state_dict")
 
@@ -43,8 +57,14 @@ NETWORKS = ("actor_state_dict", "critic_state_dict")
 def two_ranks(tmp_path_factory):
     """(output directory, stdout, [rank 0's, rank 1's results]) of tests/distributed_worker.py on 2 ranks."""
     out = tmp_path_factory.mktemp("two_ranks")
-    done = subprocess.run([*TORCHRUN, os.path.join(ROOT, "tests", "distributed_worker.py"), str(out), *TINY],
-                          capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=300)
+    done = subprocess.run(
+        [*TORCHRUN, os.path.join(ROOT, "tests", "distributed_worker.py"), str(out), *TINY],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-4000:]
     return out, done.stdout, [torch.load(out / f"rank{rank}.pt", weights_only=False) for rank in (0, 1)]
 
@@ -58,8 +78,9 @@ def one_rank(cfg: training.TrainConfig, iterations: int = 3) -> dict:
 def assert_same_state(got: dict, expected: dict, atol: float = 0.0) -> None:
     for key in NETWORKS:
         torch.testing.assert_close(got[key], expected[key], rtol=0, atol=atol)
-    torch.testing.assert_close(got["optimizer_state_dict"]["state"], expected["optimizer_state_dict"]["state"],
-                               rtol=0, atol=atol)
+    torch.testing.assert_close(
+        got["optimizer_state_dict"]["state"], expected["optimizer_state_dict"]["state"], rtol=0, atol=atol
+    )
 
 
 @pytest.mark.slow
@@ -122,10 +143,26 @@ def test_only_rank_zero_writes_and_resume_goes_on(two_ranks):
 @pytest.mark.slow
 def test_ctrl_c_under_torchrun_saves_on_rank_zero_and_stops_every_rank(tmp_path):
     run_dir = str(tmp_path / "run")
-    command = [*TORCHRUN, os.path.join(ROOT, "scripts", "train.py"), "--run-dir", run_dir, *TINY,
-               "--iterations", "1000", "--save-interval", "1000"]
-    train = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV,
-                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    command = [
+        *TORCHRUN,
+        os.path.join(ROOT, "scripts", "train.py"),
+        "--run-dir",
+        run_dir,
+        *TINY,
+        "--iterations",
+        "1000",
+        "--save-interval",
+        "1000",
+    ]
+    train = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         for line in train.stdout:
             if "Learning iteration 3/" in line:
@@ -134,8 +171,11 @@ def test_ctrl_c_under_torchrun_saves_on_rank_zero_and_stops_every_rank(tmp_path)
         _, stderr = train.communicate(timeout=60)  # no rank left waiting on another
     finally:
         train.kill()
-    saved = re.findall(r"interrupted: saved iteration (\d+) to (\S+) and \S+/policy\.pt; continue with: "
-                       r"torchrun --nproc_per_node 2 scripts/train\.py --resume (\S+)\n", stderr)
+    saved = re.findall(
+        r"interrupted: saved iteration (\d+) to (\S+) and \S+/policy\.pt; continue with: "
+        r"torchrun --nproc_per_node 2 scripts/train\.py --resume (\S+)\n",
+        stderr,
+    )
     assert len(saved) == 1, stderr[-4000:]
     it, checkpoint, resume_dir = saved[0]
     assert checkpoint == f"{run_dir}/model_{it}.pt" and resume_dir == run_dir and int(it) >= 3
@@ -146,8 +186,14 @@ def test_ctrl_c_under_torchrun_saves_on_rank_zero_and_stops_every_rank(tmp_path)
 @pytest.mark.slow
 def test_an_error_on_rank_zero_stops_the_other_ranks(tmp_path):
     os.makedirs(tmp_path / "run")
-    done = subprocess.run([*TORCHRUN, os.path.join(ROOT, "scripts", "train.py"), "--run-dir", str(tmp_path / "run"),
-                           *TINY], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=120)
+    done = subprocess.run(
+        [*TORCHRUN, os.path.join(ROOT, "scripts", "train.py"), "--run-dir", str(tmp_path / "run"), *TINY],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=120,
+    )
     assert done.returncode != 0
     assert done.stderr.count(f"train.py: error: run directory {tmp_path / 'run'} exists; pass --overwrite") == 1
 
@@ -172,8 +218,11 @@ def test_launch_reads_torchrun_variables(monkeypatch):
 
 def test_rank_shares():
     assert rank_num_envs(512, 1, 2) == 256 and rank_num_envs(24, 3, 4) == 6
-    with pytest.raises(ValueError, match=r"num_envs \(30, the total over the ranks\) must be a multiple of "
-                                         r"WORLD_SIZE x num_robots = 4 x 1"):
+    with pytest.raises(
+        ValueError,
+        match=r"num_envs \(30, the total over the ranks\) must be a multiple of "
+        r"WORLD_SIZE x num_robots = 4 x 1",
+    ):
         rank_num_envs(30, 1, 4)
     assert [rank_seed(7, rank) for rank in range(3)] == [7, 8, 9]
     two = Launch(2, 1, 1, 2)

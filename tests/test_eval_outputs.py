@@ -36,8 +36,9 @@ def small_disk(tmp_path):
     """A 64 KiB tmpfs (we mount it for real; skipped where mounting is not allowed)."""
     mount = tmp_path / "disk"
     mount.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)], capture_output=True,
-                          text=True)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)], capture_output=True, text=True
+    )
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here (needs root): {done.stderr.strip()}")
     try:
@@ -82,10 +83,27 @@ def test_ctrl_c_mid_run_writes_files_that_say_they_are_partial(tmp_path):
     # long enough that cbf_qp is still running when it gets the SIGINT; goal_seeking finishes first
     # a terminal's foreground process gets SIGINT with its default action, whatever started pytest (a
     # background job of a shell ignores it, and the child would inherit that)
-    process = subprocess.Popen([*EVALUATE, "goal_seeking", "cbf_qp", "cvar_bf_qp", "--seeds", "10", "--episodes",
-                                "50", "--threads", "1", "--out-dir", str(out)], cwd=tmp_path, env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    process = subprocess.Popen(
+        [
+            *EVALUATE,
+            "goal_seeking",
+            "cbf_qp",
+            "cvar_bf_qp",
+            "--seeds",
+            "10",
+            "--episodes",
+            "50",
+            "--threads",
+            "1",
+            "--out-dir",
+            str(out),
+        ],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     seen, deadline = b"", time.monotonic() + 120
     while b"cbf_qp (10 runs" not in seen:  # its progress bar: goal_seeking is done, cbf_qp has begun
         chunk = os.read(process.stderr.fileno(), 4096)
@@ -113,8 +131,9 @@ def test_ctrl_c_mid_run_writes_files_that_say_they_are_partial(tmp_path):
 
 def test_metrics_json_is_strict_and_reads_back_without_pedestrians(command, tmp_path, capsys):
     out = tmp_path / "eval"
-    results = command("evaluate").main(["goal_seeking", "cbf_qp", *SMALL, "--num-pedestrians", "0",
-                                            "--out-dir", str(out)])
+    results = command("evaluate").main(
+        ["goal_seeking", "cbf_qp", *SMALL, "--num-pedestrians", "0", "--out-dir", str(out)]
+    )
     assert results[0]["summary"]["min_dist"]["runs"] == 0  # undefined without pedestrians
     saved = read_strict_json(out / "metrics.json")  # no bare NaN token
     assert saved["partial"] is False and saved["unfinished"] == [] and saved["reason"] is None
@@ -138,8 +157,7 @@ def test_the_table_names_the_reward_of_avg_return(command, tmp_path, capsys):
     assert (tmp_path / "code" / "metrics.csv").read_text().splitlines()[1].endswith(",paper_code")
 
 
-def test_a_controller_failing_midway_leaves_the_finished_ones_marked_partial(command, tmp_path, capsys,
-                                                                              monkeypatch):
+def test_a_controller_failing_midway_leaves_the_finished_ones_marked_partial(command, tmp_path, capsys, monkeypatch):
     script = command("evaluate")
     real = script.evaluate
 
@@ -156,7 +174,9 @@ def test_a_controller_failing_midway_leaves_the_finished_ones_marked_partial(com
     assert saved["partial"] is True and saved["unfinished"] == ["cbf_qp"]
     assert saved["reason"] == "cbf_qp failed: RuntimeError: solver gave up on step 3"
     first = (out / "metrics.md").read_text().splitlines()[0]
-    assert first == "PARTIAL RESULTS: cbf_qp did not finish (cbf_qp failed: RuntimeError: solver gave up on step 3); " \
-                    "only the controllers listed are complete"
+    assert (
+        first == "PARTIAL RESULTS: cbf_qp did not finish (cbf_qp failed: RuntimeError: solver gave up on step 3); "
+        "only the controllers listed are complete"
+    )
     assert (out / "metrics.csv").read_text().splitlines()[0] == f"# {first}"
     assert "evaluation stopped, cbf_qp failed" in capsys.readouterr().err

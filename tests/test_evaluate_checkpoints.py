@@ -9,8 +9,24 @@ import pytest
 from marl_crowd.evaluation import evaluate
 from marl_crowd.policies.files import strict_json
 
-TINY = ["--method", "ppo", "--num-envs", "16", "--steps-per-env", "8", "--num-pedestrians", "4", "--hidden-dims",
-        "16", "--num-learning-epochs", "1", "--num-mini-batches", "1", "--threads", "1"]
+TINY = [
+    "--method",
+    "ppo",
+    "--num-envs",
+    "16",
+    "--steps-per-env",
+    "8",
+    "--num-pedestrians",
+    "4",
+    "--hidden-dims",
+    "16",
+    "--num-learning-epochs",
+    "1",
+    "--num-mini-batches",
+    "1",
+    "--threads",
+    "1",
+]
 
 
 def refuse_constant(token):
@@ -40,8 +56,9 @@ def test_checkpoints_at_multiples_and_the_last(command, run_dir):
 def test_the_last_checkpoint_scores_as_the_runs_policy(command, run_dir, tmp_path):
     script = command("evaluate_checkpoints")
     out = str(tmp_path / "scores")
-    scores = script.main([run_dir, "--every", "4", "--seeds", "2", "--episodes", "4", "--out-dir", out,
-                          "--threads", "1"])
+    scores = script.main(
+        [run_dir, "--every", "4", "--seeds", "2", "--episodes", "4", "--out-dir", out, "--threads", "1"]
+    )
     assert [s["iteration"] for s in scores] == [0, 4] and scores[-1]["env_steps"] == 5 * 16 * 8
     # the run's policy.pt is its last iteration: the same policy, the same episodes
     reference = evaluate(os.path.join(run_dir, "policy.pt"), seeds=2, episodes=4, first_seed=2000)
@@ -71,10 +88,16 @@ def test_the_table_bolds_the_best_and_adds_the_layer_columns_where_defined(comma
     def score(iteration, sr, beta_runs):
         entry = lambda mean: {"mean": mean, "std": 1.0, "runs": 5}  # noqa: E731
         summary = {m: entry(sr if m == "success_rate" else 10.0) for m in script.COLUMNS}
-        summary.update(mean_beta={"mean": 0.25, "std": 0.0, "runs": beta_runs},
-                       mean_delta_r={"mean": 0.125, "std": 0.0, "runs": beta_runs})
-        return {"iteration": iteration, "env_steps": 1_000_000 * (iteration + 1), "checkpoint": f"model_{iteration}.pt",
-                "summary": summary}
+        summary.update(
+            mean_beta={"mean": 0.25, "std": 0.0, "runs": beta_runs},
+            mean_delta_r={"mean": 0.125, "std": 0.0, "runs": beta_runs},
+        )
+        return {
+            "iteration": iteration,
+            "env_steps": 1_000_000 * (iteration + 1),
+            "checkpoint": f"model_{iteration}.pt",
+            "summary": summary,
+        }
 
     table = script.format_table([score(0, 20.0, 5), score(1, 60.0, 5)]).splitlines()
     assert table[0] == "| checkpoint | M env steps | SR (%) | CR (%) | TR (%) | Σβ | ΔR (m) |"

@@ -11,12 +11,24 @@ import marl_crowd
 from marl_crowd.fast_step import FUSED_MAX_WORLDS, FusedStep
 from marl_crowd.metrics import EpisodeRecords
 
-STATE = ("positions", "velocities", "headings", "goals", "present", "steps", "robot_steps", "controls", "returns",
-         "discounts", "min_clearance")
+STATE = (
+    "positions",
+    "velocities",
+    "headings",
+    "goals",
+    "present",
+    "steps",
+    "robot_steps",
+    "controls",
+    "returns",
+    "discounts",
+    "min_clearance",
+)
 
 
-def rollout(path: str, steps: int, num_worlds: int = 1, controller: str | None = None, seed: int = 3,
-            **options) -> list:
+def rollout(
+    path: str, steps: int, num_worlds: int = 1, controller: str | None = None, seed: int = 3, **options
+) -> list:
     """Everything a run shows, step by step: the step results, the world state and the generator state. Controls
     are random (uniform over twice the robot's limits, so that they saturate) or a controller's."""
     world = marl_crowd.make_world(num_worlds, seed=seed, step_path=path, **options)
@@ -30,8 +42,11 @@ def rollout(path: str, steps: int, num_worlds: int = 1, controller: str | None =
         else:
             actions = control(observations.reshape(-1, observations.shape[-1])).reshape(num_worlds, -1, 2)
         result = world.step(actions)
-        trace.append([getattr(result, f.name) for f in dataclasses.fields(result)]
-                     + [getattr(world, name).clone() for name in STATE] + [world.generator.get_state()])
+        trace.append(
+            [getattr(result, f.name) for f in dataclasses.fields(result)]
+            + [getattr(world, name).clone() for name in STATE]
+            + [world.generator.get_state()]
+        )
         observations = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
     trace.append(world._fused is not None)
     return trace
@@ -56,21 +71,42 @@ CASES = {
     "paper orca unicycle": dict(pedestrian_policy="orca", robot_model="unicycle"),
     "random sfm react": dict(scenario="random", pedestrians_react_to_robots=True, num_robots=2),
     "circle_crossing orca": dict(scenario="circle_crossing", pedestrian_policy="orca", num_pedestrians=10),
-    "square_crossing sfm unicycle robot frame": dict(scenario="square_crossing", robot_model="unicycle",
-                                                     observation_frame="robot", num_obstacles=4),
+    "square_crossing sfm unicycle robot frame": dict(
+        scenario="square_crossing", robot_model="unicycle", observation_frame="robot", num_obstacles=4
+    ),
     # walls at the scenario's placement extent (closer ones are refused): a few agents are pushed onto them
     "random orca walls": dict(scenario="random", pedestrian_policy="orca", wall_half_extent=5.7, num_pedestrians=8),
     "square_swap sfm no noise": dict(scenario="square_swap", motion_noise=False, num_pedestrians=8),
     "paper_code reward unicycle": dict(reward_set="paper_code", robot_model="unicycle", future_intrusion_steps=4),
-    "discomfort, intrusion, robot slots": dict(num_robots=3, discomfort_distance=0.3, discomfort_weight=2.0,
-                                               future_intrusion_steps=3, num_obstacles=5, num_robot_obstacles=2,
-                                               pedestrians_react_to_robots=True, pedestrian_policy="orca"),
-    "respawn, gate, clip, short episodes": dict(num_robots=2, respawn_robots=True, max_steps=15, gmm_goal_gate=2.0,
-                                                gmm_clip_to_preferred_speed=True, scenario="random"),
+    "discomfort, intrusion, robot slots": dict(
+        num_robots=3,
+        discomfort_distance=0.3,
+        discomfort_weight=2.0,
+        future_intrusion_steps=3,
+        num_obstacles=5,
+        num_robot_obstacles=2,
+        pedestrians_react_to_robots=True,
+        pedestrian_policy="orca",
+    ),
+    "respawn, gate, clip, short episodes": dict(
+        num_robots=2,
+        respawn_robots=True,
+        max_steps=15,
+        gmm_goal_gate=2.0,
+        gmm_clip_to_preferred_speed=True,
+        scenario="random",
+    ),
     "respawn for ever, 3 robots": dict(num_robots=3, respawn_robots=True, crowd_reset="never", max_steps=20),
     "30 agents (cdist by matrix product)": dict(num_pedestrians=29, arena_size=14.0, num_obstacles=3),
-    "code heading, robot frame, respawn": dict(robot_heading="code", observation_frame="robot", num_obstacles=3,
-                                               num_robots=2, respawn_robots=True, max_steps=15, scenario="random"),
+    "code heading, robot frame, respawn": dict(
+        robot_heading="code",
+        observation_frame="robot",
+        num_obstacles=3,
+        num_robots=2,
+        respawn_robots=True,
+        max_steps=15,
+        scenario="random",
+    ),
     "code heading unicycle": dict(robot_heading="code", robot_model="unicycle", reward_set="paper_code"),
 }
 
@@ -92,8 +128,10 @@ def test_controller_episodes_match_batched_step(policy, robot_model):
 
 
 def test_batches_of_several_worlds_match():
-    assert_same(rollout("batched", 60, num_worlds=7, pedestrian_policy="orca"),
-                rollout("fused", 60, num_worlds=7, pedestrian_policy="orca"))
+    assert_same(
+        rollout("batched", 60, num_worlds=7, pedestrian_policy="orca"),
+        rollout("fused", 60, num_worlds=7, pedestrian_policy="orca"),
+    )
 
 
 def test_auto_selects_by_batch_size_and_support():

@@ -14,8 +14,15 @@ from marl_crowd.policies.files import UnreadableFileError, read_torch_file, save
 from marl_crowd.policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
 from marl_crowd.training import TrainConfig, export_run_policy, make_runner, read_checkpoint, resume
 
-TINY = dict(method="ppo", num_envs=8, steps_per_env=4, num_mini_batches=1, num_learning_epochs=1, hidden_dims=(8,),
-            world={"num_pedestrians": 2})
+TINY = dict(
+    method="ppo",
+    num_envs=8,
+    steps_per_env=4,
+    num_mini_batches=1,
+    num_learning_epochs=1,
+    hidden_dims=(8,),
+    world={"num_pedestrians": 2},
+)
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +51,11 @@ def write_case(case: str, kind: str, good: str, path: str) -> str:
         content = {"empty": b"", "truncated": raw[: len(raw) // 2], "text": b"learning_rate: 0.001\n"}[case]
         with open(path, "wb") as f:
             f.write(content)
-        return {"empty": "the file is empty", "truncated": "the file is truncated",
-                "text": "it is not a file written by torch.save"}[case]
+        return {
+            "empty": "the file is empty",
+            "truncated": "the file is truncated",
+            "text": "it is not a file written by torch.save",
+        }[case]
     data = torch.load(good, weights_only=True)
     if case == "other dict":
         torch.save({"weights": torch.zeros(3)}, path)
@@ -59,9 +69,12 @@ def write_case(case: str, kind: str, good: str, path: str) -> str:
     return "of format version 2; this code reads version 1"
 
 
-CASES = [(kind, case) for kind in READERS for case in ("empty", "truncated", "text", "other dict", "missing key",
-                                                      "version")
-         if (kind, case) != ("checkpoint", "version")]  # rsl-rl checkpoints carry no format version
+CASES = [
+    (kind, case)
+    for kind in READERS
+    for case in ("empty", "truncated", "text", "other dict", "missing key", "version")
+    if (kind, case) != ("checkpoint", "version")
+]  # rsl-rl checkpoints carry no format version
 
 
 @pytest.mark.parametrize("kind, case", CASES)
@@ -88,16 +101,19 @@ def test_resume_from_a_bad_checkpoint_names_it(good_files, tmp_path):
     path = str(tmp_path / "model_3.pt")
     open(path, "wb").close()
     runner, _ = make_runner(TrainConfig(**TINY))
-    with pytest.raises(UnreadableFileError, match=re.escape(f"{path} is not a readable training checkpoint: "
-                                                            "the file is empty")):
+    with pytest.raises(
+        UnreadableFileError, match=re.escape(f"{path} is not a readable training checkpoint: the file is empty")
+    ):
         resume(runner, path)
 
 
 def test_read_policy_file_needs_only_torch(good_files):
     # tensordict and rsl_rl made unimportable: a script that only reads a policy's layout still works
-    code = ("import sys; sys.modules['tensordict'] = sys.modules['rsl_rl'] = None\n"
-            "from marl_crowd.policies.actors.export import read_policy_file\n"
-            f"print(read_policy_file({good_files['policy']!r})['layout']['robot_model'])")
+    code = (
+        "import sys; sys.modules['tensordict'] = sys.modules['rsl_rl'] = None\n"
+        "from marl_crowd.policies.actors.export import read_policy_file\n"
+        f"print(read_policy_file({good_files['policy']!r})['layout']['robot_model'])"
+    )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "single_integrator"

@@ -36,14 +36,23 @@ def _row_id(i: int) -> str:
 
 
 # (row, step path): both step paths with the noise off, the batched one (where the noise is drawn) with it on
-CASES = [pytest.param(i, path, id=f"{_row_id(i)}-{path}")
-         for i in range(len(DATA["reward"])) for path in (("batched",) if DATA["gmm"][i] else ("batched", "fused"))]
+CASES = [
+    pytest.param(i, path, id=f"{_row_id(i)}-{path}")
+    for i in range(len(DATA["reward"]))
+    for path in (("batched",) if DATA["gmm"][i] else ("batched", "fused"))
+]
 
 
 @lru_cache(maxsize=None)
 def _world(unicycle: bool, noise: bool, path: str) -> CrowdWorld:
-    cfg = world_config(robot_model="unicycle" if unicycle else "single_integrator", motion_noise=noise,
-                       reward_set="paper_code", num_obstacles=20, robot_heading="code", step_path=path)
+    cfg = world_config(
+        robot_model="unicycle" if unicycle else "single_integrator",
+        motion_noise=noise,
+        reward_set="paper_code",
+        num_obstacles=20,
+        robot_heading="code",
+        step_path=path,
+    )
     return CrowdWorld(1, cfg, seed=0)
 
 
@@ -77,8 +86,13 @@ def test_golden_transition(i, path, monkeypatch):
     headings = np.zeros((1, 21), np.float32)
     headings[0, 0] = d["pre_theta"]
     speeds = np.concatenate([[cfg.robot.v_max], d["pre_human_vmax"]])[None]
-    w.set_state(positions=torch.tensor(positions), velocities=torch.tensor(velocities), goals=torch.tensor(goals),
-                headings=torch.tensor(headings), preferred_speeds=torch.tensor(speeds, dtype=torch.float32))
+    w.set_state(
+        positions=torch.tensor(positions),
+        velocities=torch.tensor(velocities),
+        goals=torch.tensor(goals),
+        headings=torch.tensor(headings),
+        preferred_speeds=torch.tensor(speeds, dtype=torch.float32),
+    )
     w.robot_steps[:] = int(d["pre_step"])  # set_state restarts the counters; the timeout rows need theirs
     w.steps[:] = int(d["pre_step"])
 
@@ -96,8 +110,10 @@ def test_golden_transition(i, path, monkeypatch):
         sample = np.where(d["gmm_mask"][:, None], d["gmm_sample"], SENTINEL).astype(np.float32)
 
         def recorded_noise(nominal, noise_config, generator):
-            return (torch.tensor(sample, dtype=nominal.dtype).reshape(nominal.shape),
-                    torch.zeros(nominal.shape[:-1], dtype=torch.long))
+            return (
+                torch.tensor(sample, dtype=nominal.dtype).reshape(nominal.shape),
+                torch.zeros(nominal.shape[:-1], dtype=torch.long),
+            )
 
         monkeypatch.setattr(world_module, "perturb_velocities", recorded_noise)
 
@@ -105,8 +121,9 @@ def test_golden_transition(i, path, monkeypatch):
     ours, theirs = result.observations[0, 0].numpy(), d["obs"]
 
     def close(name, a, b, atol):
-        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=0, atol=atol,
-                                   err_msg=name)
+        np.testing.assert_allclose(
+            np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=0, atol=atol, err_msg=name
+        )
 
     # the observation, field by field: [x, y, gx, gy, vx, vy, theta, r] + 20 x [hx, hy, hvx, hvy, hr, mask]
     close("obs robot position", ours[0:2], theirs[0:2], POS_ATOL)
@@ -125,10 +142,18 @@ def test_golden_transition(i, path, monkeypatch):
         # the step; ours reports the velocity it moved with. The positions agree (below); only obs[4:6] differs.
         v = float(d["post_robot_u"][0])
         theta_before, theta_after = float(d["pre_theta"]), float(d["post_theta"])
-        close("ours: unicycle velocity along the pre-step heading", ours[4:6],
-              [v * math.cos(theta_before), v * math.sin(theta_before)], VEL_ATOL)
-        close("theirs: unicycle velocity along the post-step heading", theirs[4:6],
-              [v * math.cos(theta_after), v * math.sin(theta_after)], VEL_ATOL)
+        close(
+            "ours: unicycle velocity along the pre-step heading",
+            ours[4:6],
+            [v * math.cos(theta_before), v * math.sin(theta_before)],
+            VEL_ATOL,
+        )
+        close(
+            "theirs: unicycle velocity along the post-step heading",
+            theirs[4:6],
+            [v * math.cos(theta_after), v * math.sin(theta_after)],
+            VEL_ATOL,
+        )
         close("unicycle executed control", w.controls[0, 0].numpy(), d["post_robot_u"], VEL_ATOL)
     else:
         close("obs robot velocity", ours[4:6], theirs[4:6], VEL_ATOL)
@@ -165,8 +190,13 @@ def test_golden_transition(i, path, monkeypatch):
         gaps = np.linalg.norm(d["post_human_pos"] - d["post_robot_pos"], axis=1) - radii[0] - radii[1:]
         assert gaps.min() >= 0.25, "the row's shaping term is the progress (no discomfort)"
         k_p = CODE_PROGRESS_WEIGHT[unicycle]
-        progress = k_p * (np.linalg.norm(d["pre_robot_pos"] - d["pre_goal"])
-                          - np.linalg.norm(d["post_robot_pos"] - d["pre_goal"]))
+        progress = k_p * (
+            np.linalg.norm(d["pre_robot_pos"] - d["pre_goal"]) - np.linalg.norm(d["post_robot_pos"] - d["pre_goal"])
+        )
         bound = cfg.dt * cfg.robot.v_max * k_p
-        close("ours: the progress term on top of theirs", reward - float(d["reward"]),
-              np.clip(progress, -bound, bound) / CODE_DIVISOR, VEL_ATOL)
+        close(
+            "ours: the progress term on top of theirs",
+            reward - float(d["reward"]),
+            np.clip(progress, -bound, bound) / CODE_DIVISOR,
+            VEL_ATOL,
+        )

@@ -30,8 +30,15 @@ SMALL = {"num_pedestrians": 3, "max_steps": 30}
 
 def reward(objective, **facts):
     """pedestrian_reward of one pedestrian; ``facts`` override a pedestrian far from everyone."""
-    values = {"previous_distance": 5.0, "distance": 4.9, "reached": False, "previous_robot_gap": 3.0,
-              "robot_gap": 3.0, "pedestrian_gap": 3.0, **facts}
+    values = {
+        "previous_distance": 5.0,
+        "distance": 4.9,
+        "reached": False,
+        "previous_robot_gap": 3.0,
+        "robot_gap": 3.0,
+        "pedestrian_gap": 3.0,
+        **facts,
+    }
     tensors = {k: torch.tensor([[v]], dtype=torch.bool if k == "reached" else torch.float64) for k, v in values.items()}
     return pedestrian_reward(RewardConfig(pedestrian_objective=objective), **tensors).item()
 
@@ -68,11 +75,20 @@ def test_bad_objective_names_the_option():
 def test_contact_with_a_robot_that_collides_is_rewarded(objective, expected):
     # the robot drives 0.15 m into a still pedestrian 0.1 m away and its episode ends (it leaves the
     # world in that step); the pedestrian's contact with it still counts
-    world = marl_crowd.make_world(1, num_pedestrians=1, pedestrian_policy="external", motion_noise=False,
-                                  scenario="random", pedestrian_objective=objective)
-    world.set_state(positions=torch.tensor([[[0.0, 0.0], [0.8, 0.0]]]),
-                    goals=torch.tensor([[[5.0, 0.0], [0.8, 5.1]]]), velocities=torch.zeros(1, 2, 2),
-                    preferred_speeds=torch.tensor([[1.5, 1.0]]))
+    world = marl_crowd.make_world(
+        1,
+        num_pedestrians=1,
+        pedestrian_policy="external",
+        motion_noise=False,
+        scenario="random",
+        pedestrian_objective=objective,
+    )
+    world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [0.8, 0.0]]]),
+        goals=torch.tensor([[[5.0, 0.0], [0.8, 5.1]]]),
+        velocities=torch.zeros(1, 2, 2),
+        preferred_speeds=torch.tensor([[1.5, 1.0]]),
+    )
     result = world.step(torch.tensor([[[1.5, 0.0]]]), torch.tensor([[[0.0, 1.0]]]))  # the pedestrian moves 0.1 m
     assert result.episodes.collision_pedestrian.tolist() == [True] and not world.present[0, 0]
     assert result.pedestrian_rewards[0, 0].item() == pytest.approx(expected, abs=1e-5)
@@ -115,8 +131,9 @@ def test_checkpoint_commands_the_actors_mean_and_drives_any_world(tmp_path):
     assert actor.obs_normalizer.count > 0  # a normaliser that is not the identity is folded in
     observations = env.get_observations()
     with torch.no_grad():
-        torch.testing.assert_close(pedestrian_net(actor, env, cfg)(observations["policy"]), actor(observations),
-                                   atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            pedestrian_net(actor, env, cfg)(observations["policy"]), actor(observations), atol=1e-5, rtol=1e-5
+        )
     path = str(tmp_path / "peds.pt")
     save_pedestrian_policy(runner, env, cfg, path)
     policy = LearnedPedestrian.from_checkpoint(path)
@@ -145,8 +162,12 @@ def test_pedestrian_training_is_deterministic():
 
 
 def parameters(runner):
-    return copy.deepcopy({**runner.alg.get_policy().state_dict(),
-                          **{f"critic.{k}": v for k, v in runner.alg.critic.state_dict().items()}})
+    return copy.deepcopy(
+        {
+            **runner.alg.get_policy().state_dict(),
+            **{f"critic.{k}": v for k, v in runner.alg.critic.state_dict().items()},
+        }
+    )
 
 
 def changed(before, runner):
@@ -189,8 +210,20 @@ def test_joint_trainer_checks_its_schedule_and_rollouts():
 
 def test_script_trains_alone_and_jointly(command, tmp_path):
     script = command("train_pedestrians_rl")
-    tiny = ["--iterations", "1", "--num-worlds", "4", "--steps-per-env", "4", "--num-mini-batches", "1",
-            "--num-pedestrians", "2", "--max-steps", "20"]
+    tiny = [
+        "--iterations",
+        "1",
+        "--num-worlds",
+        "4",
+        "--steps-per-env",
+        "4",
+        "--num-mini-batches",
+        "1",
+        "--num-pedestrians",
+        "2",
+        "--max-steps",
+        "20",
+    ]
     alone = script.main(["--out", str(tmp_path / "adv.pt"), "--objective", "adversarial", *tiny])
     assert LearnedPedestrian.from_checkpoint(alone).metadata["train_config"]["objective"] == "adversarial"
     robot = str(tmp_path / "robot.pt")
@@ -202,14 +235,25 @@ def test_script_trains_alone_and_jointly(command, tmp_path):
 
 # A small open world, one pedestrian per world (its one neighbour slot then always holds the robot),
 # which a goal-seeking robot crosses in about 5 s.
-ADVERSARY_WORLD = {"scenario": "random", "arena_size": 10.0, "min_start_goal_distance": 6.0, "num_pedestrians": 1,
-                   "max_steps": 80}
+ADVERSARY_WORLD = {
+    "scenario": "random",
+    "arena_size": 10.0,
+    "min_start_goal_distance": 6.0,
+    "num_pedestrians": 1,
+    "max_steps": 80,
+}
 
 
 @pytest.mark.slow  # about 15 s
 def test_adversarial_pedestrians_raise_the_collision_rate_of_a_fixed_controller(tmp_path):
-    cfg = PedestrianTrainConfig(objective="adversarial", robot_controller="goal_seeking", num_worlds=256,
-                                steps_per_env=16, seed=0, world=ADVERSARY_WORLD)
+    cfg = PedestrianTrainConfig(
+        objective="adversarial",
+        robot_controller="goal_seeking",
+        num_worlds=256,
+        steps_per_env=16,
+        seed=0,
+        world=ADVERSARY_WORLD,
+    )
     runner, env = make_pedestrian_runner(cfg)
     runner.learn(25)
     path = str(tmp_path / "adversary.pt")

@@ -37,8 +37,9 @@ def gaps_to_others(world, robots):
 
 
 def test_respawned_robots_never_overlap_present_agents():
-    world = marl_crowd.make_world(32, seed=1, num_robots=4, respawn_robots=True, max_steps=25, num_pedestrians=12,
-                                  crowd_reset="never")
+    world = marl_crowd.make_world(
+        32, seed=1, num_robots=4, respawn_robots=True, max_steps=25, num_pedestrians=12, crowd_reset="never"
+    )
     controller = marl_crowd.make_controller("goal_seeking", world)
     obs, respawns = world.reset(), 0
     for _ in range(80):
@@ -56,10 +57,14 @@ def test_respawned_robots_never_overlap_present_agents():
 
 
 def test_respawn_keeps_per_robot_records_of_a_scripted_episode():
-    world = marl_crowd.make_world(1, num_robots=2, scenario="random", respawn_robots=True, max_steps=8,
-                                  crowd_reset="never", **STILL_PEDESTRIAN)
-    world.set_state(positions=torch.tensor([[[0.0, 0.0], [-4.0, -4.0], [4.0, 4.0]]]),
-                    goals=torch.tensor([[[1.0, 0.0], [4.0, -4.0], [4.0, 4.0]]]), velocities=torch.zeros(1, 3, 2))
+    world = marl_crowd.make_world(
+        1, num_robots=2, scenario="random", respawn_robots=True, max_steps=8, crowd_reset="never", **STILL_PEDESTRIAN
+    )
+    world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [-4.0, -4.0], [4.0, 4.0]]]),
+        goals=torch.tensor([[[1.0, 0.0], [4.0, -4.0], [4.0, 4.0]]]),
+        velocities=torch.zeros(1, 3, 2),
+    )
     # robot 0 drives 0.15 m a step to its goal 1 m away, robot 1 stands still
     results = scripted(world, torch.tensor([[[1.5, 0.0], [0.0, 0.0]]]), 5)
     assert [len(r.episodes) for r in results] == [0, 0, 0, 0, 1]
@@ -88,8 +93,16 @@ def test_respawn_keeps_per_robot_records_of_a_scripted_episode():
 @pytest.mark.parametrize("crowd_reset", ["round", "never"])
 def test_respawn_is_seeded(crowd_reset):
     def run(seed):
-        world = marl_crowd.make_world(8, seed=seed, num_robots=4, scenario="circle_swap", respawn_robots=True,
-                                      max_steps=30, num_pedestrians=8, crowd_reset=crowd_reset)
+        world = marl_crowd.make_world(
+            8,
+            seed=seed,
+            num_robots=4,
+            scenario="circle_swap",
+            respawn_robots=True,
+            max_steps=30,
+            num_pedestrians=8,
+            crowd_reset=crowd_reset,
+        )
         controller, obs, trajectory = marl_crowd.make_controller("goal_seeking", world), world.reset(), []
         for _ in range(70):
             result = world.step(controller(obs.reshape(-1, obs.shape[-1])).reshape(8, 4, 2))
@@ -102,11 +115,15 @@ def test_respawn_is_seeded(crowd_reset):
 
 
 def test_a_round_ends_once_every_robot_has_ended_and_cuts_off_respawned_episodes():
-    world = marl_crowd.make_world(1, num_robots=2, scenario="random", respawn_robots=True, max_steps=8,
-                                  **STILL_PEDESTRIAN)
+    world = marl_crowd.make_world(
+        1, num_robots=2, scenario="random", respawn_robots=True, max_steps=8, **STILL_PEDESTRIAN
+    )
     assert world.config.crowd_reset == "round"  # the default under respawn
-    world.set_state(positions=torch.tensor([[[0.0, 0.0], [-4.0, -4.0], [4.0, 4.0]]]),
-                    goals=torch.tensor([[[1.0, 0.0], [4.0, -4.0], [4.0, 4.0]]]), velocities=torch.zeros(1, 3, 2))
+    world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [-4.0, -4.0], [4.0, 4.0]]]),
+        goals=torch.tensor([[[1.0, 0.0], [4.0, -4.0], [4.0, 4.0]]]),
+        velocities=torch.zeros(1, 3, 2),
+    )
     # robot 0 reaches its goal at step 5 and respawns; robot 1 stands still and times out at step 8
     log = EpisodeLog()
     results = scripted(world, torch.tensor([[[1.5, 0.0], [0.0, 0.0]]]), 5, log)
@@ -135,7 +152,7 @@ def test_vec_env_rounds_match_an_independent_count_and_nobody_idles():
         obs, _, dones, extras = env.step(controller(obs))
         obs = obs["policy"]
         result = extras["result"]
-        ended_once |= (result.terminated | result.truncated)
+        ended_once |= result.terminated | result.truncated
         round_over = ended_once.all(dim=1)
         assert torch.equal(result.world_done, round_over)  # a world resets exactly when its round is over
         # robots of a world going on are never waiting; a round's end cuts off only robots still driving
@@ -166,9 +183,11 @@ def test_observation_keeps_robot_slots_apart():
     kwargs = dict(num_robots=2, num_obstacles=3, num_robot_obstacles=1, **STILL_PEDESTRIAN)
     world = marl_crowd.make_world(1, **kwargs)
     # the other robot is farther than the pedestrian for robot 0, nearer for robot 1
-    obs = world.set_state(positions=torch.tensor([[[0.0, 0.0], [3.0, 0.0], [1.0, 0.0]]]),
-                          velocities=torch.tensor([[[0.0, 0.0], [-1.0, 0.0], [0.0, 0.5]]]),
-                          goals=torch.zeros(1, 3, 2))
+    obs = world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [3.0, 0.0], [1.0, 0.0]]]),
+        velocities=torch.tensor([[[0.0, 0.0], [-1.0, 0.0], [0.0, 0.5]]]),
+        goals=torch.zeros(1, 3, 2),
+    )
     slots = obs[0].reshape(2, -1)[:, 8:].reshape(2, 3, 6)
     pedestrian, empty = [1.0, 0.0, 0.0, 0.5, 0.4, 1.0], [0.0] * 6  # one pedestrian for two pedestrian slots
     torch.testing.assert_close(slots[0], torch.tensor([pedestrian, empty, [3.0, 0.0, -1.0, 0.0, 0.3, 1.0]]))
@@ -191,10 +210,14 @@ def test_observation_keeps_robot_slots_apart():
 def head_on(controller_name, **options):
     """Two robots 6 m apart driving at each other (0.05 m off-axis, so that they can pass), no crowd
     in the way: the robots' episode records."""
-    world = marl_crowd.make_world(1, num_robots=2, num_obstacles=2, num_robot_obstacles=1, max_steps=120,
-                                  **STILL_PEDESTRIAN)
-    obs = world.set_state(positions=torch.tensor([[[-3.0, 0.0], [3.0, 0.05], [0.0, 5.5]]]),
-                          goals=torch.tensor([[[3.0, 0.0], [-3.0, 0.05], [0.0, 5.5]]]), velocities=torch.zeros(1, 3, 2))
+    world = marl_crowd.make_world(
+        1, num_robots=2, num_obstacles=2, num_robot_obstacles=1, max_steps=120, **STILL_PEDESTRIAN
+    )
+    obs = world.set_state(
+        positions=torch.tensor([[[-3.0, 0.0], [3.0, 0.05], [0.0, 5.5]]]),
+        goals=torch.tensor([[[3.0, 0.0], [-3.0, 0.05], [0.0, 5.5]]]),
+        velocities=torch.zeros(1, 3, 2),
+    )
     controller, log = marl_crowd.make_controller(controller_name, world, **options), EpisodeLog()
     while world.present[0, :2].any():
         result = world.step(controller(obs.reshape(2, -1)).reshape(1, 2, 2), torch.zeros(1, 1, 2))
@@ -215,9 +238,11 @@ def test_head_on_robots_pass_through_the_safety_layer_and_collide_without():
 def test_robot_and_pedestrian_collisions_are_counted_apart():
     world = marl_crowd.make_world(1, num_robots=3, **STILL_PEDESTRIAN)
     # robots 0 and 1 touch each other, robot 2 walks into the pedestrian
-    world.set_state(positions=torch.tensor([[[0.0, 0.0], [0.8, 0.0], [0.0, 3.0], [0.0, 3.8]]]),
-                    goals=torch.tensor([[[-5.0, 0.0], [5.0, 0.0], [0.0, 5.0], [5.0, 5.0]]]),
-                    velocities=torch.zeros(1, 4, 2))
+    world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [0.8, 0.0], [0.0, 3.0], [0.0, 3.8]]]),
+        goals=torch.tensor([[[-5.0, 0.0], [5.0, 0.0], [0.0, 5.0], [5.0, 5.0]]]),
+        velocities=torch.zeros(1, 4, 2),
+    )
     records = scripted(world, torch.tensor([[[1.5, 0.0], [-1.5, 0.0], [0.0, 1.5]]]), 1)[0].episodes
     assert records.robot.tolist() == [0, 1, 2] and records.collision.all()
     assert records.collision_robot.tolist() == [True, True, False]
@@ -285,8 +310,13 @@ def test_training_with_robot_slots_and_an_old_policy_file(tmp_path):
     from marl_crowd.policies.files import save_torch_file
     from marl_crowd.training import TrainConfig, export_run_policy, make_runner
 
-    world = {"num_robots": 2, "num_pedestrians": 3, "num_obstacles": 2, "num_robot_obstacles": 1,
-             "robot_gmm_stds": (0.02, 0.05, 0.05)}
+    world = {
+        "num_robots": 2,
+        "num_pedestrians": 3,
+        "num_obstacles": 2,
+        "num_robot_obstacles": 1,
+        "robot_gmm_stds": (0.02, 0.05, 0.05),
+    }
     cfg = TrainConfig(method="cvar_bf", num_envs=8, steps_per_env=4, num_mini_batches=1, hidden_dims=(16,), world=world)
     runner, env = make_runner(cfg)
     runner.learn(1)

@@ -62,20 +62,24 @@ def test_the_subpackages_are_this_checkouts_folders():
     folders = setuptools_config()["package-dir"]
     for package in (marl_crowd, marl_crowd.policies, marl_crowd.safety):
         expected = ROOT / folders[package.__name__] / "__init__.py"
-        assert pathlib.Path(package.__file__).resolve() == expected, \
+        assert pathlib.Path(package.__file__).resolve() == expected, (
             f"{package.__name__} is imported from {package.__file__}, not {expected}: reinstall with pip install -e ."
+        )
     assert marl_crowd.safety.__name__ == "marl_crowd.safety" and marl_crowd.policies.__name__ == "marl_crowd.policies"
 
 
 def test_the_installed_package_has_no_top_level_policies_or_safety(tmp_path):
     # outside the checkout (whose folders are importable from its root), only the install counts
-    code = ("import importlib.util, marl_crowd.policies, marl_crowd.safety\n"
-            f"for name in {LEGACY!r}:\n"
-            "    spec = importlib.util.find_spec(name)\n"
-            "    print(name, spec.origin if spec else None)\n")
+    code = (
+        "import importlib.util, marl_crowd.policies, marl_crowd.safety\n"
+        f"for name in {LEGACY!r}:\n"
+        "    spec = importlib.util.find_spec(name)\n"
+        "    print(name, spec.origin if spec else None)\n"
+    )
     env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
-    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 0, done.stderr
     for line in done.stdout.splitlines():
         name, origin = line.split(" ", 1)
@@ -98,12 +102,17 @@ def legacy_references(source: str, name: str) -> list[str]:
     found = []
     for node in ast.walk(ast.parse(source, name)):
         if isinstance(node, ast.Import):
-            found += [f"{node.lineno}: import {alias.name}" for alias in node.names
-                      if alias.name.split(".")[0] in LEGACY]
+            found += [
+                f"{node.lineno}: import {alias.name}" for alias in node.names if alias.name.split(".")[0] in LEGACY
+            ]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module.split(".")[0] in LEGACY:
             found.append(f"{node.lineno}: from {node.module} import ...")
-        elif (isinstance(node, ast.Constant) and isinstance(node.value, str) and not strings_allowed
-              and LEGACY_PATH.fullmatch(node.value)):
+        elif (
+            isinstance(node, ast.Constant)
+            and isinstance(node.value, str)
+            and not strings_allowed
+            and LEGACY_PATH.fullmatch(node.value)
+        ):
             found.append(f"{node.lineno}: {node.value!r}")
     return found
 
@@ -120,8 +129,10 @@ def test_no_module_imports_or_names_a_top_level_policies_or_safety():
 
 
 def test_the_scan_finds_what_it_guards_against():
-    source = ("import safety.qp\nfrom policies.actors import x\nimport marl_crowd.safety\n"
-              "cfg = {'class_name': 'policies.actors.features:PolicyMLP'}\nfrom . import safety\n")
+    source = (
+        "import safety.qp\nfrom policies.actors import x\nimport marl_crowd.safety\n"
+        "cfg = {'class_name': 'policies.actors.features:PolicyMLP'}\nfrom . import safety\n"
+    )
     expected = ["1: import safety.qp", "2: from policies.actors import ...", "4: 'policies.actors.features:PolicyMLP'"]
     assert legacy_references(source, "tests/probe.py") == expected
     assert legacy_references(source, "tests/test_safe_loading.py") == expected[:2]  # its strings test old files
@@ -150,7 +161,10 @@ def test_imports_run_one_way():
                     names = [node.module]
                 else:
                     continue
-                found += [f"{path.relative_to(ROOT)}:{node.lineno}: {name}" for name in names
-                          if name.split(".")[0] == "marl_crowd"
-                          and not any(name == package or name.startswith(f"{package}.") for package in allowed)]
+                found += [
+                    f"{path.relative_to(ROOT)}:{node.lineno}: {name}"
+                    for name in names
+                    if name.split(".")[0] == "marl_crowd"
+                    and not any(name == package or name.startswith(f"{package}.") for package in allowed)
+                ]
     assert found == []

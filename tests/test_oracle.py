@@ -89,9 +89,13 @@ def crossing(model: str, name: str) -> str:
     from (0, -3) up across its path, timed to meet it in the middle under goal seeking."""
     world = marl_crowd.make_world(1, seed=0, robot_model=model, num_pedestrians=1, motion_noise=False)
     world.reset()
-    obs = world.set_state(positions=torch.tensor([[[-3.0, 0.0], [0.0, -3.0]]]),
-                          goals=torch.tensor([[[3.0, 0.0], [0.0, 8.0]]]), velocities=torch.zeros(1, 2, 2),
-                          headings=torch.tensor([[0.0, math.pi / 2]]), preferred_speeds=torch.tensor([[1.5, 1.5]]))
+    obs = world.set_state(
+        positions=torch.tensor([[[-3.0, 0.0], [0.0, -3.0]]]),
+        goals=torch.tensor([[[3.0, 0.0], [0.0, 8.0]]]),
+        velocities=torch.zeros(1, 2, 2),
+        headings=torch.tensor([[0.0, math.pi / 2]]),
+        preferred_speeds=torch.tensor([[1.5, 1.5]]),
+    )
     controller = marl_crowd.make_controller(name, world)
     bind_worlds(controller, [world])
     for _ in range(world.config.max_steps):
@@ -108,8 +112,20 @@ def test_goal_seeking_hits_a_crossing_pedestrian_and_the_oracle_does_not(model):
     assert crossing(model, "oracle") == "success"
 
 
-@pytest.mark.parametrize("option", ["horizon=0", "horizon=2.5", "horizon=True", "switch=0", "switch=26",
-                                    "headings=0", "speeds=0", "turn_rates=4", "turn_rates=0"])
+@pytest.mark.parametrize(
+    "option",
+    [
+        "horizon=0",
+        "horizon=2.5",
+        "horizon=True",
+        "switch=0",
+        "switch=26",
+        "headings=0",
+        "speeds=0",
+        "turn_rates=4",
+        "turn_rates=0",
+    ],
+)
 def test_bad_options_are_refused_by_name(option):
     world = marl_crowd.make_world(1, seed=0)
     with pytest.raises(ValueError, match=option.split("=")[0]):
@@ -160,8 +176,9 @@ def test_several_world_batches_in_lockstep_are_planned_each_with_its_own_crowd(m
 
 
 def test_rollout_viewer_and_bench_bind_it(command):
-    metrics = command("rollout").main(["--controller", "oracle[horizon=5]", "--episodes", "2",
-                                           "--robot-model", "unicycle"])
+    metrics = command("rollout").main(
+        ["--controller", "oracle[horizon=5]", "--episodes", "2", "--robot-model", "unicycle"]
+    )
     assert metrics["episodes"] == 2
     from marl_crowd.viewer.session import Session
 

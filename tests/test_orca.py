@@ -32,27 +32,32 @@ def lines(*rows):
 
 def test_lp2_speed_circle_only():
     empty = lines()
-    assert kernels.linear_program2(empty, 0, np.float32(1.0), np.float32(3.0), np.float32(4.0), False) == \
-        pytest.approx((0, 0.6, 0.8))
-    assert kernels.linear_program2(empty, 0, np.float32(1.0), np.float32(0.3), np.float32(0.4), False) == \
-        pytest.approx((0, 0.3, 0.4))
+    assert kernels.linear_program2(empty, 0, np.float32(1.0), np.float32(3.0), np.float32(4.0), False) == pytest.approx(
+        (0, 0.6, 0.8)
+    )
+    assert kernels.linear_program2(empty, 0, np.float32(1.0), np.float32(0.3), np.float32(0.4), False) == pytest.approx(
+        (0, 0.3, 0.4)
+    )
 
 
 def test_lp2_projects_on_one_half_plane():
     # direction (0, 1) through (1, 0): permitted x <= 1 (left of the direction)
     one = lines([0, 1, 1, 0])
-    assert kernels.linear_program2(one, 1, np.float32(5.0), np.float32(2.0), np.float32(0.5), False) == \
-        pytest.approx((1, 1.0, 0.5))
+    assert kernels.linear_program2(one, 1, np.float32(5.0), np.float32(2.0), np.float32(0.5), False) == pytest.approx(
+        (1, 1.0, 0.5)
+    )
 
 
 def test_lp2_corner_and_circle():
     # x <= 1 and y <= 1; the corner (1, 1) lies outside a speed circle of 1.2
     two = lines([0, 1, 1, 0], [-1, 0, 0, 1])
-    assert kernels.linear_program2(two, 2, np.float32(10.0), np.float32(3.0), np.float32(3.0), False) == \
-        pytest.approx((2, 1.0, 1.0))
+    assert kernels.linear_program2(two, 2, np.float32(10.0), np.float32(3.0), np.float32(3.0), False) == pytest.approx(
+        (2, 1.0, 1.0)
+    )
     r = 1.2 / math.sqrt(2)
-    assert kernels.linear_program2(two, 2, np.float32(1.2), np.float32(3.0), np.float32(3.0), False) == \
-        pytest.approx((2, r, r), abs=1e-6)
+    assert kernels.linear_program2(two, 2, np.float32(1.2), np.float32(3.0), np.float32(3.0), False) == pytest.approx(
+        (2, r, r), abs=1e-6
+    )
 
 
 def test_infeasible_half_planes_fall_back_to_lp3():
@@ -73,15 +78,27 @@ def test_lp3_line_beyond_the_speed_circle():
     far = lines([0, -1, 2, 0])
     fail, x, y = kernels.linear_program2(far, 1, np.float32(1.0), np.float32(0.0), np.float32(1.0), False)
     assert fail == 0
-    assert kernels.linear_program3(far, 1, 0, np.float32(1.0), x, y, np.empty((1, 4), np.float32)) == \
-        pytest.approx((1.0, 0.0))
+    assert kernels.linear_program3(far, 1, 0, np.float32(1.0), x, y, np.empty((1, 4), np.float32)) == pytest.approx(
+        (1.0, 0.0)
+    )
 
 
 def orca_line(rel_p, rel_v, combined_radius, time_horizon, dt, velocity, share=0.5):
     line = np.empty(4, np.float32)
     f = np.float32
-    kernels.orca_line(f(rel_p[0]), f(rel_p[1]), f(rel_v[0]), f(rel_v[1]), f(combined_radius), f(1 / time_horizon),
-                      f(1 / dt), f(share), f(velocity[0]), f(velocity[1]), line)
+    kernels.orca_line(
+        f(rel_p[0]),
+        f(rel_p[1]),
+        f(rel_v[0]),
+        f(rel_v[1]),
+        f(combined_radius),
+        f(1 / time_horizon),
+        f(1 / dt),
+        f(share),
+        f(velocity[0]),
+        f(velocity[1]),
+        line,
+    )
     return line
 
 
@@ -90,8 +107,9 @@ def test_orca_line_cases_by_hand():
     assert orca_line((2, 0), (0, 0), 1.0, 2.0, 0.1, (0, 0)) == pytest.approx([0, 1, 0.25, 0])
     # leg: head-on at 1 m/s each, 4 m apart, tau 4 s; relative velocity (2, 0) is 0.5 from the right leg
     r15 = math.sqrt(15)
-    assert orca_line((4, 0), (2, 0), 1.0, 4.0, 0.1, (1, 0)) == \
-        pytest.approx([-r15 / 4, 0.25, 1 - 1 / 16, -r15 / 16], abs=1e-6)
+    assert orca_line((4, 0), (2, 0), 1.0, 4.0, 0.1, (1, 0)) == pytest.approx(
+        [-r15 / 4, 0.25, 1 - 1 / 16, -r15 / 16], abs=1e-6
+    )
     # overlap by 0.5 m: separate within one step (5 m/s), half of it each: vx <= -2.5
     assert orca_line((0.5, 0), (0, 0), 1.0, 5.0, 0.1, (0, 0)) == pytest.approx([0, 1, -2.5, 0])
     # full responsibility takes the whole correction
@@ -112,8 +130,16 @@ def random_crowd(seed, num_worlds=64, num_robots=1, num_pedestrians=20, spread=6
     if not present_robots:
         present[::2, :num_robots] = False
     speeds = torch.rand(num_worlds, num_pedestrians, generator=g) + 0.5
-    return CrowdState(rand(num_worlds, N, 2) * spread, rand(num_worlds, N, 2) * 1.5, radii, present,
-                      rand(num_worlds, num_pedestrians, 2) * 6.0, speeds, num_robots, 0.1)
+    return CrowdState(
+        rand(num_worlds, N, 2) * spread,
+        rand(num_worlds, N, 2) * 1.5,
+        radii,
+        present,
+        rand(num_worlds, num_pedestrians, 2) * 6.0,
+        speeds,
+        num_robots,
+        0.1,
+    )
 
 
 SCENES = {
@@ -140,9 +166,17 @@ def test_small_batches_run_serially_with_the_same_result():
     state = random_crowd(2, num_worlds=32, spread=3.0)
     batched = ORCA(react_to_robots=True)(state)
     for w in range(4):
-        one = CrowdState(state.positions[w:w + 1], state.velocities[w:w + 1], state.radii[w:w + 1],
-                         state.present[w:w + 1], state.goals[w:w + 1], state.preferred_speeds[w:w + 1], 1, 0.1)
-        assert torch.equal(ORCA(react_to_robots=True)(one), batched[w:w + 1])
+        one = CrowdState(
+            state.positions[w : w + 1],
+            state.velocities[w : w + 1],
+            state.radii[w : w + 1],
+            state.present[w : w + 1],
+            state.goals[w : w + 1],
+            state.preferred_speeds[w : w + 1],
+            1,
+            0.1,
+        )
+        assert torch.equal(ORCA(react_to_robots=True)(one), batched[w : w + 1])
 
 
 def circle_scene(num_worlds, num_agents, radius=5.0, seed=0):
@@ -211,8 +245,9 @@ def test_twenty_agent_circle_matches_rvo2_at_every_step():
 
 def world_run(policy, steps, num_worlds=4, **kwargs):
     """Velocities (T, B, P, 2) and goal arrivals of a world whose robots drive at their goals."""
-    world = marl_crowd.make_world(num_worlds, seed=3, pedestrian_policy=policy, motion_noise=False,
-                                  max_steps=100_000, **kwargs)
+    world = marl_crowd.make_world(
+        num_worlds, seed=3, pedestrian_policy=policy, motion_noise=False, max_steps=100_000, **kwargs
+    )
     R, history, arrivals = world.num_robots, [], 0
     for _ in range(steps):
         goals = world.goals[:, R:].clone()
@@ -224,8 +259,11 @@ def world_run(policy, steps, num_worlds=4, **kwargs):
 
 
 @needs_pyrvo
-@pytest.mark.parametrize("kwargs", [{}, {"pedestrians_react_to_robots": True}, {"scenario": "circle_crossing"}],
-                         ids=["random", "react_to_robots", "circle_crossing"])
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"pedestrians_react_to_robots": True}, {"scenario": "circle_crossing"}],
+    ids=["random", "react_to_robots", "circle_crossing"],
+)
 def test_world_runs_like_rvo2(kwargs):
     ours, ours_arrivals = world_run("orca", 300, **kwargs)
     rvo2, rvo2_arrivals = world_run("orca_rvo2", 300, **kwargs)
@@ -254,24 +292,31 @@ def test_reference_refuses_a_robot_share_rvo2_cannot_compute():
 
 def one_pedestrian_facing_a_robot(robot_present=True):
     # pedestrian at the origin heading +x at 1 m/s, a still robot 2 m ahead
-    return CrowdState(torch.tensor([[[2.0, 0.0], [0.0, 0.0]]]), torch.tensor([[[0.0, 0.0], [1.0, 0.0]]]),
-                      torch.tensor([[0.3, 0.4]]), torch.tensor([[robot_present, True]]), torch.tensor([[[10.0, 0.0]]]),
-                      torch.tensor([[1.0]]), 1, 0.1)
+    return CrowdState(
+        torch.tensor([[[2.0, 0.0], [0.0, 0.0]]]),
+        torch.tensor([[[0.0, 0.0], [1.0, 0.0]]]),
+        torch.tensor([[0.3, 0.4]]),
+        torch.tensor([[robot_present, True]]),
+        torch.tensor([[[10.0, 0.0]]]),
+        torch.tensor([[1.0]]),
+        1,
+        0.1,
+    )
 
 
 def test_robots_ignored_unless_pedestrians_react_and_full_share_avoids_more():
     state = one_pedestrian_facing_a_robot()
     torch.testing.assert_close(ORCA()(state), torch.tensor([[[1.0, 0.0]]]))
-    torch.testing.assert_close(ORCA(react_to_robots=True)(one_pedestrian_facing_a_robot(False)),
-                               torch.tensor([[[1.0, 0.0]]]))
+    torch.testing.assert_close(
+        ORCA(react_to_robots=True)(one_pedestrian_facing_a_robot(False)), torch.tensor([[[1.0, 0.0]]])
+    )
     half = ORCA(react_to_robots=True)(state)[0, 0]
     full = ORCA(ORCAConfig(robot_responsibility=1.0), react_to_robots=True)(state)[0, 0]
     assert 0 < half[1].abs() < full[1].abs(), "the robot is avoided sideways, more so with full responsibility"
 
 
 def no_overlaps_and_arrivals(steps, num_worlds):
-    world = marl_crowd.make_world(num_worlds, seed=0, pedestrian_policy="orca", motion_noise=False,
-                                  max_steps=100_000)
+    world = marl_crowd.make_world(num_worlds, seed=0, pedestrian_policy="orca", motion_noise=False, max_steps=100_000)
     R, P = world.num_robots, world.num_pedestrians
     arrivals, gap, apart = torch.zeros(num_worlds, P, dtype=torch.long), math.inf, torch.eye(P) * 1e9
     for _ in range(steps):
@@ -303,15 +348,18 @@ def test_orca_world_passes_the_pettingzoo_api_test():
 # ---------------------------------------------------------------- config
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"neighbor_dist": 0.0}, r"ORCAConfig.neighbor_dist must be > 0"),
-    ({"max_neighbors": 0}, r"ORCAConfig.max_neighbors must be None \(all\) or an integer >= 1"),
-    ({"max_neighbors": 2.5}, r"ORCAConfig.max_neighbors"),
-    ({"max_neighbors": True}, r"ORCAConfig.max_neighbors"),
-    ({"time_horizon": -1.0}, r"ORCAConfig.time_horizon must be > 0"),
-    ({"safety_space": -0.1}, r"ORCAConfig.safety_space must be >= 0"),
-    ({"robot_responsibility": 0.0}, r"ORCAConfig.robot_responsibility must be in \(0, 1\]"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"neighbor_dist": 0.0}, r"ORCAConfig.neighbor_dist must be > 0"),
+        ({"max_neighbors": 0}, r"ORCAConfig.max_neighbors must be None \(all\) or an integer >= 1"),
+        ({"max_neighbors": 2.5}, r"ORCAConfig.max_neighbors"),
+        ({"max_neighbors": True}, r"ORCAConfig.max_neighbors"),
+        ({"time_horizon": -1.0}, r"ORCAConfig.time_horizon must be > 0"),
+        ({"safety_space": -0.1}, r"ORCAConfig.safety_space must be >= 0"),
+        ({"robot_responsibility": 0.0}, r"ORCAConfig.robot_responsibility must be in \(0, 1\]"),
+    ],
+)
 def test_bad_orca_config_names_the_field(kwargs, message):
     with pytest.raises(ValueError, match=message):
         ORCAConfig(**kwargs)
@@ -320,8 +368,13 @@ def test_bad_orca_config_names_the_field(kwargs, message):
 def test_orca_flat_options_and_defaults():
     cfg = world_config(pedestrian_policy="orca").pedestrians.orca
     assert (cfg.neighbor_dist, cfg.max_neighbors, cfg.time_horizon, cfg.safety_space) == (10.0, None, 5.0, 0.1)
-    cfg = world_config(orca_neighbor_dist=4.0, orca_max_neighbors=5.0, orca_time_horizon=2.0, orca_safety_space=0.0,
-                       orca_robot_responsibility=1.0).pedestrians.orca
+    cfg = world_config(
+        orca_neighbor_dist=4.0,
+        orca_max_neighbors=5.0,
+        orca_time_horizon=2.0,
+        orca_safety_space=0.0,
+        orca_robot_responsibility=1.0,
+    ).pedestrians.orca
     assert cfg == ORCAConfig(4.0, 5, 2.0, 0.0, 1.0) and isinstance(cfg.max_neighbors, int)
     with pytest.raises(ValueError, match="ORCAConfig.time_horizon"):
         world_config(orca_time_horizon=0.0)

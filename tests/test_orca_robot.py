@@ -74,16 +74,31 @@ def random_observations(seed, n=400, k=8, spread=3.0, quantise=True, v_max=1.5, 
     return obs
 
 
-def rvo2_velocities(obs, layout, v_max=1.5, dt=0.1, neighbor_dist=10.0, max_neighbors=None, time_horizon=5.0,
-                    safety_space=0.1, responsibility=1.0, slowdown_distance=0.0, lines=None):
+def rvo2_velocities(
+    obs,
+    layout,
+    v_max=1.5,
+    dt=0.1,
+    neighbor_dist=10.0,
+    max_neighbors=None,
+    time_horizon=5.0,
+    safety_space=0.1,
+    responsibility=1.0,
+    slowdown_distance=0.0,
+    lines=None,
+):
     """The robots' new velocities (n, 2) from RVO2, one simulator per robot (see the module
     docstring), saturated at ``v_max`` as the controller saturates them; ``lines``: a list to
     which RVO2's ORCA lines of each robot are appended."""
     parts = split_observation(obs, layout)
     f32 = lambda t: t.detach().to(torch.float32).numpy()  # noqa: E731
     position, velocity, goal = f32(parts.position), f32(parts.velocity), f32(parts.goal)
-    obs_pos, obs_vel, obs_r, mask = (f32(parts.obstacle_pos), f32(parts.obstacle_vel), f32(parts.obstacle_radius),
-                                     parts.obstacle_mask.numpy())
+    obs_pos, obs_vel, obs_r, mask = (
+        f32(parts.obstacle_pos),
+        f32(parts.obstacle_vel),
+        f32(parts.obstacle_radius),
+        parts.obstacle_mask.numpy(),
+    )
     radius = f32(parts.radius)
     preferred = preferred_velocities(position, goal, v_max, slowdown_distance)
     c = np.float32(2 * responsibility)
@@ -93,13 +108,29 @@ def rvo2_velocities(obs, layout, v_max=1.5, dt=0.1, neighbor_dist=10.0, max_neig
     for i in range(n):
         sim = pyrvo.RVOSimulator()
         sim.set_time_step(dt / float(c))
-        robot = sim.add_agent(position[i].tolist(), neighbor_dist, max_neighbors, time_horizon / float(c),
-                              time_horizon / float(c), float(radius[i]) + safety_space, v_max, velocity[i].tolist())
+        robot = sim.add_agent(
+            position[i].tolist(),
+            neighbor_dist,
+            max_neighbors,
+            time_horizon / float(c),
+            time_horizon / float(c),
+            float(radius[i]) + safety_space,
+            v_max,
+            velocity[i].tolist(),
+        )
         sim.set_agent_pref_velocity(robot, preferred[i].tolist())
         for j in np.flatnonzero(mask[i]):
             scaled = obs_vel[i, j] if c == 1 else velocity[i] - c * (velocity[i] - obs_vel[i, j])  # float32
-            agent = sim.add_agent(obs_pos[i, j].tolist(), neighbor_dist, max_neighbors, time_horizon / float(c),
-                                  time_horizon / float(c), float(obs_r[i, j]) + safety_space, 2.0, scaled.tolist())
+            agent = sim.add_agent(
+                obs_pos[i, j].tolist(),
+                neighbor_dist,
+                max_neighbors,
+                time_horizon / float(c),
+                time_horizon / float(c),
+                float(obs_r[i, j]) + safety_space,
+                2.0,
+                scaled.tolist(),
+            )
             sim.set_agent_pref_velocity(agent, scaled.tolist())  # irrelevant: only the robot is read
         sim.do_step()
         v = sim.get_agent_velocity(robot)
@@ -146,8 +177,12 @@ def test_unquantised_velocities_match_rvo2(spread):
     obs = random_observations(5, n=1000, spread=spread, quantise=False)
     layout = ObservationLayout(8, "world", "single_integrator")
     # reciprocal: no rescaling, so bit for bit on any velocities
-    torch.testing.assert_close(ORCARobot(context(), responsibility=0.5)(obs),
-                               rvo2_velocities(obs, layout, responsibility=0.5), atol=ATOL, rtol=0)
+    torch.testing.assert_close(
+        ORCARobot(context(), responsibility=0.5)(obs),
+        rvo2_velocities(obs, layout, responsibility=0.5),
+        atol=ATOL,
+        rtol=0,
+    )
     # full responsibility: the rescaled RVO2 inputs round differently by ~1 ulp. Where the
     # half-planes are feasible (LP2) that stays ~1e-6 m/s; where they conflict, LP3 intersects
     # near-parallel lines far away and amplifies it (our own answer moves as much under a 1-ulp
@@ -229,14 +264,16 @@ def test_unicycle_tracking_law_by_hand():
     heading = torch.tensor([0.0, 0.0, 0.1, math.pi / 4 - 0.05, 1.0, 0.0])
     u = track_velocity(v_star, heading, 1.5, math.pi / 2, 4.0)
     bearing = torch.atan2(torch.tensor(0.1), torch.tensor(3.0))
-    expected = torch.tensor([
-        [1.0, 0.0],  # aligned
-        [0.0, math.pi / 2],  # 90 deg left: turn at the limit, no speed
-        [0.0, math.pi / 2],  # behind, error pi - 0.1: turn left at the limit, never backwards
-        [math.sqrt(2) * math.cos(0.05), 0.2],  # small error: v = |v*| cos e, omega = 4 e
-        [0.0, 0.0],  # no velocity to track: stand
-        [1.5, 4.0 * float(bearing)],  # speed clipped to v_max
-    ])
+    expected = torch.tensor(
+        [
+            [1.0, 0.0],  # aligned
+            [0.0, math.pi / 2],  # 90 deg left: turn at the limit, no speed
+            [0.0, math.pi / 2],  # behind, error pi - 0.1: turn left at the limit, never backwards
+            [math.sqrt(2) * math.cos(0.05), 0.2],  # small error: v = |v*| cos e, omega = 4 e
+            [0.0, 0.0],  # no velocity to track: stand
+            [1.5, 4.0 * float(bearing)],  # speed clipped to v_max
+        ]
+    )
     torch.testing.assert_close(u, expected, atol=1e-5, rtol=0)
     reverse = track_velocity(v_star, heading, 1.5, math.pi / 2, 4.0, allow_reverse=True)
     # backwards along v*, the tail turned by -0.1 rad onto it
@@ -269,8 +306,9 @@ def test_unicycle_controls_within_limits_and_steering_toward_v_star():
 
 def test_unicycle_robot_frame_gives_the_world_frame_controls():
     world = marl_crowd.make_world(64, seed=1, robot_model="unicycle", num_obstacles=4, num_pedestrians=10)
-    robot_frame = marl_crowd.make_world(64, seed=1, robot_model="unicycle", num_obstacles=4, num_pedestrians=10,
-                                        observation_frame="robot")
+    robot_frame = marl_crowd.make_world(
+        64, seed=1, robot_model="unicycle", num_obstacles=4, num_pedestrians=10, observation_frame="robot"
+    )
     ours = ORCARobot(controller_context(world))(world.reset().reshape(-1, world.layout.size))
     rotated = ORCARobot(controller_context(robot_frame))(robot_frame.reset().reshape(-1, robot_frame.layout.size))
     torch.testing.assert_close(rotated, ours, atol=1e-4, rtol=0)
@@ -279,16 +317,18 @@ def test_unicycle_robot_frame_gives_the_world_frame_controls():
 def test_options_are_checked():
     with pytest.raises(ValueError, match="observation_frame='world'"):
         ORCARobot(context(frame="robot"))
-    for bad, message in [(dict(neighbor_dist=0.0), "neighbor_dist must be > 0"),
-                         (dict(max_neighbors=0), "max_neighbors must be None"),
-                         (dict(max_neighbors=2.5), "max_neighbors"),
-                         (dict(time_horizon=-1.0), "time_horizon must be > 0"),
-                         (dict(safety_space=-0.1), "safety_space must be >= 0"),
-                         (dict(responsibility=0.0), r"responsibility must be in \(0, 1\]"),
-                         (dict(responsibility=1.5), "responsibility"),
-                         (dict(slowdown_distance=-1.0), "slowdown_distance"),
-                         (dict(heading_gain=0.0), "heading_gain"),
-                         (dict(allow_reverse=1), "allow_reverse")]:
+    for bad, message in [
+        (dict(neighbor_dist=0.0), "neighbor_dist must be > 0"),
+        (dict(max_neighbors=0), "max_neighbors must be None"),
+        (dict(max_neighbors=2.5), "max_neighbors"),
+        (dict(time_horizon=-1.0), "time_horizon must be > 0"),
+        (dict(safety_space=-0.1), "safety_space must be >= 0"),
+        (dict(responsibility=0.0), r"responsibility must be in \(0, 1\]"),
+        (dict(responsibility=1.5), "responsibility"),
+        (dict(slowdown_distance=-1.0), "slowdown_distance"),
+        (dict(heading_gain=0.0), "heading_gain"),
+        (dict(allow_reverse=1), "allow_reverse"),
+    ]:
         with pytest.raises(ValueError, match=message):
             ORCARobot(context(), **bad)
     assert ORCARobot(context(), max_neighbors=3.0).max_neighbors == 3
@@ -304,8 +344,9 @@ def test_runs_through_the_protocol_and_is_deterministic(model):
     try:
         runs = []
         for _ in range(2):
-            world = marl_crowd.make_world(8, seed=4, robot_model=model, num_obstacles=5, num_pedestrians=8,
-                                          max_steps=120)
+            world = marl_crowd.make_world(
+                8, seed=4, robot_model=model, num_obstacles=5, num_pedestrians=8, max_steps=120
+            )
             controller = marl_crowd.make_controller("orca", world, time_horizon=4.0)
             assert isinstance(controller, ORCARobot) and controller.safety_pass is None
             runs.append(run_protocol(controller, [world], name="orca")[0])
@@ -325,7 +366,7 @@ def test_same_observations_same_controls_whatever_the_batch():
     controller = ORCARobot(context())
     whole = controller(obs)
     assert torch.equal(whole, controller(obs))
-    parts = torch.cat([controller(obs[i:i + 100]) for i in range(0, 1500, 100)])
+    parts = torch.cat([controller(obs[i : i + 100]) for i in range(0, 1500, 100)])
     assert torch.equal(whole, parts)
     assert torch.equal(controller(obs.double()), whole.double())
     assert controller(obs[:0]).shape == (0, 2)

@@ -59,8 +59,9 @@ def test_circle_runs_like_the_kernel(lp3_problems):
 
 def backend_config(backend: str) -> WorldConfig:
     """The default world with both scripted pedestrian models on ``backend``."""
-    return WorldConfig(pedestrians=PedestrianConfig(sfm=SocialForceConfig(backend=backend),
-                                                    orca=ORCAConfig(backend=backend)))
+    return WorldConfig(
+        pedestrians=PedestrianConfig(sfm=SocialForceConfig(backend=backend), orca=ORCAConfig(backend=backend))
+    )
 
 
 def world_run(backend: str, steps: int, num_worlds: int = 4, **kwargs) -> torch.Tensor:
@@ -92,8 +93,9 @@ def test_world_runs_like_the_kernel(kwargs, lp3_problems):
 @pytest.mark.slow
 def test_long_dense_world_runs_like_the_kernel(lp3_problems):
     ours = world_run("torch", 400, pedestrian_policy="orca", arena_size=7.0)
-    torch.testing.assert_close(ours, world_run("numba", 400, pedestrian_policy="orca", arena_size=7.0),
-                               atol=ATOL, rtol=0)
+    torch.testing.assert_close(
+        ours, world_run("numba", 400, pedestrian_policy="orca", arena_size=7.0), atol=ATOL, rtol=0
+    )
     assert sum(lp3_problems) > 1000
 
 
@@ -107,8 +109,13 @@ def test_edge_cases_match_the_kernel():
     alone = random_crowd(4, num_worlds=3, num_pedestrians=1, present_robots=False)
     crowd = random_crowd(5, num_worlds=3, spread=2.0, present_robots=False)
     double = moved(crowd, lambda t: t.double() if t.is_floating_point() else t)
-    for state, config, react in [(alone, ORCAConfig(), True), (alone, ORCAConfig(), False), (crowd, ORCAConfig(), True),
-                                 (crowd, ORCAConfig(max_neighbors=1), True), (double, ORCAConfig(), False)]:
+    for state, config, react in [
+        (alone, ORCAConfig(), True),
+        (alone, ORCAConfig(), False),
+        (crowd, ORCAConfig(), True),
+        (crowd, ORCAConfig(max_neighbors=1), True),
+        (double, ORCAConfig(), False),
+    ]:
         ours = ORCA(with_backend(config, "torch"), react)(state)
         numba = ORCA(with_backend(config, "numba"), react)(state)
         assert ours.dtype == numba.dtype == state.positions.dtype

@@ -35,30 +35,84 @@ def distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 # Produced by the code before the paper world became the default (then ``make_world(8, seed=3, **options)``):
 # after 30 steps of a constant action, world 2's agents 0, 1, 7, 20, every world's return, world 2's observation.
 UNIFORM_PINS = {
-    "single_integrator": ({}, [0.5, 0.3], {
-        "positions": [[-2.768955, -3.821019], [1.629624, 1.435301], [0.381877, 3.699878], [1.474633, -4.243397]],
-        "goals": [[4.934808, -0.688986], [-3.08929, 3.759787], [-4.203072, 0.398002], [-2.23054, -0.606127]],
-        "robot_heading": 0.54042,
-        "returns": [3.448174, -17.722948, 3.464216, -17.929966, -18.258101, -19.426952, 0.219902, -3.387133],
-        "observation": [-2.768955, -3.821019, 4.934808, -0.688986, 0.5, 0.3, 0.54042, 0.3, -2.405136, -1.943687,
-                        0.948383, 0.050916, 0.4, 1.0],
-    }),
-    "unicycle": ({"robot_model": "unicycle"}, [1.0, 0.8], {
-        "positions": [[-4.27386, -2.390308], [1.696279, 1.794601], [0.290566, 3.640148], [1.282376, -4.212316]],
-        "goals": [[4.934808, -0.688986], [-3.08929, 3.759787], [-4.203072, 0.398002], [-2.23054, -0.606127]],
-        "robot_heading": 2.8129,
-        "returns": [1.326319, -18.258251, 1.175404, -18.713215, 0.866965, -19.42885, 1.192717, -18.51729],
-        "observation": [-4.27386, -2.390308, 4.934808, -0.688986, -0.917641, 0.39741, 2.8129, 0.3, -2.329271,
-                        -2.053741, 0.912718, -0.123014, 0.4, 1.0],
-    }),
-    "circle_crossing": ({"scenario": "circle_crossing"}, [0.5, 0.3], {
-        "positions": [[-2.815243, -3.420027], [-0.980518, -0.25064], [-2.670021, -0.777631], [-2.211464, 2.98954]],
-        "goals": [[2.970153, 3.505952], [4.844276, 0.326762], [4.123685, 1.579651], [2.665389, -3.927548]],
-        "robot_heading": 0.54042,
-        "returns": [-17.651119, -17.301975, -19.226467, -2.203016, 3.36177, -19.767828, -19.697052, -19.191122],
-        "observation": [-2.815243, -3.420027, 2.970153, 3.505952, 0.0, 0.0, 0.54042, 0.3, -1.404776, -2.328141,
-                        0.356502, 0.438534, 0.4, 1.0],
-    }),
+    "single_integrator": (
+        {},
+        [0.5, 0.3],
+        {
+            "positions": [[-2.768955, -3.821019], [1.629624, 1.435301], [0.381877, 3.699878], [1.474633, -4.243397]],
+            "goals": [[4.934808, -0.688986], [-3.08929, 3.759787], [-4.203072, 0.398002], [-2.23054, -0.606127]],
+            "robot_heading": 0.54042,
+            "returns": [3.448174, -17.722948, 3.464216, -17.929966, -18.258101, -19.426952, 0.219902, -3.387133],
+            "observation": [
+                -2.768955,
+                -3.821019,
+                4.934808,
+                -0.688986,
+                0.5,
+                0.3,
+                0.54042,
+                0.3,
+                -2.405136,
+                -1.943687,
+                0.948383,
+                0.050916,
+                0.4,
+                1.0,
+            ],
+        },
+    ),
+    "unicycle": (
+        {"robot_model": "unicycle"},
+        [1.0, 0.8],
+        {
+            "positions": [[-4.27386, -2.390308], [1.696279, 1.794601], [0.290566, 3.640148], [1.282376, -4.212316]],
+            "goals": [[4.934808, -0.688986], [-3.08929, 3.759787], [-4.203072, 0.398002], [-2.23054, -0.606127]],
+            "robot_heading": 2.8129,
+            "returns": [1.326319, -18.258251, 1.175404, -18.713215, 0.866965, -19.42885, 1.192717, -18.51729],
+            "observation": [
+                -4.27386,
+                -2.390308,
+                4.934808,
+                -0.688986,
+                -0.917641,
+                0.39741,
+                2.8129,
+                0.3,
+                -2.329271,
+                -2.053741,
+                0.912718,
+                -0.123014,
+                0.4,
+                1.0,
+            ],
+        },
+    ),
+    "circle_crossing": (
+        {"scenario": "circle_crossing"},
+        [0.5, 0.3],
+        {
+            "positions": [[-2.815243, -3.420027], [-0.980518, -0.25064], [-2.670021, -0.777631], [-2.211464, 2.98954]],
+            "goals": [[2.970153, 3.505952], [4.844276, 0.326762], [4.123685, 1.579651], [2.665389, -3.927548]],
+            "robot_heading": 0.54042,
+            "returns": [-17.651119, -17.301975, -19.226467, -2.203016, 3.36177, -19.767828, -19.697052, -19.191122],
+            "observation": [
+                -2.815243,
+                -3.420027,
+                2.970153,
+                3.505952,
+                0.0,
+                0.0,
+                0.54042,
+                0.3,
+                -1.404776,
+                -2.328141,
+                0.356502,
+                0.438534,
+                0.4,
+                1.0,
+            ],
+        },
+    ),
 }
 
 
@@ -94,6 +148,7 @@ def test_uniform_preset_rules():
 
 
 # ---------------------------------------------------------------------------- reset sampling
+
 
 @pytest.mark.parametrize("robot_model", ["single_integrator", "unicycle"])
 def test_pedestrians_start_on_the_ring_and_head_for_the_antipode(robot_model):
@@ -164,8 +219,11 @@ def test_a_jammed_ring_gets_a_fresh_crowd(monkeypatch):
 def test_a_ring_that_always_jams_fails_naming_the_redraws():
     from marl_crowd import scenarios
 
-    with pytest.raises(RuntimeError, match=f"could not place 60 pedestrians in 2 world.*jammed.*"
-                                           f"{scenarios.CROWD_REDRAWS + 1} crowds in a row; lower the number"):
+    with pytest.raises(
+        RuntimeError,
+        match=f"could not place 60 pedestrians in 2 world.*jammed.*"
+        f"{scenarios.CROWD_REDRAWS + 1} crowds in a row; lower the number",
+    ):
         marl_crowd.make_world(2, seed=0, robot_model="unicycle", num_pedestrians=60)
 
 
@@ -235,14 +293,19 @@ def test_same_seed_same_paper_world(robot_model):
 
 # ---------------------------------------------------------------------------- new goals on arrival
 
+
 def scripted(positions, goals, speeds=None, num_worlds=1, **options):
     """A paper world of external, still pedestrians (motion noise off) at scripted places: positions and
     goals [[x, y], ...] of the robot then the pedestrians, and the pedestrians' preferred speeds."""
     num_peds = len(positions) - 1
-    world = marl_crowd.make_world(num_worlds, num_pedestrians=num_peds, pedestrian_policy="external",
-                                  motion_noise=False, **options)
-    state = dict(positions=torch.tensor([positions] * num_worlds), goals=torch.tensor([goals] * num_worlds),
-                 velocities=torch.zeros(num_worlds, num_peds + 1, 2))
+    world = marl_crowd.make_world(
+        num_worlds, num_pedestrians=num_peds, pedestrian_policy="external", motion_noise=False, **options
+    )
+    state = dict(
+        positions=torch.tensor([positions] * num_worlds),
+        goals=torch.tensor([goals] * num_worlds),
+        velocities=torch.zeros(num_worlds, num_peds + 1, 2),
+    )
     if speeds is not None:
         state["preferred_speeds"] = torch.tensor([[1.5] + speeds] * num_worlds)
     world.set_state(**state)
@@ -251,8 +314,9 @@ def scripted(positions, goals, speeds=None, num_worlds=1, **options):
 
 def still(world, robot_action=(0.0, 0.0)):
     n = world.num_worlds
-    return world.step(torch.tensor(robot_action).expand(n, world.num_robots, 2),
-                      torch.zeros(n, world.num_pedestrians, 2))
+    return world.step(
+        torch.tensor(robot_action).expand(n, world.num_robots, 2), torch.zeros(n, world.num_pedestrians, 2)
+    )
 
 
 def test_new_goal_on_arrival_on_the_ring_clear_of_the_others():
@@ -292,12 +356,15 @@ def test_old_goal_kept_when_every_draw_is_rejected():
     assert not torch.equal(opened.goals[:, 1], torch.tensor([[0.0, -1.0]] * 16))
 
 
-@pytest.mark.parametrize("options, distance, arrives", [
-    ({}, 0.45, True),  # r_h + 0.1 = 0.5
-    ({}, 0.55, False),
-    ({"preset": "uniform"}, 0.45, False),  # 0.3
-    ({"pedestrian_goal_tolerance": 0.6}, 0.55, True),
-])
+@pytest.mark.parametrize(
+    "options, distance, arrives",
+    [
+        ({}, 0.45, True),  # r_h + 0.1 = 0.5
+        ({}, 0.55, False),
+        ({"preset": "uniform"}, 0.45, False),  # 0.3
+        ({"pedestrian_goal_tolerance": 0.6}, 0.55, True),
+    ],
+)
 def test_arrival_tolerance(options, distance, arrives):
     world = scripted([[0.0, 5.0], [0.0, 0.0]], [[0.0, -5.0], [distance, 0.0]], **options)
     still(world)
@@ -306,8 +373,10 @@ def test_arrival_tolerance(options, distance, arrives):
 
 # ---------------------------------------------------------------------------- motion noise
 
-@pytest.mark.parametrize("options, near_perturbed", [({}, False), ({"gmm_goal_gate": 0.0}, True),
-                                                     ({"preset": "uniform"}, True)])
+
+@pytest.mark.parametrize(
+    "options, near_perturbed", [({}, False), ({"gmm_goal_gate": 0.0}, True), ({"preset": "uniform"}, True)]
+)
 def test_no_noise_within_two_radii_of_the_goal(options, near_perturbed):
     # pedestrian 0 is 0.7 m from its goal (< 2 r_h = 0.8, > the arrival tolerance), pedestrian 1 far
     world = marl_crowd.make_world(64, num_pedestrians=2, pedestrian_policy="external", seed=0, **options)
@@ -321,8 +390,9 @@ def test_no_noise_within_two_radii_of_the_goal(options, near_perturbed):
     assert not torch.equal(world.velocities[:, 2], action[:, 1])  # the far one is perturbed
 
 
-@pytest.mark.parametrize("options, clipped", [({}, True), ({"gmm_clip_to_preferred_speed": False}, False),
-                                              ({"preset": "uniform"}, False)])
+@pytest.mark.parametrize(
+    "options, clipped", [({}, True), ({"gmm_clip_to_preferred_speed": False}, False), ({"preset": "uniform"}, False)]
+)
 def test_noisy_velocities_clipped_to_the_preferred_speed(options, clipped):
     world = marl_crowd.make_world(32, seed=0, **options)
     excess = []
@@ -334,10 +404,16 @@ def test_noisy_velocities_clipped_to_the_preferred_speed(options, clipped):
 
 # ---------------------------------------------------------------------------- walls
 
-@pytest.mark.parametrize("options, wall", [
-    ({}, WALL), ({"wall_half_extent": math.inf}, None), ({"preset": "uniform"}, None),
-    ({"preset": "uniform", "wall_half_extent": 7.0}, 7.0),
-])
+
+@pytest.mark.parametrize(
+    "options, wall",
+    [
+        ({}, WALL),
+        ({"wall_half_extent": math.inf}, None),
+        ({"preset": "uniform"}, None),
+        ({"preset": "uniform", "wall_half_extent": 7.0}, 7.0),
+    ],
+)
 def test_walls_clamp_positions_not_velocities(options, wall):
     # the robot drives out through a corner, the pedestrian walks out through the left wall
     start = WALL - 0.1 if wall is None else wall - 0.1
@@ -350,6 +426,7 @@ def test_walls_clamp_positions_not_velocities(options, wall):
 
 
 # ---------------------------------------------------------------------------- both robot models
+
 
 @pytest.mark.parametrize("robot_model", ["single_integrator", "unicycle"])
 def test_both_robot_models_run_episodes_in_the_paper_world(robot_model):
@@ -370,31 +447,41 @@ def test_both_robot_models_run_episodes_in_the_paper_world(robot_model):
 
 # ---------------------------------------------------------------------------- the paper_code reward
 
+
 def reward_world(robot_model="single_integrator", pedestrian=(5.0, 5.0), goal=(5.0, 0.0)):
-    world = scripted([[0.0, 0.0], list(pedestrian)], [list(goal), [9.0, 9.0]], reward_set="paper_code",
-                     robot_model=robot_model)
+    world = scripted(
+        [[0.0, 0.0], list(pedestrian)], [list(goal), [9.0, 9.0]], reward_set="paper_code", robot_model=robot_model
+    )
     world.headings.zero_()
     return world
 
 
-@pytest.mark.parametrize("robot_model, pedestrian, goal, action, expected", [
-    # progress: k_p (d_{k-1} - d_k), k_p = 2, 0.1 m closer
-    ("single_integrator", (5.0, 5.0), (5.0, 0.0), (1.0, 0.0), (2 * 0.1 - 0.025) / 10),
-    # away from the goal: negative progress
-    ("single_integrator", (5.0, 5.0), (5.0, 0.0), (-1.5, 0.0), (-2 * 0.15 - 0.025) / 10),
-    # discomfort replaces progress: clearance hypot(0.1, 0.8) - 0.7 < 0.25
-    ("single_integrator", (0.0, 0.8), (5.0, 0.0), (1.0, 0.0),
-     ((math.hypot(0.1, 0.8) - 0.7 - 0.25) * 10 * 0.1 - 0.025) / 10),
-    # success: +20 (within 0.3 m of the goal), the constant term too
-    ("single_integrator", (5.0, 5.0), (0.35, 0.0), (1.0, 0.0), (20 - 0.025) / 10),
-    # collision: -20
-    ("single_integrator", (0.75, 0.0), (5.0, 0.0), (1.0, 0.0), (-20 - 0.025) / 10),
-    # unicycle, driving backward toward the goal behind it while turning: k_p = 3, spin 4.5 (omega dt)^2,
-    # backward 0.1 |v|
-    ("unicycle", (5.0, 5.0), (-5.0, 0.0), (-1.0, 1.0), (3 * 0.1 - 4.5 * 0.1**2 - 0.1 * 1.0 - 0.025) / 10),
-    # unicycle success (within 0.6 m) with the spin term
-    ("unicycle", (5.0, 5.0), (0.65, 0.0), (1.0, -1.0), (20 - 4.5 * 0.1**2 - 0.025) / 10),
-])
+@pytest.mark.parametrize(
+    "robot_model, pedestrian, goal, action, expected",
+    [
+        # progress: k_p (d_{k-1} - d_k), k_p = 2, 0.1 m closer
+        ("single_integrator", (5.0, 5.0), (5.0, 0.0), (1.0, 0.0), (2 * 0.1 - 0.025) / 10),
+        # away from the goal: negative progress
+        ("single_integrator", (5.0, 5.0), (5.0, 0.0), (-1.5, 0.0), (-2 * 0.15 - 0.025) / 10),
+        # discomfort replaces progress: clearance hypot(0.1, 0.8) - 0.7 < 0.25
+        (
+            "single_integrator",
+            (0.0, 0.8),
+            (5.0, 0.0),
+            (1.0, 0.0),
+            ((math.hypot(0.1, 0.8) - 0.7 - 0.25) * 10 * 0.1 - 0.025) / 10,
+        ),
+        # success: +20 (within 0.3 m of the goal), the constant term too
+        ("single_integrator", (5.0, 5.0), (0.35, 0.0), (1.0, 0.0), (20 - 0.025) / 10),
+        # collision: -20
+        ("single_integrator", (0.75, 0.0), (5.0, 0.0), (1.0, 0.0), (-20 - 0.025) / 10),
+        # unicycle, driving backward toward the goal behind it while turning: k_p = 3, spin 4.5 (omega dt)^2,
+        # backward 0.1 |v|
+        ("unicycle", (5.0, 5.0), (-5.0, 0.0), (-1.0, 1.0), (3 * 0.1 - 4.5 * 0.1**2 - 0.1 * 1.0 - 0.025) / 10),
+        # unicycle success (within 0.6 m) with the spin term
+        ("unicycle", (5.0, 5.0), (0.65, 0.0), (1.0, -1.0), (20 - 4.5 * 0.1**2 - 0.025) / 10),
+    ],
+)
 def test_paper_code_reward_by_hand(robot_model, pedestrian, goal, action, expected):
     world = reward_world(robot_model, pedestrian, goal)
     result = still(world, action)
@@ -406,8 +493,18 @@ def test_paper_code_reward_clips_and_collision_over_success():
     one = lambda value: torch.tensor([[value]])  # noqa: E731
 
     def reward(reached=false, collided=false, closer=0.0, clearance=5.0, controls=(0.0, 0.0), unicycle=False):
-        return paper_code_reward(reached, collided, one(5.0 + closer), one(5.0), one(clearance),
-                                 torch.tensor([[controls]]), unicycle, 0.1, 1.5, math.pi / 2).item()
+        return paper_code_reward(
+            reached,
+            collided,
+            one(5.0 + closer),
+            one(5.0),
+            one(clearance),
+            torch.tensor([[controls]]),
+            unicycle,
+            0.1,
+            1.5,
+            math.pi / 2,
+        ).item()
 
     assert reward(closer=1.0) == pytest.approx((0.1 * 1.5 * 2 - 0.025) / 10)  # progress clipped at dt v_max k_p
     assert reward(closer=-1.0, unicycle=True) == pytest.approx((-0.1 * 1.5 * 3 - 0.025) / 10)
@@ -455,8 +552,16 @@ def heading_runs(steps: int = 12, **options) -> tuple[list, list]:
             actions = torch.zeros(2, world.num_robots, 2)
             actions[0] = torch.tensor([math.cos(0.3 * k), math.sin(0.3 * k)])
             result = world.step(actions)
-            trace.append((result.observations, result.rewards, result.terminated | result.truncated,
-                          world.positions.clone(), world.velocities.clone(), world.headings.clone()))
+            trace.append(
+                (
+                    result.observations,
+                    result.rewards,
+                    result.terminated | result.truncated,
+                    world.positions.clone(),
+                    world.velocities.clone(),
+                    world.headings.clone(),
+                )
+            )
         runs.append(trace)
     return runs[0], runs[1]
 
@@ -486,8 +591,17 @@ def test_code_heading_is_half_pi_at_reset_then_zero_and_changes_only_the_observe
 
 @pytest.mark.parametrize("step_path", ["fused", "batched"])
 def test_code_heading_is_half_pi_again_when_a_robot_respawns(step_path):
-    world = marl_crowd.make_world(2, seed=1, robot_heading="code", scenario="random", num_robots=2,
-                                  respawn_robots=True, crowd_reset="never", max_steps=4, step_path=step_path)
+    world = marl_crowd.make_world(
+        2,
+        seed=1,
+        robot_heading="code",
+        scenario="random",
+        num_robots=2,
+        respawn_robots=True,
+        crowd_reset="never",
+        max_steps=4,
+        step_path=step_path,
+    )
     world.reset()
     for _ in range(3):
         assert torch.all(world.step(torch.ones(2, 2, 2)).observations[..., THETA] == 0.0)

@@ -1,6 +1,5 @@
 """Who the pedestrians are: mixtures, learned checkpoints, presets and swaps at reset."""
 
-
 import pytest
 import torch
 
@@ -25,11 +24,15 @@ def test_mixture_and_per_pedestrian_assignment():
 
 
 def test_mixed_crowd_external_and_scripted():
-    world = marl_crowd.make_world(2, num_pedestrians=4, pedestrian_policy={"sfm": 0.5, "external": 0.5},
-                                  motion_noise=False)
+    world = marl_crowd.make_world(
+        2, num_pedestrians=4, pedestrian_policy={"sfm": 0.5, "external": 0.5}, motion_noise=False
+    )
     assert world.external_index.tolist() == [2, 3]
-    with pytest.raises(ValueError, match=r"pedestrian_actions must have shape \(num_worlds, num_pedestrians, 2\) = "
-                                         r"\(2, 2, 2\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"pedestrian_actions must have shape \(num_worlds, num_pedestrians, 2\) = "
+        r"\(2, 2, 2\)",
+    ):
         world.step(torch.zeros(2, 1, 2), torch.zeros(2, 4, 2))
     before = world.positions.clone()
     result = world.step(torch.zeros(2, 1, 2), torch.tensor([[[0.5, 0.0], [0.0, 0.0]]] * 2))
@@ -83,8 +86,9 @@ def test_swaps_at_reset_keep_the_robot_spaces():
 def test_learned_pedestrian_checkpoint_round_trip(tmp_path, command):
     script = command("train_pedestrians")
     path = str(tmp_path / "peds.pt")
-    script.main(["--out", path, "--num-worlds", "16", "--steps", "60", "--iterations", "400",
-                 "--num-pedestrians", "10"])
+    script.main(
+        ["--out", path, "--num-worlds", "16", "--steps", "60", "--iterations", "400", "--num-pedestrians", "10"]
+    )
     with pytest.raises(SystemExit):  # never overwrite silently
         script.main(["--out", path])
 

@@ -65,12 +65,15 @@ def test_spaces_cached_and_observations_inside():
     assert env.metadata["observation_layout"]["num_obstacles"] == 1
 
 
-@pytest.mark.parametrize("bad, message", [
-    (np.array([np.nan, 0.0]), "must be finite"),
-    (np.array([np.inf, 0.0]), "must be finite"),
-    (np.zeros(3), r"shape \(2,\)"),
-    (np.zeros((1, 2)), r"shape \(2,\)"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (np.array([np.nan, 0.0]), "must be finite"),
+        (np.array([np.inf, 0.0]), "must be finite"),
+        (np.zeros(3), r"shape \(2,\)"),
+        (np.zeros((1, 2)), r"shape \(2,\)"),
+    ],
+)
 def test_invalid_actions_raise(bad, message):
     env = marl_crowd.parallel_env()
     env.reset(seed=0)

@@ -33,17 +33,26 @@ def checkpoint(tmp_path_factory):
 
 def configs(checkpoint):
     return {
-        "robots_learned_and_external_pedestrians": {"num_robots": 3, "num_pedestrians": 6,
-                                                    "pedestrian_policy": {"external": 0.5, checkpoint: 0.5}},
+        "robots_learned_and_external_pedestrians": {
+            "num_robots": 3,
+            "num_pedestrians": 6,
+            "pedestrian_policy": {"external": 0.5, checkpoint: 0.5},
+        },
         "robots_learned_pedestrians": {"num_robots": 2, "num_pedestrians": 4, "pedestrian_policy": checkpoint},
-        "robots_external_pedestrians_adversarial": {"num_robots": 2, "num_pedestrians": 3,
-                                                    "pedestrian_policy": "external",
-                                                    "pedestrian_objective": "adversarial"},
+        "robots_external_pedestrians_adversarial": {
+            "num_robots": 2,
+            "num_pedestrians": 3,
+            "pedestrian_policy": "external",
+            "pedestrian_objective": "adversarial",
+        },
     }
 
 
-NAMES = ("robots_learned_and_external_pedestrians", "robots_learned_pedestrians",
-         "robots_external_pedestrians_adversarial")
+NAMES = (
+    "robots_learned_and_external_pedestrians",
+    "robots_learned_pedestrians",
+    "robots_external_pedestrians_adversarial",
+)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -80,8 +89,10 @@ def test_example_trains_both_policies_through_the_parallel_api():
     policies = example.main(["--updates", "1", "--steps", "24", "--num-pedestrians", "4"])
     torch.manual_seed(0)  # the example's seed: the same initial weights, in the same order
     env = marl_crowd.parallel_env(num_robots=2, num_pedestrians=4, pedestrian_policy={"external": 0.5, "sfm": 0.5})
-    initial = {"robot": example.ActorCritic(env.observation_space("robot_0").shape[0], 2),
-               "pedestrian": example.ActorCritic(env.observation_space("pedestrian_0").shape[0], 2)}
+    initial = {
+        "robot": example.ActorCritic(env.observation_space("robot_0").shape[0], 2),
+        "pedestrian": example.ActorCritic(env.observation_space("pedestrian_0").shape[0], 2),
+    }
     for name, policy in policies.items():
         for (key, trained), fresh in zip(policy.state_dict().items(), initial[name].state_dict().values()):
             assert torch.isfinite(trained).all()

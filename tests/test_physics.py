@@ -18,11 +18,21 @@ GAMMA = 0.99
 def still_world(positions, goals, robot_model="single_integrator", max_steps=400, **kwargs):
     """One world, motion noise off, external (here: motionless) pedestrians at scripted places."""
     num_peds = len(positions) - 1
-    world = marl_crowd.make_world(1, robot_model=robot_model, num_pedestrians=num_peds, pedestrian_policy="external",
-                                  motion_noise=False, max_steps=max_steps, **kwargs)
-    world.set_state(positions=torch.tensor([positions], dtype=torch.float32),
-                    goals=torch.tensor([goals], dtype=torch.float32),
-                    velocities=torch.zeros(1, num_peds + 1, 2), headings=torch.zeros(1, num_peds + 1))
+    world = marl_crowd.make_world(
+        1,
+        robot_model=robot_model,
+        num_pedestrians=num_peds,
+        pedestrian_policy="external",
+        motion_noise=False,
+        max_steps=max_steps,
+        **kwargs,
+    )
+    world.set_state(
+        positions=torch.tensor([positions], dtype=torch.float32),
+        goals=torch.tensor([goals], dtype=torch.float32),
+        velocities=torch.zeros(1, num_peds + 1, 2),
+        headings=torch.zeros(1, num_peds + 1),
+    )
     return world
 
 
@@ -69,8 +79,9 @@ def test_sfm_speed_clipped_and_robots_ignored_unless_asked():
     reacting = SocialForce(react_to_robots=True)(state)
     d = math.hypot(1.0, 0.5)  # robot at (0, 0.5) pushes pedestrian 1 at (1, 0) away along (1, -0.5) / d
     push = 0.1 * 8.0 * math.exp((0.7 - d) / 0.2) / d
-    torch.testing.assert_close(reacting[0, 1] - uncooperative[0, 1], torch.tensor([push, -0.5 * push]),
-                               atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        reacting[0, 1] - uncooperative[0, 1], torch.tensor([push, -0.5 * push]), atol=1e-6, rtol=0
+    )
 
 
 def test_sfm_numba_and_torch_agree_on_a_crowd():
@@ -104,8 +115,9 @@ def test_single_integrator_speed_saturates_along_the_command():
 @pytest.mark.parametrize("gap, collides", [(0.0, True), (1e-3, False)])
 def test_collision_at_exactly_touching_distance(gap, collides):
     # radii 0.25 + 0.5 = 0.75: touching centres 0.75 m apart (exact in float32)
-    world = still_world([[0.0, 0.0], [0.75 + gap, 0.0]], [[-5.0, 0.0], [3.0, 3.0]], robot_radius=0.25,
-                        pedestrian_radius=0.5)
+    world = still_world(
+        [[0.0, 0.0], [0.75 + gap, 0.0]], [[-5.0, 0.0], [3.0, 3.0]], robot_radius=0.25, pedestrian_radius=0.5
+    )
     result = step(world, [0.0, 0.0])
     assert bool(result.terminated[0, 0]) is collides
     assert result.clearance[0, 0].item() == pytest.approx(gap, abs=1e-6)
@@ -148,8 +160,13 @@ def test_unicycle_reward_penalties():
 
 
 def test_reward_scale_and_discomfort_options():
-    world = still_world([[0.0, 0.0], [1.0, 0.0]], [[0.0, 5.0], [5.0, 5.0]], reward_scale=0.1,
-                        discomfort_distance=0.5, discomfort_weight=2.0)
+    world = still_world(
+        [[0.0, 0.0], [1.0, 0.0]],
+        [[0.0, 5.0], [5.0, 5.0]],
+        reward_scale=0.1,
+        discomfort_distance=0.5,
+        discomfort_weight=2.0,
+    )
     result = step(world, [0.0, 1.5])
     clearance = math.hypot(1.0, 0.15) - 0.7
     expected = 0.1 * (2 * 0.15 + 2.0 * (clearance - 0.5) * 0.1)
@@ -159,9 +176,11 @@ def test_reward_scale_and_discomfort_options():
 def test_metrics_of_scripted_episodes():
     # world 0 reaches its goal in 3 steps past a pedestrian; world 1 walks into its pedestrian
     world = marl_crowd.make_world(2, num_pedestrians=1, pedestrian_policy="external", motion_noise=False)
-    world.set_state(positions=torch.tensor([[[0.0, 0.0], [0.225, 1.0]], [[0.0, 0.0], [1.0, 0.0]]]),
-                    goals=torch.tensor([[[0.6, 0.0], [5.0, 5.0]], [[5.0, 0.0], [5.0, 5.0]]]),
-                    velocities=torch.zeros(2, 2, 2))
+    world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [0.225, 1.0]], [[0.0, 0.0], [1.0, 0.0]]]),
+        goals=torch.tensor([[[0.6, 0.0], [5.0, 5.0]], [[5.0, 0.0], [5.0, 5.0]]]),
+        velocities=torch.zeros(2, 2, 2),
+    )
     log = marl_crowd.EpisodeLog()
     for _ in range(3):
         result = world.step(torch.tensor([[[1.5, 0.0]], [[1.5, 0.0]]]), torch.zeros(2, 1, 2))
@@ -214,8 +233,10 @@ def test_saturation_keeps_its_bits_below_the_overflow_and_its_direction_beyond()
         ours, reference = saturate_speed(shrink_huge(velocity), 1.5), plain(velocity, 1.5)
         assert torch.equal(ours, reference)
         weights = torch.randn(50_000, 2, generator=gen, dtype=dtype)
-        assert torch.equal(torch.autograd.grad((ours * weights).sum(), velocity)[0],
-                           torch.autograd.grad((reference * weights).sum(), velocity)[0])
+        assert torch.equal(
+            torch.autograd.grad((ours * weights).sum(), velocity)[0],
+            torch.autograd.grad((reference * weights).sum(), velocity)[0],
+        )
     huge = torch.tensor([[1e20, 0.0], [3e38, -3e38], [-3.4e38, 1.0], [2e19, 1.5e19]])
     saturated = saturate_speed(shrink_huge(huge), 1.5)
     torch.testing.assert_close(saturated, 1.5 * (huge.double() / huge.double().norm(dim=-1, keepdim=True)).float())

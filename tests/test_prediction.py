@@ -61,8 +61,9 @@ def test_learned_predictor_beats_constant_velocity_on_held_out_turning_pedestria
     assert turning.sum() > 500  # enough turning pedestrians (SFM avoidance, new goals on arrival)
     with torch.no_grad():
         learned = displacement_error(net(samples.own, samples.neighbours), samples.targets)
-    straight = displacement_error(constant_velocity(samples.own[:, :2], samples.own[:, 2:4], spec.horizon, spec.dt),
-                                  samples.targets)
+    straight = displacement_error(
+        constant_velocity(samples.own[:, :2], samples.own[:, 2:4], spec.horizon, spec.dt), samples.targets
+    )
     assert learned[turning].mean() < 0.95 * straight[turning].mean()
     assert learned.mean() < straight.mean()
     held_out = read_predictor_file(path)["metadata"]["held_out"]  # what the script measured and saved
@@ -121,16 +122,17 @@ def test_observation_inputs_are_the_state_inputs_when_every_pedestrian_is_observ
     for _ in range(15):
         world.step(torch.zeros(3, 1, 2))
     spec = PredictorSpec(num_neighbors=3, sensing_radius=30.0)
-    own, neighbours = inputs_from_state(world.positions, world.velocities, world.radii, world.present, 1, 3, 30.0,
-                                        see_robots=False)
+    own, neighbours = inputs_from_state(
+        world.positions, world.velocities, world.radii, world.present, 1, 3, 30.0, see_robots=False
+    )
     parts = split_observation(world.observations()[:, 0], world.layout.to_dict())
-    observed_own, observed_neighbours = inputs_from_observation(parts, spec.num_neighbors, spec.sensing_radius,
-                                                                see_robots=False)
+    observed_own, observed_neighbours = inputs_from_observation(
+        parts, spec.num_neighbors, spec.sensing_radius, see_robots=False
+    )
     order = torch.cdist(parts.obstacle_pos, world.positions[:, 1:]).argmin(-1)  # slot -> pedestrian
     index = order.unsqueeze(-1)
     torch.testing.assert_close(observed_own, torch.gather(own, 1, index.expand(-1, -1, 5)))
-    torch.testing.assert_close(observed_neighbours,
-                               torch.gather(neighbours, 1, index[..., None].expand(-1, -1, 3, 6)))
+    torch.testing.assert_close(observed_neighbours, torch.gather(neighbours, 1, index[..., None].expand(-1, -1, 3, 6)))
     # see_robots adds the observing robot: its offset is the robot's position minus the pedestrian's
     _, with_robot = inputs_from_observation(parts, 6, 30.0, see_robots=True)
     robot_offset = parts.position[:, None] - parts.obstacle_pos

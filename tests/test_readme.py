@@ -23,8 +23,11 @@ FENCE = re.compile(r"^```(\w*)\n(.*?)^```$", re.MULTILINE | re.DOTALL)
 
 def blocks(language: str) -> list[tuple[int, str]]:
     """(first line number of the code, code) of every ``language`` block of the README."""
-    return [(TEXT.count("\n", 0, match.start(2)) + 1, match.group(2))
-            for match in FENCE.finditer(TEXT) if match.group(1) == language]
+    return [
+        (TEXT.count("\n", 0, match.start(2)) + 1, match.group(2))
+        for match in FENCE.finditer(TEXT)
+        if match.group(1) == language
+    ]
 
 
 PYTHON = blocks("python")
@@ -39,8 +42,12 @@ def block_id(line: int, code: str) -> str:
 def readme_namespace(tmp_path_factory):
     """The namespace the blocks share, and the registry left as it was after them."""
     registered = dict(CONTROLLERS)
-    namespace = {"__name__": "readme", "__next__": 0, "__failed__": None,
-                 "__workdir__": tmp_path_factory.mktemp("readme")}
+    namespace = {
+        "__name__": "readme",
+        "__next__": 0,
+        "__failed__": None,
+        "__workdir__": tmp_path_factory.mktemp("readme"),
+    }
     yield namespace
     CONTROLLERS.clear()
     CONTROLLERS.update(registered)
@@ -77,6 +84,9 @@ def test_readme_test_command_is_what_ci_runs():
     install = 'pip install torch==2.13.0 -e ".[dev]"'
     assert setup == f"{install} && python scripts/rollout.py"
     assert test == f"{install} && python -m pytest"
-    commands = [text.strip() for text in CI.read_text(encoding="utf-8").splitlines()
-                if text.strip() and not text.lstrip().startswith("#")]
+    commands = [
+        text.strip()
+        for text in CI.read_text(encoding="utf-8").splitlines()
+        if text.strip() and not text.lstrip().startswith("#")
+    ]
     assert commands[-1] == test, f".ci/run must end with the README's test command {test!r}, ends with {commands[-1]!r}"

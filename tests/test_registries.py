@@ -54,8 +54,15 @@ def test_same_seed_same_world(scenario):
 
 def test_same_seed_same_crowd_motion():
     # a mixed crowd with non-default parameters: the models get the parameters they got before
-    world = marl_crowd.make_world(4, seed=3, preset="uniform", pedestrian_policy={"sfm": 0.5, "orca": 0.5},
-                                  pedestrians_react_to_robots=True, sfm_ki=2.5, orca_time_horizon=3.0)
+    world = marl_crowd.make_world(
+        4,
+        seed=3,
+        preset="uniform",
+        pedestrian_policy={"sfm": 0.5, "orca": 0.5},
+        pedestrians_react_to_robots=True,
+        sfm_ki=2.5,
+        orca_time_horizon=3.0,
+    )
     for _ in range(10):
         world.step(torch.full((4, 1, 2), 0.5))
     expected = [[5.035413, 3.626088], [2.538182, -3.185823], [3.736088, -4.968913], [4.356012, -2.537237]]
@@ -86,7 +93,11 @@ def test_registries_do_not_import_the_config(module):
 def test_imports_are_at_the_top_and_not_for_type_checking_only(module):
     tree = ast.parse(inspect.getsource(module))
     functions = [node for node in ast.walk(tree) if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))]
-    nested = [f"{function.name}: line {node.lineno}" for function in functions for node in ast.walk(function)
-              if isinstance(node, (ast.Import, ast.ImportFrom))]
+    nested = [
+        f"{function.name}: line {node.lineno}"
+        for function in functions
+        for node in ast.walk(function)
+        if isinstance(node, (ast.Import, ast.ImportFrom))
+    ]
     assert nested == []
     assert "TYPE_CHECKING" not in {node.id for node in ast.walk(tree) if isinstance(node, ast.Name)}

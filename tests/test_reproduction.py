@@ -38,8 +38,9 @@ def test_the_grid_holds_every_row_of_both_tables_and_the_density_figure():
     position = {c.id: i for i, c in enumerate(cells)}
     assert all(position[n] < position[c.id] for c in cells for n in c.needs)
     assert {c.id for c in ex.experiment_cells("table2", ex.BUDGETS["full"])} >= {
-        "eval/ppo+sf_single_integrator_s0_ood_orca", "eval/cvar_bf_qp_single_integrator_ood_large"}
-
+        "eval/ppo+sf_single_integrator_s0_ood_orca",
+        "eval/cvar_bf_qp_single_integrator_ood_large",
+    }
 
 
 def test_the_held_radius_diagnostic_evaluates_learned_policies_only_with_the_option(tmp_path):
@@ -51,18 +52,25 @@ def test_the_held_radius_diagnostic_evaluates_learned_policies_only_with_the_opt
     policy = store.policy_path(ex.train_cell("ppo", "single_integrator", 1))
     assert controller_name(filtered, store) == policy + "[hold_unseen_inputs=True]+sf"  # the option is the policy's
     assert spec(filtered, full)["policy_options"] == {"hold_unseen_inputs": True}
-    assert spec(filtered, full)["world"] == spec(ex.Cell("eval", "single_integrator", row="ppo+sf", case="ood_large",
-                                                         seed=1), full)["world"]  # the same world as case III
+    assert (
+        spec(filtered, full)["world"]
+        == spec(ex.Cell("eval", "single_integrator", row="ppo+sf", case="ood_large", seed=1), full)["world"]
+    )  # the same world as case III
     plain = ex.Cell("eval", "single_integrator", row="ppo+sf", case="ood_large", seed=1)
     assert controller_name(plain, store) == policy + "+sf" and "policy_options" not in spec(plain, full)
+
 
 def test_the_paper_values_are_the_tables_cells():
     # spot checks against the paper's LaTeX (Tables I and II)
     assert TABLE_I["single_integrator"]["cvar_bf"]["success_rate"] == (72.4, 3.1)
     assert TABLE_I["unicycle"]["crowdnav_cv+sf"]["traj_time"] == (8.84, 0.28)
     assert TABLE_I["unicycle"]["orca"]["min_dist"] == (0.79, 0.09)
-    assert TABLE_II["ood_dense"]["cvar_bf"] == {"success_rate": (44.2, 4.6), "avg_return": (1.06, 0.20),
-                                                "traj_time": (7.11, 0.15), "min_dist": (0.29, 0.03)}
+    assert TABLE_II["ood_dense"]["cvar_bf"] == {
+        "success_rate": (44.2, 4.6),
+        "avg_return": (1.06, 0.20),
+        "traj_time": (7.11, 0.15),
+        "min_dist": (0.29, 0.03),
+    }
     for model in ex.ROBOT_MODELS:
         assert set(TABLE_I[model]) == {r.name for r in ex.ROWS if r.family != "bound"}
         for row in TABLE_I[model].values():  # SR + CR never exceeds 100 % (timeouts make up the rest)
@@ -140,8 +148,11 @@ def test_cells_of_unregistered_methods_are_unavailable(tmp_path):
 @pytest.mark.slow
 def test_tune_train_evaluate_and_resume_a_learned_row(tmp_path):
     store, runs = ResultStore(str(tmp_path / "results")), str(tmp_path / "runs")
-    wanted = ("tune/ppo_single_integrator_t", "train/ppo_single_integrator_s0",
-              "eval/ppo+sf_single_integrator_s0_default")
+    wanted = (
+        "tune/ppo_single_integrator_t",
+        "train/ppo_single_integrator_s0",
+        "eval/ppo+sf_single_integrator_s0_default",
+    )
     cells = [c for c in ex.all_cells(SMOKE, ("tuning", "table1")) if c.id.startswith(wanted)]
     assert [c.kind for c in cells] == ["tune"] * 3 + ["train", "eval"]
     assert status(cells[3], SMOKE, store) == status(cells[4], SMOKE, store) == "blocked"  # the tuning first
@@ -161,11 +172,13 @@ def test_tune_train_evaluate_and_resume_a_learned_row(tmp_path):
     assert train["env_steps"] == SMOKE.env_steps and train["resumed_from_iteration"] == 0
     assert store.read(cells[4])["controller"].endswith("ppo_single_integrator_s0.pt+sf")
     # the budget experiment scores the same policy on the tuning trials' validation seeds
-    validation = next(c for c in ex.experiment_cells("budget", SMOKE) if c.id.startswith(wanted[1].replace(
-        "train/", "eval/")))
+    validation = next(
+        c for c in ex.experiment_cells("budget", SMOKE) if c.id.startswith(wanted[1].replace("train/", "eval/"))
+    )
     assert run_cells([validation], SMOKE, store, runs).done == 1
     assert [r["seed"] for r in store.read(validation)["runs"]] == list(
-        range(ex.VALIDATION_FIRST_SEED, ex.VALIDATION_FIRST_SEED + SMOKE.validation_seeds))
+        range(ex.VALIDATION_FIRST_SEED, ex.VALIDATION_FIRST_SEED + SMOKE.validation_seeds)
+    )
 
     # a cell whose run finished but whose result was lost resumes from the run's checkpoint
     os.remove(store.cell_path(cells[3]))
@@ -246,7 +259,14 @@ def test_train_options_become_train_py_flags():
     from marl_crowd.reproduction.run import _flags
 
     assert _flags({"hidden_dims": (256, 256), "relative_features": False, "learning_rate": 3e-4}) == [
-        "--hidden-dims", "256", "256", "--relative-features", "false", "--learning-rate", "0.0003"]
+        "--hidden-dims",
+        "256",
+        "256",
+        "--relative-features",
+        "false",
+        "--learning-rate",
+        "0.0003",
+    ]
 
 
 def test_a_cell_that_cannot_run_is_recorded_and_not_retried(tmp_path, monkeypatch, capsys):
@@ -271,8 +291,15 @@ def test_the_report_shows_the_runtime_table_when_it_has_run(tmp_path):
     store = ResultStore(str(tmp_path))
     assert "Not run yet" in open(write_report(store, SMOKE)[0]).read()
     with open(tmp_path / "runtime.json", "w") as f:
-        json.dump({"batch": 8, "threads": 1, "obstacles": [1, 5],
-                   "us_per_robot_step": {"closed form": [1.5, 2.25], "sampled N=100": [10.0, 50.0]}}, f)
+        json.dump(
+            {
+                "batch": 8,
+                "threads": 1,
+                "obstacles": [1, 5],
+                "us_per_robot_step": {"closed form": [1.5, 2.25], "sampled N=100": [10.0, 50.0]},
+            },
+            f,
+        )
     text = open(write_report(store, SMOKE)[0]).read()
     assert "| obstacles | closed form | sampled N=100 |" in text and "| 5 | 2.25 | 50.00 |" in text
 
@@ -280,8 +307,16 @@ def test_the_report_shows_the_runtime_table_when_it_has_run(tmp_path):
 def test_the_compute_estimate_scales_finished_cells_by_hand(tmp_path):
     store = ResultStore(str(tmp_path))
     tune = ex.tuning_cells("ppo", "single_integrator")[0]
-    store.write(tune, spec(tune, SMOKE), {"env_steps_per_second": 1000.0, "wall_seconds_this_call": 30.0,
-                                          "eval_wall_seconds": 4.0, "resumed_from_iteration": 0})
+    store.write(
+        tune,
+        spec(tune, SMOKE),
+        {
+            "env_steps_per_second": 1000.0,
+            "wall_seconds_this_call": 30.0,
+            "eval_wall_seconds": 4.0,
+            "resumed_from_iteration": 0,
+        },
+    )
     done_eval = ex.Cell("eval", "single_integrator", row="cbf_qp", case="default")
     store.write(done_eval, spec(done_eval, SMOKE), {"wall_seconds": 10.0})
     failed = ex.Cell("eval", "unicycle", row="orca", case="density_35")
@@ -294,7 +329,8 @@ def test_the_compute_estimate_scales_finished_cells_by_hand(tmp_path):
     assert table["tune"]["done"] == 1 and table["tune"]["hours_done"] == pytest.approx(34.0 / 3600)
     ppo_trials_left = len(ex.trials("ppo")) - 1
     assert table["tune"]["hours_left"] == pytest.approx(
-        ppo_trials_left * (steps_per_run / 1000.0 + episode * SMOKE.validation_seeds * SMOKE.eval_episodes) / 3600)
+        ppo_trials_left * (steps_per_run / 1000.0 + episode * SMOKE.validation_seeds * SMOKE.eval_episodes) / 3600
+    )
     trains = [c for c in cells if c.kind == "train"]
     assert table["train"]["left"] == len(trains)
     assert table["train"]["hours_left"] == pytest.approx(steps_per_run / 1000.0 / 3600)  # only PPO's is known
@@ -323,22 +359,31 @@ def test_the_budget_section_reads_the_training_curves_by_hand(tmp_path):
     evaluation = ex.Cell("eval", "unicycle", row="ppo", case="default", seed=0)
     # a run that climbs to 80 % by iteration 100, where its trial stops, and falls to 50 % by 200
     curve = [[(i + 1) * 1000, 80.0 * min(i, 100) / 100 - 0.3 * max(i - 100, 0)] for i in range(200)]
-    store.write(tune, {"train": {**options, "iterations": 100}},
-                {"curves": {"/episode/success_rate": curve[:100]}, "summary": {"success_rate": {"mean": 77.0}}})
+    store.write(
+        tune,
+        {"train": {**options, "iterations": 100}},
+        {"curves": {"/episode/success_rate": curve[:100]}, "summary": {"success_rate": {"mean": 77.0}}},
+    )
     store.write(train, {"train": {**options, "iterations": 200}}, {"curves": {"/episode/success_rate": curve}})
     store.write(evaluation, {}, {"summary": {"success_rate": {"mean": 55.5, "std": 1.0}}})
     validation = ex.Cell("eval", "unicycle", row="ppo", case=ex.VALIDATION_CASE, seed=0)
     store.write(validation, {}, {"summary": {"success_rate": {"mean": 51.0, "std": 1.0}}})
-    smoothed = lambda end: sum(v for _, v in curve[end - CURVE_SMOOTHING:end]) / CURVE_SMOOTHING  # noqa: E731
+    smoothed = lambda end: sum(v for _, v in curve[end - CURVE_SMOOTHING : end]) / CURVE_SMOOTHING  # noqa: E731
     peak = max(range(CURVE_SMOOTHING, 201), key=smoothed)
     figure = str(tmp_path / "curves.png")
     text = "\n".join(budget_section(store, full, figure))
-    assert (f"| train/ppo_unicycle_s0 | 77.0 | 51.0 | {smoothed(100):.1f} | {smoothed(peak):.1f} ({peak / 1000:.1f}) | "
-            f"{smoothed(200):.1f} | 55.5 |") in text
+    assert (
+        f"| train/ppo_unicycle_s0 | 77.0 | 51.0 | {smoothed(100):.1f} | {smoothed(peak):.1f} ({peak / 1000:.1f}) | "
+        f"{smoothed(200):.1f} | 55.5 |"
+    ) in text
     assert os.path.isfile(figure)
     # a curve with a differently tuned run has no trial to compare with
-    store.write(train, {"train": {**options, "iterations": 200, "learning_rate": 3e-4}},
-                {"curves": {"/episode/success_rate": curve}}, overwrite=True)
+    store.write(
+        train,
+        {"train": {**options, "iterations": 200, "learning_rate": 3e-4}},
+        {"curves": {"/episode/success_rate": curve}},
+        overwrite=True,
+    )
     assert "| train/ppo_unicycle_s0 | – | 51.0 | – |" in "\n".join(budget_section(store, full, figure))
 
 
@@ -377,14 +422,27 @@ def test_a_shipped_policy_names_its_training_paths_from_the_checkout_root(tmp_pa
     (tmp_path / "scratch" / ".git").mkdir(parents=True)
     predictor = str(tmp_path / "scratch" / "runs" / "predictor.pt")
     weights = {"layer.weight": torch.randn(3, 2)}
-    save_torch_file({"format": FORMAT_NAME, "version": 1, "method": "ppo", "layout": {}, "actor_cfg": {},
-                     "obs_dim": 2, "num_actions": 2, "state_dict": weights, "metadata": {
-        "train_config": {"predictor": predictor, "activation": "elu", "seed": 2}, "iteration": 7}},
-        tmp_path / "policy.pt")
+    save_torch_file(
+        {
+            "format": FORMAT_NAME,
+            "version": 1,
+            "method": "ppo",
+            "layout": {},
+            "actor_cfg": {},
+            "obs_dim": 2,
+            "num_actions": 2,
+            "state_dict": weights,
+            "metadata": {"train_config": {"predictor": predictor, "activation": "elu", "seed": 2}, "iteration": 7},
+        },
+        tmp_path / "policy.pt",
+    )
     ship_policy(str(tmp_path / "policy.pt"), str(tmp_path / "shipped.pt"))
     shipped = read_torch_file(tmp_path / "shipped.pt", "robot policy")
-    assert shipped["metadata"]["train_config"] == {"predictor": os.path.join("runs", "predictor.pt"),
-                                                   "activation": "elu", "seed": 2}
+    assert shipped["metadata"]["train_config"] == {
+        "predictor": os.path.join("runs", "predictor.pt"),
+        "activation": "elu",
+        "seed": 2,
+    }
     assert shipped["metadata"]["iteration"] == 7 and shipped["format"] == FORMAT_NAME
     torch.testing.assert_close(shipped["state_dict"], weights, rtol=0, atol=0)
     save_torch_file({"format": "something else"}, tmp_path / "other.pt")
@@ -435,9 +493,15 @@ def test_a_run_made_with_other_settings_is_not_resumed_into_a_cell(tmp_path):
 
     cell = ex.tuning_cells("ppo", "single_integrator")[0]
     options = train_options(cell, SMOKE)
-    config = TrainConfig(method="ppo", num_envs=options["num_envs"], steps_per_env=options["steps_per_env"],
-                         iterations=options["iterations"], seed=0, save_interval=options["save_interval"],
-                         world={"robot_model": "single_integrator", "robot_heading": "code"})
+    config = TrainConfig(
+        method="ppo",
+        num_envs=options["num_envs"],
+        steps_per_env=options["steps_per_env"],
+        iterations=options["iterations"],
+        seed=0,
+        save_interval=options["save_interval"],
+        world={"robot_model": "single_integrator", "robot_heading": "code"},
+    )
     (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(config)))
     check_resumable(str(tmp_path), {**options, "iterations": 999})  # the total may differ: it is the cell's
     with pytest.raises(ValueError, match="learning_rate 0.001 there, 0.0001 here"):

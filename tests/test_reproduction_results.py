@@ -39,10 +39,13 @@ MEANS = ("avg_return", "traj_time", "min_dist")
 
 def committed_default_cells() -> list[str]:
     store = ResultStore(ROOT)
-    return sorted(cell for cell, result in store.results("eval").items()
-                  if result["spec"]["world"] == {"robot_model": result["spec"]["world"]["robot_model"],
-                                                 "reward_set": "paper_code", **CASES["default"]}
-                  and result["spec"]["row"] not in SKIPPED_ROWS)
+    return sorted(
+        cell
+        for cell, result in store.results("eval").items()
+        if result["spec"]["world"]
+        == {"robot_model": result["spec"]["world"]["robot_model"], "reward_set": "paper_code", **CASES["default"]}
+        and result["spec"]["row"] not in SKIPPED_ROWS
+    )
 
 
 @pytest.mark.parametrize("cell", committed_default_cells())

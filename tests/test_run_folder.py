@@ -33,14 +33,36 @@ from marl_crowd.training import (
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TRAIN = os.path.join(ROOT, "scripts", "train.py")
-TINY = ["--method", "ppo", "--num-envs", "16", "--steps-per-env", "8", "--num-pedestrians", "4", "--hidden-dims", "32",
-        "--num-learning-epochs", "2", "--num-mini-batches", "2", "--threads", "1"]
+TINY = [
+    "--method",
+    "ppo",
+    "--num-envs",
+    "16",
+    "--steps-per-env",
+    "8",
+    "--num-pedestrians",
+    "4",
+    "--hidden-dims",
+    "32",
+    "--num-learning-epochs",
+    "2",
+    "--num-mini-batches",
+    "2",
+    "--threads",
+    "1",
+]
 ITERATION = re.compile(r"Learning iteration (\d+)/")
 
 
 def start_training(run_dir: str, *flags: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, TRAIN, "--run-dir", run_dir, *TINY, *flags], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return subprocess.Popen(
+        [sys.executable, TRAIN, "--run-dir", run_dir, *TINY, *flags],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
 
 
 def read_until_iteration(process: subprocess.Popen, iteration: int) -> list[int]:
@@ -75,7 +97,8 @@ def test_a_second_process_is_refused_while_one_trains_in_the_run_folder(tmp_path
             lines = error_lines(capsys.readouterr().err)
             assert exit_info.value.code == 2 and lines == [
                 f"process {first.pid} is training in {run_dir} (lock {run_dir}/{RUN_LOCK}); wait "
-                "for it to end or stop it"], lines
+                "for it to end or stop it"
+            ], lines
         assert first.poll() is None  # still training, its folder untouched
         assert {name: os.path.getmtime(os.path.join(run_dir, name)) for name in files} == files
     finally:
@@ -113,8 +136,9 @@ def test_kill_9_at_a_random_moment_loses_at_most_the_iteration_in_progress(tmp_p
     expected = read_checkpoint(os.path.join(reference, f"model_{kept['iter']}.pt"))
     for key in ("actor_state_dict", "critic_state_dict"):
         torch.testing.assert_close(kept[key], expected[key], rtol=0, atol=0)
-    torch.testing.assert_close(kept["optimizer_state_dict"]["state"], expected["optimizer_state_dict"]["state"],
-                               rtol=0, atol=0)
+    torch.testing.assert_close(
+        kept["optimizer_state_dict"]["state"], expected["optimizer_state_dict"]["state"], rtol=0, atol=0
+    )
 
     capsys.readouterr()
     script.main(["--resume", run_dir, "--iterations", "1"])
@@ -148,7 +172,8 @@ def test_a_full_disk_stops_training_with_one_line(small_disk):
     assert train.returncode == 1
     lines = error_lines(err)
     assert len(lines) == 1 and re.fullmatch(
-        rf"could not write {re.escape(run_dir)}/\S+\.pt: No space left on device", lines[0]), err
+        rf"could not write {re.escape(run_dir)}/\S+\.pt: No space left on device", lines[0]
+    ), err
     assert not [name for name in os.listdir(run_dir) if ".tmp" in name or name == RUN_LOCK]  # nothing half-written
     for name in os.listdir(run_dir):
         if name.endswith(".pt"):
@@ -164,35 +189,58 @@ def test_resume_goes_on_to_the_runs_own_total_unless_told(tmp_path, command, cap
     capsys.readouterr()
     script.main(["--resume", run_dir])
     out = capsys.readouterr().out
-    assert (f"resuming from {run_dir}/model_1.pt (iteration 1) on to the run's total of 4 iterations "
-            "(--iterations N trains N more instead)") in out
+    assert (
+        f"resuming from {run_dir}/model_1.pt (iteration 1) on to the run's total of 4 iterations "
+        "(--iterations N trains N more instead)"
+    ) in out
     assert "iterations 2..3" in out and read_checkpoint(os.path.join(run_dir, LAST_CHECKPOINT))["iter"] == 3
 
     with pytest.raises(SystemExit) as exit_info:
         script.main(["--resume", run_dir])
     assert exit_info.value.code == 2 and error_lines(capsys.readouterr().err) == [
-        f"{run_dir} has finished its 4 iterations (0..3); pass --iterations N to train N more"]
+        f"{run_dir} has finished its 4 iterations (0..3); pass --iterations N to train N more"
+    ]
 
 
-@pytest.mark.parametrize("case", ["activation", "hidden_dims", "run_dir_under_a_file", "output_a_folder",
-                                  "corrupt_config", "foreign_config", "resume_missing"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "activation",
+        "hidden_dims",
+        "run_dir_under_a_file",
+        "output_a_folder",
+        "corrupt_config",
+        "foreign_config",
+        "resume_missing",
+    ],
+)
 def test_each_command_line_mistake_is_one_error_line(case, tmp_path, command, capsys):
     a_file, bad_run, run_dir = tmp_path / "a_file", tmp_path / "bad_run", str(tmp_path / "run")
     a_file.write_text("not a folder")
     bad_run.mkdir()
     bad_config = re.escape(str(bad_run / "config.json"))
     argv, expected = {
-        "activation": (["--run-dir", run_dir, "--activation", "bogus"],
-                       r"argument --activation: invalid choice: 'bogus' \(choose from 'elu', "),
-        "hidden_dims": (["--run-dir", run_dir, "--hidden-dims", "64", "0"],
-                        r"TrainConfig.hidden_dims must be one or more layer widths >= 1 .*, got \(64, 0\)"),
-        "run_dir_under_a_file": (["--run-dir", str(a_file / "run")],
-                                 f"{re.escape(str(a_file / 'run'))}: cannot create the run directory: Not a directory"),
-        "output_a_folder": (["--export", str(tmp_path / "real"), "--output", str(tmp_path)],
-                            f"--output {re.escape(str(tmp_path))} is a folder; name the policy file"),
+        "activation": (
+            ["--run-dir", run_dir, "--activation", "bogus"],
+            r"argument --activation: invalid choice: 'bogus' \(choose from 'elu', ",
+        ),
+        "hidden_dims": (
+            ["--run-dir", run_dir, "--hidden-dims", "64", "0"],
+            r"TrainConfig.hidden_dims must be one or more layer widths >= 1 .*, got \(64, 0\)",
+        ),
+        "run_dir_under_a_file": (
+            ["--run-dir", str(a_file / "run")],
+            f"{re.escape(str(a_file / 'run'))}: cannot create the run directory: Not a directory",
+        ),
+        "output_a_folder": (
+            ["--export", str(tmp_path / "real"), "--output", str(tmp_path)],
+            f"--output {re.escape(str(tmp_path))} is a folder; name the policy file",
+        ),
         "corrupt_config": (["--resume", str(bad_run)], f"{bad_config} is not a readable run config: Expecting"),
-        "foreign_config": (["--resume", str(bad_run)],
-                           f"{bad_config} is not a readable run config: .*unexpected keyword argument 'methods'"),
+        "foreign_config": (
+            ["--resume", str(bad_run)],
+            f"{bad_config} is not a readable run config: .*unexpected keyword argument 'methods'",
+        ),
         "resume_missing": (["--resume", str(tmp_path / "nowhere")], f"no run directory {re.escape(str(tmp_path))}"),
     }[case]
     (bad_run / "config.json").write_text('{"methods": "ppo"}' if case == "foreign_config" else '{"method": "ppo", ')
@@ -216,10 +264,16 @@ def test_plot_training_on_a_missing_run_is_one_line(tmp_path, command, capsys):
     assert not os.path.exists(tmp_path / "curves.png")
 
 
-@pytest.mark.parametrize("field, value, allowed", [
-    ("hidden_dims", (0,), "one or more layer widths >= 1"), ("hidden_dims", (), "one or more layer widths >= 1"),
-    ("hidden_dims", (64, -1), "one or more layer widths >= 1"), ("activation", "bogus", "one of ('elu', "),
-    ("activation", "ELU", "one of ('elu', ")])
+@pytest.mark.parametrize(
+    "field, value, allowed",
+    [
+        ("hidden_dims", (0,), "one or more layer widths >= 1"),
+        ("hidden_dims", (), "one or more layer widths >= 1"),
+        ("hidden_dims", (64, -1), "one or more layer widths >= 1"),
+        ("activation", "bogus", "one of ('elu', "),
+        ("activation", "ELU", "one of ('elu', "),
+    ],
+)
 def test_train_config_refuses_impossible_networks(field, value, allowed):
     with pytest.raises(ValueError, match=re.escape(f"TrainConfig.{field} must be {allowed}")):
         TrainConfig(**{field: value})
@@ -235,8 +289,10 @@ def test_every_allowed_activation_is_one_rsl_rl_builds():
 def test_compiling_kernels_is_announced_and_kept_out_of_the_iteration_times(tmp_path, monkeypatch, capsys):
     from rsl_rl.utils.logger import Logger
 
-    runner, _ = make_runner(TrainConfig(method="ppo", num_envs=16, steps_per_env=4, num_mini_batches=1,
-                                        hidden_dims=(16,)), log_dir=str(tmp_path))
+    runner, _ = make_runner(
+        TrainConfig(method="ppo", num_envs=16, steps_per_env=4, num_mini_batches=1, hidden_dims=(16,)),
+        log_dir=str(tmp_path),
+    )
     compiles = kernel_compiles()
     monkeypatch.setattr(compiles, "announce", True)
     update = runner.alg.update
@@ -268,9 +324,17 @@ def test_compiling_kernels_is_announced_and_kept_out_of_the_iteration_times(tmp_
 
 def test_a_lock_left_by_a_killed_process_is_taken_over(tmp_path):
     path = str(tmp_path / "some.lock")
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from marl_crowd.locks import FileLock; "
-                               f"FileLock({path!r}).acquire(); print('locked', flush=True); time.sleep(600)"],
-                              stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from marl_crowd.locks import FileLock; "
+            f"FileLock({path!r}).acquire(); print('locked', flush=True); time.sleep(600)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         assert holder.stdout.readline() == "locked\n"
         assert FileLock(path).acquire() == holder.pid

@@ -22,8 +22,15 @@ from marl_crowd.training import TrainConfig, make_runner, read_checkpoint, save_
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHIPPED = os.path.join(ROOT, "docs", "reproduction", "policies", "ppo_single_integrator_s0.pt")
-TINY = dict(method="ppo", num_envs=4, steps_per_env=4, num_mini_batches=1, num_learning_epochs=1, hidden_dims=(8,),
-            world={"num_pedestrians": 2})
+TINY = dict(
+    method="ppo",
+    num_envs=4,
+    steps_per_env=4,
+    num_mini_batches=1,
+    num_learning_epochs=1,
+    hidden_dims=(8,),
+    world={"num_pedestrians": 2},
+)
 REFUSED = "holds objects other than tensors and plain containers"
 
 
@@ -54,8 +61,10 @@ def files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("malicious")
     marker = str(folder / "MARKER")
     payload = RunsCommand(f"touch {marker}")
-    paths = {"marker": marker, **{name: str(folder / f"{name}.pt") for name in
-                                  ("bare", "opens", "hidden", "nested", "raw_pickle")}}
+    paths = {
+        "marker": marker,
+        **{name: str(folder / f"{name}.pt") for name in ("bare", "opens", "hidden", "nested", "raw_pickle")},
+    }
     torch.save(payload, paths["bare"])
     torch.save({"format": "marl_crowd.robot_policy", "payload": OpensFile(marker)}, paths["opens"])
     policy = torch.load(SHIPPED, weights_only=True)
@@ -121,8 +130,14 @@ def run_script(command, capsys, monkeypatch, tmp_path):
     def run(script, argv, own_process):
         if own_process:
             env = {**os.environ, "MARL_CROWD_THREADS": "1"}
-            done = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", f"{script}.py"), *argv], env=env,
-                                  cwd=tmp_path, capture_output=True, text=True, timeout=120)
+            done = subprocess.run(
+                [sys.executable, os.path.join(ROOT, "scripts", f"{script}.py"), *argv],
+                env=env,
+                cwd=tmp_path,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
             return done.returncode, done.stderr
         monkeypatch.chdir(tmp_path)
         capsys.readouterr()
@@ -147,27 +162,47 @@ def assert_one_error_line(code, stderr, prog, *expected):
 SCRIPT_CASES = [
     ("evaluate", "hidden", lambda path, out: [path, "--episodes", "1", "--seeds", "1", "--out-dir", out], True),
     ("evaluate", "bare", lambda path, out: [path, "--episodes", "1", "--seeds", "1", "--out-dir", out], False),
-    ("rollout", "hidden", lambda path, out: ["--controller", path, "--episodes", "1", "--num-pedestrians", "2"],
-     False),
+    ("rollout", "hidden", lambda path, out: ["--controller", path, "--episodes", "1", "--num-pedestrians", "2"], False),
     ("view", "hidden", lambda path, out: ["--controller", path, "--record", os.path.join(out, "episode.npz")], True),
     ("train", "run", lambda path, out: ["--resume", path, "--iterations", "1"], True),
-    ("evaluate_checkpoints", "run", lambda path, out: [path, "--seeds", "1", "--episodes", "1", "--out-dir", out],
-     False),
-    ("train", "bare", lambda path, out: ["--run-dir", os.path.join(out, "run"), "--method", "crowdnav_inferred",
-                                         "--predictor", path, "--num-envs", "2", "--iterations", "1"], False),
+    (
+        "evaluate_checkpoints",
+        "run",
+        lambda path, out: [path, "--seeds", "1", "--episodes", "1", "--out-dir", out],
+        False,
+    ),
+    (
+        "train",
+        "bare",
+        lambda path, out: [
+            "--run-dir",
+            os.path.join(out, "run"),
+            "--method",
+            "crowdnav_inferred",
+            "--predictor",
+            path,
+            "--num-envs",
+            "2",
+            "--iterations",
+            "1",
+        ],
+        False,
+    ),
 ]
 
 
-@pytest.mark.parametrize("script, name, argv, own_process", SCRIPT_CASES,
-                         ids=[f"{s}-{n}" for s, n, _, _ in SCRIPT_CASES])
+@pytest.mark.parametrize(
+    "script, name, argv, own_process", SCRIPT_CASES, ids=[f"{s}-{n}" for s, n, _, _ in SCRIPT_CASES]
+)
 def test_scripts_refuse_a_malicious_file_in_one_line(files, tmp_path, run_script, script, name, argv, own_process):
     out = str(tmp_path / "out")
     with open(files["checkpoint"], "rb") as f:
         checkpoint = f.read()
     code, stderr = run_script(script, argv(files[name], out), own_process)
     refused = files["checkpoint"] if name == "run" else files[name]
-    assert_one_error_line(code, stderr, f"{script}.py" if own_process else None, f"{refused} is not a readable",
-                          REFUSED)
+    assert_one_error_line(
+        code, stderr, f"{script}.py" if own_process else None, f"{refused} is not a readable", REFUSED
+    )
     assert not os.path.exists(files["marker"])
     assert not [name for _, _, names in os.walk(out) for name in names]  # nothing written: no metrics, recording, run
     with open(files["checkpoint"], "rb") as f:  # the refused checkpoint is kept for the user to look at
@@ -190,8 +225,12 @@ def test_checkpoints_training_writes_load_safely(files, tmp_path):
 
 
 def test_every_shipped_policy_loads_safely():
-    shipped = sorted(os.path.join(folder, name) for folder, _, names in os.walk(os.path.join(ROOT, "docs"))
-                     for name in names if name.endswith(".pt"))
+    shipped = sorted(
+        os.path.join(folder, name)
+        for folder, _, names in os.walk(os.path.join(ROOT, "docs"))
+        for name in names
+        if name.endswith(".pt")
+    )
     assert len(shipped) >= 30
     for path in shipped:
         policy = load_policy(path)
@@ -199,6 +238,7 @@ def test_every_shipped_policy_loads_safely():
 
 
 # ----- weights that are not finite, or do not fit the architecture -----
+
 
 def policy_variant(tmp_path, name, change):
     data = torch.load(SHIPPED, weights_only=True)
@@ -242,12 +282,16 @@ def test_a_policy_whose_weights_do_not_fit_its_architecture_is_one_error(tmp_pat
         load_policy(extra)
 
 
-@pytest.mark.parametrize("name, change, expected, own_process", [
-    ("nan", set_nan, "holds NaN or inf in 'mlp.2.weight'", True),
-    ("narrow", narrow, "its weights do not fit the architecture", False),
-])
-def test_evaluate_refuses_bad_weights_in_one_line_and_writes_nothing(tmp_path, run_script, name, change, expected,
-                                                                     own_process):
+@pytest.mark.parametrize(
+    "name, change, expected, own_process",
+    [
+        ("nan", set_nan, "holds NaN or inf in 'mlp.2.weight'", True),
+        ("narrow", narrow, "its weights do not fit the architecture", False),
+    ],
+)
+def test_evaluate_refuses_bad_weights_in_one_line_and_writes_nothing(
+    tmp_path, run_script, name, change, expected, own_process
+):
     path = policy_variant(tmp_path, name, change)
     out = str(tmp_path / "out")
     code, stderr = run_script("evaluate", [path, "--episodes", "1", "--seeds", "1", "--out-dir", out], own_process)
@@ -255,11 +299,14 @@ def test_evaluate_refuses_bad_weights_in_one_line_and_writes_nothing(tmp_path, r
     assert not os.path.exists(out)
 
 
-@pytest.mark.parametrize("class_name, why", [
-    ("os:system", "is not a torch.nn.Module class"),
-    ("subprocess:Popen", "is not a torch.nn.Module class"),
-    ("never_imported_module:Actor", "lies outside the packages"),
-])
+@pytest.mark.parametrize(
+    "class_name, why",
+    [
+        ("os:system", "is not a torch.nn.Module class"),
+        ("subprocess:Popen", "is not a torch.nn.Module class"),
+        ("never_imported_module:Actor", "lies outside the packages"),
+    ],
+)
 def test_a_policy_names_only_model_classes(tmp_path, class_name, why):
     path = policy_variant(tmp_path, "class", lambda data: data["actor_cfg"].update(class_name=class_name))
     with pytest.raises(UnreadableFileError, match=f"its model class '{class_name}' {why}"):
@@ -273,8 +320,11 @@ def test_a_legacy_class_name_loads_as_todays_class(tmp_path):
 
     assert torch.load(SHIPPED, weights_only=True)["actor_cfg"]["class_name"] == "policies.actors.features:PolicyMLP"
     assert read_policy_file(SHIPPED)["actor_cfg"]["class_name"] == "marl_crowd.policies.actors.features:PolicyMLP"
-    renamed = policy_variant(tmp_path, "renamed", lambda data: data["actor_cfg"].update(
-        class_name="marl_crowd.policies.actors.features:PolicyMLP"))
+    renamed = policy_variant(
+        tmp_path,
+        "renamed",
+        lambda data: data["actor_cfg"].update(class_name="marl_crowd.policies.actors.features:PolicyMLP"),
+    )
     legacy, current = load_policy(SHIPPED), load_policy(renamed)
     assert type(legacy.actor) is type(current.actor) is PolicyMLP
     observations = torch.randn(5, read_policy_file(SHIPPED)["obs_dim"], generator=torch.Generator().manual_seed(0))
@@ -287,8 +337,9 @@ def test_a_legacy_class_name_never_imports_a_top_level_module(tmp_path, monkeypa
     package = tmp_path / "site" / "policies"
     package.mkdir(parents=True)
     (package / "__init__.py").write_text("")
-    (package / "evil.py").write_text(f"open({str(marker)!r}, 'w').close()\nimport torch\n\n\n"
-                                     "class Actor(torch.nn.Module):\n    pass\n")
+    (package / "evil.py").write_text(
+        f"open({str(marker)!r}, 'w').close()\nimport torch\n\n\nclass Actor(torch.nn.Module):\n    pass\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path / "site"))
     path = policy_variant(tmp_path, "evil", lambda data: data["actor_cfg"].update(class_name="policies.evil:Actor"))
     with pytest.raises(UnreadableFileError, match="its model class 'marl_crowd.policies.evil:Actor' does not resolve"):

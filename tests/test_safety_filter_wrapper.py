@@ -16,8 +16,12 @@ class RandomControls(Controller):
     """Uniform random controls inside the input set (0.9 of the limits), seeded."""
 
     def __init__(self, context, seed=0):
-        self.limits = torch.tensor([context.robot.v_max, context.robot.v_max if context.robot.model ==
-                                    "single_integrator" else context.robot.omega_max])
+        self.limits = torch.tensor(
+            [
+                context.robot.v_max,
+                context.robot.v_max if context.robot.model == "single_integrator" else context.robot.omega_max,
+            ]
+        )
         self.generator = torch.Generator().manual_seed(seed)
 
     def __call__(self, observations):
@@ -33,9 +37,17 @@ def barrier_violation(filtered: SafetyFiltered, observations, controls):
     k = parts.obstacle_mask.shape[1]
     beta = (filtered.beta / parts.obstacle_mask.sum(1, keepdim=True).clamp_min(1)).expand(-1, k)
     gmm = constant_velocity_gmm(parts.obstacle_vel, filtered.gmm.weights, filtered.gmm.stds, filtered.gmm.lateral_ratio)
-    _, info = filtered.filter(parts.state, parts.obstacle_pos, parts.obstacle_radius, parts.obstacle_mask, gmm,
-                              controls, beta, torch.zeros_like(beta))
-    G, h = info.G[:, info.hard_rows:], info.h[:, info.hard_rows:]
+    _, info = filtered.filter(
+        parts.state,
+        parts.obstacle_pos,
+        parts.obstacle_radius,
+        parts.obstacle_mask,
+        gmm,
+        controls,
+        beta,
+        torch.zeros_like(beta),
+    )
+    G, h = info.G[:, info.hard_rows :], info.h[:, info.hard_rows :]
     return (torch.einsum("bmi,bi->bm", G.double(), controls.double()) - h.double()).clamp_min(0).amax(-1)
 
 
@@ -80,8 +92,24 @@ def test_goal_seeking_with_a_filter_is_the_cbf_qp():
 
 def test_a_trained_policy_with_a_filter(tmp_path, command):
     run_dir = str(tmp_path / "run")
-    command("train").main(["--run-dir", run_dir, "--method", "ppo", "--num-envs", "16", "--iterations", "1",
-                               "--steps-per-env", "4", "--num-mini-batches", "1", "--hidden-dims", "16"])
+    command("train").main(
+        [
+            "--run-dir",
+            run_dir,
+            "--method",
+            "ppo",
+            "--num-envs",
+            "16",
+            "--iterations",
+            "1",
+            "--steps-per-env",
+            "4",
+            "--num-mini-batches",
+            "1",
+            "--hidden-dims",
+            "16",
+        ]
+    )
     path = os.path.join(run_dir, "policy.pt")
     world = marl_crowd.make_world(8, seed=0, num_pedestrians=5)
     obs = world.reset().reshape(8, -1)

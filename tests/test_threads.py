@@ -161,8 +161,10 @@ def _run(code: str, value: str | None) -> subprocess.CompletedProcess:
 
 
 def test_environment_variable_sets_the_budget_when_applied():
-    code = ("import marl_crowd, numba, torch; from marl_crowd import threads; threads.apply_environment(); "
-            "print(torch.get_num_threads(), threads.thread_budget(), numba.get_num_threads())")
+    code = (
+        "import marl_crowd, numba, torch; from marl_crowd import threads; threads.apply_environment(); "
+        "print(torch.get_num_threads(), threads.thread_budget(), numba.get_num_threads())"
+    )
     result = _run(code, "1")
     assert result.returncode == 0, result.stderr
     assert result.stdout.split() == ["1", "1", "1"]
@@ -174,12 +176,14 @@ def test_environment_variable_sets_the_budget_when_applied():
 def test_importing_marl_crowd_has_no_side_effects():
     # a library import leaves the program's thread count, starts no thread (numba's pool, torch's, a
     # load follower) and ignores MARL_CROWD_THREADS, which only commands read
-    code = ("import json, os, threading, torch\n"
-            "torch.set_num_threads(1)\n"
-            "tasks = lambda: len(os.listdir('/proc/self/task')) if os.path.isdir('/proc/self/task') else None\n"
-            "before = tasks()\n"
-            "import marl_crowd, marl_crowd.cli, marl_crowd.policies, marl_crowd.safety, marl_crowd.threads\n"
-            "print(json.dumps([torch.get_num_threads(), [t.name for t in threading.enumerate()], before, tasks()]))\n")
+    code = (
+        "import json, os, threading, torch\n"
+        "torch.set_num_threads(1)\n"
+        "tasks = lambda: len(os.listdir('/proc/self/task')) if os.path.isdir('/proc/self/task') else None\n"
+        "before = tasks()\n"
+        "import marl_crowd, marl_crowd.cli, marl_crowd.policies, marl_crowd.safety, marl_crowd.threads\n"
+        "print(json.dumps([torch.get_num_threads(), [t.name for t in threading.enumerate()], before, tasks()]))\n"
+    )
     for value in (None, "2", "auto", "bad"):
         result = _run(code, value)
         assert result.returncode == 0, result.stderr
@@ -189,22 +193,26 @@ def test_importing_marl_crowd_has_no_side_effects():
 
 def test_bad_environment_variable_is_refused_by_name_when_applied():
     # the import and a world ignore the variable; applying it (as a command does) names it
-    code = ("import marl_crowd\nmarl_crowd.make_world(1, num_pedestrians=2)\nprint('built')\n"
-            "try:\n    marl_crowd.threads.apply_environment()\nexcept ValueError as error:\n    print(error)\n")
+    code = (
+        "import marl_crowd\nmarl_crowd.make_world(1, num_pedestrians=2)\nprint('built')\n"
+        "try:\n    marl_crowd.threads.apply_environment()\nexcept ValueError as error:\n    print(error)\n"
+    )
     for value in ("0", "many", str(CPUS + 1)):
         result = _run(code, value)
         assert result.returncode == 0, result.stderr
         built, refused = result.stdout.splitlines()
         assert built == "built"
-        assert refused == (f"{threads.ENV_VAR} must be an integer from 1 to {CPUS} (the CPU count) or 'auto', "
-                           f"got {value!r}")
+        assert refused == (
+            f"{threads.ENV_VAR} must be an integer from 1 to {CPUS} (the CPU count) or 'auto', got {value!r}"
+        )
 
 
 def test_bad_environment_variable_is_one_error_line_of_a_script(monkeypatch):
     env = {**os.environ, threads.ENV_VAR: "abc"}
     script = os.path.join(os.path.dirname(__file__), "..", "scripts", "rollout.py")
-    result = subprocess.run([sys.executable, script, "--episodes", "1"], env=env, capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run(
+        [sys.executable, script, "--episodes", "1"], env=env, capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 2 and result.stdout == ""
     error, hint = result.stderr.splitlines()
     assert error.startswith("rollout.py: error: ") and f"{threads.ENV_VAR} must be an integer from 1" in error

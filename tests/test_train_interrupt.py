@@ -17,8 +17,22 @@ from marl_crowd.policies.actors import load_policy
 from marl_crowd.training import checkpoints, read_checkpoint
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ["--method", "ppo", "--num-envs", "16", "--steps-per-env", "8", "--num-pedestrians", "4", "--hidden-dims", "32",
-        "--num-learning-epochs", "2", "--num-mini-batches", "2"]
+TINY = [
+    "--method",
+    "ppo",
+    "--num-envs",
+    "16",
+    "--steps-per-env",
+    "8",
+    "--num-pedestrians",
+    "4",
+    "--hidden-dims",
+    "32",
+    "--num-learning-epochs",
+    "2",
+    "--num-mini-batches",
+    "2",
+]
 
 
 def event_steps(run_dir: str, tag: str) -> list[list[int]]:
@@ -40,12 +54,27 @@ def all_scalars_finite(run_dir: str) -> bool:
 def test_ctrl_c_saves_the_last_iteration_and_resume_goes_on(tmp_path, command, capsys):
     run_dir = str(tmp_path / "run")
     wait_for = random.randint(2, 5)
-    argv = [sys.executable, os.path.join(ROOT, "scripts", "train.py"), "--run-dir", run_dir, *TINY,
-            "--iterations", "1000", "--save-interval", "1000"]
+    argv = [
+        sys.executable,
+        os.path.join(ROOT, "scripts", "train.py"),
+        "--run-dir",
+        run_dir,
+        *TINY,
+        "--iterations",
+        "1000",
+        "--save-interval",
+        "1000",
+    ]
     # a terminal's foreground process gets SIGINT with its default action, whatever started pytest
-    train = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                             env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    train = subprocess.Popen(
+        argv,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         seen = []
         for line in train.stdout:
@@ -67,7 +96,8 @@ def test_ctrl_c_saves_the_last_iteration_and_resume_goes_on(tmp_path, command, c
     assert load_policy(os.path.join(run_dir, "policy.pt")).metadata["iteration"] == last
     assert stderr.strip().splitlines()[-1] == (
         f"interrupted: saved iteration {last} to {run_dir}/model_{last}.pt and {run_dir}/policy.pt; "
-        f"continue with: python scripts/train.py --resume {run_dir}")
+        f"continue with: python scripts/train.py --resume {run_dir}"
+    )
 
     capsys.readouterr()
     command("train").main(["--resume", run_dir, "--iterations", "2"])
@@ -100,8 +130,10 @@ def test_resume_falls_back_when_the_latest_checkpoint_is_unreadable(tmp_path, co
         open(path, "wb").close()
     with pytest.raises(SystemExit) as exit_info:
         script.main(["--resume", run_dir, "--iterations", "1"])
-    expected = (f"no readable checkpoint in {re.escape(run_dir)}: .*model_2.pt is not a readable training "
-                "checkpoint: the file is empty")
+    expected = (
+        f"no readable checkpoint in {re.escape(run_dir)}: .*model_2.pt is not a readable training "
+        "checkpoint: the file is empty"
+    )
     assert exit_info.value.code == 2 and re.search(expected, capsys.readouterr().err)
 
 

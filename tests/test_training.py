@@ -175,7 +175,6 @@ def test_export_reproduces_actions(tmp_path):
         policy.reset(torch.ones(obs.shape[0], dtype=torch.bool))  # no memory to forget
 
 
-
 @pytest.mark.parametrize("method", ["ppo", "cvar_bf"])
 def test_held_unseen_inputs_ignore_what_never_varied_in_training(method, tmp_path):
     from marl_crowd import make_controller
@@ -244,8 +243,18 @@ def test_vec_env_shapes_resets_and_logs():
 def test_train_script_refuses_overwrite_resumes_and_validates(tmp_path, command, capsys):
     script = command("train")
     run_dir = str(tmp_path / "run")
-    common = ["--num-envs", "16", "--steps-per-env", "4", "--num-mini-batches", "1", "--hidden-dims", "16",
-              "--save-interval", "1"]
+    common = [
+        "--num-envs",
+        "16",
+        "--steps-per-env",
+        "4",
+        "--num-mini-batches",
+        "1",
+        "--hidden-dims",
+        "16",
+        "--save-interval",
+        "1",
+    ]
     script.main(["--run-dir", run_dir, "--iterations", "2", *common])
     assert os.path.basename(latest_checkpoint(run_dir)) == "model_1.pt"
     saved = open(os.path.join(run_dir, "model_1.pt"), "rb").read()
@@ -264,8 +273,10 @@ def test_train_script_refuses_overwrite_resumes_and_validates(tmp_path, command,
     with pytest.raises(SystemExit):  # argparse rejects an unknown method
         script.main(["--run-dir", str(tmp_path / "x"), "--method", "sac"])
     capsys.readouterr()
-    for flags, expected in [(["--beta-max", "1.5"], r"TrainConfig.beta_max must be in \(0, 1\)"),
-                            (["--pedestrian-radius", "-1"], "pedestrian_radius must be a number > 0")]:
+    for flags, expected in [
+        (["--beta-max", "1.5"], r"TrainConfig.beta_max must be in \(0, 1\)"),
+        (["--pedestrian-radius", "-1"], "pedestrian_radius must be a number > 0"),
+    ]:
         with pytest.raises(SystemExit) as exit_info:  # one error line, no traceback
             script.main(["--run-dir", str(tmp_path / "y"), *flags])
         assert exit_info.value.code == 2 and re.search(expected, capsys.readouterr().err)

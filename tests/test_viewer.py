@@ -44,16 +44,33 @@ def server():
 
 @pytest.fixture
 def app(server, tmp_path):
-    return ViewerApp(server, Session("cvar_bf_qp", seed=0, max_steps=60),
-                     ViewerAccess.build("cvar_bf_qp", out_dir=str(tmp_path / "recordings")))
+    return ViewerApp(
+        server,
+        Session("cvar_bf_qp", seed=0, max_steps=60),
+        ViewerAccess.build("cvar_bf_qp", out_dir=str(tmp_path / "recordings")),
+    )
 
 
 @pytest.fixture
 def policy_file(tmp_path, command):
     """A tiny trained policy (a few seconds of training, CPU)."""
     run_dir = str(tmp_path / "run")
-    command("train").main(["--run-dir", run_dir, "--num-envs", "16", "--iterations", "1", "--steps-per-env", "4",
-                               "--num-mini-batches", "1", "--hidden-dims", "16"])
+    command("train").main(
+        [
+            "--run-dir",
+            run_dir,
+            "--num-envs",
+            "16",
+            "--iterations",
+            "1",
+            "--steps-per-env",
+            "4",
+            "--num-mini-batches",
+            "1",
+            "--hidden-dims",
+            "16",
+        ]
+    )
     return os.path.join(run_dir, "policy.pt")
 
 
@@ -143,8 +160,11 @@ def test_long_names_are_cut_and_can_wrap(server, tmp_path):
     assert display_name(long).endswith("on/policy.pt") and len(display_name(long)) == NAME_WIDTH
     assert display_name("cvar_bf_qp") == "cvar_bf_qp"
     assert wrappable(long).replace("\u200b", "") == long and wrappable(long).count("\u200b") == long.count("/")
-    app = ViewerApp(server, Session("goal_seeking", seed=0, max_steps=5),
-                    ViewerAccess.build("goal_seeking", out_dir=str(tmp_path / ("x" * 60))))
+    app = ViewerApp(
+        server,
+        Session("goal_seeking", seed=0, max_steps=5),
+        ViewerAccess.build("goal_seeking", out_dir=str(tmp_path / ("x" * 60))),
+    )
     app.save("episode")
     longest_word = max(app.panel.status.content.replace("\u200b", " ").split(), key=len)
     assert len(longest_word) < 70  # the saved path's folders can wrap
@@ -173,7 +193,8 @@ def test_controller_by_import_path(server, tmp_path, monkeypatch):
         "    def __init__(self, context):\n"
         "        pass\n\n"
         "    def __call__(self, observations):\n"
-        "        return torch.zeros(observations.shape[0], 2)\n")
+        "        return torch.zeros(observations.shape[0], 2)\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     offer = ["viewer_user_controllers:Still", "viewer_user_controllers:Still+sf"]
     app = ViewerApp(server, Session("cvar_bf_qp", seed=0, max_steps=60), ViewerAccess.build("cvar_bf_qp", offer=offer))
@@ -295,6 +316,7 @@ def test_view_script_records_without_overwriting(tmp_path, command, capsys):
 
 # ---------------------------------------------------------------------------------- browser
 
+
 def find_browser() -> str | None:
     return next((path for path in map(shutil.which, BROWSERS) if path), None)
 
@@ -308,11 +330,26 @@ class HeadlessBrowser:
         from websockets.sync.client import connect  # a dependency of viser
 
         self.process = subprocess.Popen(
-            [path, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
-             "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run", "--disable-background-networking",
-             "--disable-component-update", "--disable-sync", "--remote-debugging-port=0", f"--user-data-dir={profile}",
-             f"--window-size={size[0]},{size[1]}", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                path,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--remote-debugging-port=0",
+                f"--user-data-dir={profile}",
+                f"--window-size={size[0]},{size[1]}",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         port_file = pathlib.Path(profile) / "DevToolsActivePort"  # "<port>\n<path>" once it listens
         deadline = time.monotonic() + 30
         while not port_file.exists() or len(port_file.read_text().split()) < 2:
@@ -326,8 +363,9 @@ class HeadlessBrowser:
         self.socket = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=30)
         self._id = 0
         # the window size includes the browser's frame: fix the page's own size
-        self.call("Emulation.setDeviceMetricsOverride", width=size[0], height=size[1], deviceScaleFactor=1,
-                  mobile=False)
+        self.call(
+            "Emulation.setDeviceMetricsOverride", width=size[0], height=size[1], deviceScaleFactor=1, mobile=False
+        )
 
     def call(self, method: str, **params) -> dict:
         self._id += 1
@@ -358,8 +396,10 @@ class HeadlessBrowser:
             except RuntimeError as failure:  # e.g. no frame to capture yet while the page loads
                 error = failure
             if time.monotonic() > deadline:
-                pytest.fail(f"after {timeout:.0f} s the page ({path}) does not show the expected scene"
-                            + (f" (last browser error: {error})" if error else ""))
+                pytest.fail(
+                    f"after {timeout:.0f} s the page ({path}) does not show the expected scene"
+                    + (f" (last browser error: {error})" if error else "")
+                )
             time.sleep(0.5)
 
     def close(self) -> None:
@@ -377,10 +417,12 @@ def to_pixel(xy: np.ndarray, camera_height: float, size: tuple[int, int]) -> np.
 
 def looks(colour: np.ndarray, kind: str) -> bool:
     r, g, b = colour
-    return {"robot": b > r + 60 and b > g + 30,
-            "pedestrian": r > b + 80 and g > b + 30 and r >= g,
-            "success": g > r + 60 and g > b + 30,
-            "floor": max(r, g, b) - min(r, g, b) < 12 and r > 150}[kind]
+    return {
+        "robot": b > r + 60 and b > g + 30,
+        "pedestrian": r > b + 80 and g > b + 30 and r >= g,
+        "success": g > r + 60 and g > b + 30,
+        "floor": max(r, g, b) - min(r, g, b) < 12 and r > 150,
+    }[kind]
 
 
 def test_browser_draws_the_scene(server, tmp_path):
@@ -405,6 +447,7 @@ def test_browser_draws_the_scene(server, tmp_path):
             clear.append(i)
     assert 0 in clear and len(clear) >= 5, "seed 4 should put the robot and several pedestrians in the clear"
     corner = to_pixel(np.array([[-5.7, -5.7]]), server.initial_camera.position[2], size)[0]  # arena floor
+
     def patch(image: np.ndarray, at: np.ndarray) -> np.ndarray:
         return np.median(image[at[1] - 2 : at[1] + 3, at[0] - 2 : at[0] + 3].reshape(-1, 3), axis=0)
 
@@ -438,8 +481,9 @@ def test_robot_slots_are_drawn_with_the_robots_gmm():
     for row, ratio in ((0, 0.3), (1, 0.1)):
         lateral = sorted(means[row, 1:].tolist(), key=lambda v: v[1])
         angle = math.atan(ratio)
-        np.testing.assert_allclose(lateral, [[math.cos(angle), -math.sin(angle)], [math.cos(angle), math.sin(angle)]],
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            lateral, [[math.cos(angle), -math.sin(angle)], [math.cos(angle), math.sin(angle)]], atol=1e-6
+        )
     # a recording made before robot slots were recorded: every slot a pedestrian's
     old = predicted_mode_velocities(velocity, slot, {"gmm": pedestrian})
     np.testing.assert_allclose(old[1], old[0])

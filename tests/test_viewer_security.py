@@ -35,15 +35,27 @@ class RawClient:
     def __init__(self, port: int) -> None:
         from websockets.sync.client import connect  # a dependency of viser
 
-        self.socket = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                              open_timeout=30)
+        self.socket = connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=30
+        )
         # read (and drop) what the server sends, so that its sends never wait on a full socket
         self.reader = threading.Thread(target=self._drain, daemon=True)
         self.reader.start()
         # viser counts a client as connected (and runs GUI callbacks for it) after its first camera pose
-        self.send({"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 0.0, 10.0),
-                   "fov": 0.5, "near": 0.01, "far": 100.0, "image_height": 600, "image_width": 800,
-                   "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 1.0, 0.0)})
+        self.send(
+            {
+                "type": "ViewerCameraMessage",
+                "wxyz": (1.0, 0.0, 0.0, 0.0),
+                "position": (0.0, 0.0, 10.0),
+                "fov": 0.5,
+                "near": 0.01,
+                "far": 100.0,
+                "image_height": 600,
+                "image_width": 800,
+                "look_at": (0.0, 0.0, 0.0),
+                "up_direction": (0.0, 1.0, 0.0),
+            }
+        )
 
     def send(self, message: dict) -> None:
         self.socket.send(msgpack.encode(message))
@@ -83,8 +95,18 @@ def files_under(folder) -> set[str]:
 @pytest.fixture
 def viewer(tmp_path, command):
     """A viewer started by view.py's own command line, and a raw client connected to it."""
-    app, _ = command("view").start(["--controller", "cvar_bf_qp", "--max-steps", "30", "--num-pedestrians", "4",
-                                        "--out-dir", str(tmp_path / "recordings")])
+    app, _ = command("view").start(
+        [
+            "--controller",
+            "cvar_bf_qp",
+            "--max-steps",
+            "30",
+            "--num-pedestrians",
+            "4",
+            "--out-dir",
+            str(tmp_path / "recordings"),
+        ]
+    )
     client = RawClient(app.server.get_port())
     yield app, client
     client.close()
@@ -109,6 +131,7 @@ def attack(app, client, steps) -> str:
 @pytest.fixture
 def evil_pickle(tmp_path):
     """(path, marker): a .pt whose unpickling creates ``marker`` -- checked to do so here."""
+
     class Payload:
         def __reduce__(self):
             return open, (str(tmp_path / "marker"), "w")
@@ -134,11 +157,13 @@ def test_a_raw_client_cannot_load_a_file_the_command_line_did_not_offer(viewer, 
     app, client = viewer
     path, marker = evil_pickle
     panel, world = app.panel, app.session.world
-    for steps in ([(panel.controller, path)],
-                  [(panel.controller, path + "+sf")],
-                  [(panel.controller_a, path), (panel.compare_controllers, True)],
-                  [(panel.pedestrian_policy, path), (panel.swap, True)],
-                  [(panel.preset, path)]):
+    for steps in (
+        [(panel.controller, path)],
+        [(panel.controller, path + "+sf")],
+        [(panel.controller_a, path), (panel.compare_controllers, True)],
+        [(panel.pedestrian_policy, path), (panel.swap, True)],
+        [(panel.preset, path)],
+    ):
         message = attack(app, client, steps)
         assert message.startswith("refused:") and path in message
         assert not marker.exists()
@@ -185,8 +210,10 @@ def test_a_raw_client_cannot_replay_or_probe_outside_the_folder(viewer, tmp_path
     save_recording(Session("goal_seeking", max_steps=3).run_episode(), outside)
     answers = {}
     for path in (outside, str(tmp_path / "missing.npz"), "/etc/passwd", "../outside.npz"):
-        for steps in ([(app.panel.replay_a, path), (app.panel.replay, True)],
-                      [(app.panel.replay_b, path), (app.panel.compare_files, True)]):
+        for steps in (
+            [(app.panel.replay_a, path), (app.panel.replay, True)],
+            [(app.panel.replay_b, path), (app.panel.compare_files, True)],
+        ):
             message = attack(app, client, steps)
             assert message.startswith("refused:") and app.live and not app.recordings
             answers[path] = message.replace(repr(path), "PATH")
@@ -197,8 +224,13 @@ def test_a_raw_client_can_set_only_values(viewer):
     """viser would apply any attribute a client names: an emptied callback list would leave the
     panel dead for everyone."""
     app, client = viewer
-    client.send({"type": "GuiUpdateMessage", "uuid": app.panel.controller._impl.uuid,
-                 "updates": {"update_cb": [], "value": "goal_seeking"}})
+    client.send(
+        {
+            "type": "GuiUpdateMessage",
+            "uuid": app.panel.controller._impl.uuid,
+            "updates": {"update_cb": [], "value": "goal_seeking"},
+        }
+    )
     client.send({"type": "GuiUpdateMessage", "uuid": app.panel.step._impl.uuid, "updates": {"update_cb": []}})
     client.set(app.panel.controller, "cbf_qp")
     wait_until(lambda: app.session.controller_name == "cbf_qp", "the controller to change")
@@ -234,6 +266,7 @@ def test_policy_dir_offers_its_policies_not_checkpoints(tmp_path):
 
 
 # ---------------------------------------------------------------------------------- command line
+
 
 @pytest.fixture
 def view_errors(command, capsys, monkeypatch):
@@ -288,16 +321,21 @@ def test_view_command_line_mistakes_are_one_line(tmp_path, view_errors):
 def test_a_refused_record_command_makes_no_folder(tmp_path, view_errors):
     (tmp_path / "bad.pt").write_text("not a policy")
     destination = tmp_path / "new" / "deeper" / "x.npz"
-    assert "is not a readable robot policy" in view_errors(["--controller", str(tmp_path / "bad.pt"),
-                                                            "--record", str(destination)])
+    assert "is not a readable robot policy" in view_errors(
+        ["--controller", str(tmp_path / "bad.pt"), "--record", str(destination)]
+    )
     assert not (tmp_path / "new").exists()
 
 
 def test_view_record_where_it_cannot_write(tmp_path, view_errors):
     folder = tmp_path / "read_only"
     folder.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(folder)],
-                      capture_output=True).returncode != 0:
+    if (
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(folder)], capture_output=True
+        ).returncode
+        != 0
+    ):
         pytest.skip("cannot mount a read-only tmpfs here (needs root)")
     try:
         assert "Read-only file system" in view_errors(["--record", str(folder / "x.npz")])
@@ -315,8 +353,13 @@ def test_view_port_in_use_is_one_line(view_errors):
 
 def test_view_impossible_port_does_not_hang():
     """viser retries the next port on an error but dies on this one in its thread, and waited forever."""
-    run = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "view.py"), "--port", "99999"],
-                         capture_output=True, text=True, timeout=120, env={**os.environ, "MARL_CROWD_THREADS": "1"})
+    run = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "scripts", "view.py"), "--port", "99999"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "MARL_CROWD_THREADS": "1"},
+    )
     assert run.returncode == 2 and "error: --port must be an integer in 0..65535" in run.stderr
     assert "Traceback" not in run.stderr
 
@@ -325,8 +368,9 @@ def test_remote_host_needs_the_flag_and_warns(command, capsys, tmp_path):
     assert check_address("localhost", 0) is False
     with pytest.raises(ValueError, match="--allow-remote"):
         check_address("0.0.0.0", 0)
-    app = command("view").main(["--host", "0.0.0.0", "--allow-remote", "--max-seconds", "0.1", "--max-steps", "5",
-                                    "--out-dir", str(tmp_path)])
+    app = command("view").main(
+        ["--host", "0.0.0.0", "--allow-remote", "--max-seconds", "0.1", "--max-steps", "5", "--out-dir", str(tmp_path)]
+    )
     err = capsys.readouterr().err
     assert app is not None and err.startswith("warning:") and "anyone who opens it" in err
 

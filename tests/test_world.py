@@ -68,13 +68,20 @@ def test_finished_worlds_do_not_hold_back_the_others():
     assert int(world.steps.max()) <= 100 and len(set(world.steps.tolist())) > 1
 
 
-@pytest.mark.parametrize("bad, error, message", [
-    (torch.zeros(2, 1, 3), ValueError, r"robot_actions must have shape \(num_worlds, num_robots, 2\) = \(2, 1, 2\)"),
-    (torch.zeros(2, 2), ValueError, r"must have shape"),
-    (torch.full((2, 1, 2), float("nan")), ValueError, r"robot_actions must be finite"),
-    (torch.zeros(2, 1, 2, dtype=torch.long), TypeError, r"floating-point"),
-    ([[0.0, 0.0]], TypeError, r"torch.Tensor"),
-])
+@pytest.mark.parametrize(
+    "bad, error, message",
+    [
+        (
+            torch.zeros(2, 1, 3),
+            ValueError,
+            r"robot_actions must have shape \(num_worlds, num_robots, 2\) = \(2, 1, 2\)",
+        ),
+        (torch.zeros(2, 2), ValueError, r"must have shape"),
+        (torch.full((2, 1, 2), float("nan")), ValueError, r"robot_actions must be finite"),
+        (torch.zeros(2, 1, 2, dtype=torch.long), TypeError, r"floating-point"),
+        ([[0.0, 0.0]], TypeError, r"torch.Tensor"),
+    ],
+)
 def test_bad_robot_actions(bad, error, message):
     world = marl_crowd.make_world(2)
     with pytest.raises(error, match=message):
@@ -92,11 +99,12 @@ def test_pedestrian_actions_only_for_external_pedestrians():
 
 
 def test_robots_see_and_hit_each_other():
-    world = marl_crowd.make_world(1, num_robots=2, num_pedestrians=1, pedestrian_policy="external",
-                                  motion_noise=False)
-    obs = world.set_state(positions=torch.tensor([[[0.0, 0.0], [1.0, 0.0], [5.0, 5.0]]]),
-                          goals=torch.tensor([[[-5.0, 0.0], [5.0, 0.0], [5.0, 5.0]]]),
-                          velocities=torch.zeros(1, 3, 2))
+    world = marl_crowd.make_world(1, num_robots=2, num_pedestrians=1, pedestrian_policy="external", motion_noise=False)
+    obs = world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [1.0, 0.0], [5.0, 5.0]]]),
+        goals=torch.tensor([[[-5.0, 0.0], [5.0, 0.0], [5.0, 5.0]]]),
+        velocities=torch.zeros(1, 3, 2),
+    )
     # robot 0's nearest obstacle is robot 1: [x, y, vx, vy, R, mask]
     torch.testing.assert_close(obs[0, 0, 8:], torch.tensor([1.0, 0.0, 0.0, 0.0, 0.3, 1.0]))
     result = world.step(torch.tensor([[[1.5, 0.0], [-1.5, 0.0]]]), torch.zeros(1, 1, 2))
@@ -106,11 +114,12 @@ def test_robots_see_and_hit_each_other():
 
 
 def test_finished_robot_leaves_the_world():
-    world = marl_crowd.make_world(1, num_robots=2, num_pedestrians=1, pedestrian_policy="external",
-                                  motion_noise=False)
-    world.set_state(positions=torch.tensor([[[0.0, 0.0], [3.0, 0.0], [4.0, 4.0]]]),
-                    goals=torch.tensor([[[0.2, 0.0], [-5.0, 0.0], [5.0, 5.0]]]),
-                    velocities=torch.zeros(1, 3, 2))
+    world = marl_crowd.make_world(1, num_robots=2, num_pedestrians=1, pedestrian_policy="external", motion_noise=False)
+    world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [3.0, 0.0], [4.0, 4.0]]]),
+        goals=torch.tensor([[[0.2, 0.0], [-5.0, 0.0], [5.0, 5.0]]]),
+        velocities=torch.zeros(1, 3, 2),
+    )
     result = world.step(torch.zeros(1, 2, 2), torch.zeros(1, 1, 2))  # robot 0 is within 0.3 m of its goal
     assert result.terminated[0].tolist() == [True, False] and not bool(result.world_done[0])
     # robot 1 walks through robot 0's spot without colliding, and no longer observes it
@@ -122,12 +131,15 @@ def test_finished_robot_leaves_the_world():
 
 
 def test_k_nearest_within_sensing_radius_and_robot_frame():
-    kwargs = dict(num_pedestrians=3, pedestrian_policy="external", motion_noise=False, num_obstacles=4,
-                  sensing_radius=3.0)
-    state = dict(positions=torch.tensor([[[0.0, 0.0], [0.0, 2.0], [1.0, 0.0], [4.0, 0.0]]]),
-                 goals=torch.tensor([[[0.0, 5.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
-                 velocities=torch.tensor([[[0.0, 1.0], [0.5, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
-                 headings=torch.tensor([[math.pi / 2, 0.0, 0.0, 0.0]]))
+    kwargs = dict(
+        num_pedestrians=3, pedestrian_policy="external", motion_noise=False, num_obstacles=4, sensing_radius=3.0
+    )
+    state = dict(
+        positions=torch.tensor([[[0.0, 0.0], [0.0, 2.0], [1.0, 0.0], [4.0, 0.0]]]),
+        goals=torch.tensor([[[0.0, 5.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
+        velocities=torch.tensor([[[0.0, 1.0], [0.5, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
+        headings=torch.tensor([[math.pi / 2, 0.0, 0.0, 0.0]]),
+    )
     world = marl_crowd.make_world(1, **kwargs)
     obs = world.set_state(**state)[0, 0]
     assert obs[:8].tolist() == pytest.approx([0, 0, 0, 5, 0, 1, math.pi / 2, 0.3])
@@ -167,8 +179,11 @@ def test_circle_and_square_crossing_goals():
 
 def test_pedestrian_gets_a_new_goal_on_arrival():
     world = marl_crowd.make_world(1, num_pedestrians=1, pedestrian_policy="external", motion_noise=False)
-    world.set_state(positions=torch.tensor([[[-5.0, -5.0], [0.0, 0.0]]]),
-                    goals=torch.tensor([[[5.0, 5.0], [0.25, 0.0]]]), velocities=torch.zeros(1, 2, 2))
+    world.set_state(
+        positions=torch.tensor([[[-5.0, -5.0], [0.0, 0.0]]]),
+        goals=torch.tensor([[[5.0, 5.0], [0.25, 0.0]]]),
+        velocities=torch.zeros(1, 2, 2),
+    )
     world.preferred_speeds[0, 1] = 1.0
     result = world.step(torch.zeros(1, 1, 2), torch.tensor([[[1.0, 0.0]]]))
     assert not torch.allclose(world.goals[0, 1], torch.tensor([0.25, 0.0]))
@@ -184,6 +199,7 @@ def test_set_state_validates():
 
 
 # ---------------------------------------------------------------------------- huge and non-finite actions
+
 
 @pytest.mark.parametrize("path", ["fused", "batched"])
 def test_huge_finite_actions_move_at_v_max_in_their_direction(path):
@@ -206,8 +222,9 @@ def test_huge_actions_step_alike_on_both_paths():
         world = marl_crowd.make_world(3, num_pedestrians=6, seed=5, step_path=path)
         scale = torch.Generator().manual_seed(0)
         for _ in range(20):
-            world.step((torch.rand(3, 1, 2, generator=scale) - 0.5) * 10.0 ** torch.randint(0, 39, (3, 1, 1),
-                                                                                           generator=scale))
+            world.step(
+                (torch.rand(3, 1, 2, generator=scale) - 0.5) * 10.0 ** torch.randint(0, 39, (3, 1, 1), generator=scale)
+            )
         runs.append((world.positions.clone(), world.velocities.clone(), world.returns.clone()))
     for fused, batched in zip(*runs):
         assert torch.equal(fused, batched)
@@ -236,13 +253,17 @@ def test_non_finite_actions_are_an_error_and_nothing_moves(path, bad):
 
 # ---------------------------------------------------------------------------- seeds
 
+
 def test_seeds_are_64_bit():
     top = marl_crowd.make_world(1, num_pedestrians=2, seed=2**64 - 1)
     assert top.generator.initial_seed() == 2**64 - 1
     marl_crowd.make_world(1, num_pedestrians=2, seed=np.int64(7))
     for bad in (2**64, 2**70, -1, True, 1.5, "3"):
-        with pytest.raises(ValueError, match=r"^seed must be an integer from 0 to 2\*\*64 - 1 = 18446744073709551615, "
-                                             rf"got {re.escape(repr(bad))}$"):
+        with pytest.raises(
+            ValueError,
+            match=r"^seed must be an integer from 0 to 2\*\*64 - 1 = 18446744073709551615, "
+            rf"got {re.escape(repr(bad))}$",
+        ):
             marl_crowd.make_world(1, num_pedestrians=2, seed=bad)
     with pytest.raises(ValueError, match=r"^seed must be an integer from 0 to 2\*\*64 - 1"):
         top.seed(2**64)
@@ -253,17 +274,27 @@ def test_seeds_are_64_bit():
 ROLLOUT = Path(__file__).resolve().parent.parent / "scripts" / "rollout.py"
 
 
-@pytest.mark.parametrize("arguments, message", [
-    (["--seed", str(2**70)], r"seed must be an integer from 0 to 2\*\*64 - 1 = 18446744073709551615, got "
-                             r"1180591620717411303424"),
-    (["--seed", "2**70"], r"argument --seed: invalid int value: '2\*\*70'"),
-    (["--wall-half-extent", "1"], r"wall_half_extent must be >= 9.485 m: scenario 'paper' places starts and goals"),
-    (["--v-max", "inf"], r"v_max must be a number > 0 m/s \(finite\), got inf"),
-    (["--dt", "1e6"], r"dt must be <= 2 robot_radius / v_max = 2 x 0.3 / 1.5 = 0.4 s"),
-])
+@pytest.mark.parametrize(
+    "arguments, message",
+    [
+        (
+            ["--seed", str(2**70)],
+            r"seed must be an integer from 0 to 2\*\*64 - 1 = 18446744073709551615, got "
+            r"1180591620717411303424",
+        ),
+        (["--seed", "2**70"], r"argument --seed: invalid int value: '2\*\*70'"),
+        (["--wall-half-extent", "1"], r"wall_half_extent must be >= 9.485 m: scenario 'paper' places starts and goals"),
+        (["--v-max", "inf"], r"v_max must be a number > 0 m/s \(finite\), got inf"),
+        (["--dt", "1e6"], r"dt must be <= 2 robot_radius / v_max = 2 x 0.3 / 1.5 = 0.4 s"),
+    ],
+)
 def test_rollout_refuses_impossible_settings_in_one_line(arguments, message):
-    result = subprocess.run([sys.executable, str(ROLLOUT), "--episodes", "2", "--num-pedestrians", "2", *arguments],
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, str(ROLLOUT), "--episodes", "2", "--num-pedestrians", "2", *arguments],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 2 and result.stdout == ""
     error, hint = result.stderr.splitlines()
     assert re.match(rf"rollout.py: error: {message}", error), error

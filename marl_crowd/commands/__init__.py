@@ -20,8 +20,20 @@ import sys
 #: and recorded provenance give.
 PROG = "marl-crowd"
 #: ``marl-crowd <command>``, in the order ``marl-crowd --help`` lists them.
-COMMANDS = ("rollout", "train", "evaluate", "evaluate_checkpoints", "view", "plot_training", "train_pedestrians",
-            "train_pedestrians_rl", "train_predictor", "reproduce", "export_onnx", "bench")
+COMMANDS = (
+    "rollout",
+    "train",
+    "evaluate",
+    "evaluate_checkpoints",
+    "view",
+    "plot_training",
+    "train_pedestrians",
+    "train_pedestrians_rl",
+    "train_predictor",
+    "reproduce",
+    "export_onnx",
+    "bench",
+)
 #: ``marl-crowd bench <name>``: the module ``bench_<name>``.
 BENCHES = ("world", "qp", "cvar", "train", "controllers", "multi_robot")
 
@@ -43,8 +55,12 @@ def run(module: str, argv: list[str] | None = None) -> int:
 def main(argv: list[str] | None = None) -> int:
     """``marl-crowd <command> [options]``: run that command (``marl-crowd --help`` lists them)."""
     commands = {name: name for name in COMMANDS if name != "bench"} | {"bench": None}
-    return _dispatch(PROG, "the marl_crowd commands (in a checkout also python scripts/<command>.py)", commands,
-                     sys.argv[1:] if argv is None else list(argv))
+    return _dispatch(
+        PROG,
+        "the marl_crowd commands (in a checkout also python scripts/<command>.py)",
+        commands,
+        sys.argv[1:] if argv is None else list(argv),
+    )
 
 
 def _dispatch(prog: str, description: str, commands: dict[str, str | None], argv: list[str]) -> int:
@@ -53,10 +69,13 @@ def _dispatch(prog: str, description: str, commands: dict[str, str | None], argv
     from marl_crowd.cli import CrowdArgumentParser
 
     lines = [f"  {name:<22}{_summary(module) if module else _bench_summary()}" for name, module in commands.items()]
-    parser = CrowdArgumentParser(f"{prog}: {description}.", threads=False, prog=prog,
-                                 usage=f"{prog} <command> [options]",
-                                 epilog="commands:\n" + "\n".join(lines) + f"\n\n'{prog} <command> --help' gives "
-                                        "a command's own options.")
+    parser = CrowdArgumentParser(
+        f"{prog}: {description}.",
+        threads=False,
+        prog=prog,
+        usage=f"{prog} <command> [options]",
+        epilog="commands:\n" + "\n".join(lines) + f"\n\n'{prog} <command> --help' gives a command's own options.",
+    )
     parser.add_argument("command", choices=list(commands), help=argparse.SUPPRESS)
     parser.add_argument("options", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     if not argv:
@@ -64,8 +83,9 @@ def _dispatch(prog: str, description: str, commands: dict[str, str | None], argv
     args = parser.parse_args(argv)
     module = commands[args.command]
     if module is None:
-        return _dispatch(f"{prog} {args.command}", "the benchmarks", {name: f"bench_{name}" for name in BENCHES},
-                         args.options)
+        return _dispatch(
+            f"{prog} {args.command}", "the benchmarks", {name: f"bench_{name}" for name in BENCHES}, args.options
+        )
     # argparse and the reproduction's provenance name the program by sys.argv[0]
     saved, sys.argv = sys.argv, [f"{prog} {args.command}", *args.options]
     try:

@@ -25,8 +25,19 @@ from marl_crowd.policies.robots import CONTROLLERS, describe_controllers
 from marl_crowd.policies.robots.base import bind_worlds
 from marl_crowd.policies.robots.registry import is_policy_file, required_obstacles, resolve_import_path, unfiltered_name
 
-DEFAULT_NAMES = ("goal_seeking", "p_control", "cbf_qp", "cvar_bf_qp", "adaptive_cvar_bf", "orca", "goal_seeking+sf",
-                 "cbf_qp[obstacles=all]", "cvar_bf_qp[obstacles=all]", "orca[obstacles=all]", "oracle")
+DEFAULT_NAMES = (
+    "goal_seeking",
+    "p_control",
+    "cbf_qp",
+    "cvar_bf_qp",
+    "adaptive_cvar_bf",
+    "orca",
+    "goal_seeking+sf",
+    "cbf_qp[obstacles=all]",
+    "cvar_bf_qp[obstacles=all]",
+    "orca[obstacles=all]",
+    "oracle",
+)
 
 
 def check_name(name: str) -> None:
@@ -52,8 +63,9 @@ def measure(name: str, model: str, batch: int, warmup: int, repeats: int) -> flo
     """Median µs per robot of one call of controller ``name`` on ``batch`` robots."""
     config = marl_crowd.world_config(robot_model=model)
     obstacles = observed_agents(name, config)
-    world = marl_crowd.make_world(batch, seed=0, robot_model=model,
-                                  **({} if obstacles is None else {"num_obstacles": obstacles}))
+    world = marl_crowd.make_world(
+        batch, seed=0, robot_model=model, **({} if obstacles is None else {"num_obstacles": obstacles})
+    )
     walker = marl_crowd.make_controller("goal_seeking", world)
     obs = world.reset()
     for _ in range(warmup):
@@ -73,8 +85,9 @@ def measure(name: str, model: str, batch: int, warmup: int, repeats: int) -> flo
 
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__, world_options=False)
-    parser.add_argument("--names", nargs="+", default=list(DEFAULT_NAMES),
-                        help=f"controllers, each {describe_controllers()}")
+    parser.add_argument(
+        "--names", nargs="+", default=list(DEFAULT_NAMES), help=f"controllers, each {describe_controllers()}"
+    )
     parser.add_argument("--batch", type=positive_int, default=4096)
     parser.add_argument("--warmup", type=int, default=30, help="goal-seeking steps before timing")
     parser.add_argument("--repeats", type=positive_int, default=5)
@@ -86,13 +99,17 @@ def main(argv: list[str] | None = None) -> None:
             check_name(name)
     except USER_ERRORS as error:
         parser.error(f"--names: {error}")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {args.batch}, median of "
-          f"{args.repeats}, paper world, 20 SFM pedestrians\n")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {args.batch}, median of "
+        f"{args.repeats}, paper world, 20 SFM pedestrians\n"
+    )
     print("| controller | single integrator µs/robot-step | unicycle µs/robot-step |\n|---|---:|---:|")
     for name in args.names:
         try:  # an option's value, such as cvar_bf_qp[beta=abc], is refused when the controller is built
-            cells = [measure(name, model, args.batch, args.warmup, args.repeats)
-                     for model in ("single_integrator", "unicycle")]
+            cells = [
+                measure(name, model, args.batch, args.warmup, args.repeats)
+                for model in ("single_integrator", "unicycle")
+            ]
         except USER_ERRORS as error:
             parser.error(f"--names {name}: {error}")
         print(f"| {name} | {cells[0]:.2f} | {cells[1]:.2f} |", flush=True)

@@ -47,8 +47,14 @@ def time_rows(batch: int, k: int, n_samples: int | None, min_time: float) -> flo
     def build() -> None:
         point, g = control_point(s["state"], "single_integrator")
         cvar_barrier_rows(
-            point, g, s["obstacle_pos"], s["obstacle_radius"], s["gmm"], s["beta"],
-            n_samples=n_samples, generator=generator,
+            point,
+            g,
+            s["obstacle_pos"],
+            s["obstacle_radius"],
+            s["gmm"],
+            s["beta"],
+            n_samples=n_samples,
+            generator=generator,
         )
 
     build()  # warm-up
@@ -63,8 +69,9 @@ def time_rows(batch: int, k: int, n_samples: int | None, min_time: float) -> flo
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__, world_options=False, threads=False)
     parser.add_argument("--batch", type=positive_int, default=256, help="robots per call (default 256)")
-    parser.add_argument("--threads", type=positive_int, default=1,
-                        help="torch CPU threads (default 1, as in the paper)")
+    parser.add_argument(
+        "--threads", type=positive_int, default=1, help="torch CPU threads (default 1, as in the paper)"
+    )
     parser.add_argument("--min-time", type=positive_float, default=0.3, help="seconds of timed calls per cell")
     parser.add_argument("--out", type=Path, default=Path("results/bench_cvar.png"), help="plot path")
     parser.add_argument("--json", type=Path, help="also write the table here (obstacle counts, us per robot-step)")
@@ -90,7 +97,9 @@ def main(argv: list[str] | None = None) -> None:
     for name, values in cost.items():
         ax.plot(OBSTACLE_COUNTS, values, marker="o", label=name)
     ax.set(
-        xlabel="number of obstacles", ylabel="µs per robot-step", yscale="log",
+        xlabel="number of obstacles",
+        ylabel="µs per robot-step",
+        yscale="log",
         title=f"CVaR-BF rows, batch {args.batch}",
     )
     ax.grid(True, which="both", alpha=0.3)
@@ -100,6 +109,16 @@ def main(argv: list[str] | None = None) -> None:
     fig.savefig(args.out, dpi=150)
     print(f"saved {args.out}")
     if args.json is not None:
-        args.json.write_text(json.dumps({"batch": args.batch, "threads": args.threads, "obstacles": OBSTACLE_COUNTS,
-                                         "us_per_robot_step": cost, "torch": torch.__version__}, indent=1))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "batch": args.batch,
+                    "threads": args.threads,
+                    "obstacles": OBSTACLE_COUNTS,
+                    "us_per_robot_step": cost,
+                    "torch": torch.__version__,
+                },
+                indent=1,
+            )
+        )
         print(f"saved {args.json}")

@@ -23,11 +23,16 @@ from marl_crowd.methods import METHODS
 from marl_crowd.training import TrainConfig, make_runner
 
 
-def measure(method: str, robots: int, respawn: bool, num_envs: int, steps_per_env: int,
-            iterations: int) -> dict[str, float]:
+def measure(
+    method: str, robots: int, respawn: bool, num_envs: int, steps_per_env: int, iterations: int
+) -> dict[str, float]:
     """Env steps/s (PPO update included) and idle robot-steps (percent) of one training run."""
-    cfg = TrainConfig(method=method, num_envs=num_envs, steps_per_env=steps_per_env,
-                      world={"num_robots": robots, "respawn_robots": respawn})
+    cfg = TrainConfig(
+        method=method,
+        num_envs=num_envs,
+        steps_per_env=steps_per_env,
+        world={"num_robots": robots, "respawn_robots": respawn},
+    )
     with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model architectures
         runner, env = make_runner(cfg)
         runner.learn(1)
@@ -48,11 +53,13 @@ def measure(method: str, robots: int, respawn: bool, num_envs: int, steps_per_en
 
 def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__, world_options=False)  # --threads, applied when parsed
-    parser.add_argument("--robots", type=positive_int, nargs="+", default=[1, 4, 8],
-                        help="robots per world (default 1 4 8)")
+    parser.add_argument(
+        "--robots", type=positive_int, nargs="+", default=[1, 4, 8], help="robots per world (default 1 4 8)"
+    )
     parser.add_argument("--method", choices=METHODS, default="ppo")
-    parser.add_argument("--num-envs", type=positive_int, default=512,
-                        help="robots in all worlds (a multiple of each R)")
+    parser.add_argument(
+        "--num-envs", type=positive_int, default=512, help="robots in all worlds (a multiple of each R)"
+    )
     parser.add_argument("--steps-per-env", type=positive_int, default=32)
     parser.add_argument("--iterations", type=positive_int, default=3)
     args = parser.parse_args(argv)
@@ -60,13 +67,20 @@ def main(argv: list[str] | None = None) -> None:
     if bad:
         parser.error(f"--robots must divide --num-envs ({args.num_envs}); got {bad}")
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); method {args.method}, {args.num_envs} "
-          f"robots x {args.steps_per_env} steps per iteration, {args.iterations} timed iterations, 20 SFM pedestrians "
-          "per world, paper scenario, single integrator\n")
-    print("| robots / world | worlds | respawn | env steps/s (incl. PPO update) | idle robot-steps (%) |\n"
-          "|---:|---:|---|---:|---:|")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); method {args.method}, {args.num_envs} "
+        f"robots x {args.steps_per_env} steps per iteration, {args.iterations} timed iterations, 20 SFM pedestrians "
+        "per world, paper scenario, single integrator\n"
+    )
+    print(
+        "| robots / world | worlds | respawn | env steps/s (incl. PPO update) | idle robot-steps (%) |\n"
+        "|---:|---:|---|---:|---:|"
+    )
     for robots in args.robots:
         for respawn in (True, False):
             r = measure(args.method, robots, respawn, args.num_envs, args.steps_per_env, args.iterations)
-            print(f"| {robots} | {args.num_envs // robots} | {'on' if respawn else 'off'} | {r['steps_per_s']:,.0f} | "
-                  f"{r['idle']:.1f} |", flush=True)
+            print(
+                f"| {robots} | {args.num_envs // robots} | {'on' if respawn else 'off'} | {r['steps_per_s']:,.0f} | "
+                f"{r['idle']:.1f} |",
+                flush=True,
+            )

@@ -135,7 +135,10 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{batch:>6} {rows:>4} " + " ".join(cells), flush=True)
     for rows in args.rows:
         lb = torch.full((2,), -V_MAX, dtype=torch.float64, device=args.device)
-        _, info = solve_qp(*instances(4096, rows, device=args.device), lb, -lb, hard_rows=rows - BARRIER_ROWS,
-                           return_info=True)
-        print(f"m = {rows}: {float(info.infeasible.double().mean()):.1%} of the QPs infeasible (relaxed), "
-              f"{float(info.active.sum(1).double().mean()):.2f} active rows on average")
+        _, info = solve_qp(
+            *instances(4096, rows, device=args.device), lb, -lb, hard_rows=rows - BARRIER_ROWS, return_info=True
+        )
+        print(
+            f"m = {rows}: {float(info.infeasible.double().mean()):.1%} of the QPs infeasible (relaxed), "
+            f"{float(info.active.sum(1).double().mean()):.2f} active rows on average"
+        )

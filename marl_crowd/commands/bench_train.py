@@ -43,8 +43,9 @@ from marl_crowd.training import TrainConfig, make_runner
 _TAG = "@@bench "  # protocol lines between worker and parent; anything else on stdout is ignored
 
 
-def measure(method: str, num_envs: int, steps_per_env: int, iterations: int,
-            ready=None, keep_running=None, device: str = "cpu") -> dict[str, float]:
+def measure(
+    method: str, num_envs: int, steps_per_env: int, iterations: int, ready=None, keep_running=None, device: str = "cpu"
+) -> dict[str, float]:
     """Env steps/s (incl. PPO update), rollout and update s per iteration of one run in this process.
 
     ``ready()``, if given, is called after the warm-up and should return when timing may start;
@@ -88,9 +89,15 @@ def _measure(cfg: TrainConfig, run_dir: str, iterations: int, ready, keep_runnin
         start = time.perf_counter()
         runner.save_last()
         saves.append(time.perf_counter() - start)
-    result = {"steps_per_s": steps / total, "collect_s": (total - learn_time[0]) / iterations,
-              "learn_s": learn_time[0] / iterations, "wall_s": total, "cpu_s": cpu,
-              "threads": torch.get_num_threads(), "last_save_ms": 1e3 * sorted(saves)[len(saves) // 2]}
+    result = {
+        "steps_per_s": steps / total,
+        "collect_s": (total - learn_time[0]) / iterations,
+        "learn_s": learn_time[0] / iterations,
+        "wall_s": total,
+        "cpu_s": cpu,
+        "threads": torch.get_num_threads(),
+        "last_save_ms": 1e3 * sorted(saves)[len(saves) // 2],
+    }
     if keep_running is not None:
         runner.alg.update = update
         with contextlib.redirect_stdout(io.StringIO()):
@@ -148,19 +155,36 @@ def _process_cpu_s(pid: int) -> float | None:
 def _read_message(proc: subprocess.Popen) -> dict:
     for line in proc.stdout:
         if line.startswith(_TAG):
-            return json.loads(line[len(_TAG):])
+            return json.loads(line[len(_TAG) :])
     raise RuntimeError(f"benchmark worker {proc.pid} exited with {proc.wait()} before reporting")
 
 
 def run_processes(args: argparse.Namespace, method: str, processes: int) -> tuple[list[dict], float | None]:
     """``processes`` workers measuring ``method`` at the same time: their results, and the mean
     number of cores that other processes kept busy meanwhile (None where it cannot be read)."""
-    command = [sys.executable, "-m", "marl_crowd", "bench", "train", "--worker", method,
-               "--num-envs", str(args.num_envs), "--steps-per-env", str(args.steps_per_env),
-               "--iterations", str(args.iterations), "--threads", "auto" if args.threads is None else str(args.threads),
-               "--device", args.device]
-    procs = [subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
-             for _ in range(processes)]
+    command = [
+        sys.executable,
+        "-m",
+        "marl_crowd",
+        "bench",
+        "train",
+        "--worker",
+        method,
+        "--num-envs",
+        str(args.num_envs),
+        "--steps-per-env",
+        str(args.steps_per_env),
+        "--iterations",
+        str(args.iterations),
+        "--threads",
+        "auto" if args.threads is None else str(args.threads),
+        "--device",
+        args.device,
+    ]
+    procs = [
+        subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        for _ in range(processes)
+    ]
     try:
         for proc in procs:
             if not _read_message(proc).get("ready"):
@@ -207,13 +231,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-envs", type=positive_int, default=512)
     parser.add_argument("--steps-per-env", type=positive_int, default=32)
     parser.add_argument("--iterations", type=positive_int, default=3)
-    parser.add_argument("--concurrent", type=positive_int, default=2, metavar="N",
-                        help="also measure N processes at once (default 2; 1: solo only)")
-    parser.add_argument("--repeats", type=positive_int, default=1,
-                        help="run each measurement this many times and keep the best (default 1)")
+    parser.add_argument(
+        "--concurrent",
+        type=positive_int,
+        default=2,
+        metavar="N",
+        help="also measure N processes at once (default 2; 1: solo only)",
+    )
+    parser.add_argument(
+        "--repeats",
+        type=positive_int,
+        default=1,
+        help="run each measurement this many times and keep the best (default 1)",
+    )
     add_threads_argument(parser)
-    parser.add_argument("--device", type=available_device, default="cpu",
-                        help="torch device of the worlds and the networks (cpu, cuda...)")
+    parser.add_argument(
+        "--device",
+        type=available_device,
+        default="cpu",
+        help="torch device of the worlds and the networks (cpu, cuda...)",
+    )
     parser.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -223,10 +260,12 @@ def main(argv: list[str] | None = None) -> None:
     n = args.concurrent
     budget = "auto (follows the load)" if args.threads is None else f"{args.threads} thread(s)"
     device = torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda" else "CPU"
-    print(f"torch {torch.__version__}, device {args.device} ({device}), {os.cpu_count()} CPUs, thread budget {budget}; "
-          f"{args.num_envs} robots x "
-          f"{args.steps_per_env} steps per iteration, {args.iterations} timed iterations (best of {args.repeats}), "
-          f"20 SFM pedestrians, single integrator\n")
+    print(
+        f"torch {torch.__version__}, device {args.device} ({device}), {os.cpu_count()} CPUs, thread budget {budget}; "
+        f"{args.num_envs} robots x "
+        f"{args.steps_per_env} steps per iteration, {args.iterations} timed iterations (best of {args.repeats}), "
+        f"20 SFM pedestrians, single integrator\n"
+    )
     rows = []
     for method in args.methods:
         (solo,), solo_others = best_of(args, method, 1)
@@ -238,16 +277,22 @@ def main(argv: list[str] | None = None) -> None:
 
     load = lambda x: "?" if x is None else f"{x:.2f}"  # noqa: E731
     if n == 1:
-        print("| method | env steps/s (incl. PPO update) | rollout s/it | update s/it | last.pt ms | threads | "
-              "other load (cores) |\n|---|---:|---:|---:|---:|---:|---:|")
+        print(
+            "| method | env steps/s (incl. PPO update) | rollout s/it | update s/it | last.pt ms | threads | "
+            "other load (cores) |\n|---|---:|---:|---:|---:|---:|---:|"
+        )
         for row in rows:
             r = row["solo"]
-            print(f"| {row['method']} | {r['steps_per_s']:,.0f} | {r['collect_s']:.2f} | {r['learn_s']:.2f} | "
-                  f"{r['last_save_ms']:.1f} | {r['threads']} | {load(row['solo_others'])} |")
+            print(
+                f"| {row['method']} | {r['steps_per_s']:,.0f} | {r['collect_s']:.2f} | {r['learn_s']:.2f} | "
+                f"{r['last_save_ms']:.1f} | {r['threads']} | {load(row['solo_others'])} |"
+            )
         return
-    print(f"| method | solo env steps/s | {n} concurrent: env steps/s per process | per process / solo | "
-          f"rollout s/it solo, concurrent | update s/it solo, concurrent | threads at end | "
-          f"other load (cores) solo, concurrent |\n|---|---:|---:|---:|---:|---:|---:|---:|")
+    print(
+        f"| method | solo env steps/s | {n} concurrent: env steps/s per process | per process / solo | "
+        f"rollout s/it solo, concurrent | update s/it solo, concurrent | threads at end | "
+        f"other load (cores) solo, concurrent |\n|---|---:|---:|---:|---:|---:|---:|---:|"
+    )
     worst = []
     for row in rows:
         s, cs = row["solo"], row["concurrent"]
@@ -257,7 +302,9 @@ def main(argv: list[str] | None = None) -> None:
         each = " / ".join(f"{c['steps_per_s']:,.0f}" for c in cs)
         shares = " / ".join(f"{r:.0%}" for r in ratios)
         threads = " / ".join(str(c["threads"]) for c in cs)
-        print(f"| {row['method']} | {s['steps_per_s']:,.0f} | {each} | {shares} | "
-              f"{s['collect_s']:.2f}, {mean('collect_s'):.2f} | {s['learn_s']:.2f}, {mean('learn_s'):.2f} | "
-              f"{s['threads']}, {threads} | {load(row['solo_others'])}, {load(row['concurrent_others'])} |")
+        print(
+            f"| {row['method']} | {s['steps_per_s']:,.0f} | {each} | {shares} | "
+            f"{s['collect_s']:.2f}, {mean('collect_s'):.2f} | {s['learn_s']:.2f}, {mean('learn_s'):.2f} | "
+            f"{s['threads']}, {threads} | {load(row['solo_others'])}, {load(row['concurrent_others'])} |"
+        )
     print(f"\nworst process / solo: {min(worst):.0%} (target >= 40 %)")

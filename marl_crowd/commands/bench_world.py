@@ -42,8 +42,9 @@ def synchronize(device: str) -> None:
 
 def backend_config(backend: str) -> WorldConfig:
     """The default world with the scripted pedestrian models (ORCA, SFM) on ``backend``."""
-    return WorldConfig(pedestrians=PedestrianConfig(sfm=SocialForceConfig(backend=backend),
-                                                    orca=ORCAConfig(backend=backend)))
+    return WorldConfig(
+        pedestrians=PedestrianConfig(sfm=SocialForceConfig(backend=backend), orca=ORCAConfig(backend=backend))
+    )
 
 
 def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str, **world_kwargs) -> float:
@@ -102,46 +103,85 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-pedestrians", type=int, default=20)
     parser.add_argument("--pedestrian-policy", nargs="+", default=["sfm"], help="one or more pedestrian policies")
     parser.add_argument("--robot-model", default="single_integrator")
-    parser.add_argument("--seconds", type=positive_float, default=3.0,
-                        help="approximate time per batch size and policy")
+    parser.add_argument(
+        "--seconds", type=positive_float, default=3.0, help="approximate time per batch size and policy"
+    )
     parser.add_argument("--min-steps", type=positive_int, default=10, help="timed steps at least (default 10)")
-    parser.add_argument("--pedestrian-backend", nargs="+", choices=BACKENDS, default=["auto"],
-                        help="implementation of the orca and sfm pedestrians: auto (numba on the CPU, torch "
-                             "elsewhere), numba or torch; several give one pair of columns each")
-    parser.add_argument("--step-path", nargs="+", choices=STEP_PATHS, default=["auto"],
-                        help="how the world steps: auto, fused (small-batch kernels) or batched (torch ops); "
-                             "several give one pair of columns each")
-    parser.add_argument("--device", type=available_device, default="cpu",
-                        help="torch device of the worlds (cpu, cuda, cuda:1...)")
+    parser.add_argument(
+        "--pedestrian-backend",
+        nargs="+",
+        choices=BACKENDS,
+        default=["auto"],
+        help="implementation of the orca and sfm pedestrians: auto (numba on the CPU, torch "
+        "elsewhere), numba or torch; several give one pair of columns each",
+    )
+    parser.add_argument(
+        "--step-path",
+        nargs="+",
+        choices=STEP_PATHS,
+        default=["auto"],
+        help="how the world steps: auto, fused (small-batch kernels) or batched (torch ops); "
+        "several give one pair of columns each",
+    )
+    parser.add_argument(
+        "--device", type=available_device, default="cpu", help="torch device of the worlds (cpu, cuda, cuda:1...)"
+    )
     parser.add_argument("--model-only", action="store_true", help="time the pedestrian model alone")
-    parser.add_argument("--pettingzoo", action="store_true",
-                        help="also time the PettingZoo view (one world) on each step path and pedestrian policy")
+    parser.add_argument(
+        "--pettingzoo",
+        action="store_true",
+        help="also time the PettingZoo view (one world) on each step path and pedestrian policy",
+    )
     args = parser.parse_args(argv)
     measure = model_steps_per_second if args.model_only else world_steps_per_second
 
-    runs = [(policy, backend, path) for policy in args.pedestrian_policy for backend in args.pedestrian_backend
-            for path in args.step_path]
+    runs = [
+        (policy, backend, path)
+        for policy in args.pedestrian_policy
+        for backend in args.pedestrian_backend
+        for path in args.step_path
+    ]
     try:  # a world option's value (an unknown pedestrian policy or robot model) is named before any world exists
         for policy, backend, path in runs:
-            world_config(backend_config(backend), num_pedestrians=args.num_pedestrians, pedestrian_policy=policy,
-                         robot_model=args.robot_model, step_path=path)
+            world_config(
+                backend_config(backend),
+                num_pedestrians=args.num_pedestrians,
+                pedestrian_policy=policy,
+                robot_model=args.robot_model,
+                step_path=path,
+            )
     except USER_ERRORS as error:
         parser.error(str(error))
     device = torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda" else "CPU"
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device} ({device}); "
-          f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(args.pedestrian_policy)} pedestrians, "
-          f"backend {' / '.join(args.pedestrian_backend)}{'; pedestrian model only' if args.model_only else ''}\n")
-    names = [" ".join(name for name, many in ((policy, len(args.pedestrian_policy) > 1),
-                                             (backend, len(args.pedestrian_backend) > 1),
-                                             (path, len(args.step_path) > 1)) if many)
-             for policy, backend, path in runs]
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device} ({device}); "
+        f"1 {args.robot_model} robot + {args.num_pedestrians} {' / '.join(args.pedestrian_policy)} pedestrians, "
+        f"backend {' / '.join(args.pedestrian_backend)}{'; pedestrian model only' if args.model_only else ''}\n"
+    )
+    names = [
+        " ".join(
+            name
+            for name, many in (
+                (policy, len(args.pedestrian_policy) > 1),
+                (backend, len(args.pedestrian_backend) > 1),
+                (path, len(args.step_path) > 1),
+            )
+            if many
+        )
+        for policy, backend, path in runs
+    ]
     columns = [f"{name} {column}".strip() for name in names for column in ("world-steps/s", "ms per batched step")]
     print("| B | " + " | ".join(columns) + " |\n|---:|" + "---:|" * len(columns), flush=True)
     for batch in args.batch_sizes:
         cells = []
         for policy, backend, path in runs:
-            kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=policy, robot_model=args.robot_model,
-                          config=backend_config(backend), step_path=path)
+            kwargs = dict(
+                num_pedestrians=args.num_pedestrians,
+                pedestrian_policy=policy,
+                robot_model=args.robot_model,
+                config=backend_config(backend),
+                step_path=path,
+            )
             probe = measure(batch, 1, 1, args.device, **kwargs)  # also compiles the numba kernels
             steps = max(args.min_steps, int(args.seconds * probe / batch))
             rate = measure(batch, steps, 2, args.device, **kwargs)
@@ -151,8 +191,12 @@ def main(argv: list[str] | None = None) -> None:
         print("\n| PettingZoo view (1 world) | step path | env.step calls/s |\n|---|---|---:|", flush=True)
         for policy in args.pedestrian_policy:
             for path in ("batched", "fused"):
-                kwargs = dict(num_pedestrians=args.num_pedestrians, pedestrian_policy=policy,
-                              robot_model=args.robot_model, step_path=path)
+                kwargs = dict(
+                    num_pedestrians=args.num_pedestrians,
+                    pedestrian_policy=policy,
+                    robot_model=args.robot_model,
+                    step_path=path,
+                )
                 probe = pettingzoo_steps_per_second(20, 5, **kwargs)
                 rate = pettingzoo_steps_per_second(max(args.min_steps, int(args.seconds * probe)), 20, **kwargs)
                 print(f"| {policy} | {path} | {rate:,.0f} |", flush=True)

@@ -37,8 +37,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("controllers", nargs="+", help=describe_controllers())
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=50, help="episodes per seed")
-    parser.add_argument("--first-seed", type=int, default=1000, help="evaluation seeds start here (default 1000, "
-                        "away from training seeds)")
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=1000,
+        help="evaluation seeds start here (default 1000, away from training seeds)",
+    )
     parser.add_argument("--preset", choices=sorted(PRESETS))
     parser.add_argument("--out-dir", default="results/eval")
     parser.add_argument("--overwrite", action="store_true")
@@ -62,17 +66,29 @@ def main(argv: list[str] | None = None) -> list[dict]:
     results, start = [], time.perf_counter()
     try:
         for name in args.controllers:
-            results.append(evaluate(name, seeds=args.seeds, episodes=args.episodes, first_seed=args.first_seed,
-                                    device=args.device, preset=args.preset, **options[name]))
+            results.append(
+                evaluate(
+                    name,
+                    seeds=args.seeds,
+                    episodes=args.episodes,
+                    first_seed=args.first_seed,
+                    device=args.device,
+                    preset=args.preset,
+                    **options[name],
+                )
+            )
     except (Exception, KeyboardInterrupt) as error:
         interrupted = isinstance(error, KeyboardInterrupt)
         # one line: it heads each file as well
-        reason = "interrupted by Ctrl-C" if interrupted else f"{name} failed: {type(error).__name__}: " + " ".join(
-            str(error).split())
+        reason = (
+            "interrupted by Ctrl-C"
+            if interrupted
+            else f"{name} failed: {type(error).__name__}: " + " ".join(str(error).split())
+        )
         done = ", ".join(r["controller"] for r in results) or "none"
         print(f"{parser.prog}: error: evaluation stopped, {reason}; finished controllers: {done}", file=sys.stderr)
         if results:
-            _report(parser, results, args, start, args.controllers[len(results):], reason)
+            _report(parser, results, args, start, args.controllers[len(results) :], reason)
         if interrupted:
             raise SystemExit(130) from None  # the shell's status for a Ctrl-C, without a traceback
         raise
@@ -80,15 +96,24 @@ def main(argv: list[str] | None = None) -> list[dict]:
     return results
 
 
-def _report(parser: argparse.ArgumentParser, results: list[dict], args: argparse.Namespace, start: float,
-            unfinished: Sequence[str] = (), reason: str = "") -> None:
+def _report(
+    parser: argparse.ArgumentParser,
+    results: list[dict],
+    args: argparse.Namespace,
+    start: float,
+    unfinished: Sequence[str] = (),
+    reason: str = "",
+) -> None:
     """Print the table and write the files; a disk that cannot take them ends the run with one
     error line and status 1 (the files are written all or none, so a rerun finds none of them)."""
     print(format_markdown(results, unfinished, reason))
     try:
         paths = write_results(results, args.out_dir, overwrite=args.overwrite, unfinished=unfinished, reason=reason)
     except OSError as error:
-        raise SystemExit(f"{parser.prog}: error: {error}; nothing was written to {args.out_dir}, the table above is "
-                         "all there is") from None
-    print(f"{args.seeds} seeds x {args.episodes} episodes per controller in {time.perf_counter() - start:.1f} s; "
-          f"wrote {', '.join(paths)}{' (partial)' if unfinished else ''}")
+        raise SystemExit(
+            f"{parser.prog}: error: {error}; nothing was written to {args.out_dir}, the table above is all there is"
+        ) from None
+    print(
+        f"{args.seeds} seeds x {args.episodes} episodes per controller in {time.perf_counter() - start:.1f} s; "
+        f"wrote {', '.join(paths)}{' (partial)' if unfinished else ''}"
+    )

@@ -42,8 +42,14 @@ def chosen_checkpoints(run_dir: str, every: int) -> list[tuple[int, str]]:
     return [(it, path) for k, (it, path) in enumerate(found) if it % every == 0 or k == len(found) - 1]
 
 
-def score_checkpoints(run_dir: str, every: int = 100, seeds: int = 5, episodes: int = 50, first_seed: int = 2000,
-                      world: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+def score_checkpoints(
+    run_dir: str,
+    every: int = 100,
+    seeds: int = 5,
+    episodes: int = 50,
+    first_seed: int = 2000,
+    world: dict[str, Any] | None = None,
+) -> list[dict[str, Any]]:
     """Per chosen checkpoint: ``iteration``, ``env_steps`` and the evaluation's ``summary``."""
     cfg = training.load_config(run_dir)
     chosen = chosen_checkpoints(run_dir, every)
@@ -57,12 +63,21 @@ def score_checkpoints(run_dir: str, every: int = 100, seeds: int = 5, episodes: 
             training.export_run_policy(runner, env, cfg, path)
             result = evaluate(path, seeds=seeds, episodes=episodes, first_seed=first_seed, **(world or {}))
             # a checkpoint saved after iteration i has trained i + 1 iterations (model_0 after the first)
-            scores.append({"iteration": iteration, "env_steps": (iteration + 1) * steps_per_iteration,
-                           "checkpoint": os.path.basename(checkpoint), "summary": result["summary"]})
+            scores.append(
+                {
+                    "iteration": iteration,
+                    "env_steps": (iteration + 1) * steps_per_iteration,
+                    "checkpoint": os.path.basename(checkpoint),
+                    "summary": result["summary"],
+                }
+            )
             elapsed = time.perf_counter() - start
             eta = elapsed / (k + 1) * (len(chosen) - k - 1)
-            print(f"[{k + 1}/{len(chosen)}] {os.path.basename(checkpoint)}: SR "
-                  f"{result['summary']['success_rate']['mean']:.1f} %; ETA {eta:.0f} s", flush=True)
+            print(
+                f"[{k + 1}/{len(chosen)}] {os.path.basename(checkpoint)}: SR "
+                f"{result['summary']['success_rate']['mean']:.1f} %; ETA {eta:.0f} s",
+                flush=True,
+            )
     return scores
 
 
@@ -72,8 +87,10 @@ def format_table(scores: list[dict[str, Any]]) -> str:
     best = max(range(len(scores)), key=lambda k: scores[k]["summary"]["success_rate"]["mean"])
     layer = {m: h for m, h in LAYER_COLUMNS.items() if all(s["summary"][m]["runs"] for s in scores)}
     columns = {**COLUMNS, **layer}
-    lines = ["| checkpoint | M env steps | " + " | ".join(columns.values()) + " |",
-             "|---|---:|" + "---:|" * len(columns)]
+    lines = [
+        "| checkpoint | M env steps | " + " | ".join(columns.values()) + " |",
+        "|---|---:|" + "---:|" * len(columns),
+    ]
     for k, score in enumerate(scores):
         cells = [f"{score['summary'][m]['mean']:.1f} ± {score['summary'][m]['std']:.1f}" for m in COLUMNS]
         cells += [f"{score['summary'][m]['mean']:.3f}" for m in layer]
@@ -106,8 +123,12 @@ def plot_scores(scores: list[dict[str, Any]], title: str, path: str) -> None:
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser = make_parser(__doc__)
     parser.add_argument("run_dir", help="a training run directory (config.json and model_<it>.pt files)")
-    parser.add_argument("--every", type=int, default=100, help="score checkpoints at multiples of this many "
-                                                               "iterations, and the last (default 100)")
+    parser.add_argument(
+        "--every",
+        type=int,
+        default=100,
+        help="score checkpoints at multiples of this many iterations, and the last (default 100)",
+    )
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=50, help="episodes per seed")
     parser.add_argument("--first-seed", type=int, default=2000, help="default 2000: the validation seeds")
@@ -131,8 +152,18 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     run = os.path.basename(os.path.normpath(args.run_dir))
     try:
         os.makedirs(out_dir, exist_ok=True)
-        write_json_file({"run": run, "seeds": args.seeds, "episodes": args.episodes, "first_seed": args.first_seed,
-                         "world": world, "scores": scores}, outputs[0], indent=1)
+        write_json_file(
+            {
+                "run": run,
+                "seeds": args.seeds,
+                "episodes": args.episodes,
+                "first_seed": args.first_seed,
+                "world": world,
+                "scores": scores,
+            },
+            outputs[0],
+            indent=1,
+        )
         plot_scores(scores, run, outputs[1])
     except OSError as error:  # a full or read-only disk: one line, the table above is printed
         raise SystemExit(f"{parser.prog}: error: {error}") from None

@@ -45,12 +45,13 @@ def main(argv: list[str] | None = None) -> str:
         for run, scalars in runs.items():
             if tag in scalars:
                 x, y = zip(*scalars[tag])
-                ax.plot([i * scales[run] for i in x], y, color=colours[run],
-                        label=os.path.basename(os.path.normpath(run)))
+                ax.plot(
+                    [i * scales[run] for i in x], y, color=colours[run], label=os.path.basename(os.path.normpath(run))
+                )
         ax.set_title(label)
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="upper center", ncol=min(len(runs), 5), fontsize=8)
     fig.tight_layout(rect=(0, 0, 1, 0.94))

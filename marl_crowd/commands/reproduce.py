@@ -40,19 +40,32 @@ from marl_crowd.threads import add_threads_argument, apply_threads_argument, thr
 
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser(__doc__, world_options=False, threads=False)
-    parser.add_argument("--budget", choices=sorted(BUDGETS), default="full",
-                        help="; ".join(f"{b.name}: {b.description}" for b in BUDGETS.values()))
+    parser.add_argument(
+        "--budget",
+        choices=sorted(BUDGETS),
+        default="full",
+        help="; ".join(f"{b.name}: {b.description}" for b in BUDGETS.values()),
+    )
     parser.add_argument("--experiments", nargs="+", choices=EXPERIMENTS, default=list(EXPERIMENTS))
-    parser.add_argument("--only", nargs="+", metavar="PATTERN",
-                        help="run only cells whose id matches one of these shell patterns (and the train cells "
-                             "they need)")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        metavar="PATTERN",
+        help="run only cells whose id matches one of these shell patterns (and the train cells they need)",
+    )
     parser.add_argument("--list", action="store_true", help="print every cell and its status; run nothing")
     parser.add_argument("--report", action="store_true", help="only rewrite the report from the finished cells")
     parser.add_argument("--redo", action="store_true", help="rerun cells whose saved result has other settings")
-    parser.add_argument("--stop-after", type=float, metavar="SECONDS",
-                        help="start no new cell after this many seconds (the one running finishes)")
-    parser.add_argument("--root", help="where results go (default docs/reproduction for the full budget, "
-                                       "runs/reproduction/<budget> otherwise)")
+    parser.add_argument(
+        "--stop-after",
+        type=float,
+        metavar="SECONDS",
+        help="start no new cell after this many seconds (the one running finishes)",
+    )
+    parser.add_argument(
+        "--root",
+        help="where results go (default docs/reproduction for the full budget, runs/reproduction/<budget> otherwise)",
+    )
     parser.add_argument("--no-runtime", action="store_true", help="skip the CVaR runtime figure")
     add_threads_argument(parser)
     args = parser.parse_args(argv)
@@ -87,11 +100,22 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.report:
         try:
-            progress = run_cells(cells, budget, store, runs_root, redo=args.redo, stop_after=args.stop_after,
-                                 threads=thread_budget(), on_result=report)
+            progress = run_cells(
+                cells,
+                budget,
+                store,
+                runs_root,
+                redo=args.redo,
+                stop_after=args.stop_after,
+                threads=thread_budget(),
+                on_result=report,
+            )
         except KeyboardInterrupt:
-            print("\ninterrupted: finished cells are saved (a training run keeps its last iteration); run the same "
-                  "command to go on", file=sys.stderr)
+            print(
+                "\ninterrupted: finished cells are saved (a training run keeps its last iteration); run the same "
+                "command to go on",
+                file=sys.stderr,
+            )
             report()
             return 130
         if not args.no_runtime and not args.only:
@@ -99,8 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     paths = write_report(store, budget)
     print(f"wrote {', '.join(paths)}")
     if not args.report and progress.failed:
-        print(f"{len(progress.failed)} cell(s) failed (recorded; --redo retries them): {', '.join(progress.failed)}",
-              file=sys.stderr)
+        print(
+            f"{len(progress.failed)} cell(s) failed (recorded; --redo retries them): {', '.join(progress.failed)}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

@@ -42,8 +42,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     except USER_ERRORS as error:
         parser.error(str(error))
     cfg = world.config
-    print(f"{args.controller} robot ({cfg.robot.model}), {cfg.pedestrians.num} {cfg.pedestrians.policy} pedestrians, "
-          f"scenario {cfg.scenario}: {args.episodes} episodes, seed {args.seed} ...")
+    print(
+        f"{args.controller} robot ({cfg.robot.model}), {cfg.pedestrians.num} {cfg.pedestrians.policy} pedestrians, "
+        f"scenario {cfg.scenario}: {args.episodes} episodes, seed {args.seed} ..."
+    )
     start = time.time()
     metrics = run_protocol(controller, [world], name=args.controller)[0]
     end = time.time()
@@ -55,6 +57,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         print(f"| {LABELS[key]} | {'–' if value != value else f'{value:.2f}{unit}'} |")
     steps = int(world.steps.max())
     compiled = f"; {compiling:.1f} s compiling kernels not counted" if compiling >= 0.05 else ""
-    print(f"\n{steps} batched steps of {args.episodes} worlds in {elapsed:.1f} s "
-          f"({steps * args.episodes / elapsed:,.0f} world-steps/s with the controller{compiled})")
+    print(
+        f"\n{steps} batched steps of {args.episodes} worlds in {elapsed:.1f} s "
+        f"({steps * args.episodes / elapsed:,.0f} world-steps/s with the controller{compiled})"
+    )
     return metrics

@@ -65,18 +65,26 @@ def parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argparse.Nam
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--run-dir", help="default runs/<method>_<robot_model>_s<seed>")
     mode.add_argument("--resume", metavar="RUN_DIR", help="continue this run after its latest checkpoint")
-    mode.add_argument("--export", metavar="RUN_DIR", help="write a policy file from a checkpoint of this run; "
-                                                          "no training")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="delete an existing run directory first; with --export, replace the output file")
-    parser.add_argument("--checkpoint", metavar="MODEL_PT",
-                        help="with --export: the checkpoint (a name in RUN_DIR or a path; default the latest)")
+    mode.add_argument(
+        "--export", metavar="RUN_DIR", help="write a policy file from a checkpoint of this run; no training"
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete an existing run directory first; with --export, replace the output file",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        metavar="MODEL_PT",
+        help="with --export: the checkpoint (a name in RUN_DIR or a path; default the latest)",
+    )
     parser.add_argument("--output", metavar="PATH", help="with --export: the policy file (default RUN_DIR/policy.pt)")
     training.add_dataclass_arguments(parser, training.TrainConfig, skip=("world",))
     iterations = next(action for action in parser._actions if action.dest == "iterations")
     iterations.default = None  # with --resume: the run's own total, unless given
-    iterations.help = (f"default {training.TrainConfig.iterations}; with --resume, N more (default: on to the "
-                       "run's total)")
+    iterations.help = (
+        f"default {training.TrainConfig.iterations}; with --resume, N more (default: on to the run's total)"
+    )
     add_world_arguments(parser)
     args = parser.parse_args(argv)
     if not args.export and (args.checkpoint or args.output):
@@ -131,8 +139,9 @@ def export(args: argparse.Namespace) -> str:
         checkpoint = latest_readable_checkpoint(run_dir)
     output = args.output or os.path.join(run_dir, "policy.pt")
     if os.path.isdir(output):
-        raise IsADirectoryError(f"--output {output} is a folder; name the policy file, e.g. "
-                                f"{os.path.join(output, 'policy.pt')}")
+        raise IsADirectoryError(
+            f"--output {output} is a folder; name the policy file, e.g. {os.path.join(output, 'policy.pt')}"
+        )
     if os.path.exists(output) and not args.overwrite:
         raise FileExistsError(f"{output} exists; pass --overwrite to replace it, or choose another --output")
     runner, env = training.make_runner(cfg, quiet=True)  # no log_dir: nothing is written to the run
@@ -170,8 +179,10 @@ def prepare(args: argparse.Namespace, launch: Launch) -> tuple[training.TrainCon
             checkpoint = latest_readable_checkpoint(run_dir, warn=launch.is_main)
             done = training.read_checkpoint(checkpoint)["iter"] + 1
             if args.iterations is None and done >= cfg.iterations:
-                raise ValueError(f"{run_dir} has finished its {cfg.iterations} iterations (0..{cfg.iterations - 1}); "
-                                 f"pass --iterations N to train N more")
+                raise ValueError(
+                    f"{run_dir} has finished its {cfg.iterations} iterations (0..{cfg.iterations - 1}); "
+                    f"pass --iterations N to train N more"
+                )
             total = cfg.iterations if args.iterations is None else done + args.iterations
             if total != cfg.iterations:
                 cfg = dataclasses.replace(cfg, iterations=total)  # checked as any config
@@ -193,8 +204,10 @@ def prepare(args: argparse.Namespace, launch: Launch) -> tuple[training.TrainCon
         return cfg, run_dir, None, None
     if os.path.exists(run_dir):
         if not args.overwrite:
-            raise FileExistsError(f"run directory {run_dir} exists; pass --overwrite to replace it, --resume "
-                                  f"{run_dir} to continue it, or choose another --run-dir")
+            raise FileExistsError(
+                f"run directory {run_dir} exists; pass --overwrite to replace it, --resume "
+                f"{run_dir} to continue it, or choose another --run-dir"
+            )
         if os.path.isdir(run_dir):
             training.lock_run_dir(run_dir).release()  # nobody trains in it: it may go
         shutil.rmtree(run_dir)
@@ -216,26 +229,35 @@ def open_run_dir(run_dir: str) -> FileLock:
     lock = training.lock_run_dir(run_dir)
     removed = remove_stale_temporaries(run_dir)
     if removed:
-        print(f"removed {len(removed)} temporary file(s) a killed process left: "
-              f"{', '.join(os.path.basename(path) for path in removed)}", file=sys.stderr)
+        print(
+            f"removed {len(removed)} temporary file(s) a killed process left: "
+            f"{', '.join(os.path.basename(path) for path in removed)}",
+            file=sys.stderr,
+        )
     return lock
 
 
-def train(args: argparse.Namespace, cfg: training.TrainConfig, run_dir: str, checkpoint: str | None,
-          launch: Launch) -> str:
+def train(
+    args: argparse.Namespace, cfg: training.TrainConfig, run_dir: str, checkpoint: str | None, launch: Launch
+) -> str:
     say = print if launch.is_main else lambda *_, **__: None
     runner, env = training.make_runner(cfg, log_dir=run_dir)
     first = training.resume(runner, checkpoint) if checkpoint else 0
     iterations = cfg.iterations - first
     if checkpoint:
         more = f"{iterations} more iteration{'s' if iterations > 1 else ''}"
-        how = (f"for {more}; the run's total is now {cfg.iterations}" if args.iterations else
-               f"on to the run's total of {cfg.iterations} iterations (--iterations N trains N more instead)")
+        how = (
+            f"for {more}; the run's total is now {cfg.iterations}"
+            if args.iterations
+            else f"on to the run's total of {cfg.iterations} iterations (--iterations N trains N more instead)"
+        )
         say(f"resuming from {checkpoint} (iteration {first - 1}) {how}")
     ranks = f" in {launch.world_size} ranks" if launch.distributed else ""
-    say(f"training {cfg.method} on {cfg.num_envs} robots{ranks} ({cfg.world_config.robot.model}, "
+    say(
+        f"training {cfg.method} on {cfg.num_envs} robots{ranks} ({cfg.world_config.robot.model}, "
         f"{cfg.world_config.pedestrians.num} pedestrians), iterations {first}..{first + iterations - 1}, "
-        f"run directory {run_dir}")
+        f"run directory {run_dir}"
+    )
     policy_path = os.path.join(run_dir, "policy.pt")
     start, wall_start = time.perf_counter(), time.time()
     try:
@@ -254,8 +276,11 @@ def train(args: argparse.Namespace, cfg: training.TrainConfig, run_dir: str, che
     except RuntimeError as error:
         if not (launch.distributed and peer_stopped(error)):
             raise
-        print(f"rank {launch.rank}: stopped because another rank of the run did (its output says why): "
-              f"{str(error).splitlines()[0]}", file=sys.stderr)
+        print(
+            f"rank {launch.rank}: stopped because another rank of the run did (its output says why): "
+            f"{str(error).splitlines()[0]}",
+            file=sys.stderr,
+        )
         if launch.is_main:  # e.g. a rank that left first on a Ctrl-C: what rank 0 has is still saved
             save_interrupted(runner, env, cfg, run_dir, launch, status=1)
         sys.exit(1)
@@ -263,8 +288,10 @@ def train(args: argparse.Namespace, cfg: training.TrainConfig, run_dir: str, che
     elapsed = time.perf_counter() - start - compiling
     steps = iterations * cfg.steps_per_env * cfg.num_envs
     compiled = f", not counting {compiling:.0f} s compiling kernels" if compiling >= 0.5 else ""
-    say(f"done: {steps:,} environment steps in {elapsed:.0f} s ({steps / elapsed:,.0f} steps/s{compiled}); "
-        f"policy exported to {policy_path}")
+    say(
+        f"done: {steps:,} environment steps in {elapsed:.0f} s ({steps / elapsed:,.0f} steps/s{compiled}); "
+        f"policy exported to {policy_path}"
+    )
     return run_dir
 
 
@@ -274,15 +301,24 @@ def peer_stopped(error: RuntimeError) -> bool:
     return isinstance(error, dist.DistError) or "gloo/transport" in str(error)
 
 
-def save_interrupted(runner: training.CrowdRunner, env: training.CrowdVecEnv, cfg: training.TrainConfig,
-                     run_dir: str, launch: Launch, status: int = 130) -> NoReturn:
+def save_interrupted(
+    runner: training.CrowdRunner,
+    env: training.CrowdVecEnv,
+    cfg: training.TrainConfig,
+    run_dir: str,
+    launch: Launch,
+    status: int = 130,
+) -> NoReturn:
     """After a Ctrl-C (or, under torchrun, another rank's end): save the last finished iteration
     (the one cut off is lost), say what was saved and how to go on, exit with ``status`` (130:
     the shell's status for SIGINT)."""
     it = runner.rollback()
     if it is None:
-        print(f"\ninterrupted before iteration {runner.current_learning_iteration} finished: nothing new to save in "
-              f"{run_dir}", file=sys.stderr)
+        print(
+            f"\ninterrupted before iteration {runner.current_learning_iteration} finished: nothing new to save in "
+            f"{run_dir}",
+            file=sys.stderr,
+        )
         sys.exit(status)
     checkpoint, policy = os.path.join(run_dir, f"model_{it}.pt"), os.path.join(run_dir, "policy.pt")
     saved = []

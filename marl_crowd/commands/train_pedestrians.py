@@ -25,8 +25,9 @@ from marl_crowd.policies.pedestrians import LearnedPedestrian, PedestrianNet, Pe
 from marl_crowd.policies.pedestrians.learned import observe
 
 
-def collect(teacher: str, num_worlds: int, steps: int, spec: PedestrianObservationSpec, seed: int,
-            **world_kwargs) -> tuple[torch.Tensor, torch.Tensor]:
+def collect(
+    teacher: str, num_worlds: int, steps: int, spec: PedestrianObservationSpec, seed: int, **world_kwargs
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(observations (S, D), teacher velocities (S, 2)) from ``steps`` batched steps."""
     world = marl_crowd.make_world(num_worlds, seed=seed, pedestrian_policy=teacher, **world_kwargs)
     policy = world.drivers[0].policy
@@ -42,8 +43,15 @@ def collect(teacher: str, num_worlds: int, steps: int, spec: PedestrianObservati
     return torch.cat(observations), torch.cat(targets)
 
 
-def fit(net: PedestrianNet, observations: torch.Tensor, targets: torch.Tensor, iterations: int, batch_size: int,
-        lr: float, seed: int) -> float:
+def fit(
+    net: PedestrianNet,
+    observations: torch.Tensor,
+    targets: torch.Tensor,
+    iterations: int,
+    batch_size: int,
+    lr: float,
+    seed: int,
+) -> float:
     """Adam on the mean-squared velocity error; returns the final full-data loss (m²/s²)."""
     gen = torch.Generator().manual_seed(seed)
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
@@ -103,13 +111,24 @@ def main(argv: list[str] | None = None) -> str:
     net = PedestrianNet(spec, tuple(args.hidden_sizes))
     loss = fit(net, observations, targets, args.iterations, args.batch_size, args.lr, args.seed)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    net.save(args.out, metadata={"teacher": args.teacher, "samples": observations.shape[0], "mse": loss,
-                                 "world": world_kwargs, "seed": args.seed}, overwrite=args.overwrite)
+    net.save(
+        args.out,
+        metadata={
+            "teacher": args.teacher,
+            "samples": observations.shape[0],
+            "mse": loss,
+            "world": world_kwargs,
+            "seed": args.seed,
+        },
+        overwrite=args.overwrite,
+    )
     LearnedPedestrian.from_checkpoint(args.out)  # fail now, not at evaluation, if it does not load
 
     learned = goal_progress(args.out, 32, 100, args.seed + 1, **world_kwargs)
     teacher = goal_progress(args.teacher, 32, 100, args.seed + 1, **world_kwargs)
-    print(f"\nsaved {args.out}: {observations.shape[0]} samples, final MSE {loss:.4f} (m/s)², "
-          f"{time.perf_counter() - start:.0f} s")
+    print(
+        f"\nsaved {args.out}: {observations.shape[0]} samples, final MSE {loss:.4f} (m/s)², "
+        f"{time.perf_counter() - start:.0f} s"
+    )
     print(f"goal progress per step: learned {learned:.4f} m, teacher ({args.teacher}) {teacher:.4f} m")
     return args.out

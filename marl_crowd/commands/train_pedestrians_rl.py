@@ -49,8 +49,7 @@ def main(argv: list[str] | None = None) -> str:
             parser.error(f"{path} exists; pass --overwrite to replace it")
     fields = {f.name for f in dataclasses.fields(PedestrianTrainConfig)} - {"world"}
     try:
-        cfg = PedestrianTrainConfig(**{name: getattr(args, name) for name in fields},
-                                    world=world_options(parser, args))
+        cfg = PedestrianTrainConfig(**{name: getattr(args, name) for name in fields}, world=world_options(parser, args))
     except USER_ERRORS as error:
         parser.error(str(error))
     for path in outputs:
@@ -58,8 +57,14 @@ def main(argv: list[str] | None = None) -> str:
 
     start = time.perf_counter()
     if args.joint_method:
-        robots = TrainConfig(method=args.joint_method, num_envs=cfg.num_worlds * cfg.world_config.num_robots,
-                             steps_per_env=cfg.steps_per_env, seed=cfg.seed, device=cfg.device, world=dict(cfg.world))
+        robots = TrainConfig(
+            method=args.joint_method,
+            num_envs=cfg.num_worlds * cfg.world_config.num_robots,
+            steps_per_env=cfg.steps_per_env,
+            seed=cfg.seed,
+            device=cfg.device,
+            world=dict(cfg.world),
+        )
         trainer = JointTrainer(robots, cfg, schedule=args.schedule, log_dir=args.log_dir)
         trainer.learn(cfg.iterations)
         trainer.export(args.robot_out, args.out, overwrite=args.overwrite)

@@ -52,12 +52,18 @@ def collect(num_worlds: int, steps: int, seed: int, **world_kwargs) -> Trajector
         present.append(world.present.clone())
         nominal.append(model)
         world.step(still)
-    return Trajectories(torch.stack(positions), torch.stack(velocities), torch.stack(nominal), world.radii.clone(),
-                        torch.stack(present), world.num_robots, world.config.dt)
+    return Trajectories(
+        torch.stack(positions),
+        torch.stack(velocities),
+        torch.stack(nominal),
+        world.radii.clone(),
+        torch.stack(present),
+        world.num_robots,
+        world.config.dt,
+    )
 
 
-def fit(net: PredictorNet, samples: PredictorSamples, iterations: int, batch_size: int, lr: float,
-        seed: int) -> float:
+def fit(net: PredictorNet, samples: PredictorSamples, iterations: int, batch_size: int, lr: float, seed: int) -> float:
     """Adam on the mean-squared position error; returns the final full-data loss (m²)."""
     net.set_normalization(samples.own, samples.neighbours)
     gen = torch.Generator().manual_seed(seed)
@@ -66,8 +72,9 @@ def fit(net: PredictorNet, samples: PredictorSamples, iterations: int, batch_siz
     with tqdm(range(iterations), desc="fit", unit="it", leave=False) as bar:
         for i in bar:
             batch = torch.randint(0, len(samples), (batch_size,), generator=gen)
-            loss = torch.nn.functional.mse_loss(net(samples.own[batch], samples.neighbours[batch]),
-                                                samples.targets[batch])
+            loss = torch.nn.functional.mse_loss(
+                net(samples.own[batch], samples.neighbours[batch]), samples.targets[batch]
+            )
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -84,19 +91,29 @@ def held_out_errors(net: PredictorNet, samples: PredictorSamples, turn_degrees: 
     all and turning ones, and how many samples turn."""
     spec = net.spec
     learned = displacement_error(net.eval()(samples.own, samples.neighbours), samples.targets)
-    straight = displacement_error(constant_velocity(samples.own[:, :2], samples.own[:, 2:4], spec.horizon, spec.dt),
-                                  samples.targets)
+    straight = displacement_error(
+        constant_velocity(samples.own[:, :2], samples.own[:, 2:4], spec.horizon, spec.dt), samples.targets
+    )
     turning = samples.turn > math.radians(turn_degrees)
-    return {"ade_learned": learned.mean().item(), "ade_constant_velocity": straight.mean().item(),
-            "ade_learned_turning": learned[turning].mean().item(),
-            "ade_constant_velocity_turning": straight[turning].mean().item(),
-            "samples": len(samples), "turning_samples": int(turning.sum()), "turn_degrees": turn_degrees}
+    return {
+        "ade_learned": learned.mean().item(),
+        "ade_constant_velocity": straight.mean().item(),
+        "ade_learned_turning": learned[turning].mean().item(),
+        "ade_constant_velocity_turning": straight[turning].mean().item(),
+        "samples": len(samples),
+        "turning_samples": int(turning.sum()),
+        "turn_degrees": turn_degrees,
+    }
 
 
 def main(argv: list[str] | None = None) -> str:
     parser = make_parser(__doc__)
-    parser.add_argument("--out", default="runs/predictor.pt", help="checkpoint path (*.pt; default runs/predictor.pt, "
-                        "where TrainConfig.predictor looks); refused if it exists")
+    parser.add_argument(
+        "--out",
+        default="runs/predictor.pt",
+        help="checkpoint path (*.pt; default runs/predictor.pt, "
+        "where TrainConfig.predictor looks); refused if it exists",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint")
     parser.add_argument("--num-worlds", type=int, default=64)
     parser.add_argument("--steps", type=int, default=300, help="recorded steps per world")
@@ -108,8 +125,9 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--num-neighbors", type=int, default=4)
     parser.add_argument("--neighbor-radius", type=float, default=5.0, help="m within which neighbours are inputs")
     parser.add_argument("--see-robots", action="store_true", help="robots are neighbours (for reactive crowds)")
-    parser.add_argument("--turn-degrees", type=float, default=20.0, help="turn that makes a held-out pedestrian "
-                        "'turning'")
+    parser.add_argument(
+        "--turn-degrees", type=float, default=20.0, help="turn that makes a held-out pedestrian 'turning'"
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if not args.out.endswith(".pt"):
@@ -123,9 +141,14 @@ def main(argv: list[str] | None = None) -> str:
         parser.error(f"--steps must be > --horizon ({args.horizon}), got {args.steps}")
     world_kwargs = world_options(parser, args)
     try:
-        spec = PredictorSpec(horizon=args.horizon, dt=marl_crowd.world_config(**world_kwargs).dt,
-                             num_neighbors=args.num_neighbors, sensing_radius=args.neighbor_radius,
-                             see_robots=args.see_robots, hidden_sizes=tuple(args.hidden_sizes))
+        spec = PredictorSpec(
+            horizon=args.horizon,
+            dt=marl_crowd.world_config(**world_kwargs).dt,
+            num_neighbors=args.num_neighbors,
+            sensing_radius=args.neighbor_radius,
+            see_robots=args.see_robots,
+            hidden_sizes=tuple(args.hidden_sizes),
+        )
     except ValueError as error:
         parser.error(str(error))
 
@@ -137,13 +160,21 @@ def main(argv: list[str] | None = None) -> str:
     held_out = collect(max(args.num_worlds // 4, 1), args.steps, args.seed + 1, **world_kwargs).samples(spec)
     errors = held_out_errors(net, held_out, args.turn_degrees)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    net.save(args.out, metadata={"world": world_kwargs, "seed": args.seed, "samples": len(samples), "mse": mse,
-                                 "held_out": errors}, overwrite=args.overwrite)
+    net.save(
+        args.out,
+        metadata={"world": world_kwargs, "seed": args.seed, "samples": len(samples), "mse": mse, "held_out": errors},
+        overwrite=args.overwrite,
+    )
     print(f"\nsaved {args.out}: {len(samples)} samples, final MSE {mse:.5f} m², {time.perf_counter() - start:.0f} s")
-    print(f"held-out average displacement error over {spec.horizon} steps ({errors['samples']} samples, "
-          f"{errors['turning_samples']} turning > {args.turn_degrees:g} deg):")
-    print(f"  all:     learned {errors['ade_learned']:.4f} m, constant velocity "
-          f"{errors['ade_constant_velocity']:.4f} m")
-    print(f"  turning: learned {errors['ade_learned_turning']:.4f} m, constant velocity "
-          f"{errors['ade_constant_velocity_turning']:.4f} m")
+    print(
+        f"held-out average displacement error over {spec.horizon} steps ({errors['samples']} samples, "
+        f"{errors['turning_samples']} turning > {args.turn_degrees:g} deg):"
+    )
+    print(
+        f"  all:     learned {errors['ade_learned']:.4f} m, constant velocity {errors['ade_constant_velocity']:.4f} m"
+    )
+    print(
+        f"  turning: learned {errors['ade_learned_turning']:.4f} m, constant velocity "
+        f"{errors['ade_constant_velocity_turning']:.4f} m"
+    )
     return args.out

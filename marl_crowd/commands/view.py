@@ -45,21 +45,37 @@ def start(argv: list[str] | None = None) -> tuple[ViewerApp | None, float | None
     parser.add_argument("--controller", default="cvar_bf_qp", help=f"{describe_controllers()} (default cvar_bf_qp)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", default=None, help="a world preset (marl_crowd.PRESETS), e.g. ood_dense")
-    parser.add_argument("--offer", action="append", default=[], metavar="CONTROLLER",
-                        help="another controller the panel offers (a policy file, an import path, a name with "
-                             "options); repeatable")
-    parser.add_argument("--policy-dir", metavar="DIR",
-                        help="offer every policy file (*.pt) under DIR, except training checkpoints model_<it>.pt")
-    parser.add_argument("--out-dir", default=DEFAULT_OUT_DIR,
-                        help=f"the folder the panel saves recordings into and replays from (default {DEFAULT_OUT_DIR})")
+    parser.add_argument(
+        "--offer",
+        action="append",
+        default=[],
+        metavar="CONTROLLER",
+        help="another controller the panel offers (a policy file, an import path, a name with options); repeatable",
+    )
+    parser.add_argument(
+        "--policy-dir",
+        metavar="DIR",
+        help="offer every policy file (*.pt) under DIR, except training checkpoints model_<it>.pt",
+    )
+    parser.add_argument(
+        "--out-dir",
+        default=DEFAULT_OUT_DIR,
+        help=f"the folder the panel saves recordings into and replays from (default {DEFAULT_OUT_DIR})",
+    )
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1, loopback)")
     parser.add_argument("--port", type=int, default=0, help="0..65535; 0 (default): a free port")
-    parser.add_argument("--allow-remote", action="store_true",
-                        help="allow a --host other machines can reach: anyone there can watch and steer the viewer")
+    parser.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="allow a --host other machines can reach: anyone there can watch and steer the viewer",
+    )
     parser.add_argument("--replay", nargs="+", metavar="NPZ", help="replay one recording, or two side by side")
     parser.add_argument("--record", metavar="NPZ", help="play one episode without a server, save it here and exit")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="let --record replace an existing file, and the panel's Save one in --out-dir")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="let --record replace an existing file, and the panel's Save one in --out-dir",
+    )
     parser.add_argument("--play", action="store_true", help="start playing at once")
     parser.add_argument("--max-seconds", type=float, default=None, help="stop the server after this long")
     args = parser.parse_args(argv)
@@ -72,15 +88,23 @@ def start(argv: list[str] | None = None) -> tuple[ViewerApp | None, float | None
             check_destination(args.record, overwrite=args.overwrite)
         else:
             remote = check_address(args.host, args.port, allow_remote=args.allow_remote)
-        base = {**(preset_options(args.preset) if args.preset else {}),
-                **controller_world_options(args.controller, world_kwargs_from_args(args), args.preset)}
+        base = {
+            **(preset_options(args.preset) if args.preset else {}),
+            **controller_world_options(args.controller, world_kwargs_from_args(args), args.preset),
+        }
         session = Session(args.controller, seed=args.seed, **world_options(parser, args, base=base))
         if not args.record:
             for name in args.offer:
                 make_controller(name, session.world)
-            access = ViewerAccess.build(args.controller, session.world.config.pedestrians.policy, offer=args.offer,
-                                        policy_dir=args.policy_dir, out_dir=args.out_dir, replays=args.replay or (),
-                                        overwrite=args.overwrite)
+            access = ViewerAccess.build(
+                args.controller,
+                session.world.config.pedestrians.policy,
+                offer=args.offer,
+                policy_dir=args.policy_dir,
+                out_dir=args.out_dir,
+                replays=args.replay or (),
+                overwrite=args.overwrite,
+            )
             recordings = [load_recording(path) for path in args.replay or ()]
     except ERRORS as error:
         parser.error(str(error))
@@ -104,10 +128,14 @@ def start(argv: list[str] | None = None) -> tuple[ViewerApp | None, float | None
         app.play()
     url = f"http://{args.host}:{server.get_port()}"
     if remote:
-        print(f"warning: {url} can be reached from other machines, and viser has no password: anyone who opens it "
-              f"can watch and steer this viewer (play, reset, choose among the offered controllers, save recordings "
-              f"into {args.out_dir}); to watch from another machine safely, listen on 127.0.0.1 and forward the port "
-              f"over SSH instead", file=sys.stderr, flush=True)
+        print(
+            f"warning: {url} can be reached from other machines, and viser has no password: anyone who opens it "
+            f"can watch and steer this viewer (play, reset, choose among the offered controllers, save recordings "
+            f"into {args.out_dir}); to watch from another machine safely, listen on 127.0.0.1 and forward the port "
+            f"over SSH instead",
+            file=sys.stderr,
+            flush=True,
+        )
     print(f"marl_crowd viewer at {url}  (Ctrl-C to stop)", flush=True)
     return app, args.max_seconds
 

@@ -118,20 +118,53 @@ class Budget:
 BUDGETS: dict[str, Budget] = {
     # The authors trained 20 M steps (their config/trainer/ppo.yaml); half of it keeps a run near
     # 10 minutes here. Tuning trials get half again.
-    "full": Budget("full", 600, 512, 32, 3, 10, 50,
-                   "the reported sweep: 9.8 M environment steps per training run (tuning trials 4.9 M), 3 training "
-                   "seeds, the paper's 10 x 50 protocol", tune_iterations=300),
-    "short": Budget("short", 120, 512, 32, 1, 10, 50,
-                    "a quick look: 2.0 M steps per run (tuning trials 1.0 M), one training seed, the full protocol",
-                    tune_iterations=60),
-    "smoke": Budget("smoke", 2, 16, 8, 1, 2, 4, "a check that every cell runs: seconds per cell",
-                    tune_iterations=2, validation_seeds=2),
+    "full": Budget(
+        "full",
+        600,
+        512,
+        32,
+        3,
+        10,
+        50,
+        "the reported sweep: 9.8 M environment steps per training run (tuning trials 4.9 M), 3 training "
+        "seeds, the paper's 10 x 50 protocol",
+        tune_iterations=300,
+    ),
+    "short": Budget(
+        "short",
+        120,
+        512,
+        32,
+        1,
+        10,
+        50,
+        "a quick look: 2.0 M steps per run (tuning trials 1.0 M), one training seed, the full protocol",
+        tune_iterations=60,
+    ),
+    "smoke": Budget(
+        "smoke",
+        2,
+        16,
+        8,
+        1,
+        2,
+        4,
+        "a check that every cell runs: seconds per cell",
+        tune_iterations=2,
+        validation_seeds=2,
+    ),
 }
 
 #: PPO as the authors' code trains it (config/trainer/ppo.yaml: lr 1e-4, entropy 0.01, lambda
 #: 0.98, 8 epochs of 32 minibatches, target KL 0.02).
-AUTHORS_PPO: dict[str, Any] = {"learning_rate": 1e-4, "entropy_coef": 0.01, "lam": 0.98, "num_learning_epochs": 8,
-                               "num_mini_batches": 32, "desired_kl": 0.02}
+AUTHORS_PPO: dict[str, Any] = {
+    "learning_rate": 1e-4,
+    "entropy_coef": 0.01,
+    "lam": 0.98,
+    "num_learning_epochs": 8,
+    "num_mini_batches": 32,
+    "desired_kl": 0.02,
+}
 #: Training options every learned method is tried with (the first: TrainConfig's defaults).
 COMMON_TRIALS: tuple[dict[str, Any], ...] = ({}, AUTHORS_PPO)
 #: One more trial per method, of its own settings (the same count for every method).
@@ -219,8 +252,10 @@ def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Ce
     """The eval cells of ``row`` in ``case``: one, or one per training seed for a learned row."""
     if not row.learned:
         return [Cell("eval", robot_model, row=row.name, case=case)]
-    return [Cell("eval", robot_model, row=row.name, case=case, seed=s,
-                 needs=(train_cell(row.method, robot_model, s).id,)) for s in range(budget.train_seeds)]
+    return [
+        Cell("eval", robot_model, row=row.name, case=case, seed=s, needs=(train_cell(row.method, robot_model, s).id,))
+        for s in range(budget.train_seeds)
+    ]
 
 
 def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
@@ -228,14 +263,21 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     tune cells, trial 0 of every method first; ``ablations``: ablate cells, single integrator first)."""
     cells: list[Cell] = []
     if experiment == "ablations":
-        return [Cell("ablate", model, method=method, seed=0, variant=variant,
-                     needs=tuning_ids(ABLATED_METHOD, model)) for model in ROBOT_MODELS
-                for variant, (method, _) in ABLATIONS.items()]
+        return [
+            Cell("ablate", model, method=method, seed=0, variant=variant, needs=tuning_ids(ABLATED_METHOD, model))
+            for model in ROBOT_MODELS
+            for variant, (method, _) in ABLATIONS.items()
+        ]
     if experiment == "tuning":
         methods = list(dict.fromkeys(row.method for row in ROWS if row.learned))
         count = max(len(trials(m)) for m in methods)
-        return [Cell("tune", model, method=m, seed=0, trial=k) for model in ROBOT_MODELS for k in range(count)
-                for m in methods if k < len(trials(m))]
+        return [
+            Cell("tune", model, method=m, seed=0, trial=k)
+            for model in ROBOT_MODELS
+            for k in range(count)
+            for m in methods
+            if k < len(trials(m))
+        ]
     if experiment == "table1":
         for model in ROBOT_MODELS:
             for row in ROWS:

@@ -78,9 +78,13 @@ cvar_bf    61.6 4.4 1.88 0.19 7.55 0.16 0.36 0.04
 }
 
 #: What the paper says of its density figure (Fig. 4, unicycle; no values are published).
-DENSITY_FIGURE_CLAIM = ("all methods decline as the crowd grows; the proposed method declines least "
-                        "(paper Fig. 4, unicycle, values not published)")
+DENSITY_FIGURE_CLAIM = (
+    "all methods decline as the crowd grows; the proposed method declines least "
+    "(paper Fig. 4, unicycle, values not published)"
+)
 #: What the paper says of its runtime figure (Fig. 5; no values are published).
-RUNTIME_FIGURE_CLAIM = ("closed-form CVaR per-step time stays nearly flat in the number of obstacles, "
-                        "sampling-based CVaR grows as O(N_obs N log N) (paper Fig. 5, Apple M4, one thread, "
-                        "values not published)")
+RUNTIME_FIGURE_CLAIM = (
+    "closed-form CVaR per-step time stays nearly flat in the number of obstacles, "
+    "sampling-based CVaR grows as O(N_obs N log N) (paper Fig. 5, Apple M4, one thread, "
+    "values not published)"
+)

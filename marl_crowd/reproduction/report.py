@@ -44,29 +44,43 @@ from marl_crowd.reproduction.paper import (
 )
 from marl_crowd.reproduction.store import ResultStore
 
-CASE_LABELS = {"ood_orca": "I (ORCA pedestrians)", "ood_dense": "II (30 pedestrians)",
-               "ood_large": "III (radius 0.5 m)", "ood_large_held": "III, unseen inputs held*"}
+CASE_LABELS = {
+    "ood_orca": "I (ORCA pedestrians)",
+    "ood_dense": "II (30 pedestrians)",
+    "ood_large": "III (radius 0.5 m)",
+    "ood_large_held": "III, unseen inputs held*",
+}
 FAMILY_COLOURS = {"Opt.": "tab:green", "RL": "goldenrod", "RL+Opt.": "tab:red", "bound": "black"}
 
 
 def aggregate(results: list[dict[str, Any]], metric: str) -> dict[str, float] | None:
     """Mean, evaluation std and training-seed std of ``metric`` over the results of one row
     (one result per training seed; one result for a controller). None without results."""
-    values = [(r["summary"][metric]["mean"], r["summary"][metric]["std"]) for r in results
-              if not math.isnan(r["summary"][metric]["mean"])]
+    values = [
+        (r["summary"][metric]["mean"], r["summary"][metric]["std"])
+        for r in results
+        if not math.isnan(r["summary"][metric]["mean"])
+    ]
     if not values:
         return None
     means = [m for m, _ in values]
     mean = sum(means) / len(means)
-    return {"mean": mean, "std": math.sqrt(sum(s * s for _, s in values) / len(values)),
-            "train_std": math.sqrt(sum((m - mean) ** 2 for m in means) / len(means)), "seeds": len(values)}
+    return {
+        "mean": mean,
+        "std": math.sqrt(sum(s * s for _, s in values) / len(values)),
+        "train_std": math.sqrt(sum((m - mean) ** 2 for m in means) / len(means)),
+        "seeds": len(values),
+    }
 
 
 def row_results(store: ResultStore, row: str, robot_model: str, case: str) -> list[dict[str, Any]]:
     """The saved eval results of one row in one case (one per training seed)."""
     prefix, suffix = f"eval/{row}_{robot_model}", f"_{case}"
-    return [r for cell, r in store.results("eval").items()
-            if cell.startswith(prefix) and cell.endswith(suffix) and _row_of(cell, robot_model) == row]
+    return [
+        r
+        for cell, r in store.results("eval").items()
+        if cell.startswith(prefix) and cell.endswith(suffix) and _row_of(cell, robot_model) == row
+    ]
 
 
 def _row_of(cell_id: str, robot_model: str) -> str:
@@ -90,16 +104,21 @@ def table_i(store: ResultStore) -> tuple[str, dict[str, Any]]:
     """Markdown and data of Table I (default world, both robots, every row)."""
     lines, data = [], {}
     for model in ROBOT_MODELS:
-        lines += [f"### {model.replace('_', ' ')}", "",
-                  "| family | method | " + " | ".join(label(m) for m in TABLE_I_METRICS) + " |",
-                  "|---|---|" + "---:|" * len(TABLE_I_METRICS)]
+        lines += [
+            f"### {model.replace('_', ' ')}",
+            "",
+            "| family | method | " + " | ".join(label(m) for m in TABLE_I_METRICS) + " |",
+            "|---|---|" + "---:|" * len(TABLE_I_METRICS),
+        ]
         for row in ROWS:
             results = row_results(store, row.name, model, "default")
             paper = TABLE_I[model].get(row.name, {})
             entries = {m: aggregate(results, m) for m in TABLE_I_METRICS} if results else {}
             data[f"{model}/{row.name}"] = {"ours": entries, "paper": paper}
-            cells = [_fmt(entries.get(m), paper.get(m), _digits(m), row.learned and m == TABLE_I_METRICS[0])
-                     for m in TABLE_I_METRICS]
+            cells = [
+                _fmt(entries.get(m), paper.get(m), _digits(m), row.learned and m == TABLE_I_METRICS[0])
+                for m in TABLE_I_METRICS
+            ]
             lines.append(f"| {row.family} | {row.label} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines), data
@@ -107,8 +126,10 @@ def table_i(store: ResultStore) -> tuple[str, dict[str, Any]]:
 
 def table_ii(store: ResultStore) -> tuple[str, dict[str, Any]]:
     """Markdown and data of Table II (single integrator, OOD cases I-III)."""
-    lines = ["| case | method | " + " | ".join(label(m) for m in TABLE_II_METRICS) + " |",
-             "|---|---|" + "---:|" * len(TABLE_II_METRICS)]
+    lines = [
+        "| case | method | " + " | ".join(label(m) for m in TABLE_II_METRICS) + " |",
+        "|---|---|" + "---:|" * len(TABLE_II_METRICS),
+    ]
     data = {}
     for case in TABLE_II_CASES:
         for name in table_ii_rows(case):
@@ -116,13 +137,17 @@ def table_ii(store: ResultStore) -> tuple[str, dict[str, Any]]:
             paper = TABLE_II[DIAGNOSTIC_CASES.get(case, (case,))[0]][name]
             entries = {m: aggregate(results, m) for m in TABLE_II_METRICS} if results else {}
             data[f"{case}/{name}"] = {"ours": entries, "paper": paper}
-            cells = [_fmt(entries.get(m), paper.get(m), _digits(m),
-                          ROW_BY_NAME[name].learned and m == TABLE_II_METRICS[0]) for m in TABLE_II_METRICS]
+            cells = [
+                _fmt(entries.get(m), paper.get(m), _digits(m), ROW_BY_NAME[name].learned and m == TABLE_II_METRICS[0])
+                for m in TABLE_II_METRICS
+            ]
             lines.append(f"| {CASE_LABELS[case]} | {ROW_BY_NAME[name].label} | " + " | ".join(cells) + " |")
-    note = ("\n\\* A diagnostic of case III, not a case of the paper (its values repeated): the learned policies' "
-            "observation normaliser holds the pedestrian radius, which never varied in training, at its training "
-            "value (`hold_unseen_inputs`), so the network meets the larger pedestrians without a 10-sigma input "
-            "(rsl-rl divides by std + 0.01); the safety layers and filters read the true radius.\n")
+    note = (
+        "\n\\* A diagnostic of case III, not a case of the paper (its values repeated): the learned policies' "
+        "observation normaliser holds the pedestrian radius, which never varied in training, at its training "
+        "value (`hold_unseen_inputs`), so the network meets the larger pedestrians without a 10-sigma input "
+        "(rsl-rl divides by std + 0.01); the safety layers and filters read the true radius.\n"
+    )
     return "\n".join(lines) + "\n" + note, data
 
 
@@ -135,8 +160,9 @@ def density(store: ResultStore) -> dict[str, dict[str, list[float | None]]]:
         for row in ROWS:
             values = []
             for n in DENSITIES:
-                entry = aggregate(row_results(store, row.name, model, "default" if n == 20 else f"density_{n}"),
-                                  "success_rate")
+                entry = aggregate(
+                    row_results(store, row.name, model, "default" if n == 20 else f"density_{n}"), "success_rate"
+                )
                 values.append(None if entry is None else entry["mean"])
             if any(v is not None for v in values):
                 curves[model][row.name] = values
@@ -159,8 +185,15 @@ def plot_density(curves: dict[str, dict[str, list[float | None]]], path: str) ->
             k = seen.get(row.family, 0)
             seen[row.family] = k + 1
             points = [(n, v) for n, v in zip(DENSITIES, values) if v is not None]
-            ax.plot(*zip(*points), marker="o", ms=3, color=FAMILY_COLOURS[row.family], ls=styles[k % len(styles)],
-                    lw=2.2 if name == "cvar_bf" else 1.2, label=row.label)
+            ax.plot(
+                *zip(*points),
+                marker="o",
+                ms=3,
+                color=FAMILY_COLOURS[row.family],
+                ls=styles[k % len(styles)],
+                lw=2.2 if name == "cvar_bf" else 1.2,
+                label=row.label,
+            )
         ax.set(title=model.replace("_", " "), xlabel="pedestrians", xticks=DENSITIES)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("SR (%)")
@@ -179,16 +212,23 @@ def tuning_table(store: ResultStore, budget: Budget) -> str:
     results = store.results("tune")
     if not results:
         return "No tuning trial has run yet.\n"
-    lines = [f"{budget.tune_iterations} iterations x {budget.num_envs} x {budget.steps_per_env} steps per trial, "
-             f"validation seeds 2000..{2000 + budget.validation_seeds - 1} x {budget.eval_episodes} episodes. "
-             "In bold the best trial of each method: once all of a method's trials have run, its training "
-             "cells train with that trial's options.", ""]
+    lines = [
+        f"{budget.tune_iterations} iterations x {budget.num_envs} x {budget.steps_per_env} steps per trial, "
+        f"validation seeds 2000..{2000 + budget.validation_seeds - 1} x {budget.eval_episodes} episodes. "
+        "In bold the best trial of each method: once all of a method's trials have run, its training "
+        "cells train with that trial's options.",
+        "",
+    ]
     for model in ROBOT_MODELS:
         cells = [c for c in experiment_cells("tuning", budget) if c.robot_model == model and c.id in results]
         if not cells:
             continue
-        lines += [f"{model.replace('_', ' ')}:", "", "| method | trial | options | SR (%) | CR (%) | env-steps/s |",
-                  "|---|---:|---|---:|---:|---:|"]
+        lines += [
+            f"{model.replace('_', ' ')}:",
+            "",
+            "| method | trial | options | SR (%) | CR (%) | env-steps/s |",
+            "|---|---:|---|---:|---:|---:|",
+        ]
         for method in dict.fromkeys(c.method for c in cells):
             mine = [c for c in cells if c.method == method]
             best = max(mine, key=lambda c: results[c.id]["summary"]["success_rate"]["mean"])
@@ -198,8 +238,10 @@ def tuning_table(store: ResultStore, budget: Budget) -> str:
                 speed = r.get("env_steps_per_second")
                 options = ", ".join(f"{k}={v}" for k, v in trials(method)[c.trial].items()) or "defaults"
                 text = f"{sr['mean']:.1f} ± {sr['std']:.1f}"
-                lines.append(f"| {method} | {c.trial} | {options} | {f'**{text}**' if c is best else text} | "
-                             f"{cr['mean']:.1f} | {'–' if speed is None else f'{speed:,.0f}'} |")
+                lines.append(
+                    f"| {method} | {c.trial} | {options} | {f'**{text}**' if c is best else text} | "
+                    f"{cr['mean']:.1f} | {'–' if speed is None else f'{speed:,.0f}'} |"
+                )
         lines.append("")
     return "\n".join(lines)
 
@@ -209,19 +251,32 @@ def ablation_table(store: ResultStore, budget: Budget) -> str:
     results = store.results("ablate")
     if not results:
         return "No ablation has run yet (`python scripts/reproduce.py --experiments ablations`).\n"
-    lines = [f"One training run each (seed 0, {budget.tune_iterations} iterations x {budget.num_envs} x "
-             f"{budget.steps_per_env} steps, a tuning trial's budget), evaluated with the protocol "
-             f"({budget.eval_seeds} x {budget.eval_episodes} episodes from seed 1000). Every variant trains with "
-             f"the options of {ABLATED_METHOD}'s best tuning trial of its robot model, then its own.", ""]
-    metrics = ("success_rate", "collision_rate", "timeout_rate", "traj_time", "infeasible_rate", "mean_beta",
-               "mean_delta_r")
+    lines = [
+        f"One training run each (seed 0, {budget.tune_iterations} iterations x {budget.num_envs} x "
+        f"{budget.steps_per_env} steps, a tuning trial's budget), evaluated with the protocol "
+        f"({budget.eval_seeds} x {budget.eval_episodes} episodes from seed 1000). Every variant trains with "
+        f"the options of {ABLATED_METHOD}'s best tuning trial of its robot model, then its own.",
+        "",
+    ]
+    metrics = (
+        "success_rate",
+        "collision_rate",
+        "timeout_rate",
+        "traj_time",
+        "infeasible_rate",
+        "mean_beta",
+        "mean_delta_r",
+    )
     for model in ROBOT_MODELS:
         cells = [c for c in experiment_cells("ablations", budget) if c.robot_model == model and c.id in results]
         if not cells:
             continue
-        lines += [f"{model.replace('_', ' ')}:", "",
-                  "| variant | method, options | SR (%) | CR (%) | TR (%) | Traj. Time (s) | QP infeas. (%) | Σβ | "
-                  "ΔR (m) |", "|---|---|" + "---:|" * len(metrics)]
+        lines += [
+            f"{model.replace('_', ' ')}:",
+            "",
+            "| variant | method, options | SR (%) | CR (%) | TR (%) | Traj. Time (s) | QP infeas. (%) | Σβ | ΔR (m) |",
+            "|---|---|" + "---:|" * len(metrics),
+        ]
         for c in cells:
             summary = results[c.id]["summary"]
             method, options = ABLATIONS[c.variant]
@@ -229,8 +284,11 @@ def ablation_table(store: ResultStore, budget: Budget) -> str:
             values = []
             for metric in metrics:
                 entry = summary.get(metric)
-                values.append("–" if not entry or entry["mean"] is None else
-                              f"{entry['mean']:.{_digits(metric)}f} ± {entry['std']:.{_digits(metric)}f}")
+                values.append(
+                    "–"
+                    if not entry or entry["mean"] is None
+                    else f"{entry['mean']:.{_digits(metric)}f} ± {entry['std']:.{_digits(metric)}f}"
+                )
             lines.append(f"| {c.variant} | {described} | " + " | ".join(values) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -246,8 +304,10 @@ SUCCESS_CURVE = "/episode/success_rate"
 def _smoothed(points: list[list[float]]) -> list[tuple[float, float]]:
     """(M steps, trailing mean over :data:`CURVE_SMOOTHING` iterations) of a curve [[step, value]]."""
     values = [v for _, v in points]
-    return [(step / 1e6, sum(values[max(0, i + 1 - CURVE_SMOOTHING):i + 1]) / min(i + 1, CURVE_SMOOTHING))
-            for i, (step, _) in enumerate(points)]
+    return [
+        (step / 1e6, sum(values[max(0, i + 1 - CURVE_SMOOTHING) : i + 1]) / min(i + 1, CURVE_SMOOTHING))
+        for i, (step, _) in enumerate(points)
+    ]
 
 
 def _options(train_spec: dict[str, Any]) -> dict[str, Any]:
@@ -261,23 +321,44 @@ def budget_runs(store: ResultStore, budget: Budget) -> list[dict[str, Any]]:
     trains, tunes, evals = store.results("train"), store.results("tune"), store.results("eval")
     runs = []
     methods = [row.method for row in ROWS if row.learned]
-    cells = sorted((c for c in all_cells(budget, EXPERIMENTS) if c.kind == "train"),
-                   key=lambda c: (ROBOT_MODELS.index(c.robot_model), methods.index(c.method), c.seed))
+    cells = sorted(
+        (c for c in all_cells(budget, EXPERIMENTS) if c.kind == "train"),
+        key=lambda c: (ROBOT_MODELS.index(c.robot_model), methods.index(c.method), c.seed),
+    )
     for cell in cells:
         result = trains.get(cell.id)
         if result is None or SUCCESS_CURVE not in (result.get("curves") or {}):
             continue
-        trial = next((t for t in tunes.values() if t["spec"]["train"]["method"] == cell.method
-                      and t["spec"]["train"]["robot_model"] == cell.robot_model
-                      and _options(t["spec"]["train"]) == _options(result["spec"]["train"])), None)
-        own = {case: evals.get(Cell("eval", cell.robot_model, row=cell.method, case=case, seed=cell.seed).id)
-               for case in ("default", VALIDATION_CASE)}
+        trial = next(
+            (
+                t
+                for t in tunes.values()
+                if t["spec"]["train"]["method"] == cell.method
+                and t["spec"]["train"]["robot_model"] == cell.robot_model
+                and _options(t["spec"]["train"]) == _options(result["spec"]["train"])
+            ),
+            None,
+        )
+        own = {
+            case: evals.get(Cell("eval", cell.robot_model, row=cell.method, case=case, seed=cell.seed).id)
+            for case in ("default", VALIDATION_CASE)
+        }
         sr = {case: r and r["summary"]["success_rate"]["mean"] for case, r in own.items()}
-        runs.append({"cell": cell, "curve": _smoothed(result["curves"][SUCCESS_CURVE]),
-                     "trial": trial and {"cell": trial["cell"], "seed": trial["spec"]["train"]["seed"],
-                                         "curve": _smoothed(trial["curves"][SUCCESS_CURVE]),
-                                         "validation_sr": trial["summary"]["success_rate"]["mean"]},
-                     "sr": sr["default"], "validation_sr": sr[VALIDATION_CASE]})
+        runs.append(
+            {
+                "cell": cell,
+                "curve": _smoothed(result["curves"][SUCCESS_CURVE]),
+                "trial": trial
+                and {
+                    "cell": trial["cell"],
+                    "seed": trial["spec"]["train"]["seed"],
+                    "curve": _smoothed(trial["curves"][SUCCESS_CURVE]),
+                    "validation_sr": trial["summary"]["success_rate"]["mean"],
+                },
+                "sr": sr["default"],
+                "validation_sr": sr[VALIDATION_CASE],
+            }
+        )
     return runs
 
 
@@ -287,13 +368,17 @@ def budget_section(store: ResultStore, budget: Budget, path: str) -> list[str]:
     runs = budget_runs(store, budget)
     if not runs:
         return ["No training cell has run yet.", ""]
-    lines = [f"![training curves]({os.path.basename(path)}) Training-episode SR (%, the stochastic policy on "
-             f"training crowds, mean over the last {CURVE_SMOOTHING} iterations) of every training cell; dashed, the "
-             "tuning trial with the same options, which for seed 0 is the same run stopped early. A policy is "
-             "the run's last iteration, whichever budget. Validation SR: the tuning trial's policy and the "
-             "cell's final one on the same episodes (the validation seeds); for seed 0, one run at two budgets.",
-             "", "| training cell | trial's validation SR | final policy's validation SR | curve at the trial's end | "
-             "curve peak (at M steps) | curve at the end | SR (protocol) |", "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"![training curves]({os.path.basename(path)}) Training-episode SR (%, the stochastic policy on "
+        f"training crowds, mean over the last {CURVE_SMOOTHING} iterations) of every training cell; dashed, the "
+        "tuning trial with the same options, which for seed 0 is the same run stopped early. A policy is "
+        "the run's last iteration, whichever budget. Validation SR: the tuning trial's policy and the "
+        "cell's final one on the same episodes (the validation seeds); for seed 0, one run at two budgets.",
+        "",
+        "| training cell | trial's validation SR | final policy's validation SR | curve at the trial's end | "
+        "curve peak (at M steps) | curve at the end | SR (protocol) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     number = lambda value: "–" if value is None else f"{value:.1f}"  # noqa: E731
     for run in runs:
         curve, trial = run["curve"], run["trial"]
@@ -302,9 +387,11 @@ def budget_section(store: ResultStore, budget: Budget, path: str) -> list[str]:
         if trial is not None:
             trial_end = trial["curve"][-1][0]
             at_trial = f"{min(curve, key=lambda point: abs(point[0] - trial_end))[1]:.1f}"
-        lines.append(f"| {run['cell'].id} | {number(trial and trial['validation_sr'])} | "
-                     f"{number(run['validation_sr'])} | {at_trial} | {peak[1]:.1f} ({peak[0]:.1f}) | "
-                     f"{curve[-1][1]:.1f} | {number(run['sr'])} |")
+        lines.append(
+            f"| {run['cell'].id} | {number(trial and trial['validation_sr'])} | "
+            f"{number(run['validation_sr'])} | {at_trial} | {peak[1]:.1f} ({peak[0]:.1f}) | "
+            f"{curve[-1][1]:.1f} | {number(run['sr'])} |"
+        )
     plot_budget(runs, path)
     return [*lines, ""]
 
@@ -320,7 +407,7 @@ def plot_budget(runs: list[dict[str, Any]], path: str) -> None:
     columns = min(len(panels), 5)
     rows = math.ceil(len(panels) / columns)
     fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), sharey=True, squeeze=False)
-    for ax in axes.flat[len(panels):]:
+    for ax in axes.flat[len(panels) :]:
         ax.axis("off")
     for ax, (model, method) in zip(axes.flat, panels):
         for run in (r for r in runs if (r["cell"].robot_model, r["cell"].method) == (model, method)):
@@ -346,9 +433,13 @@ def runtime_section(root: str) -> list[str]:
     with open(path) as f:
         data = json.load(f)
     methods = list(data["us_per_robot_step"])
-    lines = [f"![CVaR runtime](runtime.png) µs per robot-step to build the CVaR-BF rows, batch {data['batch']}, "
-             f"{data['threads']} thread(s). The paper: {RUNTIME_FIGURE_CLAIM}.", "",
-             "| obstacles | " + " | ".join(methods) + " |", "|---:|" + "---:|" * len(methods)]
+    lines = [
+        f"![CVaR runtime](runtime.png) µs per robot-step to build the CVaR-BF rows, batch {data['batch']}, "
+        f"{data['threads']} thread(s). The paper: {RUNTIME_FIGURE_CLAIM}.",
+        "",
+        "| obstacles | " + " | ".join(methods) + " |",
+        "|---:|" + "---:|" * len(methods),
+    ]
     for i, k in enumerate(data["obstacles"]):
         lines.append(f"| {k} | " + " | ".join(f"{data['us_per_robot_step'][m][i]:.2f}" for m in methods) + " |")
     return [*lines, ""]
@@ -387,7 +478,8 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
             if cell.kind != "train":  # a short run's evaluation: validation seeds (tune) or the protocol's
                 seeds = budget.validation_seeds if cell.kind == "tune" else budget.eval_seeds
                 measured.setdefault(("eval episode", cell.method, cell.robot_model), []).append(
-                    result["eval_wall_seconds"] / (seeds * budget.eval_episodes))
+                    result["eval_wall_seconds"] / (seeds * budget.eval_episodes)
+                )
         for key in keys if value is not None else ():
             measured.setdefault(key, []).append(value)
 
@@ -399,8 +491,11 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
 
     def training(method: str, robot_model: str, iterations: int) -> float | None:
         # a method's training runs use its chosen trial's options: their speed first, else its short runs'
-        speed = mean(("train steps/s", method, robot_model), ("steps/s", method, robot_model),
-                     ("steps/s", ABLATED_METHOD, robot_model))
+        speed = mean(
+            ("train steps/s", method, robot_model),
+            ("steps/s", method, robot_model),
+            ("steps/s", ABLATED_METHOD, robot_model),
+        )
         return None if speed is None else iterations * budget.num_envs * budget.steps_per_env / speed
 
     def estimate(cell: Cell) -> float | None:
@@ -409,19 +504,21 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
         if cell.kind in ("tune", "ablate"):
             seeds = budget.validation_seeds if cell.kind == "tune" else budget.eval_seeds
             train = training(cell.method, cell.robot_model, budget.tune_iterations)
-            episode = mean(("eval episode", cell.method, cell.robot_model),
-                           ("eval episode", ABLATED_METHOD, cell.robot_model))
+            episode = mean(
+                ("eval episode", cell.method, cell.robot_model), ("eval episode", ABLATED_METHOD, cell.robot_model)
+            )
             return None if train is None or episode is None else train + episode * seeds * budget.eval_episodes
         row = ROW_BY_NAME[cell.row]
         episode = mean(("eval episode", row.method, cell.robot_model)) if row.learned else None
-        return mean(("eval", cell.row, cell.robot_model)) or (
-            episode * budget.eval_seeds * budget.eval_episodes if episode else None) or mean(
-            ("eval", cell.robot_model))
+        return (
+            mean(("eval", cell.row, cell.robot_model))
+            or (episode * budget.eval_seeds * budget.eval_episodes if episode else None)
+            or mean(("eval", cell.robot_model))
+        )
 
     table: dict[str, dict[str, float]] = {}
     for cell in cells:
-        entry = table.setdefault(cell.kind, {"done": 0, "left": 0, "hours_done": 0.0, "hours_left": 0.0,
-                                             "unknown": 0})
+        entry = table.setdefault(cell.kind, {"done": 0, "left": 0, "hours_done": 0.0, "hours_left": 0.0, "unknown": 0})
         result = results[cell.kind].get(cell.id)
         if result is not None:
             entry["done"] += 1
@@ -437,25 +534,39 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
 def compute_section(store: ResultStore, budget: Budget) -> list[str]:
     """Markdown of :func:`compute_estimate`, and one proposed-method training run's wall-clock."""
     table = compute_estimate(store, budget)
-    lines = ["Wall-clock on this machine's CPU, each cell on one thread with a second sweep beside it (two "
-             "sweeps use its two cores). Cells left are estimated from the finished ones "
-             "(`report.compute_estimate`).", "",
-             "| cells | done | hours done | left | hours left (estimate) |", "|---|---:|---:|---:|---:|"]
+    lines = [
+        "Wall-clock on this machine's CPU, each cell on one thread with a second sweep beside it (two "
+        "sweeps use its two cores). Cells left are estimated from the finished ones "
+        "(`report.compute_estimate`).",
+        "",
+        "| cells | done | hours done | left | hours left (estimate) |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for kind, entry in table.items():
         unknown = f" (+{entry['unknown']} not estimable yet)" if entry["unknown"] else ""
-        lines.append(f"| {kind} | {entry['done']} | {entry['hours_done']:.1f} | {entry['left']} | "
-                     f"{entry['hours_left']:.1f}{unknown} |")
+        lines.append(
+            f"| {kind} | {entry['done']} | {entry['hours_done']:.1f} | {entry['left']} | "
+            f"{entry['hours_left']:.1f}{unknown} |"
+        )
     done = sum(e["hours_done"] for e in table.values())
     left = sum(e["hours_left"] for e in table.values())
-    lines += ["", f"The whole sweep: {done + left:.0f} core-hours ({done:.0f} done), about {(done + left) / 2:.0f} "
-              "hours with two sweeps side by side."]
+    lines += [
+        "",
+        f"The whole sweep: {done + left:.0f} core-hours ({done:.0f} done), about {(done + left) / 2:.0f} "
+        "hours with two sweeps side by side.",
+    ]
     trains = store.results("train")
-    proposed = [cell_seconds(c, trains[c.id]) for c in all_cells(budget, EXPERIMENTS)
-                if c.kind == "train" and c.method == ABLATED_METHOD and c.id in trains]
+    proposed = [
+        cell_seconds(c, trains[c.id])
+        for c in all_cells(budget, EXPERIMENTS)
+        if c.kind == "train" and c.method == ABLATED_METHOD and c.id in trains
+    ]
     proposed = [s for s in proposed if s is not None]
     if proposed:
-        lines.append(f"One proposed-method training run ({budget.env_steps / 1e6:.1f} M steps): "
-                     f"{sum(proposed) / len(proposed) / 60:.0f} min (mean of {len(proposed)}).")
+        lines.append(
+            f"One proposed-method training run ({budget.env_steps / 1e6:.1f} M steps): "
+            f"{sum(proposed) / len(proposed) / 60:.0f} min (mean of {len(proposed)})."
+        )
     return [*lines, ""]
 
 
@@ -474,9 +585,14 @@ def not_current_section(store: ResultStore, budget: Budget) -> list[str]:
                 lines.append(f"* `{cell.id}` ({state})")
     if not lines:
         return ["None: every training, tuning and ablation result is what the sweep runs now.", ""]
-    return ["These results were made with settings the sweep no longer uses (`python scripts/reproduce.py --list` "
-            "says why; `--redo` re-makes them). The tables evaluate the policies they shipped, so a learned row "
-            "may mix policies made with old and new settings until they are re-made:", "", *lines, ""]
+    return [
+        "These results were made with settings the sweep no longer uses (`python scripts/reproduce.py --list` "
+        "says why; `--redo` re-makes them). The tables evaluate the policies they shipped, so a learned row "
+        "may mix policies made with old and new settings until they are re-made:",
+        "",
+        *lines,
+        "",
+    ]
 
 
 def write_report(store: ResultStore, budget: Budget) -> list[str]:
@@ -493,61 +609,67 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
     commits = sorted({r["provenance"]["commit"] or "?" for r in [*done.values(), *trains.values()]})
     density_lines = []
     for model in ROBOT_MODELS:
-        density_lines += [f"{model.replace('_', ' ')}:", "",
-                          "| method | " + " | ".join(str(n) for n in DENSITIES) + " |",
-                          "|---|" + "---:|" * len(DENSITIES)]
+        density_lines += [
+            f"{model.replace('_', ' ')}:",
+            "",
+            "| method | " + " | ".join(str(n) for n in DENSITIES) + " |",
+            "|---|" + "---:|" * len(DENSITIES),
+        ]
         for name, values in curves[model].items():
-            density_lines.append(f"| {ROW_BY_NAME[name].label} | "
-                                 + " | ".join("–" if v is None else f"{v:.1f}" for v in values) + " |")
+            density_lines.append(
+                f"| {ROW_BY_NAME[name].label} | " + " | ".join("–" if v is None else f"{v:.1f}" for v in values) + " |"
+            )
         density_lines.append("")
-    text = "\n".join([
-        "# Reproduction of the paper's evaluation",
-        "",
-        f"Budget `{budget.name}`: {budget.description} ({budget.env_steps:,} environment steps per training run, "
-        f"{budget.eval_seeds} runs x {budget.eval_episodes} episodes per cell, evaluation seeds from 1000). "
-        f"{len(done)} evaluation and {len(trains)} training cells done. Made by `python scripts/reproduce.py"
-        f"{'' if budget.name == 'full' else ' --budget ' + budget.name}` at commit(s) {', '.join(commits) or '–'}; "
-        "each cell's JSON under `cells/` records its command, commit and date.",
-        "",
-        "Each entry: ours as mean ± std over evaluation runs (learned rows: [std over training seeds, number of "
-        "seeds]), the paper's mean in parentheses. SR, CR in %, Traj. Time in s, Min. Dist. in m; Avg. Ret. is "
-        "the discounted return in the reward scale of the authors' code (`reward_set=paper_code`, as the paper's "
-        "column), whatever reward a policy was trained with.",
-        "",
-        "## Table I: every method, 20 pedestrians",
-        "",
-        t1,
-        "## Table II: out-of-distribution cases, single integrator",
-        "",
-        t2,
-        "## SR versus crowd density",
-        "",
-        f"![SR versus pedestrians](density.png) The paper: {DENSITY_FIGURE_CLAIM}.",
-        "",
-        *density_lines,
-        "## CVaR runtime",
-        "",
-        *runtime_section(store.root),
-        "## Cells made with other settings",
-        "",
-        *not_current_section(store, budget),
-        "## Cells that could not run",
-        "",
-        *([f"* `{cell}`: {error}" for cell, error in store.failures().items()] or ["None."]),
-        "",
-        "## Tuning trials",
-        "",
-        tuning_table(store, budget),
-        "## Training budget",
-        "",
-        *budget_section(store, budget, training_curves),
-        "## Ablations of the proposed method",
-        "",
-        ablation_table(store, budget),
-        "## Compute",
-        "",
-        *compute_section(store, budget),
-    ])
+    text = "\n".join(
+        [
+            "# Reproduction of the paper's evaluation",
+            "",
+            f"Budget `{budget.name}`: {budget.description} ({budget.env_steps:,} environment steps per training run, "
+            f"{budget.eval_seeds} runs x {budget.eval_episodes} episodes per cell, evaluation seeds from 1000). "
+            f"{len(done)} evaluation and {len(trains)} training cells done. Made by `python scripts/reproduce.py"
+            f"{'' if budget.name == 'full' else ' --budget ' + budget.name}` at commit(s) {', '.join(commits) or '–'}; "
+            "each cell's JSON under `cells/` records its command, commit and date.",
+            "",
+            "Each entry: ours as mean ± std over evaluation runs (learned rows: [std over training seeds, number of "
+            "seeds]), the paper's mean in parentheses. SR, CR in %, Traj. Time in s, Min. Dist. in m; Avg. Ret. is "
+            "the discounted return in the reward scale of the authors' code (`reward_set=paper_code`, as the paper's "
+            "column), whatever reward a policy was trained with.",
+            "",
+            "## Table I: every method, 20 pedestrians",
+            "",
+            t1,
+            "## Table II: out-of-distribution cases, single integrator",
+            "",
+            t2,
+            "## SR versus crowd density",
+            "",
+            f"![SR versus pedestrians](density.png) The paper: {DENSITY_FIGURE_CLAIM}.",
+            "",
+            *density_lines,
+            "## CVaR runtime",
+            "",
+            *runtime_section(store.root),
+            "## Cells made with other settings",
+            "",
+            *not_current_section(store, budget),
+            "## Cells that could not run",
+            "",
+            *([f"* `{cell}`: {error}" for cell, error in store.failures().items()] or ["None."]),
+            "",
+            "## Tuning trials",
+            "",
+            tuning_table(store, budget),
+            "## Training budget",
+            "",
+            *budget_section(store, budget, training_curves),
+            "## Ablations of the proposed method",
+            "",
+            ablation_table(store, budget),
+            "## Compute",
+            "",
+            *compute_section(store, budget),
+        ]
+    )
     paths = [os.path.join(store.root, name) for name in ("README.md", "results.json", "density.png")]
     write_text_file(text, paths[0])
     write_json_file({"budget": budget.name, "table_i": d1, "table_ii": d2, "density": curves}, paths[1], indent=1)

@@ -93,15 +93,22 @@ def _tuned_method(cell: Cell) -> str | None:
     return None
 
 
-def train_options(cell: Cell, budget: Budget, runs_root: str | None = None,
-                  store: ResultStore | None = None) -> dict[str, Any]:
+def train_options(
+    cell: Cell, budget: Budget, runs_root: str | None = None, store: ResultStore | None = None
+) -> dict[str, Any]:
     """``scripts/train.py`` options (flag name -> value) of a train, tune or ablate cell; with
     ``runs_root``, the predictor path of the methods that need one. A train cell's options include
     its method's chosen tuning trial, an ablate cell's the proposed method's and then its variant's,
     read from ``store`` (:func:`chosen_options`; an error before the tuning has run)."""
-    base = {"method": cell.method, "robot_model": cell.robot_model, "seed": cell.seed,
-            "num_envs": budget.num_envs, "steps_per_env": budget.steps_per_env, **COMMON_TRAIN_OPTIONS,
-            **TRAIN_WORLD_OPTIONS[cell.robot_model]}
+    base = {
+        "method": cell.method,
+        "robot_model": cell.robot_model,
+        "seed": cell.seed,
+        "num_envs": budget.num_envs,
+        "steps_per_env": budget.steps_per_env,
+        **COMMON_TRAIN_OPTIONS,
+        **TRAIN_WORLD_OPTIONS[cell.robot_model],
+    }
     if runs_root is not None and cell.method in NEEDS_PREDICTOR:
         base["predictor"] = predictor_path(runs_root)
     if cell.kind == "tune":
@@ -110,8 +117,10 @@ def train_options(cell: Cell, budget: Budget, runs_root: str | None = None,
     tuned = _tuned_method(cell)
     chosen = None if store is None else chosen_options(tuned, cell.robot_model, budget, store)
     if chosen is None:
-        raise LookupError(f"{cell.id} trains with {tuned}'s best tuning trial: run "
-                          f"{', '.join(tuning_ids(tuned, cell.robot_model))} first")
+        raise LookupError(
+            f"{cell.id} trains with {tuned}'s best tuning trial: run "
+            f"{', '.join(tuning_ids(tuned, cell.robot_model))} first"
+        )
     if cell.kind == "ablate":
         return {**base, "iterations": budget.tune_iterations, **chosen, **ABLATIONS[cell.variant][1]}
     return {**base, "iterations": budget.iterations, **chosen}
@@ -149,14 +158,25 @@ def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[s
         return {"budget": budget.name, "train": train_options(cell, budget, store=store)}
     if cell.kind in ("tune", "ablate"):
         seeds, first = _evaluation_seeds(cell, budget)
-        return {"budget": budget.name, "train": train_options(cell, budget, store=store), "seeds": seeds,
-                "episodes": budget.eval_episodes, "first_seed": first}
+        return {
+            "budget": budget.name,
+            "train": train_options(cell, budget, store=store),
+            "seeds": seeds,
+            "episodes": budget.eval_episodes,
+            "first_seed": first,
+        }
     seeds, first = _evaluation_seeds(cell, budget)
-    return {"budget": budget.name, "row": cell.row, "world": eval_world(cell), "seeds": seeds,
-            "episodes": budget.eval_episodes, "first_seed": first,
-            **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {}),
-            **({"policy_sha256": policy_digest(cell, store)} if cell.seed is not None and store is not None else {}),
-            **({"policy_options": DIAGNOSTIC_CASES[cell.case][1]} if cell.case in DIAGNOSTIC_CASES else {})}
+    return {
+        "budget": budget.name,
+        "row": cell.row,
+        "world": eval_world(cell),
+        "seeds": seeds,
+        "episodes": budget.eval_episodes,
+        "first_seed": first,
+        **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {}),
+        **({"policy_sha256": policy_digest(cell, store)} if cell.seed is not None and store is not None else {}),
+        **({"policy_options": DIAGNOSTIC_CASES[cell.case][1]} if cell.case in DIAGNOSTIC_CASES else {}),
+    }
 
 
 def policy_digest(cell: Cell, store: ResultStore) -> str | None:
@@ -234,15 +254,21 @@ class Progress:
 
     def eta(self, remaining: dict[str, int], budget: Budget) -> float:
         short_run = budget.tune_iterations * budget.num_envs * budget.steps_per_env / 12_000
-        guess = {"train": budget.env_steps / 12_000, "eval": 0.08 * budget.eval_seeds * budget.eval_episodes,
-                 "tune": short_run + 0.08 * budget.validation_seeds * budget.eval_episodes,
-                 "ablate": short_run + 0.08 * budget.eval_seeds * budget.eval_episodes}
-        return sum(n * (sum(self.seconds[k]) / len(self.seconds[k]) if self.seconds[k] else guess[k])
-                   for k, n in remaining.items())
+        guess = {
+            "train": budget.env_steps / 12_000,
+            "eval": 0.08 * budget.eval_seeds * budget.eval_episodes,
+            "tune": short_run + 0.08 * budget.validation_seeds * budget.eval_episodes,
+            "ablate": short_run + 0.08 * budget.eval_seeds * budget.eval_episodes,
+        }
+        return sum(
+            n * (sum(self.seconds[k]) / len(self.seconds[k]) if self.seconds[k] else guess[k])
+            for k, n in remaining.items()
+        )
 
 
-def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None,
-              store: ResultStore | None = None) -> dict[str, Any]:
+def train_run(
+    cell: Cell, budget: Budget, runs_root: str, threads: int | None, store: ResultStore | None = None
+) -> dict[str, Any]:
     """Train (or resume) the run of a train or tune cell in ``runs_root/<cell id>`` through
     ``marl-crowd train``; returns what the run was (its directory, steps, speed, curves)."""
     from marl_crowd import training
@@ -251,8 +277,11 @@ def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None,
     run_dir = os.path.join(runs_root, cell.id)
     options = train_options(cell, budget, runs_root, store)
     if "predictor" in options and not os.path.isfile(options["predictor"]):
-        _run_logged([*PREDICTOR_COMMAND, "--out", options["predictor"]],
-                    options["predictor"][: -len(".pt")] + ".log", "the learned trajectory predictor")
+        _run_logged(
+            [*PREDICTOR_COMMAND, "--out", options["predictor"]],
+            options["predictor"][: -len(".pt")] + ".log",
+            "the learned trajectory predictor",
+        )
     command = list(TRAIN_COMMAND)
     done_iterations = 0
     if os.path.isdir(run_dir) and training.checkpoints(run_dir):
@@ -272,14 +301,22 @@ def train_run(cell: Cell, budget: Budget, runs_root: str, threads: int | None,
         _run_logged(command, run_dir + ".log", cell.id)
     elapsed = time.perf_counter() - start
     steps = remaining * budget.num_envs * budget.steps_per_env
-    tags = ("/episode/success_rate", "/episode/collision_rate", "/episode/discounted_return", "/safety/beta",
-            "/safety/delta_r")
+    tags = (
+        "/episode/success_rate",
+        "/episode/collision_rate",
+        "/episode/discounted_return",
+        "/safety/beta",
+        "/safety/delta_r",
+    )
     curves = {tag: curve(run_dir, tag) for tag in tags}
-    return {"run_dir": os.path.relpath(run_dir, work_root()),
-            "env_steps": options["iterations"] * budget.num_envs * budget.steps_per_env,
-            "wall_seconds_this_call": elapsed, "resumed_from_iteration": done_iterations,
-            "env_steps_per_second": steps / elapsed if steps and elapsed > 0 else None,
-            "curves": {tag: values for tag, values in curves.items() if values}}
+    return {
+        "run_dir": os.path.relpath(run_dir, work_root()),
+        "env_steps": options["iterations"] * budget.num_envs * budget.steps_per_env,
+        "wall_seconds_this_call": elapsed,
+        "resumed_from_iteration": done_iterations,
+        "env_steps_per_second": steps / elapsed if steps and elapsed > 0 else None,
+        "curves": {tag: values for tag, values in curves.items() if values},
+    }
 
 
 #: Options a resumed run may differ in: the total is the cell's, the predictor's path the checkout's.
@@ -301,8 +338,9 @@ def check_resumable(run_dir: str, options: dict[str, Any]) -> None:
         if key not in RESUME_IGNORED_OPTIONS and (there is missing or jsonable(there) != jsonable(value)):
             differ.append(f"{key} {'not given' if there is missing else repr(there)} there, {value!r} here")
     if differ:
-        raise ValueError(f"{run_dir} holds a run with other settings ({'; '.join(differ)}); move it away to "
-                         "train this cell afresh")
+        raise ValueError(
+            f"{run_dir} holds a run with other settings ({'; '.join(differ)}); move it away to train this cell afresh"
+        )
 
 
 def _flags(options: dict[str, Any]) -> list[str]:
@@ -343,11 +381,22 @@ def run_short(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, th
     result = train_run(cell, budget, runs_root, threads, store)
     seeds, first_seed = _evaluation_seeds(cell, budget)
     start = time.perf_counter()
-    evaluation = evaluate(os.path.join(runs_root, cell.id, "policy.pt"), seeds=seeds, episodes=budget.eval_episodes,
-                          first_seed=first_seed, robot_model=cell.robot_model, **EVAL_OPTIONS)
+    evaluation = evaluate(
+        os.path.join(runs_root, cell.id, "policy.pt"),
+        seeds=seeds,
+        episodes=budget.eval_episodes,
+        first_seed=first_seed,
+        robot_model=cell.robot_model,
+        **EVAL_OPTIONS,
+    )
     options = trials(cell.method)[cell.trial] if cell.kind == "tune" else ABLATIONS[cell.variant][1]
-    return {**result, ("trial" if cell.kind == "tune" else "options"): options, "summary": evaluation["summary"],
-            "runs": evaluation["runs"], "eval_wall_seconds": time.perf_counter() - start}
+    return {
+        **result,
+        ("trial" if cell.kind == "tune" else "options"): options,
+        "summary": evaluation["summary"],
+        "runs": evaluation["runs"],
+        "eval_wall_seconds": time.perf_counter() - start,
+    }
 
 
 def _run_logged(command: list[str], log_path: str, what: str) -> None:
@@ -378,10 +427,16 @@ def run_eval(cell: Cell, budget: Budget, store: ResultStore) -> dict[str, Any]:
 
     start = time.perf_counter()
     seeds, first_seed = _evaluation_seeds(cell, budget)
-    result = evaluate(controller_name(cell, store), seeds=seeds, episodes=budget.eval_episodes,
-                      first_seed=first_seed, **eval_world(cell))
-    result["controller"] = os.path.relpath(result["controller"], store.root) if cell.seed is not None \
-        else result["controller"]
+    result = evaluate(
+        controller_name(cell, store),
+        seeds=seeds,
+        episodes=budget.eval_episodes,
+        first_seed=first_seed,
+        **eval_world(cell),
+    )
+    result["controller"] = (
+        os.path.relpath(result["controller"], store.root) if cell.seed is not None else result["controller"]
+    )
     result["wall_seconds"] = time.perf_counter() - start
     return result
 
@@ -398,10 +453,15 @@ def provenance() -> dict[str, Any]:
         except (OSError, subprocess.CalledProcessError):
             return None
 
-    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
-            "date": time.strftime("%Y-%m-%d %H:%M:%S"), "torch": torch.__version__, "python": sys.version.split()[0],
-            "cpu": cpu_numerics(),
-            "command": " ".join([os.path.basename(sys.argv[0]), *map(portable_path, sys.argv[1:])])}
+    return {
+        "commit": git("rev-parse", "HEAD"),
+        "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "torch": torch.__version__,
+        "python": sys.version.split()[0],
+        "cpu": cpu_numerics(),
+        "command": " ".join([os.path.basename(sys.argv[0]), *map(portable_path, sys.argv[1:])]),
+    }
 
 
 def cpu_numerics() -> str:
@@ -433,22 +493,35 @@ def portable_path(arg: str) -> str:
     return arg
 
 
-def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: str, redo: bool = False,
-              stop_after: float | None = None, threads: int | None = None, on_result=None) -> Progress:
+def run_cells(
+    cells: list[Cell],
+    budget: Budget,
+    store: ResultStore,
+    runs_root: str,
+    redo: bool = False,
+    stop_after: float | None = None,
+    threads: int | None = None,
+    on_result=None,
+) -> Progress:
     """Run every cell of ``cells`` that is not done (``redo``: stale ones too), in order,
     printing a line per cell with the ETA. Stops starting cells after ``stop_after`` seconds.
     ``on_result()`` is called after each finished cell (e.g. to rewrite the report)."""
     todo = []
     for cell in cells:
         state = status(cell, budget, store)
-        if state == "todo" or (state in ("stale", "failed") and redo) or (state == "blocked" and any(
-                c.id in cell.needs for c in todo)):
+        if (
+            state == "todo"
+            or (state in ("stale", "failed") and redo)
+            or (state == "blocked" and any(c.id in cell.needs for c in todo))
+        ):
             todo.append(cell)
         elif state == "stale":
             print(f"skip {cell.id}: its saved result was made with other settings (--redo replaces it)")
         elif state == "failed":
-            print(f"skip {cell.id}: it failed before ({store.failure(cell, spec(cell, budget, store))}; "
-                  "--redo retries it)")
+            print(
+                f"skip {cell.id}: it failed before ({store.failure(cell, spec(cell, budget, store))}; "
+                "--redo retries it)"
+            )
     progress, start = Progress(len(todo)), time.perf_counter()
     for i, cell in enumerate(todo):
         if stop_after is not None and time.perf_counter() - start > stop_after:
@@ -480,7 +553,7 @@ def run_cells(cells: list[Cell], budget: Budget, store: ResultStore, runs_root: 
             store.release(cell)
         progress.done += 1
         progress.seconds[cell.kind].append(elapsed)
-        left = {kind: sum(c.kind == kind for c in todo[i + 1:]) for kind in CELL_KINDS}
+        left = {kind: sum(c.kind == kind for c in todo[i + 1 :]) for kind in CELL_KINDS}
         summary = ""
         if cell.kind != "train":
             sr = result["summary"]["success_rate"]

@@ -72,8 +72,7 @@ class ResultStore:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         # NaN stays a bare token here (unlike metrics.json): the committed cells hold it, and their
         # readers (report.aggregate, the re-evaluation test) take an undefined metric as a float NaN
-        write_text_file(json.dumps({"cell": cell.id, "spec": jsonable(spec), **result}, indent=1, allow_nan=True),
-                        path)
+        write_text_file(json.dumps({"cell": cell.id, "spec": jsonable(spec), **result}, indent=1, allow_nan=True), path)
         if os.path.exists(self.failure_path(cell)):
             os.remove(self.failure_path(cell))
         return path

@@ -60,8 +60,11 @@ def policy_files(folder: str) -> list[str]:
     found = []
     for root, folders, files in os.walk(folder):
         folders.sort()
-        found += [os.path.join(root, name) for name in sorted(files)
-                  if name.endswith(".pt") and not CHECKPOINT_NAME.fullmatch(name)]
+        found += [
+            os.path.join(root, name)
+            for name in sorted(files)
+            if name.endswith(".pt") and not CHECKPOINT_NAME.fullmatch(name)
+        ]
     return found
 
 
@@ -76,9 +79,16 @@ class ViewerAccess:
     overwrite: bool = False
 
     @classmethod
-    def build(cls, controller: str, pedestrian_policy: object = None, offer: Iterable[str] = (),
-              policy_dir: str | None = None, out_dir: str = DEFAULT_OUT_DIR, replays: Iterable[str] = (),
-              overwrite: bool = False) -> "ViewerAccess":
+    def build(
+        cls,
+        controller: str,
+        pedestrian_policy: object = None,
+        offer: Iterable[str] = (),
+        policy_dir: str | None = None,
+        out_dir: str = DEFAULT_OUT_DIR,
+        replays: Iterable[str] = (),
+        overwrite: bool = False,
+    ) -> "ViewerAccess":
         """The registered controllers, ``controller`` (the live one), ``offer`` and the policy files
         under ``policy_dir``; the registered pedestrian policies and ``pedestrian_policy`` (the
         world's own, when it is a name or a checkpoint path); recordings in ``out_dir`` and ``replays``."""
@@ -86,20 +96,27 @@ class ViewerAccess:
             raise NotADirectoryError(f"--out-dir {out_dir} is a file, not a folder")
         files = policy_files(policy_dir) if policy_dir is not None else []
         own = [pedestrian_policy] if isinstance(pedestrian_policy, str) else []
-        return cls(controllers=unique([*CONTROLLERS, controller, *offer, *files]),
-                   pedestrian_policies=unique([*PEDESTRIAN_POLICIES, *own]), out_dir=out_dir,
-                   replays=unique(replays), overwrite=overwrite)
+        return cls(
+            controllers=unique([*CONTROLLERS, controller, *offer, *files]),
+            pedestrian_policies=unique([*PEDESTRIAN_POLICIES, *own]),
+            out_dir=out_dir,
+            replays=unique(replays),
+            overwrite=overwrite,
+        )
 
     def controller(self, name: object) -> str:
         if name not in self.controllers:
-            raise Refused(f"{_quoted(name)} is not a controller this viewer offers (its command line sets them: "
-                          "--controller, --offer, --policy-dir)")
+            raise Refused(
+                f"{_quoted(name)} is not a controller this viewer offers (its command line sets them: "
+                "--controller, --offer, --policy-dir)"
+            )
         return str(name)
 
     def pedestrian_policy(self, name: object) -> str:
         if name not in self.pedestrian_policies:
-            raise Refused(f"{_quoted(name)} is not a pedestrian policy this viewer offers: "
-                          f"{', '.join(self.pedestrian_policies)}")
+            raise Refused(
+                f"{_quoted(name)} is not a pedestrian policy this viewer offers: {', '.join(self.pedestrian_policies)}"
+            )
         return str(name)
 
     @staticmethod
@@ -112,8 +129,10 @@ class ViewerAccess:
         """Where the recording ``name`` is saved: ``out_dir/name`` (``.npz`` appended if missing)."""
         name = name.strip()
         if not RECORDING_NAME.fullmatch(name):
-            raise Refused(f"{_quoted(name)} is not a recording name: use up to 100 letters, digits, '.', '_' or "
-                          f"'-', starting with a letter or digit (no folders: recordings go to {self.out_dir})")
+            raise Refused(
+                f"{_quoted(name)} is not a recording name: use up to 100 letters, digits, '.', '_' or "
+                f"'-', starting with a letter or digit (no folders: recordings go to {self.out_dir})"
+            )
         if not name.endswith(RECORDING_SUFFIX):
             name += RECORDING_SUFFIX
         return os.path.join(self.out_dir, name)
@@ -124,8 +143,13 @@ class ViewerAccess:
             names = os.listdir(self.out_dir)
         except OSError:  # not made yet (nothing saved), or unreadable: nothing to offer
             return []
-        return sorted(name for name in names if RECORDING_NAME.fullmatch(name) and name.endswith(RECORDING_SUFFIX)
-                      and os.path.isfile(os.path.join(self.out_dir, name)))
+        return sorted(
+            name
+            for name in names
+            if RECORDING_NAME.fullmatch(name)
+            and name.endswith(RECORDING_SUFFIX)
+            and os.path.isfile(os.path.join(self.out_dir, name))
+        )
 
     def recordings(self) -> list[str]:
         """What the panel may replay: the command line's recordings, then those in ``out_dir``."""
@@ -136,8 +160,10 @@ class ViewerAccess:
             return str(name)
         if isinstance(name, str) and name in self.saved():
             return os.path.join(self.out_dir, name)
-        raise Refused(f"{_quoted(name)} is not a recording this viewer offers (those in {self.out_dir} and the "
-                      "command line's --replay)")
+        raise Refused(
+            f"{_quoted(name)} is not a recording this viewer offers (those in {self.out_dir} and the "
+            "command line's --replay)"
+        )
 
 
 def _quoted(value: object) -> str:
@@ -184,8 +210,10 @@ def check_address(host: str, port: int, allow_remote: bool = False) -> bool:
         raise ValueError(f"--host {host!r} does not resolve to an address ({error})") from None
     remote = not all(ipaddress.ip_address(address[4][0].split("%")[0]).is_loopback for address in addresses)
     if remote and not allow_remote:
-        raise ValueError(f"--host {host} is not a loopback address: anyone who can reach it could watch and steer the "
-                         "viewer (viser has no password); pass --allow-remote to listen there anyway")
+        raise ValueError(
+            f"--host {host} is not a loopback address: anyone who can reach it could watch and steer the "
+            "viewer (viser has no password); pass --allow-remote to listen there anyway"
+        )
     for family, kind, protocol, _, address in addresses:
         with socket.socket(family, kind, protocol) as probe:
             probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will: TIME_WAIT is free
@@ -194,6 +222,8 @@ def check_address(host: str, port: int, allow_remote: bool = False) -> bool:
             except OSError as error:
                 if error.errno == errno.EADDRINUSE:
                     raise ValueError(f"--port {port} is in use on {host}; choose another or 0 (a free port)") from None
-                raise ValueError(f"--host {host}: cannot listen on {address[0]} port {port} "
-                                 f"({os.strerror(error.errno) if error.errno else error})") from None
+                raise ValueError(
+                    f"--host {host}: cannot listen on {address[0]} port {port} "
+                    f"({os.strerror(error.errno) if error.errno else error})"
+                ) from None
     return remote

@@ -215,7 +215,8 @@ class ViewerApp:
         with self.lock:
             self.recordings, self.time, self.playing = list(recordings), 0, False
             self.message = "replay: " + " | ".join(
-                f"{display_name(r.meta['controller'])} (seed {r.meta['seed']}, {len(r)} frames)" for r in recordings)
+                f"{display_name(r.meta['controller'])} (seed {r.meta['seed']}, {len(r)} frames)" for r in recordings
+            )
             self._layout([f"{display_name(r.meta['controller'])} · seed {r.meta['seed']}" for r in recordings])
 
     def go_live(self) -> None:
@@ -247,8 +248,10 @@ class ViewerApp:
             arena = max(r.meta.get("view_size", r.meta["arena_size"]) for r in self.recordings)
         spacing = arena + WORLD_GAP
         xs = [(i - (len(titles) - 1) / 2) * spacing for i in range(len(titles))]
-        self.views = [SceneView(self.server.scene, f"world_{i}", arena, (x, 0.0), title)
-                      for i, (x, title) in enumerate(zip(xs, titles))]
+        self.views = [
+            SceneView(self.server.scene, f"world_{i}", arena, (x, 0.0), title)
+            for i, (x, title) in enumerate(zip(xs, titles))
+        ]
         position, look_at = top_down_camera(spacing * (len(titles) - 1) + arena, arena)
         initial = self.server.initial_camera
         # the scene's up (+z) is the viewing direction here, so the screen's up is +y

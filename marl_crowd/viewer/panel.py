@@ -33,7 +33,7 @@ NO_RECORDING = "(no recording yet)"  # a dropdown needs an option
 
 def display_name(name: str, width: int = NAME_WIDTH) -> str:
     """``name`` cut to its last ``width`` characters (a policy path's file and folder), marked "…"."""
-    return name if len(name) <= width else "…" + name[-(width - 1):]
+    return name if len(name) <= width else "…" + name[-(width - 1) :]
 
 
 def wrappable(text: str) -> str:
@@ -88,11 +88,15 @@ class ControlPanel:
             self.safety = gui.add_markdown("")
             self.plot = gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1), np.zeros(1)),
-                series=(viser.uplot.Series(label="t (s)"),
-                        viser.uplot.Series(label="clearance (m)", stroke="#1f77b4", width=2),
-                        viser.uplot.Series(label="β", stroke="#d62728", width=2)),
+                series=(
+                    viser.uplot.Series(label="t (s)"),
+                    viser.uplot.Series(label="clearance (m)", stroke="#1f77b4", width=2),
+                    viser.uplot.Series(label="β", stroke="#d62728", width=2),
+                ),
                 scales={"x": viser.uplot.Scale(time=False)},  # seconds of the episode, not dates
-                title=self._plot_title(), aspect=1.6)
+                title=self._plot_title(),
+                aspect=1.6,
+            )
 
         with gui.add_folder("Episode"):
             self.seed = gui.add_number("Seed", initial_value=session.seed, step=1)
@@ -105,13 +109,20 @@ class ControlPanel:
         with gui.add_folder("Pedestrians"):
             self.preset = gui.add_dropdown("Preset", tuple(PRESETS), initial_value="paper")
             self.pedestrian_policy = gui.add_dropdown(
-                "Policy", access.pedestrian_policies,
-                initial_value=cfg.policy if cfg.policy in access.pedestrian_policies else "sfm")
+                "Policy",
+                access.pedestrian_policies,
+                initial_value=cfg.policy if cfg.policy in access.pedestrian_policies else "sfm",
+            )
             self.pedestrian_count = gui.add_number("Count", initial_value=cfg.num, min=0, step=1)
             self.swap = gui.add_button("Apply")
         self.preset.on_update(on(self._show_preset))
-        self.swap.on_click(on(lambda: app.swap_pedestrians(self.pedestrian_policy.value,
-                                                           int(self.pedestrian_count.value), self.preset.value)))
+        self.swap.on_click(
+            on(
+                lambda: app.swap_pedestrians(
+                    self.pedestrian_policy.value, int(self.pedestrian_count.value), self.preset.value
+                )
+            )
+        )
 
         with gui.add_folder("Overlays"):
             self.overlays = {name: gui.add_checkbox(name.replace("_", " "), initial_value=True) for name in OVERLAYS}
@@ -121,8 +132,11 @@ class ControlPanel:
         with gui.add_folder("Recording"):
             gui.add_markdown(wrappable(f"Saved into `{access.out_dir}`"))
             self.save_name = gui.add_text("Save as", initial_value="episode.npz")
-            self.overwrite = gui.add_checkbox("Overwrite" if access.overwrite else "Overwrite (needs --overwrite)",
-                                              initial_value=False, disabled=not access.overwrite)
+            self.overwrite = gui.add_checkbox(
+                "Overwrite" if access.overwrite else "Overwrite (needs --overwrite)",
+                initial_value=False,
+                disabled=not access.overwrite,
+            )
             self.save = gui.add_button("Save episode")
             recordings = tuple(access.recordings()) or (NO_RECORDING,)
             self.replay_a = gui.add_dropdown("Recording A", recordings)
@@ -137,8 +151,9 @@ class ControlPanel:
         self.save.on_click(on(lambda: app.save(self.save_name.value, overwrite=self.overwrite.value)))
         self.replay.on_click(on(lambda: app.replay(self.replay_a.value)))
         self.compare_files.on_click(on(lambda: app.replay(self.replay_a.value, self.replay_b.value)))
-        self.compare_controllers.on_click(on(lambda: app.compare_controllers(self.controller_a.value,
-                                                                             self.controller_b.value)))
+        self.compare_controllers.on_click(
+            on(lambda: app.compare_controllers(self.controller_a.value, self.controller_b.value))
+        )
         self.live.on_click(on(app.go_live))
 
     def _show_preset(self) -> None:
@@ -158,8 +173,12 @@ class ControlPanel:
         self.refreshing = threading.get_ident()
         try:
             mode = "live" if app.live else f"replay, frame {app.time} / {app.length - 1}"
-            _assign(self.status, "content", f"**{'playing' if app.playing else 'paused'}** · {mode}"
-                    + (f"\n\n{wrappable(app.message)}" if app.message else ""))
+            _assign(
+                self.status,
+                "content",
+                f"**{'playing' if app.playing else 'paused'}** · {mode}"
+                + (f"\n\n{wrappable(app.message)}" if app.message else ""),
+            )
             # a value the client sent but the app refused goes back to what is in use
             _assign(self.controller, "value", app.session.controller_name)
             recordings = tuple(app.access.recordings()) or (NO_RECORDING,)
@@ -210,9 +229,11 @@ def safety_text(frame: Frame, meta: dict[str, Any]) -> str:
         beta, delta_r = beta_sum(frame, r), frame.delta_r[r, slots]
         delta_text = f"{np.nanmean(delta_r):.2f} m" if len(slots) and not np.isnan(delta_r).all() else "–"
         qp = "–" if np.isnan(frame.u_safe[r]).all() else ("**INFEASIBLE**" if frame.infeasible[r] else "feasible")
-        lines.append(f"robot {r}: {STATUS_TEXT[int(status)]}, clearance {frame.clearance[r]:.2f} m  \n"
-                     f"β = {'–' if np.isnan(beta) else f'{beta:.3f}'} · ΔR = {delta_text} · QP {qp}  \n"
-                     f"u_nom = {_vector(frame.u_nom[r])} → u_safe = {_vector(frame.u_safe[r])}")
+        lines.append(
+            f"robot {r}: {STATUS_TEXT[int(status)]}, clearance {frame.clearance[r]:.2f} m  \n"
+            f"β = {'–' if np.isnan(beta) else f'{beta:.3f}'} · ΔR = {delta_text} · QP {qp}  \n"
+            f"u_nom = {_vector(frame.u_nom[r])} → u_safe = {_vector(frame.u_safe[r])}"
+        )
     return "\n\n".join(lines)
 
 

@@ -127,8 +127,13 @@ def save_recording(recording: Recording, path: str, overwrite: bool = False) -> 
     try:
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         with open(temporary, "wb") as f:
-            np.savez_compressed(f, format=np.array(FORMAT_NAME), version=np.array(FORMAT_VERSION),
-                                meta=np.array(json.dumps(recording.meta)), **recording.arrays)
+            np.savez_compressed(
+                f,
+                format=np.array(FORMAT_NAME),
+                version=np.array(FORMAT_VERSION),
+                meta=np.array(json.dumps(recording.meta)),
+                **recording.arrays,
+            )
         (os.replace if overwrite else os.link)(temporary, path)
     except FileExistsError:
         raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) or choose another file") from None

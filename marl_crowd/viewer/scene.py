@@ -46,13 +46,20 @@ def cylinder_mesh(segments: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """A closed unit cylinder (radius 1, z in [0, 1]): vertices (2S + 2, 3), faces (4S, 3)."""
     angle = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
     ring = np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    vertices = np.concatenate([np.c_[ring, np.zeros(segments)], np.c_[ring, np.ones(segments)],
-                               [[0, 0, 0], [0, 0, 1]]]).astype(np.float32)
+    vertices = np.concatenate(
+        [np.c_[ring, np.zeros(segments)], np.c_[ring, np.ones(segments)], [[0, 0, 0], [0, 0, 1]]]
+    ).astype(np.float32)
     i = np.arange(segments)
     j = (i + 1) % segments
     bottom, top = np.full(segments, 2 * segments), np.full(segments, 2 * segments + 1)
-    faces = np.concatenate([np.stack([i, j, segments + j], 1), np.stack([i, segments + j, segments + i], 1),
-                            np.stack([bottom, j, i], 1), np.stack([top, segments + i, segments + j], 1)])
+    faces = np.concatenate(
+        [
+            np.stack([i, j, segments + j], 1),
+            np.stack([i, segments + j, segments + i], 1),
+            np.stack([bottom, j, i], 1),
+            np.stack([top, segments + i, segments + j], 1),
+        ]
+    )
     return vertices, faces.astype(np.uint32)
 
 
@@ -93,9 +100,18 @@ def predicted_mode_velocities(velocity: np.ndarray, slot: np.ndarray, meta: dict
     """(S, 3, 2) m/s mode means of the observed obstacles' velocities (S, 2) in observation slots
     ``slot`` (S,): the robots' GMM (``meta["robot_gmm"]``) in the robot slots, the pedestrians'
     (``meta["gmm"]``) in the others, as the safety layers predict them."""
+
     def means(gmm: dict[str, Any], v: np.ndarray) -> np.ndarray:
-        return constant_velocity_gmm(torch.as_tensor(v, dtype=torch.float32).reshape(1, -1, 2), gmm["weights"],
-                                     gmm["stds"], gmm["lateral_ratio"]).means[0].numpy()
+        return (
+            constant_velocity_gmm(
+                torch.as_tensor(v, dtype=torch.float32).reshape(1, -1, 2),
+                gmm["weights"],
+                gmm["stds"],
+                gmm["lateral_ratio"],
+            )
+            .means[0]
+            .numpy()
+        )
 
     out = means(meta["gmm"], velocity)
     start, stop = meta.get("robot_slots", (0, 0))
@@ -116,22 +132,43 @@ def robot_betas(frame: Frame) -> np.ndarray:
 class SceneView:
     """One world drawn under the scene node ``/{name}``, shifted by ``offset`` (x, y) m."""
 
-    def __init__(self, scene: viser.SceneApi, name: str, arena_size: float, offset: tuple[float, float] = (0.0, 0.0),
-                 title: str | None = None) -> None:
+    def __init__(
+        self,
+        scene: viser.SceneApi,
+        name: str,
+        arena_size: float,
+        offset: tuple[float, float] = (0.0, 0.0),
+        title: str | None = None,
+    ) -> None:
         self.scene, self.root = scene, f"/{name}"
         self.arena_size = arena_size
         self._nodes: dict[str, Any] = {}
         root = scene.add_frame(self.root, show_axes=False, position=(offset[0], offset[1], 0.0))
         half = arena_size / 2
-        floor = scene.add_box(f"{self.root}/floor", color=COLOURS["floor"], dimensions=(arena_size, arena_size, 0.02),
-                      position=(0.0, 0.0, -0.02), cast_shadow=False, receive_shadow=False)
+        floor = scene.add_box(
+            f"{self.root}/floor",
+            color=COLOURS["floor"],
+            dimensions=(arena_size, arena_size, 0.02),
+            position=(0.0, 0.0, -0.02),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
         corners = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
         border = np.stack([corners, np.roll(corners, -1, axis=0)], axis=1)
-        self._static = [floor, scene.add_line_segments(f"{self.root}/border", _lift(border, 0.005), COLOURS["border"],
-                                                       thickness=0.05)]
+        self._static = [
+            floor,
+            scene.add_line_segments(f"{self.root}/border", _lift(border, 0.005), COLOURS["border"], thickness=0.05),
+        ]
         if title:
-            self._static.append(scene.add_label(f"{self.root}/title", title, position=(-half, half + 0.3, 0.0),
-                                                anchor="bottom-left", font_screen_scale=1.2))
+            self._static.append(
+                scene.add_label(
+                    f"{self.root}/title",
+                    title,
+                    position=(-half, half + 0.3, 0.0),
+                    anchor="bottom-left",
+                    font_screen_scale=1.2,
+                )
+            )
         self._static.append(root)
 
     def remove(self) -> None:
@@ -141,8 +178,9 @@ class SceneView:
         self._nodes.clear()
         self._static.clear()
 
-    def draw(self, frame: Frame, trail: np.ndarray, meta: dict[str, Any], overlays: dict[str, bool],
-             goal_radius: float = 0.3) -> None:
+    def draw(
+        self, frame: Frame, trail: np.ndarray, meta: dict[str, Any], overlays: dict[str, bool], goal_radius: float = 0.3
+    ) -> None:
         """Show ``frame``; ``trail`` (T, N, 2) m are the positions up to it; ``meta`` the recording's
         (its motion models: ``gmm``, ``robot_gmm``, ``robot_slots``); ``overlays`` which of
         :data:`OVERLAYS` to show."""
@@ -150,14 +188,20 @@ class SceneView:
         n = len(frame.radii)
         scales = np.stack([frame.radii, frame.radii, np.full(n, AGENT_HEIGHT)], axis=1)
         self._mesh("agents", _lift(frame.positions, 0.0), scales, agent_colours(frame), True)
-        self._mesh("goals", _lift(frame.goals[:R], 0.0), np.tile([goal_radius, goal_radius, 0.03], (R, 1)),
-                   np.tile(np.array(COLOURS["goal"], np.uint8), (R, 1)), overlays["goals"])
+        self._mesh(
+            "goals",
+            _lift(frame.goals[:R], 0.0),
+            np.tile([goal_radius, goal_radius, 0.03], (R, 1)),
+            np.tile(np.array(COLOURS["goal"], np.uint8), (R, 1)),
+            overlays["goals"],
+        )
         robot_steps = np.stack([trail[:-1, :R], trail[1:, :R]], axis=2).reshape(-1, 2, 2)
         recent = trail[-PEDESTRIAN_TRAIL:, R:]
         ped_steps = np.stack([recent[:-1], recent[1:]], axis=2).reshape(-1, 2, 2)
         self._segments("robot_trail", _lift(robot_steps, 0.01), COLOURS["robot_trail"], overlays["trajectories"], 0.06)
-        self._segments("pedestrian_trail", _lift(ped_steps, 0.005), COLOURS["pedestrian_trail"],
-                       overlays["trajectories"], 0.03)
+        self._segments(
+            "pedestrian_trail", _lift(ped_steps, 0.005), COLOURS["pedestrian_trail"], overlays["trajectories"], 0.03
+        )
         self._draw_safety(frame, meta, overlays)
 
     def _draw_safety(self, frame: Frame, meta: dict[str, Any], overlays: dict[str, bool]) -> None:
@@ -188,8 +232,9 @@ class SceneView:
                 continue
             text, position = f"β = {beta:.3f}", (*frame.positions[r], AGENT_HEIGHT + 0.1)
             if node is None:
-                self._nodes[key] = self.scene.add_label(f"{self.root}/{key}", text, position=position,
-                                                        anchor="bottom-center")
+                self._nodes[key] = self.scene.add_label(
+                    f"{self.root}/{key}", text, position=position, anchor="bottom-center"
+                )
                 continue
             node.text, node.position, node.visible = text, position, True
 
@@ -204,21 +249,43 @@ class SceneView:
         if node is None:
             vertices, faces = cylinder_mesh()
             self._nodes[key] = self.scene.add_batched_meshes_simple(
-                f"{self.root}/{key}", vertices, faces, batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(positions), 1)),
-                batched_positions=positions, batched_scales=scales, batched_colors=colours, lod="off",
-                cast_shadow=False, receive_shadow=False, visible=visible)
+                f"{self.root}/{key}",
+                vertices,
+                faces,
+                batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(positions), 1)),
+                batched_positions=positions,
+                batched_scales=scales,
+                batched_colors=colours,
+                lod="off",
+                cast_shadow=False,
+                receive_shadow=False,
+                visible=visible,
+            )
             return
         node.batched_positions, node.batched_scales, node.batched_colors = positions, scales, colours
         node.visible = visible
 
-    def _segments(self, key: str, points: np.ndarray, colour: tuple[int, int, int], visible: bool,
-                  thickness: float) -> None:
-        self._lines(key, points, colour, visible, lambda name: self.scene.add_line_segments(
-            name, points, colour, thickness=thickness))
+    def _segments(
+        self, key: str, points: np.ndarray, colour: tuple[int, int, int], visible: bool, thickness: float
+    ) -> None:
+        self._lines(
+            key,
+            points,
+            colour,
+            visible,
+            lambda name: self.scene.add_line_segments(name, points, colour, thickness=thickness),
+        )
 
     def _arrows(self, key: str, points: np.ndarray, colour: tuple[int, int, int], visible: bool) -> None:
-        self._lines(key, points, colour, visible, lambda name: self.scene.add_arrows(
-            name, points, colour, shaft_radius=0.03, head_radius=0.08, head_length=0.15))
+        self._lines(
+            key,
+            points,
+            colour,
+            visible,
+            lambda name: self.scene.add_arrows(
+                name, points, colour, shaft_radius=0.03, head_radius=0.08, head_length=0.15
+            ),
+        )
 
     def _lines(self, key: str, points: np.ndarray, colour: tuple[int, int, int], visible: bool, create) -> None:
         node = self._nodes.get(key)

@@ -88,8 +88,9 @@ class Session:
         self.world_options.update(swaps)
         self._start()
 
-    def swap_options(self, policy: str | None = None, num: int | None = None,
-                     preset: str | None = None) -> dict[str, Any]:
+    def swap_options(
+        self, policy: str | None = None, num: int | None = None, preset: str | None = None
+    ) -> dict[str, Any]:
         """The flat world options :meth:`swap_pedestrians` would apply."""
         swaps = dict(self._base_swaps)
         if preset is not None:
@@ -120,15 +121,23 @@ class Session:
         """The current episode so far."""
         noise, robot_gmm = self.world.config.motion_noise, self.world.config.robot_gmm
         slots = self.world.layout.robot_slots
-        meta = {"seed": self.seed, "controller": self.controller_name, "world": self.world_options,
-                "dt": self.world.config.dt, "arena_size": self.world.config.arena_size,
-                "view_size": self.view_size,
-                "num_robots": self.world.num_robots, "goal_radius": self.world.config.robot.goal_radius,
-                "gmm": {"weights": list(noise.weights), "stds": list(noise.stds),
-                        "lateral_ratio": noise.lateral_ratio},
-                "robot_gmm": {"weights": list(robot_gmm.weights), "stds": list(robot_gmm.stds),
-                              "lateral_ratio": robot_gmm.lateral_ratio},
-                "robot_slots": [slots.start, slots.stop]}
+        meta = {
+            "seed": self.seed,
+            "controller": self.controller_name,
+            "world": self.world_options,
+            "dt": self.world.config.dt,
+            "arena_size": self.world.config.arena_size,
+            "view_size": self.view_size,
+            "num_robots": self.world.num_robots,
+            "goal_radius": self.world.config.robot.goal_radius,
+            "gmm": {"weights": list(noise.weights), "stds": list(noise.stds), "lateral_ratio": noise.lateral_ratio},
+            "robot_gmm": {
+                "weights": list(robot_gmm.weights),
+                "stds": list(robot_gmm.stds),
+                "lateral_ratio": robot_gmm.lateral_ratio,
+            },
+            "robot_slots": [slots.start, slots.stop],
+        }
         return Recording.from_frames(self.frames, meta)
 
     # ------------------------------------------------------------------ internals
@@ -148,12 +157,20 @@ class Session:
         nan2, nank = np.full((R, 2), np.nan, np.float32), np.full((R, k), np.nan, np.float32)
 
         return Frame(
-            positions=numpy(w.positions[0]), velocities=numpy(w.velocities[0]), headings=numpy(w.headings[0]),
-            goals=numpy(w.goals[0]), radii=numpy(w.radii[0]), present=numpy(w.present[0]),
-            status=self._status.copy(), clearance=numpy(clearance.reshape(R)), observations=numpy(obs),
+            positions=numpy(w.positions[0]),
+            velocities=numpy(w.velocities[0]),
+            headings=numpy(w.headings[0]),
+            goals=numpy(w.goals[0]),
+            radii=numpy(w.radii[0]),
+            present=numpy(w.present[0]),
+            status=self._status.copy(),
+            clearance=numpy(clearance.reshape(R)),
+            observations=numpy(obs),
             actions=numpy(actions),
-            u_nom=numpy(layer.u_nom) if layer else nan2, u_safe=numpy(layer.u_safe) if layer else nan2,
-            beta=numpy(layer.beta) if layer else nank, delta_r=numpy(layer.delta_r) if layer else nank,
+            u_nom=numpy(layer.u_nom) if layer else nan2,
+            u_safe=numpy(layer.u_safe) if layer else nan2,
+            beta=numpy(layer.beta) if layer else nank,
+            delta_r=numpy(layer.delta_r) if layer else nank,
             infeasible=numpy(layer.infeasible) if layer else np.zeros(R, bool),
         )
 

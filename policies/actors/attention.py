@@ -47,8 +47,11 @@ def robot_features(parts: RobotObservation, relative: bool, heading: bool) -> Te
     if relative:
         features.append(to_goal)
     if heading:
-        features += [_to_heading_frame(to_goal, parts.heading), parts.heading.cos().unsqueeze(-1),
-                     parts.heading.sin().unsqueeze(-1)]
+        features += [
+            _to_heading_frame(to_goal, parts.heading),
+            parts.heading.cos().unsqueeze(-1),
+            parts.heading.sin().unsqueeze(-1),
+        ]
     return torch.cat(features, dim=-1)
 
 
@@ -57,8 +60,13 @@ def slot_features(parts: RobotObservation, heading: bool) -> Tensor:
     ``||p_o - p|| - R_r - R_o`` (m), and with ``heading`` ``p_o - p`` in the heading frame."""
     offset = parts.obstacle_pos - parts.position.unsqueeze(1)
     clearance = offset.norm(dim=-1) - parts.radius.unsqueeze(1) - parts.obstacle_radius
-    features = [offset, parts.obstacle_vel, parts.obstacle_vel - parts.velocity.unsqueeze(1),
-                parts.obstacle_radius.unsqueeze(-1), clearance.unsqueeze(-1)]
+    features = [
+        offset,
+        parts.obstacle_vel,
+        parts.obstacle_vel - parts.velocity.unsqueeze(1),
+        parts.obstacle_radius.unsqueeze(-1),
+        clearance.unsqueeze(-1),
+    ]
     if heading:
         features.append(_to_heading_frame(offset, parts.heading.unsqueeze(1)))
     return torch.cat(features, dim=-1)
@@ -73,9 +81,16 @@ class SlotAttentionNetwork(nn.Module):
     """Observations (N, D) -> raw heads (N, 2 + 2K) ``[u_nom (2), beta logits (K), Delta R logits (K)]``
     through robot-query attention over the K obstacle slots (module docstring)."""
 
-    def __init__(self, layout: dict, hidden_dims: tuple[int, ...] | list[int], activation: str = "elu",
-                 embed_dim: int = 32, obs_normalization: bool = False, relative_features: bool = True,
-                 heading_features: bool = False) -> None:
+    def __init__(
+        self,
+        layout: dict,
+        hidden_dims: tuple[int, ...] | list[int],
+        activation: str = "elu",
+        embed_dim: int = 32,
+        obs_normalization: bool = False,
+        relative_features: bool = True,
+        heading_features: bool = False,
+    ) -> None:
         super().__init__()
         if not (isinstance(embed_dim, int) and embed_dim >= 1):
             raise ValueError(f"embed_dim must be an integer >= 1, got {embed_dim!r}")
@@ -99,8 +114,11 @@ class SlotAttentionNetwork(nn.Module):
 
     def _inputs(self, observations: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         parts = split_observation(observations[..., : self._size()], self.layout)
-        return (robot_features(parts, self.relative, self.heading), slot_features(parts, self.heading),
-                parts.obstacle_mask)
+        return (
+            robot_features(parts, self.relative, self.heading),
+            slot_features(parts, self.heading),
+            parts.obstacle_mask,
+        )
 
     def attention(self, robot: Tensor, slots: Tensor, mask: Tensor) -> Tensor:
         """Weights (N, K) of the robot's query over the observed slots (0 on empty slots, rows of
@@ -134,13 +152,28 @@ class CVaRAttentionActor(CVaRBarrierActor):
 
     ignore_empty_slots = True
 
-    def __init__(self, obs: TensorDict, obs_groups: dict[str, list[str]], obs_set: str, output_dim: int,
-                 layout: dict, embed_dim: int = 32, obs_normalization: bool = False, **kwargs) -> None:
+    def __init__(
+        self,
+        obs: TensorDict,
+        obs_groups: dict[str, list[str]],
+        obs_set: str,
+        output_dim: int,
+        layout: dict,
+        embed_dim: int = 32,
+        obs_normalization: bool = False,
+        **kwargs,
+    ) -> None:
         # the network normalises robot and slot features itself (one shared normaliser for the slots)
         super().__init__(obs, obs_groups, obs_set, output_dim, layout, obs_normalization=False, **kwargs)
-        self.mlp = SlotAttentionNetwork(self.layout, kwargs.get("hidden_dims", (256, 256, 256)),
-                                        kwargs.get("activation", "elu"), embed_dim, obs_normalization,
-                                        self.relative_features, self.heading_features)
+        self.mlp = SlotAttentionNetwork(
+            self.layout,
+            kwargs.get("hidden_dims", (256, 256, 256)),
+            kwargs.get("activation", "elu"),
+            embed_dim,
+            obs_normalization,
+            self.relative_features,
+            self.heading_features,
+        )
 
     def get_latent(self, obs: TensorDict, masks: Tensor | None = None, hidden_state=None) -> Tensor:
         return obs[self.geometry_group]

@@ -41,11 +41,22 @@ class BarrierNetActor(SafetyLayerActor):
 
     risk = "deterministic"
 
-    def __init__(self, obs: TensorDict, obs_groups: dict[str, list[str]], obs_set: str, output_dim: int,
-                 layout: dict, gain_min: float = GAIN_MIN, gain_max: float = GAIN_MAX, **kwargs) -> None:
+    def __init__(
+        self,
+        obs: TensorDict,
+        obs_groups: dict[str, list[str]],
+        obs_set: str,
+        output_dim: int,
+        layout: dict,
+        gain_min: float = GAIN_MIN,
+        gain_max: float = GAIN_MAX,
+        **kwargs,
+    ) -> None:
         if not 0 < gain_min < gain_max:
-            raise ValueError(f"the class-K gain range needs 0 < gain_min < gain_max (1/s), got "
-                             f"gain_min={gain_min!r}, gain_max={gain_max!r}")
+            raise ValueError(
+                f"the class-K gain range needs 0 < gain_min < gain_max (1/s), got "
+                f"gain_min={gain_min!r}, gain_max={gain_max!r}"
+            )
         super().__init__(obs, obs_groups, obs_set, output_dim, layout, **kwargs)
         self.gain_min, self.gain_max = gain_min, gain_max
 

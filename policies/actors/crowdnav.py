@@ -67,12 +67,21 @@ class CrowdNavModel(MLPModel):
         **mlp_kwargs: Any,
     ) -> None:
         if not relative_features:
-            raise ValueError("CrowdNavModel's tokens are relative to the robot by construction; "
-                             "relative_features=False is not an option of it")
-        if not (isinstance(embed_dim, int) and isinstance(num_heads, int) and num_heads >= 1
-                and embed_dim >= 1 and embed_dim % num_heads == 0):
-            raise ValueError(f"embed_dim must be a positive multiple of num_heads >= 1, got embed_dim={embed_dim!r}, "
-                             f"num_heads={num_heads!r}")
+            raise ValueError(
+                "CrowdNavModel's tokens are relative to the robot by construction; "
+                "relative_features=False is not an option of it"
+            )
+        if not (
+            isinstance(embed_dim, int)
+            and isinstance(num_heads, int)
+            and num_heads >= 1
+            and embed_dim >= 1
+            and embed_dim % num_heads == 0
+        ):
+            raise ValueError(
+                f"embed_dim must be a positive multiple of num_heads >= 1, got embed_dim={embed_dim!r}, "
+                f"num_heads={num_heads!r}"
+            )
         self.layout, self.embed_dim, self.heading_features = dict(layout), embed_dim, heading_features
         self.observation_size = ObservationLayout.from_dict(layout).size
         self.geometry_group = geometry_group
@@ -80,15 +89,18 @@ class CrowdNavModel(MLPModel):
         self.obs_normalization = obs_normalization
         self.predictor = build_predictor(predictor)
         if self.predictor.needs_world_frame and self.layout["frame"] != "world":
-            raise ValueError("the learned predictor reads world-frame observations (observation_frame='world'), "
-                             f"the layout's frame is {self.layout['frame']!r}")
+            raise ValueError(
+                "the learned predictor reads world-frame observations (observation_frame='world'), "
+                f"the layout's frame is {self.layout['frame']!r}"
+            )
         robot_dim = ROBOT_TOKEN_DIM + (HEADING_TOKEN_DIM if heading_features else 0)
         human_dim = 2 * (self.predictor.horizon + 1) + 3
         normalizer = lambda dim: EmpiricalNormalization(dim) if obs_normalization else nn.Identity()  # noqa: E731
         self.robot_normalizer, self.human_normalizer = normalizer(robot_dim), normalizer(human_dim)
         self.robot_embedding = nn.Sequential(nn.Linear(robot_dim, embed_dim), nn.ReLU())
-        self.human_embedding = nn.Sequential(nn.Linear(human_dim, embed_dim), nn.ReLU(),
-                                             nn.Linear(embed_dim, embed_dim), nn.ReLU())
+        self.human_embedding = nn.Sequential(
+            nn.Linear(human_dim, embed_dim), nn.ReLU(), nn.Linear(embed_dim, embed_dim), nn.ReLU()
+        )
         self.human_attention = nn.MultiheadAttention(embed_dim, num_heads, batch_first=True)
         self.human_output = nn.Sequential(nn.Linear(embed_dim, embed_dim), nn.ReLU())
         self.query, self.key = nn.Linear(embed_dim, embed_dim), nn.Linear(embed_dim, embed_dim)
@@ -108,8 +120,9 @@ class CrowdNavModel(MLPModel):
         robot = [to_goal, parts.velocity, parts.radius.unsqueeze(-1)]
         if self.heading_features:
             cos, sin = torch.cos(parts.heading), torch.sin(parts.heading)
-            ahead = torch.stack([cos * to_goal[..., 0] + sin * to_goal[..., 1],
-                                 -sin * to_goal[..., 0] + cos * to_goal[..., 1]], dim=-1)
+            ahead = torch.stack(
+                [cos * to_goal[..., 0] + sin * to_goal[..., 1], -sin * to_goal[..., 0] + cos * to_goal[..., 1]], dim=-1
+            )
             robot += [ahead, cos.unsqueeze(-1), sin.unsqueeze(-1)]
         with torch.no_grad():  # a fixed map of the observation (the learned one frozen): no graph to keep
             future = self.predictor(parts)  # (N, K, H, 2)

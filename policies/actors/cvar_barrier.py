@@ -50,9 +50,18 @@ class CVaRBarrierActor(SafetyLayerActor):
     risk = "cvar"
     ignore_empty_slots = False
 
-    def __init__(self, obs: TensorDict, obs_groups: dict[str, list[str]], obs_set: str, output_dim: int,
-                 layout: dict, beta_min: float = 1e-3, delta_r_scale: float = 1.5,
-                 learned_parameters: str = "both", **kwargs) -> None:
+    def __init__(
+        self,
+        obs: TensorDict,
+        obs_groups: dict[str, list[str]],
+        obs_set: str,
+        output_dim: int,
+        layout: dict,
+        beta_min: float = 1e-3,
+        delta_r_scale: float = 1.5,
+        learned_parameters: str = "both",
+        **kwargs,
+    ) -> None:
         super().__init__(obs, obs_groups, obs_set, output_dim, layout, **kwargs)
         if learned_parameters not in LEARNED_PARAMETERS:
             raise ValueError(f"learned_parameters must be one of {LEARNED_PARAMETERS}, got {learned_parameters!r}")

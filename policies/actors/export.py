@@ -28,8 +28,15 @@ from marl_crowd.policies.safety_pass import SafetyPass
 
 FORMAT_NAME = "marl_crowd.robot_policy"
 FORMAT_VERSION = 1
-FILE_KEYS = {"method": str, "layout": dict, "actor_cfg": dict, "obs_dim": int, "num_actions": int,
-             "state_dict": STATE_DICT, "metadata": dict}
+FILE_KEYS = {
+    "method": str,
+    "layout": dict,
+    "actor_cfg": dict,
+    "obs_dim": int,
+    "num_actions": int,
+    "state_dict": STATE_DICT,
+    "metadata": dict,
+}
 #: Packages whose model classes a policy file may name (``class_name``) though nothing imported them yet.
 MODEL_PACKAGES = ("marl_crowd.policies", "rsl_rl")
 #: Top-level packages of earlier releases, now ``marl_crowd.<name>``: the files they wrote (the shipped
@@ -38,17 +45,32 @@ LEGACY_PACKAGES = ("policies", "safety")
 HINT = "export one with scripts/train.py --export RUN_DIR or marl_crowd.training.export_run_policy"
 
 
-def export_policy(actor: torch.nn.Module, path: str, method: str, layout: dict, actor_cfg: dict,
-                  metadata: dict[str, Any] | None = None, overwrite: bool = False) -> None:
+def export_policy(
+    actor: torch.nn.Module,
+    path: str,
+    method: str,
+    layout: dict,
+    actor_cfg: dict,
+    metadata: dict[str, Any] | None = None,
+    overwrite: bool = False,
+) -> None:
     """Write ``actor`` (an rsl-rl model built from ``actor_cfg``) to ``path``."""
     if os.path.exists(path) and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-    save_torch_file({"format": FORMAT_NAME, "version": FORMAT_VERSION, "method": method, "layout": dict(layout),
-                     "actor_cfg": copy.deepcopy(actor_cfg),
-                     "obs_dim": layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"],
-                     "num_actions": int(actor.distribution.output_dim if actor.distribution is not None else 2),
-                     "state_dict": {k: v.cpu() for k, v in actor.state_dict().items()}, "metadata": metadata or {}},
-                    path)
+    save_torch_file(
+        {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "method": method,
+            "layout": dict(layout),
+            "actor_cfg": copy.deepcopy(actor_cfg),
+            "obs_dim": layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"],
+            "num_actions": int(actor.distribution.output_dim if actor.distribution is not None else 2),
+            "state_dict": {k: v.cpu() for k, v in actor.state_dict().items()},
+            "metadata": metadata or {},
+        },
+        path,
+    )
 
 
 class RobotPolicy:
@@ -76,8 +98,14 @@ class RobotPolicy:
             self.safety_pass = None
         else:
             parts, layer = last
-            self.safety_pass = SafetyPass(layer.u_nom, layer.beta, layer.delta_r, layer.u_safe,
-                                          layer.info.qp.infeasible, parts.obstacle_mask.bool())
+            self.safety_pass = SafetyPass(
+                layer.u_nom,
+                layer.beta,
+                layer.delta_r,
+                layer.u_safe,
+                layer.info.qp.infeasible,
+                parts.obstacle_mask.bool(),
+            )
         return controls
 
     def reset(self, mask: Tensor) -> None:
@@ -88,8 +116,9 @@ def read_policy_content(path: str) -> dict:
     """The content of a policy file as saved, checked: only tensors and plain containers (see
     :func:`~marl_crowd.policies.files.read_torch_file`), every entry of its type, finite weights.
     UnreadableFileError names what is wrong."""
-    return read_torch_file(path, "robot policy", keys=FILE_KEYS, format_name=FORMAT_NAME, version=FORMAT_VERSION,
-                           hint=HINT)
+    return read_torch_file(
+        path, "robot policy", keys=FILE_KEYS, format_name=FORMAT_NAME, version=FORMAT_VERSION, hint=HINT
+    )
 
 
 def read_policy_file(path: str) -> dict:
@@ -102,8 +131,10 @@ def read_policy_file(path: str) -> dict:
     try:
         data["layout"] = ObservationLayout.from_dict(data["layout"]).to_dict()
     except (TypeError, ValueError, KeyError) as error:
-        raise UnreadableFileError(f"{path} is not a readable robot policy: its layout {data['layout']!r} is not an "
-                                  f"observation layout ({error}); {HINT}") from error
+        raise UnreadableFileError(
+            f"{path} is not a readable robot policy: its layout {data['layout']!r} is not an "
+            f"observation layout ({error}); {HINT}"
+        ) from error
     return data
 
 
@@ -120,8 +151,10 @@ def current_class_names(cfg: Any) -> Any:
     """``cfg`` (a model config: dicts and lists) with every ``class_name`` entry through
     :func:`current_class_name`; a new object, ``cfg`` is left as it is."""
     if isinstance(cfg, dict):
-        return {key: current_class_name(value) if key == "class_name" else current_class_names(value)
-                for key, value in cfg.items()}
+        return {
+            key: current_class_name(value) if key == "class_name" else current_class_names(value)
+            for key, value in cfg.items()
+        }
     if isinstance(cfg, (list, tuple)):
         return type(cfg)(current_class_names(item) for item in cfg)
     return cfg
@@ -152,8 +185,10 @@ def _check_model_class(name: Any, path: str) -> None:
     module_name = name.rpartition(":")[0] if ":" in name else name.rpartition(".")[0]
     allowed = any(module_name == package or module_name.startswith(f"{package}.") for package in MODEL_PACKAGES)
     if module_name and not allowed and module_name not in sys.modules:
-        raise refuse(f"lies outside the packages {', '.join(MODEL_PACKAGES)} and nothing imported its module; "
-                     "import it before loading the file")
+        raise refuse(
+            f"lies outside the packages {', '.join(MODEL_PACKAGES)} and nothing imported its module; "
+            "import it before loading the file"
+        )
     from rsl_rl.utils import resolve_callable
 
     try:
@@ -192,17 +227,20 @@ def load_policy(path: str, hold_unseen: bool = False) -> RobotPolicy:
 
     data = read_policy_file(path)
     if "class_name" not in data["actor_cfg"]:
-        raise UnreadableFileError(f"{path} is not a readable robot policy: its actor config names no class_name; "
-                                  f"{HINT}")
+        raise UnreadableFileError(
+            f"{path} is not a readable robot policy: its actor config names no class_name; {HINT}"
+        )
     check_model_classes(data["actor_cfg"], path)
     actor_class, actor_cfg = resolve_class(data["actor_cfg"])
     try:
         obs = TensorDict({"policy": torch.zeros(1, data["obs_dim"])}, batch_size=[1])
         actor = actor_class(obs, {"actor": ["policy"]}, "actor", data["num_actions"], **actor_cfg)
     except (TypeError, ValueError, KeyError, RuntimeError) as error:  # what a config the class cannot take raises
-        raise UnreadableFileError(f"{path} is not a readable robot policy: its actor config does not build a "
-                                  f"{data['actor_cfg']['class_name']} ({type(error).__name__}: "
-                                  f"{str(error).splitlines()[0] if str(error) else ''}); {HINT}") from error
+        raise UnreadableFileError(
+            f"{path} is not a readable robot policy: its actor config does not build a "
+            f"{data['actor_cfg']['class_name']} ({type(error).__name__}: "
+            f"{str(error).splitlines()[0] if str(error) else ''}); {HINT}"
+        ) from error
     load_weights(actor, data["state_dict"], path, "robot policy")
     if hold_unseen:
         hold_unseen_inputs(actor)

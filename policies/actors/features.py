@@ -22,16 +22,18 @@ from marl_crowd.policies.observation import split_observation
 def relative_features(observations: Tensor, layout: dict, heading: bool = False) -> Tensor:
     """(N, D) observations -> (N, 2 + 2K): goal - p, (p_o - p) per obstacle slot (0 if empty);
     with ``heading`` (N, 6 + 2K): then goal - p in the heading frame, cos theta, sin theta."""
-    parts = split_observation(observations[..., : layout["robot_state_dim"] + layout["num_obstacles"]
-                                           * layout["obstacle_dim"]], layout)
+    parts = split_observation(
+        observations[..., : layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"]], layout
+    )
     position = parts.state[..., :2]
     to_obstacles = (parts.obstacle_pos - position.unsqueeze(-2)) * parts.obstacle_mask.unsqueeze(-1)
     to_goal = parts.goal - position
     features = [to_goal, to_obstacles.flatten(-2)]
     if heading:
         cos, sin = torch.cos(parts.state[..., 2]), torch.sin(parts.state[..., 2])
-        ahead = torch.stack([cos * to_goal[..., 0] + sin * to_goal[..., 1],
-                             -sin * to_goal[..., 0] + cos * to_goal[..., 1]], dim=-1)
+        ahead = torch.stack(
+            [cos * to_goal[..., 0] + sin * to_goal[..., 1], -sin * to_goal[..., 0] + cos * to_goal[..., 1]], dim=-1
+        )
         features += [ahead, cos.unsqueeze(-1), sin.unsqueeze(-1)]
     return torch.cat(features, dim=-1)
 
@@ -70,7 +72,16 @@ class RelativeFeatures:
 class PolicyMLP(RelativeFeatures, MLPModel):
     """rsl-rl ``MLPModel`` (vanilla PPO actor, critics) with optional relative features."""
 
-    def __init__(self, obs: TensorDict, obs_groups: dict, obs_set: str, output_dim: int, layout: dict,
-                 relative_features: bool = True, heading_features: bool = False, **mlp_kwargs) -> None:
+    def __init__(
+        self,
+        obs: TensorDict,
+        obs_groups: dict,
+        obs_set: str,
+        output_dim: int,
+        layout: dict,
+        relative_features: bool = True,
+        heading_features: bool = False,
+        **mlp_kwargs,
+    ) -> None:
         self.layout, self.relative_features, self.heading_features = dict(layout), relative_features, heading_features
         super().__init__(obs, obs_groups, obs_set, output_dim, **mlp_kwargs)

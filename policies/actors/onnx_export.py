@@ -79,8 +79,10 @@ def _check_exportable(actor: nn.Module, method: str) -> None:
     if len(groups) != 1:
         raise ExportError(f"method {method!r}: the export feeds one observation group, the actor reads {groups}")
     if getattr(actor, "mode", "through_layer") != "through_layer":
-        raise ExportError(f"method {method!r}: a latent-mode actor's deterministic control maps its heads through "
-                          "the QP after the Gaussian; only through_layer actors are exported")
+        raise ExportError(
+            f"method {method!r}: a latent-mode actor's deterministic control maps its heads through "
+            "the QP after the Gaussian; only through_layer actors are exported"
+        )
     if hasattr(actor, "layer_parameters") and actor.layout.get("frame") != "world":
         raise ExportError(f"method {method!r}: the safety layer needs world-frame observations")
 
@@ -121,8 +123,9 @@ def export_onnx(policy_file: str, out_path: str, dtype: str = "float32") -> dict
     layered = network.layered
     outputs = ["u_nom", "beta", "delta_r", "alpha"] if layered else ["controls"]
     layout = policy.layout
-    example = torch.zeros(2, layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"],
-                          dtype=DTYPES[dtype])
+    example = torch.zeros(
+        2, layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"], dtype=DTYPES[dtype]
+    )
     axes = {"observations": {0: "batch"}, **{name: {0: "batch"} for name in outputs}}
     try:
         # traced with autograd on: under no_grad, nn.MultiheadAttention (CrowdNav++) takes its fused
@@ -133,12 +136,21 @@ def export_onnx(policy_file: str, out_path: str, dtype: str = "float32") -> dict
             # its TracerWarnings flag Python branches on the layout's fixed sizes, not on data
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
-            torch.onnx.export(network, (example,), out_path, input_names=["observations"], output_names=outputs,
-                              dynamic_axes=axes, opset_version=OPSET, dynamo=False)
+            torch.onnx.export(
+                network,
+                (example,),
+                out_path,
+                input_names=["observations"],
+                output_names=outputs,
+                dynamic_axes=axes,
+                opset_version=OPSET,
+                dynamo=False,
+            )
     except Exception as error:  # the exporter raises many kinds; what matters is which method failed
-        raise ExportError(f"method {method!r} ({type(policy.actor).__name__}): its network does not export to "
-                          f"ONNX ({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})"
-                          ) from error
+        raise ExportError(
+            f"method {method!r} ({type(policy.actor).__name__}): its network does not export to "
+            f"ONNX ({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})"
+        ) from error
     settings = runtime_settings(policy, policy_file)
     model = onnx.load(out_path)
     entry = model.metadata_props.add()

@@ -88,16 +88,19 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
         self.layout, self.relative_features, self.heading_features = dict(layout), relative_features, heading_features
         expected = 2 if mode == "through_layer" else self.head_dim(k)
         if output_dim != expected:
-            raise ValueError(f"{name} with mode={mode!r} and K={k} obstacles needs output_dim={expected} (the env's "
-                             f"num_actions), got {output_dim}")
+            raise ValueError(
+                f"{name} with mode={mode!r} and K={k} obstacles needs output_dim={expected} (the env's "
+                f"num_actions), got {output_dim}"
+            )
         super().__init__(obs, obs_groups, obs_set, output_dim, **mlp_kwargs)
         self.mode, self.num_obstacles = mode, k
         self.filter = CVaRBarrierFilter(FilterConfig(robot_model=layout["robot_model"], **filter_cfg))
         cfg = self.filter.config
         self.gmm_params = (tuple(gmm_weights), tuple(gmm_stds), gmm_lateral_ratio)
         # (weights, stds, lateral_ratio) of the layout's robot slots; None: the default robot GMM
-        self.robot_gmm_params = tuple(robot_gmm) if robot_gmm else (PAPER_GMM_WEIGHTS, ROBOT_GMM_STDS,
-                                                                    PAPER_GMM_LATERAL_RATIO)
+        self.robot_gmm_params = (
+            tuple(robot_gmm) if robot_gmm else (PAPER_GMM_WEIGHTS, ROBOT_GMM_STDS, PAPER_GMM_LATERAL_RATIO)
+        )
         self.geometry_group = geometry_group
         limits = [cfg.v_max, cfg.v_max if layout["robot_model"] == "single_integrator" else cfg.omega_max]
         self.register_buffer("control_limits", torch.tensor(limits))
@@ -122,20 +125,36 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
         """``u_nom = limits * tanh(heads[:, :2])`` (N, 2): m/s, or m/s and rad/s for the unicycle."""
         return self.control_limits * torch.tanh(heads[:, :2])
 
-    def solve_layer(self, parts: RobotObservation, u_nom: Tensor, beta: Tensor | None = None,
-                    delta_r: Tensor | None = None, alpha: Tensor | None = None) -> tuple[Tensor, FilterInfo]:
+    def solve_layer(
+        self,
+        parts: RobotObservation,
+        u_nom: Tensor,
+        beta: Tensor | None = None,
+        delta_r: Tensor | None = None,
+        alpha: Tensor | None = None,
+    ) -> tuple[Tensor, FilterInfo]:
         """The filter on the observed obstacles with the GMM of their constant-velocity prediction."""
         gmm = obstacle_gmm(parts, self.gmm_params, self.robot_gmm_params)
-        return self.filter(parts.state, parts.obstacle_pos, parts.obstacle_radius, parts.obstacle_mask, gmm, u_nom,
-                           beta, delta_r, alpha)
+        return self.filter(
+            parts.state,
+            parts.obstacle_pos,
+            parts.obstacle_radius,
+            parts.obstacle_mask,
+            gmm,
+            u_nom,
+            beta,
+            delta_r,
+            alpha,
+        )
 
     def _parts(self, obs: TensorDict) -> RobotObservation:
         return split_observation(obs[self.geometry_group], self.layout)
 
     # -- rsl-rl model interface ---------------------------------------------------------------
 
-    def forward(self, obs: TensorDict, masks: Tensor | None = None, hidden_state=None,
-                stochastic_output: bool = False) -> Tensor:
+    def forward(
+        self, obs: TensorDict, masks: Tensor | None = None, hidden_state=None, stochastic_output: bool = False
+    ) -> Tensor:
         parts = self._parts(obs)
         raw = self.mlp(self.get_latent(obs, masks, hidden_state))
         if self.mode == "latent":
@@ -170,13 +189,25 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
             executed, infeasible = layer.u_safe, layer.info.qp.infeasible
         else:
             info = layer.info
-            executed, qp = solve_qp(actions, info.G, info.h, info.lb, info.ub, solver=self.filter.config.solver,
-                                    return_info=True, hard_rows=info.hard_rows)
+            executed, qp = solve_qp(
+                actions,
+                info.G,
+                info.h,
+                info.lb,
+                info.ub,
+                solver=self.filter.config.solver,
+                return_info=True,
+                hard_rows=info.hard_rows,
+            )
             infeasible = qp.infeasible | info.qp.infeasible
         active = parts.obstacle_mask.to(layer.beta.dtype)
         count = active.sum(1).clamp_min(1.0)
-        stats = {"infeasible": infeasible.to(executed.dtype), "beta": (layer.beta * active).sum(1),
-                 "delta_r": (layer.delta_r * active).sum(1) / count, "observed": active.amax(1)}
+        stats = {
+            "infeasible": infeasible.to(executed.dtype),
+            "beta": (layer.beta * active).sum(1),
+            "delta_r": (layer.delta_r * active).sum(1) / count,
+            "observed": active.amax(1),
+        }
         if layer.alpha is not None:
             stats["alpha"] = (layer.alpha * active).sum(1) / count
         return executed, stats

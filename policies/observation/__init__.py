@@ -15,7 +15,18 @@ from marl_crowd.policies.observation.robot import (
 )
 
 __all__ = [
-    "NEIGHBOUR_DIM", "OBSERVATION_FRAMES", "OBSTACLE_DIM", "PEDESTRIAN_STATE_DIM", "ROBOT_MODELS", "ROBOT_STATE_DIM",
-    "ObservationLayout", "RobotObservation", "distances_to_others", "gather", "nearest_neighbours",
-    "pedestrian_observations", "robot_observations", "split_observation",
+    "NEIGHBOUR_DIM",
+    "OBSERVATION_FRAMES",
+    "OBSTACLE_DIM",
+    "PEDESTRIAN_STATE_DIM",
+    "ROBOT_MODELS",
+    "ROBOT_STATE_DIM",
+    "ObservationLayout",
+    "RobotObservation",
+    "distances_to_others",
+    "gather",
+    "nearest_neighbours",
+    "pedestrian_observations",
+    "robot_observations",
+    "split_observation",
 ]

@@ -39,10 +39,12 @@ def pedestrian_observations(
         visible[:, :num_robots] = False
     index, mask = nearest_neighbours(positions, present, pedestrians, num_neighbors, sensing_radius, visible)
     own_pos, own_vel = positions[:, pedestrians], velocities[:, pedestrians]
-    state = torch.cat([own_pos, own_vel, goals - own_pos, preferred_speeds.unsqueeze(-1),
-                       radii[:, pedestrians].unsqueeze(-1)], dim=-1)
+    state = torch.cat(
+        [own_pos, own_vel, goals - own_pos, preferred_speeds.unsqueeze(-1), radii[:, pedestrians].unsqueeze(-1)], dim=-1
+    )
     rel = gather(positions, index) - own_pos.unsqueeze(2)
-    neighbours = torch.cat([rel, gather(velocities, index), gather(radii, index).unsqueeze(-1),
-                            torch.ones_like(rel[..., :1])], dim=-1) * mask.unsqueeze(-1).to(positions.dtype)
+    neighbours = torch.cat(
+        [rel, gather(velocities, index), gather(radii, index).unsqueeze(-1), torch.ones_like(rel[..., :1])], dim=-1
+    ) * mask.unsqueeze(-1).to(positions.dtype)
     B, P = state.shape[:2]
     return torch.cat([state, neighbours.reshape(B, P, -1)], dim=-1)

@@ -58,15 +58,19 @@ class ObservationLayout:
         if not (isinstance(self.num_obstacles, int) and self.num_obstacles >= 1):
             raise ValueError(f"num_obstacles must be an integer >= 1, got {self.num_obstacles!r}")
         if not (isinstance(self.num_robot_obstacles, int) and 0 <= self.num_robot_obstacles < self.num_obstacles):
-            raise ValueError(f"num_robot_obstacles must be an integer in [0, num_obstacles - 1] = "
-                             f"[0, {self.num_obstacles - 1}], got {self.num_robot_obstacles!r}")
+            raise ValueError(
+                f"num_robot_obstacles must be an integer in [0, num_obstacles - 1] = "
+                f"[0, {self.num_obstacles - 1}], got {self.num_robot_obstacles!r}"
+            )
         if self.frame not in OBSERVATION_FRAMES:
             raise ValueError(f"frame must be one of {OBSERVATION_FRAMES}, got {self.frame!r}")
         if self.robot_model not in ROBOT_MODELS:
             raise ValueError(f"robot_model must be one of {ROBOT_MODELS}, got {self.robot_model!r}")
         if (self.robot_state_dim, self.obstacle_dim) != (ROBOT_STATE_DIM, OBSTACLE_DIM):
-            raise ValueError(f"this code reads robot observations of {ROBOT_STATE_DIM} + K x {OBSTACLE_DIM} floats, "
-                             f"the layout says {self.robot_state_dim} + K x {self.obstacle_dim}")
+            raise ValueError(
+                f"this code reads robot observations of {ROBOT_STATE_DIM} + K x {OBSTACLE_DIM} floats, "
+                f"the layout says {self.robot_state_dim} + K x {self.obstacle_dim}"
+            )
 
     @property
     def size(self) -> int:
@@ -126,7 +130,7 @@ def robot_observations(
     out = positions.new_zeros(B, R, layout.size)
     out[..., POSITION], out[..., GOAL], out[..., VELOCITY] = own_pos, own_goal, own_vel
     out[..., HEADING], out[..., RADIUS] = theta, radii[:, robots]
-    slots = out[..., layout.robot_state_dim:].view(B, R, layout.num_obstacles, layout.obstacle_dim)
+    slots = out[..., layout.robot_state_dim :].view(B, R, layout.num_obstacles, layout.obstacle_dim)
     m = mask.to(positions.dtype)
     slots[..., OBSTACLE_POSITION] = obs_pos * m.unsqueeze(-1)
     slots[..., OBSTACLE_VELOCITY] = obs_vel * m.unsqueeze(-1)
@@ -135,15 +139,18 @@ def robot_observations(
     return out
 
 
-def _observed(positions: Tensor, present: Tensor, num_robots: int, layout: ObservationLayout,
-              sensing_radius: float) -> tuple[Tensor, Tensor]:
+def _observed(
+    positions: Tensor, present: Tensor, num_robots: int, layout: ObservationLayout, sensing_radius: float
+) -> tuple[Tensor, Tensor]:
     """Index (B, R, K) into the N agents and mask (B, R, K) bool of each robot's obstacle slots."""
     robots = slice(0, num_robots)
     if layout.num_robot_obstacles == 0:
         return nearest_neighbours(positions, present, robots, layout.num_obstacles, sensing_radius)
     is_robot = (torch.arange(positions.shape[1], device=positions.device) < num_robots).expand_as(present)
-    parts = [nearest_neighbours(positions, present, robots, part.stop - part.start, sensing_radius, visible=kind)
-             for part, kind in ((layout.pedestrian_slots, ~is_robot), (layout.robot_slots, is_robot))]
+    parts = [
+        nearest_neighbours(positions, present, robots, part.stop - part.start, sensing_radius, visible=kind)
+        for part, kind in ((layout.pedestrian_slots, ~is_robot), (layout.robot_slots, is_robot))
+    ]
     return torch.cat([parts[0][0], parts[1][0]], dim=-1), torch.cat([parts[0][1], parts[1][1]], dim=-1)
 
 
@@ -176,11 +183,13 @@ def split_observation(observations: Tensor, layout: ObservationLayout | dict[str
     """observations (N, D) -> :class:`RobotObservation`; checks D against the layout."""
     layout = ObservationLayout.from_dict(layout)
     if observations.shape[-1] != layout.size:
-        raise ValueError(f"observations have {observations.shape[-1]} features, the layout {layout.to_dict()} "
-                         f"needs {layout.size}")
+        raise ValueError(
+            f"observations have {observations.shape[-1]} features, the layout {layout.to_dict()} needs {layout.size}"
+        )
     robot = observations[..., : layout.robot_state_dim]
-    slots = observations[..., layout.robot_state_dim:].reshape(*observations.shape[:-1], layout.num_obstacles,
-                                                              layout.obstacle_dim)
+    slots = observations[..., layout.robot_state_dim :].reshape(
+        *observations.shape[:-1], layout.num_obstacles, layout.obstacle_dim
+    )
     return RobotObservation(
         state=torch.cat([robot[..., POSITION], robot[..., HEADING, None]], dim=-1),
         goal=robot[..., GOAL],

@@ -7,6 +7,14 @@ from marl_crowd.policies.pedestrians.orca_rvo2 import RVO2Reference
 from marl_crowd.policies.pedestrians.sfm import SocialForce, SocialForceConfig
 
 __all__ = [
-    "ORCA", "CrowdState", "LearnedPedestrian", "ORCAConfig", "PedestrianNet", "PedestrianObservationSpec",
-    "PedestrianPolicy", "RVO2Reference", "SocialForce", "SocialForceConfig",
+    "ORCA",
+    "CrowdState",
+    "LearnedPedestrian",
+    "ORCAConfig",
+    "PedestrianNet",
+    "PedestrianObservationSpec",
+    "PedestrianPolicy",
+    "RVO2Reference",
+    "SocialForce",
+    "SocialForceConfig",
 ]

@@ -56,8 +56,9 @@ def preferred_velocities(positions, goals, speeds, num_robots, out):
     for w in range(B):
         for p in range(P):
             i = num_robots + p
-            out[w, p, 0], out[w, p, 1] = _preferred(positions[w, i, 0], positions[w, i, 1], goals[w, p, 0],
-                                                    goals[w, p, 1], speeds[w, p])
+            out[w, p, 0], out[w, p, 1] = _preferred(
+                positions[w, i, 0], positions[w, i, 1], goals[w, p, 0], goals[w, p, 1], speeds[w, p]
+            )
 
 
 @numba.njit(cache=True)
@@ -201,8 +202,22 @@ def orca_line(rel_px, rel_py, rel_vx, rel_vy, combined_radius, inv_time_horizon,
     line[2], line[3] = vx + share * bx, vy + share * by
 
 
-def orca_kernel(positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
-                max_neighbors, time_horizon, robot_share, dt, out):
+def orca_kernel(
+    positions,
+    velocities,
+    radii,
+    present,
+    goals,
+    speeds,
+    num_robots,
+    first,
+    neighbor_dist,
+    max_neighbors,
+    time_horizon,
+    robot_share,
+    dt,
+    out,
+):
     """New velocities ``out`` (B, P, 2) m/s of all pedestrians; every array float32 except
     ``present``, every scalar float32 except the counts.
 
@@ -213,31 +228,118 @@ def orca_kernel(positions, velocities, radii, present, goals, speeds, num_robots
     Parallel over worlds with at most torch's thread count (the process's thread budget).
     """
     with numba_threads(radii.shape[0], min_batch=1):
-        _orca_kernel_parallel(positions, velocities, radii, present, goals, speeds, num_robots, first,
-                              neighbor_dist, max_neighbors, time_horizon, robot_share, dt, out)
+        _orca_kernel_parallel(
+            positions,
+            velocities,
+            radii,
+            present,
+            goals,
+            speeds,
+            num_robots,
+            first,
+            neighbor_dist,
+            max_neighbors,
+            time_horizon,
+            robot_share,
+            dt,
+            out,
+        )
 
 
 @numba.njit(parallel=True, cache=True)
-def _orca_kernel_parallel(positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
-                          max_neighbors, time_horizon, robot_share, dt, out):
+def _orca_kernel_parallel(
+    positions,
+    velocities,
+    radii,
+    present,
+    goals,
+    speeds,
+    num_robots,
+    first,
+    neighbor_dist,
+    max_neighbors,
+    time_horizon,
+    robot_share,
+    dt,
+    out,
+):
     for w in numba.prange(radii.shape[0]):
-        _orca_world(w, positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
-                    max_neighbors, time_horizon, robot_share, dt, out)
+        _orca_world(
+            w,
+            positions,
+            velocities,
+            radii,
+            present,
+            goals,
+            speeds,
+            num_robots,
+            first,
+            neighbor_dist,
+            max_neighbors,
+            time_horizon,
+            robot_share,
+            dt,
+            out,
+        )
 
 
 @numba.njit(cache=True)
-def orca_kernel_serial(positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
-                       max_neighbors, time_horizon, robot_share, dt, out):
+def orca_kernel_serial(
+    positions,
+    velocities,
+    radii,
+    present,
+    goals,
+    speeds,
+    num_robots,
+    first,
+    neighbor_dist,
+    max_neighbors,
+    time_horizon,
+    robot_share,
+    dt,
+    out,
+):
     """:func:`orca_kernel` in the calling thread: for a few worlds, waking the thread pool costs
     more than the work (milliseconds when other processes hold the cores)."""
     for w in range(radii.shape[0]):
-        _orca_world(w, positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
-                    max_neighbors, time_horizon, robot_share, dt, out)
+        _orca_world(
+            w,
+            positions,
+            velocities,
+            radii,
+            present,
+            goals,
+            speeds,
+            num_robots,
+            first,
+            neighbor_dist,
+            max_neighbors,
+            time_horizon,
+            robot_share,
+            dt,
+            out,
+        )
 
 
 @numba.njit(cache=True)
-def _orca_world(w, positions, velocities, radii, present, goals, speeds, num_robots, first, neighbor_dist,
-                max_neighbors, time_horizon, robot_share, dt, out):
+def _orca_world(
+    w,
+    positions,
+    velocities,
+    radii,
+    present,
+    goals,
+    speeds,
+    num_robots,
+    first,
+    neighbor_dist,
+    max_neighbors,
+    time_horizon,
+    robot_share,
+    dt,
+    out,
+):
     N, P = radii.shape[1], speeds.shape[1]
     range_sq_max = neighbor_dist * neighbor_dist
     inv_th, inv_dt = _ONE / time_horizon, _ONE / dt
@@ -269,9 +371,19 @@ def _orca_world(w, positions, velocities, radii, present, goals, speeds, num_rob
                 range_sq = near_sq[count - 1]
         for k in range(count):
             j = near[k]
-            orca_line(positions[w, j, 0] - px, positions[w, j, 1] - py, vx - velocities[w, j, 0],
-                      vy - velocities[w, j, 1], radii[w, i] + radii[w, j], inv_th, inv_dt,
-                      robot_share if j < num_robots else _HALF, vx, vy, lines[k])
+            orca_line(
+                positions[w, j, 0] - px,
+                positions[w, j, 1] - py,
+                vx - velocities[w, j, 0],
+                vy - velocities[w, j, 1],
+                radii[w, i] + radii[w, j],
+                inv_th,
+                inv_dt,
+                robot_share if j < num_robots else _HALF,
+                vx,
+                vy,
+                lines[k],
+            )
         speed = speeds[w, p]
         opt_x, opt_y = _preferred(px, py, goals[w, p, 0], goals[w, p, 1], speed)
         fail, x, y = linear_program2(lines, count, speed, opt_x, opt_y, False)

@@ -51,9 +51,21 @@ def _det(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
     return ax * by - ay * bx
 
 
-def orca_velocities(positions: Tensor, velocities: Tensor, radii: Tensor, present: Tensor, goals: Tensor,
-                    speeds: Tensor, num_robots: int, first: int, neighbor_dist: float, max_neighbors: int,
-                    time_horizon: float, robot_share: float, dt: float) -> Tensor:
+def orca_velocities(
+    positions: Tensor,
+    velocities: Tensor,
+    radii: Tensor,
+    present: Tensor,
+    goals: Tensor,
+    speeds: Tensor,
+    num_robots: int,
+    first: int,
+    neighbor_dist: float,
+    max_neighbors: int,
+    time_horizon: float,
+    robot_share: float,
+    dt: float,
+) -> Tensor:
     """New velocities (B, P, 2) m/s of all pedestrians, as :func:`~._orca_kernels.orca_kernel` computes them.
 
     positions, velocities (B, N, 2) float32; radii (B, N) float32 metres, safety space included;
@@ -64,14 +76,36 @@ def orca_velocities(positions: Tensor, velocities: Tensor, radii: Tensor, presen
     B, P = speeds.shape
     scalars = (num_robots, first, _f32(neighbor_dist), max_neighbors, _f32(time_horizon), _f32(robot_share), _f32(dt))
     step = max(1, PROBLEMS_PER_CHUNK // max(P, 1))
-    parts = [_orca_worlds(positions[w:w + step], velocities[w:w + step], radii[w:w + step], present[w:w + step],
-                          goals[w:w + step], speeds[w:w + step], *scalars) for w in range(0, B, step)]
+    parts = [
+        _orca_worlds(
+            positions[w : w + step],
+            velocities[w : w + step],
+            radii[w : w + step],
+            present[w : w + step],
+            goals[w : w + step],
+            speeds[w : w + step],
+            *scalars,
+        )
+        for w in range(0, B, step)
+    ]
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
-def _orca_worlds(positions: Tensor, velocities: Tensor, radii: Tensor, present: Tensor, goals: Tensor, speeds: Tensor,
-                 num_robots: int, first: int, neighbor_dist: float, max_neighbors: int, time_horizon: float,
-                 robot_share: float, dt: float) -> Tensor:
+def _orca_worlds(
+    positions: Tensor,
+    velocities: Tensor,
+    radii: Tensor,
+    present: Tensor,
+    goals: Tensor,
+    speeds: Tensor,
+    num_robots: int,
+    first: int,
+    neighbor_dist: float,
+    max_neighbors: int,
+    time_horizon: float,
+    robot_share: float,
+    dt: float,
+) -> Tensor:
     B, N = radii.shape
     P, R = speeds.shape[1], num_robots
     K = min(max_neighbors, N - first - 1)  # at most this many lines per pedestrian (itself excluded)
@@ -95,12 +129,19 @@ def _orca_worlds(positions: Tensor, velocities: Tensor, radii: Tensor, present: 
 
     flat = order.reshape(B, P * K)
     gather = lambda values: values.gather(1, flat).reshape(B, P, K)  # noqa: E731  (B, N) -> (B, P, K)
-    line = _orca_lines(gather(positions[..., 0]) - px[..., None], gather(positions[..., 1]) - py[..., None],
-                       own_vel[..., 0, None] - gather(velocities[..., 0]),
-                       own_vel[..., 1, None] - gather(velocities[..., 1]),
-                       # float64 quotient rounded to float32 = the kernel's float32 quotient (innocuous double rounding)
-                       own_radii[..., None] + gather(radii), _f32(1.0 / time_horizon), _f32(1.0 / dt),
-                       torch.where(order < R, robot_share, 0.5), own_vel[..., 0, None], own_vel[..., 1, None])
+    line = _orca_lines(
+        gather(positions[..., 0]) - px[..., None],
+        gather(positions[..., 1]) - py[..., None],
+        own_vel[..., 0, None] - gather(velocities[..., 0]),
+        own_vel[..., 1, None] - gather(velocities[..., 1]),
+        # float64 quotient rounded to float32 = the kernel's float32 quotient (innocuous double rounding)
+        own_radii[..., None] + gather(radii),
+        _f32(1.0 / time_horizon),
+        _f32(1.0 / dt),
+        torch.where(order < R, robot_share, 0.5),
+        own_vel[..., 0, None],
+        own_vel[..., 1, None],
+    )
 
     # one linear program per pedestrian: flatten (B, P) to Q problems
     line = [c.reshape(B * P, K) for c in line]
@@ -129,8 +170,18 @@ def _clip_to_disc(x: Tensor, y: Tensor, radius: Tensor) -> tuple[Tensor, Tensor]
     return torch.where(outside, x * inv_norm * radius, x), torch.where(outside, y * inv_norm * radius, y)
 
 
-def _orca_lines(rel_px: Tensor, rel_py: Tensor, rel_vx: Tensor, rel_vy: Tensor, combined_radius: Tensor,
-                inv_time_horizon: float, inv_dt: float, share: Tensor, vx: Tensor, vy: Tensor) -> list[Tensor]:
+def _orca_lines(
+    rel_px: Tensor,
+    rel_py: Tensor,
+    rel_vx: Tensor,
+    rel_vy: Tensor,
+    combined_radius: Tensor,
+    inv_time_horizon: float,
+    inv_dt: float,
+    share: Tensor,
+    vx: Tensor,
+    vy: Tensor,
+) -> list[Tensor]:
     """The kernel's ``orca_line`` on whole tensors: ``[direction_x, direction_y, point_x, point_y]``.
 
     Every branch is computed everywhere and the right one selected; the values a branch would not
@@ -155,10 +206,12 @@ def _orca_lines(rel_px: Tensor, rel_py: Tensor, rel_vx: Tensor, rel_vy: Tensor, 
     leg = _sqrt(dist_sq - r_sq)
     inv_d = 1.0 / dist_sq
     left = _det(rel_px, rel_py, wx, wy) > 0.0
-    dx = torch.where(left, (rel_px * leg - rel_py * combined_radius) * inv_d,
-                     -(rel_px * leg + rel_py * combined_radius) * inv_d)
-    dy = torch.where(left, (rel_px * combined_radius + rel_py * leg) * inv_d,
-                     -(-rel_px * combined_radius + rel_py * leg) * inv_d)
+    dx = torch.where(
+        left, (rel_px * leg - rel_py * combined_radius) * inv_d, -(rel_px * leg + rel_py * combined_radius) * inv_d
+    )
+    dy = torch.where(
+        left, (rel_px * combined_radius + rel_py * leg) * inv_d, -(-rel_px * combined_radius + rel_py * leg) * inv_d
+    )
     along = rel_vx * dx + rel_vy * dy
     cone = (dx, dy, along * dx - rel_vx, along * dy - rel_vy)
 
@@ -175,8 +228,17 @@ def _orca_lines(rel_px: Tensor, rel_py: Tensor, rel_vx: Tensor, rel_vy: Tensor, 
     return [dx, dy, vx + share * bx, vy + share * by]
 
 
-def _lp1_all(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, usable: Tensor, radius: Tensor, opt_x: Tensor,
-             opt_y: Tensor, direction_opt: bool) -> tuple[Tensor, Tensor, Tensor]:
+def _lp1_all(
+    dx: Tensor,
+    dy: Tensor,
+    px: Tensor,
+    py: Tensor,
+    usable: Tensor,
+    radius: Tensor,
+    opt_x: Tensor,
+    opt_y: Tensor,
+    direction_opt: bool,
+) -> tuple[Tensor, Tensor, Tensor]:
     """Linear program 1 of every line against the usable lines before it, all at once.
 
     Lines (..., L) (direction, point), ``usable`` (..., L) bool; radius, opt (...). Returns
@@ -190,8 +252,9 @@ def _lp1_all(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, usable: Tensor, rad
     t_left, t_right = -dot - root, -dot + root
     # line l (dim -2) against an earlier line m (dim -1)
     denominator = _det(dx[..., :, None], dy[..., :, None], dx[..., None, :], dy[..., None, :])
-    numerator = _det(dx[..., None, :], dy[..., None, :], px[..., :, None] - px[..., None, :],
-                     py[..., :, None] - py[..., None, :])
+    numerator = _det(
+        dx[..., None, :], dy[..., None, :], px[..., :, None] - px[..., None, :], py[..., :, None] - py[..., None, :]
+    )
     L = dx.shape[-1]
     earlier = usable[..., None, :] & torch.ones(L, L, dtype=torch.bool, device=dx.device).tril(-1)
     parallel = denominator.abs() <= EPSILON
@@ -208,8 +271,18 @@ def _lp1_all(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, usable: Tensor, rad
     return feasible, px + t * dx, py + t * dy
 
 
-def _lp2_pass(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, usable: Tensor, feasible: Tensor, lp1_x: Tensor,
-              lp1_y: Tensor, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _lp2_pass(
+    dx: Tensor,
+    dy: Tensor,
+    px: Tensor,
+    py: Tensor,
+    usable: Tensor,
+    feasible: Tensor,
+    lp1_x: Tensor,
+    lp1_y: Tensor,
+    x: Tensor,
+    y: Tensor,
+) -> tuple[Tensor, Tensor, Tensor]:
     """Linear program 2's pass over the lines (..., L) from the start ``(x, y)`` (...), with the LP1
     results of :func:`_lp1_all`: each usable line the current point violates moves it to that line's
     LP1 optimum, or, where that is infeasible, stops the program.
@@ -230,8 +303,9 @@ def _lp2_pass(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, usable: Tensor, fe
     return x, y, fail
 
 
-def _lp3(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, count: Tensor, begin: Tensor, radius: Tensor, x: Tensor,
-         y: Tensor) -> tuple[Tensor, Tensor]:
+def _lp3(
+    dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, count: Tensor, begin: Tensor, radius: Tensor, x: Tensor, y: Tensor
+) -> tuple[Tensor, Tensor]:
     """Linear program 3 where LP2 failed (``begin < count``), from LP2's partial result ``(x, y)`` (Q,):
     the velocity in the disc that minimises the largest violation of the lines from ``begin`` on.
 
@@ -252,8 +326,9 @@ def _lp3(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, count: Tensor, begin: T
         for buffer, value in zip([*buffers, usable, feasible], [*projected, *results[1:], use, results[0]]):
             buffer[:, i, :i] = value
     *projected, lp1_x, lp1_y = buffers
-    line_x, line_y, fail = _lp2_pass(*projected, usable, feasible, lp1_x, lp1_y, opt_x * radius[:, None],
-                                     opt_y * radius[:, None])
+    line_x, line_y, fail = _lp2_pass(
+        *projected, usable, feasible, lp1_x, lp1_y, opt_x * radius[:, None], opt_y * radius[:, None]
+    )
     solved = fail == K  # a failure can only come from rounding: the kernel keeps its point then
 
     distance = torch.zeros_like(x)

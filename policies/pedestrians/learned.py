@@ -26,8 +26,13 @@ from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
 
 FORMAT_NAME = "marl_crowd.learned_pedestrian"
 FORMAT_VERSION = 1
-FILE_KEYS = {"hidden_sizes": (list, tuple), "activation": str, "observation": dict, "state_dict": STATE_DICT,
-             "metadata": dict}
+FILE_KEYS = {
+    "hidden_sizes": (list, tuple),
+    "activation": str,
+    "observation": dict,
+    "state_dict": STATE_DICT,
+    "metadata": dict,
+}
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
 
@@ -47,8 +52,9 @@ class PedestrianObservationSpec:
 class PedestrianNet(nn.Module):
     """MLP: observation (..., D) -> velocity (..., 2) m/s, clipped to the preferred speed by the caller."""
 
-    def __init__(self, observation: PedestrianObservationSpec, hidden_sizes: tuple[int, ...] = (64, 64),
-                 activation: str = "tanh") -> None:
+    def __init__(
+        self, observation: PedestrianObservationSpec, hidden_sizes: tuple[int, ...] = (64, 64), activation: str = "tanh"
+    ) -> None:
         super().__init__()
         if activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
@@ -69,31 +75,58 @@ class PedestrianNet(nn.Module):
     def save(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None, overwrite: bool = False) -> None:
         if os.path.exists(path) and not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-        save_torch_file({"format": FORMAT_NAME, "version": FORMAT_VERSION, "hidden_sizes": list(self.hidden_sizes),
-                         "activation": self.activation, "observation": asdict(self.observation),
-                         "state_dict": self.state_dict(), "metadata": metadata or {}}, path)
+        save_torch_file(
+            {
+                "format": FORMAT_NAME,
+                "version": FORMAT_VERSION,
+                "hidden_sizes": list(self.hidden_sizes),
+                "activation": self.activation,
+                "observation": asdict(self.observation),
+                "state_dict": self.state_dict(),
+                "metadata": metadata or {},
+            },
+            path,
+        )
 
     @staticmethod
     def load(path: str | os.PathLike) -> tuple["PedestrianNet", dict[str, Any]]:
         """Rebuild a saved net. Returns (net, metadata)."""
-        data = read_torch_file(path, "learned-pedestrian checkpoint", keys=FILE_KEYS, format_name=FORMAT_NAME,
-                               version=FORMAT_VERSION, hint="train one with scripts/train_pedestrians.py")
+        data = read_torch_file(
+            path,
+            "learned-pedestrian checkpoint",
+            keys=FILE_KEYS,
+            format_name=FORMAT_NAME,
+            version=FORMAT_VERSION,
+            hint="train one with scripts/train_pedestrians.py",
+        )
         what = "learned-pedestrian checkpoint"
         try:
-            net = PedestrianNet(PedestrianObservationSpec(**data["observation"]), tuple(data["hidden_sizes"]),
-                                data["activation"])
+            net = PedestrianNet(
+                PedestrianObservationSpec(**data["observation"]), tuple(data["hidden_sizes"]), data["activation"]
+            )
         except (TypeError, ValueError, RuntimeError) as error:  # RuntimeError: nn.Linear of a bad size
-            raise UnreadableFileError(f"{os.fspath(path)} is not a readable {what}: its hidden_sizes, activation and "
-                                      f"observation do not build a network ({error})") from error
+            raise UnreadableFileError(
+                f"{os.fspath(path)} is not a readable {what}: its hidden_sizes, activation and "
+                f"observation do not build a network ({error})"
+            ) from error
         load_weights(net, data["state_dict"], path, what)
         return net.eval(), data["metadata"]
 
 
 def observe(state: CrowdState, spec: PedestrianObservationSpec) -> Tensor:
     """(B, P, spec.size) pedestrian observations of a :class:`CrowdState`."""
-    return pedestrian_observations(state.positions, state.velocities, state.radii, state.present, state.goals,
-                                   state.preferred_speeds, state.num_robots, spec.num_neighbors, spec.see_robots,
-                                   spec.sensing_radius)
+    return pedestrian_observations(
+        state.positions,
+        state.velocities,
+        state.radii,
+        state.present,
+        state.goals,
+        state.preferred_speeds,
+        state.num_robots,
+        spec.num_neighbors,
+        spec.see_robots,
+        spec.sensing_radius,
+    )
 
 
 class LearnedPedestrian(PedestrianPolicy):

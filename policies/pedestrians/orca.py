@@ -68,9 +68,15 @@ class ORCAConfig:
             self.max_neighbors = int(self.max_neighbors)
         checks = {
             "neighbor_dist": (self.neighbor_dist > 0, "> 0 metres"),
-            "max_neighbors": (self.max_neighbors is None or (isinstance(self.max_neighbors, int)
-                              and not isinstance(self.max_neighbors, bool) and self.max_neighbors >= 1),
-                              "None (all) or an integer >= 1"),
+            "max_neighbors": (
+                self.max_neighbors is None
+                or (
+                    isinstance(self.max_neighbors, int)
+                    and not isinstance(self.max_neighbors, bool)
+                    and self.max_neighbors >= 1
+                ),
+                "None (all) or an integer >= 1",
+            ),
             "time_horizon": (self.time_horizon > 0, "> 0 seconds"),
             "safety_space": (self.safety_space >= 0, ">= 0 metres"),
             "robot_responsibility": (0 < self.robot_responsibility <= 1, "in (0, 1]"),
@@ -101,8 +107,15 @@ class ORCA(PedestrianPolicy):
         """The scalar arguments both backends take after the tensors."""
         cfg = self.config
         max_neighbors = state.positions.shape[1] if cfg.max_neighbors is None else cfg.max_neighbors
-        return (state.num_robots, self.first_partner(state), cfg.neighbor_dist, max_neighbors, cfg.time_horizon,
-                cfg.robot_responsibility, state.dt)
+        return (
+            state.num_robots,
+            self.first_partner(state),
+            cfg.neighbor_dist,
+            max_neighbors,
+            cfg.time_horizon,
+            cfg.robot_responsibility,
+            state.dt,
+        )
 
     def _numba(self, state: CrowdState) -> Tensor:
         f32 = np.float32
@@ -113,17 +126,37 @@ class ORCA(PedestrianPolicy):
         num_robots, first, neighbor_dist, max_neighbors, time_horizon, robot_share, dt = self._arguments(state)
         out = np.empty(tuple(state.goals.shape), dtype=np.float32)
         kernel = orca_kernel if state.positions.shape[0] >= PARALLEL_MIN_WORLDS else orca_kernel_serial
-        kernel(as_np(state.positions), as_np(state.velocities), radii, as_np(state.present, torch.bool),
-               as_np(state.goals), as_np(state.preferred_speeds), num_robots, first, f32(neighbor_dist),
-               max_neighbors, f32(time_horizon), f32(robot_share), f32(dt), out)
+        kernel(
+            as_np(state.positions),
+            as_np(state.velocities),
+            radii,
+            as_np(state.present, torch.bool),
+            as_np(state.goals),
+            as_np(state.preferred_speeds),
+            num_robots,
+            first,
+            f32(neighbor_dist),
+            max_neighbors,
+            f32(time_horizon),
+            f32(robot_share),
+            f32(dt),
+            out,
+        )
         return torch.from_numpy(out).to(device=state.positions.device, dtype=state.positions.dtype)
 
     def _torch(self, state: CrowdState) -> Tensor:
         f32 = lambda t: t.detach().float()  # noqa: E731
         # rounded once from the float64 sum, as inflated_radii does
         radii = (state.radii.detach().double() + self.config.safety_space).float()
-        out = orca_velocities(f32(state.positions), f32(state.velocities), radii, state.present, f32(state.goals),
-                              f32(state.preferred_speeds), *self._arguments(state))
+        out = orca_velocities(
+            f32(state.positions),
+            f32(state.velocities),
+            radii,
+            state.present,
+            f32(state.goals),
+            f32(state.preferred_speeds),
+            *self._arguments(state),
+        )
         return out.to(state.positions.dtype)
 
 

@@ -34,13 +34,14 @@ class RVO2Reference(PedestrianPolicy):
 
     def __init__(self, config: ORCAConfig | None = None, react_to_robots: bool = False) -> None:
         if pyrvo is None:
-            raise ImportError(f"the 'orca_rvo2' pedestrians need pyrvo (pip install 'marl_crowd[rvo2]'): "
-                              f"{PYRVO_ERROR}")
+            raise ImportError(f"the 'orca_rvo2' pedestrians need pyrvo (pip install 'marl_crowd[rvo2]'): {PYRVO_ERROR}")
         self.config = config or ORCAConfig()
         self.react_to_robots = react_to_robots
         if react_to_robots and self.config.robot_responsibility != 0.5:
-            raise ValueError(f"RVO2 shares avoidance 1/2 with every agent; ORCAConfig.robot_responsibility="
-                             f"{self.config.robot_responsibility} cannot be reproduced")
+            raise ValueError(
+                f"RVO2 shares avoidance 1/2 with every agent; ORCAConfig.robot_responsibility="
+                f"{self.config.robot_responsibility} cannot be reproduced"
+            )
 
     def __call__(self, state: CrowdState) -> Tensor:
         """Nominal velocities (B, P, 2) m/s, on the device and in the dtype of ``state``."""
@@ -62,9 +63,16 @@ class RVO2Reference(PedestrianPolicy):
                     continue
                 # a robot's own RVO2 velocity is discarded, so its speed limit does not matter
                 speed = float(speeds[w, j - R]) if j >= R else 1.0
-                agent = sim.add_agent(positions[w, j].tolist(), cfg.neighbor_dist, max_neighbors, cfg.time_horizon,
-                                      cfg.time_horizon, float(radii[w, j]) + cfg.safety_space, speed,
-                                      velocities[w, j].tolist())
+                agent = sim.add_agent(
+                    positions[w, j].tolist(),
+                    cfg.neighbor_dist,
+                    max_neighbors,
+                    cfg.time_horizon,
+                    cfg.time_horizon,
+                    float(radii[w, j]) + cfg.safety_space,
+                    speed,
+                    velocities[w, j].tolist(),
+                )
                 if j >= R:
                     sim.set_agent_pref_velocity(agent, preferred[w, j - R].tolist())
                     pedestrians.append((j - R, agent))

@@ -82,10 +82,21 @@ class SocialForce(PedestrianPolicy):
         out = np.empty(state.goals.shape, dtype=np.float32)
         # one thread for small batches, else at most torch's thread count (the process budget)
         with numba_threads(state.goals.shape[0], PARALLEL_MIN_WORLDS):
-            _social_force_kernel(as_np(state.positions.float()), as_np(state.velocities.float()),
-                                 as_np(state.radii.float()), as_np(state.present), as_np(state.goals.float()),
-                                 as_np(state.preferred_speeds.float()), state.num_robots, first, cfg.ki, cfg.a, cfg.b,
-                                 state.dt, out)
+            _social_force_kernel(
+                as_np(state.positions.float()),
+                as_np(state.velocities.float()),
+                as_np(state.radii.float()),
+                as_np(state.present),
+                as_np(state.goals.float()),
+                as_np(state.preferred_speeds.float()),
+                state.num_robots,
+                first,
+                cfg.ki,
+                cfg.a,
+                cfg.b,
+                state.dt,
+                out,
+            )
         return torch.from_numpy(out).to(device=state.positions.device, dtype=state.positions.dtype)
 
     def torch_velocities(self, state: CrowdState) -> Tensor:
@@ -142,4 +153,3 @@ def _social_force_kernel(positions, velocities, radii, present, goals, speeds, n
             scale = min(speeds[w, p] / max(speed, 1e-12), 1.0)
             out[w, p, 0] = nx * scale
             out[w, p, 1] = ny * scale
-

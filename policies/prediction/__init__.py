@@ -6,7 +6,15 @@ from marl_crowd.policies.prediction.learned import LearnedPredictor, PredictorNe
 from marl_crowd.policies.prediction.trajectories import PredictorSamples, Trajectories, displacement_error
 
 __all__ = [
-    "PREDICTORS", "ConstantVelocityPredictor", "LearnedPredictor", "PredictorNet", "PredictorSamples",
-    "PredictorSpec", "Trajectories", "build_predictor", "constant_velocity", "displacement_error",
+    "PREDICTORS",
+    "ConstantVelocityPredictor",
+    "LearnedPredictor",
+    "PredictorNet",
+    "PredictorSamples",
+    "PredictorSpec",
+    "Trajectories",
+    "build_predictor",
+    "constant_velocity",
+    "displacement_error",
     "read_predictor_file",
 ]

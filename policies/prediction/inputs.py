@@ -28,8 +28,7 @@ OWN_DIM = 5
 NEIGHBOUR_DIM = 6
 
 
-def nearest_candidates(own_pos: Tensor, candidates: Tensor, valid: Tensor, count: int,
-                       sensing_radius: float) -> Tensor:
+def nearest_candidates(own_pos: Tensor, candidates: Tensor, valid: Tensor, count: int, sensing_radius: float) -> Tensor:
     """(..., count, 6) neighbour inputs: the ``count`` nearest valid candidates within ``sensing_radius``.
 
     Args: own_pos (..., 2) m; candidates (..., C, 5) ``[x, y, v_x, v_y, r]`` of C candidates (m,
@@ -41,8 +40,9 @@ def nearest_candidates(own_pos: Tensor, candidates: Tensor, valid: Tensor, count
     k = min(count, distance.shape[-1])
     nearest, index = torch.topk(distance, k, dim=-1, largest=False)
     mask = torch.isfinite(nearest).unsqueeze(-1)
-    slots = torch.cat([torch.gather(relative, -2, index.unsqueeze(-1).expand(*index.shape, OWN_DIM)),
-                       mask.to(relative.dtype)], dim=-1)
+    slots = torch.cat(
+        [torch.gather(relative, -2, index.unsqueeze(-1).expand(*index.shape, OWN_DIM)), mask.to(relative.dtype)], dim=-1
+    )
     # where() rather than a product: a masked candidate's values never reach the output, whatever they are
     slots = torch.where(mask, slots, torch.zeros_like(slots))
     if k < count:  # fewer candidates than neighbour slots: pad with empty ones
@@ -50,8 +50,16 @@ def nearest_candidates(own_pos: Tensor, candidates: Tensor, valid: Tensor, count
     return slots
 
 
-def inputs_from_state(positions: Tensor, velocities: Tensor, radii: Tensor, present: Tensor, num_robots: int,
-                      count: int, sensing_radius: float, see_robots: bool) -> tuple[Tensor, Tensor]:
+def inputs_from_state(
+    positions: Tensor,
+    velocities: Tensor,
+    radii: Tensor,
+    present: Tensor,
+    num_robots: int,
+    count: int,
+    sensing_radius: float,
+    see_robots: bool,
+) -> tuple[Tensor, Tensor]:
     """(own (B, P, 5), neighbours (B, P, count, 6)) of the P pedestrians of a world batch.
 
     Args: positions, velocities (B, N, 2) m, m/s of the N agents (robots first); radii (B, N) m;
@@ -69,8 +77,9 @@ def inputs_from_state(positions: Tensor, velocities: Tensor, radii: Tensor, pres
     return own, nearest_candidates(own[..., :2], agents, valid, count, sensing_radius)
 
 
-def inputs_from_observation(parts: RobotObservation, count: int, sensing_radius: float,
-                            see_robots: bool) -> tuple[Tensor, Tensor]:
+def inputs_from_observation(
+    parts: RobotObservation, count: int, sensing_radius: float, see_robots: bool
+) -> tuple[Tensor, Tensor]:
     """(own (N, K, 5), neighbours (N, K, count, 6)) of the K observed slots of N robot observations.
 
     The candidates of slot j are the other present slots, and the observing robot itself with

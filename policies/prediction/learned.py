@@ -141,33 +141,48 @@ def checkpoint(net: PredictorNet, metadata: dict[str, Any] | None = None) -> dic
     """The checkpoint dict of ``net`` (what :meth:`PredictorNet.save` writes)."""
     spec = asdict(net.spec)
     spec["hidden_sizes"] = list(spec["hidden_sizes"])
-    return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "spec": spec,
-            "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
-            "metadata": metadata or {}}
+    return {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "spec": spec,
+        "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+        "metadata": metadata or {},
+    }
 
 
 def read_predictor_file(path: str | os.PathLike) -> dict[str, Any]:
     """The checked content of a predictor checkpoint; FileNotFoundError without a file,
     :class:`~marl_crowd.policies.files.UnreadableFileError` naming what is wrong with a bad one."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"no trajectory-predictor checkpoint at {os.fspath(path)}; train one with "
-                                f"scripts/train_predictor.py --out {os.fspath(path)}")
-    data = read_torch_file(path, "trajectory-predictor checkpoint", keys=FILE_KEYS, format_name=FORMAT_NAME,
-                           version=FORMAT_VERSION, hint="train one with scripts/train_predictor.py")
+        raise FileNotFoundError(
+            f"no trajectory-predictor checkpoint at {os.fspath(path)}; train one with "
+            f"scripts/train_predictor.py --out {os.fspath(path)}"
+        )
+    data = read_torch_file(
+        path,
+        "trajectory-predictor checkpoint",
+        keys=FILE_KEYS,
+        format_name=FORMAT_NAME,
+        version=FORMAT_VERSION,
+        hint="train one with scripts/train_predictor.py",
+    )
     net_from_checkpoint(data, path)  # the spec and the weights must build a network, here rather than mid-run
     return data
 
 
-def net_from_checkpoint(data: dict[str, Any], path: str | os.PathLike = "the predictor checkpoint in its config"
-                        ) -> PredictorNet:
+def net_from_checkpoint(
+    data: dict[str, Any], path: str | os.PathLike = "the predictor checkpoint in its config"
+) -> PredictorNet:
     """Rebuild the network of a checkpoint dict (:func:`read_predictor_file`, :func:`checkpoint`);
     ``path`` (where the dict came from) names it in the UnreadableFileError of a spec or weights
     that do not build one."""
     try:
         net = PredictorNet(PredictorSpec(**data["spec"]))
     except (TypeError, ValueError) as error:
-        raise UnreadableFileError(f"{os.fspath(path)} is not a readable trajectory-predictor checkpoint: its spec "
-                                  f"{data['spec']!r} is not a predictor's ({error})") from error
+        raise UnreadableFileError(
+            f"{os.fspath(path)} is not a readable trajectory-predictor checkpoint: its spec "
+            f"{data['spec']!r} is not a predictor's ({error})"
+        ) from error
     load_weights(net, data["state_dict"], path, "trajectory-predictor checkpoint")
     return net.eval()
 

@@ -60,8 +60,16 @@ class Trajectories:
             raise ValueError(f"the trajectories step {self.dt} s, the predictor {spec.dt} s")
         own, neighbours, targets, turn = [], [], [], []
         for t in range(T - H):  # one step at a time: (B, P, N) candidate tensors, not (T, B, P, N)
-            o, n = inputs_from_state(self.positions[t], self.velocities[t], self.radii, self.present[t], R,
-                                     spec.num_neighbors, spec.sensing_radius, spec.see_robots)
+            o, n = inputs_from_state(
+                self.positions[t],
+                self.velocities[t],
+                self.radii,
+                self.present[t],
+                R,
+                spec.num_neighbors,
+                spec.sensing_radius,
+                spec.see_robots,
+            )
             own.append(o.flatten(0, 1))
             neighbours.append(n.flatten(0, 1))
             targets.append(self.positions[t + 1 : t + 1 + H, :, R:].permute(1, 2, 0, 3).flatten(0, 1))

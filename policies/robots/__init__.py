@@ -8,7 +8,17 @@ from marl_crowd.policies.robots.registry import CONTROLLERS, build_controller, d
 from marl_crowd.policies.safety_pass import SafetyPass
 
 __all__ = [
-    "CONTROLLERS", "Controller", "ControllerContext", "FilteredGoalSeeking", "GoalSeeking", "MotionGMM",
-    "RobotController", "RobotLimits", "SafetyFiltered", "SafetyPass", "build_controller", "describe_controllers",
+    "CONTROLLERS",
+    "Controller",
+    "ControllerContext",
+    "FilteredGoalSeeking",
+    "GoalSeeking",
+    "MotionGMM",
+    "RobotController",
+    "RobotLimits",
+    "SafetyFiltered",
+    "SafetyPass",
+    "build_controller",
+    "describe_controllers",
     "register_controller",
 ]

@@ -179,10 +179,17 @@ class AdaptiveCVaRFiltered(Controller):
     which grid values were feasible.
     """
 
-    def __init__(self, inner: RobotController, context: ControllerContext,
-                 beta_grid: Sequence[float] = DEFAULT_BETA_GRID, barrier: str = "distance", delta_r: float = 0.0,
-                 cone_rate: float = DEFAULT_CONE_RATE, cone_speed: float = DEFAULT_CONE_SPEED,
-                 **filter_options: object) -> None:
+    def __init__(
+        self,
+        inner: RobotController,
+        context: ControllerContext,
+        beta_grid: Sequence[float] = DEFAULT_BETA_GRID,
+        barrier: str = "distance",
+        delta_r: float = 0.0,
+        cone_rate: float = DEFAULT_CONE_RATE,
+        cone_speed: float = DEFAULT_CONE_SPEED,
+        **filter_options: object,
+    ) -> None:
         self.beta_grid = check_beta_grid(beta_grid)
         if barrier not in BARRIERS:
             raise ValueError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
@@ -190,8 +197,15 @@ class AdaptiveCVaRFiltered(Controller):
             raise ValueError(f"cone_rate and cone_speed must be > 0, got {cone_rate!r} and {cone_speed!r}")
         # beta_max bounds the grid's total beta
         self.config = robot_filter_config(
-            context, "adaptive_cvar_bf", ("beta_grid", "barrier", "delta_r", "cone_rate", "cone_speed", "heading_gain"),
-            delta_r, filter_options, allowed=FILTER_OPTIONS, beta_max=self.beta_grid[-1], risk="cvar")
+            context,
+            "adaptive_cvar_bf",
+            ("beta_grid", "barrier", "delta_r", "cone_rate", "cone_speed", "heading_gain"),
+            delta_r,
+            filter_options,
+            allowed=FILTER_OPTIONS,
+            beta_max=self.beta_grid[-1],
+            risk="cvar",
+        )
         self.inner, self.layout, self.gmm, self.robot_gmm = inner, context.layout, context.gmm, context.robot_gmm
         self.barrier, self.delta_r, self.cone_rate, self.cone_speed = barrier, float(delta_r), cone_rate, cone_speed
         self.safety_pass: SafetyPass | None = None
@@ -217,13 +231,21 @@ class AdaptiveCVaRFiltered(Controller):
         if self.barrier == "distance":
             value, grad = distance_barrier(point, parts.obstacle_pos, safe_radius)
         else:
-            value, grad = collision_cone_barrier(point, parts.obstacle_pos, safe_radius, parts.velocity,
-                                                 parts.obstacle_vel, self.cone_rate, self.cone_speed)
+            value, grad = collision_cone_barrier(
+                point,
+                parts.obstacle_pos,
+                safe_radius,
+                parts.velocity,
+                parts.obstacle_vel,
+                self.cone_rate,
+                self.cone_speed,
+            )
         gmm = obstacle_gmm(parts, dataclasses.astuple(self.gmm), dataclasses.astuple(self.robot_gmm))
         G, h = grid_barrier_rows(lie_derivative(grad, g), value, grad, gmm, beta, mask, cfg.alpha)
         size, m = N * grid.numel(), G.shape[2]
-        u_all, info = project(cfg, u_nom.repeat_interleave(grid.numel(), dim=0), G.reshape(size, m, 2),
-                              h.reshape(size, m))
+        u_all, info = project(
+            cfg, u_nom.repeat_interleave(grid.numel(), dim=0), G.reshape(size, m, 2), h.reshape(size, m)
+        )
         feasible = (~info.qp.infeasible).to(u_nom.device).view(N, grid.numel())
         any_feasible = feasible.any(1)
         # the first (most conservative) feasible grid value; none feasible: the last, relaxed
@@ -233,8 +255,9 @@ class AdaptiveCVaRFiltered(Controller):
         chosen = grid[index]
         self.chosen_beta, self.grid_index, self.grid_feasible = chosen, index, feasible
         beta_slots = torch.where(mask, beta[rows, index], 0.0)
-        self.safety_pass = SafetyPass(u_nom, beta_slots, torch.full_like(beta_slots, self.delta_r), u_safe,
-                                      ~any_feasible, mask)
+        self.safety_pass = SafetyPass(
+            u_nom, beta_slots, torch.full_like(beta_slots, self.delta_r), u_safe, ~any_feasible, mask
+        )
         return u_safe
 
     def reset(self, mask: Tensor) -> None:
@@ -245,13 +268,27 @@ class AdaptiveCVaRFiltered(Controller):
 class AdaptiveCVaRGoalSeeking(AdaptiveCVaRFiltered):
     """:class:`AdaptiveCVaRFiltered` over :class:`GoalSeeking` (turning gain ``heading_gain`` 1/s)."""
 
-    def __init__(self, context: ControllerContext, beta_grid: Sequence[float] = DEFAULT_BETA_GRID,
-                 barrier: str = "distance", delta_r: float = 0.0, heading_gain: float = 2.0,
-                 cone_rate: float = DEFAULT_CONE_RATE, cone_speed: float = DEFAULT_CONE_SPEED,
-                 **filter_options: object) -> None:
-        super().__init__(GoalSeeking(context, heading_gain=heading_gain), context, beta_grid=beta_grid,
-                         barrier=barrier, delta_r=delta_r, cone_rate=cone_rate, cone_speed=cone_speed,
-                         **filter_options)
+    def __init__(
+        self,
+        context: ControllerContext,
+        beta_grid: Sequence[float] = DEFAULT_BETA_GRID,
+        barrier: str = "distance",
+        delta_r: float = 0.0,
+        heading_gain: float = 2.0,
+        cone_rate: float = DEFAULT_CONE_RATE,
+        cone_speed: float = DEFAULT_CONE_SPEED,
+        **filter_options: object,
+    ) -> None:
+        super().__init__(
+            GoalSeeking(context, heading_gain=heading_gain),
+            context,
+            beta_grid=beta_grid,
+            barrier=barrier,
+            delta_r=delta_r,
+            cone_rate=cone_rate,
+            cone_speed=cone_speed,
+            **filter_options,
+        )
 
 
 def adaptive_cvar_bf(context: ControllerContext, **options: object) -> AdaptiveCVaRGoalSeeking:
@@ -259,5 +296,14 @@ def adaptive_cvar_bf(context: ControllerContext, **options: object) -> AdaptiveC
     return AdaptiveCVaRGoalSeeking(context, **options)
 
 
-__all__ = ["BARRIERS", "DEFAULT_BETA_GRID", "AdaptiveCVaRFiltered", "AdaptiveCVaRGoalSeeking", "adaptive_cvar_bf",
-           "check_beta_grid", "collision_cone_barrier", "distance_barrier", "grid_barrier_rows"]
+__all__ = [
+    "BARRIERS",
+    "DEFAULT_BETA_GRID",
+    "AdaptiveCVaRFiltered",
+    "AdaptiveCVaRGoalSeeking",
+    "adaptive_cvar_bf",
+    "check_beta_grid",
+    "collision_cone_barrier",
+    "distance_barrier",
+    "grid_barrier_rows",
+]

@@ -63,8 +63,10 @@ class ControllerContext:
 
     def __post_init__(self) -> None:
         if self.layout.robot_model != self.robot.model:
-            raise ValueError(f"the observation layout describes a {self.layout.robot_model} robot, the robot limits "
-                             f"a {self.robot.model}")
+            raise ValueError(
+                f"the observation layout describes a {self.layout.robot_model} robot, the robot limits "
+                f"a {self.robot.model}"
+            )
 
 
 @runtime_checkable

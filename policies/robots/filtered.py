@@ -42,9 +42,15 @@ FILTER_OPTIONS = tuple(f.name for f in dataclasses.fields(FilterConfig) if f.nam
 RISKS = ("cvar", "deterministic")
 
 
-def robot_filter_config(context: ControllerContext, owner: str, own_options: tuple[str, ...], delta_r: float,
-                        filter_options: dict[str, object], allowed: tuple[str, ...] = FILTER_OPTIONS,
-                        **fixed: object) -> FilterConfig:
+def robot_filter_config(
+    context: ControllerContext,
+    owner: str,
+    own_options: tuple[str, ...],
+    delta_r: float,
+    filter_options: dict[str, object],
+    allowed: tuple[str, ...] = FILTER_OPTIONS,
+    **fixed: object,
+) -> FilterConfig:
     """The :class:`FilterConfig` of a controller's safety layer: the robot's limits from
     ``context``, the controller's ``fixed`` fields (risk, beta_max) and the user's
     ``filter_options`` (only the FilterConfig fields ``allowed``; errors name ``owner`` and every
@@ -55,8 +61,15 @@ def robot_filter_config(context: ControllerContext, owner: str, own_options: tup
     if unknown:
         raise ValueError(f"unknown {owner} option(s) {unknown}; allowed: {', '.join(own_options + allowed)}")
     robot = context.robot
-    return FilterConfig(robot_model=robot.model, robot_radius=robot.radius, v_max=robot.v_max,
-                        omega_max=robot.omega_max, lookahead=robot.lookahead, **fixed, **filter_options)
+    return FilterConfig(
+        robot_model=robot.model,
+        robot_radius=robot.radius,
+        v_max=robot.v_max,
+        omega_max=robot.omega_max,
+        lookahead=robot.lookahead,
+        **fixed,
+        **filter_options,
+    )
 
 
 class SafetyFiltered(Controller):
@@ -64,14 +77,22 @@ class SafetyFiltered(Controller):
     (``"deterministic"``); ``beta`` in (0, 1) is the total risk level, ``delta_r`` >= 0 m the margin.
     Its ``safety_pass`` describes the filter's work (``u_nom`` is ``inner``'s control)."""
 
-    def __init__(self, inner: RobotController, context: ControllerContext, risk: str = "cvar", beta: float = 0.1,
-                 delta_r: float = 0.0, **filter_options: object) -> None:
+    def __init__(
+        self,
+        inner: RobotController,
+        context: ControllerContext,
+        risk: str = "cvar",
+        beta: float = 0.1,
+        delta_r: float = 0.0,
+        **filter_options: object,
+    ) -> None:
         if risk not in RISKS:
             raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
         if not 0 < beta < 1:
             raise ValueError(f"beta must be in (0, 1), got {beta!r}")
-        config = robot_filter_config(context, "safety-filter", ("risk", "beta", "delta_r"), delta_r, filter_options,
-                                     beta_max=beta, risk=risk)
+        config = robot_filter_config(
+            context, "safety-filter", ("risk", "beta", "delta_r"), delta_r, filter_options, beta_max=beta, risk=risk
+        )
         self.inner, self.layout, self.beta, self.delta_r, self.gmm = inner, context.layout, beta, delta_r, context.gmm
         self.robot_gmm = context.robot_gmm
         self.filter = CVaRBarrierFilter(config)
@@ -88,8 +109,9 @@ class SafetyFiltered(Controller):
         delta_r = torch.full_like(beta, self.delta_r)
         # pedestrians' GMM in the pedestrian slots, the robots' in the robot slots
         gmm = obstacle_gmm(parts, dataclasses.astuple(self.gmm), dataclasses.astuple(self.robot_gmm))
-        u_safe, info = self.filter(parts.state, parts.obstacle_pos, parts.obstacle_radius, parts.obstacle_mask, gmm,
-                                   u_nom, beta, delta_r)
+        u_safe, info = self.filter(
+            parts.state, parts.obstacle_pos, parts.obstacle_radius, parts.obstacle_mask, gmm, u_nom, beta, delta_r
+        )
         if self.filter.config.risk == "deterministic":  # a CBF-QP has no risk level to report
             beta = torch.full_like(beta, float("nan"))
         self.safety_pass = SafetyPass(u_nom, beta, delta_r, u_safe, info.qp.infeasible, parts.obstacle_mask.bool())
@@ -107,10 +129,23 @@ class SafetyFiltered(Controller):
 class FilteredGoalSeeking(SafetyFiltered):
     """:class:`SafetyFiltered` over :class:`GoalSeeking` (turning gain ``heading_gain`` 1/s)."""
 
-    def __init__(self, context: ControllerContext, risk: str = "cvar", beta: float = 0.1, delta_r: float = 0.0,
-                 heading_gain: float = 2.0, **filter_options: object) -> None:
-        super().__init__(GoalSeeking(context, heading_gain=heading_gain), context, risk=risk, beta=beta,
-                         delta_r=delta_r, **filter_options)
+    def __init__(
+        self,
+        context: ControllerContext,
+        risk: str = "cvar",
+        beta: float = 0.1,
+        delta_r: float = 0.0,
+        heading_gain: float = 2.0,
+        **filter_options: object,
+    ) -> None:
+        super().__init__(
+            GoalSeeking(context, heading_gain=heading_gain),
+            context,
+            risk=risk,
+            beta=beta,
+            delta_r=delta_r,
+            **filter_options,
+        )
 
 
 NOMINALS = ("goal_seeking", "p_control")

@@ -93,8 +93,15 @@ class Oracle(Controller):
         turn_rates: the unicycle's turn rates (7), an odd integer >= 1 (so that 0 is one of them).
     """
 
-    def __init__(self, context: ControllerContext, horizon: int = 25, switch: int | None = None, headings: int = 16,
-                 speeds: int = 2, turn_rates: int = 7) -> None:
+    def __init__(
+        self,
+        context: ControllerContext,
+        horizon: int = 25,
+        switch: int | None = None,
+        headings: int = 16,
+        speeds: int = 2,
+        turn_rates: int = 7,
+    ) -> None:
         self.horizon = _count("horizon", horizon, 1)
         self.switch = max(1, 2 * self.horizon // 5) if switch is None else _count("switch", switch, 1)
         if self.switch > self.horizon:
@@ -122,12 +129,15 @@ class Oracle(Controller):
             if cfg is None or not hasattr(world, "step") or not hasattr(world, "positions"):
                 raise TypeError(f"oracle: bind takes CrowdWorld batches, got {type(world).__name__}")
             if cfg.robot.model != self.robot.model or world.layout != self.context.layout or cfg.dt != self.dt:
-                raise ValueError(f"oracle: a bound world has a {cfg.robot.model} robot, observations {world.layout} "
-                                 f"and dt {cfg.dt} s; the oracle was built for a {self.robot.model} robot, "
-                                 f"{self.context.layout} and dt {self.dt} s")
+                raise ValueError(
+                    f"oracle: a bound world has a {cfg.robot.model} robot, observations {world.layout} "
+                    f"and dt {cfg.dt} s; the oracle was built for a {self.robot.model} robot, "
+                    f"{self.context.layout} and dt {self.dt} s"
+                )
             if world.external_pedestrians:
-                raise ValueError("oracle: cannot predict externally driven pedestrians (their actions come from "
-                                 "outside the world)")
+                raise ValueError(
+                    "oracle: cannot predict externally driven pedestrians (their actions come from outside the world)"
+                )
         self.worlds = worlds
         rows = sum(world.num_worlds * world.num_robots for world in worlds)
         self.plans = worlds[0].positions.new_zeros(rows, self.horizon, 2)
@@ -137,8 +147,10 @@ class Oracle(Controller):
         if self.plans is None:
             return
         if mask.shape != (self.plans.shape[0],):
-            raise ValueError(f"oracle: reset mask must have shape ({self.plans.shape[0]},) (the bound worlds' "
-                             f"robots), got {tuple(mask.shape)}")
+            raise ValueError(
+                f"oracle: reset mask must have shape ({self.plans.shape[0]},) (the bound worlds' "
+                f"robots), got {tuple(mask.shape)}"
+            )
         self.plans[mask.to(self.plans.device)] = 0.0
 
     # ------------------------------------------------------------------ prediction
@@ -160,14 +172,18 @@ class Oracle(Controller):
     def __call__(self, observations: Tensor) -> Tensor:
         """observations (rows, D) of the bound worlds' robots -> controls (rows, 2)."""
         if self.worlds is None or self.plans is None:
-            raise RuntimeError("the oracle is a privileged controller: it must be bound to the worlds its "
-                               "observations come from (marl_crowd.policies.robots.base.bind_worlds(controller, "
-                               "worlds)), as evaluate.py, rollout.py, the viewer and bench_controllers do; it cannot "
-                               "run on raw observations (a PettingZoo view, a recording, a +sf filter)")
+            raise RuntimeError(
+                "the oracle is a privileged controller: it must be bound to the worlds its "
+                "observations come from (marl_crowd.policies.robots.base.bind_worlds(controller, "
+                "worlds)), as evaluate.py, rollout.py, the viewer and bench_controllers do; it cannot "
+                "run on raw observations (a PettingZoo view, a recording, a +sf filter)"
+            )
         rows = self.plans.shape[0]
         if observations.ndim != 2 or observations.shape != (rows, self.context.layout.size):
-            raise ValueError(f"oracle: observations must have shape (rows, D) = ({rows}, {self.context.layout.size}) "
-                             f"for the bound worlds' robots, got {tuple(observations.shape)}")
+            raise ValueError(
+                f"oracle: observations must have shape (rows, D) = ({rows}, {self.context.layout.size}) "
+                f"for the bound worlds' robots, got {tuple(observations.shape)}"
+            )
         # the copy's robots follow the previous plans, one step on
         self.plans = torch.cat([self.plans[:, 1:], self.plans[:, -1:]], dim=1)
         offset, running = 0, []
@@ -193,8 +209,10 @@ class Oracle(Controller):
         seen = split_observation(observations, self.context.layout).position
         actual = world.positions[:, : world.num_robots].reshape(-1, 2).to(seen.dtype)
         if not torch.allclose(seen, actual, atol=1e-4):
-            raise ValueError("oracle: the observations are not those of the bound worlds' robots in their current "
-                             "state (bind the controller to the worlds being stepped, in the order of the rows)")
+            raise ValueError(
+                "oracle: the observations are not those of the bound worlds' robots in their current "
+                "state (bind the controller to the worlds being stepped, in the order of the rows)"
+            )
 
     def _plan(self, world: Any, active: Tensor, positions: Tensor, present: Tensor, previous: Tensor) -> Tensor:
         """(A, horizon, 2) chosen control sequences of the A ``active`` robots (rows of ``world``);
@@ -237,10 +255,12 @@ class Oracle(Controller):
             if S < H:
                 later, _ = self._segment(path[:, :, None, -1], theta[:, :, None], grid[part, None], H - S, wall)
                 later = later.reshape(a, C, H - S, 2)
-                collided = torch.cat([collided.repeat_interleave(M, dim=1),
-                                      _hits(later, obstacles[part, S:], contact[part, S:])], dim=2)
-                to_goal = torch.cat([to_goal.repeat_interleave(M, dim=1),
-                                     (later - goal[part, None, None]).norm(dim=-1)], dim=2)
+                collided = torch.cat(
+                    [collided.repeat_interleave(M, dim=1), _hits(later, obstacles[part, S:], contact[part, S:])], dim=2
+                )
+                to_goal = torch.cat(
+                    [to_goal.repeat_interleave(M, dim=1), (later - goal[part, None, None]).norm(dim=-1)], dim=2
+                )
             kept = self._sequence(start[part], heading[part], previous[part], wall)[:, None]  # (a, 1, H, 2)
             collided = torch.cat([collided, _hits(kept, obstacles[part], contact[part])], dim=1)
             to_goal = torch.cat([to_goal, (kept - goal[part, None, None]).norm(dim=-1)], dim=1)
@@ -264,8 +284,9 @@ class Oracle(Controller):
         by_collision = ended & collided.gather(-1, step).squeeze(-1)
         arrives = ended & ~by_collision
         first_collision = torch.where(by_collision, end, torch.full_like(end, H))  # H: none within the horizon
-        arrival = torch.where(arrives, (end + 1).to(final_distance.dtype),
-                              H + final_distance / (self.robot.v_max * self.dt))
+        arrival = torch.where(
+            arrives, (end + 1).to(final_distance.dtype), H + final_distance / (self.robot.v_max * self.dt)
+        )
         latest = first_collision == first_collision.amax(dim=-1, keepdim=True)
         return arrival.masked_fill(~latest, math.inf).argmin(dim=-1)
 
@@ -276,19 +297,24 @@ class Oracle(Controller):
         levels = torch.arange(1, self.speeds + 1, dtype=dtype, device=device) * (self.robot.v_max / self.speeds)
         if self.unicycle:
             v = torch.cat([-levels[:1], levels.new_zeros(1), levels])
-            spread = torch.linspace(-1.0, 1.0, self.turn_rates, dtype=dtype, device=device) if self.turn_rates > 1 \
+            spread = (
+                torch.linspace(-1.0, 1.0, self.turn_rates, dtype=dtype, device=device)
+                if self.turn_rates > 1
                 else torch.zeros(1, dtype=dtype, device=device)
+            )
             return torch.cartesian_prod(v, spread * self.robot.omega_max).unsqueeze(0).expand(A, -1, -1)
         to_goal = goal - start
         bearing = torch.atan2(to_goal[:, 1], to_goal[:, 0])
-        angles = bearing[:, None] + torch.arange(self.headings, dtype=dtype, device=device) * (2 * math.pi /
-                                                                                                 self.headings)
+        angles = bearing[:, None] + torch.arange(self.headings, dtype=dtype, device=device) * (
+            2 * math.pi / self.headings
+        )
         directions = torch.stack([torch.cos(angles), torch.sin(angles)], dim=-1)  # (A, headings, 2)
         moving = (levels[None, :, None, None] * directions[:, None]).reshape(A, -1, 2)
         return torch.cat([moving, start.new_zeros(A, 1, 2)], dim=1)
 
-    def _segment(self, position: Tensor, theta: Tensor, control: Tensor, steps: int,
-                 wall: float | None) -> tuple[Tensor, Tensor]:
+    def _segment(
+        self, position: Tensor, theta: Tensor, control: Tensor, steps: int, wall: float | None
+    ) -> tuple[Tensor, Tensor]:
         """Positions (..., steps, 2) m after each of ``steps`` steps of the constant ``control``
         (..., 2) from ``position`` (..., 2) m and heading ``theta`` (...) rad (broadcast), and the
         heading (...) after them: the world's Euler steps in closed form (sums of the same terms),

@@ -91,30 +91,50 @@ class ORCARobot(Controller):
             their code does it.
     """
 
-    def __init__(self, context: ControllerContext, neighbor_dist: float = ORCAConfig.neighbor_dist,
-                 max_neighbors: int | None = ORCAConfig.max_neighbors, time_horizon: float = ORCAConfig.time_horizon,
-                 safety_space: float = ORCAConfig.safety_space, responsibility: float = 1.0,
-                 slowdown_distance: float = 0.0, heading_gain: float = 4.0, allow_reverse: bool = False,
-                 neighbor_velocity: str = "observed") -> None:
+    def __init__(
+        self,
+        context: ControllerContext,
+        neighbor_dist: float = ORCAConfig.neighbor_dist,
+        max_neighbors: int | None = ORCAConfig.max_neighbors,
+        time_horizon: float = ORCAConfig.time_horizon,
+        safety_space: float = ORCAConfig.safety_space,
+        responsibility: float = 1.0,
+        slowdown_distance: float = 0.0,
+        heading_gain: float = 4.0,
+        allow_reverse: bool = False,
+        neighbor_velocity: str = "observed",
+    ) -> None:
         layout, robot = context.layout, context.robot
         if layout.frame != "world" and robot.model == "single_integrator":
-            raise ValueError("the ORCA robot with a single integrator needs observation_frame='world' (its controls "
-                             "are world-frame velocities, the robot frame hides the heading)")
+            raise ValueError(
+                "the ORCA robot with a single integrator needs observation_frame='world' (its controls "
+                "are world-frame velocities, the robot frame hides the heading)"
+            )
         if isinstance(max_neighbors, float) and max_neighbors.is_integer():
             max_neighbors = int(max_neighbors)
         checks = {
             "neighbor_dist": (neighbor_dist, _real(neighbor_dist) and neighbor_dist > 0, "> 0 metres"),
-            "max_neighbors": (max_neighbors, max_neighbors is None or (isinstance(max_neighbors, int) and not
-                              isinstance(max_neighbors, bool) and max_neighbors >= 1), "None (all) or an integer >= 1"),
+            "max_neighbors": (
+                max_neighbors,
+                max_neighbors is None
+                or (isinstance(max_neighbors, int) and not isinstance(max_neighbors, bool) and max_neighbors >= 1),
+                "None (all) or an integer >= 1",
+            ),
             "time_horizon": (time_horizon, _real(time_horizon) and time_horizon > 0, "> 0 seconds"),
             "safety_space": (safety_space, _real(safety_space) and safety_space >= 0, ">= 0 metres"),
             "responsibility": (responsibility, _real(responsibility) and 0 < responsibility <= 1, "in (0, 1]"),
-            "slowdown_distance": (slowdown_distance, _real(slowdown_distance) and slowdown_distance >= 0,
-                                  ">= 0 metres"),
+            "slowdown_distance": (
+                slowdown_distance,
+                _real(slowdown_distance) and slowdown_distance >= 0,
+                ">= 0 metres",
+            ),
             "heading_gain": (heading_gain, _real(heading_gain) and heading_gain > 0, "> 0 1/s"),
             "allow_reverse": (allow_reverse, isinstance(allow_reverse, bool), "True or False"),
-            "neighbor_velocity": (neighbor_velocity, neighbor_velocity in NEIGHBOR_VELOCITIES,
-                                  " or ".join(map(repr, NEIGHBOR_VELOCITIES))),
+            "neighbor_velocity": (
+                neighbor_velocity,
+                neighbor_velocity in NEIGHBOR_VELOCITIES,
+                " or ".join(map(repr, NEIGHBOR_VELOCITIES)),
+            ),
         }
         for name, (value, ok, allowed) in checks.items():
             if not ok:
@@ -134,8 +154,14 @@ class ORCARobot(Controller):
         if self.robot.model == "single_integrator":
             controls = velocity
         else:
-            controls = track_velocity(velocity, parts.heading.detach().to("cpu", torch.float32), self.robot.v_max,
-                                      self.robot.omega_max, self.heading_gain, self.allow_reverse)
+            controls = track_velocity(
+                velocity,
+                parts.heading.detach().to("cpu", torch.float32),
+                self.robot.v_max,
+                self.robot.omega_max,
+                self.heading_gain,
+                self.allow_reverse,
+            )
         return controls.to(device=observations.device, dtype=observations.dtype)
 
     def orca_velocities(self, parts: RobotObservation) -> Tensor:
@@ -152,17 +178,31 @@ class ORCARobot(Controller):
         obstacle_vel = as_np(parts.obstacle_vel)
         if self.neighbor_velocity == "zero":
             obstacle_vel = np.zeros_like(obstacle_vel)
-        launch(_orca_robots, n, position, as_np(parts.velocity), inflated_radii(as_np(parts.radius), self.safety_space),
-               as_np(parts.obstacle_pos), obstacle_vel,
-               inflated_radii(as_np(parts.obstacle_radius), self.safety_space), as_np(parts.obstacle_mask, torch.bool),
-               preferred_velocities(position, goal, self.robot.v_max, self.slowdown_distance),
-               f32(self.neighbor_dist), max_neighbors, f32(self.time_horizon), f32(self.responsibility), f32(self.dt),
-               f32(self.robot.v_max), out)
+        launch(
+            _orca_robots,
+            n,
+            position,
+            as_np(parts.velocity),
+            inflated_radii(as_np(parts.radius), self.safety_space),
+            as_np(parts.obstacle_pos),
+            obstacle_vel,
+            inflated_radii(as_np(parts.obstacle_radius), self.safety_space),
+            as_np(parts.obstacle_mask, torch.bool),
+            preferred_velocities(position, goal, self.robot.v_max, self.slowdown_distance),
+            f32(self.neighbor_dist),
+            max_neighbors,
+            f32(self.time_horizon),
+            f32(self.responsibility),
+            f32(self.dt),
+            f32(self.robot.v_max),
+            out,
+        )
         return torch.from_numpy(out)
 
 
-def track_velocity(velocity: Tensor, heading: Tensor, v_max: float, omega_max: float, heading_gain: float,
-                   allow_reverse: bool = False) -> Tensor:
+def track_velocity(
+    velocity: Tensor, heading: Tensor, v_max: float, omega_max: float, heading_gain: float, allow_reverse: bool = False
+) -> Tensor:
     """Unicycle controls (N, 2) ``[v, omega]`` tracking the velocities ``velocity`` (N, 2) m/s from
     headings ``heading`` (N,) rad; the law of the module docstring."""
     speed = velocity.norm(dim=-1)
@@ -181,15 +221,20 @@ def track_velocity(velocity: Tensor, heading: Tensor, v_max: float, omega_max: f
     return torch.stack([torch.where(stand, zero, v), torch.where(stand, zero, omega)], dim=-1)
 
 
-def preferred_velocities(position: np.ndarray, goal: np.ndarray, v_max: float,
-                         slowdown_distance: float = 0.0) -> np.ndarray:
+def preferred_velocities(
+    position: np.ndarray, goal: np.ndarray, v_max: float, slowdown_distance: float = 0.0
+) -> np.ndarray:
     """(N, 2) float32 preferred velocities m/s: ``v_max`` toward ``goal`` from ``position`` (N, 2)
     float32 m, zero at the goal, slowed linearly within ``slowdown_distance`` (0: never). Exposed
     so that a reference (RVO2) starts from the same float32 values."""
     out = np.empty(position.shape, dtype=np.float32)
-    _preferred_velocities(np.ascontiguousarray(position, dtype=np.float32),
-                          np.ascontiguousarray(goal, dtype=np.float32), np.float32(v_max),
-                          np.float32(slowdown_distance), out)
+    _preferred_velocities(
+        np.ascontiguousarray(position, dtype=np.float32),
+        np.ascontiguousarray(goal, dtype=np.float32),
+        np.float32(v_max),
+        np.float32(slowdown_distance),
+        out,
+    )
     return out
 
 
@@ -219,8 +264,24 @@ def saturate(x, y, v_max):
 
 
 @numba.njit(parallel=True, cache=True)
-def _orca_robots(position, velocity, radius, obstacle_pos, obstacle_vel, obstacle_radius, mask, preferred,
-                 neighbor_dist, max_neighbors, time_horizon, share, dt, v_max, out, chunks):
+def _orca_robots(
+    position,
+    velocity,
+    radius,
+    obstacle_pos,
+    obstacle_vel,
+    obstacle_radius,
+    mask,
+    preferred,
+    neighbor_dist,
+    max_neighbors,
+    time_horizon,
+    share,
+    dt,
+    v_max,
+    out,
+    chunks,
+):
     """New velocities ``out`` (N, 2) of N robots against their K observed agents; every array
     float32 except ``mask`` (N, K) bool, radii with the safety space; ``chunks`` parallel slices."""
     N, K = mask.shape
@@ -254,9 +315,19 @@ def _orca_robots(position, velocity, radius, obstacle_pos, obstacle_vel, obstacl
                     range_sq = near_sq[count - 1]
             for k in range(count):
                 j = near[k]
-                orca_line(obstacle_pos[i, j, 0] - px, obstacle_pos[i, j, 1] - py, vx - obstacle_vel[i, j, 0],
-                          vy - obstacle_vel[i, j, 1], radius[i] + obstacle_radius[i, j], inv_th, inv_dt, share, vx, vy,
-                          lines[k])
+                orca_line(
+                    obstacle_pos[i, j, 0] - px,
+                    obstacle_pos[i, j, 1] - py,
+                    vx - obstacle_vel[i, j, 0],
+                    vy - obstacle_vel[i, j, 1],
+                    radius[i] + obstacle_radius[i, j],
+                    inv_th,
+                    inv_dt,
+                    share,
+                    vx,
+                    vy,
+                    lines[k],
+                )
             fail, x, y = linear_program2(lines, count, v_max, preferred[i, 0], preferred[i, 1], False)
             if fail < count:
                 x, y = linear_program3(lines, count, fail, v_max, x, y, projected)

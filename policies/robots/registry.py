@@ -56,10 +56,17 @@ CONTROLLERS: dict[str, ControllerFactory] = {
 
 def register_controller(name: str, factory: ControllerFactory, overwrite: bool = False) -> None:
     """Make ``name`` build controllers with ``factory(context, **options)``."""
-    if (not isinstance(name, str) or not name or ":" in name or name.endswith(".pt")
-            or name.endswith(SAFETY_FILTER_SUFFIX)):
-        raise ValueError(f"a controller name must be a non-empty string without ':' and not ending in .pt or "
-                         f"{SAFETY_FILTER_SUFFIX}, got {name!r}")
+    if (
+        not isinstance(name, str)
+        or not name
+        or ":" in name
+        or name.endswith(".pt")
+        or name.endswith(SAFETY_FILTER_SUFFIX)
+    ):
+        raise ValueError(
+            f"a controller name must be a non-empty string without ':' and not ending in .pt or "
+            f"{SAFETY_FILTER_SUFFIX}, got {name!r}"
+        )
     if name in CONTROLLERS and not overwrite:
         raise ValueError(f"controller {name!r} is already registered; pass overwrite=True to replace it")
     if not callable(factory):
@@ -141,9 +148,11 @@ def resolve_import_path(path: str) -> Any:
 
 def describe_controllers() -> str:
     """One line naming the forms a controller name may take (for help texts and errors)."""
-    return (f"one of {', '.join(CONTROLLERS)}, an exported policy file (*.pt) or an import path "
-            f"'package.module:Class', each optionally with a safety filter ('{SAFETY_FILTER_SUFFIX}' appended) and "
-            "options in brackets ('cvar_bf_qp[beta=0.2,obstacles=all]')")
+    return (
+        f"one of {', '.join(CONTROLLERS)}, an exported policy file (*.pt) or an import path "
+        f"'package.module:Class', each optionally with a safety filter ('{SAFETY_FILTER_SUFFIX}' appended) and "
+        "options in brackets ('cvar_bf_qp[beta=0.2,obstacles=all]')"
+    )
 
 
 def build_controller(name: str, context: ControllerContext, **options: Any) -> RobotController:
@@ -163,15 +172,18 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
 
         unknown = sorted(set(options) - {"hold_unseen_inputs"})
         if unknown:
-            raise ValueError(f"policy file {name}: the only option is hold_unseen_inputs (True or False), got "
-                             f"{unknown}")
+            raise ValueError(
+                f"policy file {name}: the only option is hold_unseen_inputs (True or False), got {unknown}"
+            )
         hold = options.get("hold_unseen_inputs", False)
         if not isinstance(hold, bool):
             raise ValueError(f"policy file {name}: hold_unseen_inputs must be True or False, got {hold!r}")
         policy = load_policy(name, hold_unseen=hold)
         if policy.layout != context.layout.to_dict():
-            raise ValueError(f"policy {name} was trained on observations {policy.layout}, this world gives "
-                             f"{context.layout.to_dict()}")
+            raise ValueError(
+                f"policy {name} was trained on observations {policy.layout}, this world gives "
+                f"{context.layout.to_dict()}"
+            )
         return policy
     elif ":" in name:
         factory = resolve_import_path(name)
@@ -183,9 +195,11 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     controller = _built(name, lambda **given: factory(context, **given), options)
     missing = [member for member in ("__call__", "reset", "safety_pass") if not hasattr(controller, member)]
     if missing:
-        raise TypeError(f"controller {name!r} built a {type(controller).__name__} without {', '.join(missing)}; a "
-                        "controller is callable and has reset(mask) and safety_pass (subclass "
-                        "marl_crowd.policies.robots.Controller for the defaults)")
+        raise TypeError(
+            f"controller {name!r} built a {type(controller).__name__} without {', '.join(missing)}; a "
+            "controller is callable and has reset(mask) and safety_pass (subclass "
+            "marl_crowd.policies.robots.Controller for the defaults)"
+        )
     return controller
 
 

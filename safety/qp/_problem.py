@@ -96,14 +96,20 @@ def check_arguments(
 def check_values(u_nom: Tensor, G: Tensor, h: Tensor, lb: Tensor, ub: Tensor) -> None:
     """Raise ``ValueError`` on NaN/inf data, NaN bounds, ``lb > ub``, ``lb = +inf`` or ``ub = −inf``
     (``lb``, ``ub`` already filled with ``±inf``). Reads one flag vector: one host sync on a GPU."""
-    flags = torch.stack([
-        *(~torch.isfinite(t).all() for t in (u_nom, G, h)),
-        lb.isnan().any(), ub.isnan().any(), (lb > ub).any(), (lb == torch.inf).any() | (ub == -torch.inf).any(),
-    ]).tolist()
+    flags = torch.stack(
+        [
+            *(~torch.isfinite(t).all() for t in (u_nom, G, h)),
+            lb.isnan().any(),
+            ub.isnan().any(),
+            (lb > ub).any(),
+            (lb == torch.inf).any() | (ub == -torch.inf).any(),
+        ]
+    ).tolist()
     messages = [
         *(f"{name} contains NaN or inf" for name in ("u_nom", "G", "h")),
         *(f"{name} contains NaN (use ±inf for an unbounded coordinate)" for name in ("lb", "ub")),
-        "lb must be <= ub elementwise", "lb must not be +inf and ub must not be -inf",
+        "lb must be <= ub elementwise",
+        "lb must not be +inf and ub must not be -inf",
     ]
     for bad, message in zip(flags, messages):
         if bad:

@@ -131,8 +131,23 @@ def _backward_batch(gu, u0, G, h, lb, ub, weight, x, lam, relaxed, hard_used, g_
             lbb, ubb = bounds_of(lb, ub, b)
             xb = x[b]
             q = select_active(
-                u0[b], G[b], h[b], lbb, ubb, hard_used[b], rel, weight, xb, lam[b], TIGHT_TOL,
-                Q, R, sel, order, score, w,
+                u0[b],
+                G[b],
+                h[b],
+                lbb,
+                ubb,
+                hard_used[b],
+                rel,
+                weight,
+                xb,
+                lam[b],
+                TIGHT_TOL,
+                Q,
+                R,
+                sel,
+                order,
+                score,
+                w,
             )
             for j in range(nx):
                 v[j] = gu[b, j] if j < n else 0.0
@@ -172,8 +187,22 @@ def backward(
     g_G = np.zeros((B, m, n))
     g_h = np.zeros((B, m))
     launch(
-        _backward_batch, B, np.ascontiguousarray(grad_u), p.u0, p.G, p.h, p.lb, p.ub, float(weight),
-        s.x, s.lam, s.relaxed, s.hard, g_u0, g_G, g_h,
+        _backward_batch,
+        B,
+        np.ascontiguousarray(grad_u),
+        p.u0,
+        p.G,
+        p.h,
+        p.lb,
+        p.ub,
+        float(weight),
+        s.x,
+        s.lam,
+        s.relaxed,
+        s.hard,
+        g_u0,
+        g_G,
+        g_h,
     )
     return g_u0, g_G, g_h
 

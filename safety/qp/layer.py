@@ -85,7 +85,7 @@ class _TorchQPFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u_nom, G, h, batch: torch_backend.Batch, solution: torch_backend.TorchSolution, weight: float):  # noqa: ARG004
         ctx.batch, ctx.solution, ctx.weight = batch, solution, weight
-        return solution.x[:, :u_nom.shape[1]].to(u_nom.dtype)
+        return solution.x[:, : u_nom.shape[1]].to(u_nom.dtype)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -116,7 +116,8 @@ def _solve_torch(u_nom, G, h, lb, ub, hard_rows, weight, return_info):
     B = u_nom.shape[0]
     f64 = {"dtype": torch.float64}
     batch = torch_backend.Batch(
-        *(t.detach().to(**f64) for t in (u_nom, G, h)), *(t.detach().to(**f64).expand(B, -1) for t in (lb, ub)),
+        *(t.detach().to(**f64) for t in (u_nom, G, h)),
+        *(t.detach().to(**f64).expand(B, -1) for t in (lb, ub)),
         hard=int(hard_rows),
     )
     solution = torch_backend.solve(batch, weight, torch_backend.ITERATIONS)
@@ -128,7 +129,7 @@ def _solve_torch(u_nom, G, h, lb, ub, hard_rows, weight, return_info):
     if torch.is_grad_enabled() and any(t.requires_grad for t in (u_nom, G, h)):
         u = _TorchQPFunction.apply(u_nom, G, h, batch, solution, weight)
     else:
-        u = solution.x[:, :u_nom.shape[1]].to(u_nom.dtype)
+        u = solution.x[:, : u_nom.shape[1]].to(u_nom.dtype)
     return (u, _torch_info(batch, solution, weight)) if return_info else u
 
 

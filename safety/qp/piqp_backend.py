@@ -59,8 +59,8 @@ def _multipliers(res, m: int, n: int) -> np.ndarray:
     out = np.zeros(m + 2 * n + 1)
     if m:
         out[:m] = res.z_u
-    out[m:m + n] = res.z_bu[:n]
-    out[m + n:m + 2 * n] = res.z_bl[:n]
+    out[m : m + n] = res.z_bu[:n]
+    out[m + n : m + 2 * n] = res.z_bl[:n]
     if len(res.z_bl) > n:  # the LP's bound t ≥ 0
         out[m + 2 * n] = res.z_bl[n]
     return out

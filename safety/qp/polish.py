@@ -85,8 +85,22 @@ def _polish_batch(u0, G, h, lb, ub, weight, x, lam, relaxed, hard_used, todo, po
             if todo[b]:
                 lbb, ubb = bounds_of(lb, ub, b)
                 polished[b] = polish_one(
-                    u0[b], G[b], h[b], lbb, ubb, weight, x[b], lam[b], relaxed[b], hard_used[b],
-                    order, score, sel, Q, R, V,
+                    u0[b],
+                    G[b],
+                    h[b],
+                    lbb,
+                    ubb,
+                    weight,
+                    x[b],
+                    lam[b],
+                    relaxed[b],
+                    hard_used[b],
+                    order,
+                    score,
+                    sel,
+                    Q,
+                    R,
+                    V,
                 )
 
 

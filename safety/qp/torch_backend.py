@@ -154,7 +154,7 @@ def _back_solve(R: Tensor, rhs: Tensor) -> Tensor:
     k = R.shape[-1]
     out = rhs.new_zeros(rhs.shape)
     for i in range(k - 1, -1, -1):
-        s = rhs[:, i] - (R[:, i, i + 1:] * out[:, i + 1:]).sum(-1)
+        s = rhs[:, i] - (R[:, i, i + 1 :] * out[:, i + 1 :]).sum(-1)
         out[:, i] = s / R[:, i, i]
     return out
 
@@ -188,8 +188,10 @@ def solve(p: Batch, weight: float, iterations: int = ITERATIONS) -> TorchSolutio
     norm2_u = A_u.square().sum(-1)
     # the rows' t-parts per stage: no soft row, the given hard rows, none hard
     t_table = torch.stack([_slack_column(m, T, torch.full((1,), hard, device=dev))[0] for hard in (m, p.hard, 0)])
-    inv_table = 1.0 / torch.where(norm2_u + t_table.square().unsqueeze(1) > 0,
-                                  norm2_u + t_table.square().unsqueeze(1), 1.0).sqrt()  # (3, 2B, T)
+    inv_table = (
+        1.0
+        / torch.where(norm2_u + t_table.square().unsqueeze(1) > 0, norm2_u + t_table.square().unsqueeze(1), 1.0).sqrt()
+    )  # (3, 2B, T)
     stage = torch.cat((torch.zeros(B, dtype=torch.long, device=dev), torch.ones(B, dtype=torch.long, device=dev)))
     B2 = 2 * B
     x0 = torch.cat((twins.u0, twins.u0.new_full((B2, 1), -weight)), 1)
@@ -211,7 +213,7 @@ def solve(p: Batch, weight: float, iterations: int = ITERATIONS) -> TorchSolutio
         # pick the most violated row (by distance) where no row is being added
         res = t_col * x[:, n:] - b
         for j in range(n):
-            res = res + A_cols[j] * x[:, j:j + 1]
+            res = res + A_cols[j] * x[:, j : j + 1]
         dist = torch.where(inset, -inf, res * inv_norm)
         best = dist.argmax(1, keepdim=True)
         pick = ~done & (row < 0)
@@ -277,7 +279,7 @@ def solve(p: Batch, weight: float, iterations: int = ITERATIONS) -> TorchSolutio
     x, lam, act, q, stage = (chosen(t) for t in (x, lam, act, q, stage))
     x, lam = _polish(x0[B:], x, lam, act, q, A_u[:B], t_table[stage], b[:B], relaxed)
     x = torch.cat((x[:, :n], torch.where(relaxed, x[:, n], 0.0).unsqueeze(1)), 1)
-    lam = torch.cat((lam[:, :T - 1], torch.where(relaxed, lam[:, T - 1], 0.0).unsqueeze(1)), 1)
+    lam = torch.cat((lam[:, : T - 1], torch.where(relaxed, lam[:, T - 1], 0.0).unsqueeze(1)), 1)
     hard = torch.where(stage == 2, 0, torch.full_like(q, p.hard))
     return TorchSolution(x, lam, relaxed, hard, steps, converged)
 
@@ -328,7 +330,7 @@ def _strength(p: Batch, s: TorchSolution, weight: float) -> tuple[Tensor, Tensor
 
 def active_mask(p: Batch, s: TorchSolution, weight: float) -> Tensor:
     """``(B, m)`` bool: the rows of ``G`` that are strongly active."""
-    return _strength(p, s, weight)[0][:, :p.G.shape[1]] > 0
+    return _strength(p, s, weight)[0][:, : p.G.shape[1]] > 0
 
 
 @torch.no_grad()
@@ -355,8 +357,8 @@ def backward(p: Batch, s: TorchSolution, weight: float, grad_u: Tensor) -> tuple
         has[:, i] = ok.any(1)
         sel[:, i] = order.gather(1, first).squeeze(1)
         v = residual.gather(1, first.unsqueeze(2).expand(B, 1, nx)).squeeze(1)
-        kept[:, i] = torch.where(has[:, i:i + 1], v / res_norm.gather(1, first).clamp(min=1e-300), 0.0)
-        available = available & (position > first) & has[:, i:i + 1]
+        kept[:, i] = torch.where(has[:, i : i + 1], v / res_norm.gather(1, first).clamp(min=1e-300), 0.0)
+        available = available & (position > first) & has[:, i : i + 1]
     N = torch.where(has.unsqueeze(2), _gather_rows(A, sel), 0.0)  # (B, nx rows, nx)
     R = torch.where(has.unsqueeze(1) & has.unsqueeze(2), torch.einsum("bij,bkj->bik", kept, N), 0.0)
     R = R + torch.diag_embed((~has).to(R.dtype))  # identity past the kept rows

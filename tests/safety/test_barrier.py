@@ -30,12 +30,20 @@ def test_single_integrator_rows_hand_computed():
     # Row: -4 u_x - 4 + 3 - c(0.1) 0.8 >= 0, i.e. 4 u_x <= -1 - 0.8 c(0.1).
     point, g = control_point(torch.tensor([[0.0, 0.0, 1.0]], dtype=F64), "single_integrator")
     gmm = GaussianMixture(
-        torch.ones(1, 1, 1, dtype=F64), torch.tensor([[[[-1.0, 0.0]]]], dtype=F64),
+        torch.ones(1, 1, 1, dtype=F64),
+        torch.tensor([[[[-1.0, 0.0]]]], dtype=F64),
         stds=torch.full((1, 1, 1), 0.2, dtype=F64),
     )
     G, h = cvar_barrier_rows(
-        point, g, torch.tensor([[[2.0, 0.0]]], dtype=F64), torch.tensor([[0.4]], dtype=F64), gmm,
-        beta=torch.tensor([[0.1]], dtype=F64), delta_r=torch.tensor([[0.3]], dtype=F64), robot_radius=0.3, alpha=1.0,
+        point,
+        g,
+        torch.tensor([[[2.0, 0.0]]], dtype=F64),
+        torch.tensor([[0.4]], dtype=F64),
+        gmm,
+        beta=torch.tensor([[0.1]], dtype=F64),
+        delta_r=torch.tensor([[0.3]], dtype=F64),
+        robot_radius=0.3,
+        alpha=1.0,
     )
     torch.testing.assert_close(G, torch.tensor([[[4.0, 0.0]]], dtype=F64))
     torch.testing.assert_close(h, torch.tensor([[-1.0 - 0.8 * _c(0.1)]], dtype=F64))
@@ -53,8 +61,14 @@ def test_unicycle_rows_hand_computed():
     means = torch.tensor([[[[0.5, -1.0]], [[0.0, 0.0]]]], dtype=F64)
     gmm = GaussianMixture(torch.ones(1, 2, 1, dtype=F64), means, covariances=cov)
     G, h = cvar_barrier_rows(
-        point, g, torch.tensor([[[0.0, 2.2], [1.0, 0.2]]], dtype=F64), torch.tensor([[0.7, 0.7]], dtype=F64), gmm,
-        beta=torch.tensor([[0.2, 0.1]], dtype=F64), robot_radius=0.3, alpha=2.0,
+        point,
+        g,
+        torch.tensor([[[0.0, 2.2], [1.0, 0.2]]], dtype=F64),
+        torch.tensor([[0.7, 0.7]], dtype=F64),
+        gmm,
+        beta=torch.tensor([[0.2, 0.1]], dtype=F64),
+        robot_radius=0.3,
+        alpha=2.0,
     )
     torch.testing.assert_close(G, torch.tensor([[[4.0, 0.0], [0.0, -0.4]]], dtype=F64), atol=1e-12, rtol=0)
     torch.testing.assert_close(
@@ -121,8 +135,7 @@ def test_smooth_max_row_is_the_smooth_minimum_of_the_mode_rows(model):
     state, obstacles, radius, gmm, beta, delta_r, _ = _random_scene()
     point, g = control_point(state, model, 0.2)
     G, h = cvar_barrier_rows(point, g, obstacles, radius, gmm, beta, delta_r)
-    Gs, hs = cvar_barrier_rows(point, g, obstacles, radius, gmm, beta, delta_r, mode_rows="smooth_max",
-                               temperature=0.1)
+    Gs, hs = cvar_barrier_rows(point, g, obstacles, radius, gmm, beta, delta_r, mode_rows="smooth_max", temperature=0.1)
     B, K, M = gmm.weights.shape
     assert Gs.shape == (B, K, 2) and hs.shape == (B, K)
     per_mode = h.view(B, K, M)

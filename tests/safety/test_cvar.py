@@ -71,7 +71,9 @@ def test_mixture_cvar_matches_quantile_integral(seed):
     sigma = rng.uniform(0.1, 1.5, m)
     betas = np.array([0.02, 0.1, 0.3, 0.7])
     got = mixture_cvar(
-        torch.tensor(w).expand(4, m), torch.tensor(mu).expand(4, m), torch.tensor(sigma).expand(4, m),
+        torch.tensor(w).expand(4, m),
+        torch.tensor(mu).expand(4, m),
+        torch.tensor(sigma).expand(4, m),
         torch.tensor(betas),
     )
     expected = [_quantile_integral_cvar(w, mu, sigma, b) for b in betas]

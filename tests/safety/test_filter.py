@@ -133,9 +133,9 @@ def test_deterministic_mode_is_the_standard_cbf():
 
 def test_deterministic_per_mode_rows():
     scene = _approaching_scene("unicycle", B=8, K=3)
-    u, info = CVaRBarrierFilter(
-        FilterConfig(robot_model="unicycle", risk="deterministic", deterministic_rows="modes")
-    )(**scene)
+    u, info = CVaRBarrierFilter(FilterConfig(robot_model="unicycle", risk="deterministic", deterministic_rows="modes"))(
+        **scene
+    )
     assert info.G.shape == (8, 9, 2) and info.hard_rows == 0 and info.lb is not None
 
 

@@ -21,11 +21,11 @@ def all_rows(G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tu
     c = [h]
     for j in range(n):
         if np.isfinite(ub[j]):
-            A.append(eye[j:j + 1])
-            c.append(ub[j:j + 1])
+            A.append(eye[j : j + 1])
+            c.append(ub[j : j + 1])
         if np.isfinite(lb[j]):
-            A.append(-eye[j:j + 1])
-            c.append(-lb[j:j + 1])
+            A.append(-eye[j : j + 1])
+            c.append(-lb[j : j + 1])
     return np.concatenate(A), np.concatenate(c)
 
 
@@ -67,6 +67,7 @@ def relaxed_reference(u0, G, h, lb, ub, hard) -> tuple[np.ndarray, float]:
     A, c = all_rows(G, h_relaxed, lb, ub)
     return enumerate_qp(u0, A, c, tol=1e-7), t
 
+
 SOLVERS = ("active_set", "piqp")
 BOX = 1.5
 
@@ -90,8 +91,8 @@ def random_feasible(rng: np.random.Generator, B: int, m: int) -> tuple[np.ndarra
     inside = kind == 3
     u0[inside] = anchor[inside]
     pad = kind == 4
-    G[pad, m // 2:] = 0.0
-    h[pad, m // 2:] = 1.0
+    G[pad, m // 2 :] = 0.0
+    h[pad, m // 2 :] = 1.0
     return u0, G, h
 
 
@@ -165,8 +166,13 @@ def _gradcheck_instances() -> tuple[torch.Tensor, ...]:
     h = np.array([1.0, 0.8, 3.0])
     u0 = np.array([[0.2, 0.1], [2.5, 0.0], [2.5, 2.5], [0.1, 7.0]])
     B = len(u0)
-    return (_t(u0), _t(np.broadcast_to(G, (B, 3, 2)).copy()), _t(np.broadcast_to(h, (B, 3)).copy()),
-            _t(np.full(2, -5.0)), _t(np.full(2, 5.0)))
+    return (
+        _t(u0),
+        _t(np.broadcast_to(G, (B, 3, 2)).copy()),
+        _t(np.broadcast_to(h, (B, 3)).copy()),
+        _t(np.full(2, -5.0)),
+        _t(np.full(2, 5.0)),
+    )
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -216,10 +222,10 @@ def test_gradients_are_per_element(solver):
     batched = [t.clone().requires_grad_() for t in (u0, G, h)]
     (solve_qp(*batched, solver=solver) * weights).sum().backward()
     for b in range(8):
-        single = [t[b:b + 1].clone().requires_grad_() for t in (u0, G, h)]
+        single = [t[b : b + 1].clone().requires_grad_() for t in (u0, G, h)]
         (solve_qp(*single, solver=solver) * weights[b]).sum().backward()
         for tb, ts in zip(batched, single):
-            torch.testing.assert_close(tb.grad[b:b + 1], ts.grad, atol=1e-10, rtol=0)
+            torch.testing.assert_close(tb.grad[b : b + 1], ts.grad, atol=1e-10, rtol=0)
 
 
 def test_infeasible_batch():
@@ -235,7 +241,7 @@ def test_infeasible_batch():
         inputs = [_t(a).requires_grad_() for a in (u0, G, h)]
         u, info = solve_qp(*inputs, _t(lb), _t(ub), solver=solver, hard_rows=4, return_info=True)
         np.testing.assert_array_equal(info.infeasible.numpy(), t_ref > 1e-9)
-        (u ** 2).sum().backward()
+        (u**2).sum().backward()
         for t in (u, *[i.grad for i in inputs]):
             assert torch.isfinite(t).all()
         un = u.detach().numpy()

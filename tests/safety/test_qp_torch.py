@@ -58,8 +58,9 @@ def test_feasible_matches_active_set_and_piqp(m):
     assert not info.infeasible.any() and info.iterations.max() <= torch_backend.ITERATIONS
     generic = np.isin(np.arange(500) % 5, (0, 3, 4))  # degenerate multipliers are not unique
     assert torch.equal(info.active[generic], results["active_set"][1].active[generic])
-    np.testing.assert_allclose(info.multipliers[generic].numpy(), results["active_set"][1].multipliers[generic].numpy(),
-                               atol=1e-7, rtol=1e-7)
+    np.testing.assert_allclose(
+        info.multipliers[generic].numpy(), results["active_set"][1].multipliers[generic].numpy(), atol=1e-7, rtol=1e-7
+    )
 
 
 def test_infeasible_matches_active_set_and_piqp():
@@ -93,10 +94,16 @@ def test_hard_rows_conflicting_with_box():
 # |u_i| <= bound, the solution u, infeasible, slack). PIQP needs the box to converge on most of them.
 SCALED = {
     "u_nom_1e8": ((1e8, -1e8), [(1.0, 0.0)], [0.5], np.inf, (0.5, -1e8), False, 0.0),
-    "rows_1e8_and_1e-8_both_active": ((1.0, 1.0), [(1e8, 0.0), (0.0, 1e-8)], [0.5e8, 0.5e-8], 10.0, (0.5, 0.5),
-                                      False, 0.0),
-    "rows_1e8_and_1e-8_one_active": ((1.0, 2.0), [(1e8, 1e8), (1e-8, -1e-8)], [1e8, 0.0], 10.0, (0.0, 1.0),
-                                     False, 0.0),
+    "rows_1e8_and_1e-8_both_active": (
+        (1.0, 1.0),
+        [(1e8, 0.0), (0.0, 1e-8)],
+        [0.5e8, 0.5e-8],
+        10.0,
+        (0.5, 0.5),
+        False,
+        0.0,
+    ),
+    "rows_1e8_and_1e-8_one_active": ((1.0, 2.0), [(1e8, 1e8), (1e-8, -1e-8)], [1e8, 0.0], 10.0, (0.0, 1.0), False, 0.0),
     "zero_row_h_0": ((1.0, -2.0), [(0.0, 0.0), (1.0, 1.0)], [0.0, 3.0], 10.0, (1.0, -2.0), False, 0.0),
     "zero_row_h_negative": ((1.0, -2.0), [(0.0, 0.0)], [-1.0], 10.0, (1.0, -2.0), True, 1.0),
 }
@@ -240,9 +247,14 @@ def test_float32_and_inference_mode():
     ],
 )
 def test_validation_errors(kwargs, match):
-    args = {"u_nom": torch.zeros(2, 2, dtype=torch.float64), "G": torch.zeros(2, 3, 2, dtype=torch.float64),
-            "h": torch.ones(2, 3, dtype=torch.float64), "lb": -torch.ones(2, dtype=torch.float64),
-            "ub": torch.zeros(2, dtype=torch.float64), **kwargs}
+    args = {
+        "u_nom": torch.zeros(2, 2, dtype=torch.float64),
+        "G": torch.zeros(2, 3, 2, dtype=torch.float64),
+        "h": torch.ones(2, 3, dtype=torch.float64),
+        "lb": -torch.ones(2, dtype=torch.float64),
+        "ub": torch.zeros(2, dtype=torch.float64),
+        **kwargs,
+    }
     with pytest.raises(ValueError, match=match):
         solve_qp(**args, solver="torch")
 
@@ -301,8 +313,9 @@ def _forward_backward(device="cpu"):
     rng = np.random.default_rng(19)
     feasible = random_feasible(rng, 64, 7)
     infeasible = _infeasible_instances(rng, 64)
-    u0, G, h = (torch.cat((_t(a)[:, :7], _t(b)[:, :7])).to(device).requires_grad_() for a, b in
-                zip(feasible, infeasible))
+    u0, G, h = (
+        torch.cat((_t(a)[:, :7], _t(b)[:, :7])).to(device).requires_grad_() for a, b in zip(feasible, infeasible)
+    )
     u, info = solve_qp(u0, G, h, LB.to(device), UB.to(device), hard_rows=0, solver="torch", return_info=True)
     (u.square().sum() + info.slack.sum()).backward()
     return u
