@@ -801,9 +801,10 @@ def _build(cls: type, values: dict, prefix: str = "") -> Any:
                 cls(**{name: given})
             except ValueError as field_error:
                 reason = str(field_error)
-                raise FieldError((prefix + name,), lambda flat: f"{flat}: {reason}") from error
+                raise FieldError((prefix + name,), lambda flat, reason=reason: f"{flat}: {reason}") from error
             except TypeError:  # they compare numbers: this value is of another type
-                raise FieldError((prefix + name,), lambda flat: f"{flat} must be a number, got {given!r}") from error
+                message = f"must be a number, got {given!r}"
+                raise FieldError((prefix + name,), lambda flat, message=message: f"{flat} {message}") from error
         raise
 
 

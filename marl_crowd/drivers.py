@@ -70,8 +70,8 @@ def assignment(policy: str | Mapping[str, float] | Sequence[str], num_pedestrian
         for name in names:
             cumulative += policy[name]
             bounds.append(round(cumulative * num_pedestrians))
-        counts = [b - a for a, b in zip([0] + bounds[:-1], bounds)]
-        return tuple(name for name, count in zip(names, counts) for _ in range(count))
+        counts = [b - a for a, b in zip([0] + bounds[:-1], bounds, strict=True)]
+        return tuple(name for name, count in zip(names, counts, strict=True) for _ in range(count))
     if not isinstance(policy, Sequence):
         raise ValueError(f"must be a name, a mixture {{name: fraction}} or a sequence of names, got {policy!r}")
     names = tuple(policy)

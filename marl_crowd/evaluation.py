@@ -151,7 +151,7 @@ def run_protocol(
         bar.update()
     bar.close()
     runs = []
-    for log, stats, world in zip(logs, safety, worlds):
+    for log, stats, world in zip(logs, safety, worlds, strict=True):
         metrics = summarize(log.records())
         team = team_summary(log.records(), world.num_robots)
         metrics.update(team_success_rate=team["team_success_rate"], makespan=team["makespan"])
@@ -203,7 +203,7 @@ def evaluate(
     metrics = run_protocol(
         controller, worlds, progress=f"{controller_name} ({seeds} runs x {episodes} episodes)", name=controller_name
     )
-    runs = [{"seed": seed, **m} for seed, m in zip(seed_list, metrics)]
+    runs = [{"seed": seed, **m} for seed, m in zip(seed_list, metrics, strict=True)]
     return {
         "controller": controller_name,
         "controller_options": dict(controller_options or {}),

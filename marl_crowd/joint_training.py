@@ -99,7 +99,7 @@ class JointTrainer:
                     self.robots.alg.compute_returns(robot_obs)
                     self.pedestrians.alg.compute_returns(pedestrian_obs)
                 collect_time = time.time() - began
-                for runner, updates in zip(runners, self.learns(it)):
+                for runner, updates in zip(runners, self.learns(it), strict=True):
                     began = time.time()
                     if updates:
                         losses = runner.alg.update()

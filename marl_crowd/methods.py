@@ -31,13 +31,13 @@ class Method:
 
     description: str
     actor: ActorEntries
-    num_actions: Callable[["TrainConfig", WorldConfig], int] = lambda cfg, world: 2
+    num_actions: Callable[[TrainConfig, WorldConfig], int] = lambda cfg, world: 2
     layer_controls: bool = False
     critic: ActorEntries = lambda cfg, world: {}
     learns_risk: bool = False
 
 
-def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+def safety_layer_entries(cfg: TrainConfig, world: WorldConfig) -> dict[str, Any]:
     """The CVaR-BF-QP settings an actor with the safety layer inside takes: the filter's
     config, the world's GMM and the GMM of the other robots (for the robot slots)."""
     return {
@@ -60,7 +60,7 @@ def safety_layer_entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, An
 
 
 def _cvar_bf(mode: str, actor: str = "cvar_barrier:CVaRBarrierActor") -> ActorEntries:
-    def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+    def entries(cfg: TrainConfig, world: WorldConfig) -> dict[str, Any]:
         return {
             "class_name": f"marl_crowd.policies.actors.{actor}",
             "mode": mode,
@@ -72,7 +72,7 @@ def _cvar_bf(mode: str, actor: str = "cvar_barrier:CVaRBarrierActor") -> ActorEn
     return entries
 
 
-def _barriernet(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+def _barriernet(cfg: TrainConfig, world: WorldConfig) -> dict[str, Any]:
     # the filter's fixed alpha is replaced by the learned gains, its beta_max unused (no CVaR)
     return {"class_name": "marl_crowd.policies.actors.barriernet:BarrierNetActor", **safety_layer_entries(cfg, world)}
 
@@ -81,7 +81,7 @@ def _crowdnav(predictor: ActorEntries) -> ActorEntries:
     """Entries of the CrowdNav++-style attention model (actor and critic alike), whose
     ``predictor(cfg, world)`` is a :func:`marl_crowd.policies.prediction.build_predictor` config."""
 
-    def entries(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+    def entries(cfg: TrainConfig, world: WorldConfig) -> dict[str, Any]:
         return {
             "class_name": "marl_crowd.policies.actors.crowdnav:CrowdNavModel",
             "predictor": predictor(cfg, world),
@@ -92,11 +92,11 @@ def _crowdnav(predictor: ActorEntries) -> ActorEntries:
     return entries
 
 
-def _constant_velocity(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+def _constant_velocity(cfg: TrainConfig, world: WorldConfig) -> dict[str, Any]:
     return {"kind": "constant_velocity", "horizon": cfg.prediction_horizon, "dt": world.dt}
 
 
-def _learned_predictor(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]:
+def _learned_predictor(cfg: TrainConfig, world: WorldConfig) -> dict[str, Any]:
     # the checkpoint's content, weights included, so that a policy file needs no other file
     from marl_crowd.policies.prediction import read_predictor_file
 

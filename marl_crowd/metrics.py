@@ -44,11 +44,11 @@ class EpisodeRecords:
     def __len__(self) -> int:
         return self.world.numel()
 
-    def to(self, device: str | torch.device) -> "EpisodeRecords":
+    def to(self, device: str | torch.device) -> EpisodeRecords:
         return EpisodeRecords(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
     @staticmethod
-    def cat(records: list["EpisodeRecords"]) -> "EpisodeRecords":
+    def cat(records: list[EpisodeRecords]) -> EpisodeRecords:
         return EpisodeRecords(
             **{f.name: torch.cat([getattr(r, f.name) for r in records]) for f in fields(EpisodeRecords)}
         )

@@ -10,8 +10,9 @@ This module is a leaf of the package: the world config validates policy names ag
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from marl_crowd.policies.pedestrians import ORCA, PedestrianPolicy, RVO2Reference, SocialForce
 

@@ -17,7 +17,6 @@ by ``reward.pedestrian_objective`` (social or adversarial, :func:`marl_crowd.rew
 
 from __future__ import annotations
 
-import functools
 import warnings
 from typing import Any
 
@@ -77,11 +76,9 @@ class CrowdParallelEnv(ParallelEnv):
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.world.num_agents * 8,), np.float32)
 
     # spaces are cached: the same object for an agent on every call (seeding relies on it)
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._robot_observation_space if self._kind(agent) == "robot" else self._pedestrian_observation_space
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._robot_action_space if self._kind(agent) == "robot" else self._pedestrian_action_space
 
@@ -152,7 +149,7 @@ class CrowdParallelEnv(ParallelEnv):
                 rewards[agent], terminations[agent], truncations[agent] = robot_rewards[i], terminated[i], truncated[i]
         done = bool(result.world_done[0])
         if self.pedestrians:
-            for agent, reward in zip(self.pedestrians, result.pedestrian_rewards[0].tolist()):
+            for agent, reward in zip(self.pedestrians, result.pedestrian_rewards[0].tolist(), strict=True):
                 rewards[agent], terminations[agent], truncations[agent] = reward, False, done
         infos = {agent: {} for agent in self.agents}
         for k in range(len(result.episodes)):

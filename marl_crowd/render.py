@@ -16,7 +16,7 @@ ROBOT_COLOUR = "#1f77b4"
 PEDESTRIAN_COLOUR = "#ff7f0e"
 
 
-def render_rgb(world: "CrowdWorld", index: int = 0, size_px: int = 400) -> np.ndarray:
+def render_rgb(world: CrowdWorld, index: int = 0, size_px: int = 400) -> np.ndarray:
     """(size_px, size_px, 3) uint8 picture of world ``index`` of a :class:`~marl_crowd.world.CrowdWorld`."""
     import matplotlib
 

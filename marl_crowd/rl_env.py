@@ -25,7 +25,8 @@ for it, so an iteration without an ended episode logs no ``/episode/*`` value ra
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 from rsl_rl.env import VecEnv

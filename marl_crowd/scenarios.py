@@ -24,8 +24,8 @@ This module is a leaf of the package: the world config validates ``scenario`` ag
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numba
 import numpy as np

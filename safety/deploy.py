@@ -72,7 +72,7 @@ def obstacle_gmm(parts: dict[str, np.ndarray], settings: dict) -> tuple[np.ndarr
     start = velocity.shape[1] - settings["layout"].get("num_robot_obstacles", 0)
     people = constant_velocity_gmm(velocity[:, :start], *settings["gmm"])
     robots = constant_velocity_gmm(velocity[:, start:], *settings["robot_gmm"])
-    return tuple(np.concatenate([a, b], axis=1) for a, b in zip(people, robots))
+    return tuple(np.concatenate([a, b], axis=1) for a, b in zip(people, robots, strict=True))
 
 
 def normal_quantile(p: np.ndarray) -> np.ndarray:
@@ -272,7 +272,10 @@ class DeployedPolicy:
     def network(self, observations: np.ndarray) -> dict[str, np.ndarray]:
         """The graph's outputs by name (float64): ``controls``, or ``u_nom``, ``beta``, ``delta_r``, ``alpha``."""
         feed = {"observations": np.ascontiguousarray(observations, dtype=self.input_dtype)}
-        return {name: value.astype(np.float64) for name, value in zip(self.outputs, self.session.run(None, feed))}
+        return {
+            name: value.astype(np.float64)
+            for name, value in zip(self.outputs, self.session.run(None, feed), strict=True)
+        }
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
         out = self.network(observations)

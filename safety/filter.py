@@ -159,12 +159,12 @@ class CVaRBarrierFilter:
         """
         cfg = self.config
         point, g = control_point(robot_state, cfg.robot_model, cfg.lookahead)
-        common = dict(
-            robot_radius=cfg.robot_radius,
-            alpha=cfg.alpha if alpha is None else alpha,
-            mask=obstacle_mask,
-            delta_r_max=cfg.delta_r_max,
-        )
+        common = {
+            "robot_radius": cfg.robot_radius,
+            "alpha": cfg.alpha if alpha is None else alpha,
+            "mask": obstacle_mask,
+            "delta_r_max": cfg.delta_r_max,
+        }
         if cfg.risk == "cvar":
             if beta is None:
                 raise ValueError("risk='cvar' needs beta (B, K)")
@@ -191,7 +191,7 @@ def project(config: FilterConfig, u_nom: Tensor, G: Tensor, h: Tensor) -> tuple[
     """``u_nom (B, 2)`` projected onto the barrier rows ``G (B, m, 2) u <= h (B, m)`` and the input
     set of ``config`` (the single integrator's polygon as hard rows on top, or the box bounds).
     Returns ``u_safe (B, 2)`` and the :class:`FilterInfo` of the solve."""
-    batch, like = u_nom.shape[0], dict(dtype=u_nom.dtype, device=u_nom.device)
+    batch, like = u_nom.shape[0], {"dtype": u_nom.dtype, "device": u_nom.device}
     lb = ub = None
     hard_rows = 0
     if config.robot_model == "single_integrator" and config.input_set == "polygon":

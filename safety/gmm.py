@@ -189,7 +189,7 @@ def constant_velocity_gmm(
     left = torch.stack((cos * vx - sin * vy, sin * vx + cos * vy), dim=-1)
     right = torch.stack((cos * vx + sin * vy, -sin * vx + cos * vy), dim=-1)
     B, K, _ = velocity.shape
-    options = dict(dtype=velocity.dtype, device=velocity.device)
+    options = {"dtype": velocity.dtype, "device": velocity.device}
     return GaussianMixture(
         weights=torch.tensor(weights, **options).expand(B, K, 3),
         means=torch.stack((velocity, left, right), dim=-2),

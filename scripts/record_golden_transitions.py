@@ -38,8 +38,9 @@ gymnasium versions. ``tests/test_golden_transitions.py`` reads only the file, ne
 from __future__ import annotations
 
 import argparse
+import functools
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from peer_sim import PeerSimulator  # scripts/peer_sim.py, beside this script
@@ -138,7 +139,7 @@ class Recorder:
         env.human_vels = f32(env.human_vels if human_vel is None else human_vel)
         env.human_goals = f32(env.human_goals if human_goals is None else human_goals)
         env.human_vmaxs = f32(env.human_vmaxs if human_vmax is None else human_vmax)
-        for human, vmax in zip(env.humans, env.human_vmaxs):
+        for human, vmax in zip(env.humans, env.human_vmaxs, strict=True):
             human.vmax = vmax
         if step is not None:
             env.current_step = int(step)
@@ -151,16 +152,16 @@ class Recorder:
         """Step once and store the row; returns their ``terminated``."""
         action = np.asarray(action, np.float32)
         # np.array copies: robot_pos aliases the robot's state, which the step changes in place
-        pre = dict(
-            robot_pos=np.array(env.robot_pos, np.float32),
-            robot_vel=np.array(env.robot_vel, np.float32),
-            theta=np.float32(env.robot_theta),
-            goal=np.array(env.goal_pos, np.float32),
-            human_pos=np.array(env.human_positions, np.float32),
-            human_vel=np.array(env.human_vels, np.float32),
-            human_vmax=np.array(env.human_vmaxs, np.float32),
-            step=np.int16(env.current_step),
-        )
+        pre = {
+            "robot_pos": np.array(env.robot_pos, np.float32),
+            "robot_vel": np.array(env.robot_vel, np.float32),
+            "theta": np.float32(env.robot_theta),
+            "goal": np.array(env.goal_pos, np.float32),
+            "human_pos": np.array(env.human_positions, np.float32),
+            "human_vel": np.array(env.human_vels, np.float32),
+            "human_vmax": np.array(env.human_vmaxs, np.float32),
+            "step": np.int16(env.current_step),
+        }
         self.tap.clear()
         obs, reward, terminated, _, info = env.step(action)
         for key, value in pre.items():
@@ -218,35 +219,35 @@ def crafted(env: Any, robot: str, case: str, rng: np.random.Generator) -> tuple[
     hp, hg, hv = env.human_positions.copy(), env.human_goals.copy(), np.zeros_like(env.human_positions)
     ahead = np.array([np.cos(th), np.sin(th)]) if uni else np.array([1.0, 0.0])
     if case == "success":  # the goal within one step (0.3 m single integrator, 0.6 m unicycle)
-        return dict(goal=rp + (0.7 if uni else 0.4) * ahead), [np.array([1.5, 0.0]) if uni else 4.0 * ahead] * 2
+        return {"goal": rp + (0.7 if uni else 0.4) * ahead}, [np.array([1.5, 0.0]) if uni else 4.0 * ahead] * 2
     if case in ("collision", "timeout_collision"):
         hp[0] = rp + 0.65 * ahead  # overlapping, and walking away: still overlapping after the step
         hg[0] = hp[0] + 5 * ahead
-        return dict(human_pos=hp, human_goals=hg, step=399 if case == "timeout_collision" else None), [np.zeros(2)]
+        return {"human_pos": hp, "human_goals": hg, "step": 399 if case == "timeout_collision" else None}, [np.zeros(2)]
     if case == "discomfort":  # within the 0.25 m discomfort band
         hp[0] = rp + 0.85 * ahead
         hg[0] = hp[0] + 5 * ahead
-        return dict(human_pos=hp, human_goals=hg), [np.zeros(2)] * 3
+        return {"human_pos": hp, "human_goals": hg}, [np.zeros(2)] * 3
     if case == "timeout":  # standing, then moving at the timeout step (its progress reward differs, #3)
-        return dict(step=398), [np.zeros(2), action_for(env, robot, "goal", rng)]
+        return {"step": 398}, [np.zeros(2), action_for(env, robot, "goal", rng)]
     if case == "robot_wall":
         return (
-            dict(robot_pos=[10.42, 0.0], theta=0.3) if uni else dict(robot_pos=[10.42, 10.42]),
+            {"robot_pos": [10.42, 0.0], "theta": 0.3} if uni else {"robot_pos": [10.42, 10.42]},
             [np.array([1.5, 0.0]) if uni else np.array([30.0, 30.0])] * 2,
         )
     if case == "human_wall":
         hp[0], hp[1] = [10.45, 0.0], [10.15, 0.0]
         hg[0], hg[1] = [-8.0, 0.5], [-8.0, -0.5]
         hv[0] = [0.3, 0.0]
-        return dict(human_pos=hp, human_goals=hg, human_vel=hv), [np.zeros(2)] * 2
+        return {"human_pos": hp, "human_goals": hg, "human_vel": hv}, [np.zeros(2)] * 2
     if case == "human_near_goal":
         # 0.7 m (1.75 r): gated, not arrived; 0.45 m: arrived and redrawn; 0.49 m: arrived (< r + 0.1);
         # exactly 0.8 m: not gated (>= 2 r)
         for i, dd in enumerate([0.7, 0.45, 0.49, 0.8]):
             hg[i] = hp[i] + np.array([dd, 0.0])
-        return dict(human_goals=hg), [np.zeros(2)] * 3
+        return {"human_goals": hg}, [np.zeros(2)] * 3
     if case == "heading_wrap":  # the unicycle's theta crosses pi and is wrapped to [-pi, pi)
-        return dict(theta=3.05), [np.array([1.0, 1.5707963])] * 2 + [np.array([0.5, -1.5707963])]
+        return {"theta": 3.05}, [np.array([1.0, 1.5707963])] * 2 + [np.array([0.5, -1.5707963])]
     raise ValueError(case)
 
 
@@ -256,7 +257,7 @@ def record_all(recorder: Recorder, seeds: tuple[int, ...] = SEEDS) -> dict[str, 
         uni = robot == "unicycle"
         for gmm in (False, True):
             env = recorder.make_env(robot, gmm)
-            meta: Callable[..., dict[str, Any]] = lambda **k: dict(model=uni, gmm=gmm, **k)
+            meta = functools.partial(dict, model=uni, gmm=gmm)
             for seed in seeds:
                 rng = np.random.default_rng(seed)
                 env.reset(seed=seed)

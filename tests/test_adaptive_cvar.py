@@ -204,7 +204,7 @@ def registered():
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("barrier", ("distance", "collision_cone"))
 def test_both_robot_models_through_the_evaluation_protocol(registered, model, barrier):
-    options = dict(robot_model=model, num_obstacles=3, num_pedestrians=10, max_steps=80)
+    options = {"robot_model": model, "num_obstacles": 3, "num_pedestrians": 10, "max_steps": 80}
     worlds = [marl_crowd.make_world(4, seed=seed, **options) for seed in (0, 1)]
     controller = marl_crowd.make_controller(registered, worlds[0], barrier=barrier)
     assert isinstance(controller, AdaptiveCVaRGoalSeeking) and controller.barrier == barrier
@@ -229,8 +229,8 @@ def test_deterministic():
         return out
 
     first, second = rollout(), rollout()
-    for a, b in zip(first, second):
-        assert all(torch.equal(x, y) for x, y in zip(a, b))
+    for a, b in zip(first, second, strict=True):
+        assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
     # the same batch twice to one controller: the same answer (no memory)
     world = marl_crowd.make_world(8, seed=2, num_obstacles=3, num_pedestrians=12)
     controller = adaptive_cvar_bf(controller_context(world))

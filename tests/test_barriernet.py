@@ -17,7 +17,7 @@ from marl_crowd.safety.filter import FilterConfig
 from marl_crowd.safety.gmm import constant_velocity_gmm
 from marl_crowd.training import TrainConfig, make_runner, num_actions, rsl_rl_config
 
-SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32))
+SMALL = {"num_envs": 32, "steps_per_env": 8, "num_mini_batches": 2, "num_learning_epochs": 2, "hidden_dims": (32, 32)}
 F64 = torch.float64
 
 
@@ -56,7 +56,7 @@ def test_per_obstacle_gains_equal_to_alpha_give_the_scalar_rows_bit_for_bit(dtyp
             cvar_barrier_rows(point, g, pos, radius, gmm, beta, mask=mask, alpha=gains),
         ),
     ]:
-        assert all(torch.equal(a, b) for a, b in zip(scalar, tensor))
+        assert all(torch.equal(a, b) for a, b in zip(scalar, tensor, strict=True))
 
 
 def test_each_row_takes_its_own_obstacles_gain():
@@ -150,7 +150,7 @@ def test_barriernet_trains_its_control_and_gain_heads_through_the_qp(monkeypatch
     before = [p.detach().clone() for p in actor.parameters()]
     gain_rows = torch.cat([actor.mlp[-1].weight[2:].flatten(), actor.mlp[-1].bias[2:]]).detach().clone()
     learn_and_record(runner)
-    assert any(not torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(before, actor.parameters(), strict=True))
     assert not torch.equal(torch.cat([actor.mlp[-1].weight[2:].flatten(), actor.mlp[-1].bias[2:]]), gain_rows)
     assert calls["grad"] > 0  # the QP ran inside PPO's loss
 

@@ -16,15 +16,15 @@ from marl_crowd.rewards import intrusion_penalty
 from marl_crowd.training import TrainConfig, export_run_policy, make_runner, rsl_rl_config
 
 K = 3
-SMALL = dict(
-    num_envs=32,
-    steps_per_env=8,
-    num_mini_batches=2,
-    num_learning_epochs=2,
-    hidden_dims=(32, 32),
-    attention_dim=16,
-    attention_heads=2,
-)
+SMALL = {
+    "num_envs": 32,
+    "steps_per_env": 8,
+    "num_mini_batches": 2,
+    "num_learning_epochs": 2,
+    "hidden_dims": (32, 32),
+    "attention_dim": 16,
+    "attention_heads": 2,
+}
 
 
 @pytest.fixture

@@ -14,14 +14,14 @@ from marl_crowd.policies.observation import ObservationLayout
 from marl_crowd.training import TrainConfig, make_runner, num_actions, rsl_rl_config
 
 K = 4
-SMALL = dict(
-    num_envs=32,
-    steps_per_env=8,
-    num_mini_batches=2,
-    num_learning_epochs=2,
-    hidden_dims=(32, 32),
-    world={"num_obstacles": K, "num_pedestrians": 8},
-)
+SMALL = {
+    "num_envs": 32,
+    "steps_per_env": 8,
+    "num_mini_batches": 2,
+    "num_learning_epochs": 2,
+    "hidden_dims": (32, 32),
+    "world": {"num_obstacles": K, "num_pedestrians": 8},
+}
 F64 = torch.float64
 
 

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -144,10 +145,10 @@ def test_barrier_rows_match_torch(robot_model, rows):
     for name, value in parts.items():
         np.testing.assert_array_equal(value, getattr(torch_parts, name).numpy())
     torch_gmm = obstacle_gmm(torch_parts, GMM, ROBOT_GMM)
-    for value, ref in zip(gmm, (torch_gmm.weights, torch_gmm.means, torch_gmm.stds)):
+    for value, ref in zip(gmm, (torch_gmm.weights, torch_gmm.means, torch_gmm.stds), strict=True):
         np.testing.assert_allclose(value, ref.numpy(), rtol=1e-14)
     point, g = control_point(torch_parts.state, robot_model, config["lookahead"])
-    common = dict(robot_radius=0.3, alpha=torch.from_numpy(alpha), mask=torch_parts.obstacle_mask)
+    common = {"robot_radius": 0.3, "alpha": torch.from_numpy(alpha), "mask": torch_parts.obstacle_mask}
     args = (point, g, torch_parts.obstacle_pos, torch_parts.obstacle_radius)
     if risk == "cvar":
         G_ref, h_ref = cvar_barrier_rows(
@@ -172,7 +173,9 @@ def test_polygon_rows_match_torch():
 def test_constant_velocity_gmm_matches_torch():
     velocity = np.random.default_rng(0).normal(size=(4, 2, 2))
     ref = constant_velocity_gmm(torch.from_numpy(velocity), *GMM)
-    for value, expected in zip(deploy.constant_velocity_gmm(velocity, *GMM), (ref.weights, ref.means, ref.stds)):
+    for value, expected in zip(
+        deploy.constant_velocity_gmm(velocity, *GMM), (ref.weights, ref.means, ref.stds), strict=True
+    ):
         np.testing.assert_allclose(value, expected.numpy(), rtol=1e-15)
 
 
@@ -284,7 +287,7 @@ def test_runtime_runs_without_torch(exported, tmp_path):
 
 def test_deploy_doc_example_runs_without_torch(exported, tmp_path):
     """docs/deploy.md's Python block, as a robot runs it: deploy.py copied, torch unimportable."""
-    doc = open(os.path.join(ROOT, "docs", "deploy.md"), encoding="utf-8").read()
+    doc = Path(os.path.join(ROOT, "docs", "deploy.md")).read_text(encoding="utf-8")
     example = doc.split("```python\n")[1].split("```")[0]
     (tmp_path / "deployed").mkdir()
     shutil.copy(exported("cvar_bf_unicycle_s0"), tmp_path / "deployed")

@@ -73,7 +73,7 @@ _OURS = dict(
 )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _project_module(filename: str) -> str | None:
     """``"marl_crowd/world.py"`` for a file of one of this project's packages, else None (tests,
     torch, a folder that only happens to be called marl_crowd)."""

@@ -3,6 +3,7 @@ that checkpoint's policy, and its errors."""
 
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -64,7 +65,7 @@ def test_the_last_checkpoint_scores_as_the_runs_policy(command, run_dir, tmp_pat
     reference = evaluate(os.path.join(run_dir, "policy.pt"), seeds=2, episodes=4, first_seed=2000)
     assert scores[-1]["summary"] == reference["summary"]
     # strict JSON: a PPO policy's undefined layer metrics are null, not bare NaN tokens
-    saved = json.loads(open(os.path.join(out, "checkpoint_scores.json")).read(), parse_constant=refuse_constant)
+    saved = json.loads(Path(os.path.join(out, "checkpoint_scores.json")).read_text(), parse_constant=refuse_constant)
     assert saved["first_seed"] == 2000 and saved["scores"] == strict_json(scores)
     assert saved["scores"][0]["summary"]["mean_beta"]["mean"] is None
     assert os.path.isfile(os.path.join(out, "checkpoint_scores.png"))

@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -41,9 +42,9 @@ def test_results_files_and_no_overwrite(tmp_path):
     results = [evaluate("goal_seeking", seeds=2, episodes=4, num_pedestrians=5, preset="ood_large")]
     paths = write_results(results, str(tmp_path))
     assert [p.split("/")[-1] for p in paths] == ["metrics.md", "metrics.csv", "metrics.json"]
-    assert json.load(open(paths[2]))["results"][0]["preset"] == "ood_large"
-    assert len(open(paths[1]).read().strip().splitlines()) == 3  # header + one row per run
-    assert "| goal_seeking |" in open(paths[0]).read() and "| goal_seeking |" in format_markdown(results)
+    assert json.loads(Path(paths[2]).read_text())["results"][0]["preset"] == "ood_large"
+    assert len(Path(paths[1]).read_text().strip().splitlines()) == 3  # header + one row per run
+    assert "| goal_seeking |" in Path(paths[0]).read_text() and "| goal_seeking |" in format_markdown(results)
     with pytest.raises(FileExistsError, match="exist"):
         write_results(results, str(tmp_path))
 

@@ -54,8 +54,8 @@ def rollout(
 
 def assert_same(batched: list, fused: list) -> None:
     assert batched[-1] is False and fused[-1] is True  # each run took the path it was given
-    for step, (a, b) in enumerate(zip(batched[:-1], fused[:-1])):
-        for k, (x, y) in enumerate(zip(a, b)):
+    for step, (a, b) in enumerate(zip(batched[:-1], fused[:-1], strict=True)):
+        for k, (x, y) in enumerate(zip(a, b, strict=True)):
             if isinstance(x, EpisodeRecords):
                 for f in dataclasses.fields(x):
                     u, v = getattr(x, f.name), getattr(y, f.name)
@@ -67,47 +67,55 @@ def assert_same(batched: list, fused: list) -> None:
 
 
 CASES = {
-    "paper sfm": dict(),
-    "paper orca unicycle": dict(pedestrian_policy="orca", robot_model="unicycle"),
-    "random sfm react": dict(scenario="random", pedestrians_react_to_robots=True, num_robots=2),
-    "circle_crossing orca": dict(scenario="circle_crossing", pedestrian_policy="orca", num_pedestrians=10),
-    "square_crossing sfm unicycle robot frame": dict(
-        scenario="square_crossing", robot_model="unicycle", observation_frame="robot", num_obstacles=4
-    ),
+    "paper sfm": {},
+    "paper orca unicycle": {"pedestrian_policy": "orca", "robot_model": "unicycle"},
+    "random sfm react": {"scenario": "random", "pedestrians_react_to_robots": True, "num_robots": 2},
+    "circle_crossing orca": {"scenario": "circle_crossing", "pedestrian_policy": "orca", "num_pedestrians": 10},
+    "square_crossing sfm unicycle robot frame": {
+        "scenario": "square_crossing",
+        "robot_model": "unicycle",
+        "observation_frame": "robot",
+        "num_obstacles": 4,
+    },
     # walls at the scenario's placement extent (closer ones are refused): a few agents are pushed onto them
-    "random orca walls": dict(scenario="random", pedestrian_policy="orca", wall_half_extent=5.7, num_pedestrians=8),
-    "square_swap sfm no noise": dict(scenario="square_swap", motion_noise=False, num_pedestrians=8),
-    "paper_code reward unicycle": dict(reward_set="paper_code", robot_model="unicycle", future_intrusion_steps=4),
-    "discomfort, intrusion, robot slots": dict(
-        num_robots=3,
-        discomfort_distance=0.3,
-        discomfort_weight=2.0,
-        future_intrusion_steps=3,
-        num_obstacles=5,
-        num_robot_obstacles=2,
-        pedestrians_react_to_robots=True,
-        pedestrian_policy="orca",
-    ),
-    "respawn, gate, clip, short episodes": dict(
-        num_robots=2,
-        respawn_robots=True,
-        max_steps=15,
-        gmm_goal_gate=2.0,
-        gmm_clip_to_preferred_speed=True,
-        scenario="random",
-    ),
-    "respawn for ever, 3 robots": dict(num_robots=3, respawn_robots=True, crowd_reset="never", max_steps=20),
-    "30 agents (cdist by matrix product)": dict(num_pedestrians=29, arena_size=14.0, num_obstacles=3),
-    "code heading, robot frame, respawn": dict(
-        robot_heading="code",
-        observation_frame="robot",
-        num_obstacles=3,
-        num_robots=2,
-        respawn_robots=True,
-        max_steps=15,
-        scenario="random",
-    ),
-    "code heading unicycle": dict(robot_heading="code", robot_model="unicycle", reward_set="paper_code"),
+    "random orca walls": {
+        "scenario": "random",
+        "pedestrian_policy": "orca",
+        "wall_half_extent": 5.7,
+        "num_pedestrians": 8,
+    },
+    "square_swap sfm no noise": {"scenario": "square_swap", "motion_noise": False, "num_pedestrians": 8},
+    "paper_code reward unicycle": {"reward_set": "paper_code", "robot_model": "unicycle", "future_intrusion_steps": 4},
+    "discomfort, intrusion, robot slots": {
+        "num_robots": 3,
+        "discomfort_distance": 0.3,
+        "discomfort_weight": 2.0,
+        "future_intrusion_steps": 3,
+        "num_obstacles": 5,
+        "num_robot_obstacles": 2,
+        "pedestrians_react_to_robots": True,
+        "pedestrian_policy": "orca",
+    },
+    "respawn, gate, clip, short episodes": {
+        "num_robots": 2,
+        "respawn_robots": True,
+        "max_steps": 15,
+        "gmm_goal_gate": 2.0,
+        "gmm_clip_to_preferred_speed": True,
+        "scenario": "random",
+    },
+    "respawn for ever, 3 robots": {"num_robots": 3, "respawn_robots": True, "crowd_reset": "never", "max_steps": 20},
+    "30 agents (cdist by matrix product)": {"num_pedestrians": 29, "arena_size": 14.0, "num_obstacles": 3},
+    "code heading, robot frame, respawn": {
+        "robot_heading": "code",
+        "observation_frame": "robot",
+        "num_obstacles": 3,
+        "num_robots": 2,
+        "respawn_robots": True,
+        "max_steps": 15,
+        "scenario": "random",
+    },
+    "code heading unicycle": {"robot_heading": "code", "robot_model": "unicycle", "reward_set": "paper_code"},
 }
 
 
@@ -121,7 +129,7 @@ def test_random_controls_match_batched_step(case):
 @pytest.mark.parametrize("policy", ["sfm", "orca"])
 def test_controller_episodes_match_batched_step(policy, robot_model):
     """A safety controller drives whole episodes (goal, collision or timeout, then the world resets)."""
-    options = dict(pedestrian_policy=policy, robot_model=robot_model, max_steps=80)
+    options = {"pedestrian_policy": policy, "robot_model": robot_model, "max_steps": 80}
     batched = rollout("batched", 100, controller="cbf_qp", **options)
     assert_same(batched, rollout("fused", 100, controller="cbf_qp", **options))
     assert any(len(step[5]) for step in batched[:-1])  # episodes ended on the way

@@ -4,6 +4,7 @@ import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,15 +15,15 @@ from marl_crowd.policies.files import UnreadableFileError, read_torch_file, save
 from marl_crowd.policies.pedestrians import LearnedPedestrian, PedestrianNet, PedestrianObservationSpec
 from marl_crowd.training import TrainConfig, export_run_policy, make_runner, read_checkpoint, resume
 
-TINY = dict(
-    method="ppo",
-    num_envs=8,
-    steps_per_env=4,
-    num_mini_batches=1,
-    num_learning_epochs=1,
-    hidden_dims=(8,),
-    world={"num_pedestrians": 2},
-)
+TINY = {
+    "method": "ppo",
+    "num_envs": 8,
+    "steps_per_env": 4,
+    "num_mini_batches": 1,
+    "num_learning_epochs": 1,
+    "hidden_dims": (8,),
+    "world": {"num_pedestrians": 2},
+}
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +47,7 @@ KEY = {"checkpoint": "actor_state_dict", "policy": "state_dict", "pedestrian": "
 
 def write_case(case: str, kind: str, good: str, path: str) -> str:
     """Write a bad variant of the good file ``good`` to ``path``; returns the expected reason."""
-    raw = open(good, "rb").read()
+    raw = Path(good).read_bytes()
     if case in ("empty", "truncated", "text"):
         content = {"empty": b"", "truncated": raw[: len(raw) // 2], "text": b"learning_rate: 0.001\n"}[case]
         with open(path, "wb") as f:

@@ -10,7 +10,7 @@ are asserted as such, not hidden by the tolerances.
 """
 
 import math
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +43,7 @@ CASES = [
 ]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _world(unicycle: bool, noise: bool, path: str) -> CrowdWorld:
     cfg = world_config(
         robot_model="unicycle" if unicycle else "single_integrator",

@@ -157,7 +157,7 @@ def _observations_as_trained(world, env):
 
 def test_pedestrian_training_is_deterministic():
     a, b = trained(seed=3, iterations=1)[0], trained(seed=3, iterations=1)[0]
-    for x, y in zip(a.alg.get_policy().state_dict().values(), b.alg.get_policy().state_dict().values()):
+    for x, y in zip(a.alg.get_policy().state_dict().values(), b.alg.get_policy().state_dict().values(), strict=True):
         assert torch.equal(x, y)
 
 

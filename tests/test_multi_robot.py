@@ -15,7 +15,7 @@ from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS, obstacle_gmm
 from marl_crowd.safety.gmm import PAPER_GMM_STDS
 
 GAMMA = 0.99
-STILL_PEDESTRIAN = dict(num_pedestrians=1, pedestrian_policy="external", motion_noise=False)
+STILL_PEDESTRIAN = {"num_pedestrians": 1, "pedestrian_policy": "external", "motion_noise": False}
 
 
 def scripted(world, actions, steps, log=None):
@@ -198,7 +198,7 @@ def test_observation_keeps_robot_slots_apart():
     gmm = obstacle_gmm(parts, ((0.6, 0.2, 0.2), PAPER_GMM_STDS, 0.3), ((0.6, 0.2, 0.2), ROBOT_GMM_STDS, 0.3))
     torch.testing.assert_close(gmm.stds[:, :2], torch.tensor(PAPER_GMM_STDS).expand(2, 2, 3))
     torch.testing.assert_close(gmm.stds[:, 2], torch.tensor(ROBOT_GMM_STDS).expand(2, 3))
-    assert ROBOT_GMM_STDS == pytest.approx((0.05, 0.1, 0.1))  # the pedestrians' (0.1, 0.2, 0.2) halved
+    assert pytest.approx((0.05, 0.1, 0.1)) == ROBOT_GMM_STDS  # the pedestrians' (0.1, 0.2, 0.2) halved
     torch.testing.assert_close(gmm.means[0, 2, 0], torch.tensor([-1.0, 0.0]))
     # a layout written before the field existed means no robot slots
     old = {key: value for key, value in world.layout.to_dict().items() if key != "num_robot_obstacles"}

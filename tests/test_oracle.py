@@ -171,7 +171,7 @@ def test_several_world_batches_in_lockstep_are_planned_each_with_its_own_crowd(m
 
     together, alone = runs((1, 2)), runs((1,)) + runs((2,))
     assert [run["episodes"] for run in together] == [2, 2]
-    for a, b in zip(together, alone):
+    for a, b in zip(together, alone, strict=True):
         assert all(a[key] == b[key] or (math.isnan(a[key]) and math.isnan(b[key])) for key in a)
 
 

@@ -143,12 +143,12 @@ def random_crowd(seed, num_worlds=64, num_robots=1, num_pedestrians=20, spread=6
 
 
 SCENES = {
-    "sparse": dict(spread=6.0),
-    "dense_overlapping": dict(spread=2.0),
-    "robots": dict(spread=3.0, react=True),
-    "robots_absent": dict(spread=3.0, react=True, present_robots=False),
-    "few_neighbors": dict(spread=3.0, config=ORCAConfig(neighbor_dist=2.5, max_neighbors=3)),
-    "no_safety_space": dict(spread=3.0, config=ORCAConfig(safety_space=0.0, time_horizon=2.0)),
+    "sparse": {"spread": 6.0},
+    "dense_overlapping": {"spread": 2.0},
+    "robots": {"spread": 3.0, "react": True},
+    "robots_absent": {"spread": 3.0, "react": True, "present_robots": False},
+    "few_neighbors": {"spread": 3.0, "config": ORCAConfig(neighbor_dist=2.5, max_neighbors=3)},
+    "no_safety_space": {"spread": 3.0, "config": ORCAConfig(safety_space=0.0, time_horizon=2.0)},
 }
 
 

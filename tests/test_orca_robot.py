@@ -143,14 +143,14 @@ def rvo2_velocities(
 # ---------------------------------------------------------------- agreement with RVO2
 
 SCENES = {
-    "full_responsibility": dict(),
-    "reciprocal": dict(responsibility=0.5),
-    "dense_overlapping": dict(spread=1.0),
-    "sparse": dict(spread=8.0),
-    "few_neighbors": dict(neighbor_dist=2.5, max_neighbors=3),
-    "short_horizon_no_safety_space": dict(time_horizon=2.0, safety_space=0.0),
-    "slow_down_near_goal": dict(spread=2.0, goal_spread=1.0, slowdown_distance=1.0),
-    "one_slot": dict(k=1, spread=1.5),
+    "full_responsibility": {},
+    "reciprocal": {"responsibility": 0.5},
+    "dense_overlapping": {"spread": 1.0},
+    "sparse": {"spread": 8.0},
+    "few_neighbors": {"neighbor_dist": 2.5, "max_neighbors": 3},
+    "short_horizon_no_safety_space": {"time_horizon": 2.0, "safety_space": 0.0},
+    "slow_down_near_goal": {"spread": 2.0, "goal_spread": 1.0, "slowdown_distance": 1.0},
+    "one_slot": {"k": 1, "spread": 1.5},
 }
 
 
@@ -318,16 +318,16 @@ def test_options_are_checked():
     with pytest.raises(ValueError, match="observation_frame='world'"):
         ORCARobot(context(frame="robot"))
     for bad, message in [
-        (dict(neighbor_dist=0.0), "neighbor_dist must be > 0"),
-        (dict(max_neighbors=0), "max_neighbors must be None"),
-        (dict(max_neighbors=2.5), "max_neighbors"),
-        (dict(time_horizon=-1.0), "time_horizon must be > 0"),
-        (dict(safety_space=-0.1), "safety_space must be >= 0"),
-        (dict(responsibility=0.0), r"responsibility must be in \(0, 1\]"),
-        (dict(responsibility=1.5), "responsibility"),
-        (dict(slowdown_distance=-1.0), "slowdown_distance"),
-        (dict(heading_gain=0.0), "heading_gain"),
-        (dict(allow_reverse=1), "allow_reverse"),
+        ({"neighbor_dist": 0.0}, "neighbor_dist must be > 0"),
+        ({"max_neighbors": 0}, "max_neighbors must be None"),
+        ({"max_neighbors": 2.5}, "max_neighbors"),
+        ({"time_horizon": -1.0}, "time_horizon must be > 0"),
+        ({"safety_space": -0.1}, "safety_space must be >= 0"),
+        ({"responsibility": 0.0}, r"responsibility must be in \(0, 1\]"),
+        ({"responsibility": 1.5}, "responsibility"),
+        ({"slowdown_distance": -1.0}, "slowdown_distance"),
+        ({"heading_gain": 0.0}, "heading_gain"),
+        ({"allow_reverse": 1}, "allow_reverse"),
     ]:
         with pytest.raises(ValueError, match=message):
             ORCARobot(context(), **bad)

@@ -76,9 +76,9 @@ def world_run(backend: str, steps: int, num_worlds: int = 4, **kwargs) -> torch.
 
 
 WORLDS = {
-    "default": dict(),
-    "dense": dict(arena_size=7.0),  # 20 pedestrians in 7 m x 7 m
-    "react_to_robots": dict(pedestrians_react_to_robots=True, num_pedestrians=12),
+    "default": {},
+    "dense": {"arena_size": 7.0},  # 20 pedestrians in 7 m x 7 m
+    "react_to_robots": {"pedestrians_react_to_robots": True, "num_pedestrians": 12},
 }
 
 

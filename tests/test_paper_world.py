@@ -301,11 +301,11 @@ def scripted(positions, goals, speeds=None, num_worlds=1, **options):
     world = marl_crowd.make_world(
         num_worlds, num_pedestrians=num_peds, pedestrian_policy="external", motion_noise=False, **options
     )
-    state = dict(
-        positions=torch.tensor([positions] * num_worlds),
-        goals=torch.tensor([goals] * num_worlds),
-        velocities=torch.zeros(num_worlds, num_peds + 1, 2),
-    )
+    state = {
+        "positions": torch.tensor([positions] * num_worlds),
+        "goals": torch.tensor([goals] * num_worlds),
+        "velocities": torch.zeros(num_worlds, num_peds + 1, 2),
+    }
     if speeds is not None:
         state["preferred_speeds"] = torch.tensor([[1.5] + speeds] * num_worlds)
     world.set_state(**state)
@@ -531,7 +531,7 @@ def test_compiled_ring_placement_equals_the_torch_rounds(monkeypatch, robot_mode
         return out, world.generator.get_state()
 
     (compiled, compiled_state), (reference, reference_state) = placements(True), placements(False)
-    for (p, g), (p_ref, g_ref) in zip(compiled, reference):
+    for (p, g), (p_ref, g_ref) in zip(compiled, reference, strict=True):
         assert torch.equal(p, p_ref) and torch.equal(g, g_ref)
     assert torch.equal(compiled_state, reference_state)
 
@@ -572,7 +572,7 @@ def test_code_heading_is_half_pi_at_reset_then_zero_and_changes_only_the_observe
     velocity, code = heading_runs(scenario=scenario, step_path=step_path)
     half_pi = torch.tensor(math.pi / 2)
     assert torch.all(code[0][0][..., THETA] == half_pi)  # the authors' reset, whatever the scenario's
-    for step, (v, c) in enumerate(zip(velocity, code)):
+    for step, (v, c) in enumerate(zip(velocity, code, strict=True)):
         if step:
             assert torch.equal(c[0][..., THETA], torch.zeros(2, 1))  # exactly 0.0, moving or standing
             assert torch.equal(c[5][:, 0], torch.zeros(2))
@@ -612,7 +612,7 @@ def test_code_heading_is_half_pi_again_when_a_robot_respawns(step_path):
 
 def test_the_unicycle_integrates_its_heading_whatever_robot_heading_says():
     velocity, code = heading_runs(robot_model="unicycle")
-    for v, c in zip(velocity, code):
-        for x, y in zip(v, c):
+    for v, c in zip(velocity, code, strict=True):
+        for x, y in zip(v, c, strict=True):
             assert (x is None and y is None) or torch.equal(x, y)
     assert velocity[-1][5][0, 0] != velocity[1][5][0, 0]  # it turned

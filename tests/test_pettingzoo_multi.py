@@ -94,7 +94,7 @@ def test_example_trains_both_policies_through_the_parallel_api():
         "pedestrian": example.ActorCritic(env.observation_space("pedestrian_0").shape[0], 2),
     }
     for name, policy in policies.items():
-        for (key, trained), fresh in zip(policy.state_dict().items(), initial[name].state_dict().values()):
+        for (key, trained), fresh in zip(policy.state_dict().items(), initial[name].state_dict().values(), strict=True):
             assert torch.isfinite(trained).all()
             if key.endswith("weight"):
                 assert not torch.equal(trained, fresh), (name, key)

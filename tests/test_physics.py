@@ -205,7 +205,7 @@ def test_gmm_perturbation_histogram():
     executed, modes = perturb_velocities(nominal, noise, gen)
     angle = math.atan(0.3)
     expected_means = [(1.0, 0.0), (math.cos(angle), math.sin(angle)), (math.cos(angle), -math.sin(angle))]
-    for m, (weight, std, mean) in enumerate(zip(noise.weights, noise.stds, expected_means)):
+    for m, (weight, std, mean) in enumerate(zip(noise.weights, noise.stds, expected_means, strict=True)):
         chosen = modes[0] == m
         frequency = chosen.double().mean().item()
         assert abs(frequency - weight) < 4 * math.sqrt(weight * (1 - weight) / n)
@@ -214,7 +214,7 @@ def test_gmm_perturbation_histogram():
         assert (samples.mean(0) - torch.tensor(mean, dtype=torch.float64)).abs().max() < 4 * std / math.sqrt(count)
         assert samples.std(0).sub(std).abs().max() < 0.02 * std
     # the mixture as a whole: mean speed along x matches the weighted mode means
-    overall = sum(w * m[0] for w, m in zip(noise.weights, expected_means))
+    overall = sum(w * m[0] for w, m in zip(noise.weights, expected_means, strict=True))
     assert executed[0, :, 0].double().mean().item() == pytest.approx(overall, abs=4 * 0.2 / math.sqrt(n))
 
 

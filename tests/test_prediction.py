@@ -168,5 +168,5 @@ def test_same_seed_same_data_and_fit(trained):
         torch.manual_seed(0)  # the same initial weights
         nets.append(PredictorNet(PredictorSpec()))
         script.fit(nets[-1], samples, iterations=20, batch_size=64, lr=1e-2, seed=5)
-    for a, b in zip(nets[0].state_dict().values(), nets[1].state_dict().values()):
+    for a, b in zip(nets[0].state_dict().values(), nets[1].state_dict().values(), strict=True):
         assert torch.equal(a, b)

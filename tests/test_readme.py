@@ -18,6 +18,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 CI = ROOT / ".ci" / "run"
 TEXT = README.read_text(encoding="utf-8")
+#: The controllers the package registers, before the README's blocks register their own.
+BUILT_IN_CONTROLLERS = sorted(CONTROLLERS)
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```$", re.MULTILINE | re.DOTALL)
 
 
@@ -90,3 +92,63 @@ def test_readme_test_command_is_what_ci_runs():
         if text.strip() and not text.lstrip().startswith("#")
     ]
     assert commands[-1] == test, f".ci/run must end with the README's test command {test!r}, ends with {commands[-1]!r}"
+
+
+# ---------------------------------------------------------------------------- the layout cannot drift
+
+LAYOUT = {match.group(1): match.group(2) for match in re.finditer(r"^\| `(\w+)/` \| (.*) \|$", TEXT, re.MULTILINE)}
+
+
+def test_layout_table_has_a_row_per_top_folder():
+    assert {"marl_crowd", "policies", "safety", "scripts", "docs"} <= set(LAYOUT)
+
+
+def test_layout_names_every_script():
+    scripts = sorted(path.name for path in (ROOT / "scripts").iterdir() if path.suffix in {".py", ".sh"})
+    missing = [name for name in scripts if f"`{name}`" not in LAYOUT["scripts"]]
+    assert not missing, f"README.md's layout row for scripts/ misses {missing}"
+
+
+@pytest.mark.parametrize("top", ["marl_crowd", "policies", "safety"])
+def test_layout_names_every_subpackage(top):
+    subpackages = sorted(path.parent.name for path in (ROOT / top).glob("*/__init__.py"))
+    missing = [name for name in subpackages if f"`{name}/`" not in LAYOUT[top]]
+    assert not missing, f"README.md's layout row for {top}/ misses the subpackages {missing}"
+
+
+def test_layout_names_every_controller_solver_and_mode_rows_option():
+    from marl_crowd.safety.barrier import MODE_ROWS
+    from marl_crowd.safety.qp._problem import SOLVERS
+
+    named = {
+        "policies": BUILT_IN_CONTROLLERS,
+        "safety": [solver for solver in SOLVERS if solver != "auto"] + list(MODE_ROWS) + ["mode_rows"],
+    }
+    missing = {top: [name for name in names if f"`{name}`" not in LAYOUT[top]] for top, names in named.items()}
+    assert not any(missing.values()), f"README.md's layout table misses {missing}"
+
+
+def test_readme_names_every_choice_of_the_world_options():
+    """Each name a world option takes appears in README.md, backticked or quoted, so a new scenario,
+    preset, pedestrian model or mode cannot land undocumented."""
+    from marl_crowd import config
+    from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
+    from marl_crowd.presets import PRESETS
+    from marl_crowd.scenarios import SCENARIOS
+
+    choices = {
+        "scenario": SCENARIOS,
+        "preset": PRESETS,
+        "pedestrian_policy": PEDESTRIAN_POLICIES,
+        "reward_set": config.REWARD_SETS,
+        "observation_frame": config.OBSERVATION_FRAMES,
+        "robot_model": config.ROBOT_MODELS,
+        "robot_heading": config.ROBOT_HEADINGS,
+        "step_path": config.STEP_PATHS,
+        "pedestrian_objective": config.PEDESTRIAN_OBJECTIVES,
+    }
+    missing = {
+        option: [name for name in names if not re.search(rf"[`\"]{re.escape(name)}[`\"]", TEXT)]
+        for option, names in choices.items()
+    }
+    assert not any(missing.values()), f"README.md does not name {missing}"

@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 import os
+from pathlib import Path
 
 import pytest
 
@@ -130,7 +131,7 @@ def test_eval_cells_run_once_and_a_changed_setting_is_kept_as_stale(tmp_path, ca
     assert store.read(cell)["seeds"] == 3
 
     paths = write_report(store, other)
-    text = open(paths[0]).read()
+    text = Path(paths[0]).read_text()
     assert "| Opt. | CBF-QP | – (67.0)" in text  # the default-world cell has not run
     sr = store.read(cell)["summary"]["success_rate"]["mean"]
     assert f"| CBF-QP | {sr:.1f} | – |" in text  # the density table has the 5-pedestrian point
@@ -167,7 +168,7 @@ def test_tune_train_evaluate_and_resume_a_learned_row(tmp_path):
     assert train["spec"]["train"] == json.loads(json.dumps({**train_options(cells[3], SMOKE, store=store)}))
     for key, value in ex.trials("ppo")[best].items():
         assert train["spec"]["train"][key] == json.loads(json.dumps(value))
-    assert "| ppo | 2 | hidden_dims=(256, 256) |" in open(write_report(store, SMOKE)[0]).read()
+    assert "| ppo | 2 | hidden_dims=(256, 256) |" in Path(write_report(store, SMOKE)[0]).read_text()
     assert os.path.isfile(os.path.join(store.root, train["policy"]))
     assert train["env_steps"] == SMOKE.env_steps and train["resumed_from_iteration"] == 0
     assert store.read(cells[4])["controller"].endswith("ppo_single_integrator_s0.pt+sf")
@@ -193,7 +194,7 @@ def test_tune_train_evaluate_and_resume_a_learned_row(tmp_path):
     result = store.read(ablate)
     assert result["options"] == {"learned_parameters": "beta"} and result["runs"][0]["seed"] == ex.EVAL_FIRST_SEED
     assert result["summary"]["mean_delta_r"]["mean"] in (0.0, None)  # Delta R fixed at 0
-    assert "| beta_only | cvar_bf, learned_parameters=beta |" in open(write_report(store, SMOKE)[0]).read()
+    assert "| beta_only | cvar_bf, learned_parameters=beta |" in Path(write_report(store, SMOKE)[0]).read_text()
 
 
 def test_train_cells_take_the_best_tuning_trial_once_all_have_run(tmp_path):
@@ -203,7 +204,7 @@ def test_train_cells_take_the_best_tuning_trial_once_all_have_run(tmp_path):
     assert [c.trial for c in tunes] == [0, 1, 2] and status(train, full, store) == "blocked"
     with pytest.raises(LookupError, match="tune/cvar_bf_single_integrator_t0"):
         spec(train, full, store)
-    for cell, sr in zip(tunes, (60.0, 70.0, 65.0)):
+    for cell, sr in zip(tunes, (60.0, 70.0, 65.0), strict=True):
         assert chosen_options("cvar_bf", "single_integrator", full, store) is None  # not all trials yet
         store.write(cell, spec(cell, full), {"summary": {"success_rate": {"mean": sr, "std": 1.0}}})
     assert chosen_options("cvar_bf", "single_integrator", full, store) == ex.trials("cvar_bf")[1]
@@ -281,7 +282,7 @@ def test_a_cell_that_cannot_run_is_recorded_and_not_retried(tmp_path, monkeypatc
     assert run_cells([cell], SMOKE, store, runs).done == 0  # not retried
     assert "--redo retries it" in capsys.readouterr().out
     assert run_cells([cell], SMOKE, store, runs, redo=True).failed == [cell.id]
-    assert f"`{cell.id}`: RuntimeError: could not place" in open(write_report(store, SMOKE)[0]).read()
+    assert f"`{cell.id}`: RuntimeError: could not place" in Path(write_report(store, SMOKE)[0]).read_text()
     # once the cell runs (say, the world learnt to place its crowd), its result supersedes the failure
     store.write(cell, spec(cell, SMOKE), {"summary": {}}, overwrite=True)
     assert store.failures() == {} and store.failure(cell, spec(cell, SMOKE)) is None
@@ -289,7 +290,7 @@ def test_a_cell_that_cannot_run_is_recorded_and_not_retried(tmp_path, monkeypatc
 
 def test_the_report_shows_the_runtime_table_when_it_has_run(tmp_path):
     store = ResultStore(str(tmp_path))
-    assert "Not run yet" in open(write_report(store, SMOKE)[0]).read()
+    assert "Not run yet" in Path(write_report(store, SMOKE)[0]).read_text()
     with open(tmp_path / "runtime.json", "w") as f:
         json.dump(
             {
@@ -300,7 +301,7 @@ def test_the_report_shows_the_runtime_table_when_it_has_run(tmp_path):
             },
             f,
         )
-    text = open(write_report(store, SMOKE)[0]).read()
+    text = Path(write_report(store, SMOKE)[0]).read_text()
     assert "| obstacles | closed form | sampled N=100 |" in text and "| 5 | 2.25 | 50.00 |" in text
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from pathlib import Path
 
 import pytest
 
@@ -76,7 +77,7 @@ def test_a_committed_cell_re_evaluates_to_its_first_run(cell):
 def test_there_are_committed_cells_to_check():
     cells = committed_default_cells()
     assert len(cells) >= 8, cells  # the optimisation rows of Table I for both robots, at least
-    assert all(json.load(open(os.path.join(ROOT, "cells", f"{c}.json")))["cell"] == c for c in cells)
+    assert all(json.loads(Path(os.path.join(ROOT, "cells", f"{c}.json")).read_text())["cell"] == c for c in cells)
 
 
 def test_every_committed_learned_evaluation_names_the_policy_shipped_now():

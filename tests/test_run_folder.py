@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numba
 import pytest
@@ -88,7 +89,7 @@ def test_a_second_process_is_refused_while_one_trains_in_the_run_folder(tmp_path
     first = start_training(run_dir, "--iterations", "100000", "--save-interval", "100000")
     try:
         read_until_iteration(first, 1)
-        assert open(os.path.join(run_dir, RUN_LOCK)).read() == str(first.pid)
+        assert Path(os.path.join(run_dir, RUN_LOCK)).read_text() == str(first.pid)
         files = {name: os.path.getmtime(os.path.join(run_dir, name)) for name in ("config.json", "model_0.pt")}
         script = command("train")
         for argv in (["--resume", run_dir, "--iterations", "1"], ["--run-dir", run_dir, *TINY, "--overwrite"]):
@@ -148,7 +149,9 @@ def test_kill_9_at_a_random_moment_loses_at_most_the_iteration_in_progress(tmp_p
     assert not os.path.exists(stale) and os.path.exists(live)
     assert read_checkpoint(os.path.join(run_dir, f"model_{kept['iter'] + 1}.pt"))["iter"] == kept["iter"] + 1
     assert not os.path.exists(os.path.join(run_dir, RUN_LOCK))  # released at the end
-    assert json.load(open(os.path.join(run_dir, "config.json")))["iterations"] == kept["iter"] + 2  # the new total
+    assert (
+        json.loads(Path(os.path.join(run_dir, "config.json")).read_text())["iterations"] == kept["iter"] + 2
+    )  # the new total
 
 
 @pytest.fixture
@@ -343,6 +346,6 @@ def test_a_lock_left_by_a_killed_process_is_taken_over(tmp_path):
         holder.wait()
     lock = FileLock(path)
     assert os.path.exists(path) and lock.acquire() is None  # the file is left, the lock went with the process
-    assert open(path).read() == str(os.getpid()) and FileLock(path).acquire() == os.getpid()
+    assert Path(path).read_text() == str(os.getpid()) and FileLock(path).acquire() == os.getpid()
     lock.release()
     assert not os.path.exists(path)

@@ -22,15 +22,15 @@ from marl_crowd.training import TrainConfig, make_runner, read_checkpoint, save_
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHIPPED = os.path.join(ROOT, "docs", "reproduction", "policies", "ppo_single_integrator_s0.pt")
-TINY = dict(
-    method="ppo",
-    num_envs=4,
-    steps_per_env=4,
-    num_mini_batches=1,
-    num_learning_epochs=1,
-    hidden_dims=(8,),
-    world={"num_pedestrians": 2},
-)
+TINY = {
+    "method": "ppo",
+    "num_envs": 4,
+    "steps_per_env": 4,
+    "num_mini_batches": 1,
+    "num_learning_epochs": 1,
+    "hidden_dims": (8,),
+    "world": {"num_pedestrians": 2},
+}
 REFUSED = "holds objects other than tensors and plain containers"
 
 

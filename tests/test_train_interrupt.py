@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -142,12 +143,12 @@ def test_export_any_checkpoint_without_training(tmp_path, command, capsys):
     script = command("train")
     script.main(["--run-dir", run_dir, *TINY, "--iterations", "2", "--save-interval", "1"])
     default = os.path.join(run_dir, "policy.pt")
-    trained = open(default, "rb").read()
+    trained = Path(default).read_bytes()
     with pytest.raises(SystemExit) as exit_info:
         script.main(["--export", run_dir])
     expected = f"{re.escape(default)} exists; pass --overwrite"
     assert exit_info.value.code == 2 and re.search(expected, capsys.readouterr().err)
-    assert open(default, "rb").read() == trained  # untouched
+    assert Path(default).read_bytes() == trained  # untouched
 
     output = str(tmp_path / "first.pt")
     run_files = sorted(os.listdir(run_dir))

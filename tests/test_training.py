@@ -7,6 +7,7 @@ import random
 import re
 import signal
 import threading
+from pathlib import Path
 
 import pytest
 import torch
@@ -18,7 +19,7 @@ from marl_crowd import vec_env
 from marl_crowd.policies.actors import load_policy
 from marl_crowd.training import TrainConfig, latest_checkpoint, make_runner, resume
 
-SMALL = dict(num_envs=32, steps_per_env=8, num_mini_batches=2, num_learning_epochs=2, hidden_dims=(32, 32))
+SMALL = {"num_envs": 32, "steps_per_env": 8, "num_mini_batches": 2, "num_learning_epochs": 2, "hidden_dims": (32, 32)}
 
 
 def head_rows(actor):
@@ -50,7 +51,7 @@ def test_each_method_trains_and_changes_its_parameters(method, monkeypatch, lear
     heads_before = head_rows(actor)
     learn_and_record(runner)
     after = list(actor.parameters())
-    assert any(not torch.equal(a, b) for a, b in zip(before, after))
+    assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
     if method == "cvar_bf":
         assert not torch.equal(head_rows(actor), heads_before)  # beta / Delta R heads learn ...
         assert calls["grad"] > 0  # ... through the QP inside PPO's loss
@@ -229,7 +230,7 @@ def test_same_seed_same_training():
 def test_vec_env_shapes_resets_and_logs():
     env = vec_env(6, num_robots=2, max_steps=5, num_pedestrians=4)
     assert env.num_envs == 6 and env.get_observations()["policy"].shape == (6, 14)
-    for step in range(5):
+    for _step in range(5):
         obs, rewards, dones, extras = env.step(torch.zeros(6, 2))
     assert extras["time_outs"].all() and dones.all()  # every robot timed out at step 5
     assert (env.world.robot_steps == 0).all()  # ... and every robot started a new episode (respawn_robots)
@@ -257,17 +258,17 @@ def test_train_script_refuses_overwrite_resumes_and_validates(tmp_path, command,
     ]
     script.main(["--run-dir", run_dir, "--iterations", "2", *common])
     assert os.path.basename(latest_checkpoint(run_dir)) == "model_1.pt"
-    saved = open(os.path.join(run_dir, "model_1.pt"), "rb").read()
+    saved = Path(os.path.join(run_dir, "model_1.pt")).read_bytes()
     with pytest.raises(SystemExit) as exit_info:
         script.main(["--run-dir", run_dir, "--iterations", "1", *common])
     assert exit_info.value.code == 2 and re.search("exists; pass --overwrite", capsys.readouterr().err)
-    assert open(os.path.join(run_dir, "model_1.pt"), "rb").read() == saved  # untouched
+    assert Path(os.path.join(run_dir, "model_1.pt")).read_bytes() == saved  # untouched
 
     script.main(["--resume", run_dir, "--iterations", "2"])
     assert os.path.basename(latest_checkpoint(run_dir)) == "model_3.pt"
-    assert open(os.path.join(run_dir, "model_1.pt"), "rb").read() == saved  # earlier checkpoints kept
+    assert Path(os.path.join(run_dir, "model_1.pt")).read_bytes() == saved  # earlier checkpoints kept
     assert torch.load(os.path.join(run_dir, "model_3.pt"), weights_only=False)["iter"] == 3
-    assert json.load(open(os.path.join(run_dir, "config.json")))["method"] == "cvar_bf"
+    assert json.loads(Path(os.path.join(run_dir, "config.json")).read_text())["method"] == "cvar_bf"
     assert load_policy(os.path.join(run_dir, "policy.pt")).metadata["iteration"] == 3
 
     with pytest.raises(SystemExit):  # argparse rejects an unknown method
@@ -289,7 +290,7 @@ def test_resume_continues_after_the_checkpoint(tmp_path):
     runner.learn(2)
     fresh, _ = make_runner(cfg)
     assert resume(fresh, latest_checkpoint(str(tmp_path))) == 2
-    for a, b in zip(fresh.alg.get_policy().parameters(), runner.alg.get_policy().parameters()):
+    for a, b in zip(fresh.alg.get_policy().parameters(), runner.alg.get_policy().parameters(), strict=True):
         torch.testing.assert_close(a, b)
 
 

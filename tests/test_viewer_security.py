@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -315,7 +316,7 @@ def test_view_command_line_mistakes_are_one_line(tmp_path, view_errors):
     }
     for argv, expected in cases.items():
         assert expected in view_errors(list(argv)), argv
-    assert open(existing, "rb").read() == b"mine"
+    assert Path(existing).read_bytes() == b"mine"
 
 
 def test_a_refused_record_command_makes_no_folder(tmp_path, view_errors):

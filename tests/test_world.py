@@ -131,15 +131,19 @@ def test_finished_robot_leaves_the_world():
 
 
 def test_k_nearest_within_sensing_radius_and_robot_frame():
-    kwargs = dict(
-        num_pedestrians=3, pedestrian_policy="external", motion_noise=False, num_obstacles=4, sensing_radius=3.0
-    )
-    state = dict(
-        positions=torch.tensor([[[0.0, 0.0], [0.0, 2.0], [1.0, 0.0], [4.0, 0.0]]]),
-        goals=torch.tensor([[[0.0, 5.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
-        velocities=torch.tensor([[[0.0, 1.0], [0.5, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
-        headings=torch.tensor([[math.pi / 2, 0.0, 0.0, 0.0]]),
-    )
+    kwargs = {
+        "num_pedestrians": 3,
+        "pedestrian_policy": "external",
+        "motion_noise": False,
+        "num_obstacles": 4,
+        "sensing_radius": 3.0,
+    }
+    state = {
+        "positions": torch.tensor([[[0.0, 0.0], [0.0, 2.0], [1.0, 0.0], [4.0, 0.0]]]),
+        "goals": torch.tensor([[[0.0, 5.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
+        "velocities": torch.tensor([[[0.0, 1.0], [0.5, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
+        "headings": torch.tensor([[math.pi / 2, 0.0, 0.0, 0.0]]),
+    }
     world = marl_crowd.make_world(1, **kwargs)
     obs = world.set_state(**state)[0, 0]
     assert obs[:8].tolist() == pytest.approx([0, 0, 0, 5, 0, 1, math.pi / 2, 0.3])
@@ -226,7 +230,7 @@ def test_huge_actions_step_alike_on_both_paths():
                 (torch.rand(3, 1, 2, generator=scale) - 0.5) * 10.0 ** torch.randint(0, 39, (3, 1, 1), generator=scale)
             )
         runs.append((world.positions.clone(), world.velocities.clone(), world.returns.clone()))
-    for fused, batched in zip(*runs):
+    for fused, batched in zip(*runs, strict=True):
         assert torch.equal(fused, batched)
 
 

@@ -30,13 +30,13 @@ METHODS = {"closed form": None, "sampled N=100": 100, "sampled N=1000": 1000}
 def scene(batch: int, k: int, generator: torch.Generator) -> dict:
     """Random robots with ``k`` obstacles each, all active, uniform risk ``0.99 beta_max / k``."""
     state = torch.randn(batch, 3, generator=generator)
-    return dict(
-        obstacle_pos=state[:, None, :2] + 4 * torch.randn(batch, k, 2, generator=generator),
-        obstacle_radius=torch.full((batch, k), 0.4),
-        gmm=constant_velocity_gmm(torch.randn(batch, k, 2, generator=generator)),
-        beta=torch.full((batch, k), 0.99 * 0.5 / k),
-        state=state,
-    )
+    return {
+        "obstacle_pos": state[:, None, :2] + 4 * torch.randn(batch, k, 2, generator=generator),
+        "obstacle_radius": torch.full((batch, k), 0.4),
+        "gmm": constant_velocity_gmm(torch.randn(batch, k, 2, generator=generator)),
+        "beta": torch.full((batch, k), 0.99 * 0.5 / k),
+        "state": state,
+    }
 
 
 def time_rows(batch: int, k: int, n_samples: int | None, min_time: float) -> float:

@@ -199,7 +199,7 @@ def run_processes(args: argparse.Namespace, method: str, processes: int) -> tupl
         busy_end, own_end = _busy_cpu_s(), [_process_cpu_s(p.pid) for p in procs]
         others = None
         if busy is not None and busy_end is not None and None not in own + own_end:
-            ours = sum(b - a for a, b in zip(own, own_end)) + time.process_time() - parent
+            ours = sum(b - a for a, b in zip(own, own_end, strict=True)) + time.process_time() - parent
             others = max(0.0, (busy_end - busy) - ours) / wall
         for proc in procs:
             proc.stdin.write("stop\n")
@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> None:
         s, cs = row["solo"], row["concurrent"]
         ratios = [c["steps_per_s"] / s["steps_per_s"] for c in cs]
         worst.append(min(ratios))
-        mean = lambda key: sum(c[key] for c in cs) / len(cs)  # noqa: E731
+        mean = lambda key, cs=cs: sum(c[key] for c in cs) / len(cs)  # noqa: E731
         each = " / ".join(f"{c['steps_per_s']:,.0f}" for c in cs)
         shares = " / ".join(f"{r:.0%}" for r in ratios)
         threads = " / ".join(str(c["threads"]) for c in cs)

@@ -74,7 +74,7 @@ def pettingzoo_steps_per_second(steps: int, warmup: int, **world_kwargs) -> floa
     action, elapsed = np.array([0.5, 0.2], dtype=np.float32), 0.0
     for i in range(warmup + steps):
         start = time.perf_counter()
-        env.step({agent: action for agent in env.agents})
+        env.step(dict.fromkeys(env.agents, action))
         if not env.agents:
             env.reset()
         if i >= warmup:
@@ -175,13 +175,13 @@ def main(argv: list[str] | None = None) -> None:
     for batch in args.batch_sizes:
         cells = []
         for policy, backend, path in runs:
-            kwargs = dict(
-                num_pedestrians=args.num_pedestrians,
-                pedestrian_policy=policy,
-                robot_model=args.robot_model,
-                config=backend_config(backend),
-                step_path=path,
-            )
+            kwargs = {
+                "num_pedestrians": args.num_pedestrians,
+                "pedestrian_policy": policy,
+                "robot_model": args.robot_model,
+                "config": backend_config(backend),
+                "step_path": path,
+            }
             probe = measure(batch, 1, 1, args.device, **kwargs)  # also compiles the numba kernels
             steps = max(args.min_steps, int(args.seconds * probe / batch))
             rate = measure(batch, steps, 2, args.device, **kwargs)
@@ -191,12 +191,12 @@ def main(argv: list[str] | None = None) -> None:
         print("\n| PettingZoo view (1 world) | step path | env.step calls/s |\n|---|---|---:|", flush=True)
         for policy in args.pedestrian_policy:
             for path in ("batched", "fused"):
-                kwargs = dict(
-                    num_pedestrians=args.num_pedestrians,
-                    pedestrian_policy=policy,
-                    robot_model=args.robot_model,
-                    step_path=path,
-                )
+                kwargs = {
+                    "num_pedestrians": args.num_pedestrians,
+                    "pedestrian_policy": policy,
+                    "robot_model": args.robot_model,
+                    "step_path": path,
+                }
                 probe = pettingzoo_steps_per_second(20, 5, **kwargs)
                 rate = pettingzoo_steps_per_second(max(args.min_steps, int(args.seconds * probe)), 20, **kwargs)
                 print(f"| {policy} | {path} | {rate:,.0f} |", flush=True)

@@ -41,10 +41,10 @@ def main(argv: list[str] | None = None) -> str:
     rows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows), squeeze=False)
     colours = {run: f"C{i}" for i, run in enumerate(runs)}  # one colour per run in every panel
-    for ax, (tag, label) in zip(axes.flat, panels):
+    for ax, (tag, label) in zip(axes.flat, panels, strict=False):
         for run, scalars in runs.items():
             if tag in scalars:
-                x, y = zip(*scalars[tag])
+                x, y = zip(*scalars[tag], strict=True)
                 ax.plot(
                     [i * scales[run] for i in x], y, color=colours[run], label=os.path.basename(os.path.normpath(run))
                 )

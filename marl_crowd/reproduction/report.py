@@ -178,15 +178,15 @@ def plot_density(curves: dict[str, dict[str, list[float | None]]], path: str) ->
 
     fig, axes = plt.subplots(1, len(ROBOT_MODELS), figsize=(12, 4.2), sharey=True)
     styles = ["-", "--", ":", "-."]
-    for ax, model in zip(axes, ROBOT_MODELS):
+    for ax, model in zip(axes, ROBOT_MODELS, strict=True):
         seen: dict[str, int] = {}
         for name, values in curves[model].items():
             row = ROW_BY_NAME[name]
             k = seen.get(row.family, 0)
             seen[row.family] = k + 1
-            points = [(n, v) for n, v in zip(DENSITIES, values) if v is not None]
+            points = [(n, v) for n, v in zip(DENSITIES, values, strict=True) if v is not None]
             ax.plot(
-                *zip(*points),
+                *zip(*points, strict=True),
                 marker="o",
                 ms=3,
                 color=FAMILY_COLOURS[row.family],
@@ -199,7 +199,7 @@ def plot_density(curves: dict[str, dict[str, list[float | None]]], path: str) ->
     axes[0].set_ylabel("SR (%)")
     handles = {}
     for ax in axes:
-        for h, lab in zip(*ax.get_legend_handles_labels()):
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
     fig.legend(list(handles.values()), list(handles), loc="center right", fontsize=7)
     fig.tight_layout(rect=(0, 0, 0.8, 1))
@@ -409,11 +409,11 @@ def plot_budget(runs: list[dict[str, Any]], path: str) -> None:
     fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), sharey=True, squeeze=False)
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
-    for ax, (model, method) in zip(axes.flat, panels):
+    for ax, (model, method) in zip(axes.flat, panels, strict=False):
         for run in (r for r in runs if (r["cell"].robot_model, r["cell"].method) == (model, method)):
-            ax.plot(*zip(*run["curve"]), lw=1.2, label=f"s{run['cell'].seed}")
+            ax.plot(*zip(*run["curve"], strict=True), lw=1.2, label=f"s{run['cell'].seed}")
             if run["trial"] is not None and run["cell"].seed == run["trial"]["seed"]:
-                ax.plot(*zip(*run["trial"]["curve"]), color="black", ls="--", lw=0.9, label="trial")
+                ax.plot(*zip(*run["trial"]["curve"], strict=True), color="black", ls="--", lw=0.9, label="trial")
         ax.set(title=f"{method}, {model.replace('_', ' ')}", xlabel="M env steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)

@@ -88,7 +88,7 @@ class ViewerAccess:
         out_dir: str = DEFAULT_OUT_DIR,
         replays: Iterable[str] = (),
         overwrite: bool = False,
-    ) -> "ViewerAccess":
+    ) -> ViewerAccess:
         """The registered controllers, ``controller`` (the live one), ``offer`` and the policy files
         under ``policy_dir``; the registered pedestrian policies and ``pedestrian_policy`` (the
         world's own, when it is a name or a checkpoint path); recordings in ``out_dir`` and ``replays``."""

@@ -227,7 +227,7 @@ class ViewerApp:
 
     def redraw(self) -> None:
         with self.lock, self.server.atomic():
-            for view, (frame, trail, meta) in zip(self.views, self.shown()):
+            for view, (frame, trail, meta) in zip(self.views, self.shown(), strict=True):
                 view.draw(frame, trail, meta, self.overlays, goal_radius=meta["goal_radius"])
             self.panel.refresh()
 
@@ -250,7 +250,7 @@ class ViewerApp:
         xs = [(i - (len(titles) - 1) / 2) * spacing for i in range(len(titles))]
         self.views = [
             SceneView(self.server.scene, f"world_{i}", arena, (x, 0.0), title)
-            for i, (x, title) in enumerate(zip(xs, titles))
+            for i, (x, title) in enumerate(zip(xs, titles, strict=True))
         ]
         position, look_at = top_down_camera(spacing * (len(titles) - 1) + arena, arena)
         initial = self.server.initial_camera

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import functools
 import threading
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
@@ -42,7 +43,7 @@ def wrappable(text: str) -> str:
     return text.replace("/", "/\u200b")
 
 
-def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.GuiEvent], None]:
+def _reporting(app: ViewerApp, action: Callable[..., Any]) -> Callable[[viser.GuiEvent], None]:
     """A GUI callback that runs ``action`` and reports an error in the panel instead of raising
     on viser's worker thread; under the app's lock, so that an action and its report are one step
     for every other thread."""
@@ -64,7 +65,7 @@ def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.
 class ControlPanel:
     """Playback, episode, pedestrian, overlay, safety-layer and recording controls for ``app``."""
 
-    def __init__(self, gui: viser.GuiApi, app: "ViewerApp") -> None:
+    def __init__(self, gui: viser.GuiApi, app: ViewerApp) -> None:
         self.app = app
         self.refreshing: int | None = None  # the thread inside refresh(), whose widget writes are no user events
         self._refreshed_at = -PANEL_EVERY

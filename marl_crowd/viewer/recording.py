@@ -74,7 +74,7 @@ class Recording:
     meta: dict[str, Any]
 
     @classmethod
-    def from_frames(cls, frames: list[Frame], meta: dict[str, Any]) -> "Recording":
+    def from_frames(cls, frames: list[Frame], meta: dict[str, Any]) -> Recording:
         if not frames:
             raise ValueError("a recording needs at least one frame")
         return cls({name: np.stack([getattr(f, name) for f in frames]) for name in FRAME_FIELDS}, dict(meta))

@@ -44,7 +44,7 @@ class _Network(nn.Module):
 
     def forward(self, observations: Tensor) -> Tensor | tuple[Tensor, ...]:
         # a plain dict stands in for the TensorDict: the actors only index it by group name
-        obs = {group: observations for group in self.actor.obs_groups}
+        obs = dict.fromkeys(self.actor.obs_groups, observations)
         if hasattr(self.actor, "geometry_group"):
             obs[self.actor.geometry_group] = observations
         out = self.actor.mlp(self.actor.get_latent(obs))

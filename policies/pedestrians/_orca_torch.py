@@ -224,7 +224,9 @@ def _orca_lines(
     scale = combined_radius * inv_dt - w_len
     overlap = (uy, -ux, scale * ux, scale * uy)
 
-    dx, dy, bx, by = (torch.where(apart, torch.where(on_disc, a, b), c) for a, b, c in zip(disc, cone, overlap))
+    dx, dy, bx, by = (
+        torch.where(apart, torch.where(on_disc, a, b), c) for a, b, c in zip(disc, cone, overlap, strict=True)
+    )
     return [dx, dy, vx + share * bx, vy + share * by]
 
 
@@ -323,7 +325,9 @@ def _lp3(
     for i in range(1, K):
         *projected, use = _projected_lines(dx, dy, px, py, i)
         results = _lp1_all(*projected, use, radius, opt_x[:, i], opt_y[:, i], direction_opt=True)
-        for buffer, value in zip([*buffers, usable, feasible], [*projected, *results[1:], use, results[0]]):
+        for buffer, value in zip(
+            [*buffers, usable, feasible], [*projected, *results[1:], use, results[0]], strict=True
+        ):
             buffer[:, i, :i] = value
     *projected, lp1_x, lp1_y = buffers
     line_x, line_y, fail = _lp2_pass(

@@ -79,7 +79,7 @@ class PedestrianPolicy(ABC):
     def __call__(self, state: CrowdState) -> Tensor:
         """Return nominal velocities (B, P, 2) m/s for all pedestrians of the batch."""
 
-    def reset(self, world_mask: Tensor) -> None:
+    def reset(self, world_mask: Tensor) -> None:  # noqa: B027 (a hook: stateless models need not override it)
         """Forget any internal state of the worlds in ``world_mask`` (B,) bool. Default: stateless."""
 
     def first_partner(self, state: CrowdState) -> int:

@@ -89,7 +89,7 @@ class PedestrianNet(nn.Module):
         )
 
     @staticmethod
-    def load(path: str | os.PathLike) -> tuple["PedestrianNet", dict[str, Any]]:
+    def load(path: str | os.PathLike) -> tuple[PedestrianNet, dict[str, Any]]:
         """Rebuild a saved net. Returns (net, metadata)."""
         data = read_torch_file(
             path,
@@ -138,7 +138,7 @@ class LearnedPedestrian(PedestrianPolicy):
         self.react_to_robots = net.observation.see_robots
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike) -> "LearnedPedestrian":
+    def from_checkpoint(cls, path: str | os.PathLike) -> LearnedPedestrian:
         return cls(*PedestrianNet.load(path))
 
     @torch.no_grad()

@@ -49,6 +49,7 @@ Barriers (``barrier=``), with ``R = R_r + R_o + delta_r`` and ``p`` the robot's 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -94,7 +95,7 @@ def check_beta_grid(beta_grid: object) -> tuple[float, ...]:
         if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0 < beta < 1:
             raise ValueError(f"{rule}; {beta!r} is not in (0, 1)")
         values.append(float(beta))
-    if any(later <= earlier for earlier, later in zip(values, values[1:])):
+    if any(later <= earlier for earlier, later in itertools.pairwise(values)):
         raise ValueError(f"{rule}; {tuple(values)} is not increasing")
     return tuple(values)
 

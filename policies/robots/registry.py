@@ -27,7 +27,8 @@ import importlib
 import inspect
 import os
 import sys
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from marl_crowd.policies.robots.adaptive_cvar import adaptive_cvar_bf
 from marl_crowd.policies.robots.base import ControllerContext, RobotController

@@ -111,7 +111,7 @@ def check_values(u_nom: Tensor, G: Tensor, h: Tensor, lb: Tensor, ub: Tensor) ->
         "lb must be <= ub elementwise",
         "lb must not be +inf and ub must not be -inf",
     ]
-    for bad, message in zip(flags, messages):
+    for bad, message in zip(flags, messages, strict=True):
         if bad:
             raise ValueError(message)
 

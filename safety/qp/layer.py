@@ -92,7 +92,12 @@ class _TorchQPFunction(torch.autograd.Function):
     def backward(ctx, grad_u):
         grads = torch_backend.backward(ctx.batch, ctx.solution, ctx.weight, grad_u)
         needs = ctx.needs_input_grad
-        return (*(g.to(grad_u.dtype) if need else None for g, need in zip(grads, needs)), None, None, None)
+        return (
+            *(g.to(grad_u.dtype) if need else None for g, need in zip(grads, needs[: len(grads)], strict=True)),
+            None,
+            None,
+            None,
+        )
 
 
 def _torch_info(b: torch_backend.Batch, s: torch_backend.TorchSolution, weight: float) -> QPInfo:
@@ -233,8 +238,5 @@ def solve_qp(
     problem = to_problem(u_nom, G, h, lo, hi, hard_rows)
     solution = _BACKENDS[solver](problem, weight)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (u_nom, G, h))
-    if needs_grad:
-        u = _QPFunction.apply(u_nom, G, h, problem, solution, weight)
-    else:
-        u = _output(solution, u_nom)
+    u = _QPFunction.apply(u_nom, G, h, problem, solution, weight) if needs_grad else _output(solution, u_nom)
     return (u, _info(problem, solution, weight)) if return_info else u

@@ -197,7 +197,7 @@ def test_masked_obstacles_give_padding_rows_and_finite_gradients():
 def _call(**overrides):
     state, obstacles, radius, gmm, beta, delta_r, _ = _random_scene(B=2, K=3)
     point, g = control_point(state, "single_integrator")
-    kwargs = dict(beta=beta, delta_r=delta_r)
+    kwargs = {"beta": beta, "delta_r": delta_r}
     kwargs.update(overrides)
     return cvar_barrier_rows(point, g, obstacles, radius, gmm, **kwargs)
 
@@ -206,18 +206,18 @@ def _call(**overrides):
     "overrides, match",
     [
         (
-            dict(beta=torch.tensor([[0.0, 0.1, 0.1], [0.1, 0.1, 0.1]], dtype=F64)),
+            {"beta": torch.tensor([[0.0, 0.1, 0.1], [0.1, 0.1, 0.1]], dtype=F64)},
             r"beta \(of an active obstacle\) must lie in the open interval",
         ),
-        (dict(beta=torch.tensor([[0.1, 0.1, 1.0], [0.1, 0.1, 0.1]], dtype=F64)), "open interval"),
-        (dict(beta=torch.full((2, 3), 0.2, dtype=F64)), r"sum of beta .* must be <= beta_max = 0.5"),
-        (dict(beta=torch.full((2, 3), 0.2, dtype=F64), beta_max=0.3), "beta_max = 0.3"),
-        (dict(delta_r=torch.full((2, 3), -0.1, dtype=F64)), r"delta_r must lie in \[0, delta_r_max\]"),
-        (dict(delta_r=torch.full((2, 3), 1.06, dtype=F64)), "delta_r must lie in"),  # > 1.5 (0.3 + 0.4)
-        (dict(delta_r=torch.full((2, 3), 0.6, dtype=F64), delta_r_max=0.5), "delta_r must lie in"),
-        (dict(alpha=0.0), "alpha must be > 0"),
-        (dict(beta=torch.full((2, 2), 0.1, dtype=F64)), r"beta must have shape \(2, 3\)"),
-        (dict(mask=torch.ones(2, 3)), "mask must be a bool tensor"),
+        ({"beta": torch.tensor([[0.1, 0.1, 1.0], [0.1, 0.1, 0.1]], dtype=F64)}, "open interval"),
+        ({"beta": torch.full((2, 3), 0.2, dtype=F64)}, r"sum of beta .* must be <= beta_max = 0.5"),
+        ({"beta": torch.full((2, 3), 0.2, dtype=F64), "beta_max": 0.3}, "beta_max = 0.3"),
+        ({"delta_r": torch.full((2, 3), -0.1, dtype=F64)}, r"delta_r must lie in \[0, delta_r_max\]"),
+        ({"delta_r": torch.full((2, 3), 1.06, dtype=F64)}, "delta_r must lie in"),  # > 1.5 (0.3 + 0.4)
+        ({"delta_r": torch.full((2, 3), 0.6, dtype=F64), "delta_r_max": 0.5}, "delta_r must lie in"),
+        ({"alpha": 0.0}, "alpha must be > 0"),
+        ({"beta": torch.full((2, 2), 0.1, dtype=F64)}, r"beta must have shape \(2, 3\)"),
+        ({"mask": torch.ones(2, 3)}, "mask must be a bool tensor"),
     ],
 )
 def test_validation_errors(overrides, match):

@@ -35,16 +35,16 @@ def _approaching_scene(model, B=48, K=4, seed=0, dtype=F64):
         u_nom = 1.5 * offset[:, 0]
     else:
         u_nom = torch.stack((torch.full((B,), 1.5, dtype=dtype), 0.5 * torch.randn(B, generator=gen, dtype=dtype)), -1)
-    return dict(
-        robot_state=state,
-        obstacle_pos=obstacles,
-        obstacle_radius=torch.full((B, K), 0.4, dtype=dtype),
-        obstacle_mask=torch.ones(B, K, dtype=torch.bool),
-        gmm=constant_velocity_gmm(velocity),
-        u_nom=u_nom,
-        beta=beta,
-        delta_r=delta_r,
-    )
+    return {
+        "robot_state": state,
+        "obstacle_pos": obstacles,
+        "obstacle_radius": torch.full((B, K), 0.4, dtype=dtype),
+        "obstacle_mask": torch.ones(B, K, dtype=torch.bool),
+        "gmm": constant_velocity_gmm(velocity),
+        "u_nom": u_nom,
+        "beta": beta,
+        "delta_r": delta_r,
+    }
 
 
 def _control_point_velocity(model, state, u, lookahead):
@@ -162,16 +162,16 @@ def test_surrounded_robot_is_flagged_with_finite_gradients():
     B, K = 2, 8
     angle = 2 * math.pi * torch.arange(K, dtype=F64) / K
     ring = torch.stack((angle.cos(), angle.sin()), -1)
-    scene = dict(
-        robot_state=torch.zeros(B, 3, dtype=F64),
-        obstacle_pos=1.5 * ring.expand(B, K, 2),
-        obstacle_radius=torch.full((B, K), 0.4, dtype=F64),
-        obstacle_mask=torch.ones(B, K, dtype=torch.bool),
-        gmm=constant_velocity_gmm(-1.0 * ring.expand(B, K, 2)),
-        u_nom=torch.tensor([[1.0, 0.0], [0.0, -0.5]], dtype=F64, requires_grad=True),
-        beta=torch.full((B, K), 0.05, dtype=F64, requires_grad=True),
-        delta_r=torch.full((B, K), 0.1, dtype=F64, requires_grad=True),
-    )
+    scene = {
+        "robot_state": torch.zeros(B, 3, dtype=F64),
+        "obstacle_pos": 1.5 * ring.expand(B, K, 2),
+        "obstacle_radius": torch.full((B, K), 0.4, dtype=F64),
+        "obstacle_mask": torch.ones(B, K, dtype=torch.bool),
+        "gmm": constant_velocity_gmm(-1.0 * ring.expand(B, K, 2)),
+        "u_nom": torch.tensor([[1.0, 0.0], [0.0, -0.5]], dtype=F64, requires_grad=True),
+        "beta": torch.full((B, K), 0.05, dtype=F64, requires_grad=True),
+        "delta_r": torch.full((B, K), 0.1, dtype=F64, requires_grad=True),
+    }
     u, info = CVaRBarrierFilter()(**scene)
     assert info.qp.infeasible.all() and torch.isfinite(u).all()
     grads = torch.autograd.grad(u.sum(), (scene["u_nom"], scene["beta"], scene["delta_r"]), allow_unused=True)
@@ -201,12 +201,12 @@ def test_piqp_agrees_with_active_set():
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        (dict(robot_model="bicycle"), "robot_model must be one of"),
-        (dict(alpha=0.0), "alpha must be > 0"),
-        (dict(beta_max=1.0), r"beta_max must lie in \(0, 1\)"),
-        (dict(polygon_sides=2), "polygon_sides must be >= 3"),
-        (dict(risk="robust"), "risk must be one of"),
-        (dict(delta_r_max=-1.0), "delta_r_max must be >= 0"),
+        ({"robot_model": "bicycle"}, "robot_model must be one of"),
+        ({"alpha": 0.0}, "alpha must be > 0"),
+        ({"beta_max": 1.0}, r"beta_max must lie in \(0, 1\)"),
+        ({"polygon_sides": 2}, "polygon_sides must be >= 3"),
+        ({"risk": "robust"}, "risk must be one of"),
+        ({"delta_r_max": -1.0}, "delta_r_max must be >= 0"),
     ],
 )
 def test_config_validation(overrides, match):

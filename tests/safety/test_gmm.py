@@ -105,7 +105,7 @@ def test_projected_std_isotropic_equals_full():
 
 
 def _gmm(**overrides):
-    fields = dict(weights=torch.full((1, 2, 2), 0.5), means=torch.zeros(1, 2, 2, 2), stds=torch.ones(1, 2, 2))
+    fields = {"weights": torch.full((1, 2, 2), 0.5), "means": torch.zeros(1, 2, 2, 2), "stds": torch.ones(1, 2, 2)}
     fields.update(overrides)
     return GaussianMixture(**fields)
 
@@ -113,15 +113,15 @@ def _gmm(**overrides):
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        (dict(weights=torch.tensor([[[1.5, -0.5], [0.5, 0.5]]])), "weights must be finite and >= 0"),
-        (dict(weights=torch.full((1, 2, 2), 0.4)), "weights must sum to 1"),
-        (dict(weights=torch.full((2, 2), 0.5)), r"weights must be a floating tensor of shape \(B, K, M\)"),
-        (dict(means=torch.zeros(1, 2, 2, 3)), "means must have shape"),
-        (dict(means=torch.full((1, 2, 2, 2), float("nan"))), "means must be finite"),
-        (dict(stds=-torch.ones(1, 2, 2)), "stds must be finite and >= 0"),
-        (dict(stds=torch.ones(1, 2)), "stds must have shape"),
-        (dict(stds=None), "exactly one of covariances"),
-        (dict(covariances=torch.eye(2).expand(1, 2, 2, 2, 2)), "exactly one of covariances"),
+        ({"weights": torch.tensor([[[1.5, -0.5], [0.5, 0.5]]])}, "weights must be finite and >= 0"),
+        ({"weights": torch.full((1, 2, 2), 0.4)}, "weights must sum to 1"),
+        ({"weights": torch.full((2, 2), 0.5)}, r"weights must be a floating tensor of shape \(B, K, M\)"),
+        ({"means": torch.zeros(1, 2, 2, 3)}, "means must have shape"),
+        ({"means": torch.full((1, 2, 2, 2), float("nan"))}, "means must be finite"),
+        ({"stds": -torch.ones(1, 2, 2)}, "stds must be finite and >= 0"),
+        ({"stds": torch.ones(1, 2)}, "stds must have shape"),
+        ({"stds": None}, "exactly one of covariances"),
+        ({"covariances": torch.eye(2).expand(1, 2, 2, 2, 2)}, "exactly one of covariances"),
     ],
 )
 def test_validation_errors(overrides, match):

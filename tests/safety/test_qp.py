@@ -51,7 +51,10 @@ def min_shared_slack(A_hard, c_hard, A_soft, c_soft, lb, ub) -> float:
     """``min t  s.t.  A_soft u − t ≤ c_soft,  A_hard u ≤ c_hard,  lb ≤ u ≤ ub,  t ≥ 0`` (scipy HiGHS)."""
     n = A_soft.shape[1]
     A = np.block([[A_soft, -np.ones((len(c_soft), 1))], [A_hard, np.zeros((len(c_hard), 1))]])
-    bounds = [(None if not np.isfinite(lo) else lo, None if not np.isfinite(hi) else hi) for lo, hi in zip(lb, ub)]
+    bounds = [
+        (None if not np.isfinite(lo) else lo, None if not np.isfinite(hi) else hi)
+        for lo, hi in zip(lb, ub, strict=True)
+    ]
     res = linprog(
         np.r_[np.zeros(n), 1.0], A_ub=A, b_ub=np.r_[c_soft, c_hard], bounds=bounds + [(0, None)], method="highs"
     )
@@ -224,7 +227,7 @@ def test_gradients_are_per_element(solver):
     for b in range(8):
         single = [t[b : b + 1].clone().requires_grad_() for t in (u0, G, h)]
         (solve_qp(*single, solver=solver) * weights[b]).sum().backward()
-        for tb, ts in zip(batched, single):
+        for tb, ts in zip(batched, single, strict=True):
             torch.testing.assert_close(tb.grad[b : b + 1], ts.grad, atol=1e-10, rtol=0)
 
 

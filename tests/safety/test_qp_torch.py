@@ -144,7 +144,7 @@ def test_badly_scaled_matches_the_solution_active_set_and_piqp(name):
 def test_badly_scaled_elements_leave_normal_ones_alone():
     rng = np.random.default_rng(21)
     normal = [_t(a) for a in random_feasible(rng, 40, 3)] + [LB.expand(40, 2), UB.expand(40, 2)]
-    batch = [torch.cat(pair) for pair in zip(normal, scaled_batch(SCALED))]
+    batch = [torch.cat(pair) for pair in zip(normal, scaled_batch(SCALED), strict=True)]
     u, info = solve_qp(*batch, solver="torch", return_info=True)
     np.testing.assert_allclose(u[:40].numpy(), solve_qp(*normal, solver="torch").numpy(), atol=1e-12, rtol=0)
     np.testing.assert_allclose(u[40:].numpy(), [case[4] for case in SCALED.values()], rtol=1e-12, atol=1e-12)
@@ -157,14 +157,14 @@ def _jacobians(args: tuple[torch.Tensor, ...], solver: str) -> list[torch.Tensor
     leaves = [t.clone().requires_grad_() for t in args[:3]]
     u = solve_qp(*leaves, *args[3:], solver=solver)
     rows = [torch.autograd.grad(u[0, j], leaves, retain_graph=True) for j in range(u.shape[1])]
-    return [torch.stack(per_input) for per_input in zip(*rows)]
+    return [torch.stack(per_input) for per_input in zip(*rows, strict=True)]
 
 
 @pytest.mark.parametrize("name", [name for name, case in SCALED.items() if not case[5]])
 def test_badly_scaled_gradients_match_active_set_and_finite_differences(name):
     args = scaled_batch([name])
     jac = _jacobians(args, "torch")
-    for j_t, j_a in zip(jac, _jacobians(args, "active_set")):
+    for j_t, j_a in zip(jac, _jacobians(args, "active_set"), strict=True):
         torch.testing.assert_close(j_t, j_a, rtol=1e-9, atol=1e-12)
     # central differences with a step relative to each entry: no uniform step suits both 1e8 and 1e-8
     scale = max(1.0, float(args[0].abs().max()))  # the iterates' size, hence their rounding
@@ -203,7 +203,7 @@ def test_gradients_match_active_set(kind):
         inputs = [_t(a).requires_grad_() for a in (u0, G, h)]
         (solve_qp(*inputs, LB, UB, solver=solver, hard_rows=hard) * weights).sum().backward()
         grads[solver] = [t.grad for t in inputs]
-    for g_t, g_a in zip(grads["torch"], grads["active_set"]):
+    for g_t, g_a in zip(grads["torch"], grads["active_set"], strict=True):
         torch.testing.assert_close(g_t, g_a, atol=1e-5, rtol=1e-5)
 
 
@@ -314,7 +314,8 @@ def _forward_backward(device="cpu"):
     feasible = random_feasible(rng, 64, 7)
     infeasible = _infeasible_instances(rng, 64)
     u0, G, h = (
-        torch.cat((_t(a)[:, :7], _t(b)[:, :7])).to(device).requires_grad_() for a, b in zip(feasible, infeasible)
+        torch.cat((_t(a)[:, :7], _t(b)[:, :7])).to(device).requires_grad_()
+        for a, b in zip(feasible, infeasible, strict=True)
     )
     u, info = solve_qp(u0, G, h, LB.to(device), UB.to(device), hard_rows=0, solver="torch", return_info=True)
     (u.square().sum() + info.slack.sum()).backward()
