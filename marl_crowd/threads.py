@@ -3,11 +3,11 @@
 Numba's ``omp`` threading layer binds to the libgomp torch loaded, so the two share one OpenMP
 pool, whose idle workers spin (``GOMP_SPINCOUNT``, 300,000 by default) before they sleep. When two
 processes each run two-thread parallel regions on two cores, every fork/join barrier waits for a
-worker that the other process's spinning threads keep off its core: two training runs fell from
-20,000-36,000 to 1,400-9,000 env-steps/s each (4-30 % of solo). Starting numba's pool also set
-libgomp's thread count to ``NUMBA_NUM_THREADS``, undoing ``OMP_NUM_THREADS=1``, which is why that
-did not help while ``NUMBA_NUM_THREADS=1`` (one thread for both) did. With one thread each, two
-runs keep ~70 % of the solo speed, but a run alone then loses its second core (~30 %).
+worker that the other process's spinning threads keep off its core: two training runs fell to a
+small fraction of their solo speed. Starting numba's pool also set libgomp's thread count to
+``NUMBA_NUM_THREADS``, undoing ``OMP_NUM_THREADS=1``, which is why that did not help while
+``NUMBA_NUM_THREADS=1`` (one thread for both) did. With one thread each, two runs keep most of the
+solo speed, but a run alone then loses its second core (the figures: ``docs/benchmarks.md``).
 
 So the commands' default budget follows the load: it starts at torch's default thread count and,
 sampling ``/proc/stat`` at most every :data:`SAMPLE_INTERVAL_S` seconds when a numba kernel is

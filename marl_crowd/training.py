@@ -318,8 +318,7 @@ class CrowdRunner(OnPolicyRunner):
     leaves holding up to 10 s of unwritten events.
 
     ``last.pt`` costs one small atomic ``torch.save`` per iteration (the state is the copy kept
-    for a Ctrl-C): at the default size (512 robots x 32 steps, 128 x 128) 4.3 ms a save against
-    1.53 s an iteration for ppo, 7.0 ms against 2.47 s for cvar_bf, about 0.3 % (one CPU thread;
+    for a Ctrl-C), well under 1 % of an iteration at the default size (``docs/benchmarks.md``;
     ``scripts/bench_train.py --concurrent 1`` prints it as ``last.pt ms``).
     """
 
