@@ -197,6 +197,47 @@ def test_tune_train_evaluate_and_resume_a_learned_row(tmp_path):
     assert "| beta_only | cvar_bf, learned_parameters=beta |" in Path(write_report(store, SMOKE)[0]).read_text()
 
 
+def test_a_redone_train_cell_makes_its_evaluations_run_after_it_in_the_same_call(tmp_path, monkeypatch):
+    """--redo of a training re-runs, in that call, the evaluations of the policy it replaces; an
+    evaluation of an unchanged policy stays done. Training and evaluation are stood in for (they
+    take minutes); what runs is the planner of run_cells and the result store."""
+    from marl_crowd.reproduction import run
+
+    store, runs = ResultStore(str(tmp_path / "results")), str(tmp_path / "runs")
+    train = ex.train_cell("ppo", "single_integrator", 0)
+    evaluation = ex.Cell("eval", "single_integrator", row="ppo", case="density_5", seed=0, needs=(train.id,))
+    for trial in ex.experiment_cells("tuning", SMOKE):
+        if trial.id in train.needs:
+            store.write(trial, spec(trial, SMOKE), {"summary": {"success_rate": {"mean": 50.0, "std": 1.0}}})
+    ran, weights = [], [b"first policy"]
+
+    def fake_train(cell, budget, store, runs_root, threads):
+        ran.append(cell.id)
+        os.makedirs(os.path.dirname(store.policy_path(cell)), exist_ok=True)
+        Path(store.policy_path(cell)).write_bytes(weights[0])
+        return {"policy": os.path.relpath(store.policy_path(cell), store.root)}
+
+    def fake_eval(cell, budget, store):
+        ran.append(cell.id)
+        return {"summary": {"success_rate": {"mean": 60.0, "std": 1.0}}}
+
+    monkeypatch.setattr(run, "run_train", fake_train)
+    monkeypatch.setattr(run, "run_eval", fake_eval)
+    assert run_cells([train, evaluation], SMOKE, store, runs).done == 2 and ran == [train.id, evaluation.id]
+    first = store.read(evaluation)["spec"]["policy_sha256"]
+
+    store.write(train, {"made with": "other settings"}, {}, overwrite=True)  # the training is stale now
+    ran.clear()
+    assert run_cells([train, evaluation], SMOKE, store, runs, redo=True).done == 1  # the same policy again
+    assert ran == [train.id] and status(evaluation, SMOKE, store) == "done"
+
+    store.write(train, {"made with": "other settings"}, {}, overwrite=True)
+    weights[0], ran[:] = b"a re-trained policy", []
+    assert run_cells([train, evaluation], SMOKE, store, runs, redo=True).done == 2
+    assert ran == [train.id, evaluation.id] and store.read(evaluation)["spec"]["policy_sha256"] != first
+    assert status(evaluation, SMOKE, store) == "done"
+
+
 def test_train_cells_take_the_best_tuning_trial_once_all_have_run(tmp_path):
     store, full = ResultStore(str(tmp_path)), ex.BUDGETS["full"]
     train = ex.train_cell("cvar_bf", "single_integrator", 0)

@@ -505,14 +505,18 @@ def run_cells(
 ) -> Progress:
     """Run every cell of ``cells`` that is not done (``redo``: stale ones too), in order,
     printing a line per cell with the ETA. Stops starting cells after ``stop_after`` seconds.
-    ``on_result()`` is called after each finished cell (e.g. to rewrite the report)."""
+    ``on_result()`` is called after each finished cell (e.g. to rewrite the report). With ``redo``,
+    an evaluation that is done but needs a train cell that runs now runs after it when the
+    re-trained policy differs from the one it evaluated (it is stale then), in the same call."""
     todo = []
     for cell in cells:
         state = status(cell, budget, store)
+        after_training = any(c.id in cell.needs for c in todo)
         if (
             state == "todo"
             or (state in ("stale", "failed") and redo)
-            or (state == "blocked" and any(c.id in cell.needs for c in todo))
+            or (state == "blocked" and after_training)
+            or (state == "done" and redo and after_training)
         ):
             todo.append(cell)
         elif state == "stale":
