@@ -29,10 +29,11 @@ from typing import Any
 import torch
 
 from marl_crowd.drivers import assignment
-from marl_crowd.policies.observation import OBSERVATION_FRAMES, ROBOT_MODELS
+from marl_crowd.policies.observation import OBSERVATION_FRAMES
 from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS
 from marl_crowd.policies.pedestrians.orca import ORCAConfig
 from marl_crowd.policies.pedestrians.sfm import SocialForceConfig
+from marl_crowd.policies.robot_models import ROBOT_MODELS, RobotLimits
 from marl_crowd.presets import preset_options
 from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
 from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig
@@ -93,10 +94,12 @@ ROBOT_HEADINGS = ("velocity", "code")
 
 @dataclass
 class RobotConfig:
-    """A robot: ``single_integrator`` (u = [vx, vy]) or ``unicycle`` (u = [v, omega]).
+    """A robot of a model of :data:`marl_crowd.policies.robot_models.ROBOT_MODELS`:
+    ``single_integrator`` (u = [vx, vy]), ``unicycle`` (u = [v, omega]) or ``unicycle_dynamic``
+    (u = [a, omega], the speed kept between steps, ``|a| <= acceleration_max`` m/s^2).
 
-    ``goal_tolerance`` and ``min_start_goal_distance`` default (None) to the paper's per-model
-    values: 0.3 m / 8 m for the single integrator, 0.6 m / 6 m for the unicycle; read the values
+    ``goal_tolerance`` and ``min_start_goal_distance`` default (None) to the model's values (the
+    paper's): 0.3 m / 8 m for the single integrator, 0.6 m / 6 m for the unicycles; read the values
     in force from :attr:`goal_radius` and :attr:`start_goal_distance`.
 
     ``heading`` (:data:`ROBOT_HEADINGS`): the heading θ a single integrator has, and shows in its
@@ -114,6 +117,7 @@ class RobotConfig:
     v_max: float = 1.5
     omega_max: float = math.pi / 2
     lookahead: float = 0.2
+    acceleration_max: float = 3.0
     goal_tolerance: float | None = None
     min_start_goal_distance: float | None = None
     heading: str = "velocity"
@@ -122,7 +126,7 @@ class RobotConfig:
         _require(
             isinstance(self.model, str) and self.model in ROBOT_MODELS,
             "robot.model",
-            f"one of {ROBOT_MODELS}",
+            f"one of {tuple(ROBOT_MODELS)}",
             self.model,
         )
         _require(
@@ -147,6 +151,12 @@ class RobotConfig:
             self.lookahead,
         )
         _require(
+            _finite(self.acceleration_max) and self.acceleration_max > 0,
+            "robot.acceleration_max",
+            "a number > 0 m/s^2 (finite)",
+            self.acceleration_max,
+        )
+        _require(
             self.goal_tolerance is None or (_finite(self.goal_tolerance) and self.goal_tolerance > 0),
             "robot.goal_tolerance",
             "None (the model's default) or a number > 0 metres (finite)",
@@ -165,14 +175,19 @@ class RobotConfig:
         """Metres from the goal at which the robot has arrived."""
         if self.goal_tolerance is not None:
             return self.goal_tolerance
-        return 0.3 if self.model == "single_integrator" else 0.6
+        return ROBOT_MODELS[self.model].goal_radius
 
     @property
     def start_goal_distance(self) -> float:
         """Smallest start-goal distance of a robot at reset (metres)."""
         if self.min_start_goal_distance is not None:
             return self.min_start_goal_distance
-        return 8.0 if self.model == "single_integrator" else 6.0
+        return ROBOT_MODELS[self.model].start_goal_distance
+
+    @property
+    def limits(self) -> RobotLimits:
+        """The limits the robot model and the controllers read."""
+        return RobotLimits(self.model, self.radius, self.v_max, self.omega_max, self.lookahead, self.acceleration_max)
 
 
 def _check_gmm(gmm: Any, path: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -683,6 +698,7 @@ FLAT_FIELDS: dict[str, str] = {
     "v_max": "robot.v_max",
     "omega_max": "robot.omega_max",
     "lookahead": "robot.lookahead",
+    "acceleration_max": "robot.acceleration_max",
     "goal_tolerance": "robot.goal_tolerance",
     "min_start_goal_distance": "robot.min_start_goal_distance",
     "robot_heading": "robot.heading",

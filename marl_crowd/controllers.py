@@ -16,7 +16,6 @@ from marl_crowd.policies.robots import (
     ControllerContext,
     MotionGMM,
     RobotController,
-    RobotLimits,
     build_controller,
 )
 from marl_crowd.policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
@@ -54,7 +53,7 @@ def controller_context(world: Any) -> ControllerContext:
     robot, noise, robot_gmm = cfg.robot, cfg.motion_noise, cfg.robot_gmm
     return ControllerContext(
         layout=world.layout,
-        robot=RobotLimits(robot.model, robot.radius, robot.v_max, robot.omega_max, robot.lookahead),
+        robot=robot.limits,
         gmm=MotionGMM(tuple(noise.weights), tuple(noise.stds), noise.lateral_ratio),
         dt=cfg.dt,
         robot_gmm=MotionGMM(tuple(robot_gmm.weights), tuple(robot_gmm.stds), robot_gmm.lateral_ratio),

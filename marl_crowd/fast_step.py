@@ -144,6 +144,8 @@ def unsupported(world: CrowdWorld) -> str | None:
         return f"the fused step runs float32 CPU worlds, this one is {world.positions.dtype} on {world.device}"
     if world.external_pedestrians:
         return "external pedestrians step on the batched path"
+    if not world.robot_model.fused:
+        return f"the fused step has no twin of the {world.robot_model.name} robot model; the batched path steps it"
     if len(world.drivers) != 1 or type(world.drivers[0].policy) not in (SocialForce, ORCA):
         return "the fused step drives one scripted model (sfm or orca) for the whole crowd"
     policy = world.drivers[0].policy
@@ -167,7 +169,7 @@ class FusedStep:
         self.policy = world.drivers[0].policy
         wall, gate = world.wall_half_extent, world.noise_goal_gate
         code = reward.set == "paper_code"
-        k_p = CODE_PROGRESS_WEIGHT[world.unicycle]
+        k_p = CODE_PROGRESS_WEIGHT[world.robot_model.steers]
         collision = CODE_COLLISION / CODE_DIVISOR if code else reward.collision * reward.scale
         params = np.zeros(22, dtype=np.float32)
         params[[P_DT, P_VMAX, P_WMAX, P_WALL, P_GATE, P_GOAL_RADIUS, P_SENSING, P_DISCOUNT]] = [
@@ -206,7 +208,7 @@ class FusedStep:
         discomfort = code or (reward.discomfort_weight > 0 and reward.discomfort_distance > 0)
         self.flags = np.array(
             [
-                world.unicycle,
+                world.robot_model.steers,  # the fused twins are the single integrator's and the unicycle's
                 noise.enabled,
                 gate is not None,
                 world.clip_noise_to_preferred_speed,

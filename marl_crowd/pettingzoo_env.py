@@ -39,8 +39,10 @@ class CrowdParallelEnv(ParallelEnv):
     """PettingZoo ``ParallelEnv`` over one :class:`CrowdWorld` (a world batch of size 1, on the CPU).
 
     Agents are ``robot_<i>`` for every robot and ``pedestrian_<p>`` for every external pedestrian
-    p. Actions are (2,) float32: a robot's control, [vx, vy] m/s (single integrator) or
-    [v m/s, omega rad/s] (unicycle), within +-v_max / +-omega_max; a pedestrian's velocity in m/s,
+    p. Actions are (2,) float32: a robot's control in its model's bounds
+    (``RobotModel.action_bounds``): [vx, vy] m/s (single integrator), [v m/s, omega rad/s]
+    (unicycle) within +-v_max / +-omega_max, [a m/s^2, omega rad/s] (unicycle_dynamic) within
+    +-acceleration_max / +-omega_max; a pedestrian's velocity in m/s,
     within +- the top preferred speed. Any finite action beyond those saturates as in the world (a
     velocity at its limit in its direction, [v, omega] clamped apart); NaN or inf is an error.
     Observations are float32 vectors, ``(layout.size,)`` for a robot; :meth:`state` is (N * 8,).
@@ -64,11 +66,10 @@ class CrowdParallelEnv(ParallelEnv):
         self.possible_agents = self.robots + self.pedestrians
         self.agents: list[str] = []
         self.metadata = {**self.metadata, "observation_layout": self.world.layout.to_dict()}
-        robot = config.robot
-        high = np.array(
-            [robot.v_max, robot.v_max if robot.model == "single_integrator" else robot.omega_max], dtype=np.float32
+        low, high = self.world.robot_model.action_bounds()
+        self._robot_action_space = gymnasium.spaces.Box(
+            np.array(low, dtype=np.float32), np.array(high, dtype=np.float32), dtype=np.float32
         )
-        self._robot_action_space = gymnasium.spaces.Box(-high, high, dtype=np.float32)
         self._robot_observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.world.layout.size,), np.float32)
         ped_speed = np.float32(config.pedestrians.speed_range[1])
         self._pedestrian_action_space = gymnasium.spaces.Box(-ped_speed, ped_speed, (2,), np.float32)
@@ -180,8 +181,9 @@ class CrowdParallelEnv(ParallelEnv):
         largest = np.abs(action).max()
         if largest > _FLOAT32_MAX:
             # the float32 cast would make it inf: bring it into range as the world saturates it, per
-            # component for a unicycle's [v, omega] (clamped apart), keeping a velocity's direction
-            if self.world.unicycle and self._kind(agent) == "robot":
+            # component for a steering robot's [v, omega] or [a, omega] (clamped apart), keeping a
+            # velocity's direction
+            if self.world.robot_model.steers and self._kind(agent) == "robot":
                 action = np.clip(action, -_FLOAT32_MAX, _FLOAT32_MAX)
             else:
                 action = action * (_FLOAT32_MAX / largest)

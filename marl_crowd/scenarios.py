@@ -32,6 +32,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from marl_crowd.policies.robot_models import ROBOT_MODELS
+
 #: Redraw rounds before placement gives up.
 MAX_ROUNDS = 500
 
@@ -67,7 +69,8 @@ class ScenarioConfig:
         arena_size: side of the square arena, centred on the origin.
         robot_radius, pedestrian_radius: radii of the agents, by which uniform positions are
             inset from the arena's edges.
-        robot_model: ``"single_integrator"`` or ``"unicycle"``.
+        robot_model: a name of :data:`marl_crowd.policies.robot_models.ROBOT_MODELS`; a model that
+            steers is placed as the paper's unicycle.
         start_goal_distance: smallest distance between a robot's start and goal.
     """
 
@@ -425,7 +428,8 @@ class PaperScenario(Scenario):
 
     @property
     def _unicycle(self) -> bool:
-        return self.config.robot_model == "unicycle"
+        """Whether the robot steers: placed as the authors' code places its unicycle."""
+        return ROBOT_MODELS[self.config.robot_model].steers
 
     def robot_candidates(self, gen: torch.Generator, n: int, count: int) -> tuple[Tensor, Tensor]:
         if self._unicycle:

@@ -35,7 +35,7 @@ from torch import Tensor
 from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
 from marl_crowd.devices import check_device
 from marl_crowd.drivers import build_drivers
-from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge, single_integrator_step, unicycle_step
+from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge
 from marl_crowd.fast_step import FUSED_MAX_WORLDS, FusedStep, unsupported
 from marl_crowd.metrics import EpisodeRecords
 from marl_crowd.policies.observation import (
@@ -45,6 +45,7 @@ from marl_crowd.policies.observation import (
     robot_observations,
 )
 from marl_crowd.policies.pedestrians import CrowdState
+from marl_crowd.policies.robot_models import robot_model
 from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
 from marl_crowd.scenarios import SCENARIOS, Arrivals
 
@@ -99,9 +100,9 @@ class CrowdWorld:
         self.num_robots = config.num_robots
         self.num_pedestrians = config.pedestrians.num
         self.num_agents = self.num_robots + self.num_pedestrians
-        self.unicycle = config.robot.model == "unicycle"
+        self.robot_model = robot_model(config.robot.limits)
         # a single integrator reporting the authors' code's θ: pi/2 at reset, 0 after each step
-        self.code_heading = not self.unicycle and config.robot.heading == "code"
+        self.code_heading = not self.robot_model.steers and config.robot.heading == "code"
         self.layout = ObservationLayout(
             config.observation.num_obstacles,
             config.observation.frame,
@@ -136,6 +137,7 @@ class CrowdWorld:
         # (B, R) bool: the robot has ended an episode since its world's last reset (crowd_reset "round")
         self.ended_in_round = torch.zeros(B, R, dtype=torch.bool, device=self.device)
         self.controls = zeros(B, R, 2)  # executed robot controls of the last step
+        self.robot_state = zeros(B, R, self.robot_model.state_size)  # the robot model's extra state
         self.returns = zeros(B, R)
         self.discounts = zeros(B, R)
         self.min_clearance = zeros(B, R)
@@ -195,6 +197,7 @@ class CrowdWorld:
         self.robot_steps[worlds] = 0
         self.ended_in_round[worlds] = False
         self.controls[worlds] = 0.0
+        self.robot_state[worlds] = 0.0
         self.returns[worlds] = 0.0
         self.discounts[worlds] = 1.0
         self.min_clearance[worlds] = self.robot_clearance()[worlds]
@@ -215,10 +218,11 @@ class CrowdWorld:
         """Overwrite parts of the state of all worlds, as at the start of an episode.
 
         Keyword arguments: any of ``positions``, ``velocities``, ``goals`` (B, N, 2),
-        ``headings``, ``preferred_speeds`` (B, N). Step counters and episode records restart, every
+        ``headings``, ``preferred_speeds`` (B, N), ``robot_state`` (B, R, S) (the robot model's
+        extra state, e.g. the speed of ``unicycle_dynamic``). Step counters and episode records restart, every
         agent is present. Used to script situations (tests, replays). Returns the observations.
         """
-        allowed = {"positions", "velocities", "goals", "headings", "preferred_speeds"}
+        allowed = {"positions", "velocities", "goals", "headings", "preferred_speeds", "robot_state"}
         unknown = sorted(set(fields) - allowed)
         if unknown:
             raise TypeError(f"set_state got unknown field(s) {unknown}; allowed: {sorted(allowed)}")
@@ -338,8 +342,9 @@ class CrowdWorld:
         """Advance all worlds by one ``dt``.
 
         Args:
-            robot_actions: (B, R, 2) controls, [vx, vy] m/s (single integrator) or [v m/s,
-                omega rad/s] (unicycle); they saturate at the robot's limits, however large (a
+            robot_actions: (B, R, 2) controls of the robot model (``self.robot_model``): [vx, vy]
+                m/s (single integrator), [v m/s, omega rad/s] (unicycle), [a m/s^2, omega rad/s]
+                (unicycle_dynamic); they saturate at the robot's limits, however large (a
                 velocity at v_max in its direction). NaN or inf is a ValueError naming its index,
                 and no agent moves.
             pedestrian_actions: (B, P_ext, 2) velocities m/s of the externally driven
@@ -361,20 +366,11 @@ class CrowdWorld:
         robot_pos, goals = self.positions[:, :R], self.goals[:, :R]
         previous_distance = (robot_pos - goals).norm(dim=-1)
         controls = robot_actions * active.unsqueeze(-1)
-        if self.unicycle:
-            new_pos, new_heading, robot_vel, controls = unicycle_step(
-                robot_pos, self.headings[:, :R], controls, cfg.robot.v_max, cfg.robot.omega_max, cfg.dt
-            )
-        else:
-            new_pos, robot_vel = single_integrator_step(robot_pos, controls, cfg.robot.v_max, cfg.dt)
-            if self.code_heading:  # the authors' simulator: θ = 0 after every step (RobotConfig.heading)
-                new_heading = torch.zeros_like(self.headings[:, :R])
-            else:
-                moving = robot_vel.norm(dim=-1) > 1e-6
-                new_heading = torch.where(
-                    moving, torch.atan2(robot_vel[..., 1], robot_vel[..., 0]), self.headings[:, :R]
-                )
-            controls = robot_vel
+        motion = self.robot_model.step(robot_pos, self.headings[:, :R], self.robot_state, controls, cfg.dt)
+        new_pos, new_heading, robot_vel, controls = motion.position, motion.heading, motion.velocity, motion.control
+        if self.code_heading:  # the authors' simulator: θ = 0 after every step (RobotConfig.heading)
+            new_heading = torch.zeros_like(new_heading)
+        self.robot_state = motion.state
         ped_pos = self.positions[:, R:] + cfg.dt * executed
         ped_distance_before = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1)
         ped_robot_gap_before = self._external_pedestrian_gaps()[0] if self.external_pedestrians else None
@@ -408,8 +404,8 @@ class CrowdWorld:
                 previous_distance,
                 distance,
                 clearance,
-                controls,
-                self.unicycle,
+                motion.drive,
+                self.robot_model.steers,
                 cfg.dt,
                 cfg.robot.v_max,
                 cfg.robot.omega_max,
@@ -567,6 +563,7 @@ class CrowdWorld:
         self.headings[worlds, :R] = torch.where(respawning, headings, self.headings[worlds, :R])
         self.velocities[:, :R] = self.velocities[:, :R].masked_fill(ended.unsqueeze(-1), 0.0)
         self.controls = self.controls.masked_fill(ended.unsqueeze(-1), 0.0)
+        self.robot_state = self.robot_state.masked_fill(ended.unsqueeze(-1), 0.0)
         self.robot_steps.masked_fill_(ended, 0)
         self.returns.masked_fill_(ended, 0.0)
         self.discounts.masked_fill_(ended, 1.0)

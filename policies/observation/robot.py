@@ -29,11 +29,12 @@ from torch import Tensor
 
 from marl_crowd.policies.geometry import rotate
 from marl_crowd.policies.observation.neighbours import NEIGHBOUR_DIM, gather, nearest_neighbours
+from marl_crowd.policies.robot_models import ROBOT_MODELS as ROBOT_MODEL_CLASSES
 
 ROBOT_STATE_DIM = 8
 OBSTACLE_DIM = NEIGHBOUR_DIM
 OBSERVATION_FRAMES = ("world", "robot")
-ROBOT_MODELS = ("single_integrator", "unicycle")
+ROBOT_MODELS = tuple(ROBOT_MODEL_CLASSES)  #: the robot models an observation may describe
 
 # Where each value sits: in the robot part, and in each obstacle slot.
 POSITION, GOAL, VELOCITY, HEADING, RADIUS = slice(0, 2), slice(2, 4), slice(4, 6), 6, 7

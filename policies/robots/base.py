@@ -1,7 +1,9 @@
 """What a robot controller is: the protocol every controller follows, and what it is built from.
 
-A controller maps a batch of robot observations (N, D) to controls (N, 2) -- ``[v_x, v_y]`` m/s
-(single integrator) or ``[v, omega]`` m/s, rad/s (unicycle). After each call its ``safety_pass``
+A controller maps a batch of robot observations (N, D) to controls (N, 2) of the robot model --
+``[v_x, v_y]`` m/s (single integrator) or ``[v, omega]`` m/s, rad/s (unicycle); the registered
+controllers drive a model with another control (``unicycle_dynamic``) through its velocity-level
+twin (:class:`~marl_crowd.policies.robots.tracking.VelocityTracking`). After each call its ``safety_pass``
 describes what its safety layer did (None for a controller without one); ``reset(mask)`` clears
 the memory of the robots whose episodes restart. A controller is built from a
 :class:`ControllerContext` -- the observation layout, the robot's limits and the pedestrians' GMM
@@ -16,7 +18,6 @@ come from. Every other controller is untouched by it.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence, runtime_checkable
 
@@ -24,20 +25,9 @@ from torch import Tensor
 
 from marl_crowd.policies.observation import ObservationLayout
 from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS
+from marl_crowd.policies.robot_models import RobotLimits
 from marl_crowd.policies.safety_pass import SafetyPass
 from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
-
-
-@dataclass(frozen=True)
-class RobotLimits:
-    """The controlled robot: ``model`` (``"single_integrator"`` or ``"unicycle"``), ``radius`` m,
-    ``v_max`` m/s, ``omega_max`` rad/s and the unicycle's look-ahead distance ``lookahead`` m."""
-
-    model: str = "single_integrator"
-    radius: float = 0.3
-    v_max: float = 1.5
-    omega_max: float = math.pi / 2
-    lookahead: float = 0.2
 
 
 @dataclass(frozen=True)

@@ -81,6 +81,10 @@ def _hits(path: Tensor, obstacles: Tensor, contact: Tensor) -> Tensor:
     return (distance <= contact.reshape(a * T, 1, K)).any(dim=-1).view(a, T, C).transpose(1, 2)
 
 
+#: The robot models the oracle plans for: it rolls out their velocity-level controls in the world.
+ORACLE_MODELS = ("single_integrator", "unicycle")
+
+
 class Oracle(Controller):
     """The oracle planner; see the module docstring.
 
@@ -93,6 +97,8 @@ class Oracle(Controller):
         turn_rates: the unicycle's turn rates (7), an odd integer >= 1 (so that 0 is one of them).
     """
 
+    velocity_level = False  # it plans in the world's own robot model (the registry does not track it)
+
     def __init__(
         self,
         context: ControllerContext,
@@ -102,6 +108,8 @@ class Oracle(Controller):
         speeds: int = 2,
         turn_rates: int = 7,
     ) -> None:
+        if context.robot.model not in ORACLE_MODELS:
+            raise ValueError(f"oracle plans for the robot models {ORACLE_MODELS}, not {context.robot.model!r}")
         self.horizon = _count("horizon", horizon, 1)
         self.switch = max(1, 2 * self.horizon // 5) if switch is None else _count("switch", switch, 1)
         if self.switch > self.horizon:

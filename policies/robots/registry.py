@@ -18,6 +18,12 @@ A name is one of
 
 Every factory takes a :class:`~marl_crowd.policies.robots.base.ControllerContext` and keyword options and
 returns a :class:`~marl_crowd.policies.robots.base.RobotController`.
+
+A registered controller computes a velocity-level control (``[v_x, v_y]`` or ``[v, omega]``). For a
+robot model with another control (``unicycle_dynamic``) it is built for the model's velocity-level
+twin and tracked (:mod:`marl_crowd.policies.robots.tracking`), unless its factory says
+``velocity_level = False`` (the oracle, which plans in the world's own model); policy files and
+import paths get the robot's own context.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import os
 import sys
 from typing import Any, Callable
 
+from marl_crowd.policies.robot_models import robot_model
 from marl_crowd.policies.robots.adaptive_cvar import adaptive_cvar_bf
 from marl_crowd.policies.robots.base import ControllerContext, RobotController
 from marl_crowd.policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
@@ -36,6 +43,7 @@ from marl_crowd.policies.robots.goal_seeking import GoalSeeking
 from marl_crowd.policies.robots.oracle import Oracle
 from marl_crowd.policies.robots.orca_robot import ORCARobot
 from marl_crowd.policies.robots.p_control import PControl
+from marl_crowd.policies.robots.tracking import VelocityTracking, velocity_level_context
 
 ControllerFactory = Callable[..., RobotController]
 
@@ -160,6 +168,8 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     if not isinstance(name, str) or not name:
         raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
     required_obstacles(name)  # validated here; the world supplies them (marl_crowd.make_controller checks)
+    if _tracked(name, context):
+        return VelocityTracking(build_controller(name, velocity_level_context(context), **options), context)
     name, spec_options = split_spec(name)
     options = {key: value for key, value in {**spec_options, **options}.items() if key != "obstacles"}
     if name.endswith(SAFETY_FILTER_SUFFIX) and len(name) > len(SAFETY_FILTER_SUFFIX):
@@ -201,6 +211,20 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
             "marl_crowd.policies.robots.Controller for the defaults)"
         )
     return controller
+
+
+def _tracked(name: str, context: ControllerContext) -> bool:
+    """Whether ``name`` drives ``context``'s robot through its velocity-level twin: the robot's
+    model has another control, and every controller of the ``+sf`` chain is a registered one
+    that computes a velocity-level control."""
+    if robot_model(context.robot).velocity_model == context.robot.model:
+        return False
+    while True:
+        base = split_spec(name)[0]
+        if not base.endswith(SAFETY_FILTER_SUFFIX) or len(base) == len(SAFETY_FILTER_SUFFIX):
+            factory = CONTROLLERS.get(base)
+            return factory is not None and getattr(factory, "velocity_level", True)
+        name = unfiltered_name(base)
 
 
 def _built(name: str, make: Callable[..., Any], options: dict[str, Any]) -> Any:
