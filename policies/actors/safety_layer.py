@@ -29,6 +29,7 @@ from torch import Tensor
 from marl_crowd.policies.actors.features import RelativeFeatures
 from marl_crowd.policies.observation import RobotObservation, split_observation
 from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS, obstacle_gmm
+from marl_crowd.policies.robot_models import VELOCITY_MODELS, RobotLimits, robot_model_class
 from marl_crowd.safety import CVaRBarrierFilter
 from marl_crowd.safety.filter import FilterConfig, FilterInfo
 from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
@@ -94,6 +95,13 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
             )
         super().__init__(obs, obs_groups, obs_set, output_dim, **mlp_kwargs)
         self.mode, self.num_obstacles = mode, k
+        model_class = robot_model_class(layout["robot_model"])
+        if model_class.velocity_model != model_class.name:
+            raise ValueError(
+                f"{name} solves its safety layer in the robot's own control, a velocity: it drives the robot "
+                f"models {VELOCITY_MODELS}, not {model_class.name!r} (drive that one with a registered "
+                "controller such as cbf_qp or cvar_bf_qp)"
+            )
         self.filter = CVaRBarrierFilter(FilterConfig(robot_model=layout["robot_model"], **filter_cfg))
         cfg = self.filter.config
         self.gmm_params = (tuple(gmm_weights), tuple(gmm_stds), gmm_lateral_ratio)
@@ -102,7 +110,8 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
             tuple(robot_gmm) if robot_gmm else (PAPER_GMM_WEIGHTS, ROBOT_GMM_STDS, PAPER_GMM_LATERAL_RATIO)
         )
         self.geometry_group = geometry_group
-        limits = [cfg.v_max, cfg.v_max if layout["robot_model"] == "single_integrator" else cfg.omega_max]
+        model = model_class(RobotLimits(model_class.name, cfg.robot_radius, cfg.v_max, cfg.omega_max, cfg.lookahead))
+        limits = list(model.action_bounds()[1])
         self.register_buffer("control_limits", torch.tensor(limits))
         if mode == "through_layer":  # the MLP emits the heads; the distribution sits on the QP's output
             hidden = mlp_kwargs.get("hidden_dims", (256, 256, 256))

@@ -15,6 +15,9 @@ ROBOT_MODELS: dict[str, type[RobotModel]] = {
     model.name: model for model in (SingleIntegrator, Unicycle, UnicycleDynamic)
 }
 
+#: The models whose control is a velocity (the safety filter's control point is written in it).
+VELOCITY_MODELS = tuple(name for name, model in ROBOT_MODELS.items() if model.velocity_model == name)
+
 
 def robot_model_class(name: str) -> type[RobotModel]:
     """The class of the robot model ``name``; a ValueError naming the registered ones otherwise."""
@@ -30,6 +33,7 @@ def robot_model(limits: RobotLimits) -> RobotModel:
 
 __all__ = [
     "ROBOT_MODELS",
+    "VELOCITY_MODELS",
     "RobotLimits",
     "RobotModel",
     "RobotMotion",

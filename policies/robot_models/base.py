@@ -97,6 +97,11 @@ class RobotModel:
         ``p (B, 2)`` m and ``g (B, 2, 2)``, from ``robot_state`` (B, 3) ``[x, y, theta]``."""
         return control_point(robot_state, self.velocity_model, self.limits.lookahead)
 
+    def from_point_velocity(self, point_velocity: Tensor, heading: Tensor) -> Tensor:
+        """The velocity-level control (N, 2) that moves the control point at ``point_velocity``
+        (N, 2) m/s (as near as the limits allow) for robots with ``heading`` (N,) rad."""
+        raise NotImplementedError
+
     def from_velocity_control(self, control: Tensor, velocity: Tensor, heading: Tensor, dt: float) -> Tensor:
         """The model's control (N, 2) that realises the velocity-level ``control`` (N, 2) of a robot
         observed moving at ``velocity`` (N, 2) m/s with ``heading`` (N,) rad (in one frame, world or

@@ -31,6 +31,9 @@ class SingleIntegrator(RobotModel):
         new_heading = torch.where(moving, torch.atan2(velocity[..., 1], velocity[..., 0]), heading)
         return RobotMotion(position + dt * velocity, new_heading, state, velocity, velocity, velocity)
 
+    def from_point_velocity(self, point_velocity: Tensor, heading: Tensor) -> Tensor:
+        return point_velocity  # the control point is the robot, its control the velocity
+
     def action_bounds(self) -> tuple[tuple[float, float], tuple[float, float]]:
         v = self.limits.v_max
         return (-v, -v), (v, v)

@@ -33,5 +33,14 @@ class Unicycle(RobotModel):
             position + dt * velocity, wrap_angle(heading + dt * omega), state, velocity, executed, executed
         )
 
+    def from_point_velocity(self, point_velocity: Tensor, heading: Tensor) -> Tensor:
+        """``g^-1 p_dot``: ``v`` the component along the heading, ``omega`` the normal one over
+        the look-ahead distance (which must be > 0), each clamped to its limit."""
+        limits = self.limits
+        cos, sin = torch.cos(heading), torch.sin(heading)
+        v = (cos * point_velocity[..., 0] + sin * point_velocity[..., 1]).clamp(-limits.v_max, limits.v_max)
+        omega = (-sin * point_velocity[..., 0] + cos * point_velocity[..., 1]) / limits.lookahead
+        return torch.stack([v, omega.clamp(-limits.omega_max, limits.omega_max)], dim=-1)
+
     def action_bounds(self) -> tuple[tuple[float, float], tuple[float, float]]:
         return (-self.limits.v_max, -self.limits.omega_max), (self.limits.v_max, self.limits.omega_max)

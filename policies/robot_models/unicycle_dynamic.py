@@ -21,11 +21,14 @@ the filter asks for is within ``dt acceleration_max``; beyond it the robot lags 
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import Tensor
 
 from marl_crowd.policies.geometry import wrap_angle
 from marl_crowd.policies.robot_models.base import RobotModel, RobotMotion
+from marl_crowd.policies.robot_models.unicycle import Unicycle
 
 
 class UnicycleDynamic(RobotModel):
@@ -59,6 +62,10 @@ class UnicycleDynamic(RobotModel):
     def action_bounds(self) -> tuple[tuple[float, float], tuple[float, float]]:
         a, omega = self.limits.acceleration_max, self.limits.omega_max
         return (-a, -omega), (a, omega)
+
+    def from_point_velocity(self, point_velocity: Tensor, heading: Tensor) -> Tensor:
+        """The kinematic unicycle's ``[v, omega]`` at the same look-ahead point."""
+        return Unicycle(dataclasses.replace(self.limits, model="unicycle")).from_point_velocity(point_velocity, heading)
 
     def from_velocity_control(self, control: Tensor, velocity: Tensor, heading: Tensor, dt: float) -> Tensor:
         speed = velocity[..., 0] * torch.cos(heading) + velocity[..., 1] * torch.sin(heading)

@@ -29,6 +29,7 @@ from torch import Tensor
 
 from marl_crowd.policies.observation import split_observation
 from marl_crowd.policies.obstacle_motion import obstacle_gmm
+from marl_crowd.policies.robot_models import VELOCITY_MODELS
 from marl_crowd.policies.robots.base import Controller, ControllerContext, RobotController, bind_worlds
 from marl_crowd.policies.robots.goal_seeking import GoalSeeking
 from marl_crowd.policies.robots.p_control import PControl
@@ -61,6 +62,12 @@ def robot_filter_config(
     if unknown:
         raise ValueError(f"unknown {owner} option(s) {unknown}; allowed: {', '.join(own_options + allowed)}")
     robot = context.robot
+    if robot.model not in VELOCITY_MODELS:
+        raise ValueError(
+            f"{owner}: the safety filter computes the control of the robot models {VELOCITY_MODELS}; a "
+            f"{robot.model} robot is filtered through a registered controller (cbf_qp, cvar_bf_qp, "
+            "'<registered name>+sf'), which the registry tracks"
+        )
     return FilterConfig(
         robot_model=robot.model,
         robot_radius=robot.radius,

@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.robot_models import robot_model
 from marl_crowd.policies.robots.base import Controller, ControllerContext
 
 
@@ -27,12 +28,13 @@ class GoalSeeking(Controller):
         if not heading_gain > 0:
             raise ValueError(f"heading_gain must be > 0 1/s, got {heading_gain!r}")
         self.layout, self.robot, self.heading_gain = context.layout, context.robot, heading_gain
+        self.steers = robot_model(context.robot).steers
 
     def __call__(self, observations: Tensor) -> Tensor:
         """observations (N, D) -> controls (N, 2)."""
         parts = split_observation(observations, self.layout)
         to_goal = parts.goal - parts.position
-        if self.robot.model == "single_integrator":
+        if not self.steers:
             return to_goal / to_goal.norm(dim=-1, keepdim=True).clamp_min(1e-9) * self.robot.v_max
         bearing = torch.atan2(to_goal[..., 1], to_goal[..., 0])
         error = torch.remainder(bearing - parts.heading + math.pi, 2 * math.pi) - math.pi

@@ -60,6 +60,7 @@ from torch import Tensor
 from marl_crowd.policies.observation import RobotObservation, split_observation
 from marl_crowd.policies.pedestrians._orca_kernels import linear_program2, linear_program3, orca_line
 from marl_crowd.policies.pedestrians.orca import ORCAConfig, inflated_radii
+from marl_crowd.policies.robot_models import robot_model
 from marl_crowd.policies.robots.base import Controller, ControllerContext
 from marl_crowd.safety.qp._parallel import launch
 
@@ -105,7 +106,8 @@ class ORCARobot(Controller):
         neighbor_velocity: str = "observed",
     ) -> None:
         layout, robot = context.layout, context.robot
-        if layout.frame != "world" and robot.model == "single_integrator":
+        self.steers = robot_model(robot).steers
+        if layout.frame != "world" and not self.steers:
             raise ValueError(
                 "the ORCA robot with a single integrator needs observation_frame='world' (its controls "
                 "are world-frame velocities, the robot frame hides the heading)"
@@ -151,7 +153,7 @@ class ORCARobot(Controller):
         """observations (N, D) -> controls (N, 2)."""
         parts = split_observation(observations, self.layout)
         velocity = self.orca_velocities(parts)
-        if self.robot.model == "single_integrator":
+        if not self.steers:
             controls = velocity
         else:
             controls = track_velocity(

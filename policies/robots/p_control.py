@@ -5,15 +5,16 @@ less a dead zone of 0.05 m, times the gain (1/s; the code's k_v = 1), the vector
 v_max. For the unicycle the code's CBF-QP uses the same velocity for the look-ahead point
 (``nominal_input_SI``); here it is mapped to ``[v, omega]`` by the inverse of the look-ahead
 point's kinematics, ``v = c v_x + s v_y``, ``omega = (-s v_x + c v_y) / l``, then clipped to the
-limits. Crowd-blind, like goal seeking; it is the nominal of the baselines' ``nominal="p_control"``.
+limits (the model's ``from_point_velocity``). Crowd-blind, like goal seeking; it is the nominal of
+the baselines' ``nominal="p_control"``.
 """
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.robot_models import robot_model
 from marl_crowd.policies.robots.base import Controller, ControllerContext
 
 
@@ -27,8 +28,9 @@ class PControl(Controller):
             raise ValueError(f"gain must be > 0 1/s, got {gain!r}")
         if not dead_zone >= 0:
             raise ValueError(f"dead_zone must be >= 0 m, got {dead_zone!r}")
-        if context.robot.model == "unicycle" and not context.robot.lookahead > 0:
-            raise ValueError("p_control for the unicycle needs a look-ahead distance > 0 (lookahead)")
+        self.model = robot_model(context.robot)
+        if self.model.steers and not context.robot.lookahead > 0:
+            raise ValueError(f"p_control for the {self.model.name} needs a look-ahead distance > 0 (lookahead)")
         self.layout, self.robot, self.gain, self.dead_zone = context.layout, context.robot, gain, dead_zone
 
     def __call__(self, observations: Tensor) -> Tensor:
@@ -38,9 +40,4 @@ class PControl(Controller):
         offset = offset.sign() * (offset.abs() - self.dead_zone).clamp_min(0.0)
         velocity = self.gain * offset
         velocity = velocity * (self.robot.v_max / velocity.norm(dim=-1, keepdim=True).clamp_min(1e-12)).clamp(max=1.0)
-        if self.robot.model == "single_integrator":
-            return velocity
-        cos, sin = torch.cos(parts.heading), torch.sin(parts.heading)
-        v = (cos * velocity[..., 0] + sin * velocity[..., 1]).clamp(-self.robot.v_max, self.robot.v_max)
-        omega = (-sin * velocity[..., 0] + cos * velocity[..., 1]) / self.robot.lookahead
-        return torch.stack([v, omega.clamp(-self.robot.omega_max, self.robot.omega_max)], dim=-1)
+        return self.model.from_point_velocity(velocity, parts.heading)
