@@ -213,3 +213,28 @@ def test_dynamic_unicycle_episodes_run_and_repeat_with_a_seed():
     assert first["runs"] == again["runs"]
     total = sum(run[key] for run in first["runs"] for key in ("success_rate", "collision_rate", "timeout_rate"))
     assert total == pytest.approx(200.0)  # every episode ended one way, in each of the two runs
+
+
+def test_the_control_point_and_its_map_are_the_unicycles_for_the_dynamic_unicycle():
+    limits = dict(v_max=1.5, omega_max=math.pi / 2, lookahead=0.2)
+    dynamic = robot_model(RobotLimits("unicycle_dynamic", **limits))
+    kinematic = robot_model(RobotLimits("unicycle", **limits))
+    state = torch.tensor([[1.0, 2.0, math.pi / 2]])
+    point, g = dynamic.control_point(state)
+    close(point, [[1.0, 2.2]])  # 0.2 m ahead along the heading
+    close(g, [[[0.0, -0.2], [1.0, 0.0]]])  # p_dot = v [cos, sin] + l omega [-sin, cos]
+    wanted = torch.tensor([[0.02, 0.5]])  # m/s at the point: 0.5 along the heading, 0.02 to its right
+    control = dynamic.from_point_velocity(wanted, state[:, 2])
+    close(control, [[0.5, -0.1]])  # omega = -0.02 / 0.2
+    torch.testing.assert_close(control, kinematic.from_point_velocity(wanted, state[:, 2]))
+    close(torch.bmm(g, control.unsqueeze(-1)).squeeze(-1), wanted.tolist())
+    holonomic = robot_model(RobotLimits("single_integrator"))
+    assert holonomic.from_point_velocity(wanted, state[:, 2]) is wanted
+    close(holonomic.control_point(state)[0], [[1.0, 2.0]])
+
+
+def test_set_state_checks_the_shape_of_the_robot_state():
+    world = marl_crowd.make_world(2, robot_model="unicycle_dynamic")
+    with pytest.raises(ValueError, match=r"robot_state must have shape \(2, 1, 1\)"):
+        world.set_state(robot_state=torch.zeros(2, 1))
+    assert marl_crowd.make_world(1).robot_state.shape == (1, 1, 0)  # the velocity-level models keep none
