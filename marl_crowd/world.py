@@ -366,7 +366,8 @@ class CrowdWorld:
         robot_pos, goals = self.positions[:, :R], self.goals[:, :R]
         previous_distance = (robot_pos - goals).norm(dim=-1)
         controls = robot_actions * active.unsqueeze(-1)
-        motion = self.robot_model.step(robot_pos, self.headings[:, :R], self.robot_state, controls, cfg.dt)
+        state = self.robot_state * active.unsqueeze(-1)  # an ended robot keeps no speed: it stays where it ended
+        motion = self.robot_model.step(robot_pos, self.headings[:, :R], state, controls, cfg.dt)
         new_pos, new_heading, robot_vel, controls = motion.position, motion.heading, motion.velocity, motion.control
         if self.code_heading:  # the authors' simulator: θ = 0 after every step (RobotConfig.heading)
             new_heading = torch.zeros_like(new_heading)

@@ -238,3 +238,21 @@ def test_set_state_checks_the_shape_of_the_robot_state():
     with pytest.raises(ValueError, match=r"robot_state must have shape \(2, 1, 1\)"):
         world.set_state(robot_state=torch.zeros(2, 1))
     assert marl_crowd.make_world(1).robot_state.shape == (1, 1, 0)  # the velocity-level models keep none
+
+
+def test_an_ended_dynamic_unicycle_stays_where_it_ended():
+    world = marl_crowd.make_world(1, robot_model="unicycle_dynamic", num_pedestrians=1, motion_noise=False)
+    world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [9.0, 9.0]]]),
+        goals=torch.tensor([[[0.7, 0.0], [9.0, -9.0]]]),  # within the 0.6 m goal radius after one move
+        headings=torch.zeros(1, 2),
+        velocities=torch.tensor([[[1.5, 0.0], [0.0, 0.0]]]),
+        robot_state=torch.full((1, 1, 1), 1.5),
+    )
+    assert bool(world.step(torch.zeros(1, 1, 2)).episodes.success.all())
+    arrived = world.positions[0, 0].clone()
+    close(arrived, [0.15, 0.0])
+    for _ in range(3):
+        world.step(torch.tensor([[[3.0, 1.0]]]))
+    close(world.positions[0, 0], arrived.tolist())
+    close(world.robot_state[0, 0], [0.0])
