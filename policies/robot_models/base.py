@@ -1,7 +1,7 @@
 """What a robot model is: its limits, its motion over one step, its control point and its action space.
 
-A model is one class (one file beside this one, one line in ``__init__``'s registry). The world
-asks it to integrate the robots; the PettingZoo and rsl-rl views ask it for the action space; the
+A model is one class (one file beside this one, an entry in ``__init__``'s registry). The world
+asks it to integrate the robots; the PettingZoo view asks it for the action space; the
 controllers and the safety filter work through its control point, in the control of its
 *velocity-level* model (:attr:`RobotModel.velocity_model`): ``[v_x, v_y]`` for a holonomic robot,
 ``[v, omega]`` for one that steers -- the two the barrier rows of :mod:`marl_crowd.safety.barrier`
