@@ -33,11 +33,8 @@ def close(actual, expected):
 
 
 def test_the_registry_holds_the_three_models_by_name():
-    assert ROBOT_MODELS == {
-        "single_integrator": SingleIntegrator,
-        "unicycle": Unicycle,
-        "unicycle_dynamic": UnicycleDynamic,
-    }
+    expected = {"single_integrator": SingleIntegrator, "unicycle": Unicycle, "unicycle_dynamic": UnicycleDynamic}
+    assert expected == ROBOT_MODELS
     assert [cls.state_names for cls in ROBOT_MODELS.values()] == [(), (), ("speed",)]
     with pytest.raises(ValueError, match="describe a unicycle"):
         UnicycleDynamic(RobotLimits(model="unicycle"))
@@ -208,7 +205,7 @@ def test_the_cbf_qp_keeps_the_dynamic_unicycle_clear_where_goal_seeking_hits():
 
 
 def test_dynamic_unicycle_episodes_run_and_repeat_with_a_seed():
-    options = dict(seeds=2, episodes=4, robot_model="unicycle_dynamic", max_steps=60, num_pedestrians=8)
+    options = {"seeds": 2, "episodes": 4, "robot_model": "unicycle_dynamic", "max_steps": 60, "num_pedestrians": 8}
     first, again = evaluate("cvar_bf_qp", **options), evaluate("cvar_bf_qp", **options)
     assert first["runs"] == again["runs"]
     total = sum(run[key] for run in first["runs"] for key in ("success_rate", "collision_rate", "timeout_rate"))
@@ -216,7 +213,7 @@ def test_dynamic_unicycle_episodes_run_and_repeat_with_a_seed():
 
 
 def test_the_control_point_and_its_map_are_the_unicycles_for_the_dynamic_unicycle():
-    limits = dict(v_max=1.5, omega_max=math.pi / 2, lookahead=0.2)
+    limits = {"v_max": 1.5, "omega_max": math.pi / 2, "lookahead": 0.2}
     dynamic = robot_model(RobotLimits("unicycle_dynamic", **limits))
     kinematic = robot_model(RobotLimits("unicycle", **limits))
     state = torch.tensor([[1.0, 2.0, math.pi / 2]])
