@@ -164,6 +164,8 @@ def test_velocity_level_controllers_drive_the_dynamic_unicycle_through_its_twin(
     assert controller.inner.layout.robot_model == "unicycle"
     flat = world.observations().reshape(2, -1)
     controls = controller(flat)
+    assert controller.safety_pass is controller.inner.safety_pass  # the filter's log, in [v, omega]
+    assert (controller.safety_pass is None) == (name in ("goal_seeking", "p_control"))
     twin = controller.inner(flat)  # the unicycle's [v, omega]; the robot stands, so a = v / dt
     torch.testing.assert_close(controls, torch.stack([twin[:, 0] / DT, twin[:, 1]], dim=-1))
 

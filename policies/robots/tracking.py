@@ -41,15 +41,14 @@ class VelocityTracking(Controller):
     def __init__(self, inner: RobotController, context: ControllerContext) -> None:
         self.inner, self.layout, self.dt = inner, context.layout, context.dt
         self.model: RobotModel = robot_model(context.robot)
-
-    @property
-    def safety_pass(self) -> SafetyPass | None:
-        return self.inner.safety_pass
+        self.safety_pass: SafetyPass | None = None
 
     def __call__(self, observations: Tensor) -> Tensor:
         """observations (N, D) -> the model's controls (N, 2)."""
         parts = split_observation(observations, self.layout)
-        return self.model.from_velocity_control(self.inner(observations), parts.velocity, parts.heading, self.dt)
+        velocity_control = self.inner(observations)
+        self.safety_pass = self.inner.safety_pass
+        return self.model.from_velocity_control(velocity_control, parts.velocity, parts.heading, self.dt)
 
     def reset(self, mask: Tensor) -> None:
         self.inner.reset(mask)
