@@ -19,7 +19,7 @@ GMMParameters = tuple[Sequence[float], Sequence[float], float]
 #: predictable than a pedestrian. The default robot GMM is the paper's pedestrian GMM (same
 #: weights and lateral modes) with these stds.
 ROBOT_GMM_STD_SCALE = 0.5
-ROBOT_GMM_STDS: tuple[float, float, float] = tuple(ROBOT_GMM_STD_SCALE * s for s in PAPER_GMM_STDS)
+ROBOT_GMM_STDS: tuple[float, ...] = tuple(ROBOT_GMM_STD_SCALE * s for s in PAPER_GMM_STDS)
 
 
 def obstacle_gmm(parts: RobotObservation, pedestrian: GMMParameters, robot: GMMParameters) -> GaussianMixture:

@@ -124,6 +124,8 @@ def barrier_rows(
     grad = 2.0 * offset_p  # (N, K, 2)
     decay = alpha * ((offset_p**2).sum(-1) - radius**2)
     if config["risk"] == "cvar":
+        if beta is None:
+            raise ValueError("risk='cvar' needs beta (N, K)")
         beta = np.where(mask, beta, 0.5)[..., None]  # empty slots may carry beta = 0 (c = inf)
         sigma = stds * np.sqrt((grad**2).sum(-1))[..., None]  # (N, K, M)
         offset = decay[..., None] - (grad[:, :, None] * means).sum(-1) - cvar_coefficient(beta) * sigma

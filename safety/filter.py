@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypedDict
 
 import torch
 from torch import Tensor
@@ -30,6 +30,15 @@ from marl_crowd.safety.barrier import (
 )
 from marl_crowd.safety.gmm import GaussianMixture
 from marl_crowd.safety.qp import QPInfo, solve_qp
+
+
+class _RowOptions(TypedDict):
+    """The keyword arguments that ``cvar_barrier_rows`` and ``cbf_barrier_rows`` share."""
+
+    robot_radius: float
+    alpha: float | Tensor
+    mask: Tensor | None
+    delta_r_max: float | None
 
 
 @dataclass(frozen=True)
@@ -159,12 +168,12 @@ class CVaRBarrierFilter:
         """
         cfg = self.config
         point, g = control_point(robot_state, cfg.robot_model, cfg.lookahead)
-        common = {
-            "robot_radius": cfg.robot_radius,
-            "alpha": cfg.alpha if alpha is None else alpha,
-            "mask": obstacle_mask,
-            "delta_r_max": cfg.delta_r_max,
-        }
+        common = _RowOptions(
+            robot_radius=cfg.robot_radius,
+            alpha=cfg.alpha if alpha is None else alpha,
+            mask=obstacle_mask,
+            delta_r_max=cfg.delta_r_max,
+        )
         if cfg.risk == "cvar":
             if beta is None:
                 raise ValueError("risk='cvar' needs beta (B, K)")
@@ -191,14 +200,14 @@ def project(config: FilterConfig, u_nom: Tensor, G: Tensor, h: Tensor) -> tuple[
     """``u_nom (B, 2)`` projected onto the barrier rows ``G (B, m, 2) u <= h (B, m)`` and the input
     set of ``config`` (the single integrator's polygon as hard rows on top, or the box bounds).
     Returns ``u_safe (B, 2)`` and the :class:`FilterInfo` of the solve."""
-    batch, like = u_nom.shape[0], {"dtype": u_nom.dtype, "device": u_nom.device}
+    batch = u_nom.shape[0]
     lb = ub = None
     hard_rows = 0
     if config.robot_model == "single_integrator" and config.input_set == "polygon":
-        G_in, h_in = polygon_input_rows(config.v_max, config.polygon_sides, batch, **like)
+        G_in, h_in = polygon_input_rows(config.v_max, config.polygon_sides, batch, u_nom.dtype, u_nom.device)
         G, h = torch.cat((G_in, G), dim=1), torch.cat((h_in, h), dim=1)
         hard_rows = config.polygon_sides
     else:
-        lb, ub = box_input_bounds(config.robot_model, config.v_max, config.omega_max, batch, **like)
+        lb, ub = box_input_bounds(config.robot_model, config.v_max, config.omega_max, batch, u_nom.dtype, u_nom.device)
     u_safe, qp = solve_qp(u_nom, G, h, lb, ub, solver=config.solver, return_info=True, hard_rows=hard_rows)
     return u_safe, FilterInfo(qp=qp, G=G, h=h, lb=lb, ub=ub, hard_rows=hard_rows)

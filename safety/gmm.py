@@ -71,6 +71,7 @@ class GaussianMixture:
         # Closed-form symmetric square root of a 2x2 PSD matrix:
         # sqrt(S) = (S + s I) / t with s = sqrt(det S), t = sqrt(tr S + 2 s); S = 0 gives 0.
         cov = self.covariances
+        assert cov is not None  # __post_init__ holds exactly one of stds and covariances
         det = (cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] * cov[..., 1, 0]).clamp_min(0.0)
         s = det.sqrt()
         t = (cov[..., 0, 0] + cov[..., 1, 1] + 2.0 * s).clamp_min(0.0).sqrt()
@@ -189,9 +190,8 @@ def constant_velocity_gmm(
     left = torch.stack((cos * vx - sin * vy, sin * vx + cos * vy), dim=-1)
     right = torch.stack((cos * vx + sin * vy, -sin * vx + cos * vy), dim=-1)
     B, K, _ = velocity.shape
-    options = {"dtype": velocity.dtype, "device": velocity.device}
     return GaussianMixture(
-        weights=torch.tensor(weights, **options).expand(B, K, 3),
+        weights=torch.tensor(weights, dtype=velocity.dtype, device=velocity.device).expand(B, K, 3),
         means=torch.stack((velocity, left, right), dim=-2),
-        stds=torch.tensor(stds, **options).expand(B, K, 3),
+        stds=torch.tensor(stds, dtype=velocity.dtype, device=velocity.device).expand(B, K, 3),
     )

@@ -28,6 +28,7 @@ the risk budget (:class:`~marl_crowd.policies.actors.cvar_barrier.CVaRBarrierAct
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from rsl_rl.modules import MLP, EmpiricalNormalization
@@ -80,6 +81,10 @@ def _to_heading_frame(vector: Tensor, theta: Tensor) -> Tensor:
 class SlotAttentionNetwork(nn.Module):
     """Observations (N, D) -> raw heads (N, 2 + 2K) ``[u_nom (2), beta logits (K), Delta R logits (K)]``
     through robot-query attention over the K obstacle slots (module docstring)."""
+
+    query: nn.Linear  # built in one unpacked generator, which the type checker cannot follow
+    key: nn.Linear
+    value: nn.Linear
 
     def __init__(
         self,
@@ -141,9 +146,10 @@ class SlotAttentionNetwork(nn.Module):
         if not self.obs_normalization:
             return
         robot, slots, mask = self._inputs(observations)
-        self.robot_norm.update(robot)
+        # with obs_normalization the normalisers are EmpiricalNormalization, not nn.Identity
+        cast(EmpiricalNormalization, self.robot_norm).update(robot)
         if bool(mask.any()):
-            self.slot_norm.update(slots[mask])
+            cast(EmpiricalNormalization, self.slot_norm).update(slots[mask])
 
 
 class CVaRAttentionActor(CVaRBarrierActor):

@@ -29,7 +29,7 @@ Token normalisation: with ``obs_normalization`` each token kind has its own runn
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import torch
 from rsl_rl.models import MLPModel
@@ -158,6 +158,7 @@ class CrowdNavModel(MLPModel):
         if self.obs_normalization:
             parts = self._parts(obs)
             robot, humans = self.tokens(parts)
-            self.robot_normalizer.update(robot)
+            # with obs_normalization the normalisers are EmpiricalNormalization, not nn.Identity
+            cast(EmpiricalNormalization, self.robot_normalizer).update(robot)
             if bool(parts.obstacle_mask.any()):
-                self.human_normalizer.update(humans[parts.obstacle_mask])
+                cast(EmpiricalNormalization, self.human_normalizer).update(humans[parts.obstacle_mask])

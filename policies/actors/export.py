@@ -17,7 +17,7 @@ import copy
 import math
 import os
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
@@ -25,6 +25,9 @@ from torch import Tensor
 from marl_crowd.policies.files import STATE_DICT, UnreadableFileError, load_weights, read_torch_file, save_torch_file
 from marl_crowd.policies.observation import ObservationLayout
 from marl_crowd.policies.safety_pass import SafetyPass
+
+if TYPE_CHECKING:  # rsl-rl is imported where an actor is built or run
+    from rsl_rl.models import MLPModel
 
 FORMAT_NAME = "marl_crowd.robot_policy"
 FORMAT_VERSION = 1
@@ -46,7 +49,7 @@ HINT = "export one with scripts/train.py --export RUN_DIR or marl_crowd.training
 
 
 def export_policy(
-    actor: torch.nn.Module,
+    actor: MLPModel,
     path: str,
     method: str,
     layout: dict,
@@ -80,7 +83,7 @@ class RobotPolicy:
     ``safety_pass`` is what the actor's safety layer did (None for an actor without one).
     """
 
-    def __init__(self, actor: torch.nn.Module, method: str, layout: dict, metadata: dict) -> None:
+    def __init__(self, actor: MLPModel, method: str, layout: dict, metadata: dict) -> None:
         self.actor, self.method, self.layout, self.metadata = actor.eval(), method, layout, metadata
         self.safety_pass: SafetyPass | None = None
 

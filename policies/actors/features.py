@@ -11,10 +11,13 @@ option, ``relative_features``), applied the same way to every method so that the
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from rsl_rl.models import MLPModel
+from rsl_rl.modules import EmpiricalNormalization
 from tensordict import TensorDict
-from torch import Tensor
+from torch import Tensor, nn
 
 from marl_crowd.policies.observation import split_observation
 
@@ -45,6 +48,10 @@ class RelativeFeatures:
     layout: dict
     relative_features: bool
     heading_features: bool
+    # set by MLPModel.__init__
+    obs_groups: list[str]
+    obs_normalization: bool
+    obs_normalizer: nn.Module
 
     def _extra_dim(self) -> int:
         if not self.relative_features:
@@ -52,7 +59,7 @@ class RelativeFeatures:
         return 2 + 2 * self.layout["num_obstacles"] + (4 if self.heading_features else 0)
 
     def _get_obs_dim(self, obs: TensorDict, obs_groups: dict, obs_set: str) -> tuple[list[str], int]:
-        groups, dim = super()._get_obs_dim(obs, obs_groups, obs_set)
+        groups, dim = super()._get_obs_dim(obs, obs_groups, obs_set)  # type: ignore[misc]  # MLPModel's, after this mixin in the MRO
         return groups, dim + self._extra_dim()
 
     def _network_input(self, obs: TensorDict) -> Tensor:
@@ -65,8 +72,8 @@ class RelativeFeatures:
         return self.obs_normalizer(self._network_input(obs))
 
     def update_normalization(self, obs: TensorDict) -> None:
-        if self.obs_normalization:
-            self.obs_normalizer.update(self._network_input(obs))
+        if self.obs_normalization:  # then MLPModel's normaliser is EmpiricalNormalization, not nn.Identity
+            cast(EmpiricalNormalization, self.obs_normalizer).update(self._network_input(obs))
 
 
 class PolicyMLP(RelativeFeatures, MLPModel):

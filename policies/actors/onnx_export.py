@@ -17,12 +17,16 @@ import dataclasses
 import json
 import os
 import warnings
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
 from marl_crowd.policies.actors.export import RobotPolicy, load_policy
 from marl_crowd.safety.deploy import METADATA_KEY
+
+if TYPE_CHECKING:  # rsl-rl is imported where an actor is built or run
+    from rsl_rl.models import MLPModel
 
 #: ONNX opset of the export (onnxruntime >= 1.16 runs it).
 OPSET = 17
@@ -37,7 +41,7 @@ class ExportError(ValueError):
 class _Network(nn.Module):
     """The actor's pass from observations ``(N, D)`` to its pre-QP outputs, as traceable torch."""
 
-    def __init__(self, actor: nn.Module) -> None:
+    def __init__(self, actor: MLPModel) -> None:
         super().__init__()
         self.actor = actor
         self.layered = hasattr(actor, "layer_parameters")
@@ -69,11 +73,11 @@ def _spell_out_elu(module: nn.Module) -> None:
     for name, child in list(module._modules.items()):  # not named_children: it skips a module shared by two slots
         if isinstance(child, nn.ELU):
             setattr(module, name, _ELU(child.alpha))
-        else:
+        elif child is not None:  # a slot registered as None holds no module
             _spell_out_elu(child)
 
 
-def _check_exportable(actor: nn.Module, method: str) -> None:
+def _check_exportable(actor: MLPModel, method: str) -> None:
     """Refuse what the numpy runtime would silently get wrong, naming the method."""
     groups = list(getattr(actor, "obs_groups", []))
     if len(groups) != 1:

@@ -188,6 +188,7 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
             self._last = (parts, layer)
             executed, infeasible = layer.u_safe, layer.info.qp.infeasible
         else:
+            assert layer is not None  # through_layer: forward() stores the layer's output, never None
             info = layer.info
             executed, qp = solve_qp(
                 actions,

@@ -144,14 +144,14 @@ def _orca_worlds(
     )
 
     # one linear program per pedestrian: flatten (B, P) to Q problems
-    line = [c.reshape(B * P, K) for c in line]
+    dx, dy, point_x, point_y = (c.reshape(B * P, K) for c in line)
     count, speed = count.reshape(-1), speeds.reshape(-1)
     opt_x, opt_y = opt_x.reshape(-1), opt_y.reshape(-1)
     usable = torch.arange(K, device=positions.device) < count[:, None]  # (Q, K)
     x, y = _clip_to_disc(opt_x, opt_y, speed)
-    feasible, lp1_x, lp1_y = _lp1_all(*line, usable, speed, opt_x, opt_y, direction_opt=False)
-    x, y, fail = _lp2_pass(*line, usable, feasible, lp1_x, lp1_y, x, y)
-    x, y = _lp3(*line, count, fail, speed, x, y)
+    feasible, lp1_x, lp1_y = _lp1_all(dx, dy, point_x, point_y, usable, speed, opt_x, opt_y, direction_opt=False)
+    x, y, fail = _lp2_pass(dx, dy, point_x, point_y, usable, feasible, lp1_x, lp1_y, x, y)
+    x, y = _lp3(dx, dy, point_x, point_y, count, fail, speed, x, y)
     return torch.stack([x, y], dim=-1).reshape(B, P, 2)
 
 
@@ -181,7 +181,7 @@ def _orca_lines(
     share: Tensor,
     vx: Tensor,
     vy: Tensor,
-) -> list[Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The kernel's ``orca_line`` on whole tensors: ``[direction_x, direction_y, point_x, point_y]``.
 
     Every branch is computed everywhere and the right one selected; the values a branch would not
@@ -227,7 +227,7 @@ def _orca_lines(
     dx, dy, bx, by = (
         torch.where(apart, torch.where(on_disc, a, b), c) for a, b, c in zip(disc, cone, overlap, strict=True)
     )
-    return [dx, dy, vx + share * bx, vy + share * by]
+    return dx, dy, vx + share * bx, vy + share * by
 
 
 def _lp1_all(
@@ -323,15 +323,24 @@ def _lp3(
     buffers = [torch.zeros(Q, K, K, device=dx.device) for _ in range(6)]
     usable, feasible = (torch.zeros(Q, K, K, dtype=torch.bool, device=dx.device) for _ in range(2))
     for i in range(1, K):
-        *projected, use = _projected_lines(dx, dy, px, py, i)
+        projected, use = _projected_lines(dx, dy, px, py, i)
         results = _lp1_all(*projected, use, radius, opt_x[:, i], opt_y[:, i], direction_opt=True)
         for buffer, value in zip(
             [*buffers, usable, feasible], [*projected, *results[1:], use, results[0]], strict=True
         ):
             buffer[:, i, :i] = value
-    *projected, lp1_x, lp1_y = buffers
+    proj_dx, proj_dy, proj_px, proj_py, lp1_x, lp1_y = buffers
     line_x, line_y, fail = _lp2_pass(
-        *projected, usable, feasible, lp1_x, lp1_y, opt_x * radius[:, None], opt_y * radius[:, None]
+        proj_dx,
+        proj_dy,
+        proj_px,
+        proj_py,
+        usable,
+        feasible,
+        lp1_x,
+        lp1_y,
+        opt_x * radius[:, None],
+        opt_y * radius[:, None],
     )
     solved = fail == K  # a failure can only come from rounding: the kernel keeps its point then
 
@@ -344,7 +353,9 @@ def _lp3(
     return x, y
 
 
-def _projected_lines(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, i: int) -> list[Tensor]:
+def _projected_lines(
+    dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, i: int
+) -> tuple[tuple[Tensor, Tensor, Tensor, Tensor], Tensor]:
     """LP3's lines for line i of the lines (Q, K): on line j < i, lines i and j are violated equally.
 
     Returns direction, point (Q, i) each and whether the line counts (Q, i) bool: a line j of the
@@ -359,4 +370,4 @@ def _projected_lines(dx: Tensor, dy: Tensor, px: Tensor, py: Tensor, i: int) -> 
     qy = torch.where(parallel, 0.5 * (piy + pjy), piy + s * diy)
     ex, ey = djx - dix, djy - diy
     inv_norm = 1.0 / _sqrt(ex * ex + ey * ey)
-    return [ex * inv_norm, ey * inv_norm, qx, qy, ~(parallel & (dix * djx + diy * djy > 0.0))]
+    return (ex * inv_norm, ey * inv_norm, qx, qy), ~(parallel & (dix * djx + diy * djy > 0.0))

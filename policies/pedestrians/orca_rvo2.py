@@ -20,12 +20,11 @@ from marl_crowd.policies.pedestrians._orca_kernels import preferred_velocities
 from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
 from marl_crowd.policies.pedestrians.orca import ORCAConfig
 
+PYRVO_ERROR: ImportError | None = None
 try:
     import pyrvo
 except ImportError as error:  # optional dependency
     pyrvo, PYRVO_ERROR = None, error
-else:
-    PYRVO_ERROR = None
 
 
 class RVO2Reference(PedestrianPolicy):

@@ -13,15 +13,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from torch import nn
-
 from marl_crowd.policies.prediction.constant_velocity import ConstantVelocityPredictor
 from marl_crowd.policies.prediction.learned import LearnedPredictor
 
 PREDICTORS = ("constant_velocity", "learned")
+#: What ``build_predictor`` returns.
+Predictor = ConstantVelocityPredictor | LearnedPredictor
 
 
-def build_predictor(config: dict[str, Any]) -> nn.Module:
+def build_predictor(config: dict[str, Any]) -> Predictor:
     """The predictor module a config dict describes (see the module docstring)."""
     if not isinstance(config, dict) or config.get("kind") not in PREDICTORS:
         kind = config.get("kind") if isinstance(config, dict) else config

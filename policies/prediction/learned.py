@@ -92,6 +92,9 @@ def heading_frame(velocities: Tensor) -> tuple[Tensor, Tensor]:
 class PredictorNet(nn.Module):
     """own (..., 5), neighbours (..., M, 6) -> positions (..., H, 2) m in the inputs' (world) frame."""
 
+    input_mean: Tensor  # buffers (register_buffer), declared for the type checker
+    input_std: Tensor
+
     def __init__(self, spec: PredictorSpec) -> None:
         super().__init__()
         self.spec = spec
@@ -100,10 +103,10 @@ class PredictorNet(nn.Module):
         for size in spec.hidden_sizes:
             layers += [nn.Linear(width, size), ACTIVATIONS[spec.activation]()]
             width = size
-        layers.append(nn.Linear(width, 2 * spec.horizon))
-        self.mlp = nn.Sequential(*layers)
-        nn.init.zeros_(self.mlp[-1].weight)  # start as the constant-velocity predictor
-        nn.init.zeros_(self.mlp[-1].bias)
+        head = nn.Linear(width, 2 * spec.horizon)
+        self.mlp = nn.Sequential(*layers, head)
+        nn.init.zeros_(head.weight)  # start as the constant-velocity predictor
+        nn.init.zeros_(head.bias)
         # input standardisation, fitted to the training data (set_normalization) and saved with the weights
         self.register_buffer("input_mean", torch.zeros(spec.input_size))
         self.register_buffer("input_std", torch.ones(spec.input_size))

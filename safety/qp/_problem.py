@@ -86,9 +86,9 @@ def check_arguments(
     if tuple(h.shape) != (B, m):
         raise ValueError(f"h must have shape (B, m) = ({B}, {m}), got {tuple(h.shape)}")
     for name in ("lb", "ub"):
-        t = named[name]
-        if t is not None and tuple(t.shape) not in ((B, n), (n,)):
-            raise ValueError(f"{name} must have shape (B, n) = ({B}, {n}) or (n,), got {tuple(t.shape)}")
+        bound = named[name]
+        if bound is not None and tuple(bound.shape) not in ((B, n), (n,)):
+            raise ValueError(f"{name} must have shape (B, n) = ({B}, {n}) or (n,), got {tuple(bound.shape)}")
     if isinstance(hard_rows, bool) or not isinstance(hard_rows, (int, np.integer)) or not 0 <= hard_rows <= m:
         raise ValueError(f"hard_rows must be an int in [0, m] = [0, {m}], got {hard_rows!r}")
 
@@ -126,5 +126,6 @@ def bounds(bound: Tensor | None, fill: float, like: Tensor) -> Tensor:
 
 def to_problem(u_nom: Tensor, G: Tensor, h: Tensor, lb: Tensor, ub: Tensor, hard_rows: int) -> Problem:
     """The float64 numpy ``Problem`` of checked arguments (``lb``, ``ub`` from ``bounds``)."""
-    arrays = [_as_float64(t) for t in (u_nom, G, h, lb, ub)]
-    return Problem(*arrays, hard=int(hard_rows))
+    return Problem(
+        _as_float64(u_nom), _as_float64(G), _as_float64(h), _as_float64(lb), _as_float64(ub), hard=int(hard_rows)
+    )

@@ -104,16 +104,16 @@ def solve(problem: Problem, weight: float) -> Solution:
                 raise _fail(b, "relaxation LP", status)
             t_star = max(float(solver.result.x[n]), 0.0)
             y = _multipliers(solver.result, m, n)
-            # phase 2: the QP with the barrier rows loosened by t*
+            # phase 2: the QP with the barrier rows loosened by t* (p.h[b], not hb: m > 0 here)
             for margin in MARGINS:
-                h_relaxed = hb + soft * (t_star + margin * max(1.0, t_star))
+                h_relaxed = p.h[b] + soft * (t_star + margin * max(1.0, t_star))
                 solver, status = cache.solve(eye, c, Gb, h_relaxed, lbb, ubb)
                 iters[b] += solver.result.info.iter
                 if status == piqp.PIQP_SOLVED:
                     break
             else:
                 raise _fail(b, "relaxed QP", status)
-            if t_star > RELAX_TOL * max(1.0, float(np.abs(hb).max())):
+            if t_star > RELAX_TOL * max(1.0, float(np.abs(p.h[b]).max())):
                 relaxed[b], hard_used[b], x[b, n] = 1, hard, t_star
         res = solver.result  # views into PIQP's buffers, overwritten by the next solve: copied here
         x[b, :n] = res.x

@@ -182,7 +182,8 @@ def solve(p: Batch, weight: float, iterations: int = ITERATIONS) -> TorchSolutio
     B, m, n = p.G.shape
     nx, T = n + 1, m + 2 * n + 1
     dev = p.G.device
-    twins = Batch(*(torch.cat((t, t)) for t in p[:5]), hard=p.hard)
+    u0, G, h, lb, ub = (torch.cat((t, t)) for t in p[:5])
+    twins = Batch(u0, G, h, lb, ub, hard=p.hard)
     A_u, b = _rows(twins)
     A_cols = A_u.permute(2, 0, 1).contiguous()  # (n, 2B, T): one contiguous plane per coordinate
     norm2_u = A_u.square().sum(-1)
