@@ -48,17 +48,19 @@ class Launch:
         return self.rank == 0
 
 
+def _env_int(name: str, default: int) -> int:
+    """The integer in environment variable ``name``, ``default`` where it is unset."""
+    text = os.environ.get(name)
+    try:
+        return default if text is None else int(text)
+    except ValueError:
+        raise ValueError(f"environment variable {name} must be an integer, got {text!r}") from None
+
+
 def current_launch() -> Launch:
     """The :class:`Launch` torchrun's environment variables describe (none set: one process)."""
-    values = {}
-    for name, default in (("WORLD_SIZE", 1), ("RANK", 0), ("LOCAL_RANK", 0), ("LOCAL_WORLD_SIZE", None)):
-        text = os.environ.get(name)
-        try:
-            values[name] = default if text is None else int(text)
-        except ValueError:
-            raise ValueError(f"environment variable {name} must be an integer, got {text!r}") from None
-    world_size, rank, local_rank = values["WORLD_SIZE"], values["RANK"], values["LOCAL_RANK"]
-    local_world_size = values["LOCAL_WORLD_SIZE"] or world_size
+    world_size, rank, local_rank = _env_int("WORLD_SIZE", 1), _env_int("RANK", 0), _env_int("LOCAL_RANK", 0)
+    local_world_size = _env_int("LOCAL_WORLD_SIZE", 0) or world_size  # unset (or 0): all on one node
     if world_size < 1 or not 0 <= rank < world_size or not 0 <= local_rank < local_world_size <= world_size:
         raise ValueError(
             f"inconsistent torchrun environment: WORLD_SIZE={world_size}, RANK={rank}, "

@@ -118,7 +118,9 @@ class PedestrianVecEnv(VecEnv):
             log["/robots/success_rate"] = 100.0 * episodes.success.float()
             log["/robots/collision_rate"] = 100.0 * episodes.collision.float()
             log["/robots/collision_pedestrian_rate"] = 100.0 * episodes.collision_pedestrian.float()
-        return self.get_observations(), result.pedestrian_rewards.reshape(-1), dones, {"time_outs": dones, "log": log}
+        rewards = result.pedestrian_rewards
+        assert rewards is not None  # a world with external pedestrians (checked in __init__) sets them
+        return self.get_observations(), rewards.reshape(-1), dones, {"time_outs": dones, "log": log}
 
     def _pedestrian_observations(self) -> Tensor:
         return self.world.pedestrian_observations()[:, self.world.external_index].reshape(self.num_envs, -1)

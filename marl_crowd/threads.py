@@ -54,7 +54,7 @@ def _max_threads() -> int:
 
 def _validated(threads: object, name: str = "threads") -> int:
     limit = _max_threads()
-    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral) or not 1 <= threads <= limit:
+    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral) or not 1 <= int(threads) <= limit:
         raise ValueError(f"{name} must be an integer from 1 to {limit} (the CPU count), got {threads!r}")
     return int(threads)
 
@@ -67,14 +67,16 @@ def set_thread_budget(threads: int) -> None:
     _follower.stop()
     _parallel.ensure_pool()
     torch.set_num_threads(threads)
-    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    # numba sets config's options dynamically
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
 
 
 def follow_load() -> None:
     """The default budget: torch's default thread count (at most the CPUs this process may use),
     less the cores other processes keep busy; the calling thread is the one whose kernels follow."""
     _parallel.ensure_pool()
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # capped at torch's count when launched
+    # capped at torch's count when launched; numba sets config's options dynamically
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
     _follower.start(_DEFAULT_THREADS)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import ast
 import importlib
+import importlib.abc
 import importlib.util
 import sys
 
@@ -98,7 +99,12 @@ def _summary(module: str) -> str:
     """The first paragraph of a command module's docstring, read without importing the module (the
     viewer's needs viser, an extra)."""
     name = f"{__name__}.{module}"
-    doc = ast.get_docstring(ast.parse(importlib.util.find_spec(name).loader.get_source(name))) or ""
+    spec = importlib.util.find_spec(name)
+    loader = None if spec is None else spec.loader
+    source = loader.get_source(name) if isinstance(loader, importlib.abc.InspectLoader) else None
+    if source is None:
+        raise ModuleNotFoundError(f"no source for the command module {name}")
+    doc = ast.get_docstring(ast.parse(source)) or ""
     return " ".join(doc.split("\n\n")[0].split())
 
 

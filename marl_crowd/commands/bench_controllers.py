@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import statistics
 import time
+from typing import Any
 
 import torch
 
@@ -63,9 +64,8 @@ def measure(name: str, model: str, batch: int, warmup: int, repeats: int) -> flo
     """Median µs per robot of one call of controller ``name`` on ``batch`` robots."""
     config = marl_crowd.world_config(robot_model=model)
     obstacles = observed_agents(name, config)
-    world = marl_crowd.make_world(
-        batch, seed=0, robot_model=model, **({} if obstacles is None else {"num_obstacles": obstacles})
-    )
+    overrides: dict[str, Any] = {} if obstacles is None else {"num_obstacles": obstacles}
+    world = marl_crowd.make_world(batch, seed=0, robot_model=model, **overrides)
     walker = marl_crowd.make_controller("goal_seeking", world)
     obs = world.reset()
     for _ in range(warmup):

@@ -43,7 +43,7 @@ def measure(
         steps[0] += env.num_envs
         return step(actions)
 
-    env.step = counting_step
+    env.step = counting_step  # type: ignore[method-assign]  # counts the steps the runner takes; no wrapper env
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
         runner.learn(iterations)

@@ -29,7 +29,9 @@ TIME_BUDGET_S = 20.0  # per cell: slow solvers get fewer repeats
 QPTH_MAX_BATCH = 4096  # qpth at 65,536 QPs of 35 rows would take minutes per call
 
 
-def instances(batch: int, rows: int, seed: int = 0, device: str = "cpu") -> tuple[torch.Tensor, ...]:
+def instances(
+    batch: int, rows: int, seed: int = 0, device: str = "cpu"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``u_nom (B, 2)``, ``G (B, rows, 2)``, ``h (B, rows)`` on ``device``; the first ``rows − 3`` rows are hard."""
     gen = torch.Generator().manual_seed(seed)
     sides = rows - BARRIER_ROWS
@@ -96,7 +98,7 @@ def measure(solve: Callable, batch: int, rows: int, repeats: int, device: str) -
         inputs = [t.clone().requires_grad_() for t in (u_nom, G, h)]
         (solve(*inputs, lb, ub) * weights).sum().backward()
 
-    return tuple(best_time(fn, repeats, device) / batch * 1e6 for fn in (forward, forward_backward))
+    return best_time(forward, repeats, device) / batch * 1e6, best_time(forward_backward, repeats, device) / batch * 1e6
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -108,6 +108,8 @@ def _measure(cfg: TrainConfig, run_dir: str, iterations: int, ready, keep_runnin
 
 def _send(message: dict) -> None:
     out = sys.__stdout__  # not sys.stdout, which measure() redirects around rsl-rl's prints
+    if out is None:
+        raise RuntimeError("the benchmark worker has no standard output to report on")
     out.write(_TAG + json.dumps(message) + "\n")
     out.flush()
 
@@ -152,7 +154,14 @@ def _process_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _read_message(proc: subprocess.Popen) -> dict:
+def _tell(proc: subprocess.Popen[str], line: str) -> None:
+    assert proc.stdin is not None  # run_processes opens every worker with stdin=PIPE
+    proc.stdin.write(line + "\n")
+    proc.stdin.flush()
+
+
+def _read_message(proc: subprocess.Popen[str]) -> dict:
+    assert proc.stdout is not None  # run_processes opens every worker with stdout=PIPE
     for line in proc.stdout:
         if line.startswith(_TAG):
             return json.loads(line[len(_TAG) :])
@@ -192,18 +201,17 @@ def run_processes(args: argparse.Namespace, method: str, processes: int) -> tupl
         busy, own = _busy_cpu_s(), [_process_cpu_s(p.pid) for p in procs]
         start, parent = time.perf_counter(), time.process_time()
         for proc in procs:
-            proc.stdin.write("go\n")
-            proc.stdin.flush()
+            _tell(proc, "go")
         results = [_read_message(proc)["result"] for proc in procs]
         wall = time.perf_counter() - start
         busy_end, own_end = _busy_cpu_s(), [_process_cpu_s(p.pid) for p in procs]
         others = None
-        if busy is not None and busy_end is not None and None not in own + own_end:
-            ours = sum(b - a for a, b in zip(own, own_end, strict=True)) + time.process_time() - parent
+        spent = [b - a for a, b in zip(own, own_end, strict=True) if a is not None and b is not None]
+        if busy is not None and busy_end is not None and len(spent) == len(procs):
+            ours = sum(spent) + time.process_time() - parent
             others = max(0.0, (busy_end - busy) - ours) / wall
         for proc in procs:
-            proc.stdin.write("stop\n")
-            proc.stdin.flush()
+            _tell(proc, "stop")
         for proc in procs:
             proc.wait(timeout=120)
         return results, others
@@ -216,12 +224,14 @@ def run_processes(args: argparse.Namespace, method: str, processes: int) -> tupl
 
 def best_of(args: argparse.Namespace, method: str, processes: int) -> tuple[list[dict], float | None]:
     """:func:`run_processes` ``args.repeats`` times; the run whose slowest process was fastest."""
-    best = None
+    best: tuple[float, list[dict], float | None] | None = None
     for _ in range(args.repeats):
         results, others = run_processes(args, method, processes)
         score = min(r["steps_per_s"] for r in results)
         if best is None or score > best[0]:
             best = (score, results, others)
+    if best is None:
+        raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
     return best[1], best[2]
 
 

@@ -88,6 +88,8 @@ def model_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str
     for _ in range(warmup):
         world.step(torch.zeros(num_worlds, world.num_robots, 2, device=device))
     model, state = world.drivers[0].policy, world.crowd_state()
+    if model is None:
+        raise ValueError("external pedestrians have no model to time")
     model(state)
     synchronize(device)
     start = time.perf_counter()

@@ -13,7 +13,7 @@ import os
 from marl_crowd.cli import USER_ERRORS, make_parser
 
 
-def main(argv: list[str] | None = None) -> list[str]:
+def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__, world_options=False)
     parser.add_argument("policies", nargs="+", help="policy files (*.pt) to export")
     parser.add_argument("--out-dir", default=".", help="folder of the .onnx files (default: the current one)")
@@ -22,7 +22,6 @@ def main(argv: list[str] | None = None) -> list[str]:
     from marl_crowd.policies.actors.onnx_export import export_onnx  # needs onnx: only once the arguments parse
 
     os.makedirs(args.out_dir, exist_ok=True)
-    written = []
     for policy in args.policies:
         out = os.path.join(args.out_dir, os.path.splitext(os.path.basename(policy))[0] + ".onnx")
         if os.path.exists(out) and not args.overwrite:
@@ -33,4 +32,3 @@ def main(argv: list[str] | None = None) -> list[str]:
             parser.error(str(error))
         runtime = "network + numpy QP" if "filter" in settings else "network"
         print(f"{policy} -> {out} ({settings['method']}, {runtime})")
-        written.append(out)

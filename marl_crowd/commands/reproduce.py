@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         cells = [c for c in cells if c in chosen or c.id in needed]
 
     if args.list:
-        states = Counter()
+        states: Counter[str] = Counter()
         for cell in cells:
             state = status(cell, budget, store)
             states[state] += 1

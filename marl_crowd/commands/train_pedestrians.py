@@ -31,6 +31,8 @@ def collect(
     """(observations (S, D), teacher velocities (S, 2)) from ``steps`` batched steps."""
     world = marl_crowd.make_world(num_worlds, seed=seed, pedestrian_policy=teacher, **world_kwargs)
     policy = world.drivers[0].policy
+    if policy is None:
+        raise ValueError("the teacher must be a pedestrian model, not 'external'")
     robot_still = torch.zeros(num_worlds, world.num_robots, 2)
     observations, targets = [], []
     for _ in tqdm(range(steps), desc=f"rollouts ({teacher})", unit="step"):

@@ -46,6 +46,7 @@ def collect(num_worlds: int, steps: int, seed: int, **world_kwargs) -> Trajector
         state = world.crowd_state()
         model = torch.zeros_like(state.goals)
         for group in world.drivers:  # the noise-free velocity of each pedestrian's own model
+            assert group.policy is not None  # only external groups have none, refused above
             model[:, group.index] = group.policy(state)[:, group.index]
         positions.append(world.positions.clone())
         velocities.append(world.velocities.clone())

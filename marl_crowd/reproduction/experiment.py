@@ -18,7 +18,7 @@ with the options of the one with the highest validation SR
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 ROBOT_MODELS = ("single_integrator", "unicycle")
 #: Pedestrian counts of the density figure (the paper's unicycle figure spans 5...35).
@@ -231,6 +231,36 @@ class Cell:
         """File name of the policy a train cell ships (``<method>_<robot_model>_s<seed>.pt``)."""
         return f"{self.method}_{self.robot_model}_s{self.seed}.pt"
 
+    @property
+    def table_row(self) -> Row:
+        """The row an eval cell evaluates."""
+        return ROW_BY_NAME[required(self.row, f"the row of {self.id}")]
+
+    @property
+    def trial_options(self) -> dict[str, Any]:
+        """The training options of a tune cell's trial."""
+        method, trial = (
+            required(self.method, f"the method of {self.id}"),
+            required(self.trial, f"the trial of {self.id}"),
+        )
+        return trials(method)[trial]
+
+    @property
+    def ablation(self) -> tuple[str, dict[str, Any]]:
+        """(method, training options) of an ablate cell's variant."""
+        return ABLATIONS[required(self.variant, f"the variant of {self.id}")]
+
+
+T = TypeVar("T")
+
+
+def required(value: T | None, what: str) -> T:
+    """``value``, a field that its cell's kind always sets (see :class:`Cell`); a LookupError naming
+    ``what`` where it is missing (a cell built wrong)."""
+    if value is None:
+        raise LookupError(f"{what} is missing")
+    return value
+
 
 def tuning_cells(method: str, robot_model: str) -> list[Cell]:
     """``method``'s tuning trials for ``robot_model``, trial 0 first."""
@@ -250,7 +280,7 @@ def train_cell(method: str, robot_model: str, seed: int) -> Cell:
 
 def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Cell]:
     """The eval cells of ``row`` in ``case``: one, or one per training seed for a learned row."""
-    if not row.learned:
+    if row.method is None:  # not learned
         return [Cell("eval", robot_model, row=row.name, case=case)]
     return [
         Cell("eval", robot_model, row=row.name, case=case, seed=s, needs=(train_cell(row.method, robot_model, s).id,))
@@ -269,7 +299,7 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
             for variant, (method, _) in ABLATIONS.items()
         ]
     if experiment == "tuning":
-        methods = list(dict.fromkeys(row.method for row in ROWS if row.learned))
+        methods = list(dict.fromkeys(row.method for row in ROWS if row.method is not None))
         count = max(len(trials(m)) for m in methods)
         return [
             Cell("tune", model, method=m, seed=0, trial=k)
@@ -319,8 +349,8 @@ def all_cells(budget: Budget, experiments: tuple[str, ...] = EXPERIMENTS[:3]) ->
     trains: dict[str, Cell] = {}
     for cell in evals.values():
         if cell.needs:
-            row = ROW_BY_NAME[cell.row]
-            train = train_cell(row.method, cell.robot_model, cell.seed)
+            method = required(cell.table_row.method, f"the method of {cell.id}'s row")
+            train = train_cell(method, cell.robot_model, required(cell.seed, f"the seed of {cell.id}"))
             trains.setdefault(train.id, train)
     # seed 0 of every method before seed 1 of any, so a partial sweep fills whole tables first
     ordered = sorted(trains.values(), key=lambda c: (c.seed, ROBOT_MODELS.index(c.robot_model)))

@@ -12,13 +12,12 @@ from __future__ import annotations
 import json
 import math
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from marl_crowd.evaluation import label
 from marl_crowd.policies.files import write_json_file, write_text_file
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
-    ABLATIONS,
     DENSITIES,
     DIAGNOSTIC_CASES,
     EXPERIMENTS,
@@ -31,8 +30,8 @@ from marl_crowd.reproduction.experiment import (
     Cell,
     all_cells,
     experiment_cells,
+    required,
     table_ii_rows,
-    trials,
 )
 from marl_crowd.reproduction.paper import (
     DENSITY_FIGURE_CLAIM,
@@ -43,6 +42,9 @@ from marl_crowd.reproduction.paper import (
     TABLE_II_METRICS,
 )
 from marl_crowd.reproduction.store import ResultStore
+
+if TYPE_CHECKING:  # matplotlib is imported where a figure is drawn
+    from matplotlib.artist import Artist
 
 CASE_LABELS = {
     "ood_orca": "I (ORCA pedestrians)",
@@ -197,7 +199,7 @@ def plot_density(curves: dict[str, dict[str, list[float | None]]], path: str) ->
         ax.set(title=model.replace("_", " "), xlabel="pedestrians", xticks=DENSITIES)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("SR (%)")
-    handles = {}
+    handles: dict[str, Artist] = {}
     for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
@@ -232,11 +234,11 @@ def tuning_table(store: ResultStore, budget: Budget) -> str:
         for method in dict.fromkeys(c.method for c in cells):
             mine = [c for c in cells if c.method == method]
             best = max(mine, key=lambda c: results[c.id]["summary"]["success_rate"]["mean"])
-            for c in sorted(mine, key=lambda c: c.trial):
+            for c in sorted(mine, key=lambda c: required(c.trial, f"the trial of {c.id}")):
                 r = results[c.id]
                 sr, cr = r["summary"]["success_rate"], r["summary"]["collision_rate"]
                 speed = r.get("env_steps_per_second")
-                options = ", ".join(f"{k}={v}" for k, v in trials(method)[c.trial].items()) or "defaults"
+                options = ", ".join(f"{k}={v}" for k, v in c.trial_options.items()) or "defaults"
                 text = f"{sr['mean']:.1f} ± {sr['std']:.1f}"
                 lines.append(
                     f"| {method} | {c.trial} | {options} | {f'**{text}**' if c is best else text} | "
@@ -279,7 +281,7 @@ def ablation_table(store: ResultStore, budget: Budget) -> str:
         ]
         for c in cells:
             summary = results[c.id]["summary"]
-            method, options = ABLATIONS[c.variant]
+            method, options = c.ablation
             described = ", ".join([method, *(f"{k}={v}" for k, v in options.items())])
             values = []
             for metric in metrics:
@@ -500,15 +502,17 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
 
     def estimate(cell: Cell) -> float | None:
         if cell.kind == "train":
-            return training(cell.method, cell.robot_model, budget.iterations)
+            return training(required(cell.method, f"the method of {cell.id}"), cell.robot_model, budget.iterations)
         if cell.kind in ("tune", "ablate"):
             seeds = budget.validation_seeds if cell.kind == "tune" else budget.eval_seeds
-            train = training(cell.method, cell.robot_model, budget.tune_iterations)
+            train = training(
+                required(cell.method, f"the method of {cell.id}"), cell.robot_model, budget.tune_iterations
+            )
             episode = mean(
                 ("eval episode", cell.method, cell.robot_model), ("eval episode", ABLATED_METHOD, cell.robot_model)
             )
             return None if train is None or episode is None else train + episode * seeds * budget.eval_episodes
-        row = ROW_BY_NAME[cell.row]
+        row = cell.table_row
         episode = mean(("eval episode", row.method, cell.robot_model)) if row.learned else None
         return (
             mean(("eval", cell.row, cell.robot_model))
@@ -556,12 +560,12 @@ def compute_section(store: ResultStore, budget: Budget) -> list[str]:
         "hours with two sweeps side by side.",
     ]
     trains = store.results("train")
-    proposed = [
+    seconds = [
         cell_seconds(c, trains[c.id])
         for c in all_cells(budget, EXPERIMENTS)
         if c.kind == "train" and c.method == ABLATED_METHOD and c.id in trains
     ]
-    proposed = [s for s in proposed if s is not None]
+    proposed = [s for s in seconds if s is not None]
     if proposed:
         lines.append(
             f"One proposed-method training run ({budget.env_steps / 1e6:.1f} M steps): "

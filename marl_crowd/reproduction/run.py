@@ -24,16 +24,14 @@ from marl_crowd.policies.actors.export import read_policy_content
 from marl_crowd.policies.files import save_torch_file
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
-    ABLATIONS,
     CASES,
     DIAGNOSTIC_CASES,
     EVAL_FIRST_SEED,
-    ROW_BY_NAME,
     VALIDATION_CASE,
     VALIDATION_FIRST_SEED,
     Budget,
     Cell,
-    trials,
+    required,
     tuning_cells,
     tuning_ids,
 )
@@ -75,11 +73,12 @@ def chosen_options(method: str, robot_model: str, budget: Budget, store: ResultS
     with the highest validation SR (the first of equals), once all its trials have run with the
     current settings; None before."""
     cells = tuning_cells(method, robot_model)
-    results = [store.current(c, spec(c, budget)) for c in cells]
-    if any(result is None for result in results):
+    found = [store.current(c, spec(c, budget)) for c in cells]
+    results = [result for result in found if result is not None]
+    if len(results) < len(found):
         return None
     best = max(range(len(cells)), key=lambda i: results[i]["summary"]["success_rate"]["mean"])
-    return dict(trials(method)[cells[best].trial])
+    return dict(cells[best].trial_options)
 
 
 def _tuned_method(cell: Cell) -> str | None:
@@ -89,7 +88,7 @@ def _tuned_method(cell: Cell) -> str | None:
     if cell.kind == "train":
         return cell.method
     if cell.kind == "eval" and cell.needs:
-        return ROW_BY_NAME[cell.row].method
+        return cell.table_row.method
     return None
 
 
@@ -112,9 +111,9 @@ def train_options(
     if runs_root is not None and cell.method in NEEDS_PREDICTOR:
         base["predictor"] = predictor_path(runs_root)
     if cell.kind == "tune":
-        return {**base, "iterations": budget.tune_iterations, **trials(cell.method)[cell.trial]}
+        return {**base, "iterations": budget.tune_iterations, **cell.trial_options}
     # train cells take their method's best tuning trial, ablations the proposed method's
-    tuned = _tuned_method(cell)
+    tuned = required(_tuned_method(cell), f"the tuned method of {cell.id}")
     chosen = None if store is None else chosen_options(tuned, cell.robot_model, budget, store)
     if chosen is None:
         raise LookupError(
@@ -122,15 +121,15 @@ def train_options(
             f"{', '.join(tuning_ids(tuned, cell.robot_model))} first"
         )
     if cell.kind == "ablate":
-        return {**base, "iterations": budget.tune_iterations, **chosen, **ABLATIONS[cell.variant][1]}
+        return {**base, "iterations": budget.tune_iterations, **chosen, **cell.ablation[1]}
     return {**base, "iterations": budget.iterations, **chosen}
 
 
 def controller_name(cell: Cell, store: ResultStore) -> str:
     """What an eval cell evaluates: a registered controller, or the shipped policy (``+sf``)."""
-    row = ROW_BY_NAME[cell.row]
+    row = cell.table_row
     if not row.learned:
-        return row.controller
+        return required(row.controller, f"the controller of row {row.name}")
     policy = store.policy_path(_train_cell_of(cell))
     if cell.case in DIAGNOSTIC_CASES:
         options = DIAGNOSTIC_CASES[cell.case][1]
@@ -146,7 +145,7 @@ EVAL_OPTIONS: dict[str, Any] = {"reward_set": "paper_code"}
 
 def eval_world(cell: Cell) -> dict[str, Any]:
     """The flat world options of an eval cell: its robot model, the protocol's and its case's options."""
-    return {"robot_model": cell.robot_model, **EVAL_OPTIONS, **CASES[cell.case]}
+    return {"robot_model": cell.robot_model, **EVAL_OPTIONS, **CASES[required(cell.case, f"the case of {cell.id}")]}
 
 
 def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[str, Any]:
@@ -198,17 +197,17 @@ def _evaluation_seeds(cell: Cell, budget: Budget) -> tuple[int, int]:
 
 
 def _train_cell_of(cell: Cell) -> Cell:
-    return Cell("train", cell.robot_model, method=ROW_BY_NAME[cell.row].method, seed=cell.seed)
+    return Cell("train", cell.robot_model, method=cell.table_row.method, seed=cell.seed)
 
 
 def available(cell: Cell) -> str | None:
     """Why ``cell`` cannot run in this checkout (a method or controller not registered), or None."""
     from marl_crowd.methods import METHODS
 
-    method = ROW_BY_NAME[cell.row].method if cell.kind == "eval" else cell.method
+    method = cell.table_row.method if cell.kind == "eval" else cell.method
     if method is not None and method not in METHODS:
         return f"method {method!r} is not registered in marl_crowd.methods"
-    controller = ROW_BY_NAME[cell.row].controller if cell.kind == "eval" else None
+    controller = cell.table_row.controller if cell.kind == "eval" else None
     if controller is not None and controller not in marl_crowd.CONTROLLERS:
         return f"controller {controller!r} is not registered"
     return None
@@ -389,7 +388,7 @@ def run_short(cell: Cell, budget: Budget, store: ResultStore, runs_root: str, th
         robot_model=cell.robot_model,
         **EVAL_OPTIONS,
     )
-    options = trials(cell.method)[cell.trial] if cell.kind == "tune" else ABLATIONS[cell.variant][1]
+    options = cell.trial_options if cell.kind == "tune" else cell.ablation[1]
     return {
         **result,
         ("trial" if cell.kind == "tune" else "options"): options,
@@ -506,7 +505,7 @@ def run_cells(
     """Run every cell of ``cells`` that is not done (``redo``: stale ones too), in order,
     printing a line per cell with the ETA. Stops starting cells after ``stop_after`` seconds.
     ``on_result()`` is called after each finished cell (e.g. to rewrite the report)."""
-    todo = []
+    todo: list[Cell] = []
     for cell in cells:
         state = status(cell, budget, store)
         if (

@@ -208,7 +208,7 @@ def check_address(host: str, port: int, allow_remote: bool = False) -> bool:
         addresses = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError) as error:
         raise ValueError(f"--host {host!r} does not resolve to an address ({error})") from None
-    remote = not all(ipaddress.ip_address(address[4][0].split("%")[0]).is_loopback for address in addresses)
+    remote = not all(ipaddress.ip_address(str(address[4][0]).split("%")[0]).is_loopback for address in addresses)
     if remote and not allow_remote:
         raise ValueError(
             f"--host {host} is not a loopback address: anyone who can reach it could watch and steer the "

@@ -144,7 +144,9 @@ class ControlPanel:
             self.replay_b = gui.add_dropdown("Recording B", recordings)
             self.replay = gui.add_button("Replay A")
             self.compare_files = gui.add_button("Compare A | B")
-            pick = [name for name in ("cvar_bf_qp", "cbf_qp") if name in access.controllers] or [access.controllers[0]]
+            pick: list[str] = [name for name in ("cvar_bf_qp", "cbf_qp") if name in access.controllers] or [
+                access.controllers[0]
+            ]
             self.controller_a = gui.add_dropdown("Controller A", access.controllers, initial_value=pick[0])
             self.controller_b = gui.add_dropdown("Controller B", access.controllers, initial_value=pick[-1])
             self.compare_controllers = gui.add_button("Compare controllers")
@@ -160,9 +162,10 @@ class ControlPanel:
     def _show_preset(self) -> None:
         """Fill the policy and count fields with what the chosen preset would set."""
         options = self.app.session.swap_options(preset=self.app.access.preset(self.preset.value))
-        self.pedestrian_count.value = options["num_pedestrians"]
+        # viser defines these setters apart from their getters, where mypy does not see them
+        self.pedestrian_count.value = options["num_pedestrians"]  # type: ignore[misc]
         if options["pedestrian_policy"] in self.app.access.pedestrian_policies:
-            self.pedestrian_policy.value = options["pedestrian_policy"]
+            self.pedestrian_policy.value = options["pedestrian_policy"]  # type: ignore[misc]
 
     def refresh(self) -> None:
         """Rewrite the status, safety text, plot and replay slider from the app (while playing,

@@ -132,7 +132,7 @@ def save_recording(recording: Recording, path: str, overwrite: bool = False) -> 
                 format=np.array(FORMAT_NAME),
                 version=np.array(FORMAT_VERSION),
                 meta=np.array(json.dumps(recording.meta)),
-                **recording.arrays,
+                **recording.arrays,  # type: ignore[arg-type]  # array names, never savez's allow_pickle
             )
         (os.replace if overwrite else os.link)(temporary, path)
     except FileExistsError:

@@ -18,8 +18,9 @@ import viser
 from marl_crowd.safety.gmm import constant_velocity_gmm
 from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame
 
+RGB = tuple[int, int, int]
 #: RGB colours, chosen far apart in hue so a screenshot can be checked pixel by pixel.
-COLOURS = {
+COLOURS: dict[str, RGB] = {
     "robot": (20, 90, 255),
     "pedestrian": (255, 140, 0),
     "collision": (230, 20, 20),
@@ -32,8 +33,9 @@ COLOURS = {
     "pedestrian_trail": (255, 190, 120),
     "safety": (0, 170, 170),
     "safety_infeasible": (230, 20, 20),
-    "modes": ((40, 40, 40), (200, 0, 140), (0, 140, 200)),  # forward, left, right
 }
+#: Colours of the predicted GMM modes: forward, left, right.
+MODE_COLOURS: tuple[RGB, RGB, RGB] = ((40, 40, 40), (200, 0, 140), (0, 140, 200))
 OVERLAYS = ("trajectories", "goals", "safety_radius", "predictions")
 STATUS_COLOURS = {SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
 AGENT_HEIGHT = 0.3  # m, cylinder height
@@ -216,7 +218,7 @@ class SceneView:
             self._segments(key, rings, COLOURS[key], overlays["safety_radius"], 0.04)
         self._draw_betas(frame, overlays["safety_radius"])
         means = predicted_mode_velocities(velocity, k, meta)
-        for m, colour in enumerate(COLOURS["modes"]):
+        for m, colour in enumerate(MODE_COLOURS):
             arrows = np.stack([position, position + PREDICTION_HORIZON * means[:, m]], axis=1)
             self._arrows(f"mode_{m}", _lift(arrows, AGENT_HEIGHT + 0.05), colour, overlays["predictions"])
 
@@ -230,7 +232,8 @@ class SceneView:
                 if node is not None:
                     node.visible = False
                 continue
-            text, position = f"β = {beta:.3f}", (*frame.positions[r], AGENT_HEIGHT + 0.1)
+            x, y = frame.positions[r]
+            text, position = f"β = {beta:.3f}", (float(x), float(y), AGENT_HEIGHT + 0.1)
             if node is None:
                 self._nodes[key] = self.scene.add_label(
                     f"{self.root}/{key}", text, position=position, anchor="bottom-center"

@@ -29,6 +29,9 @@ class Session:
     current one (with the action the controller will execute from it).
     """
 
+    frames: list[Frame]
+    _status: np.ndarray  # (R,) int8 robot status codes (viewer.recording), set by _start
+
     def __init__(self, controller: str = "cvar_bf_qp", seed: int = 0, **world_options: Any) -> None:
         self.world_options = dict(world_options)
         self.seed = seed
@@ -145,7 +148,7 @@ class Session:
     def _start(self) -> None:
         self.controller.reset(torch.ones(self.world.num_robots, dtype=torch.bool))
         self._status = np.full(self.world.num_robots, RUNNING, dtype=np.int8)
-        self.frames: list[Frame] = [self._capture(self.world.observations(), self.world.robot_clearance())]
+        self.frames = [self._capture(self.world.observations(), self.world.robot_clearance())]
 
     def _capture(self, observations: torch.Tensor, clearance: torch.Tensor) -> Frame:
         """The current state and what the controller does from it (the action is computed here)."""
