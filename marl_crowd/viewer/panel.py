@@ -144,9 +144,8 @@ class ControlPanel:
             self.replay_b = gui.add_dropdown("Recording B", recordings)
             self.replay = gui.add_button("Replay A")
             self.compare_files = gui.add_button("Compare A | B")
-            pick: list[str] = [name for name in ("cvar_bf_qp", "cbf_qp") if name in access.controllers] or [
-                access.controllers[0]
-            ]
+            preferred: list[str] = [name for name in ("cvar_bf_qp", "cbf_qp") if name in access.controllers]
+            pick = preferred or [access.controllers[0]]
             self.controller_a = gui.add_dropdown("Controller A", access.controllers, initial_value=pick[0])
             self.controller_b = gui.add_dropdown("Controller B", access.controllers, initial_value=pick[-1])
             self.compare_controllers = gui.add_button("Compare controllers")
