@@ -111,6 +111,15 @@ GMM = ((0.6, 0.2, 0.2), (0.1, 0.2, 0.2), 0.3)
 ROBOT_GMM = ((0.6, 0.2, 0.2), (0.05, 0.1, 0.1), 0.3)
 
 
+def test_cvar_barrier_rows_need_beta():
+    config = FilterConfig(risk="cvar").__dict__
+    layout = {"num_obstacles": 3, "frame": "world", "robot_model": "single_integrator", "robot_state_dim": 8}
+    parts = deploy.split_observation(observations(seed=1), 3)
+    gmm = deploy.obstacle_gmm(parts, {"layout": {**layout, "obstacle_dim": 6}, "gmm": GMM, "robot_gmm": ROBOT_GMM})
+    with pytest.raises(ValueError, match=r"risk='cvar' needs beta \(N, K\)"):
+        deploy.barrier_rows(parts, config, gmm, None, None, 1.5)
+
+
 @pytest.mark.parametrize("robot_model", ["single_integrator", "unicycle"])
 @pytest.mark.parametrize(
     "rows", [("cvar", "per_mode"), ("cvar", "smooth_max"), ("deterministic", "mean"), ("deterministic", "modes")]

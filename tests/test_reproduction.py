@@ -216,6 +216,18 @@ def test_train_cells_take_the_best_tuning_trial_once_all_have_run(tmp_path):
     assert status(needing, full, store) == "blocked"
 
 
+def test_a_cell_reads_what_its_kind_sets_and_names_what_it_lacks():
+    tune = ex.Cell("tune", "unicycle", method="cvar_bf", seed=0, trial=1)
+    assert tune.trial_options == ex.trials("cvar_bf")[1]
+    variant = next(iter(ex.ABLATIONS))
+    assert ex.Cell("ablate", "unicycle", method="cvar_bf", variant=variant).ablation == ex.ABLATIONS[variant]
+    assert ex.Cell("eval", "unicycle", row="ppo", case="default", seed=0).table_row is ex.ROW_BY_NAME["ppo"]
+    with pytest.raises(LookupError, match="the row of tune/cvar_bf_unicycle_t1 is missing"):
+        _ = tune.table_row
+    with pytest.raises(LookupError, match="the variant of tune/cvar_bf_unicycle_t1 is missing"):
+        _ = tune.ablation
+
+
 def test_tuning_gives_every_method_the_same_number_of_trials_on_validation_seeds():
     cells = ex.experiment_cells("tuning", ex.BUDGETS["full"])
     per_method = {}
