@@ -182,7 +182,7 @@ def _orca_lines(
     vx: Tensor,
     vy: Tensor,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The kernel's ``orca_line`` on whole tensors: ``[direction_x, direction_y, point_x, point_y]``.
+    """The kernel's ``orca_line`` on whole tensors: ``(direction_x, direction_y, point_x, point_y)``.
 
     Every branch is computed everywhere and the right one selected; the values a branch would not
     reach (square roots of negatives, divisions by zero) are discarded by the selection.
@@ -329,18 +329,9 @@ def _lp3(
             [*buffers, usable, feasible], [*projected, *results[1:], use, results[0]], strict=True
         ):
             buffer[:, i, :i] = value
-    proj_dx, proj_dy, proj_px, proj_py, lp1_x, lp1_y = buffers
+    pdx, pdy, ppx, ppy, lp1_x, lp1_y = buffers  # the projected lines, LP1's results on them
     line_x, line_y, fail = _lp2_pass(
-        proj_dx,
-        proj_dy,
-        proj_px,
-        proj_py,
-        usable,
-        feasible,
-        lp1_x,
-        lp1_y,
-        opt_x * radius[:, None],
-        opt_y * radius[:, None],
+        pdx, pdy, ppx, ppy, usable, feasible, lp1_x, lp1_y, opt_x * radius[:, None], opt_y * radius[:, None]
     )
     solved = fail == K  # a failure can only come from rounding: the kernel keeps its point then
 
@@ -358,7 +349,7 @@ def _projected_lines(
 ) -> tuple[tuple[Tensor, Tensor, Tensor, Tensor], Tensor]:
     """LP3's lines for line i of the lines (Q, K): on line j < i, lines i and j are violated equally.
 
-    Returns direction, point (Q, i) each and whether the line counts (Q, i) bool: a line j of the
+    Returns the lines (direction, point; (Q, i) each) and whether each counts (Q, i) bool: a line j of the
     same direction as line i adds nothing.
     """
     dix, diy, pix, piy = dx[:, i, None], dy[:, i, None], px[:, i, None], py[:, i, None]
