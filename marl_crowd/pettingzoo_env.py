@@ -150,9 +150,10 @@ class CrowdParallelEnv(ParallelEnv):
                 rewards[agent], terminations[agent], truncations[agent] = robot_rewards[i], terminated[i], truncated[i]
         done = bool(result.world_done[0])
         if self.pedestrians:
+            assert result.pedestrian_rewards is not None  # a world with external pedestrians rewards them
             for agent, reward in zip(self.pedestrians, result.pedestrian_rewards[0].tolist(), strict=True):
                 rewards[agent], terminations[agent], truncations[agent] = reward, False, done
-        infos = {agent: {} for agent in self.agents}
+        infos: dict[str, dict[str, Any]] = {agent: {} for agent in self.agents}
         for k in range(len(result.episodes)):
             agent = self.robots[int(result.episodes.robot[k])]
             infos[agent]["episode"] = {

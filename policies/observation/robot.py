@@ -94,7 +94,7 @@ class ObservationLayout:
     @classmethod
     def from_dict(cls, layout: ObservationLayout | dict[str, Any]) -> ObservationLayout:
         """The layout itself, or one rebuilt from :meth:`to_dict`'s dict."""
-        return layout if isinstance(layout, cls) else cls(**layout)
+        return layout if isinstance(layout, ObservationLayout) else cls(**layout)
 
 
 def robot_observations(
