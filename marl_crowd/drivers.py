@@ -44,7 +44,7 @@ def check_driver_name(name: Any) -> None:
     elif name != EXTERNAL and name not in PEDESTRIAN_POLICIES:
         raise ValueError(
             f"unknown policy {name!r}; use one of {sorted([EXTERNAL, *PEDESTRIAN_POLICIES])} or a "
-            "checkpoint path (*.pt)"
+            "checkpoint path (*.pt) (plug-ins add models through the entry-point group marl_crowd.pedestrians)"
         )
 
 
@@ -109,7 +109,7 @@ def build_drivers(names: tuple[str, ...], parameters: ModelParameters, device: t
         elif is_checkpoint(name):
             policy = LearnedPedestrian.from_checkpoint(name)
         else:
-            model = PEDESTRIAN_POLICIES[name]
-            policy = model.build(getattr(parameters, model.parameters), parameters.react_to_robots)
+            model = PEDESTRIAN_POLICIES.resolve(name)
+            policy = model.build(model.parameters(parameters), parameters.react_to_robots)
         groups.append(DriverGroup(name, policy, index))
     return groups

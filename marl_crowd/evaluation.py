@@ -30,7 +30,7 @@ from tqdm import tqdm
 from marl_crowd.config import WorldConfig, world_config
 from marl_crowd.controllers import make_controller, observed_agents, policy_world_options
 from marl_crowd.kernel_compiles import kernel_compiles
-from marl_crowd.metrics import EpisodeLog, summarize, team_summary
+from marl_crowd.metrics import EPISODE_METRICS, EpisodeLog, Metric, summarize, team_summary
 from marl_crowd.policies.files import json_text, write_text_files
 from marl_crowd.policies.robots import RobotController
 from marl_crowd.policies.robots.base import bind_worlds
@@ -84,9 +84,28 @@ LABELS = {
 RESULT_FILES = ("metrics.md", "metrics.csv", "metrics.json")
 
 
-def label(key: str) -> str:
-    """Column header of metric ``key`` with its unit, e.g. ``SR (%)``."""
-    return f"{LABELS[key]} ({UNITS[key]})" if UNITS[key] else LABELS[key]
+def label(key: str, results: Sequence[dict[str, Any]] = ()) -> str:
+    """Column header of metric ``key`` with its unit, e.g. ``SR (%)``: one of the paper's, or one
+    that some of ``results`` requested (its label and unit are in the result)."""
+    if key in LABELS:
+        text, unit = LABELS[key], UNITS[key]
+    else:
+        result = next(result for result in results if key in result.get("metrics", {}))
+        text, unit = result["metrics"][key], result["units"][key]
+    return f"{text} ({unit})" if unit else text
+
+
+def episode_metric(name: str) -> Metric:
+    """The requested metric ``name`` of :data:`~marl_crowd.metrics.EPISODE_METRICS` (a registered name or
+    an installed plug-in's); a ValueError for one of the paper's, which every evaluation reports."""
+    if name in METRICS:
+        raise ValueError(f"metric {name!r} is one of the paper's metrics, which every evaluation reports")
+    return EPISODE_METRICS.resolve(name)
+
+
+def requested_metrics(results: list[dict[str, Any]]) -> list[str]:
+    """The requested metrics (beyond the paper's) of any of ``results``, in order of first request."""
+    return list(dict.fromkeys(name for result in results for name in result.get("metrics", ())))
 
 
 def reward_name(cfg: WorldConfig) -> str:
@@ -98,12 +117,17 @@ def reward_name(cfg: WorldConfig) -> str:
 
 
 def run_protocol(
-    controller: RobotController, worlds: list[CrowdWorld], progress: str | None = None, name: str = "controller"
+    controller: RobotController,
+    worlds: list[CrowdWorld],
+    progress: str | None = None,
+    name: str = "controller",
+    metrics: Sequence[str] = (),
 ) -> list[dict[str, float]]:
     """Every world batch (one per run) plays one episode per world, all stepped in lockstep so
-    that the controller sees one big batch per step. Returns the metrics of each run.
-    ``progress``: a label for a progress bar over the steps (None: no bar); ``name`` names the
-    controller in errors."""
+    that the controller sees one big batch per step. Returns the metrics of each run: the paper's,
+    then those named in ``metrics`` (:data:`~marl_crowd.metrics.EPISODE_METRICS`). ``progress``: a
+    label for a progress bar over the steps (None: no bar); ``name`` names the controller in errors."""
+    requested = {metric: episode_metric(metric) for metric in metrics}
     if any(world.respawns_robots for world in worlds):
         raise ValueError(
             "the evaluation protocol plays one episode per robot: build its worlds with "
@@ -152,15 +176,16 @@ def run_protocol(
     bar.close()
     runs = []
     for log, stats, world in zip(logs, safety, worlds):
-        metrics = summarize(log.records())
+        run = summarize(log.records())
         team = team_summary(log.records(), world.num_robots)
-        metrics.update(team_success_rate=team["team_success_rate"], makespan=team["makespan"])
-        metrics["infeasible_rate"] = 100.0 * stats["infeasible"] / stats["steps"] if stats["steps"] else math.nan
+        run.update(team_success_rate=team["team_success_rate"], makespan=team["makespan"])
+        run["infeasible_rate"] = 100.0 * stats["infeasible"] / stats["steps"] if stats["steps"] else math.nan
         for key, metric in (("beta", "mean_beta"), ("delta_r", "mean_delta_r")):
             values = torch.cat(stats[key]) if stats[key] else torch.zeros(0)
             values = values[~torch.isnan(values)]
-            metrics[metric] = values.mean().item() if values.numel() else math.nan
-        runs.append(metrics)
+            run[metric] = values.mean().item() if values.numel() else math.nan
+        run.update({key: float(metric.compute(log.records())) for key, metric in requested.items()})
+        runs.append(run)
     return runs
 
 
@@ -185,10 +210,13 @@ def evaluate(
     device: str = "cpu",
     preset: str | None = None,
     controller_options: dict[str, Any] | None = None,
+    metrics: Sequence[str] = (),
     **world_kwargs: Any,
 ) -> dict[str, Any]:
     """The protocol: ``seeds`` runs of ``episodes`` episodes each. Returns per-run and summary
-    metrics; each summary entry has ``mean``, ``std`` and ``runs`` (how many runs define it)."""
+    metrics, the paper's and those named in ``metrics`` (:data:`~marl_crowd.metrics.EPISODE_METRICS`,
+    listed in the result's ``metrics``); each summary entry has ``mean``, ``std`` and ``runs`` (how
+    many runs define it)."""
     if seeds < 1 or episodes < 1:
         raise ValueError(f"seeds and episodes must be >= 1, got seeds={seeds}, episodes={episodes}")
     world_kwargs = controller_world_options(controller_name, world_kwargs, preset)
@@ -200,10 +228,16 @@ def evaluate(
     seed_list = list(range(first_seed, first_seed + seeds))
     worlds = [CrowdWorld(episodes // cfg.num_robots, cfg, device=device, seed=seed) for seed in seed_list]
     controller = make_controller(controller_name, worlds[0], **(controller_options or {}))
-    metrics = run_protocol(
-        controller, worlds, progress=f"{controller_name} ({seeds} runs x {episodes} episodes)", name=controller_name
+    per_run = run_protocol(
+        controller,
+        worlds,
+        progress=f"{controller_name} ({seeds} runs x {episodes} episodes)",
+        name=controller_name,
+        metrics=metrics,
     )
-    runs = [{"seed": seed, **m} for seed, m in zip(seed_list, metrics)]
+    runs = [{"seed": seed, **m} for seed, m in zip(seed_list, per_run)]
+    requested = {name: episode_metric(name) for name in metrics}
+    labels = {"metrics": {name: metric.label or name for name, metric in requested.items()}} if metrics else {}
     return {
         "controller": controller_name,
         "controller_options": dict(controller_options or {}),
@@ -214,15 +248,17 @@ def evaluate(
         "episodes": episodes,
         "reward": reward_name(cfg),
         "runs": runs,
-        "summary": summarize_runs(runs),
-        "units": UNITS,
+        "summary": summarize_runs(runs, metrics),
+        "units": {**UNITS, **{name: metric.unit for name, metric in requested.items()}},
+        **labels,  # a result without requested metrics reads as before
     }
 
 
-def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    """Mean and (population) std over the runs that define each metric, and their number."""
+def summarize_runs(runs: list[dict[str, float]], metrics: Sequence[str] = ()) -> dict[str, dict[str, float]]:
+    """Mean and (population) std over the runs that define each metric (the paper's, then
+    ``metrics``), and their number."""
     summary = {}
-    for key in METRICS:
+    for key in (*METRICS, *metrics):
         values = torch.tensor([run[key] for run in runs], dtype=torch.float64)
         values = values[~torch.isnan(values)]
         defined = len(values)
@@ -242,16 +278,19 @@ def format_markdown(results: list[dict[str, Any]], unfinished: Sequence[str] = (
     controllers (the evaluation stopped, for ``reason``) a first line says the table is partial."""
     multi_robot = any(result.get("num_robots", 1) > 1 for result in results)
     keys = METRICS if multi_robot else tuple(k for k in METRICS if k not in TEAM_METRICS)
+    keys = (*keys, *requested_metrics(results))
     rewards = {result.get("reward") for result in results}
     one_reward = len(rewards) == 1
     reward_header = f"reward {next(iter(rewards))}" if one_reward else "reward per row"
-    headers = [f"{label(k)} ({reward_header})" if k == "avg_return" and rewards != {None} else label(k) for k in keys]
+    headers = [
+        f"{label(k)} ({reward_header})" if k == "avg_return" and rewards != {None} else label(k, results) for k in keys
+    ]
     lines = [f"{partial_note(unfinished, reason)}\n"] if unfinished else []
     lines += ["| controller | " + " | ".join(headers) + " |", "|---|" + "---:|" * len(keys)]
     for result in results:
         cells = []
         for key in keys:
-            entry = result["summary"][key]
+            entry = result["summary"].get(key, {"runs": 0})  # a metric another row asked for
             runs = entry.get("runs", result["seeds"])
             cell = "–" if runs == 0 else f"{entry['mean']:.2f} ± {entry['std']:.2f}"
             if 0 < runs < result["seeds"]:
@@ -331,11 +370,13 @@ def write_results(
     if unfinished:
         table.write(f"# {partial_note(unfinished, reason)}\r\n")  # csv.writer ends its rows with \r\n too
     writer = csv.writer(table)
-    writer.writerow(["controller", "seed", *(f"{k} ({UNITS[k]})" if UNITS[k] else k for k in METRICS), "reward"])
+    keys = (*METRICS, *requested_metrics(results))
+    units = {**UNITS, **{key: unit for result in results for key, unit in result.get("units", {}).items()}}
+    writer.writerow(["controller", "seed", *(f"{k} ({units[k]})" if units[k] else k for k in keys), "reward"])
     for result in results:
         for run in result["runs"]:
             writer.writerow(
-                [result["controller"], run["seed"], *(run.get(k, math.nan) for k in METRICS), result.get("reward", "")]
+                [result["controller"], run["seed"], *(run.get(k, math.nan) for k in keys), result.get("reward", "")]
             )
     saved = {"partial": bool(unfinished), "unfinished": list(unfinished), "reason": reason or None, "results": results}
     created = _missing_folders(out_dir)

@@ -4,7 +4,9 @@ A method is a :class:`Method`: the actor's config entries (rsl-rl's ``class_name
 and its keyword arguments, on top of the shared MLP settings), the number of actions the VecEnv
 takes, and whether those actions go through the actor's ``controls`` (a safety layer that maps a
 sampled action to the executed control). A new method is an actor module plus one entry here
-(:func:`register_method`), as rsl-rl resolves its models by ``class_name``.
+(:func:`register_method`), or, outside the package, a :class:`Method` behind an entry point of the
+group ``marl_crowd.methods`` (:mod:`marl_crowd.policies.registry`); rsl-rl resolves the actor by
+its ``class_name``.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from marl_crowd.config import WorldConfig
+from marl_crowd.policies.registry import Registry
 
 if TYPE_CHECKING:
     from marl_crowd.training import TrainConfig
@@ -112,62 +115,69 @@ def _learned_predictor(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]
     return {"kind": "learned", "checkpoint": checkpoint}
 
 
-METHODS: dict[str, Method] = {
-    "cvar_bf": Method(
-        "the proposed actor, PPO's loss through the CVaR-BF-QP",
-        _cvar_bf("through_layer"),
-        layer_controls=True,
-        learns_risk=True,
-    ),
-    "cvar_bf_latent": Method(
-        "the proposed actor, Gaussian over the layer's inputs (the paper's code)",
-        _cvar_bf("latent"),
-        num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
-        layer_controls=True,
-        learns_risk=True,
-    ),
-    "cvar_bf_attn": Method(
-        "the proposed actor with an attention encoder over the K obstacle slots, PPO's loss through the CVaR-BF-QP",
-        _cvar_bf("through_layer", "attention:CVaRAttentionActor"),
-        layer_controls=True,
-        learns_risk=True,
-    ),
-    "cvar_bf_attn_latent": Method(
-        "the proposed actor with the attention encoder, Gaussian over the layer's inputs",
-        _cvar_bf("latent", "attention:CVaRAttentionActor"),
-        num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
-        layer_controls=True,
-        learns_risk=True,
-    ),
-    "barriernet": Method(
-        "BarrierNet: heads u_nom and a class-K gain per obstacle, PPO's loss through the CBF-QP",
-        _barriernet,
-        layer_controls=True,
-    ),
-    "crowdnav_cv": Method(
-        "CrowdNav++-style attention actor-critic over the K observed agents and their constant-velocity predictions",
-        _crowdnav(_constant_velocity),
-        critic=_crowdnav(_constant_velocity),
-    ),
-    "crowdnav_inferred": Method(
-        "CrowdNav++-style attention actor-critic with the learned predictor "
-        "(TrainConfig.predictor, scripts/train_predictor.py)",
-        _crowdnav(_learned_predictor),
-        critic=_crowdnav(_learned_predictor),
-    ),
-    "ppo": Method(
-        "vanilla PPO: an MLP whose actions are the controls",
-        lambda cfg, world: {"class_name": "marl_crowd.policies.actors.features:PolicyMLP"},
-    ),
-}
+def _check_method(name: str, method: object) -> None:
+    if not isinstance(method, Method):
+        raise TypeError(f"method {name!r} must be a marl_crowd.methods.Method, got {type(method).__name__}")
+
+
+#: The training methods by name; installed plug-ins add theirs through the entry-point group
+#: ``marl_crowd.methods`` (each entry point a :class:`Method`; :mod:`marl_crowd.policies.registry`).
+METHODS: Registry[Method] = Registry(
+    "method",
+    _check_method,
+    name_rule=(str.isidentifier, "an identifier"),
+    entries={
+        "cvar_bf": Method(
+            "the proposed actor, PPO's loss through the CVaR-BF-QP",
+            _cvar_bf("through_layer"),
+            layer_controls=True,
+            learns_risk=True,
+        ),
+        "cvar_bf_latent": Method(
+            "the proposed actor, Gaussian over the layer's inputs (the paper's code)",
+            _cvar_bf("latent"),
+            num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
+            layer_controls=True,
+            learns_risk=True,
+        ),
+        "cvar_bf_attn": Method(
+            "the proposed actor with an attention encoder over the K obstacle slots, PPO's loss through the CVaR-BF-QP",
+            _cvar_bf("through_layer", "attention:CVaRAttentionActor"),
+            layer_controls=True,
+            learns_risk=True,
+        ),
+        "cvar_bf_attn_latent": Method(
+            "the proposed actor with the attention encoder, Gaussian over the layer's inputs",
+            _cvar_bf("latent", "attention:CVaRAttentionActor"),
+            num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
+            layer_controls=True,
+            learns_risk=True,
+        ),
+        "barriernet": Method(
+            "BarrierNet: heads u_nom and a class-K gain per obstacle, PPO's loss through the CBF-QP",
+            _barriernet,
+            layer_controls=True,
+        ),
+        "crowdnav_cv": Method(
+            "CrowdNav++-style attention actor-critic over the K observed agents and their constant-velocity "
+            "predictions",
+            _crowdnav(_constant_velocity),
+            critic=_crowdnav(_constant_velocity),
+        ),
+        "crowdnav_inferred": Method(
+            "CrowdNav++-style attention actor-critic with the learned predictor "
+            "(TrainConfig.predictor, scripts/train_predictor.py)",
+            _crowdnav(_learned_predictor),
+            critic=_crowdnav(_learned_predictor),
+        ),
+        "ppo": Method(
+            "vanilla PPO: an MLP whose actions are the controls",
+            lambda cfg, world: {"class_name": "marl_crowd.policies.actors.features:PolicyMLP"},
+        ),
+    },
+)
 
 
 def register_method(name: str, method: Method, overwrite: bool = False) -> None:
     """Make ``scripts/train.py --method name`` train ``method``."""
-    if not isinstance(name, str) or not name.isidentifier():
-        raise ValueError(f"a method name must be an identifier, got {name!r}")
-    if name in METHODS and not overwrite:
-        raise ValueError(f"method {name!r} is already registered; pass overwrite=True to replace it")
-    if not isinstance(method, Method):
-        raise TypeError(f"method {name!r} must be a marl_crowd.methods.Method, got {type(method).__name__}")
-    METHODS[name] = method
+    METHODS.register(name, method, overwrite)

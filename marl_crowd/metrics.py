@@ -10,15 +10,23 @@ time and minimum distance (the last two over successful episodes only, as in the
 the collision rates with robots and with pedestrians apart. :func:`team_summary` scores the
 robots of each world as a team: team success (every robot of the world reached its goal) and
 makespan (the time its last robot arrived, over successful teams).
+
+Further metrics of a run's episodes are :class:`Metric` entries of :data:`EPISODE_METRICS`, chosen
+by name (``evaluate --metric NAME``; :func:`marl_crowd.evaluation.evaluate`'s ``metrics``): a
+plug-in adds one with an entry point of the group ``marl_crowd.metrics``
+(:mod:`marl_crowd.policies.registry`), its value then reported beside the paper's.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor
+
+from marl_crowd.policies.registry import Registry
 
 
 @dataclass
@@ -132,3 +140,23 @@ def team_summary(records: EpisodeRecords, num_robots: int) -> dict[str, float]:
         "team_success_rate": 100.0 * m / n,
         "makespan": float(finished[succeeded].mean()) if m else math.nan,
     }
+
+
+@dataclass(frozen=True)
+class Metric:
+    """A metric of one run: ``compute(records)`` -> a float (NaN where the run does not define it)
+    over the run's :class:`EpisodeRecords`; ``unit`` as the tables write it (``"%"``, ``"s"``,
+    ``"m"``, ``""``), ``label`` the column header (default: the metric's name)."""
+
+    compute: Callable[[EpisodeRecords], float]
+    unit: str = ""
+    label: str | None = None
+
+
+def _check_metric(name: str, metric: object) -> None:
+    if not isinstance(metric, Metric):
+        raise TypeError(f"metric {name!r} must be a marl_crowd.metrics.Metric, got {type(metric).__name__}")
+
+
+#: Metrics reported on request, by name, beside the paper's (which every evaluation reports).
+EPISODE_METRICS: Registry[Metric] = Registry("metric", _check_metric, name_rule=(str.isidentifier, "an identifier"))

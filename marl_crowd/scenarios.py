@@ -18,7 +18,9 @@ the one that produced the paper's Table I. :class:`CircleSwap` and :class:`Squar
 multi-robot worlds: R robots crossing a crowd, their goals swapped.
 
 This module is a leaf of the package: the world config validates ``scenario`` against
-:data:`SCENARIOS` and builds the :class:`ScenarioConfig`, so nothing here knows the config.
+:data:`SCENARIOS` and builds the :class:`ScenarioConfig`, so nothing here knows the config. A new
+scenario is a :class:`Scenario` subclass registered in :data:`SCENARIOS`, here or, outside the
+package, through an entry point of the group ``marl_crowd.scenarios``.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ import numba
 import numpy as np
 import torch
 from torch import Tensor
+
+from marl_crowd.policies.registry import Registry
 
 #: Redraw rounds before placement gives up.
 MAX_ROUNDS = 500
@@ -620,14 +624,25 @@ class PaperScenario(Scenario):
         return radii + 0.1
 
 
-SCENARIOS: dict[str, type[Scenario]] = {
-    "paper": PaperScenario,
-    "random": RandomScenario,
-    "circle_crossing": CircleCrossing,
-    "square_crossing": SquareCrossing,
-    "circle_swap": CircleSwap,
-    "square_swap": SquareSwap,
-}
+def _check_scenario(name: str, scenario: object) -> None:
+    if not (isinstance(scenario, type) and issubclass(scenario, Scenario)):
+        raise TypeError(f"scenario {name!r} must be a subclass of marl_crowd.scenarios.Scenario, got {scenario!r}")
+
+
+#: The scenarios by name (``WorldConfig.scenario``); installed plug-ins add theirs through the
+#: entry-point group ``marl_crowd.scenarios``, each a :class:`Scenario` subclass.
+SCENARIOS: Registry[type[Scenario]] = Registry(
+    "scenario",
+    _check_scenario,
+    entries={
+        "paper": PaperScenario,
+        "random": RandomScenario,
+        "circle_crossing": CircleCrossing,
+        "square_crossing": SquareCrossing,
+        "circle_swap": CircleSwap,
+        "square_swap": SquareSwap,
+    },
+)
 
 
 def overlaps(a: Tensor, a_radius: Tensor, b: Tensor, b_radius: Tensor, gap: float) -> Tensor:

@@ -23,7 +23,7 @@ from marl_crowd.cli import USER_ERRORS, make_parser, positive_int
 from marl_crowd.controllers import observed_agents
 from marl_crowd.policies.robots import CONTROLLERS, describe_controllers
 from marl_crowd.policies.robots.base import bind_worlds
-from marl_crowd.policies.robots.registry import is_policy_file, required_obstacles, resolve_import_path, unfiltered_name
+from marl_crowd.policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
 
 DEFAULT_NAMES = (
     "goal_seeking",
@@ -54,7 +54,7 @@ def check_name(name: str) -> None:
         if not os.path.isfile(base):
             raise FileNotFoundError(f"controller {name!r}: policy file {base} does not exist")
     elif ":" in base:
-        resolve_import_path(base)
+        CONTROLLERS.resolve(base)
     else:
         raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
 

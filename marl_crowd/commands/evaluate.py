@@ -12,7 +12,9 @@ the output directory are checked before the first episode. The three files are w
 or not at all: a disk that cannot take them is one error line, exit status 1, and no file. When a
 controller fails midway or Ctrl-C stops the evaluation, the table of those that finished is still
 printed and written, and each file says that it is partial (exit status 130 after Ctrl-C).
-Avg. Ret. is in the world's reward (``--reward-set``, named in the table's header).
+Avg. Ret. is in the world's reward (``--reward-set``, named in the table's header). ``--metric
+NAME`` (repeatable) adds a metric of :data:`marl_crowd.metrics.EPISODE_METRICS` to the paper's,
+e.g. one an installed plug-in provides (entry-point group ``marl_crowd.metrics``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,14 @@ from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.config import world_config, world_kwargs_from_args
 from marl_crowd.controllers import make_controller
 from marl_crowd.devices import check_device
-from marl_crowd.evaluation import check_output, controller_world_options, evaluate, format_markdown, write_results
+from marl_crowd.evaluation import (
+    check_output,
+    controller_world_options,
+    episode_metric,
+    evaluate,
+    format_markdown,
+    write_results,
+)
 from marl_crowd.policies.robots import describe_controllers
 from marl_crowd.presets import PRESETS
 from marl_crowd.world import CrowdWorld
@@ -47,6 +56,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--out-dir", default="results/eval")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--metric",
+        dest="metrics",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="also report this metric (marl_crowd.metrics.EPISODE_METRICS, plug-ins included); repeatable",
+    )
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.episodes < 1:
         parser.error(f"--seeds and --episodes must be >= 1, got {args.seeds} and {args.episodes}")
@@ -55,6 +72,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     options = {}
     try:
         check_device(args.device)
+        for metric in args.metrics:
+            episode_metric(metric)
         for name in args.controllers:
             base = controller_world_options(name, world_kwargs_from_args(args), args.preset)
             options[name] = world_options(parser, args, args.preset, base=base)
@@ -74,6 +93,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     first_seed=args.first_seed,
                     device=args.device,
                     preset=args.preset,
+                    metrics=args.metrics,
                     **options[name],
                 )
             )

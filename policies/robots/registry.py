@@ -2,7 +2,8 @@
 
 A name is one of
 
-* a registered name (:data:`CONTROLLERS`; add one with :func:`register_controller`);
+* a registered name (:data:`CONTROLLERS`; add one with :func:`register_controller`, or install a
+  plug-in with an entry point in the group ``marl_crowd.controllers``);
 * an exported policy file (``*.pt``, written by ``scripts/train.py``; its one option
   ``hold_unseen_inputs``: :func:`marl_crowd.policies.actors.export.hold_unseen_inputs`);
 * an import path ``"my_pkg.my_module:MyController"`` (the way rsl-rl resolves ``class_name``) of a
@@ -23,12 +24,11 @@ returns a :class:`~marl_crowd.policies.robots.base.RobotController`.
 from __future__ import annotations
 
 import ast
-import importlib
 import inspect
 import os
-import sys
 from typing import Any, Callable
 
+from marl_crowd.policies.registry import Registry
 from marl_crowd.policies.robots.adaptive_cvar import adaptive_cvar_bf
 from marl_crowd.policies.robots.base import ControllerContext, RobotController
 from marl_crowd.policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
@@ -42,36 +42,37 @@ ControllerFactory = Callable[..., RobotController]
 #: A controller name ending in this gets a post-hoc safety filter ("+ SF" in the paper's Table I).
 SAFETY_FILTER_SUFFIX = "+sf"
 
-#: Registered controllers, name -> factory(context, **options).
-CONTROLLERS: dict[str, ControllerFactory] = {
-    "goal_seeking": GoalSeeking,
-    "p_control": PControl,
-    "cbf_qp": cbf_qp,
-    "cvar_bf_qp": cvar_bf_qp,
-    "orca": ORCARobot,
-    "adaptive_cvar_bf": adaptive_cvar_bf,
-    "oracle": Oracle,  # privileged: needs bind_worlds (marl_crowd.policies.robots.base)
-}
+
+def _check_factory(name: str, factory: Any) -> None:
+    if not callable(factory):
+        raise TypeError(f"the factory of controller {name!r} must be callable, got {factory!r}")
+
+
+#: Registered controllers, name -> factory(context, **options); installed plug-ins add theirs
+#: through the entry-point group ``marl_crowd.controllers`` (:mod:`marl_crowd.policies.registry`).
+CONTROLLERS: Registry[ControllerFactory] = Registry(
+    "controller",
+    _check_factory,
+    name_rule=(
+        lambda name: not name.endswith((".pt", SAFETY_FILTER_SUFFIX)),
+        f"a non-empty string without ':' and not ending in .pt or {SAFETY_FILTER_SUFFIX}",
+    ),
+    imports=True,
+    entries={
+        "goal_seeking": GoalSeeking,
+        "p_control": PControl,
+        "cbf_qp": cbf_qp,
+        "cvar_bf_qp": cvar_bf_qp,
+        "orca": ORCARobot,
+        "adaptive_cvar_bf": adaptive_cvar_bf,
+        "oracle": Oracle,  # privileged: needs bind_worlds (marl_crowd.policies.robots.base)
+    },
+)
 
 
 def register_controller(name: str, factory: ControllerFactory, overwrite: bool = False) -> None:
     """Make ``name`` build controllers with ``factory(context, **options)``."""
-    if (
-        not isinstance(name, str)
-        or not name
-        or ":" in name
-        or name.endswith(".pt")
-        or name.endswith(SAFETY_FILTER_SUFFIX)
-    ):
-        raise ValueError(
-            f"a controller name must be a non-empty string without ':' and not ending in .pt or "
-            f"{SAFETY_FILTER_SUFFIX}, got {name!r}"
-        )
-    if name in CONTROLLERS and not overwrite:
-        raise ValueError(f"controller {name!r} is already registered; pass overwrite=True to replace it")
-    if not callable(factory):
-        raise TypeError(f"the factory of controller {name!r} must be callable, got {factory!r}")
-    CONTROLLERS[name] = factory
+    CONTROLLERS.register(name, factory, overwrite)
 
 
 def split_spec(name: str) -> tuple[str, dict[str, Any]]:
@@ -119,37 +120,10 @@ def is_policy_file(name: str) -> bool:
     return name.endswith(".pt") or (os.path.isfile(name) and ":" not in name)
 
 
-def resolve_import_path(path: str) -> Any:
-    """The object ``"package.module:attribute"`` names; a clear error when it does not exist.
-
-    The current folder is importable while the module is imported, as under ``python -m``: a
-    script's own folder, not the one it runs in, heads ``sys.path``, so ``my_module.py`` beside the
-    user would otherwise need ``PYTHONPATH``."""
-    module_name, _, attribute = path.partition(":")
-    if not module_name or not attribute:
-        raise ValueError(f"an import path must look like 'package.module:Name', got {path!r}")
-    folder = os.getcwd()
-    added = folder not in sys.path
-    if added:
-        sys.path.insert(0, folder)
-    try:
-        importlib.invalidate_caches()  # a module written since the interpreter started is found too
-        module = importlib.import_module(module_name)
-    except ImportError as error:
-        raise ValueError(f"controller {path!r}: cannot import module {module_name!r} ({error})") from error
-    finally:
-        if added:
-            sys.path.remove(folder)
-    try:
-        return getattr(module, attribute)
-    except AttributeError:
-        raise ValueError(f"controller {path!r}: module {module_name!r} has no attribute {attribute!r}") from None
-
-
 def describe_controllers() -> str:
     """One line naming the forms a controller name may take (for help texts and errors)."""
     return (
-        f"one of {', '.join(CONTROLLERS)}, an exported policy file (*.pt) or an import path "
+        f"one of {', '.join(CONTROLLERS.names())}, an exported policy file (*.pt) or an import path "
         f"'package.module:Class', each optionally with a safety filter ('{SAFETY_FILTER_SUFFIX}' appended) and "
         "options in brackets ('cvar_bf_qp[beta=0.2,obstacles=all]')"
     )
@@ -166,7 +140,7 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
         inner = build_controller(unfiltered_name(name), context)
         return _built(name, lambda **given: SafetyFiltered(inner, context, **given), options)
     if name in CONTROLLERS:
-        factory = CONTROLLERS[name]
+        factory = CONTROLLERS.resolve(name)
     elif is_policy_file(name):
         from marl_crowd.policies.actors.export import load_policy  # needs rsl-rl: only for learned policies
 
@@ -186,9 +160,10 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
             )
         return policy
     elif ":" in name:
-        factory = resolve_import_path(name)
-        if not callable(factory):
-            raise ValueError(f"controller {name!r} is not a class or function")
+        try:
+            factory = CONTROLLERS.resolve(name)
+        except TypeError:
+            raise ValueError(f"controller {name!r} is not a class or function") from None
     else:
         raise ValueError(f"controller must be {describe_controllers()}, got {name!r}")
     _check_options(name, factory, options)
