@@ -87,6 +87,25 @@ def _reals(value: Any, count: int) -> bool:
     return isinstance(value, (tuple, list)) and len(value) == count and all(_finite(v) for v in value)
 
 
+def option(
+    name: str | None = None, *, swappable: bool = False, policy_world: bool = False, layout: str | None = None
+) -> dict[str, Any]:
+    """The ``metadata`` of a WorldConfig field that is a world option (:data:`FLAT_FIELDS`): its flat
+    name (default: the field's own), whether it is :data:`SWAPPABLE` between episodes, whether a
+    trained policy depends on it (``policy_world``, :data:`marl_crowd.controllers.POLICY_WORLD_OPTIONS`)
+    and the key of the observation layout it sets (``layout``,
+    :data:`marl_crowd.controllers.LAYOUT_OPTIONS`). The model blocks of ``policies/`` (which cannot
+    import this module) mark theirs ``{"flat": True}``: the block's ``flat_prefix`` plus the field's name."""
+    metadata: dict[str, Any] = {"flat": name or True}
+    if swappable:
+        metadata["swappable"] = True
+    if policy_world:
+        metadata["policy_world"] = True
+    if layout is not None:
+        metadata["layout"] = layout
+    return metadata
+
+
 #: What a single-integrator robot reports as its heading θ (``RobotConfig.heading``, docs/fidelity.md).
 ROBOT_HEADINGS = ("velocity", "code")
 
@@ -109,14 +128,16 @@ class RobotConfig:
     single-integrator results are re-made with it (issue 25; docs/fidelity.md).
     """
 
-    model: str = "single_integrator"
-    radius: float = 0.3
-    v_max: float = 1.5
-    omega_max: float = math.pi / 2
-    lookahead: float = 0.2
-    goal_tolerance: float | None = None
-    min_start_goal_distance: float | None = None
-    heading: str = "velocity"
+    model: str = field(
+        default="single_integrator", metadata=option("robot_model", policy_world=True, layout="robot_model")
+    )
+    radius: float = field(default=0.3, metadata=option("robot_radius", policy_world=True))
+    v_max: float = field(default=1.5, metadata=option("v_max", policy_world=True))
+    omega_max: float = field(default=math.pi / 2, metadata=option("omega_max", policy_world=True))
+    lookahead: float = field(default=0.2, metadata=option("lookahead", policy_world=True))
+    goal_tolerance: float | None = field(default=None, metadata=option("goal_tolerance"))
+    min_start_goal_distance: float | None = field(default=None, metadata=option("min_start_goal_distance"))
+    heading: str = field(default="velocity", metadata=option("robot_heading", policy_world=True))
 
     def __post_init__(self) -> None:
         _require(
@@ -206,12 +227,14 @@ class MotionNoiseConfig:
     perturb everyone and do not clip.
     """
 
-    enabled: bool = True
-    weights: tuple[float, ...] = PAPER_GMM_WEIGHTS
-    stds: tuple[float, ...] = PAPER_GMM_STDS
-    lateral_ratio: float = PAPER_GMM_LATERAL_RATIO
-    goal_gate: float | None = None
-    clip_to_preferred_speed: bool | None = None
+    enabled: bool = field(default=True, metadata=option("motion_noise", swappable=True))
+    weights: tuple[float, ...] = field(default=PAPER_GMM_WEIGHTS, metadata=option("gmm_weights", swappable=True))
+    stds: tuple[float, ...] = field(default=PAPER_GMM_STDS, metadata=option("gmm_stds", swappable=True))
+    lateral_ratio: float = field(default=PAPER_GMM_LATERAL_RATIO, metadata=option("gmm_lateral_ratio", swappable=True))
+    goal_gate: float | None = field(default=None, metadata=option("gmm_goal_gate", swappable=True))
+    clip_to_preferred_speed: bool | None = field(
+        default=None, metadata=option("gmm_clip_to_preferred_speed", swappable=True)
+    )
 
     def __post_init__(self) -> None:
         _require(isinstance(self.enabled, bool), "motion_noise.enabled", "True or False", self.enabled)
@@ -244,9 +267,9 @@ class RobotGMMConfig:
     its stds scaled by :data:`marl_crowd.policies.obstacle_motion.ROBOT_GMM_STD_SCALE` (0.5). A model of the
     safety layer only: robots are not perturbed in the world."""
 
-    weights: tuple[float, ...] = PAPER_GMM_WEIGHTS
-    stds: tuple[float, ...] = ROBOT_GMM_STDS
-    lateral_ratio: float = PAPER_GMM_LATERAL_RATIO
+    weights: tuple[float, ...] = field(default=PAPER_GMM_WEIGHTS, metadata=option("robot_gmm_weights"))
+    stds: tuple[float, ...] = field(default=ROBOT_GMM_STDS, metadata=option("robot_gmm_stds"))
+    lateral_ratio: float = field(default=PAPER_GMM_LATERAL_RATIO, metadata=option("robot_gmm_lateral_ratio"))
 
     def __post_init__(self) -> None:
         self.weights, self.stds = _check_gmm(self, "robot_gmm")
@@ -265,14 +288,18 @@ class PedestrianConfig:
     scenario, 0.3 m in the others.
     """
 
-    num: int = 20
-    radius: float = 0.4
-    speed_range: tuple[float, float] = (0.5, 1.5)
-    policy: str | dict[str, float] | tuple[str, ...] = "sfm"
-    react_to_robots: bool = False
-    goal_tolerance: float | None = None
-    sfm: SocialForceConfig = field(default_factory=SocialForceConfig)
-    orca: ORCAConfig = field(default_factory=ORCAConfig)
+    num: int = field(default=20, metadata=option("num_pedestrians", swappable=True))
+    radius: float = field(default=0.4, metadata=option("pedestrian_radius", swappable=True))
+    speed_range: tuple[float, float] = field(
+        default=(0.5, 1.5), metadata=option("pedestrian_speed_range", swappable=True)
+    )
+    policy: str | dict[str, float] | tuple[str, ...] = field(
+        default="sfm", metadata=option("pedestrian_policy", swappable=True)
+    )
+    react_to_robots: bool = field(default=False, metadata=option("pedestrians_react_to_robots", swappable=True))
+    goal_tolerance: float | None = field(default=None, metadata=option("pedestrian_goal_tolerance", swappable=True))
+    sfm: SocialForceConfig = field(default_factory=SocialForceConfig, metadata={"flat_prefix": "sfm_"})
+    orca: ORCAConfig = field(default_factory=ORCAConfig, metadata={"flat_prefix": "orca_"})
 
     def __post_init__(self) -> None:
         _require(_integer(self.num) and self.num >= 0, "pedestrians.num", "an integer >= 0", self.num)
@@ -342,19 +369,19 @@ class RewardConfig:
     another pedestrian (the world bounds the speed at v_pref).
     """
 
-    set: str = "paper_text"
+    set: str = field(default="paper_text", metadata=option("reward_set"))
     goal: float = 10.0
     collision: float = -20.0
     progress_weight: float = 2.0
-    rotation_weight: float = 1.0
-    backward_weight: float = 0.5
-    scale: float = 1.0
-    discomfort_distance: float = 0.0
-    discomfort_weight: float = 0.0
-    future_intrusion_steps: int = 0
+    rotation_weight: float = field(default=1.0, metadata=option())
+    backward_weight: float = field(default=0.5, metadata=option())
+    scale: float = field(default=1.0, metadata=option("reward_scale"))
+    discomfort_distance: float = field(default=0.0, metadata=option())
+    discomfort_weight: float = field(default=0.0, metadata=option())
+    future_intrusion_steps: int = field(default=0, metadata=option())
     pedestrian_goal: float = 1.0
     pedestrian_collision: float = -1.0
-    pedestrian_objective: str = "social"
+    pedestrian_objective: str = field(default="social", metadata=option())
     pedestrian_personal_space: float = 0.2
     pedestrian_intrusion: float = -0.1
     adversary_approach: float = 1.0
@@ -437,11 +464,11 @@ class ObservationConfig:
     either kind (the paper's single-robot layout).
     """
 
-    num_obstacles: int = 1
-    sensing_radius: float = 20.0
-    frame: str = "world"
-    pedestrian_neighbors: int = 4
-    num_robot_obstacles: int = 0
+    num_obstacles: int = field(default=1, metadata=option(policy_world=True, layout="num_obstacles"))
+    sensing_radius: float = field(default=20.0, metadata=option(policy_world=True))
+    frame: str = field(default="world", metadata=option("observation_frame", policy_world=True, layout="frame"))
+    pedestrian_neighbors: int = field(default=4, metadata=option())
+    num_robot_obstacles: int = field(default=0, metadata=option(policy_world=True, layout="num_robot_obstacles"))
 
     def __post_init__(self) -> None:
         _require(
@@ -518,16 +545,16 @@ class WorldConfig:
     results are the same bit for bit; only the speed differs.
     """
 
-    num_robots: int = 1
-    scenario: str = "paper"
-    arena_size: float = 12.0
-    dt: float = 0.1
-    max_steps: int = 400
-    discount: float = 0.99
-    wall_half_extent: float | None = None
-    respawn_robots: bool | None = None
-    crowd_reset: str = "round"
-    step_path: str = "auto"
+    num_robots: int = field(default=1, metadata=option())
+    scenario: str = field(default="paper", metadata=option(swappable=True))
+    arena_size: float = field(default=12.0, metadata=option())
+    dt: float = field(default=0.1, metadata=option())
+    max_steps: int = field(default=400, metadata=option())
+    discount: float = field(default=0.99, metadata=option())
+    wall_half_extent: float | None = field(default=None, metadata=option(swappable=True))
+    respawn_robots: bool | None = field(default=None, metadata=option())
+    crowd_reset: str = field(default="round", metadata=option())
+    step_path: str = field(default="auto", metadata=option())
     robot: RobotConfig = field(default_factory=RobotConfig)
     pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
     motion_noise: MotionNoiseConfig = field(default_factory=MotionNoiseConfig)
@@ -666,84 +693,28 @@ class WorldConfig:
             )
 
 
-#: Flat keyword argument -> (path in WorldConfig). Shared by make_world, parallel_env and the CLI.
-FLAT_FIELDS: dict[str, str] = {
-    "num_robots": "num_robots",
-    "scenario": "scenario",
-    "arena_size": "arena_size",
-    "dt": "dt",
-    "max_steps": "max_steps",
-    "discount": "discount",
-    "wall_half_extent": "wall_half_extent",
-    "respawn_robots": "respawn_robots",
-    "crowd_reset": "crowd_reset",
-    "step_path": "step_path",
-    "robot_model": "robot.model",
-    "robot_radius": "robot.radius",
-    "v_max": "robot.v_max",
-    "omega_max": "robot.omega_max",
-    "lookahead": "robot.lookahead",
-    "goal_tolerance": "robot.goal_tolerance",
-    "min_start_goal_distance": "robot.min_start_goal_distance",
-    "robot_heading": "robot.heading",
-    "num_pedestrians": "pedestrians.num",
-    "pedestrian_radius": "pedestrians.radius",
-    "pedestrian_speed_range": "pedestrians.speed_range",
-    "pedestrian_policy": "pedestrians.policy",
-    "pedestrians_react_to_robots": "pedestrians.react_to_robots",
-    "pedestrian_goal_tolerance": "pedestrians.goal_tolerance",
-    "sfm_ki": "pedestrians.sfm.ki",
-    "sfm_a": "pedestrians.sfm.a",
-    "sfm_b": "pedestrians.sfm.b",
-    "orca_neighbor_dist": "pedestrians.orca.neighbor_dist",
-    "orca_max_neighbors": "pedestrians.orca.max_neighbors",
-    "orca_time_horizon": "pedestrians.orca.time_horizon",
-    "orca_safety_space": "pedestrians.orca.safety_space",
-    "orca_robot_responsibility": "pedestrians.orca.robot_responsibility",
-    "motion_noise": "motion_noise.enabled",
-    "gmm_weights": "motion_noise.weights",
-    "gmm_stds": "motion_noise.stds",
-    "gmm_lateral_ratio": "motion_noise.lateral_ratio",
-    "gmm_goal_gate": "motion_noise.goal_gate",
-    "gmm_clip_to_preferred_speed": "motion_noise.clip_to_preferred_speed",
-    "reward_set": "reward.set",
-    "reward_scale": "reward.scale",
-    "rotation_weight": "reward.rotation_weight",
-    "backward_weight": "reward.backward_weight",
-    "discomfort_distance": "reward.discomfort_distance",
-    "discomfort_weight": "reward.discomfort_weight",
-    "future_intrusion_steps": "reward.future_intrusion_steps",
-    "pedestrian_objective": "reward.pedestrian_objective",
-    "num_obstacles": "observation.num_obstacles",
-    "sensing_radius": "observation.sensing_radius",
-    "observation_frame": "observation.frame",
-    "pedestrian_neighbors": "observation.pedestrian_neighbors",
-    "num_robot_obstacles": "observation.num_robot_obstacles",
-    "robot_gmm_weights": "robot_gmm.weights",
-    "robot_gmm_stds": "robot_gmm.stds",
-    "robot_gmm_lateral_ratio": "robot_gmm.lateral_ratio",
-}
+def world_options(
+    cls: type | None = None, path: str = "", prefix: str = ""
+) -> list[tuple[str, str, Mapping[str, Any]]]:
+    """``(flat name, dotted path, field metadata)`` of every world option of the WorldConfig tree (or
+    of its block ``cls`` at ``path``, flat names after ``prefix``), in the order of the fields:
+    the fields marked with :func:`option` (``"flat"`` in their metadata), through the nested blocks."""
+    found = []
+    for f in dataclasses.fields(cls or WorldConfig):
+        if dataclasses.is_dataclass(f.default_factory):
+            found += world_options(f.default_factory, f"{path}{f.name}.", prefix + f.metadata.get("flat_prefix", ""))
+        elif "flat" in f.metadata:
+            name = f.metadata["flat"]
+            found.append((prefix + f.name if name is True else name, path + f.name, f.metadata))
+    return found
 
+
+#: Flat keyword argument -> (path in WorldConfig). Shared by make_world, parallel_env and the CLI;
+#: derived from the fields' metadata (:func:`option`).
+FLAT_FIELDS: dict[str, str] = {name: path for name, path, _ in world_options()}
 
 #: Flat options that can change between episodes without touching the robot's spaces.
-SWAPPABLE = frozenset(
-    {
-        "num_pedestrians",
-        "pedestrian_radius",
-        "pedestrian_speed_range",
-        "pedestrian_policy",
-        "pedestrians_react_to_robots",
-        "pedestrian_goal_tolerance",
-        "motion_noise",
-        "gmm_weights",
-        "gmm_stds",
-        "gmm_lateral_ratio",
-        "gmm_goal_gate",
-        "gmm_clip_to_preferred_speed",
-        "scenario",
-        "wall_half_extent",
-    }
-)
+SWAPPABLE = frozenset(name for name, _, metadata in world_options() if metadata.get("swappable"))
 
 
 #: The flat option of each WorldConfig path, the inverse of :data:`FLAT_FIELDS`: errors name these.

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from marl_crowd.config import WorldConfig
+from marl_crowd.config import WorldConfig, world_options
 from marl_crowd.policies.robots import (
     CONTROLLERS,
     ControllerContext,
@@ -21,29 +21,14 @@ from marl_crowd.policies.robots import (
 )
 from marl_crowd.policies.robots.registry import is_policy_file, required_obstacles, unfiltered_name
 
-#: World options a trained policy depends on: its observation layout and its robot.
-POLICY_WORLD_OPTIONS = (
-    "robot_model",
-    "robot_radius",
-    "v_max",
-    "omega_max",
-    "lookahead",
-    "robot_heading",
-    "num_obstacles",
-    "sensing_radius",
-    "observation_frame",
-    "num_robot_obstacles",
-)
+#: World options a trained policy depends on: its observation layout and its robot (the fields
+#: marked ``policy_world``, :func:`marl_crowd.config.option`).
+POLICY_WORLD_OPTIONS = tuple(name for name, _, metadata in world_options() if metadata.get("policy_world"))
 #: The options a policy file made before they existed was trained with (what the world did then),
 #: whatever the default has become since: ``robot_heading`` (issue 25) was the velocity's.
 LEGACY_POLICY_OPTIONS = {"robot_heading": "velocity"}
-#: Flat option of each observation-layout field.
-LAYOUT_OPTIONS = {
-    "robot_model": "robot_model",
-    "num_obstacles": "num_obstacles",
-    "frame": "observation_frame",
-    "num_robot_obstacles": "num_robot_obstacles",
-}
+#: Flat option of each observation-layout field (the fields marked ``layout``).
+LAYOUT_OPTIONS = {metadata["layout"]: name for name, _, metadata in world_options() if "layout" in metadata}
 
 
 def controller_context(world: Any) -> ControllerContext:

@@ -11,7 +11,7 @@ per-obstacle class-K gains ``alpha`` (implicit gradients of ``solve_qp``); works
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
@@ -61,22 +61,28 @@ class FilterConfig:
         mode_rows: with ``risk="cvar"``, ``"per_mode"`` (one row per obstacle and GMM mode, the
             paper's text) or ``"smooth_max"`` (one row per obstacle, the smooth minimum of the
             modes' offsets, the paper's code; ``marl_crowd.safety.barrier.cvar_barrier_rows``).
+
+    A field's ``metadata["option"]`` says who may set it on a controller built with this layer:
+    ``"qp"`` (the gain, the input set, the solver) any controller's user; ``"rows"`` (how the
+    barrier rows are built from beta and Delta R) the user of a controller that leaves them to the
+    layer; an unmarked field is the world's robot's or the controller's own (its risk and beta).
+    The controllers' option lists are derived from it (``marl_crowd.policies.robots.filtered``).
     """
 
     robot_model: RobotModel = "single_integrator"
     robot_radius: float = 0.3
-    alpha: float = DEFAULT_ALPHA
+    alpha: float = field(default=DEFAULT_ALPHA, metadata={"option": "qp"})
     v_max: float = 1.5
     omega_max: float = math.pi / 2
     lookahead: float = 0.2
     beta_max: float = DEFAULT_BETA_MAX
-    delta_r_max: float | None = None
-    input_set: Literal["polygon", "box"] = "polygon"
-    polygon_sides: int = 32
-    solver: Literal["auto", "active_set", "piqp", "torch"] = "auto"
+    delta_r_max: float | None = field(default=None, metadata={"option": "rows"})
+    input_set: Literal["polygon", "box"] = field(default="polygon", metadata={"option": "qp"})
+    polygon_sides: int = field(default=32, metadata={"option": "qp"})
+    solver: Literal["auto", "active_set", "piqp", "torch"] = field(default="auto", metadata={"option": "qp"})
     risk: Literal["cvar", "deterministic"] = "cvar"
-    deterministic_rows: Literal["mean", "modes"] = "mean"
-    mode_rows: Literal["per_mode", "smooth_max"] = "per_mode"
+    deterministic_rows: Literal["mean", "modes"] = field(default="mean", metadata={"option": "rows"})
+    mode_rows: Literal["per_mode", "smooth_max"] = field(default="per_mode", metadata={"option": "rows"})
 
     def __post_init__(self) -> None:
         choices = {

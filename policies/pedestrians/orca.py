@@ -19,7 +19,7 @@ ORCA is stateless: a step uses only the current snapshot, so :meth:`reset` has n
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -56,11 +56,12 @@ class ORCAConfig:
             agree to float32 rounding.
     """
 
-    neighbor_dist: float = 10.0
-    max_neighbors: int | None = None
-    time_horizon: float = 5.0
-    safety_space: float = 0.1
-    robot_responsibility: float = 0.5
+    # "flat": a world option, named after the block's prefix (orca_time_horizon...; marl_crowd.config.world_options)
+    neighbor_dist: float = field(default=10.0, metadata={"flat": True})
+    max_neighbors: int | None = field(default=None, metadata={"flat": True})
+    time_horizon: float = field(default=5.0, metadata={"flat": True})
+    safety_space: float = field(default=0.1, metadata={"flat": True})
+    robot_responsibility: float = field(default=0.5, metadata={"flat": True})
     backend: str = "auto"
 
     def __post_init__(self) -> None:

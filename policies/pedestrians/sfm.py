@@ -18,7 +18,7 @@ where the tensors then never leave it). Tests check that they agree.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -39,9 +39,10 @@ class SocialForceConfig:
     torch version also runs whenever gradients are needed.
     """
 
-    ki: float = 3.0
-    a: float = 8.0
-    b: float = 0.2
+    # "flat": a world option, named after the block's prefix (sfm_ki...; marl_crowd.config.world_options)
+    ki: float = field(default=3.0, metadata={"flat": True})
+    a: float = field(default=8.0, metadata={"flat": True})
+    b: float = field(default=0.2, metadata={"flat": True})
     backend: str = "auto"
 
     def __post_init__(self) -> None:

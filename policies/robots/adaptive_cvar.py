@@ -68,7 +68,7 @@ from marl_crowd.safety.barrier import (
     lie_derivative,
 )
 from marl_crowd.safety.cvar import cvar_coefficient
-from marl_crowd.safety.filter import project
+from marl_crowd.safety.filter import FilterConfig, project
 from marl_crowd.safety.gmm import GaussianMixture
 
 #: Their risk-level candidates (``controller/cvar_cbf_controller_nlp_beta_dt.py``, ``beta_candidates``).
@@ -79,8 +79,9 @@ DEFAULT_CONE_RATE = 10.0
 DEFAULT_CONE_SPEED = 1.0
 #: Below this ``||p_rel||`` or ``||v_rel||`` the cone's cosine is 0 (their ``collision_cone_value``).
 CONE_EPS = 1e-5
-#: FilterConfig fields that are options here (the robot fixes the others; risk and beta are the grid's).
-FILTER_OPTIONS = ("alpha", "input_set", "polygon_sides", "solver")
+#: FilterConfig fields that are options here, its ``"qp"`` ones (the robot fixes the others; risk and
+#: beta are the grid's, and the controller builds its rows itself).
+FILTER_OPTIONS = tuple(f.name for f in dataclasses.fields(FilterConfig) if f.metadata.get("option") == "qp")
 
 
 def check_beta_grid(beta_grid: object) -> tuple[float, ...]:

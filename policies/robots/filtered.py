@@ -36,8 +36,9 @@ from marl_crowd.policies.safety_pass import SafetyPass
 from marl_crowd.safety import CVaRBarrierFilter
 from marl_crowd.safety.filter import FilterConfig
 
-#: FilterConfig fields the world's robot decides; the others are options of the controller.
-ROBOT_FIELDS = ("robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "risk", "beta_max")
+#: FilterConfig fields the world's robot (and the controller: risk, beta_max) decides, those without
+#: an ``option`` in their metadata; the others are options of the controller.
+ROBOT_FIELDS = tuple(f.name for f in dataclasses.fields(FilterConfig) if "option" not in f.metadata)
 FILTER_OPTIONS = tuple(f.name for f in dataclasses.fields(FilterConfig) if f.name not in ROBOT_FIELDS)
 RISKS = ("cvar", "deterministic")
 
