@@ -10,6 +10,7 @@ plug-in's pedestrians walk away north and the robot arrives. At 1.5 m/s and dt 0
 the 0.3 m goal radius after 65 steps (10 - 0.15 k < 0.3), 6.5 s; the plug-in's controller drives at
 half the speed, 130 steps (10 - 0.075 k < 0.3), 13.0 s."""
 
+import importlib.metadata
 import json
 import os
 import pathlib
@@ -18,6 +19,15 @@ import sys
 import textwrap
 
 import pytest
+
+from marl_crowd.config import world_config
+from marl_crowd.methods import METHODS
+from marl_crowd.metrics import EPISODE_METRICS
+from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
+from marl_crowd.policies.pedestrians import SocialForceConfig
+from marl_crowd.policies.registry import Registry
+from marl_crowd.policies.robots import CONTROLLERS, GoalSeeking
+from marl_crowd.scenarios import SCENARIOS, PaperScenario, RandomScenario
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -189,3 +199,110 @@ def test_an_unknown_plugin_name_lists_the_plugins(plugin, tmp_path):
     )
     assert done.returncode == 2
     assert "lineup" in done.stderr and "paper" in done.stderr
+
+
+# ---------------------------------------------------------------------- the Registry type, in process
+
+
+def entry_points_dir(tmp_path, lines: str):
+    """A folder with a distribution whose entry_points.txt is ``lines``, for ``sys.path``."""
+    info = tmp_path / "demo_dist-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: demo-dist\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(textwrap.dedent(lines))
+    return tmp_path
+
+
+def test_register_resolve_and_the_errors():
+    registry = Registry("scenario", entries={"paper": PaperScenario}, group="marl_crowd.tests.none")
+    registry.register("mine", RandomScenario)
+    assert registry.names() == ["paper", "mine"] and registry.resolve("mine") is RandomScenario
+    assert "mine" in registry and len(registry) == 2 and sorted(registry) == ["mine", "paper"]
+    with pytest.raises(ValueError, match="'mine' is already registered; pass overwrite=True"):
+        registry.register("mine", PaperScenario)
+    registry.register("mine", PaperScenario, overwrite=True)
+    assert registry["mine"] is PaperScenario
+    with pytest.raises(ValueError, match=r"unknown scenario 'mien' \(did you mean 'mine'\?\); known: paper, mine"):
+        registry.resolve("mien")
+    for bad in ("", "a:b", 3):
+        with pytest.raises(ValueError, match="a scenario name must be a non-empty string without ':'"):
+            registry.register(bad, PaperScenario)
+    del registry["mine"]
+    assert registry.names() == ["paper"]
+
+
+def test_each_kind_checks_what_it_is_given():
+    with pytest.raises(TypeError, match="scenario 'x' must be a subclass of marl_crowd.scenarios.Scenario"):
+        SCENARIOS.register("x", object)
+    with pytest.raises(TypeError, match="must be a marl_crowd.pedestrians.PedestrianModel"):
+        PEDESTRIAN_POLICIES.register("x", SocialForceConfig)
+    with pytest.raises(ValueError, match="an identifier other than 'external'"):
+        PEDESTRIAN_POLICIES.register("external", PEDESTRIAN_POLICIES["sfm"])
+    with pytest.raises(TypeError, match="must be a marl_crowd.methods.Method"):
+        METHODS.register("x", "ppo")
+    with pytest.raises(TypeError, match="must be a marl_crowd.metrics.Metric"):
+        EPISODE_METRICS.register("x", lambda records: 0.0)
+    with pytest.raises(ValueError, match="not ending in .pt or \\+sf"):
+        CONTROLLERS.register("x+sf", GoalSeeking)
+    assert "x" not in SCENARIOS and "x" not in METHODS and "x" not in EPISODE_METRICS
+
+
+def test_import_paths_only_where_they_were_allowed():
+    # the controllers took import paths before the registries were one type; the others take none
+    assert CONTROLLERS.resolve("marl_crowd.policies.robots:GoalSeeking") is GoalSeeking
+    assert "marl_crowd.policies.robots:GoalSeeking" not in CONTROLLERS.names()  # resolved, not registered
+    for registry, path in (
+        (SCENARIOS, "marl_crowd.scenarios:RandomScenario"),
+        (PEDESTRIAN_POLICIES, "marl_crowd.pedestrians:PEDESTRIAN_POLICIES"),
+        (METHODS, "marl_crowd.methods:METHODS"),
+        (EPISODE_METRICS, "marl_crowd.metrics:summarize"),
+    ):
+        with pytest.raises(ValueError, match=f"unknown {registry.kind} '{path}'"):
+            registry.resolve(path)
+    with pytest.raises(ValueError, match="scenario must be one of"):
+        world_config(scenario="marl_crowd.scenarios:RandomScenario")
+
+
+def test_entry_points_are_read_once_loaded_on_first_use_and_lose_to_registered_names(tmp_path, monkeypatch):
+    (tmp_path / "demo_scenarios.py").write_text(
+        "import marl_crowd.scenarios as s\nLOADS = []\nclass Wide(s.RandomScenario):\n    pass\nLOADS.append(1)\n"
+    )
+    entry_points_dir(
+        tmp_path,
+        """
+        [marl_crowd.tests.demo]
+        wide = demo_scenarios:Wide
+        paper = demo_scenarios:Wide
+        broken = demo_scenarios:Missing
+        wrong = demo_scenarios:LOADS
+        """,
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    reads = []
+    real = importlib.metadata.entry_points
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda **kw: reads.append(kw) or real(**kw))
+    registry = Registry("scenario", SCENARIOS._check, group="marl_crowd.tests.demo", entries={"paper": PaperScenario})
+    assert "demo_scenarios" not in sys.modules
+    assert registry.names() == ["paper", "wide", "broken", "wrong"]  # read, nothing imported
+    assert "demo_scenarios" not in sys.modules
+    wide = registry.resolve("wide")
+    assert wide.__name__ == "Wide" and registry.resolve("wide") is wide and registry["wide"] is wide
+    assert sys.modules["demo_scenarios"].LOADS == [1] and reads == [{"group": "marl_crowd.tests.demo"}]
+    assert registry.resolve("paper") is PaperScenario  # a plug-in cannot replace a registered name
+    with pytest.raises(ValueError, match=r"scenario 'broken': the plug-in's entry point 'demo_scenarios:Missing'"):
+        registry.resolve("broken")
+    with pytest.raises(TypeError, match="scenario 'wrong' must be a subclass"):
+        registry.resolve("wrong")
+    monkeypatch.delitem(sys.modules, "demo_scenarios")
+
+
+def test_the_viewer_offers_plugin_names_but_no_import_path(plugin, monkeypatch):
+    from marl_crowd.viewer.access import Refused, ViewerAccess
+
+    monkeypatch.syspath_prepend(str(plugin))
+    monkeypatch.setattr(PEDESTRIAN_POLICIES, "_plugins", None)  # read the groups again, with the plug-in
+    monkeypatch.setattr(CONTROLLERS, "_plugins", None)
+    access = ViewerAccess.build("goal_seeking")
+    assert access.pedestrian_policy("flee") == "flee" and access.controller("creep") == "creep"
+    with pytest.raises(Refused):
+        access.controller("crowd_plugin:Creep")
