@@ -115,6 +115,57 @@ def _learned_predictor(cfg: "TrainConfig", world: WorldConfig) -> dict[str, Any]
     return {"kind": "learned", "checkpoint": checkpoint}
 
 
+# the package's methods; METHODS below is the registry, with the plug-ins'
+_BUILT_IN: dict[str, Method] = {
+    "cvar_bf": Method(
+        "the proposed actor, PPO's loss through the CVaR-BF-QP",
+        _cvar_bf("through_layer"),
+        layer_controls=True,
+        learns_risk=True,
+    ),
+    "cvar_bf_latent": Method(
+        "the proposed actor, Gaussian over the layer's inputs (the paper's code)",
+        _cvar_bf("latent"),
+        num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
+        layer_controls=True,
+        learns_risk=True,
+    ),
+    "cvar_bf_attn": Method(
+        "the proposed actor with an attention encoder over the K obstacle slots, PPO's loss through the CVaR-BF-QP",
+        _cvar_bf("through_layer", "attention:CVaRAttentionActor"),
+        layer_controls=True,
+        learns_risk=True,
+    ),
+    "cvar_bf_attn_latent": Method(
+        "the proposed actor with the attention encoder, Gaussian over the layer's inputs",
+        _cvar_bf("latent", "attention:CVaRAttentionActor"),
+        num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
+        layer_controls=True,
+        learns_risk=True,
+    ),
+    "barriernet": Method(
+        "BarrierNet: heads u_nom and a class-K gain per obstacle, PPO's loss through the CBF-QP",
+        _barriernet,
+        layer_controls=True,
+    ),
+    "crowdnav_cv": Method(
+        "CrowdNav++-style attention actor-critic over the K observed agents and their constant-velocity predictions",
+        _crowdnav(_constant_velocity),
+        critic=_crowdnav(_constant_velocity),
+    ),
+    "crowdnav_inferred": Method(
+        "CrowdNav++-style attention actor-critic with the learned predictor "
+        "(TrainConfig.predictor, scripts/train_predictor.py)",
+        _crowdnav(_learned_predictor),
+        critic=_crowdnav(_learned_predictor),
+    ),
+    "ppo": Method(
+        "vanilla PPO: an MLP whose actions are the controls",
+        lambda cfg, world: {"class_name": "marl_crowd.policies.actors.features:PolicyMLP"},
+    ),
+}
+
+
 def _check_method(name: str, method: object) -> None:
     if not isinstance(method, Method):
         raise TypeError(f"method {name!r} must be a marl_crowd.methods.Method, got {type(method).__name__}")
@@ -123,58 +174,7 @@ def _check_method(name: str, method: object) -> None:
 #: The training methods by name; installed plug-ins add theirs through the entry-point group
 #: ``marl_crowd.methods`` (each entry point a :class:`Method`; :mod:`marl_crowd.policies.registry`).
 METHODS: Registry[Method] = Registry(
-    "method",
-    _check_method,
-    name_rule=(str.isidentifier, "an identifier"),
-    entries={
-        "cvar_bf": Method(
-            "the proposed actor, PPO's loss through the CVaR-BF-QP",
-            _cvar_bf("through_layer"),
-            layer_controls=True,
-            learns_risk=True,
-        ),
-        "cvar_bf_latent": Method(
-            "the proposed actor, Gaussian over the layer's inputs (the paper's code)",
-            _cvar_bf("latent"),
-            num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
-            layer_controls=True,
-            learns_risk=True,
-        ),
-        "cvar_bf_attn": Method(
-            "the proposed actor with an attention encoder over the K obstacle slots, PPO's loss through the CVaR-BF-QP",
-            _cvar_bf("through_layer", "attention:CVaRAttentionActor"),
-            layer_controls=True,
-            learns_risk=True,
-        ),
-        "cvar_bf_attn_latent": Method(
-            "the proposed actor with the attention encoder, Gaussian over the layer's inputs",
-            _cvar_bf("latent", "attention:CVaRAttentionActor"),
-            num_actions=lambda cfg, world: 2 + 2 * world.observation.num_obstacles,
-            layer_controls=True,
-            learns_risk=True,
-        ),
-        "barriernet": Method(
-            "BarrierNet: heads u_nom and a class-K gain per obstacle, PPO's loss through the CBF-QP",
-            _barriernet,
-            layer_controls=True,
-        ),
-        "crowdnav_cv": Method(
-            "CrowdNav++-style attention actor-critic over the K observed agents and their constant-velocity "
-            "predictions",
-            _crowdnav(_constant_velocity),
-            critic=_crowdnav(_constant_velocity),
-        ),
-        "crowdnav_inferred": Method(
-            "CrowdNav++-style attention actor-critic with the learned predictor "
-            "(TrainConfig.predictor, scripts/train_predictor.py)",
-            _crowdnav(_learned_predictor),
-            critic=_crowdnav(_learned_predictor),
-        ),
-        "ppo": Method(
-            "vanilla PPO: an MLP whose actions are the controls",
-            lambda cfg, world: {"class_name": "marl_crowd.policies.actors.features:PolicyMLP"},
-        ),
-    },
+    "method", _check_method, name_rule=(str.isidentifier, "an identifier"), entries=_BUILT_IN
 )
 
 
