@@ -35,7 +35,7 @@ from marl_crowd.policies.pedestrians.orca import ORCAConfig
 from marl_crowd.policies.pedestrians.sfm import SocialForceConfig
 from marl_crowd.presets import preset_options
 from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
-from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig
+from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig, build_scenario, scenario_name
 
 
 class FieldError(ValueError):
@@ -104,6 +104,14 @@ def option(
     if layout is not None:
         metadata["layout"] = layout
     return metadata
+
+
+def _scenario_known(spec: str) -> bool:
+    """Whether ``spec`` names a scenario of :data:`SCENARIOS` (its options are checked by building it)."""
+    try:
+        return scenario_name(spec) in SCENARIOS
+    except ValueError:  # brackets that are no options
+        return False
 
 
 #: What a single-integrator robot reports as its heading θ (``RobotConfig.heading``, docs/fidelity.md).
@@ -565,9 +573,9 @@ class WorldConfig:
     def __post_init__(self) -> None:
         _require(_integer(self.num_robots) and self.num_robots >= 1, "num_robots", "an integer >= 1", self.num_robots)
         _require(
-            isinstance(self.scenario, str) and self.scenario in SCENARIOS,
+            isinstance(self.scenario, str) and _scenario_known(self.scenario),
             "scenario",
-            f"one of {sorted(SCENARIOS)}",
+            f"one of {sorted(SCENARIOS)} (with its options in brackets, if any: 'circle_crossing[jitter=0.1]')",
             self.scenario,
         )
         _require(
@@ -596,7 +604,7 @@ class WorldConfig:
         self._check_start_goal_distance()
         self._check_density()
         self._check_step_length()
-        self._check_walls()
+        self._check_scenario()
 
     @property
     def scenario_config(self) -> ScenarioConfig:
@@ -659,11 +667,17 @@ class WorldConfig:
                 ),
             )
 
-    def _check_walls(self) -> None:
+    def _check_scenario(self) -> None:
+        # the scenario's options, by building it (cheap: placement runs at reset), then the walls
+        try:
+            scenario = build_scenario(self.scenario, self.scenario_config, torch.device("cpu"))
+        except ValueError as error:
+            reason = str(error)  # the name ``error`` is unbound when the except clause ends
+            raise FieldError(("scenario",), lambda name: f"{name}: {reason}") from None
         wall = self.wall_half_extent
         if wall is None:
             return  # the scenario's own walls hold what it places
-        extent = SCENARIOS[self.scenario](self.scenario_config, torch.device("cpu")).placement_extent
+        extent = scenario.placement_extent
         if wall < extent - 1e-9:  # a wall at the extent itself clamps no start or goal
             raise FieldError(
                 ("wall_half_extent", "scenario", "arena_size"),

@@ -25,16 +25,17 @@ package, through an entry point of the group ``marl_crowd.scenarios``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numba
 import numpy as np
 import torch
 from torch import Tensor
 
-from marl_crowd.policies.registry import Registry
+from marl_crowd.policies.registry import Registry, split_options
 
 #: Redraw rounds before placement gives up.
 MAX_ROUNDS = 500
@@ -83,6 +84,24 @@ class ScenarioConfig:
 
 
 @dataclass(frozen=True)
+class ScenarioOptions:
+    """A scenario's own options: none here. A scenario with options declares a subclass as its
+    ``Options``, each field with its default; a world names them with the scenario,
+    ``"circle_crossing[jitter=0.1]"`` (:func:`build_scenario`). Every option of the package's
+    scenarios is an amount >= 0 (metres, or a count), checked here for all of their fields."""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not (math.isfinite(value) and value >= 0)
+            ):
+                raise ValueError(f"option {f.name} must be a finite number >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
 class Arrivals:
     """Pedestrians that reached their goals, and the state their new goals are checked against.
 
@@ -125,11 +144,14 @@ class Scenario:
     wall_half_extent: float | None = None
     noise_goal_gate: float | None = None
     clip_noise_to_preferred_speed: bool = False
+    #: The scenario's own options (:class:`ScenarioOptions`), an instance of which is ``self.options``.
+    Options: type[ScenarioOptions] = ScenarioOptions
 
-    def __init__(self, config: ScenarioConfig, device: torch.device) -> None:
+    def __init__(self, config: ScenarioConfig, device: torch.device, options: Any = None) -> None:
         self.config = config
         self.device = device
         self.half = config.arena_size / 2
+        self.options = self.Options() if options is None else options
 
     @property
     def placement_extent(self) -> float:
@@ -278,7 +300,11 @@ class RandomScenario(Scenario):
 class CircleCrossing(Scenario):
     """Agents start on a circle (radius 0.4 x arena) and head for the antipodal point."""
 
-    jitter = 0.25  # metres of uniform noise on each point, so that crossings are not all exact
+    @dataclass(frozen=True)
+    class Options(ScenarioOptions):
+        """``jitter``: metres of uniform noise on each point, so that crossings are not all exact."""
+
+        jitter: float = 0.25
 
     @property
     def radius(self) -> float:
@@ -287,14 +313,14 @@ class CircleCrossing(Scenario):
     @property
     def placement_extent(self) -> float:
         # a start is jittered off the circle, its goal off the start's antipode
-        return self.radius + 2 * self.jitter
+        return self.radius + 2 * self.options.jitter
 
     def _on_circle(self, gen: torch.Generator, shape: tuple[int, ...]) -> Tensor:
         angle = _uniform(gen, shape, -math.pi, math.pi, self.device)
         return _on_circle(angle, self.radius) + self._jitter(gen, shape)
 
     def _jitter(self, gen: torch.Generator, shape: tuple[int, ...]) -> Tensor:
-        return _uniform(gen, (*shape, 2), -self.jitter, self.jitter, self.device)
+        return _uniform(gen, (*shape, 2), -self.options.jitter, self.options.jitter, self.device)
 
     def robot_candidates(self, gen: torch.Generator, n: int, count: int) -> tuple[Tensor, Tensor]:
         start = self._on_circle(gen, (n, count))
@@ -310,9 +336,15 @@ class CircleCrossing(Scenario):
 class SquareCrossing(Scenario):
     """Pedestrians start near the left or right edge and cross to the opposite one."""
 
-    edge = 0.4  # fraction of the arena size from the centre to a start/goal line
-    margin = 1.0  # metres between an edge line's ends and the arena's sides
-    spread = 1.0  # metres by which a pedestrian start may lie off its edge line, either way
+    @dataclass(frozen=True)
+    class Options(ScenarioOptions):
+        """``edge``: fraction of the arena size from the centre to a start/goal line; ``margin``:
+        metres between an edge line's ends and the arena's sides; ``spread``: metres by which a
+        pedestrian start may lie off its edge line, either way."""
+
+        edge: float = 0.4
+        margin: float = 1.0
+        spread: float = 1.0
 
     @property
     def placement_extent(self) -> float:
@@ -320,11 +352,13 @@ class SquareCrossing(Scenario):
 
     @property
     def _pedestrian_extent(self) -> float:
-        return max(self.edge * self.config.arena_size + self.spread, self.half - self.margin)
+        return max(self.options.edge * self.config.arena_size + self.options.spread, self.half - self.options.margin)
 
     def _edge_points(self, gen: torch.Generator, side: Tensor) -> Tensor:
-        x = side * self.edge * self.config.arena_size
-        y = _uniform(gen, tuple(side.shape), -self.half + self.margin, self.half - self.margin, self.device)
+        x = side * self.options.edge * self.config.arena_size
+        y = _uniform(
+            gen, tuple(side.shape), -self.half + self.options.margin, self.half - self.options.margin, self.device
+        )
         return torch.stack([x, y], dim=-1)
 
     def _random_side(self, gen: torch.Generator, shape: tuple[int, ...]) -> Tensor:
@@ -334,7 +368,7 @@ class SquareCrossing(Scenario):
         side = self._random_side(gen, (n, count))
         start = self._edge_points(gen, side)
         # spread starts over the half-arena so that a full crowd fits
-        start[..., 0] += _uniform(gen, tuple(side.shape), -self.spread, self.spread, self.device) * side
+        start[..., 0] += _uniform(gen, tuple(side.shape), -self.options.spread, self.options.spread, self.device) * side
         return start
 
     def pedestrian_goals(self, gen: torch.Generator, origin: Tensor) -> Tensor:
@@ -364,7 +398,7 @@ class SquareSwap(SquareCrossing):
 
     @property
     def placement_extent(self) -> float:
-        return max(self.edge * self.config.arena_size, self.half - self.margin, self._pedestrian_extent)
+        return max(self.options.edge * self.config.arena_size, self.half - self.options.margin, self._pedestrian_extent)
 
     def robot_pairs(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         pairs = (count + 1) // 2
@@ -375,7 +409,12 @@ class SquareSwap(SquareCrossing):
             + stratum * (torch.arange(pairs, device=self.device) + _uniform(gen, (n, pairs), 0.25, 0.75, self.device))
         )
         side = self._random_side(gen, (n, pairs)).repeat_interleave(2, dim=1)  # of each pair's first robot
-        y = side * torch.tensor([1.0, -1.0], device=self.device).repeat(pairs) * self.edge * self.config.arena_size
+        y = (
+            side
+            * torch.tensor([1.0, -1.0], device=self.device).repeat(pairs)
+            * self.options.edge
+            * self.config.arena_size
+        )
         start = torch.stack([x.repeat_interleave(2, dim=1), y], dim=-1)[:, :count]
         goal = torch.stack([start[..., 0], -start[..., 1]], dim=-1)
         return torch.cat([start, goal], dim=-1)
@@ -405,10 +444,26 @@ class PaperScenario(Scenario):
     returns from; beyond the ring's capacity, placement fails.
     """
 
-    discomfort = 0.25  # m: the code's discomfort distance, kept between a new start or goal and the others
-    start_noise = 1.0  # m: half-width of the uniform noise per axis on a pedestrian start
-    goal_tries = 100  # new-goal draws per arrival before the old goal is kept
-    start_candidates = 8  # start draws per pedestrian and world at a time (see place_pedestrians)
+    @dataclass(frozen=True)
+    class Options(ScenarioOptions):
+        """``discomfort``: m, the code's discomfort distance, kept between a new start or goal and
+        the others; ``start_noise``: m, half-width of the uniform noise per axis on a pedestrian
+        start; ``goal_tries``: new-goal draws per arrival before the old goal is kept;
+        ``start_candidates``: start draws per pedestrian and world at a time (see
+        :meth:`PaperScenario.place_pedestrians`)."""
+
+        discomfort: float = 0.25
+        start_noise: float = 1.0
+        goal_tries: int = 100
+        start_candidates: int = 8
+
+        def __post_init__(self) -> None:
+            super().__post_init__()
+            for name in ("goal_tries", "start_candidates"):
+                value = getattr(self, name)
+                if not (isinstance(value, int) and value >= 1):
+                    raise ValueError(f"option {name} must be an integer >= 1, got {value!r}")
+
     noise_goal_gate = 2.0
     clip_noise_to_preferred_speed = True
 
@@ -420,12 +475,12 @@ class PaperScenario(Scenario):
     @property
     def wall_half_extent(self) -> float:
         # the code's circle radius plus its start-noise range (2 m, the full width of the box)
-        return self.ring_radius + 2 * self.start_noise
+        return self.ring_radius + 2 * self.options.start_noise
 
     @property
     def placement_extent(self) -> float:
         # robots within [-h, h]^2 (a unicycle's start on the circle of radius h), the crowd on its ring
-        return max(self.half, self.ring_radius + self.start_noise)
+        return max(self.half, self.ring_radius + self.options.start_noise)
 
     @property
     def _unicycle(self) -> bool:
@@ -440,7 +495,7 @@ class PaperScenario(Scenario):
 
     def pedestrian_candidates(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         angle = _uniform(gen, (n, count), 0.0, 2 * math.pi, self.device)
-        noise = _uniform(gen, (n, count, 2), -self.start_noise, self.start_noise, self.device)
+        noise = _uniform(gen, (n, count, 2), -self.options.start_noise, self.options.start_noise, self.device)
         return _on_circle(angle, self.ring_radius) + noise
 
     def place_pedestrians(
@@ -485,7 +540,7 @@ class PaperScenario(Scenario):
         """
         n, P = radii.shape
         jammed = torch.zeros(n, dtype=torch.bool, device=self.device)
-        K, every_world = self.start_candidates, torch.arange(n, device=self.device)
+        K, every_world = self.options.start_candidates, torch.arange(n, device=self.device)
         robot_points, robot_radii = torch.cat([robot_start, robot_goal], dim=1), robot_radii.repeat(1, 2)
         # the code keeps the crowd c / 2 from a unicycle's start and goal, whatever the radii
         keep_out = self.ring_radius / 2 if self._unicycle else None
@@ -546,7 +601,7 @@ class PaperScenario(Scenario):
         ]
         agent = 0
         while True:
-            agent, unplaced = _settle_first_draws(*arrays, np.float32(self.discomfort), agent)
+            agent, unplaced = _settle_first_draws(*arrays, np.float32(self.options.discomfort), agent)
             if agent == P:
                 return taken[:, 0::2], jammed
             worlds = torch.from_numpy(unplaced).nonzero().squeeze(1)
@@ -572,7 +627,7 @@ class PaperScenario(Scenario):
         """(m, K) bool: candidates (m, K, 2) of ``radius`` (m, K) closer than ``gap`` (default: the
         discomfort distance) to one of the (``counted``, (m, M) bool) points (m, M, 2) of ``radii``
         (m, M); metres."""
-        close = overlaps(candidates, radius, points, radii, self.discomfort if gap is None else gap)
+        close = overlaps(candidates, radius, points, radii, self.options.discomfort if gap is None else gap)
         return (close if counted is None else close & counted[:, None]).any(dim=-1)
 
     def pedestrian_goals(self, gen: torch.Generator, origin: Tensor) -> Tensor:
@@ -599,7 +654,7 @@ class PaperScenario(Scenario):
         same step are checked against each other's old goals, where the code checks a later one
         against an earlier one's new goal.
         """
-        world, index, tries = arrivals.world, arrivals.index, self.goal_tries
+        world, index, tries = arrivals.world, arrivals.index, self.options.goal_tries
         k = world.numel()
         speed = arrivals.preferred_speeds[world, index]
         angle = _uniform(gen, (k, tries), 0.0, 2 * math.pi, self.device)
@@ -643,6 +698,28 @@ SCENARIOS: Registry[type[Scenario]] = Registry(
         "square_swap": SquareSwap,
     },
 )
+
+
+def build_scenario(spec: str, config: ScenarioConfig, device: torch.device) -> Scenario:
+    """The scenario ``spec`` names -- a name of :data:`SCENARIOS`, optionally with its options in
+    brackets, ``"circle_crossing[jitter=0.1]"`` (its :class:`ScenarioOptions`) -- for a world of
+    ``config`` on ``device``. A ValueError names what is wrong."""
+    name, given = split_options(spec, "scenario")
+    cls = SCENARIOS.resolve(name)
+    allowed = [f.name for f in dataclasses.fields(cls.Options)]
+    unknown = sorted(set(given) - set(allowed))
+    if unknown:
+        raise ValueError(f"scenario {name!r} has no option(s) {unknown}; its options: {allowed or 'none'}")
+    try:
+        options = cls.Options(**given)
+    except ValueError as error:
+        raise ValueError(f"scenario {spec!r}: {error}") from None
+    return cls(config, device, options)
+
+
+def scenario_name(spec: str) -> str:
+    """The name of the scenario ``spec``, without its options (``"circle_crossing"``)."""
+    return split_options(spec, "scenario")[0]
 
 
 def overlaps(a: Tensor, a_radius: Tensor, b: Tensor, b_radius: Tensor, gap: float) -> Tensor:

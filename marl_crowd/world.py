@@ -46,7 +46,7 @@ from marl_crowd.policies.observation import (
 )
 from marl_crowd.policies.pedestrians import CrowdState
 from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
-from marl_crowd.scenarios import SCENARIOS, Arrivals
+from marl_crowd.scenarios import Arrivals, build_scenario
 
 #: The largest world seed: torch's generators hold 64 bits (larger seeds overflow, negative ones alias).
 MAX_SEED = 2**64 - 1
@@ -109,7 +109,7 @@ class CrowdWorld:
             num_robot_obstacles=config.observation.num_robot_obstacles,
         )
         self.respawns_robots = bool(config.respawn_robots)  # None (the caller's protocol) is off in the world
-        self.scenario = SCENARIOS[config.scenario](config.scenario_config, self.device)
+        self.scenario = build_scenario(config.scenario, config.scenario_config, self.device)
         self.drivers = build_drivers(config.pedestrians.drivers, config.pedestrians, self.device)
         external = [group.index for group in self.drivers if group.policy is None]
         self.external_index = external[0] if external else torch.zeros(0, dtype=torch.long, device=self.device)

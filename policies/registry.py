@@ -31,6 +31,7 @@ controllers' registry (``marl_crowd.policies.robots``) may use it, and so may ev
 
 from __future__ import annotations
 
+import ast
 import difflib
 import importlib
 import importlib.metadata
@@ -77,6 +78,25 @@ def resolve_import_path(path: str, kind: str = "controller") -> Any:
         return getattr(module, attribute)
     except AttributeError:
         raise ValueError(f"{kind} {path!r}: module {module_name!r} has no attribute {attribute!r}") from None
+
+
+def split_options(spec: str, kind: str) -> tuple[str, dict[str, Any]]:
+    """A name with options in brackets, ``"name[key=value,...]"`` -> ``("name", {key: value})``; the
+    values are Python literals where they parse as one, strings otherwise; the trailing brackets
+    are the options (``"a[x=1]+sf[y=2]"``: ``+sf``'s). ``kind`` names the component in errors."""
+    if not (isinstance(spec, str) and spec.endswith("]") and "[" in spec):
+        return spec, {}
+    base, _, inside = spec[:-1].rpartition("[")
+    options: dict[str, Any] = {}
+    for item in filter(None, (part.strip() for part in inside.split(","))):
+        key, equals, text = item.partition("=")
+        if not equals or not key.strip().isidentifier():
+            raise ValueError(f"{kind} {spec!r}: options in brackets are key=value pairs, got {item!r}")
+        try:
+            options[key.strip()] = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            options[key.strip()] = text.strip()
+    return base, options
 
 
 class Registry(MutableMapping[str, T], Generic[T]):

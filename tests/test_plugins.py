@@ -8,7 +8,8 @@ goal at (5, 0) and one pedestrian standing on that line at the origin; Social Fo
 stand there (their goal is where they are), so the goal-seeking robot runs into them, while the
 plug-in's pedestrians walk away north and the robot arrives. At 1.5 m/s and dt 0.1 s it is within
 the 0.3 m goal radius after 65 steps (10 - 0.15 k < 0.3), 6.5 s; the plug-in's controller drives at
-half the speed, 130 steps (10 - 0.075 k < 0.3), 13.0 s."""
+half the speed, 130 steps (10 - 0.075 k < 0.3), 13.0 s. The scenario's own options (its ``Options``
+dataclass) are set by name, ``lineup[distance=9.5]``."""
 
 import importlib.metadata
 import json
@@ -43,14 +44,19 @@ from marl_crowd.metrics import Metric
 from marl_crowd.pedestrians import PedestrianModel
 from marl_crowd.policies.pedestrians import PedestrianPolicy
 from marl_crowd.policies.robots import GoalSeeking
-from marl_crowd.scenarios import Scenario
+from marl_crowd.scenarios import Scenario, ScenarioOptions
 
 
 class Lineup(Scenario):
-    """The robot from (-5, 0) to (5, 0); every pedestrian stands at the origin, its goal where it is."""
+    """The robot from (-d/2, 0) to (d/2, 0); every pedestrian stands at the origin, its goal where it is."""
+
+    @dataclass(frozen=True)
+    class Options(ScenarioOptions):
+        distance: float = 10.0
 
     def robot_pairs(self, gen, n, count):
-        pair = torch.tensor([-5.0, 0.0, 5.0, 0.0], device=self.device)
+        half = self.options.distance / 2
+        pair = torch.tensor([-half, 0.0, half, 0.0], device=self.device)
         return pair.expand(n, count, 4).clone()
 
     def pedestrian_candidates(self, gen, n, count):
@@ -158,6 +164,13 @@ def test_a_scenario_a_pedestrian_model_a_controller_and_a_metric_from_a_plugin(p
             assert one["failure_rate"] == 100.0 - one["success_rate"]
         assert result["units"]["failure_rate"] == "%"
     assert "failure_rate (%)" in (out / "metrics.csv").read_text().splitlines()[0]
+
+    # the scenario's own option, set by name: 9.5 m, 62 steps (9.5 - 0.15 k < 0.3)
+    out = tmp_path / "shorter"
+    flee = ["--pedestrian-policy", "flee", "--out-dir", str(out)]
+    run(plugin, tmp_path, "evaluate", "goal_seeking", *WORLD, "--scenario", "lineup[distance=9.5]", *flee)
+    (result,) = json.loads((out / "metrics.json").read_text())["results"]
+    assert result["summary"]["traj_time"]["mean"] == pytest.approx(6.2, abs=1e-4)
 
     # the same world with Social Force pedestrians, who stand at their goal on the line: every episode collides
     out = tmp_path / "sfm"
@@ -306,3 +319,29 @@ def test_the_viewer_offers_plugin_names_but_no_import_path(plugin, monkeypatch):
     assert access.pedestrian_policy("flee") == "flee" and access.controller("creep") == "creep"
     with pytest.raises(Refused):
         access.controller("crowd_plugin:Creep")
+
+
+def test_a_scenario_takes_its_options_by_name():
+    import torch
+
+    from marl_crowd.scenarios import CircleCrossing, ScenarioConfig, build_scenario
+
+    config = ScenarioConfig(12.0, 0.3, 0.4, "single_integrator", 8.0)
+    default = build_scenario("circle_crossing", config, torch.device("cpu"))
+    assert isinstance(default, CircleCrossing) and default.options == CircleCrossing.Options(jitter=0.25)
+    exact = build_scenario("circle_crossing[jitter=0]", config, torch.device("cpu"))
+    gen = torch.Generator().manual_seed(0)
+    starts = exact.pedestrian_candidates(gen, 2, 5)
+    torch.testing.assert_close(starts.norm(dim=-1), torch.full((2, 5), 0.4 * 12.0))  # on the circle, no jitter
+    assert exact.placement_extent == 0.4 * 12.0 and default.placement_extent == 0.4 * 12.0 + 0.5
+    with pytest.raises(
+        ValueError, match=r"scenario 'circle_crossing' has no option\(s\) \['jiter'\]; its options: \['jitter'\]"
+    ):
+        build_scenario("circle_crossing[jiter=0]", config, torch.device("cpu"))
+    with pytest.raises(ValueError, match="option jitter must be a finite number >= 0, got -1"):
+        world_config(scenario="circle_crossing[jitter=-1]")
+    with pytest.raises(ValueError, match="has no option"):
+        world_config(scenario="random[jitter=1]")
+    with pytest.raises(ValueError, match="scenario must be one of"):
+        world_config(scenario="circle_crossing[jitter]")
+    assert world_config(scenario="paper[goal_tries=5]").scenario == "paper[goal_tries=5]"

@@ -23,12 +23,11 @@ returns a :class:`~marl_crowd.policies.robots.base.RobotController`.
 
 from __future__ import annotations
 
-import ast
 import inspect
 import os
 from typing import Any, Callable
 
-from marl_crowd.policies.registry import Registry
+from marl_crowd.policies.registry import Registry, split_options
 from marl_crowd.policies.robots.adaptive_cvar import adaptive_cvar_bf
 from marl_crowd.policies.robots.base import ControllerContext, RobotController
 from marl_crowd.policies.robots.filtered import SafetyFiltered, cbf_qp, cvar_bf_qp
@@ -76,21 +75,9 @@ def register_controller(name: str, factory: ControllerFactory, overwrite: bool =
 
 
 def split_spec(name: str) -> tuple[str, dict[str, Any]]:
-    """``"cvar_bf_qp[beta=0.2,obstacles=all]"`` -> ``("cvar_bf_qp", {"beta": 0.2, "obstacles": "all"})``;
-    values are Python literals where they parse as one, strings otherwise."""
-    if not (isinstance(name, str) and name.endswith("]") and "[" in name):
-        return name, {}
-    base, _, inside = name[:-1].rpartition("[")  # the trailing brackets: "a[x=1]+sf[y=2]" is +sf's
-    options: dict[str, Any] = {}
-    for item in filter(None, (part.strip() for part in inside.split(","))):
-        key, equals, text = item.partition("=")
-        if not equals or not key.strip().isidentifier():
-            raise ValueError(f"controller {name!r}: options in brackets are key=value pairs, got {item!r}")
-        try:
-            options[key.strip()] = ast.literal_eval(text.strip())
-        except (ValueError, SyntaxError):
-            options[key.strip()] = text.strip()
-    return base, options
+    """``"cvar_bf_qp[beta=0.2,obstacles=all]"`` -> ``("cvar_bf_qp", {"beta": 0.2, "obstacles": "all"})``
+    (:func:`marl_crowd.policies.registry.split_options`)."""
+    return split_options(name, "controller")
 
 
 def required_obstacles(name: str) -> int | str | None:
