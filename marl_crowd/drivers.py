@@ -3,8 +3,9 @@
 ``pedestrians.policy`` may be
 
 * a name: ``"external"`` (actions come through the env's ``step``), any entry of
-  :data:`~marl_crowd.pedestrians.PEDESTRIAN_POLICIES`, or the path of a learned-pedestrian
-  checkpoint (``*.pt``);
+  :data:`~marl_crowd.pedestrians.PEDESTRIAN_POLICIES` -- optionally with parameters of its config
+  dataclass in brackets, ``"sfm[ki=2.0]"``, over the world's block (``sfm_ki``...) or the
+  model's defaults -- or the path of a learned-pedestrian checkpoint (``*.pt``);
 * a mixture ``{"sfm": 0.5, "orca": 0.5}``: fractions of the crowd (summing to 1), assigned to
   consecutive pedestrians in the order given, rounded so that the counts add up;
 * a sequence of names, one per pedestrian.
@@ -15,6 +16,7 @@ import the config: :func:`build_drivers` reads the few fields it needs (:class:`
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -25,6 +27,7 @@ from torch import Tensor
 
 from marl_crowd.pedestrians import PEDESTRIAN_POLICIES
 from marl_crowd.policies.pedestrians import LearnedPedestrian, ORCAConfig, PedestrianPolicy, SocialForceConfig
+from marl_crowd.policies.registry import split_options
 
 EXTERNAL = "external"
 
@@ -35,12 +38,25 @@ def is_checkpoint(name: str) -> bool:
 
 
 def check_driver_name(name: Any) -> None:
-    """Raise ValueError unless ``name`` is a driver: external, registered or an existing checkpoint."""
+    """Raise ValueError unless ``name`` is a driver: external, registered (its parameters in brackets,
+    if any, fields of its config) or an existing checkpoint."""
     if not isinstance(name, str):
         raise ValueError(f"policy names must be strings, got {name!r}")
     if is_checkpoint(name):
         if not os.path.isfile(name):
             raise ValueError(f"no learned-pedestrian checkpoint at {name!r}")
+        return
+    base, given = split_options(name, "pedestrian policy")
+    if given and base in PEDESTRIAN_POLICIES:
+        model = PEDESTRIAN_POLICIES.resolve(base)
+        allowed = [f.name for f in dataclasses.fields(model.config)]
+        unknown = sorted(set(given) - set(allowed))
+        if unknown:
+            raise ValueError(f"pedestrian policy {base!r} has no parameter(s) {unknown}; its parameters: {allowed}")
+        try:
+            model.config(**given)
+        except (ValueError, TypeError) as error:
+            raise ValueError(f"pedestrian policy {name!r}: {error}") from None
     elif name != EXTERNAL and name not in PEDESTRIAN_POLICIES:
         raise ValueError(
             f"unknown policy {name!r}; use one of {sorted([EXTERNAL, *PEDESTRIAN_POLICIES])} or a "
@@ -109,7 +125,11 @@ def build_drivers(names: tuple[str, ...], parameters: ModelParameters, device: t
         elif is_checkpoint(name):
             policy = LearnedPedestrian.from_checkpoint(name)
         else:
-            model = PEDESTRIAN_POLICIES.resolve(name)
-            policy = model.build(model.parameters(parameters), parameters.react_to_robots)
+            base, given = split_options(name, "pedestrian policy")
+            model = PEDESTRIAN_POLICIES.resolve(base)
+            settings = model.parameters(parameters)
+            if given:  # the name's own parameters, over the world's block or the defaults
+                settings = dataclasses.replace(settings, **given)
+            policy = model.build(settings, parameters.react_to_robots)
         groups.append(DriverGroup(name, policy, index))
     return groups

@@ -345,3 +345,16 @@ def test_a_scenario_takes_its_options_by_name():
     with pytest.raises(ValueError, match="scenario must be one of"):
         world_config(scenario="circle_crossing[jitter]")
     assert world_config(scenario="paper[goal_tries=5]").scenario == "paper[goal_tries=5]"
+
+
+def test_a_pedestrian_model_takes_its_parameters_by_name():
+    import marl_crowd
+
+    # a plug-in model's own config dataclass, and a built-in's parameters over the world's block
+    world = marl_crowd.make_world(2, seed=0, preset="uniform", pedestrian_policy={"sfm[ki=2.5]": 0.5, "sfm": 0.5})
+    first, second = (group.policy for group in world.drivers)
+    assert first.config.ki == 2.5 and second.config.ki == 3.0 and first.config.a == second.config.a == 8.0
+    with pytest.raises(ValueError, match=r"pedestrian policy 'sfm' has no parameter\(s\) \['k'\]; its parameters"):
+        world_config(pedestrian_policy="sfm[k=1]")
+    with pytest.raises(ValueError, match="SocialForceConfig.ki must be > 0"):
+        world_config(pedestrian_policy="sfm[ki=-1]")
