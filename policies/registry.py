@@ -106,8 +106,8 @@ class Registry(MutableMapping[str, T], Generic[T]):
         kind: what an entry is, for messages (``"scenario"``); it picks the entry-point group
             (:data:`ENTRY_POINT_GROUPS`) unless ``group`` is given.
         check: ``check(name, obj)`` raises (ValueError or TypeError, naming the component) unless
-            ``obj`` is a valid entry; it may return a normalised object to store, or None to store
-            ``obj``. Every entry passes it: registered, loaded from a plug-in or imported.
+            ``obj`` is a valid entry. Every entry passes it: registered, loaded from a plug-in or
+            imported.
         name_rule: ``(allowed, description)``: ``allowed(name)`` is True for a name that may be
             registered (always a non-empty string without ``:``), ``description`` says which.
         imports: whether :meth:`resolve` takes an import path ``"package.module:attribute"``.
@@ -126,7 +126,7 @@ class Registry(MutableMapping[str, T], Generic[T]):
     ) -> None:
         self.kind, self.imports = kind, imports
         self.group = group if group is not None else ENTRY_POINT_GROUPS[kind]
-        self._check, self._name_rule = check, name_rule
+        self.check, self._name_rule = check, name_rule
         self._entries: dict[str, T] = {}
         self._plugins: dict[str, importlib.metadata.EntryPoint] | None = None  # read on first use
         for name, obj in (entries or {}).items():
@@ -145,10 +145,9 @@ class Registry(MutableMapping[str, T], Generic[T]):
         self._entries[name] = self._checked(name, obj)
 
     def _checked(self, name: str, obj: Any) -> T:
-        if self._check is None:
-            return obj
-        checked = self._check(name, obj)
-        return obj if checked is None else checked
+        if self.check is not None:
+            self.check(name, obj)
+        return obj
 
     # ------------------------------------------------------------------ looking up
 

@@ -294,7 +294,7 @@ def test_entry_points_are_read_once_loaded_on_first_use_and_lose_to_registered_n
     reads = []
     real = importlib.metadata.entry_points
     monkeypatch.setattr(importlib.metadata, "entry_points", lambda **kw: reads.append(kw) or real(**kw))
-    registry = Registry("scenario", SCENARIOS._check, group="marl_crowd.tests.demo", entries={"paper": PaperScenario})
+    registry = Registry("scenario", SCENARIOS.check, group="marl_crowd.tests.demo", entries={"paper": PaperScenario})
     assert "demo_scenarios" not in sys.modules
     assert registry.names() == ["paper", "wide", "broken", "wrong"]  # read, nothing imported
     assert "demo_scenarios" not in sys.modules
