@@ -134,9 +134,15 @@ def plugin(tmp_path_factory):
     return site
 
 
+def plugin_env(plugin):
+    """The environment of a process that has the plug-in installed (its folder heads ``PYTHONPATH``)."""
+    path = os.pathsep.join(filter(None, [str(plugin), os.environ.get("PYTHONPATH")]))
+    return {**os.environ, "PYTHONPATH": path, "MARL_CROWD_THREADS": "1"}
+
+
 def run(plugin, tmp_path, *args):
     """``python -m marl_crowd *args`` outside the checkout, with the plug-in installed; its stdout."""
-    env = {**os.environ, "PYTHONPATH": str(plugin), "MARL_CROWD_THREADS": "1"}
+    env = plugin_env(plugin)
     done = subprocess.run(
         [sys.executable, "-m", "marl_crowd", *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600
     )
@@ -192,7 +198,7 @@ def test_a_training_method_from_a_plugin(plugin, tmp_path):
         "data = read_policy_file(sys.argv[1])\n"
         "print(sorted(tuple(v.shape) for k, v in data['state_dict'].items() if k.endswith('weight')))\n"
     )
-    env = {**os.environ, "PYTHONPATH": str(plugin)}
+    env = plugin_env(plugin)
     done = subprocess.run(
         [sys.executable, "-c", code, str(run_dir / "policy.pt")], cwd=tmp_path, env=env, capture_output=True, text=True
     )
@@ -201,7 +207,7 @@ def test_a_training_method_from_a_plugin(plugin, tmp_path):
 
 
 def test_an_unknown_plugin_name_lists_the_plugins(plugin, tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(plugin)}
+    env = plugin_env(plugin)
     done = subprocess.run(
         [sys.executable, "-m", "marl_crowd", "evaluate", "goal_seeking", "--scenario", "lineupp"],
         cwd=tmp_path,
