@@ -364,3 +364,17 @@ def test_a_pedestrian_model_takes_its_parameters_by_name():
         world_config(pedestrian_policy="sfm[k=1]")
     with pytest.raises(ValueError, match="SocialForceConfig.ki must be > 0"):
         world_config(pedestrian_policy="sfm[ki=-1]")
+
+
+def test_an_unknown_metric_is_a_command_line_error_before_any_episode(capsys, tmp_path):
+    from marl_crowd.commands import evaluate
+
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main(["goal_seeking", "--metric", "succes_rate", "--out-dir", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    message = capsys.readouterr().err
+    assert "unknown metric 'succes_rate'" in message and "marl_crowd.metrics" in message
+    with pytest.raises(SystemExit):
+        evaluate.main(["goal_seeking", "--metric", "success_rate", "--out-dir", str(tmp_path / "out")])
+    assert "one of the paper's metrics" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
