@@ -175,7 +175,7 @@ def run_protocol(
         bar.update()
     bar.close()
     runs = []
-    for log, stats, world in zip(logs, safety, worlds):
+    for log, stats, world in zip(logs, safety, worlds, strict=True):
         run = summarize(log.records())
         team = team_summary(log.records(), world.num_robots)
         run.update(team_success_rate=team["team_success_rate"], makespan=team["makespan"])
@@ -235,7 +235,7 @@ def evaluate(
         name=controller_name,
         metrics=metrics,
     )
-    runs = [{"seed": seed, **m} for seed, m in zip(seed_list, per_run)]
+    runs = [{"seed": seed, **m} for seed, m in zip(seed_list, per_run, strict=True)]
     requested = {name: episode_metric(name) for name in metrics}
     labels = {"metrics": {name: metric.label or name for name, metric in requested.items()}} if metrics else {}
     return {

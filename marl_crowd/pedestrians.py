@@ -13,8 +13,9 @@ This module is a leaf of the package: the world config validates policy names ag
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from marl_crowd.policies.pedestrians import (
     ORCA,

@@ -24,6 +24,7 @@ HAND_FLAT_FIELDS = {
     "v_max": "robot.v_max",
     "omega_max": "robot.omega_max",
     "lookahead": "robot.lookahead",
+    "acceleration_max": "robot.acceleration_max",
     "goal_tolerance": "robot.goal_tolerance",
     "min_start_goal_distance": "robot.min_start_goal_distance",
     "robot_heading": "robot.heading",
