@@ -4,7 +4,9 @@ A method is a :class:`Method`: the actor's config entries (rsl-rl's ``class_name
 and its keyword arguments, on top of the shared MLP settings), the number of actions the VecEnv
 takes, and whether those actions go through the actor's ``controls`` (a safety layer that maps a
 sampled action to the executed control). A new method is an actor module plus one entry here
-(:func:`register_method`), as rsl-rl resolves its models by ``class_name``.
+(:func:`register_method`), or, outside the package, a :class:`Method` behind an entry point of the
+group ``marl_crowd.methods`` (:mod:`marl_crowd.policies.registry`); rsl-rl resolves the actor by
+its ``class_name``.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from marl_crowd.config import WorldConfig
+from marl_crowd.policies.registry import Registry
 
 if TYPE_CHECKING:
     from marl_crowd.training import TrainConfig
@@ -112,7 +115,8 @@ def _learned_predictor(cfg: TrainConfig, world: WorldConfig) -> dict[str, Any]:
     return {"kind": "learned", "checkpoint": checkpoint}
 
 
-METHODS: dict[str, Method] = {
+# the package's methods; METHODS below is the registry, with the plug-ins'
+_BUILT_IN: dict[str, Method] = {
     "cvar_bf": Method(
         "the proposed actor, PPO's loss through the CVaR-BF-QP",
         _cvar_bf("through_layer"),
@@ -162,12 +166,18 @@ METHODS: dict[str, Method] = {
 }
 
 
-def register_method(name: str, method: Method, overwrite: bool = False) -> None:
-    """Make ``scripts/train.py --method name`` train ``method``."""
-    if not isinstance(name, str) or not name.isidentifier():
-        raise ValueError(f"a method name must be an identifier, got {name!r}")
-    if name in METHODS and not overwrite:
-        raise ValueError(f"method {name!r} is already registered; pass overwrite=True to replace it")
+def _check_method(name: str, method: object) -> None:
     if not isinstance(method, Method):
         raise TypeError(f"method {name!r} must be a marl_crowd.methods.Method, got {type(method).__name__}")
-    METHODS[name] = method
+
+
+#: The training methods by name; installed plug-ins add theirs through the entry-point group
+#: ``marl_crowd.methods`` (each entry point a :class:`Method`; :mod:`marl_crowd.policies.registry`).
+METHODS: Registry[Method] = Registry(
+    "method", _check_method, name_rule=(str.isidentifier, "an identifier"), entries=_BUILT_IN
+)
+
+
+def register_method(name: str, method: Method, overwrite: bool = False) -> None:
+    """Make ``scripts/train.py --method name`` train ``method``."""
+    METHODS.register(name, method, overwrite)
