@@ -35,7 +35,6 @@ from torch import Tensor
 from marl_crowd.config import SWAPPABLE, WorldConfig, world_config
 from marl_crowd.devices import check_device
 from marl_crowd.drivers import build_drivers
-from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge, single_integrator_step, unicycle_step
 from marl_crowd.fast_step import FUSED_MAX_WORLDS, FusedStep, unsupported
 from marl_crowd.metrics import EpisodeRecords
 from marl_crowd.policies.observation import (
@@ -45,8 +44,8 @@ from marl_crowd.policies.observation import (
     robot_observations,
 )
 from marl_crowd.policies.pedestrians import CrowdState
-from marl_crowd.rewards import intrusion_penalty, pedestrian_reward, robot_reward
-from marl_crowd.scenarios import SCENARIOS, Arrivals
+from marl_crowd.rules import RULES, Step
+from marl_crowd.scenarios import SCENARIOS
 
 #: The largest world seed: torch's generators hold 64 bits (larger seeds overflow, negative ones alias).
 MAX_SEED = 2**64 - 1
@@ -187,7 +186,7 @@ class CrowdWorld:
 
         self.positions[worlds] = positions
         self.goals[worlds] = goals
-        self.headings[worlds] = self._initial_headings(positions, goals)
+        self.headings[worlds] = self.initial_headings(positions, goals)
         self.velocities[worlds] = 0.0
         self.preferred_speeds[worlds] = torch.cat([torch.full_like(robot_r, cfg.robot.v_max), speeds], dim=1)
         self.present[worlds] = True
@@ -203,7 +202,7 @@ class CrowdWorld:
                 group.policy.reset(mask)
         return self.observations()
 
-    def _initial_headings(self, starts: Tensor, goals: Tensor) -> Tensor:
+    def initial_headings(self, starts: Tensor, goals: Tensor) -> Tensor:
         """(n, N) rad headings at reset of agents at ``starts`` (n, N, 2) heading for ``goals``: the
         scenario's, the robots' pi/2 where the single integrator reports the code's θ."""
         headings = self.scenario.initial_headings(self.generator, starts, goals, self.num_robots)
@@ -346,97 +345,27 @@ class CrowdWorld:
                 pedestrians (``external_index``, in order; they saturate at each pedestrian's
                 preferred speed), or None when there are none.
 
-        Small batches of supported worlds take the fused step (:mod:`marl_crowd.fast_step`), equal
-        bit for bit; ``config.step_path`` chooses.
+        The step is the rules of :data:`marl_crowd.rules.RULES`, in order: their torch versions here,
+        their numba twins on the fused step (:mod:`marl_crowd.fast_step`), which small batches of
+        supported worlds take, equal bit for bit; ``config.step_path`` chooses.
         """
         if self._fused_path(robot_actions, pedestrian_actions):
             if self._fused is None:
                 self._fused = FusedStep(self)
             return self._fused.step(robot_actions)
-        cfg, R = self.config, self.num_robots
-        robot_actions = self._check_actions("robot_actions", robot_actions, self.num_robots)
-        executed = self._perturbed(self._pedestrian_velocities(pedestrian_actions))
-
-        active = self.present[:, :R].clone()
-        robot_pos, goals = self.positions[:, :R], self.goals[:, :R]
-        previous_distance = (robot_pos - goals).norm(dim=-1)
-        controls = robot_actions * active.unsqueeze(-1)
-        if self.unicycle:
-            new_pos, new_heading, robot_vel, controls = unicycle_step(
-                robot_pos, self.headings[:, :R], controls, cfg.robot.v_max, cfg.robot.omega_max, cfg.dt
-            )
-        else:
-            new_pos, robot_vel = single_integrator_step(robot_pos, controls, cfg.robot.v_max, cfg.dt)
-            if self.code_heading:  # the authors' simulator: θ = 0 after every step (RobotConfig.heading)
-                new_heading = torch.zeros_like(self.headings[:, :R])
-            else:
-                moving = robot_vel.norm(dim=-1) > 1e-6
-                new_heading = torch.where(
-                    moving, torch.atan2(robot_vel[..., 1], robot_vel[..., 0]), self.headings[:, :R]
-                )
-            controls = robot_vel
-        ped_pos = self.positions[:, R:] + cfg.dt * executed
-        ped_distance_before = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1)
-        ped_robot_gap_before = self._external_pedestrian_gaps()[0] if self.external_pedestrians else None
-
-        self.positions = torch.cat([new_pos, ped_pos], dim=1)
-        wall = self.wall_half_extent
-        if wall is not None:
-            self.positions = self.positions.clamp(-wall, wall)  # positions only: velocities stay as executed
-            new_pos = self.positions[:, :R]
-        self.velocities = torch.cat([robot_vel, executed], dim=1)
-        ped_speed = executed.norm(dim=-1)
-        ped_heading = torch.where(
-            ped_speed > 1e-6, torch.atan2(executed[..., 1], executed[..., 0]), self.headings[:, R:]
-        )
-        self.headings = torch.cat([new_heading, ped_heading], dim=1)
-        self.controls = controls
-        self.steps += 1
-        self.robot_steps += 1
-
-        clearance, to_robots, to_pedestrians = self.robot_clearances()
-        ped_gaps = self._external_pedestrian_gaps() if self.external_pedestrians else None  # before robots leave
-        distance = (new_pos - goals).norm(dim=-1)
-        hit_robot, hit_pedestrian = active & (to_robots <= 0), active & (to_pedestrians <= 0)
-        collided = hit_robot | hit_pedestrian
-        reached = active & ~collided & (distance < cfg.robot.goal_radius)
-        rewards = (
-            robot_reward(
-                cfg.reward,
-                reached,
-                collided,
-                previous_distance,
-                distance,
-                clearance,
-                controls,
-                self.unicycle,
-                cfg.dt,
-                cfg.robot.v_max,
-                cfg.robot.omega_max,
-            )
-            + intrusion_penalty(cfg.reward, self.positions, self.velocities, self.radii, self.present, R, cfg.dt)
-        ) * active
-        self.returns += self.discounts * rewards
-        self.discounts = torch.where(active, self.discounts * cfg.discount, self.discounts)
-        self.min_clearance = torch.where(active, torch.minimum(self.min_clearance, clearance), self.min_clearance)
-        timeout = active & ~collided & ~reached & (self.robot_steps >= cfg.max_steps)
-        ended = collided | reached | timeout
-        episodes = self._records(ended, reached, hit_robot, hit_pedestrian, timeout)
-        self.present[:, :R] &= ~ended
-
-        ped_result = self._pedestrian_goals_and_rewards(ped_distance_before, ped_robot_gap_before, ped_gaps)
-        if self.respawns_robots and bool(ended.any()):
-            timeout = timeout | self._respawn_or_end_round(ended)
+        step = Step(self.check_actions("robot_actions", robot_actions, self.num_robots), pedestrian_actions)
+        for rule in RULES:
+            rule.torch(self, step)
         return StepResult(
-            observations=self.observations(),
-            rewards=rewards,
-            terminated=collided | reached,
-            truncated=timeout,
-            world_done=~self.present[:, :R].any(dim=1),
-            episodes=episodes,
-            clearance=clearance,
-            pedestrian_observations=ped_result[0],
-            pedestrian_rewards=ped_result[1],
+            observations=step.observations,
+            rewards=step.rewards,
+            terminated=step.terminated,
+            truncated=step.timeout,
+            world_done=step.world_done,
+            episodes=step.episodes,
+            clearance=step.clearance,
+            pedestrian_observations=step.pedestrian_observations,
+            pedestrian_rewards=step.pedestrian_rewards,
         )
 
     def _fused_path(self, robot_actions: Tensor, pedestrian_actions: Tensor | None) -> bool:
@@ -452,145 +381,15 @@ class CrowdWorld:
             return True  # FusedStep raises, naming why, where it cannot
         return self.num_worlds <= FUSED_MAX_WORLDS and (self._fused is not None or unsupported(self) is None)
 
-    def _pedestrian_velocities(self, pedestrian_actions: Tensor | None) -> Tensor:
-        """(B, P, 2) nominal velocities: each driver group's own, external ones from the actions."""
-        if not self.external_pedestrians and pedestrian_actions is not None:
-            raise ValueError("pedestrian_actions must be None: no pedestrian is driven 'external'")
-        if self.external_pedestrians and pedestrian_actions is None:
-            raise ValueError("pedestrian_actions are required: some pedestrians are driven 'external'")
-        state = self.crowd_state()
-        nominal = torch.zeros_like(state.goals)
-        for group in self.drivers:
-            if group.policy is None:
-                actions = self._check_actions("pedestrian_actions", pedestrian_actions, group.index.numel())
-                speeds = self.preferred_speeds[:, self.num_robots + group.index]
-                nominal[:, group.index] = saturate_speed(shrink_huge(actions), speeds)
-            elif len(self.drivers) == 1:
-                nominal = group.policy(state)
-            else:
-                nominal[:, group.index] = group.policy(state)[:, group.index]
-        return nominal
-
-    def _perturbed(self, nominal: Tensor) -> Tensor:
-        """(B, P, 2) executed pedestrian velocities: the nominal ones (B, P, 2) m/s through the motion
-        noise, gated near the goals and clipped as the rules say."""
-        noise, R = self.config.motion_noise, self.num_robots
-        if not noise.enabled:
-            return nominal
-        executed = perturb_velocities(nominal, noise, self.generator)[0]
-        gate = self.noise_goal_gate
-        if gate is not None:
-            far = (self.positions[:, R:] - self.goals[:, R:]).norm(dim=-1) >= gate * self.radii[:, R:]
-            executed = torch.where(far.unsqueeze(-1), executed, nominal)
-        if self.clip_noise_to_preferred_speed:
-            executed = saturate_speed(executed, self.preferred_speeds[:, R:])
-        return executed
-
-    def _external_pedestrian_gaps(self) -> tuple[Tensor, Tensor]:
+    def external_pedestrian_gaps(self) -> tuple[Tensor, Tensor]:
         """(B, P_ext) metres from each external pedestrian's disc to the nearest present robot's and
         to the nearest other pedestrian's (inf when there is none)."""
         gap, R = self._gaps(slice(self.num_robots, self.num_agents))[:, self.external_index], self.num_robots
         return gap[..., :R].amin(dim=-1), gap[..., R:].amin(dim=-1)
 
-    def _pedestrian_goals_and_rewards(
-        self, distance_before: Tensor, robot_gap_before: Tensor | None, gaps: tuple[Tensor, Tensor] | None
-    ) -> tuple[Tensor | None, Tensor | None]:
-        R, cfg = self.num_robots, self.config
-        ped_pos, ped_goals = self.positions[:, R:], self.goals[:, R:]
-        distance = (ped_pos - ped_goals).norm(dim=-1)
-        arrived = distance < self.pedestrian_goal_tolerance
-        # The check saves sampling goals for no one; free on the CPU, on an accelerator it would be a
-        # host sync besides nonzero's (new goals for no one draw no random numbers: same results)
-        if self.num_pedestrians and (self.device.type != "cpu" or bool(arrived.any())):
-            self._redraw_arrived_goals(arrived)
-        if not self.external_pedestrians:
-            return None, None
-        ext = self.external_index
-        rewards = pedestrian_reward(
-            cfg.reward, distance_before[:, ext], distance[:, ext], arrived[:, ext], robot_gap_before, *gaps
-        )
-        return self.pedestrian_observations()[:, ext], rewards
-
-    def _redraw_arrived_goals(self, arrived: Tensor) -> None:
-        """New goals from the scenario for the pedestrians of ``arrived`` (B, P) bool."""
-        R = self.num_robots
-        world, ped = arrived.nonzero(as_tuple=True)
-        arrivals = Arrivals(
-            world,
-            ped,
-            self.positions[:, R:],
-            self.goals[:, R:],
-            self.radii[:, R:],
-            self.preferred_speeds[:, R:],
-            self.positions[:, :R],
-            self.goals[:, :R],
-            self.radii[:, :R],
-            self.present[:, :R],
-        )
-        self.goals[world, R + ped] = self.scenario.arrival_goals(self.generator, arrivals)
-
-    def _respawn_or_end_round(self, ended: Tensor) -> Tensor:
-        """After the robots of ``ended`` (B, R) bool have ended their episodes (and left
-        ``present``): end the round of every world whose robots have all ended once since its
-        reset (``crowd_reset="round"``) -- its robots leave, so the world is done and resets --
-        and respawn the others' ended robots. Returns the (B, R) bool robots cut off mid-episode."""
-        R = self.num_robots
-        cut = torch.zeros_like(ended)
-        if self.config.crowd_reset == "round":
-            self.ended_in_round |= ended
-            round_over = self.ended_in_round.all(dim=1, keepdim=True)
-            cut = round_over & self.present[:, :R]
-            self.present[:, :R] &= ~round_over
-            ended = ended & ~round_over
-        if bool(ended.any()):
-            self._respawn(ended)
-        return cut
-
-    def _respawn(self, ended: Tensor) -> None:
-        """Start a new episode for each robot of ``ended`` (B, R) bool: a new start and goal from the
-        scenario, clear of the agents present; the robot's counters and records restart."""
-        R = self.num_robots
-        worlds = ended.any(dim=1).nonzero().squeeze(1)
-        respawning = ended[worlds]
-        starts, goals = self.scenario.respawn_robots(
-            self.generator,
-            respawning,
-            self.positions[worlds],
-            self.goals[worlds, :R],
-            self.radii[worlds],
-            self.present[worlds],
-        )
-        headings = self._initial_headings(starts, goals)
-        new = respawning.unsqueeze(-1)
-        self.positions[worlds, :R] = torch.where(new, starts, self.positions[worlds, :R])
-        self.goals[worlds, :R] = torch.where(new, goals, self.goals[worlds, :R])
-        self.headings[worlds, :R] = torch.where(respawning, headings, self.headings[worlds, :R])
-        self.velocities[:, :R] = self.velocities[:, :R].masked_fill(ended.unsqueeze(-1), 0.0)
-        self.controls = self.controls.masked_fill(ended.unsqueeze(-1), 0.0)
-        self.robot_steps.masked_fill_(ended, 0)
-        self.returns.masked_fill_(ended, 0.0)
-        self.discounts.masked_fill_(ended, 1.0)
-        self.present[:, :R] |= ended
-        self.min_clearance = torch.where(ended, self.robot_clearance(), self.min_clearance)
-
-    def _records(
-        self, ended: Tensor, reached: Tensor, hit_robot: Tensor, hit_pedestrian: Tensor, timeout: Tensor
-    ) -> EpisodeRecords:
-        world, robot = ended.nonzero(as_tuple=True)
-        return EpisodeRecords(
-            world=world,
-            robot=robot,
-            success=reached[world, robot],
-            collision=hit_robot[world, robot] | hit_pedestrian[world, robot],
-            timeout=timeout[world, robot],
-            discounted_return=self.returns[world, robot],
-            time=self.robot_steps[world, robot].to(self.returns.dtype) * self.config.dt,
-            min_clearance=self.min_clearance[world, robot],
-            collision_robot=hit_robot[world, robot],
-            collision_pedestrian=hit_pedestrian[world, robot],
-        )
-
-    def _check_actions(self, name: str, actions: Tensor, count: int) -> Tensor:
+    def check_actions(self, name: str, actions: Tensor, count: int) -> Tensor:
+        """``actions`` (B, count, 2) of the agents ``name`` names, on the world's device and dtype; a
+        TypeError or ValueError naming ``name`` for another type, shape, dtype or a NaN / inf entry."""
         expected = (self.num_worlds, count, 2)
         if not isinstance(actions, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor of shape {expected}, got {type(actions).__name__}")

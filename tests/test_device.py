@@ -39,12 +39,12 @@ DEVICES = [
 #: (module, function) of the world step's remaining host syncs.
 WORLD_STEP_SYNCS = {
     # rejecting NaN / inf actions with an error that names the index needs their finiteness on the host
-    ("marl_crowd/world.py", "_check_actions"),
+    ("marl_crowd/world.py", "check_actions"),
     # the episodes that ended: EpisodeRecords has one entry per ended robot, its size is data
-    ("marl_crowd/world.py", "_records"),
+    ("marl_crowd/rules/records.py", "episode_records"),
     # the pedestrians that arrived get new goals: their number is data (on the CPU also a cheap
     # any() that skips the sampling when no one arrived)
-    ("marl_crowd/world.py", "_pedestrian_goals_and_rewards"),
+    ("marl_crowd/rules/pedestrian_goals.py", "torch"),
 }
 _DATA_SIZED = {
     aten.nonzero.default,

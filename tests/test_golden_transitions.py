@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 import torch
 
-import marl_crowd.world as world_module
+import marl_crowd.rules.motion_noise as motion_noise_module
 from marl_crowd import CrowdWorld, world_config
 from marl_crowd.rewards import CODE_DIVISOR, CODE_PROGRESS_WEIGHT
+from marl_crowd.rules.pedestrian_policy import pedestrian_velocities
 
 FIXTURE = Path(__file__).parent / "data" / "golden_transitions.npz"
 DATA = dict(np.load(FIXTURE))
@@ -103,7 +104,7 @@ def test_golden_transition(i, path, monkeypatch):
     np.testing.assert_array_equal(arrived, d["redrawn"], err_msg="pedestrian arrival rule")
 
     # the social force at the pre-step state (the nominal velocities the noise perturbs)
-    nominal = w._pedestrian_velocities(None)[0].numpy()
+    nominal = pedestrian_velocities(w, None)[0].numpy()
     np.testing.assert_allclose(nominal, d["nominal"], rtol=0, atol=VEL_ATOL, err_msg="social-force velocities")
 
     if noise:
@@ -115,7 +116,7 @@ def test_golden_transition(i, path, monkeypatch):
                 torch.zeros(nominal.shape[:-1], dtype=torch.long),
             )
 
-        monkeypatch.setattr(world_module, "perturb_velocities", recorded_noise)
+        monkeypatch.setattr(motion_noise_module, "perturb_velocities", recorded_noise)
 
     result = w.step(torch.tensor(d["action"])[None, None])
     ours, theirs = result.observations[0, 0].numpy(), d["obs"]

@@ -9,8 +9,8 @@ import torch
 import marl_crowd
 from marl_crowd.config import MotionNoiseConfig
 from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge
-from marl_crowd.fast_step import _saturated, _shrunk
 from marl_crowd.policies.pedestrians import CrowdState, SocialForce, SocialForceConfig
+from marl_crowd.rules import numerics
 
 GAMMA = 0.99
 
@@ -240,5 +240,7 @@ def test_saturation_keeps_its_bits_below_the_overflow_and_its_direction_beyond()
     huge = torch.tensor([[1e20, 0.0], [3e38, -3e38], [-3.4e38, 1.0], [2e19, 1.5e19]])
     saturated = saturate_speed(shrink_huge(huge), 1.5)
     torch.testing.assert_close(saturated, 1.5 * (huge.double() / huge.double().norm(dim=-1, keepdim=True)).float())
-    kernel = [_saturated(*_shrunk(np.float32(x), np.float32(y)), np.float32(1.5)) for x, y in huge.tolist()]
+    kernel = [
+        numerics.saturated(*numerics.shrunk(np.float32(x), np.float32(y)), np.float32(1.5)) for x, y in huge.tolist()
+    ]
     assert torch.equal(torch.tensor(kernel, dtype=torch.float32), saturated)

@@ -1,0 +1,154 @@
+"""Rule: the robots' observations of the state after the step
+(:func:`~marl_crowd.policies.observation.robot_observations`: own state, goal, and the K nearest present
+agents within the sensing radius, nearest first, in the world or the robot's frame).
+
+The twin breaks ties between equally near agents toward the lower index (``topk`` gives no order: equal
+values either way), writes +0 in empty slots where torch may write -0 (equal values), and takes the
+robot frame's cos / sin from torch."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numba
+import numpy as np
+import torch
+
+from marl_crowd.rules.numerics import distance, float32s, robot_distances
+from marl_crowd.rules.rule import FusedRule, Rule, Step
+
+if TYPE_CHECKING:
+    from marl_crowd.world import CrowdWorld
+
+
+@numba.njit(cache=True)
+def nearest(positions, present, distances, sensing, w, i, lo, hi, k, index, found):
+    """The up to k nearest present agents of [lo, hi) other than i within ``sensing`` m, nearest first
+    (ties: the lower index), written to ``index`` / ``found`` (their distances); returns how many."""
+    count = 0
+    for j in range(lo, hi):
+        if j == i or not present[w, j]:
+            continue
+        d = distance(positions, distances, w, i, j)
+        if not d <= sensing or (count == k and not d < found[k - 1]):
+            continue
+        slot = min(count, k - 1)  # insertion into the sorted prefix, dropping the farthest when full
+        while slot > 0 and found[slot - 1] > d:
+            found[slot], index[slot] = found[slot - 1], index[slot - 1]
+            slot -= 1
+        found[slot], index[slot] = d, j
+        count = min(count + 1, k)
+    return count
+
+
+@numba.njit(cache=True)
+def _fill_slots(
+    positions,
+    velocities,
+    radii,
+    present,
+    distances,
+    sensing,
+    w,
+    i,
+    lo,
+    hi,
+    k,
+    first_slot,
+    frame,
+    c,
+    s,
+    index,
+    found,
+    out,
+):
+    """Obstacle slots first_slot.. of robot i: its k nearest agents of [lo, hi), as robot_observations writes them."""
+    px, py = positions[w, i, 0], positions[w, i, 1]
+    count = nearest(positions, present, distances, sensing, w, i, lo, hi, k, index, found)
+    for slot in range(count):
+        j = index[slot]
+        ox, oy = positions[w, j, 0], positions[w, j, 1]
+        ovx, ovy = velocities[w, j, 0], velocities[w, j, 1]
+        if frame:
+            ox, oy = ox - px, oy - py
+            ox, oy = c * ox - s * oy, s * ox + c * oy
+            ovx, ovy = c * ovx - s * ovy, s * ovx + c * ovy
+        base = 8 + 6 * (first_slot + slot)
+        out[base], out[base + 1], out[base + 2], out[base + 3] = ox, oy, ovx, ovy
+        out[base + 4], out[base + 5] = radii[w, j], 1.0
+
+
+@numba.njit(cache=True)
+def observations_kernel(
+    positions, velocities, headings, goals, radii, present, distances, cos, sin, sensing, frame, K, K_robots, out
+):
+    """Robot observations into ``out`` (B, R, 8 + 6 K) zeros: K obstacle slots, the last ``K_robots``
+    of them kept for robots (0: one ranking of everyone); ``cos``, ``sin`` (B, R) of minus the robots'
+    headings (robot frame only)."""
+    B, R = out.shape[0], out.shape[1]
+    N = headings.shape[1]
+    index, found = np.zeros(K, dtype=np.int64), np.zeros(K, dtype=np.float32)
+    for w in range(B):
+        for i in range(R):
+            o = out[w, i]
+            px, py = positions[w, i, 0], positions[w, i, 1]
+            gx, gy, vx, vy = goals[w, i, 0], goals[w, i, 1], velocities[w, i, 0], velocities[w, i, 1]
+            c, s = cos[w, i], sin[w, i]
+            if frame:
+                gx, gy = gx - px, gy - py
+                gx, gy = c * gx - s * gy, s * gx + c * gy
+                vx, vy = c * vx - s * vy, s * vx + c * vy
+                o[6] = 0.0
+            else:
+                o[0], o[1], o[6] = px, py, headings[w, i]
+            o[2], o[3], o[4], o[5], o[7] = gx, gy, vx, vy, radii[w, i]
+            args = (positions, velocities, radii, present, distances, sensing, w, i)
+            if K_robots == 0:
+                _fill_slots(*args, 0, N, K, 0, frame, c, s, index, found, o)
+            else:  # pedestrians first, then the slots kept for robots
+                _fill_slots(*args, R, N, K - K_robots, 0, frame, c, s, index, found, o)
+                _fill_slots(*args, 0, R, K_robots, K - K_robots, frame, c, s, index, found, o)
+
+
+class Observations(Rule):
+    """The robots' observations of the state after the step."""
+
+    name = "observations"
+
+    def torch(self, world: CrowdWorld, step: Step) -> None:
+        step.observations = world.observations()
+
+    def fused(self, world: CrowdWorld) -> FusedRule:
+        """Writes ``step.observations``."""
+        obs, B, R = world.config.observation, world.num_worlds, world.num_robots
+        sensing, frame = float32s(obs.sensing_radius)[0], obs.frame == "robot"
+        K, K_robots, size = obs.num_obstacles, obs.num_robot_obstacles, world.layout.size
+        unit = np.zeros((B, R), dtype=np.float32)  # read-only placeholder of cos / sin
+
+        def run(world: CrowdWorld, step: Step) -> None:
+            view, cos, sin = step.arrays.view, unit, unit
+            if frame:
+                theta = world.headings[:, :R]
+                cos, sin = torch.cos(-theta).numpy(), torch.sin(-theta).numpy()
+            step.observations = np.zeros((B, R, size), dtype=np.float32)
+            observations_kernel(
+                view("positions"),
+                view("velocities"),
+                view("headings"),
+                view("goals"),
+                view("radii"),
+                view("present"),
+                robot_distances(world.positions, R),
+                cos,
+                sin,
+                sensing,
+                frame,
+                K,
+                K_robots,
+                step.observations,
+            )
+
+        return run
+
+
+OBSERVATIONS = Observations()

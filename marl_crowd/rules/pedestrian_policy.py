@@ -1,0 +1,115 @@
+"""Rule: the pedestrians' nominal velocities, from their models (the drivers) or the caller's actions.
+
+The fused twin calls the model's own numba kernel (the batched path's compiled formula) on views of the
+world's state; it covers one scripted sfm or orca model for the whole crowd (:func:`fused_support`).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+from marl_crowd.dynamics import saturate_speed, shrink_huge
+from marl_crowd.policies.pedestrians import ORCA, SocialForce
+from marl_crowd.policies.pedestrians import orca as orca_module
+from marl_crowd.policies.pedestrians import sfm as sfm_module
+from marl_crowd.policies.pedestrians.backends import use_torch
+from marl_crowd.rules.numerics import F32
+from marl_crowd.rules.rule import FusedRule, Rule, Step
+
+if TYPE_CHECKING:
+    from marl_crowd.world import CrowdWorld
+
+# The batched path's SFM kernel is parallel; its serial twin (same source, same float semantics) saves
+# the thread-pool launch on small batches.
+_social_force_serial = numba.njit(cache=True)(sfm_module._social_force_kernel.py_func)
+
+
+def pedestrian_velocities(world: CrowdWorld, pedestrian_actions: Tensor | None) -> Tensor:
+    """(B, P, 2) m/s nominal velocities: each driver group's own, the external ones from
+    ``pedestrian_actions`` (B, P_ext, 2), saturated at each pedestrian's preferred speed."""
+    if not world.external_pedestrians and pedestrian_actions is not None:
+        raise ValueError("pedestrian_actions must be None: no pedestrian is driven 'external'")
+    if world.external_pedestrians and pedestrian_actions is None:
+        raise ValueError("pedestrian_actions are required: some pedestrians are driven 'external'")
+    state = world.crowd_state()
+    nominal = torch.zeros_like(state.goals)
+    for group in world.drivers:
+        if group.policy is None:
+            actions = world.check_actions("pedestrian_actions", pedestrian_actions, group.index.numel())
+            speeds = world.preferred_speeds[:, world.num_robots + group.index]
+            nominal[:, group.index] = saturate_speed(shrink_huge(actions), speeds)
+        elif len(world.drivers) == 1:
+            nominal = group.policy(state)
+        else:
+            nominal[:, group.index] = group.policy(state)[:, group.index]
+    return nominal
+
+
+def fused_support(world: CrowdWorld) -> str | None:
+    """Why the fused twin cannot drive ``world``'s pedestrians (None when it can)."""
+    if world.external_pedestrians:
+        return "external pedestrians step on the batched path"
+    if len(world.drivers) != 1 or type(world.drivers[0].policy) not in (SocialForce, ORCA):
+        return "the fused step drives one scripted model (sfm or orca) for the whole crowd"
+    if use_torch(world.drivers[0].policy.config.backend, world.device):
+        return "the pedestrian model is configured for its torch backend"
+    return None
+
+
+class PedestrianPolicy(Rule):
+    """The pedestrians' nominal velocities from their drivers."""
+
+    name = "pedestrian_policy"
+
+    def torch(self, world: CrowdWorld, step: Step) -> None:
+        step.ped_velocities = pedestrian_velocities(world, step.pedestrian_actions)
+        if world.external_pedestrians:  # where they stand before the move, for their rewards
+            R = world.num_robots
+            step.ped_distance_before = (world.positions[:, R:] - world.goals[:, R:]).norm(dim=-1)
+            step.ped_robot_gap_before = world.external_pedestrian_gaps()[0]
+
+    def fused(self, world: CrowdWorld) -> FusedRule:
+        """Writes ``step.ped_velocities`` (B, P, 2) from the model's kernel, called as the model calls it."""
+        policy, R, B, dt = world.drivers[0].policy, world.num_robots, world.num_worlds, world.config.dt
+        first = policy.first_partner(world.crowd_state())
+        radii = np.ascontiguousarray(world.radii.numpy()).copy()  # constant: the world never changes its radii
+        if isinstance(policy, SocialForce):
+            c = policy.config
+            parallel = B >= sfm_module.PARALLEL_MIN_WORLDS
+
+            def kernel(positions, velocities, present, goals, speeds, out):
+                _social_force_serial(
+                    positions, velocities, radii, present, goals, speeds, R, first, c.ki, c.a, c.b, dt, out
+                )
+
+        else:
+            inflated = orca_module.inflated_radii(radii, policy.config.safety_space)
+            _, first, neighbor_dist, max_neighbors, horizon, share, dt = policy._arguments(world.crowd_state())
+            arguments = (R, first, F32(neighbor_dist), max_neighbors, F32(horizon), F32(share), F32(dt))
+            parallel = False
+            orca = orca_module.orca_kernel if B >= orca_module.PARALLEL_MIN_WORLDS else orca_module.orca_kernel_serial
+
+            def kernel(positions, velocities, present, goals, speeds, out):
+                orca(positions, velocities, inflated, present, goals, speeds, *arguments, out)
+
+        def run(world: CrowdWorld, step: Step) -> None:
+            view = step.arrays.view
+            goals = np.ascontiguousarray(view("goals")[:, R:])
+            if goals.shape[1] == 0:
+                step.ped_velocities = goals * 0
+            elif parallel:  # the model's own call: it sizes numba's thread pool
+                step.ped_velocities = world.drivers[0].policy._numba(world.crowd_state()).numpy()
+            else:
+                speeds = np.ascontiguousarray(view("preferred_speeds")[:, R:])
+                step.ped_velocities = np.empty(goals.shape, dtype=np.float32)
+                kernel(view("positions"), view("velocities"), view("present"), goals, speeds, step.ped_velocities)
+
+        return run
+
+
+PEDESTRIAN_POLICY = PedestrianPolicy()

@@ -1,0 +1,72 @@
+"""Rule: the :class:`~marl_crowd.metrics.EpisodeRecords` of the robot episodes that ended in the step.
+
+Torch on both paths (its size is data); the fused path calls it only in the steps where an episode ended.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+from marl_crowd.metrics import EpisodeRecords
+from marl_crowd.rules.rule import FusedRule, Rule, Step, as_tensor
+
+if TYPE_CHECKING:
+    from marl_crowd.world import CrowdWorld
+
+
+def episode_records(
+    world: CrowdWorld, ended: Tensor, reached: Tensor, hit_robot: Tensor, hit_pedestrian: Tensor, timeout: Tensor
+) -> EpisodeRecords:
+    """The records of the robots of ``ended`` (B, R) bool, from the step's outcomes (B, R) bool and the
+    world's episode totals (read before the ended robots respawn)."""
+    world_index, robot = ended.nonzero(as_tuple=True)
+    return EpisodeRecords(
+        world=world_index,
+        robot=robot,
+        success=reached[world_index, robot],
+        collision=hit_robot[world_index, robot] | hit_pedestrian[world_index, robot],
+        timeout=timeout[world_index, robot],
+        discounted_return=world.returns[world_index, robot],
+        time=world.robot_steps[world_index, robot].to(world.returns.dtype) * world.config.dt,
+        min_clearance=world.min_clearance[world_index, robot],
+        collision_robot=hit_robot[world_index, robot],
+        collision_pedestrian=hit_pedestrian[world_index, robot],
+    )
+
+
+class Records(Rule):
+    """The records of the episodes that ended."""
+
+    name = "records"
+
+    def torch(self, world: CrowdWorld, step: Step) -> None:
+        step.episodes = episode_records(
+            world, step.ended, step.reached, step.hit_robot, step.hit_pedestrian, step.timeout
+        )
+
+    def fused(self, world: CrowdWorld) -> FusedRule:
+        """Writes ``step.episodes``: the torch version's where an episode ended, else empty records."""
+        nobody = torch.zeros(world.num_worlds, world.num_robots, dtype=torch.bool)
+        # empty tensors (nothing to share by mistake), of the fields' dtypes
+        none = episode_records(world, nobody, nobody, nobody, nobody, nobody)
+        none = EpisodeRecords(**{name: value.clone() for name, value in vars(none).items()})
+
+        def run(world: CrowdWorld, step: Step) -> None:
+            if not step.ended_count:
+                step.episodes = none
+                return
+            step.episodes = episode_records(
+                world,
+                *(
+                    as_tensor(getattr(step, name))
+                    for name in ("ended", "reached", "hit_robot", "hit_pedestrian", "timeout")
+                ),
+            )
+
+        return run
+
+
+RECORDS = Records()
