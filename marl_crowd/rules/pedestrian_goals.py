@@ -42,17 +42,17 @@ def redraw_arrived_goals(world: CrowdWorld, arrived: Tensor) -> None:
 
 
 @numba.njit(cache=True)
-def arrivals_kernel(positions, goals, tolerance, arrived):
-    """``arrived`` (B, P) bool: pedestrians within ``tolerance`` (B, P) m of their goals. Returns how many."""
+def arrivals_kernel(positions, goals, tolerance, distance, arrived):
+    """``distance`` (B, P) m of the pedestrians to their goals, ``arrived`` (B, P) bool: within
+    ``tolerance`` (B, P) m. Returns how many arrived."""
     B, P = arrived.shape
     R = positions.shape[1] - P
     count = 0
     for w in range(B):
         for p in range(P):
             i = R + p
-            arrived[w, p] = (
-                norm(positions[w, i, 0] - goals[w, i, 0], positions[w, i, 1] - goals[w, i, 1]) < tolerance[w, p]
-            )
+            distance[w, p] = norm(positions[w, i, 0] - goals[w, i, 0], positions[w, i, 1] - goals[w, i, 1])
+            arrived[w, p] = distance[w, p] < tolerance[w, p]
             count += arrived[w, p]
     return count
 
@@ -72,15 +72,16 @@ class PedestrianGoals(Rule):
             redraw_arrived_goals(world, step.arrived)
 
     def fused(self, world: CrowdWorld) -> FusedRule | None:
-        """Writes ``step.arrived``; redraws the arrived pedestrians' goals."""
+        """Writes ``step.ped_distance``, ``step.arrived``; redraws the arrived pedestrians' goals."""
         if not world.num_pedestrians:
             return None
         tolerance = np.ascontiguousarray(world.pedestrian_goal_tolerance.numpy()).copy()
 
         def run(world: CrowdWorld, step: Step) -> None:
             view = step.arrays.view
+            step.ped_distance = np.empty(tolerance.shape, dtype=np.float32)
             step.arrived = np.empty(tolerance.shape, dtype=np.bool_)
-            if arrivals_kernel(view("positions"), view("goals"), tolerance, step.arrived):
+            if arrivals_kernel(view("positions"), view("goals"), tolerance, step.ped_distance, step.arrived):
                 redraw_arrived_goals(world, torch.from_numpy(step.arrived))
 
         return run

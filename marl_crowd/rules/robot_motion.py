@@ -101,8 +101,8 @@ class RobotMotion(Rule):
         step.robot_velocities = step.controls = velocity
 
     def fused(self, world: CrowdWorld) -> FusedRule:
-        """Writes the robots' rows of ``step.positions``, ``velocities``, ``headings``, and ``step.controls``,
-        ``step.previous_distance``."""
+        """Writes ``step.active``, the robots' rows of ``step.positions``, ``velocities``, ``headings``, and
+        ``step.controls``, ``step.previous_distance``."""
         robot, R = world.config.robot, world.num_robots
         constants = float32s(world.config.dt, robot.v_max, robot.omega_max, math.pi, 2 * math.pi)
         unicycle, code_heading = world.unicycle, world.code_heading
@@ -110,6 +110,7 @@ class RobotMotion(Rule):
 
         def run(world: CrowdWorld, step: Step) -> None:
             view, cos, sin = step.arrays.view, unit, unit
+            step.active = view("present")[:, :R].copy()
             if unicycle:
                 heading = world.headings[:, :R]
                 cos, sin = torch.cos(heading).numpy(), torch.sin(heading).numpy()
