@@ -2,9 +2,11 @@
 (:func:`~marl_crowd.policies.observation.robot_observations`: own state, goal, and the K nearest present
 agents within the sensing radius, nearest first, in the world or the robot's frame).
 
-The twin breaks ties between equally near agents toward the lower index (``topk`` gives no order: equal
-values either way), writes +0 in empty slots where torch may write -0 (equal values), and takes the
-robot frame's cos / sin from torch."""
+The twin ranks equally near agents by index, the lower first; torch's ``topk`` gives exact ties no
+set order, so on an exact tie the two may fill the tied slots with other agents at the same distance
+(``tests/test_rules.py`` checks what they share; continuous states do not tie). The twin writes +0 in
+empty slots where torch may write -0 (equal values), and takes the robot frame's cos / sin from torch.
+"""
 
 from __future__ import annotations
 

@@ -39,12 +39,15 @@ class Step:
       robots and pedestrians into ``positions``, ``velocities`` (B, N, 2), ``headings`` (B, N) instead.
     * ``clearance``, ``hit_robot``, ``hit_pedestrian``, ``collided`` (B, R) (collisions);
       ``distance`` (B, R) m, ``reached`` (B, R) (goals); ``rewards`` (B, R) (rewards);
-      ``timeout``, ``ended``, ``terminated`` (B, R), ``world_done`` (B,), ``ended_count`` (terminations);
+      ``timeout``, ``ended``, ``terminated`` (B, R), ``world_done`` (B,), ``ended_count`` (terminations;
+      the count on the fused path only);
       ``episodes`` (records); ``arrived`` (B, P), ``ped_distance`` (B, P) m (pedestrian_goals);
       ``observations`` (B, R, D) (observations).
     * external pedestrians only: ``ped_distance_before``, ``ped_robot_gap_before``, ``ped_gaps``,
       ``pedestrian_observations``, ``pedestrian_rewards``.
-    * ``arrays``: on the fused path, the stepper that gives numpy views of the world's tensors.
+    * fused path only: ``arrays``, the stepper that gives numpy views of the world's tensors
+      (``arrays.view(name)``) and gives the world new ones (``arrays.publish(name, array)``);
+      ``distances`` (B, R, N) or (B, R, 0) (collisions, :func:`~marl_crowd.rules.numerics.robot_distances`).
     """
 
     def __init__(self, robot_actions: Any, pedestrian_actions: Any = None) -> None:
