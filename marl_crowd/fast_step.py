@@ -34,6 +34,7 @@ unsupported world is an error), ``"batched"`` never.
 from __future__ import annotations
 
 import copy
+from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
 import numba
@@ -55,6 +56,23 @@ if TYPE_CHECKING:
 #: worlds on one thread while the batched path's pedestrian kernels go parallel from 16 (orca) / 64 (sfm)
 #: worlds, so the switch stays at 64, below which the fused path won at every measured size.
 FUSED_MAX_WORLDS = 64
+
+#: The world's state tensors the rules' twins read and write through numpy views.
+STATE = (
+    "positions",
+    "velocities",
+    "headings",
+    "goals",
+    "preferred_speeds",
+    "radii",
+    "present",
+    "steps",
+    "robot_steps",
+    "controls",
+    "returns",
+    "discounts",
+    "min_clearance",
+)
 
 
 def unsupported(world: CrowdWorld) -> str | None:
@@ -84,7 +102,7 @@ class FusedStep:
 
         self.world = world
         self.rules = [run for run in (rule.fused(world) for rule in RULES) if run is not None]
-        self.views: dict[str, tuple[Tensor, np.ndarray]] = {}
+        self.state, self.tensors = SimpleNamespace(), {}
         self.result_type = StepResult
         self.action_shape = torch.Size((world.num_worlds, world.num_robots, 2))
 
@@ -96,30 +114,33 @@ class FusedStep:
         memo[id(self)] = clone
         clone.world = copy.deepcopy(self.world, memo)
         clone.rules, clone.result_type, clone.action_shape = self.rules, self.result_type, self.action_shape
-        clone.views = {}
+        clone.state, clone.tensors = SimpleNamespace(), {}
         return clone
 
-    def view(self, name: str) -> np.ndarray:
-        """The numpy view of the world's tensor ``name``, made once per tensor object (``.numpy()`` costs
-        a microsecond; the world swaps its state tensors each step)."""
-        tensor = getattr(self.world, name)
-        cached = self.views.get(name)
-        if cached is None or cached[0] is not tensor:
-            cached = self.views[name] = (tensor, tensor.numpy())
-        return cached[1]
+    def refresh(self) -> SimpleNamespace:
+        """``state``: numpy views of the world's state tensors, made anew for the tensors the world
+        replaced (``.numpy()`` costs a microsecond; the world swaps some of its tensors each step)."""
+        world, tensors, state = vars(self.world), self.tensors, self.state
+        for name in STATE:
+            tensor = world[name]
+            if tensors.get(name) is not tensor:
+                tensors[name] = tensor
+                setattr(state, name, tensor.numpy())
+        return state
 
     def publish(self, name: str, array: np.ndarray) -> None:
         """Give the world a new state tensor ``name`` sharing ``array``."""
         tensor = torch.from_numpy(array)
         setattr(self.world, name, tensor)
-        self.views[name] = (tensor, array)
+        self.tensors[name] = tensor
+        setattr(self.state, name, array)
 
     def step(self, robot_actions: Tensor) -> StepResult:
         """The batched step's result and state changes, for ``robot_actions`` (B, R, 2)."""
         world = self.world
         B, N, R = world.num_worlds, world.num_agents, world.num_robots
         step = Step(self._actions(robot_actions))
-        step.arrays = self
+        step.arrays, step.state = self, self.refresh()
         # the new state, written by the motion rules (robots' rows, pedestrians' rows), in one block
         block = np.empty(B * (5 * N + 3 * R), dtype=np.float32)
         step.positions = block[: 2 * B * N].reshape(B, N, 2)

@@ -119,7 +119,7 @@ def fused_step_of(world: marl_crowd.CrowdWorld, step: Step, driver: FusedStep) -
     for name, value in vars(step).items():
         if name != "robot_actions":
             setattr(fused, name, as_array(value))
-    fused.arrays = driver
+    fused.arrays, fused.state = driver, driver.refresh()
     B, N, R = world.num_worlds, world.num_agents, world.num_robots
     fused.positions = np.zeros((B, N, 2), np.float32)
     fused.velocities = np.zeros((B, N, 2), np.float32)
@@ -253,6 +253,7 @@ def test_observation_ties_keep_the_lower_index_and_the_same_distances(config):
     twin = copy.deepcopy(world)
     step = Step(EDGE_ACTIONS.numpy())
     step.arrays = FusedStep(twin)
+    step.state = step.arrays.refresh()
     OBSERVATIONS.fused(twin)(twin, step)
     ours, theirs = world.observations()[0, 0], torch.from_numpy(step.observations[0, 0])
     assert torch.equal(ours[:8], theirs[:8])

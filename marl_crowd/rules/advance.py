@@ -29,12 +29,12 @@ class Advance(Rule):
 
     def fused(self, world: CrowdWorld) -> FusedRule:
         def run(world: CrowdWorld, step: Step) -> None:
-            publish, view = step.arrays.publish, step.arrays.view
+            publish, state = step.arrays.publish, step.state
             publish("positions", step.positions)
             publish("velocities", step.velocities)
             publish("headings", step.headings)
             publish("controls", step.controls)
-            steps, robot_steps = view("steps"), view("robot_steps")
+            steps, robot_steps = state.steps, state.robot_steps
             steps += 1
             robot_steps += 1
 

@@ -56,15 +56,15 @@ class Collisions(Rule):
         B, R = world.num_worlds, world.num_robots
 
         def run(world: CrowdWorld, step: Step) -> None:
-            view = step.arrays.view
+            state = step.state
             step.distances = robot_distances(world.positions, R)
             step.clearance = np.empty((B, R), dtype=np.float32)
             hits = np.empty((2, B, R), dtype=np.bool_)
             step.hit_robot, step.hit_pedestrian = hits[0], hits[1]
             collisions_kernel(
-                view("positions"),
-                view("radii"),
-                view("present"),
+                state.positions,
+                state.radii,
+                state.present,
                 step.distances,
                 step.clearance,
                 step.hit_robot,

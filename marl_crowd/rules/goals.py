@@ -40,12 +40,12 @@ class Goals(Rule):
         B, R, goal_radius = world.num_worlds, world.num_robots, float32s(world.config.robot.goal_radius)[0]
 
         def run(world: CrowdWorld, step: Step) -> None:
-            view = step.arrays.view
+            state = step.state
             step.distance, step.reached = np.empty((B, R), dtype=np.float32), np.empty((B, R), dtype=np.bool_)
             goals_kernel(
-                view("positions"),
-                view("goals"),
-                view("present"),
+                state.positions,
+                state.goals,
+                state.present,
                 step.collided,
                 goal_radius,
                 step.distance,

@@ -98,7 +98,7 @@ class MotionNoise(Rule):
         def run(world: CrowdWorld, step: Step) -> None:
             draw = torch.rand((B, P), generator=world.generator).numpy()
             gaussian = torch.randn((B, P, 2), generator=world.generator).numpy()
-            view, nominal = step.arrays.view, step.ped_velocities
+            state, nominal = step.state, step.ped_velocities
             step.ped_velocities = np.empty_like(nominal)
             perturbed_kernel(
                 nominal,
@@ -108,10 +108,10 @@ class MotionNoise(Rule):
                 mode_cos,
                 mode_sin,
                 mode_stds,
-                view("positions"),
-                view("goals"),
-                view("radii"),
-                view("preferred_speeds"),
+                state.positions,
+                state.goals,
+                state.radii,
+                state.preferred_speeds,
                 gate,
                 clip,
                 step.ped_velocities,

@@ -128,18 +128,18 @@ class Observations(Rule):
         unit = np.zeros((B, R), dtype=np.float32)  # read-only placeholder of cos / sin
 
         def run(world: CrowdWorld, step: Step) -> None:
-            view, cos, sin = step.arrays.view, unit, unit
+            state, cos, sin = step.state, unit, unit
             if frame:
                 theta = world.headings[:, :R]
                 cos, sin = torch.cos(-theta).numpy(), torch.sin(-theta).numpy()
             step.observations = np.zeros((B, R, size), dtype=np.float32)
             observations_kernel(
-                view("positions"),
-                view("velocities"),
-                view("headings"),
-                view("goals"),
-                view("radii"),
-                view("present"),
+                state.positions,
+                state.velocities,
+                state.headings,
+                state.goals,
+                state.radii,
+                state.present,
                 robot_distances(world.positions, R),
                 cos,
                 sin,

@@ -78,10 +78,10 @@ class PedestrianGoals(Rule):
         tolerance = np.ascontiguousarray(world.pedestrian_goal_tolerance.numpy()).copy()
 
         def run(world: CrowdWorld, step: Step) -> None:
-            view = step.arrays.view
+            state = step.state
             step.ped_distance = np.empty(tolerance.shape, dtype=np.float32)
             step.arrived = np.empty(tolerance.shape, dtype=np.bool_)
-            if arrivals_kernel(view("positions"), view("goals"), tolerance, step.ped_distance, step.arrived):
+            if arrivals_kernel(state.positions, state.goals, tolerance, step.ped_distance, step.arrived):
                 redraw_arrived_goals(world, torch.from_numpy(step.arrived))
 
         return run

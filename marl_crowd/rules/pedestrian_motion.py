@@ -48,10 +48,10 @@ class PedestrianMotion(Rule):
         dt, R = float32s(world.config.dt)[0], world.num_robots
 
         def run(world: CrowdWorld, step: Step) -> None:
-            view = step.arrays.view
+            state = step.state
             step.velocities[:, R:] = step.ped_velocities
             pedestrian_motion_kernel(
-                view("positions"), view("headings"), step.ped_velocities, dt, step.positions, step.headings
+                state.positions, state.headings, step.ped_velocities, dt, step.positions, step.headings
             )
 
         return run

@@ -98,16 +98,16 @@ class PedestrianPolicy(Rule):
                 orca(positions, velocities, inflated, present, goals, speeds, *arguments, out)
 
         def run(world: CrowdWorld, step: Step) -> None:
-            view = step.arrays.view
-            goals = np.ascontiguousarray(view("goals")[:, R:])
+            state = step.state
+            goals = np.ascontiguousarray(state.goals[:, R:])
             if goals.shape[1] == 0:
                 step.ped_velocities = goals * 0
             elif parallel:  # the model's own call: it sizes numba's thread pool
                 step.ped_velocities = world.drivers[0].policy._numba(world.crowd_state()).numpy()
             else:
-                speeds = np.ascontiguousarray(view("preferred_speeds")[:, R:])
+                speeds = np.ascontiguousarray(state.preferred_speeds[:, R:])
                 step.ped_velocities = np.empty(goals.shape, dtype=np.float32)
-                kernel(view("positions"), view("velocities"), view("present"), goals, speeds, step.ped_velocities)
+                kernel(state.positions, state.velocities, state.present, goals, speeds, step.ped_velocities)
 
         return run
 

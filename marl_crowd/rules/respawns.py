@@ -81,6 +81,7 @@ class Respawns(Rule):
         def run(world: CrowdWorld, step: Step) -> None:
             if step.ended_count:
                 step.timeout = as_tensor(step.timeout) | respawn_or_end_round(world, as_tensor(step.ended))
+                step.arrays.refresh()  # the respawn replaced some of the world's tensors
                 step.world_done = ~world.present[:, : world.num_robots].any(dim=1)
 
         return run

@@ -195,15 +195,15 @@ class Rewards(Rule):
         unicycle, horizon = world.unicycle, reward.future_intrusion_steps
 
         def run(world: CrowdWorld, step: Step) -> None:
-            view, publish = step.arrays.view, step.arrays.publish
+            state, publish = step.state, step.arrays.publish
             floats = np.empty((3, B, R), dtype=np.float32)
             step.rewards = floats[0]
             rewards_kernel(
-                view("positions"),
-                view("velocities"),
-                view("radii"),
-                view("present"),
-                view("controls"),
+                state.positions,
+                state.velocities,
+                state.radii,
+                state.present,
+                state.controls,
                 step.previous_distance,
                 step.distance,
                 step.clearance,
@@ -214,9 +214,9 @@ class Rewards(Rule):
                 discomfort,
                 unicycle,
                 horizon,
-                view("returns"),
-                view("discounts"),
-                view("min_clearance"),
+                state.returns,
+                state.discounts,
+                state.min_clearance,
                 floats[0],
                 floats[1],
                 floats[2],

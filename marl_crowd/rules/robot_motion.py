@@ -109,16 +109,16 @@ class RobotMotion(Rule):
         unit = np.zeros((world.num_worlds, R), dtype=np.float32)  # read-only placeholder of cos / sin
 
         def run(world: CrowdWorld, step: Step) -> None:
-            view, cos, sin = step.arrays.view, unit, unit
-            step.active = view("present")[:, :R].copy()
+            state, cos, sin = step.state, unit, unit
+            step.active = state.present[:, :R].copy()
             if unicycle:
                 heading = world.headings[:, :R]
                 cos, sin = torch.cos(heading).numpy(), torch.sin(heading).numpy()
             robot_motion_kernel(
-                view("positions"),
-                view("headings"),
-                view("goals"),
-                view("present"),
+                state.positions,
+                state.headings,
+                state.goals,
+                state.present,
                 step.robot_actions,
                 cos,
                 sin,

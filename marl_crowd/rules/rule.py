@@ -45,8 +45,9 @@ class Step:
       ``observations`` (B, R, D) (observations).
     * external pedestrians only: ``ped_distance_before``, ``ped_robot_gap_before``, ``ped_gaps``,
       ``pedestrian_observations``, ``pedestrian_rewards``.
-    * fused path only: ``arrays``, the stepper that gives numpy views of the world's tensors
-      (``arrays.view(name)``) and gives the world new ones (``arrays.publish(name, array)``);
+    * fused path only: ``state``, numpy views of the world's state tensors (``state.positions``...);
+      ``arrays``, the stepper, that gives the world new state tensors (``arrays.publish(name, array)``,
+      ``state`` follows) and remakes ``state`` after torch code replaced some (``arrays.refresh()``);
       ``distances`` (B, R, N) or (B, R, 0) (collisions, :func:`~marl_crowd.rules.numerics.robot_distances`).
     """
 

@@ -59,8 +59,8 @@ class Terminations(Rule):
             step.timeout, step.ended, step.terminated = flags[: 3 * B * R].reshape(3, B, R)
             step.world_done = flags[3 * B * R :]
             step.ended_count = terminations_kernel(
-                step.arrays.view("present"),
-                step.arrays.view("robot_steps"),
+                step.state.present,
+                step.state.robot_steps,
                 step.reached,
                 step.collided,
                 max_steps,

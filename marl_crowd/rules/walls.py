@@ -38,7 +38,7 @@ class Walls(Rule):
         wall = float32s(world.wall_half_extent)[0]
 
         def run(world: CrowdWorld, step: Step) -> None:
-            clamp_kernel(step.arrays.view("positions"), wall)
+            clamp_kernel(step.state.positions, wall)
 
         return run
 
