@@ -45,6 +45,7 @@ WORLD_STEP_SYNCS = {
     # the pedestrians that arrived get new goals: their number is data (on the CPU also a cheap
     # any() that skips the sampling when no one arrived)
     ("marl_crowd/rules/pedestrian_goals.py", "torch"),
+    ("marl_crowd/rules/pedestrian_goals.py", "redraw_arrived_goals"),
 }
 _DATA_SIZED = {
     aten.nonzero.default,

@@ -25,10 +25,8 @@ if TYPE_CHECKING:
     from marl_crowd.world import CrowdWorld
 
 # Indices into the twin's float32 constants.
-(DT, VMAX, WMAX, GOAL, COLLISION, PROGRESS, ROT, BACK, DISC_DIST, DISC_W, SCALE, BOUND, STEP_PENALTY, DIVISOR) = range(
-    14
-)
-(INTRUSION, DISCOUNT) = (14, 15)
+DT, VMAX, WMAX, GOAL, COLLISION, PROGRESS, ROT, BACK, DISC_DIST, DISC_W, SCALE = range(11)
+BOUND, STEP_PENALTY, DIVISOR, INTRUSION, DISCOUNT = range(11, 16)
 
 
 @numba.njit(cache=True)
