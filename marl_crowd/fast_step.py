@@ -37,7 +37,6 @@ import copy
 from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
-import numba
 import numpy as np
 import torch
 from torch import Tensor
@@ -79,15 +78,9 @@ def unsupported(world: CrowdWorld) -> str | None:
     """Why ``world`` cannot take the fused step (None when it can)."""
     if world.device.type != "cpu" or world.positions.dtype != torch.float32:
         return f"the fused step runs float32 CPU worlds, this one is {world.positions.dtype} on {world.device}"
+    if not world.robot_model.fused:
+        return f"the fused step has no twin of the {world.robot_model.name} robot model; the batched path steps it"
     return fused_support(world)
-
-
-@numba.njit(cache=True)
-def _all_finite(values):
-    for value in values.ravel():
-        if not np.isfinite(value):
-            return False
-    return True
 
 
 class FusedStep:
@@ -171,6 +164,6 @@ class FusedStep:
         ):
             robot_actions = self.world.check_actions("robot_actions", robot_actions, self.world.num_robots)
         actions = robot_actions.detach().numpy() if robot_actions.requires_grad else robot_actions.numpy()
-        if not _all_finite(actions):
+        if not np.isfinite(actions).all():
             self.world.check_actions("robot_actions", robot_actions, self.world.num_robots)  # raises, naming it
         return actions

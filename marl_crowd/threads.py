@@ -3,11 +3,11 @@
 Numba's ``omp`` threading layer binds to the libgomp torch loaded, so the two share one OpenMP
 pool, whose idle workers spin (``GOMP_SPINCOUNT``, 300,000 by default) before they sleep. When two
 processes each run two-thread parallel regions on two cores, every fork/join barrier waits for a
-worker that the other process's spinning threads keep off its core: two training runs fell from
-20,000-36,000 to 1,400-9,000 env-steps/s each (4-30 % of solo). Starting numba's pool also set
-libgomp's thread count to ``NUMBA_NUM_THREADS``, undoing ``OMP_NUM_THREADS=1``, which is why that
-did not help while ``NUMBA_NUM_THREADS=1`` (one thread for both) did. With one thread each, two
-runs keep ~70 % of the solo speed, but a run alone then loses its second core (~30 %).
+worker that the other process's spinning threads keep off its core: two training runs fell to a
+small fraction of their solo speed. Starting numba's pool also set libgomp's thread count to
+``NUMBA_NUM_THREADS``, undoing ``OMP_NUM_THREADS=1``, which is why that did not help while
+``NUMBA_NUM_THREADS=1`` (one thread for both) did. With one thread each, two runs keep most of the
+solo speed, but a run alone then loses its second core (the figures: ``docs/benchmarks.md``).
 
 So the commands' default budget follows the load: it starts at torch's default thread count and,
 sampling ``/proc/stat`` at most every :data:`SAMPLE_INTERVAL_S` seconds when a numba kernel is
@@ -54,7 +54,7 @@ def _max_threads() -> int:
 
 def _validated(threads: object, name: str = "threads") -> int:
     limit = _max_threads()
-    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral) or not 1 <= threads <= limit:
+    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral) or not 1 <= int(threads) <= limit:
         raise ValueError(f"{name} must be an integer from 1 to {limit} (the CPU count), got {threads!r}")
     return int(threads)
 
@@ -67,14 +67,16 @@ def set_thread_budget(threads: int) -> None:
     _follower.stop()
     _parallel.ensure_pool()
     torch.set_num_threads(threads)
-    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    # numba sets config's options dynamically
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
 
 
 def follow_load() -> None:
     """The default budget: torch's default thread count (at most the CPUs this process may use),
     less the cores other processes keep busy; the calling thread is the one whose kernels follow."""
     _parallel.ensure_pool()
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # capped at torch's count when launched
+    # capped at torch's count when launched; numba sets config's options dynamically
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
     _follower.start(_DEFAULT_THREADS)
 
 

@@ -44,6 +44,7 @@ from marl_crowd.policies.observation import (
     robot_observations,
 )
 from marl_crowd.policies.pedestrians import CrowdState
+from marl_crowd.policies.robot_models import robot_model
 from marl_crowd.rules import RULES, Step
 from marl_crowd.scenarios import SCENARIOS
 
@@ -98,9 +99,9 @@ class CrowdWorld:
         self.num_robots = config.num_robots
         self.num_pedestrians = config.pedestrians.num
         self.num_agents = self.num_robots + self.num_pedestrians
-        self.unicycle = config.robot.model == "unicycle"
+        self.robot_model = robot_model(config.robot.limits)
         # a single integrator reporting the authors' code's θ: pi/2 at reset, 0 after each step
-        self.code_heading = not self.unicycle and config.robot.heading == "code"
+        self.code_heading = not self.robot_model.steers and config.robot.heading == "code"
         self.layout = ObservationLayout(
             config.observation.num_obstacles,
             config.observation.frame,
@@ -135,6 +136,7 @@ class CrowdWorld:
         # (B, R) bool: the robot has ended an episode since its world's last reset (crowd_reset "round")
         self.ended_in_round = torch.zeros(B, R, dtype=torch.bool, device=self.device)
         self.controls = zeros(B, R, 2)  # executed robot controls of the last step
+        self.robot_state = zeros(B, R, self.robot_model.state_size)  # the robot model's extra state
         self.returns = zeros(B, R)
         self.discounts = zeros(B, R)
         self.min_clearance = zeros(B, R)
@@ -194,6 +196,7 @@ class CrowdWorld:
         self.robot_steps[worlds] = 0
         self.ended_in_round[worlds] = False
         self.controls[worlds] = 0.0
+        self.robot_state[worlds] = 0.0
         self.returns[worlds] = 0.0
         self.discounts[worlds] = 1.0
         self.min_clearance[worlds] = self.robot_clearance()[worlds]
@@ -214,10 +217,11 @@ class CrowdWorld:
         """Overwrite parts of the state of all worlds, as at the start of an episode.
 
         Keyword arguments: any of ``positions``, ``velocities``, ``goals`` (B, N, 2),
-        ``headings``, ``preferred_speeds`` (B, N). Step counters and episode records restart, every
+        ``headings``, ``preferred_speeds`` (B, N), ``robot_state`` (B, R, S) (the robot model's
+        extra state, e.g. the speed of ``unicycle_dynamic``). Step counters and episode records restart, every
         agent is present. Used to script situations (tests, replays). Returns the observations.
         """
-        allowed = {"positions", "velocities", "goals", "headings", "preferred_speeds"}
+        allowed = {"positions", "velocities", "goals", "headings", "preferred_speeds", "robot_state"}
         unknown = sorted(set(fields) - allowed)
         if unknown:
             raise TypeError(f"set_state got unknown field(s) {unknown}; allowed: {sorted(allowed)}")
@@ -337,8 +341,9 @@ class CrowdWorld:
         """Advance all worlds by one ``dt``.
 
         Args:
-            robot_actions: (B, R, 2) controls, [vx, vy] m/s (single integrator) or [v m/s,
-                omega rad/s] (unicycle); they saturate at the robot's limits, however large (a
+            robot_actions: (B, R, 2) controls of the robot model (``self.robot_model``): [vx, vy]
+                m/s (single integrator), [v m/s, omega rad/s] (unicycle), [a m/s^2, omega rad/s]
+                (unicycle_dynamic); they saturate at the robot's limits, however large (a
                 velocity at v_max in its direction). NaN or inf is a ValueError naming its index,
                 and no agent moves.
             pedestrian_actions: (B, P_ext, 2) velocities m/s of the externally driven

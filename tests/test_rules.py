@@ -38,35 +38,46 @@ STATE = (
 )
 
 CONFIGS = {
-    "sfm single integrator": dict(num_robots=3),
-    "orca unicycle walls": dict(
-        pedestrian_policy="orca", robot_model="unicycle", scenario="random", wall_half_extent=5.7
-    ),
-    "code heading, gate, clip, robot frame": dict(
-        robot_heading="code",
-        gmm_goal_gate=2.0,
-        gmm_clip_to_preferred_speed=True,
-        observation_frame="robot",
-        num_robots=2,
-        scenario="random",
-    ),
-    "paper_code unicycle robot frame, robot slots": dict(
-        reward_set="paper_code",
-        robot_model="unicycle",
-        observation_frame="robot",
-        future_intrusion_steps=3,
-        num_robots=3,
-        num_obstacles=4,
-        num_robot_obstacles=2,
-        pedestrians_react_to_robots=True,
-    ),
-    "discomfort, respawn rounds": dict(
-        discomfort_distance=0.3, discomfort_weight=2.0, num_robots=2, respawn_robots=True, scenario="random"
-    ),
-    "respawn for ever, orca, no noise": dict(
-        pedestrian_policy="orca", motion_noise=False, respawn_robots=True, crowd_reset="never", num_robots=2
-    ),
-    "30 agents (cdist by matrix product)": dict(num_pedestrians=29, num_obstacles=3, arena_size=14.0),
+    "sfm single integrator": {"num_robots": 3},
+    "orca unicycle walls": {
+        "pedestrian_policy": "orca",
+        "robot_model": "unicycle",
+        "scenario": "random",
+        "wall_half_extent": 5.7,
+    },
+    "code heading, gate, clip, robot frame": {
+        "robot_heading": "code",
+        "gmm_goal_gate": 2.0,
+        "gmm_clip_to_preferred_speed": True,
+        "observation_frame": "robot",
+        "num_robots": 2,
+        "scenario": "random",
+    },
+    "paper_code unicycle robot frame, robot slots": {
+        "reward_set": "paper_code",
+        "robot_model": "unicycle",
+        "observation_frame": "robot",
+        "future_intrusion_steps": 3,
+        "num_robots": 3,
+        "num_obstacles": 4,
+        "num_robot_obstacles": 2,
+        "pedestrians_react_to_robots": True,
+    },
+    "discomfort, respawn rounds": {
+        "discomfort_distance": 0.3,
+        "discomfort_weight": 2.0,
+        "num_robots": 2,
+        "respawn_robots": True,
+        "scenario": "random",
+    },
+    "respawn for ever, orca, no noise": {
+        "pedestrian_policy": "orca",
+        "motion_noise": False,
+        "respawn_robots": True,
+        "crowd_reset": "never",
+        "num_robots": 2,
+    },
+    "30 agents (cdist by matrix product)": {"num_pedestrians": 29, "num_obstacles": 3, "arena_size": 14.0},
 }
 
 
@@ -229,9 +240,9 @@ def edge_world(options: dict) -> marl_crowd.CrowdWorld:
 EDGE_ACTIONS = torch.tensor([[[1.0, 2.0], [2.0, -2.0]]])
 
 EDGE_CONFIGS = {
-    "world frame, walls": dict(scenario="random", wall_half_extent=5.7, motion_noise=False, num_obstacles=3),
-    "unicycle robot frame": dict(robot_model="unicycle", observation_frame="robot", num_obstacles=3),
-    "robot slots": dict(num_obstacles=3, num_robot_obstacles=1, pedestrian_policy="orca"),
+    "world frame, walls": {"scenario": "random", "wall_half_extent": 5.7, "motion_noise": False, "num_obstacles": 3},
+    "unicycle robot frame": {"robot_model": "unicycle", "observation_frame": "robot", "num_obstacles": 3},
+    "robot slots": {"num_obstacles": 3, "num_robot_obstacles": 1, "pedestrian_policy": "orca"},
 }
 
 
@@ -272,7 +283,7 @@ def test_edge_cases_are_what_they_claim():
         for rule in RULES:
             rule.torch(world, step)
         assert bool(step.arrived[0, 0]), config
-        if world.unicycle:
+        if world.robot_model.steers:
             assert world.headings[0, 0] < 0 < world.headings[0, 1]  # both wrapped
         if config == "world frame, walls":
             assert world.positions[0, 1, 0] == torch.tensor(5.7)  # clamped
@@ -280,7 +291,7 @@ def test_edge_cases_are_what_they_claim():
 
 def test_a_step_value_read_before_its_rule_names_the_rules():
     with pytest.raises(AttributeError, match="Step.clearance is read before the rule that sets it"):
-        Step(torch.zeros(1, 1, 2)).clearance
+        _ = Step(torch.zeros(1, 1, 2)).clearance
 
 
 def test_rule_names_are_unique_and_the_step_ends_with_the_observations():

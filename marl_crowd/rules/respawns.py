@@ -56,6 +56,7 @@ def respawn(world: CrowdWorld, ended: Tensor) -> None:
     world.headings[worlds, :R] = torch.where(respawning, headings, world.headings[worlds, :R])
     world.velocities[:, :R] = world.velocities[:, :R].masked_fill(ended.unsqueeze(-1), 0.0)
     world.controls = world.controls.masked_fill(ended.unsqueeze(-1), 0.0)
+    world.robot_state = world.robot_state.masked_fill(ended.unsqueeze(-1), 0.0)
     world.robot_steps.masked_fill_(ended, 0)
     world.returns.masked_fill_(ended, 0.0)
     world.discounts.masked_fill_(ended, 1.0)

@@ -140,8 +140,8 @@ class Rewards(Rule):
             step.previous_distance,
             step.distance,
             step.clearance,
-            world.controls,
-            world.unicycle,
+            step.drive,
+            world.robot_model.steers,
             cfg.dt,
             cfg.robot.v_max,
             cfg.robot.omega_max,
@@ -162,7 +162,7 @@ class Rewards(Rule):
         cfg, B, R = world.config, world.num_worlds, world.num_robots
         reward, robot = cfg.reward, cfg.robot
         code = reward.set == "paper_code"
-        k_p = CODE_PROGRESS_WEIGHT[world.unicycle]
+        k_p = CODE_PROGRESS_WEIGHT[world.robot_model.steers]
         terms = (
             (20.0, -20.0, k_p, 4.5, 0.1, 0.25, 10.0, 1.0)
             if code
@@ -190,7 +190,7 @@ class Rewards(Rule):
             cfg.discount,
         )
         discomfort = code or (reward.discomfort_weight > 0 and reward.discomfort_distance > 0)
-        unicycle, horizon = world.unicycle, reward.future_intrusion_steps
+        unicycle, horizon = world.robot_model.steers, reward.future_intrusion_steps
 
         def run(world: CrowdWorld, step: Step) -> None:
             state, publish = step.state, step.arrays.publish

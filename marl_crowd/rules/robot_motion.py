@@ -1,11 +1,12 @@
-"""Rule: the robots' dynamics, integration and headings.
+"""Rule: the robots' dynamics, integration and headings: ``world.robot_model.step``
+(:mod:`marl_crowd.policies.robot_models`), the heading 0 after every step where a single integrator
+reports the authors' code's theta (``world.code_heading``). Robots already removed get zero controls
+and keep no model state.
 
-The model follows the world's flags: ``world.unicycle`` ([v, omega] controls,
-:func:`~marl_crowd.dynamics.unicycle_step`), else the single integrator ([vx, vy],
-:func:`~marl_crowd.dynamics.single_integrator_step`) whose heading is the direction of motion, or 0 after
-every step where it reports the authors' code's theta (``world.code_heading``). Robots already removed
-get zero controls. The twin leaves the unicycle's cos / sin of the heading to torch (SLEEF rounds
-otherwise than the C library); ``atan2`` is the C library's on both sides.
+The twin covers the models with ``fused`` set: the unicycle (``robot_model.steers``, [v, omega]) and
+the single integrator ([vx, vy], heading the direction of motion). It leaves the unicycle's cos / sin
+of the heading to torch (SLEEF rounds otherwise than the C library); ``atan2`` is the C library's on
+both sides.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import numba
 import numpy as np
 import torch
 
-from marl_crowd.dynamics import single_integrator_step, unicycle_step
 from marl_crowd.rules.numerics import F32, MOVING, float32s, norm, saturated, shrunk
 from marl_crowd.rules.rule import FusedRule, Rule, Step
 
@@ -81,36 +81,32 @@ class RobotMotion(Rule):
     name = "robot_motion"
 
     def torch(self, world: CrowdWorld, step: Step) -> None:
-        robot = world.config.robot
-        R, dt = world.num_robots, world.config.dt
+        R = world.num_robots
         step.active = world.present[:, :R].clone()
-        position, heading = world.positions[:, :R], world.headings[:, :R]
+        position = world.positions[:, :R]
         step.previous_distance = (position - world.goals[:, :R]).norm(dim=-1)
         controls = step.robot_actions * step.active.unsqueeze(-1)
-        if world.unicycle:
-            step.robot_positions, step.robot_headings, step.robot_velocities, step.controls = unicycle_step(
-                position, heading, controls, robot.v_max, robot.omega_max, dt
-            )
-            return
-        step.robot_positions, velocity = single_integrator_step(position, controls, robot.v_max, dt)
+        state = world.robot_state * step.active.unsqueeze(-1)  # an ended robot keeps no speed: it stays where it ended
+        motion = world.robot_model.step(position, world.headings[:, :R], state, controls, world.config.dt)
+        step.robot_positions, step.robot_velocities, step.controls = motion.position, motion.velocity, motion.control
+        step.robot_headings, step.drive = motion.heading, motion.drive
         if world.code_heading:  # the authors' simulator: theta = 0 after every step (RobotConfig.heading)
-            step.robot_headings = torch.zeros_like(heading)
-        else:
-            moving = velocity.norm(dim=-1) > 1e-6
-            step.robot_headings = torch.where(moving, torch.atan2(velocity[..., 1], velocity[..., 0]), heading)
-        step.robot_velocities = step.controls = velocity
+            step.robot_headings = torch.zeros_like(motion.heading)
+        world.robot_state = motion.state
 
     def fused(self, world: CrowdWorld) -> FusedRule:
         """Writes ``step.active``, the robots' rows of ``step.positions``, ``velocities``, ``headings``, and
         ``step.controls``, ``step.previous_distance``."""
         robot, R = world.config.robot, world.num_robots
         constants = float32s(world.config.dt, robot.v_max, robot.omega_max, math.pi, 2 * math.pi)
-        unicycle, code_heading = world.unicycle, world.code_heading
+        # the twins are those of the single integrator and the unicycle (fast_step.unsupported)
+        unicycle, code_heading = world.robot_model.steers, world.code_heading
         unit = np.zeros((world.num_worlds, R), dtype=np.float32)  # read-only placeholder of cos / sin
 
         def run(world: CrowdWorld, step: Step) -> None:
             state, cos, sin = step.state, unit, unit
             step.active = state.present[:, :R].copy()
+            step.drive = step.controls  # the fused models' drive is their executed control
             if unicycle:
                 heading = world.headings[:, :R]
                 cos, sin = torch.cos(heading).numpy(), torch.sin(heading).numpy()

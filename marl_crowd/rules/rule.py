@@ -34,7 +34,7 @@ class Step:
       then executed ones (motion_noise).
     * ``active`` (B, R) bool, robots present at the step's start; ``previous_distance`` (B, R) m to their
       goals; ``robot_positions``, ``robot_velocities`` (B, R, 2), ``robot_headings`` (B, R),
-      ``controls`` (B, R, 2) executed (robot_motion).
+      ``controls`` (B, R, 2) executed, ``drive`` (B, R, 2) [v, omega] (robot_motion).
     * ``ped_positions`` (B, P, 2), ``ped_headings`` (B, P) (pedestrian_motion); the fused path writes
       robots and pedestrians into ``positions``, ``velocities`` (B, N, 2), ``headings`` (B, N) instead.
     * ``clearance``, ``hit_robot``, ``hit_pedestrian``, ``collided`` (B, R) (collisions);

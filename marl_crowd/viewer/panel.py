@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import functools
 import threading
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
@@ -42,7 +43,7 @@ def wrappable(text: str) -> str:
     return text.replace("/", "/\u200b")
 
 
-def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.GuiEvent], None]:
+def _reporting(app: ViewerApp, action: Callable[..., Any]) -> Callable[[viser.GuiEvent], None]:
     """A GUI callback that runs ``action`` and reports an error in the panel instead of raising
     on viser's worker thread; under the app's lock, so that an action and its report are one step
     for every other thread."""
@@ -64,7 +65,7 @@ def _reporting(app: "ViewerApp", action: Callable[..., Any]) -> Callable[[viser.
 class ControlPanel:
     """Playback, episode, pedestrian, overlay, safety-layer and recording controls for ``app``."""
 
-    def __init__(self, gui: viser.GuiApi, app: "ViewerApp") -> None:
+    def __init__(self, gui: viser.GuiApi, app: ViewerApp) -> None:
         self.app = app
         self.refreshing: int | None = None  # the thread inside refresh(), whose widget writes are no user events
         self._refreshed_at = -PANEL_EVERY
@@ -143,7 +144,8 @@ class ControlPanel:
             self.replay_b = gui.add_dropdown("Recording B", recordings)
             self.replay = gui.add_button("Replay A")
             self.compare_files = gui.add_button("Compare A | B")
-            pick = [name for name in ("cvar_bf_qp", "cbf_qp") if name in access.controllers] or [access.controllers[0]]
+            preferred: list[str] = [name for name in ("cvar_bf_qp", "cbf_qp") if name in access.controllers]
+            pick = preferred or [access.controllers[0]]
             self.controller_a = gui.add_dropdown("Controller A", access.controllers, initial_value=pick[0])
             self.controller_b = gui.add_dropdown("Controller B", access.controllers, initial_value=pick[-1])
             self.compare_controllers = gui.add_button("Compare controllers")
@@ -159,9 +161,10 @@ class ControlPanel:
     def _show_preset(self) -> None:
         """Fill the policy and count fields with what the chosen preset would set."""
         options = self.app.session.swap_options(preset=self.app.access.preset(self.preset.value))
-        self.pedestrian_count.value = options["num_pedestrians"]
+        # viser defines these setters apart from their getters, where mypy does not see them
+        self.pedestrian_count.value = options["num_pedestrians"]  # type: ignore[misc]
         if options["pedestrian_policy"] in self.app.access.pedestrian_policies:
-            self.pedestrian_policy.value = options["pedestrian_policy"]
+            self.pedestrian_policy.value = options["pedestrian_policy"]  # type: ignore[misc]
 
     def refresh(self) -> None:
         """Rewrite the status, safety text, plot and replay slider from the app (while playing,

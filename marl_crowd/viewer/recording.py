@@ -74,7 +74,7 @@ class Recording:
     meta: dict[str, Any]
 
     @classmethod
-    def from_frames(cls, frames: list[Frame], meta: dict[str, Any]) -> "Recording":
+    def from_frames(cls, frames: list[Frame], meta: dict[str, Any]) -> Recording:
         if not frames:
             raise ValueError("a recording needs at least one frame")
         return cls({name: np.stack([getattr(f, name) for f in frames]) for name in FRAME_FIELDS}, dict(meta))
@@ -132,7 +132,7 @@ def save_recording(recording: Recording, path: str, overwrite: bool = False) -> 
                 format=np.array(FORMAT_NAME),
                 version=np.array(FORMAT_VERSION),
                 meta=np.array(json.dumps(recording.meta)),
-                **recording.arrays,
+                **recording.arrays,  # type: ignore[arg-type]  # array names, never savez's allow_pickle
             )
         (os.replace if overwrite else os.link)(temporary, path)
     except FileExistsError:
