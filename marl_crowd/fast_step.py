@@ -95,7 +95,8 @@ class FusedStep:
 
         self.world = world
         self.rules = [run for run in (rule.fused(world) for rule in RULES) if run is not None]
-        self.state, self.tensors = SimpleNamespace(), {}
+        self.state = SimpleNamespace()
+        self.tensors: dict[str, Tensor] = {}
         self.result_type = StepResult
         self.action_shape = torch.Size((world.num_worlds, world.num_robots, 2))
 

@@ -39,10 +39,12 @@ def pedestrian_velocities(world: CrowdWorld, pedestrian_actions: Tensor | None) 
     state = world.crowd_state()
     nominal = torch.zeros_like(state.goals)
     for group in world.drivers:
-        if group.policy is None:
+        if group.policy is None and pedestrian_actions is not None:  # (not None: checked above)
             actions = world.check_actions("pedestrian_actions", pedestrian_actions, group.index.numel())
             speeds = world.preferred_speeds[:, world.num_robots + group.index]
             nominal[:, group.index] = saturate_speed(shrink_huge(actions), speeds)
+        elif group.policy is None:
+            continue
         elif len(world.drivers) == 1:
             nominal = group.policy(state)
         else:
@@ -54,9 +56,14 @@ def fused_support(world: CrowdWorld) -> str | None:
     """Why the fused twin cannot drive ``world``'s pedestrians (None when it can)."""
     if world.external_pedestrians:
         return "external pedestrians step on the batched path"
-    if len(world.drivers) != 1 or type(world.drivers[0].policy) not in (SocialForce, ORCA):
+    policy = world.drivers[0].policy
+    if (
+        len(world.drivers) != 1
+        or type(policy) not in (SocialForce, ORCA)  # the exact models: a subclass may compute otherwise
+        or not isinstance(policy, (SocialForce, ORCA))  # (what the type checker narrows on)
+    ):
         return "the fused step drives one scripted model (sfm or orca) for the whole crowd"
-    if use_torch(world.drivers[0].policy.config.backend, world.device):
+    if use_torch(policy.config.backend, world.device):
         return "the pedestrian model is configured for its torch backend"
     return None
 
@@ -76,6 +83,7 @@ class PedestrianPolicy(Rule):
     def fused(self, world: CrowdWorld) -> FusedRule:
         """Writes ``step.ped_velocities`` (B, P, 2) from the model's kernel, called as the model calls it."""
         policy, R, B, dt = world.drivers[0].policy, world.num_robots, world.num_worlds, world.config.dt
+        assert isinstance(policy, (SocialForce, ORCA))  # fast_step.unsupported refused the others
         first = policy.first_partner(world.crowd_state())
         radii = np.ascontiguousarray(world.radii.numpy()).copy()  # constant: the world never changes its radii
         if isinstance(policy, SocialForce):
@@ -103,7 +111,9 @@ class PedestrianPolicy(Rule):
             if goals.shape[1] == 0:
                 step.ped_velocities = goals * 0
             elif parallel:  # the model's own call: it sizes numba's thread pool
-                step.ped_velocities = world.drivers[0].policy._numba(world.crowd_state()).numpy()
+                model = world.drivers[0].policy
+                assert isinstance(model, SocialForce)
+                step.ped_velocities = model._numba(world.crowd_state()).numpy()
             else:
                 speeds = np.ascontiguousarray(state.preferred_speeds[:, R:])
                 step.ped_velocities = np.empty(goals.shape, dtype=np.float32)

@@ -54,10 +54,15 @@ class Step:
     def __init__(self, robot_actions: Any, pedestrian_actions: Any = None) -> None:
         self.robot_actions = robot_actions
         self.pedestrian_actions = pedestrian_actions
-        self.pedestrian_observations = self.pedestrian_rewards = None
+        self.pedestrian_observations: Any = None
+        self.pedestrian_rewards: Any = None
 
     def __getattr__(self, name: str) -> Any:
         raise AttributeError(f"Step.{name} is read before the rule that sets it ran (see marl_crowd.rules.RULES)")
+
+    if TYPE_CHECKING:  # the fields are set by the rules, in their order (the list above)
+
+        def __setattr__(self, name: str, value: Any) -> None: ...
 
 
 class Rule:
