@@ -2,8 +2,9 @@
 
 Why: a batched step (:meth:`CrowdWorld.step`) is ~120 small torch ops; at B = 1 each costs microseconds of
 dispatch while the arithmetic of the whole step is a few microseconds, so one world (the PettingZoo view,
-any caller that does not batch) paid ~0.7 ms a step for ~0.03 ms of ORCA. Profiled (``cProfile``, B = 1,
-20 ORCA pedestrians): the time is spread over the step's own torch calls (norms, ``cdist``, ``where``,
+any caller that does not batch) paid for dispatch many times what it paid for arithmetic
+(``docs/benchmarks.md``). Profiled (``cProfile``, B = 1, 20 ORCA pedestrians): the time is spread
+over the step's own torch calls (norms, ``cdist``, ``where``,
 ``cat``), the observation writer (``topk``, gathers), the motion noise (``searchsorted``, ``tensor``),
 the clearances and the episode records, none above 20 %; the pedestrian kernel is ~2 %. Caching
 allocations or fusing a few torch ops cannot remove ~100 dispatches, so this path runs each rule of
@@ -48,12 +49,10 @@ from marl_crowd.rules.rule import as_tensor
 if TYPE_CHECKING:
     from marl_crowd.world import CrowdWorld, StepResult
 
-#: Batches of up to this many worlds take the fused path under ``step_path="auto"``. Measured with
-#: ``scripts/bench_world.py --pedestrian-policy sfm orca --step-path batched fused`` (1 thread, 20
-#: pedestrians, a loaded 2-core machine): fused/batched world-steps/s 5.6x (sfm) / 5.9x (orca) at B = 1,
-#: 1.7x / 1.8x at B = 16, 1.2x / 1.4x at B = 64, 1.4x / 1.1x at B = 128. The fused kernels loop over the
-#: worlds on one thread while the batched path's pedestrian kernels go parallel from 16 (orca) / 64 (sfm)
-#: worlds, so the switch stays at 64, below which the fused path won at every measured size.
+#: Batches of up to this many worlds take the fused path under ``step_path="auto"``: the twins loop
+#: over the worlds on one thread while the batched path's pedestrian kernels go parallel from 16 (orca) /
+#: 64 (sfm) worlds, and below this size the fused path won at every measured size (the figures and their
+#: command: ``docs/benchmarks.md``, "The fused step and its switch").
 FUSED_MAX_WORLDS = 64
 
 #: The world's state tensors the rules' twins read and write through numpy views.
