@@ -29,7 +29,6 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numba
 import numpy as np
@@ -144,17 +143,23 @@ class Scenario:
       pedestrian's preferred speed.
     """
 
-    wall_half_extent: float | None = None
     noise_goal_gate: float | None = None
     clip_noise_to_preferred_speed: bool = False
     #: The scenario's own options (:class:`ScenarioOptions`), an instance of which is ``self.options``.
     Options: type[ScenarioOptions] = ScenarioOptions
+    # a subclass with options narrows this to its own ``Options``, so that mypy sees their fields
+    options: ScenarioOptions
 
-    def __init__(self, config: ScenarioConfig, device: torch.device, options: Any = None) -> None:
+    def __init__(self, config: ScenarioConfig, device: torch.device, options: ScenarioOptions | None = None) -> None:
         self.config = config
         self.device = device
         self.half = config.arena_size / 2
         self.options = self.Options() if options is None else options
+
+    @property
+    def wall_half_extent(self) -> float | None:
+        # a property, not a class attribute, so that a subclass may compute it from its options
+        return None
 
     @property
     def placement_extent(self) -> float:
@@ -309,6 +314,8 @@ class CircleCrossing(Scenario):
 
         jitter: float = 0.25
 
+    options: Options
+
     @property
     def radius(self) -> float:
         return 0.4 * self.config.arena_size
@@ -348,6 +355,8 @@ class SquareCrossing(Scenario):
         edge: float = 0.4
         margin: float = 1.0
         spread: float = 1.0
+
+    options: Options
 
     @property
     def placement_extent(self) -> float:
@@ -467,6 +476,7 @@ class PaperScenario(Scenario):
                 if not (isinstance(value, int) and value >= 1):
                     raise ValueError(f"option {name} must be an integer >= 1, got {value!r}")
 
+    options: Options
     noise_goal_gate = 2.0
     clip_noise_to_preferred_speed = True
 
@@ -605,7 +615,8 @@ class PaperScenario(Scenario):
         ]
         agent = 0
         while True:
-            agent, unplaced = _settle_first_draws(*arrays, np.float32(self.options.discomfort), agent)
+            # numba's Dispatcher.__call__ is typed without the kernel's parameters: a false positive
+            agent, unplaced = _settle_first_draws(*arrays, np.float32(self.options.discomfort), agent)  # type: ignore[call-arg]
             if agent == P:
                 return taken[:, 0::2], jammed
             worlds = torch.from_numpy(unplaced).nonzero().squeeze(1)
@@ -777,9 +788,8 @@ def place_agents(
         worlds, bad = worlds[unsettled], bad[unsettled]
         proposals = propose(gen, num_worlds, num_agents)[worlds]
         positions[worlds] = torch.where(bad.unsqueeze(-1), proposals, positions[worlds])
-    worlds = worlds.numel()
     raise RuntimeError(
-        f"could not place the {what}s without overlap in {worlds} world(s) after {MAX_ROUNDS} rounds; "
+        f"could not place the {what}s without overlap in {worlds.numel()} world(s) after {MAX_ROUNDS} rounds; "
         f"lower the number or radius of the agents"
     )
 
