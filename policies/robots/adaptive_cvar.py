@@ -51,6 +51,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -293,8 +294,9 @@ class AdaptiveCVaRGoalSeeking(AdaptiveCVaRFiltered):
         )
 
 
-def adaptive_cvar_bf(context: ControllerContext, **options: object) -> AdaptiveCVaRGoalSeeking:
+def adaptive_cvar_bf(context: ControllerContext, **options: Any) -> AdaptiveCVaRGoalSeeking:
     """Adaptive-CVaR-BF over the goal-seeking nominal (register as ``"adaptive_cvar_bf"``)."""
+    # options are Any: the user's, checked by the constructor at run time, not by the type checker
     return AdaptiveCVaRGoalSeeking(context, **options)
 
 

@@ -21,7 +21,7 @@ option, e.g. ``alpha=2.0`` or ``solver="piqp"``.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -49,14 +49,16 @@ def robot_filter_config(
     owner: str,
     own_options: tuple[str, ...],
     delta_r: float,
-    filter_options: dict[str, object],
+    filter_options: Mapping[str, Any],
     allowed: tuple[str, ...] = FILTER_OPTIONS,
-    **fixed: object,
+    **fixed: Any,
 ) -> FilterConfig:
     """The :class:`FilterConfig` of a controller's safety layer: the robot's limits from
     ``context``, the controller's ``fixed`` fields (risk, beta_max) and the user's
     ``filter_options`` (only the FilterConfig fields ``allowed``; errors name ``owner`` and every
     allowed option, its ``own_options`` first). Checks the margin ``delta_r`` >= 0 m too."""
+    # filter_options and fixed are Any: their fields and values are the user's, checked here (names)
+    # and by FilterConfig.__post_init__ (values), not by the type checker
     if not delta_r >= 0:
         raise ValueError(f"delta_r must be >= 0 metres, got {delta_r!r}")
     unknown = sorted(set(filter_options) - set(allowed))
