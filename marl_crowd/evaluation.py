@@ -22,6 +22,7 @@ import os
 import tempfile
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -116,6 +117,18 @@ def reward_name(cfg: WorldConfig) -> str:
     return reward.set if reward.set == "paper_code" or reward.scale == 1 else f"{reward.set} x{reward.scale:g}"
 
 
+@dataclass
+class _SafetyTally:
+    """A world batch's safety-layer record over an evaluation: ``infeasible`` robot-steps whose QP
+    was infeasible, of ``steps`` robot-steps in all; ``beta`` and ``delta_r``, a (k,) tensor per
+    step, the mean risk level and margin (metres) over each robot's observed obstacles."""
+
+    infeasible: float = 0.0
+    steps: int = 0
+    beta: list[torch.Tensor] = field(default_factory=list)
+    delta_r: list[torch.Tensor] = field(default_factory=list)
+
+
 def run_protocol(
     controller: RobotController,
     worlds: list[CrowdWorld],
@@ -136,7 +149,7 @@ def run_protocol(
     bar = tqdm(total=worlds[0].config.max_steps, desc=progress, unit="step", disable=progress is None, leave=False)
     compiles, checked = kernel_compiles(), time.time()
     logs = [EpisodeLog() for _ in worlds]
-    safety = [{"infeasible": 0.0, "steps": 0, "beta": [], "delta_r": []} for _ in worlds]
+    safety = [_SafetyTally() for _ in worlds]
     observations = [world.reset() for world in worlds]
     total = sum(world.num_worlds * world.num_robots for world in worlds)
     bind_worlds(controller, worlds)  # a privileged controller (the oracle) reads the worlds of its rows
@@ -159,10 +172,10 @@ def run_protocol(
                 rows = slice(offset, offset + n)
                 slots = layer.observed[rows].to(layer.beta.dtype)  # (n, K): means over observed slots only
                 seen = active & layer.observed[rows].any(-1)
-                safety[i]["infeasible"] += layer.infeasible[rows][active].float().sum().item()
-                safety[i]["steps"] += int(active.sum())
-                safety[i]["beta"].append((layer.beta[rows] * slots).sum(-1)[seen])
-                safety[i]["delta_r"].append(((layer.delta_r[rows] * slots).sum(-1) / slots.sum(-1))[seen])
+                safety[i].infeasible += layer.infeasible[rows][active].float().sum().item()
+                safety[i].steps += int(active.sum())
+                safety[i].beta.append((layer.beta[rows] * slots).sum(-1)[seen])
+                safety[i].delta_r.append(((layer.delta_r[rows] * slots).sum(-1) / slots.sum(-1))[seen])
             result = world.step(controls[offset : offset + n].reshape(world.num_worlds, world.num_robots, 2))
             logs[i].add(result.episodes)
             observations[i] = result.observations
@@ -179,9 +192,9 @@ def run_protocol(
         run = summarize(log.records())
         team = team_summary(log.records(), world.num_robots)
         run.update(team_success_rate=team["team_success_rate"], makespan=team["makespan"])
-        run["infeasible_rate"] = 100.0 * stats["infeasible"] / stats["steps"] if stats["steps"] else math.nan
-        for key, metric in (("beta", "mean_beta"), ("delta_r", "mean_delta_r")):
-            values = torch.cat(stats[key]) if stats[key] else torch.zeros(0)
+        run["infeasible_rate"] = 100.0 * stats.infeasible / stats.steps if stats.steps else math.nan
+        for steps, metric in ((stats.beta, "mean_beta"), (stats.delta_r, "mean_delta_r")):
+            values = torch.cat(steps) if steps else torch.zeros(0)
             values = values[~torch.isnan(values)]
             run[metric] = values.mean().item() if values.numel() else math.nan
         run.update({key: float(metric.compute(log.records())) for key, metric in requested.items()})
