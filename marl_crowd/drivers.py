@@ -82,7 +82,7 @@ def assignment(policy: str | Mapping[str, float] | Sequence[str], num_pedestrian
                 raise ValueError(f"the fraction of {name!r} must be in [0, 1], got {fraction!r}")
         if abs(sum(policy.values()) - 1.0) > 1e-6:
             raise ValueError(f"mixture fractions must sum to 1, got {dict(policy)}")
-        names, bounds, cumulative = list(policy), [], 0.0
+        names, bounds, cumulative = tuple(policy), [], 0.0
         for name in names:
             cumulative += policy[name]
             bounds.append(round(cumulative * num_pedestrians))
@@ -120,6 +120,7 @@ def build_drivers(names: tuple[str, ...], parameters: ModelParameters, device: t
     groups = []
     for name in dict.fromkeys(names):
         index = torch.tensor([p for p, n in enumerate(names) if n == name], dtype=torch.long, device=device)
+        policy: PedestrianPolicy | None
         if name == EXTERNAL:
             policy = None
         elif is_checkpoint(name):

@@ -32,7 +32,7 @@ from __future__ import annotations
 import inspect
 import os
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 from marl_crowd.policies.registry import Registry, split_options
 from marl_crowd.policies.robot_models import robot_model
@@ -89,7 +89,7 @@ def split_spec(name: str) -> tuple[str, dict[str, Any]]:
     return split_options(name, "controller")
 
 
-def required_obstacles(name: str) -> int | str | None:
+def required_obstacles(name: str) -> int | Literal["all"] | None:
     """The ``obstacles`` option of ``name`` or of the controller a ``+sf`` filter wraps (the outer
     one wins): an integer >= 1, ``"all"``, or None when the name sets none."""
     while True:
