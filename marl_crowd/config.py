@@ -24,7 +24,7 @@ import math
 import numbers
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -335,7 +335,7 @@ class PedestrianConfig:
             "(low, high) m/s with 0 < low <= high (finite)",
             self.speed_range,
         )
-        self.speed_range = tuple(self.speed_range)
+        self.speed_range = (self.speed_range[0], self.speed_range[1])  # a tuple of the two checked above
         _require(
             isinstance(self.react_to_robots, bool), "pedestrians.react_to_robots", "True or False", self.react_to_robots
         )
@@ -728,7 +728,7 @@ def world_options(
     """``(flat name, dotted path, field metadata)`` of every world option of the WorldConfig tree (or
     of its block ``cls`` at ``path``, flat names after ``prefix``), in the order of the fields:
     the fields marked with :func:`option` (``"flat"`` in their metadata), through the nested blocks."""
-    found = []
+    found: list[tuple[str, str, Mapping[str, Any]]] = []
     for f in dataclasses.fields(cls or WorldConfig):
         if dataclasses.is_dataclass(f.default_factory):
             found += world_options(f.default_factory, f"{path}{f.name}.", prefix + f.metadata.get("flat_prefix", ""))
@@ -843,10 +843,12 @@ def add_world_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _annotation(path: str) -> str:
     """The type annotation, as text, of the WorldConfig field at the dotted ``path``."""
-    cls = WorldConfig
+    cls: type = WorldConfig
     *parents, leaf = path.split(".")
     for parent in parents:
-        cls = {f.name: f for f in dataclasses.fields(cls)}[parent].default_factory
+        # a parent on an option's path is a nested block, whose default factory is its dataclass;
+        # mypy cannot know that of a field
+        cls = cast(type, {f.name: f for f in dataclasses.fields(cls)}[parent].default_factory)
     annotation = {f.name: f for f in dataclasses.fields(cls)}[leaf].type
     # a string in the modules with postponed annotations (this one), a type in the others
     return annotation if isinstance(annotation, str) else annotation.__name__
