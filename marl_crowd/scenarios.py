@@ -598,8 +598,8 @@ class PaperScenario(Scenario):
             for agent in range(P):
                 settle(agent, slice(None), first_draws[:, agent], first_blocked[:, agent], MAX_ROUNDS)
             return taken[:, 0::2], jammed
-        # On the CPU the first round of every pedestrian runs compiled: ~10 torch ops per pedestrian
-        # cost ~0.1 ms each at one world, 2 ms of a reset. It keeps the first fitting draw, as the
+        # On the CPU the first round of every pedestrian runs compiled: its ~10 torch ops per
+        # pedestrian dominated a reset at one world (docs/benchmarks.md). It keeps the first fitting draw, as the
         # torch round does, and stops at a pedestrian that some world cannot place from its first
         # draws, whose further rounds (which draw) run in torch as above: the same random stream.
         arrays = [
