@@ -173,6 +173,15 @@ def test_mixtures_and_torch_backends_fall_back():
             FusedStep(world)
 
 
+def test_a_world_without_pedestrians_steps_on_the_batched_path():
+    """No pedestrians means no driver: the fused path's support check says so instead of indexing one."""
+    world = marl_crowd.make_world(1, num_pedestrians=0)
+    result = world.step(torch.full((1, 1, 2), 0.5))
+    assert world._fused is None and torch.isfinite(result.observations).all()
+    with pytest.raises(ValueError, match="one scripted model"):
+        FusedStep(world)
+
+
 def test_gradients_take_the_batched_path():
     world = marl_crowd.make_world(1, num_pedestrians=4)
     actions = torch.zeros(1, 1, 2, requires_grad=True)

@@ -56,10 +56,11 @@ def fused_support(world: CrowdWorld) -> str | None:
     """Why the fused twin cannot drive ``world``'s pedestrians (None when it can)."""
     if world.external_pedestrians:
         return "external pedestrians step on the batched path"
+    if len(world.drivers) != 1:  # none (no pedestrians) or a mixture
+        return "the fused step drives one scripted model (sfm or orca) for the whole crowd"
     policy = world.drivers[0].policy
     if (
-        len(world.drivers) != 1
-        or type(policy) not in (SocialForce, ORCA)  # the exact models: a subclass may compute otherwise
+        type(policy) not in (SocialForce, ORCA)  # the exact models: a subclass may compute otherwise
         or not isinstance(policy, (SocialForce, ORCA))  # (what the type checker narrows on)
     ):
         return "the fused step drives one scripted model (sfm or orca) for the whole crowd"
