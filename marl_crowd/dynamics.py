@@ -1,8 +1,7 @@
-"""Pedestrian motion noise, and the speed saturation of commanded velocities.
+"""Pedestrian motion noise.
 
-The robots' motion is their model's (:mod:`marl_crowd.policies.robot_models`). The speed helpers
-live in :mod:`marl_crowd.policies.geometry`, which the robot models share; they are named here
-for the world's pedestrians.
+The robots' motion is their model's (:mod:`marl_crowd.policies.robot_models`); the speed saturation
+both use lives in :mod:`marl_crowd.policies.geometry`.
 """
 
 from __future__ import annotations
@@ -11,9 +10,9 @@ import torch
 from torch import Tensor
 
 from marl_crowd.config import MotionNoiseConfig
-from marl_crowd.policies.geometry import rotate, safe_speed, saturate_speed, shrink_huge
+from marl_crowd.policies.geometry import rotate
 
-__all__ = ["perturb_velocities", "safe_speed", "saturate_speed", "shrink_huge"]
+__all__ = ["perturb_velocities"]
 
 
 def perturb_velocities(nominal: Tensor, noise: MotionNoiseConfig, gen: torch.Generator) -> tuple[Tensor, Tensor]:

@@ -8,7 +8,8 @@ import torch
 
 import marl_crowd
 from marl_crowd.config import MotionNoiseConfig
-from marl_crowd.dynamics import perturb_velocities, saturate_speed, shrink_huge
+from marl_crowd.dynamics import perturb_velocities
+from marl_crowd.policies.geometry import saturate_speed, shrink_huge
 from marl_crowd.policies.pedestrians import CrowdState, SocialForce, SocialForceConfig
 from marl_crowd.rules import numerics
 

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from marl_crowd.dynamics import perturb_velocities, saturate_speed
+from marl_crowd.dynamics import perturb_velocities
+from marl_crowd.policies.geometry import saturate_speed
 from marl_crowd.rules.numerics import float32s, norm, saturated
 from marl_crowd.rules.rule import FusedRule, Rule, Step
 

@@ -15,7 +15,7 @@ from numba.core import types
 from numba.core.extending import intrinsic
 from torch import Tensor
 
-from marl_crowd.dynamics import safe_speed
+from marl_crowd.policies.geometry import safe_speed
 
 F32 = np.float32
 EPS_SPEED, MOVING, INF = F32(1e-12), F32(1e-6), F32(np.inf)

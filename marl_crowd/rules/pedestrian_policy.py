@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from marl_crowd.dynamics import saturate_speed, shrink_huge
+from marl_crowd.policies.geometry import saturate_speed, shrink_huge
 from marl_crowd.policies.pedestrians import ORCA, SocialForce
 from marl_crowd.policies.pedestrians import orca as orca_module
 from marl_crowd.policies.pedestrians import sfm as sfm_module
