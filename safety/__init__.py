@@ -4,7 +4,7 @@ GMM obstacle-velocity prediction (``gmm``), lower-tail CVaR (``cvar``), barrier 
 and input sets (``barrier``), the projection QP (``qp``) and the filter that ties them (``filter``).
 """
 
-from marl_crowd.safety.barrier import (
+from .barrier import (
     barrier_gradient,
     barrier_value,
     box_input_bounds,
@@ -15,10 +15,10 @@ from marl_crowd.safety.barrier import (
     lie_derivative,
     polygon_input_rows,
 )
-from marl_crowd.safety.cvar import cvar_coefficient, gaussian_cvar, mixture_cvar, sampled_cvar
-from marl_crowd.safety.filter import CVaRBarrierFilter, FilterConfig, FilterInfo
-from marl_crowd.safety.gmm import GaussianMixture, constant_velocity_gmm
-from marl_crowd.safety.qp import QPInfo, solve_qp
+from .cvar import cvar_coefficient, gaussian_cvar, mixture_cvar, sampled_cvar
+from .filter import CVaRBarrierFilter, FilterConfig, FilterInfo
+from .gmm import GaussianMixture, constant_velocity_gmm
+from .qp import QPInfo, solve_qp
 
 __all__ = [
     "CVaRBarrierFilter",

@@ -23,8 +23,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from marl_crowd.safety.cvar import check_beta, cvar_coefficient, sampled_cvar
-from marl_crowd.safety.gmm import GaussianMixture
+from .cvar import check_beta, cvar_coefficient, sampled_cvar
+from .gmm import GaussianMixture
 
 #: Class-K gain alpha (1/s) of ``dh/dt >= -alpha h``: 2, the paper's code's (its text gives none).
 DEFAULT_ALPHA = 2.0

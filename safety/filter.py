@@ -17,7 +17,7 @@ from typing import Literal, TypedDict
 import torch
 from torch import Tensor
 
-from marl_crowd.safety.barrier import (
+from .barrier import (
     DEFAULT_ALPHA,
     DEFAULT_BETA_MAX,
     MODE_ROWS,
@@ -28,8 +28,8 @@ from marl_crowd.safety.barrier import (
     cvar_barrier_rows,
     polygon_input_rows,
 )
-from marl_crowd.safety.gmm import GaussianMixture
-from marl_crowd.safety.qp import QPInfo, solve_qp
+from .gmm import GaussianMixture
+from .qp import QPInfo, solve_qp
 
 
 class _RowOptions(TypedDict):
