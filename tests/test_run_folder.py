@@ -114,7 +114,9 @@ def test_kill_9_at_a_random_moment_loses_at_most_the_iteration_in_progress(tmp_p
         printed = read_until_iteration(train, random.randint(2, 6))
         time.sleep(random.uniform(0.0, 0.1))  # anywhere in the next iterations: rollout, update, a save
         train.send_signal(signal.SIGKILL)
-        train.communicate(timeout=60)
+        rest, _ = train.communicate(timeout=60)
+        # the reader lags the process (the sleep, the scheduler): what it printed before it died counts
+        printed += [int(match.group(1)) for match in ITERATION.finditer(rest)]
     finally:
         train.kill()
     assert train.returncode == -signal.SIGKILL
@@ -128,7 +130,9 @@ def test_kill_9_at_a_random_moment_loses_at_most_the_iteration_in_progress(tmp_p
     checkpoint, _ = latest_readable_checkpoint(run_dir)
     kept = read_checkpoint(checkpoint)
     assert checkpoint == os.path.join(run_dir, LAST_CHECKPOINT)
-    assert printed[-1] <= kept["iter"] <= printed[-1] + 1  # reported means kept; the one after may be kept too
+    # last.pt is written before the iteration's line is printed: reported means kept, and the
+    # iteration after the last line may be kept too (killed between its save and its print)
+    assert printed[-1] <= kept["iter"] <= printed[-1] + 1
 
     # the same run, not killed, after that iteration: last.pt is its state exactly
     reference = str(tmp_path / "reference")
