@@ -162,6 +162,17 @@ class Scenario:
         return None
 
     @property
+    def max_segments(self) -> int:
+        """S, the most static segments a world of this scenario holds (0: open space)."""
+        return 0
+
+    def geometry(self, gen: torch.Generator, n: int) -> tuple[Tensor, Tensor]:
+        """The static geometry of ``n`` worlds being reset, drawn before their agents: segments
+        (n, S, 2, 2) metres and their mask (n, S) bool (:mod:`marl_crowd.policies.segments`)."""
+        S = self.max_segments
+        return torch.zeros(n, S, 2, 2, device=self.device), torch.zeros(n, S, dtype=torch.bool, device=self.device)
+
+    @property
     def placement_extent(self) -> float:
         """Metres: the largest |x| or |y| of a start or goal placed at reset or respawn (walls closer in
         would move agents onto them: :class:`~marl_crowd.config.WorldConfig` refuses them)."""

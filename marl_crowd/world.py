@@ -140,6 +140,10 @@ class CrowdWorld:
         self.returns = zeros(B, R)
         self.discounts = zeros(B, R)
         self.min_clearance = zeros(B, R)
+        # static geometry, set by the scenario at reset: (B, S, 2, 2) m segments and (B, S) bool real ones
+        self.num_segments = self.scenario.max_segments
+        self.static_segments = zeros(B, self.num_segments, 2, 2)
+        self.static_segment_mask = torch.zeros(B, self.num_segments, dtype=torch.bool, device=self.device)
 
     def reconfigure(self, **kwargs: Any) -> Tensor:
         """Swap who the pedestrians are, then reset every world. Returns the observations.
@@ -182,7 +186,14 @@ class CrowdWorld:
             return self.observations()
         R, cfg = self.num_robots, self.config
         robot_r = self.radii[worlds, :R]
-        positions, goals = self.scenario.place(self.generator, robot_r, self.radii[worlds, R:])
+        if self.num_segments:
+            segments, segment_mask = self.scenario.geometry(self.generator, n)
+            self.static_segments[worlds], self.static_segment_mask[worlds] = segments, segment_mask
+            positions, goals = self.scenario.place(
+                self.generator, robot_r, self.radii[worlds, R:], geometry=(segments, segment_mask)
+            )
+        else:
+            positions, goals = self.scenario.place(self.generator, robot_r, self.radii[worlds, R:])
         low, high = cfg.pedestrians.speed_range
         speeds = torch.rand(n, self.num_pedestrians, generator=self.generator, device=self.device) * (high - low) + low
 
@@ -305,6 +316,8 @@ class CrowdWorld:
             self.preferred_speeds[:, R:],
             R,
             self.config.dt,
+            self.static_segments if self.num_segments else None,
+            self.static_segment_mask if self.num_segments else None,
         )
 
     # ------------------------------------------------------------------ rules

@@ -33,6 +33,9 @@ class CrowdState:
         preferred_speeds: (B, P) metres/second.
         num_robots: R; pedestrian p is agent ``R + p``.
         dt: time step in seconds.
+        segments: (B, S, 2, 2) metres, the world's static geometry as line segments (start, end;
+            :mod:`marl_crowd.policies.segments`), or None for open space.
+        segment_mask: (B, S) bool, the real segments of ``segments`` (None with it).
     """
 
     positions: Tensor
@@ -43,6 +46,8 @@ class CrowdState:
     preferred_speeds: Tensor
     num_robots: int
     dt: float
+    segments: Tensor | None = None
+    segment_mask: Tensor | None = None
 
     @property
     def num_pedestrians(self) -> int:
