@@ -40,6 +40,8 @@ from marl_crowd.world import CrowdWorld
 
 #: The metrics of worlds of several robots; the markdown table shows them when a result has some.
 TEAM_METRICS = ("collision_robot_rate", "collision_pedestrian_rate", "team_success_rate", "makespan")
+#: The metrics of worlds with static geometry; the markdown table shows them when a result has some.
+GEOMETRY_METRICS = ("collision_static_rate",)
 METRICS = (
     "success_rate",
     "collision_rate",
@@ -51,6 +53,7 @@ METRICS = (
     "mean_beta",
     "mean_delta_r",
     *TEAM_METRICS,
+    *GEOMETRY_METRICS,
 )
 UNITS = {
     "success_rate": "%",
@@ -66,6 +69,7 @@ UNITS = {
     "collision_pedestrian_rate": "%",
     "team_success_rate": "%",
     "makespan": "s",
+    "collision_static_rate": "%",
 }
 LABELS = {
     "success_rate": "SR",
@@ -81,6 +85,7 @@ LABELS = {
     "collision_pedestrian_rate": "CR ped.",
     "team_success_rate": "Team SR",
     "makespan": "Makespan",
+    "collision_static_rate": "CR static",
 }
 RESULT_FILES = ("metrics.md", "metrics.csv", "metrics.json")
 
@@ -257,6 +262,7 @@ def evaluate(
         "preset": preset,
         "world": world_kwargs,
         "num_robots": cfg.num_robots,
+        "static_segments": worlds[0].num_segments,
         "seeds": seeds,
         "episodes": episodes,
         "reward": reward_name(cfg),
@@ -272,7 +278,10 @@ def summarize_runs(runs: list[dict[str, float]], metrics: Sequence[str] = ()) ->
     ``metrics``), and their number."""
     summary = {}
     for key in (*METRICS, *metrics):
-        values = torch.tensor([run[key] for run in runs], dtype=torch.float64)
+        # runs saved before the geometry metrics existed have none: undefined there
+        values = torch.tensor(
+            [run.get(key, math.nan) if key in GEOMETRY_METRICS else run[key] for run in runs], dtype=torch.float64
+        )
         values = values[~torch.isnan(values)]
         defined = len(values)
         summary[key] = {
@@ -287,10 +296,13 @@ def format_markdown(results: list[dict[str, Any]], unfinished: Sequence[str] = (
     """One row per evaluated controller: mean ± std over the runs, in the units of the headers;
     ``(k/n runs)`` where only k of the n runs define a metric. The :data:`TEAM_METRICS` columns
     appear when some result has several robots per world. The Avg. Ret. header names the reward
-    it is in (:func:`reward_name`; each cell does when the rows differ). With ``unfinished``
+    it is in (:func:`reward_name`; each cell does when the rows differ); the :data:`GEOMETRY_METRICS`
+    columns when some result's worlds have static segments. With ``unfinished``
     controllers (the evaluation stopped, for ``reason``) a first line says the table is partial."""
     multi_robot = any(result.get("num_robots", 1) > 1 for result in results)
-    keys = METRICS if multi_robot else tuple(k for k in METRICS if k not in TEAM_METRICS)
+    geometry = any(result.get("static_segments", 0) > 0 for result in results)
+    hidden = (() if multi_robot else TEAM_METRICS) + (() if geometry else GEOMETRY_METRICS)
+    keys = tuple(k for k in METRICS if k not in hidden)
     keys = (*keys, *requested_metrics(results))
     rewards = {result.get("reward") for result in results}
     one_reward = len(rewards) == 1

@@ -33,8 +33,8 @@ from marl_crowd.policies.registry import Registry
 class EpisodeRecords:
     """Episodes that ended in one step; each field (E,) for E ended robot episodes.
 
-    ``collision`` is ``collision_robot | collision_pedestrian``: the robot's disc touched another
-    robot's, a pedestrian's (both at once count in both). ``time`` is the robot's own episode
+    ``collision`` is ``collision_robot | collision_pedestrian | collision_static``: the robot's disc
+    touched another robot's, a pedestrian's, a static segment (several at once count in each). ``time`` is the robot's own episode
     length (s), ``discounted_return`` and ``min_clearance`` (m) are over that episode.
     """
 
@@ -48,6 +48,7 @@ class EpisodeRecords:
     min_clearance: Tensor
     collision_robot: Tensor
     collision_pedestrian: Tensor
+    collision_static: Tensor
 
     def __len__(self) -> int:
         return self.world.numel()
@@ -85,7 +86,7 @@ def summarize(records: EpisodeRecords) -> dict[str, float]:
     """The paper's metrics over a set of episodes.
 
     Returns a dict with ``episodes``, ``success_rate``, ``collision_rate``, ``timeout_rate``,
-    ``collision_robot_rate``, ``collision_pedestrian_rate`` (in percent, as every rate of the
+    ``collision_robot_rate``, ``collision_pedestrian_rate``, ``collision_static_rate`` (in percent, as every rate of the
     framework), ``avg_return`` (mean discounted return over all episodes), ``traj_time`` (s) and
     ``min_dist`` (m), the last two averaged over successful episodes (NaN when none succeeded).
     """
@@ -102,6 +103,7 @@ def summarize(records: EpisodeRecords) -> dict[str, float]:
         "timeout_rate": 100.0 * float(records.timeout.double().mean()),
         "collision_robot_rate": 100.0 * float(records.collision_robot.double().mean()),
         "collision_pedestrian_rate": 100.0 * float(records.collision_pedestrian.double().mean()),
+        "collision_static_rate": 100.0 * float(records.collision_static.double().mean()),
         "avg_return": float(records.discounted_return.double().mean()),
         "traj_time": mean_over_success(records.time),
         "min_dist": mean_over_success(records.min_clearance),

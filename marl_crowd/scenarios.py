@@ -37,6 +37,7 @@ from torch import Tensor
 
 from marl_crowd.policies.registry import Registry, split_options
 from marl_crowd.policies.robot_models import ROBOT_MODELS
+from marl_crowd.policies.segments import nearest_segment_distance
 
 #: Redraw rounds before placement gives up.
 MAX_ROUNDS = 500
@@ -183,19 +184,37 @@ class Scenario:
 
     # ------------------------------------------------------------------ reset
 
-    def place(self, gen: torch.Generator, robot_radii: Tensor, pedestrian_radii: Tensor) -> tuple[Tensor, Tensor]:
+    def place(
+        self,
+        gen: torch.Generator,
+        robot_radii: Tensor,
+        pedestrian_radii: Tensor,
+        geometry: tuple[Tensor, Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor]:
         """Starts and goals, each (n, R + P, 2) metres (robots first), of the n worlds being reset.
 
         Robots are placed first, as start-goal pairs (:meth:`robot_pairs`, :meth:`robot_conflicts`),
         then pedestrian starts (:meth:`place_pedestrians`), then pedestrian goals
-        (:meth:`pedestrian_goals`). Radii: (n, R) and (n, P) metres.
+        (:meth:`pedestrian_goals`). Radii: (n, R) and (n, P) metres. ``geometry``: the worlds' static
+        segments (n, S, 2, 2) m and mask (n, S) (:meth:`geometry`, the world passes them when it has
+        some); starts and robot goals are then redrawn while they come within :data:`PLACEMENT_GAP`
+        of a segment (the scenario's own pedestrian goals must keep clear of it).
         """
         n, num_robots = robot_radii.shape
-        pairs = place_agents(
-            gen, self.robot_pairs, lambda p, w: self.robot_conflicts(p, robot_radii[w]), n, num_robots, "robot"
-        )
+
+        def robot_conflicts(pairs: Tensor, w: Tensor) -> Tensor:
+            conflicts = self.robot_conflicts(pairs, robot_radii[w])
+            if geometry is not None:
+                conflicts = conflicts | on_geometry(pairs[..., :2], robot_radii[w], geometry, w)
+                conflicts = conflicts | on_geometry(pairs[..., 2:], robot_radii[w], geometry, w)
+            return conflicts
+
+        pairs = place_agents(gen, self.robot_pairs, robot_conflicts, n, num_robots, "robot")
         robot_start, robot_goal = pairs[..., :2], pairs[..., 2:]
-        starts = self.place_pedestrians(gen, pedestrian_radii, robot_start, robot_goal, robot_radii)
+        if geometry is None:
+            starts = self.place_pedestrians(gen, pedestrian_radii, robot_start, robot_goal, robot_radii)
+        else:
+            starts = self.place_pedestrians(gen, pedestrian_radii, robot_start, robot_goal, robot_radii, geometry)
         goals = self.pedestrian_goals(gen, starts)
         return torch.cat([robot_start, starts], dim=1), torch.cat([robot_goal, goals], dim=1)
 
@@ -268,15 +287,27 @@ class Scenario:
         return self._in_arena(gen, (n, count), self.config.pedestrian_radius)
 
     def place_pedestrians(
-        self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor, robot_radii: Tensor
+        self,
+        gen: torch.Generator,
+        radii: Tensor,
+        robot_start: Tensor,
+        robot_goal: Tensor,
+        robot_radii: Tensor,
+        geometry: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
-        """(n, P, 2) metres: pedestrian starts, clear of the robots' starts and goals (n, R, 2), by
-        redraw rounds (:meth:`pedestrian_candidates`, :meth:`pedestrian_conflicts`); radii (n, P),
-        robot_radii (n, R) metres."""
+        """(n, P, 2) metres: pedestrian starts, clear of the robots' starts and goals (n, R, 2) and of
+        the static ``geometry`` (as :meth:`place` takes it), by redraw rounds
+        (:meth:`pedestrian_candidates`, :meth:`pedestrian_conflicts`); radii (n, P), robot_radii
+        (n, R) metres."""
+
+        def conflicts(starts: Tensor, w: Tensor) -> Tensor:
+            found = self.pedestrian_conflicts(starts, radii[w], robot_start[w], robot_goal[w], robot_radii[w])
+            return found if geometry is None else found | on_geometry(starts, radii[w], geometry, w)
+
         return place_agents(
             gen,
             self.pedestrian_candidates,
-            lambda s, w: self.pedestrian_conflicts(s, radii[w], robot_start[w], robot_goal[w], robot_radii[w]),
+            conflicts,
             radii.shape[0],
             radii.shape[1],
             "pedestrian",
@@ -524,9 +555,16 @@ class PaperScenario(Scenario):
         return _on_circle(angle, self.ring_radius) + noise
 
     def place_pedestrians(
-        self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor, robot_radii: Tensor
+        self,
+        gen: torch.Generator,
+        radii: Tensor,
+        robot_start: Tensor,
+        robot_goal: Tensor,
+        robot_radii: Tensor,
+        geometry: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
-        """One pedestrian after the other, as the code (:meth:`_place_crowd`); a world whose crowd
+        """One pedestrian after the other, as the code (:meth:`_place_crowd`; the paper's world has no
+        static ``geometry``); a world whose crowd
         jammed gets a fresh crowd, up to :data:`CROWD_REDRAWS` times.
 
         The code draws each start until one is kept and so never returns from a jammed ring: what
@@ -725,6 +763,12 @@ SCENARIOS: Registry[type[Scenario]] = Registry(
     },
 )
 
+# the scenarios with static geometry build on this module's Scenario, so they register after it is defined
+from marl_crowd.scenes import STATIC_SCENARIOS  # noqa: E402
+
+for _name, _scenario in STATIC_SCENARIOS.items():
+    SCENARIOS.register(_name, _scenario)
+
 
 def build_scenario(spec: str, config: ScenarioConfig, device: torch.device) -> Scenario:
     """The scenario ``spec`` names -- a name of :data:`SCENARIOS`, optionally with its options in
@@ -756,6 +800,14 @@ def overlaps(a: Tensor, a_radius: Tensor, b: Tensor, b_radius: Tensor, gap: floa
     dy = a[..., 1, None] - b[:, None, :, 1]
     reach = a_radius[..., None] + b_radius[:, None, :] + gap
     return dx.square_().add_(dy.square_()) < reach.square_()
+
+
+def on_geometry(points: Tensor, radii: Tensor, geometry: tuple[Tensor, Tensor], worlds: Tensor) -> Tensor:
+    """(m, A) bool: discs at ``points`` (m, A, 2) of ``radii`` (m, A) metres that come within
+    :data:`PLACEMENT_GAP` of a segment of ``geometry`` (segments (n, S, 2, 2) m, mask (n, S)) in
+    their ``worlds`` (m,) long."""
+    segments, mask = geometry
+    return nearest_segment_distance(points, segments[worlds], mask[worlds]) < radii + PLACEMENT_GAP
 
 
 def overlaps_earlier(positions: Tensor, radii: Tensor, gap: float) -> Tensor:

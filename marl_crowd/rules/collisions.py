@@ -1,5 +1,7 @@
-"""Rule: each robot's clearance to the other present agents, and its collisions with robots and with
-pedestrians (a present robot's disc touching or overlapping another present agent's)."""
+"""Rule: each robot's clearance to the other present agents and to the static segments, and its
+collisions with robots, with pedestrians (a present robot's disc touching or overlapping another present
+agent's) and with the static geometry (its disc touching a segment before the walls pushed it out,
+``step.static_gap`` of :mod:`marl_crowd.rules.walls`)."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
+import torch
 
 from marl_crowd.rules.numerics import INF, distance, robot_distances
 from marl_crowd.rules.rule import FusedRule, Rule, Step
@@ -47,6 +50,12 @@ class Collisions(Rule):
         step.clearance, to_robots, to_pedestrians = world.robot_clearances()
         step.hit_robot, step.hit_pedestrian = step.active & (to_robots <= 0), step.active & (to_pedestrians <= 0)
         step.collided = step.hit_robot | step.hit_pedestrian
+        if world.num_segments:
+            step.hit_static = step.active & (step.static_gap <= 0)
+            step.clearance = torch.minimum(step.clearance, step.static_gap)
+            step.collided = step.collided | step.hit_static
+        else:
+            step.hit_static = torch.zeros_like(step.hit_robot)
         if world.external_pedestrians:  # their gaps before the ended robots leave
             step.ped_gaps = world.external_pedestrian_gaps()
 
@@ -71,6 +80,7 @@ class Collisions(Rule):
                 step.hit_pedestrian,
             )
             step.collided = step.hit_robot | step.hit_pedestrian
+            step.hit_static = np.zeros((B, R), dtype=np.bool_)  # segments take the batched path
 
         return run
 

@@ -18,7 +18,13 @@ if TYPE_CHECKING:
 
 
 def episode_records(
-    world: CrowdWorld, ended: Tensor, reached: Tensor, hit_robot: Tensor, hit_pedestrian: Tensor, timeout: Tensor
+    world: CrowdWorld,
+    ended: Tensor,
+    reached: Tensor,
+    hit_robot: Tensor,
+    hit_pedestrian: Tensor,
+    hit_static: Tensor,
+    timeout: Tensor,
 ) -> EpisodeRecords:
     """The records of the robots of ``ended`` (B, R) bool, from the step's outcomes (B, R) bool and the
     world's episode totals (read before the ended robots respawn)."""
@@ -27,13 +33,14 @@ def episode_records(
         world=world_index,
         robot=robot,
         success=reached[world_index, robot],
-        collision=hit_robot[world_index, robot] | hit_pedestrian[world_index, robot],
+        collision=hit_robot[world_index, robot] | hit_pedestrian[world_index, robot] | hit_static[world_index, robot],
         timeout=timeout[world_index, robot],
         discounted_return=world.returns[world_index, robot],
         time=world.robot_steps[world_index, robot].to(world.returns.dtype) * world.config.dt,
         min_clearance=world.min_clearance[world_index, robot],
         collision_robot=hit_robot[world_index, robot],
         collision_pedestrian=hit_pedestrian[world_index, robot],
+        collision_static=hit_static[world_index, robot],
     )
 
 
@@ -44,14 +51,14 @@ class Records(Rule):
 
     def torch(self, world: CrowdWorld, step: Step) -> None:
         step.episodes = episode_records(
-            world, step.ended, step.reached, step.hit_robot, step.hit_pedestrian, step.timeout
+            world, step.ended, step.reached, step.hit_robot, step.hit_pedestrian, step.hit_static, step.timeout
         )
 
     def fused(self, world: CrowdWorld) -> FusedRule:
         """Writes ``step.episodes``: the torch version's where an episode ended, else empty records."""
         nobody = torch.zeros(world.num_worlds, world.num_robots, dtype=torch.bool)
         # empty tensors (nothing to share by mistake), of the fields' dtypes
-        none = episode_records(world, nobody, nobody, nobody, nobody, nobody)
+        none = episode_records(world, nobody, nobody, nobody, nobody, nobody, nobody)
         none = EpisodeRecords(**{name: value.clone() for name, value in vars(none).items()})
 
         def run(world: CrowdWorld, step: Step) -> None:
@@ -62,7 +69,7 @@ class Records(Rule):
                 world,
                 *(
                     as_tensor(getattr(step, name))
-                    for name in ("ended", "reached", "hit_robot", "hit_pedestrian", "timeout")
+                    for name in ("ended", "reached", "hit_robot", "hit_pedestrian", "hit_static", "timeout")
                 ),
             )
 
