@@ -2,6 +2,7 @@
 its cut-offs, a walk at a wall, its parameters, and open space left exactly as it was."""
 
 import math
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -9,6 +10,7 @@ import torch
 import marl_crowd
 from marl_crowd.policies.pedestrians import CrowdState, SocialForce, SocialForceConfig
 from marl_crowd.policies.segments import box, nearest_segment_distance
+from marl_crowd.rules.pedestrian_policy import PEDESTRIAN_POLICY
 
 KI, DT, RADIUS = 3.0, 0.1, 0.4
 WALL = [((0.0, 0.0), (2.0, 0.0))]  # along the x axis from the origin
@@ -132,46 +134,48 @@ def test_walking_at_walls_stops_short_of_them():
     assert state.velocities[on_wall, 0, 1].abs().amax().item() < 0.05
 
 
-def walled_world(path: str, num_worlds: int, segments: list, **options) -> marl_crowd.CrowdWorld:
-    """A world of scenario ``paper`` given ``segments`` by hand after its reset (no scenario holds
-    geometry yet); the walls rule, if the world has one, pushes as it would."""
-    world = marl_crowd.make_world(num_worlds, seed=5, step_path=path, max_steps=100_000, **options)
+def walled_world(num_worlds: int, scenario: str = "doorway", steps: int = 20, **options) -> marl_crowd.CrowdWorld:
+    """A world of a scenario with geometry, its SFM pedestrians (reacting to the robot) walked ``steps``
+    steps with the robot standing still, so that some are near the walls."""
+    world = marl_crowd.make_world(
+        num_worlds,
+        seed=5,
+        scenario=scenario,
+        num_pedestrians=12,  # the corridor places 16 reliably, not the default 20 (main at 9dd1fd9)
+        pedestrians_react_to_robots=True,
+        max_steps=100_000,
+        **options,
+    )
     world.reset()
-    world.num_segments = len(segments)
-    world.static_segments = torch.tensor([segments] * num_worlds, dtype=torch.float32)
-    world.static_segment_mask = torch.ones(num_worlds, len(segments), dtype=torch.bool)
+    for _ in range(steps):
+        result = world.step(torch.zeros(num_worlds, world.num_robots, 2))
+        if bool(result.world_done.any()):
+            world.reset(result.world_done)
+    assert world.num_segments > 0
     return world
 
 
-# a cross of two lone walls through the middle of the paper's arena, and a box near its centre
-SEGMENTS = [((-6.0, 0.0), (6.0, 0.0)), ((0.0, -6.0), (0.0, 6.0)), *box((3.0, 3.0), (0.5, 1.0), 0.3)]
-
-
-@pytest.mark.parametrize("num_worlds", [1, 4, 64])
-def test_both_step_paths_agree_bit_for_bit_with_walls(num_worlds):
-    trajectories = {}
-    for path in ("batched", "fused"):
-        world = walled_world(path, num_worlds, SEGMENTS, pedestrians_react_to_robots=True)
-        history = []
-        for _ in range(40):
-            result = world.step(torch.zeros(num_worlds, 1, 2))
-            history.append(torch.cat([world.positions, world.velocities], dim=-1).clone())
-            if bool(result.world_done.any()):  # a reset would draw the scenario's own (empty) geometry
-                break
-        assert (world._fused is not None) == (path == "fused")  # each took the path it was given
-        trajectories[path] = torch.stack(history)
-    assert torch.equal(trajectories["batched"], trajectories["fused"])
-    # and the walls did act: the same world in open space walks otherwise
-    open_world = marl_crowd.make_world(num_worlds, seed=5, max_steps=100_000, pedestrians_react_to_robots=True)
-    open_world.reset()
-    open_world.step(torch.zeros(num_worlds, 1, 2))
-    assert not torch.equal(open_world.velocities, trajectories["batched"][0, ..., 2:])
+@pytest.mark.parametrize("scenario", ["doorway", "corridor", "intersection"])
+@pytest.mark.parametrize("num_worlds", [1, 4, 64])  # the serial kernel below 64 worlds, the model's call from 64
+def test_the_fused_twin_gives_the_models_velocities_bit_for_bit_with_walls(scenario, num_worlds):
+    world = walled_world(num_worlds, scenario)
+    state = world.crowd_state()
+    near = nearest_segment_distance(state.pedestrian_positions, state.segments, state.segment_mask) < 1.0
+    assert int(near.sum()) > 0  # some pedestrians feel the walls
+    batched = world.drivers[0].policy(state)
+    # the rule's fused twin on numpy views of the world's state, as marl_crowd.fast_step calls it
+    views = {name: getattr(world, name).numpy() for name in ("positions", "velocities", "present")}
+    views.update(goals=world.goals.numpy(), preferred_speeds=world.preferred_speeds.numpy())
+    step = SimpleNamespace(state=SimpleNamespace(**views))
+    PEDESTRIAN_POLICY.fused(world)(world, step)
+    assert torch.equal(torch.from_numpy(step.ped_velocities), batched)
+    # and the walls did act: the same state in open space gives other velocities
+    state.segments = state.segment_mask = None
+    assert not torch.equal(world.drivers[0].policy(state), batched)
 
 
 def crowd_with_segments(num_worlds: int = 8) -> tuple[CrowdState, SocialForce]:
-    world = walled_world("batched", num_worlds, SEGMENTS, num_pedestrians=20, pedestrians_react_to_robots=True)
-    for _ in range(5):
-        world.step(torch.zeros(num_worlds, 1, 2))
+    world = walled_world(num_worlds, "doorway")
     return world.crowd_state(), world.drivers[0].policy
 
 
