@@ -79,9 +79,9 @@ def test_masked_and_distant_segments_push_nothing(implementation):
     assert torch.equal(run(model, mixed, implementation), run(model, lone_pedestrian(position, WALL), implementation))
 
 
-def walk(model: SocialForce, state: CrowdState, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+def walk(model: SocialForce, state: CrowdState, steps: int) -> torch.Tensor:
     """Integrate the model alone (no world, no walls rule): x += v dt. Returns each step's distance from
-    each pedestrian's centre to the nearest real segment (steps, B, P) m, and the last velocities."""
+    each pedestrian's centre to the nearest real segment (steps, B, P) m."""
     distances = []
     for _ in range(steps):
         velocities = model(state)
@@ -89,7 +89,7 @@ def walk(model: SocialForce, state: CrowdState, steps: int) -> tuple[torch.Tenso
         state.positions[:, R:] += velocities * state.dt
         state.velocities[:, R:] = velocities
         distances.append(nearest_segment_distance(state.pedestrian_positions, state.segments, state.segment_mask))
-    return torch.stack(distances), velocities
+    return torch.stack(distances)
 
 
 def test_walking_at_walls_stops_short_of_them():
@@ -126,7 +126,7 @@ def test_walking_at_walls_stops_short_of_them():
     )
     start_distance = nearest_segment_distance(starts[:, None], segments, mask)
     assert torch.allclose(start_distance, torch.full_like(start_distance, 2.0))
-    distances, _ = walk(SocialForce(), state, 300)
+    distances = walk(SocialForce(), state, 300)
     assert distances.amin().item() > RADIUS - 0.01, distances.amin(dim=0).squeeze(-1)
     # a lone wall is not walked around: those pedestrians stand before it, slowed to a stop across it
     on_wall = torch.tensor([shape is long_wall for _, _, shape in cases])
