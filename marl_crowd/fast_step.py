@@ -70,6 +70,8 @@ STATE = (
     "returns",
     "discounts",
     "min_clearance",
+    "static_segments",
+    "static_segment_mask",
 )
 
 
@@ -77,8 +79,6 @@ def unsupported(world: CrowdWorld) -> str | None:
     """Why ``world`` cannot take the fused step (None when it can)."""
     if world.device.type != "cpu" or world.positions.dtype != torch.float32:
         return f"the fused step runs float32 CPU worlds, this one is {world.positions.dtype} on {world.device}"
-    if world.num_segments:
-        return "static geometry (segments) steps on the batched path"
     if not world.robot_model.fused:
         return f"the fused step has no twin of the {world.robot_model.name} robot model; the batched path steps it"
     return fused_support(world)

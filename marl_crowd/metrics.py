@@ -34,8 +34,8 @@ class EpisodeRecords:
     """Episodes that ended in one step; each field (E,) for E ended robot episodes.
 
     ``collision`` is ``collision_robot | collision_pedestrian | collision_static``: the robot's disc
-    touched another robot's, a pedestrian's, a static segment (several at once count in each). ``time`` is the robot's own episode
-    length (s), ``discounted_return`` and ``min_clearance`` (m) are over that episode.
+    touched another robot's, a pedestrian's, a static segment (several at once count in each).
+    ``time`` is the robot's own episode length (s), ``discounted_return`` and ``min_clearance`` (m) are over that episode.
     """
 
     world: Tensor

@@ -6,8 +6,10 @@ start ``a``) to ``segments[:, s, 1]`` (its end ``b``), with ``mask`` (B, S) bool
 counter-clockwise (the interior on the left of ``a -> b``, as RVO2's ``addObstacle`` takes an
 obstacle's vertices), each one's end the next one's start; a lone segment is a wall with two sides.
 
-The torch functions and the numba scalar :func:`nearest_on_segment` compute in the same order of
-float32 operations (products rounded, then summed), so the world's two step paths agree bit for bit.
+The torch functions and the numba scalar :func:`nearest_on_segment` compute the nearest point in the same
+order of float32 operations (products rounded, then summed), and distances are torch's 2-norm (the rules'
+twins take :func:`marl_crowd.rules.numerics.norm`, which rounds as it does), so the world's two step paths
+agree bit for bit.
 """
 
 from __future__ import annotations
@@ -50,8 +52,7 @@ def segment_distances(points: Tensor, segments: Tensor, mask: Tensor) -> tuple[T
         ``distances`` (B, A, S) metres (inf for masked segments) and ``nearest`` (B, A, S, 2) metres.
     """
     nearest = nearest_on_segments(points, segments)
-    offset = points.unsqueeze(2) - nearest
-    distances = torch.sqrt(offset[..., 0] * offset[..., 0] + offset[..., 1] * offset[..., 1])
+    distances = (points.unsqueeze(2) - nearest).norm(dim=-1)
     return distances.masked_fill(~mask.unsqueeze(1), float("inf")), nearest
 
 

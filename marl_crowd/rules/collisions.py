@@ -62,7 +62,7 @@ class Collisions(Rule):
     def fused(self, world: CrowdWorld) -> FusedRule:
         """Writes ``step.clearance``, ``hit_robot``, ``hit_pedestrian``, ``collided`` and ``step.distances``
         (the centre distances the later rules take, see :func:`~marl_crowd.rules.numerics.robot_distances`)."""
-        B, R = world.num_worlds, world.num_robots
+        B, R, segments = world.num_worlds, world.num_robots, world.num_segments
 
         def run(world: CrowdWorld, step: Step) -> None:
             state = step.state
@@ -80,7 +80,12 @@ class Collisions(Rule):
                 step.hit_pedestrian,
             )
             step.collided = step.hit_robot | step.hit_pedestrian
-            step.hit_static = np.zeros((B, R), dtype=np.bool_)  # segments take the batched path
+            if segments:
+                step.hit_static = state.present[:, :R] & (step.static_gap <= 0)
+                np.minimum(step.clearance, step.static_gap, out=step.clearance)
+                step.collided |= step.hit_static
+            else:
+                step.hit_static = np.zeros((B, R), dtype=np.bool_)
 
         return run
 

@@ -16,11 +16,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numba
+import numpy as np
 import torch
 from torch import Tensor
 
-from marl_crowd.policies.segments import nearest_segment_distance, segment_distances
-from marl_crowd.rules.numerics import float32s
+from marl_crowd.policies.segments import nearest_on_segment, nearest_segment_distance, segment_distances
+from marl_crowd.rules.numerics import float32s, norm
 from marl_crowd.rules.rule import FusedRule, Rule, Step
 
 if TYPE_CHECKING:
@@ -40,6 +41,62 @@ def clamp_kernel(positions, wall):
         flat[k] = min(max(flat[k], -wall), wall)
 
 
+@numba.njit(cache=True)
+def _deepest(x, y, radius, segments, mask, w):
+    """(index, nearest x, nearest y, distance) of world ``w``'s real segment that the disc at (x, y) of
+    ``radius`` overlaps most (index -1: none), as :func:`push_out` picks it (the first of equals)."""
+    best, best_depth, qx, qy, best_distance = -1, np.float32(0.0), x, y, np.float32(0.0)
+    for s in range(segments.shape[1]):
+        if not mask[w, s]:
+            continue
+        nx, ny = nearest_on_segment(
+            x, y, segments[w, s, 0, 0], segments[w, s, 0, 1], segments[w, s, 1, 0], segments[w, s, 1, 1]
+        )
+        distance = norm(x - nx, y - ny)
+        depth = radius - distance
+        if depth > best_depth:
+            best, best_depth, qx, qy, best_distance = s, depth, nx, ny, distance
+    return best, qx, qy, best_distance
+
+
+@numba.njit(cache=True)
+def segments_kernel(positions, velocities, radii, segments, mask, num_robots, dt, static_gap):
+    """:meth:`Walls.torch`'s segment part in place on ``positions``, ``velocities`` (B, N, 2) (float32):
+    ``static_gap`` (B, R) m written before the push, then each disc pushed out as :func:`push_out` does."""
+    B, N = radii.shape
+    on_segment = np.float32(ON_SEGMENT)
+    for w in range(B):
+        for i in range(N):
+            x, y, radius = positions[w, i, 0], positions[w, i, 1], radii[w, i]
+            if i < num_robots:
+                nearest = np.float32(np.inf)
+                for s in range(segments.shape[1]):
+                    if mask[w, s]:
+                        ax, ay, bx, by = (
+                            segments[w, s, 0, 0],
+                            segments[w, s, 0, 1],
+                            segments[w, s, 1, 0],
+                            segments[w, s, 1, 1],
+                        )
+                        nx, ny = nearest_on_segment(x, y, ax, ay, bx, by)
+                        nearest = min(nearest, norm(x - nx, y - ny))
+                static_gap[w, i] = nearest - radius
+            for _ in range(PUSH_PASSES):
+                s, qx, qy, distance = _deepest(x, y, radius, segments, mask, w)
+                if s < 0:
+                    break
+                if distance > on_segment:
+                    ax_, ay_ = (x - qx) / max(distance, on_segment), (y - qy) / max(distance, on_segment)
+                else:
+                    lx, ly = -(segments[w, s, 1, 1] - segments[w, s, 0, 1]), segments[w, s, 1, 0] - segments[w, s, 0, 0]
+                    length = max(norm(lx, ly), np.float32(1e-30))
+                    ax_, ay_ = lx / length, ly / length
+                x, y = qx + ax_ * radius, qy + ay_ * radius
+            velocities[w, i, 0] += (x - positions[w, i, 0]) / dt
+            velocities[w, i, 1] += (y - positions[w, i, 1]) / dt
+            positions[w, i, 0], positions[w, i, 1] = x, y
+
+
 def push_out(positions: Tensor, radii: Tensor, segments: Tensor, mask: Tensor) -> Tensor:
     """(B, N, 2) m: ``positions`` with every disc of ``radii`` (B, N) m pushed out of the real
     ``segments`` (B, S, 2, 2) m of ``mask`` (B, S), as the module says."""
@@ -53,12 +110,15 @@ def push_out(positions: Tensor, radii: Tensor, segments: Tensor, mask: Tensor) -
             break
         point = nearest.gather(2, deepest.unsqueeze(-1).expand(B, N, 1, 2)).squeeze(2)
         distance = distances.gather(-1, deepest).squeeze(-1).unsqueeze(-1)
-        segment = segments.unsqueeze(1).expand(B, N, S, 2, 2).gather(
-            2, deepest[..., None, None].expand(B, N, 1, 2, 2)
-        ).squeeze(2)
+        segment = (
+            segments.unsqueeze(1)
+            .expand(B, N, S, 2, 2)
+            .gather(2, deepest[..., None, None].expand(B, N, 1, 2, 2))
+            .squeeze(2)
+        )
         direction = segment[..., 1, :] - segment[..., 0, :]
         left = torch.stack((-direction[..., 1], direction[..., 0]), dim=-1)
-        left = left / torch.sqrt(left[..., 0] * left[..., 0] + left[..., 1] * left[..., 1]).clamp_min(1e-30).unsqueeze(-1)
+        left = left / left.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         away = torch.where(distance > ON_SEGMENT, (positions - point) / distance.clamp_min(ON_SEGMENT), left)
         pushed = point + away * radii.unsqueeze(-1)
         positions = torch.where(overlapping.unsqueeze(-1), pushed, positions)
@@ -82,13 +142,29 @@ class Walls(Rule):
             world.positions = moved
 
     def fused(self, world: CrowdWorld) -> FusedRule | None:
-        # worlds with static segments take the batched step (marl_crowd.fast_step.unsupported)
-        if world.wall_half_extent is None:
+        """Clamps to the box; with segments, writes ``step.static_gap`` and pushes the discs out."""
+        box, segments = world.wall_half_extent, world.num_segments
+        if box is None and not segments:
             return None
-        wall = float32s(world.wall_half_extent)[0]
+        wall, dt = float32s(box or 0.0, world.config.dt)
+        B, R = world.num_worlds, world.num_robots
 
         def run(world: CrowdWorld, step: Step) -> None:
-            clamp_kernel(step.state.positions, wall)
+            state = step.state
+            if box is not None:
+                clamp_kernel(state.positions, wall)
+            if segments:
+                step.static_gap = np.empty((B, R), dtype=np.float32)
+                segments_kernel(
+                    state.positions,
+                    state.velocities,
+                    state.radii,
+                    state.static_segments,
+                    state.static_segment_mask,
+                    R,
+                    dt,
+                    step.static_gap,
+                )
 
         return run
 

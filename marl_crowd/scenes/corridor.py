@@ -68,7 +68,9 @@ class Corridor(StaticScenario):
 
     def robot_candidates(self, gen: torch.Generator, n: int, count: int) -> tuple[Tensor, Tensor]:
         side = self.coin(gen, (n, count))
-        return self._at_end(gen, (n, count), side, ROBOT_END, True), self._at_end(gen, (n, count), -side, ROBOT_END, True)
+        return self._at_end(gen, (n, count), side, ROBOT_END, True), self._at_end(
+            gen, (n, count), -side, ROBOT_END, True
+        )
 
     def pedestrian_candidates(self, gen: torch.Generator, n: int, count: int) -> Tensor:
         lateral = self.lateral()

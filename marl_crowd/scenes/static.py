@@ -45,7 +45,11 @@ class StaticScenario(Scenario):
         return (self.config.robot_radius if robot else self.config.pedestrian_radius) + PLACEMENT_GAP
 
     def uniform(
-        self, gen: torch.Generator, shape: tuple[int, ...], low: Sequence[float] | Tensor, high: Sequence[float] | Tensor
+        self,
+        gen: torch.Generator,
+        shape: tuple[int, ...],
+        low: Sequence[float] | Tensor,
+        high: Sequence[float] | Tensor,
     ) -> Tensor:
         """(*shape, 2) points uniform in the rectangles from ``low`` to ``high`` (broadcast to (*shape, 2)) m."""
         low, high = (torch.as_tensor(corner, dtype=torch.float32, device=self.device) for corner in (low, high))
