@@ -35,7 +35,8 @@ class EpisodeRecords:
 
     ``collision`` is ``collision_robot | collision_pedestrian | collision_static``: the robot's disc
     touched another robot's, a pedestrian's, a static segment (several at once count in each).
-    ``time`` is the robot's own episode length (s), ``discounted_return`` and ``min_clearance`` (m) are over that episode.
+    ``time`` is the robot's own episode length (s), ``discounted_return`` and ``min_clearance`` (m) are
+    over that episode.
     """
 
     world: Tensor
