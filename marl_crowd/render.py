@@ -14,6 +14,7 @@ if TYPE_CHECKING:
 
 ROBOT_COLOUR = "#1f77b4"
 PEDESTRIAN_COLOUR = "#ff7f0e"
+WALL_COLOUR = "#404040"
 
 
 def render_rgb(world: CrowdWorld, index: int = 0, size_px: int = 400) -> np.ndarray:
@@ -38,6 +39,9 @@ def render_rgb(world: CrowdWorld, index: int = 0, size_px: int = 400) -> np.ndar
     present = world.present[index].cpu().numpy()
     goals = world.goals[index].cpu().numpy()
     R = world.num_robots
+    segments = world.static_segments[index][world.static_segment_mask[index]].cpu().numpy()
+    for (x0, y0), (x1, y1) in segments:
+        ax.plot([x0, x1], [y0, y1], color=WALL_COLOUR, linewidth=2, solid_capstyle="round")
     for i in range(world.num_agents):
         if not present[i]:
             continue

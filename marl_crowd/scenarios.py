@@ -115,6 +115,8 @@ class Arrivals:
         radii: (B, P) metres; preferred_speeds: (B, P) m/s.
         robot_positions, robot_goals: (B, R, 2) metres; robot_radii: (B, R) metres;
         robot_present: (B, R) bool, robots still in their episode.
+        segments, segment_mask: (B, S, 2, 2) metres and (B, S) bool, the static geometry (None in
+            open space).
     """
 
     world: Tensor
@@ -127,6 +129,8 @@ class Arrivals:
     robot_goals: Tensor
     robot_radii: Tensor
     robot_present: Tensor
+    segments: Tensor | None = None
+    segment_mask: Tensor | None = None
 
 
 class Scenario:
@@ -205,8 +209,7 @@ class Scenario:
         def robot_conflicts(pairs: Tensor, w: Tensor) -> Tensor:
             conflicts = self.robot_conflicts(pairs, robot_radii[w])
             if geometry is not None:
-                conflicts = conflicts | on_geometry(pairs[..., :2], robot_radii[w], geometry, w)
-                conflicts = conflicts | on_geometry(pairs[..., 2:], robot_radii[w], geometry, w)
+                conflicts = conflicts | self.geometry_conflicts(pairs, robot_radii[w], geometry, w)
             return conflicts
 
         pairs = place_agents(gen, self.robot_pairs, robot_conflicts, n, num_robots, "robot")
@@ -246,6 +249,16 @@ class Scenario:
             | overlaps_earlier(pairs[..., 2:], radii, PLACEMENT_GAP)
         )
 
+    def geometry_conflicts(
+        self, pairs: Tensor, radii: Tensor, geometry: tuple[Tensor, Tensor], worlds: Tensor
+    ) -> Tensor:
+        """(m, R) bool: robots whose [start, goal] pair (m, R, 4) of ``radii`` (m, R) m comes within
+        :data:`PLACEMENT_GAP` of a segment of ``geometry`` (as :meth:`place` takes it) in their ``worlds``
+        (m,) long; a scenario whose walls may cut a start off its goal also refuses such pairs."""
+        return on_geometry(pairs[..., :2], radii, geometry, worlds) | on_geometry(
+            pairs[..., 2:], radii, geometry, worlds
+        )
+
     def respawn_robots(
         self,
         gen: torch.Generator,
@@ -254,6 +267,7 @@ class Scenario:
         robot_goals: Tensor,
         radii: Tensor,
         present: Tensor,
+        geometry: tuple[Tensor, Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """New starts and goals, each (n, R, 2) metres, for the robots ``respawning`` (n, R) bool of n
         worlds whose other agents go on; the other robots keep their position and goal.
@@ -261,7 +275,8 @@ class Scenario:
         The pairs are the scenario's own (:meth:`robot_pairs`, :meth:`robot_conflicts`), redrawn
         while a new start comes within :data:`PLACEMENT_GAP` of a present agent (``positions``
         (n, N, 2), ``radii`` (n, N) metres, ``present`` (n, N) bool, robots first) or a new goal of
-        a present robot's goal (``robot_goals`` (n, R, 2) metres), as at reset.
+        a present robot's goal (``robot_goals`` (n, R, 2) metres), or meets the static ``geometry``
+        (:meth:`geometry_conflicts`), as at reset.
         """
         n, R = respawning.shape
         kept = torch.cat([positions[:, :R], robot_goals], dim=-1)
@@ -277,7 +292,10 @@ class Scenario:
             on_goal = (overlaps(pairs[..., 2:], robot_radii, robot_goals[w], robot_radii, PLACEMENT_GAP) & staying).any(
                 dim=-1
             )
-            return respawning[w] & (self.robot_conflicts(pairs, robot_radii) | on_agent | on_goal)
+            conflicts = self.robot_conflicts(pairs, robot_radii) | on_agent | on_goal
+            if geometry is not None:
+                conflicts = conflicts | self.geometry_conflicts(pairs, robot_radii, geometry, w)
+            return respawning[w] & conflicts
 
         pairs = place_agents(gen, propose, conflicts, n, R, "respawned robot")
         return pairs[..., :2], pairs[..., 2:]

@@ -93,3 +93,33 @@ def box(center: tuple[float, float], half_size: tuple[float, float], angle: floa
             for sx, sy in corners
         ]
     )
+
+
+def path_clearances(starts: Tensor, ends: Tensor, segments: Tensor, mask: Tensor) -> Tensor:
+    """(B, A) metres: how close the straight paths ``starts -> ends`` (B, A, 2) m come to the real
+    ``segments`` (B, S, 2, 2) m of ``mask`` (B, S) (0 where one crosses a segment, inf without any).
+
+    Two segments that do not cross are closest at an endpoint of one of them, so the distance is the
+    least of the four endpoint-to-segment distances, or 0 where the orientation test finds a crossing.
+    """
+    if segments.shape[1] == 0:
+        return torch.full(starts.shape[:2], float("inf"), dtype=starts.dtype, device=starts.device)
+    paths = torch.stack((starts, ends), dim=2)  # (B, A, 2, 2)
+    flat = paths.reshape(paths.shape[0], -1, 2)
+    to_walls = segment_distances(flat, segments, mask)[0].reshape(*paths.shape[:2], 2, -1).amin(dim=2)  # (B, A, S)
+    ends_of_walls = segments.reshape(segments.shape[0], -1, 2)  # (B, 2S, 2)
+    B, A, S = to_walls.shape
+    to_paths = nearest_on_segments(ends_of_walls, paths)  # (B, 2S, A, 2)
+    to_paths = (ends_of_walls.unsqueeze(2) - to_paths).norm(dim=-1).reshape(B, S, 2, A).amin(dim=2).transpose(1, 2)
+
+    def side(a: Tensor, b: Tensor, c: Tensor) -> Tensor:
+        """The sign of the turn a -> b -> c."""
+        return torch.sign(
+            (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+        )
+
+    p0, p1 = starts.unsqueeze(2), ends.unsqueeze(2)  # (B, A, 1, 2)
+    w0, w1 = segments[:, None, :, 0], segments[:, None, :, 1]  # (B, 1, S, 2)
+    crossing = (side(p0, p1, w0) * side(p0, p1, w1) < 0) & (side(w0, w1, p0) * side(w0, w1, p1) < 0)
+    distances = torch.minimum(to_walls, to_paths).masked_fill(crossing, 0.0)
+    return distances.masked_fill(~mask.unsqueeze(1), float("inf")).amin(dim=-1)

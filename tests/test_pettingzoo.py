@@ -21,6 +21,10 @@ CONFIGS = {
     "external_pedestrians": {"pedestrian_policy": "external", "num_pedestrians": 6},
     "three_robots": {"num_robots": 3},
     "unicycle": {"robot_model": "unicycle"},
+    **{
+        scene: {"scenario": scene, "num_pedestrians": 8}
+        for scene in ("corridor", "doorway", "intersection", "parallel_traffic", "room")
+    },
 }
 
 

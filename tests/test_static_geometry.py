@@ -5,6 +5,7 @@ each segment), a grid flood fill for reachability, and the batched step for the 
 """
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -16,13 +17,15 @@ from marl_crowd.policies.segments import box, nearest_on_segment, nearest_on_seg
 from marl_crowd.rules.walls import push_out
 from marl_crowd.scenarios import PLACEMENT_GAP
 from marl_crowd.scenes import STATIC_SCENARIOS
+from marl_crowd.scenes.map_file import MapError, read_map
 
-SCENES = sorted(STATIC_SCENARIOS)
+OFFICE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "maps", "office.yaml")
+SCENES = [f"map[file={OFFICE}]" if name == "map" else name for name in sorted(STATIC_SCENARIOS)]
 
 
 def segments_of(*pieces) -> tuple[torch.Tensor, torch.Tensor]:
     """(1, S, 2, 2) segments and their (1, S) mask."""
-    segments = torch.tensor([piece for piece in pieces], dtype=torch.float32).reshape(1, -1, 2, 2)
+    segments = torch.tensor(list(pieces), dtype=torch.float32).reshape(1, -1, 2, 2)
     return segments, torch.ones(1, segments.shape[1], dtype=torch.bool)
 
 
@@ -75,7 +78,7 @@ def test_push_out_moves_a_disc_to_touch_the_wall_it_overlaps():
     segments, mask = segments_of(((-5.0, 0.0), (5.0, 0.0)))
     positions = torch.tensor([[[1.0, 0.1], [2.0, -0.25], [3.0, 0.0], [4.0, 0.6]]])
     radii = torch.full((1, 4), 0.3)
-    pushed = push_out(positions, radii, segments, mask)
+    pushed = push_out(positions, radii, segments, mask, positions)
     # straight out along the normal; on the line: to the segment's left (+y for a wall along +x); clear: stays
     expected = torch.tensor([[[1.0, 0.3], [2.0, -0.3], [3.0, 0.3], [4.0, 0.6]]])
     torch.testing.assert_close(pushed, expected)
@@ -85,13 +88,22 @@ def test_push_out_resolves_a_corner_and_a_post():
     corner, mask = segments_of(((0.0, 0.0), (4.0, 0.0)), ((0.0, 0.0), (0.0, 4.0)))
     positions = torch.tensor([[[0.1, 0.2], [0.05, 0.05], [2.0, 0.01]]])
     radii = torch.full((1, 3), 0.3)
-    pushed = push_out(positions, radii, corner, mask)
+    pushed = push_out(positions, radii, corner, mask, positions)
     distances, _ = segment_distances(pushed, corner, mask)
     assert (distances >= 0.3 - 1e-6).all(), distances
     post, mask = segments_of(((0.0, -3.0), (0.0, -0.6)))  # a door post: the end of a wall
-    pushed = push_out(torch.tensor([[[0.1, -0.5]]]), torch.full((1, 1), 0.3), post, mask)
+    start = torch.tensor([[[0.1, -0.5]]])
+    pushed = push_out(start, torch.full((1, 1), 0.3), post, mask, start)
     direction = torch.tensor([0.1, 0.1]) / math.sqrt(0.02)
     torch.testing.assert_close(pushed[0, 0], torch.tensor([0.0, -0.6]) + 0.3 * direction)
+
+
+def test_a_disc_squeezed_into_a_gap_narrower_than_itself_goes_back_to_where_it_stood():
+    gap, mask = segments_of(((-2.0, -0.25), (2.0, -0.25)), ((-2.0, 0.25), (2.0, 0.25)))  # 0.5 m apart
+    before = torch.tensor([[[-2.6, 0.0], [0.0, 1.0]]])
+    after = torch.tensor([[[-1.9, 0.0], [0.0, 0.9]]])  # into the gap; beside it, clear
+    pushed = push_out(after, torch.full((1, 2), 0.3), gap, mask, before)
+    torch.testing.assert_close(pushed, torch.tensor([[[-2.6, 0.0], [0.0, 0.9]]]))
 
 
 def wall_world(robot_at: tuple[float, float], step_path: str = "batched") -> CrowdWorld:
@@ -161,20 +173,20 @@ def invariant_holds(scenario: str, pedestrians: str, step_path: str, steps: int)
 
 
 @pytest.mark.parametrize("pedestrians", ["sfm", "orca"])
-@pytest.mark.parametrize("scenario", SCENES)
+@pytest.mark.parametrize("scenario", SCENES, ids=sorted(STATIC_SCENARIOS))
 def test_no_agent_enters_the_geometry_over_a_thousand_fused_steps(scenario, pedestrians):
     invariant_holds(scenario, pedestrians, "fused", 1000)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("pedestrians", ["sfm", "orca"])
-@pytest.mark.parametrize("scenario", SCENES)
+@pytest.mark.parametrize("scenario", SCENES, ids=sorted(STATIC_SCENARIOS))
 def test_no_agent_enters_the_geometry_over_a_thousand_batched_steps(scenario, pedestrians):
     invariant_holds(scenario, pedestrians, "batched", 1000)
 
 
 @pytest.mark.parametrize("pedestrians", ["sfm", "orca"])
-@pytest.mark.parametrize("scenario", SCENES)
+@pytest.mark.parametrize("scenario", SCENES, ids=sorted(STATIC_SCENARIOS))
 def test_the_fused_step_equals_the_batched_step_with_geometry(scenario, pedestrians):
     paths = [rollout(scenario, pedestrians, path, 150, seed=3) for path in ("batched", "fused")]
     for (batched, first), (fused, second) in zip(*paths, strict=True):
@@ -210,7 +222,7 @@ def reachable(free: np.ndarray, half: float, start, goal, resolution: float = 0.
     return False
 
 
-@pytest.mark.parametrize("scenario", SCENES)
+@pytest.mark.parametrize("scenario", SCENES, ids=sorted(STATIC_SCENARIOS))
 def test_starts_and_goals_are_clear_of_the_walls_and_joined_by_a_free_path(scenario):
     world = CrowdWorld(6, world_config(scenario=scenario, num_pedestrians=10), seed=1)
     gaps, _ = segment_distances(world.positions, world.static_segments, world.static_segment_mask)
@@ -265,3 +277,96 @@ def test_bad_scenario_options_name_the_option(scenario, message):
 def test_a_corridor_too_short_for_the_start_goal_distance_says_so():
     with pytest.raises(ValueError, match="raise arena_size or lower min_start_goal_distance"):
         CrowdWorld(1, world_config(scenario="corridor", arena_size=8.0, num_pedestrians=2))
+
+
+def test_room_furniture_differs_between_worlds_and_resets_and_pedestrians_aim_in_sight():
+    from marl_crowd.policies.segments import path_clearances
+
+    world = CrowdWorld(4, world_config(scenario="room[boxes=3,pillars=2]", num_pedestrians=10), seed=0)
+    assert world.num_segments == 4 + 4 * 5
+    first = world.static_segments.clone()
+    assert not torch.equal(first[0], first[1])
+    world.reset()
+    assert not torch.equal(first, world.static_segments)
+    R = world.num_robots
+    paths = path_clearances(
+        world.positions[:, R:], world.goals[:, R:], world.static_segments, world.static_segment_mask
+    )
+    at_start = (world.goals[:, R:] == world.positions[:, R:]).all(dim=-1)  # no goal in sight: it stays
+    assert ((paths > world.radii[:, R:]) | at_start).all()
+    assert at_start.float().mean() < 0.2
+
+
+def test_path_clearances_by_hand():
+    from marl_crowd.policies.segments import path_clearances
+
+    segments, mask = segments_of(((0.0, -1.0), (0.0, 1.0)))
+    starts = torch.tensor([[[-1.0, 0.0], [-1.0, 2.0], [1.0, 0.0], [-1.0, 1.0]]])
+    ends = torch.tensor([[[1.0, 0.0], [1.0, 2.0], [2.0, 0.0], [1.0, 3.0]]])
+    expected = torch.tensor([[0.0, 1.0, 1.0, math.sqrt(0.5)]])  # crosses; passes above; beside; by the end
+    torch.testing.assert_close(path_clearances(starts, ends, segments, mask), expected)
+
+
+def write(tmp_path, text: str) -> str:
+    path = tmp_path / "map.yaml"
+    path.write_text(text)
+    return str(path)
+
+
+def test_a_map_file_gives_its_polygons_counter_clockwise_and_its_boundary_clockwise(tmp_path):
+    spec = read_map(
+        write(
+            tmp_path,
+            "boundary: [[-5, -5], [-5, 5], [5, 5], [5, -5]]\n"
+            "obstacles:\n  - [[1, 1], [1, 2], [2, 2], [2, 1]]\n"
+            "walls:\n  - [[-3, -3], [-3, 3]]\n"
+            "robot: {start: [[-4, -4, -4, 4]], goal: [[4, -4, 4, 4]]}\n",
+        )
+    )
+    signed = lambda ring: sum(a[0] * b[1] - b[0] * a[1] for a, b in ring) / 2  # noqa: E731
+    assert signed(spec.segments[:4]) == -100.0  # the boundary, clockwise
+    assert signed(spec.segments[4:8]) == 1.0  # the obstacle, turned counter-clockwise
+    assert spec.segments[8] == ((-3.0, -3.0), (-3.0, 3.0))
+    assert spec.robot_start == [[-4.0, -4.0, -4.0, 4.0]] and spec.pedestrians == []
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("robot: {start: [[0, 0, 1, 1]], goal: [[0, 0, 1, 1]]}\nshelves: []\n", "line 2: unknown key 'shelves'"),
+        (
+            "robot:\n  start: [[0, 0, 1, 1]]\n  goal: [[0, 0, 1]]\n",
+            "line 3: a rectangle of robot goal must be a list of 4",
+        ),
+        (
+            "obstacles:\n  - [[0, 0], [1, 0]]\nrobot: {start: [[0, 0, 1, 1]], goal: [[0, 0, 1, 1]]}\n",
+            "line 2: an obstacle must be",
+        ),
+        (
+            "walls:\n  - [[0, 0], [1, .nan]]\nrobot: {start: [[0, 0, 1, 1]], goal: [[0, 0, 1, 1]]}\n",
+            "line 2: a point of a wall must hold finite",
+        ),
+        (
+            "walls:\n  - [[0, 0], [1, 0]]\n  - [[1, 0], [2, 0]]\n"
+            "robot: {start: [[0, 0, 1, 1]], goal: [[0, 0, 1, 1]]}\n",
+            "line 3: a wall must not share an endpoint",
+        ),
+        (
+            "robot: {start: [[1, 0, 0, 1]], goal: [[0, 0, 1, 1]]}\n",
+            "line 1: a rectangle of robot start must have x_min <= x_max",
+        ),
+        ("walls: [\n", "line 2: not YAML"),
+        ("boundary: [[0, 0], [1, 0], [1, 1]]\n", "robot must be a mapping"),
+        ("!!python/object/apply:os.system ['true']\n", "line 1: tag 'tag:yaml.org,2002:python/object/apply:os.system'"),
+        ("robot: !!python/name:os.system {}\n", "line 1: tag 'tag:yaml.org,2002:python/name:os.system'"),
+    ],
+)
+def test_map_file_errors_name_the_line(tmp_path, text, message):
+    with pytest.raises(MapError, match=message.replace("[", "\\[").replace("(", "\\(")):
+        read_map(write(tmp_path, text))
+
+
+def test_a_map_beyond_the_arena_names_arena_size(tmp_path):
+    path = write(tmp_path, "walls: [[[0, 0], [9, 0]]]\nrobot: {start: [[0, 1, 1, 2]], goal: [[0, 3, 1, 4]]}\n")
+    with pytest.raises(ValueError, match="arena_size must be at least 18"):
+        CrowdWorld(1, world_config(scenario=f"map[file={path}]", num_pedestrians=0))

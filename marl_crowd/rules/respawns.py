@@ -48,6 +48,11 @@ def respawn(world: CrowdWorld, ended: Tensor) -> None:
         world.goals[worlds, :R],
         world.radii[worlds],
         world.present[worlds],
+        **(
+            {"geometry": (world.static_segments[worlds], world.static_segment_mask[worlds])}
+            if world.num_segments
+            else {}
+        ),
     )
     headings = world.initial_headings(starts, goals)
     new = respawning.unsqueeze(-1)

@@ -4,8 +4,10 @@ world's static segments (:mod:`marl_crowd.policies.segments`).
 
 A disc overlapping segments is moved, :data:`PUSH_PASSES` times, along the direction from the nearest
 point of its most deeply overlapped segment to its centre until it just touches it (across a segment it
-stands on, to the segment's left), and its velocity becomes what it moved in the step (the push over
-``dt`` added), so that a model reads how fast it really went. Agents move less than a radius per step,
+stands on, to the segment's left); a disc that still overlaps one by more than :data:`STUCK_DEPTH` (it
+was squeezed into a gap narrower than itself) goes back to where it stood before the move. Its velocity
+becomes what it moved in the step (the push over ``dt`` added), so that a model reads how fast it really
+went. Agents move less than a radius per step,
 so a disc kept out of a segment cannot cross it. Before the push, each robot's gap to the nearest
 segment (its centre distance minus its radius; <= 0 touches) is left in ``step.static_gap`` for the
 collisions rule.
@@ -31,6 +33,8 @@ if TYPE_CHECKING:
 PUSH_PASSES = 3
 #: Below this centre distance (m) to a segment, a disc is pushed along the segment's left normal.
 ON_SEGMENT = 1e-6
+#: Metres of overlap left after the pushes beyond which a disc goes back to its place before the move.
+STUCK_DEPTH = 1e-4
 
 
 @numba.njit(cache=True)
@@ -60,11 +64,12 @@ def _deepest(x, y, radius, segments, mask, w):
 
 
 @numba.njit(cache=True)
-def segments_kernel(positions, velocities, radii, segments, mask, num_robots, dt, static_gap):
+def segments_kernel(positions, velocities, radii, segments, mask, previous, num_robots, dt, static_gap):
     """:meth:`Walls.torch`'s segment part in place on ``positions``, ``velocities`` (B, N, 2) (float32):
-    ``static_gap`` (B, R) m written before the push, then each disc pushed out as :func:`push_out` does."""
+    ``static_gap`` (B, R) m written before the push, then each disc pushed out as :func:`push_out` does
+    (``previous`` (B, N, 2) m, the positions before the move)."""
     B, N = radii.shape
-    on_segment = np.float32(ON_SEGMENT)
+    on_segment, stuck_depth = np.float32(ON_SEGMENT), np.float32(STUCK_DEPTH)
     for w in range(B):
         for i in range(N):
             x, y, radius = positions[w, i, 0], positions[w, i, 1], radii[w, i]
@@ -92,14 +97,29 @@ def segments_kernel(positions, velocities, radii, segments, mask, num_robots, dt
                     length = max(norm(lx, ly), np.float32(1e-30))
                     ax_, ay_ = lx / length, ly / length
                 x, y = qx + ax_ * radius, qy + ay_ * radius
+            else:
+                nearest = np.float32(np.inf)
+                for s in range(segments.shape[1]):
+                    if mask[w, s]:
+                        ax, ay, bx, by = (
+                            segments[w, s, 0, 0],
+                            segments[w, s, 0, 1],
+                            segments[w, s, 1, 0],
+                            segments[w, s, 1, 1],
+                        )
+                        nx, ny = nearest_on_segment(x, y, ax, ay, bx, by)
+                        nearest = min(nearest, norm(x - nx, y - ny))
+                if nearest < radius - stuck_depth:
+                    x, y = previous[w, i, 0], previous[w, i, 1]
             velocities[w, i, 0] += (x - positions[w, i, 0]) / dt
             velocities[w, i, 1] += (y - positions[w, i, 1]) / dt
             positions[w, i, 0], positions[w, i, 1] = x, y
 
 
-def push_out(positions: Tensor, radii: Tensor, segments: Tensor, mask: Tensor) -> Tensor:
+def push_out(positions: Tensor, radii: Tensor, segments: Tensor, mask: Tensor, previous: Tensor) -> Tensor:
     """(B, N, 2) m: ``positions`` with every disc of ``radii`` (B, N) m pushed out of the real
-    ``segments`` (B, S, 2, 2) m of ``mask`` (B, S), as the module says."""
+    ``segments`` (B, S, 2, 2) m of ``mask`` (B, S), as the module says; ``previous`` (B, N, 2) m, where
+    the discs stood before the move."""
     B, N, S = positions.shape[0], positions.shape[1], segments.shape[1]
     for _ in range(PUSH_PASSES):
         distances, nearest = segment_distances(positions, segments, mask)  # (B, N, S), (B, N, S, 2)
@@ -122,6 +142,9 @@ def push_out(positions: Tensor, radii: Tensor, segments: Tensor, mask: Tensor) -
         away = torch.where(distance > ON_SEGMENT, (positions - point) / distance.clamp_min(ON_SEGMENT), left)
         pushed = point + away * radii.unsqueeze(-1)
         positions = torch.where(overlapping.unsqueeze(-1), pushed, positions)
+    else:
+        stuck = nearest_segment_distance(positions, segments, mask) < radii - STUCK_DEPTH
+        positions = torch.where(stuck.unsqueeze(-1), previous, positions)
     return positions
 
 
@@ -137,7 +160,7 @@ class Walls(Rule):
         if world.num_segments:
             segments, mask, R = world.static_segments, world.static_segment_mask, world.num_robots
             step.static_gap = nearest_segment_distance(world.positions[:, :R], segments, mask) - world.radii[:, :R]
-            moved = push_out(world.positions, world.radii, segments, mask)
+            moved = push_out(world.positions, world.radii, segments, mask, step.previous_positions)
             world.velocities = world.velocities + (moved - world.positions) / world.config.dt
             world.positions = moved
 
@@ -161,6 +184,7 @@ class Walls(Rule):
                     state.radii,
                     state.static_segments,
                     state.static_segment_mask,
+                    step.previous_positions,
                     R,
                     dt,
                     step.static_gap,
