@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import marl_crowd
+from marl_crowd.fast_step import FusedStep
 from marl_crowd.policies.pedestrians import CrowdState, SocialForce, SocialForceConfig
 from marl_crowd.policies.segments import box, nearest_segment_distance
 from marl_crowd.rules.pedestrian_policy import PEDESTRIAN_POLICY
@@ -163,10 +164,8 @@ def test_the_fused_twin_gives_the_models_velocities_bit_for_bit_with_walls(scena
     near = nearest_segment_distance(state.pedestrian_positions, state.segments, state.segment_mask) < 1.0
     assert int(near.sum()) > 0  # some pedestrians feel the walls
     batched = world.drivers[0].policy(state)
-    # the rule's fused twin on numpy views of the world's state, as marl_crowd.fast_step calls it
-    views = {name: getattr(world, name).numpy() for name in ("positions", "velocities", "present")}
-    views.update(goals=world.goals.numpy(), preferred_speeds=world.preferred_speeds.numpy())
-    step = SimpleNamespace(state=SimpleNamespace(**views))
+    # the rule's fused twin on the fused step's numpy views of the world's state
+    step = SimpleNamespace(state=FusedStep(world).refresh())
     PEDESTRIAN_POLICY.fused(world)(world, step)
     assert torch.equal(torch.from_numpy(step.ped_velocities), batched)
     # and the walls did act: the same state in open space gives other velocities

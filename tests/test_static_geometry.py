@@ -243,7 +243,8 @@ def test_the_doorway_robot_crosses_rooms_and_its_pedestrians_go_through_the_door
     assert (world.goals[:, 1:, 0] == 0).all()  # every pedestrian first aims at the door
     side = torch.sign(world.positions[:, 1:, 0])
     crossed = torch.zeros_like(side, dtype=torch.bool)
-    for _ in range(300):
+    # 120 s: Social Force's wall term halves the flow through the 1.2 m door (0.8 m discs pass one at a time)
+    for _ in range(1200):
         world.step(torch.zeros(4, 1, 2))
         crossed |= torch.sign(world.positions[:, 1:, 0]) == -side
     assert crossed.float().mean() > 0.5, crossed.float().mean()

@@ -1,7 +1,7 @@
 """Rule: the pedestrians' nominal velocities, from their models (the drivers) or the caller's actions.
 
 The fused twin calls the model's own numba kernel (the batched path's compiled formula) on views of the
-world's state and static segments; it covers one scripted sfm or orca model for the whole crowd
+world's state (its static segments included); it covers one scripted sfm or orca model for the whole crowd
 (:func:`fused_support`).
 """
 
@@ -89,20 +89,16 @@ class PedestrianPolicy(Rule):
         first = policy.first_partner(world.crowd_state())
         radii = np.ascontiguousarray(world.radii.numpy()).copy()  # constant: the world never changes its radii
         if isinstance(policy, SocialForce):
-            c, sfm = policy.config, policy
+            c = policy.config
             parallel = B >= sfm_module.PARALLEL_MIN_WORLDS
-            open_space = sfm.kernel_segments(None, None, B)
+            walls = c.walls and world.num_segments > 0
+            open_space = policy.kernel_segments(None, None, B)
             constants = (R, first, c.ki, c.a, c.b, c.wall_a, c.wall_b, c.wall_range, dt)
 
-            def kernel(world, positions, velocities, present, goals, speeds, out):
-                # views made each step: the scenario writes new geometry at resets
-                segments, segment_mask = (
-                    sfm.kernel_segments(world.static_segments, world.static_segment_mask, B)
-                    if world.num_segments
-                    else open_space
-                )
+            def kernel(state, goals, speeds, out):
+                segments = (state.static_segments, state.static_segment_mask) if walls else open_space
                 _social_force_serial(
-                    positions, velocities, radii, present, goals, speeds, segments, segment_mask, *constants, out
+                    state.positions, state.velocities, radii, state.present, goals, speeds, *segments, *constants, out
                 )
 
         else:
@@ -112,8 +108,8 @@ class PedestrianPolicy(Rule):
             parallel = False
             orca = orca_module.orca_kernel if B >= orca_module.PARALLEL_MIN_WORLDS else orca_module.orca_kernel_serial
 
-            def kernel(world, positions, velocities, present, goals, speeds, out):
-                orca(positions, velocities, inflated, present, goals, speeds, *arguments, out)
+            def kernel(state, goals, speeds, out):
+                orca(state.positions, state.velocities, inflated, state.present, goals, speeds, *arguments, out)
 
         def run(world: CrowdWorld, step: Step) -> None:
             state = step.state
@@ -127,8 +123,7 @@ class PedestrianPolicy(Rule):
             else:
                 speeds = np.ascontiguousarray(state.preferred_speeds[:, R:])
                 step.ped_velocities = np.empty(goals.shape, dtype=np.float32)
-                # the stepped world, not fused()'s: a deep-copied world's fused step shares these closures
-                kernel(world, state.positions, state.velocities, state.present, goals, speeds, step.ped_velocities)
+                kernel(state, goals, speeds, step.ped_velocities)
 
         return run
 
