@@ -14,7 +14,7 @@ import torch
 from marl_crowd import CrowdWorld, world_config
 from marl_crowd.metrics import EpisodeLog, summarize
 from marl_crowd.policies.segments import box, nearest_on_segment, nearest_on_segments, polygon, segment_distances
-from marl_crowd.rules.walls import push_out
+from marl_crowd.rules.walls import WALLS, push_out
 from marl_crowd.scenarios import PLACEMENT_GAP
 from marl_crowd.scenes import STATIC_SCENARIOS
 from marl_crowd.scenes.map_file import MapError, read_map
@@ -74,11 +74,18 @@ def test_polygon_and_box_build_closed_counter_clockwise_chains():
 # ---------------------------------------------------------------- the walls rule
 
 
+def flat_push(positions, radii, segments, mask, previous):
+    """push_out on the discs of one world: positions (1, A, 2), radii (1, A), segments (1, S, 2, 2)."""
+    A = positions.shape[1]
+    pushed = push_out(positions[0], radii[0], segments.expand(A, -1, -1, -1), mask.expand(A, -1), previous[0])
+    return pushed.unsqueeze(0)
+
+
 def test_push_out_moves_a_disc_to_touch_the_wall_it_overlaps():
     segments, mask = segments_of(((-5.0, 0.0), (5.0, 0.0)))
     positions = torch.tensor([[[1.0, 0.1], [2.0, -0.25], [3.0, 0.0], [4.0, 0.6]]])
     radii = torch.full((1, 4), 0.3)
-    pushed = push_out(positions, radii, segments, mask, positions)
+    pushed = flat_push(positions, radii, segments, mask, positions)
     # straight out along the normal; on the line: to the segment's left (+y for a wall along +x); clear: stays
     expected = torch.tensor([[[1.0, 0.3], [2.0, -0.3], [3.0, 0.3], [4.0, 0.6]]])
     torch.testing.assert_close(pushed, expected)
@@ -88,12 +95,12 @@ def test_push_out_resolves_a_corner_and_a_post():
     corner, mask = segments_of(((0.0, 0.0), (4.0, 0.0)), ((0.0, 0.0), (0.0, 4.0)))
     positions = torch.tensor([[[0.1, 0.2], [0.05, 0.05], [2.0, 0.01]]])
     radii = torch.full((1, 3), 0.3)
-    pushed = push_out(positions, radii, corner, mask, positions)
+    pushed = flat_push(positions, radii, corner, mask, positions)
     distances, _ = segment_distances(pushed, corner, mask)
     assert (distances >= 0.3 - 1e-6).all(), distances
     post, mask = segments_of(((0.0, -3.0), (0.0, -0.6)))  # a door post: the end of a wall
     start = torch.tensor([[[0.1, -0.5]]])
-    pushed = push_out(start, torch.full((1, 1), 0.3), post, mask, start)
+    pushed = flat_push(start, torch.full((1, 1), 0.3), post, mask, start)
     direction = torch.tensor([0.1, 0.1]) / math.sqrt(0.02)
     torch.testing.assert_close(pushed[0, 0], torch.tensor([0.0, -0.6]) + 0.3 * direction)
 
@@ -102,7 +109,7 @@ def test_a_disc_squeezed_into_a_gap_narrower_than_itself_goes_back_to_where_it_s
     gap, mask = segments_of(((-2.0, -0.25), (2.0, -0.25)), ((-2.0, 0.25), (2.0, 0.25)))  # 0.5 m apart
     before = torch.tensor([[[-2.6, 0.0], [0.0, 1.0]]])
     after = torch.tensor([[[-1.9, 0.0], [0.0, 0.9]]])  # into the gap; beside it, clear
-    pushed = push_out(after, torch.full((1, 2), 0.3), gap, mask, before)
+    pushed = flat_push(after, torch.full((1, 2), 0.3), gap, mask, before)
     torch.testing.assert_close(pushed, torch.tensor([[[-2.6, 0.0], [0.0, 0.9]]]))
 
 
@@ -187,15 +194,32 @@ def test_no_agent_enters_the_geometry_over_a_thousand_batched_steps(scenario, pe
 
 @pytest.mark.parametrize("pedestrians", ["sfm", "orca"])
 @pytest.mark.parametrize("scenario", SCENES, ids=sorted(STATIC_SCENARIOS))
-def test_the_fused_step_equals_the_batched_step_with_geometry(scenario, pedestrians):
-    paths = [rollout(scenario, pedestrians, path, 150, seed=3) for path in ("batched", "fused")]
-    for (batched, first), (fused, second) in zip(*paths, strict=True):
-        for name in ("positions", "velocities", "headings", "goals", "min_clearance"):
-            assert torch.equal(getattr(batched, name), getattr(fused, name)), name
-        for name in ("observations", "rewards", "clearance", "terminated"):
-            assert torch.equal(getattr(first, name), getattr(second, name)), name
-        assert torch.equal(first.episodes.collision_static, second.episodes.collision_static)
-    assert fused._fused is not None  # the fused path did step it
+def test_the_fused_step_and_the_walls_kernel_equal_the_torch_walls(scenario, pedestrians, monkeypatch):
+    """Three worlds, one seed: the batched step with the walls rule's torch version, the batched step
+    with its numba kernel (what CPU worlds take), the fused step."""
+    cfg = world_config(scenario=scenario, num_pedestrians=12, pedestrian_policy=pedestrians)
+    worlds = {
+        (path, kernel): CrowdWorld(4, world_config(cfg, step_path=path), seed=3)
+        for path, kernel in (("batched", False), ("batched", True), ("fused", True))
+    }
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(150):
+        actions = (torch.rand(4, 1, 2, generator=gen) * 2 - 1) * 2
+        results = {}
+        for (path, kernel), world in worlds.items():
+            monkeypatch.setattr(WALLS, "kernel_on_cpu", kernel)
+            results[path, kernel] = world.step(actions)
+        (reference, first), *others = zip(worlds.values(), results.values(), strict=True)
+        for world, result in others:
+            for name in ("positions", "velocities", "headings", "goals", "min_clearance"):
+                assert torch.equal(getattr(reference, name), getattr(world, name)), name
+            for name in ("observations", "rewards", "clearance", "terminated"):
+                assert torch.equal(getattr(first, name), getattr(result, name)), name
+            assert torch.equal(first.episodes.collision_static, result.episodes.collision_static)
+        if first.world_done.any():
+            for world in worlds.values():
+                world.reset(first.world_done)
+    assert worlds["fused", True]._fused is not None  # the fused path did step it
 
 
 def free_cells(world: CrowdWorld, w: int, radius: float, resolution: float = 0.05) -> tuple[np.ndarray, float]:

@@ -64,6 +64,18 @@ def _deepest(x, y, radius, segments, mask, w):
 
 
 @numba.njit(cache=True)
+def _nearest_distance(x, y, segments, mask, w):
+    """Metres from (x, y) to world ``w``'s nearest real segment (inf without any), as torch's norm rounds it."""
+    nearest = np.float32(np.inf)
+    for s in range(segments.shape[1]):
+        if mask[w, s]:
+            a, b = segments[w, s, 0], segments[w, s, 1]
+            nx, ny = nearest_on_segment(x, y, a[0], a[1], b[0], b[1])
+            nearest = min(nearest, norm(x - nx, y - ny))
+    return nearest
+
+
+@numba.njit(cache=True)
 def segments_kernel(positions, velocities, radii, segments, mask, previous, num_robots, dt, static_gap):
     """:meth:`Walls.torch`'s segment part in place on ``positions``, ``velocities`` (B, N, 2) (float32):
     ``static_gap`` (B, R) m written before the push, then each disc pushed out as :func:`push_out` does
@@ -74,22 +86,13 @@ def segments_kernel(positions, velocities, radii, segments, mask, previous, num_
         for i in range(N):
             x, y, radius = positions[w, i, 0], positions[w, i, 1], radii[w, i]
             if i < num_robots:
-                nearest = np.float32(np.inf)
-                for s in range(segments.shape[1]):
-                    if mask[w, s]:
-                        ax, ay, bx, by = (
-                            segments[w, s, 0, 0],
-                            segments[w, s, 0, 1],
-                            segments[w, s, 1, 0],
-                            segments[w, s, 1, 1],
-                        )
-                        nx, ny = nearest_on_segment(x, y, ax, ay, bx, by)
-                        nearest = min(nearest, norm(x - nx, y - ny))
-                static_gap[w, i] = nearest - radius
+                static_gap[w, i] = _nearest_distance(x, y, segments, mask, w) - radius
+            touching = False
             for _ in range(PUSH_PASSES):
                 s, qx, qy, distance = _deepest(x, y, radius, segments, mask, w)
                 if s < 0:
                     break
+                touching = True
                 if distance > on_segment:
                     ax_, ay_ = (x - qx) / max(distance, on_segment), (y - qy) / max(distance, on_segment)
                 else:
@@ -98,71 +101,92 @@ def segments_kernel(positions, velocities, radii, segments, mask, previous, num_
                     ax_, ay_ = lx / length, ly / length
                 x, y = qx + ax_ * radius, qy + ay_ * radius
             else:
-                nearest = np.float32(np.inf)
-                for s in range(segments.shape[1]):
-                    if mask[w, s]:
-                        ax, ay, bx, by = (
-                            segments[w, s, 0, 0],
-                            segments[w, s, 0, 1],
-                            segments[w, s, 1, 0],
-                            segments[w, s, 1, 1],
-                        )
-                        nx, ny = nearest_on_segment(x, y, ax, ay, bx, by)
-                        nearest = min(nearest, norm(x - nx, y - ny))
-                if nearest < radius - stuck_depth:
+                if _nearest_distance(x, y, segments, mask, w) < radius - stuck_depth:
                     x, y = previous[w, i, 0], previous[w, i, 1]
+            if not touching:
+                continue
             velocities[w, i, 0] += (x - positions[w, i, 0]) / dt
             velocities[w, i, 1] += (y - positions[w, i, 1]) / dt
             positions[w, i, 0], positions[w, i, 1] = x, y
 
 
 def push_out(positions: Tensor, radii: Tensor, segments: Tensor, mask: Tensor, previous: Tensor) -> Tensor:
-    """(B, N, 2) m: ``positions`` with every disc of ``radii`` (B, N) m pushed out of the real
-    ``segments`` (B, S, 2, 2) m of ``mask`` (B, S), as the module says; ``previous`` (B, N, 2) m, where
-    the discs stood before the move."""
-    B, N, S = positions.shape[0], positions.shape[1], segments.shape[1]
+    """(k, 2) m: discs at ``positions`` (k, 2) m of ``radii`` (k,) m pushed out of their worlds' real
+    ``segments`` (k, S, 2, 2) m of ``mask`` (k, S), as the module says; ``previous`` (k, 2) m, where
+    they stood before the move."""
+    rows = torch.arange(positions.shape[0], device=positions.device)
     for _ in range(PUSH_PASSES):
-        distances, nearest = segment_distances(positions, segments, mask)  # (B, N, S), (B, N, S, 2)
-        depth = radii.unsqueeze(-1) - distances
-        deepest = depth.argmax(dim=-1, keepdim=True)  # (B, N, 1): the first of equals
-        overlapping = depth.gather(-1, deepest).squeeze(-1) > 0
+        distances, nearest = (part[:, 0] for part in segment_distances(positions.unsqueeze(1), segments, mask))
+        depth = radii.unsqueeze(-1) - distances  # (k, S)
+        deepest = depth.argmax(dim=-1)  # the first of equals
+        overlapping = depth[rows, deepest] > 0
         if not bool(overlapping.any()):
             break
-        point = nearest.gather(2, deepest.unsqueeze(-1).expand(B, N, 1, 2)).squeeze(2)
-        distance = distances.gather(-1, deepest).squeeze(-1).unsqueeze(-1)
-        segment = (
-            segments.unsqueeze(1)
-            .expand(B, N, S, 2, 2)
-            .gather(2, deepest[..., None, None].expand(B, N, 1, 2, 2))
-            .squeeze(2)
-        )
-        direction = segment[..., 1, :] - segment[..., 0, :]
-        left = torch.stack((-direction[..., 1], direction[..., 0]), dim=-1)
+        point, distance, segment = nearest[rows, deepest], distances[rows, deepest, None], segments[rows, deepest]
+        direction = segment[:, 1] - segment[:, 0]
+        left = torch.stack((-direction[:, 1], direction[:, 0]), dim=-1)
         left = left / left.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         away = torch.where(distance > ON_SEGMENT, (positions - point) / distance.clamp_min(ON_SEGMENT), left)
         pushed = point + away * radii.unsqueeze(-1)
         positions = torch.where(overlapping.unsqueeze(-1), pushed, positions)
     else:
-        stuck = nearest_segment_distance(positions, segments, mask) < radii - STUCK_DEPTH
+        stuck = nearest_segment_distance(positions.unsqueeze(1), segments, mask)[:, 0] < radii - STUCK_DEPTH
         positions = torch.where(stuck.unsqueeze(-1), previous, positions)
     return positions
 
 
+def _kernel_takes(world: CrowdWorld) -> bool:
+    """Whether the batched step may push ``world``'s discs with the numba twin."""
+    state = (world.positions, world.velocities, world.static_segments)
+    return world.device.type == "cpu" and all(t.dtype == torch.float32 and not t.requires_grad for t in state)
+
+
 class Walls(Rule):
-    """Positions clamped to the walls' box, discs pushed out of the static segments."""
+    """Positions clamped to the walls' box, discs pushed out of the static segments.
+
+    On float32 CPU worlds whose state needs no gradient the batched step pushes with the numba twin
+    (:func:`segments_kernel`, on copies of the state): torch's broadcast over (B, N, S) costs about
+    ten times more there, and the two agree bit for bit (``kernel_on_cpu = False`` takes torch's).
+    """
 
     name = "walls"
+    kernel_on_cpu = True
 
     def torch(self, world: CrowdWorld, step: Step) -> None:
         wall = world.wall_half_extent
         if wall is not None:
             world.positions = world.positions.clamp(-wall, wall)
-        if world.num_segments:
+        if world.num_segments and self.kernel_on_cpu and _kernel_takes(world):
+            R = world.num_robots
+            positions, velocities = world.positions.clone(), world.velocities.clone()
+            step.static_gap = torch.empty(world.num_worlds, R)
+            segments_kernel(
+                positions.numpy(),
+                velocities.numpy(),
+                world.radii.numpy(),
+                world.static_segments.numpy(),
+                world.static_segment_mask.numpy(),
+                step.previous_positions.numpy(),
+                R,
+                float32s(world.config.dt)[0],
+                step.static_gap.numpy(),
+            )
+            world.positions, world.velocities = positions, velocities
+        elif world.num_segments:
             segments, mask, R = world.static_segments, world.static_segment_mask, world.num_robots
-            step.static_gap = nearest_segment_distance(world.positions[:, :R], segments, mask) - world.radii[:, :R]
-            moved = push_out(world.positions, world.radii, segments, mask, step.previous_positions)
-            world.velocities = world.velocities + (moved - world.positions) / world.config.dt
-            world.positions = moved
+            gaps = segment_distances(world.positions, segments, mask)[0].amin(dim=-1) - world.radii  # (B, N)
+            step.static_gap = gaps[:, :R]
+            # few discs touch a wall in a step: only they are pushed
+            index = (gaps < 0).nonzero(as_tuple=True)
+            if index[0].numel():
+                worlds, before = index[0], world.positions[index]
+                moved = push_out(
+                    before, world.radii[index], segments[worlds], mask[worlds], step.previous_positions[index]
+                )
+                world.velocities = world.velocities.index_put(
+                    index, world.velocities[index] + (moved - before) / world.config.dt
+                )
+                world.positions = world.positions.index_put(index, moved)
 
     def fused(self, world: CrowdWorld) -> FusedRule | None:
         """Clamps to the box; with segments, writes ``step.static_gap`` and pushes the discs out."""

@@ -1,0 +1,117 @@
+"""World-steps per second with static geometry: 0, 16 and 64 segments, side by side, as a table.
+
+The worlds are the uniform world (``random``) with S walls of 1 m scattered in it (the bench's own
+scenario: the same placement and crowd for every S, so that the columns differ by the geometry
+alone: the walls rule, the static collisions, the pedestrian models' wall terms). Robots drive straight
+at their goals. Only ``world.step`` is timed: walls end more episodes, and the resets they cause (a
+placement that keeps clear of the walls) would otherwise be counted as the step's cost.
+
+    python scripts/bench_geometry.py
+    python scripts/bench_geometry.py --batch-sizes 1 4096 --segments 0 16 64 --step-path auto batched
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+import marl_crowd
+from marl_crowd.cli import USER_ERRORS, make_parser, positive_float, positive_int
+from marl_crowd.config import STEP_PATHS, world_config
+from marl_crowd.scenarios import SCENARIOS, RandomScenario, ScenarioOptions
+
+SCENARIO = "bench_scattered_walls"
+#: Metres: each wall's length.
+WALL_LENGTH = 1.0
+
+
+@dataclass(frozen=True)
+class ScatteredWallsOptions(ScenarioOptions):
+    """segments: walls per world."""
+
+    segments: int = 16
+
+
+class ScatteredWalls(RandomScenario):
+    """The uniform world with ``segments`` walls of :data:`WALL_LENGTH` m, at uniform places and angles."""
+
+    Options: type[ScenarioOptions] = ScatteredWallsOptions
+    options: ScatteredWallsOptions
+
+    @property
+    def max_segments(self) -> int:
+        return int(self.options.segments)
+
+    def geometry(self, gen: torch.Generator, n: int) -> tuple[Tensor, Tensor]:
+        S = self.max_segments
+        centres = (torch.rand(n, S, 2, generator=gen, device=self.device) * 2 - 1) * (self.half - WALL_LENGTH)
+        angle = torch.rand(n, S, generator=gen, device=self.device) * math.pi
+        half = 0.5 * WALL_LENGTH * torch.stack((angle.cos(), angle.sin()), dim=-1)
+        return torch.stack((centres - half, centres + half), dim=2), torch.ones(
+            n, S, dtype=torch.bool, device=self.device
+        )
+
+
+def step_rate(num_worlds: int, steps: int, warmup: int, **world_kwargs) -> float:
+    """World-steps/s of ``world.step`` alone (the resets of finished worlds and the controller untimed)."""
+    world = marl_crowd.make_world(num_worlds, seed=0, **world_kwargs)
+    controller = marl_crowd.make_controller("goal_seeking", world)
+    observations, elapsed = world.reset(), 0.0
+    for i in range(warmup + steps):
+        actions = controller(observations)
+        start = time.perf_counter()
+        result = world.step(actions)
+        if i >= warmup:
+            elapsed += time.perf_counter() - start
+        observations = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
+    return steps * num_worlds / elapsed
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = make_parser(__doc__, world_options=False)
+    parser.add_argument("--batch-sizes", type=positive_int, nargs="+", default=[1, 4096])
+    parser.add_argument("--segments", type=int, nargs="+", default=[0, 16, 64], help="walls per world (>= 0)")
+    parser.add_argument("--num-pedestrians", type=int, default=20)
+    parser.add_argument("--pedestrian-policy", default="sfm")
+    parser.add_argument("--step-path", nargs="+", choices=STEP_PATHS, default=["auto"])
+    parser.add_argument("--seconds", type=positive_float, default=3.0, help="approximate time per cell")
+    parser.add_argument("--min-steps", type=positive_int, default=10, help="timed steps at least (default 10)")
+    args = parser.parse_args(argv)
+    if any(count < 0 for count in args.segments):
+        parser.error(f"--segments must be integers >= 0, got {args.segments}")
+    if SCENARIO not in SCENARIOS:
+        SCENARIOS.register(SCENARIO, ScatteredWalls)
+    try:
+        world_config(num_pedestrians=args.num_pedestrians, pedestrian_policy=args.pedestrian_policy)
+    except USER_ERRORS as error:
+        parser.error(str(error))
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU; 1 robot + {args.num_pedestrians} "
+        f"{args.pedestrian_policy} pedestrians in the uniform world with scattered {WALL_LENGTH:g} m walls\n"
+    )
+    print("| B | step path | segments | world-steps/s | ms per batched step | cost vs 0 segments |")
+    print("|---:|---|---:|---:|---:|---:|", flush=True)
+    for batch in args.batch_sizes:
+        for path in args.step_path:
+            baseline = None
+            for count in args.segments:
+                kwargs = {
+                    "scenario": f"{SCENARIO}[segments={count}]",
+                    "num_pedestrians": args.num_pedestrians,
+                    "pedestrian_policy": args.pedestrian_policy,
+                    "step_path": path,
+                }
+                probe = step_rate(batch, 1, 1, **kwargs)  # also compiles the kernels
+                steps = max(args.min_steps, int(args.seconds * probe / batch))
+                rate = step_rate(batch, steps, 2, **kwargs)
+                baseline = rate if baseline is None and count == 0 else baseline
+                ratio = f"{baseline / rate:.2f}x" if baseline else ""
+                print(f"| {batch} | {path} | {count} | {rate:,.0f} | {1000 * batch / rate:.2f} | {ratio} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
