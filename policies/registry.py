@@ -10,7 +10,7 @@ metrics -- each keep one registry, and a name resolves in all of them the same w
    ``marl_crowd.metrics``), declared by any installed distribution, e.g. in its ``pyproject.toml``::
 
        [project.entry-points."marl_crowd.scenarios"]
-       corridor = "my_pkg.scenarios:Corridor"
+       warehouse = "my_pkg.scenarios:Warehouse"
 
    The group is read once, when a name is first looked up; an entry point's module is imported
    when its name is first used, and the object it gives is checked and registered then (a
