@@ -188,7 +188,8 @@ def test_no_agent_enters_the_geometry_over_a_thousand_fused_steps(scenario, pede
 @pytest.mark.slow
 @pytest.mark.parametrize("pedestrians", ["sfm", "orca"])
 @pytest.mark.parametrize("scenario", SCENES, ids=sorted(STATIC_SCENARIOS))
-def test_no_agent_enters_the_geometry_over_a_thousand_batched_steps(scenario, pedestrians):
+def test_no_agent_enters_the_geometry_over_a_thousand_batched_steps(scenario, pedestrians, monkeypatch):
+    monkeypatch.setattr(WALLS, "kernel_on_cpu", False)  # the torch version, which devices step
     invariant_holds(scenario, pedestrians, "batched", 1000)
 
 
