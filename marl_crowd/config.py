@@ -36,7 +36,7 @@ from marl_crowd.policies.pedestrians.sfm import SocialForceConfig
 from marl_crowd.policies.robot_models import ROBOT_MODELS, RobotLimits
 from marl_crowd.presets import preset_options
 from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
-from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig, build_scenario, scenario_name
+from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig, build_scenario, scenario_name, scenario_parts
 
 
 class FieldError(ValueError):
@@ -108,9 +108,10 @@ def option(
 
 
 def _scenario_known(spec: str) -> bool:
-    """Whether ``spec`` names a scenario of :data:`SCENARIOS` (its options are checked by building it)."""
+    """Whether ``spec`` names a scenario of :data:`SCENARIOS`, or a mix of them separated by commas
+    (their options are checked by building them)."""
     try:
-        return scenario_name(spec) in SCENARIOS
+        return all(scenario_name(part) in SCENARIOS for part in scenario_parts(spec))
     except ValueError:  # brackets that are no options
         return False
 
@@ -590,7 +591,8 @@ class WorldConfig:
         _require(
             isinstance(self.scenario, str) and _scenario_known(self.scenario),
             "scenario",
-            f"one of {sorted(SCENARIOS)} (with its options in brackets, if any: 'circle_crossing[jitter=0.1]')",
+            f"one of {sorted(SCENARIOS)} (with its options in brackets, if any: 'circle_crossing[jitter=0.1]'), "
+            "or several separated by commas (a mix, for training: 'corridor,doorway')",
             self.scenario,
         )
         _require(
@@ -685,14 +687,17 @@ class WorldConfig:
     def _check_scenario(self) -> None:
         # the scenario's options, by building it (cheap: placement runs at reset), then the walls
         try:
-            scenario = build_scenario(self.scenario, self.scenario_config, torch.device("cpu"))
+            scenarios = [
+                build_scenario(part, self.scenario_config, torch.device("cpu"))
+                for part in scenario_parts(self.scenario)
+            ]
         except ValueError as error:
             reason = str(error)  # the name ``error`` is unbound when the except clause ends
             raise FieldError(("scenario",), lambda name: f"{name}: {reason}") from None
         wall = self.wall_half_extent
         if wall is None:
             return  # the scenario's own walls hold what it places
-        extent = scenario.placement_extent
+        extent = max(scenario.placement_extent for scenario in scenarios)
         if wall < extent - 1e-9:  # a wall at the extent itself clamps no start or goal
             raise FieldError(
                 ("wall_half_extent", "scenario", "arena_size"),

@@ -34,7 +34,9 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from marl_crowd.config import WorldConfig, world_config
+from marl_crowd.scenarios import scenario_parts
 from marl_crowd.world import CrowdWorld
+from marl_crowd.world_mix import WorldMix
 
 ActionToControl = Callable[[Tensor], tuple[Tensor, dict[str, Tensor]]]
 
@@ -48,7 +50,7 @@ class CrowdVecEnv(VecEnv):
     """
 
     def __init__(
-        self, world: CrowdWorld, num_actions: int = 2, action_to_control: ActionToControl | None = None
+        self, world: CrowdWorld | WorldMix, num_actions: int = 2, action_to_control: ActionToControl | None = None
     ) -> None:
         self.world = world
         self.num_robots = world.num_robots
@@ -132,11 +134,14 @@ def vec_env(
     **world_kwargs: Any,
 ) -> CrowdVecEnv:
     """An rsl-rl VecEnv of ``num_envs`` robots: ``num_envs / num_robots`` worlds of ``num_robots``,
-    respawning their robots (``respawn_robots``) unless told otherwise when there are several."""
+    respawning their robots (``respawn_robots``) unless told otherwise when there are several; a mix
+    of scenarios (``scenario="corridor,doorway"``) gives each scenario an equal share of the worlds
+    (:class:`~marl_crowd.world_mix.WorldMix`)."""
     cfg = world_config(config, **world_kwargs)
     if cfg.respawn_robots is None and cfg.num_robots > 1:
         cfg = world_config(cfg, respawn_robots=True)
     if num_envs % cfg.num_robots:
         raise ValueError(f"num_envs ({num_envs}) must be a multiple of num_robots ({cfg.num_robots})")
-    world = CrowdWorld(num_envs // cfg.num_robots, cfg, device=device, seed=seed)
+    mix = len(scenario_parts(cfg.scenario)) > 1
+    world = (WorldMix if mix else CrowdWorld)(num_envs // cfg.num_robots, cfg, device=device, seed=seed)
     return CrowdVecEnv(world, num_actions=num_actions, action_to_control=action_to_control)

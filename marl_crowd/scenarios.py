@@ -805,6 +805,18 @@ def build_scenario(spec: str, config: ScenarioConfig, device: torch.device) -> S
     return cls(config, device, options)
 
 
+def scenario_parts(spec: str) -> list[str]:
+    """The scenarios of a mix, ``"corridor,room[boxes=2,pillars=1]"`` -> ``["corridor", "room[boxes=2,pillars=1]"]``
+    (commas inside brackets separate options); one scenario is a mix of one."""
+    parts, depth, start = [], 0, 0
+    for k, char in enumerate(spec):
+        depth += {"[": 1, "]": -1}.get(char, 0)
+        if char == "," and depth == 0:
+            parts.append(spec[start:k].strip())
+            start = k + 1
+    return [*parts, spec[start:].strip()]
+
+
 def scenario_name(spec: str) -> str:
     """The name of the scenario ``spec``, without its options (``"circle_crossing"``)."""
     return split_options(spec, "scenario")[0]

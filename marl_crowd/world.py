@@ -46,7 +46,7 @@ from marl_crowd.policies.observation import (
 from marl_crowd.policies.pedestrians import CrowdState
 from marl_crowd.policies.robot_models import robot_model
 from marl_crowd.rules import RULES, Step
-from marl_crowd.scenarios import build_scenario
+from marl_crowd.scenarios import build_scenario, scenario_parts
 
 #: The largest world seed: torch's generators hold 64 bits (larger seeds overflow, negative ones alias).
 MAX_SEED = 2**64 - 1
@@ -109,6 +109,11 @@ class CrowdWorld:
             num_robot_obstacles=config.observation.num_robot_obstacles,
         )
         self.respawns_robots = bool(config.respawn_robots)  # None (the caller's protocol) is off in the world
+        if len(scenario_parts(config.scenario)) > 1:
+            raise ValueError(
+                f"scenario {config.scenario!r} is a mix: a CrowdWorld holds one scenario; a mix trains "
+                "through marl_crowd.vec_env (a WorldMix: each scenario steps its share of the worlds)"
+            )
         self.scenario = build_scenario(config.scenario, config.scenario_config, self.device)
         self.drivers = build_drivers(config.pedestrians.drivers, config.pedestrians, self.device)
         external = [group.index for group in self.drivers if group.policy is None]

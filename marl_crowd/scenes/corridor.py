@@ -21,7 +21,7 @@ ROBOT_END = 1.0
 class CorridorOptions(ScenarioOptions):
     """width: metres between the walls."""
 
-    width: float = 3.0
+    width: float = 4.0
 
 
 @dataclass(frozen=True)
