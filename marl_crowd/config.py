@@ -485,6 +485,12 @@ class ObservationConfig:
     other robots, the first K - K_r then holding the nearest pedestrians only, so that a policy and
     its safety layer know which obstacles are robots; with 0 the K slots hold the nearest agents of
     either kind (the paper's single-robot layout).
+
+    The static geometry (:mod:`marl_crowd.policies.observation.robot`): ``num_segment_points`` (K_s,
+    default 0) slots hold the K_s nearest points on the world's segments within ``sensing_radius``
+    (one per segment, nearest first, each with a mask), which the safety layers keep clear of; and
+    ``scan_beams`` (N_b, default 0) ranges of a 2-D scan to the segments, capped at
+    ``sensing_radius``. With both 0 the observation is the paper's.
     """
 
     num_obstacles: int = field(default=1, metadata=option(policy_world=True, layout="num_obstacles"))
@@ -492,6 +498,8 @@ class ObservationConfig:
     frame: str = field(default="world", metadata=option("observation_frame", policy_world=True, layout="frame"))
     pedestrian_neighbors: int = field(default=4, metadata=option())
     num_robot_obstacles: int = field(default=0, metadata=option(policy_world=True, layout="num_robot_obstacles"))
+    num_segment_points: int = field(default=0, metadata=option(policy_world=True, layout="num_segment_points"))
+    scan_beams: int = field(default=0, metadata=option(policy_world=True, layout="scan_beams"))
 
     def __post_init__(self) -> None:
         _require(
@@ -526,6 +534,9 @@ class ObservationConfig:
                 "num_obstacles kept for robots; at least one stays for pedestrians)",
                 self.num_robot_obstacles,
             )
+        for name in ("num_segment_points", "scan_beams"):
+            value = getattr(self, name)
+            _require(_integer(value) and value >= 0, f"observation.{name}", "an integer >= 0", value)
 
 
 #: How a world steps (``WorldConfig.step_path``): the fused kernels for small batches, or always / never.

@@ -107,6 +107,8 @@ class CrowdWorld:
             config.observation.frame,
             config.robot.model,
             num_robot_obstacles=config.observation.num_robot_obstacles,
+            num_segment_points=config.observation.num_segment_points,
+            scan_beams=config.observation.scan_beams,
         )
         self.respawns_robots = bool(config.respawn_robots)  # None (the caller's protocol) is off in the world
         self.scenario = build_scenario(config.scenario, config.scenario_config, self.device)
@@ -265,6 +267,8 @@ class CrowdWorld:
             self.num_robots,
             self.layout,
             self.config.observation.sensing_radius,
+            self.static_segments,
+            self.static_segment_mask,
         )
 
     def pedestrian_observations(self) -> Tensor:

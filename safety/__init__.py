@@ -14,6 +14,7 @@ from .barrier import (
     cvar_barrier_rows,
     lie_derivative,
     polygon_input_rows,
+    static_barrier_rows,
 )
 from .cvar import cvar_coefficient, gaussian_cvar, mixture_cvar, sampled_cvar
 from .filter import CVaRBarrierFilter, FilterConfig, FilterInfo
@@ -41,4 +42,5 @@ __all__ = [
     "polygon_input_rows",
     "sampled_cvar",
     "solve_qp",
+    "static_barrier_rows",
 ]

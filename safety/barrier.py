@@ -13,6 +13,10 @@ Under GMM mode ``m`` (mean ``mu_im``, covariance ``Sigma_im``) ``H_i`` is Gaussi
 ``-L_g h_i u <= -grad_i^T mu_im + alpha h_i - c(beta_i) sigma^H`` (uniform risk allocation,
 ``beta_im = beta_i``). Rows are ordered obstacle-major: row ``k * M + m``. Masked obstacles give
 the padding row ``G = 0, h = 1``.
+
+Static geometry (``static_barrier_rows``): for each observed point ``q`` nearest to the robot on a
+segment, the deterministic barrier ``h_q = ||p - q||^2 - (R_r + margin)^2`` with ``q`` held fixed,
+the row ``-L_g h_q u <= alpha h_q`` (``q`` does not move).
 """
 
 from __future__ import annotations
@@ -267,6 +271,56 @@ def cbf_barrier_rows(
     grad = barrier_gradient(point, obstacle_pos)
     decay = alpha * barrier_value(point, obstacle_pos, safe_radius)
     offset = decay.unsqueeze(-1) - (grad.unsqueeze(2) * velocity).sum(-1)
+    return _assemble(lie_derivative(grad, g), offset, mask)
+
+
+def static_barrier_rows(
+    point: Tensor,
+    g: Tensor,
+    static_points: Tensor,
+    mask: Tensor,
+    *,
+    robot_radius: float | Tensor = 0.3,
+    margin: float = 0.0,
+    alpha: float = DEFAULT_ALPHA,
+) -> tuple[Tensor, Tensor]:
+    """Deterministic barrier rows of static points: ``L_g h_q u + alpha h_q >= 0`` for
+    ``h_q = ||p - q||^2 - (R_r + margin)^2``, one row per point ``q``.
+
+    The points are the observation's nearest points on the world's segments, measured from the
+    robot's centre (``marl_crowd.policies.observation``), and each is held fixed over the step.
+    For the single integrator the control point is the centre, and ``h_q`` is then exactly the
+    barrier of the squared distance ``d(p)^2`` to the segment: its value is ``d^2 - R^2`` and, by the
+    envelope theorem (``q`` minimises ``||p - x||`` over the segment), its gradient ``2 (p - q)`` is
+    that of ``d(p)^2`` wherever ``d`` is differentiable, so the row is that barrier's CBF condition.
+    For the unicycle the control point is the look-ahead point ``p_l`` while ``q`` stays nearest to
+    the centre, an approximation: ``||p_l - q|| >= d(p_l)`` (the row may admit a look-ahead point
+    nearer to another part of the segment than ``R``) and the centre is kept at least ``R - l``
+    from ``q``, as the look-ahead point's barriers keep it from obstacles.
+
+    Args:
+        point, g: ``(B, 2)`` m control point and ``(B, 2, 2)`` input matrix (``control_point``).
+        static_points: ``(B, K_s, 2)`` m. mask: ``(B, K_s)`` bool, True for points to keep clear of.
+        robot_radius: ``R_r`` m, a number or a tensor broadcasting to ``(B, K_s)``. margin: m (>= 0)
+            added to it. alpha: class-K gain, 1/s.
+    Returns:
+        ``G (B, K_s, 2)`` and ``h (B, K_s)``; masked points give the padding row ``0 u <= 1``.
+    """
+    B = point.shape[0]
+    if static_points.dim() != 3 or static_points.shape[0] != B or static_points.shape[-1] != 2:
+        raise ValueError(f"static_points must have shape ({B}, K_s, 2); got {tuple(static_points.shape)}")
+    if mask.shape != static_points.shape[:2] or mask.dtype != torch.bool:
+        raise ValueError(
+            f"mask must be a bool tensor of shape {tuple(static_points.shape[:2])} (B, K_s); got "
+            f"{mask.dtype} {tuple(mask.shape)}"
+        )
+    if not margin >= 0:
+        raise ValueError(f"margin must be >= 0 metres; got {margin!r}")
+    if not alpha > 0:
+        raise ValueError(f"alpha must be > 0; got {alpha!r}")
+    safe_radius = torch.zeros(mask.shape, dtype=point.dtype, device=point.device) + (robot_radius + margin)
+    grad = barrier_gradient(point, static_points)
+    offset = (alpha * barrier_value(point, static_points, safe_radius)).unsqueeze(-1)
     return _assemble(lie_derivative(grad, g), offset, mask)
 
 

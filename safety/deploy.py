@@ -27,24 +27,34 @@ import numpy as np
 #: ONNX metadata key of the runtime's settings (JSON).
 METADATA_KEY = "marl_crowd.deploy"
 
-# Observation indices: marl_crowd.policies.observation.robot (robot part, then K slots of 6).
-_POSITION, _GOAL_END, _HEADING, _STATE_DIM, _SLOT_DIM = slice(0, 2), 4, 6, 8, 6
+# Observation indices: marl_crowd.policies.observation.robot (robot part, then K slots of 6, then
+# K_s segment points of 3, then the scan's ranges).
+_POSITION, _GOAL_END, _HEADING, _STATE_DIM, _SLOT_DIM, _POINT_DIM = slice(0, 2), 4, 6, 8, 6, 3
 
 
-def split_observation(observations: np.ndarray, num_obstacles: int) -> dict[str, np.ndarray]:
-    """(N, 8 + 6K) world-frame observations -> ``state (N, 3)`` [x, y, theta], ``obstacle_pos
-    (N, K, 2)`` m, ``obstacle_vel (N, K, 2)`` m/s, ``obstacle_radius (N, K)`` m, ``obstacle_mask
-    (N, K)`` bool (twin of ``split_observation``)."""
+def split_observation(
+    observations: np.ndarray, num_obstacles: int, num_segment_points: int = 0, scan_beams: int = 0
+) -> dict[str, np.ndarray]:
+    """(N, 8 + 6K + 3K_s + N_b) world-frame observations -> ``state (N, 3)`` [x, y, theta],
+    ``obstacle_pos (N, K, 2)`` m, ``obstacle_vel (N, K, 2)`` m/s, ``obstacle_radius (N, K)`` m,
+    ``obstacle_mask (N, K)`` bool, ``segment_points (N, K_s, 2)`` m, ``segment_mask (N, K_s)``
+    bool (twin of ``split_observation``; the scan is not read)."""
     obs = np.asarray(observations, dtype=np.float64)
-    if obs.ndim != 2 or obs.shape[1] != _STATE_DIM + _SLOT_DIM * num_obstacles:
-        raise ValueError(f"observations must have shape (N, {_STATE_DIM + _SLOT_DIM * num_obstacles}), got {obs.shape}")
-    slots = obs[:, _STATE_DIM:].reshape(obs.shape[0], num_obstacles, _SLOT_DIM)
+    points_start = _STATE_DIM + _SLOT_DIM * num_obstacles
+    size = points_start + _POINT_DIM * num_segment_points + scan_beams
+    if obs.ndim != 2 or obs.shape[1] != size:
+        raise ValueError(f"observations must have shape (N, {size}), got {obs.shape}")
+    slots = obs[:, _STATE_DIM:points_start].reshape(obs.shape[0], num_obstacles, _SLOT_DIM)
+    points = obs[:, points_start : points_start + _POINT_DIM * num_segment_points]
+    points = points.reshape(obs.shape[0], num_segment_points, _POINT_DIM)
     return {
         "state": np.concatenate([obs[:, _POSITION], obs[:, _HEADING, None]], axis=1),
         "obstacle_pos": slots[..., 0:2],
         "obstacle_vel": slots[..., 2:4],
         "obstacle_radius": slots[..., 4],
         "obstacle_mask": slots[..., 5] > 0.5,
+        "segment_points": points[..., 0:2],
+        "segment_mask": points[..., 2] > 0.5,
     }
 
 
@@ -141,6 +151,18 @@ def barrier_rows(
     G = np.where(mask[..., None, None], -lie[:, :, None], 0.0) * np.ones((1, 1, m, 1))
     h = np.where(mask[..., None], offset, 1.0)
     return G.reshape(n, k * m, 2), h.reshape(n, k * m)
+
+
+def static_rows(parts: dict[str, np.ndarray], config: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The segment points' rows ``G (N, K_s, 2)``, ``h (N, K_s)``, padding ``G = 0, h = 1`` on empty
+    slots (twin of ``static_barrier_rows`` with the filter's ``alpha`` and ``static_margin``)."""
+    point, g = control_point(parts["state"], config["robot_model"], config["lookahead"])
+    offset_p = point[:, None, :] - parts["segment_points"]
+    radius = config["robot_radius"] + config.get("static_margin", 0.0)
+    h = config["alpha"] * ((offset_p**2).sum(-1) - radius**2)
+    lie = np.einsum("nki,nij->nkj", 2.0 * offset_p, g)
+    mask = parts["segment_mask"]
+    return np.where(mask[..., None], -lie, 0.0), np.where(mask, h, 1.0)
 
 
 def input_set_rows(config: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -285,8 +307,13 @@ class DeployedPolicy:
         if layer is None:
             self.infeasible = None
             return out["controls"]
-        parts = split_observation(observations, self.layout["num_obstacles"])
+        layout = self.layout
+        parts = split_observation(
+            observations, layout["num_obstacles"], layout.get("num_segment_points", 0), layout.get("scan_beams", 0)
+        )
         G, h = barrier_rows(parts, layer, obstacle_gmm(parts, self.settings), out["beta"], out["delta_r"], out["alpha"])
+        G_s, h_s = static_rows(parts, layer)
+        G, h = np.concatenate([G, G_s], axis=1), np.concatenate([h, h_s], axis=1)
         G_in, h_in = input_set_rows(layer, G.shape[0])
         u, self.infeasible = solve_qp(out["u_nom"], G, h, G_in, h_in)
         return u

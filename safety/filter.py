@@ -3,7 +3,9 @@
     u_safe = argmin_u ½||u - u_nom||²  s.t.  CVaR_beta_i(H_im) >= 0  for every active obstacle i
                                                and GMM mode m,  u in U,
 
-paper eq. 18 with uniform risk allocation. Differentiable in ``u_nom``, ``beta``, ``delta_r`` and
+paper eq. 18 with uniform risk allocation; given static points (the observed nearest points on
+the world's segments), their deterministic rows ``L_g h_q u + alpha h_q >= 0`` join the barrier rows
+(``marl_crowd.safety.barrier.static_barrier_rows``). Differentiable in ``u_nom``, ``beta``, ``delta_r`` and
 per-obstacle class-K gains ``alpha`` (implicit gradients of ``solve_qp``); works without autograd
 (``torch.inference_mode()``).
 """
@@ -27,6 +29,7 @@ from .barrier import (
     control_point,
     cvar_barrier_rows,
     polygon_input_rows,
+    static_barrier_rows,
 )
 from .gmm import GaussianMixture
 from .qp import QPInfo, solve_qp
@@ -70,6 +73,8 @@ class FilterConfig:
         mode_rows: with ``risk="cvar"``, ``"per_mode"`` (one row per obstacle and GMM mode, the
             paper's text) or ``"smooth_max"`` (one row per obstacle, the smooth minimum of the
             modes' offsets, the paper's code; ``marl_crowd.safety.barrier.cvar_barrier_rows``).
+        static_margin: m (>= 0) added to ``R_r`` in the static points' barriers
+            (``static_barrier_rows``: ``h_q = ||p - q||^2 - (R_r + static_margin)^2``).
 
     A field's ``metadata["option"]`` says who may set it on a controller built with this layer:
     ``"qp"`` (the gain, the input set, the solver) any controller's user; ``"rows"`` (how the
@@ -92,6 +97,7 @@ class FilterConfig:
     risk: Literal["cvar", "deterministic"] = "cvar"
     deterministic_rows: Literal["mean", "modes"] = field(default="mean", metadata={"option": "rows"})
     mode_rows: Literal["per_mode", "smooth_max"] = field(default="per_mode", metadata={"option": "rows"})
+    static_margin: float = field(default=0.0, metadata={"option": "qp"})
 
     def __post_init__(self) -> None:
         choices = {
@@ -114,6 +120,8 @@ class FilterConfig:
             raise ValueError(f"FilterConfig.beta_max must lie in (0, 1); got {self.beta_max}")
         if self.delta_r_max is not None and not self.delta_r_max >= 0:
             raise ValueError(f"FilterConfig.delta_r_max must be >= 0 or None; got {self.delta_r_max}")
+        if not self.static_margin >= 0:
+            raise ValueError(f"FilterConfig.static_margin must be >= 0 metres; got {self.static_margin!r}")
         if self.polygon_sides < 3:
             raise ValueError(f"FilterConfig.polygon_sides must be >= 3; got {self.polygon_sides}")
 
@@ -125,7 +133,8 @@ class FilterInfo:
     Attributes:
         qp: the ``solve_qp`` diagnostics (``infeasible (B,)`` etc.).
         G, h: ``(B, m, 2)``, ``(B, m)`` all rows; the first ``hard_rows`` are the input polygon, the
-            rest the barrier rows (obstacle-major, ``M`` per obstacle; padding for masked ones).
+            rest the barrier rows (obstacle-major, ``M`` per obstacle; padding for masked ones),
+            then one row per static point when there are any.
         lb, ub: ``(B, 2)`` box bounds, or None with the polygon.
         hard_rows: number of input-set rows at the top of ``G``.
     """
@@ -155,6 +164,8 @@ class CVaRBarrierFilter:
         beta: Tensor | None = None,
         delta_r: Tensor | None = None,
         alpha: Tensor | None = None,
+        static_points: Tensor | None = None,
+        static_mask: Tensor | None = None,
     ) -> tuple[Tensor, FilterInfo]:
         """Project ``u_nom`` onto the safe, admissible controls.
 
@@ -169,6 +180,9 @@ class CVaRBarrierFilter:
             delta_r: ``(B, K)`` m safety-margin offsets in ``[0, delta_r_max]``; zeros when None.
             alpha: ``(B, K)`` 1/s class-K gain per obstacle (> 0), in place of ``config.alpha``
                 (e.g. learned, as in BarrierNet); ``config.alpha`` for every obstacle when None.
+            static_points: ``(B, K_s, 2)`` m points to keep ``R_r + static_margin`` from (the
+                observed nearest points on segments), with ``static_mask (B, K_s)`` bool; their
+                rows take ``config.alpha``. None: no static rows.
         Returns:
             ``u_safe (B, 2)`` in the dtype of ``u_nom``, and a ``FilterInfo``.
         """
@@ -198,8 +212,21 @@ class CVaRBarrierFilter:
         else:
             velocity = gmm.mean() if cfg.deterministic_rows == "mean" else gmm.means
             G, h = cbf_barrier_rows(point, g, obstacle_pos, obstacle_radius, velocity, delta_r, **common)
-
+        if static_points is not None:
+            G, h = _with_static_rows(cfg, point, g, G, h, static_points, static_mask)
         return project(cfg, u_nom, G, h)
+
+
+def _with_static_rows(
+    config: FilterConfig, point: Tensor, g: Tensor, G: Tensor, h: Tensor, points: Tensor, mask: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """Rows ``G (B, m, 2)``, ``h (B, m)`` followed by the static points' rows (``static_barrier_rows``)."""
+    if mask is None:
+        raise ValueError("static_points need static_mask (B, K_s) bool")
+    G_s, h_s = static_barrier_rows(
+        point, g, points, mask, robot_radius=config.robot_radius, margin=config.static_margin, alpha=config.alpha
+    )
+    return torch.cat((G, G_s.to(G.dtype)), dim=1), torch.cat((h, h_s.to(h.dtype)), dim=1)
 
 
 def project(config: FilterConfig, u_nom: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, FilterInfo]:

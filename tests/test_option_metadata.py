@@ -61,6 +61,8 @@ HAND_FLAT_FIELDS = {
     "observation_frame": "observation.frame",
     "pedestrian_neighbors": "observation.pedestrian_neighbors",
     "num_robot_obstacles": "observation.num_robot_obstacles",
+    "num_segment_points": "observation.num_segment_points",
+    "scan_beams": "observation.scan_beams",
     "robot_gmm_weights": "robot_gmm.weights",
     "robot_gmm_stds": "robot_gmm.stds",
     "robot_gmm_lateral_ratio": "robot_gmm.lateral_ratio",
@@ -92,12 +94,16 @@ HAND_POLICY_WORLD_OPTIONS = (
     "sensing_radius",
     "observation_frame",
     "num_robot_obstacles",
+    "num_segment_points",
+    "scan_beams",
 )
 HAND_LAYOUT_OPTIONS = {
     "robot_model": "robot_model",
     "num_obstacles": "num_obstacles",
     "frame": "observation_frame",
     "num_robot_obstacles": "num_robot_obstacles",
+    "num_segment_points": "num_segment_points",
+    "scan_beams": "scan_beams",
 }
 HAND_ROBOT_FIELDS = {"robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "risk", "beta_max"}
 # in FilterConfig's field order: errors list them so
@@ -109,8 +115,9 @@ HAND_FILTER_OPTIONS = (
     "solver",
     "deterministic_rows",
     "mode_rows",
+    "static_margin",
 )
-HAND_ADAPTIVE_FILTER_OPTIONS = ("alpha", "input_set", "polygon_sides", "solver")
+HAND_ADAPTIVE_FILTER_OPTIONS = ("alpha", "input_set", "polygon_sides", "solver", "static_margin")
 
 
 def test_the_derived_lists_are_the_hand_kept_ones():

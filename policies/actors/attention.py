@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 from marl_crowd.policies.actors.cvar_barrier import CVaRBarrierActor
 from marl_crowd.policies.geometry import rotate
-from marl_crowd.policies.observation import RobotObservation, split_observation
+from marl_crowd.policies.observation import ObservationLayout, RobotObservation, split_observation
 
 
 def robot_features(parts: RobotObservation, relative: bool, heading: bool) -> Tensor:
@@ -115,7 +115,7 @@ class SlotAttentionNetwork(nn.Module):
         self.scale = 1.0 / math.sqrt(embed_dim)
 
     def _size(self) -> int:
-        return self.layout["robot_state_dim"] + self.layout["num_obstacles"] * self.layout["obstacle_dim"]
+        return ObservationLayout.from_dict(self.layout).size
 
     def _inputs(self, observations: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         parts = split_observation(observations[..., : self._size()], self.layout)

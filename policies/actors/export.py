@@ -67,7 +67,7 @@ def export_policy(
             "method": method,
             "layout": dict(layout),
             "actor_cfg": copy.deepcopy(actor_cfg),
-            "obs_dim": layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"],
+            "obs_dim": ObservationLayout.from_dict(dict(layout)).size,
             "num_actions": int(actor.distribution.output_dim if actor.distribution is not None else 2),
             "state_dict": {k: v.cpu() for k, v in actor.state_dict().items()},
             "metadata": metadata or {},

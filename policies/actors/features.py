@@ -3,7 +3,8 @@
 The paper's observation is in world coordinates, so an MLP must learn to subtract the robot's
 position from the goal's and the obstacles' before it can steer -- slow to learn from scratch --
 and sees the heading as an angle that jumps at +-pi. The networks here append ``goal - p`` and
-``p_o - p`` (zero for empty slots) to their input, and with ``heading_features`` also the goal
+``p_o - p`` (zero for empty slots) to their input -- and ``q - p`` for each observed segment point
+``q`` where the observation has them -- and with ``heading_features`` also the goal
 offset in the robot's heading frame, ``cos theta`` and ``sin theta`` (what a unicycle steers by). The
 observation the env emits stays the paper's; this is an architecture choice of the models (an
 option, ``relative_features``), applied the same way to every method so that they compare fairly.
@@ -19,19 +20,21 @@ from rsl_rl.modules import EmpiricalNormalization
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-from marl_crowd.policies.observation import split_observation
+from marl_crowd.policies.observation import ObservationLayout, split_observation
 
 
 def relative_features(observations: Tensor, layout: dict, heading: bool = False) -> Tensor:
-    """(N, D) observations -> (N, 2 + 2K): goal - p, (p_o - p) per obstacle slot (0 if empty);
-    with ``heading`` (N, 6 + 2K): then goal - p in the heading frame, cos theta, sin theta."""
-    parts = split_observation(
-        observations[..., : layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"]], layout
-    )
+    """(N, D) observations -> (N, 2 + 2K + 2K_s): goal - p, (p_o - p) per obstacle slot and (q - p)
+    per segment-point slot (0 if empty); with ``heading`` (N, 6 + 2K + 2K_s): then goal - p in the
+    heading frame, cos theta, sin theta."""
+    parts = split_observation(observations[..., : ObservationLayout.from_dict(layout).size], layout)
     position = parts.state[..., :2]
     to_obstacles = (parts.obstacle_pos - position.unsqueeze(-2)) * parts.obstacle_mask.unsqueeze(-1)
     to_goal = parts.goal - position
     features = [to_goal, to_obstacles.flatten(-2)]
+    if parts.segment_points is not None and parts.segment_mask is not None:
+        to_segments = (parts.segment_points - position.unsqueeze(-2)) * parts.segment_mask.unsqueeze(-1)
+        features.append(to_segments.flatten(-2))
     if heading:
         cos, sin = torch.cos(parts.state[..., 2]), torch.sin(parts.state[..., 2])
         ahead = torch.stack(
@@ -56,7 +59,8 @@ class RelativeFeatures:
     def _extra_dim(self) -> int:
         if not self.relative_features:
             return 0
-        return 2 + 2 * self.layout["num_obstacles"] + (4 if self.heading_features else 0)
+        slots = self.layout["num_obstacles"] + self.layout.get("num_segment_points", 0)
+        return 2 + 2 * slots + (4 if self.heading_features else 0)
 
     def _get_obs_dim(self, obs: TensorDict, obs_groups: dict, obs_set: str) -> tuple[list[str], int]:
         groups, dim = super()._get_obs_dim(obs, obs_groups, obs_set)  # type: ignore[misc]  # MLPModel's, after this mixin in the MRO

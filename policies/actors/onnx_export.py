@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from marl_crowd.policies.actors.export import RobotPolicy, load_policy
+from marl_crowd.policies.observation import ObservationLayout
 from marl_crowd.safety.deploy import METADATA_KEY
 
 if TYPE_CHECKING:  # rsl-rl is imported where an actor is built or run
@@ -127,9 +128,7 @@ def export_onnx(policy_file: str, out_path: str, dtype: str = "float32") -> dict
     layered = network.layered
     outputs = ["u_nom", "beta", "delta_r", "alpha"] if layered else ["controls"]
     layout = policy.layout
-    example = torch.zeros(
-        2, layout["robot_state_dim"] + layout["num_obstacles"] * layout["obstacle_dim"], dtype=DTYPES[dtype]
-    )
+    example = torch.zeros(2, ObservationLayout.from_dict(layout).size, dtype=DTYPES[dtype])
     axes = {"observations": {0: "batch"}, **{name: {0: "batch"} for name in outputs}}
     try:
         # traced with autograd on: under no_grad, nn.MultiheadAttention (CrowdNav++) takes its fused

@@ -142,7 +142,8 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
         delta_r: Tensor | None = None,
         alpha: Tensor | None = None,
     ) -> tuple[Tensor, FilterInfo]:
-        """The filter on the observed obstacles with the GMM of their constant-velocity prediction."""
+        """The filter on the observed obstacles with the GMM of their constant-velocity prediction,
+        and on the observed segment points (deterministic rows, the filter's fixed gain) if any."""
         gmm = obstacle_gmm(parts, self.gmm_params, self.robot_gmm_params)
         return self.filter(
             parts.state,
@@ -154,6 +155,8 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
             beta,
             delta_r,
             alpha,
+            parts.segment_points,
+            parts.segment_mask,
         )
 
     def _parts(self, obs: TensorDict) -> RobotObservation:

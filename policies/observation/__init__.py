@@ -1,5 +1,6 @@
 """Observations built from the crowd's state: the robot observation (layout, writer and reader),
-the pedestrian observation, and the neighbour queries both use."""
+the pedestrian observation, the neighbour queries both use, and the robot's view of the static
+geometry (nearest segment points, range scan)."""
 
 from marl_crowd.policies.observation.neighbours import NEIGHBOUR_DIM, distances_to_others, gather, nearest_neighbours
 from marl_crowd.policies.observation.pedestrian import PEDESTRIAN_STATE_DIM, pedestrian_observations
@@ -8,6 +9,7 @@ from marl_crowd.policies.observation.robot import (
     OBSTACLE_DIM,
     ROBOT_MODELS,
     ROBOT_STATE_DIM,
+    SEGMENT_POINT_DIM,
     ObservationLayout,
     RobotObservation,
     robot_observations,
@@ -21,6 +23,7 @@ __all__ = [
     "PEDESTRIAN_STATE_DIM",
     "ROBOT_MODELS",
     "ROBOT_STATE_DIM",
+    "SEGMENT_POINT_DIM",
     "ObservationLayout",
     "RobotObservation",
     "distances_to_others",

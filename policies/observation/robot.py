@@ -1,8 +1,9 @@
 """The robot observation (paper §V-A): its layout, its writer and its readers, in one place.
 
-``8 + 6 K`` floats per robot::
+``8 + 6 K + 3 K_s + N_b`` floats per robot::
 
     [x, y, x_g, y_g, v_x, v_y, theta, R_r]  +  K x [x_o, y_o, v_ox, v_oy, R_o, mask]
+        +  K_s x [x_s, y_s, mask]  +  N_b x [range]
 
 over the K nearest present agents (pedestrians and other robots) whose centre is within the
 sensing radius, nearest first; empty slots are zero with mask 0. With ``num_robot_obstacles``
@@ -11,6 +12,14 @@ the nearest other robots (:attr:`ObservationLayout.pedestrian_slots`, :attr:`~Ob
 each part nearest first, so that a controller knows which obstacles are robots (e.g. to predict
 them with their own GMM). In the ``robot`` frame every position is taken relative to the robot and
 every vector is rotated by -theta (so the robot's own x, y, theta read 0).
+
+The static geometry (``num_segment_points`` K_s and ``scan_beams`` N_b, both 0 by default: then the
+observation is the paper's): the K_s nearest points on the world's segments within the sensing
+radius, nearest first, one per segment (empty slots zero with mask 0), positioned as the obstacles
+are in the frame; and a range scan of N_b beams from the robot's centre, beam ``j`` at ``2 pi j /
+N_b`` rad from the robot's heading (``robot`` frame) or from the world's x axis (``world`` frame),
+each the distance in metres to the first segment it meets, capped at the sensing radius
+(:mod:`marl_crowd.policies.observation.segments`; both are measured from the robot's centre).
 
 The writer (:func:`robot_observations`, used by the world) and the reader
 (:func:`split_observation`, used by every controller and actor) index the vector through the same
@@ -29,24 +38,29 @@ from torch import Tensor
 
 from marl_crowd.policies.geometry import rotate
 from marl_crowd.policies.observation.neighbours import NEIGHBOUR_DIM, gather, nearest_neighbours
+from marl_crowd.policies.observation.segments import beam_directions, nearest_segment_points, range_scan
 from marl_crowd.policies.robot_models import ROBOT_MODELS as ROBOT_MODEL_CLASSES
 
 ROBOT_STATE_DIM = 8
 OBSTACLE_DIM = NEIGHBOUR_DIM
+SEGMENT_POINT_DIM = 3  #: floats per nearest segment point: ``[x_s, y_s, mask]``
 OBSERVATION_FRAMES = ("world", "robot")
 ROBOT_MODELS = tuple(ROBOT_MODEL_CLASSES)  #: the robot models an observation may describe
 
 # Where each value sits: in the robot part, and in each obstacle slot.
 POSITION, GOAL, VELOCITY, HEADING, RADIUS = slice(0, 2), slice(2, 4), slice(4, 6), 6, 7
 OBSTACLE_POSITION, OBSTACLE_VELOCITY, OBSTACLE_RADIUS, OBSTACLE_MASK = slice(0, 2), slice(2, 4), 4, 5
+SEGMENT_POSITION, SEGMENT_MASK = slice(0, 2), 2
 
 
 @dataclass(frozen=True)
 class ObservationLayout:
     """What a controller must know about the robot observation: ``num_obstacles`` (K) slots, the
     last ``num_robot_obstacles`` (K_r, 0 <= K_r < K) of them kept for robots, the ``frame``
-    (``"world"`` or ``"robot"``) and the ``robot_model`` it describes. A layout dict without
-    ``num_robot_obstacles`` (policy files written before it existed) means K_r = 0."""
+    (``"world"`` or ``"robot"``), the ``robot_model`` it describes, ``num_segment_points`` (K_s >= 0)
+    nearest points on the static segments and ``scan_beams`` (N_b >= 0) range-scan beams. A layout
+    dict without ``num_robot_obstacles``, ``num_segment_points`` or ``scan_beams`` (policy files
+    written before they existed) means 0."""
 
     num_obstacles: int
     frame: str
@@ -54,6 +68,8 @@ class ObservationLayout:
     robot_state_dim: int = ROBOT_STATE_DIM
     obstacle_dim: int = OBSTACLE_DIM
     num_robot_obstacles: int = 0
+    num_segment_points: int = 0
+    scan_beams: int = 0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.num_obstacles, int) and self.num_obstacles >= 1):
@@ -63,6 +79,10 @@ class ObservationLayout:
                 f"num_robot_obstacles must be an integer in [0, num_obstacles - 1] = "
                 f"[0, {self.num_obstacles - 1}], got {self.num_robot_obstacles!r}"
             )
+        for name in ("num_segment_points", "scan_beams"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
         if self.frame not in OBSERVATION_FRAMES:
             raise ValueError(f"frame must be one of {OBSERVATION_FRAMES}, got {self.frame!r}")
         if self.robot_model not in ROBOT_MODELS:
@@ -76,7 +96,24 @@ class ObservationLayout:
     @property
     def size(self) -> int:
         """Floats per robot observation."""
-        return self.robot_state_dim + self.num_obstacles * self.obstacle_dim
+        return self.scan.stop
+
+    @property
+    def obstacles(self) -> slice:
+        """Where the K obstacle slots sit in the observation."""
+        return slice(self.robot_state_dim, self.robot_state_dim + self.num_obstacles * self.obstacle_dim)
+
+    @property
+    def segment_points(self) -> slice:
+        """Where the K_s segment-point slots sit in the observation (empty when K_s = 0)."""
+        start = self.obstacles.stop
+        return slice(start, start + self.num_segment_points * SEGMENT_POINT_DIM)
+
+    @property
+    def scan(self) -> slice:
+        """Where the N_b ranges of the scan sit in the observation (empty when N_b = 0)."""
+        start = self.segment_points.stop
+        return slice(start, start + self.scan_beams)
 
     @property
     def robot_slots(self) -> slice:
@@ -107,22 +144,33 @@ def robot_observations(
     num_robots: int,
     layout: ObservationLayout,
     sensing_radius: float,
+    segments: Tensor | None = None,
+    segment_mask: Tensor | None = None,
 ) -> Tensor:
     """(B, R, layout.size) float observations of the R robots (agents ``0..R-1``).
 
     Args: positions, velocities (B, N, 2) m, m/s; headings (B, N) rad; radii (B, N) m; goals
-    (B, N, 2) m; present (B, N) bool; sensing_radius m.
+    (B, N, 2) m; present (B, N) bool; sensing_radius m; the static geometry ``segments`` (B, S, 2, 2)
+    m and ``segment_mask`` (B, S) bool, or None for open space (read only with K_s or N_b > 0).
     """
     robots = slice(0, num_robots)
     index, mask = _observed(positions, present, num_robots, layout, sensing_radius)
     own_pos, own_vel, own_goal = positions[:, robots], velocities[:, robots], goals[:, robots]
     theta = headings[:, robots]
     obs_pos, obs_vel = gather(positions, index), gather(velocities, index)
+    K_s = layout.num_segment_points
+    if K_s:
+        segment_pos, segment_valid = nearest_segment_points(own_pos, segments, segment_mask, K_s, sensing_radius)
+    if layout.scan_beams:
+        directions = beam_directions(theta, layout.scan_beams, relative=layout.frame == "robot")
+        ranges = range_scan(own_pos, directions, segments, segment_mask, sensing_radius)
 
     if layout.frame == "robot":
         cos, sin = torch.cos(-theta), torch.sin(-theta)
         obs_pos = rotate(obs_pos - own_pos.unsqueeze(2), cos.unsqueeze(2), sin.unsqueeze(2))
         obs_vel = rotate(obs_vel, cos.unsqueeze(2), sin.unsqueeze(2))
+        if K_s:
+            segment_pos = rotate(segment_pos - own_pos.unsqueeze(2), cos.unsqueeze(2), sin.unsqueeze(2))
         own_goal = rotate(own_goal - own_pos, cos, sin)
         own_vel = rotate(own_vel, cos, sin)
         own_pos, theta = torch.zeros_like(own_pos), torch.zeros_like(theta)
@@ -131,12 +179,18 @@ def robot_observations(
     out = positions.new_zeros(B, R, layout.size)
     out[..., POSITION], out[..., GOAL], out[..., VELOCITY] = own_pos, own_goal, own_vel
     out[..., HEADING], out[..., RADIUS] = theta, radii[:, robots]
-    slots = out[..., layout.robot_state_dim :].view(B, R, layout.num_obstacles, layout.obstacle_dim)
+    slots = out[..., layout.obstacles].view(B, R, layout.num_obstacles, layout.obstacle_dim)
     m = mask.to(positions.dtype)
     slots[..., OBSTACLE_POSITION] = obs_pos * m.unsqueeze(-1)
     slots[..., OBSTACLE_VELOCITY] = obs_vel * m.unsqueeze(-1)
     slots[..., OBSTACLE_RADIUS] = gather(radii, index) * m
     slots[..., OBSTACLE_MASK] = m
+    if K_s:
+        points = out[..., layout.segment_points].view(B, R, K_s, SEGMENT_POINT_DIM)
+        valid = segment_valid.to(positions.dtype)
+        points[..., SEGMENT_POSITION], points[..., SEGMENT_MASK] = segment_pos * valid.unsqueeze(-1), valid
+    if layout.scan_beams:
+        out[..., layout.scan] = ranges
     return out
 
 
@@ -168,6 +222,9 @@ class RobotObservation:
     obstacle_radius: Tensor  # (N, K) m
     obstacle_mask: Tensor  # (N, K) bool
     robot_slots: slice = field(default_factory=lambda: slice(0, 0))  # the slots of K holding other robots
+    segment_points: Tensor | None = None  # (N, K_s, 2) m, nearest first; None when K_s = 0
+    segment_mask: Tensor | None = None  # (N, K_s) bool
+    scan: Tensor | None = None  # (N, N_b) m; None when N_b = 0
 
     @property
     def position(self) -> Tensor:
@@ -188,9 +245,17 @@ def split_observation(observations: Tensor, layout: ObservationLayout | dict[str
             f"observations have {observations.shape[-1]} features, the layout {layout.to_dict()} needs {layout.size}"
         )
     robot = observations[..., : layout.robot_state_dim]
-    slots = observations[..., layout.robot_state_dim :].reshape(
+    slots = observations[..., layout.obstacles].reshape(
         *observations.shape[:-1], layout.num_obstacles, layout.obstacle_dim
     )
+    segment_points = segment_mask = scan = None
+    if layout.num_segment_points:
+        points = observations[..., layout.segment_points].reshape(
+            *observations.shape[:-1], layout.num_segment_points, SEGMENT_POINT_DIM
+        )
+        segment_points, segment_mask = points[..., SEGMENT_POSITION], points[..., SEGMENT_MASK] > 0.5
+    if layout.scan_beams:
+        scan = observations[..., layout.scan]
     return RobotObservation(
         state=torch.cat([robot[..., POSITION], robot[..., HEADING, None]], dim=-1),
         goal=robot[..., GOAL],
@@ -201,4 +266,7 @@ def split_observation(observations: Tensor, layout: ObservationLayout | dict[str
         obstacle_radius=slots[..., OBSTACLE_RADIUS],
         obstacle_mask=slots[..., OBSTACLE_MASK] > 0.5,
         robot_slots=layout.robot_slots,
+        segment_points=segment_points,
+        segment_mask=segment_mask,
+        scan=scan,
     )

@@ -44,6 +44,11 @@ Barriers (``barrier=``), with ``R = R_r + R_o + delta_r`` and ``p`` the robot's 
   so the rows stay linear in ``u``; their code, an NLP on a double integrator whose velocity is
   state, evaluates ``h`` at the predicted next state instead (the cone is unimplemented for their
   single integrator). For the unicycle ``v_r`` is the centre's observed velocity.
+
+Where the observation holds nearest points on the world's segments, every grid entry's QP also
+keeps clear of them: one deterministic row per point
+(:func:`marl_crowd.safety.barrier.static_barrier_rows`, margin ``static_margin``), the same for
+every beta.
 """
 
 from __future__ import annotations
@@ -68,6 +73,7 @@ from marl_crowd.safety.barrier import (
     barrier_value,
     control_point,
     lie_derivative,
+    static_barrier_rows,
 )
 from marl_crowd.safety.cvar import cvar_coefficient
 from marl_crowd.safety.filter import FilterConfig, project
@@ -174,7 +180,8 @@ class AdaptiveCVaRFiltered(Controller):
     Options: ``beta_grid`` (increasing, in (0, 1); total beta, split over the observed obstacles),
     ``barrier`` (``"distance"`` or ``"collision_cone"``), ``delta_r`` >= 0 m margin added to
     ``R_r + R_o``, ``cone_rate`` and ``cone_speed`` (m/s) of the collision cone, and the
-    :class:`~marl_crowd.safety.filter.FilterConfig` fields ``alpha``, ``input_set``, ``polygon_sides``, ``solver``.
+    :class:`~marl_crowd.safety.filter.FilterConfig` fields ``alpha``, ``input_set``, ``polygon_sides``,
+    ``solver``, ``static_margin``.
 
     After a call: ``safety_pass`` (``beta (N, K)`` the chosen beta of each observed obstacle slot,
     0 on empty slots; ``infeasible`` where no grid value was feasible), ``chosen_beta (N,)`` the
@@ -245,6 +252,18 @@ class AdaptiveCVaRFiltered(Controller):
             )
         gmm = obstacle_gmm(parts, dataclasses.astuple(self.gmm), dataclasses.astuple(self.robot_gmm))
         G, h = grid_barrier_rows(lie_derivative(grad, g), value, grad, gmm, beta, mask, cfg.alpha)
+        if parts.segment_points is not None and parts.segment_mask is not None:
+            G_s, h_s = static_barrier_rows(
+                point,
+                g,
+                parts.segment_points,
+                parts.segment_mask,
+                robot_radius=cfg.robot_radius,
+                margin=cfg.static_margin,
+                alpha=cfg.alpha,
+            )
+            G = torch.cat((G, G_s.unsqueeze(1).expand(N, grid.numel(), *G_s.shape[1:])), dim=2)
+            h = torch.cat((h, h_s.unsqueeze(1).expand(N, grid.numel(), h_s.shape[1])), dim=2)
         size, m = N * grid.numel(), G.shape[2]
         u_all, info = project(
             cfg, u_nom.repeat_interleave(grid.numel(), dim=0), G.reshape(size, m, 2), h.reshape(size, m)

@@ -12,7 +12,10 @@ paper's Table I (``"<name or policy.pt>+sf"``); around goal seeking it is the ba
 both with ``nominal="p_control"`` for the paper code's P-control nominal instead
 (:class:`~marl_crowd.policies.robots.p_control.PControl`).
 
-Like every robot controller they read only the observation. The safety layer's settings are
+Like every robot controller they read only the observation; where it holds nearest points on the
+world's segments (``num_segment_points`` > 0), the filter keeps the robot clear of them too (one
+deterministic row each, ``marl_crowd.safety.barrier.static_barrier_rows``, margin
+``static_margin``). The safety layer's settings are
 :class:`marl_crowd.safety.filter.FilterConfig`'s (its defaults are the only defaults): any of its fields
 other than those the robot fixes (model, radius, speed limits, look-ahead) may be passed as an
 option, e.g. ``alpha=2.0`` or ``solver="piqp"``.
@@ -120,7 +123,16 @@ class SafetyFiltered(Controller):
         # pedestrians' GMM in the pedestrian slots, the robots' in the robot slots
         gmm = obstacle_gmm(parts, dataclasses.astuple(self.gmm), dataclasses.astuple(self.robot_gmm))
         u_safe, info = self.filter(
-            parts.state, parts.obstacle_pos, parts.obstacle_radius, parts.obstacle_mask, gmm, u_nom, beta, delta_r
+            parts.state,
+            parts.obstacle_pos,
+            parts.obstacle_radius,
+            parts.obstacle_mask,
+            gmm,
+            u_nom,
+            beta,
+            delta_r,
+            static_points=parts.segment_points,
+            static_mask=parts.segment_mask,
         )
         if self.filter.config.risk == "deterministic":  # a CBF-QP has no risk level to report
             beta = torch.full_like(beta, float("nan"))

@@ -1,0 +1,416 @@
+"""Robots perceive the static geometry and the safety layers keep clear of it (issue 27, items 3-4):
+the observation's nearest segment points and range scan against hand-computed scenes, the static
+barrier rows against finite differences of h along the dynamics, the QP's gradient in an observed
+point against finite differences, the rows wired into every layer, and a CBF-QP robot that stops
+short of a wall."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from marl_crowd import make_world
+from marl_crowd.config import ObservationConfig
+from marl_crowd.controllers import make_controller
+from marl_crowd.fast_step import unsupported
+from marl_crowd.policies.observation import ObservationLayout, robot_observations, split_observation
+from marl_crowd.policies.segments import box, nearest_segment_distance, segment_distances
+from marl_crowd.safety import CVaRBarrierFilter, static_barrier_rows
+from marl_crowd.safety.barrier import control_point
+from marl_crowd.safety.filter import FilterConfig
+from marl_crowd.safety.gmm import constant_velocity_gmm
+
+F64 = torch.float64
+
+
+def segments_of(*chains, dtype=torch.float32):
+    """(1, S, 2, 2) segments and (1, S) mask from lists of ((ax, ay), (bx, by))."""
+    flat = [segment for chain in chains for segment in chain]
+    return torch.tensor([flat], dtype=dtype), torch.ones(1, len(flat), dtype=torch.bool)
+
+
+def observe(position, heading=0.0, frame="world", k_s=4, beams=0, segments=None, mask=None, sensing=20.0):
+    """The observation (D,) of one robot at ``position`` with one far-away pedestrian."""
+    positions = torch.tensor([[position, (50.0, 50.0)]], dtype=torch.float32)
+    layout = ObservationLayout(1, frame, "single_integrator", num_segment_points=k_s, scan_beams=beams)
+    obs = robot_observations(
+        positions,
+        torch.zeros(1, 2, 2),
+        torch.tensor([[heading, 0.0]]),
+        torch.full((1, 2), 0.3),
+        torch.tensor([[(5.0, 0.0), (50.0, 50.0)]]),
+        torch.ones(1, 2, dtype=torch.bool),
+        1,
+        layout,
+        sensing,
+        segments,
+        mask,
+    )
+    return obs[0, 0], layout
+
+
+# -- the observation ----------------------------------------------------------------------------
+
+
+def test_nearest_points_of_a_box_by_hand():
+    # box [-1, 1]^2, counter-clockwise: bottom, right, top, left; a wall segment far away
+    box_segments = box((0.0, 0.0), (1.0, 1.0))
+    far_wall = [((30.0, -5.0), (30.0, 5.0))]
+    segments, mask = segments_of(box_segments, far_wall)
+    obs, layout = observe((2.0, 0.5), k_s=6, segments=segments, mask=mask)
+    parts = split_observation(obs[None], layout)
+    # right side (1, 0.5) at 1; top's nearest is its start corner (1, 1) at sqrt(1.25); bottom's
+    # its end corner (1, -1) at sqrt(3.25); left (-1, 0.5) at 3; the far wall beyond 20 m: empty
+    expected = torch.tensor([(1.0, 0.5), (1.0, 1.0), (1.0, -1.0), (-1.0, 0.5), (0.0, 0.0), (0.0, 0.0)])
+    torch.testing.assert_close(parts.segment_points[0], expected, rtol=0, atol=1e-6)
+    assert parts.segment_mask[0].tolist() == [True, True, True, True, False, False]
+    # the layout's slots: after the robot part and the one obstacle slot, [x, y, mask] each
+    assert layout.size == 8 + 6 + 3 * 6
+    torch.testing.assert_close(obs[14:17], torch.tensor([1.0, 0.5, 1.0]))
+
+
+def test_a_corner_nearest_to_two_segments_fills_two_slots_in_segment_order():
+    segments, mask = segments_of(box((0.0, 0.0), (1.0, 1.0)))
+    obs, layout = observe((3.0, 3.0), k_s=3, segments=segments, mask=mask)
+    parts = split_observation(obs[None], layout)
+    # right (index 1) and top (index 2) both end/start at (1, 1): equally near, kept in segment order
+    torch.testing.assert_close(parts.segment_points[0, :2], torch.tensor([(1.0, 1.0), (1.0, 1.0)]))
+    assert parts.segment_mask[0].tolist() == [True, True, True]
+    # then the nearer of bottom's (1, -1) and left's (-1, 1): equal again, bottom (index 0) first
+    torch.testing.assert_close(parts.segment_points[0, 2], torch.tensor([1.0, -1.0]))
+
+
+def test_sensing_radius_masked_and_fewer_segments_than_slots():
+    segments, mask = segments_of([((0.0, 2.0), (0.0, 4.0))], [((0.0, -6.0), (0.0, 6.0))])
+    mask[0, 1] = False  # a padding segment of the batch is never seen
+    obs, layout = observe((1.0, 0.0), k_s=3, segments=segments, mask=mask, sensing=2.5)
+    parts = split_observation(obs[None], layout)
+    assert parts.segment_mask[0].tolist() == [True, False, False]  # (0, 2) at sqrt(5) < 2.5
+    torch.testing.assert_close(parts.segment_points[0, 0], torch.tensor([0.0, 2.0]))
+    assert torch.all(parts.segment_points[0, 1:] == 0)
+    obs, layout = observe((1.0, 0.0), k_s=3, segments=segments, mask=mask, sensing=2.0)
+    assert not split_observation(obs[None], layout).segment_mask.any()
+
+
+def test_robot_frame_rotates_the_points_and_turns_the_beams():
+    segments, mask = segments_of([((2.0, -5.0), (2.0, 5.0))])  # a wall at x = 2
+    obs, layout = observe((1.0, 0.0), heading=math.pi / 2, frame="robot", k_s=1, beams=4, segments=segments, mask=mask)
+    parts = split_observation(obs[None], layout)
+    # (2, 0) is 1 m along world x, i.e. to the robot's right when it faces +y: (0, -1) in its frame
+    torch.testing.assert_close(parts.segment_points[0, 0], torch.tensor([0.0, -1.0]), rtol=0, atol=1e-6)
+    # beams ahead (+y), left (-x), behind (-y), right (+x): only the right one meets the wall, at 1 m
+    torch.testing.assert_close(parts.scan[0], torch.tensor([20.0, 20.0, 20.0, 1.0]), rtol=0, atol=1e-5)
+
+
+def test_range_scan_by_hand():
+    segments, mask = segments_of(box((0.0, 0.0), (1.0, 1.0)))
+    obs, layout = observe((3.0, 0.0), k_s=0, beams=8, segments=segments, mask=mask, sensing=10.0)
+    scan = split_observation(obs[None], layout).scan[0]
+    # beams every 45 deg from world +x; the box's right face x = 1 is 2 m away along -x (beam 4);
+    # at 135 / 225 deg the ray reaches x = 1 at y = +-2: past the box, so it meets nothing
+    expected = torch.full((8,), 10.0)
+    expected[4] = 2.0
+    torch.testing.assert_close(scan, expected, rtol=0, atol=1e-5)
+    # from inside the box every beam meets a face: at 1 m straight, sqrt(2) m to the corners
+    obs, layout = observe((0.0, 0.0), k_s=0, beams=8, segments=segments, mask=mask, sensing=10.0)
+    scan = split_observation(obs[None], layout).scan[0]
+    straight, diagonal = torch.tensor(1.0), torch.tensor(math.sqrt(2.0))
+    torch.testing.assert_close(scan, torch.stack([straight, diagonal] * 4), rtol=0, atol=1e-5)
+
+
+def test_without_segment_points_the_observation_is_todays():
+    segments, mask = segments_of(box((0.0, 0.0), (1.0, 1.0)))
+    today, layout = observe((2.0, 0.5), k_s=0)
+    assert layout == ObservationLayout(1, "world", "single_integrator") and today.shape == (14,)
+    with_geometry, _ = observe((2.0, 0.5), k_s=0, segments=segments, mask=mask)
+    assert torch.equal(today, with_geometry)
+    extended, _ = observe((2.0, 0.5), k_s=2, beams=3, segments=segments, mask=mask)
+    assert torch.equal(extended[:14], today)  # the new blocks come after the paper's
+
+
+def test_world_observation_unchanged_and_extended():
+    world = make_world(3, seed=4, num_pedestrians=5, num_obstacles=2)
+    extended = make_world(3, seed=4, num_pedestrians=5, num_obstacles=2, num_segment_points=3, scan_beams=5)
+    base, more = world.observations(), extended.observations()
+    assert base.shape[-1] == 8 + 12 and more.shape[-1] == 8 + 12 + 9 + 5
+    assert torch.equal(base, more[..., :20])
+    assert not more[..., 20:29].any()  # open space: no points
+    assert torch.all(more[..., 29:] == extended.config.observation.sensing_radius)
+    # hand-set geometry reaches the observation: the nearest point of a wall through the robot's x
+    x = float(extended.positions[0, 0, 0])
+    wall = torch.tensor([[((x, -100.0), (x, 100.0))]]).expand(3, 1, 2, 2).clone()
+    extended.static_segments, extended.static_segment_mask = wall, torch.ones(3, 1, dtype=torch.bool)
+    parts = split_observation(extended.observations()[0], extended.layout)
+    assert parts.segment_mask[0].tolist() == [True, False, False]
+    torch.testing.assert_close(parts.segment_points[0, 0], extended.positions[0, 0], rtol=0, atol=1e-5)
+
+
+def test_fused_step_refuses_the_geometry_observation_by_name():
+    world = make_world(1, num_pedestrians=2, num_segment_points=2)
+    assert "num_segment_points" in unsupported(world)
+    assert unsupported(make_world(1, num_pedestrians=2)) is None
+    with pytest.raises(ValueError, match="num_segment_points"):
+        make_world(1, num_pedestrians=2, scan_beams=4, step_path="fused").step(torch.zeros(1, 1, 2))
+
+
+@pytest.mark.parametrize("name", ["num_segment_points", "scan_beams"])
+@pytest.mark.parametrize("value", [-1, 1.5, True, "2"])
+def test_bad_option_values_name_the_option(name, value):
+    with pytest.raises(ValueError, match=f"observation.{name}"):
+        ObservationConfig(**{name: value})
+    with pytest.raises(ValueError, match=name):
+        ObservationLayout(1, "world", "single_integrator", **{name: value})
+    with pytest.raises(ValueError, match=name):
+        make_world(1, **{name: value})
+
+
+def test_bad_static_margin_names_it():
+    with pytest.raises(ValueError, match="static_margin"):
+        FilterConfig(static_margin=-0.1)
+    world = make_world(1, num_pedestrians=2, num_segment_points=2)
+    with pytest.raises(ValueError, match="static_margin"):
+        make_controller("cbf_qp", world, static_margin=-1.0)
+
+
+# -- the barrier rows ---------------------------------------------------------------------------
+
+
+def unicycle_state_derivative(state, u):
+    return torch.stack([u[:, 0] * state[:, 2].cos(), u[:, 0] * state[:, 2].sin(), u[:, 1]], -1)
+
+
+@pytest.mark.parametrize("model", ["single_integrator", "unicycle"])
+def test_static_rows_are_the_barrier_condition_by_finite_differences(model):
+    gen = torch.Generator().manual_seed(0)
+    B, K = 7, 3
+    state = torch.randn(B, 3, generator=gen, dtype=F64)
+    points = state[:, None, :2] + 2.0 * torch.randn(B, K, 2, generator=gen, dtype=F64)
+    mask = torch.rand(B, K, generator=gen) < 0.7
+    u = torch.randn(B, 2, generator=gen, dtype=F64)
+    radius, margin, alpha, lookahead = 0.3, 0.05, 1.7, 0.2
+
+    def h(x):
+        p, _ = control_point(x, model, lookahead)
+        return (p[:, None] - points).square().sum(-1) - (radius + margin) ** 2
+
+    point, g = control_point(state, model, lookahead)
+    G, offset = static_barrier_rows(point, g, points, mask, robot_radius=radius, margin=margin, alpha=alpha)
+    xdot = torch.cat([u, torch.zeros(B, 1, dtype=F64)], -1) if model == "single_integrator" else None
+    if xdot is None:
+        xdot = unicycle_state_derivative(state, u)
+    eps = 1e-6
+    dh = (h(state + eps * xdot) - h(state - eps * xdot)) / (2 * eps)
+    # the row G u <= h is -dh/dt <= alpha h
+    torch.testing.assert_close(torch.where(mask, -(G @ u[:, :, None])[..., 0], 0.0), torch.where(mask, dh, 0.0))
+    torch.testing.assert_close(offset, torch.where(mask, alpha * h(state), 1.0))
+    assert torch.all(G[~mask] == 0)
+
+
+@pytest.mark.parametrize("position", [(0.4, 1.3), (2.5, 0.8)])  # beside the segment, beyond its end
+def test_fixed_nearest_point_gives_the_true_distance_derivative(position):
+    # single integrator: with q the nearest point, the row is the CBF condition of d(p)^2 itself
+    segments, mask = segments_of([((-1.0, 0.0), (2.0, 0.0))], dtype=F64)
+    p = torch.tensor([[position]], dtype=F64)
+    _, nearest = segment_distances(p, segments, mask)
+    q = nearest[:, 0]  # (1, 1, 2)
+    state = torch.tensor([[*position, 0.0]], dtype=F64)
+    point, g = control_point(state, "single_integrator")
+    G, offset = static_barrier_rows(point, g, q, torch.ones(1, 1, dtype=torch.bool), robot_radius=0.3, alpha=2.0)
+    for u in ([1.0, 0.0], [0.3, -0.9], [-0.5, 0.5]):
+        u = torch.tensor(u, dtype=F64)
+        eps = 1e-6
+        d2 = [nearest_segment_distance(p + s * eps * u, segments, mask).square() for s in (1, -1)]
+        torch.testing.assert_close(-(G[0, 0] @ u), ((d2[0] - d2[1]) / (2 * eps))[0, 0], rtol=1e-6, atol=1e-8)
+    d = nearest_segment_distance(p, segments, mask)[0, 0]
+    torch.testing.assert_close(offset[0, 0], 2.0 * (d * d - 0.09))
+
+
+@pytest.mark.parametrize("model", ["single_integrator", "unicycle"])
+def test_qp_gradient_in_the_observed_point_matches_finite_differences(model):
+    # a robot heading for a point 0.6 m ahead: the static row is active, u_safe depends on q
+    layer = CVaRBarrierFilter(FilterConfig(robot_model=model, risk="deterministic", solver="active_set"))
+    state = torch.tensor([[0.0, 0.0, 0.1], [0.2, -0.1, -0.3]], dtype=F64)
+    obstacle = torch.zeros(2, 1, 2, dtype=F64)
+    empty = torch.zeros(2, 1, dtype=torch.bool)
+    gmm = constant_velocity_gmm(torch.zeros(2, 1, 2, dtype=F64))
+    u_nom = torch.tensor([[1.2, 0.1], [1.0, -0.2]], dtype=F64)
+    q0 = torch.tensor([[[0.7, 0.05]], [[0.9, -0.3]]], dtype=F64)
+    static_mask = torch.ones(2, 1, dtype=torch.bool)
+
+    def solve(q):
+        u, info = layer(
+            state, obstacle, torch.zeros(2, 1, dtype=F64), empty, gmm, u_nom, None, None, None, q, static_mask
+        )
+        return u, info
+
+    q = q0.clone().requires_grad_(True)
+    u, info = solve(q)
+    assert not info.qp.infeasible.any()
+    G, h = info.G[:, -1], info.h[:, -1]
+    torch.testing.assert_close((G * u).sum(-1), h)  # the static row is the active one
+    for out in range(2):
+        (grad,) = torch.autograd.grad(u[:, out].sum(), q, retain_graph=True)
+        eps = 1e-6
+        for coordinate in range(2):
+            shift = torch.zeros_like(q0)
+            shift[:, 0, coordinate] = eps
+            numeric = (solve(q0 + shift)[0][:, out] - solve(q0 - shift)[0][:, out]) / (2 * eps)
+            torch.testing.assert_close(grad[:, 0, coordinate], numeric, rtol=1e-5, atol=1e-7)
+
+
+def test_filter_appends_one_row_per_static_point_and_keeps_clear():
+    layer = CVaRBarrierFilter(FilterConfig(risk="cvar"))
+    state = torch.zeros(1, 3)
+    obstacle, radius = torch.tensor([[[3.0, 3.0]]]), torch.full((1, 1), 0.4)
+    gmm = constant_velocity_gmm(torch.zeros(1, 1, 2))
+    u_nom = torch.tensor([[1.5, 0.0]])
+    beta = torch.full((1, 1), 0.1)
+    points, mask = torch.tensor([[[0.5, 0.0], [9.0, 9.0]]]), torch.tensor([[True, False]])
+    plain, plain_info = layer(state, obstacle, radius, torch.ones(1, 1, dtype=torch.bool), gmm, u_nom, beta)
+    u, info = layer(
+        state, obstacle, radius, torch.ones(1, 1, dtype=torch.bool), gmm, u_nom, beta, None, None, points, mask
+    )
+    assert info.G.shape[1] == plain_info.G.shape[1] + 2
+    assert torch.equal(info.G[:, -1], torch.zeros(1, 2)) and float(info.h[0, -1]) == 1.0  # the masked point
+    # h = 0.25 - 0.09 = 0.16, row 2 (p - q) u >= -alpha h: u_x <= 2 * 0.16 / 1 = 0.32
+    torch.testing.assert_close(u[0, 0], torch.tensor(0.32), rtol=1e-5, atol=1e-6)
+    assert float(plain[0, 0]) > 1.0
+
+
+# -- the controllers and actors -----------------------------------------------------------------
+
+
+def wall_world(model, k_s=4, **options):
+    """A robot at the origin whose goal lies behind a wall at x = 1.5 (a lone two-sided segment)
+    and a box beside its path; no pedestrians in reach."""
+    world = make_world(
+        1, seed=0, num_pedestrians=1, robot_model=model, num_segment_points=k_s, max_steps=400, **options
+    )
+    wall = [((1.5, -4.0), (1.5, 4.0))]
+    segments, mask = segments_of(wall, box((0.8, 1.2), (0.3, 0.3)))
+    world.static_segments, world.static_segment_mask = segments, mask
+    world.set_state(
+        positions=torch.tensor([[[0.0, 0.0], [-40.0, -40.0]]]),
+        goals=torch.tensor([[[4.0, 0.3], [-40.0, -40.0]]]),
+        velocities=torch.zeros(1, 2, 2),
+        headings=torch.zeros(1, 2),
+    )
+    return world
+
+
+@pytest.mark.parametrize("model", ["single_integrator", "unicycle"])
+def test_cbf_qp_robot_driven_at_a_wall_stops_before_it(model):
+    world = wall_world(model)
+    # with margin 0 the sampled barrier lets the disc creep to within float32 rounding of the wall;
+    # the unicycle's rows hold its look-ahead point off, so its margin adds the look-ahead l
+    margin = 0.05 + (world.config.robot.lookahead if model == "unicycle" else 0.0)
+    controller = make_controller("cbf_qp", world, static_margin=margin)
+    robot_radius = world.config.robot.radius
+    closest, obs = math.inf, world.observations()
+    for _ in range(150):
+        obs = world.step(controller(obs[:, 0]).unsqueeze(1)).observations
+        distance = nearest_segment_distance(world.positions[:, :1], world.static_segments, world.static_segment_mask)
+        closest = min(closest, float(distance))
+    assert robot_radius < closest < robot_radius + margin + 0.25  # clear of the wall, and it drove up to it
+
+
+def rows_hold(G, h, u, tol=1e-5):
+    return bool(((G * u[:, None]).sum(-1) <= h + tol).all())
+
+
+@pytest.mark.parametrize(
+    ("name", "options"),
+    [("cbf_qp", {}), ("cvar_bf_qp", {}), ("adaptive_cvar_bf", {}), ("cvar_bf_qp", {"nominal": "p_control"})],
+)
+def test_every_filter_controller_respects_the_static_rows(name, options):
+    world = wall_world("single_integrator", k_s=3)
+    world.set_state(positions=torch.tensor([[[1.0, 0.0], [-40.0, -40.0]]]))
+    obs = world.observations()[:, 0]
+    u = make_controller(name, world, **options)(obs)
+    parts = split_observation(obs, world.layout)
+    point, g = control_point(parts.state, "single_integrator")
+    G, h = static_barrier_rows(point, g, parts.segment_points, parts.segment_mask)
+    assert rows_hold(G, h, u)
+    # without the points the same controller drives on at the wall
+    blind = wall_world("single_integrator", k_s=0)
+    blind.set_state(positions=torch.tensor([[[1.0, 0.0], [-40.0, -40.0]]]))
+    assert not rows_hold(G, h, make_controller(name, blind, **options)(blind.observations()[:, 0]))
+
+
+def build_actor(method, k_s):
+    pytest.importorskip("rsl_rl")
+    from rsl_rl.utils import resolve_class
+    from tensordict import TensorDict
+
+    from marl_crowd.training import TrainConfig, num_actions, rsl_rl_config
+
+    cfg = TrainConfig(method=method, world={"num_obstacles": 1, "num_segment_points": k_s}, hidden_dims=(16, 16))
+    layout = ObservationLayout(1, "world", "single_integrator", num_segment_points=k_s).to_dict()
+    entries = rsl_rl_config(cfg, layout)["actor"]
+    actor_class, actor_cfg = resolve_class(dict(entries))
+    obs = TensorDict({"policy": torch.zeros(1, ObservationLayout.from_dict(layout).size)}, batch_size=[1])
+    actor = actor_class(obs, {"actor": ["policy"]}, "actor", num_actions(cfg), **actor_cfg).double()
+    return actor, layout, entries, cfg
+
+
+def near_wall_observations(n=5, seed=0):
+    """(n, 8 + 6 + 3 * 2) float64: robots in a 0.7-0.8 m wide corridor along y (wall points on
+    either side), goal beyond the right wall, a pedestrian far away."""
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.zeros(n, 20, dtype=F64)
+    obs[:, 2:4] = torch.tensor([5.0, 0.0])
+    obs[:, 7] = 0.3
+    obs[:, 8:10], obs[:, 12] = 30.0, 0.4
+    obs[:, 13] = 1.0
+    obs[:, 14] = 0.35 + 0.05 * torch.rand(n, generator=gen, dtype=F64)
+    obs[:, 17] = -0.35 - 0.05 * torch.rand(n, generator=gen, dtype=F64)
+    obs[:, 15], obs[:, 18] = 0.02 * torch.randn(2, n, generator=gen, dtype=F64)
+    obs[:, 16] = obs[:, 19] = 1.0
+    return obs
+
+
+@pytest.mark.parametrize("method", ["cvar_bf", "barriernet"])
+def test_learned_layers_keep_clear_and_differentiate_through_the_static_rows(method):
+    from tensordict import TensorDict
+
+    actor, layout, _, _ = build_actor(method, k_s=2)
+    obs = near_wall_observations().requires_grad_(True)
+    u = actor(TensorDict({"policy": obs}, batch_size=[obs.shape[0]]))
+    info = actor._last[1].info
+    parts = split_observation(obs.detach(), layout)
+    G, h = static_barrier_rows(
+        *control_point(parts.state, "single_integrator"), parts.segment_points, parts.segment_mask
+    )
+    assert rows_hold(G, h, u.detach())
+    torch.testing.assert_close(info.G[:, -2:], G)  # the last rows are the points'
+    torch.testing.assert_close(info.h[:, -2:], h)
+    # the walls cap |u_x| below 0.1 m/s, so one of the two rows is active, and u_x moves with its point
+    active = ((G * u.detach()[:, None]).sum(-1) - h).abs() < 1e-9
+    assert active.any(1).all()
+    (grad,) = torch.autograd.grad(u[:, 0].sum(), obs)
+    assert torch.all(torch.where(active[:, 0], grad[:, 14], grad[:, 17]) != 0)
+
+
+def test_deployed_policy_with_segment_points_matches_torch(tmp_path):
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from marl_crowd.policies.actors.export import export_policy, load_policy
+    from marl_crowd.policies.actors.onnx_export import export_onnx
+    from marl_crowd.safety import deploy
+
+    actor, layout, actor_cfg, cfg = build_actor("cvar_bf", k_s=2)
+    path = str(tmp_path / "policy.pt")
+    export_policy(actor.float(), path, cfg.method, layout, actor_cfg)
+    export_onnx(path, str(tmp_path / "policy.onnx"), dtype="float64")
+    obs = near_wall_observations(n=6, seed=3)
+    expected = load_policy(path)(obs.float()).double()
+    controls = deploy.DeployedPolicy(str(tmp_path / "policy.onnx"))(obs.numpy())
+    np.testing.assert_allclose(controls, expected.numpy(), rtol=1e-4, atol=1e-4)
+    parts = deploy.split_observation(obs.numpy(), 1, 2)
+    G, h = deploy.static_rows(parts, {**FilterConfig().__dict__, "robot_model": "single_integrator"})
+    torch_parts = split_observation(obs, layout)
+    point, g = control_point(torch_parts.state, "single_integrator")
+    G_ref, h_ref = static_barrier_rows(point, g, torch_parts.segment_points, torch_parts.segment_mask)
+    np.testing.assert_allclose(G, G_ref.numpy(), rtol=1e-12)
+    np.testing.assert_allclose(h, h_ref.numpy(), rtol=1e-12)
