@@ -5,9 +5,10 @@ normaliser and relative features included -- as ONNX: for a plain actor (PPO, Cr
 output is the control; for an actor with a safety layer (the CVaR-BF actor, BarrierNet) it is the
 QP's parameters ``u_nom (N, 2)``, ``beta (N, K)``, ``delta_r (N, K)`` m and ``alpha (N, K)`` 1/s.
 :class:`DeployedPolicy` runs that graph and, for a layered actor, builds the barrier rows and the
-input set from the observation and solves the QP here, as ``marl_crowd.safety.CVaRBarrierFilter``
-does in torch (docs/deploy.md). What the layer needs besides the graph (its ``FilterConfig``, the
-GMM, the observation layout) travels in the ONNX file's metadata as JSON.
+input set from the observation (with the segment points' rows, where it has them) and solves the
+QP here, as ``marl_crowd.safety.CVaRBarrierFilter`` does in torch (docs/deploy.md). What the layer
+needs besides the graph (its ``FilterConfig``, the GMM, the observation layout) travels in the ONNX
+file's metadata as JSON.
 
 This module imports only numpy (and onnxruntime in :class:`DeployedPolicy`), so that a robot
 without torch can run it: ``import marl_crowd`` imports torch, so such a robot copies this one
@@ -37,25 +38,26 @@ def split_observation(
 ) -> dict[str, np.ndarray]:
     """(N, 8 + 6K + 3K_s + N_b) world-frame observations -> ``state (N, 3)`` [x, y, theta],
     ``obstacle_pos (N, K, 2)`` m, ``obstacle_vel (N, K, 2)`` m/s, ``obstacle_radius (N, K)`` m,
-    ``obstacle_mask (N, K)`` bool, ``segment_points (N, K_s, 2)`` m, ``segment_mask (N, K_s)``
-    bool (twin of ``split_observation``; the scan is not read)."""
+    ``obstacle_mask (N, K)`` bool and, with K_s > 0, ``segment_points (N, K_s, 2)`` m and
+    ``segment_mask (N, K_s)`` bool (twin of ``split_observation``; the scan is not read)."""
     obs = np.asarray(observations, dtype=np.float64)
     points_start = _STATE_DIM + _SLOT_DIM * num_obstacles
     size = points_start + _POINT_DIM * num_segment_points + scan_beams
     if obs.ndim != 2 or obs.shape[1] != size:
         raise ValueError(f"observations must have shape (N, {size}), got {obs.shape}")
     slots = obs[:, _STATE_DIM:points_start].reshape(obs.shape[0], num_obstacles, _SLOT_DIM)
-    points = obs[:, points_start : points_start + _POINT_DIM * num_segment_points]
-    points = points.reshape(obs.shape[0], num_segment_points, _POINT_DIM)
-    return {
+    parts = {
         "state": np.concatenate([obs[:, _POSITION], obs[:, _HEADING, None]], axis=1),
         "obstacle_pos": slots[..., 0:2],
         "obstacle_vel": slots[..., 2:4],
         "obstacle_radius": slots[..., 4],
         "obstacle_mask": slots[..., 5] > 0.5,
-        "segment_points": points[..., 0:2],
-        "segment_mask": points[..., 2] > 0.5,
     }
+    if num_segment_points:
+        points = obs[:, points_start : points_start + _POINT_DIM * num_segment_points]
+        points = points.reshape(obs.shape[0], num_segment_points, _POINT_DIM)
+        parts["segment_points"], parts["segment_mask"] = points[..., 0:2], points[..., 2] > 0.5
+    return parts
 
 
 def constant_velocity_gmm(velocity: np.ndarray, weights, stds, lateral_ratio: float) -> tuple[np.ndarray, ...]:
@@ -312,8 +314,9 @@ class DeployedPolicy:
             observations, layout["num_obstacles"], layout.get("num_segment_points", 0), layout.get("scan_beams", 0)
         )
         G, h = barrier_rows(parts, layer, obstacle_gmm(parts, self.settings), out["beta"], out["delta_r"], out["alpha"])
-        G_s, h_s = static_rows(parts, layer)
-        G, h = np.concatenate([G, G_s], axis=1), np.concatenate([h, h_s], axis=1)
+        if "segment_points" in parts:
+            G_s, h_s = static_rows(parts, layer)
+            G, h = np.concatenate([G, G_s], axis=1), np.concatenate([h, h_s], axis=1)
         G_in, h_in = input_set_rows(layer, G.shape[0])
         u, self.infeasible = solve_qp(out["u_nom"], G, h, G_in, h_in)
         return u
