@@ -79,8 +79,6 @@ def unsupported(world: CrowdWorld) -> str | None:
         return f"the fused step runs float32 CPU worlds, this one is {world.positions.dtype} on {world.device}"
     if not world.robot_model.fused:
         return f"the fused step has no twin of the {world.robot_model.name} robot model; the batched path steps it"
-    if world.layout.num_segment_points or world.layout.scan_beams:
-        return "the fused step has no twin of the static-geometry observation (num_segment_points, scan_beams)"
     return fused_support(world)
 
 

@@ -146,12 +146,58 @@ def test_world_observation_unchanged_and_extended():
     torch.testing.assert_close(parts.segment_points[0, 0], extended.positions[0, 0], rtol=0, atol=1e-5)
 
 
-def test_fused_step_refuses_the_geometry_observation_by_name():
-    world = make_world(1, num_pedestrians=2, num_segment_points=2)
-    assert "num_segment_points" in unsupported(world)
-    assert unsupported(make_world(1, num_pedestrians=2)) is None
-    with pytest.raises(ValueError, match="num_segment_points"):
-        make_world(1, num_pedestrians=2, scan_beams=4, step_path="fused").step(torch.zeros(1, 1, 2))
+def random_geometry_world(frame, seed, step_path="batched", num_worlds=4):
+    """Robots near random segments and a box (exact ties: corners, beams parallel to its sides), some
+    segments masked, robots at random positions and headings, one exactly on a box diagonal."""
+    world = make_world(
+        num_worlds,
+        seed=seed,
+        num_robots=2,
+        num_pedestrians=3,
+        num_obstacles=2,
+        num_segment_points=5,
+        scan_beams=16,
+        observation_frame=frame,
+        sensing_radius=4.0,
+        step_path=step_path,
+    )
+    gen = torch.Generator().manual_seed(seed)
+    B = world.num_worlds
+    random_segments = 4.0 * torch.rand(B, 8, 2, 2, generator=gen) - 2.0
+    square = torch.tensor(box((0.5, -0.5), (0.75, 0.75)), dtype=torch.float32).expand(B, 4, 2, 2)
+    world.static_segments = torch.cat([random_segments, square], dim=1).contiguous()
+    world.static_segment_mask = torch.rand(B, 12, generator=gen) < 0.8
+    positions = 5.0 * torch.rand(B, world.num_agents, 2, generator=gen) - 2.5
+    positions[0, 0] = torch.tensor([2.0, 1.0])  # on the box's diagonal: its corner (1.25, 0.25) twice
+    world.set_state(positions=positions, headings=2 * math.pi * torch.rand(B, world.num_agents, generator=gen))
+    return world
+
+
+@pytest.mark.parametrize("frame", ["world", "robot"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fused_twin_writes_the_geometry_observation_bit_for_bit(frame, seed):
+    from marl_crowd.fast_step import FusedStep
+    from marl_crowd.rules.observations import OBSERVATIONS
+    from marl_crowd.rules.rule import Step
+
+    world = random_geometry_world(frame, seed)
+    assert unsupported(world) is None
+    step = Step(torch.zeros(world.num_worlds, world.num_robots, 2))
+    step.state = FusedStep(world).refresh()
+    OBSERVATIONS.fused(world)(world, step)
+    expected = world.observations()
+    assert split_observation(expected[0], world.layout).segment_mask.any()
+    assert torch.equal(torch.from_numpy(step.observations), expected)
+
+
+def test_fused_and_batched_steps_observe_the_geometry_alike():
+    worlds = [random_geometry_world("robot", 5, step_path=path, num_worlds=2) for path in ("batched", "fused")]
+    gen = torch.Generator().manual_seed(9)
+    for _ in range(20):
+        actions = 3.0 * torch.rand(2, 2, 2, generator=gen) - 1.5
+        batched, fused = (world.step(actions).observations for world in worlds)
+        assert torch.equal(batched, fused)
+    assert worlds[1]._fused is not None  # it did take the fused path
 
 
 @pytest.mark.parametrize("name", ["num_segment_points", "scan_beams"])

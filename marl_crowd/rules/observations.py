@@ -1,11 +1,15 @@
 """Rule: the robots' observations of the state after the step
-(:func:`~marl_crowd.policies.observation.robot_observations`: own state, goal, and the K nearest present
-agents within the sensing radius, nearest first, in the world or the robot's frame).
+(:func:`~marl_crowd.policies.observation.robot_observations`: own state, goal, the K nearest present
+agents within the sensing radius, nearest first, in the world or the robot's frame, and the static
+geometry's nearest segment points and range scan where the layout has them).
 
-The twin ranks equally near agents by index, the lower first; torch's ``topk`` gives exact ties no
-set order, so on an exact tie the two may fill the tied slots with other agents at the same distance
-(``tests/test_rules.py`` checks what they share; continuous states do not tie). The twin writes +0 in
-empty slots where torch may write -0 (equal values), and takes the robot frame's cos / sin from torch.
+The twin ranks equally near segment points by segment index, the lower first, as torch's stable
+sort does (ties are common there: a corner is nearest to both of its segments); it takes the scan's
+beam directions from torch (their cos / sin). It ranks equally near agents by index, the lower
+first; torch's ``topk`` gives exact ties no set order, so on an exact tie the two may fill the tied
+slots with other agents at the same distance (``tests/test_rules.py`` checks what they share;
+continuous states do not tie). The twin writes +0 in empty slots where torch may write -0 (equal
+values), and takes the robot frame's cos / sin from torch.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import numba
 import numpy as np
 import torch
 
+from marl_crowd.policies.observation.segments import beam_directions
+from marl_crowd.policies.segments import nearest_on_segment
 from marl_crowd.rules.numerics import distance, float32s, robot_distances
 from marl_crowd.rules.rule import FusedRule, Rule, Step
 
@@ -81,15 +87,90 @@ def _fill_slots(
 
 
 @numba.njit(cache=True)
+def _segment_points(segments, segment_mask, sensing, w, px, py, k, frame, c, s, index, found, out, base):
+    """The k nearest per-segment points of world w within ``sensing`` m of (px, py), nearest first
+    (ties: the lower segment), as ``[x, y, 1]`` slots from ``out[base]`` on."""
+    count = 0
+    for j in range(segments.shape[1]):
+        if not segment_mask[w, j]:
+            continue
+        qx, qy = nearest_on_segment(
+            px, py, segments[w, j, 0, 0], segments[w, j, 0, 1], segments[w, j, 1, 0], segments[w, j, 1, 1]
+        )
+        ox, oy = px - qx, py - qy
+        d = np.sqrt(ox * ox + oy * oy)
+        if not d <= sensing or (count == k and not d < found[k - 1]):
+            continue
+        slot = min(count, k - 1)
+        while slot > 0 and found[slot - 1] > d:
+            found[slot], index[slot] = found[slot - 1], index[slot - 1]
+            slot -= 1
+        found[slot], index[slot] = d, j
+        count = min(count + 1, k)
+    for slot in range(count):
+        j = index[slot]
+        qx, qy = nearest_on_segment(
+            px, py, segments[w, j, 0, 0], segments[w, j, 0, 1], segments[w, j, 1, 0], segments[w, j, 1, 1]
+        )
+        if frame:
+            qx, qy = qx - px, qy - py
+            qx, qy = c * qx - s * qy, s * qx + c * qy
+        out[base + 3 * slot], out[base + 3 * slot + 1], out[base + 3 * slot + 2] = qx, qy, 1.0
+
+
+@numba.njit(cache=True)
+def _scan(segments, segment_mask, sensing, w, px, py, directions, out, base):
+    """Ranges from (px, py) along ``directions`` (beams, 2) to the first segment of world w, capped
+    at ``sensing`` m, into ``out[base:base + beams]`` (range_scan's arithmetic)."""
+    for beam in range(directions.shape[0]):
+        dx, dy = directions[beam, 0], directions[beam, 1]
+        best = sensing
+        for j in range(segments.shape[1]):
+            if not segment_mask[w, j]:
+                continue
+            ax, ay = segments[w, j, 0, 0], segments[w, j, 0, 1]
+            ex, ey = segments[w, j, 1, 0] - ax, segments[w, j, 1, 1] - ay
+            wx, wy = ax - px, ay - py
+            denominator = dx * ey - dy * ex
+            if denominator == 0:
+                continue
+            along = (wx * ey - wy * ex) / denominator
+            across = (wx * dy - wy * dx) / denominator
+            if along >= 0 and across >= 0 and across <= 1 and along < best:
+                best = along
+        out[base + beam] = best
+
+
+@numba.njit(cache=True)
 def observations_kernel(
-    positions, velocities, headings, goals, radii, present, distances, cos, sin, sensing, frame, K, K_robots, out
+    positions,
+    velocities,
+    headings,
+    goals,
+    radii,
+    present,
+    distances,
+    cos,
+    sin,
+    sensing,
+    frame,
+    K,
+    K_robots,
+    segments,
+    segment_mask,
+    K_s,
+    directions,
+    out,
 ):
-    """Robot observations into ``out`` (B, R, 8 + 6 K) zeros: K obstacle slots, the last ``K_robots``
-    of them kept for robots (0: one ranking of everyone); ``cos``, ``sin`` (B, R) of minus the robots'
-    headings (robot frame only)."""
+    """Robot observations into ``out`` (B, R, 8 + 6 K + 3 K_s + N_b) zeros: K obstacle slots, the last
+    ``K_robots`` of them kept for robots (0: one ranking of everyone), K_s nearest points on the
+    ``segments`` (B, S, 2, 2) marked by ``segment_mask`` (B, S), and the scan along ``directions``
+    (B, R, N_b, 2); ``cos``, ``sin`` (B, R) of minus the robots' headings (robot frame only)."""
     B, R = out.shape[0], out.shape[1]
     N = headings.shape[1]
     index, found = np.zeros(K, dtype=np.int64), np.zeros(K, dtype=np.float32)
+    segment_index, segment_found = np.zeros(max(K_s, 1), dtype=np.int64), np.zeros(max(K_s, 1), dtype=np.float32)
+    points_base, scan_base = 8 + 6 * K, 8 + 6 * K + 3 * K_s
     for w in range(B):
         for i in range(R):
             o = out[w, i]
@@ -110,6 +191,10 @@ def observations_kernel(
             else:  # pedestrians first, then the slots kept for robots
                 _fill_slots(*args, R, N, K - K_robots, 0, frame, c, s, index, found, o)
                 _fill_slots(*args, 0, R, K_robots, K - K_robots, frame, c, s, index, found, o)
+            if K_s:
+                found_at = (segment_index, segment_found, o, points_base)
+                _segment_points(segments, segment_mask, sensing, w, px, py, K_s, frame, c, s, *found_at)
+            _scan(segments, segment_mask, sensing, w, px, py, directions[w, i], o, scan_base)
 
 
 class Observations(Rule):
@@ -125,13 +210,17 @@ class Observations(Rule):
         obs, B, R = world.config.observation, world.num_worlds, world.num_robots
         sensing, frame = float32s(obs.sensing_radius)[0], obs.frame == "robot"
         K, K_robots, size = obs.num_obstacles, obs.num_robot_obstacles, world.layout.size
+        K_s, beams = obs.num_segment_points, obs.scan_beams
         unit = np.zeros((B, R), dtype=np.float32)  # read-only placeholder of cos / sin
+        no_beams = np.zeros((B, R, 0, 2), dtype=np.float32)
 
         def run(world: CrowdWorld, step: Step) -> None:
-            state, cos, sin = step.state, unit, unit
+            state, cos, sin, directions = step.state, unit, unit, no_beams
             if frame:
                 theta = world.headings[:, :R]
                 cos, sin = torch.cos(-theta).numpy(), torch.sin(-theta).numpy()
+            if beams:
+                directions = beam_directions(world.headings[:, :R], beams, relative=frame).numpy()
             step.observations = np.zeros((B, R, size), dtype=np.float32)
             observations_kernel(
                 state.positions,
@@ -147,6 +236,10 @@ class Observations(Rule):
                 frame,
                 K,
                 K_robots,
+                world.static_segments.numpy(),
+                world.static_segment_mask.numpy(),
+                K_s,
+                directions,
                 step.observations,
             )
 
