@@ -78,6 +78,7 @@ CONFIGS = {
         "num_robots": 2,
     },
     "30 agents (cdist by matrix product)": {"num_pedestrians": 29, "num_obstacles": 3, "arena_size": 14.0},
+    "geometry observation in open space": {"num_segment_points": 3, "scan_beams": 8, "observation_frame": "robot"},
 }
 
 

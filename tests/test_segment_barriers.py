@@ -460,3 +460,21 @@ def test_deployed_policy_with_segment_points_matches_torch(tmp_path):
     G_ref, h_ref = static_barrier_rows(point, g, torch_parts.segment_points, torch_parts.segment_mask)
     np.testing.assert_allclose(G, G_ref.numpy(), rtol=1e-12)
     np.testing.assert_allclose(h, h_ref.numpy(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("solver", ["active_set", "piqp", "torch"])
+def test_a_corner_in_two_slots_gives_duplicate_rows_the_qp_solves_and_differentiates(solver):
+    layer = CVaRBarrierFilter(FilterConfig(risk="deterministic", solver=solver))
+    state = torch.zeros(1, 3, dtype=F64)
+    corner = torch.tensor([[[0.4, 0.4], [0.4, 0.4], [0.9, 0.4]]], dtype=F64, requires_grad=True)
+    u_nom = torch.tensor([[1.5, 1.0]], dtype=F64, requires_grad=True)
+    empty = torch.zeros(1, 1, dtype=torch.bool)
+    gmm = constant_velocity_gmm(torch.zeros(1, 1, 2, dtype=F64))
+    args = (state, torch.zeros(1, 1, 2, dtype=F64), torch.zeros(1, 1, dtype=F64), empty, gmm, u_nom)
+    u, info = layer(*args, None, None, None, corner, torch.ones(1, 3, dtype=torch.bool))
+    assert not info.qp.infeasible.any()
+    # the corner's row is active: 2 (p - q) . u = -alpha h  <=>  0.8 (u_x + u_y) = 2 (0.32 - 0.09)
+    torch.testing.assert_close(u.detach().sum(), torch.tensor(2 * 0.23 / 0.8, dtype=F64))
+    grads = torch.autograd.grad(u[0, 0], (corner, u_nom))
+    assert all(bool(torch.isfinite(grad).all()) for grad in grads)
+    torch.testing.assert_close(grads[1], torch.tensor([[0.5, -0.5]], dtype=F64))  # along the active row's line
