@@ -226,7 +226,7 @@ def _with_static_rows(
     G_s, h_s = static_barrier_rows(
         point, g, points, mask, robot_radius=config.robot_radius, margin=config.static_margin, alpha=config.alpha
     )
-    return torch.cat((G, G_s.to(G.dtype)), dim=1), torch.cat((h, h_s.to(h.dtype)), dim=1)
+    return torch.cat((G, G_s), dim=1), torch.cat((h, h_s), dim=1)
 
 
 def project(config: FilterConfig, u_nom: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, FilterInfo]:

@@ -420,7 +420,10 @@ def near_wall_observations(n=5, seed=0):
 def test_learned_layers_keep_clear_and_differentiate_through_the_static_rows(method):
     from tensordict import TensorDict
 
+    torch.manual_seed(0)  # the network's initial weights
     actor, layout, _, _ = build_actor(method, k_s=2)
+    with torch.no_grad():  # u_nom well towards +x: into the wall point ahead
+        actor.mlp[-1].bias[0] = 3.0
     obs = near_wall_observations().requires_grad_(True)
     u = actor(TensorDict({"policy": obs}, batch_size=[obs.shape[0]]))
     info = actor._last[1].info
@@ -431,11 +434,19 @@ def test_learned_layers_keep_clear_and_differentiate_through_the_static_rows(met
     assert rows_hold(G, h, u.detach())
     torch.testing.assert_close(info.G[:, -2:], G)  # the last rows are the points'
     torch.testing.assert_close(info.h[:, -2:], h)
-    # the walls cap |u_x| below 0.1 m/s, so one of the two rows is active, and u_x moves with its point
+    # the wall ahead caps u_x below 0.1 m/s: its row is active, and u_x moves with its point
     active = ((G * u.detach()[:, None]).sum(-1) - h).abs() < 1e-9
-    assert active.any(1).all()
+    assert active[:, 0].all() and not active[:, 1].any()
     (grad,) = torch.autograd.grad(u[:, 0].sum(), obs)
-    assert torch.all(torch.where(active[:, 0], grad[:, 14], grad[:, 17]) != 0)
+    assert torch.all(grad[:, 14] != 0)
+    # the whole actor (network and layer) against finite differences in the wall points' x
+    eps = 1e-6
+    for column in (14, 17):
+        shift = torch.zeros_like(obs)
+        shift[:, column] = eps
+        run = lambda x: actor(TensorDict({"policy": x}, batch_size=[x.shape[0]]))[:, 0].detach()  # noqa: E731
+        numeric = (run(obs.detach() + shift) - run(obs.detach() - shift)) / (2 * eps)
+        torch.testing.assert_close(grad[:, column], numeric, rtol=1e-5, atol=1e-7)
 
 
 def test_deployed_policy_with_segment_points_matches_torch(tmp_path):
@@ -445,7 +456,10 @@ def test_deployed_policy_with_segment_points_matches_torch(tmp_path):
     from marl_crowd.policies.actors.onnx_export import export_onnx
     from marl_crowd.safety import deploy
 
+    torch.manual_seed(1)
     actor, layout, actor_cfg, cfg = build_actor("cvar_bf", k_s=2)
+    with torch.no_grad():  # u_nom into the wall point ahead: its row decides the control
+        actor.mlp[-1].bias[0] = 3.0
     path = str(tmp_path / "policy.pt")
     export_policy(actor.float(), path, cfg.method, layout, actor_cfg)
     export_onnx(path, str(tmp_path / "policy.onnx"), dtype="float64")
@@ -460,6 +474,7 @@ def test_deployed_policy_with_segment_points_matches_torch(tmp_path):
     G_ref, h_ref = static_barrier_rows(point, g, torch_parts.segment_points, torch_parts.segment_mask)
     np.testing.assert_allclose(G, G_ref.numpy(), rtol=1e-12)
     np.testing.assert_allclose(h, h_ref.numpy(), rtol=1e-12)
+    np.testing.assert_allclose((G[:, 0] * controls).sum(-1), h[:, 0], rtol=1e-9, atol=1e-12)  # active
 
 
 @pytest.mark.parametrize("solver", ["active_set", "piqp", "torch"])
