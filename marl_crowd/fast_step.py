@@ -70,6 +70,8 @@ STATE = (
     "returns",
     "discounts",
     "min_clearance",
+    "static_segments",
+    "static_segment_mask",
 )
 
 

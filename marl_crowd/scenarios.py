@@ -37,6 +37,7 @@ from torch import Tensor
 
 from marl_crowd.policies.registry import Registry, split_options
 from marl_crowd.policies.robot_models import ROBOT_MODELS
+from marl_crowd.policies.segments import nearest_segment_distance
 
 #: Redraw rounds before placement gives up.
 MAX_ROUNDS = 500
@@ -114,6 +115,8 @@ class Arrivals:
         radii: (B, P) metres; preferred_speeds: (B, P) m/s.
         robot_positions, robot_goals: (B, R, 2) metres; robot_radii: (B, R) metres;
         robot_present: (B, R) bool, robots still in their episode.
+        segments, segment_mask: (B, S, 2, 2) metres and (B, S) bool, the static geometry (None in
+            open space).
     """
 
     world: Tensor
@@ -126,6 +129,8 @@ class Arrivals:
     robot_goals: Tensor
     robot_radii: Tensor
     robot_present: Tensor
+    segments: Tensor | None = None
+    segment_mask: Tensor | None = None
 
 
 class Scenario:
@@ -183,19 +188,36 @@ class Scenario:
 
     # ------------------------------------------------------------------ reset
 
-    def place(self, gen: torch.Generator, robot_radii: Tensor, pedestrian_radii: Tensor) -> tuple[Tensor, Tensor]:
+    def place(
+        self,
+        gen: torch.Generator,
+        robot_radii: Tensor,
+        pedestrian_radii: Tensor,
+        geometry: tuple[Tensor, Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor]:
         """Starts and goals, each (n, R + P, 2) metres (robots first), of the n worlds being reset.
 
         Robots are placed first, as start-goal pairs (:meth:`robot_pairs`, :meth:`robot_conflicts`),
         then pedestrian starts (:meth:`place_pedestrians`), then pedestrian goals
-        (:meth:`pedestrian_goals`). Radii: (n, R) and (n, P) metres.
+        (:meth:`pedestrian_goals`). Radii: (n, R) and (n, P) metres. ``geometry``: the worlds' static
+        segments (n, S, 2, 2) m and mask (n, S) (:meth:`geometry`, the world passes them when it has
+        some); starts and robot goals are then redrawn while they come within :data:`PLACEMENT_GAP`
+        of a segment (the scenario's own pedestrian goals must keep clear of it).
         """
         n, num_robots = robot_radii.shape
-        pairs = place_agents(
-            gen, self.robot_pairs, lambda p, w: self.robot_conflicts(p, robot_radii[w]), n, num_robots, "robot"
-        )
+
+        def robot_conflicts(pairs: Tensor, w: Tensor) -> Tensor:
+            conflicts = self.robot_conflicts(pairs, robot_radii[w])
+            if geometry is not None:
+                conflicts = conflicts | self.geometry_conflicts(pairs, robot_radii[w], geometry, w)
+            return conflicts
+
+        pairs = place_agents(gen, self.robot_pairs, robot_conflicts, n, num_robots, "robot")
         robot_start, robot_goal = pairs[..., :2], pairs[..., 2:]
-        starts = self.place_pedestrians(gen, pedestrian_radii, robot_start, robot_goal, robot_radii)
+        if geometry is None:
+            starts = self.place_pedestrians(gen, pedestrian_radii, robot_start, robot_goal, robot_radii)
+        else:
+            starts = self.place_pedestrians(gen, pedestrian_radii, robot_start, robot_goal, robot_radii, geometry)
         goals = self.pedestrian_goals(gen, starts)
         return torch.cat([robot_start, starts], dim=1), torch.cat([robot_goal, goals], dim=1)
 
@@ -227,6 +249,16 @@ class Scenario:
             | overlaps_earlier(pairs[..., 2:], radii, PLACEMENT_GAP)
         )
 
+    def geometry_conflicts(
+        self, pairs: Tensor, radii: Tensor, geometry: tuple[Tensor, Tensor], worlds: Tensor
+    ) -> Tensor:
+        """(m, R) bool: robots whose [start, goal] pair (m, R, 4) of ``radii`` (m, R) m comes within
+        :data:`PLACEMENT_GAP` of a segment of ``geometry`` (as :meth:`place` takes it) in their ``worlds``
+        (m,) long; a scenario whose walls may cut a start off its goal also refuses such pairs."""
+        return on_geometry(pairs[..., :2], radii, geometry, worlds) | on_geometry(
+            pairs[..., 2:], radii, geometry, worlds
+        )
+
     def respawn_robots(
         self,
         gen: torch.Generator,
@@ -235,6 +267,7 @@ class Scenario:
         robot_goals: Tensor,
         radii: Tensor,
         present: Tensor,
+        geometry: tuple[Tensor, Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """New starts and goals, each (n, R, 2) metres, for the robots ``respawning`` (n, R) bool of n
         worlds whose other agents go on; the other robots keep their position and goal.
@@ -242,7 +275,8 @@ class Scenario:
         The pairs are the scenario's own (:meth:`robot_pairs`, :meth:`robot_conflicts`), redrawn
         while a new start comes within :data:`PLACEMENT_GAP` of a present agent (``positions``
         (n, N, 2), ``radii`` (n, N) metres, ``present`` (n, N) bool, robots first) or a new goal of
-        a present robot's goal (``robot_goals`` (n, R, 2) metres), as at reset.
+        a present robot's goal (``robot_goals`` (n, R, 2) metres), or meets the static ``geometry``
+        (:meth:`geometry_conflicts`), as at reset.
         """
         n, R = respawning.shape
         kept = torch.cat([positions[:, :R], robot_goals], dim=-1)
@@ -258,7 +292,10 @@ class Scenario:
             on_goal = (overlaps(pairs[..., 2:], robot_radii, robot_goals[w], robot_radii, PLACEMENT_GAP) & staying).any(
                 dim=-1
             )
-            return respawning[w] & (self.robot_conflicts(pairs, robot_radii) | on_agent | on_goal)
+            conflicts = self.robot_conflicts(pairs, robot_radii) | on_agent | on_goal
+            if geometry is not None:
+                conflicts = conflicts | self.geometry_conflicts(pairs, robot_radii, geometry, w)
+            return respawning[w] & conflicts
 
         pairs = place_agents(gen, propose, conflicts, n, R, "respawned robot")
         return pairs[..., :2], pairs[..., 2:]
@@ -268,15 +305,27 @@ class Scenario:
         return self._in_arena(gen, (n, count), self.config.pedestrian_radius)
 
     def place_pedestrians(
-        self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor, robot_radii: Tensor
+        self,
+        gen: torch.Generator,
+        radii: Tensor,
+        robot_start: Tensor,
+        robot_goal: Tensor,
+        robot_radii: Tensor,
+        geometry: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
-        """(n, P, 2) metres: pedestrian starts, clear of the robots' starts and goals (n, R, 2), by
-        redraw rounds (:meth:`pedestrian_candidates`, :meth:`pedestrian_conflicts`); radii (n, P),
-        robot_radii (n, R) metres."""
+        """(n, P, 2) metres: pedestrian starts, clear of the robots' starts and goals (n, R, 2) and of
+        the static ``geometry`` (as :meth:`place` takes it), by redraw rounds
+        (:meth:`pedestrian_candidates`, :meth:`pedestrian_conflicts`); radii (n, P), robot_radii
+        (n, R) metres."""
+
+        def conflicts(starts: Tensor, w: Tensor) -> Tensor:
+            found = self.pedestrian_conflicts(starts, radii[w], robot_start[w], robot_goal[w], robot_radii[w])
+            return found if geometry is None else found | on_geometry(starts, radii[w], geometry, w)
+
         return place_agents(
             gen,
             self.pedestrian_candidates,
-            lambda s, w: self.pedestrian_conflicts(s, radii[w], robot_start[w], robot_goal[w], robot_radii[w]),
+            conflicts,
             radii.shape[0],
             radii.shape[1],
             "pedestrian",
@@ -524,9 +573,16 @@ class PaperScenario(Scenario):
         return _on_circle(angle, self.ring_radius) + noise
 
     def place_pedestrians(
-        self, gen: torch.Generator, radii: Tensor, robot_start: Tensor, robot_goal: Tensor, robot_radii: Tensor
+        self,
+        gen: torch.Generator,
+        radii: Tensor,
+        robot_start: Tensor,
+        robot_goal: Tensor,
+        robot_radii: Tensor,
+        geometry: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
-        """One pedestrian after the other, as the code (:meth:`_place_crowd`); a world whose crowd
+        """One pedestrian after the other, as the code (:meth:`_place_crowd`; the paper's world has no
+        static ``geometry``); a world whose crowd
         jammed gets a fresh crowd, up to :data:`CROWD_REDRAWS` times.
 
         The code draws each start until one is kept and so never returns from a jammed ring: what
@@ -725,6 +781,12 @@ SCENARIOS: Registry[type[Scenario]] = Registry(
     },
 )
 
+# the scenarios with static geometry build on this module's Scenario, so they register after it is defined
+from marl_crowd.scenes import STATIC_SCENARIOS  # noqa: E402
+
+for _name, _scenario in STATIC_SCENARIOS.items():
+    SCENARIOS.register(_name, _scenario)
+
 
 def build_scenario(spec: str, config: ScenarioConfig, device: torch.device) -> Scenario:
     """The scenario ``spec`` names -- a name of :data:`SCENARIOS`, optionally with its options in
@@ -756,6 +818,14 @@ def overlaps(a: Tensor, a_radius: Tensor, b: Tensor, b_radius: Tensor, gap: floa
     dy = a[..., 1, None] - b[:, None, :, 1]
     reach = a_radius[..., None] + b_radius[:, None, :] + gap
     return dx.square_().add_(dy.square_()) < reach.square_()
+
+
+def on_geometry(points: Tensor, radii: Tensor, geometry: tuple[Tensor, Tensor], worlds: Tensor) -> Tensor:
+    """(m, A) bool: discs at ``points`` (m, A, 2) of ``radii`` (m, A) metres that come within
+    :data:`PLACEMENT_GAP` of a segment of ``geometry`` (segments (n, S, 2, 2) m, mask (n, S)) in
+    their ``worlds`` (m,) long."""
+    segments, mask = geometry
+    return nearest_segment_distance(points, segments[worlds], mask[worlds]) < radii + PLACEMENT_GAP
 
 
 def overlaps_earlier(positions: Tensor, radii: Tensor, gap: float) -> Tensor:
