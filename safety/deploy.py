@@ -160,7 +160,7 @@ def static_rows(parts: dict[str, np.ndarray], config: dict) -> tuple[np.ndarray,
     slots (twin of ``static_barrier_rows`` with the filter's ``alpha`` and ``static_margin``)."""
     point, g = control_point(parts["state"], config["robot_model"], config["lookahead"])
     offset_p = point[:, None, :] - parts["segment_points"]
-    radius = config["robot_radius"] + config.get("static_margin", 0.0)
+    radius = config["robot_radius"] + config["static_margin"]
     h = config["alpha"] * ((offset_p**2).sum(-1) - radius**2)
     lie = np.einsum("nki,nij->nkj", 2.0 * offset_p, g)
     mask = parts["segment_mask"]

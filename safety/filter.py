@@ -74,7 +74,10 @@ class FilterConfig:
             paper's text) or ``"smooth_max"`` (one row per obstacle, the smooth minimum of the
             modes' offsets, the paper's code; ``marl_crowd.safety.barrier.cvar_barrier_rows``).
         static_margin: m (>= 0) added to ``R_r`` in the static points' barriers
-            (``static_barrier_rows``: ``h_q = ||p - q||^2 - (R_r + static_margin)^2``).
+            (``static_barrier_rows``: ``h_q = ||p - q||^2 - (R_r + static_margin)^2``); 1 cm by
+            default: a robot held off a wall by its barrier approaches the barrier's boundary
+            asymptotically (the sampled ``dh/dt >= -alpha h``), and at a margin of 0 float32 rounding
+            lets its disc reach the wall, which is a collision.
 
     A field's ``metadata["option"]`` says who may set it on a controller built with this layer:
     ``"qp"`` (the gain, the input set, the solver) any controller's user; ``"rows"`` (how the
@@ -97,7 +100,7 @@ class FilterConfig:
     risk: Literal["cvar", "deterministic"] = "cvar"
     deterministic_rows: Literal["mean", "modes"] = field(default="mean", metadata={"option": "rows"})
     mode_rows: Literal["per_mode", "smooth_max"] = field(default="per_mode", metadata={"option": "rows"})
-    static_margin: float = field(default=0.0, metadata={"option": "qp"})
+    static_margin: float = field(default=0.01, metadata={"option": "qp"})
 
     def __post_init__(self) -> None:
         choices = {

@@ -306,7 +306,7 @@ def test_qp_gradient_in_the_observed_point_matches_finite_differences(model):
 
 
 def test_filter_appends_one_row_per_static_point_and_keeps_clear():
-    layer = CVaRBarrierFilter(FilterConfig(risk="cvar"))
+    layer = CVaRBarrierFilter(FilterConfig(risk="cvar", static_margin=0.0))
     state = torch.zeros(1, 3)
     obstacle, radius = torch.tensor([[[3.0, 3.0]]]), torch.full((1, 1), 0.4)
     gmm = constant_velocity_gmm(torch.zeros(1, 1, 2))
@@ -348,9 +348,8 @@ def wall_world(model, k_s=4, **options):
 @pytest.mark.parametrize("model", ["single_integrator", "unicycle"])
 def test_cbf_qp_robot_driven_at_a_wall_stops_before_it(model):
     world = wall_world(model)
-    # with margin 0 the sampled barrier lets the disc creep to within float32 rounding of the wall;
     # the unicycle's rows hold its look-ahead point off, so its margin adds the look-ahead l
-    margin = 0.05 + (world.config.robot.lookahead if model == "unicycle" else 0.0)
+    margin = FilterConfig().static_margin + (world.config.robot.lookahead if model == "unicycle" else 0.0)
     controller = make_controller("cbf_qp", world, static_margin=margin)
     robot_radius = world.config.robot.radius
     closest, obs = math.inf, world.observations()
@@ -376,7 +375,8 @@ def test_every_filter_controller_respects_the_static_rows(name, options):
     u = make_controller(name, world, **options)(obs)
     parts = split_observation(obs, world.layout)
     point, g = control_point(parts.state, "single_integrator")
-    G, h = static_barrier_rows(point, g, parts.segment_points, parts.segment_mask)
+    margin = FilterConfig().static_margin  # the controllers' default
+    G, h = static_barrier_rows(point, g, parts.segment_points, parts.segment_mask, margin=margin)
     assert rows_hold(G, h, u)
     # without the points the same controller drives on at the wall
     blind = wall_world("single_integrator", k_s=0)
@@ -428,9 +428,9 @@ def test_learned_layers_keep_clear_and_differentiate_through_the_static_rows(met
     u = actor(TensorDict({"policy": obs}, batch_size=[obs.shape[0]]))
     info = actor._last[1].info
     parts = split_observation(obs.detach(), layout)
-    G, h = static_barrier_rows(
-        *control_point(parts.state, "single_integrator"), parts.segment_points, parts.segment_mask
-    )
+    point, g = control_point(parts.state, "single_integrator")
+    margin = actor.filter.config.static_margin
+    G, h = static_barrier_rows(point, g, parts.segment_points, parts.segment_mask, margin=margin)
     assert rows_hold(G, h, u.detach())
     torch.testing.assert_close(info.G[:, -2:], G)  # the last rows are the points'
     torch.testing.assert_close(info.h[:, -2:], h)
@@ -471,7 +471,8 @@ def test_deployed_policy_with_segment_points_matches_torch(tmp_path):
     G, h = deploy.static_rows(parts, {**FilterConfig().__dict__, "robot_model": "single_integrator"})
     torch_parts = split_observation(obs, layout)
     point, g = control_point(torch_parts.state, "single_integrator")
-    G_ref, h_ref = static_barrier_rows(point, g, torch_parts.segment_points, torch_parts.segment_mask)
+    margin = FilterConfig().static_margin
+    G_ref, h_ref = static_barrier_rows(point, g, torch_parts.segment_points, torch_parts.segment_mask, margin=margin)
     np.testing.assert_allclose(G, G_ref.numpy(), rtol=1e-12)
     np.testing.assert_allclose(h, h_ref.numpy(), rtol=1e-12)
     np.testing.assert_allclose((G[:, 0] * controls).sum(-1), h[:, 0], rtol=1e-9, atol=1e-12)  # active
@@ -479,7 +480,7 @@ def test_deployed_policy_with_segment_points_matches_torch(tmp_path):
 
 @pytest.mark.parametrize("solver", ["active_set", "piqp", "torch"])
 def test_a_corner_in_two_slots_gives_duplicate_rows_the_qp_solves_and_differentiates(solver):
-    layer = CVaRBarrierFilter(FilterConfig(risk="deterministic", solver=solver))
+    layer = CVaRBarrierFilter(FilterConfig(risk="deterministic", solver=solver, static_margin=0.0))
     state = torch.zeros(1, 3, dtype=F64)
     corner = torch.tensor([[[0.4, 0.4], [0.4, 0.4], [0.9, 0.4]]], dtype=F64, requires_grad=True)
     u_nom = torch.tensor([[1.5, 1.0]], dtype=F64, requires_grad=True)

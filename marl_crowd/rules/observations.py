@@ -22,7 +22,7 @@ import torch
 
 from marl_crowd.policies.observation.segments import beam_directions
 from marl_crowd.policies.segments import nearest_on_segment
-from marl_crowd.rules.numerics import distance, float32s, robot_distances
+from marl_crowd.rules.numerics import distance, float32s, norm, robot_distances
 from marl_crowd.rules.rule import FusedRule, Rule, Step
 
 if TYPE_CHECKING:
@@ -97,8 +97,7 @@ def _segment_points(segments, segment_mask, sensing, w, px, py, k, frame, c, s, 
         qx, qy = nearest_on_segment(
             px, py, segments[w, j, 0, 0], segments[w, j, 0, 1], segments[w, j, 1, 0], segments[w, j, 1, 1]
         )
-        ox, oy = px - qx, py - qy
-        d = np.sqrt(ox * ox + oy * oy)
+        d = norm(px - qx, py - qy)
         if not d <= sensing or (count == k and not d < found[k - 1]):
             continue
         slot = min(count, k - 1)
@@ -236,8 +235,8 @@ class Observations(Rule):
                 frame,
                 K,
                 K_robots,
-                world.static_segments.numpy(),
-                world.static_segment_mask.numpy(),
+                state.static_segments,
+                state.static_segment_mask,
                 K_s,
                 directions,
                 step.observations,
