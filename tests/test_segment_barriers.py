@@ -494,3 +494,20 @@ def test_a_corner_in_two_slots_gives_duplicate_rows_the_qp_solves_and_differenti
     grads = torch.autograd.grad(u[0, 0], (corner, u_nom))
     assert all(bool(torch.isfinite(grad).all()) for grad in grads)
     torch.testing.assert_close(grads[1], torch.tensor([[0.5, -0.5]], dtype=F64))  # along the active row's line
+
+
+@pytest.mark.parametrize("scenario", ["doorway", "room"])
+def test_fused_and_batched_steps_observe_a_scenarios_geometry_alike(scenario):
+    options = {"scenario": scenario, "num_pedestrians": 4, "num_segment_points": 4, "scan_beams": 12}
+    worlds = [
+        make_world(2, seed=3, step_path=path, observation_frame="robot", **options) for path in ("batched", "fused")
+    ]
+    assert torch.equal(worlds[0].reset(), worlds[1].reset())
+    gen = torch.Generator().manual_seed(4)
+    seen = False
+    for _ in range(40):
+        actions = 3.0 * torch.rand(2, 1, 2, generator=gen) - 1.5
+        batched, fused = (world.step(actions).observations for world in worlds)
+        assert torch.equal(batched, fused)
+        seen |= bool(split_observation(batched[:, 0], worlds[0].layout).segment_mask.any())
+    assert seen and worlds[1]._fused is not None
