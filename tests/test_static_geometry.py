@@ -130,7 +130,7 @@ def test_a_robot_driven_into_a_wall_collides_with_it_and_is_not_inside_it(step_p
     world = wall_world((0.0, 1.0), step_path)
     log = EpisodeLog()
     for _ in range(20):
-        result = world.step(torch.tensor([[[0.0, 1.0]]]))  # toward the wall at y = 1.5
+        result = world.step(torch.tensor([[[0.0, 1.0]]]))  # toward the wall at y = width / 2
         log.add(result.episodes)
         if result.world_done.all():
             break
@@ -139,13 +139,15 @@ def test_a_robot_driven_into_a_wall_collides_with_it_and_is_not_inside_it(step_p
     assert not records.collision_pedestrian.any() and not records.collision_robot.any()
     assert float(records.min_clearance) <= 0
     assert summarize(records)["collision_static_rate"] == 100.0
-    assert float(world.positions[0, 0, 1]) == pytest.approx(1.5 - world.config.robot.radius, abs=1e-6)
+    wall = world.scenario.options.width / 2
+    assert float(world.positions[0, 0, 1]) == pytest.approx(wall - world.config.robot.radius, abs=1e-6)
 
 
 def test_the_robots_clearance_counts_the_walls():
     world = wall_world((0.0, 0.5))
     result = world.step(torch.zeros(1, 1, 2))
-    assert float(result.clearance[0, 0]) == pytest.approx(1.5 - 0.5 - world.config.robot.radius, abs=1e-6)
+    wall = world.scenario.options.width / 2
+    assert float(result.clearance[0, 0]) == pytest.approx(wall - 0.5 - world.config.robot.radius, abs=1e-6)
     assert not result.terminated.any()
 
 
