@@ -113,6 +113,7 @@ BAD_VALUES = {
     "orca_time_horizon": 0.0,
     "orca_safety_space": -0.1,
     "orca_robot_responsibility": 1.5,
+    "orca_time_horizon_obst": 0.0,
     "motion_noise": "on",
     "gmm_weights": (0.5, 0.5),
     "gmm_stds": (0.1, -0.2, 0.2),

@@ -42,6 +42,7 @@ HAND_FLAT_FIELDS = {
     "orca_time_horizon": "pedestrians.orca.time_horizon",
     "orca_safety_space": "pedestrians.orca.safety_space",
     "orca_robot_responsibility": "pedestrians.orca.robot_responsibility",
+    "orca_time_horizon_obst": "pedestrians.orca.time_horizon_obst",
     "motion_noise": "motion_noise.enabled",
     "gmm_weights": "motion_noise.weights",
     "gmm_stds": "motion_noise.stds",

@@ -69,7 +69,7 @@ def test_infeasible_half_planes_fall_back_to_lp3():
     fail, x, y = kernels.linear_program2(triangle, 3, radius, np.float32(0.0), np.float32(0.0), False)
     assert fail < 3
     t = 1 / (1 + math.sqrt(2))
-    result = kernels.linear_program3(triangle, 3, fail, radius, x, y, np.empty((3, 4), np.float32))
+    result = kernels.linear_program3(triangle, 3, 0, fail, radius, x, y, np.empty((3, 4), np.float32))
     assert result == pytest.approx((t, t), abs=1e-5)
 
 
@@ -78,7 +78,7 @@ def test_lp3_line_beyond_the_speed_circle():
     far = lines([0, -1, 2, 0])
     fail, x, y = kernels.linear_program2(far, 1, np.float32(1.0), np.float32(0.0), np.float32(1.0), False)
     assert fail == 0
-    assert kernels.linear_program3(far, 1, 0, np.float32(1.0), x, y, np.empty((1, 4), np.float32)) == pytest.approx(
+    assert kernels.linear_program3(far, 1, 0, 0, np.float32(1.0), x, y, np.empty((1, 4), np.float32)) == pytest.approx(
         (1.0, 0.0)
     )
 

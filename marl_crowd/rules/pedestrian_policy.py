@@ -99,12 +99,15 @@ class PedestrianPolicy(Rule):
         else:
             inflated = orca_module.inflated_radii(radii, policy.config.safety_space)
             _, first, neighbor_dist, max_neighbors, horizon, share, dt = policy._arguments(world.crowd_state())
-            arguments = (R, first, F32(neighbor_dist), max_neighbors, F32(horizon), F32(share), F32(dt))
+            horizons = (F32(horizon), F32(policy.config.time_horizon_obst))
+            arguments = (R, first, F32(neighbor_dist), max_neighbors, *horizons, F32(share), F32(dt))
             parallel = False
             orca = orca_module.orca_kernel if B >= orca_module.PARALLEL_MIN_WORLDS else orca_module.orca_kernel_serial
 
             def kernel(positions, velocities, present, goals, speeds, out):
-                orca(positions, velocities, inflated, present, goals, speeds, *arguments, out)
+                # the world's geometry tensors are rewritten in place at reset: views stay current
+                segments, mask = world.static_segments.numpy(), world.static_segment_mask.numpy()
+                orca(positions, velocities, inflated, present, goals, speeds, segments, mask, *arguments, out)
 
         def run(world: CrowdWorld, step: Step) -> None:
             state = step.state

@@ -1,8 +1,9 @@
 """Compiled ORCA (van den Berg et al. 2011) for many worlds at once: half-planes and linear programs.
 
-The semantics are RVO2's (agent-agent part; this project has no static obstacles): the same
-neighbour selection, the same half-plane ("ORCA line") per neighbour, the same incremental
-linear program 2 over the speed disc and the same fallback linear program 3. Every line is a
+The semantics are RVO2's: the same neighbour selection, the same half-plane ("ORCA line") per
+neighbour, static obstacles' lines first (RVO2's obstacle algorithm on the world's segments, with
+their own horizon), the same incremental linear program 2 over the speed disc and the same fallback
+linear program 3, which keeps the obstacle lines hard. Every line is a
 row ``[direction_x, direction_y, point_x, point_y]`` of a float32 array; the permitted half-plane
 lies to the left of ``direction`` through ``point``.
 
@@ -11,8 +12,11 @@ multiplication by its reciprocal, as in RVO2's ``Vector2``). ORCA's LP3 meets ne
 whose intersection lies hundreds of metres away, where float32 and float64 answers differ by
 centimetres per second; matching RVO2's rounding is what makes the two agree to ~1e-6 m/s and
 whole runs coincide. All constants are float32 so that numba keeps every operation in float32.
-The one known difference: neighbours at exactly the same float32 distance are taken in index
-order here and in k-d tree order by RVO2, which changes the LP's rounding (~1e-10 m/s).
+The known differences: neighbours at exactly the same float32 distance are taken in index
+order here and in k-d tree order by RVO2, which changes the LP's rounding (~1e-10 m/s); and RVO2's
+obstacle k-d tree splits an edge that crosses the line of another edge into two (a new convex
+vertex), which this kernel does not: geometry where no edge's line cuts another edge (boxes apart
+from each other, walls beside them) is computed alike.
 
 One world per ``prange`` iteration: the LP of an agent is sequential, so parallelism comes from
 the batch, and each world gets its own scratch buffers. :func:`orca_kernel_serial` runs the same
@@ -31,6 +35,7 @@ from marl_crowd.safety.qp._parallel import numba_threads
 #: RVO2's tolerance for (almost) parallel lines.
 EPSILON = np.float32(1e-5)
 _ZERO, _HALF, _ONE, _TINY = np.float32(0.0), np.float32(0.5), np.float32(1.0), np.float32(1e-9)
+_INF = np.float32(np.inf)
 
 
 @numba.njit(cache=True)
@@ -120,19 +125,29 @@ def linear_program2(lines, num_lines, radius, opt_x, opt_y, direction_opt):
 
 
 @numba.njit(cache=True)
-def linear_program3(lines, num_lines, begin, radius, x, y, projected):
+def linear_program3(lines, num_lines, num_obst_lines, begin, radius, x, y, projected):
     """Fallback when LP2 fails at line ``begin``: starting from LP2's partial result ``(x, y)``,
     the velocity in the disc that minimises the largest violation of the half-planes from
-    ``begin`` on (``projected``: scratch of at least ``num_lines`` rows). Returns ``(x, y)``.
+    ``begin`` on (``projected``: scratch of at least ``num_lines`` rows). The first
+    ``num_obst_lines`` lines (static obstacles) stay hard: only the others may be violated.
+    Returns ``(x, y)``.
     """
     distance = _ZERO
     for i in range(begin, num_lines):
         dix, diy, pix, piy = lines[i, 0], lines[i, 1], lines[i, 2], lines[i, 3]
         if _det(dix, diy, pix - x, piy - y) <= distance:
             continue
-        # Lines bisecting line i and each earlier line j: on them both are violated equally.
-        count = 0
-        for j in range(i):
+        # The obstacle lines as they are, then the lines bisecting line i and each earlier agent
+        # line j: on them both are violated equally.
+        for j in range(num_obst_lines):
+            projected[j, 0], projected[j, 1], projected[j, 2], projected[j, 3] = (
+                lines[j, 0],
+                lines[j, 1],
+                lines[j, 2],
+                lines[j, 3],
+            )
+        count = num_obst_lines
+        for j in range(num_obst_lines, i):
             djx, djy, pjx, pjy = lines[j, 0], lines[j, 1], lines[j, 2], lines[j, 3]
             determinant = _det(dix, diy, djx, djy)
             if abs(determinant) <= EPSILON:
@@ -202,6 +217,249 @@ def orca_line(rel_px, rel_py, rel_vx, rel_vy, combined_radius, inv_time_horizon,
     line[2], line[3] = vx + share * bx, vy + share * by
 
 
+@numba.njit(cache=True)
+def obstacle_vertices(segments, mask, points, directions, next_vertex, previous, convex):
+    """RVO2's obstacle vertices of one world's segments; returns their count V.
+
+    ``segments`` (S, 2, 2) float32 metres and ``mask`` (S,) bool are one world's geometry
+    (:mod:`marl_crowd.policies.segments`). A segment whose chain of successors (the segment that
+    starts exactly where it ends, the first such in index order) comes back to it belongs to a
+    closed polygon, counter-clockwise: it gives one vertex, its start, linked to its successor's
+    and predecessor's, convex where ``leftOf(previous, vertex, next) >= 0``. Any other segment (a
+    lone wall, or a piece of an open chain) is RVO2's two-vertex obstacle: both ends, each the
+    other's next and previous, both convex. Zero-length segments have no direction and are
+    skipped.
+
+    Writes rows ``0..V-1`` of ``points`` (2S, 2) metres, ``directions`` (2S, 2) (unit vector to the
+    next vertex), ``next_vertex`` and ``previous`` (2S,) int64 vertex indices, ``convex`` (2S,) bool.
+    """
+    S = segments.shape[0]
+    real = np.zeros(S, dtype=np.bool_)
+    for s in range(S):
+        real[s] = mask[s] and (segments[s, 0, 0] != segments[s, 1, 0] or segments[s, 0, 1] != segments[s, 1, 1])
+    successor = np.full(S, -1, dtype=np.int64)
+    for s in range(S):
+        for t in range(S):
+            if (
+                real[s]
+                and real[t]
+                and t != s
+                and segments[t, 0, 0] == segments[s, 1, 0]
+                and segments[t, 0, 1] == segments[s, 1, 1]
+            ):
+                successor[s] = t
+                break
+    vertex = np.full(S, -1, dtype=np.int64)  # a closed chain's segment: the vertex at its start
+    count = 0
+    for s in range(S):
+        if not real[s]:
+            continue
+        t, steps = successor[s], 0
+        while t != -1 and t != s and steps < S:
+            t, steps = successor[t], steps + 1
+        points[count, 0], points[count, 1] = segments[s, 0, 0], segments[s, 0, 1]
+        if t == s:
+            vertex[s] = count
+            count += 1
+        else:
+            points[count + 1, 0], points[count + 1, 1] = segments[s, 1, 0], segments[s, 1, 1]
+            next_vertex[count] = previous[count] = count + 1
+            next_vertex[count + 1] = previous[count + 1] = count
+            convex[count] = convex[count + 1] = True
+            count += 2
+    for s in range(S):
+        if vertex[s] >= 0:
+            next_vertex[vertex[s]] = vertex[successor[s]]
+            previous[vertex[successor[s]]] = vertex[s]
+    for v in range(count):
+        n = next_vertex[v]
+        ex, ey = points[n, 0] - points[v, 0], points[n, 1] - points[v, 1]
+        inv_length = _ONE / math.sqrt(ex * ex + ey * ey)
+        directions[v, 0], directions[v, 1] = ex * inv_length, ey * inv_length
+    for s in range(S):
+        v = vertex[s]
+        if v >= 0:
+            p, n = previous[v], next_vertex[v]
+            convex[v] = (
+                _left_of(points[p, 0], points[p, 1], points[v, 0], points[v, 1], points[n, 0], points[n, 1]) >= _ZERO
+            )
+    return count
+
+
+@numba.njit(cache=True)
+def _left_of(ax, ay, bx, by, cx, cy):
+    """RVO2's ``leftOf(a, b, c)``: positive when c lies left of the line a -> b."""
+    return _det(ax - cx, ay - cy, bx - ax, by - ay)
+
+
+@numba.njit(cache=True)
+def obstacle_neighbors(points, next_vertex, num_vertices, px, py, range_sq, near_sq, near):
+    """RVO2's obstacle neighbours of an agent at (px, py): the obstacle edges (vertex v to its next)
+    it sees from their outer side (strictly right of the edge) closer than ``sqrt(range_sq)``, nearest
+    first, written to ``near`` (their first vertices) and ``near_sq`` (squared distances, m^2).
+    Returns their count. Ties keep index order (RVO2's keep its k-d tree's order)."""
+    count = 0
+    for v in range(num_vertices):
+        n = next_vertex[v]
+        ax, ay, bx, by = points[v, 0], points[v, 1], points[n, 0], points[n, 1]
+        left = _left_of(ax, ay, bx, by, px, py)
+        ex, ey = bx - ax, by - ay
+        length_sq = ex * ex + ey * ey
+        if left >= _ZERO or left * left / length_sq >= range_sq:
+            continue
+        r = ((px - ax) * ex + (py - ay) * ey) / length_sq
+        if r < _ZERO:
+            qx, qy = px - ax, py - ay
+        elif r > _ONE:
+            qx, qy = px - bx, py - by
+        else:
+            qx, qy = px - (ax + r * ex), py - (ay + r * ey)
+        d_sq = qx * qx + qy * qy
+        if d_sq >= range_sq:
+            continue
+        k = count
+        while k > 0 and d_sq < near_sq[k - 1]:
+            near_sq[k], near[k] = near_sq[k - 1], near[k - 1]
+            k -= 1
+        near_sq[k], near[k] = d_sq, v
+        count += 1
+    return count
+
+
+@numba.njit(cache=True)
+def _leg_directions(rx, ry, dist_sq, radius, radius_sq):
+    """Unit directions of the left and right tangents from the agent to the disc ``radius`` around a
+    vertex at relative position (rx, ry), ``dist_sq`` = |r|^2 > radius^2."""
+    leg = math.sqrt(dist_sq - radius_sq)
+    inv = _ONE / dist_sq
+    left_x, left_y = (rx * leg - ry * radius) * inv, (rx * radius + ry * leg) * inv
+    right_x, right_y = (rx * leg + ry * radius) * inv, (-rx * radius + ry * leg) * inv
+    return left_x, left_y, right_x, right_y
+
+
+@numba.njit(cache=True)
+def obstacle_line(
+    v1, points, directions, next_vertex, previous, convex, px, py, vx, vy, radius, inv_tau, lines, num_lines
+):
+    """RVO2's ORCA line of an agent (position p, velocity v, radius m) against the obstacle edge from
+    vertex ``v1`` to its next, over the horizon 1 / ``inv_tau`` s. Returns whether it wrote one, to
+    ``lines[num_lines]``: none when the edge is covered by the lines ``0..num_lines-1`` already, when
+    a non-convex vertex or a neighbouring edge is responsible, or when the velocity projects onto a
+    leg that belongs to a neighbouring edge. Obstacle lines take the whole avoidance (no sharing).
+    """
+    v2 = next_vertex[v1]
+    r1x, r1y = points[v1, 0] - px, points[v1, 1] - py
+    r2x, r2y = points[v2, 0] - px, points[v2, 1] - py
+    margin = inv_tau * radius
+    for j in range(num_lines):
+        dx, dy, qx, qy = lines[j, 0], lines[j, 1], lines[j, 2], lines[j, 3]
+        if (
+            _det(inv_tau * r1x - qx, inv_tau * r1y - qy, dx, dy) - margin >= -EPSILON
+            and _det(inv_tau * r2x - qx, inv_tau * r2y - qy, dx, dy) - margin >= -EPSILON
+        ):
+            return False  # both ends (with the agent's radius) lie beyond line j already
+    dist_sq1, dist_sq2 = r1x * r1x + r1y * r1y, r2x * r2x + r2y * r2y
+    radius_sq = radius * radius
+    ox, oy = points[v2, 0] - points[v1, 0], points[v2, 1] - points[v1, 1]
+    s = (-r1x * ox + -r1y * oy) / (ox * ox + oy * oy)
+    ex, ey = -r1x - s * ox, -r1y - s * oy
+    dist_sq_line = ex * ex + ey * ey
+    line = lines[num_lines]
+    # already touching: the line through the origin forbids moving further in
+    if s < _ZERO and dist_sq1 <= radius_sq:
+        if not convex[v1]:
+            return False
+        inv = _ONE / math.sqrt(r1y * r1y + r1x * r1x)
+        line[0], line[1], line[2], line[3] = -r1y * inv, r1x * inv, _ZERO, _ZERO
+        return True
+    if s > _ONE and dist_sq2 <= radius_sq:
+        # the next edge takes care of its start vertex unless the agent is behind that edge's line
+        if not convex[v2] or _det(r2x, r2y, directions[v2, 0], directions[v2, 1]) < _ZERO:
+            return False
+        inv = _ONE / math.sqrt(r2y * r2y + r2x * r2x)
+        line[0], line[1], line[2], line[3] = -r2y * inv, r2x * inv, _ZERO, _ZERO
+        return True
+    if s >= _ZERO and s <= _ONE and dist_sq_line <= radius_sq:
+        line[0], line[1], line[2], line[3] = -directions[v1, 0], -directions[v1, 1], _ZERO, _ZERO
+        return True
+    # no collision: the velocity obstacle's legs (seen obliquely, both come from one vertex; a
+    # non-convex vertex extends the cut-off line instead)
+    if s < _ZERO and dist_sq_line <= radius_sq:
+        if not convex[v1]:
+            return False
+        v2 = v1
+        lx, ly, rx, ry = _leg_directions(r1x, r1y, dist_sq1, radius, radius_sq)
+    elif s > _ONE and dist_sq_line <= radius_sq:
+        if not convex[v2]:
+            return False
+        v1 = v2
+        lx, ly, rx, ry = _leg_directions(r2x, r2y, dist_sq2, radius, radius_sq)
+    else:
+        if convex[v1]:
+            lx, ly, _, _ = _leg_directions(r1x, r1y, dist_sq1, radius, radius_sq)
+        else:
+            lx, ly = -directions[v1, 0], -directions[v1, 1]
+        if convex[v2]:
+            _, _, rx, ry = _leg_directions(r2x, r2y, dist_sq2, radius, radius_sq)
+        else:
+            rx, ry = directions[v1, 0], directions[v1, 1]
+    # a leg pointing into a neighbouring edge is replaced by that edge ("foreign": no constraint
+    # when the velocity projects onto it, the neighbour's own line handles it)
+    left_neighbor = previous[v1]
+    left_foreign = right_foreign = False
+    if convex[v1] and _det(lx, ly, -directions[left_neighbor, 0], -directions[left_neighbor, 1]) >= _ZERO:
+        lx, ly = -directions[left_neighbor, 0], -directions[left_neighbor, 1]
+        left_foreign = True
+    if convex[v2] and _det(rx, ry, directions[v2, 0], directions[v2, 1]) <= _ZERO:
+        rx, ry = directions[v2, 0], directions[v2, 1]
+        right_foreign = True
+    # cut-off centres: the vertices scaled by the horizon
+    lcx, lcy = inv_tau * (points[v1, 0] - px), inv_tau * (points[v1, 1] - py)
+    rcx, rcy = inv_tau * (points[v2, 0] - px), inv_tau * (points[v2, 1] - py)
+    cx, cy = rcx - lcx, rcy - lcy
+    one_vertex = v1 == v2
+    t = _HALF if one_vertex else ((vx - lcx) * cx + (vy - lcy) * cy) / (cx * cx + cy * cy)
+    t_left = (vx - lcx) * lx + (vy - lcy) * ly
+    t_right = (vx - rcx) * rx + (vy - rcy) * ry
+    if (t < _ZERO and t_left < _ZERO) or (one_vertex and t_left < _ZERO and t_right < _ZERO):
+        _cutoff_circle_line(vx - lcx, vy - lcy, lcx, lcy, margin, line)
+        return True
+    if t > _ONE and t_right < _ZERO:
+        _cutoff_circle_line(vx - rcx, vy - rcy, rcx, rcy, margin, line)
+        return True
+    # otherwise the nearest of the cut-off segment and the two legs
+    dist_sq_cutoff, dist_sq_left, dist_sq_right = _INF, _INF, _INF
+    if not (t < _ZERO or t > _ONE or one_vertex):
+        ex, ey = vx - (lcx + t * cx), vy - (lcy + t * cy)
+        dist_sq_cutoff = ex * ex + ey * ey
+    if t_left >= _ZERO:
+        ex, ey = vx - (lcx + t_left * lx), vy - (lcy + t_left * ly)
+        dist_sq_left = ex * ex + ey * ey
+    if t_right >= _ZERO:
+        ex, ey = vx - (rcx + t_right * rx), vy - (rcy + t_right * ry)
+        dist_sq_right = ex * ex + ey * ey
+    if dist_sq_cutoff <= dist_sq_left and dist_sq_cutoff <= dist_sq_right:
+        dx, dy, cx, cy = -directions[v1, 0], -directions[v1, 1], lcx, lcy
+    elif dist_sq_left <= dist_sq_right:
+        if left_foreign:
+            return False
+        dx, dy, cx, cy = lx, ly, lcx, lcy
+    else:
+        if right_foreign:
+            return False
+        dx, dy, cx, cy = -rx, -ry, rcx, rcy
+    line[0], line[1], line[2], line[3] = dx, dy, cx + margin * -dy, cy + margin * dx
+    return True
+
+
+@numba.njit(cache=True)
+def _cutoff_circle_line(wx, wy, cx, cy, margin, line):
+    """The line tangent to a cut-off circle (centre c, radius ``margin``) where w = v - c points."""
+    inv = _ONE / math.sqrt(wx * wx + wy * wy)
+    ux, uy = wx * inv, wy * inv
+    line[0], line[1], line[2], line[3] = uy, -ux, cx + margin * ux, cy + margin * uy
+
+
 def orca_kernel(
     positions,
     velocities,
@@ -209,11 +467,14 @@ def orca_kernel(
     present,
     goals,
     speeds,
+    segments,
+    segment_mask,
     num_robots,
     first,
     neighbor_dist,
     max_neighbors,
     time_horizon,
+    time_horizon_obst,
     robot_share,
     dt,
     out,
@@ -222,8 +483,10 @@ def orca_kernel(
     ``present``, every scalar float32 except the counts.
 
     positions, velocities (B, N, 2); radii (B, N) m, safety space included; present (B, N) bool;
-    goals (B, P, 2) m; speeds (B, P) m/s preferred speeds, also the speed limits; partners are
-    agents ``first..N-1``; ``robot_share`` is a pedestrian's part of the avoidance of a robot.
+    goals (B, P, 2) m; speeds (B, P) m/s preferred speeds, also the speed limits; segments
+    (B, S, 2, 2) m and segment_mask (B, S) bool the static geometry (S = 0: open space; structure as
+    :func:`obstacle_vertices` derives it), avoided over ``time_horizon_obst`` s; partners are agents
+    ``first..N-1``; ``robot_share`` is a pedestrian's part of the avoidance of a robot.
 
     Parallel over worlds with at most torch's thread count (the process's thread budget).
     """
@@ -235,11 +498,14 @@ def orca_kernel(
             present,
             goals,
             speeds,
+            segments,
+            segment_mask,
             num_robots,
             first,
             neighbor_dist,
             max_neighbors,
             time_horizon,
+            time_horizon_obst,
             robot_share,
             dt,
             out,
@@ -254,11 +520,14 @@ def _orca_kernel_parallel(
     present,
     goals,
     speeds,
+    segments,
+    segment_mask,
     num_robots,
     first,
     neighbor_dist,
     max_neighbors,
     time_horizon,
+    time_horizon_obst,
     robot_share,
     dt,
     out,
@@ -272,11 +541,14 @@ def _orca_kernel_parallel(
             present,
             goals,
             speeds,
+            segments,
+            segment_mask,
             num_robots,
             first,
             neighbor_dist,
             max_neighbors,
             time_horizon,
+            time_horizon_obst,
             robot_share,
             dt,
             out,
@@ -291,11 +563,14 @@ def orca_kernel_serial(
     present,
     goals,
     speeds,
+    segments,
+    segment_mask,
     num_robots,
     first,
     neighbor_dist,
     max_neighbors,
     time_horizon,
+    time_horizon_obst,
     robot_share,
     dt,
     out,
@@ -311,11 +586,14 @@ def orca_kernel_serial(
             present,
             goals,
             speeds,
+            segments,
+            segment_mask,
             num_robots,
             first,
             neighbor_dist,
             max_neighbors,
             time_horizon,
+            time_horizon_obst,
             robot_share,
             dt,
             out,
@@ -331,26 +609,59 @@ def _orca_world(
     present,
     goals,
     speeds,
+    segments,
+    segment_mask,
     num_robots,
     first,
     neighbor_dist,
     max_neighbors,
     time_horizon,
+    time_horizon_obst,
     robot_share,
     dt,
     out,
 ):
     N, P = radii.shape[1], speeds.shape[1]
     range_sq_max = neighbor_dist * neighbor_dist
-    inv_th, inv_dt = _ONE / time_horizon, _ONE / dt
-    lines = np.empty((N, 4), dtype=np.float32)
-    projected = np.empty((N, 4), dtype=np.float32)
-    near_sq = np.empty(N, dtype=np.float32)
-    near = np.empty(N, dtype=np.int64)
+    inv_th, inv_th_obst, inv_dt = _ONE / time_horizon, _ONE / time_horizon_obst, _ONE / dt
+    V = 2 * segments.shape[1]  # at most this many obstacle vertices (every segment a lone wall)
+    points, directions = np.empty((V, 2), dtype=np.float32), np.empty((V, 2), dtype=np.float32)
+    next_vertex, previous = np.empty(V, dtype=np.int64), np.empty(V, dtype=np.int64)
+    convex = np.empty(V, dtype=np.bool_)
+    num_vertices = obstacle_vertices(segments[w], segment_mask[w], points, directions, next_vertex, previous, convex)
+    lines = np.empty((V + N, 4), dtype=np.float32)
+    projected = np.empty((V + N, 4), dtype=np.float32)
+    near_sq = np.empty(max(N, V), dtype=np.float32)
+    near = np.empty(max(N, V), dtype=np.int64)
     for p in range(P):
         i = num_robots + p
         px, py = positions[w, i, 0], positions[w, i, 1]
         vx, vy = velocities[w, i, 0], velocities[w, i, 1]
+        speed = speeds[w, p]
+        # obstacle lines first: the LP keeps them hard. The edges within RVO2's obstacle range, the
+        # distance covered in the obstacle horizon at full speed plus the radius.
+        num_obst = 0
+        if num_vertices:
+            reach = time_horizon_obst * speed + radii[w, i]
+            count = obstacle_neighbors(points, next_vertex, num_vertices, px, py, reach * reach, near_sq, near)
+            for k in range(count):
+                if obstacle_line(
+                    near[k],
+                    points,
+                    directions,
+                    next_vertex,
+                    previous,
+                    convex,
+                    px,
+                    py,
+                    vx,
+                    vy,
+                    radii[w, i],
+                    inv_th_obst,
+                    lines,
+                    num_obst,
+                ):
+                    num_obst += 1
         # the max_neighbors nearest partners strictly within neighbor_dist, nearest first
         count, range_sq = 0, range_sq_max
         for j in range(first, N):
@@ -382,11 +693,11 @@ def _orca_world(
                 robot_share if j < num_robots else _HALF,
                 vx,
                 vy,
-                lines[k],
+                lines[num_obst + k],
             )
-        speed = speeds[w, p]
+        num_lines = num_obst + count
         opt_x, opt_y = _preferred(px, py, goals[w, p, 0], goals[w, p, 1], speed)
-        fail, x, y = linear_program2(lines, count, speed, opt_x, opt_y, False)
-        if fail < count:
-            x, y = linear_program3(lines, count, fail, speed, x, y, projected)
+        fail, x, y = linear_program2(lines, num_lines, speed, opt_x, opt_y, False)
+        if fail < num_lines:
+            x, y = linear_program3(lines, num_lines, num_obst, fail, speed, x, y, projected)
         out[w, p, 0], out[w, p, 1] = x, y

@@ -44,6 +44,10 @@ class ORCAConfig:
         max_neighbors: how many of the nearest partners within ``neighbor_dist`` are avoided
             (None: all). An integral float (as the command line passes it) is accepted.
         time_horizon: seconds over which collisions with partners are avoided.
+        time_horizon_obst: seconds over which collisions with static geometry are avoided (RVO2's
+            ``timeHorizonObst``); a pedestrian considers the obstacle edges within
+            ``time_horizon_obst * preferred speed + radius``. 5 s, the agent horizon, as CrowdNav
+            sets both.
         safety_space: metres added to every agent's radius.
         robot_responsibility: a pedestrian's share of the avoidance of a robot when pedestrians
             react to robots. 0.5 is RVO2's reciprocal split (the robot is expected to avoid the
@@ -62,6 +66,7 @@ class ORCAConfig:
     time_horizon: float = field(default=5.0, metadata={"flat": True})
     safety_space: float = field(default=0.1, metadata={"flat": True})
     robot_responsibility: float = field(default=0.5, metadata={"flat": True})
+    time_horizon_obst: float = field(default=5.0, metadata={"flat": True})
     backend: str = "auto"
 
     def __post_init__(self) -> None:
@@ -79,6 +84,7 @@ class ORCAConfig:
                 "None (all) or an integer >= 1",
             ),
             "time_horizon": (self.time_horizon > 0, "> 0 seconds"),
+            "time_horizon_obst": (self.time_horizon_obst > 0, "> 0 seconds"),
             "safety_space": (self.safety_space >= 0, ">= 0 metres"),
             "robot_responsibility": (0 < self.robot_responsibility <= 1, "in (0, 1]"),
             "backend": (self.backend in BACKENDS, f"one of {BACKENDS}"),
@@ -125,8 +131,13 @@ class ORCA(PedestrianPolicy):
         as_np = lambda t, dtype=torch.float32: np.ascontiguousarray(t.detach().to("cpu", dtype).numpy())  # noqa: E731
         radii = inflated_radii(as_np(state.radii), self.config.safety_space)
         num_robots, first, neighbor_dist, max_neighbors, time_horizon, robot_share, dt = self._arguments(state)
+        B = state.positions.shape[0]
+        if state.segments is None:
+            segments, mask = np.empty((B, 0, 2, 2), dtype=np.float32), np.empty((B, 0), dtype=np.bool_)
+        else:
+            segments, mask = as_np(state.segments), as_np(state.segment_mask, torch.bool)
         out = np.empty(tuple(state.goals.shape), dtype=np.float32)
-        kernel = orca_kernel if state.positions.shape[0] >= PARALLEL_MIN_WORLDS else orca_kernel_serial
+        kernel = orca_kernel if B >= PARALLEL_MIN_WORLDS else orca_kernel_serial
         kernel(
             as_np(state.positions),
             as_np(state.velocities),
@@ -134,11 +145,14 @@ class ORCA(PedestrianPolicy):
             as_np(state.present, torch.bool),
             as_np(state.goals),
             as_np(state.preferred_speeds),
+            segments,
+            mask,
             num_robots,
             first,
             f32(neighbor_dist),
             max_neighbors,
             f32(time_horizon),
+            f32(self.config.time_horizon_obst),
             f32(robot_share),
             f32(dt),
             out,
@@ -146,6 +160,11 @@ class ORCA(PedestrianPolicy):
         return torch.from_numpy(out).to(device=state.positions.device, dtype=state.positions.dtype)
 
     def _torch(self, state: CrowdState) -> Tensor:
+        if state.segments is not None and state.segments.shape[1]:
+            raise ValueError(
+                "ORCA's torch backend has no static obstacles yet: with segments (walls, obstacles) use "
+                "ORCAConfig.backend='numba' (tensors on another device are copied to the CPU and back)"
+            )
         f32 = lambda t: t.detach().float()  # noqa: E731
         # rounded once from the float64 sum, as inflated_radii does
         radii = (state.radii.detach().double() + self.config.safety_space).float()

@@ -1,7 +1,9 @@
 """Exact, slow ORCA reference: RVO2 itself (C++, float32) through the ``pyrvo`` bindings.
 
 For every world and step a fresh RVO2 simulator is filled with the agents of the snapshot (the
-pedestrians and, when they react to robots, the present robots), RVO2 computes one step, and only
+pedestrians and, when they react to robots, the present robots) and the static geometry (each closed
+polygon and each lone wall one RVO2 obstacle, linked as
+:func:`~marl_crowd.policies.pedestrians._orca_kernels.obstacle_vertices` links them), RVO2 computes one step, and only
 its new pedestrian velocities are kept: the world, not RVO2, integrates positions. A fresh
 simulator per step is also the only exact way to drop a robot that left its world (RVO2 cannot
 remove agents, and pyrvo's ``clear_agents`` leaves its k-d tree pointing at deleted agents).
@@ -16,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from marl_crowd.policies.pedestrians._orca_kernels import preferred_velocities
+from marl_crowd.policies.pedestrians._orca_kernels import obstacle_vertices, preferred_velocities
 from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
 from marl_crowd.policies.pedestrians.orca import ORCAConfig
 
@@ -56,6 +58,10 @@ class RVO2Reference(PedestrianPolicy):
         for w in range(B):
             sim = pyrvo.RVOSimulator()
             sim.set_time_step(state.dt)
+            if state.segments is not None:
+                for vertices in obstacles(as_np(state.segments[w]), state.segment_mask[w].cpu().numpy()):
+                    sim.add_obstacle(vertices)
+                sim.process_obstacles()
             pedestrians = []  # (pedestrian index, RVO2 agent id)
             for j in range(first, N):
                 if not present[w, j]:
@@ -67,7 +73,7 @@ class RVO2Reference(PedestrianPolicy):
                     cfg.neighbor_dist,
                     max_neighbors,
                     cfg.time_horizon,
-                    cfg.time_horizon,
+                    cfg.time_horizon_obst,
                     float(radii[w, j]) + cfg.safety_space,
                     speed,
                     velocities[w, j].tolist(),
@@ -80,3 +86,22 @@ class RVO2Reference(PedestrianPolicy):
                 velocity = sim.get_agent_velocity(agent)
                 out[w, p] = velocity.x, velocity.y
         return torch.from_numpy(out).to(device=state.positions.device, dtype=state.positions.dtype)
+
+
+def obstacles(segments: np.ndarray, mask: np.ndarray) -> list[list[list[float]]]:
+    """RVO2 obstacles (vertex lists, counter-clockwise) of one world's ``segments`` (S, 2, 2) float32
+    metres with ``mask`` (S,) bool: each closed polygon and each lone wall (two vertices)."""
+    V = 2 * segments.shape[0]
+    points, directions = np.empty((V, 2), np.float32), np.empty((V, 2), np.float32)
+    next_vertex, previous, convex = np.empty(V, np.int64), np.empty(V, np.int64), np.empty(V, np.bool_)
+    count = obstacle_vertices(segments, mask, points, directions, next_vertex, previous, convex)
+    seen, result = np.zeros(count, dtype=bool), []
+    for start in range(count):
+        vertices, v = [], start
+        while not seen[v]:
+            seen[v] = True
+            vertices.append(points[v].tolist())
+            v = next_vertex[v]
+        if vertices:
+            result.append(vertices)
+    return result

@@ -332,7 +332,7 @@ def _orca_robots(
                 )
             fail, x, y = linear_program2(lines, count, v_max, preferred[i, 0], preferred[i, 1], False)
             if fail < count:
-                x, y = linear_program3(lines, count, fail, v_max, x, y, projected)
+                x, y = linear_program3(lines, count, 0, fail, v_max, x, y, projected)
             x, y = saturate(x, y, v_max)
             out[i, 0], out[i, 1] = x, y
 
