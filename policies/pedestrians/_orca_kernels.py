@@ -293,16 +293,117 @@ def _left_of(ax, ay, bx, by, cx, cy):
 
 
 @numba.njit(cache=True)
-def obstacle_neighbors(points, next_vertex, num_vertices, px, py, range_sq, near_sq, near):
+def _pair_less(a_max, a_min, b_max, b_min):
+    return a_max < b_max or (a_max == b_max and a_min < b_min)
+
+
+@numba.njit(cache=True)
+def _side(points, next_vertex, a, c):
+    """Where edge c lies from the line of edge a, as RVO2's tree files it: 0 left, 1 right, 2 across."""
+    b, n = next_vertex[a], next_vertex[c]
+    side1 = _left_of(points[a, 0], points[a, 1], points[b, 0], points[b, 1], points[c, 0], points[c, 1])
+    side2 = _left_of(points[a, 0], points[a, 1], points[b, 0], points[b, 1], points[n, 0], points[n, 1])
+    if side1 >= -EPSILON and side2 >= -EPSILON:
+        return 0
+    if side1 <= EPSILON and side2 <= EPSILON:
+        return 1
+    return 2
+
+
+@numba.njit(cache=True)
+def obstacle_tree(points, next_vertex, num_vertices, node_vertex, left_child, right_child):
+    """RVO2's obstacle k-d tree over the edges (vertex v to its next), which fixes the order in which
+    RVO2 meets edges at the same distance (a vertex's two edges always are): node k holds the edge
+    of vertex ``node_vertex[k]``, children ``left_child[k]``, ``right_child[k]`` (-1: none), node 0
+    the root. Each node's edge is the one whose line splits the others most evenly, RVO2's choice;
+    RVO2 cuts an edge that crosses that line in two, this tree files it on the left whole (the
+    kernel's documented difference)."""
+    items, scratch = np.arange(num_vertices), np.empty(num_vertices, dtype=np.int64)
+    stack = np.empty((num_vertices + 1, 4), dtype=np.int64)  # item range begin, end; parent, side
+    stack[0, 0], stack[0, 1], stack[0, 2], stack[0, 3] = 0, num_vertices, -1, 0
+    top, nodes = (1 if num_vertices else 0), 0
+    while top > 0:
+        top -= 1
+        begin, end, parent, parent_side = stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3]
+        size = end - begin
+        best, min_left, min_right = 0, size, size
+        for i in range(size):
+            n_left = n_right = 0
+            for j in range(size):
+                if j == i:
+                    continue
+                side = _side(points, next_vertex, items[begin + i], items[begin + j])
+                n_left += side != 1
+                n_right += side != 0
+                if not _pair_less(
+                    max(n_left, n_right), min(n_left, n_right), max(min_left, min_right), min(min_left, min_right)
+                ):
+                    break
+            if _pair_less(
+                max(n_left, n_right), min(n_left, n_right), max(min_left, min_right), min(min_left, min_right)
+            ):
+                best, min_left, min_right = i, n_left, n_right
+        node = nodes
+        nodes += 1
+        a = items[begin + best]
+        node_vertex[node], left_child[node], right_child[node] = a, -1, -1
+        if parent >= 0 and parent_side == 0:
+            left_child[parent] = node
+        elif parent >= 0:
+            right_child[parent] = node
+        # the other edges, those on the left of the node's line (and across it) first, in order
+        n_left = 0
+        for j in range(size):
+            if j != best and _side(points, next_vertex, a, items[begin + j]) != 1:
+                scratch[n_left] = items[begin + j]
+                n_left += 1
+        n_right = n_left
+        for j in range(size):
+            if j != best and _side(points, next_vertex, a, items[begin + j]) == 1:
+                scratch[n_right] = items[begin + j]
+                n_right += 1
+        items[begin : end - 1] = scratch[: size - 1]
+        if end - 1 > begin + n_left:
+            stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = begin + n_left, end - 1, node, 1
+            top += 1
+        if n_left:
+            stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = begin, begin + n_left, node, 0
+            top += 1
+    return nodes
+
+
+@numba.njit(cache=True)
+def obstacle_neighbors(points, next_vertex, node_vertex, left_child, right_child, px, py, range_sq, near_sq, near):
     """RVO2's obstacle neighbours of an agent at (px, py): the obstacle edges (vertex v to its next)
     it sees from their outer side (strictly right of the edge) closer than ``sqrt(range_sq)``, nearest
     first, written to ``near`` (their first vertices) and ``near_sq`` (squared distances, m^2).
-    Returns their count. Ties keep index order (RVO2's keep its k-d tree's order)."""
+    Returns their count. Edges are met in RVO2's order, the in-order walk of :func:`obstacle_tree`
+    that takes the agent's side of each node's line first, so that ties are broken as RVO2 breaks
+    them (RVO2 skips subtrees out of range, which holds no edge in range)."""
     count = 0
-    for v in range(num_vertices):
+    stack = np.empty((2 * node_vertex.shape[0] + 1, 2), dtype=np.int64)  # node, whether expanded
+    stack[0, 0], stack[0, 1] = 0, 0
+    top = 1 if node_vertex.shape[0] else 0
+    while top > 0:
+        top -= 1
+        node, expanded = stack[top, 0], stack[top, 1]
+        v = node_vertex[node]
         n = next_vertex[v]
         ax, ay, bx, by = points[v, 0], points[v, 1], points[n, 0], points[n, 1]
         left = _left_of(ax, ay, bx, by, px, py)
+        if not expanded:
+            near_child, far_child = (
+                (left_child[node], right_child[node]) if left >= _ZERO else (right_child[node], left_child[node])
+            )
+            if far_child >= 0:
+                stack[top, 0], stack[top, 1] = far_child, 0
+                top += 1
+            stack[top, 0], stack[top, 1] = node, 1
+            top += 1
+            if near_child >= 0:
+                stack[top, 0], stack[top, 1] = near_child, 0
+                top += 1
+            continue
         ex, ey = bx - ax, by - ay
         length_sq = ex * ex + ey * ey
         if left >= _ZERO or left * left / length_sq >= range_sq:
@@ -629,6 +730,9 @@ def _orca_world(
     next_vertex, previous = np.empty(V, dtype=np.int64), np.empty(V, dtype=np.int64)
     convex = np.empty(V, dtype=np.bool_)
     num_vertices = obstacle_vertices(segments[w], segment_mask[w], points, directions, next_vertex, previous, convex)
+    node_vertex, left_child = np.empty(num_vertices, dtype=np.int64), np.empty(num_vertices, dtype=np.int64)
+    right_child = np.empty(num_vertices, dtype=np.int64)
+    obstacle_tree(points, next_vertex, num_vertices, node_vertex, left_child, right_child)
     lines = np.empty((V + N, 4), dtype=np.float32)
     projected = np.empty((V + N, 4), dtype=np.float32)
     near_sq = np.empty(max(N, V), dtype=np.float32)
@@ -643,7 +747,9 @@ def _orca_world(
         num_obst = 0
         if num_vertices:
             reach = time_horizon_obst * speed + radii[w, i]
-            count = obstacle_neighbors(points, next_vertex, num_vertices, px, py, reach * reach, near_sq, near)
+            count = obstacle_neighbors(
+                points, next_vertex, node_vertex, left_child, right_child, px, py, reach * reach, near_sq, near
+            )
             for k in range(count):
                 if obstacle_line(
                     near[k],

@@ -1,0 +1,296 @@
+"""ORCA pedestrians with static geometry: RVO2's obstacle lines, checked against RVO2 itself (pyrvo), by
+hand, and on the structure the kernel derives from segments (links, convexity).
+
+The scenes keep every edge's line clear of the other edges: there RVO2's obstacle k-d tree cuts no
+edge in two (the one documented difference, see ``_orca_kernels``), and the kernel's velocities equal
+RVO2's to float32 rounding, to the ATOL of the agent-only tests.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import marl_crowd
+from marl_crowd.policies.pedestrians import ORCA, CrowdState, ORCAConfig, RVO2Reference, orca_rvo2
+from marl_crowd.policies.pedestrians import _orca_kernels as kernels
+from marl_crowd.policies.segments import box, polygon
+
+ATOL = 1e-5  # m/s, as tests/test_orca.py
+needs_pyrvo = pytest.mark.skipif(orca_rvo2.pyrvo is None, reason=f"pyrvo not importable: {orca_rvo2.PYRVO_ERROR}")
+
+#: a box and a lone wall beside it; no edge's line cuts another edge
+GEOMETRY = box((0.0, 0.0), (1.0, 0.75)) + [((2.5, 1.5), (2.5, 4.5))]
+
+
+def structure(segments, mask=None):
+    """The kernel's obstacle vertices of one world: points, directions, next, previous, convex."""
+    segments = np.asarray(segments, dtype=np.float32).reshape(-1, 2, 2)
+    mask = np.ones(len(segments), dtype=bool) if mask is None else np.asarray(mask)
+    V = 2 * len(segments)
+    points, directions = np.empty((V, 2), np.float32), np.empty((V, 2), np.float32)
+    next_vertex, previous, convex = np.empty(V, np.int64), np.empty(V, np.int64), np.empty(V, np.bool_)
+    n = kernels.obstacle_vertices(segments, mask, points, directions, next_vertex, previous, convex)
+    return points[:n], directions[:n], next_vertex[:n], previous[:n], convex[:n]
+
+
+# ---------------------------------------------------------------- structure from segments
+
+
+def test_a_square_is_one_convex_ccw_chain():
+    points, directions, next_vertex, previous, convex = structure(polygon([(0, 0), (2, 0), (2, 2), (0, 2)]))
+    np.testing.assert_array_equal(points, [[0, 0], [2, 0], [2, 2], [0, 2]])
+    np.testing.assert_array_equal(next_vertex, [1, 2, 3, 0])
+    np.testing.assert_array_equal(previous, [3, 0, 1, 2])
+    np.testing.assert_array_equal(directions, [[1, 0], [0, 1], [-1, 0], [0, -1]])
+    assert convex.all()
+
+
+def test_segments_listed_out_of_order_still_link_by_their_endpoints():
+    square = polygon([(0, 0), (2, 0), (2, 2), (0, 2)])
+    points, _, next_vertex, _, convex = structure([square[2], square[0], square[3], square[1]])
+    # vertex k is the start of the k-th listed segment; next follows the chain around the square
+    np.testing.assert_array_equal(points, [[2, 2], [0, 0], [0, 2], [2, 0]])
+    np.testing.assert_array_equal(next_vertex, [2, 3, 1, 0])
+    assert convex.all()
+
+
+def test_a_lone_segment_is_rvo2s_two_vertex_obstacle():
+    points, directions, next_vertex, previous, convex = structure([((1, 1), (4, 5))])
+    np.testing.assert_array_equal(points, [[1, 1], [4, 5]])
+    np.testing.assert_array_equal(next_vertex, [1, 0])
+    np.testing.assert_array_equal(previous, [1, 0])
+    np.testing.assert_allclose(directions, [[0.6, 0.8], [-0.6, -0.8]], rtol=0, atol=1e-7)
+    assert convex.all()
+
+
+def test_a_concave_polygon_has_its_reflex_vertex_non_convex():
+    # an L: every corner convex except the inner one at (1, 1)
+    points, _, next_vertex, _, convex = structure(polygon([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)]))
+    np.testing.assert_array_equal(next_vertex, [1, 2, 3, 4, 5, 0])
+    np.testing.assert_array_equal(convex, [True, True, True, False, True, True])
+
+
+def test_open_chains_become_lone_walls_and_masked_or_empty_segments_are_dropped():
+    # two joined segments that do not close: two two-vertex walls; the masked and the zero-length drop out
+    segments = [((0, 0), (1, 0)), ((1, 0), (1, 1)), ((5, 5), (6, 6)), ((3, 3), (3, 3))]
+    points, _, next_vertex, previous, convex = structure(segments, [True, True, False, True])
+    np.testing.assert_array_equal(points, [[0, 0], [1, 0], [1, 0], [1, 1]])
+    np.testing.assert_array_equal(next_vertex, [1, 0, 3, 2])
+    np.testing.assert_array_equal(previous, [1, 0, 3, 2])
+    assert convex.all()
+
+
+def test_obstacle_tree_holds_every_edge_once():
+    points, _, next_vertex, _, _ = structure(GEOMETRY)
+    n = len(points)
+    node_vertex, left, right = (np.empty(n, np.int64) for _ in range(3))
+    assert kernels.obstacle_tree(points, next_vertex, n, node_vertex, left, right) == n
+    assert sorted(node_vertex) == list(range(n))
+    children = [c for c in np.concatenate([left, right]) if c >= 0]
+    assert sorted(children) == list(range(1, n)), "every node but the root is a child once"
+
+
+# ---------------------------------------------------------------- by hand
+
+
+def facing_a_wall(velocity=(1.0, 0.0), wall_x=1.0):
+    """One pedestrian (radius 0.3 m, 0.4 m with the safety space) at the origin heading +x at 1 m/s
+    toward a goal behind a long wall at x = ``wall_x``; a far robot, ignored."""
+    return CrowdState(
+        torch.tensor([[[50.0, 50.0], [0.0, 0.0]]]),
+        torch.tensor([[[0.0, 0.0], list(velocity)]]),
+        torch.tensor([[0.3, 0.3]]),
+        torch.ones(1, 2, dtype=torch.bool),
+        torch.tensor([[[5.0, 0.0]]]),
+        torch.tensor([[1.0]]),
+        1,
+        0.1,
+        torch.tensor([[[[wall_x, -5.0], [wall_x, 5.0]]]]),
+        torch.ones(1, 1, dtype=torch.bool),
+    )
+
+
+def test_heading_straight_at_a_wall_keeps_to_the_obstacle_line():
+    # The wall's velocity obstacle over tau = 5 s is vx > (1 - 0.4) / 5 = 0.12 m/s: the cut-off line
+    # x = 0.12. The preferred (1, 0) projects onto it.
+    velocity = ORCA()(facing_a_wall())[0, 0]
+    torch.testing.assert_close(velocity, torch.tensor([0.12, 0.0]), atol=1e-6, rtol=0)
+    # a shorter horizon permits more speed toward the wall: (1 - 0.4) / 2
+    velocity = ORCA(ORCAConfig(time_horizon_obst=2.0))(facing_a_wall())[0, 0]
+    torch.testing.assert_close(velocity, torch.tensor([0.3, 0.0]), atol=1e-6, rtol=0)
+
+
+def test_a_wall_out_of_range_changes_nothing():
+    # RVO2's obstacle range: tau_obst * max speed + radius = 5 * 1 + 0.4 = 5.4 m
+    far = facing_a_wall(wall_x=5.41)
+    torch.testing.assert_close(ORCA()(far)[0, 0], torch.tensor([1.0, 0.0]))
+    near = facing_a_wall(wall_x=5.39)
+    assert ORCA()(near)[0, 0, 0] < 1.0
+
+
+def test_walking_at_a_wall_never_enters_it():
+    state = facing_a_wall()
+    positions, velocities = state.positions.clone(), state.velocities.clone()
+    closest = math.inf
+    for _ in range(200):
+        state.positions, state.velocities = positions, velocities
+        v = ORCA()(state)
+        positions = torch.cat([positions[:, :1], positions[:, 1:] + 0.1 * v], dim=1)
+        velocities = torch.cat([velocities[:, :1], v], dim=1)
+        closest = min(closest, 1.0 - float(positions[0, 1, 0]))
+    assert 0.4 - 1e-4 <= closest < 0.45, "it comes up to the wall (radius plus safety space) and stops there"
+
+
+def test_open_space_is_unchanged_by_an_empty_geometry():
+    # no segments (None), zero segments and only masked segments: the same velocities, bit for bit
+    g = torch.Generator().manual_seed(0)
+    crowd = CrowdState(
+        torch.rand(4, 12, 2, generator=g) * 6,
+        torch.rand(4, 12, 2, generator=g),
+        torch.full((4, 12), 0.3),
+        torch.ones(4, 12, dtype=torch.bool),
+        torch.rand(4, 11, 2, generator=g) * 6,
+        torch.rand(4, 11, generator=g) + 0.5,
+        1,
+        0.1,
+    )
+    reference = ORCA()(crowd)
+    crowd.segments, crowd.segment_mask = torch.zeros(4, 0, 2, 2), torch.zeros(4, 0, dtype=torch.bool)
+    assert torch.equal(ORCA()(crowd), reference)
+    crowd.segments = torch.tensor(GEOMETRY).expand(4, -1, -1, -1).contiguous()
+    crowd.segment_mask = torch.zeros(4, len(GEOMETRY), dtype=torch.bool)
+    assert torch.equal(ORCA()(crowd), reference)
+
+
+# ---------------------------------------------------------------- against RVO2
+
+
+def random_crowd_with_geometry(seed, num_worlds=64, num_pedestrians=12, spread=4.0):
+    """Random positions around the box and the wall (inside them and overlapping them included),
+    velocities and goals; every third world without the wall."""
+    g = torch.Generator().manual_seed(seed)
+    N = 1 + num_pedestrians
+    rand = lambda *shape: torch.rand(*shape, generator=g) * 2 - 1  # noqa: E731
+    segments = torch.tensor(GEOMETRY).expand(num_worlds, -1, -1, -1).contiguous()
+    mask = torch.ones(num_worlds, len(GEOMETRY), dtype=torch.bool)
+    mask[::3, -1] = False
+    return CrowdState(
+        rand(num_worlds, N, 2) * spread,
+        rand(num_worlds, N, 2) * 1.5,
+        torch.full((num_worlds, N), 0.3),
+        torch.ones(num_worlds, N, dtype=torch.bool),
+        rand(num_worlds, num_pedestrians, 2) * 5.0,
+        torch.rand(num_worlds, num_pedestrians, generator=g) + 0.5,
+        1,
+        0.1,
+        segments,
+        mask,
+    )
+
+
+@needs_pyrvo
+@pytest.mark.parametrize(
+    "config",
+    [None, ORCAConfig(time_horizon_obst=2.0, safety_space=0.0), ORCAConfig(time_horizon_obst=8.0, max_neighbors=2)],
+    ids=["defaults", "short_horizon", "long_horizon"],
+)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_one_step_matches_rvo2_with_obstacles(config, seed):
+    state = random_crowd_with_geometry(seed)
+    torch.testing.assert_close(ORCA(config)(state), RVO2Reference(config)(state), atol=ATOL, rtol=0)
+
+
+def crossing_scene():
+    """Six pedestrians crossing the box and the wall toward goals behind them, a far robot."""
+    starts = [(50, 50), (-4, 0.3), (-4, 3), (4, -0.4), (0, 4.0), (5, 5.5), (-3, -3)]
+    goals = [(4, 0.2), (5, 3.2), (-4, 0.2), (4.5, 2.5), (0, 2), (3, 3)]
+    return CrowdState(
+        torch.tensor([starts], dtype=torch.float32),
+        torch.zeros(1, len(starts), 2),
+        torch.full((1, len(starts)), 0.3),
+        torch.ones(1, len(starts), dtype=torch.bool),
+        torch.tensor([goals], dtype=torch.float32),
+        torch.tensor([[1.0, 1.2, 1.1, 1.3, 0.9, 1.4]]),
+        1,
+        0.1,
+        torch.tensor([GEOMETRY]),
+        torch.ones(1, len(GEOMETRY), dtype=torch.bool),
+    )
+
+
+def free_run(policy, steps):
+    """Velocities (T, P, 2) of ``policy`` integrating its own velocities (p += dt v) from the crossing scene,
+    and the smallest distance of a pedestrian's centre to a segment (m)."""
+    state = crossing_scene()
+    history, closest = [], math.inf
+    segments = state.segments[0]
+    for _ in range(steps):
+        v = policy(state)
+        history.append(v[0])
+        positions = torch.cat([state.positions[:, :1], state.positions[:, 1:] + state.dt * v], dim=1)
+        state.positions, state.velocities = positions, torch.cat([state.velocities[:, :1], v], dim=1)
+        a, b = segments[:, 0], segments[:, 1]
+        p = positions[0, 1:, None]
+        t = (((p - a) * (b - a)).sum(-1) / ((b - a) ** 2).sum(-1)).clamp(0, 1)
+        closest = min(closest, float((p - (a + t[..., None] * (b - a))).norm(dim=-1).min()))
+    return torch.stack(history), closest
+
+
+@needs_pyrvo
+def test_crossing_scene_runs_like_rvo2():
+    # each integrates its own velocities: whole runs coincide, and they go around the geometry
+    ours, ours_closest = free_run(ORCA(), 300)
+    rvo2, rvo2_closest = free_run(RVO2Reference(), 300)
+    torch.testing.assert_close(ours, rvo2, atol=ATOL, rtol=0)
+    assert ours_closest > 0.3 - 0.01 and rvo2_closest > 0.3 - 0.01, "no centre comes within its radius of a segment"
+    assert ours_closest < 0.6, "the pedestrians pass close to the geometry: the obstacle lines matter"
+
+
+# ---------------------------------------------------------------- world paths and configuration
+
+
+def world_with_geometry(path):
+    world = marl_crowd.make_world(
+        2, seed=5, step_path=path, pedestrian_policy="orca", motion_noise=False, max_steps=100_000
+    )
+    world.reset()
+    segments = torch.tensor(GEOMETRY).expand(2, -1, -1, -1).contiguous()
+    world.num_segments, world.static_segments = len(GEOMETRY), segments
+    world.static_segment_mask = torch.ones(2, len(GEOMETRY), dtype=torch.bool)
+    return world
+
+
+def test_fused_and_batched_steps_see_the_same_obstacles():
+    runs = {}
+    for path in ("batched", "fused"):
+        world, history = world_with_geometry(path), []
+        for _ in range(80):
+            world.step(torch.zeros(2, world.num_robots, 2))
+            history.append(world.velocities.clone())
+        assert (world._fused is not None) == (path == "fused")
+        runs[path] = torch.stack(history)
+    assert torch.equal(runs["batched"], runs["fused"])
+    open_space = marl_crowd.make_world(2, seed=5, pedestrian_policy="orca", motion_noise=False, max_steps=100_000)
+    open_space.reset()
+    for _ in range(80):
+        open_space.step(torch.zeros(2, open_space.num_robots, 2))
+    assert not torch.equal(open_space.velocities, runs["batched"][-1]), "the geometry changed the run"
+
+
+def test_torch_backend_refuses_geometry_naming_the_option():
+    with pytest.raises(ValueError, match=r"ORCAConfig.backend='numba'"):
+        ORCA(ORCAConfig(backend="torch"))(facing_a_wall())
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0])
+def test_bad_time_horizon_obst_names_the_field(value):
+    with pytest.raises(ValueError, match=r"ORCAConfig.time_horizon_obst must be > 0 seconds"):
+        ORCAConfig(time_horizon_obst=value)
+
+
+def test_time_horizon_obst_is_a_world_option():
+    world = marl_crowd.make_world(1, pedestrian_policy="orca", orca_time_horizon_obst=2.5)
+    assert world.config.pedestrians.orca.time_horizon_obst == 2.5
+    assert ORCAConfig().time_horizon_obst == ORCAConfig().time_horizon == 5.0
