@@ -1,9 +1,8 @@
 """ORCA pedestrians with static geometry: RVO2's obstacle lines, checked against RVO2 itself (pyrvo), by
 hand, and on the structure the kernel derives from segments (links, convexity).
 
-The scenes keep every edge's line clear of the other edges: there RVO2's obstacle k-d tree cuts no
-edge in two (the one documented difference, see ``_orca_kernels``), and the kernel's velocities equal
-RVO2's to float32 rounding, to the ATOL of the agent-only tests.
+The kernel's velocities equal RVO2's to float32 rounding (bit for bit on these scenes); the tests allow
+the ATOL of the agent-only tests.
 """
 
 import math
@@ -20,8 +19,19 @@ from marl_crowd.policies.segments import box, polygon
 ATOL = 1e-5  # m/s, as tests/test_orca.py
 needs_pyrvo = pytest.mark.skipif(orca_rvo2.pyrvo is None, reason=f"pyrvo not importable: {orca_rvo2.PYRVO_ERROR}")
 
-#: a box and a lone wall beside it; no edge's line cuts another edge
+#: a box and a lone wall beside it
 GEOMETRY = box((0.0, 0.0), (1.0, 0.75)) + [((2.5, 1.5), (2.5, 4.5))]
+#: rotated boxes, long walls their lines cross (RVO2's tree cuts them), a concave L and a wall across others
+ROOM = (
+    box((0.0, 0.0), (1.0, 0.75), 0.3)
+    + box((-2.5, 2.0), (0.5, 0.5), 0.7)
+    + [((-5.0, -3.5), (5.0, -3.5)), ((-5.0, 3.6), (5.0, 3.0)), ((3.0, -2.0), (3.5, 2.5))]
+    + polygon([(-4.5, -3), (-1.5, -3), (-1.5, -2.5), (-4, -2.5), (-4, -1), (-4.5, -1)])
+)
+#: a U (two reflex corners) and a wall over its opening
+U_SHAPE = polygon([(-2, -2), (2, -2), (2, 2), (1.5, 2), (1.5, -1.5), (-1.5, -1.5), (-1.5, 2), (-2, 2)]) + [
+    ((-3, 2.5), (3, 2.7))
+]
 
 
 def structure(segments, mask=None):
@@ -50,9 +60,9 @@ def test_a_square_is_one_convex_ccw_chain():
 def test_segments_listed_out_of_order_still_link_by_their_endpoints():
     square = polygon([(0, 0), (2, 0), (2, 2), (0, 2)])
     points, _, next_vertex, _, convex = structure([square[2], square[0], square[3], square[1]])
-    # vertex k is the start of the k-th listed segment; next follows the chain around the square
-    np.testing.assert_array_equal(points, [[2, 2], [0, 0], [0, 2], [2, 0]])
-    np.testing.assert_array_equal(next_vertex, [2, 3, 1, 0])
+    # numbered along the chain from the first listed segment, as RVO2 is given the polygon
+    np.testing.assert_array_equal(points, [[2, 2], [0, 2], [0, 0], [2, 0]])
+    np.testing.assert_array_equal(next_vertex, [1, 2, 3, 0])
     assert convex.all()
 
 
@@ -82,14 +92,45 @@ def test_open_chains_become_lone_walls_and_masked_or_empty_segments_are_dropped(
     assert convex.all()
 
 
+def tree(segments):
+    points, directions, next_vertex, previous, convex = structure(segments)
+    return kernels.obstacle_tree(points, directions, next_vertex, previous, convex, len(points))
+
+
 def test_obstacle_tree_holds_every_edge_once():
-    points, _, next_vertex, _, _ = structure(GEOMETRY)
-    n = len(points)
-    node_vertex, left, right = (np.empty(n, np.int64) for _ in range(3))
-    assert kernels.obstacle_tree(points, next_vertex, n, node_vertex, left, right) == n
-    assert sorted(node_vertex) == list(range(n))
-    children = [c for c in np.concatenate([left, right]) if c >= 0]
+    points, _, next_vertex, _, _, n, node_vertex, left, right = tree(ROOM)
+    assert n > 2 * len(box((0, 0), (1, 1))) + 6, "RVO2's tree cuts the long walls its boxes' lines cross"
+    assert sorted(node_vertex[:n]) == list(range(n))
+    children = [c for c in np.concatenate([left[:n], right[:n]]) if c >= 0]
     assert sorted(children) == list(range(1, n)), "every node but the root is a child once"
+
+
+def test_the_tree_cuts_a_crossing_wall_at_the_crossing():
+    # the horizontal wall (first, the root) cuts both sides of the vertical one at (1, 0): new convex
+    # vertices 4 (on edge 2 -> 3) and 5 (on 3 -> 2), linked in
+    points, directions, next_vertex, previous, convex, n, _, _, _ = tree([((0, 0), (2, 0)), ((1, -1), (1, 3))])
+    assert n == 6
+    np.testing.assert_array_equal(points[4:6], [[1, 0], [1, 0]])
+    assert convex[4:6].all()
+    np.testing.assert_array_equal(next_vertex[2:6], [4, 5, 3, 2])
+    np.testing.assert_array_equal(previous[2:6], [5, 4, 2, 3])
+    np.testing.assert_array_equal(directions[4:6], directions[2:4])
+
+
+def test_vertex_arrays_grow_when_many_cuts_are_needed():
+    # ten walls across a circle: each crosses most others' lines, far more cuts than 2S rows hold
+    walls = [((4 * math.cos(k), 4 * math.sin(k)), (4 * math.cos(k + 2.5), 4 * math.sin(k + 2.5))) for k in range(10)]
+    points, _, next_vertex, _, _, n, _, _, _ = tree(walls)
+    assert n > 2 * len(walls) and len(points) >= n
+    # each wall's two sides are chains of pieces from one end to the other, every piece on the wall
+    for k, ((ax, ay), (bx, by)) in enumerate(walls):
+        for start, stop in ((2 * k, 2 * k + 1), (2 * k + 1, 2 * k)):
+            v, steps = next_vertex[start], 0
+            while v != stop:
+                x, y = points[v]
+                assert abs((bx - ax) * (y - ay) - (by - ay) * (x - ax)) / math.hypot(bx - ax, by - ay) < 1e-5
+                v, steps = next_vertex[v], steps + 1
+                assert steps < n
 
 
 # ---------------------------------------------------------------- by hand
@@ -167,14 +208,14 @@ def test_open_space_is_unchanged_by_an_empty_geometry():
 # ---------------------------------------------------------------- against RVO2
 
 
-def random_crowd_with_geometry(seed, num_worlds=64, num_pedestrians=12, spread=4.0):
-    """Random positions around the box and the wall (inside them and overlapping them included),
-    velocities and goals; every third world without the wall."""
+def random_crowd_with_geometry(seed, geometry, num_worlds=48, num_pedestrians=12, spread=4.0):
+    """Random positions around the ``geometry`` (inside it and overlapping it included), velocities
+    and goals; every third world without its last segment."""
     g = torch.Generator().manual_seed(seed)
     N = 1 + num_pedestrians
     rand = lambda *shape: torch.rand(*shape, generator=g) * 2 - 1  # noqa: E731
-    segments = torch.tensor(GEOMETRY).expand(num_worlds, -1, -1, -1).contiguous()
-    mask = torch.ones(num_worlds, len(GEOMETRY), dtype=torch.bool)
+    segments = torch.tensor(geometry).expand(num_worlds, -1, -1, -1).contiguous()
+    mask = torch.ones(num_worlds, len(geometry), dtype=torch.bool)
     mask[::3, -1] = False
     return CrowdState(
         rand(num_worlds, N, 2) * spread,
@@ -191,14 +232,15 @@ def random_crowd_with_geometry(seed, num_worlds=64, num_pedestrians=12, spread=4
 
 
 @needs_pyrvo
+@pytest.mark.parametrize("geometry", [GEOMETRY, ROOM, U_SHAPE], ids=["box_and_wall", "room", "u_shape"])
 @pytest.mark.parametrize(
     "config",
     [None, ORCAConfig(time_horizon_obst=2.0, safety_space=0.0), ORCAConfig(time_horizon_obst=8.0, max_neighbors=2)],
     ids=["defaults", "short_horizon", "long_horizon"],
 )
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_one_step_matches_rvo2_with_obstacles(config, seed):
-    state = random_crowd_with_geometry(seed)
+def test_one_step_matches_rvo2_with_obstacles(geometry, config, seed):
+    state = random_crowd_with_geometry(seed, geometry)
     torch.testing.assert_close(ORCA(config)(state), RVO2Reference(config)(state), atol=ATOL, rtol=0)
 
 

@@ -12,11 +12,10 @@ multiplication by its reciprocal, as in RVO2's ``Vector2``). ORCA's LP3 meets ne
 whose intersection lies hundreds of metres away, where float32 and float64 answers differ by
 centimetres per second; matching RVO2's rounding is what makes the two agree to ~1e-6 m/s and
 whole runs coincide. All constants are float32 so that numba keeps every operation in float32.
-The known differences: neighbours at exactly the same float32 distance are taken in index
-order here and in k-d tree order by RVO2, which changes the LP's rounding (~1e-10 m/s); and RVO2's
-obstacle k-d tree splits an edge that crosses the line of another edge into two (a new convex
-vertex), which this kernel does not: geometry where no edge's line cuts another edge (boxes apart
-from each other, walls beside them) is computed alike.
+The one known difference: neighbours at exactly the same float32 distance are taken in index
+order here and in k-d tree order by RVO2, which changes the LP's rounding (~1e-10 m/s). For
+obstacle edges, whose ties decide more than rounding (which of a vertex's two edges is already
+covered), the kernel builds and walks RVO2's obstacle k-d tree itself, edge cuts included.
 
 One world per ``prange`` iteration: the LP of an agent is sequential, so parallelism comes from
 the batch, and each world gets its own scratch buffers. :func:`orca_kernel_serial` runs the same
@@ -219,16 +218,18 @@ def orca_line(rel_px, rel_py, rel_vx, rel_vy, combined_radius, inv_time_horizon,
 
 @numba.njit(cache=True)
 def obstacle_vertices(segments, mask, points, directions, next_vertex, previous, convex):
-    """RVO2's obstacle vertices of one world's segments; returns their count V.
+    """RVO2's obstacle vertices of one world's segments, as ``addObstacle`` makes them; returns their
+    count V.
 
     ``segments`` (S, 2, 2) float32 metres and ``mask`` (S,) bool are one world's geometry
     (:mod:`marl_crowd.policies.segments`). A segment whose chain of successors (the segment that
     starts exactly where it ends, the first such in index order) comes back to it belongs to a
-    closed polygon, counter-clockwise: it gives one vertex, its start, linked to its successor's
-    and predecessor's, convex where ``leftOf(previous, vertex, next) >= 0``. Any other segment (a
-    lone wall, or a piece of an open chain) is RVO2's two-vertex obstacle: both ends, each the
-    other's next and previous, both convex. Zero-length segments have no direction and are
-    skipped.
+    closed polygon, counter-clockwise: one obstacle, a vertex at each segment's start. Any other
+    segment (a lone wall, or a piece of an open chain) is RVO2's two-vertex obstacle: both ends,
+    each the other's next and previous. Obstacles are numbered in the order of their first segment,
+    each one's vertices consecutively along the chain (the order RVO2 is given them in). A vertex is
+    convex where ``leftOf(previous, vertex, next) >= 0`` (always for two vertices). Zero-length
+    segments have no direction and are skipped.
 
     Writes rows ``0..V-1`` of ``points`` (2S, 2) metres, ``directions`` (2S, 2) (unit vector to the
     next vertex), ``next_vertex`` and ``previous`` (2S,) int64 vertex indices, ``convex`` (2S,) bool.
@@ -249,40 +250,38 @@ def obstacle_vertices(segments, mask, points, directions, next_vertex, previous,
             ):
                 successor[s] = t
                 break
-    vertex = np.full(S, -1, dtype=np.int64)  # a closed chain's segment: the vertex at its start
+    numbered = np.zeros(S, dtype=np.bool_)
     count = 0
     for s in range(S):
-        if not real[s]:
+        if not real[s] or numbered[s]:
             continue
         t, steps = successor[s], 0
         while t != -1 and t != s and steps < S:
             t, steps = successor[t], steps + 1
-        points[count, 0], points[count, 1] = segments[s, 0, 0], segments[s, 0, 1]
-        if t == s:
-            vertex[s] = count
-            count += 1
+        first = count
+        if t == s:  # a closed chain: number it from s on
+            while True:
+                numbered[t] = True
+                points[count, 0], points[count, 1] = segments[t, 0, 0], segments[t, 0, 1]
+                count += 1
+                t = successor[t]
+                if t == s:
+                    break
         else:
+            points[count, 0], points[count, 1] = segments[s, 0, 0], segments[s, 0, 1]
             points[count + 1, 0], points[count + 1, 1] = segments[s, 1, 0], segments[s, 1, 1]
-            next_vertex[count] = previous[count] = count + 1
-            next_vertex[count + 1] = previous[count + 1] = count
-            convex[count] = convex[count + 1] = True
             count += 2
-    for s in range(S):
-        if vertex[s] >= 0:
-            next_vertex[vertex[s]] = vertex[successor[s]]
-            previous[vertex[successor[s]]] = vertex[s]
+        for v in range(first, count):
+            next_vertex[v] = v + 1 if v + 1 < count else first
+            previous[v] = v - 1 if v > first else count - 1
     for v in range(count):
-        n = next_vertex[v]
+        n, p = next_vertex[v], previous[v]
         ex, ey = points[n, 0] - points[v, 0], points[n, 1] - points[v, 1]
         inv_length = _ONE / math.sqrt(ex * ex + ey * ey)
         directions[v, 0], directions[v, 1] = ex * inv_length, ey * inv_length
-    for s in range(S):
-        v = vertex[s]
-        if v >= 0:
-            p, n = previous[v], next_vertex[v]
-            convex[v] = (
-                _left_of(points[p, 0], points[p, 1], points[v, 0], points[v, 1], points[n, 0], points[n, 1]) >= _ZERO
-            )
+        convex[v] = (
+            _left_of(points[p, 0], points[p, 1], points[v, 0], points[v, 1], points[n, 0], points[n, 1]) >= _ZERO
+        )
     return count
 
 
@@ -311,15 +310,32 @@ def _side(points, next_vertex, a, c):
 
 
 @numba.njit(cache=True)
-def obstacle_tree(points, next_vertex, num_vertices, node_vertex, left_child, right_child):
-    """RVO2's obstacle k-d tree over the edges (vertex v to its next), which fixes the order in which
-    RVO2 meets edges at the same distance (a vertex's two edges always are): node k holds the edge
-    of vertex ``node_vertex[k]``, children ``left_child[k]``, ``right_child[k]`` (-1: none), node 0
-    the root. Each node's edge is the one whose line splits the others most evenly, RVO2's choice;
-    RVO2 cuts an edge that crosses that line in two, this tree files it on the left whole (the
-    kernel's documented difference)."""
-    items, scratch = np.arange(num_vertices), np.empty(num_vertices, dtype=np.int64)
-    stack = np.empty((num_vertices + 1, 4), dtype=np.int64)  # item range begin, end; parent, side
+def _grown(array, rows):
+    """``array`` with room for ``rows`` rows along its first axis, its rows copied."""
+    out = np.empty((rows,) + array.shape[1:], dtype=array.dtype)
+    out[: array.shape[0]] = array
+    return out
+
+
+@numba.njit(cache=True)
+def obstacle_tree(points, directions, next_vertex, previous, convex, num_vertices):
+    """RVO2's obstacle k-d tree (``processObstacles``) over the edges (vertex v to its next) of
+    :func:`obstacle_vertices`. Its order decides which of two edges at the same distance an agent
+    meets first (a vertex's two edges always are), hence whether the second is already covered; and
+    like RVO2 it cuts an edge that crosses a node's line in two, at a new convex vertex.
+
+    Each node holds the edge whose line splits the others most evenly (RVO2's choice, first best in
+    order); the edges left of its line (and pieces) go left, the others right. Returns the vertex
+    arrays (new rows appended for the cuts, reallocated when full), the vertex count and the tree:
+    ``node_vertex`` (the edge of node k), ``left_child``, ``right_child`` (-1: none), node 0 the root.
+    """
+    capacity = points.shape[0]
+    node_vertex = np.empty(capacity, dtype=np.int64)
+    left_child, right_child = np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.int64)
+    pool = np.empty(max(4 * num_vertices, 16), dtype=np.int64)  # every node's edge list, appended
+    pool[:num_vertices] = np.arange(num_vertices)
+    pool_end = num_vertices
+    stack = np.empty((capacity + 1, 4), dtype=np.int64)  # pending nodes: edge list begin, end; parent, side
     stack[0, 0], stack[0, 1], stack[0, 2], stack[0, 3] = 0, num_vertices, -1, 0
     top, nodes = (1 if num_vertices else 0), 0
     while top > 0:
@@ -332,7 +348,7 @@ def obstacle_tree(points, next_vertex, num_vertices, node_vertex, left_child, ri
             for j in range(size):
                 if j == i:
                     continue
-                side = _side(points, next_vertex, items[begin + i], items[begin + j])
+                side = _side(points, next_vertex, pool[begin + i], pool[begin + j])
                 n_left += side != 1
                 n_right += side != 0
                 if not _pair_less(
@@ -345,35 +361,75 @@ def obstacle_tree(points, next_vertex, num_vertices, node_vertex, left_child, ri
                 best, min_left, min_right = i, n_left, n_right
         node = nodes
         nodes += 1
-        a = items[begin + best]
+        a = pool[begin + best]
+        b = next_vertex[a]
         node_vertex[node], left_child[node], right_child[node] = a, -1, -1
         if parent >= 0 and parent_side == 0:
             left_child[parent] = node
         elif parent >= 0:
             right_child[parent] = node
-        # the other edges, those on the left of the node's line (and across it) first, in order
-        n_left = 0
+        if pool_end + min_left + min_right > pool.shape[0]:
+            pool = _grown(pool, 2 * (pool_end + min_left + min_right))
+        left_begin, right_begin = pool_end, pool_end + min_left
+        pool_end += min_left + min_right
+        n_left = n_right = 0
+        ux, uy = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1]
         for j in range(size):
-            if j != best and _side(points, next_vertex, a, items[begin + j]) != 1:
-                scratch[n_left] = items[begin + j]
+            if j == best:
+                continue
+            c = pool[begin + j]
+            side = _side(points, next_vertex, a, c)
+            if side == 0:
+                pool[left_begin + n_left] = c
                 n_left += 1
-        n_right = n_left
-        for j in range(size):
-            if j != best and _side(points, next_vertex, a, items[begin + j]) == 1:
-                scratch[n_right] = items[begin + j]
+                continue
+            if side == 1:
+                pool[right_begin + n_right] = c
                 n_right += 1
-        items[begin : end - 1] = scratch[: size - 1]
-        if end - 1 > begin + n_left:
-            stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = begin + n_left, end - 1, node, 1
+                continue
+            # cut edge c -> n where it crosses the node's line
+            if num_vertices == capacity:
+                capacity *= 2
+                points, directions = _grown(points, capacity), _grown(directions, capacity)
+                next_vertex, previous, convex = (
+                    _grown(next_vertex, capacity),
+                    _grown(previous, capacity),
+                    _grown(convex, capacity),
+                )
+                node_vertex, left_child = _grown(node_vertex, capacity), _grown(left_child, capacity)
+                right_child, stack = _grown(right_child, capacity), _grown(stack, capacity + 1)
+            n = next_vertex[c]
+            t = _det(ux, uy, points[c, 0] - points[a, 0], points[c, 1] - points[a, 1]) / _det(
+                ux, uy, points[c, 0] - points[n, 0], points[c, 1] - points[n, 1]
+            )
+            cut = num_vertices
+            num_vertices += 1
+            points[cut, 0] = points[c, 0] + t * (points[n, 0] - points[c, 0])
+            points[cut, 1] = points[c, 1] + t * (points[n, 1] - points[c, 1])
+            directions[cut, 0], directions[cut, 1] = directions[c, 0], directions[c, 1]
+            next_vertex[cut], previous[cut], convex[cut] = n, c, True
+            next_vertex[c], previous[n] = cut, cut
+            c_left = _left_of(points[a, 0], points[a, 1], points[b, 0], points[b, 1], points[c, 0], points[c, 1])
+            if c_left > _ZERO:
+                pool[left_begin + n_left], pool[right_begin + n_right] = c, cut
+            else:
+                pool[left_begin + n_left], pool[right_begin + n_right] = cut, c
+            n_left += 1
+            n_right += 1
+        # the left subtree is built first (RVO2 recurses into it first; the cuts it makes come first)
+        if n_right:
+            stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = right_begin, right_begin + n_right, node, 1
             top += 1
         if n_left:
-            stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = begin, begin + n_left, node, 0
+            stack[top, 0], stack[top, 1], stack[top, 2], stack[top, 3] = left_begin, left_begin + n_left, node, 0
             top += 1
-    return nodes
+    return points, directions, next_vertex, previous, convex, num_vertices, node_vertex, left_child, right_child
 
 
 @numba.njit(cache=True)
-def obstacle_neighbors(points, next_vertex, node_vertex, left_child, right_child, px, py, range_sq, near_sq, near):
+def obstacle_neighbors(
+    points, next_vertex, node_vertex, left_child, right_child, num_nodes, px, py, range_sq, near_sq, near
+):
     """RVO2's obstacle neighbours of an agent at (px, py): the obstacle edges (vertex v to its next)
     it sees from their outer side (strictly right of the edge) closer than ``sqrt(range_sq)``, nearest
     first, written to ``near`` (their first vertices) and ``near_sq`` (squared distances, m^2).
@@ -381,9 +437,9 @@ def obstacle_neighbors(points, next_vertex, node_vertex, left_child, right_child
     that takes the agent's side of each node's line first, so that ties are broken as RVO2 breaks
     them (RVO2 skips subtrees out of range, which holds no edge in range)."""
     count = 0
-    stack = np.empty((2 * node_vertex.shape[0] + 1, 2), dtype=np.int64)  # node, whether expanded
+    stack = np.empty((2 * num_nodes + 1, 2), dtype=np.int64)  # node, whether expanded
     stack[0, 0], stack[0, 1] = 0, 0
-    top = 1 if node_vertex.shape[0] else 0
+    top = 1 if num_nodes else 0
     while top > 0:
         top -= 1
         node, expanded = stack[top, 0], stack[top, 1]
@@ -725,18 +781,18 @@ def _orca_world(
     N, P = radii.shape[1], speeds.shape[1]
     range_sq_max = neighbor_dist * neighbor_dist
     inv_th, inv_th_obst, inv_dt = _ONE / time_horizon, _ONE / time_horizon_obst, _ONE / dt
-    V = 2 * segments.shape[1]  # at most this many obstacle vertices (every segment a lone wall)
+    V = 2 * segments.shape[1]  # vertices before RVO2's tree cuts edges (every segment a lone wall)
     points, directions = np.empty((V, 2), dtype=np.float32), np.empty((V, 2), dtype=np.float32)
     next_vertex, previous = np.empty(V, dtype=np.int64), np.empty(V, dtype=np.int64)
     convex = np.empty(V, dtype=np.bool_)
     num_vertices = obstacle_vertices(segments[w], segment_mask[w], points, directions, next_vertex, previous, convex)
-    node_vertex, left_child = np.empty(num_vertices, dtype=np.int64), np.empty(num_vertices, dtype=np.int64)
-    right_child = np.empty(num_vertices, dtype=np.int64)
-    obstacle_tree(points, next_vertex, num_vertices, node_vertex, left_child, right_child)
-    lines = np.empty((V + N, 4), dtype=np.float32)
-    projected = np.empty((V + N, 4), dtype=np.float32)
-    near_sq = np.empty(max(N, V), dtype=np.float32)
-    near = np.empty(max(N, V), dtype=np.int64)
+    points, directions, next_vertex, previous, convex, num_vertices, node_vertex, left_child, right_child = (
+        obstacle_tree(points, directions, next_vertex, previous, convex, num_vertices)
+    )
+    lines = np.empty((num_vertices + N, 4), dtype=np.float32)
+    projected = np.empty((num_vertices + N, 4), dtype=np.float32)
+    near_sq = np.empty(max(N, num_vertices), dtype=np.float32)
+    near = np.empty(max(N, num_vertices), dtype=np.int64)
     for p in range(P):
         i = num_robots + p
         px, py = positions[w, i, 0], positions[w, i, 1]
@@ -748,7 +804,17 @@ def _orca_world(
         if num_vertices:
             reach = time_horizon_obst * speed + radii[w, i]
             count = obstacle_neighbors(
-                points, next_vertex, node_vertex, left_child, right_child, px, py, reach * reach, near_sq, near
+                points,
+                next_vertex,
+                node_vertex,
+                left_child,
+                right_child,
+                num_vertices,
+                px,
+                py,
+                reach * reach,
+                near_sq,
+                near,
             )
             for k in range(count):
                 if obstacle_line(
