@@ -336,3 +336,15 @@ def test_time_horizon_obst_is_a_world_option():
     world = marl_crowd.make_world(1, pedestrian_policy="orca", orca_time_horizon_obst=2.5)
     assert world.config.pedestrians.orca.time_horizon_obst == 2.5
     assert ORCAConfig().time_horizon_obst == ORCAConfig().time_horizon == 5.0
+
+
+def test_one_model_follows_geometry_that_changes_between_calls():
+    # the obstacle structure is cached per world; a change of any world's segments or mask rebuilds it
+    model, state = ORCA(), random_crowd_with_geometry(0, GEOMETRY, num_worlds=4)
+    steps = [(GEOMETRY, None), (ROOM, None), (ROOM, 1), (GEOMETRY, None)]
+    for geometry, masked_world in steps:
+        state.segments = torch.tensor(geometry).expand(4, -1, -1, -1).contiguous()
+        state.segment_mask = torch.ones(4, len(geometry), dtype=torch.bool)
+        if masked_world is not None:
+            state.segment_mask[masked_world, :4] = False
+        assert torch.equal(model(state), ORCA()(state))

@@ -105,9 +105,9 @@ class PedestrianPolicy(Rule):
             orca = orca_module.orca_kernel if B >= orca_module.PARALLEL_MIN_WORLDS else orca_module.orca_kernel_serial
 
             def kernel(positions, velocities, present, goals, speeds, out):
-                # the world's geometry tensors are rewritten in place at reset: views stay current
-                segments, mask = world.static_segments.numpy(), world.static_segment_mask.numpy()
-                orca(positions, velocities, inflated, present, goals, speeds, segments, mask, *arguments, out)
+                # the model's cache rebuilds only the worlds whose geometry changed since the last step
+                obstacles = policy.obstacles(world.static_segments.numpy(), world.static_segment_mask.numpy())
+                orca(positions, velocities, inflated, present, goals, speeds, obstacles, *arguments, out)
 
         def run(world: CrowdWorld, step: Step) -> None:
             state = step.state

@@ -427,6 +427,44 @@ def obstacle_tree(points, directions, next_vertex, previous, convex, num_vertice
 
 
 @numba.njit(cache=True)
+def refresh_obstacles(segments, mask, known, obstacles):
+    """Bring ``obstacles``, RVO2's obstacle structure per world, up to date with the geometry
+    ``segments`` (B, S, 2, 2) float32 metres, ``mask`` (B, S) bool: a world is rebuilt
+    (:func:`obstacle_vertices`, :func:`obstacle_tree`) only when its geometry differs from the one it
+    was built from, which ``known`` = (segments (B, S, 2, 2), mask (B, S), built (B,) bool) records.
+
+    ``obstacles`` = (counts (B,) vertices; points, directions (B, C, 2); next_vertex, previous (B, C);
+    convex (B, C) bool; node_vertex, left_child, right_child (B, C)), rows ``0..counts[w]-1`` valid.
+    Returns 0, or the capacity C a world needs that these arrays lack (that world stays unbuilt).
+    """
+    known_segments, known_mask, built = known
+    counts, all_points, all_directions, all_next, all_previous, all_convex, all_nodes, all_left, all_right = obstacles
+    B, S = mask.shape
+    capacity, need = all_points.shape[1], 0
+    for w in range(B):
+        if built[w] and np.array_equal(known_mask[w], mask[w]) and np.array_equal(known_segments[w], segments[w]):
+            continue
+        built[w] = False
+        points, directions = np.empty((2 * S, 2), dtype=np.float32), np.empty((2 * S, 2), dtype=np.float32)
+        next_vertex, previous = np.empty(2 * S, dtype=np.int64), np.empty(2 * S, dtype=np.int64)
+        convex = np.empty(2 * S, dtype=np.bool_)
+        n = obstacle_vertices(segments[w], mask[w], points, directions, next_vertex, previous, convex)
+        points, directions, next_vertex, previous, convex, n, node_vertex, left_child, right_child = obstacle_tree(
+            points, directions, next_vertex, previous, convex, n
+        )
+        if n > capacity:
+            need = max(need, n)
+            continue
+        counts[w] = n
+        all_points[w, :n], all_directions[w, :n] = points[:n], directions[:n]
+        all_next[w, :n], all_previous[w, :n], all_convex[w, :n] = next_vertex[:n], previous[:n], convex[:n]
+        all_nodes[w, :n], all_left[w, :n], all_right[w, :n] = node_vertex[:n], left_child[:n], right_child[:n]
+        known_segments[w], known_mask[w] = segments[w], mask[w]
+        built[w] = True
+    return need
+
+
+@numba.njit(cache=True)
 def obstacle_neighbors(
     points, next_vertex, node_vertex, left_child, right_child, num_nodes, px, py, range_sq, near_sq, near
 ):
@@ -624,8 +662,7 @@ def orca_kernel(
     present,
     goals,
     speeds,
-    segments,
-    segment_mask,
+    obstacles,
     num_robots,
     first,
     neighbor_dist,
@@ -640,10 +677,10 @@ def orca_kernel(
     ``present``, every scalar float32 except the counts.
 
     positions, velocities (B, N, 2); radii (B, N) m, safety space included; present (B, N) bool;
-    goals (B, P, 2) m; speeds (B, P) m/s preferred speeds, also the speed limits; segments
-    (B, S, 2, 2) m and segment_mask (B, S) bool the static geometry (S = 0: open space; structure as
-    :func:`obstacle_vertices` derives it), avoided over ``time_horizon_obst`` s; partners are agents
-    ``first..N-1``; ``robot_share`` is a pedestrian's part of the avoidance of a robot.
+    goals (B, P, 2) m; speeds (B, P) m/s preferred speeds, also the speed limits; ``obstacles`` the
+    static geometry as :func:`refresh_obstacles` leaves it (no vertices: open space), avoided over
+    ``time_horizon_obst`` s; partners are agents ``first..N-1``; ``robot_share`` is a pedestrian's
+    part of the avoidance of a robot.
 
     Parallel over worlds with at most torch's thread count (the process's thread budget).
     """
@@ -655,8 +692,7 @@ def orca_kernel(
             present,
             goals,
             speeds,
-            segments,
-            segment_mask,
+            obstacles,
             num_robots,
             first,
             neighbor_dist,
@@ -677,8 +713,7 @@ def _orca_kernel_parallel(
     present,
     goals,
     speeds,
-    segments,
-    segment_mask,
+    obstacles,
     num_robots,
     first,
     neighbor_dist,
@@ -698,8 +733,7 @@ def _orca_kernel_parallel(
             present,
             goals,
             speeds,
-            segments,
-            segment_mask,
+            obstacles,
             num_robots,
             first,
             neighbor_dist,
@@ -720,8 +754,7 @@ def orca_kernel_serial(
     present,
     goals,
     speeds,
-    segments,
-    segment_mask,
+    obstacles,
     num_robots,
     first,
     neighbor_dist,
@@ -743,8 +776,7 @@ def orca_kernel_serial(
             present,
             goals,
             speeds,
-            segments,
-            segment_mask,
+            obstacles,
             num_robots,
             first,
             neighbor_dist,
@@ -766,8 +798,7 @@ def _orca_world(
     present,
     goals,
     speeds,
-    segments,
-    segment_mask,
+    obstacles,
     num_robots,
     first,
     neighbor_dist,
@@ -781,14 +812,10 @@ def _orca_world(
     N, P = radii.shape[1], speeds.shape[1]
     range_sq_max = neighbor_dist * neighbor_dist
     inv_th, inv_th_obst, inv_dt = _ONE / time_horizon, _ONE / time_horizon_obst, _ONE / dt
-    V = 2 * segments.shape[1]  # vertices before RVO2's tree cuts edges (every segment a lone wall)
-    points, directions = np.empty((V, 2), dtype=np.float32), np.empty((V, 2), dtype=np.float32)
-    next_vertex, previous = np.empty(V, dtype=np.int64), np.empty(V, dtype=np.int64)
-    convex = np.empty(V, dtype=np.bool_)
-    num_vertices = obstacle_vertices(segments[w], segment_mask[w], points, directions, next_vertex, previous, convex)
-    points, directions, next_vertex, previous, convex, num_vertices, node_vertex, left_child, right_child = (
-        obstacle_tree(points, directions, next_vertex, previous, convex, num_vertices)
-    )
+    counts, all_points, all_directions, all_next, all_previous, all_convex, all_nodes, all_left, all_right = obstacles
+    num_vertices = counts[w]
+    points, directions, next_vertex, previous = all_points[w], all_directions[w], all_next[w], all_previous[w]
+    convex, node_vertex, left_child, right_child = all_convex[w], all_nodes[w], all_left[w], all_right[w]
     lines = np.empty((num_vertices + N, 4), dtype=np.float32)
     projected = np.empty((num_vertices + N, 4), dtype=np.float32)
     near_sq = np.empty(max(N, num_vertices), dtype=np.float32)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from marl_crowd.policies.pedestrians._orca_kernels import orca_kernel, orca_kernel_serial
+from marl_crowd.policies.pedestrians._orca_kernels import orca_kernel, orca_kernel_serial, refresh_obstacles
 from marl_crowd.policies.pedestrians._orca_torch import orca_velocities
 from marl_crowd.policies.pedestrians.backends import BACKENDS, use_torch
 from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
@@ -103,6 +103,7 @@ class ORCA(PedestrianPolicy):
     def __init__(self, config: ORCAConfig | None = None, react_to_robots: bool = False) -> None:
         self.config = config or ORCAConfig()
         self.react_to_robots = react_to_robots
+        self.obstacles = ObstacleCache()
 
     def __call__(self, state: CrowdState) -> Tensor:
         """Nominal velocities (B, P, 2) m/s, on the device and in the dtype of ``state``."""
@@ -136,6 +137,7 @@ class ORCA(PedestrianPolicy):
             segments, mask = np.empty((B, 0, 2, 2), dtype=np.float32), np.empty((B, 0), dtype=np.bool_)
         else:
             segments, mask = as_np(state.segments), as_np(state.segment_mask, torch.bool)
+        obstacles = self.obstacles(segments, mask)
         out = np.empty(tuple(state.goals.shape), dtype=np.float32)
         kernel = orca_kernel if B >= PARALLEL_MIN_WORLDS else orca_kernel_serial
         kernel(
@@ -145,8 +147,7 @@ class ORCA(PedestrianPolicy):
             as_np(state.present, torch.bool),
             as_np(state.goals),
             as_np(state.preferred_speeds),
-            segments,
-            mask,
+            obstacles,
             num_robots,
             first,
             f32(neighbor_dist),
@@ -184,3 +185,42 @@ def inflated_radii(radii: np.ndarray, safety_space: float) -> np.ndarray:
     """(B, N) float32 metres: radius plus safety space, rounded once from the double sum as RVO2
     stores it."""
     return (radii.astype(np.float64) + safety_space).astype(np.float32)
+
+
+class ObstacleCache:
+    """RVO2's obstacle structure (vertices, links, convexity, k-d tree) of each world's segments, for the
+    numba kernel: built once per geometry, since building the tree costs as much as a step's lines.
+
+    A world is rebuilt when its segments or mask differ from those it was built from (the check is
+    exact), so a cache never returns a stale structure, whatever batch it is called with.
+    """
+
+    def __init__(self) -> None:
+        self._known: tuple | None = None
+        self._obstacles: tuple | None = None
+
+    def __call__(self, segments: np.ndarray, mask: np.ndarray) -> tuple:
+        """The kernel's ``obstacles`` for ``segments`` (B, S, 2, 2) float32 metres, ``mask`` (B, S) bool
+        (:func:`~marl_crowd.policies.pedestrians._orca_kernels.refresh_obstacles`)."""
+        B, S = mask.shape
+        if self._known is None or self._known[1].shape != (B, S):
+            self._known = (np.empty((B, S, 2, 2), np.float32), np.empty((B, S), np.bool_), np.zeros(B, np.bool_))
+            self._obstacles = self._allocate(B, 2 * S)
+        assert self._obstacles is not None
+        need = refresh_obstacles(segments, mask, self._known, self._obstacles)
+        if need:  # RVO2's tree cut edges: more vertices than two per segment
+            old = self._obstacles
+            self._obstacles = self._allocate(B, need)
+            for kept, grown in zip(old[1:], self._obstacles[1:], strict=True):
+                grown[:, : kept.shape[1]] = kept
+            self._obstacles[0][:] = old[0]
+            refresh_obstacles(segments, mask, self._known, self._obstacles)
+        return self._obstacles
+
+    @staticmethod
+    def _allocate(B: int, capacity: int) -> tuple:
+        capacity = max(capacity, 1)
+        ints = lambda: np.zeros((B, capacity), np.int64)  # noqa: E731
+        points, directions = np.zeros((B, capacity, 2), np.float32), np.zeros((B, capacity, 2), np.float32)
+        convex = np.zeros((B, capacity), np.bool_)
+        return (np.zeros(B, np.int64), points, directions, ints(), ints(), convex, ints(), ints(), ints())
