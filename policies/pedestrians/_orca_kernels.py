@@ -648,6 +648,52 @@ def obstacle_line(
 
 
 @numba.njit(cache=True)
+def obstacle_lines(obstacles, w, px, py, vx, vy, radius, max_speed, time_horizon_obst, lines, near_sq, near):
+    """Write RVO2's obstacle lines of an agent (position p m, velocity v m/s, radius m, speed limit
+    ``max_speed`` m/s) in world ``w`` of ``obstacles`` (:func:`refresh_obstacles`) into ``lines[0..]``;
+    returns their count. The edges within RVO2's obstacle range (the distance covered in
+    ``time_horizon_obst`` s at full speed, plus the radius), nearest first; ``near_sq``, ``near``:
+    scratch of at least ``obstacles[0][w]`` entries."""
+    counts, points, directions, next_vertex, previous, convex, node_vertex, left_child, right_child = obstacles
+    if counts[w] == 0:
+        return 0
+    reach = time_horizon_obst * max_speed + radius
+    count = obstacle_neighbors(
+        points[w],
+        next_vertex[w],
+        node_vertex[w],
+        left_child[w],
+        right_child[w],
+        counts[w],
+        px,
+        py,
+        reach * reach,
+        near_sq,
+        near,
+    )
+    inv_tau, num_lines = _ONE / time_horizon_obst, 0
+    for k in range(count):
+        if obstacle_line(
+            near[k],
+            points[w],
+            directions[w],
+            next_vertex[w],
+            previous[w],
+            convex[w],
+            px,
+            py,
+            vx,
+            vy,
+            radius,
+            inv_tau,
+            lines,
+            num_lines,
+        ):
+            num_lines += 1
+    return num_lines
+
+
+@numba.njit(cache=True)
 def _cutoff_circle_line(wx, wy, cx, cy, margin, line):
     """The line tangent to a cut-off circle (centre c, radius ``margin``) where w = v - c points."""
     inv = _ONE / math.sqrt(wx * wx + wy * wy)
@@ -811,11 +857,8 @@ def _orca_world(
 ):
     N, P = radii.shape[1], speeds.shape[1]
     range_sq_max = neighbor_dist * neighbor_dist
-    inv_th, inv_th_obst, inv_dt = _ONE / time_horizon, _ONE / time_horizon_obst, _ONE / dt
-    counts, all_points, all_directions, all_next, all_previous, all_convex, all_nodes, all_left, all_right = obstacles
-    num_vertices = counts[w]
-    points, directions, next_vertex, previous = all_points[w], all_directions[w], all_next[w], all_previous[w]
-    convex, node_vertex, left_child, right_child = all_convex[w], all_nodes[w], all_left[w], all_right[w]
+    inv_th, inv_dt = _ONE / time_horizon, _ONE / dt
+    num_vertices = obstacles[0][w]
     lines = np.empty((num_vertices + N, 4), dtype=np.float32)
     projected = np.empty((num_vertices + N, 4), dtype=np.float32)
     near_sq = np.empty(max(N, num_vertices), dtype=np.float32)
@@ -825,42 +868,10 @@ def _orca_world(
         px, py = positions[w, i, 0], positions[w, i, 1]
         vx, vy = velocities[w, i, 0], velocities[w, i, 1]
         speed = speeds[w, p]
-        # obstacle lines first: the LP keeps them hard. The edges within RVO2's obstacle range, the
-        # distance covered in the obstacle horizon at full speed plus the radius.
-        num_obst = 0
-        if num_vertices:
-            reach = time_horizon_obst * speed + radii[w, i]
-            count = obstacle_neighbors(
-                points,
-                next_vertex,
-                node_vertex,
-                left_child,
-                right_child,
-                num_vertices,
-                px,
-                py,
-                reach * reach,
-                near_sq,
-                near,
-            )
-            for k in range(count):
-                if obstacle_line(
-                    near[k],
-                    points,
-                    directions,
-                    next_vertex,
-                    previous,
-                    convex,
-                    px,
-                    py,
-                    vx,
-                    vy,
-                    radii[w, i],
-                    inv_th_obst,
-                    lines,
-                    num_obst,
-                ):
-                    num_obst += 1
+        # obstacle lines first: the LP keeps them hard
+        num_obst = obstacle_lines(
+            obstacles, w, px, py, vx, vy, radii[w, i], speed, time_horizon_obst, lines, near_sq, near
+        )
         # the max_neighbors nearest partners strictly within neighbor_dist, nearest first
         count, range_sq = 0, range_sq_max
         for j in range(first, N):
