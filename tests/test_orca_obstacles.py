@@ -1,19 +1,26 @@
-"""ORCA pedestrians with static geometry: RVO2's obstacle lines, checked against RVO2 itself (pyrvo), by
-hand, and on the structure the kernel derives from segments (links, convexity).
+"""ORCA pedestrians and the ORCA robot with static geometry: RVO2's obstacle lines, checked against RVO2
+itself (pyrvo), by hand, and on the structure the kernel derives from segments (links, convexity, RVO2's
+obstacle tree).
 
 The kernel's velocities equal RVO2's to float32 rounding (bit for bit on these scenes); the tests allow
 the ATOL of the agent-only tests.
 """
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 import marl_crowd
+from marl_crowd.policies.observation import ObservationLayout, split_observation
 from marl_crowd.policies.pedestrians import ORCA, CrowdState, ORCAConfig, RVO2Reference, orca_rvo2
 from marl_crowd.policies.pedestrians import _orca_kernels as kernels
+from marl_crowd.policies.robots import ControllerContext, RobotLimits
+from marl_crowd.policies.robots.base import bind_worlds
+from marl_crowd.policies.robots.orca_robot import ORCARobot, saturate
+from marl_crowd.policies.robots.orca_robot import preferred_velocities as robot_preferred
 from marl_crowd.policies.segments import box, polygon
 
 ATOL = 1e-5  # m/s, as tests/test_orca.py
@@ -348,3 +355,132 @@ def test_one_model_follows_geometry_that_changes_between_calls():
         if masked_world is not None:
             state.segment_mask[masked_world, :4] = False
         assert torch.equal(model(state), ORCA()(state))
+
+
+# ---------------------------------------------------------------- the ORCA robot
+
+
+def robot_observations(seed, n=48, k=4, spread=3.0):
+    """(n, 8 + 6k) world-frame single-integrator observations: robots around the room's geometry with
+    goals across it, observed agents around them (some slots empty)."""
+    g = torch.Generator().manual_seed(seed)
+    rand = lambda *shape: torch.rand(*shape, generator=g) * 2 - 1  # noqa: E731
+    layout = ObservationLayout(k, "world", "single_integrator")
+    obs = torch.zeros(n, layout.size)
+    position = rand(n, 2) * 4
+    velocity = rand(n, 2) * 1.5
+    obs[:, 0:2], obs[:, 2:4], obs[:, 4:6] = position, rand(n, 2) * 5, velocity
+    obs[:, 6] = torch.atan2(velocity[:, 1], velocity[:, 0])
+    obs[:, 7] = 0.3
+    slots = obs[:, 8:].view(n, k, 6)
+    slots[..., 0:2] = position[:, None] + rand(n, k, 2) * spread
+    slots[..., 2:4] = rand(n, k, 2) * 1.5
+    slots[..., 4] = 0.3
+    slots[..., 5] = (torch.rand(n, k, generator=g) < 0.8).float()
+    slots *= slots[..., 5:6]
+    return obs, layout
+
+
+def bound_worlds(geometry, rows, robots=1):
+    """A stand-in for CrowdWorld batches (what ``bind`` reads): ``rows // robots`` worlds of ``robots`` robots,
+    every world with ``geometry``."""
+    segments = torch.tensor(geometry, dtype=torch.float32).expand(rows // robots, -1, -1, -1).contiguous()
+    return SimpleNamespace(
+        static_segments=segments,
+        static_segment_mask=torch.ones(segments.shape[:2], dtype=torch.bool),
+        num_segments=len(geometry),
+        num_worlds=rows // robots,
+        num_robots=robots,
+    )
+
+
+def rvo2_robot_velocities(obs, layout, geometry, v_max=1.5, time_horizon_obst=5.0):
+    """The robots' new velocities from RVO2 with the obstacles, responsibility 1/2 (RVO2's own line)."""
+    parts = split_observation(obs, layout)
+    f32 = lambda t: t.detach().to(torch.float32).numpy()  # noqa: E731
+    position, velocity = f32(parts.position), f32(parts.velocity)
+    preferred = robot_preferred(position, f32(parts.goal), v_max)
+    segments, mask = np.asarray(geometry, np.float32), np.ones(len(geometry), bool)
+    out = np.empty((len(obs), 2), np.float32)
+    k = parts.obstacle_mask.shape[1]
+    for i in range(len(obs)):
+        sim = orca_rvo2.pyrvo.RVOSimulator()
+        sim.set_time_step(0.1)
+        for vertices in orca_rvo2.obstacles(segments, mask):
+            sim.add_obstacle(vertices)
+        sim.process_obstacles()
+        radius = float(parts.radius[i]) + 0.1
+        robot = sim.add_agent(
+            position[i].tolist(), 10.0, k, 5.0, time_horizon_obst, radius, v_max, velocity[i].tolist()
+        )
+        sim.set_agent_pref_velocity(robot, preferred[i].tolist())
+        for j in np.flatnonzero(parts.obstacle_mask[i].numpy()):
+            other = f32(parts.obstacle_vel[i, j])
+            sim.add_agent(
+                f32(parts.obstacle_pos[i, j]).tolist(),
+                10.0,
+                k,
+                5.0,
+                5.0,
+                float(parts.obstacle_radius[i, j]) + 0.1,
+                2.0,
+                other.tolist(),
+            )
+        sim.do_step()
+        v = sim.get_agent_velocity(robot)
+        out[i] = saturate(np.float32(v.x), np.float32(v.y), np.float32(v_max))
+    return torch.from_numpy(out)
+
+
+def robot_context(k=4, frame="world"):
+    return ControllerContext(ObservationLayout(k, frame, "single_integrator"), RobotLimits("single_integrator"))
+
+
+@needs_pyrvo
+@pytest.mark.parametrize("geometry", [GEOMETRY, ROOM], ids=["box_and_wall", "room"])
+@pytest.mark.parametrize("time_horizon_obst", [5.0, 2.0])
+def test_orca_robot_with_geometry_matches_rvo2(geometry, time_horizon_obst):
+    obs, layout = robot_observations(0)
+    robot = ORCARobot(robot_context(), responsibility=0.5, time_horizon_obst=time_horizon_obst)
+    robot.bind([bound_worlds(geometry, len(obs))])
+    ours = robot(obs)
+    torch.testing.assert_close(
+        ours, rvo2_robot_velocities(obs, layout, geometry, 1.5, time_horizon_obst), atol=ATOL, rtol=0
+    )
+    unbound = ORCARobot(robot_context(), responsibility=0.5)(obs)
+    assert not torch.equal(ours, unbound), "the geometry changed some robots' velocities"
+
+
+def test_orca_robot_heading_at_a_wall_keeps_to_the_obstacle_line():
+    # robot (0.3 m + 0.1 m safety space) at the origin, goal behind a wall at x = 1, nobody in view:
+    # over tau_obst = 5 s it may approach at (1 - 0.4) / 5 = 0.12 m/s
+    obs, _ = robot_observations(0, n=1)
+    obs[:, 0:2], obs[:, 2:4], obs[:, 4:6], obs[:, 8:] = torch.tensor([0.0, 0.0]), torch.tensor([5.0, 0.0]), 0.0, 0.0
+    robot = ORCARobot(robot_context())
+    torch.testing.assert_close(robot(obs), torch.tensor([[1.5, 0.0]]))  # unbound: no geometry
+    robot.bind([bound_worlds([((1.0, -5.0), (1.0, 5.0))], 1)])
+    torch.testing.assert_close(robot(obs), torch.tensor([[0.12, 0.0]]), atol=1e-6, rtol=0)
+
+
+def test_orca_robot_bind_errors_name_the_problem():
+    obs, _ = robot_observations(0, n=4)
+    robot = ORCARobot(robot_context())
+    robot.bind([bound_worlds(GEOMETRY, 2, robots=1)])
+    with pytest.raises(ValueError, match="4 observation rows, but the bound worlds have 2 robots"):
+        robot(obs)
+    with pytest.raises(TypeError, match="CrowdWorld"):
+        robot.bind([object()])
+    unicycle = ControllerContext(ObservationLayout(4, "robot", "unicycle"), RobotLimits("unicycle"))
+    with pytest.raises(ValueError, match="observation_frame='world'"):
+        ORCARobot(unicycle).bind([bound_worlds(GEOMETRY, 2)])
+    with pytest.raises(ValueError, match="time_horizon_obst must be > 0 seconds"):
+        ORCARobot(robot_context(), time_horizon_obst=0.0)
+
+
+def test_orca_robot_bound_to_open_space_worlds_is_unchanged():
+    world = marl_crowd.make_world(3, seed=2, pedestrian_policy="orca", observation_frame="world")
+    observations = world.reset()
+    free, bound = marl_crowd.make_controller("orca", world), marl_crowd.make_controller("orca", world)
+    bind_worlds(bound, [world])
+    rows = observations.reshape(-1, observations.shape[-1])
+    assert torch.equal(free(rows), bound(rows))

@@ -44,6 +44,13 @@ observations (its controls do not depend on the frame; ORCA is rotation-invarian
 rounding). A single integrator's controls are world-frame velocities, which the robot frame
 cannot give (it hides the heading).
 
+Static geometry: bound to worlds (``bind``, :func:`~marl_crowd.policies.robots.base.bind_worlds`, as the
+evaluation protocol, the viewer and the benchmark do), the robot also avoids their segments (the map,
+known beforehand) with RVO2's obstacle lines over ``time_horizon_obst``, computed before the agents'
+lines and kept hard by linear program 3 -- the ORCA pedestrians' obstacle algorithm
+(:func:`~marl_crowd.policies.pedestrians._orca_kernels.obstacle_lines`). Unbound, it sees no geometry.
+Geometry needs world-frame observations.
+
 ORCA is stateless: :meth:`ORCARobot.reset` has nothing to forget, and :attr:`safety_pass` is None.
 """
 
@@ -51,6 +58,8 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Sequence
+from typing import Any
 
 import numba
 import numpy as np
@@ -58,8 +67,8 @@ import torch
 from torch import Tensor
 
 from marl_crowd.policies.observation import RobotObservation, split_observation
-from marl_crowd.policies.pedestrians._orca_kernels import linear_program2, linear_program3, orca_line
-from marl_crowd.policies.pedestrians.orca import ORCAConfig, inflated_radii
+from marl_crowd.policies.pedestrians._orca_kernels import linear_program2, linear_program3, obstacle_lines, orca_line
+from marl_crowd.policies.pedestrians.orca import ObstacleCache, ORCAConfig, inflated_radii
 from marl_crowd.policies.robot_models import robot_model
 from marl_crowd.policies.robots.base import Controller, ControllerContext
 from marl_crowd.safety.qp._parallel import launch
@@ -90,6 +99,8 @@ class ORCARobot(Controller):
             half-planes are taken as zero, as if every observed agent stood still -- the one change
             found to bring the authors' ORCA near Table I's 50.2 % (docs/baselines.md); nothing in
             their code does it.
+        time_horizon_obst: seconds (5) over which collisions with the bound worlds' static
+            geometry are avoided.
     """
 
     def __init__(
@@ -104,6 +115,7 @@ class ORCARobot(Controller):
         heading_gain: float = 4.0,
         allow_reverse: bool = False,
         neighbor_velocity: str = "observed",
+        time_horizon_obst: float = ORCAConfig.time_horizon_obst,
     ) -> None:
         layout, robot = context.layout, context.robot
         self.steers = robot_model(robot).steers
@@ -123,6 +135,11 @@ class ORCARobot(Controller):
                 "None (all) or an integer >= 1",
             ),
             "time_horizon": (time_horizon, _real(time_horizon) and time_horizon > 0, "> 0 seconds"),
+            "time_horizon_obst": (
+                time_horizon_obst,
+                _real(time_horizon_obst) and time_horizon_obst > 0,
+                "> 0 seconds",
+            ),
             "safety_space": (safety_space, _real(safety_space) and safety_space >= 0, ">= 0 metres"),
             "responsibility": (responsibility, _real(responsibility) and 0 < responsibility <= 1, "in (0, 1]"),
             "slowdown_distance": (
@@ -147,6 +164,43 @@ class ORCARobot(Controller):
         self.neighbor_dist, self.max_neighbors, self.time_horizon = neighbor_dist, max_neighbors, time_horizon
         self.safety_space, self.responsibility, self.slowdown_distance = safety_space, responsibility, slowdown_distance
         self.heading_gain, self.allow_reverse, self.neighbor_velocity = heading_gain, allow_reverse, neighbor_velocity
+        self.time_horizon_obst = time_horizon_obst
+        self.worlds: list[Any] = []
+        self.obstacles = ObstacleCache()
+
+    def bind(self, worlds: Sequence[Any]) -> None:
+        """Avoid the static segments of ``worlds`` (``CrowdWorld`` batches) too: observation row ``i``
+        is their ``i``-th robot, world batch after world batch, each in ``(B, R)`` order."""
+        worlds = list(worlds)
+        for world in worlds:
+            if not hasattr(world, "static_segments") or not hasattr(world, "num_robots"):
+                raise TypeError(f"ORCA robot: bind takes CrowdWorld batches, got {type(world).__name__}")
+        if any(world.num_segments for world in worlds) and self.layout.frame != "world":
+            raise ValueError(
+                "the ORCA robot avoids static geometry in world coordinates: it needs observation_frame='world'"
+            )
+        self.worlds = worlds
+
+    def _segments(self, rows: int) -> tuple[np.ndarray, np.ndarray]:
+        """The bound worlds' segments (rows, S, 2, 2) float32 m and mask (rows, S) per observation row."""
+        S = max((world.num_segments for world in self.worlds), default=0)
+        segments, mask = np.zeros((rows, S, 2, 2), np.float32), np.zeros((rows, S), np.bool_)
+        if S == 0:
+            return segments, mask
+        bound = sum(world.num_worlds * world.num_robots for world in self.worlds)
+        if bound != rows:
+            raise ValueError(
+                f"ORCA robot: {rows} observation rows, but the bound worlds have {bound} robots; bind the "
+                "worlds these observations come from"
+            )
+        row = 0
+        for world in self.worlds:
+            R, n = world.num_robots, world.num_worlds * world.num_robots
+            own = world.static_segments.detach().to("cpu", torch.float32).numpy()
+            segments[row : row + n, : own.shape[1]] = np.repeat(own, R, axis=0)
+            mask[row : row + n, : own.shape[1]] = np.repeat(world.static_segment_mask.cpu().numpy(), R, axis=0)
+            row += n
+        return segments, mask
 
     @torch.inference_mode()
     def __call__(self, observations: Tensor) -> Tensor:
@@ -191,9 +245,11 @@ class ORCARobot(Controller):
             inflated_radii(as_np(parts.obstacle_radius), self.safety_space),
             as_np(parts.obstacle_mask, torch.bool),
             preferred_velocities(position, goal, self.robot.v_max, self.slowdown_distance),
+            self.obstacles(*self._segments(n)),
             f32(self.neighbor_dist),
             max_neighbors,
             f32(self.time_horizon),
+            f32(self.time_horizon_obst),
             f32(self.responsibility),
             f32(self.dt),
             f32(self.robot.v_max),
@@ -275,28 +331,36 @@ def _orca_robots(
     obstacle_radius,
     mask,
     preferred,
+    obstacles,
     neighbor_dist,
     max_neighbors,
     time_horizon,
+    time_horizon_obst,
     share,
     dt,
     v_max,
     out,
     chunks,
 ):
-    """New velocities ``out`` (N, 2) of N robots against their K observed agents; every array
-    float32 except ``mask`` (N, K) bool, radii with the safety space; ``chunks`` parallel slices."""
+    """New velocities ``out`` (N, 2) of N robots against their K observed agents and the static
+    geometry ``obstacles`` (one world per robot, as ``refresh_obstacles`` of the pedestrians' kernels
+    leaves it); every array float32 except ``mask`` (N, K) bool, radii with the safety space;
+    ``chunks`` parallel slices."""
     N, K = mask.shape
+    V = obstacles[1].shape[1]  # at most this many obstacle lines
     range_sq_max = neighbor_dist * neighbor_dist
     inv_th, inv_dt = _ONE / time_horizon, _ONE / dt
     for c in numba.prange(chunks):
-        lines = np.empty((K, 4), dtype=np.float32)
-        projected = np.empty((K, 4), dtype=np.float32)
-        near_sq = np.empty(K, dtype=np.float32)
-        near = np.empty(K, dtype=np.int64)
+        lines = np.empty((V + K, 4), dtype=np.float32)
+        projected = np.empty((V + K, 4), dtype=np.float32)
+        near_sq = np.empty(max(V, K), dtype=np.float32)
+        near = np.empty(max(V, K), dtype=np.int64)
         for i in range(c * N // chunks, (c + 1) * N // chunks):
             px, py = position[i, 0], position[i, 1]
             vx, vy = velocity[i, 0], velocity[i, 1]
+            num_obst = obstacle_lines(
+                obstacles, i, px, py, vx, vy, radius[i], v_max, time_horizon_obst, lines, near_sq, near
+            )
             # RVO2's neighbour selection: the max_neighbors nearest strictly within neighbor_dist
             count, range_sq = 0, range_sq_max
             for j in range(K):
@@ -328,11 +392,12 @@ def _orca_robots(
                     share,
                     vx,
                     vy,
-                    lines[k],
+                    lines[num_obst + k],
                 )
-            fail, x, y = linear_program2(lines, count, v_max, preferred[i, 0], preferred[i, 1], False)
-            if fail < count:
-                x, y = linear_program3(lines, count, 0, fail, v_max, x, y, projected)
+            num_lines = num_obst + count
+            fail, x, y = linear_program2(lines, num_lines, v_max, preferred[i, 0], preferred[i, 1], False)
+            if fail < num_lines:
+                x, y = linear_program3(lines, num_lines, num_obst, fail, v_max, x, y, projected)
             x, y = saturate(x, y, v_max)
             out[i, 0], out[i, 1] = x, y
 
