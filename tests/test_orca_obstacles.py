@@ -297,6 +297,34 @@ def test_crossing_scene_runs_like_rvo2():
     assert ours_closest < 0.6, "the pedestrians pass close to the geometry: the obstacle lines matter"
 
 
+def world_run(policy, scenario, steps=300, num_worlds=4):
+    """Pedestrian velocities (T, B, P, 2) and goal arrivals of a ``scenario`` world, robots driving at their goals."""
+    world = marl_crowd.make_world(
+        num_worlds, seed=3, scenario=scenario, pedestrian_policy=policy, motion_noise=False, max_steps=100_000
+    )
+    R, history, arrivals = world.num_robots, [], 0
+    assert world.num_segments > 0
+    for _ in range(steps):
+        goals = world.goals[:, R:].clone()
+        heading = world.goals[:, :R] - world.positions[:, :R]
+        world.step(heading / heading.norm(dim=-1, keepdim=True).clamp_min(1e-6))
+        arrivals += int((world.goals[:, R:] != goals).any(dim=-1).sum())
+        history.append(world.velocities[:, R:].clone())
+    return torch.stack(history), arrivals
+
+
+@needs_pyrvo
+@pytest.mark.parametrize("scenario", ["corridor", "doorway", "intersection", "parallel_traffic"])
+def test_scenario_worlds_run_like_rvo2(scenario):
+    # As tests/test_orca.py's open-space worlds: equal to ATOL until two neighbours at exactly the same
+    # float32 distance are ordered differently (~1e-9 m/s, in jams at contact distance), then within 1e-3.
+    ours, ours_arrivals = world_run("orca", scenario)
+    rvo2, rvo2_arrivals = world_run("orca_rvo2", scenario)
+    torch.testing.assert_close(ours[:150], rvo2[:150], atol=ATOL, rtol=0)
+    torch.testing.assert_close(ours, rvo2, atol=1e-3, rtol=0)
+    assert ours_arrivals == rvo2_arrivals
+
+
 # ---------------------------------------------------------------- world paths and configuration
 
 
