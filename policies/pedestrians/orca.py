@@ -3,8 +3,11 @@
 Each step a pedestrian builds one half-plane of permitted velocities per neighbour from the
 current positions and velocities, and takes the velocity closest to its preferred one (toward
 the goal at its preferred speed) inside all half-planes and the disc of its preferred speed;
-when the half-planes conflict it takes the velocity that violates them least. The semantics are
-RVO2's, checked against it through ``pyrvo`` (:mod:`marl_crowd.policies.pedestrians.orca_rvo2`).
+when the half-planes conflict it takes the velocity that violates them least. Static geometry
+(``CrowdState.segments``: closed counter-clockwise polygons and lone walls) adds RVO2's obstacle
+half-planes, built first over their own horizon ``time_horizon_obst`` and never violated. The
+semantics are RVO2's, obstacles included, checked against it through ``pyrvo``
+(:mod:`marl_crowd.policies.pedestrians.orca_rvo2`).
 
 Written by hand because no maintained library offers a batched ORCA: RVO2 and its bindings run one
 simulator at a time and hold the GIL. Two implementations of the one algorithm, equal to float32
@@ -12,9 +15,12 @@ rounding (the tests check them step for step): a compiled numba kernel parallel 
 (:mod:`marl_crowd.policies.pedestrians._orca_kernels`), the default on the CPU, where the sequential per-agent
 linear program is cheapest; and torch ops vectorised over worlds x pedestrians
 (:mod:`marl_crowd.policies.pedestrians._orca_torch`), the default for tensors on any other device, which stay
-there (no host copy, no host synchronisation). ``ORCAConfig.backend`` forces one.
+there (no host copy, no host synchronisation); it has no obstacles yet and refuses geometry.
+``ORCAConfig.backend`` forces one.
 
 ORCA is stateless: a step uses only the current snapshot, so :meth:`reset` has nothing to forget.
+(It keeps each world's obstacle structure, :class:`ObstacleCache`, a memo of the geometry that is
+rebuilt whenever the geometry differs.)
 """
 
 from __future__ import annotations
