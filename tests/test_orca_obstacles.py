@@ -17,6 +17,7 @@ import marl_crowd
 from marl_crowd.policies.observation import ObservationLayout, split_observation
 from marl_crowd.policies.pedestrians import ORCA, CrowdState, ORCAConfig, RVO2Reference, orca_rvo2
 from marl_crowd.policies.pedestrians import _orca_kernels as kernels
+from marl_crowd.policies.pedestrians import orca as orca_module
 from marl_crowd.policies.robots import ControllerContext, RobotLimits
 from marl_crowd.policies.robots.base import bind_worlds
 from marl_crowd.policies.robots.orca_robot import ORCARobot, saturate
@@ -356,9 +357,18 @@ def test_fused_and_batched_steps_see_the_same_obstacles():
     assert not torch.equal(open_space.velocities, runs["batched"][-1]), "the geometry changed the run"
 
 
-def test_torch_backend_refuses_geometry_naming_the_option():
+def test_torch_backend_refuses_geometry_naming_the_option(monkeypatch):
     with pytest.raises(ValueError, match=r"ORCAConfig.backend='numba'"):
         ORCA(ORCAConfig(backend="torch"))(facing_a_wall())
+    # on a device (as "auto" would take torch there) geometry goes to the numba kernel; open space does not
+    monkeypatch.setattr(orca_module, "use_torch", lambda backend, device: True)
+    torch.testing.assert_close(ORCA()(facing_a_wall())[0, 0], torch.tensor([0.12, 0.0]), atol=1e-6, rtol=0)
+    open_space = facing_a_wall()
+    open_space.segments = open_space.segment_mask = None
+    called = []
+    monkeypatch.setattr(ORCA, "_torch", lambda self, state: called.append(state) or state.goals * 0)
+    ORCA()(open_space)
+    assert called, "open space keeps the torch backend on a device"
 
 
 @pytest.mark.parametrize("value", [0.0, -1.0])

@@ -15,8 +15,8 @@ rounding (the tests check them step for step): a compiled numba kernel parallel 
 (:mod:`marl_crowd.policies.pedestrians._orca_kernels`), the default on the CPU, where the sequential per-agent
 linear program is cheapest; and torch ops vectorised over worlds x pedestrians
 (:mod:`marl_crowd.policies.pedestrians._orca_torch`), the default for tensors on any other device, which stay
-there (no host copy, no host synchronisation); it has no obstacles yet and refuses geometry.
-``ORCAConfig.backend`` forces one.
+there (no host copy, no host synchronisation); it has no obstacles yet, so that "auto" runs the numba
+kernel on every device when there is geometry. ``ORCAConfig.backend`` forces one.
 
 ORCA is stateless: a step uses only the current snapshot, so :meth:`reset` has nothing to forget.
 (It keeps each world's obstacle structure, :class:`ObstacleCache`, a memo of the geometry that is
@@ -61,9 +61,9 @@ class ORCAConfig:
             CrowdNav compute when the robot is an agent of the simulation); 1.0 makes pedestrians
             avoid the robot alone. Between pedestrians the split is always 0.5.
         backend: which implementation runs (:data:`~marl_crowd.policies.pedestrians.backends.BACKENDS`):
-            ``"auto"`` (numba on the CPU, torch elsewhere), ``"numba"`` (tensors on another device
-            are copied to the CPU and back) or ``"torch"`` (any device, the CPU included). They
-            agree to float32 rounding.
+            ``"auto"`` (numba on the CPU, torch elsewhere; numba for static geometry everywhere),
+            ``"numba"`` (tensors on another device are copied to the CPU and back) or ``"torch"``
+            (any device, the CPU included; no static geometry yet). They agree to float32 rounding.
     """
 
     # "flat": a world option, named after the block's prefix (orca_time_horizon...; marl_crowd.config.world_options)
@@ -113,7 +113,9 @@ class ORCA(PedestrianPolicy):
 
     def __call__(self, state: CrowdState) -> Tensor:
         """Nominal velocities (B, P, 2) m/s, on the device and in the dtype of ``state``."""
-        if use_torch(self.config.backend, state.positions.device):
+        geometry = state.segments is not None and state.segments.shape[1] > 0
+        # "auto" takes the numba kernel for geometry on any device: the torch backend has no obstacles
+        if use_torch(self.config.backend, state.positions.device) and not (geometry and self.config.backend == "auto"):
             return self._torch(state)
         return self._numba(state)
 

@@ -58,7 +58,7 @@ class RVO2Reference(PedestrianPolicy):
         for w in range(B):
             sim = pyrvo.RVOSimulator()
             sim.set_time_step(state.dt)
-            if state.segments is not None:
+            if state.segments is not None and state.segment_mask is not None:
                 for vertices in obstacles(as_np(state.segments[w]), state.segment_mask[w].cpu().numpy()):
                     sim.add_obstacle(vertices)
                 sim.process_obstacles()
