@@ -7,6 +7,7 @@ the ATOL of the agent-only tests.
 """
 
 import math
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -23,6 +24,7 @@ from marl_crowd.policies.robots.base import bind_worlds
 from marl_crowd.policies.robots.orca_robot import ORCARobot, saturate
 from marl_crowd.policies.robots.orca_robot import preferred_velocities as robot_preferred
 from marl_crowd.policies.segments import box, polygon
+from marl_crowd.scenes import STATIC_SCENARIOS
 
 ATOL = 1e-5  # m/s, as tests/test_orca.py
 needs_pyrvo = pytest.mark.skipif(orca_rvo2.pyrvo is None, reason=f"pyrvo not importable: {orca_rvo2.PYRVO_ERROR}")
@@ -314,8 +316,13 @@ def world_run(policy, scenario, steps=300, num_worlds=4):
     return torch.stack(history), arrivals
 
 
+OFFICE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "maps", "office.yaml")
+
+
 @needs_pyrvo
-@pytest.mark.parametrize("scenario", ["corridor", "doorway", "intersection", "parallel_traffic"])
+@pytest.mark.parametrize(
+    "scenario", [f"map[file={OFFICE}]" if name == "map" else name for name in sorted(STATIC_SCENARIOS)]
+)
 def test_scenario_worlds_run_like_rvo2(scenario):
     # As tests/test_orca.py's open-space worlds: equal to ATOL until two neighbours at exactly the same
     # float32 distance are ordered differently (~1e-9 m/s, in jams at contact distance), then within 1e-3.
