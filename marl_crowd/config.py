@@ -36,7 +36,7 @@ from marl_crowd.policies.pedestrians.sfm import SocialForceConfig
 from marl_crowd.policies.robot_models import ROBOT_MODELS, RobotLimits
 from marl_crowd.presets import preset_options
 from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
-from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig, build_scenario, scenario_name
+from marl_crowd.scenarios import PLACEMENT_GAP, SCENARIOS, ScenarioConfig, build_scenario, scenario_name, scenario_parts
 
 
 class FieldError(ValueError):
@@ -108,9 +108,10 @@ def option(
 
 
 def _scenario_known(spec: str) -> bool:
-    """Whether ``spec`` names a scenario of :data:`SCENARIOS` (its options are checked by building it)."""
+    """Whether ``spec`` names a scenario of :data:`SCENARIOS`, or a mix of them separated by commas
+    (their options are checked by building them)."""
     try:
-        return scenario_name(spec) in SCENARIOS
+        return all(scenario_name(part) in SCENARIOS for part in scenario_parts(spec))
     except ValueError:  # brackets that are no options
         return False
 
@@ -485,6 +486,12 @@ class ObservationConfig:
     other robots, the first K - K_r then holding the nearest pedestrians only, so that a policy and
     its safety layer know which obstacles are robots; with 0 the K slots hold the nearest agents of
     either kind (the paper's single-robot layout).
+
+    The static geometry (:mod:`marl_crowd.policies.observation.robot`): ``num_segment_points`` (K_s,
+    default 0) slots hold the K_s nearest points on the world's segments within ``sensing_radius``
+    (one per segment, nearest first, each with a mask), which the safety layers keep clear of; and
+    ``scan_beams`` (N_b, default 0) ranges of a 2-D scan to the segments, capped at
+    ``sensing_radius``. With both 0 the observation is the paper's.
     """
 
     num_obstacles: int = field(default=1, metadata=option(policy_world=True, layout="num_obstacles"))
@@ -492,6 +499,8 @@ class ObservationConfig:
     frame: str = field(default="world", metadata=option("observation_frame", policy_world=True, layout="frame"))
     pedestrian_neighbors: int = field(default=4, metadata=option())
     num_robot_obstacles: int = field(default=0, metadata=option(policy_world=True, layout="num_robot_obstacles"))
+    num_segment_points: int = field(default=0, metadata=option(policy_world=True, layout="num_segment_points"))
+    scan_beams: int = field(default=0, metadata=option(policy_world=True, layout="scan_beams"))
 
     def __post_init__(self) -> None:
         _require(
@@ -526,6 +535,9 @@ class ObservationConfig:
                 "num_obstacles kept for robots; at least one stays for pedestrians)",
                 self.num_robot_obstacles,
             )
+        for name in ("num_segment_points", "scan_beams"):
+            value = getattr(self, name)
+            _require(_integer(value) and value >= 0, f"observation.{name}", "an integer >= 0", value)
 
 
 #: How a world steps (``WorldConfig.step_path``): the fused kernels for small batches, or always / never.
@@ -590,7 +602,8 @@ class WorldConfig:
         _require(
             isinstance(self.scenario, str) and _scenario_known(self.scenario),
             "scenario",
-            f"one of {sorted(SCENARIOS)} (with its options in brackets, if any: 'circle_crossing[jitter=0.1]')",
+            f"one of {sorted(SCENARIOS)} (with its options in brackets, if any: 'circle_crossing[jitter=0.1]'), "
+            "or several separated by commas (a mix, for training: 'corridor,doorway')",
             self.scenario,
         )
         _require(
@@ -685,14 +698,17 @@ class WorldConfig:
     def _check_scenario(self) -> None:
         # the scenario's options, by building it (cheap: placement runs at reset), then the walls
         try:
-            scenario = build_scenario(self.scenario, self.scenario_config, torch.device("cpu"))
+            scenarios = [
+                build_scenario(part, self.scenario_config, torch.device("cpu"))
+                for part in scenario_parts(self.scenario)
+            ]
         except ValueError as error:
             reason = str(error)  # the name ``error`` is unbound when the except clause ends
             raise FieldError(("scenario",), lambda name: f"{name}: {reason}") from None
         wall = self.wall_half_extent
         if wall is None:
             return  # the scenario's own walls hold what it places
-        extent = scenario.placement_extent
+        extent = max(scenario.placement_extent for scenario in scenarios)
         if wall < extent - 1e-9:  # a wall at the extent itself clamps no start or goal
             raise FieldError(
                 ("wall_half_extent", "scenario", "arena_size"),

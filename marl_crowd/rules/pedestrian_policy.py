@@ -104,12 +104,25 @@ class PedestrianPolicy(Rule):
         else:
             inflated = orca_module.inflated_radii(radii, policy.config.safety_space)
             _, first, neighbor_dist, max_neighbors, horizon, share, dt = policy._arguments(world.crowd_state())
-            arguments = (R, first, F32(neighbor_dist), max_neighbors, F32(horizon), F32(share), F32(dt))
+            horizons = (F32(horizon), F32(policy.config.time_horizon_obst))
+            arguments = (R, first, F32(neighbor_dist), max_neighbors, *horizons, F32(share), F32(dt))
             parallel = False
             orca = orca_module.orca_kernel if B >= orca_module.PARALLEL_MIN_WORLDS else orca_module.orca_kernel_serial
 
             def kernel(state, goals, speeds, out):
-                orca(state.positions, state.velocities, inflated, state.present, goals, speeds, *arguments, out)
+                # the model's cache rebuilds only the worlds whose geometry changed since the last step
+                obstacles = policy.obstacles(state.static_segments, state.static_segment_mask)
+                orca(
+                    state.positions,
+                    state.velocities,
+                    inflated,
+                    state.present,
+                    goals,
+                    speeds,
+                    obstacles,
+                    *arguments,
+                    out,
+                )
 
         def run(world: CrowdWorld, step: Step) -> None:
             state = step.state

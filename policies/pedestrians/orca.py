@@ -3,8 +3,11 @@
 Each step a pedestrian builds one half-plane of permitted velocities per neighbour from the
 current positions and velocities, and takes the velocity closest to its preferred one (toward
 the goal at its preferred speed) inside all half-planes and the disc of its preferred speed;
-when the half-planes conflict it takes the velocity that violates them least. The semantics are
-RVO2's, checked against it through ``pyrvo`` (:mod:`marl_crowd.policies.pedestrians.orca_rvo2`).
+when the half-planes conflict it takes the velocity that violates them least. Static geometry
+(``CrowdState.segments``: closed counter-clockwise polygons and lone walls) adds RVO2's obstacle
+half-planes, built first over their own horizon ``time_horizon_obst`` and never violated. The
+semantics are RVO2's, obstacles included, checked against it through ``pyrvo``
+(:mod:`marl_crowd.policies.pedestrians.orca_rvo2`).
 
 Written by hand because no maintained library offers a batched ORCA: RVO2 and its bindings run one
 simulator at a time and hold the GIL. Two implementations of the one algorithm, equal to float32
@@ -12,9 +15,12 @@ rounding (the tests check them step for step): a compiled numba kernel parallel 
 (:mod:`marl_crowd.policies.pedestrians._orca_kernels`), the default on the CPU, where the sequential per-agent
 linear program is cheapest; and torch ops vectorised over worlds x pedestrians
 (:mod:`marl_crowd.policies.pedestrians._orca_torch`), the default for tensors on any other device, which stay
-there (no host copy, no host synchronisation). ``ORCAConfig.backend`` forces one.
+there (no host copy, no host synchronisation); it has no obstacles yet, so that "auto" runs the numba
+kernel on every device when there is geometry. ``ORCAConfig.backend`` forces one.
 
 ORCA is stateless: a step uses only the current snapshot, so :meth:`reset` has nothing to forget.
+(It keeps each world's obstacle structure, :class:`ObstacleCache`, a memo of the geometry that is
+rebuilt whenever the geometry differs.)
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from marl_crowd.policies.pedestrians._orca_kernels import orca_kernel, orca_kernel_serial
+from marl_crowd.policies.pedestrians._orca_kernels import orca_kernel, orca_kernel_serial, refresh_obstacles
 from marl_crowd.policies.pedestrians._orca_torch import orca_velocities
 from marl_crowd.policies.pedestrians.backends import BACKENDS, use_torch
 from marl_crowd.policies.pedestrians.base import CrowdState, PedestrianPolicy
@@ -44,6 +50,10 @@ class ORCAConfig:
         max_neighbors: how many of the nearest partners within ``neighbor_dist`` are avoided
             (None: all). An integral float (as the command line passes it) is accepted.
         time_horizon: seconds over which collisions with partners are avoided.
+        time_horizon_obst: seconds over which collisions with static geometry are avoided (RVO2's
+            ``timeHorizonObst``); a pedestrian considers the obstacle edges within
+            ``time_horizon_obst * preferred speed + radius``. 5 s, the agent horizon, as CrowdNav
+            sets both.
         safety_space: metres added to every agent's radius.
         robot_responsibility: a pedestrian's share of the avoidance of a robot when pedestrians
             react to robots. 0.5 is RVO2's reciprocal split (the robot is expected to avoid the
@@ -51,9 +61,9 @@ class ORCAConfig:
             CrowdNav compute when the robot is an agent of the simulation); 1.0 makes pedestrians
             avoid the robot alone. Between pedestrians the split is always 0.5.
         backend: which implementation runs (:data:`~marl_crowd.policies.pedestrians.backends.BACKENDS`):
-            ``"auto"`` (numba on the CPU, torch elsewhere), ``"numba"`` (tensors on another device
-            are copied to the CPU and back) or ``"torch"`` (any device, the CPU included). They
-            agree to float32 rounding.
+            ``"auto"`` (numba on the CPU, torch elsewhere; numba for static geometry everywhere),
+            ``"numba"`` (tensors on another device are copied to the CPU and back) or ``"torch"``
+            (any device, the CPU included; no static geometry yet). They agree to float32 rounding.
     """
 
     # "flat": a world option, named after the block's prefix (orca_time_horizon...; marl_crowd.config.world_options)
@@ -62,6 +72,7 @@ class ORCAConfig:
     time_horizon: float = field(default=5.0, metadata={"flat": True})
     safety_space: float = field(default=0.1, metadata={"flat": True})
     robot_responsibility: float = field(default=0.5, metadata={"flat": True})
+    time_horizon_obst: float = field(default=5.0, metadata={"flat": True})
     backend: str = "auto"
 
     def __post_init__(self) -> None:
@@ -79,6 +90,7 @@ class ORCAConfig:
                 "None (all) or an integer >= 1",
             ),
             "time_horizon": (self.time_horizon > 0, "> 0 seconds"),
+            "time_horizon_obst": (self.time_horizon_obst > 0, "> 0 seconds"),
             "safety_space": (self.safety_space >= 0, ">= 0 metres"),
             "robot_responsibility": (0 < self.robot_responsibility <= 1, "in (0, 1]"),
             "backend": (self.backend in BACKENDS, f"one of {BACKENDS}"),
@@ -97,10 +109,13 @@ class ORCA(PedestrianPolicy):
     def __init__(self, config: ORCAConfig | None = None, react_to_robots: bool = False) -> None:
         self.config = config or ORCAConfig()
         self.react_to_robots = react_to_robots
+        self.obstacles = ObstacleCache()
 
     def __call__(self, state: CrowdState) -> Tensor:
         """Nominal velocities (B, P, 2) m/s, on the device and in the dtype of ``state``."""
-        if use_torch(self.config.backend, state.positions.device):
+        geometry = state.segments is not None and state.segments.shape[1] > 0
+        # "auto" takes the numba kernel for geometry on any device: the torch backend has no obstacles
+        if use_torch(self.config.backend, state.positions.device) and not (geometry and self.config.backend == "auto"):
             return self._torch(state)
         return self._numba(state)
 
@@ -125,8 +140,14 @@ class ORCA(PedestrianPolicy):
         as_np = lambda t, dtype=torch.float32: np.ascontiguousarray(t.detach().to("cpu", dtype).numpy())  # noqa: E731
         radii = inflated_radii(as_np(state.radii), self.config.safety_space)
         num_robots, first, neighbor_dist, max_neighbors, time_horizon, robot_share, dt = self._arguments(state)
+        B = state.positions.shape[0]
+        if state.segments is None:
+            segments, mask = np.empty((B, 0, 2, 2), dtype=np.float32), np.empty((B, 0), dtype=np.bool_)
+        else:
+            segments, mask = as_np(state.segments), as_np(state.segment_mask, torch.bool)
+        obstacles = self.obstacles(segments, mask)
         out = np.empty(tuple(state.goals.shape), dtype=np.float32)
-        kernel = orca_kernel if state.positions.shape[0] >= PARALLEL_MIN_WORLDS else orca_kernel_serial
+        kernel = orca_kernel if B >= PARALLEL_MIN_WORLDS else orca_kernel_serial
         kernel(
             as_np(state.positions),
             as_np(state.velocities),
@@ -134,11 +155,13 @@ class ORCA(PedestrianPolicy):
             as_np(state.present, torch.bool),
             as_np(state.goals),
             as_np(state.preferred_speeds),
+            obstacles,
             num_robots,
             first,
             f32(neighbor_dist),
             max_neighbors,
             f32(time_horizon),
+            f32(self.config.time_horizon_obst),
             f32(robot_share),
             f32(dt),
             out,
@@ -146,6 +169,11 @@ class ORCA(PedestrianPolicy):
         return torch.from_numpy(out).to(device=state.positions.device, dtype=state.positions.dtype)
 
     def _torch(self, state: CrowdState) -> Tensor:
+        if state.segments is not None and state.segments.shape[1]:
+            raise ValueError(
+                "ORCA's torch backend has no static obstacles yet: with segments (walls, obstacles) use "
+                "ORCAConfig.backend='numba' (tensors on another device are copied to the CPU and back)"
+            )
         f32 = lambda t: t.detach().float()  # noqa: E731
         # rounded once from the float64 sum, as inflated_radii does
         radii = (state.radii.detach().double() + self.config.safety_space).float()
@@ -165,3 +193,42 @@ def inflated_radii(radii: np.ndarray, safety_space: float) -> np.ndarray:
     """(B, N) float32 metres: radius plus safety space, rounded once from the double sum as RVO2
     stores it."""
     return (radii.astype(np.float64) + safety_space).astype(np.float32)
+
+
+class ObstacleCache:
+    """RVO2's obstacle structure (vertices, links, convexity, k-d tree) of each world's segments, for the
+    numba kernel: built once per geometry, since building the tree costs as much as a step's lines.
+
+    A world is rebuilt when its segments or mask differ from those it was built from (the check is
+    exact), so a cache never returns a stale structure, whatever batch it is called with.
+    """
+
+    def __init__(self) -> None:
+        self._known: tuple | None = None
+        self._obstacles: tuple | None = None
+
+    def __call__(self, segments: np.ndarray, mask: np.ndarray) -> tuple:
+        """The kernel's ``obstacles`` for ``segments`` (B, S, 2, 2) float32 metres, ``mask`` (B, S) bool
+        (:func:`~marl_crowd.policies.pedestrians._orca_kernels.refresh_obstacles`)."""
+        B, S = mask.shape
+        if self._known is None or self._known[1].shape != (B, S):
+            self._known = (np.empty((B, S, 2, 2), np.float32), np.empty((B, S), np.bool_), np.zeros(B, np.bool_))
+            self._obstacles = self._allocate(B, 2 * S)
+        assert self._obstacles is not None
+        need = refresh_obstacles(segments, mask, self._known, self._obstacles)
+        if need:  # RVO2's tree cut edges: more vertices than two per segment
+            old = self._obstacles
+            self._obstacles = self._allocate(B, need)
+            for kept, grown in zip(old[1:], self._obstacles[1:], strict=True):
+                grown[:, : kept.shape[1]] = kept
+            self._obstacles[0][:] = old[0]
+            refresh_obstacles(segments, mask, self._known, self._obstacles)
+        return self._obstacles
+
+    @staticmethod
+    def _allocate(B: int, capacity: int) -> tuple:
+        capacity = max(capacity, 1)
+        ints = lambda: np.zeros((B, capacity), np.int64)  # noqa: E731
+        points, directions = np.zeros((B, capacity, 2), np.float32), np.zeros((B, capacity, 2), np.float32)
+        convex = np.zeros((B, capacity), np.bool_)
+        return (np.zeros(B, np.int64), points, directions, ints(), ints(), convex, ints(), ints(), ints())
