@@ -161,8 +161,8 @@ def walled_world(num_worlds: int, scenario: str = "doorway", steps: int = 20, **
 def test_the_fused_twin_gives_the_models_velocities_bit_for_bit_with_walls(scenario, num_worlds):
     world = walled_world(num_worlds, scenario)
     state = world.crowd_state()
-    near = nearest_segment_distance(state.pedestrian_positions, state.segments, state.segment_mask) < 1.0
-    assert int(near.sum()) > 0  # some pedestrians feel the walls
+    gaps = nearest_segment_distance(state.pedestrian_positions, state.segments, state.segment_mask)
+    assert int((gaps < SocialForceConfig().wall_range).sum()) > 0  # some pedestrians feel the walls
     batched = world.drivers[0].policy(state)
     # the rule's fused twin on the fused step's numpy views of the world's state
     step = SimpleNamespace(state=FusedStep(world).refresh())
