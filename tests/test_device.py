@@ -223,11 +223,14 @@ def test_cvar_bf_actor_with_the_torch_qp_waits_for_the_host_only_where_listed(de
     assert syncs.callers() <= ACTOR_SYNCS, sorted(syncs.events)
 
 
+OFFICE_MAP = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "maps", "office.yaml")
+
+
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_no_arrival_draws_no_random_numbers(name):
     # an accelerator's world samples goals for the arrivals without first asking whether there are
     # any: for no one, that must change nothing
-    world = marl_crowd.make_world(2, seed=0, scenario=name)
+    world = marl_crowd.make_world(2, seed=0, scenario=f"map[file={OFFICE_MAP}]" if name == "map" else name)
     R, generator = world.num_robots, world.generator
     none = torch.zeros(0, dtype=torch.long)
     arrivals = Arrivals(
@@ -241,6 +244,8 @@ def test_no_arrival_draws_no_random_numbers(name):
         world.goals[:, :R],
         world.radii[:, :R],
         world.present[:, :R],
+        world.static_segments,
+        world.static_segment_mask,
     )
     before = generator.get_state()
     assert world.scenario.arrival_goals(generator, arrivals).shape == (0, 2)

@@ -15,7 +15,6 @@ import math
 import numba
 import numpy as np
 import torch
-from scipy import ndimage
 from torch import Tensor
 
 from marl_crowd.policies.segments import nearest_on_segment
@@ -59,6 +58,10 @@ class FreeSpace:
         self.cells = int(math.ceil(2 * half / RESOLUTION))
         reach = radius + RESOLUTION / math.sqrt(2)
         free = free_cells(segments.detach().cpu().double().numpy(), mask.cpu().numpy(), float(half), reach, self.cells)
+        from scipy import (
+            ndimage,
+        )  # here, not at import: importing it starts a thread (marl_crowd's import has no side effects)
+
         structure = np.zeros((3, 3, 3), dtype=bool)
         structure[1] = ndimage.generate_binary_structure(2, 1)  # 4-neighbours within a world, none across worlds
         labels, _ = ndimage.label(free, structure=structure)

@@ -45,6 +45,8 @@ class ReachableScenario(StaticScenario):
         """(m, 2) goals for pedestrians at ``origins`` (m, 2) m of ``radii`` (m,) m in worlds of
         ``segments`` (m, S, 2, 2) m and ``mask`` (m, S)."""
         m = origins.shape[0]
+        if not m:  # an accelerator's world asks for no one's goals without a sync: draw nothing
+            return origins.clone()
         candidates = self.goal_candidates(gen, (m, GOAL_CANDIDATES))
         clear = (
             path_clearances(origins.unsqueeze(1).expand(m, GOAL_CANDIDATES, 2), candidates, segments, mask)
