@@ -12,6 +12,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import shutil
 import subprocess
 import time
@@ -487,3 +488,148 @@ def test_robot_slots_are_drawn_with_the_robots_gmm():
     # a recording made before robot slots were recorded: every slot a pedestrian's
     old = predicted_mode_velocities(velocity, slot, {"gmm": pedestrian})
     np.testing.assert_allclose(old[1], old[0])
+
+
+# ---------------------------------------------------------------------------------- static geometry
+
+
+def tampered(path: str, out: str, change) -> str:
+    """A copy of the recording at ``path`` with its meta changed by ``change(meta)``, written to ``out``."""
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {name: data[name] for name in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    change(meta)
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez_compressed(out, **arrays)
+    return out
+
+
+@pytest.mark.parametrize(("scenario", "count"), [("corridor", 2), ("doorway", 6)])
+def test_a_recording_carries_its_worlds_segments(tmp_path, scenario, count):
+    session = Session("goal_seeking", seed=1, scenario=scenario, max_steps=5)
+    world = session.world
+    assert world.num_segments == count and bool(world.static_segment_mask.all())
+    recorded = session.run_episode()
+    assert len(recorded.meta["segments"]) == count
+    np.testing.assert_array_equal(recorded.segments, world.static_segments[0].numpy())
+    loaded = load_recording(save_recording(recorded, str(tmp_path / "e.npz")))
+    assert loaded.meta == recorded.meta and loaded.segments.dtype == np.float32
+    np.testing.assert_array_equal(loaded.segments, world.static_segments[0].numpy())
+    half = world.config.arena_size / 2
+    if scenario == "corridor":  # two walls along x at y = +-width / 2 (3 m), the corridor's length
+        np.testing.assert_array_equal(np.sort(loaded.segments[:, :, 1], axis=0), [[-1.5, -1.5], [1.5, 1.5]])
+        assert np.abs(loaded.segments[:, :, 0]).max() == half
+    else:  # the boundary square and the two posts of the door (1.2 m) on x = 0
+        posts = loaded.segments[np.all(loaded.segments[:, :, 0] == 0, axis=1)]
+        ends = sorted(sorted(post[:, 1].tolist()) for post in posts)
+        np.testing.assert_array_equal(ends, np.array([[-half, -0.6], [0.6, half]], np.float32))
+
+
+def test_open_space_records_no_segments(tmp_path):
+    recording = Session("goal_seeking", seed=0, max_steps=3).recording()
+    assert recording.meta["segments"] == [] and recording.segments.shape == (0, 2, 2)
+
+
+def test_a_recording_without_segments_loads_as_open_space(server, tmp_path):
+    """Recordings made before segments were recorded have none: they load, and show no walls."""
+    path = save_recording(
+        Session("goal_seeking", seed=0, scenario="corridor", max_steps=3).recording(), str(tmp_path / "e.npz")
+    )
+    old = tampered(path, str(tmp_path / "old.npz"), lambda meta: meta.pop("segments"))
+    recording = load_recording(old)
+    assert "segments" not in recording.meta and recording.segments.shape == (0, 2, 2)
+    app = ViewerApp(server, Session("goal_seeking", seed=0, max_steps=3))
+    app.show_recordings([recording])
+    assert "walls" not in app.views[0]._nodes
+
+
+@pytest.mark.parametrize(
+    ("segments", "says"),
+    [
+        ("walls", " must be a list of segments"),
+        ([[[0.0, 0.0], [1.0]]], r"\[0\] must be \[\[x0, y0\], \[x1, y1\]\]"),
+        ([[[0.0, 0.0], [1.0, 1.0]], [[0.0, 0.0, 0.0], [1.0, 1.0]]], r"\[1\] must be"),
+        ([[0.0, 0.0], [1.0, 1.0]], r"\[0\] must be"),  # one segment without its list
+        ([[[0.0, float("nan")], [1.0, 1.0]]], r"\[0\] must be .*finite"),
+        ([[[0.0, 0.0], [float("inf"), 1.0]]], r"\[0\] must be .*finite"),
+        ([[[0.0, 0.0], [10**400, 1.0]]], r"\[0\] must be"),  # too large for a float
+        ([[[0.0, 0.0], [2e4, 1.0]]], r"\[0\] must be .*within \+/-10000 m"),
+        ([[[0.0, 0.0], ["1", 1.0]]], r"\[0\] must be"),
+        ([[[0.0, 0.0], [True, 1.0]]], r"\[0\] must be"),
+        ([[[0.0, 0.0], [1.0, 1.0]]] * 4097, " holds 4097 segments, at most 4096"),
+    ],
+)
+def test_bad_segments_in_a_recording_are_named(tmp_path, segments, says):
+    path = save_recording(Session("goal_seeking", seed=0, max_steps=3).recording(), str(tmp_path / "e.npz"))
+    bad = tampered(path, str(tmp_path / "bad.npz"), lambda meta: meta.update(segments=segments))
+    with pytest.raises(ValueError, match=re.escape(f"{bad}'s meta['segments']") + says):
+        load_recording(bad)
+
+
+def test_wall_boxes_cover_their_segments():
+    """Each box, placed by its instance's position, rotation and scale, runs along its segment,
+    WALL_THICKNESS / 2 past both ends and to either side, from the floor to WALL_HEIGHT."""
+    from marl_crowd.viewer.scene import WALL_HEIGHT, WALL_THICKNESS, box_mesh, wall_boxes
+
+    segments = np.array([[[0.0, 0.0], [2.0, 0.0]], [[1.0, 1.0], [1.0, -2.0]], [[-1.0, -1.0], [2.0, 3.0]]], np.float32)
+    positions, wxyzs, scales = wall_boxes(segments)
+    vertices, faces = box_mesh()
+    assert faces.shape == (12, 3) and set(faces.ravel()) == set(range(8))
+    for face in faces:  # outward normals (three.js draws front faces only)
+        a, b, c = vertices[face]
+        assert np.dot(np.cross(b - a, c - a), (a + b + c) / 3 - [0.0, 0.0, 0.5]) > 0
+    t = WALL_THICKNESS / 2
+    for (a, b), p, q, s in zip(segments, positions, wxyzs, scales, strict=True):
+        w, _, _, z = q
+        angle = 2 * math.atan2(z, w)  # a rotation about +z
+        rotation = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+        corners = (vertices[:, :2] * s[:2]) @ rotation.T + p[:2]
+        along = (b - a) / np.linalg.norm(b - a)
+        normal = np.array([-along[1], along[0]])
+        expected = [end + sign * t * along + side * t * normal for end, sign in ((a, -1), (b, 1)) for side in (-1, 1)]
+        np.testing.assert_allclose(
+            sorted(map(tuple, corners.round(5))), sorted(map(tuple, np.array(expected * 2).round(5))), atol=1e-5
+        )
+        np.testing.assert_allclose(np.unique(vertices[:, 2] * s[2] + p[2]), [0.0, WALL_HEIGHT], atol=1e-6)
+
+
+def test_the_scene_draws_the_walls_once_per_world(server):
+    from marl_crowd.viewer.scene import COLOURS
+
+    app = ViewerApp(server, Session("goal_seeking", seed=0, scenario="doorway", max_steps=10))
+    world = app.session.world
+    walls = app.views[0]._nodes["walls"]
+    assert walls.name == "/world_0/walls"  # under the world's node, shifted with it
+    segments = world.static_segments[0].numpy()
+    np.testing.assert_allclose(walls.batched_positions[:, :2], segments.mean(axis=1), atol=1e-6)
+    assert (walls.batched_colors == COLOURS["wall"]).all()
+    for _ in range(3):
+        app.step()
+    app.reset(seed=3)  # the doorway's walls are the same in every episode: the node stays
+    assert app.views[0]._nodes["walls"] is walls and not walls._impl.removed
+    recording = app.session.run_episode()
+    app.show_recordings([recording, recording])  # replay: new views, each with its walls
+    assert walls._impl.removed
+    for view in app.views:
+        np.testing.assert_array_equal(view._nodes["walls"].batched_positions, walls.batched_positions)
+    first = app.views[0]._nodes["walls"]
+    app.seek(5)
+    assert app.views[0]._nodes["walls"] is first
+    app.go_live()  # a live world whose geometry changes (as a scenario drawing it per episode would)
+    live = app.views[0]._nodes["walls"]
+    app.session.world.static_segments[0, 4] = torch.tensor([[1.0, -6.0], [1.0, -0.6]])
+    app.redraw()
+    moved = app.views[0]._nodes["walls"]
+    assert live._impl.removed and moved.batched_positions[4, 0] == 1.0
+    app.session.world.static_segment_mask[0] = False
+    app.redraw()
+    assert "walls" not in app.views[0]._nodes and moved._impl.removed
+
+
+def test_the_view_holds_the_geometry():
+    session = Session("goal_seeking", seed=0, scenario="corridor", max_steps=3)
+    assert session.view_size == session.world.config.arena_size  # the corridor runs the arena's length
+    session.world.static_segments[0, 1] = torch.tensor([[-20.0, 1.0], [0.0, 1.0]])  # a wall beyond the arena
+    assert session.view_size == 40.0
+    session.world.static_segment_mask[0, 1] = False  # a masked segment is no wall
+    assert session.view_size == session.world.config.arena_size

@@ -6,8 +6,11 @@ drawn safety radius and GMM predictions belong to the drawn positions.
 
 File format: a ``.npz`` (``numpy.savez_compressed``, no pickles) with ``format`` =
 ``"marl_crowd.episode"``, ``version`` = 1, ``meta`` (a JSON string: seed, controller, flat world
-options, dt, arena size, robots, GMM) and one array per :data:`FRAME_FIELDS` entry, stacked over
-the T frames.
+options, dt, arena size, robots, GMM, static segments) and one array per :data:`FRAME_FIELDS`
+entry, stacked over the T frames.
+
+A recording is untrusted input: the loader reads no pickle, and checks what the viewer draws from
+the meta beyond the frames (the segments: :func:`recorded_segments`).
 """
 
 from __future__ import annotations
@@ -27,6 +30,11 @@ FORMAT_VERSION = 1
 
 #: Robot episode status per frame (``Frame.status``).
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
+#: Most static segments a recording may hold (a scenario has tens; the bound keeps a crafted file's
+#: walls cheap to draw).
+MAX_SEGMENTS = 4096
+#: Largest |coordinate| m of a recorded segment (a world is tens of metres across).
+MAX_COORDINATE = 1e4
 
 
 @dataclass
@@ -68,7 +76,9 @@ class Recording:
     ``arena_size``, ``view_size`` (the drawn square, m), ``num_robots``, ``gmm`` = weights/stds/
     lateral_ratio of the pedestrians' motion noise, ``robot_gmm`` the same of the model the safety
     layers give other robots and ``robot_slots`` = [start, stop) of the observation slots that hold
-    them; recordings made before the last two have no robot slots)."""
+    them; recordings made before the last two have no robot slots), ``segments`` = the world's
+    static segments, fixed for the episode, as S lists ``[[x0, y0], [x1, y1]]`` m (recordings made
+    before it have none: open space)."""
 
     arrays: dict[str, np.ndarray]
     meta: dict[str, Any]
@@ -91,6 +101,45 @@ class Recording:
     def trail(self, t: int) -> np.ndarray:
         """(t + 1, N, 2) positions m of frames 0..t (the trajectories drawn up to ``t``)."""
         return self.arrays["positions"][: t + 1]
+
+    @property
+    def segments(self) -> np.ndarray:
+        """(S, 2, 2) float32 m: the world's static segments (S = 0 in open space)."""
+        return recorded_segments(self.meta)
+
+
+def recorded_segments(meta: dict[str, Any], source: str = "the recording") -> np.ndarray:
+    """(S, 2, 2) float32 m from ``meta["segments"]`` (absent: S = 0); ``source`` names the
+    recording in the error (ValueError) a malformed entry raises: not a list of at most
+    :data:`MAX_SEGMENTS` ``[[x0, y0], [x1, y1]]`` of numbers, finite and within
+    +/- :data:`MAX_COORDINATE` m."""
+    value = meta.get("segments", [])
+    field = f"{source}'s meta['segments']"
+    if not isinstance(value, list):
+        raise ValueError(f"{field} must be a list of segments [[x0, y0], [x1, y1]] m, got {type(value).__name__}")
+    if len(value) > MAX_SEGMENTS:
+        raise ValueError(f"{field} holds {len(value)} segments, at most {MAX_SEGMENTS} are allowed")
+    for s, segment in enumerate(value):
+        if not _is_segment(segment):
+            raise ValueError(
+                f"{field}[{s}] must be [[x0, y0], [x1, y1]]: numbers, finite and within +/-{MAX_COORDINATE:g} m; "
+                f"got {str(segment)[:80]}"
+            )
+    return np.array(value, dtype=np.float32).reshape(-1, 2, 2)
+
+
+def _is_segment(segment: Any) -> bool:
+    """Whether ``segment`` is ``[[x0, y0], [x1, y1]]`` of finite numbers within +/- MAX_COORDINATE."""
+
+    def coordinate(x: Any) -> bool:
+        # a bool is an int to Python, not a coordinate; NaN and infinities fail the comparison
+        return type(x) in (int, float) and abs(x) <= MAX_COORDINATE
+
+    return (
+        isinstance(segment, list)
+        and len(segment) == 2
+        and all(isinstance(p, list) and len(p) == 2 and all(map(coordinate, p)) for p in segment)
+    )
 
 
 def check_destination(path: str, overwrite: bool = False) -> None:
@@ -173,4 +222,5 @@ def load_recording(path: str) -> Recording:
         raise ValueError(f"{path} lacks the recorded field(s) {missing}")
     if not isinstance(meta, dict):
         raise ValueError(f"{path} is a damaged recording (its meta is not a JSON object)")
+    recorded_segments(meta, path)
     return Recording({name: stored[name] for name in FRAME_FIELDS}, meta)

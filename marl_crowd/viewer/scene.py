@@ -1,10 +1,11 @@
 """Drawing one world's :class:`~marl_crowd.viewer.recording.Frame` into a viser scene.
 
-The scene is seen from above (+z up, metres): the arena floor, agents as instanced cylinders (one
-batched mesh), robot goals, trajectories, every running robot's safety radius R_r + R_o + ΔR
-around it for each of its observed obstacle slots and its risk level Σβ as a label above it, and
-the GMM's predicted mode velocities of the observed obstacles as arrows (where each mode would
-carry the obstacle in :data:`PREDICTION_HORIZON` seconds).
+The scene is seen from above (+z up, metres): the arena floor, the world's static segments as walls
+(thin boxes, one batched mesh), agents as instanced cylinders (one batched mesh), robot goals,
+trajectories, every running robot's safety radius R_r + R_o + ΔR around it for each of its
+observed obstacle slots and its risk level Σβ as a label above it, and the GMM's predicted mode
+velocities of the observed obstacles as arrows (where each mode would carry the obstacle in
+:data:`PREDICTION_HORIZON` seconds).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch
 import viser
 
 from marl_crowd.safety.gmm import constant_velocity_gmm
-from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame
+from marl_crowd.viewer.recording import COLLISION, RUNNING, SUCCESS, TIMEOUT, Frame, recorded_segments
 
 RGB = tuple[int, int, int]
 #: RGB colours, chosen far apart in hue so a screenshot can be checked pixel by pixel.
@@ -33,12 +34,15 @@ COLOURS: dict[str, RGB] = {
     "pedestrian_trail": (255, 190, 120),
     "safety": (0, 170, 170),
     "safety_infeasible": (230, 20, 20),
+    "wall": (110, 100, 20),
 }
 #: Colours of the predicted GMM modes: forward, left, right.
 MODE_COLOURS: tuple[RGB, RGB, RGB] = ((40, 40, 40), (200, 0, 140), (0, 140, 200))
 OVERLAYS = ("trajectories", "goals", "safety_radius", "predictions")
 STATUS_COLOURS = {SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
 AGENT_HEIGHT = 0.3  # m, cylinder height
+WALL_HEIGHT = 0.4  # m: above the agents, so a disc pressed on a wall is seen against it
+WALL_THICKNESS = 0.1  # m, drawn centred on the segment
 PREDICTION_HORIZON = 1.0  # s
 PEDESTRIAN_TRAIL = 30  # frames of pedestrian trajectory drawn
 RING_SEGMENTS = 48
@@ -63,6 +67,32 @@ def cylinder_mesh(segments: int = 32) -> tuple[np.ndarray, np.ndarray]:
         ]
     )
     return vertices, faces.astype(np.uint32)
+
+
+def box_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """A closed unit box (x, y in [-1/2, 1/2], z in [0, 1]): vertices (8, 3), faces (12, 3) facing out."""
+    vertices = np.array(
+        [[x, y, z] for z in (0.0, 1.0) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], dtype=np.float32
+    )  # vertex index = x + 2 y + 4 z (each 0 or 1)
+    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
+    faces = [tri for a, b, c, d in quads for tri in ((a, b, c), (a, c, d))]
+    return vertices, np.array(faces, dtype=np.uint32)
+
+
+def wall_boxes(segments: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Instances of :func:`box_mesh` drawing ``segments`` (S, 2, 2) m as walls: positions (S, 3) m,
+    rotations about z as wxyz quaternions (S, 4) and scales (S, 3). Each box runs
+    ``WALL_THICKNESS / 2`` past both ends of its segment, so the walls of a polygon close its corners
+    (and a zero-length segment is a post)."""
+    a, b = segments[:, 0].astype(np.float64), segments[:, 1].astype(np.float64)
+    d = b - a
+    half_angle = np.arctan2(d[:, 1], d[:, 0]) / 2
+    zeros = np.zeros(len(segments))
+    wxyzs = np.stack([np.cos(half_angle), zeros, zeros, np.sin(half_angle)], axis=1)
+    length = np.hypot(d[:, 0], d[:, 1]) + WALL_THICKNESS
+    scales = np.stack([length, np.full(len(segments), WALL_THICKNESS), np.full(len(segments), WALL_HEIGHT)], axis=1)
+    positions = np.concatenate([(a + b) / 2, zeros[:, None]], axis=1)
+    return positions.astype(np.float32), wxyzs.astype(np.float32), scales.astype(np.float32)
 
 
 def ring_segments(centres: np.ndarray, radii: np.ndarray, z: float) -> np.ndarray:
@@ -145,6 +175,7 @@ class SceneView:
         self.scene, self.root = scene, f"/{name}"
         self.arena_size = arena_size
         self._nodes: dict[str, Any] = {}
+        self._walls: list[Any] | None = None  # the meta's segments the walls node draws
         root = scene.add_frame(self.root, show_axes=False, position=(offset[0], offset[1], 0.0))
         half = arena_size / 2
         floor = scene.add_box(
@@ -184,8 +215,9 @@ class SceneView:
         self, frame: Frame, trail: np.ndarray, meta: dict[str, Any], overlays: dict[str, bool], goal_radius: float = 0.3
     ) -> None:
         """Show ``frame``; ``trail`` (T, N, 2) m are the positions up to it; ``meta`` the recording's
-        (its motion models: ``gmm``, ``robot_gmm``, ``robot_slots``); ``overlays`` which of
-        :data:`OVERLAYS` to show."""
+        (its motion models: ``gmm``, ``robot_gmm``, ``robot_slots``; its static ``segments``);
+        ``overlays`` which of :data:`OVERLAYS` to show."""
+        self._draw_walls(meta.get("segments", []))
         R = len(frame.status)
         n = len(frame.radii)
         scales = np.stack([frame.radii, frame.radii, np.full(n, AGENT_HEIGHT)], axis=1)
@@ -205,6 +237,33 @@ class SceneView:
             "pedestrian_trail", _lift(ped_steps, 0.005), COLOURS["pedestrian_trail"], overlays["trajectories"], 0.03
         )
         self._draw_safety(frame, meta, overlays)
+
+    def _draw_walls(self, segments: list[Any]) -> None:
+        """The walls of ``segments`` (a meta's list), built when they differ from those drawn: once
+        per recording, and again in a live world only when a reset or swap changed its geometry."""
+        if segments == self._walls:
+            return
+        self._walls = segments
+        node = self._nodes.pop("walls", None)
+        if node is not None:
+            node.remove()
+        boxes = recorded_segments({"segments": segments})
+        if len(boxes) == 0:
+            return  # open space (and viser's batched meshes need an instance)
+        positions, wxyzs, scales = wall_boxes(boxes)
+        vertices, faces = box_mesh()
+        self._nodes["walls"] = self.scene.add_batched_meshes_simple(
+            f"{self.root}/walls",
+            vertices,
+            faces,
+            batched_wxyzs=wxyzs,
+            batched_positions=positions,
+            batched_scales=scales,
+            batched_colors=np.tile(np.array(COLOURS["wall"], np.uint8), (len(boxes), 1)),
+            lod="off",
+            cast_shadow=False,
+            receive_shadow=False,
+        )
 
     def _draw_safety(self, frame: Frame, meta: dict[str, Any], overlays: dict[str, bool]) -> None:
         """Safety rings and predicted mode velocities of the running robots' observed obstacles."""

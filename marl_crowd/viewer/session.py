@@ -114,11 +114,20 @@ class Session:
         self.reset()
 
     @property
+    def segments(self) -> np.ndarray:
+        """(S, 2, 2) float32 m: the world's static segments (those its mask keeps; S = 0 in open space)."""
+        w = self.world
+        return numpy(w.static_segments[0][w.static_segment_mask[0]]).reshape(-1, 2, 2)
+
+    @property
     def view_size(self) -> float:
-        """Metres of the square the viewer draws: the walls' box when the world has walls (the
-        paper's pedestrians start and walk outside the robots' arena), else the arena."""
+        """Metres of the square (centred on the origin) the viewer draws: the walls' box when the
+        world has box walls (the paper's pedestrians start and walk outside the robots' arena),
+        else the arena; grown to hold every static segment."""
         wall = self.world.wall_half_extent
-        return 2.0 * wall if wall is not None and math.isfinite(wall) else self.world.config.arena_size
+        size = 2.0 * wall if wall is not None and math.isfinite(wall) else self.world.config.arena_size
+        segments = self.segments
+        return max(size, 2.0 * float(np.abs(segments).max())) if len(segments) else size
 
     def recording(self) -> Recording:
         """The current episode so far."""
@@ -140,6 +149,7 @@ class Session:
                 "lateral_ratio": robot_gmm.lateral_ratio,
             },
             "robot_slots": [slots.start, slots.stop],
+            "segments": self.segments.tolist(),
         }
         return Recording.from_frames(self.frames, meta)
 
