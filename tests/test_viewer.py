@@ -423,6 +423,7 @@ def looks(colour: np.ndarray, kind: str) -> bool:
         "pedestrian": r > b + 80 and g > b + 30 and r >= g,
         "success": g > r + 60 and g > b + 30,
         "floor": max(r, g, b) - min(r, g, b) < 12 and r > 150,
+        "wall": max(r, g, b) - min(r, g, b) < 15 and r < 110,
     }[kind]
 
 
@@ -466,6 +467,35 @@ def test_browser_draws_the_scene(server, tmp_path):
         assert app.session.frames[-1].status[0] == SUCCESS
         goal = to_pixel(app.session.frames[-1].positions[:1], server.initial_camera.position[2], size)[0]
         chromium.wait_for(lambda image: looks(patch(image, goal), "success"), str(tmp_path / "done.png"))
+    finally:
+        chromium.close()
+
+
+def test_browser_draws_the_walls(server, tmp_path):
+    """The doorway's wall between the rooms is drawn dark and thin: wall on its line x = 0, floor
+    0.5 m to either side."""
+    browser = find_browser()
+    if browser is None:
+        pytest.skip(f"no headless browser found (tried {BROWSERS}); install Debian's chromium to run it")
+    app = ViewerApp(server, Session("goal_seeking", seed=1, scenario="doorway", num_pedestrians=0))
+    probes = np.array([[0.0, -3.0], [0.0, 3.0], [-0.5, -3.0], [0.5, -3.0], [-0.5, 3.0], [0.5, 3.0]])
+    frame = app.session.frames[0]
+    for point in (frame.positions[0], frame.goals[0]):
+        assert np.linalg.norm(probes - point, axis=1).min() > 1.5, "seed 1 should keep the robot and its goal clear"
+    size = (1800, 900)
+    pixels = to_pixel(probes, server.initial_camera.position[2], size)
+    wall, floor = pixels[:2], pixels[2:]
+
+    def drawn(image: np.ndarray) -> bool:
+        def centre(at: np.ndarray) -> np.ndarray:  # the wall is a few pixels wide
+            return np.median(image[at[1] - 1 : at[1] + 2, at[0] - 1 : at[0] + 2].reshape(-1, 3), axis=0)
+
+        return all(looks(centre(p), "wall") for p in wall) and all(looks(centre(p), "floor") for p in floor)
+
+    chromium = HeadlessBrowser(browser, str(tmp_path / "profile"), size)
+    try:
+        chromium.call("Page.navigate", url=f"http://127.0.0.1:{server.get_port()}")
+        chromium.wait_for(drawn, str(tmp_path / "walls.png"))
     finally:
         chromium.close()
 

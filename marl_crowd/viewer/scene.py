@@ -34,7 +34,7 @@ COLOURS: dict[str, RGB] = {
     "pedestrian_trail": (255, 190, 120),
     "safety": (0, 170, 170),
     "safety_infeasible": (230, 20, 20),
-    "wall": (110, 100, 20),
+    "wall": (50, 50, 50),
 }
 #: Colours of the predicted GMM modes: forward, left, right.
 MODE_COLOURS: tuple[RGB, RGB, RGB] = ((40, 40, 40), (200, 0, 140), (0, 140, 200))
