@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import inspect
 import json
 import math
 import os
@@ -654,6 +655,24 @@ def test_the_scene_draws_the_walls_once_per_world(server):
     app.session.world.static_segment_mask[0] = False
     app.redraw()
     assert "walls" not in app.views[0]._nodes and moved._impl.removed
+
+
+def test_the_scenarios_page_shows_every_scenario_with_geometry():
+    """docs/scenarios.md has a section per static scenario: its docstring, its options with their
+    defaults, its viewer picture (small) and the command that shows it."""
+    from marl_crowd.scenes import STATIC_SCENARIOS
+
+    docs = pathlib.Path(__file__).resolve().parent.parent / "docs"
+    page = (docs / "scenarios.md").read_text(encoding="utf-8")
+    for name, scenario in STATIC_SCENARIOS.items():
+        assert f"## `{name}`\n" in page, f"docs/scenarios.md has no section for {name}"
+        section = page.split(f"## `{name}`\n")[1].split("\n## ")[0]
+        docstring = " ".join(inspect.getdoc(scenario).replace("``", "`").split())
+        assert docstring in " ".join(section.split()), f"{name}'s section does not give its class docstring"
+        for option in dataclasses.fields(scenario.Options):
+            assert f"| `{option.name}` | {option.default} |" in section
+        assert f"![{name}](scenarios/{name}.png)" in section and f"python scripts/view.py --scenario {name}" in section
+        assert (docs / "scenarios" / f"{name}.png").stat().st_size < 100_000
 
 
 def test_the_view_holds_the_geometry():
