@@ -657,6 +657,18 @@ def test_the_scene_draws_the_walls_once_per_world(server):
     assert "walls" not in app.views[0]._nodes and moved._impl.removed
 
 
+def test_a_live_room_redraws_its_walls_at_reset(server):
+    """The room scenario draws new furniture at every reset: the live view follows it."""
+    app = ViewerApp(server, Session("goal_seeking", seed=0, scenario="room", max_steps=5))
+    first = app.views[0]._nodes["walls"]
+    before = app.session.segments
+    app.reset(seed=1)
+    walls, segments = app.views[0]._nodes["walls"], app.session.segments
+    assert first._impl.removed and not np.array_equal(segments, before)
+    assert len(segments) == int(app.session.world.static_segment_mask[0].sum())
+    np.testing.assert_allclose(walls.batched_positions[:, :2], segments.mean(axis=1), atol=1e-5)
+
+
 def test_the_scenarios_page_shows_every_scenario_with_geometry():
     """docs/scenarios.md has a section per static scenario: its docstring, its options with their
     defaults, its viewer picture (small) and the command that shows it."""
@@ -670,8 +682,10 @@ def test_the_scenarios_page_shows_every_scenario_with_geometry():
         docstring = " ".join(inspect.getdoc(scenario).replace("``", "`").split())
         assert docstring in " ".join(section.split()), f"{name}'s section does not give its class docstring"
         for option in dataclasses.fields(scenario.Options):
-            assert f"| `{option.name}` | {option.default} |" in section
-        assert f"![{name}](scenarios/{name}.png)" in section and f"python scripts/view.py --scenario {name}" in section
+            default = option.default if option.default != "" else "(none: required)"
+            assert f"| `{option.name}` | {default} |" in section, f"{name}'s section lacks its option {option.name}"
+        assert f"![{name}](scenarios/{name}.png)" in section
+        assert re.search(rf"python scripts/view.py --scenario \"?{name}\b", section)
         assert (docs / "scenarios" / f"{name}.png").stat().st_size < 100_000
 
 

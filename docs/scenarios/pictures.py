@@ -2,7 +2,7 @@
 driven by cvar_bf_qp for 25 steps, drawn by the web viewer in a headless Chromium and cropped to
 the world.
 
-    python docs/scenarios/pictures.py            # from the checkout's root; needs Debian's chromium
+    python docs/scenarios/pictures.py            # needs a headless Chromium (Debian's chromium)
 
 The browser driver is the viewer test's (tests/test_viewer.py).
 """
@@ -25,20 +25,28 @@ from test_viewer import HeadlessBrowser, find_browser, to_pixel  # noqa: E402
 
 from marl_crowd.viewer import Session, ViewerApp  # noqa: E402
 
-#: The seed of each picture: one whose robot is still on its way after STEPS steps.
-SEEDS = {"corridor": 0, "doorway": 2, "intersection": 0, "parallel_traffic": 0}
+#: The scenario (with its options) and seed of each picture: a seed whose robot is still on its way
+#: after STEPS steps.
+PICTURES = {
+    "corridor": ("corridor", 0),
+    "doorway": ("doorway", 2),
+    "intersection": ("intersection", 0),
+    "parallel_traffic": ("parallel_traffic", 0),
+    "room": ("room", 2),
+    "map": ("map[file=docs/maps/office.yaml]", 0),
+}
 STEPS = 25
 WINDOW = (1800, 900)  # wide: the world sits clear of the panel (right) and the notices (top left)
 SIDE = 480  # pixels of the saved square
 MARGIN = 0.4  # m of page kept around the drawn square
 
 
-def picture(name: str, seed: int, browser: str, profile: str) -> Image.Image:
-    """The viewer's picture of scenario ``name`` after STEPS steps from ``seed`` (``profile``: an
-    empty folder for the browser)."""
+def picture(scenario: str, seed: int, browser: str, profile: str) -> Image.Image:
+    """The viewer's picture of ``scenario`` after STEPS steps from ``seed`` (``profile``: an empty
+    folder for the browser)."""
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        app = ViewerApp(server, Session("cvar_bf_qp", seed=seed, scenario=name))
+        app = ViewerApp(server, Session("cvar_bf_qp", seed=seed, scenario=scenario))
         for _ in range(STEPS):
             app.step()
         height = server.initial_camera.position[2]
@@ -61,15 +69,16 @@ def picture(name: str, seed: int, browser: str, profile: str) -> Image.Image:
 
 
 def main() -> None:
-    """Write docs/scenarios/<name>.png for each scenario of SEEDS."""
+    """Write docs/scenarios/<name>.png for each picture of PICTURES."""
     browser = find_browser()
     if browser is None:
         sys.exit("no headless Chromium found (tests/test_viewer.py's BROWSERS)")
+    os.chdir(ROOT)  # the map's file name is relative to the checkout
     out = os.path.join(ROOT, "docs", "scenarios")
-    for name, seed in SEEDS.items():
+    for name, (scenario, seed) in PICTURES.items():
         path = os.path.join(out, f"{name}.png")
         with tempfile.TemporaryDirectory() as profile:
-            image = picture(name, seed, browser, profile)
+            image = picture(scenario, seed, browser, profile)
         image.quantize(colors=128).save(path, optimize=True)
         print(f"wrote {path}")
 

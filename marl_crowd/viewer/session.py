@@ -117,7 +117,7 @@ class Session:
     def segments(self) -> np.ndarray:
         """(S, 2, 2) float32 m: the world's static segments (those its mask keeps; S = 0 in open space)."""
         w = self.world
-        return numpy(w.static_segments[0][w.static_segment_mask[0]]).reshape(-1, 2, 2)
+        return numpy(w.static_segments[0][w.static_segment_mask[0]])
 
     @property
     def view_size(self) -> float:
