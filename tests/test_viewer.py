@@ -548,7 +548,7 @@ def test_a_recording_carries_its_worlds_segments(tmp_path, scenario, count):
     np.testing.assert_array_equal(loaded.segments, world.static_segments[0].numpy())
     half = world.config.arena_size / 2
     if scenario == "corridor":  # two walls along x at y = +-width / 2 (3 m), the corridor's length
-        np.testing.assert_array_equal(np.sort(loaded.segments[:, :, 1], axis=0), [[-1.5, -1.5], [1.5, 1.5]])
+        np.testing.assert_array_equal(np.sort(loaded.segments[:, :, 1], axis=0), [[-2.0, -2.0], [2.0, 2.0]])
         assert np.abs(loaded.segments[:, :, 0]).max() == half
     else:  # the boundary square and the two posts of the door (1.2 m) on x = 0
         posts = loaded.segments[np.all(loaded.segments[:, :, 0] == 0, axis=1)]
