@@ -30,6 +30,7 @@ import torch
 from marl_crowd.pedestrian_env import PedestrianVecEnv
 from marl_crowd.pedestrian_training import PedestrianTrainConfig, make_pedestrian_runner, save_pedestrian_policy
 from marl_crowd.training import TrainConfig, export_run_policy, make_runner
+from marl_crowd.world import CrowdWorld
 
 SCHEDULES = ("simultaneous", "alternate")
 
@@ -58,7 +59,10 @@ class JointTrainer:
         self.pedestrian_config = pedestrians
         self.schedule = schedule
         self.robots, self.robot_env = make_runner(self.robot_config, _subdir(log_dir, "robots"))
-        self.pedestrian_env = PedestrianVecEnv(self.robot_env.world)
+        world = self.robot_env.world
+        if not isinstance(world, CrowdWorld):
+            raise ValueError("joint training drives the pedestrians of one scenario, not a mix of scenarios")
+        self.pedestrian_env = PedestrianVecEnv(world)
         self.pedestrians, _ = make_pedestrian_runner(
             pedestrians, _subdir(log_dir, "pedestrians"), env=self.pedestrian_env
         )

@@ -36,7 +36,7 @@ def nearest_segment_points(
     B, A, _ = points.shape
     nearest = points.new_zeros(B, A, k, 2)
     valid = torch.zeros(B, A, k, dtype=torch.bool, device=points.device)
-    if segments is None or segments.shape[1] == 0:
+    if segments is None or mask is None or segments.shape[1] == 0:
         return nearest, valid
     distances, on_segments = segment_distances(points, segments, mask)
     distances = distances.masked_fill(~(distances <= radius), math.inf)
@@ -69,7 +69,7 @@ def range_scan(
         segments: (B, S, 2, 2) metres or None. mask: (B, S) bool. radius: metres, the range's cap.
     """
     capped = torch.full(directions.shape[:-1], float(radius), dtype=points.dtype, device=points.device)
-    if segments is None or segments.shape[1] == 0:
+    if segments is None or mask is None or segments.shape[1] == 0:
         return capped
     # p + r d = a + t e  <=>  r (d x e) = w x e,  t (d x e) = w x d,  with w = a - p, e = b - a
     a, e = segments[:, None, None, :, 0], segments[:, None, None, :, 1] - segments[:, None, None, :, 0]  # (B,1,1,S,2)
