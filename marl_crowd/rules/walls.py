@@ -33,6 +33,9 @@ if TYPE_CHECKING:
 PUSH_PASSES = 3
 #: Below this centre distance (m) to a segment, a disc is pushed along the segment's left normal.
 ON_SEGMENT = 1e-6
+#: Metres added to a disc's radius in the bounding-box test that skips the segments it cannot touch
+#: (wide of float32 rounding, so that the skip never changes a result).
+BOX_MARGIN = 1e-3
 #: Metres of overlap left after the pushes beyond which a disc goes back to its place before the move.
 STUCK_DEPTH = 1e-4
 
@@ -50,12 +53,14 @@ def _deepest(x, y, radius, segments, mask, w):
     """(index, nearest x, nearest y, distance) of world ``w``'s real segment that the disc at (x, y) of
     ``radius`` overlaps most (index -1: none), as :func:`push_out` picks it (the first of equals)."""
     best, best_depth, qx, qy, best_distance = -1, np.float32(0.0), x, y, np.float32(0.0)
+    reach = radius + BOX_MARGIN  # beyond a segment's bounding box grown by this, the disc cannot touch it
     for s in range(segments.shape[1]):
         if not mask[w, s]:
             continue
-        nx, ny = nearest_on_segment(
-            x, y, segments[w, s, 0, 0], segments[w, s, 0, 1], segments[w, s, 1, 0], segments[w, s, 1, 1]
-        )
+        ax, ay, bx, by = segments[w, s, 0, 0], segments[w, s, 0, 1], segments[w, s, 1, 0], segments[w, s, 1, 1]
+        if x < min(ax, bx) - reach or x > max(ax, bx) + reach or y < min(ay, by) - reach or y > max(ay, by) + reach:
+            continue
+        nx, ny = nearest_on_segment(x, y, ax, ay, bx, by)
         distance = norm(x - nx, y - ny)
         depth = radius - distance
         if depth > best_depth:
