@@ -1,5 +1,7 @@
 """The PettingZoo view: API and seed tests of pettingzoo itself, determinism, action validation."""
 
+import os
+
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
@@ -16,6 +18,7 @@ pytestmark = pytest.mark.filterwarnings(
     r"default:reset options \['options'\] are not world options:UserWarning",
 )
 
+OFFICE_MAP = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "maps", "office.yaml")
 CONFIGS = {
     "default": {},
     "external_pedestrians": {"pedestrian_policy": "external", "num_pedestrians": 6},
@@ -25,6 +28,7 @@ CONFIGS = {
         scene: {"scenario": scene, "num_pedestrians": 8}
         for scene in ("corridor", "doorway", "intersection", "parallel_traffic", "room")
     },
+    "map": {"scenario": f"map[file={OFFICE_MAP}]", "num_pedestrians": 8},
 }
 
 
