@@ -17,6 +17,7 @@ MODELS = ("single_integrator", "unicycle")
 
 
 def main() -> None:
+    """Print one table per robot model."""
     for model in MODELS:
         rows: dict[str, list[str]] = {}
         for scenario in SCENARIOS:

@@ -49,18 +49,18 @@ def clamp_kernel(positions, wall):
 
 
 @numba.njit(cache=True)
-def _deepest(x, y, radius, segments, mask, w):
+def _deepest(x, y, radius, segments, boxes, w):
     """(index, nearest x, nearest y, distance) of world ``w``'s real segment that the disc at (x, y) of
-    ``radius`` overlaps most (index -1: none), as :func:`push_out` picks it (the first of equals)."""
+    ``radius`` overlaps most (index -1: none), as :func:`push_out` picks it (the first of equals);
+    ``boxes`` (S, 4) [x_min, x_max, y_min, y_max] m of the world's segments (empty for a masked one)."""
     best, best_depth, qx, qy, best_distance = -1, np.float32(0.0), x, y, np.float32(0.0)
-    reach = radius + BOX_MARGIN  # beyond a segment's bounding box grown by this, the disc cannot touch it
+    reach = radius + np.float32(BOX_MARGIN)  # beyond a segment's box grown by this, the disc cannot touch it
     for s in range(segments.shape[1]):
-        if not mask[w, s]:
+        if x < boxes[s, 0] - reach or x > boxes[s, 1] + reach or y < boxes[s, 2] - reach or y > boxes[s, 3] + reach:
             continue
-        ax, ay, bx, by = segments[w, s, 0, 0], segments[w, s, 0, 1], segments[w, s, 1, 0], segments[w, s, 1, 1]
-        if x < min(ax, bx) - reach or x > max(ax, bx) + reach or y < min(ay, by) - reach or y > max(ay, by) + reach:
-            continue
-        nx, ny = nearest_on_segment(x, y, ax, ay, bx, by)
+        nx, ny = nearest_on_segment(
+            x, y, segments[w, s, 0, 0], segments[w, s, 0, 1], segments[w, s, 1, 0], segments[w, s, 1, 1]
+        )
         distance = norm(x - nx, y - ny)
         depth = radius - distance
         if depth > best_depth:
@@ -87,14 +87,22 @@ def segments_kernel(positions, velocities, radii, segments, mask, previous, num_
     (``previous`` (B, N, 2) m, the positions before the move)."""
     B, N = radii.shape
     on_segment, stuck_depth = np.float32(ON_SEGMENT), np.float32(STUCK_DEPTH)
+    boxes = np.empty((segments.shape[1], 4), dtype=np.float32)
     for w in range(B):
+        for s in range(segments.shape[1]):
+            a, b = segments[w, s, 0], segments[w, s, 1]
+            if mask[w, s]:
+                boxes[s, 0], boxes[s, 1] = min(a[0], b[0]), max(a[0], b[0])
+                boxes[s, 2], boxes[s, 3] = min(a[1], b[1]), max(a[1], b[1])
+            else:  # an empty box: no disc is ever inside it
+                boxes[s, 0], boxes[s, 1], boxes[s, 2], boxes[s, 3] = np.inf, -np.inf, np.inf, -np.inf
         for i in range(N):
             x, y, radius = positions[w, i, 0], positions[w, i, 1], radii[w, i]
             if i < num_robots:
                 static_gap[w, i] = _nearest_distance(x, y, segments, mask, w) - radius
             touching = False
             for _ in range(PUSH_PASSES):
-                s, qx, qy, distance = _deepest(x, y, radius, segments, mask, w)
+                s, qx, qy, distance = _deepest(x, y, radius, segments, boxes, w)
                 if s < 0:
                     break
                 touching = True

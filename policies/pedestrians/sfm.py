@@ -210,6 +210,7 @@ def _social_force_kernel(
 ):
     B, N = radii.shape
     P, S = goals.shape[1], segments.shape[1]
+    reach = wall_range + 1e-3
     for w in numba.prange(B):
         for p in range(P):
             i = num_robots + p
@@ -233,9 +234,17 @@ def _social_force_kernel(
             for s in range(S):
                 if not segment_mask[w, s]:
                     continue
-                qx, qy = nearest_on_segment(
-                    px, py, segments[w, s, 0, 0], segments[w, s, 0, 1], segments[w, s, 1, 0], segments[w, s, 1, 1]
-                )
+                ax, ay, bx, by = segments[w, s, 0, 0], segments[w, s, 0, 1], segments[w, s, 1, 0], segments[w, s, 1, 1]
+                # a segment whose box grown by the range (and 1 mm, wide of rounding) leaves the
+                # pedestrian out is beyond the range: skipped before its nearest point is computed
+                if (
+                    px < min(ax, bx) - reach
+                    or px > max(ax, bx) + reach
+                    or py < min(ay, by) - reach
+                    or py > max(ay, by) + reach
+                ):
+                    continue
+                qx, qy = nearest_on_segment(px, py, ax, ay, bx, by)
                 dx, dy = px - qx, py - qy
                 d = math.sqrt(dx * dx + dy * dy)
                 if d > wall_range:
