@@ -16,7 +16,7 @@ import time
 import marl_crowd
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
 from marl_crowd.config import world_kwargs_from_args
-from marl_crowd.evaluation import LABELS, METRICS, UNITS, controller_world_options, run_protocol
+from marl_crowd.evaluation import GEOMETRY_METRICS, LABELS, METRICS, UNITS, controller_world_options, run_protocol
 from marl_crowd.kernel_compiles import kernel_compiles
 from marl_crowd.policies.robots import describe_controllers
 
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     compiling = kernel_compiles().seconds(start, end)
     elapsed = end - start - compiling
     print("| metric | value |\n|---|---:|")
-    for key in METRICS:
+    for key in (key for key in METRICS if world.num_segments or key not in GEOMETRY_METRICS):
         value, unit = metrics[key], f" {UNITS[key]}" if UNITS[key] else ""
         print(f"| {LABELS[key]} | {'–' if value != value else f'{value:.2f}{unit}'} |")
     steps = int(world.steps.max())
