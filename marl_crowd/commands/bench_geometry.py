@@ -13,14 +13,13 @@ placement that keeps clear of the walls) would otherwise be counted as the step'
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-import marl_crowd
 from marl_crowd.cli import USER_ERRORS, make_parser, positive_float, positive_int
+from marl_crowd.commands.bench_world import world_steps_per_second
 from marl_crowd.config import STEP_PATHS, world_config
 from marl_crowd.scenarios import SCENARIOS, RandomScenario, ScenarioOptions
 
@@ -54,21 +53,6 @@ class ScatteredWalls(RandomScenario):
         return torch.stack((centres - half, centres + half), dim=2), torch.ones(
             n, S, dtype=torch.bool, device=self.device
         )
-
-
-def step_rate(num_worlds: int, steps: int, warmup: int, **world_kwargs) -> float:
-    """World-steps/s of ``world.step`` alone (the resets of finished worlds and the controller untimed)."""
-    world = marl_crowd.make_world(num_worlds, seed=0, **world_kwargs)
-    controller = marl_crowd.make_controller("goal_seeking", world)
-    observations, elapsed = world.reset(), 0.0
-    for i in range(warmup + steps):
-        actions = controller(observations)
-        start = time.perf_counter()
-        result = world.step(actions)
-        if i >= warmup:
-            elapsed += time.perf_counter() - start
-        observations = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
-    return steps * num_worlds / elapsed
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -105,9 +89,10 @@ def main(argv: list[str] | None = None) -> None:
                     "pedestrian_policy": args.pedestrian_policy,
                     "step_path": path,
                 }
-                probe = step_rate(batch, 1, 1, **kwargs)  # also compiles the kernels
+                # world.step alone: the resets that walls cause are not the step's cost
+                probe = world_steps_per_second(batch, 1, 1, "cpu", time_resets=False, **kwargs)  # also compiles
                 steps = max(args.min_steps, int(args.seconds * probe / batch))
-                rate = step_rate(batch, steps, 2, **kwargs)
+                rate = world_steps_per_second(batch, steps, 2, "cpu", time_resets=False, **kwargs)
                 baseline = rate if baseline is None and count == 0 else baseline
                 ratio = f"{baseline / rate:.2f}x" if baseline else ""
                 print(f"| {batch} | {path} | {count} | {rate:,.0f} | {1000 * batch / rate:.2f} | {ratio} |", flush=True)

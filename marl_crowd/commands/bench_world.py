@@ -47,9 +47,11 @@ def backend_config(backend: str) -> WorldConfig:
     )
 
 
-def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str, **world_kwargs) -> float:
-    """World-steps/s of ``world.step`` and the resets of finished worlds; the controller's time is
-    not counted (it is the caller's, and at B = 1 costs about as much as the step)."""
+def world_steps_per_second(
+    num_worlds: int, steps: int, warmup: int, device: str, time_resets: bool = True, **world_kwargs
+) -> float:
+    """World-steps/s of ``world.step`` and (``time_resets``) the resets of finished worlds; the
+    controller's time is not counted (it is the caller's, and at B = 1 costs about as much as the step)."""
     world = marl_crowd.make_world(num_worlds, device=device, seed=0, **world_kwargs)
     controller = marl_crowd.make_controller("goal_seeking", world)
     observations = world.reset()
@@ -58,10 +60,15 @@ def world_steps_per_second(num_worlds: int, steps: int, warmup: int, device: str
         synchronize(device)
         start = time.perf_counter()
         result = world.step(actions)
+        if not time_resets:
+            synchronize(device)
+            stop = time.perf_counter()
         observations = world.reset(result.world_done) if bool(result.world_done.any()) else result.observations
-        synchronize(device)
+        if time_resets:
+            synchronize(device)
+            stop = time.perf_counter()
         if i >= warmup:
-            elapsed += time.perf_counter() - start
+            elapsed += stop - start
         actions = controller(observations)
     return steps * num_worlds / elapsed
 
