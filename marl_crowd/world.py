@@ -119,6 +119,12 @@ class CrowdWorld:
             num_robot_obstacles=config.observation.num_robot_obstacles,
             num_segment_points=config.observation.num_segment_points,
             scan_beams=config.observation.scan_beams,
+            # a unicycle's static rows bound its control point's distance to the walls (envelope theorem)
+            segment_lookahead=(
+                config.robot.lookahead
+                if config.observation.num_segment_points and self.robot_model.velocity_model == "unicycle"
+                else 0.0
+            ),
         )
         self.respawns_robots = bool(config.respawn_robots)  # None (the caller's protocol) is off in the world
         if len(scenario_parts(config.scenario)) > 1:

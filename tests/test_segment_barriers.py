@@ -131,6 +131,75 @@ def test_without_segment_points_the_observation_is_todays():
     assert torch.equal(extended[:14], today)  # the new blocks come after the paper's
 
 
+def test_a_look_ahead_origin_orders_and_places_the_points_from_the_control_point():
+    # walls at x = 0.9 and x = -0.8; a robot at the origin facing +x with l = 0.2: from the centre the
+    # left wall is nearer (0.8 < 0.9), from the look-ahead point (0.2, 0) the right one (0.7 < 1.0)
+    segments, mask = segments_of([((0.9, -5.0), (0.9, 5.0))], [((-0.8, -5.0), (-0.8, 5.0))])
+    args = (torch.zeros(1, 1, 2), torch.zeros(1, 1), torch.full((1, 1), 0.3), torch.ones(1, 1, 2))
+    present = torch.ones(1, 1, dtype=torch.bool)
+
+    def points(lookahead, heading, frame="world"):
+        layout = ObservationLayout(1, frame, "unicycle", num_segment_points=2, segment_lookahead=lookahead)
+        positions, velocities, radii, goals = torch.zeros(1, 1, 2), *args[:1], *args[2:]
+        obs = robot_observations(
+            positions, velocities, torch.tensor([[heading]]), radii, goals, present, 1, layout, 20.0, segments, mask
+        )
+        return split_observation(obs[:, 0], layout).segment_points[0]
+
+    torch.testing.assert_close(points(0.0, 0.0), torch.tensor([(-0.8, 0.0), (0.9, 0.0)]))
+    torch.testing.assert_close(points(0.2, 0.0), torch.tensor([(0.9, 0.0), (-0.8, 0.0)]))
+    # facing 45 deg: the look-ahead point (0.1414, 0.1414); the points nearest it lie at its height
+    side = 0.2 / math.sqrt(2.0)
+    torch.testing.assert_close(points(0.2, math.pi / 4), torch.tensor([(0.9, side), (-0.8, side)]))
+    # in the robot frame they are still relative to the centre: (0.9, side) turned by -45 deg
+    c = math.cos(-math.pi / 4)
+    expected = torch.tensor([(c * 0.9 + c * side, -c * 0.9 + c * side)])
+    torch.testing.assert_close(points(0.2, math.pi / 4, frame="robot")[:1], expected)
+
+
+def test_a_unicycle_world_observes_from_its_look_ahead_point_and_its_twin_agrees():
+    """The world sets ``segment_lookahead`` to the unicycle's l (only with segment points); the fused
+    observation rule equals the torch writer over a random drive through a room."""
+    from marl_crowd import CrowdWorld, world_config
+
+    for model, expected in (("unicycle", 0.2), ("single_integrator", 0.0)):
+        assert make_world(1, robot_model=model, num_segment_points=2).layout.segment_lookahead == expected
+    assert make_world(1, robot_model="unicycle").layout.segment_lookahead == 0.0  # the paper's layout
+    for frame in ("world", "robot"):
+        cfg = world_config(
+            scenario="room[boxes=3,pillars=2]", robot_model="unicycle", num_pedestrians=6, num_segment_points=4,
+            observation_frame=frame, lookahead=0.35,
+        )
+        worlds = [CrowdWorld(3, world_config(cfg, step_path=path), seed=2) for path in ("batched", "fused")]
+        gen, seen = torch.Generator().manual_seed(1), 0
+        for _ in range(60):
+            actions = torch.rand(3, 1, 2, generator=gen) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+            first, second = (world.step(actions) for world in worlds)
+            assert torch.equal(first.observations, second.observations), frame
+            seen += int(split_observation(first.observations[:, 0], worlds[0].layout).segment_mask.sum())
+            if first.world_done.any():
+                for world in worlds:
+                    world.reset(first.world_done)
+        assert worlds[1]._fused is not None and seen > 0
+
+
+def test_a_filter_refuses_segment_points_taken_from_another_point():
+    # a unicycle layout whose points are nearest the centre: the static rows would be wrong
+    from marl_crowd.policies.robot_models import RobotLimits
+    from marl_crowd.policies.robots import ControllerContext
+    from marl_crowd.policies.robots.registry import build_controller
+
+    layout = ObservationLayout(2, "world", "unicycle", num_segment_points=2, segment_lookahead=0.0)
+    with pytest.raises(ValueError, match="segment_lookahead=0.0 m"):
+        build_controller("cbf_qp", ControllerContext(layout, RobotLimits("unicycle", lookahead=0.2)))
+    layout = ObservationLayout(2, "world", "single_integrator", num_segment_points=2, segment_lookahead=0.2)
+    with pytest.raises(ValueError, match="point 0.0 m ahead"):
+        build_controller("cvar_bf_qp", ControllerContext(layout, RobotLimits("single_integrator")))
+    for bad in (-0.1, math.nan, math.inf, True, "0.2"):
+        with pytest.raises(ValueError, match="segment_lookahead must be a finite number"):
+            ObservationLayout(1, "world", "unicycle", segment_lookahead=bad)
+
+
 def test_world_observation_unchanged_and_extended():
     world = make_world(3, seed=4, num_pedestrians=5, num_obstacles=2)
     extended = make_world(3, seed=4, num_pedestrians=5, num_obstacles=2, num_segment_points=3, scan_beams=5)
@@ -424,6 +493,29 @@ def test_a_unicycle_backing_into_a_wall_keeps_its_disc_off(clearance, monkeypatc
         assert radius + cfg.static_margin - 1e-3 <= closest < radius + 0.1  # it backed up to the wall, clear
     else:
         assert closest < radius  # the disc reached the wall (the walls rule pushed it back out)
+
+
+@pytest.mark.parametrize("origin", ["look-ahead point", "centre"])
+def test_a_unicycle_driving_obliquely_at_a_wall_keeps_its_disc_off(origin, monkeypatch):
+    # heading -1 rad towards a goal behind the wall: the rows hold the distance from the look-ahead
+    # point to a wall point q fixed in the step. With q nearest that point the row is the distance's
+    # exact derivative (envelope theorem); with q nearest the centre it counts clearance the
+    # control point does not gain as it slides along the wall, and the disc reaches the wall.
+    world = wall_world("unicycle")
+    if origin == "centre":
+        monkeypatch.setattr(ObservationLayout, "check_segment_origin", lambda *args: None)
+        world.layout = dataclasses.replace(world.layout, segment_lookahead=0.0)
+    world.set_state(headings=torch.tensor([[-1.0, 0.0]]), goals=torch.tensor([[(4.0, -5.0), (-40.0, -40.0)]]))
+    controller = make_controller("cbf_qp", world)
+    radius, closest, obs = world.config.robot.radius, math.inf, world.observations()
+    for _ in range(150):
+        obs = world.step(controller(obs[:, 0]).unsqueeze(1)).observations
+        distance = nearest_segment_distance(world.positions[:, :1], world.static_segments, world.static_segment_mask)
+        closest = min(closest, float(distance))
+    if origin == "look-ahead point":
+        assert radius + FilterConfig().static_margin - 1e-3 <= closest < radius + 0.3  # up to the wall, clear
+    else:
+        assert closest < radius
 
 
 def rows_hold(G, h, u, tol=1e-5):

@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# issue 27 item 7: the proposed actor trained on the mix of the five scenes (map held out), both robot models
+# issue 27 item 7: the proposed actor trained on the mix of the five scenes (map held out), both robot
+# models (or those named: bash docs/geometry/train.sh unicycle)
 cd "$(dirname "$0")/../.."
 export MARL_CROWD_THREADS=1
-for model in single_integrator unicycle; do
+models=("$@")
+[ ${#models[@]} -gt 0 ] || models=(single_integrator unicycle)
+for model in "${models[@]}"; do
   echo "=== train $model $(date -u +%H:%M)"
   python scripts/train.py --threads 1 --method cvar_bf --robot-model $model \
     --scenario "corridor,parallel_traffic,intersection,doorway,room" --num-pedestrians 10 \

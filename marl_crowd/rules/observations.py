@@ -20,6 +20,7 @@ import numba
 import numpy as np
 import torch
 
+from marl_crowd.policies.observation.robot import segment_origins
 from marl_crowd.policies.observation.segments import beam_directions
 from marl_crowd.policies.segments import nearest_on_segment
 from marl_crowd.rules.numerics import distance, float32s, norm, robot_distances
@@ -87,17 +88,18 @@ def _fill_slots(
 
 
 @numba.njit(cache=True)
-def _segment_points(segments, segment_mask, sensing, w, px, py, k, frame, c, s, index, found, out, base):
-    """The k nearest per-segment points of world w within ``sensing`` m of (px, py), nearest first
-    (ties: the lower segment), as ``[x, y, 1]`` slots from ``out[base]`` on."""
+def _segment_points(segments, segment_mask, sensing, w, ox, oy, px, py, k, frame, c, s, index, found, out, base):
+    """The k nearest per-segment points of world w within ``sensing`` m of the origin (ox, oy),
+    nearest first (ties: the lower segment), as ``[x, y, 1]`` slots from ``out[base]`` on, relative to
+    the robot's centre (px, py) in the robot frame."""
     count = 0
     for j in range(segments.shape[1]):
         if not segment_mask[w, j]:
             continue
         qx, qy = nearest_on_segment(
-            px, py, segments[w, j, 0, 0], segments[w, j, 0, 1], segments[w, j, 1, 0], segments[w, j, 1, 1]
+            ox, oy, segments[w, j, 0, 0], segments[w, j, 0, 1], segments[w, j, 1, 0], segments[w, j, 1, 1]
         )
-        d = norm(px - qx, py - qy)
+        d = norm(ox - qx, oy - qy)
         if not d <= sensing or (count == k and not d < found[k - 1]):
             continue
         slot = min(count, k - 1)
@@ -109,7 +111,7 @@ def _segment_points(segments, segment_mask, sensing, w, px, py, k, frame, c, s, 
     for slot in range(count):
         j = index[slot]
         qx, qy = nearest_on_segment(
-            px, py, segments[w, j, 0, 0], segments[w, j, 0, 1], segments[w, j, 1, 0], segments[w, j, 1, 1]
+            ox, oy, segments[w, j, 0, 0], segments[w, j, 0, 1], segments[w, j, 1, 0], segments[w, j, 1, 1]
         )
         if frame:
             qx, qy = qx - px, qy - py
@@ -158,12 +160,14 @@ def observations_kernel(
     segments,
     segment_mask,
     K_s,
+    segment_origins,
     directions,
     out,
 ):
     """Robot observations into ``out`` (B, R, 8 + 6 K + 3 K_s + N_b) zeros: K obstacle slots, the last
     ``K_robots`` of them kept for robots (0: one ranking of everyone), K_s nearest points on the
-    ``segments`` (B, S, 2, 2) marked by ``segment_mask`` (B, S), and the scan along ``directions``
+    ``segments`` (B, S, 2, 2) marked by ``segment_mask`` (B, S) nearest to ``segment_origins``
+    (B, >= R, 2) (the robots' centres or their look-ahead points), and the scan along ``directions``
     (B, R, N_b, 2); ``cos``, ``sin`` (B, R) of minus the robots' headings (robot frame only)."""
     B, R = out.shape[0], out.shape[1]
     N = headings.shape[1]
@@ -192,7 +196,8 @@ def observations_kernel(
                 _fill_slots(*args, 0, R, K_robots, K - K_robots, frame, c, s, index, found, o)
             if K_s:
                 found_at = (segment_index, segment_found, o, points_base)
-                _segment_points(segments, segment_mask, sensing, w, px, py, K_s, frame, c, s, *found_at)
+                ox, oy = segment_origins[w, i, 0], segment_origins[w, i, 1]
+                _segment_points(segments, segment_mask, sensing, w, ox, oy, px, py, K_s, frame, c, s, *found_at)
             _scan(segments, segment_mask, sensing, w, px, py, directions[w, i], o, scan_base)
 
 
@@ -210,6 +215,7 @@ class Observations(Rule):
         sensing, frame = float32s(obs.sensing_radius)[0], obs.frame == "robot"
         K, K_robots, size = obs.num_obstacles, obs.num_robot_obstacles, world.layout.size
         K_s, beams = obs.num_segment_points, obs.scan_beams
+        lookahead = world.layout.segment_lookahead
         unit = np.zeros((B, R), dtype=np.float32)  # read-only placeholder of cos / sin
         no_beams = np.zeros((B, R, 0, 2), dtype=np.float32)
 
@@ -221,6 +227,9 @@ class Observations(Rule):
             if beams:
                 directions = beam_directions(world.headings[:, :R], beams, relative=frame).numpy()
             step.observations = np.zeros((B, R, size), dtype=np.float32)
+            origins = state.positions  # the centres, or (B, R, 2) look-ahead points computed as torch does
+            if K_s and lookahead:
+                origins = segment_origins(world.positions[:, :R], world.headings[:, :R], lookahead).numpy()
             observations_kernel(
                 state.positions,
                 state.velocities,
@@ -238,6 +247,7 @@ class Observations(Rule):
                 state.static_segments,
                 state.static_segment_mask,
                 K_s,
+                origins,
                 directions,
                 step.observations,
             )

@@ -27,7 +27,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from marl_crowd.policies.actors.features import RelativeFeatures
-from marl_crowd.policies.observation import RobotObservation, split_observation
+from marl_crowd.policies.observation import ObservationLayout, RobotObservation, split_observation
 from marl_crowd.policies.obstacle_motion import ROBOT_GMM_STDS, filter_observation, obstacle_gmm
 from marl_crowd.policies.robot_models import VELOCITY_MODELS, RobotLimits, robot_model_class
 from marl_crowd.safety import CVaRBarrierFilter
@@ -104,6 +104,7 @@ class SafetyLayerActor(RelativeFeatures, MLPModel):
             )
         self.filter = CVaRBarrierFilter(FilterConfig(robot_model=layout["robot_model"], **filter_cfg))
         cfg = self.filter.config
+        ObservationLayout.from_dict(layout).check_segment_origin(cfg.robot_model, cfg.lookahead)
         self.gmm_params = (tuple(gmm_weights), tuple(gmm_stds), gmm_lateral_ratio)
         # (weights, stds, lateral_ratio) of the layout's robot slots; None: the default robot GMM
         self.robot_gmm_params = (

@@ -19,7 +19,11 @@ radius, nearest first, one per segment (empty slots zero with mask 0), positione
 are in the frame; and a range scan of N_b beams from the robot's centre, beam ``j`` at ``2 pi j /
 N_b`` rad from the robot's heading (``robot`` frame) or from the world's x axis (``world`` frame),
 each the distance in metres to the first segment it meets, capped at the sensing radius
-(:mod:`marl_crowd.policies.observation.segments`; both are measured from the robot's centre).
+(:mod:`marl_crowd.policies.observation.segments`). The scan is measured from the robot's centre; the
+segment points are the ones nearest to the point ``segment_lookahead`` m ahead of the centre along
+the heading (the unicycle's control point, whose distance to a wall its static barrier rows bound:
+held fixed, a point nearest the centre over-counts what the control point gains by moving), the
+centre when it is 0. Either way they are positioned relative to the centre in the ``robot`` frame.
 
 The writer (:func:`robot_observations`, used by the world) and the reader
 (:func:`split_observation`, used by every controller and actor) index the vector through the same
@@ -30,6 +34,7 @@ never imports the world.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -58,9 +63,10 @@ class ObservationLayout:
     """What a controller must know about the robot observation: ``num_obstacles`` (K) slots, the
     last ``num_robot_obstacles`` (K_r, 0 <= K_r < K) of them kept for robots, the ``frame``
     (``"world"`` or ``"robot"``), the ``robot_model`` it describes, ``num_segment_points`` (K_s >= 0)
-    nearest points on the static segments and ``scan_beams`` (N_b >= 0) range-scan beams. A layout
-    dict without ``num_robot_obstacles``, ``num_segment_points`` or ``scan_beams`` (policy files
-    written before they existed) means 0."""
+    nearest points on the static segments, found from the point ``segment_lookahead`` m (>= 0) ahead
+    of the robot's centre, and ``scan_beams`` (N_b >= 0) range-scan beams. A layout dict without
+    ``num_robot_obstacles``, ``num_segment_points``, ``segment_lookahead`` or ``scan_beams`` (policy
+    files written before they existed) means 0."""
 
     num_obstacles: int
     frame: str
@@ -70,6 +76,7 @@ class ObservationLayout:
     num_robot_obstacles: int = 0
     num_segment_points: int = 0
     scan_beams: int = 0
+    segment_lookahead: float = 0.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.num_obstacles, int) and self.num_obstacles >= 1):
@@ -83,6 +90,9 @@ class ObservationLayout:
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+        lookahead = self.segment_lookahead
+        if not (isinstance(lookahead, (int, float)) and not isinstance(lookahead, bool) and 0 <= lookahead < math.inf):
+            raise ValueError(f"segment_lookahead must be a finite number of metres >= 0, got {lookahead!r}")
         if self.frame not in OBSERVATION_FRAMES:
             raise ValueError(f"frame must be one of {OBSERVATION_FRAMES}, got {self.frame!r}")
         if self.robot_model not in ROBOT_MODELS:
@@ -91,6 +101,19 @@ class ObservationLayout:
             raise ValueError(
                 f"this code reads robot observations of {ROBOT_STATE_DIM} + K x {OBSTACLE_DIM} floats, "
                 f"the layout says {self.robot_state_dim} + K x {self.obstacle_dim}"
+            )
+
+    def check_segment_origin(self, velocity_model: str, lookahead: float) -> None:
+        """Raise unless the segment points (if any) are nearest to the point the static barrier rows
+        of a ``velocity_model`` robot hold off the walls: the look-ahead point ``lookahead`` m ahead
+        (unicycle), the centre (single integrator)."""
+        expected = lookahead if velocity_model == "unicycle" else 0.0
+        if self.num_segment_points and self.segment_lookahead != expected:
+            raise ValueError(
+                f"the static rows of a {velocity_model} with lookahead {lookahead} m need the segment points "
+                f"nearest to the point {expected} m ahead of the robot's centre; these observations give "
+                f"segment_lookahead={self.segment_lookahead} m (a policy trained on other observations, or "
+                "a world with another robot.lookahead)"
             )
 
     @property
@@ -134,6 +157,14 @@ class ObservationLayout:
         return layout if isinstance(layout, ObservationLayout) else cls(**layout)
 
 
+def segment_origins(positions: Tensor, headings: Tensor, lookahead: float) -> Tensor:
+    """(B, R, 2) metres: the points the segment points are nearest to, ``lookahead`` m ahead of the
+    robots' centres ``positions`` (B, R, 2) m along ``headings`` (B, R) rad (the centres when 0)."""
+    if not lookahead:
+        return positions
+    return positions + lookahead * torch.stack((torch.cos(headings), torch.sin(headings)), dim=-1)
+
+
 def robot_observations(
     positions: Tensor,
     velocities: Tensor,
@@ -160,7 +191,8 @@ def robot_observations(
     obs_pos, obs_vel = gather(positions, index), gather(velocities, index)
     K_s = layout.num_segment_points
     if K_s:
-        segment_pos, segment_valid = nearest_segment_points(own_pos, segments, segment_mask, K_s, sensing_radius)
+        origin = segment_origins(own_pos, theta, layout.segment_lookahead)
+        segment_pos, segment_valid = nearest_segment_points(origin, segments, segment_mask, K_s, sensing_radius)
     if layout.scan_beams:
         directions = beam_directions(theta, layout.scan_beams, relative=layout.frame == "robot")
         ranges = range_scan(own_pos, directions, segments, segment_mask, sensing_radius)

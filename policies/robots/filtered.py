@@ -74,7 +74,7 @@ def robot_filter_config(
             f"{robot.model} robot is filtered through a registered controller (cbf_qp, cvar_bf_qp, "
             "'<registered name>+sf'), which the registry tracks"
         )
-    return FilterConfig(
+    config = FilterConfig(
         robot_model=robot.model,
         robot_radius=robot.radius,
         v_max=robot.v_max,
@@ -83,6 +83,8 @@ def robot_filter_config(
         **fixed,
         **filter_options,
     )
+    context.layout.check_segment_origin(config.robot_model, config.lookahead)
+    return config
 
 
 class SafetyFiltered(Controller):
