@@ -11,6 +11,11 @@ a world reached its goal) and the makespan (the time the last robot of a success
 arrived); robots never respawn here (``respawn_robots`` must be off). A metric undefined in some
 runs (Traj. Time without a success) is averaged over the runs that define it, and the summary
 says how many did.
+
+How sure each number is (:mod:`marl_crowd.uncertainty`): every summary entry carries the 95 %
+percentile-bootstrap interval of its mean over the runs (``ci_low``, ``ci_high``), and a table of
+several controllers evaluated on the same seeds ends with a paired sign-flip test of each one's
+success rate against the best row's (:func:`paired_success_tests`).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from marl_crowd.policies.files import json_text, write_text_files
 from marl_crowd.policies.robots import RobotController
 from marl_crowd.policies.robots.base import bind_worlds
 from marl_crowd.policies.robots.registry import is_policy_file, unfiltered_name
+from marl_crowd.uncertainty import LEVEL, bootstrap_ci, paired_test
 from marl_crowd.world import CrowdWorld
 
 #: The metrics of worlds of several robots; the markdown table shows them when a result has some.
@@ -274,8 +280,9 @@ def evaluate(
 
 
 def summarize_runs(runs: list[dict[str, float]], metrics: Sequence[str] = ()) -> dict[str, dict[str, float]]:
-    """Mean and (population) std over the runs that define each metric (the paper's, then
-    ``metrics``), and their number."""
+    """Mean, (population) std and the 95 % bootstrap interval of the mean (``ci_low``, ``ci_high``)
+    over the runs that define each metric (the paper's, then ``metrics``), and their number (the
+    interval is NaN with fewer than two)."""
     summary = {}
     for key in (*METRICS, *metrics):
         # runs saved before the geometry metrics existed have none: undefined there
@@ -284,17 +291,63 @@ def summarize_runs(runs: list[dict[str, float]], metrics: Sequence[str] = ()) ->
         )
         values = values[~torch.isnan(values)]
         defined = len(values)
+        interval = bootstrap_ci(values.numpy()) if defined > 1 else None  # one run gives no interval
         summary[key] = {
             "mean": values.mean().item() if defined else math.nan,
             "std": values.std(unbiased=False).item() if defined else math.nan,
+            "ci_low": interval.low if interval else math.nan,
+            "ci_high": interval.high if interval else math.nan,
             "runs": defined,
         }
     return summary
 
 
+def paired_success_tests(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each result's success rate against the best one's (the highest mean SR, the first of equals),
+    paired on the shared seeds (:func:`~marl_crowd.uncertainty.paired_test`): ``controller``,
+    ``difference`` (its SR minus the best's, percentage points), ``p_value``, ``runs`` and ``best``.
+    Empty with fewer than two results or two seeds, or when their seeds differ (nothing is paired)."""
+    seeds = [[run["seed"] for run in result["runs"]] for result in results]
+    if len(results) < 2 or len(seeds[0]) < 2 or any(s != seeds[0] for s in seeds):
+        return []
+    best = max(results, key=lambda result: result["summary"]["success_rate"]["mean"])
+    reference = [run["success_rate"] for run in best["runs"]]
+    tests = []
+    for result in results:
+        if result is best:
+            continue
+        test = paired_test([run["success_rate"] for run in result["runs"]], reference)
+        tests.append(
+            {
+                "controller": result["controller"],
+                "best": best["controller"],
+                "difference": test.difference,
+                "p_value": test.p_value,
+                "runs": test.runs,
+            }
+        )
+    return tests
+
+
+def format_paired_tests(tests: list[dict[str, Any]]) -> str:
+    """The Markdown of :func:`paired_success_tests` (empty without tests)."""
+    if not tests:
+        return ""
+    lines = [
+        f"Paired tests: SR against the best row ({tests[0]['best']}), two-sided sign-flip test over "
+        f"the {tests[0]['runs']} shared seeds (marl_crowd.uncertainty):",
+        "",
+        "| controller | Δ SR (pp) | p |",
+        "|---|---:|---:|",
+    ]
+    lines += [f"| {t['controller']} | {t['difference']:+.2f} | {t['p_value']:.3g} |" for t in tests]
+    return "\n".join(lines) + "\n"
+
+
 def format_markdown(results: list[dict[str, Any]], unfinished: Sequence[str] = (), reason: str = "") -> str:
-    """One row per evaluated controller: mean ± std over the runs, in the units of the headers;
-    ``(k/n runs)`` where only k of the n runs define a metric. The :data:`TEAM_METRICS` columns
+    """One row per evaluated controller: mean ± std over the runs and ``{low, high}`` the bootstrap
+    interval of the mean, in the units of the headers; ``(k/n runs)`` where only k of the n runs
+    define a metric; then the paired tests of :func:`paired_success_tests`. The :data:`TEAM_METRICS` columns
     appear when some result has several robots per world. The Avg. Ret. header names the reward
     it is in (:func:`reward_name`; each cell does when the rows differ); the :data:`GEOMETRY_METRICS`
     columns when some result's worlds have static segments. With ``unfinished``
@@ -311,20 +364,35 @@ def format_markdown(results: list[dict[str, Any]], unfinished: Sequence[str] = (
         f"{label(k)} ({reward_header})" if k == "avg_return" and rewards != {None} else label(k, results) for k in keys
     ]
     lines = [f"{partial_note(unfinished, reason)}\n"] if unfinished else []
-    lines += ["| controller | " + " | ".join(headers) + " |", "|---|" + "---:|" * len(keys)]
+    lines += [
+        f"Cells: mean ± std over the runs {{the {LEVEL:.0%} bootstrap interval of the mean}}.",
+        "",
+        "| controller | " + " | ".join(headers) + " |",
+        "|---|" + "---:|" * len(keys),
+    ]
     for result in results:
         cells = []
         for key in keys:
             entry = result["summary"].get(key, {"runs": 0})  # a metric another row asked for
             runs = entry.get("runs", result["seeds"])
-            cell = "–" if runs == 0 else f"{entry['mean']:.2f} ± {entry['std']:.2f}"
+            cell = "–" if runs == 0 else f"{entry['mean']:.2f} ± {entry['std']:.2f}" + format_interval(entry, 2)
             if 0 < runs < result["seeds"]:
                 cell += f" ({runs}/{result['seeds']} runs)"
             if key == "avg_return" and not one_reward:
                 cell += f" [{result.get('reward')}]"
             cells.append(cell)
         lines.append(f"| {result['controller']} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    tests = format_paired_tests(paired_success_tests(results))
+    return "\n".join(lines) + "\n" + (f"\n{tests}" if tests else "")
+
+
+def format_interval(entry: dict[str, Any], digits: int) -> str:
+    """`` {low, high}``: a summary entry's bootstrap interval (``ci_low``, ``ci_high``), or nothing
+    where it has none (one run, or a result saved before intervals existed)."""
+    low, high = entry.get("ci_low"), entry.get("ci_high")
+    if low is None or high is None or math.isnan(low):  # None: read back from JSON, where NaN is null
+        return ""
+    return f" {{{low:.{digits}f}, {high:.{digits}f}}}"
 
 
 def partial_note(unfinished: Sequence[str], reason: str = "") -> str:
@@ -403,7 +471,13 @@ def write_results(
             writer.writerow(
                 [result["controller"], run["seed"], *(run.get(k, math.nan) for k in keys), result.get("reward", "")]
             )
-    saved = {"partial": bool(unfinished), "unfinished": list(unfinished), "reason": reason or None, "results": results}
+    saved = {
+        "partial": bool(unfinished),
+        "unfinished": list(unfinished),
+        "reason": reason or None,
+        "results": results,
+        "paired_tests": paired_success_tests(results),
+    }
     created = _missing_folders(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     try:

@@ -143,7 +143,7 @@ def test_a_controller_outside_the_package_runs_through_evaluate_script(user_modu
     assert done.returncode == 0, done.stderr
     table = (out / "metrics.md").read_text()
     row = next(line for line in table.splitlines() if line.startswith("| my_robot_controllers:Stand |"))
-    assert row.split("|")[4].strip() == "100.00 ± 0.00"  # TR: it never moves
+    assert row.split("|")[4].strip() == "100.00 ± 0.00 {100.00, 100.00}"  # TR: it never moves
 
 
 def test_protocol_errors_name_what_is_wrong():

@@ -137,7 +137,8 @@ def test_metrics_json_is_strict_and_reads_back_without_pedestrians(command, tmp_
     assert results[0]["summary"]["min_dist"]["runs"] == 0  # undefined without pedestrians
     saved = read_strict_json(out / "metrics.json")  # no bare NaN token
     assert saved["partial"] is False and saved["unfinished"] == [] and saved["reason"] is None
-    assert saved["results"][0]["summary"]["min_dist"] == {"mean": None, "std": None, "runs": 0}
+    undefined = {"mean": None, "std": None, "ci_low": None, "ci_high": None, "runs": 0}
+    assert saved["results"][0]["summary"]["min_dist"] == undefined
     assert saved["results"][0]["runs"][0]["min_dist"] is None
     # what was written reads back into the same table (null where the run held NaN)
     assert format_markdown(saved["results"]) == format_markdown(results) == (out / "metrics.md").read_text()

@@ -94,6 +94,49 @@ def test_aggregate_over_training_seeds_by_hand():
     assert _fmt(one, None, 1, learned=True) == "60.0 ± 3.0 [1 seed]" and _fmt(one, None, 1) == "60.0 ± 3.0"
 
 
+def test_a_rows_interval_resamples_training_seeds_then_runs():
+    from marl_crowd.reproduction.report import seed_by_run
+    from marl_crowd.uncertainty import bootstrap_ci
+
+    def result(values, seeds=(1000, 1001, 1002)):
+        runs = [{"seed": seed, "success_rate": value} for seed, value in zip(seeds, values, strict=True)]
+        mean = sum(values) / len(values)
+        return {"summary": {"success_rate": {"mean": mean, "std": 1.0}}, "runs": runs[::-1]}  # any order
+
+    results = [result([60.0, 62.0, 70.0]), result([50.0, 58.0, 54.0])]
+    table = seed_by_run(results, "success_rate")
+    assert table.tolist() == [[60.0, 62.0, 70.0], [50.0, 58.0, 54.0]]  # sorted by evaluation seed
+    entry = aggregate(results, "success_rate")
+    expected = bootstrap_ci(table)
+    assert (entry["ci_low"], entry["ci_high"]) == (expected.low, expected.high)
+    assert _fmt(entry, None, 1).endswith(f"{{{expected.low:.1f}, {expected.high:.1f}}}")
+    # runs on other seeds, or a run without the metric: no full table, no interval
+    assert seed_by_run([results[0], result([1.0, 2.0, 3.0], seeds=(1, 2, 3))], "success_rate") is None
+    assert seed_by_run([result([1.0, float("nan"), 3.0])], "success_rate") is None
+
+
+def test_table_i_pairs_the_proposed_method_with_its_best_baseline(tmp_path):
+    from marl_crowd.reproduction.report import paired_line
+
+    store = ResultStore(str(tmp_path))
+
+    def write(row, success, seed=None):
+        cell = ex.Cell("eval", "unicycle", row=row, case="default", seed=seed)
+        runs = [{"seed": 1000 + i, "success_rate": value} for i, value in enumerate(success)]
+        summary = {"success_rate": {"mean": sum(success) / len(success), "std": 1.0}}
+        store.write(cell, {"row": row, "seed": seed}, {"summary": summary, "runs": runs})
+
+    assert paired_line(store, "unicycle") == ""  # nothing to pair yet
+    write("cbf_qp", [50.0, 52.0, 54.0, 56.0])
+    write("orca", [60.0, 62.0, 64.0, 66.0])  # the best baseline
+    write("oracle", [100.0] * 4)  # the bound is no baseline
+    for seed, shift in ((0, 3.0), (1, 1.0)):  # the proposed method: +2 on every run, over two seeds
+        write("cvar_bf", [60.0 + shift, 62.0 + shift, 64.0 + shift, 66.0 + shift], seed)
+    line = paired_line(store, "unicycle")
+    assert "Proposed minus ORCA (the best baseline) = +2.0 pp over the 4 shared evaluation runs" in line
+    assert "p = 0.125 (not significant at 5 %)" in line  # 2 of the 16 sign patterns are as extreme
+
+
 def test_the_store_keeps_results_and_flags_stale_ones(tmp_path):
     store = ResultStore(str(tmp_path))
     cell = ex.Cell("eval", "single_integrator", row="cbf_qp", case="default")

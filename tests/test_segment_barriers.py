@@ -167,8 +167,12 @@ def test_a_unicycle_world_observes_from_its_look_ahead_point_and_its_twin_agrees
     assert make_world(1, robot_model="unicycle").layout.segment_lookahead == 0.0  # the paper's layout
     for frame in ("world", "robot"):
         cfg = world_config(
-            scenario="room[boxes=3,pillars=2]", robot_model="unicycle", num_pedestrians=6, num_segment_points=4,
-            observation_frame=frame, lookahead=0.35,
+            scenario="room[boxes=3,pillars=2]",
+            robot_model="unicycle",
+            num_pedestrians=6,
+            num_segment_points=4,
+            observation_frame=frame,
+            lookahead=0.35,
         )
         worlds = [CrowdWorld(3, world_config(cfg, step_path=path), seed=2) for path in ("batched", "fused")]
         gen, seen = torch.Generator().manual_seed(1), 0

@@ -83,3 +83,53 @@ def test_paired_test_matches_scipys_exact_permutation_test_and_averages_training
     assert paired_test(seeds, b).p_value == pytest.approx(reference.pvalue)
     many = paired_test(rng.normal(1.0, 1.0, 40), np.zeros(40), resamples=5000)  # Monte Carlo beyond 16 runs
     assert 0.0 < many.p_value < 0.01
+
+
+# -- in the evaluation's tables -----------------------------------------------------------------
+
+
+def _result(name: str, success: list[float], seeds: list[int] | None = None) -> dict:
+    """An evaluation result of one controller whose runs have these success rates (%)."""
+    from marl_crowd.evaluation import METRICS, summarize_runs
+
+    seeds = seeds or list(range(1000, 1000 + len(success)))
+    runs = [
+        {"seed": seed, **dict.fromkeys(METRICS, 0.0), "success_rate": value, "collision_rate": 100.0 - value}
+        for seed, value in zip(seeds, success, strict=True)
+    ]
+    return {"controller": name, "seeds": len(runs), "episodes": 50, "runs": runs, "summary": summarize_runs(runs)}
+
+
+def test_the_evaluation_summary_carries_the_bootstrap_interval_of_each_metric():
+    result = _result("a", [60.0, 70.0, 80.0, 90.0, 50.0, 65.0])
+    entry = result["summary"]["success_rate"]
+    expected = bootstrap_ci([60.0, 70.0, 80.0, 90.0, 50.0, 65.0])
+    assert (entry["ci_low"], entry["ci_high"]) == (expected.low, expected.high)
+    assert entry["ci_low"] < entry["mean"] < entry["ci_high"]
+    # one run: no interval (NaN), and the table shows none
+    from marl_crowd.evaluation import format_markdown
+
+    single = _result("single", [40.0])
+    assert math.isnan(single["summary"]["success_rate"]["ci_low"])
+    row = next(line for line in format_markdown([single]).splitlines() if line.startswith("| single"))
+    assert row.split("|")[2].strip() == "40.00 ± 0.00"
+
+
+def test_the_table_pairs_every_controller_with_the_best_one_on_the_shared_seeds():
+    from marl_crowd.evaluation import format_markdown, paired_success_tests
+
+    best = _result("best", [70.0, 80.0, 90.0, 100.0])
+    worse = _result("worse", [60.0, 70.0, 80.0, 90.0])  # 10 points below on every seed
+    mixed = _result("mixed", [80.0, 70.0, 90.0, 90.0])  # +10, -10, 0, -10
+    tests = paired_success_tests([worse, best, mixed])
+    assert [t["controller"] for t in tests] == ["worse", "mixed"] and {t["best"] for t in tests} == {"best"}
+    # every seed favours the best: only the observed signs and their mirror are as extreme (2 of 16)
+    assert tests[0]["difference"] == -10.0 and tests[0]["p_value"] == 2 / 16
+    # differences (+10, -10, 0, -10), mean -2.5: the patterns with |mean| >= 2.5 are those whose signed
+    # sum is +-10 or +-30 over the three non-zero ones (each with both signs of the 0): 16 of 16
+    assert tests[1]["difference"] == -2.5 and tests[1]["p_value"] == 1.0
+    table = format_markdown([worse, best, mixed])
+    assert "| worse | -10.00 | 0.125 |" in table and "against the best row (best)" in table
+    # other seeds: nothing is paired
+    assert paired_success_tests([best, _result("elsewhere", [60.0, 70.0, 80.0, 90.0], [1, 2, 3, 4])]) == []
+    assert "Paired tests" not in format_markdown([best])

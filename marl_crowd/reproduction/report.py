@@ -3,7 +3,10 @@ beside the paper's values, as Markdown, JSON and PNG.
 
 A learned row is aggregated over its training seeds: the mean of the per-seed means, ``±`` the
 evaluation spread (the root-mean-square of the per-seed standard deviations over evaluation
-runs, comparable to the paper's ±), and the spread over training seeds in brackets. Cells not
+runs, comparable to the paper's ±), and the spread over training seeds in brackets. Every cell
+carries the 95 % bootstrap interval of its mean in braces, resampling training seeds and then
+evaluation runs (:func:`marl_crowd.uncertainty.bootstrap_ci`), and each table of Table I ends with
+the paired test of the proposed method against its best baseline (:func:`paired_line`). Cells not
 run yet are ``–``; the report says how many cells each table holds.
 """
 
@@ -14,7 +17,9 @@ import math
 import os
 from typing import TYPE_CHECKING, Any
 
-from marl_crowd.evaluation import label
+import numpy as np
+
+from marl_crowd.evaluation import format_interval, label
 from marl_crowd.metrics import SOCIAL_METRICS
 from marl_crowd.policies.files import write_json_file, write_text_file
 from marl_crowd.reproduction.experiment import (
@@ -43,6 +48,7 @@ from marl_crowd.reproduction.paper import (
     TABLE_II_METRICS,
 )
 from marl_crowd.reproduction.store import ResultStore
+from marl_crowd.uncertainty import bootstrap_ci, paired_test
 
 if TYPE_CHECKING:  # matplotlib is imported where a figure is drawn
     from matplotlib.artist import Artist
@@ -69,12 +75,32 @@ def aggregate(results: list[dict[str, Any]], metric: str) -> dict[str, float] | 
         return None
     means = [m for m, _ in values]
     mean = sum(means) / len(means)
+    runs = seed_by_run(results, metric)
+    interval = bootstrap_ci(runs) if runs is not None and runs.size > 1 else None
     return {
         "mean": mean,
         "std": math.sqrt(sum(s * s for _, s in values) / len(values)),
         "train_std": math.sqrt(sum((m - mean) ** 2 for m in means) / len(means)),
         "seeds": len(values),
+        "ci_low": interval.low if interval else None,
+        "ci_high": interval.high if interval else None,
     }
+
+
+def seed_by_run(results: list[dict[str, Any]], metric: str) -> np.ndarray | None:
+    """(S, R) ``metric`` of each training seed's (result's) R evaluation runs, in seed order of the
+    runs; None unless every result has the same runs and each defines the metric (a bootstrap and a
+    paired test need a full table)."""
+    tables = []
+    for result in results:
+        runs = sorted(result.get("runs", ()), key=lambda run: run["seed"])
+        values = [run.get(metric) for run in runs]
+        if not values or any(v is None or math.isnan(v) for v in values):
+            return None
+        tables.append(([run["seed"] for run in runs], values))
+    if not tables or any(seeds != tables[0][0] for seeds, _ in tables):
+        return None
+    return np.array([values for _, values in tables], dtype=np.float64)
 
 
 def row_results(store: ResultStore, row: str, robot_model: str, case: str) -> list[dict[str, Any]]:
@@ -97,7 +123,36 @@ def _fmt(entry: dict[str, float] | None, paper: tuple[float, float] | None, digi
         ours += f" [{entry['train_std']:.{digits}f}, {entry['seeds']} seeds]"
     elif entry is not None and learned:  # (on its first metric) a learned row with one training seed so far
         ours += " [1 seed]"
+    if entry is not None:
+        ours += format_interval(entry, digits)
     return ours if paper is None else f"{ours} ({paper[0]:.{digits}f})"
+
+
+def paired_line(store: ResultStore, robot_model: str, case: str = "default") -> str:
+    """The paired test of the proposed method's SR against the best baseline's (the highest mean SR
+    of the other rows, the privileged bound left out) on the shared evaluation runs, learned rows
+    averaged over their training seeds (:func:`marl_crowd.uncertainty.paired_test`); a sentence,
+    empty until both have run on the same seeds."""
+    proposed = seed_by_run(row_results(store, ABLATED_METHOD, robot_model, case), "success_rate")
+    if proposed is None:
+        return ""
+    baselines = {}
+    for row in ROWS:
+        if row.name == ABLATED_METHOD or row.family == "bound":
+            continue
+        runs = seed_by_run(row_results(store, row.name, robot_model, case), "success_rate")
+        if runs is not None and runs.shape[1] == proposed.shape[1]:
+            baselines[row] = runs
+    if not baselines:
+        return ""
+    best, runs = max(baselines.items(), key=lambda item: item[1].mean())
+    test = paired_test(proposed, runs)
+    verdict = "significant at 5 %" if test.p_value < 0.05 else "not significant at 5 %"
+    return (
+        f"Paired test, SR: {ROW_BY_NAME[ABLATED_METHOD].label} minus {best.label} (the best baseline) = "
+        f"{test.difference:+.1f} pp over the {test.runs} shared evaluation runs, two-sided sign-flip "
+        f"p = {test.p_value:.3g} ({verdict})."
+    )
 
 
 def _digits(metric: str) -> int:
@@ -125,6 +180,9 @@ def table_i(store: ResultStore) -> tuple[str, dict[str, Any]]:
             ]
             lines.append(f"| {row.family} | {row.label} | " + " | ".join(cells) + " |")
         lines.append("")
+        paired = paired_line(store, model)
+        if paired:
+            lines += [paired, ""]
     return "\n".join(lines), data
 
 
@@ -272,12 +330,12 @@ def tuning_table(store: ResultStore, budget: Budget) -> str:
             best = max(mine, key=lambda c: results[c.id]["summary"]["success_rate"]["mean"])
             for c in sorted(mine, key=lambda c: required(c.trial, f"the trial of {c.id}")):
                 r = results[c.id]
-                sr, cr = r["summary"]["success_rate"], r["summary"]["collision_rate"]
+                cr = r["summary"]["collision_rate"]
                 speed = r.get("env_steps_per_second")
                 # a search trial's options are what it recorded (sampled from the trials before it)
                 trial = r["trial"] if c.sampled else c.trial_options
                 options = ", ".join(f"{k}={_option(v)}" for k, v in trial.items()) or "defaults"
-                text = f"{sr['mean']:.1f} ± {sr['std']:.1f}"
+                text = _fmt(aggregate([r], "success_rate"), None, 1)
                 lines.append(
                     f"| {method} | {c.trial} | {options} | {f'**{text}**' if c is best else text} | "
                     f"{cr['mean']:.1f} | {'–' if speed is None else f'{speed:,.0f}'} |"
@@ -332,7 +390,7 @@ def ablation_table(store: ResultStore, budget: Budget) -> str:
                 values.append(
                     "–"
                     if not entry or entry["mean"] is None
-                    else f"{entry['mean']:.{_digits(metric)}f} ± {entry['std']:.{_digits(metric)}f}"
+                    else _fmt(aggregate([results[c.id]], metric), None, _digits(metric))
                 )
             lines.append(f"| {c.variant} | {described} | " + " | ".join(values) + " |")
         lines.append("")
@@ -679,7 +737,10 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
             "each cell's JSON under `cells/` records its command, commit and date.",
             "",
             "Each entry: ours as mean ± std over evaluation runs (learned rows: [std over training seeds, number of "
-            "seeds]), the paper's mean in parentheses. SR, CR in %, Traj. Time in s, Min. Dist. in m; Avg. Ret. is "
+            "seeds]), then {the 95 % bootstrap interval of the mean, resampling training seeds and then evaluation "
+            "runs}, the paper's mean in parentheses; under each table the paired sign-flip test of the proposed "
+            "method's SR against the best baseline's on the shared evaluation runs (`marl_crowd/uncertainty.py`). "
+            "SR, CR in %, Traj. Time in s, Min. Dist. in m; Avg. Ret. is "
             "the discounted return in the reward scale of the authors' code (`reward_set=paper_code`, as the paper's "
             "column), whatever reward a policy was trained with.",
             "",
