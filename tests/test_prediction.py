@@ -19,6 +19,7 @@ from marl_crowd.policies.prediction import (
     displacement_error,
     read_predictor_file,
 )
+from marl_crowd.policies.prediction.fit import fit_predictor
 from marl_crowd.policies.prediction.inputs import inputs_from_observation, inputs_from_state
 from marl_crowd.policies.prediction.learned import checkpoint, net_from_checkpoint
 
@@ -167,6 +168,6 @@ def test_same_seed_same_data_and_fit(trained):
     for _ in range(2):
         torch.manual_seed(0)  # the same initial weights
         nets.append(PredictorNet(PredictorSpec()))
-        script.fit(nets[-1], samples, iterations=20, batch_size=64, lr=1e-2, seed=5)
+        fit_predictor(nets[-1], samples, iterations=20, batch_size=64, lr=1e-2, seed=5)
     for a, b in zip(nets[0].state_dict().values(), nets[1].state_dict().values(), strict=True):
         assert torch.equal(a, b)

@@ -56,3 +56,43 @@ def test_real_scenes_give_windows_and_published_rows_cover_every_scene():
     assert len(observed) > 1000 and np.isfinite(future).all()
     for figures in prediction.PUBLISHED.values():
         assert set(figures) == {"eth", "hotel", "univ", "zara1", "zara2"}
+
+
+# -- the learned predictor's samples -----------------------------------------------------------
+
+
+def test_learned_samples_by_hand_inputs_neighbours_and_targets():
+    from marl_crowd.policies.prediction.learned import PredictorSpec
+
+    spec = PredictorSpec(horizon=12, dt=0.4, num_neighbors=2, sensing_radius=3.0)
+    walker = straight(20, speed=1.0)  # one window: frames 0..19, last observed frame 7 (t = 2.8 s)
+    beside = (walker[0][5:10], walker[1][5:10] + [0.0, 1.0])  # 1 m to its left at frames 5..9
+    far = (walker[0], walker[1] + [0.0, 5.0])  # always recorded, 5 m away: out of sensing range
+    samples = prediction.scene_samples(scene_of(walker, beside, far), spec, radius=0.3)
+    assert len(samples) == 2  # the walker's window and the far one's (the neighbour is too short)
+    first = 0 if samples.own[0, 1] == 0 else 1
+    own, slots = samples.own[first].double(), samples.neighbours[first].double()
+    np.testing.assert_allclose(own.numpy(), [2.8, 0.0, 1.0, 0.0, 0.3], atol=1e-6)
+    # the neighbour at frame 7, relative, with its velocity and radius, then an empty slot
+    np.testing.assert_allclose(slots.numpy(), [[0.0, 1.0, 1.0, 0.0, 0.3, 1.0], [0.0] * 6], atol=1e-6)
+    np.testing.assert_allclose(samples.targets[first, :, 0].double().numpy(), 0.4 * np.arange(8, 20), atol=1e-5)
+    assert float(samples.turn[first]) == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="frame period 0.4 s"):
+        prediction.scene_samples(scene_of(walker), PredictorSpec(horizon=12, dt=0.1), radius=0.3)
+
+
+def test_learned_samples_of_a_real_scene_are_its_windows():
+    from marl_crowd.policies.prediction.learned import PredictorSpec
+
+    scene = load_scene("zara1")
+    samples = prediction.scene_samples(scene, PredictorSpec(horizon=12, dt=0.4), radius=0.4)
+    observed, future = prediction.windows(scene)
+    assert len(samples) == len(observed)
+    # constant velocity from the samples' last position and velocity is the windows' constant velocity
+    steps = 0.4 * np.arange(1, 13)[None, :, None]
+    from_samples = samples.own[:, None, :2].double().numpy() + samples.own[:, None, 2:4].double().numpy() * steps
+    errors = prediction.displacement_errors(from_samples, samples.targets.double().numpy())
+    assert errors == pytest.approx(
+        prediction.displacement_errors(prediction.constant_velocity(observed), future), abs=1e-5
+    )
+    assert float(samples.neighbours[..., 5].sum(-1).mean()) > 1.0  # zara1's people walk in groups

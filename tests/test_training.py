@@ -16,8 +16,12 @@ from tensordict import TensorDict
 
 import marl_crowd
 from marl_crowd import vec_env
+from marl_crowd.controllers import make_controller, policy_world_options
 from marl_crowd.policies.actors import load_policy
+from marl_crowd.safety.gmm import PAPER_GMM_LATERAL_RATIO, PAPER_GMM_STDS, PAPER_GMM_WEIGHTS
 from marl_crowd.training import TrainConfig, latest_checkpoint, make_runner, resume
+
+REPO = str(Path(__file__).resolve().parents[1])
 
 SMALL = {"num_envs": 32, "steps_per_env": 8, "num_mini_batches": 2, "num_learning_epochs": 2, "hidden_dims": (32, 32)}
 
@@ -213,9 +217,32 @@ def test_held_unseen_inputs_ignore_what_never_varied_in_training(method, tmp_pat
     world = marl_crowd.CrowdWorld(2, env.world.config, seed=0)
     controller = make_controller(f"{path}[hold_unseen_inputs=True]", world)
     assert torch.isinf(controller.actor.obs_normalizer._std[0][radius])
-    for bad, message in (("[hold_unseen_inputs=1]", "must be True or False"), ("[beta=0.2]", "the only option")):
+    for bad, message in (("[hold_unseen_inputs=1]", "must be True or False"), ("[beta=0.2]", "the options are")):
         with pytest.raises(ValueError, match=message):
             make_controller(path + bad, world)
+
+
+def test_a_policys_layer_can_take_the_worlds_gmm():
+    """``policy.pt[gmm=world]``: the proposed actor's layer predicts with the world's GMM (e.g. one
+    fitted to real people); the network's outputs stay the same, the layer's rows change."""
+    path = os.path.join(REPO, "docs", "reproduction", "policies", "cvar_bf_single_integrator_s0.pt")
+    options = {"gmm_weights": (0.5, 0.3, 0.2), "gmm_stds": (0.005, 0.09, 0.3), "gmm_lateral_ratio": 0.01}
+    world = marl_crowd.make_world(8, seed=1, **policy_world_options(path), **options)
+    obs = world.observations()[:, 0]
+    trained, fitted = make_controller(path, world), make_controller(f"{path}[gmm=world]", world)
+    assert fitted.actor.gmm_params == (options["gmm_weights"], options["gmm_stds"], 0.01)
+    assert trained.actor.gmm_params == (PAPER_GMM_WEIGHTS, PAPER_GMM_STDS, PAPER_GMM_LATERAL_RATIO)
+    trained(obs)
+    fitted(obs)
+    torch.testing.assert_close(trained.safety_pass.u_nom, fitted.safety_pass.u_nom)  # the same network
+    torch.testing.assert_close(trained.safety_pass.beta, fitted.safety_pass.beta)
+    seen = trained.safety_pass.observed.any(-1)
+    assert seen.any() and not torch.allclose(trained.safety_pass.u_safe[seen], fitted.safety_pass.u_safe[seen])
+    with pytest.raises(ValueError, match="gmm must be 'policy' or 'world'"):
+        make_controller(f"{path}[gmm=fitted]", world)
+    ppo = os.path.join(REPO, "docs", "reproduction", "policies", "ppo_single_integrator_s0.pt")
+    with pytest.raises(ValueError, match="needs an actor with a CVaR safety layer"):
+        make_controller(f"{ppo}[gmm=world]", marl_crowd.make_world(1, **policy_world_options(ppo)))
 
 
 def test_same_seed_same_training():

@@ -31,6 +31,7 @@ from marl_crowd.policies.prediction import (
     Trajectories,
     constant_velocity,
 )
+from marl_crowd.policies.prediction.fit import fit_predictor
 from marl_crowd.policies.prediction.trajectories import displacement_error
 
 
@@ -62,28 +63,6 @@ def collect(num_worlds: int, steps: int, seed: int, **world_kwargs) -> Trajector
         world.num_robots,
         world.config.dt,
     )
-
-
-def fit(net: PredictorNet, samples: PredictorSamples, iterations: int, batch_size: int, lr: float, seed: int) -> float:
-    """Adam on the mean-squared position error; returns the final full-data loss (m²)."""
-    net.set_normalization(samples.own, samples.neighbours)
-    gen = torch.Generator().manual_seed(seed)
-    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, iterations)
-    with tqdm(range(iterations), desc="fit", unit="it", leave=False) as bar:
-        for i in bar:
-            batch = torch.randint(0, len(samples), (batch_size,), generator=gen)
-            loss = torch.nn.functional.mse_loss(
-                net(samples.own[batch], samples.neighbours[batch]), samples.targets[batch]
-            )
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            schedule.step()
-            if i % 100 == 0:
-                bar.set_postfix(loss=f"{loss.item():.5f}")
-    with torch.no_grad():
-        return torch.nn.functional.mse_loss(net(samples.own, samples.neighbours), samples.targets).item()
 
 
 @torch.no_grad()
@@ -157,7 +136,7 @@ def main(argv: list[str] | None = None) -> str:
     start = time.perf_counter()
     samples = collect(args.num_worlds, args.steps, args.seed, **world_kwargs).samples(spec)
     net = PredictorNet(spec)
-    mse = fit(net, samples, args.iterations, args.batch_size, args.lr, args.seed)
+    mse = fit_predictor(net, samples, args.iterations, args.batch_size, args.lr, args.seed)
     held_out = collect(max(args.num_worlds // 4, 1), args.steps, args.seed + 1, **world_kwargs).samples(spec)
     errors = held_out_errors(net, held_out, args.turn_degrees)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

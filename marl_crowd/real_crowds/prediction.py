@@ -9,6 +9,13 @@ of the test scene. Constant velocity extrapolates the last observed displacement
 fitted (:func:`marl_crowd.policies.prediction.gmm_fit.fit_motion_gmm`) to the velocity pairs
 (v_t, v_t+1) of consecutive frames of the four training scenes and scored by the mean
 log-likelihood of the held-out scene's pairs, beside the paper's GMM on the same pairs.
+
+The learned predictor (:class:`~marl_crowd.policies.prediction.learned.PredictorNet`, the
+"inferred" CrowdNav++ predictor) is fitted the same way, on the windows of the four other scenes
+(:func:`scene_samples`): it reads what it reads in the world -- the pedestrian's position and
+velocity at the last observed frame (the last displacement over 0.4 s) and its nearest neighbours
+then -- and predicts the 12 frames, constant velocity plus its learned correction. It sees one
+frame, not the eight (the world's predictor has no history); the published predictors see eight.
 """
 
 from __future__ import annotations
@@ -16,9 +23,14 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 
+from marl_crowd.policies.prediction.fit import fit_predictor
 from marl_crowd.policies.prediction.gmm_fit import fit_motion_gmm, mean_log_likelihood
-from marl_crowd.real_crowds.eth_ucy import OBSERVATION_PERIOD, SCENES, Scene, load_scene
+from marl_crowd.policies.prediction.inputs import nearest_candidates
+from marl_crowd.policies.prediction.learned import PredictorNet, PredictorSpec
+from marl_crowd.policies.prediction.trajectories import PredictorSamples, angle_between
+from marl_crowd.real_crowds.eth_ucy import OBSERVATION_PERIOD, SCENES, Recording, Scene, load_scene
 
 OBSERVED, PREDICTED = 8, 12
 
@@ -117,6 +129,93 @@ def leave_one_out(paper_gmm: tuple[tuple[float, ...], tuple[float, ...], float])
                     pairs[0], pairs[1], fit.weights, fit.stds, fit.lateral_ratio
                 ),
                 "test_log_likelihood_paper": mean_log_likelihood(pairs[0], pairs[1], *paper_gmm),
+            }
+        )
+    return rows
+
+
+def _frame_grid(recording: Recording) -> tuple[np.ndarray, np.ndarray]:
+    """(F, P, 2) m positions of the P pedestrians of ``recording`` at its F frames (NaN where one
+    is not recorded) and (F, P, 2) m/s velocities: the displacement from the frame before over
+    0.4 s, 0 where that frame is missing."""
+    frames = [np.rint(t.times / OBSERVATION_PERIOD).astype(np.int64) for t in recording.trajectories]
+    count = max(int(f.max()) for f in frames) + 1
+    positions = np.full((count, len(frames), 2), np.nan)
+    for p, (f, trajectory) in enumerate(zip(frames, recording.trajectories, strict=True)):
+        positions[f, p] = trajectory.positions
+    velocities = np.zeros_like(positions)
+    velocities[1:] = (positions[1:] - positions[:-1]) / OBSERVATION_PERIOD
+    return positions, np.nan_to_num(velocities, nan=0.0)
+
+
+def scene_samples(
+    scene: Scene, spec: PredictorSpec, radius: float, observed: int = OBSERVED, chunk: int = 2048
+) -> PredictorSamples:
+    """The learned predictor's samples of every :func:`windows` window of ``scene``: its inputs at
+    the window's last observed frame (own ``[x, y, v_x, v_y, radius]``, the ``spec.num_neighbors``
+    nearest other pedestrians recorded then within ``spec.sensing_radius``) and the ``spec.horizon``
+    frames after as targets; ``turn`` the angle between the last observed and the last true
+    displacement. Every pedestrian gets the same ``radius`` m (the files have none)."""
+    if abs(spec.dt - OBSERVATION_PERIOD) > 1e-9:
+        raise ValueError(f"spec.dt must be the data's frame period {OBSERVATION_PERIOD} s, got {spec.dt}")
+    H = spec.horizon
+    own, neighbours, targets, turn = [], [], [], []
+    for recording in scene.recordings:
+        positions, velocities = _frame_grid(recording)
+        present = ~np.isnan(positions[..., 0])
+        agents = np.concatenate([np.nan_to_num(positions), velocities, np.full(present.shape + (1,), radius)], -1)
+        # (pedestrian, last observed frame) of every window: a run of consecutive frames long enough
+        runs = np.lib.stride_tricks.sliding_window_view(present, observed + H, axis=0).all(-1)  # (F', P)
+        frame, pedestrian = np.nonzero(runs)
+        last = frame + observed - 1
+        future = last[:, None] + np.arange(1, H + 1)[None, :]
+        for part in range(0, len(last), chunk):
+            k, p = last[part : part + chunk], pedestrian[part : part + chunk]
+            mine = torch.from_numpy(agents[k, p])
+            valid = torch.from_numpy(present[k] & (np.arange(present.shape[1])[None, :] != p[:, None]))
+            slots = nearest_candidates(
+                mine[:, :2], torch.from_numpy(agents[k]), valid, spec.num_neighbors, spec.sensing_radius
+            )
+            truth = torch.from_numpy(positions[future[part : part + chunk], p[:, None]])
+            own.append(mine)
+            neighbours.append(slots)
+            targets.append(truth)
+            turn.append(angle_between(mine[:, 2:4], truth[:, -1] - truth[:, -2]))
+    as_float = lambda parts: torch.cat(parts).float()  # noqa: E731
+    return PredictorSamples(as_float(own), as_float(neighbours), as_float(targets), as_float(turn))
+
+
+def learned_leave_one_out(
+    spec: PredictorSpec, radius: float, iterations: int, batch_size: int, lr: float, seed: int
+) -> list[dict[str, Any]]:
+    """Per test scene: the ADE/FDE (m) of the learned predictor fitted (:func:`fit_predictor`, the
+    same ``seed`` for every fold) on the four other scenes' samples, and of constant velocity on the
+    same samples (the check that they are :func:`windows`'s)."""
+    samples = {name: scene_samples(load_scene(name), spec, radius) for name in SCENES}
+    rows = []
+    for test in SCENES:
+        train = [s for name, s in samples.items() if name != test]
+        joined = PredictorSamples(
+            *(torch.cat([getattr(s, f) for s in train]) for f in ("own", "neighbours", "targets", "turn"))
+        )
+        torch.manual_seed(seed)
+        net = PredictorNet(spec)
+        mse = fit_predictor(net, joined, iterations, batch_size, lr, seed)
+        held = samples[test]
+        with torch.no_grad():
+            learned = net.eval()(held.own, held.neighbours).double().numpy()
+        straight = held.own[:, None, :2].double() + held.own[:, None, 2:4].double() * (
+            spec.dt * torch.arange(1, spec.horizon + 1, dtype=torch.float64)[None, :, None]
+        )
+        truth = held.targets.double().numpy()
+        rows.append(
+            {
+                "scene": test,
+                "samples": len(held),
+                "train_samples": len(joined),
+                "train_mse": mse,
+                "learned": displacement_errors(learned, truth),
+                "constant_velocity": displacement_errors(straight.numpy(), truth),
             }
         )
     return rows

@@ -142,20 +142,25 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     elif is_policy_file(name):
         from marl_crowd.policies.actors.export import load_policy  # needs rsl-rl: only for learned policies
 
-        unknown = sorted(set(options) - {"hold_unseen_inputs"})
+        unknown = sorted(set(options) - {"hold_unseen_inputs", "gmm"})
         if unknown:
             raise ValueError(
-                f"policy file {name}: the only option is hold_unseen_inputs (True or False), got {unknown}"
+                f"policy file {name}: the options are hold_unseen_inputs (True or False) and gmm ('policy' or "
+                f"'world'), got {unknown}"
             )
-        hold = options.get("hold_unseen_inputs", False)
+        hold, gmm = options.get("hold_unseen_inputs", False), options.get("gmm", "policy")
         if not isinstance(hold, bool):
             raise ValueError(f"policy file {name}: hold_unseen_inputs must be True or False, got {hold!r}")
+        if gmm not in ("policy", "world"):
+            raise ValueError(f"policy file {name}: gmm must be 'policy' or 'world', got {gmm!r}")
         policy = load_policy(name, hold_unseen=hold)
         if policy.layout != context.layout.to_dict():
             raise ValueError(
                 f"policy {name} was trained on observations {policy.layout}, this world gives "
                 f"{context.layout.to_dict()}"
             )
+        if gmm == "world":
+            _use_world_gmm(name, policy, context)
         return policy
     elif ":" in name:
         try:
@@ -174,6 +179,17 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
             "marl_crowd.policies.robots.Controller for the defaults)"
         )
     return controller
+
+
+def _use_world_gmm(name: str, policy: Any, context: ControllerContext) -> None:
+    """``policy``'s safety layer predicts the pedestrians with the world's GMM (``gmm_*``, e.g. one
+    fitted to real people) instead of the one it was trained with; the network is unchanged."""
+    if not hasattr(policy.actor, "gmm_params"):
+        raise ValueError(
+            f"policy file {name}: gmm='world' needs an actor with a CVaR safety layer ({policy.method} has none)"
+        )
+    gmm = context.gmm
+    policy.actor.gmm_params = (tuple(gmm.weights), tuple(gmm.stds), float(gmm.lateral_ratio))
 
 
 def _tracked(name: str, context: ControllerContext) -> bool:

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# issue 28 item 5: every optimisation baseline and every shipped policy (docs/reproduction/policies,
+# trained on the synthetic ring crowd) in the five ETH/UCY scenes, replayed with SocNavBench's protocol
+# (the robot takes a recorded pedestrian's place), both robot models (or those named:
+# bash docs/real_crowds/eval.sh unicycle), the protocol (10 x 50) with the social metrics.
+# Replayed pedestrians do not react to the robot. SCENES="paper" (or any list of the five and paper)
+# runs the same controllers in the paper's synthetic world instead: the in-distribution reference.
+# Tables: python docs/real_crowds/table.py
+cd "$(dirname "$0")/../.."
+export MARL_CROWD_THREADS=1
+models=("$@")
+[ ${#models[@]} -gt 0 ] || models=(single_integrator unicycle)
+declare -A most_present=([eth]=27 [hotel]=18 [univ]=75 [zara1]=20 [zara2]=20)
+for model in "${models[@]}"; do
+  policies=()
+  for method in ppo crowdnav_cv crowdnav_inferred barriernet cvar_bf; do
+    for seed in 0 1 2; do policies+=("docs/reproduction/policies/${method}_${model}_s${seed}.pt"); done
+  done
+  for scene in ${SCENES:-eth hotel univ zara1 zara2}; do
+    echo "=== $model $scene $(date -u +%H:%M)"
+    if [ "$scene" = paper ]; then world=(--scenario paper)
+    else world=(--scenario "eth_ucy[scene=$scene,robot=replace]" --pedestrian-policy replay \
+                --num-pedestrians "${most_present[$scene]}"); fi
+    python scripts/evaluate.py goal_seeking cbf_qp cvar_bf_qp adaptive_cvar_bf orca "${policies[@]}" \
+      "${world[@]}" --robot-model "$model" --social \
+      --seeds 10 --episodes 50 --threads 1 --out-dir "docs/real_crowds/eval/${scene}_${model}" --overwrite || exit 1
+  done
+done
+echo "=== done $(date -u +%H:%M)"
