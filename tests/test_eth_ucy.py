@@ -182,6 +182,26 @@ def test_the_replace_protocol_removes_the_pedestrian_the_robot_replaces():
         check_against_the_data(world)  # the reference leaves the removed pedestrian out too
 
 
+def test_a_centred_scene_is_the_same_replay_shifted_to_the_origin():
+    offset = -load_scene("zara1").extent.mean(axis=0)
+    centred = load_scene("zara1", centre=True)
+    np.testing.assert_allclose(centred.extent.mean(axis=0), [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(centred.extent, load_scene("zara1").extent + offset)
+    spec = "eth_ucy[scene=zara1,robot=replace{}]"
+    plain, moved = (replay_world(num_worlds=3, seed=4, scenario=spec.format(extra)) for extra in ("", ",centre=True"))
+    shift = torch.tensor(offset, dtype=torch.float32)
+    for _ in range(30):
+        for world in (plain, moved):
+            world.step(world.goals[:, :1] - world.positions[:, :1])  # robots head for their goals
+        assert torch.equal(plain.replay_ids, moved.replay_ids) and torch.equal(plain.present, moved.present)
+        torch.testing.assert_close(
+            moved.positions[plain.present], (plain.positions + shift)[plain.present], atol=2e-4, rtol=0
+        )
+    check_against_the_data(moved)
+    with pytest.raises(ValueError, match="option centre must be True or False"):
+        replay_world(num_worlds=1, seed=0, scenario="eth_ucy[scene=zara1,centre=1]")
+
+
 def test_the_replace_budget_ends_the_episode():
     # small agents, so that most robots standing still are not walked into and time out at their own budget
     world = replay_world(

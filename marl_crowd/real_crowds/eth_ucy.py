@@ -249,8 +249,25 @@ def load_file(name: str) -> Recording:
     return parse(text, f"{name}.txt")
 
 
-def load_scene(name: str) -> Scene:
-    """The standard scene ``name`` (one of :data:`SCENES`: eth, hotel, univ, zara1, zara2)."""
+def load_scene(name: str, centre: bool = False) -> Scene:
+    """The standard scene ``name`` (one of :data:`SCENES`: eth, hotel, univ, zara1, zara2), in the
+    data's own frame or, with ``centre``, shifted so that the centre of its extent is the origin."""
     if name not in SCENES:
         raise ValueError(f"unknown ETH/UCY scene {name!r}; the scenes: {list(SCENES)}")
-    return Scene(name, tuple(load_file(file) for file in SCENES[name]))
+    scene = Scene(name, tuple(load_file(file) for file in SCENES[name]))
+    return shifted(scene, -scene.extent.mean(axis=0)) if centre else scene
+
+
+def shifted(scene: Scene, offset: np.ndarray) -> Scene:
+    """``scene`` with every position moved by ``offset`` (2,) metres; times and ids unchanged."""
+    return Scene(
+        scene.name,
+        tuple(
+            Recording(
+                recording.name,
+                recording.first_frame,
+                tuple(Trajectory(t.id, t.times, t.positions + offset) for t in recording.trajectories),
+            )
+            for recording in scene.recordings
+        ),
+    )

@@ -71,9 +71,9 @@ class ReplayPlacement:
 
 
 @functools.cache
-def _table(scene: str, dt: float, device: torch.device, dtype: torch.dtype) -> ReplayTable:
-    # the table is read-only: the worlds of one scene, time step, device and dtype share it
-    return ReplayTable(load_scene(scene), dt, device, dtype)
+def _table(scene: str, centre: bool, dt: float, device: torch.device, dtype: torch.dtype) -> ReplayTable:
+    # the table is read-only: the worlds of one scene, frame, time step, device and dtype share it
+    return ReplayTable(load_scene(scene, centre), dt, device, dtype)
 
 
 class EthUcy(Scenario):
@@ -84,18 +84,22 @@ class EthUcy(Scenario):
     class Options(ScenarioOptions):
         """``scene``: one of :data:`~marl_crowd.real_crowds.eth_ucy.SCENES`; ``robot``: one of
         :data:`ROBOT_PLACEMENTS`; ``time_factor`` (>= 1) and ``min_walk`` (metres >= 0): the
-        ``replace`` protocol's budget factor and shortest walk taken over."""
+        ``replace`` protocol's budget factor and shortest walk taken over; ``centre``: the scene
+        shifted so that the centre of its extent is the origin (False: the data's own frame)."""
 
         scene: str = "zara1"
         robot: str = "sample"
         time_factor: float = 2.0
         min_walk: float = 2.0
+        centre: bool = False
 
         def __post_init__(self) -> None:
             if self.scene not in SCENES:
                 raise ValueError(f"option scene must be one of {list(SCENES)}, got {self.scene!r}")
             if self.robot not in ROBOT_PLACEMENTS:
                 raise ValueError(f"option robot must be one of {list(ROBOT_PLACEMENTS)}, got {self.robot!r}")
+            if not isinstance(self.centre, bool):
+                raise ValueError(f"option centre must be True or False, got {self.centre!r}")
             for name, low in (("time_factor", 1.0), ("min_walk", 0.0)):
                 value = getattr(self, name)
                 if (
@@ -109,7 +113,7 @@ class EthUcy(Scenario):
 
     def __init__(self, config: ScenarioConfig, device: torch.device, options: ScenarioOptions | None = None) -> None:
         super().__init__(config, device, options)
-        self.scene: Scene = load_scene(self.options.scene)
+        self.scene: Scene = load_scene(self.options.scene, self.options.centre)
         extent = self.scene.extent
         diagonal = float(np.hypot(*(extent[1] - extent[0])))
         if self.options.robot == "sample" and config.start_goal_distance >= 0.9 * diagonal:
@@ -127,7 +131,7 @@ class EthUcy(Scenario):
     def table(self) -> ReplayTable:
         """The scene sampled at the world's ``dt`` (built at the first reset: config checks build the
         scenario without resetting it)."""
-        return _table(self.options.scene, self.config.dt, self.device, torch.get_default_dtype())
+        return _table(self.options.scene, self.options.centre, self.config.dt, self.device, torch.get_default_dtype())
 
     @functools.cached_property
     def _points(self) -> Tensor:
