@@ -2,8 +2,10 @@
 
     python docs/geometry/table.py > /tmp/table.md
 
-Each folder ``<scenario>_<robot model>`` holds one ``scripts/evaluate.py`` run (its metrics.json);
-a cell is SR / CR / CR static (%), mean over the 10 evaluation runs.
+Each folder ``<scenario>_<robot model>`` holds one ``scripts/evaluate.py`` run (its metrics.json),
+and ``<scenario>_<robot model>_learned`` one of the policy alone where it was evaluated apart
+(``PART=learned bash docs/geometry/eval.sh``; its row replaces the other folder's); a cell is
+SR / CR / CR static (%), mean over the 10 evaluation runs.
 """
 
 from __future__ import annotations
@@ -21,11 +23,12 @@ def main() -> None:
     for model in MODELS:
         rows: dict[str, list[str]] = {}
         for scenario in SCENARIOS:
-            path = os.path.join(HERE, "eval", f"{scenario}_{model}", "metrics.json")
-            if not os.path.exists(path):
-                continue
-            with open(path, encoding="utf-8") as file:
-                results = json.load(file)["results"]
+            results = []
+            for folder in (f"{scenario}_{model}", f"{scenario}_{model}_learned"):
+                path = os.path.join(HERE, "eval", folder, "metrics.json")
+                if os.path.exists(path):
+                    with open(path, encoding="utf-8") as file:
+                        results += json.load(file)["results"]
             for result in results:
                 summary = result["summary"]
                 cell = " / ".join(
