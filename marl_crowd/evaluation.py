@@ -282,7 +282,7 @@ def evaluate(
 def summarize_runs(runs: list[dict[str, float]], metrics: Sequence[str] = ()) -> dict[str, dict[str, float]]:
     """Mean, (population) std and the 95 % bootstrap interval of the mean (``ci_low``, ``ci_high``)
     over the runs that define each metric (the paper's, then ``metrics``), and their number (the
-    interval is NaN with fewer than two)."""
+    interval is NaN with fewer than two, or with an infinite value among them)."""
     summary = {}
     for key in (*METRICS, *metrics):
         # runs saved before the geometry metrics existed have none: undefined there
@@ -291,7 +291,8 @@ def summarize_runs(runs: list[dict[str, float]], metrics: Sequence[str] = ()) ->
         )
         values = values[~torch.isnan(values)]
         defined = len(values)
-        interval = bootstrap_ci(values.numpy()) if defined > 1 else None  # one run gives no interval
+        # one run gives no interval, nor does an infinite value (a run that never met a pedestrian)
+        interval = bootstrap_ci(values.numpy()) if defined > 1 and bool(torch.isfinite(values).all()) else None
         summary[key] = {
             "mean": values.mean().item() if defined else math.nan,
             "std": values.std(unbiased=False).item() if defined else math.nan,

@@ -109,6 +109,9 @@ def test_the_evaluation_summary_carries_the_bootstrap_interval_of_each_metric():
     # one run: no interval (NaN), and the table shows none
     from marl_crowd.evaluation import format_markdown
 
+    # an infinite run value (a time to collision where no pedestrian came near): the mean says so, no interval
+    endless = _result("endless", [40.0, float("inf")])["summary"]["success_rate"]
+    assert endless["mean"] == float("inf") and math.isnan(endless["ci_low"])
     single = _result("single", [40.0])
     assert math.isnan(single["summary"]["success_rate"]["ci_low"])
     row = next(line for line in format_markdown([single]).splitlines() if line.startswith("| single"))
