@@ -116,6 +116,25 @@ def control_point(state: np.ndarray, robot_model: str, lookahead: float) -> tupl
     return point, g
 
 
+#: Twins of ``marl_crowd.safety.filter``'s DEADLOCK_FRACTION and DEADLOCK_MIN_SPEED.
+DEADLOCK_FRACTION, DEADLOCK_MIN_SPEED = 0.1, 0.1
+
+
+def deadlock_nominal(state: np.ndarray, config: dict, u_nom: np.ndarray, u_safe: np.ndarray) -> np.ndarray | None:
+    """``u_nom (N, 2)`` with the rows held still turned by ``config["deadlock_turn"]`` (twin of
+    ``marl_crowd.safety.filter.deadlock_nominal``); None when no row is held still."""
+    _, g = control_point(state, config["robot_model"], config["lookahead"])
+    nominal, safe = np.einsum("nij,nj->ni", g, u_nom), np.einsum("nij,nj->ni", g, u_safe)
+    speed = np.linalg.norm(nominal, axis=-1)
+    held = (speed > DEADLOCK_MIN_SPEED) & (np.linalg.norm(safe, axis=-1) < DEADLOCK_FRACTION * speed)
+    if not held.any():
+        return None
+    cos, sin = math.cos(config["deadlock_turn"]), math.sin(config["deadlock_turn"])
+    turned = np.stack((cos * nominal[:, 0] + sin * nominal[:, 1], -sin * nominal[:, 0] + cos * nominal[:, 1]), -1)
+    control = np.linalg.solve(g, turned[..., None])[..., 0]
+    return np.where(held[:, None], control, u_nom)
+
+
 def barrier_rows(
     parts: dict[str, np.ndarray],
     config: dict,
@@ -341,4 +360,8 @@ class DeployedPolicy:
         G_s, h_s = static_rows(parts, layer) if "segment_points" in parts else (None, None)
         G_in, h_in = input_set_rows(layer, G.shape[0])
         u, self.infeasible = solve_qp(out["u_nom"], G, h, G_in, h_in, G_s, h_s)
+        if layer.get("deadlock_turn", 0.0):
+            turned = deadlock_nominal(parts["state"], layer, out["u_nom"], u)
+            if turned is not None:
+                u, self.infeasible = solve_qp(turned, G, h, G_in, h_in, G_s, h_s)
         return u

@@ -74,6 +74,13 @@ class FilterConfig:
         mode_rows: with ``risk="cvar"``, ``"per_mode"`` (one row per obstacle and GMM mode, the
             paper's text) or ``"smooth_max"`` (one row per obstacle, the smooth minimum of the
             modes' offsets, the paper's code; ``marl_crowd.safety.barrier.cvar_barrier_rows``).
+        deadlock_turn: rad in [0, pi/2); 0 (the paper's layer) is off. A robot whose layer holds it
+            nearly still against a nominal that wants to move (the control point's safe speed under
+            ``DEADLOCK_FRACTION`` of its nominal speed, which is over ``DEADLOCK_MIN_SPEED``) is given
+            its nominal control-point velocity turned clockwise by this angle and projected again:
+            the right-hand rule that breaks the symmetric deadlocks of CBF layers (two robots
+            head-on, each waiting for the other; Grover et al., "Deadlock analysis and resolution
+            for multi-robot systems", 2020, resolve them by such a perturbation). Memoryless.
         static_margin: m (>= 0) added to ``R_r`` in the static points' barriers
             (``static_barrier_rows``: ``h_q = ||p - q||^2 - (R_r + static_margin)^2``); 1 cm by
             default: a robot held off a wall by its barrier approaches the barrier's boundary
@@ -102,6 +109,8 @@ class FilterConfig:
     deterministic_rows: Literal["mean", "modes"] = field(default="mean", metadata={"option": "rows"})
     mode_rows: Literal["per_mode", "smooth_max"] = field(default="per_mode", metadata={"option": "rows"})
     static_margin: float = field(default=0.01, metadata={"option": "qp"})
+    # "rows": a controller with its own search over the layer (Adaptive-CVaR-BF) does not take it
+    deadlock_turn: float = field(default=0.0, metadata={"option": "rows"})
 
     def __post_init__(self) -> None:
         choices = {
@@ -126,6 +135,8 @@ class FilterConfig:
             raise ValueError(f"FilterConfig.delta_r_max must be >= 0 or None; got {self.delta_r_max}")
         if not self.static_margin >= 0:
             raise ValueError(f"FilterConfig.static_margin must be >= 0 metres; got {self.static_margin!r}")
+        if not (isinstance(self.deadlock_turn, (int, float)) and 0 <= self.deadlock_turn < math.pi / 2):
+            raise ValueError(f"FilterConfig.deadlock_turn must be in [0, pi/2) rad; got {self.deadlock_turn!r}")
         if self.polygon_sides < 3:
             raise ValueError(f"FilterConfig.polygon_sides must be >= 3; got {self.polygon_sides}")
 
@@ -222,7 +233,35 @@ class CVaRBarrierFilter:
         static = None
         if static_points is not None:
             static = static_rows(cfg, point, g, static_points, static_mask)
-        return project(cfg, u_nom, G, h, static)
+        u_safe, info = project(cfg, u_nom, G, h, static)
+        if cfg.deadlock_turn:
+            turned = deadlock_nominal(u_nom, u_safe, g, cfg.deadlock_turn)
+            if turned is not None:  # the rows not held still have their nominal, hence their answer
+                u_safe, info = project(cfg, turned, G, h, static)
+        return u_safe, info
+
+
+#: A robot is held still when its safe control-point speed is under this fraction of its nominal's,
+#: and that nominal speed over ``DEADLOCK_MIN_SPEED`` m/s (``FilterConfig.deadlock_turn``).
+DEADLOCK_FRACTION = 0.1
+DEADLOCK_MIN_SPEED = 0.1
+
+
+def deadlock_nominal(u_nom: Tensor, u_safe: Tensor, g: Tensor, turn: float) -> Tensor | None:
+    """``u_nom (B, 2)`` with the rows the layer holds still (``u_safe (B, 2)``, see
+    :data:`DEADLOCK_FRACTION`) replaced by the control whose control-point velocity ``g (B, 2, 2) u``
+    is the nominal one turned clockwise by ``turn`` rad; None when no row is held still."""
+    nominal = (g @ u_nom.unsqueeze(-1)).squeeze(-1)
+    safe = (g @ u_safe.unsqueeze(-1)).squeeze(-1)
+    speed = nominal.norm(dim=-1)
+    held = (speed > DEADLOCK_MIN_SPEED) & (safe.norm(dim=-1) < DEADLOCK_FRACTION * speed)
+    if not bool(held.any()):
+        return None
+    cos, sin = math.cos(turn), math.sin(turn)
+    turned = torch.stack((cos * nominal[:, 0] + sin * nominal[:, 1], -sin * nominal[:, 0] + cos * nominal[:, 1]), -1)
+    # g is invertible: the identity, or the unicycle's [[c, -l s], [s, l c]] (det l > 0)
+    control = torch.linalg.solve(g, turned.unsqueeze(-1)).squeeze(-1)
+    return torch.where(held.unsqueeze(-1), control, u_nom)
 
 
 def static_clearance(config: FilterConfig) -> float:

@@ -405,3 +405,20 @@ def test_attention_actor_exports_latent_refused(exported, exported_policy, metho
     export_onnx(path, str(tmp_path / "policy.onnx"))
     controls = deploy.DeployedPolicy(str(tmp_path / "policy.onnx"))(obs["policy"].numpy())
     assert np.all(np.abs(controls - expected.double().numpy()) <= TOLERANCE * np.maximum(1.0, np.abs(expected.numpy())))
+
+
+@pytest.mark.parametrize("robot_model", ["single_integrator", "unicycle"])
+def test_deadlock_turn_twin_matches_torch(robot_model):
+    from marl_crowd.safety.barrier import control_point as torch_control_point
+    from marl_crowd.safety.filter import deadlock_nominal as torch_deadlock_nominal
+
+    gen = np.random.default_rng(3)
+    state = gen.uniform(-2, 2, size=(64, 3))
+    u_nom = gen.uniform(-1.5, 1.5, size=(64, 2))
+    u_safe = u_nom * gen.choice([0.01, 0.05, 0.5, 1.0], size=(64, 1))  # some held still, some not
+    config = {"robot_model": robot_model, "lookahead": 0.2, "deadlock_turn": 0.6}
+    ours = deploy.deadlock_nominal(state, config, u_nom, u_safe)
+    _, g = torch_control_point(torch.from_numpy(state), robot_model, 0.2)
+    theirs = torch_deadlock_nominal(torch.from_numpy(u_nom), torch.from_numpy(u_safe), g, 0.6)
+    np.testing.assert_allclose(ours, theirs.numpy(), atol=1e-12)
+    assert (ours != u_nom).any(axis=-1).sum() > 5 and (ours == u_nom).all(axis=-1).sum() > 5

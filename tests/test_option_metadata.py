@@ -122,6 +122,7 @@ HAND_FILTER_OPTIONS = (
     "deterministic_rows",
     "mode_rows",
     "static_margin",
+    "deadlock_turn",
 )
 HAND_ADAPTIVE_FILTER_OPTIONS = ("alpha", "input_set", "polygon_sides", "solver", "static_margin")
 

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from marl_crowd.policies.observation import split_observation
-from marl_crowd.policies.obstacle_motion import filter_observation, obstacle_gmm
+from marl_crowd.policies.obstacle_motion import ROBOT_ROWS, filter_observation, obstacle_gmm, slot_alpha
 from marl_crowd.policies.robot_models import VELOCITY_MODELS
 from marl_crowd.policies.robots.base import Controller, ControllerContext, RobotController, bind_worlds
 from marl_crowd.policies.robots.goal_seeking import GoalSeeking
@@ -89,8 +89,10 @@ def robot_filter_config(
 
 class SafetyFiltered(Controller):
     """``inner``'s control (the nominal) projected by a CVaR-BF-QP (``risk="cvar"``) or CBF-QP
-    (``"deterministic"``); ``beta`` in (0, 1) is the total risk level, ``delta_r`` >= 0 m the margin.
-    Its ``safety_pass`` describes the filter's work (``u_nom`` is ``inner``'s control)."""
+    (``"deterministic"``); ``beta`` in (0, 1) is the total risk level, ``delta_r`` >= 0 m the margin;
+    ``robot_rows`` how the other robots' rows are made (:data:`~marl_crowd.policies.obstacle_motion.ROBOT_ROWS`:
+    around their observed velocity, or each robot its half of the pair's barrier). Its
+    ``safety_pass`` describes the filter's work (``u_nom`` is ``inner``'s control)."""
 
     def __init__(
         self,
@@ -99,15 +101,25 @@ class SafetyFiltered(Controller):
         risk: str = "cvar",
         beta: float = 0.1,
         delta_r: float = 0.0,
+        robot_rows: str = "predicted",
         **filter_options: object,
     ) -> None:
         if risk not in RISKS:
             raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
         if not 0 < beta < 1:
             raise ValueError(f"beta must be in (0, 1), got {beta!r}")
+        if robot_rows not in ROBOT_ROWS:
+            raise ValueError(f"robot_rows must be one of {ROBOT_ROWS}, got {robot_rows!r}")
         config = robot_filter_config(
-            context, "safety-filter", ("risk", "beta", "delta_r"), delta_r, filter_options, beta_max=beta, risk=risk
+            context,
+            "safety-filter",
+            ("risk", "beta", "delta_r", "robot_rows"),
+            delta_r,
+            filter_options,
+            beta_max=beta,
+            risk=risk,
         )
+        self.robot_rows = robot_rows
         self.inner, self.layout, self.beta, self.delta_r, self.gmm = inner, context.layout, beta, delta_r, context.gmm
         self.robot_gmm = context.robot_gmm
         self.filter = CVaRBarrierFilter(config)
@@ -123,8 +135,9 @@ class SafetyFiltered(Controller):
         beta = torch.where(parts.obstacle_mask, self.beta / observed, 0.0).to(u_nom.dtype)
         delta_r = torch.full_like(beta, self.delta_r)
         # pedestrians' GMM in the pedestrian slots, the robots' in the robot slots
-        gmm = obstacle_gmm(parts, dataclasses.astuple(self.gmm), dataclasses.astuple(self.robot_gmm))
-        u_safe, info = filter_observation(self.filter, parts, gmm, u_nom, beta, delta_r)
+        gmm = obstacle_gmm(parts, dataclasses.astuple(self.gmm), dataclasses.astuple(self.robot_gmm), self.robot_rows)
+        alpha = slot_alpha(parts, self.filter.config.alpha, self.robot_rows)
+        u_safe, info = filter_observation(self.filter, parts, gmm, u_nom, beta, delta_r, alpha)
         if self.filter.config.risk == "deterministic":  # a CBF-QP has no risk level to report
             beta = torch.full_like(beta, float("nan"))
         self.safety_pass = SafetyPass(u_nom, beta, delta_r, u_safe, info.qp.infeasible, parts.obstacle_mask.bool())
