@@ -5,6 +5,9 @@
 # bash docs/real_crowds/eval.sh unicycle), the protocol (10 x 50) with the social metrics.
 # Replayed pedestrians do not react to the robot. SCENES="paper" (or any list of the five and paper)
 # runs the same controllers in the paper's synthetic world instead: the in-distribution reference.
+# CENTRE=1 replays the scenes shifted to the origin (eth_ucy[centre=True]) into eval/<scene>_<model>_centred,
+# the shipped policies only: the optimisation baselines read relative positions, so a shift changes
+# nothing for them, while the policies' world-frame observations see the data's coordinates.
 # Tables: python docs/real_crowds/table.py
 cd "$(dirname "$0")/../.."
 export MARL_CROWD_THREADS=1
@@ -18,12 +21,15 @@ for model in "${models[@]}"; do
   done
   for scene in ${SCENES:-eth hotel univ zara1 zara2}; do
     echo "=== $model $scene $(date -u +%H:%M)"
+    controllers=(goal_seeking cbf_qp cvar_bf_qp adaptive_cvar_bf orca "${policies[@]}")
+    options="robot=replace" suffix=""
+    if [ -n "$CENTRE" ]; then controllers=("${policies[@]}"); options="robot=replace,centre=True" suffix=_centred; fi
     if [ "$scene" = paper ]; then world=(--scenario paper)
-    else world=(--scenario "eth_ucy[scene=$scene,robot=replace]" --pedestrian-policy replay \
+    else world=(--scenario "eth_ucy[scene=$scene,$options]" --pedestrian-policy replay \
                 --num-pedestrians "${most_present[$scene]}"); fi
-    python scripts/evaluate.py goal_seeking cbf_qp cvar_bf_qp adaptive_cvar_bf orca "${policies[@]}" \
-      "${world[@]}" --robot-model "$model" --social \
-      --seeds 10 --episodes 50 --threads 1 --out-dir "docs/real_crowds/eval/${scene}_${model}" --overwrite || exit 1
+    python scripts/evaluate.py "${controllers[@]}" "${world[@]}" --robot-model "$model" --social \
+      --seeds 10 --episodes 50 --threads 1 --out-dir "docs/real_crowds/eval/${scene}_${model}${suffix}" \
+      --overwrite || exit 1
   done
 done
 echo "=== done $(date -u +%H:%M)"

@@ -32,10 +32,17 @@ SOCIAL = (
 )
 
 
-def row_name(controller: str) -> str:
-    """A controller's row: a policy file by its method (the seeds share a row), else its name."""
-    stem = os.path.splitext(os.path.basename(controller))[0]
-    return re.sub(r"_(single_integrator|unicycle)_s\d+$", "", stem) if controller.endswith(".pt") else controller
+#: Evaluation folders ``<scene>_<model><suffix>`` and the label their rows get.
+VARIANTS = {"": "", "_fitted_gmm": " + fitted GMM", "_centred": ", centred scene"}
+
+
+def row_name(controller: str, variant: str = "") -> str:
+    """A controller's row: a policy file by its method (the seeds share a row), else its name; the
+    evaluations of a variant (:data:`VARIANTS`: gmm.sh, ``CENTRE=1 eval.sh``) in rows of their own."""
+    base = controller.split("[", 1)[0]
+    stem = os.path.splitext(os.path.basename(base))[0]
+    name = re.sub(r"_(single_integrator|unicycle)_s\d+$", "", stem) if base.endswith(".pt") else base
+    return name + VARIANTS[variant]
 
 
 def mean(values: list[float]) -> float:
@@ -49,13 +56,15 @@ def main() -> None:
     for model in MODELS:
         # row -> scene -> metric -> the per-seed means
         rows: dict[str, dict[str, dict[str, list[float]]]] = {}
-        for scene in (*SCENES, SYNTHETIC):
-            path = os.path.join(HERE, "eval", f"{scene}_{model}", "metrics.json")
+        folders = [(scene, "") for scene in (*SCENES, SYNTHETIC)]
+        folders += [(scene, variant) for variant in VARIANTS if variant for scene in SCENES]
+        for scene, variant in folders:
+            path = os.path.join(HERE, "eval", f"{scene}_{model}{variant}", "metrics.json")
             if not os.path.exists(path):
                 continue
             with open(path, encoding="utf-8") as file:
                 for result in json.load(file)["results"]:
-                    metrics = rows.setdefault(row_name(result["controller"]), {}).setdefault(scene, {})
+                    metrics = rows.setdefault(row_name(result["controller"], variant), {}).setdefault(scene, {})
                     for key, entry in result["summary"].items():
                         metrics.setdefault(key, []).append(entry["mean"])
         if not rows:
