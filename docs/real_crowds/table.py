@@ -38,7 +38,7 @@ VARIANTS = {"": "", "_fitted_gmm": " + fitted GMM", "_centred": ", centred scene
 
 def row_name(controller: str, variant: str = "") -> str:
     """A controller's row: a policy file by its method (the seeds share a row), else its name; the
-    evaluations of a variant (:data:`VARIANTS`: gmm.sh, ``CENTRE=1 eval.sh``) in rows of their own."""
+    evaluations of a variant (:data:`VARIANTS`: ``FITTED_GMM=1`` and ``CENTRE=1`` of eval.sh) in rows of their own."""
     base = controller.split("[", 1)[0]
     stem = os.path.splitext(os.path.basename(base))[0]
     name = re.sub(r"_(single_integrator|unicycle)_s\d+$", "", stem) if base.endswith(".pt") else base
