@@ -222,9 +222,10 @@ def test_held_unseen_inputs_ignore_what_never_varied_in_training(method, tmp_pat
             make_controller(path + bad, world)
 
 
-def test_a_policys_layer_can_take_the_worlds_gmm():
+def test_a_policys_layer_can_take_the_worlds_gmm_and_the_deadlock_turn():
     """``policy.pt[gmm=world]``: the proposed actor's layer predicts with the world's GMM (e.g. one
-    fitted to real people); the network's outputs stay the same, the layer's rows change."""
+    fitted to real people); the network's outputs stay the same, the layer's rows change.
+    ``policy.pt[deadlock_turn=0.5]``: its layer turns a robot it holds still."""
     path = os.path.join(REPO, "docs", "reproduction", "policies", "cvar_bf_single_integrator_s0.pt")
     options = {"gmm_weights": (0.5, 0.3, 0.2), "gmm_stds": (0.005, 0.09, 0.3), "gmm_lateral_ratio": 0.01}
     world = marl_crowd.make_world(8, seed=1, **policy_world_options(path), **options)
@@ -240,9 +241,15 @@ def test_a_policys_layer_can_take_the_worlds_gmm():
     assert seen.any() and not torch.allclose(trained.safety_pass.u_safe[seen], fitted.safety_pass.u_safe[seen])
     with pytest.raises(ValueError, match="gmm must be 'policy' or 'world'"):
         make_controller(f"{path}[gmm=fitted]", world)
+    turning = make_controller(f"{path}[deadlock_turn=0.5]", world)
+    assert turning.actor.filter.config.deadlock_turn == 0.5 and trained.actor.filter.config.deadlock_turn == 0.0
+    with pytest.raises(ValueError, match="deadlock_turn must be in"):
+        make_controller(f"{path}[deadlock_turn=2.0]", world)
     ppo = os.path.join(REPO, "docs", "reproduction", "policies", "ppo_single_integrator_s0.pt")
     with pytest.raises(ValueError, match="needs an actor with a CVaR safety layer"):
         make_controller(f"{ppo}[gmm=world]", marl_crowd.make_world(1, **policy_world_options(ppo)))
+    with pytest.raises(ValueError, match="deadlock_turn needs an actor with a safety layer"):
+        make_controller(f"{ppo}[deadlock_turn=0.5]", marl_crowd.make_world(1, **policy_world_options(ppo)))
 
 
 def test_same_seed_same_training():

@@ -29,6 +29,7 @@ import paths get the robot's own context.
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import os
 from collections.abc import Callable
@@ -142,11 +143,11 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     elif is_policy_file(name):
         from marl_crowd.policies.actors.export import load_policy  # needs rsl-rl: only for learned policies
 
-        unknown = sorted(set(options) - {"hold_unseen_inputs", "gmm"})
+        unknown = sorted(set(options) - {"hold_unseen_inputs", "gmm", "deadlock_turn"})
         if unknown:
             raise ValueError(
-                f"policy file {name}: the options are hold_unseen_inputs (True or False) and gmm ('policy' or "
-                f"'world'), got {unknown}"
+                f"policy file {name}: the options are hold_unseen_inputs (True or False), gmm ('policy' or "
+                f"'world') and deadlock_turn (rad, for an actor with a safety layer), got {unknown}"
             )
         hold, gmm = options.get("hold_unseen_inputs", False), options.get("gmm", "policy")
         if not isinstance(hold, bool):
@@ -161,6 +162,8 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
             )
         if gmm == "world":
             _use_world_gmm(name, policy, context)
+        if "deadlock_turn" in options:
+            _set_deadlock_turn(name, policy, options["deadlock_turn"])
         return policy
     elif ":" in name:
         try:
@@ -190,6 +193,19 @@ def _use_world_gmm(name: str, policy: Any, context: ControllerContext) -> None:
         )
     gmm = context.gmm
     policy.actor.gmm_params = (tuple(gmm.weights), tuple(gmm.stds), float(gmm.lateral_ratio))
+
+
+def _set_deadlock_turn(name: str, policy: Any, turn: Any) -> None:
+    """``policy``'s safety layer turns a robot it holds still (``FilterConfig.deadlock_turn``, which
+    checks the angle); the network is unchanged."""
+    layer = getattr(policy.actor, "filter", None)
+    if layer is None:
+        raise ValueError(
+            f"policy file {name}: deadlock_turn needs an actor with a safety layer ({policy.method} has none)"
+        )
+    if isinstance(turn, bool) or not isinstance(turn, (int, float)):
+        raise ValueError(f"policy file {name}: deadlock_turn must be a number of radians in [0, pi/2), got {turn!r}")
+    policy.actor.filter = type(layer)(dataclasses.replace(layer.config, deadlock_turn=float(turn)))
 
 
 def _tracked(name: str, context: ControllerContext) -> bool:
