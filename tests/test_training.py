@@ -252,6 +252,24 @@ def test_a_policys_layer_can_take_the_worlds_gmm_and_the_deadlock_turn():
         make_controller(f"{ppo}[deadlock_turn=0.5]", marl_crowd.make_world(1, **policy_world_options(ppo)))
 
 
+def test_a_policy_acts_with_its_own_noise_from_its_seed():
+    path = os.path.join(REPO, "docs", "reproduction", "policies", "cvar_bf_single_integrator_s0.pt")
+    world = marl_crowd.make_world(8, seed=1, **policy_world_options(path))
+    obs = world.observations()[:, 0]
+    plain = make_controller(path, world)(obs)
+    runs = [make_controller(f"{path}[noise_seed={seed}]", world) for seed in (3, 3, 4)]
+    state = torch.get_rng_state()  # (building an actor draws its initial weights from it)
+    first, again, other = (policy(obs) for policy in runs)
+    assert torch.equal(torch.get_rng_state(), state)  # the global RNG is not drawn from
+    assert torch.equal(first, again) and not torch.equal(first, other) and not torch.equal(first, plain)
+    assert not torch.equal(runs[0](obs), first)  # the stream goes on from call to call
+    # the sampled action goes through the layer again (the training's controls): inside the input set
+    assert runs[1].safety_pass is not None and float(first.norm(dim=-1).max()) <= 1.5 + 1e-6
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="noise_seed must be an integer >= 0"):
+            make_controller(f"{path}[noise_seed={bad}]", world)
+
+
 def test_same_seed_same_training():
     def train():
         runner, _ = make_runner(TrainConfig(method="cvar_bf", seed=3, **SMALL))

@@ -77,7 +77,8 @@ def export_policy(
 
 
 class RobotPolicy:
-    """A loaded policy: ``policy(observations (N, D)) -> controls (N, 2)``, deterministic.
+    """A loaded policy: ``policy(observations (N, D)) -> controls (N, 2)``, deterministic (or with its
+    own exploration noise after :meth:`sample_with`).
 
     A robot controller (``marl_crowd.policies.robots.base.RobotController``): after each call
     ``safety_pass`` is what the actor's safety layer did (None for an actor without one).
@@ -86,13 +87,27 @@ class RobotPolicy:
     def __init__(self, actor: MLPModel, method: str, layout: dict, metadata: dict) -> None:
         self.actor, self.method, self.layout, self.metadata = actor.eval(), method, layout, metadata
         self.safety_pass: SafetyPass | None = None
+        self.noise: torch.Generator | None = None
+
+    def sample_with(self, seed: int) -> None:
+        """Act with the policy's own exploration noise from now on, as in training (the sampled action
+        through the actor's ``controls``: a safety-layer actor projects it again), drawn from a
+        generator seeded with ``seed`` (the same seed, the same run); the global RNG is left as it was."""
+        self.noise = torch.Generator().manual_seed(seed)
 
     @torch.inference_mode()
     def __call__(self, observations: Tensor) -> Tensor:
         from tensordict import TensorDict
 
         obs = TensorDict({"policy": observations}, batch_size=[observations.shape[0]])
-        if hasattr(self.actor, "deterministic_controls"):
+        if self.noise is not None:
+            # rsl-rl samples from torch's global RNG: run it on this policy's own stream
+            with torch.random.fork_rng(devices=[]):
+                torch.set_rng_state(self.noise.get_state())
+                actions = self.actor(obs, stochastic_output=True)
+                self.noise.set_state(torch.get_rng_state())
+            controls = self.actor.controls(actions)[0] if hasattr(self.actor, "controls") else actions
+        elif hasattr(self.actor, "deterministic_controls"):
             controls = self.actor.deterministic_controls(obs)
         else:
             controls = self.actor(obs)

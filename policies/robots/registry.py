@@ -143,11 +143,12 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
     elif is_policy_file(name):
         from marl_crowd.policies.actors.export import load_policy  # needs rsl-rl: only for learned policies
 
-        unknown = sorted(set(options) - {"hold_unseen_inputs", "gmm", "deadlock_turn"})
+        unknown = sorted(set(options) - set(POLICY_FILE_OPTIONS))
         if unknown:
             raise ValueError(
-                f"policy file {name}: the options are hold_unseen_inputs (True or False), gmm ('policy' or "
-                f"'world') and deadlock_turn (rad, for an actor with a safety layer), got {unknown}"
+                f"policy file {name}: the options are "
+                + "; ".join(f"{key} ({allowed})" for key, allowed in POLICY_FILE_OPTIONS.items())
+                + f"; got {unknown}"
             )
         hold, gmm = options.get("hold_unseen_inputs", False), options.get("gmm", "policy")
         if not isinstance(hold, bool):
@@ -164,6 +165,11 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
             _use_world_gmm(name, policy, context)
         if "deadlock_turn" in options:
             _set_deadlock_turn(name, policy, options["deadlock_turn"])
+        noise_seed = options.get("noise_seed")
+        if noise_seed is not None:
+            if isinstance(noise_seed, bool) or not (isinstance(noise_seed, int) and noise_seed >= 0):
+                raise ValueError(f"policy file {name}: noise_seed must be an integer >= 0, got {noise_seed!r}")
+            policy.sample_with(noise_seed)
         return policy
     elif ":" in name:
         try:
@@ -182,6 +188,15 @@ def build_controller(name: str, context: ControllerContext, **options: Any) -> R
             "marl_crowd.policies.robots.Controller for the defaults)"
         )
     return controller
+
+
+#: A policy file's options (``"policy.pt[gmm=world,noise_seed=3]"``) and what each takes.
+POLICY_FILE_OPTIONS = {
+    "hold_unseen_inputs": "True or False",
+    "gmm": "'policy' or 'world' (the world's gmm_* in the actor's layer)",
+    "deadlock_turn": "rad in [0, pi/2), the layer's deadlock turn",
+    "noise_seed": "an integer >= 0: act with the policy's exploration noise, from this seed",
+}
 
 
 def _use_world_gmm(name: str, policy: Any, context: ControllerContext) -> None:
