@@ -62,7 +62,7 @@ CASE_LABELS = {
 FAMILY_COLOURS = {"Opt.": "tab:green", "RL": "goldenrod", "RL+Opt.": "tab:red", "bound": "black"}
 
 
-def aggregate(results: list[dict[str, Any]], metric: str) -> dict[str, float] | None:
+def aggregate(results: list[dict[str, Any]], metric: str) -> dict[str, Any] | None:
     """Mean, evaluation std and training-seed std of ``metric`` over the results of one row
     (one result per training seed; one result for a controller) that define it (a result saved
     before a requested metric existed has none). None without such results."""
@@ -117,7 +117,7 @@ def _row_of(cell_id: str, robot_model: str) -> str:
     return cell_id.split("/", 1)[1].split(f"_{robot_model}", 1)[0]
 
 
-def _fmt(entry: dict[str, float] | None, paper: tuple[float, float] | None, digits: int, learned: bool = False) -> str:
+def _fmt(entry: dict[str, Any] | None, paper: tuple[float, float] | None, digits: int, learned: bool = False) -> str:
     ours = "–" if entry is None else f"{entry['mean']:.{digits}f} ± {entry['std']:.{digits}f}"
     if entry is not None and entry["seeds"] > 1:
         ours += f" [{entry['train_std']:.{digits}f}, {entry['seeds']} seeds]"

@@ -162,6 +162,7 @@ class FilteredGoalSeeking(SafetyFiltered):
         beta: float = 0.1,
         delta_r: float = 0.0,
         heading_gain: float = 2.0,
+        robot_rows: str = "predicted",
         **filter_options: object,
     ) -> None:
         super().__init__(
@@ -170,6 +171,7 @@ class FilteredGoalSeeking(SafetyFiltered):
             risk=risk,
             beta=beta,
             delta_r=delta_r,
+            robot_rows=robot_rows,
             **filter_options,
         )
 
