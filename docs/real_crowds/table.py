@@ -87,6 +87,8 @@ def main() -> None:
             print("| controller | " + " | ".join(label for _, label, _ in SOCIAL) + " |")
             print("|---|" + "---:|" * len(SOCIAL))
             for row, scenes in rows.items():
+                if not any(s in scenes for s in which):
+                    continue  # a variant evaluated elsewhere only
                 cells = []
                 for key, _, digits in SOCIAL:
                     value = mean([mean(scenes[s].get(key, [])) for s in which if s in scenes])
