@@ -20,6 +20,8 @@ CASES = [
     ("bench_cvar", ["--min-time", "inf"], ["--min-time", "> 0"]),
     ("bench_multi_robot", ["--iterations", "0"], ["--iterations", ">= 1"]),
     ("bench_multi_robot", ["--method", "bogus"], ["--method", "'bogus'", "ppo"]),
+    ("bench_multi_robot", ["--robot-slots", "-1"], ["--robot-slots", ">= 0"]),
+    ("bench_multi_robot", ["--critic", "central"], ["--critic", "'central'", "team"]),
     ("bench_qp", ["--batch-sizes", "256", "0"], ["--batch-sizes", ">= 1", "'0'"]),
     ("bench_qp", ["--batch-sizes"], ["--batch-sizes", "at least one"]),
     ("bench_qp", ["--device", "cuda:99"], ["--device", "'cuda:99'"]),
