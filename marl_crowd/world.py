@@ -48,6 +48,7 @@ from marl_crowd.policies.observation import (
     distances_to_others,
     pedestrian_observations,
     robot_observations,
+    segment_lookahead_for,
 )
 from marl_crowd.policies.pedestrians import CrowdState
 from marl_crowd.policies.robot_models import robot_model
@@ -119,10 +120,9 @@ class CrowdWorld:
             num_robot_obstacles=config.observation.num_robot_obstacles,
             num_segment_points=config.observation.num_segment_points,
             scan_beams=config.observation.scan_beams,
-            # a unicycle's static rows bound its control point's distance to the walls (envelope theorem)
             segment_lookahead=(
-                config.robot.lookahead
-                if config.observation.num_segment_points and self.robot_model.velocity_model == "unicycle"
+                segment_lookahead_for(self.robot_model.velocity_model, config.robot.lookahead)
+                if config.observation.num_segment_points
                 else 0.0
             ),
         )

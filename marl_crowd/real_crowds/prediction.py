@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from marl_crowd.policies.prediction.constant_velocity import constant_velocity as extrapolate
 from marl_crowd.policies.prediction.fit import fit_predictor
 from marl_crowd.policies.prediction.gmm_fit import fit_motion_gmm, mean_log_likelihood
 from marl_crowd.policies.prediction.inputs import nearest_candidates
@@ -204,9 +205,7 @@ def learned_leave_one_out(
         held = samples[test]
         with torch.no_grad():
             learned = net.eval()(held.own, held.neighbours).double().numpy()
-        straight = held.own[:, None, :2].double() + held.own[:, None, 2:4].double() * (
-            spec.dt * torch.arange(1, spec.horizon + 1, dtype=torch.float64)[None, :, None]
-        )
+        straight = extrapolate(held.own[:, :2].double(), held.own[:, 2:4].double(), spec.horizon, spec.dt)
         truth = held.targets.double().numpy()
         rows.append(
             {

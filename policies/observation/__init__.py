@@ -13,6 +13,7 @@ from marl_crowd.policies.observation.robot import (
     ObservationLayout,
     RobotObservation,
     robot_observations,
+    segment_lookahead_for,
     split_observation,
 )
 
@@ -31,5 +32,6 @@ __all__ = [
     "nearest_neighbours",
     "pedestrian_observations",
     "robot_observations",
+    "segment_lookahead_for",
     "split_observation",
 ]

@@ -107,7 +107,7 @@ class ObservationLayout:
         """Raise unless the segment points (if any) are nearest to the point the static barrier rows
         of a ``velocity_model`` robot hold off the walls: the look-ahead point ``lookahead`` m ahead
         (unicycle), the centre (single integrator)."""
-        expected = lookahead if velocity_model == "unicycle" else 0.0
+        expected = segment_lookahead_for(velocity_model, lookahead)
         if self.num_segment_points and self.segment_lookahead != expected:
             raise ValueError(
                 f"the static rows of a {velocity_model} with lookahead {lookahead} m need the segment points "
@@ -155,6 +155,13 @@ class ObservationLayout:
     def from_dict(cls, layout: ObservationLayout | dict[str, Any]) -> ObservationLayout:
         """The layout itself, or one rebuilt from :meth:`to_dict`'s dict."""
         return layout if isinstance(layout, ObservationLayout) else cls(**layout)
+
+
+def segment_lookahead_for(velocity_model: str, lookahead: float) -> float:
+    """m ahead of the robot's centre from which a ``velocity_model`` robot's segment points must be
+    found for its static barrier rows: its look-ahead ``lookahead`` (unicycle: the rows bound the
+    control point's distance to the walls), 0 (single integrator: the centre)."""
+    return lookahead if velocity_model == "unicycle" else 0.0
 
 
 def segment_origins(positions: Tensor, headings: Tensor, lookahead: float) -> Tensor:
