@@ -4,12 +4,14 @@ its cut-offs, a walk at a wall, its parameters, and open space left exactly as i
 import math
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
 import marl_crowd
 from marl_crowd.fast_step import FusedStep
 from marl_crowd.policies.pedestrians import CrowdState, SocialForce, SocialForceConfig
+from marl_crowd.policies.pedestrians import sfm as sfm_module
 from marl_crowd.policies.segments import box, nearest_segment_distance
 from marl_crowd.rules.pedestrian_policy import PEDESTRIAN_POLICY
 
@@ -213,6 +215,47 @@ def test_numba_and_torch_agree_among_scattered_and_masked_walls():
     torch.testing.assert_close(velocities, sfm.torch_velocities(state), atol=1e-5, rtol=1e-5)
     state.segment_mask = torch.ones_like(mask)  # the masked segments would have pushed
     assert not torch.equal(sfm(state), velocities)
+
+
+def test_the_kernel_gives_the_same_velocities_whatever_its_slices_of_worlds():
+    """Each thread's slice of worlds reuses one scratch: a world with fewer real segments after one
+    with more must not read the earlier world's (64 worlds, a third of their segments masked)."""
+    state, sfm = crowd_with_segments(64)
+    gen = torch.Generator().manual_seed(4)
+    state.segment_mask = state.segment_mask & (torch.rand(state.segment_mask.shape, generator=gen) > 1 / 3)
+    counts = state.segment_mask.sum(1)
+    assert bool((counts[1:] < counts[:-1]).any())  # some world has fewer segments than the one before
+    arrays = [t.float().contiguous().numpy() for t in (state.positions, state.velocities, state.radii)]
+    present = state.present.contiguous().numpy()
+    goals, speeds = state.goals.float().contiguous().numpy(), state.preferred_speeds.float().contiguous().numpy()
+    segments, mask = sfm.kernel_segments(state.segments, state.segment_mask, state.goals.shape[0])
+    c = sfm.config
+    outputs = []
+    for chunks in (1, 2, 3, 7, 64):
+        out = np.empty(state.goals.shape, dtype=np.float32)
+        sfm_module._social_force_kernel(
+            *arrays,
+            present,
+            goals,
+            speeds,
+            segments,
+            mask,
+            state.num_robots,
+            sfm.first_partner(state),
+            c.ki,
+            c.a,
+            c.b,
+            c.wall_a,
+            c.wall_b,
+            c.wall_range,
+            state.dt,
+            out,
+            chunks,
+        )
+        outputs.append(out)
+    for out in outputs[1:]:
+        assert np.array_equal(out, outputs[0])
+    torch.testing.assert_close(torch.from_numpy(outputs[0]), sfm.torch_velocities(state), atol=1e-5, rtol=1e-5)
 
 
 def test_open_space_and_the_term_switched_off_give_todays_output_exactly():

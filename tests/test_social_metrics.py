@@ -318,3 +318,35 @@ def test_the_torch_sums_equal_the_kernels(options, monkeypatch):
         runs.append(sums)
     for step, (a, b) in enumerate(zip(*runs, strict=True)):
         assert torch.equal(a, b), (step, (a - b).abs().nan_to_num().max())
+
+
+def test_the_parallel_twin_sums_what_the_serial_kernel_sums():
+    """Worlds in parallel (from PARALLEL_MIN_BATCH worlds) give the serial kernel's sums bit for bit:
+    600 worlds of 2 robots among 6 pedestrians, random states, some robots inactive and some agents absent."""
+    from marl_crowd.rules.numerics import float32s
+    from marl_crowd.rules.social import COLUMNS, social_kernel, social_kernel_parallel
+
+    rng = np.random.default_rng(0)
+    B, R, N = 600, 2, 8
+    f32 = lambda *shape: rng.standard_normal(shape).astype(np.float32)  # noqa: E731
+    arrays = (
+        f32(B, N, 2) * 3,
+        f32(B, N, 2) * 3,
+        f32(B, N, 2),
+        f32(B, N, 2),
+        f32(B, R, 2) * 3,
+        np.full((B, N), 0.3, dtype=np.float32),
+        rng.random((B, N)) > 0.2,
+        rng.integers(0, 5, (B, R)),
+        rng.random((B, R)) > 0.3,
+        rng.random(B).astype(np.float32),
+        float32s(10.0, PERSONAL_SPACE),
+    )
+    before = np.abs(f32(B, R, COLUMNS))
+    sums = [before.copy(), before.copy()]
+    social_kernel(*arrays, sums[0])
+    social_kernel_parallel(*arrays, sums[1])
+    assert np.array_equal(sums[0], sums[1])
+    active = arrays[8]
+    assert (sums[0] != before).any(axis=-1)[active].all()  # every active robot's sums moved
+    assert np.array_equal(sums[0][~active], before[~active])  # and no inactive one's

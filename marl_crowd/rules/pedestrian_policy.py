@@ -98,7 +98,16 @@ class PedestrianPolicy(Rule):
             def kernel(state, goals, speeds, out):
                 segments = (state.static_segments, state.static_segment_mask) if walls else open_space
                 _social_force_serial(
-                    state.positions, state.velocities, radii, state.present, goals, speeds, *segments, *constants, out
+                    state.positions,
+                    state.velocities,
+                    radii,
+                    state.present,
+                    goals,
+                    speeds,
+                    *segments,
+                    *constants,
+                    out,
+                    1,
                 )
 
         else:

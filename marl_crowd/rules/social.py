@@ -36,6 +36,7 @@ from torch import Tensor
 from marl_crowd.rules.disturbance import step_disturbance
 from marl_crowd.rules.numerics import F32, INF, MOVING, float32s
 from marl_crowd.rules.rule import FusedRule, Rule, Step, as_tensor
+from marl_crowd.safety.qp._parallel import numba_threads
 
 if TYPE_CHECKING:
     from marl_crowd.world import CrowdWorld
@@ -117,14 +118,16 @@ def kernel_sums(world: CrowdWorld, arrays: dict[str, np.ndarray], disturbance: n
     ``robot_steps``) and the step's values (``previous_positions``, ``previous_velocities``,
     ``active``); ``disturbance`` (B,) the step's."""
     social = arrays["social"].copy()
-    # numba's Dispatcher.__call__ is typed without the kernel's parameters: a false positive
-    social_kernel(  # type: ignore[call-arg]
-        *(arrays[name] for name in ("positions", "previous_positions", "velocities", "previous_velocities")),
-        *(arrays[name] for name in ("goals", "radii", "present", "robot_steps", "active")),
-        disturbance,
-        float32s(1.0 / world.config.dt, PERSONAL_SPACE),
-        social,
-    )
+    with numba_threads(social.shape[0]) as threads:
+        kernel = social_kernel_parallel if threads > 1 else social_kernel
+        # numba's Dispatcher.__call__ is typed without the kernel's parameters: a false positive
+        kernel(  # type: ignore[call-arg]
+            *(arrays[name] for name in ("positions", "previous_positions", "velocities", "previous_velocities")),
+            *(arrays[name] for name in ("goals", "radii", "present", "robot_steps", "active")),
+            disturbance,
+            float32s(1.0 / world.config.dt, PERSONAL_SPACE),
+            social,
+        )
     return social
 
 
@@ -222,7 +225,7 @@ def social_kernel(
     B, R = active.shape
     N = positions.shape[1]
     rate, personal = c[0], c[1]
-    for w in range(B):
+    for w in numba.prange(B):  # a plain range in this serial kernel, worlds in parallel in its twin
         for i in range(R):
             if not active[w, i]:
                 continue
@@ -264,5 +267,9 @@ def social_kernel(
             social[w, i, TTC_MIN] = min(social[w, i, TTC_MIN], ttc)
             social[w, i, DISTURBANCE] += disturbance[w]
 
+
+# Each (world, robot) entry is summed by one iteration alone, so the twin's sums are the serial
+# kernel's bit for bit; it pays from PARALLEL_MIN_BATCH worlds (~1 ms a step serial at 4096).
+social_kernel_parallel = numba.njit(parallel=True, cache=True)(social_kernel.py_func)
 
 SOCIAL = Social()
