@@ -620,3 +620,95 @@ def test_the_report_lists_training_results_made_with_other_settings(tmp_path):
     assert f"* `{tune.id}` (stale)" in not_current_section(store, full)
     store.write(tune, spec(tune, full), {"summary": {}}, overwrite=True)
     assert not_current_section(store, full)[0].startswith("None")
+
+
+def test_the_selection_rule_takes_the_highest_validation_sr_and_the_earliest_of_equals():
+    from marl_crowd.checkpoint_scores import best_score
+
+    def scores(*rates):
+        return [{"iteration": 25 * k, "summary": {"success_rate": {"mean": sr}}} for k, sr in enumerate(rates)]
+
+    assert best_score(scores(50.0, 70.0, 60.0)) == 1
+    assert best_score(scores(70.0, 60.0, 70.0)) == 0  # equals: the earliest
+    assert best_score(scores(10.0, 20.0, 30.0)) == 2  # the last when it is best: the fixed budget's policy
+    with pytest.raises(ValueError, match="no checkpoint scores"):
+        best_score([])
+
+
+def test_a_select_cell_ships_its_runs_best_checkpoint_and_scores_it_with_the_protocol(tmp_path):
+    """A smoke training run (real training, the tuning results stood in for), then its select cell:
+    every checkpoint scored on the validation seeds, the best shipped apart from the run's policy,
+    evaluated on the reported seeds; the run's last checkpoint scores as its final policy does."""
+    import numpy as np
+
+    from marl_crowd.checkpoint_scores import best_score
+    from marl_crowd.evaluation import evaluate
+    from marl_crowd.reproduction.report import selection_table
+
+    store, runs = ResultStore(str(tmp_path / "results")), str(tmp_path / "runs")
+    train = ex.train_cell("ppo", "single_integrator", 0, SMOKE)
+    for trial in ex.experiment_cells("tuning", SMOKE):
+        if trial.id in train.needs:
+            store.write(
+                trial, spec(trial, SMOKE), {"summary": {"success_rate": {"mean": 50.0 - trial.trial, "std": 1}}}
+            )
+    select = next(c for c in ex.experiment_cells("selection", SMOKE) if c.id == "select/ppo_single_integrator_s0")
+    assert select.needs == (train.id,) and status(select, SMOKE, store) == "blocked"
+    fixed = ex.Cell("eval", "single_integrator", row="ppo", case="default", seed=0, needs=(train.id,))
+    validation = ex.Cell("eval", "single_integrator", row="ppo", case=ex.VALIDATION_CASE, seed=0, needs=(train.id,))
+    assert run_cells([train, fixed, validation, select], SMOKE, store, runs).done == 4
+    result = store.read(select)
+    scores = result["checkpoints"]
+    assert [s["iteration"] for s in scores] == [0, SMOKE.iterations - 1]  # every saved checkpoint
+    as_ranked = [{"summary": {"success_rate": s["validation"]["success_rate"]}} for s in scores]
+    assert result["chosen"]["iteration"] == scores[best_score(as_ranked)]["iteration"]
+    # the last checkpoint is the run's final policy: its validation score is the budget experiment's
+    last = scores[-1]["validation"]["success_rate"]
+    assert last == {k: store.read(validation)["summary"]["success_rate"][k] for k in last}
+    # the chosen checkpoint is shipped beside, not over, the run's policy, and scores as recorded
+    shipped = os.path.join(store.root, result["policy"])
+    assert shipped != store.policy_path(train) and os.path.isfile(store.policy_path(train))
+    again = evaluate(
+        shipped,
+        seeds=SMOKE.eval_seeds,
+        episodes=SMOKE.eval_episodes,
+        first_seed=ex.EVAL_FIRST_SEED,
+        robot_model="single_integrator",
+        reward_set="paper_code",
+    )
+    assert again["summary"]["success_rate"]["mean"] == result["summary"]["success_rate"]["mean"]
+    assert [r["seed"] for r in result["runs"]] == [r["seed"] for r in store.read(fixed)["runs"]]
+    assert status(select, SMOKE, store) == "done"
+    # a run folder whose last checkpoint is not the shipped policy (another run) is refused
+    from marl_crowd.policies.actors.export import read_policy_content
+    from marl_crowd.policies.files import save_torch_file
+    from marl_crowd.reproduction.run import check_same_run
+
+    check_same_run(store.policy_path(train), store.policy_path(train), "the run")
+    other = read_policy_content(store.policy_path(train))
+    name = next(iter(other["state_dict"]))
+    other["state_dict"][name] = other["state_dict"][name] + 1e-3
+    save_torch_file(other, str(tmp_path / "other.pt"))
+    with pytest.raises(ValueError, match="the folder holds another run"):
+        check_same_run(str(tmp_path / "other.pt"), store.policy_path(train), "the run")
+    text, data = selection_table(store, SMOKE)
+    assert "| Vanilla RL |" in text and data["single_integrator/ppo"]["seeds"] == [0]
+    expected = np.mean([r["success_rate"] for r in result["runs"]]) - np.mean(
+        [r["success_rate"] for r in store.read(fixed)["runs"]]
+    )
+    assert data["single_integrator/ppo"]["paired"]["difference"] == pytest.approx(expected)
+
+
+def test_a_select_cell_without_its_runs_folder_fails_naming_it(tmp_path):
+    store, runs = ResultStore(str(tmp_path / "results")), str(tmp_path / "runs")
+    train = ex.train_cell("ppo", "single_integrator", 0, SMOKE)
+    for trial in ex.experiment_cells("tuning", SMOKE):
+        if trial.id in train.needs:
+            store.write(trial, spec(trial, SMOKE), {"summary": {"success_rate": {"mean": 50.0, "std": 1}}})
+    store.write(train, spec(train, SMOKE, store), {"policy": "policies/ppo_single_integrator_s0.pt"})
+    select = next(c for c in ex.experiment_cells("selection", SMOKE) if c.id == "select/ppo_single_integrator_s0")
+    assert status(select, SMOKE, store) == "todo"
+    assert run_cells([select], SMOKE, store, runs).failed == [select.id]
+    error = store.failures()[select.id]
+    assert os.path.join(runs, train.id) in error and "holds none" in error
+    assert "selection" not in ex.DEFAULT_EXPERIMENTS  # a fresh checkout's sweep does not try them

@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import os
 import sys
-import tempfile
-import time
 from typing import Any
 
-from marl_crowd import learning_curves, training
+from marl_crowd import training
+from marl_crowd.checkpoint_scores import best_score, chosen_checkpoints, score_checkpoints
 from marl_crowd.cli import USER_ERRORS, make_parser, world_options
-from marl_crowd.evaluation import evaluate
 from marl_crowd.policies.files import write_atomically, write_json_file
+
+__all__ = ["chosen_checkpoints", "format_table", "main", "plot_scores", "score_checkpoints"]
 
 #: The metrics of the table and the figure, with their headers.
 COLUMNS = {"success_rate": "SR (%)", "collision_rate": "CR (%)", "timeout_rate": "TR (%)"}
@@ -31,60 +31,10 @@ COLUMNS = {"success_rate": "SR (%)", "collision_rate": "CR (%)", "timeout_rate":
 LAYER_COLUMNS = {"mean_beta": "Σβ", "mean_delta_r": "ΔR (m)"}
 
 
-def chosen_checkpoints(run_dir: str, every: int) -> list[tuple[int, str]]:
-    """(iteration, path) of the run's checkpoints whose iteration is a multiple of ``every``, and
-    its last one, by iteration."""
-    if every < 1:
-        raise ValueError(f"every must be >= 1 iteration, got {every}")
-    found = [(int(os.path.basename(p)[6:-3]), p) for p in training.checkpoints(run_dir)]
-    if not found:
-        raise FileNotFoundError(f"{run_dir} has no model_<it>.pt checkpoint")
-    return [(it, path) for k, (it, path) in enumerate(found) if it % every == 0 or k == len(found) - 1]
-
-
-def score_checkpoints(
-    run_dir: str,
-    every: int = 100,
-    seeds: int = 5,
-    episodes: int = 50,
-    first_seed: int = 2000,
-    world: dict[str, Any] | None = None,
-) -> list[dict[str, Any]]:
-    """Per chosen checkpoint: ``iteration``, ``env_steps`` and the evaluation's ``summary``."""
-    cfg = training.load_config(run_dir)
-    chosen = chosen_checkpoints(run_dir, every)
-    runner, env = training.make_runner(cfg)  # no log_dir: nothing is written to the run
-    steps_per_iteration = learning_curves.steps_per_iteration(run_dir)
-    scores, start = [], time.perf_counter()
-    with tempfile.TemporaryDirectory() as scratch:
-        for k, (iteration, checkpoint) in enumerate(chosen):
-            training.load_checkpoint(runner, checkpoint)
-            path = os.path.join(scratch, f"model_{iteration}.pt")
-            training.export_run_policy(runner, env, cfg, path)
-            result = evaluate(path, seeds=seeds, episodes=episodes, first_seed=first_seed, **(world or {}))
-            # a checkpoint saved after iteration i has trained i + 1 iterations (model_0 after the first)
-            scores.append(
-                {
-                    "iteration": iteration,
-                    "env_steps": (iteration + 1) * steps_per_iteration,
-                    "checkpoint": os.path.basename(checkpoint),
-                    "summary": result["summary"],
-                }
-            )
-            elapsed = time.perf_counter() - start
-            eta = elapsed / (k + 1) * (len(chosen) - k - 1)
-            print(
-                f"[{k + 1}/{len(chosen)}] {os.path.basename(checkpoint)}: SR "
-                f"{result['summary']['success_rate']['mean']:.1f} %; ETA {eta:.0f} s",
-                flush=True,
-            )
-    return scores
-
-
 def format_table(scores: list[dict[str, Any]]) -> str:
     """Markdown: one row per checkpoint, mean ± std over the evaluation runs, the best SR in bold;
     a safety layer's mean Σβ and ΔR where the policy has one."""
-    best = max(range(len(scores)), key=lambda k: scores[k]["summary"]["success_rate"]["mean"])
+    best = best_score(scores)
     layer = {m: h for m, h in LAYER_COLUMNS.items() if all(s["summary"][m]["runs"] for s in scores)}
     columns = {**COLUMNS, **layer}
     lines = [

@@ -5,6 +5,7 @@
     python scripts/reproduce.py --only "eval/cvar_bf_qp_*" "train/ppo_*_s0"
     python scripts/reproduce.py --experiments table1 --stop-after 3600
     python scripts/reproduce.py --experiments tuning ablations  # the short runs: tuning trials, ablations
+    python scripts/reproduce.py --experiments selection         # each run's best checkpoint on validation seeds
     python scripts/reproduce.py --budget smoke                # every cell in seconds, under runs/reproduction/smoke
     python scripts/reproduce.py --report                      # rewrite the report from the finished cells
     python scripts/reproduce.py --experiments tuning --search-trials 8   # + 8 TPE-sampled trials per method
@@ -19,7 +20,10 @@ validation seeds) and ``ablations`` (``ablate/...``, the proposed method's varia
 beta only, Delta R only, u_nom only, the code's smooth-max rows). Finished cells are kept and skipped, so an
 interrupted sweep goes on where it stopped (a training run resumes from its latest checkpoint);
 a cell whose saved result was made with other settings is reported stale and kept unless
-``--redo``. The ``full`` budget writes to ``docs/reproduction`` (the committed results), the
+``--redo``. ``selection`` (``select/...``, not in the default list) scores every checkpoint of each
+training run on the validation seeds and evaluates the best with the protocol, beside Table I's
+fixed budget: it needs the runs' folders (``runs/reproduction/<budget>/train/...``, not committed),
+so it runs where the training ran. The ``full`` budget writes to ``docs/reproduction`` (the committed results), the
 others to ``runs/reproduction/<budget>``. Rows whose method is not registered yet are listed as
 unavailable.
 
@@ -43,7 +47,7 @@ from collections import Counter
 from collections.abc import Callable
 
 from marl_crowd.cli import make_parser
-from marl_crowd.reproduction.experiment import BUDGETS, EXPERIMENTS, all_cells
+from marl_crowd.reproduction.experiment import BUDGETS, DEFAULT_EXPERIMENTS, EXPERIMENTS, all_cells
 from marl_crowd.reproduction.report import write_report
 from marl_crowd.reproduction.run import Progress, available, run_cells, status, work_root
 from marl_crowd.reproduction.store import ResultStore
@@ -58,7 +62,13 @@ def main(argv: list[str] | None = None) -> int:
         default="full",
         help="; ".join(f"{b.name}: {b.description}" for b in BUDGETS.values()),
     )
-    parser.add_argument("--experiments", nargs="+", choices=EXPERIMENTS, default=list(EXPERIMENTS))
+    parser.add_argument(
+        "--experiments",
+        nargs="+",
+        choices=EXPERIMENTS,
+        default=list(DEFAULT_EXPERIMENTS),
+        help=f"default: {' '.join(DEFAULT_EXPERIMENTS)} (selection needs the training runs' folders)",
+    )
     parser.add_argument(
         "--only",
         nargs="+",

@@ -40,7 +40,7 @@ def resources(cell: Cell, budget: Budget, store: ResultStore, cpus: int) -> dict
     """What a cell's Ray task asks for: ``cpus`` CPUs (the threads it trains or evaluates with), and
     a GPU for a train, tune or ablate cell whose training options name a CUDA ``device``."""
     gpus = 0
-    if cell.kind != "eval":
+    if cell.kind in ("train", "tune", "ablate"):
         try:
             device = str(train_options(cell, budget, store=store).get("device", "cpu"))
         except LookupError:  # options that come from cells running before it: the sweep's default device

@@ -15,6 +15,12 @@ whose options Optuna's TPE samples from the results of the earlier ones
 (``marl_crowd.reproduction.search``): trial k needs the trials before its batch. A train cell
 needs its method's tune cells and trains with the options of the one with the highest validation
 SR (``marl_crowd.reproduction.run.chosen_options``).
+
+The ``selection`` experiment is the checkpoint-selection protocol beside the fixed budget: a
+**select cell** (``select/<row>_<robot_model>_s<seed>``) scores every checkpoint its train cell's
+run saved on the validation seeds, ships the best (:func:`marl_crowd.checkpoint_scores.best_score`,
+the same rule for every method) and evaluates it with the protocol in the paper's world, so that a
+run that peaked early and ended lower shows as such.
 """
 
 from __future__ import annotations
@@ -214,8 +220,9 @@ def trials(method: str) -> tuple[dict[str, Any], ...]:
 
 @dataclass(frozen=True)
 class Cell:
-    """One unit of work; ``kind`` is ``"train"`` or ``"eval"``. Train cells have ``method``,
-    eval cells ``row`` and ``case``; both have ``robot_model`` and (learned) ``seed``."""
+    """One unit of work; ``kind`` is one of :data:`CELL_KINDS`. Train cells have ``method``, eval
+    cells ``row`` and ``case``, select cells ``row`` (a learned row without ``+sf``), ``method`` (its
+    method) and ``case`` (the paper's world); all have ``robot_model`` and (learned) ``seed``."""
 
     kind: str
     robot_model: str
@@ -236,11 +243,13 @@ class Cell:
             return f"tune/{self.method}_{self.robot_model}_t{self.trial}"
         if self.kind == "ablate":
             return f"ablate/{self.variant}_{self.robot_model}"
+        if self.kind == "select":
+            return f"select/{self.row}_{self.robot_model}{seed}"
         return f"eval/{self.row}_{self.robot_model}{seed}_{self.case}"
 
     @property
     def policy_name(self) -> str:
-        """File name of the policy a train cell ships (``<method>_<robot_model>_s<seed>.pt``)."""
+        """File name of the policy a train or select cell ships (``<method>_<robot_model>_s<seed>.pt``)."""
         return f"{self.method}_{self.robot_model}_s{self.seed}.pt"
 
     @property
@@ -309,6 +318,26 @@ def train_cell(method: str, robot_model: str, seed: int, budget: Budget | None =
     return Cell("train", robot_model, method=method, seed=seed, needs=tuning_ids(method, robot_model, budget))
 
 
+def select_cells(budget: Budget) -> list[Cell]:
+    """The checkpoint-selection cells: every learned row without ``+sf``, robot model and training
+    seed, each needing its train cell (whose run's checkpoints it scores)."""
+    return [
+        Cell(
+            "select",
+            model,
+            method=row.method,
+            row=row.name,
+            case="default",
+            seed=s,
+            needs=(train_cell(row.method, model, s, budget).id,),
+        )
+        for model in ROBOT_MODELS
+        for row in ROWS
+        if row.method is not None and not row.filtered
+        for s in range(budget.train_seeds)
+    ]
+
+
 def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Cell]:
     """The eval cells of ``row`` in ``case``: one, or one per training seed for a learned row."""
     if row.method is None:  # not learned
@@ -328,8 +357,11 @@ def eval_cells(row: Row, robot_model: str, case: str, budget: Budget) -> list[Ce
 
 def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     """The cells of ``experiment`` (``table1``, ``table2``, ``density``, ``budget``: eval cells; ``tuning``:
-    tune cells, trial 0 of every method first; ``ablations``: ablate cells, single integrator first)."""
+    tune cells, trial 0 of every method first; ``ablations``: ablate cells, single integrator first;
+    ``selection``: select cells)."""
     cells: list[Cell] = []
+    if experiment == "selection":
+        return select_cells(budget)
     if experiment == "ablations":
         return [
             Cell(
@@ -373,7 +405,12 @@ def experiment_cells(experiment: str, budget: Budget) -> list[Cell]:
     return cells
 
 
-EXPERIMENTS = ("table1", "table2", "density", "budget", "tuning", "ablations")
+EXPERIMENTS = ("table1", "table2", "density", "budget", "tuning", "ablations", "selection")
+#: A sweep's experiments unless it names others: all but ``selection``, which needs the training runs'
+#: folders (their checkpoints), kept only where the training ran.
+DEFAULT_EXPERIMENTS = tuple(e for e in EXPERIMENTS if e != "selection")
+#: What a cell does: a tuning trial, an ablation, a training run, an evaluation, a checkpoint selection.
+CELL_KINDS = ("tune", "ablate", "train", "eval", "select")
 #: Experiments of short runs that stand alone (no eval cells, no shipped policies).
 SHORT_RUN_EXPERIMENTS = ("tuning", "ablations")
 

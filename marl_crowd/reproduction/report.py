@@ -24,6 +24,7 @@ from marl_crowd.metrics import SOCIAL_METRICS
 from marl_crowd.policies.files import write_json_file, write_text_file
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
+    CELL_KINDS,
     DENSITIES,
     DIAGNOSTIC_CASES,
     EXPERIMENTS,
@@ -397,6 +398,76 @@ def ablation_table(store: ResultStore, budget: Budget) -> str:
     return "\n".join(lines)
 
 
+def selection_table(store: ResultStore, budget: Budget) -> tuple[str, dict[str, Any]]:
+    """Markdown and data of the checkpoint-selection protocol beside the fixed budget: per learned
+    row, Table I's SR (each run's last policy) and the SR of each run's checkpoint chosen on the
+    validation seeds, both on the reported seeds, with the paired test of their difference on the
+    training seeds both have, and where along the runs the chosen checkpoints lie."""
+    results = store.results("select")
+    if not results:
+        return "No checkpoint selection has run yet (`python scripts/reproduce.py --experiments selection`).\n", {}
+    lines = [
+        f"Every checkpoint a training run saved (every 25 of its {budget.iterations} iterations) scored on the "
+        f"validation seeds (2000..{2000 + budget.validation_seeds - 1} x {budget.eval_episodes} episodes); the best "
+        "(highest SR, the earliest of equals; the same rule for every method) is evaluated with the protocol "
+        "in Table I's world. *Fixed* is Table I's entry (each run's last policy) over the same training seeds, "
+        "*selected − fixed* its paired sign-flip test on the shared evaluation runs; *chosen at* lists each "
+        "seed's chosen checkpoint (M env steps of the run's total), *last → best val.* each seed's validation "
+        "SR of the last checkpoint and of the chosen one.",
+        "",
+    ]
+    data: dict[str, Any] = {}
+    cells = [c for c in experiment_cells("selection", budget) if c.id in results]
+    for model in ROBOT_MODELS:
+        mine = [c for c in cells if c.robot_model == model]
+        if not mine:
+            continue
+        lines += [
+            f"{model.replace('_', ' ')}:",
+            "",
+            "| method | fixed SR (%) | selected SR (%) | selected − fixed | chosen at (M steps) "
+            "| last → best val. SR (%) |",
+            "|---|---:|---:|---:|---|---|",
+        ]
+        for row_name in dict.fromkeys(required(c.row, f"the row of {c.id}") for c in mine):
+            selected = {c.seed: results[c.id] for c in mine if c.row == row_name}
+            fixed_by_seed = {
+                int(cell.rsplit("_s", 1)[1].split("_", 1)[0]): r
+                for cell, r in store.results("eval").items()
+                if cell.startswith(f"eval/{row_name}_{model}_s") and cell.endswith("_default")
+            }
+            seeds = sorted(seed for seed in selected if seed in fixed_by_seed)
+            fixed = [fixed_by_seed[seed] for seed in seeds]
+            chosen = [selected[seed] for seed in seeds]
+            entries = {
+                "fixed": aggregate(fixed, "success_rate") if fixed else None,
+                "selected": aggregate(chosen, "success_rate") if chosen else None,
+            }
+            a, b = seed_by_run(chosen, "success_rate"), seed_by_run(fixed, "success_rate")
+            test = paired_test(a, b) if a is not None and b is not None and a.shape == b.shape else None
+            where, val = [], []
+            for seed in seeds:
+                result, scores = selected[seed], selected[seed]["checkpoints"]
+                where.append(f"{result['chosen']['env_steps'] / 1e6:.1f} / {scores[-1]['env_steps'] / 1e6:.1f}")
+                best = next(s for s in scores if s["iteration"] == result["chosen"]["iteration"])
+                last_sr, best_sr = (s["validation"]["success_rate"]["mean"] for s in (scores[-1], best))
+                val.append(f"{last_sr:.1f} → {best_sr:.1f}")
+            paired = "–" if test is None else f"{test.difference:+.1f} pp, p = {test.p_value:.3g}"
+            lines.append(
+                f"| {ROW_BY_NAME[row_name].label} | {_fmt(entries['fixed'], None, 1, True)} | "
+                f"{_fmt(entries['selected'], None, 1, True)} | {paired} | {'; '.join(where) or '–'} | "
+                f"{'; '.join(val) or '–'} |"
+            )
+            data[f"{model}/{row_name}"] = {
+                **entries,
+                "seeds": seeds,
+                "paired": None if test is None else test._asdict(),
+                "chosen_env_steps": [selected[seed]["chosen"]["env_steps"] for seed in seeds],
+            }
+        lines.append("")
+    return "\n".join(lines), data
+
+
 #: Iterations the training curves are averaged over in the budget section (a training iteration's
 #: SR counts only the few episodes that ended in it).
 CURVE_SMOOTHING = 25
@@ -551,7 +622,7 @@ def runtime_section(root: str) -> list[str]:
 def cell_seconds(cell: Cell, result: dict[str, Any]) -> float | None:
     """Wall-clock seconds ``cell`` took, from its saved result: training (when its run was made in
     one call, not resumed) plus evaluation. None when the result cannot say."""
-    if cell.kind == "eval":
+    if cell.kind in ("eval", "select"):
         return result.get("wall_seconds")
     if result.get("resumed_from_iteration", 0) != 0 or "wall_seconds_this_call" not in result:
         return None
@@ -566,7 +637,7 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
     evaluations, else its method's evaluations of short runs (scaled to the protocol's episodes),
     else the robot model's."""
     cells = all_cells(budget, EXPERIMENTS)
-    results = {kind: store.results(kind) for kind in ("eval", "train", "tune", "ablate")}
+    results = {kind: store.results(kind) for kind in CELL_KINDS}
     failed = store.failures()
     measured: dict[tuple, list[float]] = {}
     for cell in cells:
@@ -575,6 +646,8 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
             continue
         if cell.kind == "eval":
             keys, value = [("eval", cell.row, cell.robot_model), ("eval", cell.robot_model)], result["wall_seconds"]
+        elif cell.kind == "select":
+            keys, value = [("select", cell.row, cell.robot_model), ("select", cell.robot_model)], result["wall_seconds"]
         else:
             keys = [(f"{cell.kind} steps/s", cell.method, cell.robot_model), ("steps/s", cell.method, cell.robot_model)]
             value = result.get("env_steps_per_second")
@@ -613,6 +686,8 @@ def compute_estimate(store: ResultStore, budget: Budget) -> dict[str, dict[str, 
                 ("eval episode", cell.method, cell.robot_model), ("eval episode", ABLATED_METHOD, cell.robot_model)
             )
             return None if train is None or episode is None else train + episode * seeds * budget.eval_episodes
+        if cell.kind == "select":
+            return mean(("select", cell.row, cell.robot_model), ("select", cell.robot_model))
         row = cell.table_row
         episode = mean(("eval episode", row.method, cell.robot_model)) if row.learned else None
         return (
@@ -684,7 +759,7 @@ def not_current_section(store: ResultStore, budget: Budget) -> list[str]:
 
     lines = []
     for cell in all_cells(budget, EXPERIMENTS):
-        if cell.kind != "eval" and store.read(cell) is not None:
+        if cell.kind not in ("eval", "select") and store.read(cell) is not None:
             state = status(cell, budget, store)
             if state != "done":
                 lines.append(f"* `{cell.id}` ({state})")
@@ -708,6 +783,7 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
     t1, d1 = table_i(store)
     t2, d2 = table_ii(store)
     t3, d3 = social_table(store)
+    t4, d4 = selection_table(store, budget)
     curves = density(store)
     done = store.results("eval")
     trains = store.results("train")
@@ -779,6 +855,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
             "## Training budget",
             "",
             *budget_section(store, budget, training_curves),
+            "## Checkpoint selection beside the fixed budget",
+            "",
+            t4,
             "## Ablations of the proposed method",
             "",
             ablation_table(store, budget),
@@ -790,7 +869,9 @@ def write_report(store: ResultStore, budget: Budget) -> list[str]:
     paths = [os.path.join(store.root, name) for name in ("README.md", "results.json", "density.png")]
     write_text_file(text, paths[0])
     write_json_file(
-        {"budget": budget.name, "table_i": d1, "table_ii": d2, "social": d3, "density": curves}, paths[1], indent=1
+        {"budget": budget.name, "table_i": d1, "table_ii": d2, "social": d3, "density": curves, "selection": d4},
+        paths[1],
+        indent=1,
     )
     if any(curves[m] for m in ROBOT_MODELS):
         plot_density(curves, paths[2])

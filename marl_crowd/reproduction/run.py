@@ -29,6 +29,7 @@ from marl_crowd.policies.files import save_torch_file
 from marl_crowd.reproduction.experiment import (
     ABLATED_METHOD,
     CASES,
+    CELL_KINDS,
     DIAGNOSTIC_CASES,
     EVAL_FIRST_SEED,
     VALIDATION_CASE,
@@ -121,7 +122,7 @@ def _tuned_method(cell: Cell) -> str | None:
         return ABLATED_METHOD
     if cell.kind == "train":
         return cell.method
-    if cell.kind == "eval" and cell.needs:
+    if cell.kind in ("eval", "select") and cell.needs:
         return cell.table_row.method
     return None
 
@@ -211,6 +212,11 @@ def spec(cell: Cell, budget: Budget, store: ResultStore | None = None) -> dict[s
         "seeds": seeds,
         "episodes": budget.eval_episodes,
         "first_seed": first,
+        **(
+            {"selected_on": {"seeds": budget.validation_seeds, "first_seed": VALIDATION_FIRST_SEED}}
+            if cell.kind == "select"
+            else {}
+        ),
         **({"trained_by": _train_cell_of(cell).id} if cell.seed is not None else {}),
         **({"policy_sha256": policy_digest(cell, store)} if cell.seed is not None and store is not None else {}),
         **({"policy_options": DIAGNOSTIC_CASES[cell.case][1]} if cell.case in DIAGNOSTIC_CASES else {}),
@@ -258,7 +264,7 @@ def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
     trials, or the trials a search trial is sampled from) or ``unavailable`` (see :func:`available`)."""
     if available(cell):
         return "unavailable"
-    if cell.kind == "eval" and store.is_current(cell, spec(cell, budget, store)):
+    if cell.kind in ("eval", "select") and store.is_current(cell, spec(cell, budget, store)):
         return "done"  # it names the policy it evaluated: done whatever the state of that policy's training
     tuned = _tuned_method(cell)
     if tuned is not None and chosen_options(tuned, cell.robot_model, budget, store) is None:
@@ -273,14 +279,11 @@ def status(cell: Cell, budget: Budget, store: ResultStore) -> str:
         return "stale"
     if store.failure(cell, wanted):
         return "failed"
-    if cell.kind == "eval" and cell.needs:
+    if cell.kind in ("eval", "select") and cell.needs:
         train = _train_cell_of(cell)
         if not store.is_current(train, spec(train, budget, store)):
             return "blocked"
     return "todo"
-
-
-CELL_KINDS = ("tune", "ablate", "train", "eval")
 
 
 @dataclass
@@ -312,9 +315,11 @@ class Progress:
 
     def eta(self, remaining: dict[str, int], budget: Budget) -> float:
         short_run = budget.tune_iterations * budget.num_envs * budget.steps_per_env / 12_000
+        saved = budget.iterations // COMMON_TRAIN_OPTIONS["save_interval"] + 1  # checkpoints a select cell scores
         guess = {
             "train": budget.env_steps / 12_000,
             "eval": 0.08 * budget.eval_seeds * budget.eval_episodes,
+            "select": 0.08 * (saved * budget.validation_seeds + budget.eval_seeds) * budget.eval_episodes,
             "tune": short_run + 0.08 * budget.validation_seeds * budget.eval_episodes,
             "ablate": short_run + 0.08 * budget.eval_seeds * budget.eval_episodes,
         }
@@ -501,6 +506,86 @@ def run_eval(cell: Cell, budget: Budget, store: ResultStore) -> dict[str, Any]:
     return result
 
 
+#: What a select cell keeps of each checkpoint's validation summary.
+SELECT_SCORE_METRICS = ("success_rate", "collision_rate", "timeout_rate", "mean_beta", "mean_delta_r")
+
+
+def run_select(cell: Cell, budget: Budget, store: ResultStore, runs_root: str) -> dict[str, Any]:
+    """Score every checkpoint of the cell's training run on the validation seeds, ship the best
+    (:func:`marl_crowd.checkpoint_scores.best_score`) and evaluate it with the protocol; returns the
+    select cell's result (the scores, the chosen checkpoint, its evaluation)."""
+    import tempfile
+
+    from marl_crowd import training
+    from marl_crowd.checkpoint_scores import best_score, score_checkpoints
+    from marl_crowd.evaluation import evaluate
+
+    train = _train_cell_of(cell)
+    run_dir = os.path.join(runs_root, train.id)
+    if not os.path.isdir(run_dir) or not training.checkpoints(run_dir):
+        raise ValueError(
+            f"{cell.id} scores the checkpoints of {train.id}'s run, but {run_dir} holds none: the run folders "
+            "are not committed; re-make that run there (delete its cell JSON and run it: the same seed gives "
+            "the same run) or copy its folder there"
+        )
+    start, world = time.perf_counter(), eval_world(cell)
+    policy = store.policy_path(cell)
+    with tempfile.TemporaryDirectory() as scratch:
+        scores = score_checkpoints(
+            run_dir,
+            every=1,
+            seeds=budget.validation_seeds,
+            episodes=budget.eval_episodes,
+            first_seed=VALIDATION_FIRST_SEED,
+            world=world,
+            policy_dir=scratch,
+        )
+        check_same_run(os.path.join(scratch, f"model_{scores[-1]['iteration']}.pt"), store.policy_path(train), run_dir)
+        chosen = scores[best_score(scores)]
+        os.makedirs(os.path.dirname(policy), exist_ok=True)
+        ship_policy(os.path.join(scratch, f"model_{chosen['iteration']}.pt"), policy)
+    seeds, first_seed = _evaluation_seeds(cell, budget)
+    result = evaluate(
+        policy,
+        seeds=seeds,
+        episodes=budget.eval_episodes,
+        first_seed=first_seed,
+        metrics=tuple(SOCIAL_METRICS),
+        **world,
+    )
+    kept = [
+        {
+            **{key: score[key] for key in ("iteration", "env_steps", "checkpoint")},
+            "validation": {m: score["summary"][m] for m in SELECT_SCORE_METRICS if m in score["summary"]},
+        }
+        for score in scores
+    ]
+    return {
+        **result,
+        "controller": os.path.relpath(result["controller"], store.root),
+        "policy": os.path.relpath(policy, store.root),
+        "run_dir": os.path.relpath(run_dir, work_root()),
+        "checkpoints": kept,
+        "chosen": {key: chosen[key] for key in ("iteration", "env_steps", "checkpoint")},
+        "wall_seconds": time.perf_counter() - start,
+    }
+
+
+def check_same_run(last: str, shipped: str, run_dir: str) -> None:
+    """Raise ValueError unless the policy exported from the run's last checkpoint (``last``) has the
+    weights of the train cell's ``shipped`` policy: a folder holding another run (other settings,
+    another seed) must not be scored as this cell's."""
+    import torch
+
+    ours, theirs = read_policy_content(last)["state_dict"], read_policy_content(shipped)["state_dict"]
+    same = ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
+    if not same:
+        raise ValueError(
+            f"the last checkpoint of {run_dir} is not the policy its train cell shipped ({shipped}): the folder "
+            "holds another run; move it away and re-make the run there"
+        )
+
+
 def provenance(command: str | None = None) -> dict[str, Any]:
     """The commit (and whether the tree had changes) and versions a result was made with, and the
     ``command`` that made it (default: this process's, :func:`command_line`)."""
@@ -623,6 +708,8 @@ def run_cell(
             result = run_train(cell, budget, store, runs_root, threads)
         elif cell.kind in ("tune", "ablate"):
             result = run_short(cell, budget, store, runs_root, threads)
+        elif cell.kind == "select":
+            result = run_select(cell, budget, store, runs_root)
         else:
             result = run_eval(cell, budget, store)
         elapsed = time.perf_counter() - t0

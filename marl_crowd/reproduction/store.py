@@ -5,7 +5,9 @@ otherwise, so a trial never touches the committed results)::
 
     cells/train/<method>_<robot_model>_s<seed>.json     what the run was, its wall time and curve
     cells/eval/<row>_<robot_model>[_s<seed>]_<case>.json  the evaluation's per-run and summary metrics
+    cells/select/<row>_<robot_model>_s<seed>.json       a run's checkpoint scores, the chosen one's evaluation
     policies/<method>_<robot_model>_s<seed>.pt           the trained policy (train cells)
+    policies/selected/<method>_<robot_model>_s<seed>.pt  the run's checkpoint chosen on the validation seeds
 
 :class:`ResultStore` is the one writer of these files and their reader. A cell counts as done when
 its JSON exists and records the same ``spec`` (what would be run now); a JSON with another spec is
@@ -36,8 +38,9 @@ class ResultStore:
         return os.path.join(self.root, "cells", cell.id + ".json")
 
     def policy_path(self, cell: Cell) -> str:
-        """The shipped policy of a train cell (``policies/<method>_<robot_model>_s<seed>.pt``)."""
-        return os.path.join(self.root, "policies", cell.policy_name)
+        """The shipped policy of a train cell (``policies/<method>_<robot_model>_s<seed>.pt``) or of a
+        select cell (``policies/selected/...``)."""
+        return os.path.join(self.root, "policies", *(["selected"] if cell.kind == "select" else []), cell.policy_name)
 
     def read(self, cell: Cell) -> dict[str, Any] | None:
         """The saved result of ``cell``, or None if it has none."""
@@ -125,7 +128,7 @@ class ResultStore:
             lock.release()
 
     def results(self, kind: str = "eval") -> dict[str, dict[str, Any]]:
-        """Every saved result of ``kind`` (``"eval"`` or ``"train"``), by cell id."""
+        """Every saved result of ``kind`` (a cell kind: ``"eval"``, ``"train"``, ...), by cell id."""
         folder = os.path.join(self.root, "cells", kind)
         found = {}
         if os.path.isdir(folder):
