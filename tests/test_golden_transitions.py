@@ -117,6 +117,9 @@ def test_golden_transition(i, path, monkeypatch):
             )
 
         monkeypatch.setattr(motion_noise_module, "perturb_velocities", recorded_noise)
+        # the recorded noise enters through the torch version; its CPU kernel draws its own and is
+        # checked against that version in tests/test_rules.py
+        monkeypatch.setattr(motion_noise_module.MOTION_NOISE, "kernel_on_cpu", False)
 
     result = w.step(torch.tensor(d["action"])[None, None])
     ours, theirs = result.observations[0, 0].numpy(), d["obs"]

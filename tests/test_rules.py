@@ -308,3 +308,36 @@ def test_rule_names_are_unique_and_the_step_ends_with_the_observations():
     names = [rule.name for rule in RULES]
     assert len(set(names)) == len(names) and all(names)
     assert names[-1] == "observations" and names.index("advance") < names.index("collisions")
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},  # the paper's world: noise gated at the goal, not clipped
+        {"num_robots": 2, "scenario": "random", "pedestrian_policy": "orca", "gmm_clip_to_preferred_speed": True},
+    ],
+)
+def test_the_batched_motion_noise_on_cpu_is_its_torch_version_bit_for_bit(options, monkeypatch):
+    """The batched step runs the twin's motion-noise kernel on float32 CPU worlds; its torch version
+    (devices, gradients) gives the same velocities and leaves the generator in the same state, over
+    whole episodes with resets."""
+    from marl_crowd.rules.motion_noise import MOTION_NOISE
+
+    runs = []
+    for kernel in (True, False):
+        monkeypatch.setattr(MOTION_NOISE, "kernel_on_cpu", kernel)
+        world = marl_crowd.make_world(6, seed=3, step_path="batched", max_steps=50, **options)
+        noise = torch.Generator().manual_seed(2)
+        world.reset()
+        trace = []
+        for _ in range(70):
+            result = world.step((torch.rand(6, world.num_robots, 2, generator=noise) * 2 - 1) * 1.5)
+            trace.append(world.velocities.clone())
+            if bool(result.world_done.any()):
+                world.reset(result.world_done)
+        runs.append((trace, torch.rand(3, generator=world.generator)))
+    (a, after_a), (b, after_b) = runs
+    for step, (x, y) in enumerate(zip(a, b, strict=True)):
+        assert torch.equal(x, y), step
+    assert torch.equal(after_a, after_b)  # the same draws, in the same order
+    assert not torch.equal(a[0], a[1])  # the world moved

@@ -9,7 +9,8 @@ and the modes' cos / sin from torch (SLEEF rounds otherwise than the C library).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, Any
 
 import numba
 import numpy as np
@@ -73,50 +74,82 @@ def perturbed_kernel(
             out[w, p, 0], out[w, p, 1] = ex, ey
 
 
+def kernel_constants(world: CrowdWorld) -> tuple:
+    """:func:`perturbed_kernel`'s mode table and switches for ``world`` (whose noise is enabled): the
+    float32 cumsum ``bounds`` of the weights and torch's cos / sin of the angles, as the batched path
+    computes them, the stds, the gate (radii, -1: none) and the clip."""
+    noise = world.config.motion_noise
+    weights = torch.tensor(noise.weights, dtype=torch.float32)
+    angles = torch.tensor(noise.mode_angles, dtype=torch.float32)
+    bounds = torch.cumsum(weights, 0)[:-1].numpy().copy()
+    mode_cos, mode_sin = torch.cos(angles).numpy().copy(), torch.sin(angles).numpy().copy()
+    gate = world.noise_goal_gate
+    gate = float32s(-1.0 if gate is None else gate)[0]
+    return bounds, mode_cos, mode_sin, float32s(*noise.stds), gate, world.clip_noise_to_preferred_speed
+
+
+def kernel_perturbed(world: CrowdWorld, nominal: np.ndarray, state: Any, constants: tuple) -> np.ndarray:
+    """(B, P, 2) executed velocities of the ``nominal`` ones (float32 numpy) by :func:`perturbed_kernel`,
+    its random numbers drawn from the world's generator in the batched order and shapes; ``state``
+    holds the float32 numpy ``positions``, ``goals``, ``radii`` and ``preferred_speeds`` of all agents."""
+    B, P = nominal.shape[:2]
+    draw = torch.rand((B, P), generator=world.generator).numpy()
+    gaussian = torch.randn((B, P, 2), generator=world.generator).numpy()
+    bounds, mode_cos, mode_sin, mode_stds, gate, clip = constants
+    out = np.empty_like(nominal)
+    perturbed_kernel(
+        nominal,
+        draw,
+        gaussian,
+        bounds,
+        mode_cos,
+        mode_sin,
+        mode_stds,
+        state.positions,
+        state.goals,
+        state.radii,
+        state.preferred_speeds,
+        gate,
+        clip,
+        out,
+    )
+    return out
+
+
 class MotionNoise(Rule):
     """The pedestrians' nominal velocities through the motion noise."""
 
     name = "motion_noise"
+    #: the torch version runs the twin's kernel on float32 CPU worlds when no gradient flows through
+    #: the velocities (the same numbers, bit for bit; at B = 4096 the ~15 broadcast ops and their
+    #: draws cost ~2.4 ms a step against ~1.4 ms)
+    kernel_on_cpu = True
 
     def torch(self, world: CrowdWorld, step: Step) -> None:
-        step.ped_velocities = perturbed(world, step.ped_velocities)
+        nominal = step.ped_velocities
+        cpu32 = world.device.type == "cpu" and nominal.dtype == torch.float32 and world.positions.dtype == torch.float32
+        needs_grad = torch.is_grad_enabled() and nominal.requires_grad
+        if self.kernel_on_cpu and cpu32 and not needs_grad and world.config.motion_noise.enabled:
+            state = SimpleNamespace(
+                **{
+                    name: np.ascontiguousarray(getattr(world, name).detach().numpy())
+                    for name in ("positions", "goals", "radii", "preferred_speeds")
+                }
+            )
+            constants = kernel_constants(world)
+            step.ped_velocities = torch.from_numpy(
+                kernel_perturbed(world, np.ascontiguousarray(nominal.detach().numpy()), state, constants)
+            )
+            return
+        step.ped_velocities = perturbed(world, nominal)
 
     def fused(self, world: CrowdWorld) -> FusedRule | None:
-        noise = world.config.motion_noise
-        if not noise.enabled:
+        if not world.config.motion_noise.enabled:
             return None
-        B, P = world.num_worlds, world.num_pedestrians
-        # the mode table as the batched path computes it: float32 cumsum bounds, torch's cos / sin
-        weights = torch.tensor(noise.weights, dtype=torch.float32)
-        angles = torch.tensor(noise.mode_angles, dtype=torch.float32)
-        bounds = torch.cumsum(weights, 0)[:-1].numpy().copy()
-        mode_cos, mode_sin = torch.cos(angles).numpy().copy(), torch.sin(angles).numpy().copy()
-        mode_stds = float32s(*noise.stds)
-        gate = world.noise_goal_gate
-        gate = float32s(-1.0 if gate is None else gate)[0]
-        clip = world.clip_noise_to_preferred_speed
+        constants = kernel_constants(world)
 
         def run(world: CrowdWorld, step: Step) -> None:
-            draw = torch.rand((B, P), generator=world.generator).numpy()
-            gaussian = torch.randn((B, P, 2), generator=world.generator).numpy()
-            state, nominal = step.state, step.ped_velocities
-            step.ped_velocities = np.empty_like(nominal)
-            perturbed_kernel(
-                nominal,
-                draw,
-                gaussian,
-                bounds,
-                mode_cos,
-                mode_sin,
-                mode_stds,
-                state.positions,
-                state.goals,
-                state.radii,
-                state.preferred_speeds,
-                gate,
-                clip,
-                step.ped_velocities,
-            )
+            step.ped_velocities = kernel_perturbed(world, step.ped_velocities, step.state, constants)
 
         return run
 
