@@ -502,6 +502,10 @@ class ObservationConfig:
     (one per segment, nearest first, each with a mask), which the safety layers keep clear of; and
     ``scan_beams`` (N_b, default 0) ranges of a 2-D scan to the segments, capped at
     ``sensing_radius``. With both 0 the observation is the paper's.
+
+    ``robot_intent`` (default False; needs K_r >= 1) adds each robot slot's intent: the direction from
+    that robot to its goal, a unit vector (zero in an empty slot), so that a robot sees where its
+    teammates are heading as well as their velocity.
     """
 
     num_obstacles: int = field(default=1, metadata=option(policy_world=True, layout="num_obstacles"))
@@ -511,6 +515,7 @@ class ObservationConfig:
     num_robot_obstacles: int = field(default=0, metadata=option(policy_world=True, layout="num_robot_obstacles"))
     num_segment_points: int = field(default=0, metadata=option(policy_world=True, layout="num_segment_points"))
     scan_beams: int = field(default=0, metadata=option(policy_world=True, layout="scan_beams"))
+    robot_intent: bool = field(default=False, metadata=option(policy_world=True, layout="robot_intent"))
 
     def __post_init__(self) -> None:
         _require(
@@ -548,6 +553,13 @@ class ObservationConfig:
         for name in ("num_segment_points", "scan_beams"):
             value = getattr(self, name)
             _require(_integer(value) and value >= 0, f"observation.{name}", "an integer >= 0", value)
+        _require(isinstance(self.robot_intent, bool), "observation.robot_intent", "a bool", self.robot_intent)
+        _require(
+            not self.robot_intent or self.num_robot_obstacles != 0,
+            "observation.robot_intent",
+            "False unless num_robot_obstacles >= 1 (the intent is the robot slots')",
+            self.robot_intent,
+        )
 
 
 #: How a world steps (``WorldConfig.step_path``): the fused kernels for small batches, or always / never.

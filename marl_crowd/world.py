@@ -120,6 +120,7 @@ class CrowdWorld:
             num_robot_obstacles=config.observation.num_robot_obstacles,
             num_segment_points=config.observation.num_segment_points,
             scan_beams=config.observation.scan_beams,
+            robot_intent=config.observation.robot_intent,
             segment_lookahead=(
                 segment_lookahead_for(self.robot_model.velocity_model, config.robot.lookahead)
                 if config.observation.num_segment_points

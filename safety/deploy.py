@@ -29,20 +29,24 @@ import numpy as np
 METADATA_KEY = "marl_crowd.deploy"
 
 # Observation indices: marl_crowd.policies.observation.robot (robot part, then K slots of 6, then
-# K_s segment points of 3, then the scan's ranges).
+# K_s segment points of 3, then the scan's ranges, then the robot slots' intents, 2 each).
 _POSITION, _GOAL_END, _HEADING, _STATE_DIM, _SLOT_DIM, _POINT_DIM = slice(0, 2), 4, 6, 8, 6, 3
 
 
 def split_observation(
-    observations: np.ndarray, num_obstacles: int, num_segment_points: int = 0, scan_beams: int = 0
+    observations: np.ndarray,
+    num_obstacles: int,
+    num_segment_points: int = 0,
+    scan_beams: int = 0,
+    intent_slots: int = 0,
 ) -> dict[str, np.ndarray]:
-    """(N, 8 + 6K + 3K_s + N_b) world-frame observations -> ``state (N, 3)`` [x, y, theta],
+    """(N, 8 + 6K + 3K_s + N_b + 2 intent_slots) world-frame observations -> ``state (N, 3)`` [x, y, theta],
     ``obstacle_pos (N, K, 2)`` m, ``obstacle_vel (N, K, 2)`` m/s, ``obstacle_radius (N, K)`` m,
     ``obstacle_mask (N, K)`` bool and, with K_s > 0, ``segment_points (N, K_s, 2)`` m and
-    ``segment_mask (N, K_s)`` bool (twin of ``split_observation``; the scan is not read)."""
+    ``segment_mask (N, K_s)`` bool (twin of ``split_observation``; the scan and the intents are not read)."""
     obs = np.asarray(observations, dtype=np.float64)
     points_start = _STATE_DIM + _SLOT_DIM * num_obstacles
-    size = points_start + _POINT_DIM * num_segment_points + scan_beams
+    size = points_start + _POINT_DIM * num_segment_points + scan_beams + 2 * intent_slots
     if obs.ndim != 2 or obs.shape[1] != size:
         raise ValueError(f"observations must have shape (N, {size}), got {obs.shape}")
     slots = obs[:, _STATE_DIM:points_start].reshape(obs.shape[0], num_obstacles, _SLOT_DIM)
@@ -353,8 +357,13 @@ class DeployedPolicy:
             self.infeasible = None
             return out["controls"]
         layout = self.layout
+        intent_slots = layout.get("num_robot_obstacles", 0) if layout.get("robot_intent", False) else 0
         parts = split_observation(
-            observations, layout["num_obstacles"], layout.get("num_segment_points", 0), layout.get("scan_beams", 0)
+            observations,
+            layout["num_obstacles"],
+            layout.get("num_segment_points", 0),
+            layout.get("scan_beams", 0),
+            intent_slots,
         )
         G, h = barrier_rows(parts, layer, obstacle_gmm(parts, self.settings), out["beta"], out["delta_r"], out["alpha"])
         G_s, h_s = static_rows(parts, layer) if "segment_points" in parts else (None, None)

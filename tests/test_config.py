@@ -145,6 +145,7 @@ BAD_VALUES = {
     "num_robot_obstacles": 1,
     "num_segment_points": -1,
     "scan_beams": 2.5,
+    "robot_intent": 1,
     "robot_gmm_weights": (0.5, 0.2, 0.2),
     "robot_gmm_stds": (0.1, 0.2),
     "robot_gmm_lateral_ratio": -1.0,

@@ -69,6 +69,7 @@ HAND_FLAT_FIELDS = {
     "num_robot_obstacles": "observation.num_robot_obstacles",
     "num_segment_points": "observation.num_segment_points",
     "scan_beams": "observation.scan_beams",
+    "robot_intent": "observation.robot_intent",
     "robot_gmm_weights": "robot_gmm.weights",
     "robot_gmm_stds": "robot_gmm.stds",
     "robot_gmm_lateral_ratio": "robot_gmm.lateral_ratio",
@@ -102,6 +103,7 @@ HAND_POLICY_WORLD_OPTIONS = (
     "num_robot_obstacles",
     "num_segment_points",
     "scan_beams",
+    "robot_intent",
 )
 HAND_LAYOUT_OPTIONS = {
     "robot_model": "robot_model",
@@ -110,6 +112,7 @@ HAND_LAYOUT_OPTIONS = {
     "num_robot_obstacles": "num_robot_obstacles",
     "num_segment_points": "num_segment_points",
     "scan_beams": "scan_beams",
+    "robot_intent": "robot_intent",
 }
 HAND_ROBOT_FIELDS = {"robot_model", "robot_radius", "v_max", "omega_max", "lookahead", "risk", "beta_max"}
 # in FilterConfig's field order: errors list them so

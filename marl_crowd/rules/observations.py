@@ -71,7 +71,8 @@ def _fill_slots(
     found,
     out,
 ):
-    """Obstacle slots first_slot.. of robot i: its k nearest agents of [lo, hi), as robot_observations writes them."""
+    """Obstacle slots first_slot.. of robot i: its k nearest agents of [lo, hi), as robot_observations
+    writes them; returns how many (their agents in ``index``)."""
     px, py = positions[w, i, 0], positions[w, i, 1]
     count = nearest(positions, present, distances, sensing, w, i, lo, hi, k, index, found)
     for slot in range(count):
@@ -85,6 +86,23 @@ def _fill_slots(
         base = 8 + 6 * (first_slot + slot)
         out[base], out[base + 1], out[base + 2], out[base + 3] = ox, oy, ovx, ovy
         out[base + 4], out[base + 5] = radii[w, j], 1.0
+    return count
+
+
+@numba.njit(cache=True)
+def _intents(positions, goals, w, count, frame, c, s, index, out, base):
+    """The robot slots' intents from ``base``: the unit vector from each of the ``count`` robots in
+    ``index`` to its goal, as robot_observations.goal_directions gives it (zero within 1e-6 m)."""
+    for slot in range(count):
+        j = index[slot]
+        dx, dy = goals[w, j, 0] - positions[w, j, 0], goals[w, j, 1] - positions[w, j, 1]
+        length = norm(dx, dy)
+        if not length > 1e-6:
+            continue
+        ux, uy = dx / length, dy / length
+        if frame:
+            ux, uy = c * ux - s * uy, s * ux + c * uy
+        out[base + 2 * slot], out[base + 2 * slot + 1] = ux, uy
 
 
 @numba.njit(cache=True)
@@ -162,10 +180,12 @@ def observations_kernel(
     K_s,
     segment_origins,
     directions,
+    intent,
     out,
 ):
-    """Robot observations into ``out`` (B, R, 8 + 6 K + 3 K_s + N_b) zeros: K obstacle slots, the last
-    ``K_robots`` of them kept for robots (0: one ranking of everyone), K_s nearest points on the
+    """Robot observations into ``out`` (B, R, 8 + 6 K + 3 K_s + N_b (+ 2 K_robots)) zeros: K obstacle
+    slots, the last ``K_robots`` of them kept for robots (0: one ranking of everyone), and their
+    ``intent`` (goal directions) after the scan when it is set, K_s nearest points on the
     ``segments`` (B, S, 2, 2) marked by ``segment_mask`` (B, S) nearest to ``segment_origins``
     (B, >= R, 2) (the robots' centres or their look-ahead points), and the scan along ``directions``
     (B, R, N_b, 2); ``cos``, ``sin`` (B, R) of minus the robots' headings (robot frame only)."""
@@ -174,6 +194,7 @@ def observations_kernel(
     index, found = np.zeros(K, dtype=np.int64), np.zeros(K, dtype=np.float32)
     segment_index, segment_found = np.zeros(max(K_s, 1), dtype=np.int64), np.zeros(max(K_s, 1), dtype=np.float32)
     points_base, scan_base = 8 + 6 * K, 8 + 6 * K + 3 * K_s
+    intent_base = scan_base + directions.shape[2]
     for w in range(B):
         for i in range(R):
             o = out[w, i]
@@ -193,7 +214,9 @@ def observations_kernel(
                 _fill_slots(*args, 0, N, K, 0, frame, c, s, index, found, o)
             else:  # pedestrians first, then the slots kept for robots
                 _fill_slots(*args, R, N, K - K_robots, 0, frame, c, s, index, found, o)
-                _fill_slots(*args, 0, R, K_robots, K - K_robots, frame, c, s, index, found, o)
+                count = _fill_slots(*args, 0, R, K_robots, K - K_robots, frame, c, s, index, found, o)
+                if intent:
+                    _intents(positions, goals, w, count, frame, c, s, index, o, intent_base)
             if K_s:
                 found_at = (segment_index, segment_found, o, points_base)
                 ox, oy = segment_origins[w, i, 0], segment_origins[w, i, 1]
@@ -214,7 +237,7 @@ class Observations(Rule):
         obs, B, R = world.config.observation, world.num_worlds, world.num_robots
         sensing, frame = float32s(obs.sensing_radius)[0], obs.frame == "robot"
         K, K_robots, size = obs.num_obstacles, obs.num_robot_obstacles, world.layout.size
-        K_s, beams = obs.num_segment_points, obs.scan_beams
+        K_s, beams, intent = obs.num_segment_points, obs.scan_beams, obs.robot_intent
         lookahead = world.layout.segment_lookahead
         unit = np.zeros((B, R), dtype=np.float32)  # read-only placeholder of cos / sin
         no_beams = np.zeros((B, R, 0, 2), dtype=np.float32)
@@ -249,6 +272,7 @@ class Observations(Rule):
                 K_s,
                 origins,
                 directions,
+                intent,
                 step.observations,
             )
 

@@ -1,9 +1,9 @@
 """The robot observation (paper §V-A): its layout, its writer and its readers, in one place.
 
-``8 + 6 K + 3 K_s + N_b`` floats per robot::
+``8 + 6 K + 3 K_s + N_b (+ 2 K_r)`` floats per robot::
 
     [x, y, x_g, y_g, v_x, v_y, theta, R_r]  +  K x [x_o, y_o, v_ox, v_oy, R_o, mask]
-        +  K_s x [x_s, y_s, mask]  +  N_b x [range]
+        +  K_s x [x_s, y_s, mask]  +  N_b x [range]  (+  K_r x [u_x, u_y])
 
 over the K nearest present agents (pedestrians and other robots) whose centre is within the
 sensing radius, nearest first; empty slots are zero with mask 0. With ``num_robot_obstacles``
@@ -24,6 +24,10 @@ segment points are the ones nearest to the point ``segment_lookahead`` m ahead o
 the heading (the unicycle's control point, whose distance to a wall its static barrier rows bound:
 held fixed, a point nearest the centre over-counts what the control point gains by moving), the
 centre when it is 0. Either way they are positioned relative to the centre in the ``robot`` frame.
+
+With ``robot_intent`` the K_r robot slots' intents follow, in slot order: the unit vector from the
+slot's robot to its goal (rotated into the ``robot`` frame there), zero where the slot is empty or
+that robot stands on its goal. Every other part of the vector is where it is without them.
 
 The writer (:func:`robot_observations`, used by the world) and the reader
 (:func:`split_observation`, used by every controller and actor) index the vector through the same
@@ -64,9 +68,10 @@ class ObservationLayout:
     last ``num_robot_obstacles`` (K_r, 0 <= K_r < K) of them kept for robots, the ``frame``
     (``"world"`` or ``"robot"``), the ``robot_model`` it describes, ``num_segment_points`` (K_s >= 0)
     nearest points on the static segments, found from the point ``segment_lookahead`` m (>= 0) ahead
-    of the robot's centre, and ``scan_beams`` (N_b >= 0) range-scan beams. A layout dict without
-    ``num_robot_obstacles``, ``num_segment_points``, ``segment_lookahead`` or ``scan_beams`` (policy
-    files written before they existed) means 0."""
+    of the robot's centre, ``scan_beams`` (N_b >= 0) range-scan beams, and whether the robot slots'
+    ``robot_intent`` follows (K_r >= 1). A layout dict without ``num_robot_obstacles``,
+    ``num_segment_points``, ``segment_lookahead``, ``scan_beams`` or ``robot_intent`` (policy files
+    written before they existed) means 0 (False)."""
 
     num_obstacles: int
     frame: str
@@ -77,6 +82,7 @@ class ObservationLayout:
     num_segment_points: int = 0
     scan_beams: int = 0
     segment_lookahead: float = 0.0
+    robot_intent: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.num_obstacles, int) and self.num_obstacles >= 1):
@@ -93,6 +99,11 @@ class ObservationLayout:
         lookahead = self.segment_lookahead
         if not (isinstance(lookahead, (int, float)) and not isinstance(lookahead, bool) and 0 <= lookahead < math.inf):
             raise ValueError(f"segment_lookahead must be a finite number of metres >= 0, got {lookahead!r}")
+        if not isinstance(self.robot_intent, bool) or (self.robot_intent and not self.num_robot_obstacles):
+            raise ValueError(
+                f"robot_intent must be a bool, True only with num_robot_obstacles >= 1, got {self.robot_intent!r} "
+                f"with num_robot_obstacles={self.num_robot_obstacles}"
+            )
         if self.frame not in OBSERVATION_FRAMES:
             raise ValueError(f"frame must be one of {OBSERVATION_FRAMES}, got {self.frame!r}")
         if self.robot_model not in ROBOT_MODELS:
@@ -119,7 +130,7 @@ class ObservationLayout:
     @property
     def size(self) -> int:
         """Floats per robot observation."""
-        return self.scan.stop
+        return self.intent.stop
 
     @property
     def obstacles(self) -> slice:
@@ -137,6 +148,12 @@ class ObservationLayout:
         """Where the N_b ranges of the scan sit in the observation (empty when N_b = 0)."""
         start = self.segment_points.stop
         return slice(start, start + self.scan_beams)
+
+    @property
+    def intent(self) -> slice:
+        """Where the K_r robot slots' intents (2 floats each) sit (empty without ``robot_intent``)."""
+        start = self.scan.stop
+        return slice(start, start + 2 * self.num_robot_obstacles * self.robot_intent)
 
     @property
     def robot_slots(self) -> slice:
@@ -203,6 +220,9 @@ def robot_observations(
     if layout.scan_beams:
         directions = beam_directions(theta, layout.scan_beams, relative=layout.frame == "robot")
         ranges = range_scan(own_pos, directions, segments, segment_mask, sensing_radius)
+    if layout.robot_intent:
+        teammates = index[..., layout.robot_slots]
+        intent = goal_directions(gather(goals, teammates) - gather(positions, teammates))
 
     if layout.frame == "robot":
         cos, sin = torch.cos(-theta), torch.sin(-theta)
@@ -210,6 +230,8 @@ def robot_observations(
         obs_vel = rotate(obs_vel, cos.unsqueeze(2), sin.unsqueeze(2))
         if K_s:
             segment_pos = rotate(segment_pos - own_pos.unsqueeze(2), cos.unsqueeze(2), sin.unsqueeze(2))
+        if layout.robot_intent:
+            intent = rotate(intent, cos.unsqueeze(2), sin.unsqueeze(2))
         own_goal = rotate(own_goal - own_pos, cos, sin)
         own_vel = rotate(own_vel, cos, sin)
         own_pos, theta = torch.zeros_like(own_pos), torch.zeros_like(theta)
@@ -230,7 +252,18 @@ def robot_observations(
         points[..., SEGMENT_POSITION], points[..., SEGMENT_MASK] = segment_pos * valid.unsqueeze(-1), valid
     if layout.scan_beams:
         out[..., layout.scan] = ranges
+    if layout.robot_intent:
+        intent = intent * m[..., layout.robot_slots].unsqueeze(-1)
+        out[..., layout.intent] = intent.reshape(B, R, 2 * layout.num_robot_obstacles)
     return out
+
+
+def goal_directions(offsets: Tensor) -> Tensor:
+    """(..., 2) unit vectors along ``offsets`` (..., 2) m (agent to goal), zero where an offset is
+    shorter than 1e-6 m (an agent on its goal)."""
+    length = offsets.norm(dim=-1)
+    far = length > 1e-6
+    return torch.where(far.unsqueeze(-1), offsets / torch.where(far, length, 1.0).unsqueeze(-1), 0.0)
 
 
 def _observed(
@@ -264,6 +297,7 @@ class RobotObservation:
     segment_points: Tensor | None = None  # (N, K_s, 2) m, nearest first; None when K_s = 0
     segment_mask: Tensor | None = None  # (N, K_s) bool
     scan: Tensor | None = None  # (N, N_b) m; None when N_b = 0
+    robot_intent: Tensor | None = None  # (N, K_r, 2) unit vectors; None without robot_intent
 
     @property
     def position(self) -> Tensor:
@@ -295,6 +329,9 @@ def split_observation(observations: Tensor, layout: ObservationLayout | dict[str
         segment_points, segment_mask = points[..., SEGMENT_POSITION], points[..., SEGMENT_MASK] > 0.5
     if layout.scan_beams:
         scan = observations[..., layout.scan]
+    intent = None
+    if layout.robot_intent:
+        intent = observations[..., layout.intent].reshape(*observations.shape[:-1], layout.num_robot_obstacles, 2)
     return RobotObservation(
         state=torch.cat([robot[..., POSITION], robot[..., HEADING, None]], dim=-1),
         goal=robot[..., GOAL],
@@ -308,4 +345,5 @@ def split_observation(observations: Tensor, layout: ObservationLayout | dict[str
         segment_points=segment_points,
         segment_mask=segment_mask,
         scan=scan,
+        robot_intent=intent,
     )
