@@ -2,22 +2,40 @@
 # issue 29: four robots per world among 20 SFM pedestrians (the paper's crowd) and in circle_swap,
 # the protocol (10 seeds x 48 episodes), the layers with predicted and with reciprocal robot rows
 # (+ the deadlock turn), ORCA with the same robot slots, and the shipped learned teams
-# (docs/multi_robot/policies/*_4robots_s*.pt), each also with its layer's deadlock turn. Tables: docs/multi_robot/eval/<scenario>_4robots/metrics.md
+# (docs/multi_robot/policies/*_4robots_s*.pt), each also with its layer's deadlock turn. Tables:
+# docs/multi_robot/eval/<scenario>_4robots/metrics.md; the teams that observe their teammates' intent
+# (cvar_bf_intent_*, robot_intent) in docs/multi_robot/eval/<scenario>_4robots_intent/.
+# PART=intent evaluates only those.
 cd "$(dirname "$0")/../.."
 export MARL_CROWD_THREADS=1
 learned=()
+intent=()
 for policy in docs/multi_robot/policies/*_4robots_s*.pt; do
-  [ -e "$policy" ] && learned+=("$policy" "$policy[deadlock_turn=0.5]")
+  [ -e "$policy" ] || continue
+  case "$policy" in
+    *_intent_*) intent+=("$policy" "$policy[deadlock_turn=0.5]") ;;
+    *) learned+=("$policy" "$policy[deadlock_turn=0.5]") ;;
+  esac
 done
 # circle_swap's circle has no room for 20 pedestrians beside 4 robots: 10 there
 declare -A pedestrians=([paper]=20 [circle_swap]=10)
-for scenario in ${SCENARIOS:-paper circle_swap}; do
-  echo "=== $scenario $(date -u +%H:%M)"
-  python scripts/evaluate.py goal_seeking orca cbf_qp "cbf_qp[robot_rows=reciprocal,deadlock_turn=0.5]" \
-    cvar_bf_qp "cvar_bf_qp[robot_rows=reciprocal,deadlock_turn=0.5]" "${learned[@]}" \
+protocol() {  # out-dir, controllers...
+  local out=$1
+  shift
+  python scripts/evaluate.py "$@" \
     --scenario "$scenario" --num-pedestrians "${pedestrians[$scenario]}" \
     --num-robots 4 --num-obstacles 3 --num-robot-obstacles 1 --episodes 48 \
-    --reward-set paper_code --seeds 10 --threads 1 --out-dir "docs/multi_robot/eval/${scenario}_4robots" \
-    --overwrite || exit 1
+    --reward-set paper_code --seeds 10 --threads 1 --out-dir "$out" --overwrite
+}
+for scenario in ${SCENARIOS:-paper circle_swap}; do
+  echo "=== $scenario $(date -u +%H:%M)"
+  if [ "${PART:-all}" != intent ]; then
+    protocol "docs/multi_robot/eval/${scenario}_4robots" goal_seeking orca cbf_qp \
+      "cbf_qp[robot_rows=reciprocal,deadlock_turn=0.5]" cvar_bf_qp "cvar_bf_qp[robot_rows=reciprocal,deadlock_turn=0.5]" \
+      "${learned[@]}" || exit 1
+  fi
+  if [ ${#intent[@]} -gt 0 ]; then
+    protocol "docs/multi_robot/eval/${scenario}_4robots_intent" "${intent[@]}" || exit 1
+  fi
 done
 echo "=== done $(date -u +%H:%M)"
