@@ -5,7 +5,8 @@
 # (docs/multi_robot/policies/*_4robots_s*.pt), each also with its layer's deadlock turn. Tables:
 # docs/multi_robot/eval/<scenario>_4robots/metrics.md; the teams that observe their teammates' intent
 # (cvar_bf_intent_*, robot_intent) in docs/multi_robot/eval/<scenario>_4robots_intent/.
-# PART=intent evaluates only those.
+# PART=intent evaluates only those; PART=eight the layers and every shipped team (trained with 4 or
+# 8 robots) with eight robots per world in the paper's crowd, into docs/multi_robot/eval/paper_8robots/.
 cd "$(dirname "$0")/../.."
 export MARL_CROWD_THREADS=1
 learned=()
@@ -24,9 +25,19 @@ protocol() {  # out-dir, controllers...
   shift
   python scripts/evaluate.py "$@" \
     --scenario "$scenario" --num-pedestrians "${pedestrians[$scenario]}" \
-    --num-robots 4 --num-obstacles 3 --num-robot-obstacles 1 --episodes 48 \
+    --num-robots "${robots:-4}" --num-obstacles 3 --num-robot-obstacles 1 --episodes 48 \
     --reward-set paper_code --seeds 10 --threads 1 --out-dir "$out" --overwrite
 }
+if [ "${PART:-all}" = eight ]; then
+  scenario=paper robots=8
+  teams=()
+  for policy in docs/multi_robot/policies/*robots_s*.pt; do
+    [ -e "$policy" ] && teams+=("$policy")
+  done
+  protocol docs/multi_robot/eval/paper_8robots orca cbf_qp cvar_bf_qp "${teams[@]}" || exit 1
+  echo "=== done $(date -u +%H:%M)"
+  exit 0
+fi
 for scenario in ${SCENARIOS:-paper circle_swap}; do
   echo "=== $scenario $(date -u +%H:%M)"
   if [ "${PART:-all}" != intent ]; then
