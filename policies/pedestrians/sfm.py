@@ -214,69 +214,6 @@ def _add_wall_push(fx, fy, px, py, radius, ends, count, offsets, near, wall_a, w
     return fx, fy
 
 
-@numba.njit(cache=True)
-def _social_force_world(
-    w,
-    positions,
-    velocities,
-    radii,
-    present,
-    goals,
-    speeds,
-    segments,
-    segment_mask,
-    num_robots,
-    first,
-    ki,
-    a,
-    b,
-    wall_a,
-    wall_b,
-    wall_range,
-    dt,
-    out,
-    ends,
-    offsets,
-    near,
-):
-    """``out[w]`` (P, 2) m/s: the model's velocities in world ``w``; ``ends``, ``offsets``, ``near``
-    the wall term's scratch (:func:`_add_wall_push`)."""
-    N = radii.shape[1]
-    P, S = goals.shape[1], segments.shape[1]
-    count = 0
-    for s in range(S):
-        if segment_mask[w, s]:
-            ends[0, count], ends[1, count] = segments[w, s, 0, 0], segments[w, s, 0, 1]
-            ends[2, count], ends[3, count] = segments[w, s, 1, 0], segments[w, s, 1, 1]
-            count += 1
-    for p in range(P):
-        i = num_robots + p
-        px, py = positions[w, i, 0], positions[w, i, 1]
-        vx, vy = velocities[w, i, 0], velocities[w, i, 1]
-        gx, gy = goals[w, p, 0] - px, goals[w, p, 1] - py
-        gd = math.sqrt(gx * gx + gy * gy)
-        dvx, dvy = -vx, -vy
-        if gd > 1e-9:
-            dvx += gx / gd * speeds[w, p]
-            dvy += gy / gd * speeds[w, p]
-        fx, fy = ki * dvx, ki * dvy
-        for j in range(first, N):
-            if j == i or not present[w, j]:
-                continue
-            dx, dy = px - positions[w, j, 0], py - positions[w, j, 1]
-            d = max(math.sqrt(dx * dx + dy * dy), 1e-6)
-            weight = a * math.exp((radii[w, i] + radii[w, j] - d) / b) / d
-            fx += weight * dx
-            fy += weight * dy
-        if count:
-            fx, fy = _add_wall_push(fx, fy, px, py, radii[w, i], ends, count, offsets, near, wall_a, wall_b, wall_range)
-        nx, ny = vx + dt * fx, vy + dt * fy
-        speed = math.sqrt(nx * nx + ny * ny)
-        scale = min(speeds[w, p] / max(speed, 1e-12), 1.0)
-        out[w, p, 0] = nx * scale
-        out[w, p, 1] = ny * scale
-
-
 @numba.njit(parallel=True, cache=True)
 def _social_force_kernel(
     positions,
@@ -299,8 +236,10 @@ def _social_force_kernel(
     out,
     chunks,
 ):
-    """Every world's :func:`_social_force_world` into ``out`` (B, P, 2), in ``chunks`` slices of worlds."""
-    B, S = radii.shape[0], segments.shape[1]
+    """The model's velocities of every world's pedestrians into ``out`` (B, P, 2), in ``chunks``
+    slices of worlds."""
+    B, N = radii.shape
+    P, S = goals.shape[1], segments.shape[1]
     # One slice of worlds per thread, its scratch allocated once: allocating in every world's
     # iteration serialised the threads (2 threads ran no faster than 1, docs/benchmarks.md).
     for c in numba.prange(chunks):
@@ -309,27 +248,37 @@ def _social_force_kernel(
         offsets = np.empty((3, S), dtype=np.float32)
         near = np.empty(S, dtype=np.int64)
         for w in range(c * B // chunks, (c + 1) * B // chunks):
-            _social_force_world(
-                w,
-                positions,
-                velocities,
-                radii,
-                present,
-                goals,
-                speeds,
-                segments,
-                segment_mask,
-                num_robots,
-                first,
-                ki,
-                a,
-                b,
-                wall_a,
-                wall_b,
-                wall_range,
-                dt,
-                out,
-                ends,
-                offsets,
-                near,
-            )
+            count = 0
+            for s in range(S):
+                if segment_mask[w, s]:
+                    ends[0, count], ends[1, count] = segments[w, s, 0, 0], segments[w, s, 0, 1]
+                    ends[2, count], ends[3, count] = segments[w, s, 1, 0], segments[w, s, 1, 1]
+                    count += 1
+            for p in range(P):
+                i = num_robots + p
+                px, py = positions[w, i, 0], positions[w, i, 1]
+                vx, vy = velocities[w, i, 0], velocities[w, i, 1]
+                gx, gy = goals[w, p, 0] - px, goals[w, p, 1] - py
+                gd = math.sqrt(gx * gx + gy * gy)
+                dvx, dvy = -vx, -vy
+                if gd > 1e-9:
+                    dvx += gx / gd * speeds[w, p]
+                    dvy += gy / gd * speeds[w, p]
+                fx, fy = ki * dvx, ki * dvy
+                for j in range(first, N):
+                    if j == i or not present[w, j]:
+                        continue
+                    dx, dy = px - positions[w, j, 0], py - positions[w, j, 1]
+                    d = max(math.sqrt(dx * dx + dy * dy), 1e-6)
+                    weight = a * math.exp((radii[w, i] + radii[w, j] - d) / b) / d
+                    fx += weight * dx
+                    fy += weight * dy
+                if count:
+                    fx, fy = _add_wall_push(
+                        fx, fy, px, py, radii[w, i], ends, count, offsets, near, wall_a, wall_b, wall_range
+                    )
+                nx, ny = vx + dt * fx, vy + dt * fy
+                speed = math.sqrt(nx * nx + ny * ny)
+                scale = min(speeds[w, p] / max(speed, 1e-12), 1.0)
+                out[w, p, 0] = nx * scale
+                out[w, p, 1] = ny * scale
