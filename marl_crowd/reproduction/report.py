@@ -430,14 +430,14 @@ def selection_table(store: ResultStore, budget: Budget) -> tuple[str, dict[str, 
             "|---|---:|---:|---:|---|---|",
         ]
         for row_name in dict.fromkeys(required(c.row, f"the row of {c.id}") for c in mine):
-            selected = {c.seed: results[c.id] for c in mine if c.row == row_name}
+            selected = {required(c.seed, f"the seed of {c.id}"): results[c.id] for c in mine if c.row == row_name}
             fixed_by_seed = {
-                int(cell.rsplit("_s", 1)[1].split("_", 1)[0]): r
-                for cell, r in store.results("eval").items()
-                if cell.startswith(f"eval/{row_name}_{model}_s") and cell.endswith("_default")
+                seed: found
+                for seed in sorted(selected)
+                if (found := store.read(Cell("eval", model, row=row_name, case="default", seed=seed))) is not None
             }
-            seeds = sorted(seed for seed in selected if seed in fixed_by_seed)
-            fixed = [fixed_by_seed[seed] for seed in seeds]
+            seeds = list(fixed_by_seed)
+            fixed = list(fixed_by_seed.values())
             chosen = [selected[seed] for seed in seeds]
             entries = {
                 "fixed": aggregate(fixed, "success_rate") if fixed else None,
